@@ -1,0 +1,43 @@
+"""Small helpers shared by the package: device choice, atomic file writes."""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import tempfile
+from pathlib import Path
+
+__all__ = ["default_device", "atomic_path"]
+
+
+def default_device(device: str | None = None) -> str:
+    """Return ``device`` or, when None, ``"cuda"`` if a CUDA device is present else ``"cpu"``."""
+    if device is not None:
+        return str(device)
+    import warp as wp
+
+    wp.init()
+    return "cuda" if wp.get_cuda_device_count() > 0 else "cpu"
+
+
+@contextlib.contextmanager
+def atomic_path(path: str | os.PathLike):
+    """Yield a temporary path next to ``path``; rename it onto ``path`` only on success.
+
+    The temporary file keeps the final suffix (so writers that pick a format by extension, like
+    trimesh or pxr, still work). On any exception the temporary file is removed and ``path`` is
+    left untouched, so no half-written output is ever seen.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=f".{path.stem}.", suffix=path.suffix,
+                               dir=path.parent)
+    os.close(fd)
+    tmp = Path(tmp)
+    try:
+        yield tmp
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        raise
