@@ -1,0 +1,182 @@
+"""The ``warp-organs`` command line.
+
+Exit codes: 0 ok, 2 bad input (a one-line reason, no traceback), 1 internal error.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from .errors import WarpOrgansError
+
+__all__ = ["main", "build_parser"]
+
+_EPILOG_RECONSTRUCT = """\
+examples:
+  warp-organs reconstruct scenes/data/bladder_contours.json -o bladder.stl
+  warp-organs reconstruct scenes/data/bladder_contours.json -o bladder.ply --tolerance 0.5
+  warp-organs reconstruct scenes/data/bladder_contours.json -o bladder.obj --degree 3 3 --control-points 15 101
+  warp-organs reconstruct plan.dcm --roi Bladder -o bladder.stl
+"""
+
+_EPILOG_INFO = """\
+examples:
+  warp-organs info
+  warp-organs info plan.dcm          # list the ROIs of an RTSTRUCT
+  warp-organs info scenes/data/bladder_contours.json
+"""
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """Return the argument parser of the ``warp-organs`` command."""
+    from . import __version__
+
+    p = argparse.ArgumentParser(
+        prog="warp-organs",
+        description="Contours drawn on CT slices -> closed B-spline surface -> particle organ model (NVIDIA Warp).",
+        epilog="examples:\n  warp-organs reconstruct scenes/data/bladder_contours.json -o bladder.stl\n"
+        "  warp-organs info\n\nUnits: millimetres.",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    p.add_argument("--version", action="version", version=f"warp-organs {__version__}")
+    sub = p.add_subparsers(dest="command", metavar="COMMAND")
+
+    r = sub.add_parser(
+        "reconstruct",
+        help="fit a closed B-spline surface to contours and write its watertight mesh",
+        description="Fit a closed periodic B-spline surface (degree K x L) to planar contours and write "
+        "the tessellated, watertight, outward mesh (format by extension: .stl .obj .ply .off ...).",
+        epilog=_EPILOG_RECONSTRUCT,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    r.add_argument("contours", help="contour file: .json, .npz or DICOM RTSTRUCT (.dcm)")
+    r.add_argument("-o", "--output", required=True, help="mesh file to write (.stl, .obj, .ply, ...)")
+    r.add_argument("--roi", default=None, help="RTSTRUCT ROI name or number")
+    r.add_argument("--degree", nargs=2, type=int, metavar=("K", "L"), default=(3, 3),
+                   help="B-spline degree around the contour (K) and across slices (L); default 3 3")
+    g = r.add_mutually_exclusive_group()
+    g.add_argument("--control-points", nargs=2, type=int, metavar=("NU", "NV"), default=None,
+                   help="control points per contour (NU) and across slices (NV)")
+    g.add_argument("--tolerance", type=float, metavar="MM", default=None,
+                   help="choose control-point counts so the max data-to-surface error is <= MM")
+    r.add_argument("--resolution", nargs=2, type=int, metavar=("NU", "NV"), default=None,
+                   help="tessellation samples around (NU) and along (NV); default keeps chordal error < 0.1 mm")
+
+    i = sub.add_parser(
+        "info",
+        help="version, Warp devices and cache; or what a contour/mesh file holds",
+        description="Without FILE: warp-organs and Warp versions, devices, kernel cache. With FILE: its "
+        "contents (ROIs of an RTSTRUCT, slices of a contour file).",
+        epilog=_EPILOG_INFO,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    i.add_argument("file", nargs="?", default=None, help="optional contour file to describe")
+    return p
+
+
+def _cmd_reconstruct(args) -> int:
+    from . import read_contours, fit_surface
+    from ._util import atomic_path
+
+    out = Path(args.output)
+    if not out.suffix:
+        raise WarpOrgansError(f"output '{out}' has no extension: give .stl, .obj, .ply or another trimesh format")
+    stack = read_contours(args.contours, roi=args.roi)
+    kwargs = {"degree": tuple(args.degree)}
+    if args.tolerance is not None:
+        kwargs["tolerance_mm"] = args.tolerance
+    elif args.control_points is not None:
+        kwargs["control_points"] = tuple(args.control_points)
+    surface = fit_surface(stack, **kwargs)
+    mesh = surface.tessellate(resolution=tuple(args.resolution) if args.resolution else None)
+    rep = surface.report
+    print(f"contours : {args.contours} ({len(stack)} slices, {stack.n_points} points)")
+    for key, value in _report_items(rep):
+        print(f"{key:<9}: {value}")
+    print(f"mesh     : {len(mesh.vertices)} vertices, {len(mesh.faces)} faces, watertight={mesh.is_watertight}, "
+          f"volume={mesh.volume:.1f} mm^3")
+    with atomic_path(out) as tmp:
+        mesh.export(tmp, file_type=out.suffix.lstrip(".").lower())
+    print(f"wrote    : {out}")
+    return 0
+
+
+def _report_items(rep):
+    import dataclasses
+
+    if dataclasses.is_dataclass(rep):
+        for f in dataclasses.fields(rep):
+            v = getattr(rep, f.name)
+            yield f.name, (f"{v:.4g}" if isinstance(v, float) else v)
+    else:
+        yield "report", rep
+
+
+def _cmd_info(args) -> int:
+    from . import __version__
+
+    if args.file is None:
+        import warp as wp
+
+        wp.config.quiet = True
+        wp.init()
+        print(f"warp-organs {__version__}")
+        print(f"warp        {wp.__version__}")
+        for d in wp.get_devices():
+            print(f"device      {d.alias}: {d.name}")
+        print(f"kernel cache {wp.config.kernel_cache_dir}")
+        return 0
+    path = Path(args.file)
+    if not path.exists():
+        raise WarpOrgansError(f"file '{path}' does not exist")
+    if path.suffix.lower() == ".dcm":
+        from . import list_rois
+
+        rois = list_rois(path)
+        print(f"{path}: RTSTRUCT with {len(rois)} ROI(s)")
+        for entry in rois:
+            number, name, n = entry[0], entry[1], entry[2]
+            print(f"  {number}: {name} ({n} contours)")
+        return 0
+    from . import read_contours
+
+    stack = read_contours(path)
+    zs = stack.zs
+    print(f"{path}: {len(stack)} slices, {stack.n_points} points, z {zs.min():.2f} .. {zs.max():.2f} mm")
+    return 0
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of the ``warp-organs`` console script; returns the exit code."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as e:  # argparse exits 2 on bad usage, 0 on --help
+        return int(e.code or 0)
+    if args.command is None:
+        parser.print_help()
+        return 0
+    handlers = {"reconstruct": _cmd_reconstruct, "info": _cmd_info}
+    try:
+        return handlers[args.command](args)
+    except WarpOrgansError as e:
+        print(f"warp-organs {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except (FileNotFoundError, IsADirectoryError, PermissionError) as e:
+        print(f"warp-organs {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except Exception as e:  # internal error: keep the traceback for a bug report
+        import traceback
+
+        traceback.print_exc()
+        print(f"warp-organs {args.command}: internal error: {type(e).__name__}: {e}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":  # pragma: no cover
+    sys.exit(main())
