@@ -20,6 +20,8 @@ Validation rules (see :meth:`ContourStack.from_arrays`)
   of magnitude below a CT voxel, so a real sliver thinner than that is a drawing artefact);
 * simple polygon: no two non-adjacent edges cross or touch, and no edge folds back over its
   neighbour (tolerance 1e-10 of the bounding-box diagonal);
+* ``allow_touching=True`` relaxes the last rule and the plane rule below to "no proper crossing",
+  so RTSTRUCT keyhole contours and touching XOR holes pass (for :mod:`warp_organs.topology`);
 * clockwise contours are reoriented to counter-clockwise silently (the first point stays first);
 * entries whose z agree within ``z_tol`` (default 1e-3 mm) are one plane: their polygons are kept
   side by side (several contours on one plane, as RTSTRUCT gives them), unless two of them are the
@@ -127,7 +129,7 @@ class ContourStack:
     @classmethod
     def from_arrays(cls, zs: Sequence[float], polygons: Sequence, *, source: str | None = None,
                     validate: bool = True, min_slices: int = 2, z_tol: float = Z_TOL,
-                    min_width: float = MIN_WIDTH) -> "ContourStack":
+                    min_width: float = MIN_WIDTH, allow_touching: bool = False) -> "ContourStack":
         """Build a validated stack from plane heights and polygons.
 
         Parameters
@@ -148,6 +150,11 @@ class ContourStack:
             Entries whose z differ by at most this [mm] are one plane.
         min_width : float
             Smallest accepted area-equivalent width ``2 |A| / perimeter`` [mm] of a contour.
+        allow_touching : bool
+            Accept contours that touch themselves or each other without crossing: RTSTRUCT
+            *keyhole* contours (a hole joined to its outer contour by a zero-width channel) and
+            XOR holes that touch their outer contour, for :mod:`warp_organs.topology` to split.
+            Proper crossings still raise. Default False: every contour must be simple.
 
         Returns
         -------
@@ -173,7 +180,7 @@ class ContourStack:
             planes.append(_Plane(z, polys, [f"polygon {j}" for j in range(len(polys))],
                                  f"input entry {i}", i))
         return _build_stack(planes, source=source, validate=validate, min_slices=min_slices,
-                            z_tol=z_tol, min_width=min_width)
+                            z_tol=z_tol, min_width=min_width, allow_touching=allow_touching)
 
     # ---------------------------------------------------------------- queries
     @property
@@ -433,7 +440,8 @@ def _plane_height(zm: np.ndarray) -> float:
     return float(zm[0]) if np.all(zm == zm[0]) else float(np.mean(zm))
 
 
-def _build_stack(planes: list[_Plane], *, source, validate, min_slices, z_tol, min_width) -> ContourStack:
+def _build_stack(planes: list[_Plane], *, source, validate, min_slices, z_tol, min_width,
+                 allow_touching=False) -> ContourStack:
     """Validate raw plane entries and build the stack (shared by from_arrays and the readers)."""
     pre = _prefix(source)
     if _as_float(z_tol) is None or not (z_tol >= 0 and math.isfinite(z_tol)):
@@ -481,11 +489,11 @@ def _build_stack(planes: list[_Plane], *, source, validate, min_slices, z_tol, m
                          ContourError(f"{pre}{_where(k, zk, _lab)}: {problem}; {remedy}", slice_index=k, z=zk))
                 arr = _as_points(poly, where)
                 if validate:
-                    arr = _clean_polygon(arr, where, float(min_width))
+                    arr = _clean_polygon(arr, where, float(min_width), bool(allow_touching))
                 polys.append(_frozen(arr))
                 labels.append(lab)
         if validate and len(polys) > 1:
-            _check_plane(polys, labels, k, zk, pre)
+            _check_plane(polys, labels, k, zk, pre, bool(allow_touching))
         slices.append(ContourSlice(zk, tuple(polys)))
     return ContourStack(tuple(slices), source=source)
 
@@ -501,7 +509,7 @@ def _as_points(poly, where) -> np.ndarray:
     return a
 
 
-def _clean_polygon(a: np.ndarray, where, min_width: float) -> np.ndarray:
+def _clean_polygon(a: np.ndarray, where, min_width: float, allow_touching: bool = False) -> np.ndarray:
     """Validate one polygon and return it deduplicated and counter-clockwise."""
     n0 = len(a)
     if n0 == 0:
@@ -509,7 +517,7 @@ def _clean_polygon(a: np.ndarray, where, min_width: float) -> np.ndarray:
     bad = ~np.isfinite(a).all(axis=1)
     if bad.any():
         i = int(np.argmax(bad))
-        raise where(f"point {i} is ({a[i, 0]!r}, {a[i, 1]!r}), not finite (NaN or inf)",
+        raise where(f"point {i} is ({float(a[i, 0])!r}, {float(a[i, 1])!r}), not finite (NaN or inf)",
                     "fix or remove that point")
     big = (np.abs(a) > _MAX_ABS).any(axis=1)
     if big.any():
@@ -533,7 +541,7 @@ def _clean_polygon(a: np.ndarray, where, min_width: float) -> np.ndarray:
     qn = np.roll(q, -1, axis=0)
     area_n = 0.5 * float(np.sum(q[:, 0] * qn[:, 1] - qn[:, 0] * q[:, 1]))
     perim_n = float(np.sum(np.hypot(*(qn - q).T)))
-    hit = _first_self_intersection(q, _TOUCH_REL)
+    hit = _first_self_intersection(q, _TOUCH_REL, touching=not allow_touching)
     if abs(area_n) <= _AREA_REL and not (hit and hit[0] == "crosses"):
         raise where(f"has zero area ({area_n * diag * diag:.3g} mm^2 for a {diag:.4g} mm extent: "
                     f"its points are (nearly) on one line)", "fix or remove the contour")
@@ -549,8 +557,11 @@ def _clean_polygon(a: np.ndarray, where, min_width: float) -> np.ndarray:
             what = f"folds back on itself: {ei} runs back over {ej} near ({x:.6g}, {y:.6g}) mm"
         else:
             what = f"touches itself: {ei} touches {ej} near ({x:.6g}, {y:.6g}) mm"
-        raise where(what, "a contour must be a simple closed polygon; fix the point order (a keyhole "
-                          "contour must be split into an outer contour and a hole contour)")
+        remedy = "a contour must be a simple closed polygon: fix the point order"
+        if kind != "crosses":
+            remedy += (" (a keyhole contour, a hole joined to its outer contour by a zero-width channel, "
+                       "is accepted with allow_touching=True and split by warp_organs.topology)")
+        raise where(what, remedy)
     width = 2.0 * abs(area_n) / perim_n * diag
     if width < min_width:
         raise where(f"is degenerate: area-equivalent width 2*area/perimeter = {width:.3g} mm is below "
@@ -588,9 +599,12 @@ def _pairs_intersect(p, q, r, s, tol):
 
 def _crossing_point(p, q, r, s) -> np.ndarray:
     """Approximate meeting point of segments p-q and r-s (each (2,))."""
-    den = float(np.cross(q - p, s - r))
+    def cross2(u, v):
+        return float(u[0] * v[1] - u[1] * v[0])
+
+    den = cross2(q - p, s - r)
     if abs(den) > 1e-300:
-        t = float(np.cross(r - p, s - r)) / den
+        t = cross2(r - p, s - r) / den
         if 0.0 <= t <= 1.0:
             return p + t * (q - p)
     cands = [(float(_pt_seg_dist(x[None], a[None], b[None])[0]), x)
@@ -598,11 +612,13 @@ def _crossing_point(p, q, r, s) -> np.ndarray:
     return min(cands, key=lambda c: c[0])[1]
 
 
-def _sweep_first_hit(A: np.ndarray, B: np.ndarray, tol: float, exclude: Callable) -> tuple | None:
+def _sweep_first_hit(A: np.ndarray, B: np.ndarray, tol: float, exclude: Callable,
+                     touching: bool = True) -> tuple | None:
     """First intersecting pair among segments A[i]-B[i] (x-sorted sweep, vectorised in batches).
 
     Only pairs whose bounding boxes (grown by ``tol``) overlap are tested exactly; ``exclude(ia,
-    ib)`` masks pairs to skip. Returns ``(kind, i, j, point)`` with kind "crosses" or "touches".
+    ib)`` masks pairs to skip; with ``touching=False`` only proper crossings (away from any
+    endpoint) count. Returns ``(kind, i, j, point)`` with kind "crosses" or "touches".
     """
     n = len(A)
     xmin = np.minimum(A[:, 0], B[:, 0]) - tol
@@ -631,7 +647,7 @@ def _sweep_first_hit(A: np.ndarray, B: np.ndarray, tol: float, exclude: Callable
             ia, ib = ia[ok], ib[ok]
             if len(ia):
                 proper, touch = _pairs_intersect(A[ia], B[ia], A[ib], B[ib], tol)
-                hit = proper | touch
+                hit = (proper | touch) if touching else (proper & ~touch)
                 if hit.any():
                     w = np.flatnonzero(hit)
                     h = w[np.lexsort((np.maximum(ia[w], ib[w]), np.minimum(ia[w], ib[w])))[0]]
@@ -642,13 +658,18 @@ def _sweep_first_hit(A: np.ndarray, B: np.ndarray, tol: float, exclude: Callable
     return None
 
 
-def _first_self_intersection(q: np.ndarray, tol: float) -> tuple | None:
+def _first_self_intersection(q: np.ndarray, tol: float, touching: bool = True) -> tuple | None:
     """First self-intersection of closed polygon q (n, 2): ``(kind, i, j, point)`` or None.
 
     Edge i joins q[i] to q[(i + 1) % n]. Adjacent edges are tested for folding back over each
-    other (kind "folds"), non-adjacent edges for crossing or touching.
+    other (kind "folds"), non-adjacent edges for crossing or touching. With ``touching=False``
+    only proper crossings are reported.
     """
     n = len(q)
+    if not touching:
+        if n < 4:
+            return None
+        return _sweep_first_hit(q, np.roll(q, -1, axis=0), tol, lambda ia, ib: _adjacent(ia, ib, n), False)
     prev = np.roll(q, 1, axis=0)
     nxt = np.roll(q, -1, axis=0)
     # vertex i joins edge i-1 (prev -> q) and edge i (q -> nxt)
@@ -659,14 +680,17 @@ def _first_self_intersection(q: np.ndarray, tol: float) -> tuple | None:
     if n < 4:
         return None
 
-    def adjacent(ia, ib):
-        d = np.abs(ia - ib)
-        return (d == 1) | (d == n - 1) | (d == 0)
-
-    return _sweep_first_hit(q, nxt, tol, adjacent)
+    return _sweep_first_hit(q, nxt, tol, lambda ia, ib: _adjacent(ia, ib, n))
 
 
-def _check_plane(polys: list[np.ndarray], labels: list[str], k: int, zk: float, pre: str) -> None:
+def _adjacent(ia: np.ndarray, ib: np.ndarray, n: int) -> np.ndarray:
+    """Mask of edge pairs of an n-gon that share a vertex (or are the same edge)."""
+    d = np.abs(ia - ib)
+    return (d == 1) | (d == n - 1) | (d == 0)
+
+
+def _check_plane(polys: list[np.ndarray], labels: list[str], k: int, zk: float, pre: str,
+                 allow_touching: bool = False) -> None:
     """Several polygons on one plane: reject exact duplicates and polygons that cross."""
     allp = np.concatenate(polys)
     lo, hi = allp.min(axis=0), allp.max(axis=0)
@@ -684,7 +708,7 @@ def _check_plane(polys: list[np.ndarray], labels: list[str], k: int, zk: float, 
     A = np.concatenate(qs)
     B = np.concatenate([np.roll(x, -1, axis=0) for x in qs])
     gid = np.repeat(np.arange(len(qs)), [len(x) for x in qs])
-    hit = _sweep_first_hit(A, B, _TOUCH_REL, lambda ia, ib: gid[ia] == gid[ib])
+    hit = _sweep_first_hit(A, B, _TOUCH_REL, lambda ia, ib: gid[ia] == gid[ib], not allow_touching)
     if hit:
         _, i, j, pt = hit
         x, y = c + pt * diag
@@ -879,7 +903,7 @@ def contours_from_json_dict(doc, *, source: str | None = None, **options) -> Con
 
 
 def _validation_options(options: dict) -> dict:
-    allowed = {"min_slices": 2, "z_tol": Z_TOL, "min_width": MIN_WIDTH}
+    allowed = {"min_slices": 2, "z_tol": Z_TOL, "min_width": MIN_WIDTH, "allow_touching": False}
     unknown = set(options) - set(allowed)
     if unknown:
         raise TypeError(f"unexpected option(s) {', '.join(sorted(unknown))}; accepted: {', '.join(allowed)}")

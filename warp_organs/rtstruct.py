@@ -159,7 +159,7 @@ def _select(path: Path, rois, roi):
 
 def read_rtstruct(path: str | os.PathLike, roi: str | int | None = None, *, z_tol: float = Z_TOL,
                   plane_tol: float | None = None, min_slices: int = 2,
-                  min_width: float = MIN_WIDTH) -> ContourStack:
+                  min_width: float = MIN_WIDTH, allow_touching: bool = False) -> ContourStack:
     """Read one ROI of a DICOM RTSTRUCT as a validated :class:`ContourStack`.
 
     Parameters
@@ -172,8 +172,8 @@ def read_rtstruct(path: str | os.PathLike, roi: str | int | None = None, *, z_to
         Contours whose z agree within this [mm] are one slice.
     plane_tol : float, optional
         Largest z spread [mm] of one contour's points (default ``z_tol``).
-    min_slices, min_width
-        As in :meth:`ContourStack.from_arrays`.
+    min_slices, min_width, allow_touching
+        As in :meth:`ContourStack.from_arrays` (``allow_touching=True`` accepts keyhole contours).
 
     Returns
     -------
@@ -265,7 +265,7 @@ def read_rtstruct(path: str | os.PathLike, roi: str | int | None = None, *, z_to
 
     planes = [_Plane(zc[i], [pts[:, :2]], [what], what, i) for i, (c, what, pts) in enumerate(raw)]
     stack = _build_stack(planes, source=source, validate=True, min_slices=min_slices, z_tol=z_tol,
-                         min_width=min_width)
+                         min_width=min_width, allow_touching=allow_touching)
     for n in notes:
         warnings.warn(f"{source}: {n}", UserWarning, stacklevel=2)
     return ContourStack(stack.slices, source=source, notes=tuple(notes))
