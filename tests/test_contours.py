@@ -367,8 +367,9 @@ coord = st.one_of(finite, finite, finite, st.sampled_from([np.nan, np.inf, -np.i
 
 
 @st.composite
-def polygon(draw):
-    kind = draw(st.sampled_from(["random", "ellipse", "ellipse", "tiny", "collinear"]))
+def polygon(draw, clean=False):
+    kinds = ["ellipse"] if clean else ["random", "ellipse", "ellipse", "ellipse", "tiny", "collinear"]
+    kind = draw(st.sampled_from(kinds))
     if kind == "random":
         pts = draw(st.lists(st.tuples(coord, coord), min_size=0, max_size=8))
         pts = [list(p) for p in pts]
@@ -382,10 +383,10 @@ def polygon(draw):
         if draw(st.booleans()):
             p = p[::-1]
         pts = p.tolist()
-        if pts and draw(st.booleans()):  # duplicated point
+        if pts and draw(st.integers(0, 2)) == 0:  # duplicated point
             i = draw(st.integers(0, len(pts) - 1))
             pts.insert(i, list(pts[i]))
-        if len(pts) > 3 and draw(st.integers(0, 3)) == 0:  # swap two points: may cross
+        if len(pts) > 3 and not clean and draw(st.integers(0, 2)) == 0:  # swap two points: may cross
             i, j = draw(st.integers(0, len(pts) - 1)), draw(st.integers(0, len(pts) - 1))
             pts[i], pts[j] = pts[j], pts[i]
         if draw(st.booleans()):  # explicit closing point
@@ -393,9 +394,27 @@ def polygon(draw):
     return pts
 
 
-zvalue = st.one_of(st.sampled_from([0.0, 0.0, 1.0, 2.5, 2.5005, 7.0]), st.floats(-50, 50),
-                   st.sampled_from([np.nan, np.inf]))
-stacks = st.lists(st.tuples(zvalue, st.lists(polygon(), min_size=0, max_size=3)), min_size=0, max_size=5)
+@st.composite
+def stacks(draw):
+    """Random (z, polygons) entries: mostly plausible, often malformed (bad z, bad planes, bad contours)."""
+    n = draw(st.sampled_from([0, 1, 2, 2, 3, 3, 4, 4, 5, 5, 6, 6]))
+    z0 = draw(st.floats(-50, 50))
+    zs = list(z0 + np.cumsum([draw(st.floats(0.002, 10)) for _ in range(n)]))
+    zs = draw(st.permutations(zs))  # shuffled z order
+    if n > 1 and draw(st.integers(0, 3)) == 0:  # a shared plane, exactly or within z_tol
+        i, j = draw(st.integers(0, n - 1)), draw(st.integers(0, n - 1))
+        zs[i] = zs[j] + draw(st.sampled_from([0.0, 4e-4, -9e-4]))
+    if n and draw(st.integers(0, 5)) == 0:
+        zs[draw(st.integers(0, n - 1))] = draw(st.sampled_from([np.nan, np.inf, -np.inf]))
+    clean = draw(st.booleans())  # half the stacks hold only plausible contours (so some pass)
+    plane = st.one_of(st.lists(polygon(clean), min_size=1, max_size=1),
+                      st.lists(polygon(clean), min_size=1, max_size=1),
+                      st.lists(polygon(clean), min_size=1, max_size=1),
+                      st.lists(polygon(clean), min_size=2, max_size=3))
+    entries = [(z, draw(plane)) for z in zs]
+    if n and draw(st.integers(0, 9)) == 0:
+        entries[draw(st.integers(0, n - 1))] = (zs[0], [])
+    return entries
 
 
 def _npz_arrays(entries, rng_corrupt):
@@ -416,7 +435,7 @@ def _npz_arrays(entries, rng_corrupt):
 
 
 @settings(max_examples=200, deadline=None, suppress_health_check=[HealthCheck.too_slow])
-@given(entries=stacks, corrupt=st.integers(0, 6))
+@given(entries=stacks(), corrupt=st.integers(0, 6))
 def test_random_malformed_stacks_raise_only_contour_error(entries, corrupt):
     zs = [e[0] for e in entries]
     polys = [e[1] for e in entries]
