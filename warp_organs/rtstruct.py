@@ -22,6 +22,7 @@ Rules (all lengths in mm, DICOM patient coordinates):
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import warnings
@@ -52,16 +53,26 @@ class RoiInfo(NamedTuple):
     """Number of closed planar contour items (CLOSED_PLANAR or CLOSEDPLANAR_XOR)."""
 
 
+@contextlib.contextmanager
+def _malformed(path: Path):
+    """Turn any error pydicom raises while decoding (lazily, on access) into a ContourError."""
+    try:
+        yield
+    except ContourError:
+        raise
+    except Exception as e:  # pydicom raises many types on corrupt data (NotImplementedError, struct.error, ...)
+        raise ContourError(f"{path}: malformed DICOM data ({type(e).__name__}: {e}); re-export the "
+                           f"structure set") from None
+
+
 def _open(path: Path):
     import pydicom
-    from pydicom.errors import InvalidDicomError
 
     if not path.is_file():
         raise ContourError(f"{path}: no such RTSTRUCT file; check the path")
     try:
         ds = pydicom.dcmread(str(path), force=True)
-    except (InvalidDicomError, OSError, EOFError, ValueError, TypeError, KeyError, AttributeError,
-            NotImplementedError, IndexError) as e:
+    except Exception as e:  # InvalidDicomError, OSError, EOFError, struct.error, NotImplementedError, ...
         raise ContourError(f"{path}: not a readable DICOM file ({type(e).__name__}: {e})") from None
     modality = str(ds.get("Modality", "") or "")
     sop = str(ds.get("SOPClassUID", "") or "")
@@ -112,8 +123,10 @@ def list_rois(path: str | os.PathLike) -> list[RoiInfo]:
     list of RoiInfo
         ``(number, name, n_contours)`` per ROI, ``n_contours`` counting closed planar items.
     """
-    ds = _open(Path(path))
-    return [RoiInfo(num, name, _n_closed(items)) for num, name, items in _rois(ds)]
+    path = Path(path)
+    with _malformed(path):
+        ds = _open(path)
+        return [RoiInfo(num, name, _n_closed(items)) for num, name, items in _rois(ds)]
 
 
 def _listing(rois) -> str:
@@ -187,9 +200,16 @@ def read_rtstruct(path: str | os.PathLike, roi: str | int | None = None, *, z_to
         ROIs), malformed ContourData, non-axial contour, or invalid polygons.
     """
     path = Path(path)
-    ds = _open(path)
-    rois = _rois(ds)
-    num, name, items = _select(path, rois, roi)
+    with _malformed(path):
+        ds = _open(path)
+        rois = _rois(ds)
+        num, name, items = _select(path, rois, roi)
+        return _read_roi(path, num, name, items, z_tol=z_tol, plane_tol=plane_tol, min_slices=min_slices,
+                         min_width=min_width, allow_touching=allow_touching)
+
+
+def _read_roi(path: Path, num: int, name: str, items, *, z_tol, plane_tol, min_slices, min_width,
+              allow_touching) -> ContourStack:
     label = name or f"ROI {num}"
     source = f"{path}:{label}"
     plane_tol = z_tol if plane_tol is None else plane_tol
