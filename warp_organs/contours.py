@@ -164,7 +164,8 @@ class ContourStack:
         ------
         ContourError
             For any invalid input (see the module docstring for the rules); ``slice_index`` is
-            the index of the offending plane in increasing z and ``z`` its height [mm].
+            the index of the offending plane in increasing z and ``z`` its height [mm] (for a
+            non-finite z, which has no place in z order, ``slice_index`` is the input position).
         """
         try:
             zs = list(zs)
@@ -444,17 +445,18 @@ def _build_stack(planes: list[_Plane], *, source, validate, min_slices, z_tol, m
                  allow_touching=False) -> ContourStack:
     """Validate raw plane entries and build the stack (shared by from_arrays and the readers)."""
     pre = _prefix(source)
-    if _as_float(z_tol) is None or not (z_tol >= 0 and math.isfinite(z_tol)):
-        raise ContourError(f"{pre}z_tol = {z_tol!r} must be a finite number >= 0 (mm)")
-    if _as_float(min_width) is None or not (min_width >= 0 and math.isfinite(min_width)):
-        raise ContourError(f"{pre}min_width = {min_width!r} must be a finite number >= 0 (mm)")
+    for name, value in (("z_tol", z_tol), ("min_width", min_width)):
+        v = _as_float(value)
+        if v is None or not (v >= 0 and math.isfinite(v)):
+            raise ContourError(f"{pre}{name} = {value!r} must be a finite number >= 0 (mm)")
+    z_tol, min_width = float(z_tol), float(min_width)
     zraw = []
     for pl in planes:
         z = _as_float(pl.z)
         if z is None or not math.isfinite(z):
+            # no z order exists yet: slice_index is the entry's input position here
             raise ContourError(f"{pre}{pl.label} has z = {pl.z!r}, which is not a finite number; give "
-                               f"every slice its plane height in mm (slice_index is the input position "
-                               f"here, since no z order exists)", slice_index=pl.index,
+                               f"every slice its plane height in mm", slice_index=pl.index,
                                z=z if z is not None else None)
         zraw.append(z)
     plane_of, plane_z = cluster_z(np.array(zraw), float(z_tol))
@@ -483,7 +485,7 @@ def _build_stack(planes: list[_Plane], *, source, validate, min_slices, z_tol, m
                 raise ContourError(f"{pre}{_where(k, zk, pl.label)}: has no contours; remove the entry or "
                                    f"give it at least one polygon", slice_index=k, z=zk)
             for poly, lab in zip(pl.polygons, pl.labels):
-                if multi_entry[k] and not lab.startswith(pl.label) and pl.label.startswith("input"):
+                if multi_entry[k] and pl.label.startswith("input"):  # from_arrays: say which entry
                     lab = f"{lab} of {pl.label}"
                 where = (lambda problem, remedy, _lab=lab:
                          ContourError(f"{pre}{_where(k, zk, _lab)}: {problem}; {remedy}", slice_index=k, z=zk))
