@@ -1,0 +1,144 @@
+"""Time integration fused with the boundary contact of each particle.
+
+One thread per particle reads its own position, velocity and force and writes its own new state
+(gather style: no atomics, deterministic). ``x_in``/``x_out`` may be the same array (in-place
+step). Units: mm, s, g; forces in g mm s^-2.
+
+Per particle and step:
+
+1. **Sliding contact** (paper): a particle flagged IN_CONTACT whose force pushes into the wall
+   (``f . n > 0``, ``n`` outward) and whose normal velocity is ~0 (it is not leaving faster than one
+   step of that force would make it, ``v . n > -2 dt (f . n) / m``) gets the contact force
+   ``f_c = -(n . f) n``: the normal part of ``f`` and of ``v`` is removed, so it slides along the
+   wall. Optional Coulomb friction ``mu`` opposes the tangential velocity with at most
+   ``mu (f . n)``, never reversing it within a step.
+2. **Integration**: semi-implicit (symplectic) Euler ``v += dt f/m; x += dt v`` (default), or the
+   paper's explicit Euler ``x += dt v; v += dt f/m``. Global viscous damping ``c`` [1/s] is
+   implicit in the semi-implicit scheme, ``v = (v + dt f/m) / (1 + c dt)`` (stable for any c),
+   and explicit ``v += dt (f/m - c v)`` in the explicit one.
+3. **Collision** (:func:`warp_organs.kernels.contact.resolve_wall`): segment test ``x_old -> x_new``
+   and push-back to depth R with ``v = v_t - r v_n``. A per-particle ``clearance`` (a lower bound
+   of ``dist(x, wall) - R`` [mm], decreased by the distance moved) skips every mesh query while a
+   particle is provably clear of the wall: the segment cannot reach the wall then.
+4. In 2D (``dim == 2``) the z components of force and velocity are zeroed.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+from .contact import FLAG_ACTIVE, FLAG_IN_CONTACT, FLAG_PINNED, planar_fix, resolve_wall
+
+wp.set_module_options({"enable_backward": False})
+
+INTEGRATOR_SEMI_IMPLICIT = 0
+INTEGRATOR_EXPLICIT = 1
+
+
+@wp.kernel
+def integrate_kernel(
+    x_in: wp.array(dtype=wp.vec3),
+    v_in: wp.array(dtype=wp.vec3),
+    f: wp.array(dtype=wp.vec3),
+    inv_mass: wp.array(dtype=float),
+    radius: wp.array(dtype=float),
+    flags_in: wp.array(dtype=wp.uint32),
+    clearance_in: wp.array(dtype=float),
+    dt: float,
+    damping: float,
+    integrator: int,
+    dim: int,
+    use_boundary: int,
+    mesh: wp.uint64,
+    restitution: float,
+    friction: float,
+    margin_abs: float,
+    margin_rel: float,
+    skin_rel: float,
+    x_out: wp.array(dtype=wp.vec3),
+    v_out: wp.array(dtype=wp.vec3),
+    flags_out: wp.array(dtype=wp.uint32),
+    clearance_out: wp.array(dtype=float),
+):
+    i = wp.tid()
+    fl = flags_in[i]
+    x0 = x_in[i]
+    v = v_in[i]
+    c = clearance_in[i]
+    if (fl & FLAG_ACTIVE) == wp.uint32(0) or (fl & FLAG_PINNED) != wp.uint32(0):
+        x_out[i] = x0
+        if (fl & FLAG_PINNED) != wp.uint32(0):
+            v = wp.vec3(0.0, 0.0, 0.0)
+        v_out[i] = v
+        flags_out[i] = fl
+        clearance_out[i] = c
+        return
+    F = f[i]
+    w = inv_mass[i]
+    R = radius[i]
+    margin = margin_abs
+    if margin < 0.0:
+        margin = margin_rel * R
+    if dim == 2:
+        F = wp.vec3(F[0], F[1], 0.0)
+        v = wp.vec3(v[0], v[1], 0.0)
+
+    # 1. sliding contact: f_c = -(n.f) n for a resting particle pushed into the wall
+    if use_boundary != 0 and (fl & FLAG_IN_CONTACT) != wp.uint32(0):
+        q = wp.mesh_query_point_no_sign(mesh, x0, R + margin)
+        if q.result:
+            cp = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
+            dv = cp - x0
+            d = wp.length(dv)
+            n = wp.mesh_eval_face_normal(mesh, q.face)
+            if d > 1.0e-9:
+                n = dv / d
+            n = planar_fix(n, dim)
+            fn = wp.dot(F, n)
+            vn = wp.dot(v, n)
+            if fn > 0.0 and vn > -2.0 * dt * fn * w:
+                F = F - fn * n
+                v = v - vn * n
+                if friction > 0.0:
+                    vt = v
+                    svt = wp.length(vt)
+                    fmax = friction * fn
+                    if svt > 0.0:
+                        fr = wp.min(fmax, svt / (dt * w))
+                        F = F - fr * (vt / svt)
+                    else:
+                        ft = wp.length(F)
+                        if ft > 0.0:
+                            F = F * wp.max(0.0, 1.0 - fmax / ft)
+        else:
+            fl = fl & ~FLAG_IN_CONTACT
+
+    # 2. integration
+    a = F * w
+    x1 = x0
+    if integrator == 1:
+        x1 = x0 + dt * v
+        v = v + dt * (a - damping * v)
+    else:
+        v = (v + dt * a) / (1.0 + damping * dt)
+        x1 = x0 + dt * v
+    if dim == 2:
+        v = wp.vec3(v[0], v[1], 0.0)
+        x1 = wp.vec3(x1[0], x1[1], x0[2])
+
+    # 3. collision with the wall, skipped while provably clear of it
+    if use_boundary != 0:
+        c = c - wp.length(x1 - x0)
+        if c <= 0.0:
+            x1, v, c, contact = resolve_wall(mesh, x0, x1, v, R, restitution, margin, skin_rel * R, dim)
+            if contact != 0:
+                fl = fl | FLAG_IN_CONTACT
+            else:
+                fl = fl & ~FLAG_IN_CONTACT
+            if dim == 2:
+                x1 = wp.vec3(x1[0], x1[1], x0[2])
+                v = wp.vec3(v[0], v[1], 0.0)
+    x_out[i] = x1
+    v_out[i] = v
+    flags_out[i] = fl
+    clearance_out[i] = c

@@ -1,0 +1,580 @@
+"""Force terms and the time-stepping solver (Newton-style ``step(state_in, state_out, dt)``).
+
+A :class:`Solver` owns a list of force terms (e.g. :class:`LennardJones`), an optional
+:class:`~warp_organs.Boundary` with its :class:`BoundaryContact` rule, global viscous damping,
+gravity and an integrator. One step:
+
+1. rebuild the hash grid of particle centres (cell = the largest query radius);
+2. ``f = m g``, then each force term adds its gather-style force (each thread writes only its
+   own particle, so no atomics: bit-for-bit repeatable runs on one device);
+3. integrate, with the paper's sliding-contact rule before and the wall collision (restitution,
+   tunnelling guard) after, fused in one kernel (:mod:`warp_organs.kernels.integrate`).
+
+Units: mm, s, g. Forces g mm s^-2, energies g mm^2 s^-2 (= nJ), damping 1/s.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from ._util import default_device
+from .errors import SimulationUnstable, WarpOrgansError
+
+__all__ = ["LennardJones", "BoundaryContact", "Solver", "NeighborGrid", "neighbor_pairs", "grid_dims_for"]
+
+
+def grid_dims_for(n: int, dim: int = 3) -> tuple[int, int, int]:
+    """Hash-grid dimensions for ``n`` points: about 8 cells per point, at most 128^3 (2D: z = 1)."""
+    n = max(int(n), 1)
+    if dim == 2:
+        d = int(min(max(math.ceil(math.sqrt(8.0 * n)), 4), 1448))
+        return d, d, 1
+    d = int(min(max(math.ceil((8.0 * n) ** (1.0 / 3.0)), 4), 128))
+    return d, d, d
+
+
+class NeighborGrid:
+    """A ``wp.HashGrid`` over the particle centres, sized for the state and the query range.
+
+    The cell width is ``cell_scale`` x the largest query radius ``factor (R_max + R_max)``; each
+    particle queries radius ``factor (R_i + R_max)``. Correctness does not depend on the cell
+    size (Warp never visits a cell twice and every candidate's distance is tested), only speed
+    does: 1.5 visits 2-3 cells per axis, which measured fastest on CPU. Mixed radii are exact for
+    any ratio (tested at 20:1); past ~10:1 small particles see many candidates (one grid per size
+    class would be faster; not done).
+    """
+
+    cell_scale: float = 1.5
+    """Cell width / largest query radius."""
+
+    def __init__(self, device: str, dim: int = 3):
+        self.device = device
+        self.dim = dim
+        self.grid = None
+        """The ``wp.HashGrid`` (None until the first build)."""
+        self.dims: tuple[int, int, int] = (0, 0, 0)
+        self.cell: float = 0.0
+        """Cell width [mm] of the last build."""
+        self.reserved: int = 0
+
+    def ensure(self, n: int) -> None:
+        """Create/resize the grid for ``n`` points (call before graph capture)."""
+        import warp as wp
+
+        dims = grid_dims_for(n, self.dim)
+        if self.grid is None or dims != self.dims:
+            self.grid = wp.HashGrid(*dims, device=self.device)
+            self.dims = dims
+            self.reserved = 0
+        if n > self.reserved:
+            self.grid.reserve(n)
+            self.reserved = n
+
+    def build(self, state, factor: float) -> None:
+        """Bucket ``state``'s valid centres with cell width ``cell_scale * 2 factor R_max``."""
+        self.ensure(state.count)
+        self.cell = max(self.cell_scale * 2.0 * factor * state.radius_max, 1e-6)
+        self.grid.build(state.positions[: state.count], self.cell)
+
+    def nbytes(self) -> int:
+        """Device bytes of the grid: 24 B per reserved point (ids, cells, sort scratch) + 8 B per cell."""
+        dx, dy, dz = self.dims
+        return int(24 * math.ceil(self.reserved * 1.0) + 8 * dx * dy * dz)
+
+
+# ---------------------------------------------------------------------------- force terms
+@dataclass(frozen=True)
+class LennardJones:
+    """Lennard-Jones pair force with stability distance ``r0 = R_i + R_j`` (paper's LJ).
+
+    ``U(r) = eps/(n-m) (m (r0/r)^n - n (r0/r)^m)``: minimum ``-eps`` at ``r = r0``, stiffness
+    there ``k = eps n m / r0^2``. The repulsion-field intensity ``ir`` does NOT enter r0 (it is
+    the fill's keep-away distance from the wall).
+    """
+
+    epsilon: float = 1.0
+    """Well depth [g mm^2 s^-2] (= nJ)."""
+    n: int = 12
+    """Repulsive exponent (paper: n = 2m)."""
+    m: int = 6
+    """Attractive exponent."""
+    cutoff: float = 2.5
+    """Interaction range in units of r0 (pairs with r >= cutoff r0 do not interact; energy shifted to 0 there)."""
+    repulsive_only: bool = False
+    """WCA-style packing mode: cutoff at r0, energy shifted by +eps, purely repulsive."""
+    force_cap: float | None = None
+    """Extra cap on the LJ pair force magnitude [g mm s^-2]; None = only the distance clamp below."""
+    clamp_ratio: float = 0.8
+    """Below ``clamp_ratio r0`` the pair force is held at ``F(clamp_ratio r0)`` (finite for any
+    overlap, coincident centres included; 12-6: 161 eps/r0)."""
+    pair_damping: float = 0.0
+    """Oscillation-free option [1/s]: a dissipative pair force ``-gamma mu ((v_i - v_j) . e) e``
+    along the line of centres ``e`` (``mu`` = reduced mass; DPD without noise). It removes the
+    relative normal motion that makes plain LJ oscillate around r0 while leaving rigid motion
+    (translation, rotation) and the equilibrium positions untouched, and it conserves momentum.
+    ``gamma = 2 sqrt(k / mu)`` is critical (see :meth:`critical_pair_damping`)."""
+
+    def __post_init__(self):
+        if not (isinstance(self.n, (int, np.integer)) and isinstance(self.m, (int, np.integer))):
+            raise WarpOrgansError(f"LennardJones: exponents must be integers, got n={self.n!r}, m={self.m!r}")
+        if not (self.n > self.m > 0):
+            raise WarpOrgansError(f"LennardJones: need n > m > 0, got n={self.n}, m={self.m}")
+        if not (self.epsilon > 0 and math.isfinite(self.epsilon)):
+            raise WarpOrgansError(f"LennardJones: epsilon must be > 0, got {self.epsilon}")
+        if not (self.cutoff >= 1.0):
+            raise WarpOrgansError(f"LennardJones: cutoff (x r0) must be >= 1, got {self.cutoff}")
+        if not (0.0 < self.clamp_ratio < 1.0):
+            raise WarpOrgansError(f"LennardJones: clamp_ratio must be in (0, 1), got {self.clamp_ratio}")
+        if self.pair_damping < 0:
+            raise WarpOrgansError(f"LennardJones: pair_damping must be >= 0 [1/s], got {self.pair_damping}")
+        if self.force_cap is not None and not self.force_cap > 0:
+            raise WarpOrgansError(f"LennardJones: force_cap must be > 0 or None, got {self.force_cap}")
+
+    # -- protocol used by Solver
+    @property
+    def range_factor(self) -> float:
+        """Interaction range in units of ``R_i + R_j``."""
+        return 1.0 if self.repulsive_only else float(self.cutoff)
+
+    def stiffness(self, r0: float) -> float:
+        """``k = eps n m / r0^2`` [g s^-2], the curvature of U at its minimum."""
+        return self.epsilon * self.n * self.m / (r0 * r0)
+
+    def critical_pair_damping(self, r0: float, mu: float) -> float:
+        """Pair damping [1/s] that critically damps a pair of reduced mass ``mu`` [g] at ``r0`` [mm]."""
+        return 2.0 * math.sqrt(self.stiffness(r0) / mu)
+
+    def potential(self, r, r0):
+        """Shifted pair energy ``U(r) - U(rc)`` [g mm^2 s^-2] (NumPy, float64) for checks/plots."""
+        r = np.asarray(r, dtype=np.float64)
+        n, m, e = self.n, self.m, self.epsilon
+
+        def u(x):
+            rc = self.clamp_ratio * r0
+            xx = np.maximum(x, rc)
+            val = e / (n - m) * (m * (r0 / xx) ** n - n * (r0 / xx) ** m)
+            f = e * n * m / ((n - m) * rc) * ((r0 / rc) ** n - (r0 / rc) ** m)
+            return np.where(x < rc, val + f * (rc - x), val)
+
+        rc = self.range_factor * r0
+        return np.where(r < rc, u(r) - u(rc), 0.0)
+
+    def _params(self):
+        even = int(self.n % 2 == 0 and self.m % 2 == 0)
+        cap = -1.0 if self.force_cap is None else float(self.force_cap)
+        return even, cap
+
+    def apply(self, solver: "Solver", state, forces, grid: NeighborGrid) -> None:
+        """Add this term's force on every particle of ``state`` into ``forces`` (gather)."""
+        import warp as wp
+
+        from .kernels.particle import lj_forces_kernel
+
+        even, cap = self._params()
+        wp.launch(lj_forces_kernel, dim=state.count,
+                  inputs=[grid.grid.id, state.positions, state.velocities, state.radii, state.masses,
+                          state.flags, float(state.radius_max), float(self.epsilon), int(self.n), int(self.m),
+                          even, float(self.range_factor), float(self.clamp_ratio), cap,
+                          float(self.pair_damping)],
+                  outputs=[forces], device=state.device)
+
+    def energy(self, solver: "Solver", state, grid: NeighborGrid) -> float:
+        """Total shifted pair energy [g mm^2 s^-2] (float64 host sum of per-particle halves)."""
+        import warp as wp
+
+        from .kernels.particle import lj_energy_kernel
+
+        even, _ = self._params()
+        e = wp.zeros(state.count, dtype=float, device=state.device)
+        wp.launch(lj_energy_kernel, dim=state.count,
+                  inputs=[grid.grid.id, state.positions, state.radii, state.flags, float(state.radius_max),
+                          float(self.epsilon), int(self.n), int(self.m), even, float(self.range_factor),
+                          float(self.clamp_ratio)],
+                  outputs=[e], device=state.device)
+        return float(np.sum(e.numpy().astype(np.float64)))
+
+    def stable_dt_bound(self, state, safety: float) -> float:
+        """``safety * 2 sqrt(m_min / k_max)``, with k at r0 of the two smallest particles."""
+        if state.count == 0:
+            return math.inf
+        rmin = state.radius_min
+        m_min = state._mass(np.array(rmin)).item()
+        dt = safety * 2.0 * math.sqrt(m_min / self.stiffness(2.0 * rmin))
+        if self.pair_damping > 0:
+            dt = min(dt, 2.0 * safety / self.pair_damping)
+        return dt
+
+
+@dataclass(frozen=True)
+class BoundaryContact:
+    """Wall collision rule (paper): restitution on impact, sliding contact at rest.
+
+    On impact the velocity becomes ``v = v_t - r v_n``; a particle resting on the wall
+    (normal velocity ~0) and pushed into it gets the contact force ``f_c = -(n . f) n`` and
+    slides. No centre ever leaves the domain: every step that might reach the wall is checked by
+    a segment test old -> new centre. Contact means the centre is closer than R to the wall;
+    the centre is then put back at depth R.
+    """
+
+    restitution: float = 0.5
+    """r in [0, 1]: ratio of outgoing to incoming normal speed."""
+    friction: float = 0.0
+    """Coulomb coefficient mu >= 0 for resting/sliding contact (0 = frictionless, the paper)."""
+    margin: float | None = None
+    """Contact detection margin [mm] beyond R (query distance R + margin); None = 0.1 R per particle."""
+    skin: float = 1.0
+    """Extra query distance in units of R: a particle found clear of the wall by ``skin R`` skips
+    mesh queries until it has moved that far (speed only; results do not depend on it)."""
+
+    def __post_init__(self):
+        if not (0.0 <= self.restitution <= 1.0):
+            raise WarpOrgansError(f"BoundaryContact: restitution must be in [0, 1], got {self.restitution}")
+        if self.friction < 0:
+            raise WarpOrgansError(f"BoundaryContact: friction must be >= 0, got {self.friction}")
+        if self.margin is not None and self.margin < 0:
+            raise WarpOrgansError(f"BoundaryContact: margin must be >= 0 mm or None, got {self.margin}")
+        if self.skin < 0:
+            raise WarpOrgansError(f"BoundaryContact: skin must be >= 0, got {self.skin}")
+
+
+_INTEGRATORS = {"semi_implicit": 0, "explicit": 1}
+
+
+class Solver:
+    """Time stepper for a :class:`~warp_organs.ParticleState` (Newton-style API).
+
+    Parameters
+    ----------
+    terms : list
+        Force terms, applied in order (e.g. ``[LennardJones()]``). A :class:`BoundaryContact`
+        in the list sets the wall rule (alternatively pass ``contact=``).
+    boundary : Boundary, optional
+        The wall. Particles must start strictly inside; the state must use ``boundary.origin``.
+    integrator : {"semi_implicit", "explicit"}
+        Semi-implicit (symplectic) Euler, default; or the paper's explicit Euler (unstable for an
+        undamped oscillator: use it with damping).
+    damping : float
+        Global viscous damping c [1/s]: ``dv/dt = f/m - c v`` (implicit in the semi-implicit scheme).
+    gravity : (3,) float
+        [mm/s^2].
+    contact : BoundaryContact, optional
+        Wall rule (default ``BoundaryContact()`` when a boundary is given).
+    device : str, optional
+        Default: the state's device.
+    capture_chunk : int
+        Steps per captured CUDA graph in :meth:`simulate`.
+    """
+
+    def __init__(self, terms: Sequence = (), *, boundary=None, integrator: str = "semi_implicit",
+                 damping: float = 0.0, gravity=(0.0, 0.0, 0.0), contact: BoundaryContact | None = None,
+                 device: str | None = None, capture_chunk: int = 50):
+        import warp as wp
+
+        wp.init()
+        forces = []
+        for t in terms:
+            if isinstance(t, BoundaryContact):
+                if contact is not None and contact != t:
+                    raise WarpOrgansError("Solver: two different BoundaryContact rules given; keep one")
+                contact = t
+            else:
+                if not hasattr(t, "apply"):
+                    raise WarpOrgansError(f"Solver: term {t!r} has no apply(solver, state, forces, grid)")
+                forces.append(t)
+        if integrator not in _INTEGRATORS:
+            raise WarpOrgansError(f"Solver: integrator must be one of {sorted(_INTEGRATORS)}, got {integrator!r}")
+        if not (damping >= 0 and math.isfinite(damping)):
+            raise WarpOrgansError(f"Solver: damping must be >= 0 [1/s], got {damping}")
+        self.terms: list = forces
+        """Force terms applied each step, in order."""
+        self.boundary = boundary
+        """The wall (:class:`~warp_organs.Boundary`) or None."""
+        self.contact: BoundaryContact = contact if contact is not None else BoundaryContact()
+        """Wall rule."""
+        self.integrator: str = integrator
+        """"semi_implicit" or "explicit"."""
+        self.damping: float = float(damping)
+        """Global viscous damping [1/s]."""
+        self.gravity: np.ndarray = np.asarray(gravity, dtype=np.float64).reshape(3)
+        """Gravity [mm/s^2]."""
+        self.device: str | None = device if device is None else default_device(device)
+        self.capture_chunk: int = int(capture_chunk)
+        self._grids: dict = {}
+        self._graphs: dict = {}
+        self.steps_taken: int = 0
+        """Total steps run by this solver."""
+
+    # ------------------------------------------------------------------ helpers
+    def _dim(self, state) -> int:
+        if self.boundary is not None and self.boundary.dim == 2:
+            return 2
+        return state.dim
+
+    def _range_factor(self) -> float:
+        f = [float(getattr(t, "range_factor", 0.0)) for t in self.terms]
+        return max(f) if f else 0.0
+
+    def grid_for(self, state) -> NeighborGrid:
+        """The neighbour grid this solver uses for ``state`` (created on first use)."""
+        key = (state.device, self._dim(state))
+        g = self._grids.get(key)
+        if g is None:
+            g = NeighborGrid(state.device, self._dim(state))
+            self._grids[key] = g
+        return g
+
+    def _check(self, state_in, state_out=None) -> None:
+        if self.device is not None and state_in.device != self.device:
+            raise WarpOrgansError(f"Solver on {self.device!r} got a state on {state_in.device!r}")
+        b = self.boundary
+        if b is not None:
+            if str(b.device) != str(state_in.device):
+                raise WarpOrgansError(f"boundary is on {b.device!r} but the state on {state_in.device!r}; "
+                                      "build both on one device")
+            if not np.allclose(state_in.origin, b.origin, atol=1e-9):
+                raise WarpOrgansError("ParticleState origin differs from boundary.origin; create it with "
+                                      "ParticleState(origin=boundary.origin)")
+        if state_out is not None and state_out is not state_in and state_out.device != state_in.device:
+            raise WarpOrgansError("step: state_in and state_out are on different devices")
+
+    # ------------------------------------------------------------------ stepping
+    def step(self, state_in, state_out, dt: float) -> None:
+        """Advance one step of ``dt`` [s] from ``state_in`` into ``state_out``.
+
+        ``state_out`` may be ``state_in`` (in place: each thread reads its own particle before
+        writing it, and forces are computed from the positions before any is moved). A distinct
+        ``state_out`` first receives a copy of ``state_in`` (radii, masses, flags, ...).
+        """
+        import warp as wp
+
+        from .kernels.integrate import integrate_kernel
+        from .kernels.particle import init_forces_kernel
+
+        if state_out is not state_in:
+            self._check(state_in, state_out)
+            state_out.assign(state_in)
+        n = state_in.count
+        if n == 0:
+            return
+        dev = state_in.device
+        dim = self._dim(state_in)
+        g = self.gravity.copy()
+        if dim == 2:
+            g[2] = 0.0
+        forces = state_out.forces
+        wp.launch(init_forces_kernel, dim=n, inputs=[state_in.masses, wp.vec3(*g.tolist())], outputs=[forces],
+                  device=dev)
+        if self.terms:
+            grid = self.grid_for(state_in)
+            factor = self._range_factor()
+            if factor > 0:
+                grid.build(state_in, factor)
+            for t in self.terms:
+                t.apply(self, state_in, forces, grid)
+        c = self.contact
+        b = self.boundary
+        margin_abs = -1.0 if c.margin is None else float(c.margin)
+        wp.launch(integrate_kernel, dim=n,
+                  inputs=[state_in.positions, state_in.velocities, forces, state_in.inv_masses, state_in.radii,
+                          state_in.flags, state_in.clearance, float(dt), float(self.damping),
+                          _INTEGRATORS[self.integrator], dim, int(b is not None),
+                          wp.uint64(b.mesh.id if b is not None else 0), float(c.restitution),
+                          float(c.friction), margin_abs, 0.1, float(c.skin)],
+                  outputs=[state_out.positions, state_out.velocities, state_out.flags, state_out.clearance],
+                  device=dev)
+        self.steps_taken += 1
+
+    def simulate(self, state, dt: float, n_steps: int, *, capture: bool = True, check: bool = True) -> None:
+        """Run ``n_steps`` in-place steps of ``dt`` [s] on ``state``.
+
+        With ``capture`` the loop runs as a captured graph of :attr:`capture_chunk` steps (a CUDA
+        graph on GPU, Warp's CPU replay graph on CPU; captured once per state/size/dt and
+        relaunched, which removes the Python launch overhead). With ``check``, NaN/inf at the end raises
+        :class:`~warp_organs.errors.SimulationUnstable` naming a particle and a smaller dt.
+        """
+        import warp as wp
+
+        self._check(state)
+        n_steps = int(n_steps)
+        if n_steps <= 0 or state.count == 0:
+            return
+        if capture and n_steps >= 2:
+            chunk = max(1, min(self.capture_chunk, n_steps))
+            graph = self._graph(state, dt, chunk)
+            for _ in range(n_steps // chunk):
+                wp.capture_launch(graph)
+            self.steps_taken += (n_steps // chunk) * chunk
+            for _ in range(n_steps % chunk):
+                self.step(state, state, dt)
+        else:
+            for _ in range(n_steps):
+                self.step(state, state, dt)
+        if check:
+            self.check_finite(state)
+
+    def _graph(self, state, dt, chunk):
+        import warp as wp
+
+        key = (id(state), state.count, state.capacity, state.positions.ptr, float(dt), chunk,
+               float(state.radius_max), self.boundary.mesh.id if self.boundary is not None else 0)
+        g = self._graphs.get(key)
+        if g is None:
+            self._graphs.clear()
+            self.grid_for(state).ensure(state.count)
+            from .kernels import integrate as _ki
+            from .kernels import particle as _kp
+
+            wp.load_module(_kp, device=state.device)
+            wp.load_module(_ki, device=state.device)
+            before = self.steps_taken
+            with wp.ScopedCapture(device=state.device, force_module_load=False) as cap:
+                for _ in range(chunk):
+                    self.step(state, state, dt)
+            self.steps_taken = before
+            g = cap.graph
+            self._graphs[key] = g
+        return g
+
+    def check_finite(self, state) -> None:
+        """Raise :class:`SimulationUnstable` if any position or velocity is NaN/inf."""
+        x = state.positions.numpy()[: state.count]
+        v = state.velocities.numpy()[: state.count]
+        bad = ~(np.isfinite(x).all(axis=1) & np.isfinite(v).all(axis=1))
+        if bad.any():
+            i = int(np.nonzero(bad)[0][0])
+            try:
+                sdt = 0.5 * self.stable_dt(state)
+            except Exception:  # noqa: BLE001
+                sdt = None
+            raise SimulationUnstable(
+                f"particle {i} has a non-finite position/velocity after {self.steps_taken} steps; "
+                f"reduce dt (suggested {sdt!r} s) or add damping", step=self.steps_taken, particle=i,
+                suggested_dt=sdt)
+
+    def relax(self, state, dt: float | None = None, *, max_steps: int = 20000, speed_tol: float | None = None,
+              check_every: int = 50) -> int:
+        """Step until ``max_speed < speed_tol`` (or ``max_steps``); returns the steps taken.
+
+        ``dt`` defaults to :meth:`stable_dt`; ``speed_tol`` [mm/s] defaults to a motion of
+        1e-3 of the smallest radius per step (``1e-3 R_min / dt``). Converging needs dissipation
+        (``damping`` or ``pair_damping``); without it this returns ``max_steps``.
+        """
+        if state.count == 0:
+            return 0
+        dt = self.stable_dt(state) if dt is None else float(dt)
+        tol = 1e-3 * state.radius_min / dt if speed_tol is None else float(speed_tol)
+        steps = 0
+        while steps < max_steps:
+            k = min(check_every, max_steps - steps)
+            self.simulate(state, dt, k)
+            steps += k
+            if self.max_speed(state) < tol:
+                break
+        return steps
+
+    # ------------------------------------------------------------------ diagnostics
+    def stable_dt(self, state, safety: float = 0.1) -> float:
+        """Stable time step [s] from the stiffest term and the smallest mass.
+
+        For LJ, ``k = eps n m / r0^2`` at ``r0 = 2 R_min`` and ``dt = safety * 2 sqrt(m_min / k)``
+        (``2 sqrt(m/k)`` is the symplectic-Euler limit ``2/omega`` of one particle on a spring of
+        stiffness k; the default safety 0.1 covers ~12 neighbours, the stiffer overlapped range and
+        explicit pair damping). Explicit Euler with damping c also needs ``dt < 1/c``.
+        """
+        dts = [t.stable_dt_bound(state, safety) for t in self.terms if hasattr(t, "stable_dt_bound")]
+        dt = min(dts) if dts else math.inf
+        if self.integrator == "explicit" and self.damping > 0:
+            dt = min(dt, 10 * safety / self.damping)
+        if not math.isfinite(dt):
+            raise WarpOrgansError("stable_dt: no stiffness-bearing term; choose dt yourself")
+        return dt
+
+    def speeds(self, state) -> np.ndarray:
+        """|v| per particle (count,) float64 [mm/s]."""
+        import warp as wp
+
+        from .kernels.particle import speed_kernel
+
+        if state.count == 0:
+            return np.zeros(0)
+        out = wp.empty(state.count, dtype=float, device=state.device)
+        wp.launch(speed_kernel, dim=state.count, inputs=[state.velocities, state.flags], outputs=[out],
+                  device=state.device)
+        return out.numpy().astype(np.float64)
+
+    def max_speed(self, state) -> float:
+        """Largest particle speed [mm/s]."""
+        s = self.speeds(state)
+        return float(s.max()) if len(s) else 0.0
+
+    def kinetic_energy(self, state) -> float:
+        """``sum 1/2 m v^2`` [g mm^2 s^-2] (float64 host sum)."""
+        if state.count == 0:
+            return 0.0
+        v = state.velocities_numpy()
+        m = state.masses_numpy()
+        act = (state.flags_numpy() & 1) != 0
+        return float(0.5 * np.sum(m[act] * np.sum(v[act] ** 2, axis=1)))
+
+    def potential_energy(self, state) -> float:
+        """Sum of the terms' energies [g mm^2 s^-2] (plus gravity ``-m g . x``, local frame)."""
+        if state.count == 0:
+            return 0.0
+        e = 0.0
+        if self.terms:
+            grid = self.grid_for(state)
+            factor = self._range_factor()
+            if factor > 0:
+                grid.build(state, factor)
+            for t in self.terms:
+                if hasattr(t, "energy"):
+                    e += t.energy(self, state, grid)
+        if np.any(self.gravity != 0):
+            x = state.positions.numpy()[: state.count].astype(np.float64)
+            e -= float(np.sum(state.masses_numpy() * (x @ self.gravity)))
+        return e
+
+    def neighbor_pairs(self, state, factor: float | None = None) -> np.ndarray:
+        """Unique interacting pairs (P, 2) int64, ``i < j``, with ``|x_i - x_j| < factor (R_i + R_j)``.
+
+        ``factor`` defaults to the terms' range (LJ cutoff). Uses the same hash grid as the step.
+        """
+        f = self._range_factor() if factor is None else float(factor)
+        return neighbor_pairs(state, f, grid=self.grid_for(state))
+
+
+def neighbor_pairs(state, factor: float, *, grid: NeighborGrid | None = None) -> np.ndarray:
+    """Pairs (P, 2) int64, ``i < j``, with ``|x_i - x_j| < factor (R_i + R_j)``, by hash grid."""
+    import warp as wp
+
+    from .kernels.particle import neighbor_count_kernel, neighbor_fill_kernel
+
+    n = state.count
+    if n == 0:
+        return np.zeros((0, 2), np.int64)
+    grid = grid if grid is not None else NeighborGrid(state.device, state.dim)
+    grid.build(state, factor)
+    dev = state.device
+    counts = wp.zeros(n, dtype=int, device=dev)
+    wp.launch(neighbor_count_kernel, dim=n, inputs=[grid.grid.id, state.positions, state.radii,
+                                                   float(state.radius_max), float(factor)],
+              outputs=[counts], device=dev)
+    c = counts.numpy()
+    off = np.zeros(n + 1, np.int64)
+    np.cumsum(c, out=off[1:])
+    total = int(off[-1])
+    out = wp.zeros(max(total, 1), dtype=int, device=dev)
+    wp.launch(neighbor_fill_kernel, dim=n, inputs=[grid.grid.id, state.positions, state.radii,
+                                                  float(state.radius_max), float(factor),
+                                                  wp.array(off[:-1].astype(np.int32), dtype=int, device=dev)],
+              outputs=[out], device=dev)
+    j = out.numpy()[:total].astype(np.int64)
+    i = np.repeat(np.arange(n, dtype=np.int64), c)
+    keep = i < j
+    pairs = np.stack([i[keep], j[keep]], axis=1)
+    order = np.lexsort((pairs[:, 1], pairs[:, 0]))
+    return pairs[order]
