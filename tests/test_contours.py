@@ -57,6 +57,9 @@ def test_sorted_by_z_and_attributes():
     t = s.translated(1.0, -2.0, 3.0)
     np.testing.assert_allclose(t.bounds - s.bounds, [[1, -2, 3], [1, -2, 3]], atol=1e-12)
     assert t != s and ContourStack.from_arrays(*s.to_arrays()) == s
+    # an (S, N, 2) array is one polygon per slice
+    u = ContourStack.from_arrays(np.array([2.0, 1.0]), np.stack([ellipse(8, 3, 2), ellipse(8, 4, 2)]))
+    assert [len(sl.polygons) for sl in u] == [1, 1] and u.slices[0].polygons[0].max() == pytest.approx(4)
 
 
 def test_clockwise_is_reoriented_keeping_first_point():
