@@ -1,0 +1,502 @@
+"""Surfaces of real contour stacks: branches, splits, merges, holes, several bodies.
+
+:func:`fit_contour_surface` reconstructs one watertight, outward triangle mesh from any stack of
+planar contours, using the topology of :mod:`warp_organs.topology`:
+
+``method="branches"``
+    Every branch (a chain of one-to-one matched contours on consecutive slices) is fitted like
+    the foundation's single-contour stacks (:func:`warp_organs.surface.fit_surface`: closed
+    periodic B-spline skin, pole caps half a slice gap beyond an end that lies in open space).
+    Where a branch joins others (a split or a merge), its pole cap is cut off at its end slice
+    and replaced by a prism of its end contour reaching ``0.5 + junction_overlap`` of the way
+    across the gap, so the tubes on both sides of the junction overlap by
+    ``2 * junction_overlap`` of a slice gap; the pieces are then united by manifold3d's exact
+    mesh booleans. Hole tubes are built the same way and subtracted (a hole that reaches the end
+    of its solid is extended right through the solid's cap; a hole that closes inside material
+    ends flat half a gap beyond its last slice), islands inside holes are added back, and so on
+    by even-odd depth. The spline pieces stay available in :attr:`ContourSurface.branches`.
+``method="implicit"``
+    :func:`warp_organs.implicit.implicit_reconstruction`: per-slice signed distance fields,
+    linear in z, marching cubes. Handles anything; the surface is a grid-resolution mesh rather
+    than a smooth spline.
+``method="auto"`` (default)
+    Branches; when that fails (a fit error, a boolean that does not give a closed manifold, a
+    result farther from the data than one slice gap) the implicit method runs instead and the
+    report says why.
+
+The report (:class:`ContourSurfaceReport`) gives the numbers of branches, splits, merges and
+holes, the method used and why, the data-to-surface distance (max / RMS [mm]), the volume
+[mm^3], the number of connected components and the genus from the Euler characteristic.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from .errors import ContourError, SurfaceError, WarpOrgansError
+from .topology import StackTopology, TopologyBranch, analyse_topology, KEYHOLE_TOL_MM
+
+__all__ = ["ContourSurface", "ContourSurfaceReport", "fit_contour_surface", "mesh_genus",
+           "data_to_mesh_distances"]
+
+_METHODS = ("auto", "branches", "implicit")
+
+
+# --------------------------------------------------------------------------------------------
+# mesh helpers
+# --------------------------------------------------------------------------------------------
+
+def mesh_genus(mesh) -> tuple[int, int, int]:
+    """Components, Euler characteristic and total genus of a closed triangle mesh.
+
+    Returns
+    -------
+    (n_components, euler_characteristic, genus) where ``genus = sum_i (2 - chi_i) / 2`` over the
+    connected components (0 for a sphere-like body, 1 for a torus).
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    F = np.asarray(mesh.faces)
+    nv = len(mesh.vertices)
+    used = np.unique(F)
+    e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
+    n_edges = len(np.unique(e, axis=0))
+    chi = int(len(used) - n_edges + len(F))
+    g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(nv, nv))
+    n_cc, lab = connected_components(g, directed=False)
+    n_components = len(np.unique(lab[used]))
+    return n_components, chi, int(round((2 * n_components - chi) / 2))
+
+
+def data_to_mesh_distances(points: np.ndarray, mesh) -> np.ndarray:
+    """Distance [mm] of each point (M, 3) to the closest point of a triangle mesh (exact)."""
+    import trimesh
+
+    _, d, _ = trimesh.proximity.closest_point(mesh, np.asarray(points, np.float64))
+    return np.asarray(d, np.float64)
+
+
+def _to_manifold(mesh):
+    import manifold3d
+
+    m = manifold3d.Manifold(manifold3d.Mesh64(
+        vert_properties=np.ascontiguousarray(mesh.vertices, dtype=np.float64),
+        tri_verts=np.ascontiguousarray(mesh.faces, dtype=np.uint64)))
+    if m.status() != manifold3d.Error.NoError:
+        raise SurfaceError(f"a branch mesh is not a closed oriented manifold ({m.status()}); "
+                           f"cannot join it with the others")
+    return m
+
+
+def _from_manifold(man):
+    import trimesh
+
+    out = man.to_mesh64()
+    V = np.asarray(out.vert_properties, dtype=np.float64)[:, :3]
+    F = np.asarray(out.tri_verts, dtype=np.int64)
+    mesh = trimesh.Trimesh(V, F, process=True)
+    if len(mesh.faces) and mesh.volume < 0:
+        mesh.invert()
+    return mesh
+
+
+def _prism(loop: np.ndarray, z0: float, z1: float):
+    import manifold3d
+
+    cs = manifold3d.CrossSection([np.ascontiguousarray(loop, dtype=np.float64)])
+    return cs.extrude(float(z1 - z0)).translate((0.0, 0.0, float(z0)))
+
+
+# --------------------------------------------------------------------------------------------
+# report and result
+# --------------------------------------------------------------------------------------------
+
+@dataclass(frozen=True)
+class ContourSurfaceReport:
+    """Summary of :func:`fit_contour_surface` (what the CLI prints)."""
+
+    method: str
+    """``"branches"`` or ``"implicit"``: the method that produced the mesh."""
+    reason: str
+    """Why that method ran (forced, automatic choice, or the failure that caused the fallback)."""
+    n_slices: int
+    """Number of contour slices."""
+    n_branches: int
+    """Outer-contour branches (chains of one-to-one matched contours)."""
+    n_splits: int
+    """Contours with several overlapping contours on the next slice."""
+    n_merges: int
+    """Contours with several overlapping contours on the previous slice."""
+    n_holes: int
+    """Hole tubes (chains of hole contours)."""
+    n_hole_contours: int
+    """Hole contours over all slices."""
+    n_keyholes: int
+    """Keyhole contours split into outer contour + hole(s)."""
+    n_data_points: int
+    """Contour points the surface was measured against."""
+    n_control_points: int
+    """Distinct spline control points over all branch pieces (0 for the implicit method)."""
+    max_error_mm: float
+    """Largest data-point-to-mesh distance [mm]."""
+    rms_error_mm: float
+    """Root-mean-square data-point-to-mesh distance [mm]."""
+    volume_mm3: float
+    """Enclosed volume of the mesh [mm^3]."""
+    n_components: int
+    """Connected components (separate bodies) of the mesh."""
+    euler_characteristic: int
+    """V - E + F of the mesh."""
+    genus: int
+    """Total genus (sum over components of (2 - chi_i) / 2): 0 sphere-like, 1 torus, ..."""
+    watertight: bool
+    """Every edge shared by exactly two faces, consistently wound."""
+    seconds: float
+    """Wall time of fitting and assembly [s]."""
+
+    @property
+    def data_reduction(self) -> float:
+        """Data points per control point (0 for the implicit method)."""
+        return self.n_data_points / self.n_control_points if self.n_control_points else 0.0
+
+    def __str__(self) -> str:
+        lines = [
+            f"method: {self.method} ({self.reason})",
+            f"topology: {self.n_slices} slices, {self.n_branches} branch(es), {self.n_splits} split(s), "
+            f"{self.n_merges} merge(s), {self.n_holes} hole tube(s) ({self.n_hole_contours} hole "
+            f"contour(s), {self.n_keyholes} keyhole(s))",
+            f"data points: {self.n_data_points}" + (
+                f", control points: {self.n_control_points} (reduction {self.data_reduction:.2f}x)"
+                if self.n_control_points else ""),
+            f"data-to-surface distance: max {self.max_error_mm:.4g} mm, RMS {self.rms_error_mm:.4g} mm",
+            f"mesh: volume {self.volume_mm3:.6g} mm^3, {self.n_components} component(s), genus "
+            f"{self.genus} (Euler characteristic {self.euler_characteristic}), "
+            f"{'watertight' if self.watertight else 'NOT watertight'}",
+            f"time: {self.seconds:.2f} s",
+        ]
+        return "\n".join(lines)
+
+
+@dataclass(frozen=True)
+class _Piece:
+    """Recipe of one tube: a spline surface (or none) cut by planes, united with prisms."""
+
+    depth: int
+    surface: object | None
+    cuts: tuple[tuple[float, float], ...]
+    """(sign, z): keep sign * (z' - z) >= 0."""
+    prisms: tuple[tuple[np.ndarray, float, float], ...]
+    """(loop, z0, z1) extrusions [mm]."""
+
+
+@dataclass(frozen=True)
+class ContourSurface:
+    """A watertight surface reconstructed from a contour stack of any topology.
+
+    Use :func:`fit_contour_surface` to build one.
+    """
+
+    mesh: object
+    """The closed outward mesh [mm] (``trimesh.Trimesh``)."""
+    report: ContourSurfaceReport
+    """Topology, method, errors, volume, genus."""
+    topology: StackTopology
+    """Per-slice classification and branch structure."""
+    branches: tuple = ()
+    """Spline pieces (:class:`~warp_organs.surface.SplineSurface`), one per branch of two or more
+    slices, in the order of ``topology.branches`` (hole tubes included; see ``branch_depths``).
+    Empty for the implicit method."""
+    branch_depths: tuple[int, ...] = ()
+    """Even-odd depth of each entry of ``branches`` (0 outer, 1 hole, ...)."""
+    method: str = "branches"
+    """Method that produced ``mesh``."""
+    _pieces: tuple = field(default=(), repr=False, compare=False)
+    _implicit_spacing: float | None = field(default=None, repr=False, compare=False)
+    _stack: object = field(default=None, repr=False, compare=False)
+
+    def tessellate(self, resolution=None):
+        """The mesh (``trimesh.Trimesh``), optionally rebuilt at another resolution.
+
+        Parameters
+        ----------
+        resolution : optional
+            None: the mesh already built (a copy). Branch method: ``(n_u, n_v)`` passed to every
+            piece's :meth:`SplineSurface.tessellate` before the booleans. Implicit method: the XY
+            grid spacing [mm] (float).
+        """
+        if resolution is None:
+            return self.mesh.copy()
+        if self.method == "implicit":
+            from .implicit import implicit_reconstruction
+
+            return implicit_reconstruction(self._stack, spacing_mm=float(resolution),
+                                           topology=self.topology).mesh
+        return _assemble(self._pieces, resolution)
+
+
+# --------------------------------------------------------------------------------------------
+# the branch method
+# --------------------------------------------------------------------------------------------
+
+def _gap_below(zs: np.ndarray, i: int) -> float:
+    return float(zs[i] - zs[i - 1]) if i > 0 else float(zs[1] - zs[0])
+
+
+def _gap_above(zs: np.ndarray, i: int) -> float:
+    return float(zs[i + 1] - zs[i]) if i + 1 < len(zs) else float(zs[-1] - zs[-2])
+
+
+def _material_continues(topo: StackTopology, node, direction: int) -> bool:
+    """Does the loop containing hole ``node`` have a partner on the next slice in ``direction``?"""
+    i, a = node
+    p = topo.slices[i].parent[a]
+    if p < 0:
+        return False
+    nb = topo.successors((i, p)) if direction > 0 else topo.predecessors((i, p))
+    return len(nb) > 0
+
+
+def _branch_pieces(topo: StackTopology, degree, control_points, tolerance_mm, overlap: float,
+                   z_through: tuple[float, float]) -> tuple[list, list, list]:
+    """Fit every branch and build the tube recipes."""
+    from .contours import ContourStack
+    from .surface import fit_surface
+
+    zs = topo.zs
+    pieces, surfaces, depths = [], [], []
+    lo_through, hi_through = z_through
+    for b in topo.branches:
+        i0, i1 = b.first_slice, b.last_slice
+        loops = [topo.loop(n) for n in b.nodes]
+        g0, g1 = _gap_below(zs, i0), _gap_above(zs, i1)
+        cuts, prisms = [], []
+        # lower end
+        if b.below:
+            lo = zs[i0] - (0.5 + overlap) * g0
+            cut = True
+        elif b.is_hole:
+            lo = zs[i0] - 0.5 * g0 if _material_continues(topo, b.nodes[0], -1) else lo_through
+            cut = True
+        else:
+            lo, cut = None, False
+        # upper end
+        if b.above:
+            hi = zs[i1] + (0.5 + overlap) * g1
+            cut_hi = True
+        elif b.is_hole:
+            hi = zs[i1] + 0.5 * g1 if _material_continues(topo, b.nodes[-1], +1) else hi_through
+            cut_hi = True
+        else:
+            hi, cut_hi = None, False
+        surface = None
+        if len(loops) >= 2:
+            sub = ContourStack.from_arrays(zs[i0:i1 + 1], [[lp] for lp in loops], validate=False,
+                                           source=f"branch from slice {i0} to {i1}")
+            kw = {}
+            if tolerance_mm is not None:
+                kw["tolerance_mm"] = tolerance_mm
+            elif control_points is not None:
+                kw["control_points"] = (int(control_points[0]),
+                                        int(min(control_points[1], len(loops))))
+            surface = fit_surface(sub, degree=degree, **kw)
+            surfaces.append(surface)
+            depths.append(b.depth)
+            delta = 0.25 * min(g0, g1)
+            if cut:
+                cuts.append((+1.0, float(zs[i0])))
+                prisms.append((loops[0], float(lo), float(zs[i0] + delta)))
+            if cut_hi:
+                cuts.append((-1.0, float(zs[i1])))
+                prisms.append((loops[-1], float(zs[i1] - delta), float(hi)))
+        else:
+            # one slice: a prism through it
+            lo = zs[i0] - 0.5 * g0 if lo is None else lo
+            hi = zs[i1] + 0.5 * g1 if hi is None else hi
+            prisms.append((loops[0], float(lo), float(hi)))
+        pieces.append(_Piece(depth=b.depth, surface=surface, cuts=tuple(cuts), prisms=tuple(prisms)))
+    return pieces, surfaces, depths
+
+
+def _piece_manifold(piece: _Piece, resolution):
+    import manifold3d
+
+    parts = []
+    if piece.surface is not None:
+        m = _to_manifold(piece.surface.tessellate(resolution))
+        for sign, z in piece.cuts:
+            m = m.trim_by_plane((0.0, 0.0, sign), sign * z)
+        parts.append(m)
+    for loop, z0, z1 in piece.prisms:
+        parts.append(_prism(loop, z0, z1))
+    if len(parts) == 1:
+        return parts[0]
+    return manifold3d.Manifold.batch_boolean(parts, manifold3d.OpType.Add)
+
+
+def _assemble(pieces, resolution):
+    import manifold3d
+
+    by_depth: dict[int, list] = {}
+    for p in pieces:
+        by_depth.setdefault(p.depth, []).append(_piece_manifold(p, resolution))
+    solid = None
+    for d in sorted(by_depth):
+        layer = manifold3d.Manifold.batch_boolean(by_depth[d], manifold3d.OpType.Add)
+        if solid is None:
+            if d % 2 == 1:
+                raise SurfaceError("a hole tube without any outer contour around it")
+            solid = layer
+        elif d % 2 == 1:
+            solid = solid - layer
+        else:
+            solid = solid + layer
+    if solid.status() != manifold3d.Error.NoError:
+        raise SurfaceError(f"mesh boolean failed ({solid.status()})")
+    mesh = _from_manifold(solid)
+    return mesh
+
+
+def _through_bounds(topo: StackTopology, pieces) -> tuple[float, float]:
+    """z range [mm] beyond every outer piece, for holes that run through the solid's caps."""
+    zs = topo.zs
+    lo = zs[0] - 2.0 * _gap_below(zs, 0)
+    hi = zs[-1] + 2.0 * _gap_above(zs, len(zs) - 1)
+    return float(lo), float(hi)
+
+
+# --------------------------------------------------------------------------------------------
+# public entry point
+# --------------------------------------------------------------------------------------------
+
+def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_points=None,
+                        tolerance_mm: float | None = None, resolution=None,
+                        junction_overlap: float = 0.1, implicit_spacing_mm: float | None = None,
+                        max_error_mm: float | None = None, keyhole_tol_mm: float = KEYHOLE_TOL_MM,
+                        topology: StackTopology | None = None) -> ContourSurface:
+    """Reconstruct one watertight, outward mesh from a contour stack of any topology.
+
+    Parameters
+    ----------
+    stack : ContourStack
+        Slices in increasing z [mm]; any number of contours per slice: outer contours and holes
+        (even-odd nesting; XOR holes), keyholes, several bodies.
+    method : {"auto", "branches", "implicit"}
+        See the module docstring. ``"auto"`` tries branches and falls back to implicit.
+    degree : (int, int)
+        B-spline degree (around, across slices) of every branch piece.
+    control_points : (int, int), optional
+        ``(n_u, n_v)`` for every branch piece; ``n_v`` is capped at the piece's slice count.
+    tolerance_mm : float, optional
+        Instead of ``control_points``: data tolerance [mm] of every branch fit
+        (see :func:`warp_organs.surface.fit_surface`).
+    resolution : optional
+        Tessellation of the pieces, ``(n_u, n_v)`` (branch method; default: chordal error under
+        0.1 mm) or XY grid spacing [mm] (implicit method; default
+        :func:`warp_organs.implicit.default_implicit_spacing`; ``implicit_spacing_mm`` also sets it).
+    junction_overlap : float
+        At a split or merge, each tube reaches ``0.5 + junction_overlap`` of the slice gap
+        across it, so the two sides overlap by ``2 * junction_overlap`` gaps (0 < value <= 0.5).
+    implicit_spacing_mm : float, optional
+        XY grid spacing [mm] of the implicit method.
+    max_error_mm : float, optional
+        ``"auto"`` falls back to implicit when the branch mesh is farther than this from any
+        data point [mm]; default the smallest slice gap.
+    keyhole_tol_mm : float
+        Points closer than this [mm] are one point when splitting keyholes.
+    topology : StackTopology, optional
+        Precomputed :func:`~warp_organs.topology.analyse_topology` of ``stack``.
+
+    Returns
+    -------
+    ContourSurface
+
+    Raises
+    ------
+    ContourError
+        Malformed topology (crossing contours on a slice, a keyhole hole outside its outer
+        contour, ...), naming the slice; fewer than 2 slices.
+    SurfaceError
+        ``method="branches"`` forced and the branch method fails, or bad parameters.
+    """
+    t0 = time.perf_counter()
+    if method not in _METHODS:
+        raise SurfaceError(f"method = {method!r}; use one of {', '.join(_METHODS)}")
+    if not (0.0 < float(junction_overlap) <= 0.5):
+        raise SurfaceError(f"junction_overlap = {junction_overlap!r} must be in (0, 0.5] (fraction of a slice gap)")
+    if len(stack.slices) < 2:
+        z = float(stack.slices[0].z) if len(stack.slices) else None
+        raise ContourError(f"slice 0 (z = {z:.6g} mm): only one slice; a single slice has no volume, "
+                           f"give at least 2 slices" if z is not None else "no slices given",
+                           slice_index=0 if z is not None else None, z=z)
+    topo = analyse_topology(stack, tol_mm=keyhole_tol_mm) if topology is None else topology
+    zs = topo.zs
+    gaps = np.diff(zs)
+    limit = float(np.min(gaps)) if max_error_mm is None else float(max_error_mm)
+    data = np.concatenate([np.c_[lp, np.full(len(lp), st.z)] for st in topo.slices for lp in st.loops])
+
+    mesh = None
+    surfaces, depths, pieces = [], [], []
+    n_ctrl = 0
+    used = method
+    if method == "implicit":
+        reason = "requested (method='implicit')"
+    else:
+        reason = ("requested (method='branches')" if method == "branches" else
+                  "automatic: " + ("one contour per slice, a single branch" if topo.is_simple else
+                                   "branch fitting succeeded"))
+        try:
+            pieces, surfaces, depths = _branch_pieces(topo, degree, control_points, tolerance_mm,
+                                                      float(junction_overlap), _through_bounds(topo, None))
+            if topo.is_simple and surfaces:
+                mesh = surfaces[0].tessellate(None if resolution is None or np.isscalar(resolution)
+                                              else resolution)
+            else:
+                mesh = _assemble(pieces, None if resolution is None or np.isscalar(resolution)
+                                 else resolution)
+            if len(mesh.faces) == 0 or not mesh.is_watertight or mesh.volume <= 0:
+                raise SurfaceError("the joined branch mesh is empty or not closed")
+            d = data_to_mesh_distances(data, mesh)
+            if method == "auto" and d.max() > limit:
+                raise SurfaceError(f"the joined branch mesh is {d.max():.3g} mm from the data, more "
+                                   f"than {limit:.3g} mm (max_error_mm, default the smallest slice gap)")
+            used = "branches"
+            n_ctrl = int(sum(s.report.n_control_points for s in surfaces if s.report is not None))
+        except ContourError:
+            raise
+        except (WarpOrgansError, ValueError, RuntimeError, np.linalg.LinAlgError) as e:
+            if method == "branches":
+                if isinstance(e, SurfaceError):
+                    raise
+                raise SurfaceError(f"branch fitting failed: {e}") from e
+            used = "implicit"
+            reason = f"automatic fallback: branch fitting failed ({type(e).__name__}: {e})"
+            mesh, surfaces, depths, pieces = None, [], [], []
+    spacing = None
+    if used == "implicit":
+        from .implicit import implicit_reconstruction
+
+        spacing = implicit_spacing_mm
+        if spacing is None and resolution is not None and np.isscalar(resolution):
+            spacing = float(resolution)
+        rec = implicit_reconstruction(stack, spacing_mm=spacing, topology=topo)
+        mesh = rec.mesh
+        spacing = rec.spacing_mm
+        reason += f"; grid spacing {spacing:.3g} mm"
+    d = data_to_mesh_distances(data, mesh)
+    n_cc, chi, genus = mesh_genus(mesh)
+    report = ContourSurfaceReport(
+        method=used, reason=reason, n_slices=len(topo.slices), n_branches=topo.n_branches,
+        n_splits=topo.n_splits, n_merges=topo.n_merges, n_holes=topo.n_holes,
+        n_hole_contours=topo.n_hole_contours, n_keyholes=topo.n_keyholes,
+        n_data_points=int(len(data)), n_control_points=n_ctrl,
+        max_error_mm=float(d.max()), rms_error_mm=float(np.sqrt(np.mean(d ** 2))),
+        volume_mm3=float(mesh.volume), n_components=n_cc, euler_characteristic=chi, genus=genus,
+        watertight=bool(mesh.is_watertight and mesh.is_winding_consistent),
+        seconds=time.perf_counter() - t0)
+    return ContourSurface(mesh=mesh, report=report, topology=topo, branches=tuple(surfaces),
+                          branch_depths=tuple(depths), method=used, _pieces=tuple(pieces),
+                          _implicit_spacing=spacing, _stack=stack)
