@@ -1,0 +1,1106 @@
+"""Layered particle filling: the paper's volume reconstruction (its section 4.2).
+
+A closed boundary (:class:`warp_organs.Boundary`, 3D mesh or 2D polygon) is filled with particles
+in layers: a *nucleus* of big particles with a strong repulsion field (kept far from the
+boundary), then *derm* and *skin* layers of smaller particles with weaker fields that approach the
+boundary and refine the shape. The generation rules, in the paper's words:
+
+1. new particles are born next to motionless existing particles (parents), so they do not perturb
+   the system;
+2. a candidate ``Pc`` of radius ``Rc`` is a random point on the sphere of radius
+   ``d = alpha (R + Rc)`` around a parent of radius ``R`` (``alpha`` = :attr:`FillConfig.proximity`:
+   1 = tangent, < 1 overlapping), accepted only if no other particle ``P'`` of radius ``R'`` has
+   ``dist(P', Pc) < R' + Rc``;
+3. and only if ``Pc`` is inside with ``dist(boundary, Pc) >= Rc + ir_c`` (``ir_c`` = the layer's
+   :attr:`Layer.repulsion_intensity`, mm).
+
+After each insertion round the system relaxes to equilibrium (the engine's
+:class:`~warp_organs.solver.Solver`: repulsive Lennard-Jones + boundary contact + damping); when a
+round creates nothing, the next (smaller) layer starts, down to the minimal radius.
+
+*Adaptive generation* (``adaptive=True``): a candidate first tries the biggest radius of the
+schedule (up to :attr:`FillConfig.adaptive_radius_max`), then the next smaller one, ..., down to
+the current layer's radius, its centre moving outward with its radius (``d = alpha (R + R_try)``),
+and keeps the first radius that passes rules 2 and 3. A grown particle belongs to the layer of
+its radius. This is the paper's "each time a particle is created, try to create a bigger one".
+
+Two strategies: ``"batch"`` (default) applies the rules to all parents at once on the device
+(``warp_organs.kernels.fill``: candidates, feasibility, a deterministic parallel maximal
+independent set for conflicts between candidates), ``"sequential"`` is the paper's literal
+one-candidate-at-a-time loop with relaxation after every insertion, kept as the reference.
+
+Units: millimetres, seconds, grams. Positions returned in world millimetres.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from dataclasses import dataclass, field, fields, replace
+from typing import Any, Callable, Sequence
+
+import numpy as np
+
+from ._util import default_device
+from .errors import FillError
+
+__all__ = [
+    "Layer",
+    "FillConfig",
+    "FillReport",
+    "ParticleBody",
+    "fill",
+    "fill_metrics",
+    "distance_to_spheres",
+]
+
+_STRATEGIES = ("batch", "sequential")
+
+
+# --------------------------------------------------------------------------------------------
+# configuration
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Layer:
+    """One layer of the filling: particles of one radius and one repulsion-field intensity.
+
+    Parameters
+    ----------
+    name : str
+        The paper's name of the layer (``"nucleus"``, ``"derm"``, ``"skin"``, ...).
+    radius : float
+        Particle radius R [mm], > 0.
+    repulsion_intensity : float
+        Repulsion-field intensity ir [mm], >= 0: rule 3 keeps a centre at least ``R + ir`` from
+        the boundary, so the surface of a particle stays ``ir`` away from the wall.
+    """
+
+    name: str
+    radius: float
+    """Particle radius R [mm]."""
+    repulsion_intensity: float = 0.0
+    """Repulsion-field intensity ir [mm] (clearance of the sphere surface to the boundary)."""
+
+    def __post_init__(self):
+        if not isinstance(self.name, str) or not self.name:
+            raise FillError(f"Layer name must be a non-empty string, got {self.name!r}")
+        r = float(self.radius)
+        if not math.isfinite(r) or r <= 0.0:
+            raise FillError(f"layer {self.name!r}: radius must be a positive number of mm, "
+                            f"got {self.radius!r}")
+        ir = float(self.repulsion_intensity)
+        if not math.isfinite(ir) or ir < 0.0:
+            raise FillError(f"layer {self.name!r}: repulsion_intensity must be >= 0 mm, "
+                            f"got {self.repulsion_intensity!r}")
+        object.__setattr__(self, "radius", r)
+        object.__setattr__(self, "repulsion_intensity", ir)
+
+
+def _layer_names(n: int) -> list[str]:
+    if n == 1:
+        return ["nucleus"]
+    if n == 2:
+        return ["nucleus", "skin"]
+    if n == 3:
+        return ["nucleus", "derm", "skin"]
+    return ["nucleus"] + [f"derm{i}" for i in range(1, n - 1)] + ["skin"]
+
+
+@dataclass(frozen=True)
+class FillConfig:
+    """How to fill a boundary with layered particles (all lengths in mm).
+
+    The layers are either given explicitly (``layers``) or built from the schedule
+    ``radius_max -> radius_min``: radii decrease geometrically by a factor >= ``shrink`` per
+    layer (the fewest layers such that no step is below ``shrink``), the last one is exactly
+    ``radius_min``, and the repulsion intensity follows the radius, ``ir = repulsion_ratio * R``
+    (``skin_repulsion_ratio`` for the last layer when given). Layer names: nucleus, derm, skin.
+
+    Parameters
+    ----------
+    layers : tuple of Layer, optional
+        Explicit layers, strictly decreasing radii. Overrides the schedule.
+    radius_max, radius_min : float
+        Schedule: nucleus and skin radius [mm].
+    shrink : float
+        Schedule: smallest allowed radius ratio between consecutive layers, in (0, 1).
+    repulsion_ratio : float
+        Schedule: ir / R for every layer (>= 0).
+    skin_repulsion_ratio : float, optional
+        Schedule: ir / R of the last layer (default 0: the skin may touch the boundary, which
+        sets the precision; None = ``repulsion_ratio``).
+    proximity : float
+        alpha in (0, 1]: a candidate is born at ``alpha (R_parent + R)`` from its parent
+        (1 = tangent; < 1 overlaps the parent, denser, relaxation separates them).
+    candidates : int
+        Candidate positions tried per parent and round (random directions).
+    adaptive : bool
+        Adaptive radius (see module docstring).
+    adaptive_radius_max : float, optional
+        Largest radius an adaptive candidate tries [mm] (default: the first layer's radius).
+    lj_epsilon, lj_n, lj_m, lj_repulsive_only, lj_cutoff :
+        Lennard-Jones term of the relaxation (amplitude, exponents n = 2m, WCA when repulsive
+        only, cutoff in units of r0 = Ri + Rj).
+    restitution : float
+        Boundary collision restitution r in [0, 1] during relaxation.
+    damping : float
+        Global viscous damping of the relaxation [1/s].
+    equilibrium_speed : float, optional
+        Equilibrium threshold: relaxation stops when every speed is below it [mm/s]
+        (default: the solver's, a motion of 1e-3 R_min per step).
+    relax_steps_max : int
+        Step limit of one relaxation (>= 0; 0 disables relaxation).
+    relax_check_every : int
+        Steps between two equilibrium checks of the relaxation.
+    relax_dt : float, optional
+        Relaxation time step [s] (default: the solver's stable estimate).
+    rounds_max : int
+        Insertion rounds limit per layer.
+    seed : int
+        Seed of every random choice (directions, priorities, samples): same seed, same device
+        -> bit-identical result.
+    strategy : {"batch", "sequential"}
+        Parallel rounds on the device, or the paper's one-at-a-time loop (reference).
+    density : float
+        Particle density [g/mm^3] for the masses (water: 1e-3).
+    nucleus_seeds : int
+        Number of first particles, placed at the deepest interior points (signed distance),
+        at least 2 (R + ir) apart.
+    seed_points : tuple of (x, y, z), optional
+        Explicit world positions [mm] of the first particles instead of the deepest points.
+    interior_samples : int
+        Interior samples used to find the deepest points.
+    metric_samples : int
+        Uniform boundary and interior samples of the metrics (each).
+    """
+
+    layers: tuple[Layer, ...] | None = None
+    radius_max: float = 8.0
+    radius_min: float = 2.0
+    shrink: float = 0.5
+    repulsion_ratio: float = 0.5
+    skin_repulsion_ratio: float | None = 0.0
+    proximity: float = 1.0
+    candidates: int = 64
+    adaptive: bool = False
+    adaptive_radius_max: float | None = None
+    lj_epsilon: float = 1.0
+    lj_n: int = 12
+    lj_m: int = 6
+    lj_repulsive_only: bool = True
+    lj_cutoff: float = 2.5
+    restitution: float = 0.5
+    damping: float = 50.0
+    equilibrium_speed: float | None = None
+    relax_steps_max: int = 2000
+    relax_check_every: int = 5
+    relax_dt: float | None = None
+    rounds_max: int = 500
+    seed: int = 0
+    strategy: str = "batch"
+    density: float = 1.0e-3
+    nucleus_seeds: int = 1
+    seed_points: tuple[tuple[float, float, float], ...] | None = None
+    interior_samples: int = 8000
+    metric_samples: int = 10000
+
+    def __post_init__(self):
+        def bad(key, msg):
+            raise FillError(f"FillConfig.{key}: {msg}")
+
+        def num(key, lo=None, hi=None, lo_open=False, hi_open=False, allow_none=False):
+            v = getattr(self, key)
+            if v is None and allow_none:
+                return
+            try:
+                x = float(v)
+            except (TypeError, ValueError):
+                bad(key, f"must be a number, got {v!r}")
+            if not math.isfinite(x):
+                bad(key, f"must be finite, got {v!r}")
+            if lo is not None and (x < lo or (lo_open and x == lo)):
+                bad(key, f"must be {'>' if lo_open else '>='} {lo}, got {v!r}")
+            if hi is not None and (x > hi or (hi_open and x == hi)):
+                bad(key, f"must be {'<' if hi_open else '<='} {hi}, got {v!r}")
+
+        def integer(key, lo):
+            v = getattr(self, key)
+            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
+                bad(key, f"must be an integer >= {lo}, got {v!r}")
+
+        if self.layers is not None:
+            layers = tuple(self.layers)
+            if not layers:
+                bad("layers", "is empty; give at least one Layer or leave it None for the schedule")
+            for i, lay in enumerate(layers):
+                if not isinstance(lay, Layer):
+                    bad("layers", f"item {i} is {type(lay).__name__}, expected Layer(name, radius, "
+                        "repulsion_intensity)")
+            for a, b in zip(layers, layers[1:]):
+                if not b.radius < a.radius:
+                    bad("layers", f"radii must strictly decrease: {a.name!r} R={a.radius} then "
+                        f"{b.name!r} R={b.radius}")
+            names = [lay.name for lay in layers]
+            if len(set(names)) != len(names):
+                bad("layers", f"duplicate layer names {names}")
+            object.__setattr__(self, "layers", layers)
+        num("radius_max", 0.0, lo_open=True)
+        num("radius_min", 0.0, lo_open=True)
+        if self.layers is None and self.radius_min > self.radius_max:
+            bad("radius_min", f"{self.radius_min} mm is larger than radius_max "
+                f"{self.radius_max} mm; swap them")
+        num("shrink", 0.0, 1.0, lo_open=True, hi_open=True)
+        num("repulsion_ratio", 0.0)
+        num("skin_repulsion_ratio", 0.0, allow_none=True)
+        num("proximity", 0.0, 1.0, lo_open=True)
+        integer("candidates", 1)
+        num("adaptive_radius_max", 0.0, lo_open=True, allow_none=True)
+        num("lj_epsilon", 0.0)
+        integer("lj_n", 1)
+        integer("lj_m", 1)
+        if self.lj_n <= self.lj_m:
+            bad("lj_n", f"repulsive exponent n={self.lj_n} must exceed attractive m={self.lj_m}")
+        num("lj_cutoff", 1.0)
+        num("restitution", 0.0, 1.0)
+        num("damping", 0.0)
+        num("equilibrium_speed", 0.0, lo_open=True, allow_none=True)
+        integer("relax_steps_max", 0)
+        integer("relax_check_every", 1)
+        num("relax_dt", 0.0, lo_open=True, allow_none=True)
+        integer("rounds_max", 1)
+        integer("seed", 0)
+        if self.strategy not in _STRATEGIES:
+            bad("strategy", f"{self.strategy!r} is not one of {_STRATEGIES}")
+        num("density", 0.0, lo_open=True)
+        integer("nucleus_seeds", 1)
+        integer("interior_samples", 16)
+        integer("metric_samples", 16)
+        if self.seed_points is not None:
+            pts = np.asarray(self.seed_points, dtype=float)
+            if pts.ndim != 2 or pts.shape[1] not in (2, 3) or len(pts) == 0 \
+                    or not np.isfinite(pts).all():
+                bad("seed_points", "must be a non-empty sequence of finite (x, y, z) mm points")
+            object.__setattr__(self, "seed_points",
+                               tuple(tuple(float(v) for v in p) for p in pts))
+
+    # ---- derived ----------------------------------------------------------------------------
+    def resolved_layers(self) -> tuple[Layer, ...]:
+        """The layers this configuration fills, biggest first (explicit or from the schedule)."""
+        if self.layers is not None:
+            return self.layers
+        rmax, rmin = float(self.radius_max), float(self.radius_min)
+        if rmin >= rmax * (1.0 - 1e-9):
+            radii = [rmin]
+        else:
+            n_steps = max(1, math.ceil(math.log(rmin / rmax) / math.log(self.shrink) - 1e-9))
+            q = (rmin / rmax) ** (1.0 / n_steps)
+            radii = [rmax * q ** k for k in range(n_steps)] + [rmin]
+        names = _layer_names(len(radii))
+        out = []
+        for k, (name, r) in enumerate(zip(names, radii)):
+            ratio = self.repulsion_ratio
+            if k == len(radii) - 1 and self.skin_repulsion_ratio is not None:
+                ratio = self.skin_repulsion_ratio
+            out.append(Layer(name, r, ratio * r))
+        return tuple(out)
+
+    def replace(self, **changes) -> "FillConfig":
+        """A copy with some fields changed (validated again)."""
+        return replace(self, **changes)
+
+
+# --------------------------------------------------------------------------------------------
+# results
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class FillReport:
+    """What a filling produced and what it cost.
+
+    Metric definitions (all distances in mm):
+
+    - ``boundary_error_*_mm``: for uniform samples ``s`` of the boundary surface (2D: of the
+      polygon edges), the distance from ``s`` to the union of particle spheres,
+      ``max(0, min_i |s - c_i| - R_i)`` (0 when ``s`` is covered); mean, 95th percentile and
+      maximum over the samples. The paper's "precision".
+    - ``volume_fraction``: sum of particle volumes (2D: disk areas) / boundary volume (2D: area).
+    - ``coverage``: fraction of uniform interior samples that lie inside some particle.
+    - ``escaped``: particle centres outside the boundary (signed distance > 0). Must be 0.
+    - ``protruding``: particles whose sphere crosses the boundary by more than 5 % of their
+      radius (``signed_distance(c) + R > 0.05 R``).
+    - ``max_overlap``: max over pairs of ``(Ri + Rj - d) / min(Ri, Rj)`` (0 when none overlap).
+    - ``adaptive_grown``: particles that the adaptive rule made bigger than their round's layer;
+      ``adaptive_saved``: the particles it saved, estimated as
+      ``sum((R_grown / R_layer) ** dim - 1)`` over grown particles (each grown particle occupies
+      the volume of that many layer-sized ones).
+    - ``seconds``: wall time per phase (``seeding``, ``candidates``, ``conflicts``,
+      ``relaxation``, ``metrics``, ``total``).
+    """
+
+    strategy: str
+    device: str
+    dim: int
+    n_particles: int = 0
+    n_per_layer: dict = field(default_factory=dict)
+    boundary_error_mean_mm: float = float("nan")
+    boundary_error_p95_mm: float = float("nan")
+    boundary_error_max_mm: float = float("nan")
+    volume_fraction: float = float("nan")
+    coverage: float = float("nan")
+    escaped: int = 0
+    protruding: int = 0
+    max_overlap: float = 0.0
+    relaxation_steps: int = 0
+    insertion_rounds: int = 0
+    rounds_per_layer: dict = field(default_factory=dict)
+    candidates_tried: int = 0
+    candidates_feasible: int = 0
+    adaptive_grown: int = 0
+    adaptive_saved: float = 0.0
+    relaxation: str = "solver"
+    seconds: dict = field(default_factory=dict)
+
+    def as_dict(self) -> dict:
+        """Plain dict of every field (JSON-friendly)."""
+        return {f.name: getattr(self, f.name) for f in fields(self)}
+
+    def __str__(self) -> str:
+        per = ", ".join(f"{k}={v}" for k, v in self.n_per_layer.items())
+        sec = ", ".join(f"{k}={v:.2f}s" for k, v in self.seconds.items())
+        return (f"FillReport({self.strategy} on {self.device}, {self.dim}D): "
+                f"{self.n_particles} particles ({per}); boundary error mean/p95/max = "
+                f"{self.boundary_error_mean_mm:.3f}/{self.boundary_error_p95_mm:.3f}/"
+                f"{self.boundary_error_max_mm:.3f} mm; volume fraction {self.volume_fraction:.3f}"
+                f", coverage {self.coverage:.3f}; escaped {self.escaped}, protruding "
+                f"{self.protruding}, max overlap {self.max_overlap:.4f}; "
+                f"{self.insertion_rounds} rounds, {self.relaxation_steps} relaxation steps; "
+                f"adaptive grown {self.adaptive_grown} (saved ~{self.adaptive_saved:.0f}); {sec}")
+
+
+@dataclass
+class ParticleBody:
+    """A filled body: particles in world millimetres with their layers and the fill report.
+
+    Attributes
+    ----------
+    positions : np.ndarray
+        (N, 3) float64 centres [mm], world frame (2D fills: z = 0).
+    radii : np.ndarray
+        (N,) float64 radii [mm].
+    layers : np.ndarray
+        (N,) int32 layer index, named by ``layer_names``.
+    layer_names : tuple of str
+    repulsion : np.ndarray
+        (N,) float64 repulsion-field intensity ir of each particle's layer [mm].
+    masses : np.ndarray
+        (N,) float64 masses [g] = density * volume (2D: density * disk area, as
+        ``ParticleState(dim=2)``).
+    report : FillReport
+    dim : int
+        2 or 3.
+    """
+
+    positions: np.ndarray
+    """(N, 3) float64 centres [mm], world frame."""
+    radii: np.ndarray
+    """(N,) float64 radii [mm]."""
+    layers: np.ndarray
+    """(N,) int32 layer index into ``layer_names``."""
+    layer_names: tuple
+    """Names of the layers, biggest first."""
+    repulsion: np.ndarray
+    """(N,) float64 repulsion intensity ir [mm]."""
+    masses: np.ndarray
+    """(N,) float64 masses [g]."""
+    report: FillReport
+    """Metrics and timings of the fill."""
+    dim: int = 3
+    """2 for a polygon fill, 3 otherwise."""
+
+    @property
+    def count(self) -> int:
+        """Number of particles."""
+        return int(len(self.radii))
+
+    def to_state(self, *, device=None, origin=None, density: float | None = None, capacity=None):
+        """A :class:`warp_organs.particles.ParticleState` holding these particles (at rest)."""
+        from .particles import ParticleState
+
+        origin = np.zeros(3) if origin is None else np.asarray(origin, dtype=float)
+        if density is None:
+            vol = np.pi * self.radii ** 2 if self.dim == 2 else 4.0 / 3.0 * np.pi * self.radii ** 3
+            density = float(self.masses.sum() / vol.sum()) if self.count else 1.0e-3
+        state = ParticleState(capacity=max(capacity or 0, self.count, 16), device=device,
+                              origin=origin, density=density, dim=self.dim)
+        cuts = np.r_[0, np.nonzero(np.diff(self.layers))[0] + 1, self.count]
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            if b > a:
+                state.add(self.positions[a:b], self.radii[a:b], repulsion=self.repulsion[a:b],
+                          layer=int(self.layers[a]))
+        return state
+
+
+# --------------------------------------------------------------------------------------------
+# metrics (NumPy / SciPy, any Boundary-like object)
+# --------------------------------------------------------------------------------------------
+
+
+def distance_to_spheres(points, centres, radii, *, tree=None, k: int = 16) -> np.ndarray:
+    """Distance from each point to the union of spheres, 0 for covered points.
+
+    ``d(s) = max(0, min_i |s - c_i| - R_i)``, exact with mixed radii: a KD-tree over the
+    centres gives the ``k`` nearest centres; a point whose best value is not certified by the
+    ``k``-th centre distance (``d_k - R_max``) is resolved by a ball query of radius
+    ``best + R_max``.
+
+    Parameters
+    ----------
+    points : (M, 3) array [mm]
+    centres : (N, 3) array [mm]
+    radii : (N,) array [mm]
+    tree : scipy.spatial.cKDTree, optional
+        Tree over ``centres`` (built when None).
+
+    Returns
+    -------
+    (M,) float64 [mm]
+    """
+    from scipy.spatial import cKDTree
+
+    points = np.asarray(points, dtype=float)
+    centres = np.asarray(centres, dtype=float)
+    radii = np.asarray(radii, dtype=float)
+    if len(centres) == 0:
+        return np.full(len(points), np.inf)
+    tree = cKDTree(centres) if tree is None else tree
+    k = int(min(k, len(centres)))
+    d, idx = tree.query(points, k=k)
+    if k == 1:
+        d, idx = d[:, None], idx[:, None]
+    best = (d - radii[idx]).min(axis=1)
+    rmax = float(radii.max())
+    if k < len(centres):
+        todo = np.nonzero(best > d[:, -1] - rmax)[0]
+        for i in todo:
+            cand = tree.query_ball_point(points[i], best[i] + rmax)
+            if cand:
+                cand = np.asarray(cand)
+                best[i] = min(best[i], float(
+                    (np.linalg.norm(centres[cand] - points[i], axis=1) - radii[cand]).min()))
+    return np.maximum(best, 0.0)
+
+
+def _max_overlap(centres: np.ndarray, radii: np.ndarray) -> float:
+    """max over pairs of (Ri + Rj - d) / min(Ri, Rj), 0 when no pair overlaps."""
+    from scipy.spatial import cKDTree
+
+    if len(centres) < 2:
+        return 0.0
+    classes = np.unique(np.round(radii, 6))
+    groups = [np.nonzero(np.isclose(radii, r, rtol=0, atol=1e-6))[0] for r in classes]
+    trees = [cKDTree(centres[g]) for g in groups]
+    worst = 0.0
+    for a in range(len(groups)):
+        for b in range(a, len(groups)):
+            reach = radii[groups[a]].max() + radii[groups[b]].max()
+            sdm = trees[a].sparse_distance_matrix(trees[b], reach, output_type="ndarray")
+            if len(sdm) == 0:
+                continue
+            i = groups[a][sdm["i"]]
+            j = groups[b][sdm["j"]]
+            keep = i != j
+            i, j, dist = i[keep], j[keep], sdm["v"][keep]
+            if len(i) == 0:
+                continue
+            ov = (radii[i] + radii[j] - dist) / np.minimum(radii[i], radii[j])
+            worst = max(worst, float(ov.max()))
+    return max(worst, 0.0)
+
+
+def fill_metrics(boundary, positions, radii, *, samples: int = 20000, seed: int = 0) -> dict:
+    """Geometric quality of a particle set inside a boundary (definitions in :class:`FillReport`).
+
+    Parameters
+    ----------
+    boundary : Boundary
+        Needs ``signed_distance``, ``sample_surface``, ``sample_interior``, ``volume`` and
+        ``dim`` (2 or 3).
+    positions : (N, 3) array
+        World centres [mm].
+    radii : (N,) array [mm]
+    samples : int
+        Number of boundary and of interior samples.
+    seed : int
+        Seed of the samples.
+
+    Returns
+    -------
+    dict with boundary_error_mean_mm, boundary_error_p95_mm, boundary_error_max_mm,
+    volume_fraction, coverage, escaped, protruding, max_overlap.
+    """
+    from scipy.spatial import cKDTree
+
+    positions = np.asarray(positions, dtype=float).reshape(-1, 3)
+    radii = np.asarray(radii, dtype=float).reshape(-1)
+    dim = int(getattr(boundary, "dim", 3))
+    out: dict[str, Any] = {}
+    if len(positions) == 0:
+        return dict(boundary_error_mean_mm=float("inf"), boundary_error_p95_mm=float("inf"),
+                    boundary_error_max_mm=float("inf"), volume_fraction=0.0, coverage=0.0,
+                    escaped=0, protruding=0, max_overlap=0.0)
+    if not (np.isfinite(positions).all() and np.isfinite(radii).all()):
+        bad = int(np.nonzero(~np.isfinite(positions).all(axis=1) | ~np.isfinite(radii))[0][0])
+        raise FillError(f"particle {bad} has a non-finite position or radius; the relaxation "
+                        "diverged: lower relax_dt or raise damping")
+    tree = cKDTree(positions)
+    surf = np.asarray(boundary.sample_surface(samples, seed=seed), dtype=float)
+    err = distance_to_spheres(surf, positions, radii, tree=tree)
+    out["boundary_error_mean_mm"] = float(err.mean())
+    out["boundary_error_p95_mm"] = float(np.percentile(err, 95))
+    out["boundary_error_max_mm"] = float(err.max())
+    if dim == 2:
+        vol = float(np.sum(np.pi * radii ** 2))
+    else:
+        vol = float(np.sum(4.0 / 3.0 * np.pi * radii ** 3))
+    out["volume_fraction"] = vol / float(boundary.volume)
+    inner = np.asarray(boundary.sample_interior(samples, seed=seed + 1), dtype=float)
+    out["coverage"] = float(np.mean(distance_to_spheres(inner, positions, radii, tree=tree) <= 0))
+    sd = np.asarray(boundary.signed_distance(positions), dtype=float)
+    out["escaped"] = int(np.sum(sd > 0.0))
+    out["protruding"] = int(np.sum(sd + radii > 0.05 * radii))
+    out["max_overlap"] = _max_overlap(positions, radii)
+    return out
+
+
+# --------------------------------------------------------------------------------------------
+# class-sorted hash grids (one per radius class) for the kernels
+# --------------------------------------------------------------------------------------------
+
+
+class _ClassGrids:
+    """Positions sorted by radius class with one ``wp.HashGrid`` per non-empty class."""
+
+    def __init__(self, pos_local: np.ndarray, radii: np.ndarray, cls: np.ndarray,
+                 class_reach: np.ndarray, ids: np.ndarray, *, bounds_extent: np.ndarray,
+                 device: str):
+        import warp as wp
+
+        order = np.argsort(cls, kind="stable")
+        cls_sorted = cls[order]
+        self.n = len(order)
+        present = np.unique(cls_sorted) if self.n else np.zeros(0, dtype=int)
+        starts = []
+        reach = []
+        self._grids = []
+        pos_sorted = np.ascontiguousarray(pos_local[order], dtype=np.float32)
+        if self.n == 0:  # kernels need non-empty arrays
+            pos_sorted = np.zeros((1, 3), dtype=np.float32)
+        self.pos = wp.array(pos_sorted, dtype=wp.vec3, device=device)
+        rad_sorted = np.ascontiguousarray(radii[order], dtype=np.float32)
+        self.rad = wp.array(rad_sorted if self.n else np.zeros(1, np.float32), dtype=float,
+                            device=device)
+        id_sorted = np.ascontiguousarray(ids[order], dtype=np.int32)
+        self.ids_np = id_sorted
+        self.id = wp.array(id_sorted if self.n else np.zeros(1, np.int32), dtype=int,
+                           device=device)
+        grid_ids = []
+        for c in present:
+            lo = int(np.searchsorted(cls_sorted, c, side="left"))
+            hi = int(np.searchsorted(cls_sorted, c, side="right"))
+            cell = 2.0 * float(class_reach[c])
+            dims = [int(min(128, max(1, math.ceil(e / cell)))) for e in bounds_extent]
+            grid = wp.HashGrid(*dims, device=device)
+            grid.build(self.pos[lo:hi], cell)
+            self._grids.append(grid)
+            grid_ids.append(grid.id)
+            starts.append(lo)
+            reach.append(float(class_reach[c]))
+        # start of each present class in the sorted arrays (grid j indices are relative to it)
+        self.offset = wp.array(np.asarray(starts if starts else [0], dtype=np.int32),
+                               dtype=int, device=device)
+        self.grid = wp.array(np.asarray(grid_ids if grid_ids else [0], dtype=np.uint64),
+                             dtype=wp.uint64, device=device)
+        self.reach = wp.array(np.asarray(reach if reach else [0.0], dtype=np.float32),
+                              dtype=float, device=device)
+        self.n_cls = len(grid_ids)
+        self.order = order
+
+    def args(self):
+        return [self.pos, self.rad, self.id, self.offset, self.grid, self.reach, self.n_cls]
+
+
+# --------------------------------------------------------------------------------------------
+# relaxation (engine Solver)
+# --------------------------------------------------------------------------------------------
+
+
+class _Relaxer:
+    """Owns the ParticleState mirror of the fill and relaxes it with the engine's Solver."""
+
+    def __init__(self, boundary, config: FillConfig, device: str, capacity: int = 1024):
+        self.config = config
+        self.boundary = boundary
+        self.device = device
+        self.steps = 0
+        self.state = None
+        self.solver = None
+        self.mode = "none"
+        try:
+            from .particles import ParticleState
+            from .solver import BoundaryContact, LennardJones, Solver
+        except ImportError:  # engine not available
+            return
+        self.state = ParticleState(capacity=capacity, device=device,
+                                   origin=np.asarray(boundary.origin, dtype=float),
+                                   density=config.density, dim=int(getattr(boundary, "dim", 3)))
+        if config.relax_steps_max > 0:
+            lj = LennardJones(epsilon=config.lj_epsilon, n=config.lj_n, m=config.lj_m,
+                              cutoff=config.lj_cutoff, repulsive_only=config.lj_repulsive_only)
+            self.solver = Solver([lj], boundary=boundary,
+                                 contact=BoundaryContact(restitution=config.restitution),
+                                 damping=config.damping, device=device)
+            self.mode = "solver"
+        else:
+            self.mode = "disabled"
+
+    def add(self, pos_local: np.ndarray, radii: np.ndarray, ir: np.ndarray, layer: np.ndarray):
+        if self.state is None:
+            return
+        origin = np.asarray(self.boundary.origin, dtype=float)
+        layer = np.asarray(layer)
+        # contiguous runs of one layer, so the state keeps the fill's particle order
+        cuts = np.r_[0, np.nonzero(np.diff(layer))[0] + 1, len(layer)]
+        for a, b in zip(cuts[:-1], cuts[1:]):
+            if b > a:
+                self.state.add(pos_local[a:b].astype(np.float64) + origin, radii[a:b],
+                               repulsion=ir[a:b], layer=int(layer[a]))
+
+    def relax(self) -> np.ndarray | None:
+        """Relax to equilibrium; return the new local float32 positions (None = unchanged)."""
+        if self.solver is None or self.state is None or self.state.count == 0:
+            return None
+        cfg = self.config
+        steps = self.solver.relax(self.state, dt=cfg.relax_dt, max_steps=cfg.relax_steps_max,
+                                  speed_tol=cfg.equilibrium_speed,
+                                  check_every=cfg.relax_check_every)
+        self.steps += int(steps)
+        if steps == 0:
+            return None
+        return self.state.positions.numpy()[: self.state.count].astype(np.float32)
+
+
+# --------------------------------------------------------------------------------------------
+# the fill
+# --------------------------------------------------------------------------------------------
+
+
+class _FillData:
+    """Host mirror of the particles, local frame float32 (what the device sees)."""
+
+    def __init__(self):
+        self.pos = np.zeros((0, 3), dtype=np.float32)
+        self.rad = np.zeros(0, dtype=np.float32)
+        self.layer = np.zeros(0, dtype=np.int32)
+        self.ir = np.zeros(0, dtype=np.float32)
+        self.born_layer = np.zeros(0, dtype=np.int32)
+
+    @property
+    def n(self):
+        return len(self.rad)
+
+    def append(self, pos, rad, layer, ir, born):
+        self.pos = np.concatenate([self.pos, np.asarray(pos, np.float32).reshape(-1, 3)])
+        self.rad = np.concatenate([self.rad, np.asarray(rad, np.float32)])
+        self.layer = np.concatenate([self.layer, np.asarray(layer, np.int32)])
+        self.ir = np.concatenate([self.ir, np.asarray(ir, np.float32)])
+        self.born_layer = np.concatenate([self.born_layer, np.asarray(born, np.int32)])
+
+
+def _round_seed(seed: int, layer: int, rnd: int, salt: int) -> int:
+    """A 31-bit seed per (config seed, layer, round, purpose): independent, reproducible."""
+    ss = np.random.SeedSequence([int(seed), int(layer), int(rnd), int(salt)])
+    return int(ss.generate_state(1, dtype=np.uint32)[0] & 0x7FFFFFFF)
+
+
+def _deepest_points(boundary, config: FillConfig, layer: Layer, dim: int) -> np.ndarray:
+    """World positions of the first particle(s): the deepest interior samples."""
+    if config.seed_points is not None:
+        pts = np.asarray(config.seed_points, dtype=float)
+        if pts.shape[1] == 2:
+            pts = np.column_stack([pts, np.zeros(len(pts))])
+        if dim == 2:
+            pts[:, 2] = 0.0
+        return pts
+    samples = np.asarray(boundary.sample_interior(config.interior_samples, seed=config.seed),
+                         dtype=float)
+    depth = -np.asarray(boundary.signed_distance(samples), dtype=float)
+    order = np.argsort(-depth, kind="stable")
+    chosen: list[np.ndarray] = []
+    need = layer.radius + layer.repulsion_intensity
+    for i in order:
+        if depth[i] < need:
+            break
+        p = samples[i]
+        if all(np.linalg.norm(p - q) >= 2.0 * need for q in chosen):
+            chosen.append(p)
+            if len(chosen) >= config.nucleus_seeds:
+                break
+    return np.asarray(chosen).reshape(-1, 3)
+
+
+def fill(boundary, config: FillConfig | None = None, device=None,
+         progress: Callable[[dict], None] | None = None) -> ParticleBody:
+    """Fill a closed boundary with layered particles (the paper's section 4.2).
+
+    Parameters
+    ----------
+    boundary : warp_organs.Boundary
+        Closed boundary (3D mesh, or 2D polygon from ``Boundary.from_polygon``), mm.
+    config : FillConfig, optional
+        Layers and rules (default ``FillConfig()``).
+    device : str, optional
+        Warp device; default the boundary's device. Must match the boundary's mesh device.
+    progress : callable, optional
+        Called after every insertion round with a dict (``layer``, ``round``, ``accepted``,
+        ``n_particles``, ``strategy``).
+
+    Returns
+    -------
+    ParticleBody
+        Particles in world mm with layers, masses and a :class:`FillReport`.
+
+    Raises
+    ------
+    FillError
+        No layer fits in the boundary (its deepest point is shallower than ``R + ir`` of every
+        layer), or the device does not match the boundary.
+    """
+    import warp as wp
+
+    config = FillConfig() if config is None else config
+    if not isinstance(config, FillConfig):
+        raise FillError(f"config must be a FillConfig, got {type(config).__name__}")
+    bdev = str(getattr(boundary, "device", "cpu"))
+    device = bdev if device is None else str(wp.get_device(default_device(device)))
+    if str(wp.get_device(device)) != str(wp.get_device(bdev)):
+        raise FillError(f"fill on device {device!r} but the boundary's mesh lives on {bdev!r}; "
+                        f"build the boundary with device={device!r}")
+    device = str(wp.get_device(device))
+    dim = int(getattr(boundary, "dim", 3))
+    layers = config.resolved_layers()
+    t_start = time.perf_counter()
+    seconds = {"seeding": 0.0, "candidates": 0.0, "conflicts": 0.0, "relaxation": 0.0,
+               "metrics": 0.0}
+    report = FillReport(strategy=config.strategy, device=device, dim=dim)
+
+    # ---- seeding: deepest points, first layer that fits ---------------------------------------
+    t0 = time.perf_counter()
+    data = _FillData()
+    origin = np.asarray(boundary.origin, dtype=float)
+    first = None
+    for li, lay in enumerate(layers):
+        pts = _deepest_points(boundary, config, lay, dim)
+        if len(pts):
+            first = li
+            break
+    if first is None:
+        sd_max = -float(np.min(boundary.signed_distance(
+            boundary.sample_interior(config.interior_samples, seed=config.seed))))
+        raise FillError(f"no layer fits: the deepest interior point found is {sd_max:.3f} mm "
+                        f"from the boundary but the smallest layer {layers[-1].name!r} needs "
+                        f"R + ir = {layers[-1].radius + layers[-1].repulsion_intensity:.3f} mm; "
+                        "lower radius_min / repulsion_ratio")
+    lay = layers[first]
+    sd_seed = np.asarray(boundary.signed_distance(pts), dtype=float)
+    if config.seed_points is not None and np.any(sd_seed > -(lay.radius + lay.repulsion_intensity)):
+        bad = int(np.argmax(sd_seed))
+        raise FillError(f"seed_points[{bad}] is {-sd_seed[bad]:.3f} mm inside the boundary, "
+                        f"less than R + ir = {lay.radius + lay.repulsion_intensity:.3f} mm of "
+                        f"layer {lay.name!r}; move it deeper")
+    seeds_local = (pts - origin).astype(np.float32)
+    if dim == 2:
+        seeds_local[:, 2] = 0.0
+    data.append(seeds_local, np.full(len(pts), lay.radius), np.full(len(pts), first),
+                np.full(len(pts), lay.repulsion_intensity), np.full(len(pts), first))
+    relaxer = _Relaxer(boundary, config, device)
+    report.relaxation = relaxer.mode
+    relaxer.add(data.pos, data.rad, data.ir, data.layer)
+    seconds["seeding"] += time.perf_counter() - t0
+
+    if config.strategy == "batch":
+        _fill_batch(boundary, config, layers, first, data, relaxer, report, seconds, device, dim,
+                    progress)
+    else:
+        _fill_sequential(boundary, config, layers, first, data, relaxer, report, seconds, device,
+                         dim, progress)
+
+    # ---- body and metrics ---------------------------------------------------------------------
+    positions = data.pos.astype(np.float64) + origin
+    if dim == 2:
+        positions[:, 2] = 0.0
+    radii = data.rad.astype(np.float64)
+    t0 = time.perf_counter()
+    metrics = fill_metrics(boundary, positions, radii, samples=config.metric_samples,
+                           seed=config.seed)
+    seconds["metrics"] = time.perf_counter() - t0
+    for k, v in metrics.items():
+        setattr(report, k, v)
+    report.n_particles = data.n
+    report.n_per_layer = {lay.name: int(np.sum(data.layer == i)) for i, lay in enumerate(layers)}
+    grown = data.layer < data.born_layer
+    report.adaptive_grown = int(grown.sum())
+    if grown.any():
+        born_r = np.array([layers[b].radius for b in data.born_layer[grown]])
+        report.adaptive_saved = float(np.sum((radii[grown] / born_r) ** dim - 1.0))
+    report.relaxation_steps = relaxer.steps
+    seconds["total"] = time.perf_counter() - t_start
+    report.seconds = seconds
+    if dim == 2:  # disks, as ParticleState(dim=2): density read as g/mm^2
+        masses = config.density * np.pi * radii ** 2
+    else:
+        masses = config.density * 4.0 / 3.0 * np.pi * radii ** 3
+    return ParticleBody(positions=positions, radii=radii, layers=data.layer.copy(),
+                        layer_names=tuple(lay.name for lay in layers),
+                        repulsion=data.ir.astype(np.float64), masses=masses, report=report,
+                        dim=dim)
+
+
+def _options(layers: Sequence[Layer], li: int, config: FillConfig) -> list[int]:
+    """Layer indices a candidate of layer ``li`` tries, biggest radius first."""
+    if not config.adaptive:
+        return [li]
+    rcap = layers[0].radius if config.adaptive_radius_max is None else config.adaptive_radius_max
+    return [k for k in range(li + 1) if layers[k].radius <= rcap * (1 + 1e-9)] or [li]
+
+
+def _bounds_extent(boundary) -> np.ndarray:
+    b = np.asarray(boundary.bounds, dtype=float)
+    return np.maximum(b[1] - b[0], 1e-3)
+
+
+def _apply_relaxation(relaxer: _Relaxer, data: _FillData, seconds: dict, dim: int):
+    t0 = time.perf_counter()
+    new = relaxer.relax()
+    if new is not None:
+        if dim == 2:
+            new[:, 2] = 0.0
+        data.pos = new
+    seconds["relaxation"] += time.perf_counter() - t0
+
+
+def _fill_batch(boundary, config, layers, first, data, relaxer, report, seconds, device, dim,
+                progress):
+    import warp as wp
+
+    from .kernels import fill as K
+
+    extent = _bounds_extent(boundary)
+    mesh_id = boundary.mesh.id
+    per = int(config.candidates)
+    alpha = float(config.proximity)
+    layer_r = np.array([lay.radius for lay in layers], dtype=np.float32)
+    layer_ir = np.array([lay.repulsion_intensity for lay in layers], dtype=np.float32)
+    total_rounds = 0
+    for li in range(first, len(layers)):
+        opts = _options(layers, li, config)
+        opt_r = wp.array(layer_r[opts], dtype=float, device=device)
+        opt_ir = wp.array(layer_ir[opts], dtype=float, device=device)
+        active = np.ones(data.n, dtype=bool)  # every particle is a parent again for a new layer
+        rounds = 0
+        while rounds < config.rounds_max:
+            parents = np.nonzero(active)[0].astype(np.int32)
+            if len(parents) == 0:
+                break
+            rounds += 1
+            t0 = time.perf_counter()
+            n_c = len(parents) * per
+            pos_d = wp.array(data.pos, dtype=wp.vec3, device=device)
+            rad_d = wp.array(data.rad, dtype=float, device=device)
+            grids = _ClassGrids(data.pos, data.rad, data.layer, layer_r, np.arange(data.n),
+                                bounds_extent=extent, device=device)
+            out_pos = wp.empty(n_c, dtype=wp.vec3, device=device)
+            out_opt = wp.empty(n_c, dtype=int, device=device)
+            wp.launch(K.generate_candidates, dim=n_c, device=device,
+                      inputs=[wp.array(parents, dtype=int, device=device), pos_d, rad_d, per,
+                              _round_seed(config.seed, li, rounds, 1), dim, alpha, opt_r, opt_ir,
+                              len(opts), mesh_id, *grids.args()],
+                      outputs=[out_pos, out_opt])
+            opt = out_opt.numpy()
+            cpos = out_pos.numpy()
+            seconds["candidates"] += time.perf_counter() - t0
+            report.candidates_tried += n_c
+            feas = np.nonzero(opt >= 0)[0]
+            report.candidates_feasible += len(feas)
+            # parents without any feasible candidate are saturated for this layer
+            has = np.zeros(len(parents), dtype=bool)
+            has[feas // per] = True
+            active[parents[~has]] = False
+            if len(feas) == 0:
+                break
+            # ---- conflicts between candidates: deterministic parallel MIS ----------------------
+            t0 = time.perf_counter()
+            accepted = _resolve_conflicts(cpos[feas], layer_r[np.asarray(opts)][opt[feas]],
+                                          opt[feas], feas.astype(np.int32), extent,
+                                          _round_seed(config.seed, li, rounds, 2), device)
+            acc = feas[accepted]  # sorted by candidate id: deterministic order
+            seconds["conflicts"] += time.perf_counter() - t0
+            new_layer = np.asarray(opts, dtype=np.int32)[opt[acc]]
+            new_pos = cpos[acc]
+            if dim == 2:
+                new_pos[:, 2] = 0.0
+            data.append(new_pos, layer_r[new_layer], new_layer, layer_ir[new_layer],
+                        np.full(len(acc), li))
+            active = np.concatenate([active, np.ones(len(acc), dtype=bool)])
+            relaxer.add(new_pos, layer_r[new_layer], layer_ir[new_layer], new_layer)
+            _apply_relaxation(relaxer, data, seconds, dim)
+            if progress is not None:
+                progress({"strategy": "batch", "layer": layers[li].name, "round": rounds,
+                          "accepted": int(len(acc)), "n_particles": data.n})
+        report.rounds_per_layer[layers[li].name] = rounds
+        total_rounds += rounds
+    report.insertion_rounds = total_rounds
+
+
+def _resolve_conflicts(pos: np.ndarray, rad: np.ndarray, level: np.ndarray, ident: np.ndarray,
+                       extent: np.ndarray, seed: int, device: str,
+                       max_iters: int = 256) -> np.ndarray:
+    """Indices (into the given feasible candidates, ascending) of a maximal independent set of
+    non-overlapping candidates, preferring bigger radii then random priorities."""
+    import warp as wp
+
+    from .kernels import fill as K
+
+    n = len(pos)
+    classes, cls = np.unique(level, return_inverse=True)
+    reach = np.array([rad[level == c].max() for c in classes], dtype=np.float32)
+    grids = _ClassGrids(pos, rad, cls.astype(np.int32), reach, np.arange(n),
+                        bounds_extent=extent, device=device)
+    order = grids.order
+    lv = wp.array(level[order].astype(np.int32), dtype=int, device=device)
+    ids = wp.array(ident[order].astype(np.int32), dtype=int, device=device)
+    prio_all = wp.empty(n, dtype=int, device=device)
+    wp.launch(K.random_priorities, dim=n, inputs=[seed], outputs=[prio_all], device=device)
+    # priority of candidate = random stream at its candidate id's rank: reorder by class sort
+    prio = wp.array(prio_all.numpy()[order], dtype=int, device=device)
+    s_a = wp.zeros(n, dtype=int, device=device)
+    s_b = wp.zeros(n, dtype=int, device=device)
+    args = [grids.pos, grids.rad, grids.offset, grids.grid, grids.reach, grids.n_cls]
+    for it in range(max_iters):
+        wp.launch(K.resolve_conflicts_step, dim=n, device=device,
+                  inputs=[*args, lv, prio, ids, s_a], outputs=[s_b])
+        s_a, s_b = s_b, s_a
+        if it % 4 == 3 and not np.any(s_a.numpy() == 0):
+            break
+    state = s_a.numpy()
+    chosen = np.sort(order[state == 1])
+    return chosen
+
+
+def _fill_sequential(boundary, config, layers, first, data, relaxer, report, seconds, device,
+                     dim, progress):
+    """The paper's literal loop: one parent at a time, one candidate at a time, relaxation after
+    every insertion. Host-side NumPy, kept as the quality / speed reference."""
+    rng = np.random.default_rng(config.seed)
+    origin = np.asarray(boundary.origin, dtype=float)
+    per = int(config.candidates)
+    alpha = float(config.proximity)
+    layer_r = np.array([lay.radius for lay in layers], dtype=np.float64)
+    layer_ir = np.array([lay.repulsion_intensity for lay in layers], dtype=np.float64)
+    total_rounds = 0
+
+    # dict grid per layer class: cell = 2 R_layer
+    def cell_of(p, c):
+        return tuple(np.floor(p / (2.0 * layer_r[c])).astype(np.int64))
+
+    def build_grid():
+        g = [dict() for _ in layers]
+        for i in range(data.n):
+            g[data.layer[i]].setdefault(cell_of(data.pos[i].astype(np.float64), data.layer[i]),
+                                        []).append(i)
+        return g
+
+    def overlaps(c, r, skip, grid):
+        for cl in range(len(layers)):
+            if not grid[cl]:
+                continue
+            reach = r + layer_r[cl]
+            w = 2.0 * layer_r[cl]
+            lo = np.floor((c - reach) / w).astype(np.int64)
+            hi = np.floor((c + reach) / w).astype(np.int64)
+            idx = []
+            for ix in range(lo[0], hi[0] + 1):
+                for iy in range(lo[1], hi[1] + 1):
+                    for iz in range(lo[2], hi[2] + 1):
+                        lst = grid[cl].get((ix, iy, iz))
+                        if lst:
+                            idx.extend(lst)
+            if idx:
+                idx = np.asarray(idx)
+                idx = idx[idx != skip]
+                if len(idx):
+                    d = np.linalg.norm(data.pos[idx].astype(np.float64) - c, axis=1)
+                    if np.any(d < (r + data.rad[idx]) * (1.0 - 1e-4)):
+                        return True
+        return False
+
+    grid = build_grid()
+    for li in range(first, len(layers)):
+        opts = _options(layers, li, config)
+        queue = list(range(data.n))
+        rounds = 0
+        qi = 0
+        while qi < len(queue):
+            parent = queue[qi]
+            qi += 1
+            t0 = time.perf_counter()
+            p = data.pos[parent].astype(np.float64)
+            rp = float(data.rad[parent])
+            if dim == 2:
+                phi = rng.uniform(0, 2 * np.pi, per)
+                u = np.column_stack([np.cos(phi), np.sin(phi), np.zeros(per)])
+            else:
+                u = rng.normal(size=(per, 3))
+                u /= np.linalg.norm(u, axis=1, keepdims=True)
+            # candidate centres for every direction and option (one boundary query per parent)
+            cand = np.stack([p + u * (alpha * (rp + layer_r[o])) for o in opts], axis=1)
+            sd = np.asarray(boundary.signed_distance(cand.reshape(-1, 3) + origin),
+                            dtype=float).reshape(per, len(opts))
+            report.candidates_tried += per
+            accepted_here = 0
+            for k in range(per):
+                for oi, o in enumerate(opts):
+                    r = layer_r[o]
+                    if sd[k, oi] > -(r + layer_ir[o]) * (1.0 - 1e-4):
+                        continue
+                    c = cand[k, oi]
+                    if overlaps(c, r, parent, grid):
+                        continue
+                    report.candidates_feasible += 1
+                    # accept now, relax now (the paper's loop)
+                    data.append(c[None, :], [r], [o], [layer_ir[o]], [li])
+                    new = data.n - 1
+                    grid[o].setdefault(cell_of(c, o), []).append(new)
+                    queue.append(new)
+                    accepted_here += 1
+                    seconds["candidates"] += time.perf_counter() - t0
+                    relaxer.add(data.pos[new:new + 1], data.rad[new:new + 1],
+                                data.ir[new:new + 1], data.layer[new:new + 1])
+                    before = data.pos
+                    _apply_relaxation(relaxer, data, seconds, dim)
+                    if data.pos is not before and not np.array_equal(data.pos, before):
+                        grid = build_grid()
+                    t0 = time.perf_counter()
+                    break
+            seconds["candidates"] += time.perf_counter() - t0
+            if accepted_here:
+                rounds += 1
+                if progress is not None and rounds % 100 == 0:
+                    progress({"strategy": "sequential", "layer": layers[li].name,
+                              "round": rounds, "accepted": accepted_here,
+                              "n_particles": data.n})
+        report.rounds_per_layer[layers[li].name] = rounds
+        total_rounds += rounds
+    report.insertion_rounds = total_rounds
