@@ -1,0 +1,149 @@
+"""Spring kernels: per-particle CSR gather of spring forces, fracture flags, plastic creep.
+
+The paper's spring between particles 1 and 2 (``r = P1 - P2``, ``v = v1 - v2``, rest length l)::
+
+    f_{1->2} = -[ks (|r| - l) + kd (v . r) / |r|] r / |r|,      f_{2->1} = -f_{1->2}
+
+Every spring is stored twice, once in the row of each end (CSR ``offsets``/``neighbor``), so the
+thread of particle ``i`` sums the springs of its own row and writes only ``f[i]``: no atomics,
+run-to-run deterministic. The two copies of a spring always agree: the length ``|x_i - x_j|`` is
+bit-identical from both ends (negated components, same squares) and the fracture / creep
+updates are the same arithmetic on the same values.
+
+Units: mm, s, g; ks [g s^-2], kd [g s^-1], forces g mm s^-2. These kernels live in their own
+Warp module: a scene without springs never compiles or launches them.
+"""
+
+from __future__ import annotations
+
+import warp as wp
+
+wp.set_module_options({"enable_backward": False})
+
+_ACTIVE = wp.constant(wp.uint32(1))
+
+
+@wp.kernel
+def spring_forces_kernel(
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    flags: wp.array(dtype=wp.uint32),
+    offsets: wp.array(dtype=wp.int32),
+    neighbor: wp.array(dtype=wp.int32),
+    rest: wp.array(dtype=float),
+    ks: wp.array(dtype=float),
+    kd: wp.array(dtype=float),
+    broken: wp.array(dtype=wp.int32),
+    f: wp.array(dtype=wp.vec3),
+):
+    """Add the spring + spring-damper force of every unbroken spring of particle ``i`` to ``f[i]``."""
+    i = wp.tid()
+    if (flags[i] & _ACTIVE) == wp.uint32(0):
+        return
+    xi = x[i]
+    vi = v[i]
+    acc = wp.vec3(0.0, 0.0, 0.0)
+    for k in range(offsets[i], offsets[i + 1]):
+        if broken[k] == 0:
+            j = neighbor[k]
+            d = xi - x[j]
+            L = wp.length(d)
+            if L > 1.0e-12:
+                e = d / L
+                fm = ks[k] * (L - rest[k]) + kd[k] * wp.dot(vi - v[j], e)
+                acc = acc - fm * e
+    f[i] = f[i] + acc
+
+
+@wp.kernel
+def spring_fracture_kernel(
+    x: wp.array(dtype=wp.vec3),
+    offsets: wp.array(dtype=wp.int32),
+    neighbor: wp.array(dtype=wp.int32),
+    rest: wp.array(dtype=float),
+    threshold: wp.array(dtype=float),
+    broken: wp.array(dtype=wp.int32),
+    break_elongation: wp.array(dtype=float),
+):
+    """Flag springs of row ``i`` whose relative elongation ``(L - l) / l`` exceeds their threshold
+    (and record that elongation). A threshold <= 0 means the spring never breaks.
+    """
+    i = wp.tid()
+    xi = x[i]
+    for k in range(offsets[i], offsets[i + 1]):
+        th = threshold[k]
+        if broken[k] == 0 and th > 0.0:
+            L = wp.length(xi - x[neighbor[k]])
+            l0 = rest[k]
+            if L - l0 > th * l0:
+                broken[k] = 1
+                break_elongation[k] = (L - l0) / l0
+
+
+@wp.kernel
+def spring_plasticity_kernel(
+    x: wp.array(dtype=wp.vec3),
+    offsets: wp.array(dtype=wp.int32),
+    neighbor: wp.array(dtype=wp.int32),
+    yield_elongation: wp.array(dtype=float),
+    creep_rate: wp.array(dtype=float),
+    broken: wp.array(dtype=wp.int32),
+    dt: float,
+    rest: wp.array(dtype=float),
+):
+    """Plastic creep: past ``|L - l| > y l`` the rest length moves toward ``L / (1 +- y)``.
+
+    ``l += min(1, c dt) (L / (1 + sign y) - l)`` with creep rate ``c`` [1/s], so the strain
+    relaxes back to the yield strain and the deformation beyond it becomes permanent (a dent
+    stays). A yield <= 0 means purely elastic.
+    """
+    i = wp.tid()
+    xi = x[i]
+    for k in range(offsets[i], offsets[i + 1]):
+        y = yield_elongation[k]
+        if broken[k] == 0 and y > 0.0:
+            L = wp.length(xi - x[neighbor[k]])
+            l0 = rest[k]
+            s = L - l0
+            a = wp.min(1.0, creep_rate[k] * dt)
+            if s > y * l0:
+                rest[k] = l0 + a * (L / (1.0 + y) - l0)
+            elif s < -y * l0:
+                rest[k] = l0 + a * (L / (1.0 - y) - l0)
+
+
+@wp.kernel
+def spring_energy_kernel(
+    x: wp.array(dtype=wp.vec3),
+    offsets: wp.array(dtype=wp.int32),
+    neighbor: wp.array(dtype=wp.int32),
+    rest: wp.array(dtype=float),
+    ks: wp.array(dtype=float),
+    broken: wp.array(dtype=wp.int32),
+    out: wp.array(dtype=float),
+):
+    """Half of the elastic energy ``1/2 ks (L - l)^2`` of each spring of row ``i`` (each spring is in two rows)."""
+    i = wp.tid()
+    xi = x[i]
+    e = float(0.0)
+    for k in range(offsets[i], offsets[i + 1]):
+        if broken[k] == 0:
+            s = wp.length(xi - x[neighbor[k]]) - rest[k]
+            e = e + 0.25 * ks[k] * s * s
+    out[i] = e
+
+
+@wp.kernel
+def spring_strain_kernel(
+    x: wp.array(dtype=wp.vec3),
+    offsets: wp.array(dtype=wp.int32),
+    neighbor: wp.array(dtype=wp.int32),
+    rest: wp.array(dtype=float),
+    out: wp.array(dtype=float),
+):
+    """Relative elongation ``(L - l) / l`` of every CSR entry (diagnostics)."""
+    i = wp.tid()
+    xi = x[i]
+    for k in range(offsets[i], offsets[i + 1]):
+        l0 = rest[k]
+        out[k] = (wp.length(xi - x[neighbor[k]]) - l0) / l0

@@ -1,0 +1,505 @@
+"""The step loop: compose the effects a scene lists, choose dt, step frames, check stability.
+
+A :class:`Simulation` puts every object's particles in one
+:class:`~warp_organs.particles.ParticleState` (object number per particle in
+:attr:`Simulation.object_ids`), builds only the listed effects (:mod:`warp_organs.effects`) and
+drives the engine's :class:`~warp_organs.solver.Solver`. One substep:
+
+1. ``solver.step(state, state, dt)``: ``f = m g``, the force terms (springs, Lennard-Jones,
+   inter-object contact, volume preservation) gather their forces, semi-implicit integration with
+   the global damping and the wall contact (engine kernels);
+2. the device clock advances (only when something moves with time);
+3. post-step terms in a fixed order: prescribed motion of pinned particles, obstacles (pose from
+   the clock, push-out with restitution/friction), plastic creep, fracture.
+
+A frame is ``substeps`` substeps; on CUDA (or with ``capture=True``) a frame runs as one captured
+graph (the obstacle motion reads the device clock, so nothing on the host changes between
+replays). After every frame the state is checked: NaN/inf, or a particle faster than half its
+radius per substep (runaway), raises :class:`~warp_organs.errors.SimulationUnstable` with the
+step, the particle, the effect that dominated and a suggested dt; frames recorded before stay.
+
+Units: mm, s, g.
+"""
+
+from __future__ import annotations
+
+import math
+import time as _time
+from dataclasses import dataclass, field
+from typing import Callable, Sequence
+
+import numpy as np
+
+from ._util import default_device
+from .body import Material
+from .errors import SimulationUnstable, WarpOrgansError
+
+__all__ = ["SimObject", "Simulation", "SimulationResult", "convex_volume", "METRIC_NAMES"]
+
+METRIC_NAMES = ("time", "kinetic_energy", "volume", "max_displacement", "broken_springs", "escaped",
+                "max_speed")
+"""Columns of :attr:`SimulationResult.metrics` (volume: sum over objects)."""
+
+_POST_ORDER = ("prescribed_motion", "obstacles", "springs", "fracture")
+
+
+def convex_volume(points: np.ndarray) -> float:
+    """Volume [mm^3] of the convex hull of particle centres (0 for fewer than 4 / flat sets).
+
+    The volume estimate of the metrics: it follows squeezing and bulging of a convex-ish body and
+    needs no connectivity (so it also works for LJ tissue whose particles slip).
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    p = np.asarray(points, dtype=np.float64)
+    if len(p) < 4:
+        return 0.0
+    try:
+        return float(ConvexHull(p).volume)
+    except (QhullError, ValueError):
+        return 0.0
+
+
+@dataclass
+class SimObject:
+    """One body of a simulation (world millimetres).
+
+    Attributes
+    ----------
+    name : str
+    positions : (N, 3) float64 [mm]
+    radii : (N,) float64 [mm]
+    material : Material
+    layers : (N,) int, optional, layer index into ``layer_names``
+    layer_names : tuple of str
+    surface : trimesh.Trimesh or None, the surface it was filled from (display only)
+    """
+
+    name: str
+    positions: np.ndarray
+    radii: np.ndarray
+    material: Material = field(default_factory=Material)
+    layers: np.ndarray | None = None
+    layer_names: tuple = ("nucleus",)
+    surface: object = None
+    indices: np.ndarray | None = None
+    """Particle indices in the simulation state (set by :class:`Simulation`)."""
+
+    @classmethod
+    def from_body(cls, name, body, material=None, surface=None) -> "SimObject":
+        """From a :class:`~warp_organs.fill.ParticleBody`."""
+        return cls(name, np.asarray(body.positions, float), np.asarray(body.radii, float),
+                   material or Material(), np.asarray(body.layers, np.int32), tuple(body.layer_names), surface)
+
+
+@dataclass
+class SimulationResult:
+    """Per-frame metrics and final state of a run.
+
+    Attributes
+    ----------
+    metrics : dict of name -> (F,) float64 array (see :data:`METRIC_NAMES`), F = frames + 1
+        (frame 0 = the initial state).
+    object_volumes : (F, n_objects) convex-hull volume per object [mm^3]
+    tracked_volumes : (F, n_objects) enclosed volume used by volume_preservation (NaN if unused)
+    obstacle_centres : (F, n_obstacles, 3) [mm]
+    positions : (N, 3) final world positions [mm]
+    dt, substeps, steps, wall_seconds
+    output : path of the USD file written (or None)
+    """
+
+    metrics: dict
+    object_volumes: np.ndarray
+    tracked_volumes: np.ndarray
+    obstacle_centres: np.ndarray
+    positions: np.ndarray
+    dt: float
+    substeps: int
+    steps: int
+    wall_seconds: float
+    object_names: tuple = ()
+    output: object = None
+    metrics_path: object = None
+
+    @property
+    def frames(self) -> int:
+        """Number of simulated frames (rows - 1)."""
+        return len(self.metrics["time"]) - 1
+
+    def volume_change(self, obj: int | str = 0) -> float:
+        """Relative change of an object's hull volume from frame 0 to the last frame."""
+        k = self.object_names.index(obj) if isinstance(obj, str) else int(obj)
+        v = self.object_volumes[:, k]
+        return float(v[-1] / v[0] - 1.0) if v[0] > 0 else float("nan")
+
+    def write_csv(self, path) -> None:
+        """Write the metrics (one row per frame, plus per-object volumes) as CSV (atomic)."""
+        from ._util import atomic_path
+
+        cols = list(self.metrics)
+        data = [self.metrics[c] for c in cols]
+        for k, nm in enumerate(self.object_names):
+            cols.append(f"volume_{nm}")
+            data.append(self.object_volumes[:, k])
+        arr = np.column_stack(data)
+        with atomic_path(path) as tmp:
+            np.savetxt(tmp, arr, delimiter=",", header=",".join(cols), comments="", fmt="%.9g")
+
+
+class Simulation:
+    """Objects + effects + an engine solver, stepped frame by frame.
+
+    Parameters
+    ----------
+    objects : sequence of SimObject
+    effects : sequence of effect configurations (:mod:`warp_organs.effects`), applied in order
+    boundary : Boundary, optional
+        The wall (needed by the ``boundary`` effect; also decides "escaped").
+    device : str, optional
+    dt : float or "auto"
+        Target time step [s]; "auto" = the smallest of the terms' stable bounds (stiffest spring /
+        LJ / contact with the smallest mass), and an obstacle moving at most R_min/4 per step.
+    safety : float
+        Passed to the terms' ``stable_dt_bound``.
+    capture : bool or None
+        Run a frame as a captured graph (default: on CUDA).
+    escape_margin : float
+        Without a wall, a particle is "escaped" when it leaves the rest bounding box grown by this
+        fraction of its diagonal.
+    """
+
+    def __init__(self, objects: Sequence[SimObject], effects: Sequence, *, boundary=None, device=None,
+                 dt="auto", safety: float = 0.1, capture: bool | None = None, escape_margin: float = 0.5):
+        import warp as wp
+
+        from .particles import ParticleState
+        from .solver import Solver
+
+        wp.init()
+        self.device: str = default_device(device)
+        if not objects:
+            raise WarpOrgansError("Simulation needs at least one object")
+        self.objects: list[SimObject] = list(objects)
+        names = [o.name for o in self.objects]
+        if len(set(names)) != len(names):
+            raise WarpOrgansError(f"object names must be unique, got {names}")
+        self.boundary = boundary
+        if boundary is not None and str(boundary.device) != self.device:
+            raise WarpOrgansError(f"boundary is on {boundary.device!r}, simulation on {self.device!r}")
+        pos = np.concatenate([np.asarray(o.positions, np.float64).reshape(-1, 3) for o in self.objects])
+        rad = np.concatenate([np.broadcast_to(np.asarray(o.radii, np.float64), (len(o.positions),))
+                              for o in self.objects])
+        origin = boundary.origin if boundary is not None else 0.5 * (pos.min(0) + pos.max(0))
+        state = ParticleState(capacity=max(len(pos), 16), device=self.device, origin=origin)
+        start = 0
+        layers = []
+        for k, o in enumerate(self.objects):
+            n = len(o.positions)
+            lay = np.zeros(n, np.int32) if o.layers is None else np.asarray(o.layers, np.int32)
+            layers.append(lay)
+            state.add(np.asarray(o.positions, np.float64), rad[start:start + n], layer=lay)
+            o.indices = np.arange(start, start + n)
+            start += n
+        # per-object densities
+        m = np.concatenate([o.material.density * 4.0 / 3.0 * math.pi * rad[o.indices] ** 3 for o in self.objects])
+        state.masses.assign(np.r_[m, np.zeros(state.capacity - len(m))].astype(np.float32))
+        state.inv_masses.assign(np.r_[1.0 / m, np.zeros(state.capacity - len(m))].astype(np.float32))
+        self.state = state
+        """All particles (LOCAL frame; world = local + state.origin)."""
+        self.rest_positions: np.ndarray = pos
+        """(N, 3) world positions at construction [mm]."""
+        self.radii: np.ndarray = rad
+        """(N,) radii [mm]."""
+        self.layers: np.ndarray = np.concatenate(layers)
+        """(N,) layer index per particle (into its object's layer_names)."""
+        obj = np.concatenate([np.full(len(o.positions), k, np.int32) for k, o in enumerate(self.objects)])
+        self.object_of: np.ndarray = obj
+        """(N,) object number per particle."""
+        self.object_ids = wp.array(np.r_[obj, np.zeros(state.capacity - len(obj), np.int32)], dtype=wp.int32,
+                                   device=self.device)
+        """Object number per particle on the device."""
+        self.clock = wp.zeros(1, dtype=wp.int32, device=self.device)
+        """Device step counter; kernels read ``t = t_start + clock dt``."""
+        self.t_start: float = 0.0
+        self.steps: int = 0
+        """Substeps taken."""
+        self.dt: float = 0.0
+        self.substeps: int = 1
+        self.launch_counts: dict[str, int] = {}
+        """Kernel key -> launches issued by the effects (captured launches counted once when recorded)."""
+        self.springs = None
+        self.capture = (self.device.startswith("cuda")) if capture is None else bool(capture)
+        self._graph = None
+        self._safety = float(safety)
+        self._dt_request = dt
+        self.escape_margin = float(escape_margin)
+
+        # ---- effects
+        effects = list(effects)
+        self.effect_names: list[str] = [e.name for e in effects]
+        """Names of the effects in this simulation."""
+        if len(set(self.effect_names)) != len(self.effect_names):
+            raise WarpOrgansError(f"an effect is listed twice: {self.effect_names}")
+        self.terms: dict = {}
+        """Effect name -> runtime term."""
+        opts: dict = {}
+        # springs first: fracture needs them
+        order = sorted(range(len(effects)), key=lambda i: (effects[i].name != "springs", i))
+        for i in order:
+            e = effects[i]
+            t = e.build(self)
+            if t is None:
+                continue
+            if hasattr(t, "sim"):
+                t.sim = self
+            self.terms[e.name] = t
+            if hasattr(t, "solver_options"):
+                opts.update(t.solver_options())
+        self.wall_active: bool = "boundary" in self.terms
+        self.force_terms = [self.terms[e.name] for e in effects if e.name in self.terms
+                            and hasattr(self.terms[e.name], "apply")]
+        self.post_terms = [self.terms[n] for n in _POST_ORDER if n in self.terms
+                           and hasattr(self.terms[n], "post_step")]
+        self.needs_clock = "prescribed_motion" in self.terms or "obstacles" in self.terms
+        self.solver = Solver(self.force_terms, boundary=boundary if self.wall_active else None,
+                             damping=opts.get("damping", 0.0), gravity=opts.get("gravity", (0.0, 0.0, 0.0)),
+                             contact=opts.get("contact"), device=self.device)
+        if self.wall_active:
+            inside = boundary.signed_distance(pos) < 0
+            if not inside.all():
+                bad = int(np.nonzero(~inside)[0][0])
+                raise WarpOrgansError(f"particle {bad} (object {names[obj[bad]]!r}) starts outside the boundary; "
+                                      "particles must start strictly inside")
+        lo, hi = pos.min(0), pos.max(0)
+        pad = self.escape_margin * float(np.linalg.norm(hi - lo)) + 2 * float(rad.max())
+        self._box = (lo - pad, hi + pad)
+
+    # ------------------------------------------------------------------ bookkeeping
+    def launch(self, kernel, dim, inputs, outputs=()) -> None:
+        """``wp.launch`` on the simulation's device, counted in :attr:`launch_counts`."""
+        import warp as wp
+
+        self.launch_counts[kernel.key] = self.launch_counts.get(kernel.key, 0) + 1
+        wp.launch(kernel, dim=int(dim), inputs=list(inputs), outputs=list(outputs), device=self.device)
+
+    @property
+    def time(self) -> float:
+        """Simulated time [s]."""
+        return self.t_start + self.steps * self.dt
+
+    def stable_dt(self) -> float:
+        """The "auto" time step [s] (see the class docstring)."""
+        dts = [t.stable_dt_bound(self.state, self._safety) for t in self.force_terms + self.post_terms
+               if hasattr(t, "stable_dt_bound")]
+        vmax = 0.0
+        ob = self.terms.get("obstacles")
+        motions = list(ob.table_motions) if ob is not None and hasattr(ob, "table_motions") else []
+        if ob is not None:
+            motions = [o.motion for o in ob.obstacles]
+        pins = self.terms.get("prescribed_motion")
+        if pins is not None:
+            motions += list(pins.motions)
+        for mo in motions:
+            if mo.kind == 1:
+                vmax = max(vmax, float(np.linalg.norm(mo.velocity)))
+            elif mo.kind == 2:
+                vmax = max(vmax, abs(mo.amplitude) * 2 * mo.power * math.pi / mo.period)
+            elif mo.kind == 3 and len(mo.times) > 1:
+                o = np.asarray(mo.offsets)
+                vmax = max(vmax, float(np.max(np.linalg.norm(np.diff(o, axis=0), axis=1) / np.diff(mo.times))))
+        if vmax > 0:
+            dts.append(0.25 * self.state.radius_min / vmax)
+        dts = [d for d in dts if math.isfinite(d)]
+        return min(dts) if dts else 1.0e-3
+
+    def configure(self, fps: float) -> None:
+        """Fix dt and substeps for frames of ``1/fps`` s (dt = frame time / substeps <= target)."""
+        frame_dt = 1.0 / float(fps)
+        target = self.stable_dt() if self._dt_request == "auto" else float(self._dt_request)
+        if not target > 0:
+            raise WarpOrgansError(f"dt must be > 0 s, got {target}")
+        self.substeps = max(1, int(math.ceil(frame_dt / target - 1e-9)))
+        new_dt = frame_dt / self.substeps
+        if self.steps and abs(new_dt - self.dt) > 1e-15:
+            self.t_start = self.time
+            self.clock.zero_()
+            self.steps = 0
+        self.dt = new_dt
+        self._graph = None
+
+    # ------------------------------------------------------------------ stepping
+    def substep(self) -> None:
+        """One substep (not captured)."""
+        self._substep()
+        self.steps += 1
+
+    def _substep(self) -> None:
+        from .kernels.obstacles import clock_kernel
+
+        st = self.state
+        self.solver.step(st, st, self.dt)
+        if self.needs_clock:
+            self.launch(clock_kernel, 1, [self.clock])
+        for t in self.post_terms:
+            t.post_step(self, self.dt)
+
+    def step_frame(self) -> None:
+        """Advance one frame (``substeps`` substeps), as a captured graph when enabled."""
+        import warp as wp
+
+        if self.dt <= 0:
+            raise WarpOrgansError("call configure(fps) (or run) before stepping")
+        n = self.substeps
+        if self.capture and n > 1:
+            if self._graph is None:
+                # one plain substep loads every module used and allocates the grid
+                self._substep()
+                self.steps += 1
+                self.solver.grid_for(self.state).ensure(self.state.count)
+                with wp.ScopedCapture(device=self.device, force_module_load=False) as cap:
+                    for _ in range(n):
+                        self._substep()
+                self._graph = cap.graph
+                for _ in range(n - 1):
+                    self._substep()
+                self.steps += n - 1
+                return
+            wp.capture_launch(self._graph)
+            self.steps += n
+        else:
+            for _ in range(n):
+                self._substep()
+            self.steps += n
+
+    # ------------------------------------------------------------------ checks and metrics
+    def check(self) -> None:
+        """Raise :class:`SimulationUnstable` on NaN/inf or a runaway particle."""
+        st = self.state
+        x = st.positions.numpy()[: st.count]
+        v = st.velocities.numpy()[: st.count]
+        bad = ~(np.isfinite(x).all(1) & np.isfinite(v).all(1))
+        why = "a non-finite position/velocity"
+        if not bad.any():
+            speed = np.linalg.norm(v.astype(np.float64), axis=1)
+            runaway = speed * self.dt > 0.5 * self.radii
+            if runaway.any():
+                bad = runaway
+                why = "runaway speed (more than half its radius per substep)"
+        if not bad.any():
+            return
+        i = int(np.nonzero(bad)[0][0])
+        eff = self._dominant_effect(i)
+        sdt = 0.5 * self.dt
+        obj = self.objects[int(self.object_of[i])].name
+        raise SimulationUnstable(
+            f"particle {i} (object {obj!r}) has {why} at step {self.steps} (t = {self.time:.6g} s); "
+            f"effect {eff!r} dominated; reduce dt to {sdt:.3g} s (time.dt) or add damping",
+            step=self.steps, particle=i, effect=eff, suggested_dt=sdt)
+
+    def _dominant_effect(self, i: int) -> str | None:
+        import warp as wp
+
+        st = self.state
+        best, best_f = None, -1.0
+        grid = self.solver.grid_for(st)
+        rf = max([float(getattr(t, "range_factor", 0.0)) for t in self.force_terms] or [0.0])
+        try:
+            if rf > 0:
+                grid.build(st, rf)
+            for t in self.force_terms:
+                f = wp.zeros(st.capacity, dtype=wp.vec3, device=self.device)
+                t.apply(self.solver, st, f, grid)
+                fi = f.numpy()[i]
+                mag = float(np.linalg.norm(fi)) if np.all(np.isfinite(fi)) else math.inf
+                if mag > best_f:
+                    best, best_f = t.name, mag
+        except Exception:  # noqa: BLE001 - diagnostics only
+            pass
+        if best is None or best_f == 0.0:
+            cands = [(t.stable_dt_bound(st, self._safety), t.name) for t in self.force_terms
+                     if hasattr(t, "stable_dt_bound")]
+            if cands:
+                best = min(cands)[1]
+            elif self.post_terms:
+                best = self.post_terms[0].name
+        return best
+
+    def positions(self) -> np.ndarray:
+        """(N, 3) world positions [mm]."""
+        return self.state.positions_numpy()
+
+    def escaped(self, pos: np.ndarray | None = None) -> np.ndarray:
+        """(N,) bool: outside the wall (with the boundary effect) or outside the escape box."""
+        pos = self.positions() if pos is None else pos
+        if self.wall_active:
+            return ~self.boundary.contains(pos)
+        lo, hi = self._box
+        return ~np.all((pos >= lo) & (pos <= hi), axis=1)
+
+    def measure(self) -> dict:
+        """Metrics of the current state (host, float64)."""
+        pos = self.positions()
+        v = self.state.velocities_numpy()
+        m = self.state.masses_numpy().astype(np.float64)
+        vols = np.array([convex_volume(pos[o.indices]) for o in self.objects])
+        vt = np.full(len(self.objects), np.nan)
+        vp = self.terms.get("volume_preservation")
+        if vp is not None:
+            cur = vp.volumes()
+            for g, k in enumerate(vp.objects):
+                vt[k] = cur[g]
+        ob = self.terms.get("obstacles")
+        cen = ob.centres_world() if ob is not None else np.zeros((0, 3))
+        return {
+            "time": self.time,
+            "kinetic_energy": float(0.5 * np.sum(m * np.sum(v * v, axis=1))),
+            "volume": float(vols.sum()),
+            "max_displacement": float(np.max(np.linalg.norm(pos - self.rest_positions, axis=1))),
+            "broken_springs": float(self.springs.broken_count()) if self.springs is not None else 0.0,
+            "escaped": float(np.count_nonzero(self.escaped(pos))),
+            "max_speed": float(np.sqrt(np.max(np.sum(v * v, axis=1)))),
+            "_volumes": vols, "_tracked": vt, "_centres": cen, "_positions": pos,
+        }
+
+    # ------------------------------------------------------------------ driver
+    def run(self, duration: float, fps: float = 30.0, *, on_frame: Callable | None = None,
+            progress: Callable | None = None, check: bool = True) -> SimulationResult:
+        """Simulate ``duration`` [s] as frames of ``1/fps`` s.
+
+        ``on_frame(sim, frame, metrics)`` is called for frame 0 (initial state) and after every
+        frame; ``progress(frame, n_frames)`` after every frame. Returns the metrics.
+        """
+        if not (duration > 0 and math.isfinite(duration)):
+            raise WarpOrgansError(f"duration must be > 0 s, got {duration}")
+        if not fps > 0:
+            raise WarpOrgansError(f"fps must be > 0, got {fps}")
+        n_frames = max(1, int(round(duration * fps)))
+        self.configure(fps)
+        t0 = _time.perf_counter()
+        rows = {k: [] for k in METRIC_NAMES}
+        vols, tracked, cents = [], [], []
+
+        def record(frame):
+            mt = self.measure()
+            for k in METRIC_NAMES:
+                rows[k].append(mt[k])
+            vols.append(mt["_volumes"])
+            tracked.append(mt["_tracked"])
+            cents.append(mt["_centres"])
+            if on_frame is not None:
+                on_frame(self, frame, mt)
+
+        record(0)
+        for f in range(1, n_frames + 1):
+            self.step_frame()
+            if check:
+                self.check()
+            record(f)
+            if progress is not None:
+                progress(f, n_frames)
+        return SimulationResult(
+            metrics={k: np.asarray(v, np.float64) for k, v in rows.items()},
+            object_volumes=np.asarray(vols), tracked_volumes=np.asarray(tracked),
+            obstacle_centres=np.asarray(cents), positions=self.positions(), dt=self.dt, substeps=self.substeps,
+            steps=self.steps, wall_seconds=_time.perf_counter() - t0,
+            object_names=tuple(o.name for o in self.objects))
