@@ -213,3 +213,29 @@ def pressure_force_kernel(
     for e in range(vf_offsets[k], vf_offsets[k + 1]):
         acc = acc + wp.cross(x[vf_other[e, 0]] - c, x[vf_other[e, 1]] - c)
     f[i] = f[i] + (pressure[g] / 6.0) * acc
+
+
+@wp.kernel
+def iso_field_kernel(
+    grid: wp.uint64,
+    centres: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=float),
+    lower: wp.vec3,
+    spacing: float,
+    reach: float,
+    field: wp.array(dtype=float, ndim=3),
+):
+    """Smooth-surface field at node (i, j, k): ``sum_p exp(-|x - p|^2 / R_p^2)`` over particles
+    within ``reach`` (= 2 R_max; the tail beyond 2 R is < 2%)."""
+    i, j, k = wp.tid()
+    xn = lower + spacing * wp.vec3(float(i), float(j), float(k))
+    s = float(0.0)
+    query = wp.hash_grid_query(grid, xn, reach)
+    p = int(0)
+    while wp.hash_grid_query_next(query, p):
+        d = xn - centres[p]
+        R = radius[p]
+        d2 = wp.dot(d, d)
+        if d2 < 4.0 * R * R:
+            s = s + wp.exp(-d2 / (R * R))
+    field[i, j, k] = s

@@ -1,0 +1,97 @@
+"""USD output: prims, one time sample per frame, values equal to the state, extents, validators."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from pxr import Usd, UsdGeom
+
+from warp_organs.body import Material
+from warp_organs.effects import Damping, Motion, Obstacle, Obstacles, PrescribedMotion, Springs
+from warp_organs.simulate import SimObject, Simulation
+from warp_organs.usd import UsdRecorder, UsdWriter, iso_surface, validate_stage
+
+
+def ball(radius=6.0, spacing=2.0):
+    g = np.arange(-radius, radius + 1e-9, spacing)
+    p = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)
+    return p[np.linalg.norm(p, axis=1) <= radius + 1e-9]
+
+
+@pytest.mark.parametrize("suffix", [".usdc", ".usda"])
+def test_usd_roundtrip(tmp_path, suffix):
+    p = ball()
+    layers = (np.linalg.norm(p, axis=1) > 4.5).astype(np.int32)
+    obj = SimObject("organ", p, np.ones(len(p)), Material(ks=100.0, kd=0.05), layers, ("nucleus", "skin"))
+    ob = Obstacle("pusher", "sphere", position=(0, 0, 12.5), radius=5.0,
+                  motion=Motion("linear", velocity=(0, 0, -20.0)))
+    sim = Simulation([obj], [Springs(), Damping(5.0), Obstacles((ob,)), PrescribedMotion()], device="cpu")
+    fps = 20.0
+    rec = UsdRecorder(sim, tmp_path / f"out{suffix}", fps, iso=True)
+    frames = []
+    res = sim.run(0.25, fps=fps, on_frame=lambda s, f, m: (rec(s, f, m), frames.append(m["_positions"].copy())))
+    path = rec.save()
+    assert path.exists() and not list(tmp_path.glob(".out*"))  # no temp file left
+
+    stage = Usd.Stage.Open(str(path))
+    assert UsdGeom.GetStageMetersPerUnit(stage) == pytest.approx(0.001)
+    assert UsdGeom.GetStageUpAxis(stage) == UsdGeom.Tokens.z
+    assert stage.GetTimeCodesPerSecond() == fps and stage.GetFramesPerSecond() == fps
+    n_frames = res.frames
+    assert n_frames == 5
+    assert stage.GetStartTimeCode() == 0 and stage.GetEndTimeCode() == n_frames
+    assert stage.GetDefaultPrim().GetPath() == "/World"
+
+    pts = UsdGeom.Points(stage.GetPrimAtPath("/World/organ"))
+    assert pts
+    attr = pts.GetPointsAttr()
+    assert attr.GetTimeSamples() == [float(k) for k in range(n_frames + 1)]
+    for k in (0, n_frames):
+        got = np.asarray(attr.Get(k))
+        assert np.allclose(got, frames[k], atol=1e-4)
+    assert np.allclose(np.asarray(attr.Get(n_frames)), res.positions, atol=1e-4)
+    assert not np.allclose(np.asarray(attr.Get(0)), np.asarray(attr.Get(n_frames)))  # it moved
+    # constants once, not time-sampled
+    assert pts.GetWidthsAttr().GetNumTimeSamples() == 0
+    assert np.allclose(np.asarray(pts.GetWidthsAttr().Get()), 2.0)
+    assert list(pts.GetIdsAttr().Get()) == list(range(len(p)))
+    col = np.asarray(UsdGeom.PrimvarsAPI(pts).GetPrimvar("displayColor").Get())
+    assert col.shape == (len(p), 3)
+    assert len(np.unique(col, axis=0)) == 2  # two layers
+    # extents per frame contain the spheres
+    ext = np.asarray(pts.GetExtentAttr().Get(n_frames))
+    last = np.asarray(attr.Get(n_frames))
+    assert np.allclose(ext[0], last.min(0) - 1.0, atol=1e-4) and np.allclose(ext[1], last.max(0) + 1.0, atol=1e-4)
+    assert pts.GetExtentAttr().GetNumTimeSamples() == n_frames + 1
+
+    # obstacle: time-sampled translate following the motion (linear, -20 mm/s)
+    xf = UsdGeom.Xformable(stage.GetPrimAtPath("/World/obstacles/pusher"))
+    ops = xf.GetOrderedXformOps()
+    tr = [o for o in ops if o.GetOpType() == UsdGeom.XformOp.TypeTranslate][0]
+    assert tr.GetNumTimeSamples() == n_frames + 1
+    for k in range(1, n_frames + 1):
+        assert tr.Get(k)[2] == pytest.approx(12.5 - 20.0 * k / fps, abs=1e-3)
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/World/obstacles/pusher/geom"))
+    assert mesh and mesh.GetExtentAttr().Get() is not None
+
+    # smooth surface mesh per frame
+    surf = UsdGeom.Mesh(stage.GetPrimAtPath("/World/organ_surface"))
+    assert surf.GetPointsAttr().GetNumTimeSamples() == n_frames + 1
+    assert len(surf.GetPointsAttr().Get(0)) > 100
+
+    assert validate_stage(stage) == []
+
+
+def test_iso_surface_sphere():
+    """One particle: the 0.5 level of exp(-d^2/R^2) is the sphere of radius R sqrt(ln 2)."""
+    v, f = iso_surface(np.zeros((1, 3)), np.array([4.0]), spacing=0.25)
+    r = np.linalg.norm(v, axis=1)
+    assert len(f) > 100
+    assert np.allclose(r, 4.0 * np.sqrt(np.log(2.0)), atol=0.05)
+
+
+def test_usd_writer_bad_extension(tmp_path):
+    from warp_organs.errors import WarpOrgansError
+
+    with pytest.raises(WarpOrgansError, match="extension"):
+        UsdWriter(tmp_path / "x.abc")
