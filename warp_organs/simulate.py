@@ -43,19 +43,37 @@ METRIC_NAMES = ("time", "kinetic_energy", "volume", "max_displacement", "broken_
 _POST_ORDER = ("prescribed_motion", "obstacles", "springs", "fracture")
 
 
-def convex_volume(points: np.ndarray) -> float:
-    """Volume [mm^3] of the convex hull of particle centres (0 for fewer than 4 / flat sets).
+_DIRS = None
 
-    The volume estimate of the metrics: it follows squeezing and bulging of a convex-ish body and
-    needs no connectivity (so it also works for LJ tissue whose particles slip).
+
+def convex_volume(points: np.ndarray, radii=None) -> float:
+    """Volume [mm^3] of the convex hull of the particles (0 for fewer than 4 / flat sets).
+
+    With ``radii`` it is the hull of the spheres (each hull vertex sphere sampled in 42
+    directions, an inscribed polyhedron: about 3% under the exact sphere hull for a single sphere,
+    much less for a large body, and the same bias in every frame); without, the hull of the
+    centres. This is the volume estimate of the metrics: it follows squeezing and bulging of a
+    convex-ish body and needs no connectivity (so it also works for LJ tissue whose particles
+    slip past each other).
     """
     from scipy.spatial import ConvexHull, QhullError
 
-    p = np.asarray(points, dtype=np.float64)
+    global _DIRS
+    p = np.asarray(points, dtype=np.float64).reshape(-1, 3)
     if len(p) < 4:
         return 0.0
     try:
-        return float(ConvexHull(p).volume)
+        hull = ConvexHull(p)
+        if radii is None:
+            return float(hull.volume)
+        if _DIRS is None:
+            import trimesh
+
+            _DIRS = np.asarray(trimesh.creation.icosphere(subdivisions=1).vertices)
+        r = np.broadcast_to(np.asarray(radii, np.float64), (len(p),))
+        v = hull.vertices
+        q = (p[v][:, None, :] + r[v][:, None, None] * _DIRS[None]).reshape(-1, 3)
+        return float(ConvexHull(q).volume)
     except (QhullError, ValueError):
         return 0.0
 
@@ -100,7 +118,7 @@ class SimulationResult:
     ----------
     metrics : dict of name -> (F,) float64 array (see :data:`METRIC_NAMES`), F = frames + 1
         (frame 0 = the initial state).
-    object_volumes : (F, n_objects) convex-hull volume per object [mm^3]
+    object_volumes : (F, n_objects) volume per object [mm^3] (hull of its spheres, :func:`convex_volume`)
     tracked_volumes : (F, n_objects) enclosed volume used by volume_preservation (NaN if unused)
     obstacle_centres : (F, n_obstacles, 3) [mm]
     positions : (N, 3) final world positions [mm]
@@ -441,7 +459,7 @@ class Simulation:
         pos = self.positions()
         v = self.state.velocities_numpy()
         m = self.state.masses_numpy().astype(np.float64)
-        vols = np.array([convex_volume(pos[o.indices]) for o in self.objects])
+        vols = np.array([convex_volume(pos[o.indices], self.radii[o.indices]) for o in self.objects])
         vt = np.full(len(self.objects), np.nan)
         vp = self.terms.get("volume_preservation")
         if vp is not None:
