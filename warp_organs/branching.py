@@ -64,7 +64,7 @@ def mesh_genus(mesh) -> tuple[int, int, int]:
     nv = len(mesh.vertices)
     used = np.unique(F)
     e = np.sort(np.concatenate([F[:, [0, 1]], F[:, [1, 2]], F[:, [2, 0]]]), axis=1)
-    n_edges = len(np.unique(e, axis=0))
+    n_edges = len(np.unique(e[:, 0].astype(np.int64) * (nv + 1) + e[:, 1]))
     chi = int(len(used) - n_edges + len(F))
     g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(nv, nv))
     n_cc, lab = connected_components(g, directed=False)
@@ -72,12 +72,96 @@ def mesh_genus(mesh) -> tuple[int, int, int]:
     return n_components, chi, int(round((2 * n_components - chi) / 2))
 
 
-def data_to_mesh_distances(points: np.ndarray, mesh) -> np.ndarray:
-    """Distance [mm] of each point (M, 3) to the closest point of a triangle mesh (exact)."""
-    import trimesh
+def _closest_on_triangles(p, a, b, c):
+    """Closest points of triangles (a, b, c) to points p, all (M, 3) (Ericson's regions)."""
+    ab, ac, ap = b - a, c - a, p - a
+    d1 = np.einsum("ij,ij->i", ab, ap)
+    d2 = np.einsum("ij,ij->i", ac, ap)
+    bp = p - b
+    d3 = np.einsum("ij,ij->i", ab, bp)
+    d4 = np.einsum("ij,ij->i", ac, bp)
+    cp = p - c
+    d5 = np.einsum("ij,ij->i", ab, cp)
+    d6 = np.einsum("ij,ij->i", ac, cp)
+    va = d3 * d6 - d5 * d4
+    vb = d5 * d2 - d1 * d6
+    vc = d1 * d4 - d3 * d2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        denom = va + vb + vc
+        v = vb / denom
+        w = vc / denom
+        out = a + ab * v[:, None] + ac * w[:, None]  # interior
+        # edge regions
+        t_ab = d1 / (d1 - d3)
+        m = (vc <= 0) & (d1 >= 0) & (d3 <= 0)
+        out[m] = a[m] + t_ab[m, None] * ab[m]
+        t_ac = d2 / (d2 - d6)
+        m = (vb <= 0) & (d2 >= 0) & (d6 <= 0)
+        out[m] = a[m] + t_ac[m, None] * ac[m]
+        t_bc = (d4 - d3) / ((d4 - d3) + (d5 - d6))
+        m = (va <= 0) & ((d4 - d3) >= 0) & ((d5 - d6) >= 0)
+        out[m] = b[m] + t_bc[m, None] * (c - b)[m]
+    # vertex regions
+    m = (d1 <= 0) & (d2 <= 0)
+    out[m] = a[m]
+    m = (d3 >= 0) & (d4 <= d3)
+    out[m] = b[m]
+    m = (d6 >= 0) & (d5 <= d6)
+    out[m] = c[m]
+    bad = ~np.isfinite(out).all(axis=1)
+    out[bad] = a[bad]
+    return out
 
-    _, d, _ = trimesh.proximity.closest_point(mesh, np.asarray(points, np.float64))
-    return np.asarray(d, np.float64)
+
+def data_to_mesh_distances(points: np.ndarray, mesh) -> np.ndarray:
+    """Distance [mm] of each point (M, 3) to the closest point of a triangle mesh.
+
+    Exact: the nearest vertex bounds the distance, every triangle whose centroid lies within
+    that bound plus the largest triangle circumradius is tested with an exact point-triangle
+    distance.
+    """
+    from scipy.spatial import cKDTree
+
+    P = np.asarray(points, np.float64).reshape(-1, 3)
+    V = np.asarray(mesh.vertices, np.float64)
+    F = np.asarray(mesh.faces, np.int64)
+    T = V[F]
+    cen = T.mean(axis=1)
+    rad = np.max(np.linalg.norm(T - cen[:, None, :], axis=2), axis=1)
+    dv, _ = cKDTree(V).query(P, k=1)
+    out = np.array(dv, dtype=np.float64)
+    # a few large triangles (flat caps of cut tubes) would make every ball query huge: test the
+    # largest 1 % against all points by brute force, the rest through the centroid tree
+    r_small = float(np.percentile(rad, 99)) if len(rad) > 200 else float(rad.max())
+    big = np.flatnonzero(rad > r_small)
+    small = np.flatnonzero(rad <= r_small)
+
+    def _update(o, f):
+        step = 1 << 20
+        for s0 in range(0, len(f), step):
+            oo, ff = o[s0:s0 + step], f[s0:s0 + step]
+            q = _closest_on_triangles(P[oo], T[ff, 0], T[ff, 1], T[ff, 2])
+            np.minimum.at(out, oo, np.linalg.norm(P[oo] - q, axis=1))
+
+    if len(small):
+        tree = cKDTree(cen[small])
+        chunk = 20000
+        for s0 in range(0, len(P), chunk):
+            cand = tree.query_ball_point(P[s0:s0 + chunk], dv[s0:s0 + chunk] + r_small * (1 + 1e-9) + 1e-12)
+            counts = np.fromiter((len(c) for c in cand), dtype=np.int64, count=len(cand))
+            if counts.sum() == 0:
+                continue
+            idx = small[np.concatenate([np.asarray(c, dtype=np.int64) for c in cand])]
+            _update(np.repeat(np.arange(s0, s0 + len(cand)), counts), idx)
+    if len(big):
+        step = max(1, (1 << 22) // len(big))
+        for s0 in range(0, len(P), step):
+            pp = P[s0:s0 + step]
+            dc = np.linalg.norm(pp[:, None, :] - cen[big][None], axis=2)
+            oi, fj = np.nonzero(dc <= (dv[s0:s0 + step, None] + rad[big][None] * (1 + 1e-9) + 1e-12))
+            if len(oi):
+                _update(s0 + oi, big[fj])
+    return out
 
 
 def _to_manifold(mesh):
@@ -217,6 +301,7 @@ class ContourSurface:
     _pieces: tuple = field(default=(), repr=False, compare=False)
     _implicit_spacing: float | None = field(default=None, repr=False, compare=False)
     _stack: object = field(default=None, repr=False, compare=False)
+    _chordal_tolerance_mm: float = field(default=0.1, repr=False, compare=False)
 
     def tessellate(self, resolution=None):
         """The mesh (``trimesh.Trimesh``), optionally rebuilt at another resolution.
@@ -235,7 +320,7 @@ class ContourSurface:
 
             return implicit_reconstruction(self._stack, spacing_mm=float(resolution),
                                            topology=self.topology).mesh
-        return _assemble(self._pieces, resolution)
+        return _assemble(self._pieces, resolution, self._chordal_tolerance_mm)
 
 
 # --------------------------------------------------------------------------------------------
@@ -321,12 +406,18 @@ def _branch_pieces(topo: StackTopology, degree, control_points, tolerance_mm, ov
     return pieces, surfaces, depths
 
 
-def _piece_manifold(piece: _Piece, resolution):
+def _tessellate_piece(surface, resolution, chordal_tolerance_mm):
+    if resolution is None:
+        return surface.tessellate(None, chordal_tolerance_mm=chordal_tolerance_mm)
+    return surface.tessellate(resolution)
+
+
+def _piece_manifold(piece: _Piece, resolution, chordal_tolerance_mm):
     import manifold3d
 
     parts = []
     if piece.surface is not None:
-        m = _to_manifold(piece.surface.tessellate(resolution))
+        m = _to_manifold(_tessellate_piece(piece.surface, resolution, chordal_tolerance_mm))
         for sign, z in piece.cuts:
             m = m.trim_by_plane((0.0, 0.0, sign), sign * z)
         parts.append(m)
@@ -337,12 +428,12 @@ def _piece_manifold(piece: _Piece, resolution):
     return manifold3d.Manifold.batch_boolean(parts, manifold3d.OpType.Add)
 
 
-def _assemble(pieces, resolution):
+def _assemble(pieces, resolution, chordal_tolerance_mm=0.1):
     import manifold3d
 
     by_depth: dict[int, list] = {}
     for p in pieces:
-        by_depth.setdefault(p.depth, []).append(_piece_manifold(p, resolution))
+        by_depth.setdefault(p.depth, []).append(_piece_manifold(p, resolution, chordal_tolerance_mm))
     solid = None
     for d in sorted(by_depth):
         layer = manifold3d.Manifold.batch_boolean(by_depth[d], manifold3d.OpType.Add)
@@ -374,8 +465,10 @@ def _through_bounds(topo: StackTopology, pieces) -> tuple[float, float]:
 
 def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_points=None,
                         tolerance_mm: float | None = None, resolution=None,
+                        chordal_tolerance_mm: float = 0.1,
                         junction_overlap: float = 0.1, implicit_spacing_mm: float | None = None,
-                        max_error_mm: float | None = None, keyhole_tol_mm: float = KEYHOLE_TOL_MM,
+                        max_error_mm: float | None = None, max_departure_mm: float | None = None,
+                        keyhole_tol_mm: float = KEYHOLE_TOL_MM,
                         topology: StackTopology | None = None) -> ContourSurface:
     """Reconstruct one watertight, outward mesh from a contour stack of any topology.
 
@@ -397,6 +490,8 @@ def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_p
         Tessellation of the pieces, ``(n_u, n_v)`` (branch method; default: chordal error under
         0.1 mm) or XY grid spacing [mm] (implicit method; default
         :func:`warp_organs.implicit.default_implicit_spacing`; ``implicit_spacing_mm`` also sets it).
+    chordal_tolerance_mm : float
+        Branch method, default resolution: chordal error bound [mm] of each piece's tessellation.
     junction_overlap : float
         At a split or merge, each tube reaches ``0.5 + junction_overlap`` of the slice gap
         across it, so the two sides overlap by ``2 * junction_overlap`` gaps (0 < value <= 0.5).
@@ -405,6 +500,13 @@ def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_p
     max_error_mm : float, optional
         ``"auto"`` falls back to implicit when the branch mesh is farther than this from any
         data point [mm]; default the smallest slice gap.
+    max_departure_mm : float, optional
+        ``"auto"`` also builds the implicit surface and falls back to it when the branch mesh
+        departs from it by more than this [mm] anywhere (two-sided Hausdorff distance): between
+        slices nothing but the spline constrains the surface, and a spline that overshoots the
+        slice-to-slice interpolation by more than a slice gap (abrupt shape changes, staircase
+        label contours) is not trusted. Default the largest slice gap; ``float("inf")`` skips the
+        check (and the cost of the implicit surface).
     keyhole_tol_mm : float
         Points closer than this [mm] are one point when splitting keyholes.
     topology : StackTopology, optional
@@ -436,9 +538,13 @@ def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_p
     zs = topo.zs
     gaps = np.diff(zs)
     limit = float(np.min(gaps)) if max_error_mm is None else float(max_error_mm)
+    dep_limit = float(np.max(gaps)) if max_departure_mm is None else float(max_departure_mm)
+    rec = None
     data = np.concatenate([np.c_[lp, np.full(len(lp), st.z)] for st in topo.slices for lp in st.loops])
 
     mesh = None
+    d = None
+    br_res = None if resolution is None or np.isscalar(resolution) else resolution
     surfaces, depths, pieces = [], [], []
     n_ctrl = 0
     used = method
@@ -452,29 +558,41 @@ def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_p
             pieces, surfaces, depths = _branch_pieces(topo, degree, control_points, tolerance_mm,
                                                       float(junction_overlap), _through_bounds(topo, None))
             if topo.is_simple and surfaces:
-                mesh = surfaces[0].tessellate(None if resolution is None or np.isscalar(resolution)
-                                              else resolution)
+                mesh = _tessellate_piece(surfaces[0], br_res, chordal_tolerance_mm)
             else:
-                mesh = _assemble(pieces, None if resolution is None or np.isscalar(resolution)
-                                 else resolution)
+                mesh = _assemble(pieces, br_res, chordal_tolerance_mm)
             if len(mesh.faces) == 0 or not mesh.is_watertight or mesh.volume <= 0:
                 raise SurfaceError("the joined branch mesh is empty or not closed")
             d = data_to_mesh_distances(data, mesh)
             if method == "auto" and d.max() > limit:
                 raise SurfaceError(f"the joined branch mesh is {d.max():.3g} mm from the data, more "
                                    f"than {limit:.3g} mm (max_error_mm, default the smallest slice gap)")
+            if method == "auto" and np.isfinite(dep_limit):
+                from .implicit import implicit_reconstruction
+
+                rec = implicit_reconstruction(stack, spacing_mm=implicit_spacing_mm if implicit_spacing_mm
+                                              is not None else (float(resolution) if resolution is not None
+                                                                and np.isscalar(resolution) else None),
+                                              topology=topo)
+                dep = max(float(data_to_mesh_distances(mesh.vertices, rec.mesh).max()),
+                          float(data_to_mesh_distances(rec.mesh.vertices, mesh).max()))
+                if dep > dep_limit:
+                    raise SurfaceError(
+                        f"between slices the spline surface departs up to {dep:.3g} mm from the "
+                        f"slice-to-slice interpolation (implicit surface), more than {dep_limit:.3g} mm "
+                        f"(max_departure_mm, default the largest slice gap)")
+                reason += f" (departs at most {dep:.3g} mm from the implicit surface)"
             used = "branches"
             n_ctrl = int(sum(s.report.n_control_points for s in surfaces if s.report is not None))
-        except ContourError:
-            raise
         except (WarpOrgansError, ValueError, RuntimeError, np.linalg.LinAlgError) as e:
+            # the topology (malformed input) was checked before: anything here is the fit failing
             if method == "branches":
-                if isinstance(e, SurfaceError):
+                if isinstance(e, WarpOrgansError):
                     raise
                 raise SurfaceError(f"branch fitting failed: {e}") from e
             used = "implicit"
             reason = f"automatic fallback: branch fitting failed ({type(e).__name__}: {e})"
-            mesh, surfaces, depths, pieces = None, [], [], []
+            mesh, d, surfaces, depths, pieces = None, None, [], [], []
     spacing = None
     if used == "implicit":
         from .implicit import implicit_reconstruction
@@ -482,11 +600,12 @@ def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_p
         spacing = implicit_spacing_mm
         if spacing is None and resolution is not None and np.isscalar(resolution):
             spacing = float(resolution)
-        rec = implicit_reconstruction(stack, spacing_mm=spacing, topology=topo)
+        if rec is None or (spacing is not None and abs(rec.spacing_mm - spacing) > 1e-12):
+            rec = implicit_reconstruction(stack, spacing_mm=spacing, topology=topo)
         mesh = rec.mesh
         spacing = rec.spacing_mm
         reason += f"; grid spacing {spacing:.3g} mm"
-    d = data_to_mesh_distances(data, mesh)
+        d = data_to_mesh_distances(data, mesh)
     n_cc, chi, genus = mesh_genus(mesh)
     report = ContourSurfaceReport(
         method=used, reason=reason, n_slices=len(topo.slices), n_branches=topo.n_branches,
@@ -499,4 +618,5 @@ def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_p
         seconds=time.perf_counter() - t0)
     return ContourSurface(mesh=mesh, report=report, topology=topo, branches=tuple(surfaces),
                           branch_depths=tuple(depths), method=used, _pieces=tuple(pieces),
-                          _implicit_spacing=spacing, _stack=stack)
+                          _implicit_spacing=spacing, _stack=stack,
+                          _chordal_tolerance_mm=float(chordal_tolerance_mm))
