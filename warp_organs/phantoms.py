@@ -12,7 +12,8 @@ import numpy as np
 from .contours import ContourStack
 from .errors import ContourError
 
-__all__ = ["bladder_contours", "ellipsoid_contours", "write_contours_json", "BLADDER_SPACING_MM"]
+__all__ = ["bladder_contours", "ellipsoid_contours", "write_contours_json", "rounded",
+           "BLADDER_SPACING_MM"]
 
 BLADDER_SPACING_MM = 0.8
 """Slice spacing of the default bladder phantom [mm] (91 slices span 72 mm)."""
@@ -143,13 +144,23 @@ def ellipsoid_contours(a: float, b: float, c: float, n_slices: int = 40, n_point
     return ContourStack.from_arrays(zs + center[2], polys, source=f"ellipsoid {a}x{b}x{c} mm")
 
 
+def rounded(stack: ContourStack, decimals: int = 2) -> ContourStack:
+    """A copy of ``stack`` with coordinates rounded to ``decimals`` decimals of a millimetre."""
+    return ContourStack.from_arrays([s.z for s in stack.slices],
+                                    [[np.round(p, decimals) for p in s.polygons] for s in stack.slices],
+                                    source=stack.source)
+
+
 def write_contours_json(stack: ContourStack, path, decimals: int = 2) -> None:
     """Write ``stack`` in the warp-organs JSON contour format, coordinates rounded to
-    ``decimals`` decimals of a millimetre (uses ``ContourStack.write_json`` when rounding is not
-    needed and it exists)."""
+    ``decimals`` decimals of a millimetre (via ``ContourStack.write_json`` when available)."""
     import json
 
     from ._util import atomic_path
+
+    if hasattr(ContourStack, "write_json"):
+        rounded(stack, decimals).write_json(path)
+        return
 
     doc = {"format": "warp-organs-contours", "version": 1, "units": "mm",
            "slices": [{"z": round(float(s.z), 6),
@@ -162,9 +173,11 @@ def write_contours_json(stack: ContourStack, path, decimals: int = 2) -> None:
 
 
 if __name__ == "__main__":  # regenerate scenes/data/bladder_contours.json
+    import os
     import pathlib
     import sys
 
     out = pathlib.Path(sys.argv[1] if len(sys.argv) > 1 else "scenes/data/bladder_contours.json")
     write_contours_json(bladder_contours(), out)
+    os.chmod(out, 0o644)
     print(f"wrote {out}")
