@@ -156,6 +156,22 @@ def _first_crossing(p: np.ndarray, q: np.ndarray | None, eps: float, chunk: int 
     return None
 
 
+def _max_dist_to_loop(pts: np.ndarray, loop: np.ndarray) -> float:
+    """Largest distance [mm] of points (M, 2) to the edges of a closed loop (N, 2)."""
+    a = loop
+    ab = np.roll(loop, -1, axis=0) - a
+    L2 = np.einsum("ij,ij->i", ab, ab)
+    L2 = np.where(L2 > 0, L2, 1.0)
+    worst = 0.0
+    step = max(1, (1 << 20) // max(1, len(a)))
+    for s in range(0, len(pts), step):
+        p = pts[s:s + step]
+        t = np.clip(np.einsum("kij,ij->ki", p[:, None, :] - a[None], ab) / L2[None], 0.0, 1.0)
+        d = np.linalg.norm(p[:, None, :] - (a[None] + t[..., None] * ab[None]), axis=2).min(axis=1)
+        worst = max(worst, float(d.max()))
+    return worst
+
+
 def _dedupe(p: np.ndarray, tol: float) -> np.ndarray:
     """Drop consecutive duplicate points (including last == first)."""
     if len(p) < 2:
@@ -408,10 +424,10 @@ def classify_slice(polygons: Sequence[np.ndarray], *, index: int = 0, z: float =
     for i in range(n):
         for j in range(i + 1, n):
             if contains[i, j] and contains[j, i] or (
-                    abs(areas[i] - areas[j]) <= 1e-9 * max(areas[i], 1.0)
+                    abs(areas[i] - areas[j]) <= 1e-6 * max(areas[i], 1e-12)
                     and np.allclose(bb[i][0], bb[j][0], atol=tol_mm)
                     and np.allclose(bb[i][1], bb[j][1], atol=tol_mm)
-                    and (contains[i, j] or contains[j, i])):
+                    and _max_dist_to_loop(loops[j], loops[i]) <= tol_mm):
                 raise ContourError(
                     f"{where}: contours {source[i]} and {source[j]} are the same curve; "
                     f"remove the duplicate", slice_index=index, z=z)
