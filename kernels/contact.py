@@ -102,6 +102,29 @@ def boundary_query_kernel(
 
 
 @wp.func
+def wall_closest(mesh: wp.uint64, x: wp.vec3, max_dist: float, dim: int):
+    """Closest wall point within ``max_dist`` of ``x`` (inside): ``(found, distance, outward normal)``.
+
+    The normal is the distance gradient ``(cp - x)/d``, or the face normal when ``d`` is too
+    small (< 1e-3 max_dist) for that direction to survive float32 rounding.
+    """
+    q = wp.mesh_query_point_no_sign(mesh, x, max_dist)
+    d = max_dist
+    n = wp.vec3(0.0, 0.0, 0.0)
+    found = int(0)
+    if q.result:
+        found = 1
+        cp = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
+        dv = cp - x
+        d = wp.length(dv)
+        n = wp.mesh_eval_face_normal(mesh, q.face)
+        if d > 1.0e-3 * max_dist:
+            n = dv / d
+        n = planar_fix(n, dim)
+    return found, d, n
+
+
+@wp.func
 def resolve_wall(
     mesh: wp.uint64,
     x0: wp.vec3,
@@ -119,44 +142,40 @@ def resolve_wall(
     a lower bound of ``dist(x, wall) - R`` valid at ``x`` [mm] and whether the sphere touches the
     wall (centre closer than ``R + margin``).
 
-    1. Tunnelling guard: the segment ``x0 -> x1`` is ray-cast; if it meets the wall (however fast
-       the particle and however thin the wall) the particle is put back on the hit face at depth R
-       (never past ``x0``'s side of the wall) and its velocity reflected about the face normal.
+    1. Tunnelling guard: the wall points nearest ``x1`` are ``d`` away, so the segment
+       ``x0 -> x1`` of length L can only meet the wall if ``L >= d``; then it is ray-cast, and if
+       it meets the wall (however fast the particle, however thin the wall) the particle is put
+       back on the hit face at depth R (never past the wall) and its velocity reflected about the
+       face normal.
     2. Contact: if the closest wall point is nearer than R, the centre is pushed to depth R along
        the distance gradient and the outward normal velocity reflected, ``v = v_t - r v_n``.
     """
     contact = int(0)
     x = x1
     v = v1
+    Q = R + margin + skin
+    found, d, n = wall_closest(mesh, x1, Q, dim)
     disp = x1 - x0
     L = wp.length(disp)
-    if L > 0.0:
+    tol = 1.0e-4 * R
+    if L > 0.0 and L + tol >= d:
         u = disp / L
-        h = wp.mesh_query_ray(mesh, x0, u, L)
+        # a little past x1, so an end point on the wall (within rounding) counts as crossing
+        h = wp.mesh_query_ray(mesh, x0, u, L + tol)
         if h.result:
             nf = planar_fix(h.normal, dim)
             v = reflect_velocity(v, nf, restitution)
             hit = x0 + u * h.t
             x = safe_move(mesh, x0, hit - nf * R)
             contact = 1
-    Q = R + margin + skin
-    clearance = margin + skin
-    q = wp.mesh_query_point_no_sign(mesh, x, Q)
-    if q.result:
-        cp = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
-        dv = cp - x
-        d = wp.length(dv)
-        n = wp.mesh_eval_face_normal(mesh, q.face)
-        if d > 1.0e-9:
-            n = dv / d
-        n = planar_fix(n, dim)
+            found, d, n = wall_closest(mesh, x, Q, dim)
+    clearance = d - R
+    if found != 0:
         if d < R:
             v = reflect_velocity(v, n, restitution)
             x = safe_move(mesh, x, x - (R - d) * n)
             clearance = 0.0
             contact = 1
-        else:
-            clearance = d - R
-            if d < R + margin:
-                contact = 1
+        elif d < R + margin:
+            contact = 1
     return x, v, clearance, contact

@@ -6,7 +6,7 @@ step). Units: mm, s, g; forces in g mm s^-2.
 
 Per particle and step:
 
-1. **Sliding contact** (paper): a particle flagged IN_CONTACT whose force pushes into the wall
+1. **Sliding contact** (paper): a particle flagged IN_CONTACT (or not yet classified) whose force pushes into the wall
    (``f . n > 0``, ``n`` outward) and whose normal velocity is ~0 (it is not leaving faster than one
    step of that force would make it, ``v . n > -2 dt (f . n) / m``) gets the contact force
    ``f_c = -(n . f) n``: the normal part of ``f`` and of ``v`` is removed, so it slides along the
@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import warp as wp
 
-from .contact import FLAG_ACTIVE, FLAG_IN_CONTACT, FLAG_PINNED, planar_fix, resolve_wall
+from .contact import FLAG_ACTIVE, FLAG_IN_CONTACT, FLAG_PINNED, resolve_wall, wall_closest
 
 wp.set_module_options({"enable_backward": False})
 
@@ -84,16 +84,10 @@ def integrate_kernel(
         v = wp.vec3(v[0], v[1], 0.0)
 
     # 1. sliding contact: f_c = -(n.f) n for a resting particle pushed into the wall
-    if use_boundary != 0 and (fl & FLAG_IN_CONTACT) != wp.uint32(0):
-        q = wp.mesh_query_point_no_sign(mesh, x0, R + margin)
-        if q.result:
-            cp = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
-            dv = cp - x0
-            d = wp.length(dv)
-            n = wp.mesh_eval_face_normal(mesh, q.face)
-            if d > 1.0e-9:
-                n = dv / d
-            n = planar_fix(n, dim)
+    # (also for a particle whose wall distance is unknown yet: c < 0 on a fresh state)
+    if use_boundary != 0 and ((fl & FLAG_IN_CONTACT) != wp.uint32(0) or c < 0.0):
+        found, d, n = wall_closest(mesh, x0, R + margin, dim)
+        if found != 0:
             fn = wp.dot(F, n)
             vn = wp.dot(v, n)
             if fn > 0.0 and vn > -2.0 * dt * fn * w:

@@ -192,8 +192,9 @@ class Boundary:
         """2D boundary: a simple polygon (N, 2) [mm] extruded to a prism ``z in [-H, H]``.
 
         Particles live in the plane z = 0 and the solver zeroes z motion for ``dim == 2``, so the
-        3D queries give exact 2D distances to the polygon edges. ``H`` defaults to 10 x the
-        polygon diameter, far beyond any particle radius. The orientation of ``xy`` may be either
+        3D queries give exact 2D distances to the polygon edges. ``H`` defaults to 2 x the
+        polygon diameter: beyond any particle radius and any interior distance, yet short enough
+        that the tall side triangles keep float32 closest points accurate (~1e-5 mm). The orientation of ``xy`` may be either
         way; a repeated closing point is dropped.
         """
         import trimesh
@@ -216,7 +217,7 @@ class Boundary:
         if area2 < 0:
             p = p[::-1].copy()
         diam = float(np.linalg.norm(np.ptp(p, axis=0)))
-        H = float(half_height) if half_height is not None else 10.0 * diam
+        H = float(half_height) if half_height is not None else 2.0 * diam
         n = len(p)
         tri = _triangulate_polygon(p)
         verts = np.vstack([np.c_[p, np.full(n, -H)], np.c_[p, np.full(n, H)]])

@@ -43,12 +43,12 @@ class NeighborGrid:
     The cell width is ``cell_scale`` x the largest query radius ``factor (R_max + R_max)``; each
     particle queries radius ``factor (R_i + R_max)``. Correctness does not depend on the cell
     size (Warp never visits a cell twice and every candidate's distance is tested), only speed
-    does: 1.5 visits 2-3 cells per axis, which measured fastest on CPU. Mixed radii are exact for
+    does: 2.0 visits at most 2 cells per axis, which measured fastest on CPU. Mixed radii are exact for
     any ratio (tested at 20:1); past ~10:1 small particles see many candidates (one grid per size
     class would be faster; not done).
     """
 
-    cell_scale: float = 1.5
+    cell_scale: float = 2.0
     """Cell width / largest query radius."""
 
     def __init__(self, device: str, dim: int = 3):
@@ -352,7 +352,6 @@ class Solver:
         import warp as wp
 
         from .kernels.integrate import integrate_kernel
-        from .kernels.particle import init_forces_kernel
 
         if state_out is not state_in:
             self._check(state_in, state_out)
@@ -362,19 +361,7 @@ class Solver:
             return
         dev = state_in.device
         dim = self._dim(state_in)
-        g = self.gravity.copy()
-        if dim == 2:
-            g[2] = 0.0
-        forces = state_out.forces
-        wp.launch(init_forces_kernel, dim=n, inputs=[state_in.masses, wp.vec3(*g.tolist())], outputs=[forces],
-                  device=dev)
-        if self.terms:
-            grid = self.grid_for(state_in)
-            factor = self._range_factor()
-            if factor > 0:
-                grid.build(state_in, factor)
-            for t in self.terms:
-                t.apply(self, state_in, forces, grid)
+        forces = self.compute_forces(state_in, state_out.forces)
         c = self.contact
         b = self.boundary
         margin_abs = -1.0 if c.margin is None else float(c.margin)
@@ -387,6 +374,34 @@ class Solver:
                   outputs=[state_out.positions, state_out.velocities, state_out.flags, state_out.clearance],
                   device=dev)
         self.steps_taken += 1
+
+    def compute_forces(self, state, forces=None):
+        """``f = m g + sum of the terms' forces`` on every particle (no contact rule, no motion).
+
+        Writes into ``forces`` (default ``state.forces``) and returns it, a
+        ``wp.array(dtype=wp.vec3)`` [g mm s^-2].
+        """
+        import warp as wp
+
+        from .kernels.particle import init_forces_kernel
+
+        forces = state.forces if forces is None else forces
+        n = state.count
+        if n == 0:
+            return forces
+        g = self.gravity.copy()
+        if self._dim(state) == 2:
+            g[2] = 0.0
+        wp.launch(init_forces_kernel, dim=n, inputs=[state.masses, wp.vec3(*g.tolist())], outputs=[forces],
+                  device=state.device)
+        if self.terms:
+            grid = self.grid_for(state)
+            factor = self._range_factor()
+            if factor > 0:
+                grid.build(state, factor)
+            for t in self.terms:
+                t.apply(self, state, forces, grid)
+        return forces
 
     def simulate(self, state, dt: float, n_steps: int, *, capture: bool = True, check: bool = True) -> None:
         """Run ``n_steps`` in-place steps of ``dt`` [s] on ``state``.

@@ -1,0 +1,375 @@
+"""Particle engine acceptance (issue 3): LJ pair physics, neighbours, wall contact, containment.
+
+Every test runs on each device of ``conftest.DEVICES`` (CPU always, CUDA when present).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import trimesh
+from scipy.spatial import cKDTree
+
+from conftest import HAS_CUDA
+from warp_organs.boundary import Boundary
+from warp_organs.errors import WarpOrgansError
+from warp_organs.particles import FLAG_IN_CONTACT, ParticleState
+from warp_organs.solver import BoundaryContact, LennardJones, Solver
+
+
+def _pair(device, d=3.0, R=1.0, **kw):
+    st = ParticleState(4, device=device, **kw)
+    st.add([[0.0, 0.0, 0.0], [d, 0.0, 0.0]], R)
+    return st
+
+
+def _dist(st):
+    p = st.positions_numpy()
+    return float(np.linalg.norm(p[1] - p[0]))
+
+
+def lumpy_mesh(subdiv=3):
+    """A star-shaped 'potato' with bumps and concave dents, about 22 x 23 x 20 mm."""
+    m = trimesh.creation.icosphere(subdiv, radius=10.0)
+    d = m.vertices / np.linalg.norm(m.vertices, axis=1, keepdims=True)
+    r = 10.0 * (1 + 0.25 * np.sin(3 * d[:, 0]) * np.cos(2 * d[:, 1])
+                - 0.3 * np.exp(-8 * (d[:, 2] - 0.9) ** 2) + 0.2 * np.sin(5 * d[:, 2]))
+    return trimesh.Trimesh(d * r[:, None], m.faces)
+
+
+# --------------------------------------------------------------------------- pair physics
+@pytest.mark.parametrize("mode", ["global", "pair", "explicit"])
+def test_pair_settles_at_r0(device, mode):
+    """Released at 1.5 r0, a damped pair settles at r0 within 0.1 %."""
+    st = _pair(device)
+    r0 = 2.0
+    if mode == "pair":
+        lj0 = LennardJones()
+        mu = 0.5 * st.masses_numpy()[0]
+        lj = LennardJones(pair_damping=lj0.critical_pair_damping(r0, mu))
+        s = Solver([lj])
+        st.set_velocities([[0.0, 5.0, 0.0], [0.0, 5.0, 0.0]])  # rigid drift must survive pair damping
+    else:
+        lj = LennardJones()
+        s = Solver([lj], damping=60.0, integrator="explicit" if mode == "explicit" else "semi_implicit")
+    dt = s.stable_dt(st)
+    steps = s.relax(st, dt, max_steps=5000, speed_tol=1e-6 if mode != "pair" else None)
+    d = _dist(st)
+    assert abs(d - r0) / r0 < 1e-3, (mode, d, steps)
+    if mode == "pair":
+        v = st.velocities_numpy()
+        np.testing.assert_allclose(v[:, 1], 5.0, rtol=1e-5)  # momentum conserved, only relative motion damped
+        np.testing.assert_allclose(v[:, 0], 0.0, atol=1e-4)
+    else:
+        assert s.max_speed(st) < 1e-3
+
+
+def test_energy_drift_without_damping(device):
+    """Undamped LJ pair, small dt: total energy drifts < 0.5 % over 1e4 steps.
+
+    With the symplectic (semi-implicit) Euler the stored velocity lives half a step behind the
+    positions; the energy is measured with the synchronised velocity ``v + dt/2 f/m``.
+    """
+    st = _pair(device)
+    s = Solver([LennardJones()])
+    dt = s.stable_dt(st, safety=0.01)
+
+    def energy():
+        f = s.compute_forces(st).numpy()[:2].astype(np.float64)
+        m = st.masses_numpy()[:, None]
+        v = st.velocities_numpy() + 0.5 * dt * f / m
+        return 0.5 * float(np.sum(m * v * v)) + s.potential_energy(st)
+
+    e0 = energy()
+    assert e0 < 0
+    d_min, drift = 3.0, 0.0
+    for _ in range(20):
+        s.simulate(st, dt, 500)
+        drift = max(drift, abs(energy() - e0) / abs(e0))
+        d_min = min(d_min, _dist(st))
+    assert drift < 5e-3
+    assert d_min < 2.0  # it really oscillated through r0
+
+
+@pytest.mark.parametrize("n,m", [(12, 6), (8, 4), (7, 3)])
+def test_lj_force_and_energy_match_formula(device, n, m):
+    lj = LennardJones(epsilon=2.5, n=n, m=m)
+    s = Solver([lj])
+    r0 = 2.0
+    for d in [0.85 * r0, 0.97 * r0, r0, 1.3 * r0, 2.2 * r0]:
+        st = _pair(device, d=d)
+        f = s.compute_forces(st).numpy()[:2].astype(np.float64)
+        fm = 2.5 * n * m / ((n - m) * d) * ((r0 / d) ** n - (r0 / d) ** m)
+        np.testing.assert_allclose(f[1, 0], fm, rtol=2e-5, atol=1e-6)
+        np.testing.assert_allclose(f[0], -f[1], rtol=0, atol=1e-6 * max(1.0, abs(fm)))
+        u = 2.5 / (n - m) * (m * (r0 / d) ** n - n * (r0 / d) ** m)
+        uc = 2.5 / (n - m) * (m * (1 / 2.5) ** n - n * (1 / 2.5) ** m)
+        np.testing.assert_allclose(s.potential_energy(st), u - uc, rtol=1e-5, atol=1e-6)
+        np.testing.assert_allclose(s.potential_energy(st), float(lj.potential(d, r0)), rtol=1e-5, atol=1e-6)
+    # beyond the cutoff nothing
+    st = _pair(device, d=2.6 * r0)
+    assert np.all(s.compute_forces(st).numpy()[:2] == 0)
+    # repulsive-only: zero at and beyond r0, repulsive inside
+    s_rep = Solver([LennardJones(n=n, m=m, repulsive_only=True)])
+    assert np.all(s_rep.compute_forces(_pair(device, d=1.01 * r0)).numpy()[:2] == 0)
+    assert s_rep.compute_forces(_pair(device, d=0.95 * r0)).numpy()[1, 0] > 0
+
+
+@pytest.mark.parametrize("d_rel", [1e-6, 0.0])
+def test_fully_overlapped_pair_separates(device, d_rel):
+    st = _pair(device, d=d_rel * 2.0)
+    s = Solver([LennardJones()])
+    dt = s.stable_dt(st)
+    f = s.compute_forces(st).numpy()[:2]
+    assert np.all(np.isfinite(f)) and np.linalg.norm(f[0]) > 0
+    s.simulate(st, dt, 400)
+    p, v = st.positions_numpy(), st.velocities_numpy()
+    assert np.all(np.isfinite(p)) and np.all(np.isfinite(v))
+    assert _dist(st) > 2.0 * 0.9
+    np.testing.assert_allclose(p.mean(axis=0), 0.0, atol=1e-4)  # momentum conserved
+
+
+# --------------------------------------------------------------------------- many particles
+def _random_mixed(device, n=5000, ratio=20.0, box=20.0, seed=0):
+    rng = np.random.default_rng(seed)
+    r = np.exp(rng.uniform(np.log(1.0 / ratio), 0.0, n))
+    r[0], r[1] = 1.0, 1.0 / ratio  # the extremes are present
+    x = rng.uniform(0, box, size=(n, 3))
+    st = ParticleState(16, device=device)
+    st.add(x, r)
+    return st
+
+
+def test_neighbours_match_brute_force_mixed_radii(device):
+    """Hash-grid pairs == brute-force pairs for 5,000 particles with radii spanning 20:1."""
+    st = _random_mixed(device)
+    lj = LennardJones()
+    s = Solver([lj])
+    pairs = s.neighbor_pairs(st)
+    x = st.positions.numpy()[: st.count].astype(np.float64)
+    r = st.radii_numpy()
+    cand = cKDTree(x).query_pairs(lj.cutoff * 2 * r.max(), output_type="ndarray")
+    d = np.linalg.norm(x[cand[:, 0]] - x[cand[:, 1]], axis=1)
+    rc = lj.cutoff * (r[cand[:, 0]] + r[cand[:, 1]])
+    ref = cand[d < rc]
+    ref = np.sort(ref, axis=1)
+    got = {tuple(p) for p in pairs.tolist()}
+    want = {tuple(p) for p in ref.tolist()}
+    diff = got ^ want
+    # only pairs within float32 rounding of the cutoff may differ
+    for i, j in diff:
+        dd = np.linalg.norm(x[i] - x[j])
+        assert abs(dd - lj.cutoff * (r[i] + r[j])) < 1e-5 * dd
+    assert len(diff) <= 2 and len(want) > 10000
+    # every particle, the smallest included, has its big neighbours
+    small = int(np.argmin(r))
+    assert any(small in p for p in got) or not any(small in p for p in want)
+
+
+def test_forces_antisymmetric_mixed_radii(device):
+    """Sum of all internal forces < 1e-5 of the largest, 5,000 particles, radii 20:1."""
+    st = _random_mixed(device, seed=1)
+    s = Solver([LennardJones(pair_damping=3.0)])
+    st.set_velocities(np.random.default_rng(5).normal(size=(st.count, 3)))
+    f = s.compute_forces(st).numpy()[: st.count].astype(np.float64)
+    fmax = np.linalg.norm(f, axis=1).max()
+    assert fmax > 0
+    assert np.linalg.norm(f.sum(axis=0)) < 1e-5 * fmax
+
+
+def test_deterministic_and_capture_equivalent(device):
+    """Same run twice: bit-identical; captured graph == plain loop, bit for bit."""
+    b = Boundary.from_mesh(trimesh.creation.icosphere(2, radius=6.0), device=device)
+    pts = b.sample_interior(300, seed=3)
+    out = []
+    for capture in (True, True, False):
+        st = ParticleState(64, device=device, origin=b.origin)
+        st.add(pts, 0.4, velocities=np.random.default_rng(1).normal(scale=30.0, size=(300, 3)))
+        s = Solver([LennardJones(epsilon=0.01)], boundary=b, damping=1.0, gravity=(0, 0, -500.0))
+        s.simulate(st, 2e-3, 120, capture=capture)
+        out.append(st.positions.numpy()[: st.count].copy())
+    assert np.array_equal(out[0], out[1])
+    assert np.array_equal(out[0], out[2])
+
+
+# --------------------------------------------------------------------------- wall contact
+def _rotated_box(device, rot_seed=7, half=10.0):
+    box = trimesh.creation.box(extents=(2 * half,) * 3)
+    R = trimesh.transformations.random_rotation_matrix(np.random.default_rng(rot_seed).random(3))
+    box.apply_transform(R)
+    return Boundary.from_mesh(box, device=device), R[:3, :3]
+
+
+@pytest.mark.parametrize("restitution", [0.0, 0.5, 1.0])
+@pytest.mark.parametrize("speed", [100.0, 20000.0])
+def test_restitution_normal_speed_ratio(device, restitution, speed):
+    """Thrown at a (tilted) wall, a particle leaves with normal speed r * incoming (1 %).
+
+    At 20,000 mm/s the particle moves 20 mm (two box widths' worth of R) per step: the
+    tunnelling guard must catch it.
+    """
+    b, Rm = _rotated_box(device)
+    n_out = Rm @ np.array([0.0, 0.0, -1.0])  # outward normal of the bottom face
+    t_dir = Rm @ np.array([1.0, 0.0, 0.0])
+    R = 0.5
+    st = ParticleState(4, device=device, origin=b.origin)
+    st.add((Rm @ np.array([0.0, 0.0, -5.0]))[None] + b.origin, R,
+           velocities=(speed * n_out + 0.3 * speed * t_dir)[None])
+    s = Solver([], boundary=b, contact=BoundaryContact(restitution=restitution))
+    dt = 1e-3 * 100.0 / speed
+    s.simulate(st, dt, 60)
+    v = st.velocities_numpy()[0]
+    vn = float(v @ n_out)
+    assert abs(-vn - restitution * speed) <= 0.01 * speed, (vn, restitution)
+    np.testing.assert_allclose(v @ t_dir, 0.3 * speed, rtol=1e-3)
+    sd = b.signed_distance(st.positions_numpy())[0]
+    assert sd <= -R * (1 - 1e-3)
+
+
+@pytest.mark.parametrize("friction", [0.0, 0.1])
+def test_sliding_contact(device, friction):
+    """A resting particle pushed along the wall slides (a = f_t/m - mu f_n/m) and stays in contact."""
+    b, Rm = _rotated_box(device)
+    n_out = Rm @ np.array([0.0, 0.0, -1.0])
+    t_dir = Rm @ np.array([1.0, 0.0, 0.0])
+    R = 0.5
+    x0 = Rm @ np.array([-5.0, 0.0, -10.0 + R]) + b.origin
+    st = ParticleState(4, device=device, origin=b.origin)
+    st.add(x0[None], R)
+    g = 1000.0 * n_out + 200.0 * t_dir  # presses into the wall and pushes along it
+    s = Solver([], boundary=b, contact=BoundaryContact(restitution=0.5, friction=friction), gravity=g)
+    dt, nstep = 1e-3, 200
+    sds, vns = [], []
+    for _ in range(10):
+        s.simulate(st, dt, nstep // 10)
+        sds.append(b.signed_distance(st.positions_numpy())[0])
+        vns.append(float(st.velocities_numpy()[0] @ n_out))
+    assert (st.flags_numpy()[0] & FLAG_IN_CONTACT) != 0
+    np.testing.assert_allclose(sds, -R, atol=1e-3 * R)  # in contact all along
+    np.testing.assert_allclose(vns, 0.0, atol=1e-3)
+    a_t = 200.0 - friction * 1000.0
+    expect = a_t * dt * dt * nstep * (nstep + 1) / 2  # semi-implicit Euler under constant a
+    moved = float((st.positions_numpy()[0] - x0) @ t_dir)
+    assert abs(moved - expect) < 0.01 * expect
+    np.testing.assert_allclose(float(st.velocities_numpy()[0] @ t_dir), a_t * dt * nstep, rtol=1e-3)
+
+
+@pytest.mark.slow
+def test_fast_particles_never_escape_lumpy_mesh(device):
+    """2,000 fast particles in a lumpy mesh with dents for 1e4 steps: no centre ever outside, no NaN.
+
+    ~35 s on one free CPU core (2e7 particle-steps); marked slow but part of the default run.
+    """
+    b = Boundary.from_mesh(lumpy_mesh(), device=device)
+    R = 0.3
+    pts = b.sample_interior(6000, seed=0)
+    pts = pts[b.signed_distance(pts) < -1.5 * R][:2000]
+    assert len(pts) == 2000
+    rng = np.random.default_rng(0)
+    st = ParticleState(2000, device=device, origin=b.origin)
+    st.add(pts, R)
+    s = Solver([LennardJones(epsilon=1e-3, repulsive_only=True)], boundary=b,
+               contact=BoundaryContact(restitution=1.0))
+    dt = s.stable_dt(st)
+    # 90 % move 0.5 R per step, 10 % move 5 R per step (tunnelling guard)
+    step_len = np.where(rng.random(2000) < 0.1, 5.0 * R, 0.5 * R)
+    v = rng.normal(size=(2000, 3))
+    v *= (step_len / dt / np.linalg.norm(v, axis=1))[:, None]
+    st.set_velocities(v)
+    v0max = float(np.linalg.norm(v, axis=1).max())
+    worst = -np.inf
+    for _ in range(20):
+        s.simulate(st, dt, 500)  # raises SimulationUnstable on NaN
+        p = st.positions_numpy()
+        assert np.all(np.isfinite(p))
+        sd = b.signed_distance(p)
+        worst = max(worst, float(sd.max()))
+        assert np.all(sd < 0.0), f"{int(np.sum(sd >= 0))} centres outside"
+    assert worst < -0.5 * R  # spheres pushed back to depth ~R, not just centres inside
+    assert s.max_speed(st) <= 10.0 * v0max  # no runaway (fast overlaps do inject some energy)
+
+
+def test_2d_polygon_mode(device):
+    poly = np.array([[0, 0], [20, 0], [20, 8], [8, 8], [8, 20], [0, 20]], float)  # L shape
+    b = Boundary.from_polygon(poly, device=device)
+    pts = b.sample_interior(400, seed=1)
+    pts = pts[b.signed_distance(pts) < -0.6][:200]
+    st = ParticleState(16, device=device, origin=b.origin, dim=2)
+    rng = np.random.default_rng(3)
+    st.add(pts, 0.4, velocities=np.c_[rng.normal(scale=200.0, size=(len(pts), 2)), rng.normal(size=len(pts))])
+    s = Solver([LennardJones(epsilon=0.01)], boundary=b, contact=BoundaryContact(restitution=0.8),
+               gravity=(0.0, -300.0, 500.0))
+    s.simulate(st, 1e-3, 1500)
+    p, v = st.positions_numpy(), st.velocities_numpy()
+    assert np.all(p[:, 2] == 0.0) and np.all(v[:, 2] == 0.0)
+    assert np.all(b.signed_distance(p) < 0)
+    assert np.all(np.isfinite(p))
+    # gravity -y pulled them down: centroid lower than at start
+    assert p[:, 1].mean() < pts[:, 1].mean() - 1.0
+    np.testing.assert_allclose(st.masses_numpy(), 1e-3 * math.pi * 0.16, rtol=1e-6)
+
+
+# --------------------------------------------------------------------------- state
+def test_state_growth_compact_and_memory(device):
+    st = ParticleState(8, device=device, origin=(100.0, -20.0, 5.0))
+    rng = np.random.default_rng(0)
+    allx = []
+    caps = set()
+    for k in range(10):
+        x = rng.uniform(90, 110, size=(37, 3))
+        idx = st.add(x, 0.5 + 0.01 * k, layer=k, repulsion=0.1 * k)
+        assert idx[0] == 37 * k
+        allx.append(x)
+        caps.add(st.capacity)
+    allx = np.concatenate(allx)
+    assert st.count == 370 and st.capacity == 512 and caps == {64, 128, 256, 512}
+    np.testing.assert_allclose(st.positions_numpy(), allx, atol=2e-5)
+    np.testing.assert_array_equal(st.layer_numpy(), np.repeat(np.arange(10), 37))
+    np.testing.assert_allclose(st.masses_numpy()[0], 1e-3 * 4 / 3 * math.pi * 0.125, rtol=1e-6)
+    st.set_radii([0, 1], [2.0, 1.0])
+    np.testing.assert_allclose(st.masses_numpy()[:2], 1e-3 * 4 / 3 * math.pi * np.array([8.0, 1.0]), rtol=1e-6)
+    assert st.radius_max == 2.0
+    keep = np.arange(370) % 3 != 0
+    old = st.compact(keep)
+    assert st.count == keep.sum()
+    np.testing.assert_allclose(st.positions_numpy(), allx[old], atol=2e-5)
+    c = st.clone()
+    c.set_positions(np.zeros((c.count, 3)))
+    assert not np.allclose(st.positions_numpy(), 0.0)
+    with pytest.raises(WarpOrgansError):
+        st.add([[0, 0, 0]], -1.0)
+
+
+def test_memory_per_particle_at_1e6():
+    """State + hash grid <= 128 B per particle at 1e6 particles (counted from the allocations)."""
+    st = ParticleState(1_000_000, device="cpu")
+    st.add(np.zeros((1_000_000, 3)), 1.0)
+    assert st.nbytes_per_particle() <= 128.0
+
+
+def test_origin_mismatch_rejected(device):
+    b = Boundary.from_mesh(trimesh.creation.box(extents=(4, 4, 4)).apply_translation([50, 0, 0]), device=device)
+    st = ParticleState(4, device=device)
+    st.add(b.origin[None], 0.5)
+    with pytest.raises(WarpOrgansError, match="origin"):
+        Solver([LennardJones()], boundary=b).simulate(st, 1e-3, 2)
+
+
+@pytest.mark.skipif(not HAS_CUDA, reason="needs CUDA")
+def test_cpu_and_cuda_agree():
+    """The same 1,000-step damped run on CPU and CUDA agrees to 1e-4 relative."""
+    res = []
+    for dev in ("cpu", "cuda"):
+        b = Boundary.from_mesh(trimesh.creation.icosphere(3, radius=8.0), device=dev)
+        g = np.stack(np.meshgrid(*[np.arange(-4.0, 4.1, 1.6)] * 3, indexing="ij"), -1).reshape(-1, 3)
+        g = g[np.linalg.norm(g, axis=1) < 6.5]
+        g = g + np.random.default_rng(0).normal(scale=0.05, size=g.shape)
+        st = ParticleState(64, device=dev, origin=b.origin)
+        st.add(g, 0.7)
+        s = Solver([LennardJones(epsilon=0.05)], boundary=b, damping=5.0, gravity=(0, 0, -2000.0))
+        s.simulate(st, s.stable_dt(st), 1000)
+        res.append(st.positions_numpy())
+    scale = np.abs(res[0]).max()
+    assert np.abs(res[0] - res[1]).max() < 1e-4 * scale
