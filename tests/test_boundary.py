@@ -115,7 +115,7 @@ def test_polygon_2d_distance_area_and_sampling(device):
     cp, n = b.closest_point_and_normal(np.array([[105.0, -45.0]]))  # (5, 5) lies in the notch: outside
     assert b.signed_distance([[105.0, -45.0]])[0] > 0
     np.testing.assert_allclose(cp[0, :2], [104.0, -45.0], atol=1e-5)
-    np.testing.assert_allclose(n[0], [-1.0, 0.0, 0.0], atol=1e-5)
+    np.testing.assert_allclose(n[0], [1.0, 0.0, 0.0], atol=1e-5)  # gradient of sd: away from the material
     assert abs(n[0, 2]) < 1e-6
     s = b.sample_surface(500, seed=3)
     assert np.all(s[:, 2] == 0)
