@@ -180,6 +180,39 @@ class SplineSurface:
         (out,) = self._eval_flat(u.ravel(), v.ravel(), ((du, dv),))
         return out.reshape(shape + (3,))
 
+    def evaluate_grid(self, u, v, du: int = 0, dv: int = 0) -> np.ndarray:
+        """Surface points (or partial derivatives) on the tensor grid ``u x v`` [mm].
+
+        Much faster than :meth:`evaluate` for many points: two dense basis matrices and two
+        matrix products.
+
+        Parameters
+        ----------
+        u : array_like, shape (nu,)
+            Parameters around (wrapped to [0, 1)).
+        v : array_like, shape (nv,)
+            Parameters across slices, in [0, 1].
+        du, dv : int
+            Derivative orders.
+
+        Returns
+        -------
+        ndarray, shape (nv, nu, 3)
+        """
+        k, l = self.degree
+        u = np.asarray(u, np.float64).ravel()
+        v = np.clip(np.asarray(v, np.float64).ravel(), 0.0, 1.0)
+        Nu, iu = _periodic_basis(self.n_u, k, u, du)
+        Bu = np.zeros((len(u), self.n_u))
+        np.add.at(Bu, (np.arange(len(u))[:, None], iu), Nu[:, du])
+        span = find_span(self.knots_v, l, self.n_rows, v)
+        Nv = basis_derivatives(self.knots_v, l, v, span, dv)
+        iv = span[:, None] - l + np.arange(l + 1)[None, :]
+        Bv = np.zeros((len(v), self.n_rows))
+        np.add.at(Bv, (np.arange(len(v))[:, None], iv), Nv[:, dv])
+        rows = (Bv @ self.control_points.reshape(self.n_rows, -1)).reshape(len(v), self.n_u, 3)
+        return np.einsum("ij,vjc->vic", Bu, rows, optimize=True)
+
     def normal(self, u, v) -> np.ndarray:
         """Unit outward normal ``S_u x S_v / |S_u x S_v|`` (undefined exactly at the poles)."""
         u, v = np.broadcast_arrays(np.asarray(u, np.float64), np.asarray(v, np.float64))
@@ -217,7 +250,7 @@ class SplineSurface:
         vs = np.unique(np.concatenate([np.linspace(a, b, 5) for a, b in zip(span_v[:-1], span_v[1:])]))
         us = np.arange(nu) / nu
         UU, VV = np.meshgrid(us, vs, indexing="xy")
-        grid = self.evaluate(UU.ravel(), VV.ravel())
+        grid = self.evaluate_grid(us, vs).reshape(-1, 3)
         _, nearest = cKDTree(grid).query(pts)
         u, v, d = self._gauss_newton(pts, UU.ravel()[nearest], VV.ravel()[nearest], iterations)
         if u0 is not None:
@@ -358,9 +391,9 @@ class SplineSurface:
         vf = np.unique(np.concatenate([np.linspace(a, b, per_span + 1)
                                        for a, b in zip(span_v[:-1], span_v[1:])]))
         nu = max(n_u_samples, 3 * self.n_u)
-        U, Vg = np.meshgrid(np.arange(nu) / nu, vf)
-        u, v = U.ravel(), Vg.ravel()
-        S, su, sv, suu, svv = self._eval_flat(u, v, ((0, 0), (1, 0), (0, 1), (2, 0), (0, 2)), n_der=2)
+        ug = np.arange(nu) / nu
+        S, su, sv, suu, svv = (self.evaluate_grid(ug, vf, a, b).reshape(-1, 3)
+                               for a, b in ((0, 0), (1, 0), (0, 1), (2, 0), (0, 2)))
         n = np.cross(su, sv)
         nn = np.linalg.norm(n, axis=1)
         n = n / np.maximum(nn, 1e-300)[:, None]
@@ -406,8 +439,7 @@ class SplineSurface:
         span_v = np.unique(self.knots_v)
         vf = np.unique(np.concatenate([np.linspace(a, b, 41) for a, b in zip(span_v[:-1], span_v[1:])]))
         us = np.arange(n_samples_u) / n_samples_u
-        U, Vg = np.meshgrid(us, vf)
-        P = self.evaluate(U.ravel(), Vg.ravel()).reshape(len(vf), n_samples_u, 3)
+        P = self.evaluate_grid(us, vf)
         seg = np.linalg.norm(np.diff(P, axis=0), axis=2).max(axis=1)
         L = np.concatenate([[0.0], np.cumsum(seg)])
         return vf, L
@@ -438,7 +470,7 @@ class SplineSurface:
         # ring points evenly spaced in arc length (all rings evaluated in one call)
         m = int(max(512, 8 * int(np.max(counts))))
         us = np.arange(m) / m
-        P = self.evaluate(us[None, :], np.asarray(v_rings)[:, None])  # (R, m, 3)
+        P = self.evaluate_grid(us, v_rings)  # (R, m, 3)
         seg = np.linalg.norm(np.roll(P, -1, axis=1) - P, axis=2)
         cum = np.concatenate([np.zeros((len(v_rings), 1)), np.cumsum(seg, axis=1)], axis=1)
         uu = np.concatenate([us, [1.0]])
