@@ -43,13 +43,15 @@ class NeighborGrid:
     The cell width is ``cell_scale`` x the largest query radius ``factor (R_max + R_max)``; each
     particle queries radius ``factor (R_i + R_max)``. Correctness does not depend on the cell
     size (Warp never visits a cell twice and every candidate's distance is tested), only speed
-    does: 2.0 visits at most 2 cells per axis, which measured fastest on CPU. Mixed radii are exact for
+    does. Auto (None): 2.0 for contact-range terms (``factor <= 1``: at most 2 cells per axis,
+    few candidates anyway; 1.5x faster on CPU than 1.0) and 1.0 for longer ranges (LJ cutoff
+    2.5: fewer candidates; 1.5-3x faster on CPU than 2.0). Mixed radii are exact for
     any ratio (tested at 20:1); past ~10:1 small particles see many candidates (one grid per size
     class would be faster; not done).
     """
 
-    cell_scale: float = 2.0
-    """Cell width / largest query radius."""
+    cell_scale: float | None = None
+    """Cell width / largest query radius (None = auto, see above)."""
 
     def __init__(self, device: str, dim: int = 3):
         self.device = device
@@ -77,7 +79,8 @@ class NeighborGrid:
     def build(self, state, factor: float) -> None:
         """Bucket ``state``'s valid centres with cell width ``cell_scale * 2 factor R_max``."""
         self.ensure(state.count)
-        self.cell = max(self.cell_scale * 2.0 * factor * state.radius_max, 1e-6)
+        scale = self.cell_scale if self.cell_scale is not None else (2.0 if factor <= 1.0 else 1.0)
+        self.cell = max(scale * 2.0 * factor * state.radius_max, 1e-6)
         self.grid.build(state.positions[: state.count], self.cell)
 
     def nbytes(self) -> int:
