@@ -256,3 +256,32 @@ def test_implicit_caps_half_a_gap_beyond_the_ends():
     assert np.all(np.isin(zs, rec.z_levels))
     area = 0.5 * 64 * 25 * np.sin(2 * np.pi / 64)
     assert rec.mesh.volume == pytest.approx(area * 6.0, rel=0.01)
+
+
+@pytest.mark.parametrize("method", ["branches", "implicit"])
+def test_hole_closing_inside_material_is_a_cavity(method):
+    """A hole on slices 3..6 of a 10-slice cylinder is an enclosed void; a one-slice blob is a slab."""
+    zs = np.arange(0.0, 20.0, 2.0)
+    polys = []
+    for i in range(len(zs)):
+        ps = [circle(12.0, 48)]
+        if 3 <= i <= 6:
+            ps.append(circle(4.0, 32, c=(2.0, 0.0)))
+        if i == 8:
+            ps.append(circle(3.0, 24, c=(30.0, 0.0)))
+        polys.append(ps)
+    cs = fit_contour_surface(ContourStack.from_arrays(zs, polys), method=method,
+                             resolution=(48, 40) if method == "branches" else 0.5)
+    r = cs.report
+    assert (r.n_branches, r.n_holes) == (2, 1)
+    assert (r.n_components, r.n_cavities, r.genus) == (3, 1, 0)  # cylinder, its void, the slab
+    assert r.watertight and r.max_error_mm < 0.2
+    cyl = 0.5 * 48 * 144 * np.sin(2 * np.pi / 48) * 20.0
+    slab = 0.5 * 24 * 9 * np.sin(2 * np.pi / 24) * 2.0
+    void = 0.5 * 32 * 16 * np.sin(2 * np.pi / 32)
+    # the void spans the 3 gaps between its slices and at most half a gap beyond each end
+    lo = cyl * (18 / 20) + slab - void * 8.0
+    hi = cyl + slab - void * 3 * 2.0 * 0.5
+    assert lo < r.volume_mm3 < hi
+    if method == "branches":  # flat ends half a gap beyond: exactly a 4 x 2 mm void prism
+        assert r.volume_mm3 < cyl + slab - void * 7.0

@@ -40,7 +40,7 @@ from .errors import ContourError, SurfaceError, WarpOrgansError
 from .topology import StackTopology, TopologyBranch, analyse_topology, KEYHOLE_TOL_MM
 
 __all__ = ["ContourSurface", "ContourSurfaceReport", "fit_contour_surface", "mesh_genus",
-           "data_to_mesh_distances"]
+           "mesh_cavities", "data_to_mesh_distances"]
 
 _METHODS = ("auto", "branches", "implicit")
 
@@ -111,6 +111,28 @@ def _closest_on_triangles(p, a, b, c):
     bad = ~np.isfinite(out).all(axis=1)
     out[bad] = a[bad]
     return out
+
+
+def mesh_cavities(mesh) -> int:
+    """Number of closed surface components of an outward mesh that face inwards (enclosed voids).
+
+    Each connected shell's signed volume is summed from its faces; the shell of a cavity inside
+    a body is wound with normals into the void, so its signed volume is negative.
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    F = np.asarray(mesh.faces)
+    V = np.asarray(mesh.vertices, np.float64)
+    nv = len(V)
+    e = np.concatenate([F[:, [0, 1]], F[:, [1, 2]]])
+    g = coo_matrix((np.ones(len(e)), (e[:, 0], e[:, 1])), shape=(nv, nv))
+    _, lab = connected_components(g, directed=False)
+    a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+    vol = np.einsum("ij,ij->i", a, np.cross(b, c)) / 6.0
+    per = np.bincount(lab[F[:, 0]], weights=vol, minlength=lab.max() + 1)
+    present = np.unique(lab[F[:, 0]])
+    return int(np.sum(per[present] < 0))
 
 
 def data_to_mesh_distances(points: np.ndarray, mesh) -> np.ndarray:
@@ -232,7 +254,9 @@ class ContourSurfaceReport:
     volume_mm3: float
     """Enclosed volume of the mesh [mm^3]."""
     n_components: int
-    """Connected components (separate bodies) of the mesh."""
+    """Connected surface components (shells) of the mesh: separate bodies plus enclosed cavities."""
+    n_cavities: int
+    """Shells that bound an enclosed void inside a body (e.g. a hole that closes at both ends)."""
     euler_characteristic: int
     """V - E + F of the mesh."""
     genus: int
@@ -257,7 +281,9 @@ class ContourSurfaceReport:
                 f", control points: {self.n_control_points} (reduction {self.data_reduction:.2f}x)"
                 if self.n_control_points else ""),
             f"data-to-surface distance: max {self.max_error_mm:.4g} mm, RMS {self.rms_error_mm:.4g} mm",
-            f"mesh: volume {self.volume_mm3:.6g} mm^3, {self.n_components} component(s), genus "
+            f"mesh: volume {self.volume_mm3:.6g} mm^3, {self.n_components} component(s)"
+            + (f" ({self.n_cavities} enclosed cavit{'y' if self.n_cavities == 1 else 'ies'})"
+               if self.n_cavities else "") + ", genus "
             f"{self.genus} (Euler characteristic {self.euler_characteristic}), "
             f"{'watertight' if self.watertight else 'NOT watertight'}",
             f"time: {self.seconds:.2f} s",
@@ -613,7 +639,8 @@ def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_p
         n_hole_contours=topo.n_hole_contours, n_keyholes=topo.n_keyholes,
         n_data_points=int(len(data)), n_control_points=n_ctrl,
         max_error_mm=float(d.max()), rms_error_mm=float(np.sqrt(np.mean(d ** 2))),
-        volume_mm3=float(mesh.volume), n_components=n_cc, euler_characteristic=chi, genus=genus,
+        volume_mm3=float(mesh.volume), n_components=n_cc, n_cavities=mesh_cavities(mesh),
+        euler_characteristic=chi, genus=genus,
         watertight=bool(mesh.is_watertight and mesh.is_winding_consistent),
         seconds=time.perf_counter() - t0)
     return ContourSurface(mesh=mesh, report=report, topology=topo, branches=tuple(surfaces),
