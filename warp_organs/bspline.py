@@ -11,10 +11,11 @@ least-squares problem is solved with :func:`numpy.linalg.lstsq` in float64. The 
 guarantee this, see ``shared/design.md``).
 
 Data parameters start as chord lengths of the closed polygon (the closing segment included),
-optionally measured from a chosen origin on the polygon, and are then improved by a few rounds of
-*parameter correction* (each data point is re-parameterised to its closest point on the current
-curve and the control points are solved again), which lowers the geometric error for the same
-number of control points.
+optionally measured from a chosen origin on the polygon, and are then improved by a few
+Gauss-Newton steps on the true orthogonal distances (parameters and control points together,
+tangent-distance minimisation with a small tangential term and Levenberg-Marquardt damping),
+which lowers the geometric error for the same number of control points. Reported errors are true
+closest-point distances (dense sampling + Newton projection), not parameter residuals.
 
 All lengths are millimetres.
 """

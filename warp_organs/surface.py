@@ -31,7 +31,6 @@ from .bspline import (
     clamped_knots,
     polygon_point,
     find_span,
-    fit_contour,
 )
 from .errors import ContourError, SurfaceError
 
@@ -312,20 +311,23 @@ class SplineSurface:
         """Triangulate the closed surface into a watertight, outward-oriented mesh.
 
         The mesh is built from rings of constant ``v`` joined by triangle strips, closed by a
-        triangle fan at each pole. Rings are spaced evenly in (the largest over u) meridian arc
-        length, and each ring gets a number of points proportional to its own perimeter, spaced
-        evenly in arc length, so triangles stay close to equilateral everywhere and rings near a
-        pole shrink to a handful of points instead of producing slivers. Consecutive rings with
-        different point counts are zipped together by merging their points in order of ``u``.
+        triangle fan at each pole. Each ring's points are spaced evenly in arc length and its
+        point count follows its own perimeter, so rings near a pole shrink to a handful of points
+        (at least 6) instead of producing slivers; consecutive rings with different counts are
+        zipped together by merging their points in order of ``u``. Vertices lie on the surface.
 
-        Default resolution: an initial edge length ``h = sqrt(6 * tol / kappa_max)`` is chosen
-        from the largest normal curvature ``kappa_max`` sampled on the surface (a flat triangle of
-        edge ``h`` on a sphere of curvature ``kappa`` deviates by about ``kappa h^2 / 6``); the
-        chordal error is then *measured*: the surface is evaluated at the parametric centroid and
-        the three edge midpoints of every triangle and the distance to the triangle's plane is
-        taken. While that exceeds ``chordal_tolerance_mm`` the edge length is reduced by
-        ``0.9 * sqrt(tol / error)`` and the mesh rebuilt. The measured value is stored in
-        ``mesh.metadata["chordal_error_mm"]``.
+        Default resolution (adaptive): on a fine grid (16 v samples per knot span, 48+ u samples)
+        the largest normal curvatures along u and along v are taken per v; a flat triangle of
+        edge ``h`` on a surface of curvature ``kappa`` deviates by about ``kappa h^2 / 6``, so the
+        local spacings are ``h = sqrt(6 tol / kappa)`` across and along the rings (clamped to
+        [0.02 mm, 5 % of the size], anisotropy bounded to 3:1 so triangle quality stays
+        above ~0.1). Rings are placed by integrating meridian speed / spacing along v. The
+        chordal error is then *measured* (surface evaluated at the parametric centroid and the
+        three edge midpoints of every triangle, distance to the triangle's plane); while it
+        exceeds ``chordal_tolerance_mm`` all spacings shrink by ``0.9 sqrt(tol / error)`` and the
+        mesh is rebuilt. The measured value is stored in ``mesh.metadata["chordal_error_mm"]``.
+        Since the vertices lie on the surface the mesh is inscribed: its volume is low by roughly
+        area x (2/3 chordal error), ~0.4 % for a 60 mm ellipsoid at 0.1 mm.
 
         Parameters
         ----------
@@ -824,9 +826,14 @@ def fit_surface(stack, degree=(3, 3), control_points=None, *, tolerance_mm: floa
        shifted by the shift that minimises the summed distance to slice ``i - 1``'s control
        points after both centroids are removed (minimal twist).
     3. Each column of control points ``(x_ij, y_ij, z_i)`` is approximated across slices by a
-       clamped B-spline of degree ``l`` with ``n_v`` free control rows, by least squares at
-       ``v_i = (z_i - z_bottom_pole) / (z_top_pole - z_bottom_pole)``: the actual z spacing, so
-       non-uniform slices are honoured (interior knots are averages of the ``v_i``).
+       clamped B-spline of degree ``l`` with ``n_v`` free control rows, parameterised by the
+       actual z: the knots are de Boor averages of ``(z_i - z_bottom_pole) / (z_top_pole -
+       z_bottom_pole)`` (non-uniform spacing honoured). Every control row is planar: row ``r``
+       sits at ``z = z_bottom + g_r (z_top - z_bottom)`` (``g_r`` its Greville abscissa, which
+       makes ``z(v)`` the identity map away from the caps), and each slice's parameter ``v_i``
+       is the exact solution of ``z(v_i) = z_i``, so the iso-v section of the surface lies in
+       that slice's plane. The (x, y) of the rows are then the linear least-squares solution
+       (``numpy.linalg.lstsq``, optional fairing ``smoothing``).
     4. Pole caps: control row 0 and row ``n_v + 1`` are collapsed to one point each (the paper's
        degenerate sections). The pole sits **half the end slice spacing** beyond the end slice
        (``(z_1 - z_0) / 2`` below the bottom slice, likewise above the top one) unless
@@ -835,7 +842,8 @@ def fit_surface(stack, degree=(3, 3), control_points=None, *, tolerance_mm: floa
        spacing is the unbiased guess (it is also where a slab-sampled ellipsoid really ends).
        Its (x, y) starts at the end contour's centroid, extrapolated linearly from the two end
        centroids, and after a first solve moves to the centroid of the neighbouring control
-       row (then the rows are solved again), so the rows next to the pole surround it. The control rows next to each pole are held at the pole's height, so every
+       row (then the rows are solved again), so the rows next to the pole surround it.
+       The control rows next to each pole are held at the pole's height, so every
        meridian leaves the pole horizontally: the cap has a continuous (horizontal) tangent plane
        at the pole instead of a cone tip, and the rows near the pole shrink smoothly.
 
