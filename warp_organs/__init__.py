@@ -16,6 +16,12 @@ from .contours import (
     register_contour_reader,
 )
 from .rtstruct import RoiInfo, list_rois, read_rtstruct
+from .bspline import PeriodicCurve, fit_contour
+from .surface import SplineSurface, SurfaceFitReport, fit_surface
+from .phantoms import bladder_contours, ellipsoid_contours
+from .boundary import Boundary
+from .particles import ParticleState
+from .solver import BoundaryContact, LennardJones, Solver
 
 __all__ = [
     "__version__",
@@ -28,4 +34,16 @@ __all__ = [
     "list_rois",
     "read_rtstruct",
     "RoiInfo",
+    "PeriodicCurve",
+    "fit_contour",
+    "SplineSurface",
+    "SurfaceFitReport",
+    "fit_surface",
+    "bladder_contours",
+    "ellipsoid_contours",
+    "Boundary",
+    "ParticleState",
+    "BoundaryContact",
+    "LennardJones",
+    "Solver",
 ]
