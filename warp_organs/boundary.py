@@ -194,8 +194,8 @@ class Boundary:
         Particles live in the plane z = 0 and the solver zeroes z motion for ``dim == 2``, so the
         3D queries give exact 2D distances to the polygon edges. ``H`` defaults to 2 x the
         polygon diameter: beyond any particle radius and any interior distance, yet short enough
-        that the tall side triangles keep float32 closest points accurate (~1e-5 mm). The orientation of ``xy`` may be either
-        way; a repeated closing point is dropped.
+        that the tall side triangles keep float32 closest points accurate (~1e-5 mm). ``xy`` may
+        run either way round; a repeated closing point is dropped.
         """
         import trimesh
 
