@@ -158,6 +158,21 @@ def test_bladder_reconstruction(bladder_fit):
     assert d_mesh.max() < r.max_error_mm + 0.1
 
 
+def test_bladder_caps_do_not_fold_and_fit_the_end_slices(bladder_fit):
+    stack, surf, _ = bladder_fit
+    d = surf.data_distances.reshape(len(stack.slices), -1)
+    assert d[0].max() < 0.5 and d[-1].max() < 0.5  # the end contours are data too
+    u = np.linspace(0, 1, 720, endpoint=False)
+    v_caps = np.r_[np.linspace(1e-5, surf.slice_v[0], 6), np.linspace(surf.slice_v[-1], 1 - 1e-5, 6)]
+    for v in v_caps:
+        ring = surf.evaluate_grid(u, [v])[0]
+        pole = surf.poles[0] if v < 0.5 else surf.poles[1]
+        ang = np.unwrap(np.arctan2(ring[:, 1] - pole[1], ring[:, 0] - pole[0]))
+        assert np.all(np.diff(ang) > 0)  # every cap ring winds once around its pole, no fold
+        assert ang[-1] - ang[0] == pytest.approx(2 * np.pi, abs=0.02)
+        assert np.ptp(ring[:, 2]) < 1e-9  # cap rings are planar (planar control rows)
+
+
 # ---------------------------------------------------------------------------------------------
 # (d) start point and orientation do not matter
 # ---------------------------------------------------------------------------------------------
@@ -315,3 +330,8 @@ def test_surface_evaluate_broadcasts_and_wraps(ellipsoid_fit):
     assert np.allclose(surf.evaluate(0.3, 0.0), surf.poles[0])
     assert np.allclose(surf.evaluate(0.8, 1.0), surf.poles[1])
     assert surf.control_points.shape == (42, 16, 3)
+    ug, vg = np.linspace(0, 1, 13, endpoint=False), np.linspace(0, 1, 9)
+    for du, dv in ((0, 0), (1, 0), (0, 1), (2, 0), (0, 2)):
+        grid = surf.evaluate_grid(ug, vg, du, dv)
+        flat = surf.derivative(ug[None, :], vg[:, None], du, dv)
+        assert np.allclose(grid, flat, rtol=1e-10, atol=1e-9)
