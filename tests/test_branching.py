@@ -140,8 +140,8 @@ def test_auto_falls_back_and_says_why(y_stack, y_reference):
 def test_ring_stack_is_a_torus_and_keyholes_give_the_same_mesh(method):
     zs, ann = torus_slices()
     xor = ContourStack.from_arrays(zs, [list(a) for a in ann])
-    # keyhole contours touch themselves along the channel: build without the simple-polygon check
-    key = ContourStack.from_arrays(zs, [[as_keyhole(o, h)] for o, h in ann], validate=False)
+    # keyhole contours touch themselves along the channel: accepted with allow_touching=True
+    key = ContourStack.from_arrays(zs, [[as_keyhole(o, h)] for o, h in ann], allow_touching=True)
     kw = dict(method=method, resolution=(64, 48) if method == "branches" else 0.6)
     a = fit_contour_surface(xor, **kw)
     b = fit_contour_surface(key, **kw)
@@ -211,7 +211,7 @@ def test_malformed_topology_names_the_slice():
     assert e.value.slice_index == 1 and "z = 2 mm" in str(e.value)
     # as_keyhole reverses the hole loop (a keyhole's hole runs opposite to its outer loop)
     bad_key = as_keyhole(circle(10.0, 32), circle(3.0, 16, c=(25.0, 0.0)))
-    outside = ContourStack.from_arrays(zs, [[circle(10)], [circle(10)], [bad_key]], validate=False)
+    outside = ContourStack.from_arrays(zs, [[circle(10)], [circle(10)], [bad_key]], allow_touching=True)
     for method in ("auto", "implicit", "branches"):
         with pytest.raises(ContourError) as e:
             fit_contour_surface(outside, method=method)
@@ -285,3 +285,10 @@ def test_hole_closing_inside_material_is_a_cavity(method):
     assert lo < r.volume_mm3 < hi
     if method == "branches":  # flat ends half a gap beyond: exactly a 4 x 2 mm void prism
         assert r.volume_mm3 < cyl + slab - void * 7.0
+
+
+def test_validated_stack_rejects_crossing_contours_too():
+    """The stack's own validation and the topology agree: crossing contours name the slice."""
+    with pytest.raises(ContourError) as e:
+        ContourStack.from_arrays([0.0, 2.0], [[circle(10)], [circle(10), circle(5, c=(8, 0))]])
+    assert e.value.slice_index == 1

@@ -97,7 +97,7 @@ def test_hole_outside_its_outer_contour():
     o = circle(10.0, 32)
     h = circle(3.0, 16, c=(20.0, 0.0))  # the keyhole's inner loop lies outside the outer loop
     bad = keyhole(o, h)
-    stack = ContourStack.from_arrays([0.0, 3.0], [[circle(10.0)], [bad]], validate=False)
+    stack = ContourStack.from_arrays([0.0, 3.0], [[circle(10.0)], [bad]], allow_touching=True)
     with pytest.raises(ContourError) as e:
         analyse_topology(stack)
     assert e.value.slice_index == 1 and e.value.z == 3.0
