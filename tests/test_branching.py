@@ -292,3 +292,17 @@ def test_validated_stack_rejects_crossing_contours_too():
     with pytest.raises(ContourError) as e:
         ContourStack.from_arrays([0.0, 2.0], [[circle(10)], [circle(10), circle(5, c=(8, 0))]])
     assert e.value.slice_index == 1
+
+
+def test_two_blob_surface_is_a_usable_boundary(device):
+    """The two-component mesh goes straight into Boundary (inside tests on the given device)."""
+    from warp_organs.boundary import Boundary
+
+    zs = np.linspace(-5.0, 5.0, 11)
+    polys = [[circle(np.sqrt(36.0 - z * z), 32, c=(-12.0, 0.0)),
+              circle(np.sqrt(36.0 - z * z) * 0.7, 32, c=(12.0, 3.0))] for z in zs]
+    cs = fit_contour_surface(ContourStack.from_arrays(zs, polys), method="implicit", resolution=0.6)
+    b = Boundary.from_surface(cs, device=device)
+    inside = b.contains(np.array([[-12.0, 0.0, 0.0], [12.0, 3.0, 0.0], [0.0, 0.0, 0.0], [-12.0, 0.0, 7.0]]))
+    assert np.asarray(inside).tolist() == [True, True, False, False]
+    assert b.volume == pytest.approx(cs.report.volume_mm3, rel=1e-6)
