@@ -100,9 +100,12 @@ def inter_object_kernel(
     eps: float,
     stiffness: float,
     gamma: float,
+    same_object: int,
     f: wp.array(dtype=wp.vec3),
 ):
-    """Repulsion between overlapping particles of different objects (WCA LJ or linear penalty)."""
+    """Repulsion between overlapping particles of different objects (WCA LJ or linear penalty);
+    with ``same_object`` also between overlapping particles of one object (self contact: keeps a
+    spring body from folding through itself)."""
     tid = wp.tid()
     i = wp.hash_grid_point_id(grid, tid)
     if i < 0:
@@ -118,7 +121,7 @@ def inter_object_kernel(
     query = wp.hash_grid_query(grid, xi, Ri + r_max)
     j = int(0)
     while wp.hash_grid_query_next(query, j):
-        if j != i and obj[j] != oi:
+        if j != i and (obj[j] != oi or same_object != 0):
             if (flags[j] & _ACTIVE) != wp.uint32(0):
                 d = xi - x[j]
                 r0 = Ri + radius[j]

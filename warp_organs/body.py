@@ -212,7 +212,7 @@ def _pairs_within(positions: np.ndarray, radii: np.ndarray, factor: float) -> np
 
 
 def build_springs(source, materials: Material | Sequence[Material] = Material(), groups=None, *,
-                  device: str | None = None) -> Springs:
+                  links: Sequence[tuple[int, int]] = (), device: str | None = None) -> Springs:
     """Link neighbouring particles by springs (rest length = current distance).
 
     Parameters
@@ -224,6 +224,9 @@ def build_springs(source, materials: Material | Sequence[Material] = Material(),
     groups : (n,) int, optional
         Material index per particle; -1 = no springs. Springs only link particles of the same
         group (objects are not glued together). Default: all in group 0.
+    links : sequence of (group_a, group_b)
+        Also link neighbouring particles of these two groups (e.g. a tissue attached to an
+        organ), with the softer (smaller ks) material of the two and its tolerance.
     device : str, optional
         Warp device of the CSR arrays (default: the state's device, else the default device).
 
@@ -259,9 +262,29 @@ def build_springs(source, materials: Material | Sequence[Material] = Material(),
             continue
         p = _pairs_within(pos[idx], rad[idx], 1.0 + mat.neighbor_tolerance)
         all_pairs.append(idx[p])
+    link_mat = []
+    for ga, gb in links:
+        ma, mb = materials[ga], materials[gb]
+        g_soft = ga if ma.ks <= mb.ks else gb
+        idx = np.nonzero((groups == ga) | (groups == gb))[0]
+        p = idx[_pairs_within(pos[idx], rad[idx], 1.0 + materials[g_soft].neighbor_tolerance)]
+        p = p[groups[p[:, 0]] != groups[p[:, 1]]] if len(p) else p
+        all_pairs.append(p)
+        link_mat.append((p, g_soft))
     pairs = np.concatenate(all_pairs) if all_pairs else np.zeros((0, 2), np.int64)
+    pairs = np.sort(pairs, axis=1) if len(pairs) else pairs
     pairs = pairs[np.lexsort((pairs[:, 1], pairs[:, 0]))] if len(pairs) else pairs
     g = groups[pairs[:, 0]] if len(pairs) else np.zeros(0, np.int64)
+    if link_mat and len(pairs):
+        cross = groups[pairs[:, 0]] != groups[pairs[:, 1]]
+        key = {}
+        for ga, gb in links:
+            ma, mb = materials[ga], materials[gb]
+            key[(min(ga, gb), max(ga, gb))] = ga if ma.ks <= mb.ks else gb
+        a = np.minimum(groups[pairs[:, 0]], groups[pairs[:, 1]])
+        b = np.maximum(groups[pairs[:, 0]], groups[pairs[:, 1]])
+        for (x, y), gs in key.items():
+            g = np.where(cross & (a == x) & (b == y), gs, g)
 
     def prop(fn):
         vals = np.array([fn(m) for m in materials] or [0.0], dtype=np.float64)

@@ -344,12 +344,26 @@ class Springs(_Effect):
     name: ClassVar[str] = "springs"
     objects: tuple | None = None
     """Object names (default: every object with material model "springs")."""
+    attach: tuple = ()
+    """Pairs of object names ``[["tissue", "organ"], ...]`` whose touching particles are also
+    linked (anatomical attachment), with the softer material of the two."""
 
     def __post_init__(self):
         object.__setattr__(self, "objects", _names(self.objects))
+        att = tuple(tuple(a) for a in self.attach)
+        if not all(len(a) == 2 and all(isinstance(x, str) for x in a) for a in att):
+            raise WarpOrgansError(f"springs attach must be pairs of object names, got {self.attach!r}")
+        object.__setattr__(self, "attach", att)
 
     def build(self, sim):
-        return SpringsTerm(sim, _object_indices(sim, self.objects, lambda o: o.material.model == "springs"))
+        objs = _object_indices(sim, self.objects, lambda o: o.material.model == "springs")
+        links = []
+        for a, b in self.attach:
+            ia, ib = _object_indices(sim, (a, b))
+            if sim.objects[ia].material.model != "springs" or sim.objects[ib].material.model != "springs":
+                raise WarpOrgansError(f"springs attach {a!r}-{b!r}: both objects need material model 'springs'")
+            links.append((ia, ib))
+        return SpringsTerm(sim, objs, links)
 
 
 @dataclass(frozen=True)
@@ -533,7 +547,8 @@ _IO_MODES = {"lj": 0, "collision": 1}
 
 @dataclass(frozen=True)
 class InterObject(_Effect):
-    """Contact between particles of different objects for ``r < Ri + Rj``: a repulsive-only
+    """Contact between particles of different objects (optionally also within one object) for
+    ``r < Ri + Rj``: a repulsive-only
     Lennard-Jones (``mode = "lj"``, WCA) or a linear penalty ``stiffness (r0 - r)``
     (``"collision"``), with an optional normal damping rate on approach."""
 
@@ -546,8 +561,13 @@ class InterObject(_Effect):
     """Penalty stiffness [g s^-2] (mode collision)."""
     damping: float = 0.0
     """Normal damping rate [1/s] x reduced mass, on approach only."""
+    self_contact: bool = False
+    """Also repel overlapping particles of the same object (keeps spring bodies from folding
+    through themselves under a hard push)."""
 
     def __post_init__(self):
+        if not isinstance(self.self_contact, bool):
+            raise WarpOrgansError(f"inter_object self_contact must be true/false, got {self.self_contact!r}")
         if self.mode not in _IO_MODES:
             raise WarpOrgansError(f"inter_object mode must be one of {sorted(_IO_MODES)}, got {self.mode!r}")
         _num("inter_object epsilon", self.epsilon, 0.0, strict=True)
@@ -610,15 +630,15 @@ class SpringsTerm:
 
     name = "springs"
 
-    def __init__(self, sim, object_ids):
+    def __init__(self, sim, object_ids, links=()):
         from .body import build_springs
 
         self.sim = sim
         groups = np.full(sim.state.count, -1, np.int64)
-        for k in object_ids:
+        for k in set(object_ids) | {x for ln in links for x in ln}:
             groups[sim.objects[k].indices] = k
         mats = [o.material for o in sim.objects]
-        self.springs = build_springs((sim.rest_positions, sim.radii), mats, groups, device=sim.device)
+        self.springs = build_springs((sim.rest_positions, sim.radii), mats, groups, links=links, device=sim.device)
         """The :class:`~warp_organs.body.Springs` (CSR on the device)."""
         sim.springs = self.springs
         self._row_k = None
@@ -777,7 +797,7 @@ class InterObjectTerm:
         _launch(self.sim, inter_object_kernel, state.count,
                 [grid.grid.id, state.positions, state.velocities, state.radii, state.masses, state.flags,
                  self.sim.object_ids, float(state.radius_max), _IO_MODES[c.mode], float(c.epsilon),
-                 float(c.stiffness), float(c.damping)], [forces])
+                 float(c.stiffness), float(c.damping), int(c.self_contact)], [forces])
 
     def stable_dt_bound(self, state, safety):
         rmin = state.radius_min

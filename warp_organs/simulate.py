@@ -138,6 +138,7 @@ class SimulationResult:
     object_names: tuple = ()
     output: object = None
     metrics_path: object = None
+    info: dict = field(default_factory=dict)
 
     @property
     def frames(self) -> int:
@@ -226,6 +227,8 @@ class Simulation:
         """All particles (LOCAL frame; world = local + state.origin)."""
         self.rest_positions: np.ndarray = pos
         """(N, 3) world positions at construction [mm]."""
+        self.reference_positions: np.ndarray = pos
+        """(N, 3) positions the max_displacement metric is measured from (after settling) [mm]."""
         self.radii: np.ndarray = rad
         """(N,) radii [mm]."""
         self.layers: np.ndarray = np.concatenate(layers)
@@ -330,13 +333,14 @@ class Simulation:
         dts = [d for d in dts if math.isfinite(d)]
         return min(dts) if dts else 1.0e-3
 
-    def configure(self, fps: float) -> None:
-        """Fix dt and substeps for frames of ``1/fps`` s (dt = frame time / substeps <= target)."""
+    def configure(self, fps: float, min_substeps: int = 1) -> None:
+        """Fix dt and substeps for frames of ``1/fps`` s (dt = frame time / substeps <= target,
+        at least ``min_substeps`` substeps)."""
         frame_dt = 1.0 / float(fps)
         target = self.stable_dt() if self._dt_request == "auto" else float(self._dt_request)
         if not target > 0:
             raise WarpOrgansError(f"dt must be > 0 s, got {target}")
-        self.substeps = max(1, int(math.ceil(frame_dt / target - 1e-9)))
+        self.substeps = max(1, int(min_substeps), int(math.ceil(frame_dt / target - 1e-9)))
         new_dt = frame_dt / self.substeps
         if self.steps and abs(new_dt - self.dt) > 1e-15:
             self.t_start = self.time
@@ -472,7 +476,7 @@ class Simulation:
             "time": self.time,
             "kinetic_energy": float(0.5 * np.sum(m * np.sum(v * v, axis=1))),
             "volume": float(vols.sum()),
-            "max_displacement": float(np.max(np.linalg.norm(pos - self.rest_positions, axis=1))),
+            "max_displacement": float(np.max(np.linalg.norm(pos - self.reference_positions, axis=1))),
             "broken_springs": float(self.springs.broken_count()) if self.springs is not None else 0.0,
             "escaped": float(np.count_nonzero(self.escaped(pos))),
             "max_speed": float(np.sqrt(np.max(np.sum(v * v, axis=1)))),
@@ -481,8 +485,13 @@ class Simulation:
 
     # ------------------------------------------------------------------ driver
     def run(self, duration: float, fps: float = 30.0, *, on_frame: Callable | None = None,
-            progress: Callable | None = None, check: bool = True) -> SimulationResult:
+            progress: Callable | None = None, check: bool = True, min_substeps: int = 1,
+            settle: float = 0.0) -> SimulationResult:
         """Simulate ``duration`` [s] as frames of ``1/fps`` s.
+
+        ``settle`` [s]: first let the bodies come to rest for that long with every prescribed
+        motion held at its start (simulated time runs from ``-settle`` to 0, not recorded); frame
+        0 is then the settled state and displacements are measured from it.
 
         ``on_frame(sim, frame, metrics)`` is called for frame 0 (initial state) and after every
         frame; ``progress(frame, n_frames)`` after every frame. Returns the metrics.
@@ -492,8 +501,22 @@ class Simulation:
         if not fps > 0:
             raise WarpOrgansError(f"fps must be > 0, got {fps}")
         n_frames = max(1, int(round(duration * fps)))
-        self.configure(fps)
+        self.configure(fps, min_substeps)
         t0 = _time.perf_counter()
+        if settle > 0:
+            n_settle = max(1, int(round(settle * fps)))
+            self.t_start = -n_settle * self.substeps * self.dt
+            self.clock.zero_()
+            self.steps = 0
+            for _ in range(n_settle):
+                self.step_frame()
+                if check:
+                    self.check()
+            self.t_start = 0.0
+            self.clock.zero_()
+            self.steps = 0
+            self._graph = None if self.needs_clock else self._graph
+            self.reference_positions = self.positions()
         rows = {k: [] for k in METRIC_NAMES}
         vols, tracked, cents = [], [], []
 

@@ -1,0 +1,968 @@
+"""Scene files: TOML, one-to-one with frozen configuration dataclasses; ``load_scene`` and ``Scene.run``.
+
+A scene lists its objects (where the particles come from, how they are filled, their material),
+its rigid obstacles, the effects it simulates (nothing else is built, compiled or launched), the
+time stepping and the outputs::
+
+    [scene]            name, description, seed
+    [time]             duration [s], dt [s] or "auto", substeps (minimum per frame), fps, safety, settle [s]
+    [output]           usd (path, .usdc/.usda), metrics (CSV path), iso_surface, iso_layer, iso_spacing
+    [boundary]         optional wall: object = NAME (that object's surface) | mesh = PATH | [boundary.shape]
+    [[objects]]        name, source = contours | mesh | shape | particles, contours/mesh/particles = PATH,
+                       filling = layered | lattice | shell, exclude = [NAMES], surface_tolerance [mm]
+      [objects.shape]      type = sphere | ellipsoid | box | cylinder | capsule, center, radius, radii, size, height
+      [objects.fill]       FillConfig fields (filling = layered)
+      [objects.lattice]    radius, packing = cubic | fcc (filling = lattice)
+      [objects.shell]      radius (filling = shell: one layer of particles on the surface)
+      [objects.material]   Material fields (model, density, ks, kd, neighbor_tolerance, fracture_elongation, ...)
+    [[obstacles]]      Obstacle fields; [obstacles.motion] Motion fields
+    [effects]          NAME = true | { params } | [effects.NAME] table, for NAME in springs, fracture,
+                       lennard_jones, gravity, damping, boundary, obstacles, prescribed_motion,
+                       inter_object, volume_preservation; order = force order.
+      [[effects.prescribed_motion.pins]]  Pin fields (object, min, max, layer, [..motion])
+
+Relative input paths (contours, mesh, particles) are relative to the scene file; output paths are
+relative to the current directory. ``contours = "phantom:bladder"`` uses the built-in bladder
+phantom. Any mistake (unknown key or effect, wrong type, negative dt, missing file, bad value)
+raises :class:`~warp_organs.errors.SceneError` naming the key, the file and its line, before
+anything is computed or written.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+import sys
+import tomllib
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from .body import Material
+from .effects import EFFECTS, Motion, Obstacle, Obstacles, Pin, PrescribedMotion
+from .errors import SceneError, SimulationUnstable, WarpOrgansError
+
+__all__ = ["TimeConfig", "OutputConfig", "ShapeConfig", "LatticeConfig", "ShellConfig", "ObjectConfig",
+           "BoundaryConfig", "SceneConfig", "Scene", "load_scene", "run_scene_cli", "default_scene_path",
+           "SCENES_DIR"]
+
+SCENES_DIR = Path(__file__).resolve().parent.parent / "scenes"
+"""The bundled scenes (repository checkout)."""
+
+
+def default_scene_path() -> Path:
+    """``scenes/bladder.toml``, the scene ``warp-organs run`` runs without an argument."""
+    return SCENES_DIR / "bladder.toml"
+
+
+# ============================================================================ config dataclasses
+def _positive(key, v, allow_zero=False):
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0 or (v == 0 and not allow_zero):
+        raise WarpOrgansError(f"{key} must be a {'non-negative' if allow_zero else 'positive'} number, got {v!r}")
+
+
+@dataclass(frozen=True)
+class TimeConfig:
+    """``[time]``: frames of ``1/fps`` s, each ``substeps`` (>= the given minimum) steps of dt."""
+
+    duration: float = 1.0
+    """Simulated time [s]."""
+    dt: Any = "auto"
+    """Target step [s], or "auto" (the stiffest term with the smallest mass)."""
+    substeps: int = 1
+    """Minimum substeps per frame."""
+    fps: float = 30.0
+    """Output frame rate [1/s]."""
+    safety: float = 0.1
+    """Safety factor of the auto dt."""
+    settle: float = 0.0
+    """Unrecorded time [s] before frame 0 in which the bodies come to rest, motions held."""
+
+    def __post_init__(self):
+        _positive("time.duration", self.duration)
+        _positive("time.settle", self.settle, allow_zero=True)
+        _positive("time.fps", self.fps)
+        _positive("time.safety", self.safety)
+        if not (self.dt == "auto" or (isinstance(self.dt, (int, float)) and not isinstance(self.dt, bool))):
+            raise WarpOrgansError(f"time.dt must be a number of seconds or \"auto\", got {self.dt!r}")
+        if self.dt != "auto":
+            _positive("time.dt", self.dt)
+        if not isinstance(self.substeps, int) or isinstance(self.substeps, bool) or self.substeps < 1:
+            raise WarpOrgansError(f"time.substeps must be an integer >= 1, got {self.substeps!r}")
+
+
+@dataclass(frozen=True)
+class OutputConfig:
+    """``[output]``: where results go (paths relative to the current directory)."""
+
+    usd: str | None = None
+    """USD file (.usdc binary, .usda text)."""
+    metrics: str | None = None
+    """CSV of per-frame metrics."""
+    iso_surface: bool = False
+    """Also write a smooth iso-surface of each object's skin per frame."""
+    iso_layer: str = "skin"
+    """Layer defining the smooth surface."""
+    iso_spacing: float | None = None
+    """Iso-surface grid spacing [mm] (default R_min / 2)."""
+
+    def __post_init__(self):
+        if self.usd is not None and Path(self.usd).suffix.lower() not in (".usd", ".usda", ".usdc"):
+            raise WarpOrgansError(f"output.usd must end in .usdc, .usda or .usd, got {self.usd!r}")
+        if self.iso_spacing is not None:
+            _positive("output.iso_spacing", self.iso_spacing)
+
+
+_SHAPE_TYPES = ("sphere", "ellipsoid", "box", "cylinder", "capsule")
+
+
+@dataclass(frozen=True)
+class ShapeConfig:
+    """An analytic closed surface (mm): sphere (radius), ellipsoid (radii), box (size),
+    cylinder / capsule (radius, height along z), at ``center``."""
+
+    type: str = "sphere"
+    """sphere, ellipsoid, box, cylinder or capsule."""
+    center: tuple = (0.0, 0.0, 0.0)
+    """Centre [mm]."""
+    radius: float = 10.0
+    """[mm] sphere, cylinder, capsule."""
+    radii: tuple = (10.0, 10.0, 10.0)
+    """Semi-axes [mm] of an ellipsoid."""
+    size: tuple = (20.0, 20.0, 20.0)
+    """Edge lengths [mm] of a box."""
+    height: float = 20.0
+    """Cylinder / capsule height along z [mm]."""
+    subdivisions: int = 3
+    """Icosphere subdivisions (sphere, ellipsoid)."""
+
+    def __post_init__(self):
+        if self.type not in _SHAPE_TYPES:
+            raise WarpOrgansError(f"shape.type must be one of {list(_SHAPE_TYPES)}, got {self.type!r}")
+        for k in ("radius", "height"):
+            _positive(f"shape.{k}", getattr(self, k))
+        for k in ("radii", "size", "center"):
+            v = getattr(self, k)
+            if len(v) != 3 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
+                raise WarpOrgansError(f"shape.{k} must be 3 numbers, got {v!r}")
+            if k != "center" and min(v) <= 0:
+                raise WarpOrgansError(f"shape.{k} must be > 0, got {v!r}")
+
+    def mesh(self):
+        """The closed ``trimesh.Trimesh`` [mm]."""
+        import trimesh
+
+        if self.type in ("sphere", "ellipsoid"):
+            m = trimesh.creation.icosphere(subdivisions=self.subdivisions, radius=1.0)
+            s = np.full(3, self.radius) if self.type == "sphere" else np.asarray(self.radii, float)
+            m.vertices = m.vertices * s
+        elif self.type == "box":
+            m = trimesh.creation.box(extents=np.asarray(self.size, float))
+        elif self.type == "cylinder":
+            m = trimesh.creation.cylinder(radius=self.radius, height=self.height, sections=48)
+        else:
+            m = trimesh.creation.capsule(height=max(self.height - 2 * self.radius, 1e-3), radius=self.radius,
+                                         count=[32, 16])
+        m.vertices = m.vertices + np.asarray(self.center, float)
+        return m
+
+
+@dataclass(frozen=True)
+class LatticeConfig:
+    """``filling = "lattice"``: particles of one radius on a lattice (nearest spacing 2R) whose
+    spheres lie inside the surface (fast; no relaxation)."""
+
+    radius: float = 2.0
+    """Particle radius [mm]."""
+    packing: str = "cubic"
+    """cubic (6 neighbours) or fcc (12, densest)."""
+
+    def __post_init__(self):
+        _positive("lattice.radius", self.radius)
+        if self.packing not in ("cubic", "fcc"):
+            raise WarpOrgansError(f"lattice.packing must be 'cubic' or 'fcc', got {self.packing!r}")
+
+
+@dataclass(frozen=True)
+class ShellConfig:
+    """``filling = "shell"``: one layer of particles just inside the surface (a body-surface
+    shell), spaced about 2R apart."""
+
+    radius: float = 2.0
+    """Particle radius [mm]."""
+
+    def __post_init__(self):
+        _positive("shell.radius", self.radius)
+
+
+_SOURCES = ("contours", "mesh", "shape", "particles")
+_FILLINGS = ("layered", "lattice", "shell")
+
+
+def _fill_config_default():
+    from .fill import FillConfig
+
+    return FillConfig()
+
+
+@dataclass(frozen=True)
+class ObjectConfig:
+    """``[[objects]]``: one body."""
+
+    name: str = "object"
+    """Prim / metric name."""
+    source: str = "shape"
+    """contours, mesh, shape or particles (a saved ParticleBody / particle NPZ)."""
+    contours: str | None = None
+    """Contour file (.json/.npz/RTSTRUCT) or "phantom:bladder"."""
+    roi: str | None = None
+    """RTSTRUCT ROI name."""
+    mesh: str | None = None
+    """Closed mesh file (STL/OBJ/PLY)."""
+    particles: str | None = None
+    """NPZ with positions (N,3) [mm], radii (N,) and optionally layers, layer_names."""
+    shape: ShapeConfig | None = None
+    """Analytic shape (source = shape)."""
+    filling: str = "lattice"
+    """layered (the paper's fill), lattice or shell."""
+    fill: Any = field(default_factory=_fill_config_default)
+    """FillConfig of the layered filling."""
+    lattice: LatticeConfig = field(default_factory=LatticeConfig)
+    """Lattice filling."""
+    shell: ShellConfig = field(default_factory=ShellConfig)
+    """Shell filling."""
+    material: Material = field(default_factory=Material)
+    """Mechanics."""
+    exclude: tuple = ()
+    """Names of objects whose inside (surface grown by this object's particle radius) this one
+    leaves empty (e.g. tissue around an organ)."""
+    surface_tolerance: float = 0.5
+    """Chordal tolerance [mm] of the tessellated contour surface."""
+
+    def __post_init__(self):
+        if not isinstance(self.name, str) or not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", self.name):
+            raise WarpOrgansError(f"objects.name must be an identifier (letters, digits, _), got {self.name!r}")
+        if self.source not in _SOURCES:
+            raise WarpOrgansError(f"objects.source must be one of {list(_SOURCES)}, got {self.source!r}")
+        if self.filling not in _FILLINGS:
+            raise WarpOrgansError(f"objects.filling must be one of {list(_FILLINGS)}, got {self.filling!r}")
+        need = {"contours": "contours", "mesh": "mesh", "particles": "particles", "shape": "shape"}[self.source]
+        if getattr(self, need) is None:
+            raise WarpOrgansError(f"objects.{need} is required for source = {self.source!r}")
+        _positive("objects.surface_tolerance", self.surface_tolerance)
+        object.__setattr__(self, "exclude", tuple(self.exclude))
+
+
+@dataclass(frozen=True)
+class BoundaryConfig:
+    """``[boundary]``: the wall of the ``boundary`` effect (one of object, mesh, shape)."""
+
+    object: str | None = None
+    """Use this object's surface."""
+    mesh: str | None = None
+    """Closed mesh file."""
+    shape: ShapeConfig | None = None
+    """Analytic shape."""
+
+    def __post_init__(self):
+        if sum(x is not None for x in (self.object, self.mesh, self.shape)) != 1:
+            raise WarpOrgansError("boundary needs exactly one of object, mesh, shape")
+
+
+@dataclass(frozen=True)
+class SceneConfig:
+    """A whole scene file."""
+
+    name: str = "scene"
+    """Scene name."""
+    description: str = ""
+    """Free text."""
+    seed: int = 0
+    """Seed of every random choice (fills)."""
+    objects: tuple = ()
+    """ObjectConfig tuple."""
+    obstacles: tuple = ()
+    """Obstacle tuple."""
+    effects: tuple = ()
+    """Effect configurations, in force order."""
+    time: TimeConfig = field(default_factory=TimeConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+    boundary: BoundaryConfig | None = None
+
+    def __post_init__(self):
+        if not self.objects:
+            raise WarpOrgansError("objects: a scene needs at least one [[objects]] table")
+        names = [o.name for o in self.objects]
+        if len(set(names)) != len(names):
+            raise WarpOrgansError(f"objects.name: names must be unique, got {names}")
+
+    @property
+    def effect_names(self) -> tuple:
+        return tuple(e.name for e in self.effects)
+
+
+# ============================================================================ TOML -> dataclasses
+class _Ctx:
+    def __init__(self, path: str, text: str):
+        self.path = path
+        self.text = text
+        self.lines = text.splitlines()
+
+    def line_of(self, keypath: list) -> int | None:
+        """1-based line of ``keypath`` (e.g. ["objects", 0, "material", "ks"]) in the text, best effort."""
+        names = [k for k in keypath if isinstance(k, str)]
+        if not names:
+            return None
+        leaf = names[-1]
+        table = names[:-1]
+        # header lines
+        headers = []
+        for i, ln in enumerate(self.lines):
+            m = re.match(r"^\s*\[\[?\s*([^\]]+?)\s*\]\]?", ln)
+            if m:
+                headers.append((i, m.group(1).replace(" ", "")))
+        # nth array-of-tables occurrence for indices
+        start = 0
+        prefix = ""
+        idx_iter = [k for k in keypath[:-1]]
+        for j, k in enumerate(idx_iter):
+            if isinstance(k, str):
+                prefix = k if not prefix else prefix + "." + k
+            else:
+                occ = [i for i, h in headers if h == prefix]
+                if k < len(occ):
+                    start = occ[k]
+        pat_leaf = re.compile(r"(^|[\s{,.])" + re.escape(leaf) + r"\s*=")
+        tname = ".".join(table)
+        cands = [i for i, h in headers if h == tname and i >= start] if tname else []
+        ends = [i for i, _ in headers]
+        for h in cands[:1]:
+            nxt = min([e for e in ends if e > h] + [len(self.lines)])
+            for i in range(h + 1, nxt):
+                if pat_leaf.search(self.lines[i]):
+                    return i + 1
+            return h + 1
+        # inline / dotted: search after start
+        for i in range(start, len(self.lines)):
+            if pat_leaf.search(self.lines[i]):
+                return i + 1
+        for i, h in headers:
+            if h == ".".join(names) and i >= start:
+                return i + 1
+        return None
+
+    def error(self, keypath: list, msg: str) -> SceneError:
+        key = _fmt_key(keypath)
+        line = self.line_of(keypath)
+        where = f"{self.path}" + (f", line {line}" if line else "")
+        err = SceneError(f"{where}: {key}: {msg}")
+        err.key = key
+        err.file = self.path
+        err.line = line
+        return err
+
+
+def _fmt_key(keypath) -> str:
+    out = ""
+    for k in keypath:
+        out += f"[{k}]" if isinstance(k, int) else ("." + k if out else k)
+    return out or "(scene)"
+
+
+def _hints(cls):
+    mod = sys.modules[cls.__module__]
+    ns = dict(vars(mod))
+    ns.update({"Any": Any})
+    return typing.get_type_hints(cls, globalns=ns)
+
+
+def _check_type(ctx, keypath, val, tp):
+    """Convert / check a TOML value against an annotation; returns the converted value."""
+    origin = typing.get_origin(tp)
+    args = typing.get_args(tp)
+    if tp is Any:
+        return _tuplify(val)
+    if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
+        non_none = [a for a in args if a is not type(None)]
+        errs = []
+        for a in non_none:
+            try:
+                return _check_type(ctx, keypath, val, a)
+            except SceneError as e:
+                errs.append(e)
+        raise errs[0]
+    if dataclasses.is_dataclass(tp):
+        if not isinstance(val, dict):
+            raise ctx.error(keypath, f"must be a table, got {type(val).__name__} {val!r}")
+        return _build(ctx, tp, val, keypath)
+    if tp is bool:
+        if not isinstance(val, bool):
+            raise ctx.error(keypath, f"must be true or false, got {val!r}")
+        return val
+    if tp is int:
+        if isinstance(val, bool) or not isinstance(val, int):
+            raise ctx.error(keypath, f"must be an integer, got {type(val).__name__} {val!r}")
+        return val
+    if tp is float:
+        if isinstance(val, bool) or not isinstance(val, (int, float)):
+            raise ctx.error(keypath, f"must be a number, got {type(val).__name__} {val!r}")
+        return float(val)
+    if tp is str:
+        if not isinstance(val, str):
+            raise ctx.error(keypath, f"must be a string, got {type(val).__name__} {val!r}")
+        return val
+    if tp is tuple or origin is tuple:
+        if not isinstance(val, list):
+            raise ctx.error(keypath, f"must be an array, got {type(val).__name__} {val!r}")
+        return _tuplify(val)
+    return val
+
+
+def _tuplify(v):
+    if isinstance(v, list):
+        return tuple(_tuplify(x) for x in v)
+    return v
+
+
+_SPECIAL: dict = {}
+
+
+def _build(ctx, cls, table: dict, keypath: list):
+    """Build dataclass ``cls`` from a TOML table: every key must be a field of the right type."""
+    hints = _hints(cls)
+    names = [f.name for f in dataclasses.fields(cls) if f.init]
+    kwargs = {}
+    for k, v in table.items():
+        kp = keypath + [k]
+        if k not in names:
+            raise ctx.error(kp, f"unknown key {k!r} (known: {', '.join(names)})")
+        special = _SPECIAL.get((cls.__name__, k))
+        kwargs[k] = special(ctx, kp, v) if special else _check_type(ctx, kp, v, hints[k])
+    try:
+        return cls(**kwargs)
+    except WarpOrgansError as e:
+        raise _rewrap(ctx, keypath, table, e) from None
+    except TypeError as e:
+        raise ctx.error(keypath, str(e)) from None
+
+
+def _rewrap(ctx, keypath, table, e):
+    msg = str(e)
+    # point at the key the message names, when it is one of the table's keys
+    for k in table:
+        if re.search(r"\b" + re.escape(k) + r"\b", msg):
+            return ctx.error(keypath + [k], msg)
+    return ctx.error(keypath, msg)
+
+
+def _fill_special(ctx, kp, v):
+    from .fill import FillConfig, Layer
+
+    if not isinstance(v, dict):
+        raise ctx.error(kp, f"must be a table, got {v!r}")
+    v = dict(v)
+    if "layers" in v:
+        if not isinstance(v["layers"], list):
+            raise ctx.error(kp + ["layers"], "must be an array of tables {name, radius, repulsion_intensity}")
+        v["layers"] = [_build(ctx, Layer, t, kp + ["layers", i]) if isinstance(t, dict) else t
+                       for i, t in enumerate(v["layers"])]
+        if not all(isinstance(t, Layer) for t in v["layers"]):
+            raise ctx.error(kp + ["layers"], "must be an array of tables {name, radius, repulsion_intensity}")
+        layers = tuple(v.pop("layers"))
+        cfg = _build(ctx, FillConfig, v, kp)
+        try:
+            return cfg.replace(layers=layers)
+        except WarpOrgansError as e:
+            raise ctx.error(kp + ["layers"], str(e)) from None
+    return _build(ctx, FillConfig, v, kp)
+
+
+def _pins_special(ctx, kp, v):
+    if not isinstance(v, list):
+        raise ctx.error(kp, "must be an array of tables [[effects.prescribed_motion.pins]]")
+    return tuple(_check_type(ctx, kp + [i], t, Pin) for i, t in enumerate(v))
+
+
+_SPECIAL[("ObjectConfig", "fill")] = _fill_special
+_SPECIAL[("PrescribedMotion", "pins")] = _pins_special
+
+
+def _parse(ctx: _Ctx, data: dict, base_dir: Path) -> SceneConfig:
+    top_known = ("scene", "time", "output", "boundary", "objects", "obstacles", "effects")
+    for k in data:
+        if k not in top_known:
+            raise ctx.error([k], f"unknown table {k!r} (known: {', '.join(top_known)})")
+    scene = data.get("scene", {})
+    if not isinstance(scene, dict):
+        raise ctx.error(["scene"], "must be a table")
+    for k in scene:
+        if k not in ("name", "description", "seed"):
+            raise ctx.error(["scene", k], f"unknown key {k!r} (known: name, description, seed)")
+    name = _check_type(ctx, ["scene", "name"], scene.get("name", Path(ctx.path).stem), str)
+    desc = _check_type(ctx, ["scene", "description"], scene.get("description", ""), str)
+    seed = _check_type(ctx, ["scene", "seed"], scene.get("seed", 0), int)
+    time_cfg = _check_type(ctx, ["time"], data.get("time", {}), TimeConfig)
+    out_cfg = _check_type(ctx, ["output"], data.get("output", {}), OutputConfig)
+    objs_raw = data.get("objects", [])
+    if not isinstance(objs_raw, list) or not objs_raw:
+        raise ctx.error(["objects"], "a scene needs at least one [[objects]] table")
+    objects = tuple(_check_type(ctx, ["objects", i], t, ObjectConfig) for i, t in enumerate(objs_raw))
+    obs_raw = data.get("obstacles", [])
+    if not isinstance(obs_raw, list):
+        raise ctx.error(["obstacles"], "must be an array of tables [[obstacles]]")
+    obstacles = tuple(_check_type(ctx, ["obstacles", i], t, Obstacle) for i, t in enumerate(obs_raw))
+    bnd = data.get("boundary")
+    boundary = _check_type(ctx, ["boundary"], bnd, BoundaryConfig) if bnd is not None else None
+
+    eff_raw = data.get("effects", {})
+    if not isinstance(eff_raw, dict):
+        raise ctx.error(["effects"], "must be a table of NAME = true | { params }")
+    effects = []
+    for k, v in eff_raw.items():
+        if k not in EFFECTS:
+            raise ctx.error(["effects", k], f"unknown effect {k!r} (known: {', '.join(EFFECTS)})")
+        if v is False:
+            continue
+        if v is True:
+            v = {}
+        if not isinstance(v, dict):
+            raise ctx.error(["effects", k], f"must be true or a table of parameters, got {v!r}")
+        if k == "obstacles":
+            if v:
+                raise ctx.error(["effects", k, next(iter(v))], "obstacles take no parameters here; "
+                                "define them as [[obstacles]] tables")
+            effects.append(Obstacles(obstacles))
+            continue
+        effects.append(_build(ctx, EFFECTS[k], v, ["effects", k]))
+    names = [e.name for e in effects]
+
+    # cross checks (keys named)
+    obj_names = [o.name for o in objects]
+    for i, o in enumerate(objects):
+        for j, ex in enumerate(o.exclude):
+            if ex not in obj_names or ex == o.name:
+                raise ctx.error(["objects", i, "exclude"], f"{ex!r} is not another object ({obj_names})")
+        for key in ("contours", "mesh", "particles"):
+            p = getattr(o, key)
+            if p is not None and getattr(o, "source") == key:
+                if key == "contours" and p.startswith("phantom:"):
+                    if p != "phantom:bladder":
+                        raise ctx.error(["objects", i, key], f"unknown phantom {p!r} (known: phantom:bladder)")
+                    continue
+                full = (base_dir / p) if not Path(p).is_absolute() else Path(p)
+                if not full.is_file():
+                    raise ctx.error(["objects", i, key], f"file {str(full)!r} not found")
+        if o.source == "particles" and o.filling != "lattice" and "filling" in objs_raw[i]:
+            raise ctx.error(["objects", i, "filling"], "source = particles takes no filling")
+    for i, ob in enumerate(obstacles):
+        if ob.shape == "mesh":
+            full = (base_dir / ob.mesh) if not Path(ob.mesh).is_absolute() else Path(ob.mesh)
+            if not full.is_file():
+                raise ctx.error(["obstacles", i, "mesh"], f"file {str(full)!r} not found")
+        if ob.motion.kind != 0 and "prescribed_motion" not in names:
+            raise ctx.error(["obstacles", i, "motion"], "this obstacle moves: enable effects.prescribed_motion")
+    if obstacles and "obstacles" not in names:
+        raise ctx.error(["obstacles"], "obstacles are defined but effects.obstacles is not enabled")
+    if "boundary" in names and boundary is None:
+        raise ctx.error(["effects", "boundary"], "the boundary effect needs a [boundary] table")
+    if boundary is not None:
+        if boundary.object is not None and boundary.object not in obj_names:
+            raise ctx.error(["boundary", "object"], f"{boundary.object!r} is not an object ({obj_names})")
+        if boundary.mesh is not None:
+            full = (base_dir / boundary.mesh) if not Path(boundary.mesh).is_absolute() else Path(boundary.mesh)
+            if not full.is_file():
+                raise ctx.error(["boundary", "mesh"], f"file {str(full)!r} not found")
+    if "fracture" in names and "springs" not in names:
+        raise ctx.error(["effects", "fracture"], "fracture needs the springs effect")
+    for e in effects:
+        objs = getattr(e, "objects", None)
+        if objs:
+            for nm in objs:
+                if nm not in obj_names:
+                    raise ctx.error(["effects", e.name, "objects"], f"{nm!r} is not an object ({obj_names})")
+        for j, p in enumerate(getattr(e, "pins", ())):
+            if p.object not in obj_names:
+                raise ctx.error(["effects", e.name, "pins", j, "object"], f"{p.object!r} is not an object")
+    try:
+        return SceneConfig(name=name, description=desc, seed=seed, objects=objects, obstacles=obstacles,
+                           effects=tuple(effects), time=time_cfg, output=out_cfg, boundary=boundary)
+    except WarpOrgansError as e:
+        raise ctx.error(["objects"], str(e)) from None
+
+
+def _set_override(ctx, data: dict, key: str, value) -> None:
+    parts: list = []
+    for p in key.split("."):
+        parts.append(int(p) if p.isdigit() else p)
+    cur = data
+    for j, p in enumerate(parts[:-1]):
+        nxt = parts[j + 1]
+        if isinstance(p, int):
+            if not isinstance(cur, list) or p >= len(cur):
+                raise SceneError(f"override {key!r}: {_fmt_key(parts[:j + 1])} does not exist")
+            cur = cur[p]
+        else:
+            if not isinstance(cur, dict):
+                raise SceneError(f"override {key!r}: {_fmt_key(parts[:j])} is not a table")
+            if p not in cur:
+                cur[p] = [] if isinstance(nxt, int) else {}
+            cur = cur[p]
+    last = parts[-1]
+    if isinstance(last, int):
+        if not isinstance(cur, list) or last >= len(cur):
+            raise SceneError(f"override {key!r}: index {last} does not exist")
+        cur[last] = value
+    else:
+        if not isinstance(cur, dict):
+            raise SceneError(f"override {key!r}: {_fmt_key(parts[:-1])} is not a table")
+        cur[last] = value
+
+
+def load_scene(path, overrides: dict | None = None) -> "Scene":
+    """Read and validate a scene file.
+
+    Parameters
+    ----------
+    path : str or Path
+        The TOML scene file.
+    overrides : dict, optional
+        Dotted keys -> values applied before validation, e.g. ``{"time.duration": 0.5,
+        "objects.0.material.ks": 80.0}`` (array items by index).
+
+    Raises
+    ------
+    SceneError
+        Naming the key, the file and the line: unknown key/effect, wrong type, bad value, missing file.
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise SceneError(f"{p}: no such scene file")
+    text = p.read_text(encoding="utf-8")
+    ctx = _Ctx(str(p), text)
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise SceneError(f"{p}: not valid TOML: {e}") from None
+    for k, v in (overrides or {}).items():
+        _set_override(ctx, data, str(k), v)
+    cfg = _parse(ctx, data, p.resolve().parent)
+    return Scene(cfg, p.resolve().parent, str(p))
+
+
+# ============================================================================ building a scene
+def _lattice_points(bounds, R, packing):
+    lo, hi = bounds
+    if packing == "cubic":
+        a = 2.0 * R
+        axes = [np.arange(lo[k], hi[k] + a, a) for k in range(3)]
+        return np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    a = 2.0 * R * math.sqrt(2.0)
+    axes = [np.arange(lo[k] - a, hi[k] + a, a) for k in range(3)]
+    base = np.stack(np.meshgrid(*axes, indexing="ij"), -1).reshape(-1, 3)
+    off = np.array([[0, 0, 0], [0, 0.5, 0.5], [0.5, 0, 0.5], [0.5, 0.5, 0]]) * a
+    return (base[:, None, :] + off[None]).reshape(-1, 3)
+
+
+def _signed_distance(mesh, pts, device):
+    from .boundary import Boundary
+
+    return Boundary.from_mesh(mesh, device=device).signed_distance(pts)
+
+
+class Scene:
+    """A validated scene (:func:`load_scene`); :meth:`run` builds and simulates it."""
+
+    def __init__(self, config: SceneConfig, base_dir: Path, path: str = "<scene>"):
+        self.config: SceneConfig = config
+        """The frozen configuration."""
+        self.base_dir = Path(base_dir)
+        self.path = path
+        self.info: dict = {}
+        """Build notes (particle counts, removed overlaps, timings)."""
+
+    def _file(self, p) -> Path:
+        q = Path(p)
+        return q if q.is_absolute() else self.base_dir / q
+
+    # ------------------------------------------------------------------ objects
+    def _surface(self, o: ObjectConfig, device):
+        """Closed trimesh of an object's source (None for particle files)."""
+        import trimesh
+
+        if o.source == "shape":
+            return o.shape.mesh()
+        if o.source == "mesh":
+            m = trimesh.load(self._file(o.mesh), force="mesh")
+            return m
+        if o.source == "contours":
+            from .surface import fit_surface
+
+            if o.contours == "phantom:bladder":
+                from .phantoms import bladder_contours
+
+                stack = bladder_contours()
+            else:
+                from .contours import read_contours
+
+                stack = read_contours(self._file(o.contours), roi=o.roi)
+            return fit_surface(stack).tessellate(chordal_tolerance_mm=o.surface_tolerance)
+        return None
+
+    def build_objects(self, device):
+        """SimObjects of the scene (filled), plus the surfaces by name."""
+        from .simulate import SimObject
+
+        cfg = self.config
+        surfaces = {o.name: self._surface(o, device) for o in cfg.objects}
+        objs = []
+        for i, o in enumerate(cfg.objects):
+            surf = surfaces[o.name]
+            if o.source == "particles":
+                d = np.load(self._file(o.particles), allow_pickle=False)
+                if "positions" not in d or "radii" not in d:
+                    raise SceneError(f"{self.path}: objects[{i}].particles: NPZ needs 'positions' and 'radii'")
+                pos = np.asarray(d["positions"], float)
+                rad = np.asarray(d["radii"], float)
+                lay = np.asarray(d["layers"], np.int32) if "layers" in d else np.zeros(len(pos), np.int32)
+                names = tuple(str(x) for x in d["layer_names"]) if "layer_names" in d else ("nucleus",)
+            elif o.filling == "layered":
+                from dataclasses import replace
+
+                from .boundary import Boundary
+                from .fill import fill
+
+                b = Boundary.from_mesh(surf, device=device)
+                body = fill(b, replace(o.fill, seed=cfg.seed) if o.fill.seed == 0 else o.fill, device=device)
+                pos, rad, lay, names = body.positions, body.radii, body.layers, tuple(body.layer_names)
+            elif o.filling == "lattice":
+                R = o.lattice.radius
+                b = np.asarray(surf.bounds)
+                pts = _lattice_points((b[0] + R, b[1] - R), R, o.lattice.packing)
+                sd = _signed_distance(surf, pts, device)
+                pos = pts[sd <= -R]
+                rad = np.full(len(pos), R)
+                lay = np.zeros(len(pos), np.int32)
+                names = ("nucleus",)
+            else:  # shell
+                import trimesh
+
+                R = o.shell.radius
+                import logging
+
+                n = int(math.ceil(surf.area / (2 * math.sqrt(3) * R * R)))
+                lg = logging.getLogger("trimesh")
+                level = lg.level
+                lg.setLevel(logging.ERROR)
+                try:  # Poisson-disk: no two centres closer than 1.8 R
+                    pts, fid = trimesh.sample.sample_surface_even(surf, 4 * n, radius=1.8 * R, seed=cfg.seed)
+                finally:
+                    lg.setLevel(level)
+                pos = np.asarray(pts) - 1.05 * R * surf.face_normals[fid]
+                rad = np.full(len(pos), R)
+                lay = np.zeros(len(pos), np.int32)
+                names = ("skin",)
+            if len(pos) == 0:
+                raise SceneError(f"{self.path}: objects[{i}] ({o.name!r}) has no particles; "
+                                 "use a smaller radius")
+            objs.append([o, pos, rad, lay, names, surf])
+        # exclusions: leave the inside of other objects empty
+        for entry in objs:
+            o, pos, rad, lay, names, surf = entry
+            keep = np.ones(len(pos), bool)
+            for ex in o.exclude:
+                s2 = surfaces[ex]
+                if s2 is None:
+                    ee = [e for e in objs if e[0].name == ex][0]
+                    from scipy.spatial import cKDTree
+
+                    d, _ = cKDTree(ee[1]).query(pos)
+                    keep &= d > rad + ee[2].max()
+                else:
+                    keep &= _signed_distance(s2, pos, device) > rad
+            entry[1:4] = [pos[keep], rad[keep], lay[keep]]
+        # no particle may start inside an obstacle
+        removed = 0
+        for entry in objs:
+            pos, rad = entry[1], entry[2]
+            keep = np.ones(len(pos), bool)
+            for ob in cfg.obstacles:
+                keep &= _obstacle_sd(ob, pos, self) > rad
+            removed += int((~keep).sum())
+            entry[1:4] = [pos[keep], rad[keep], entry[3][keep]]
+        self.info["removed_overlapping_obstacles"] = removed
+        out = []
+        for o, pos, rad, lay, names, surf in objs:
+            if len(pos) == 0:
+                raise SceneError(f"{self.path}: object {o.name!r} has no particles left after exclusions")
+            out.append(SimObject(o.name, pos, rad, o.material, lay, names, surf))
+        self.info["particles"] = {o.name: len(o.positions) for o in out}
+        return out, surfaces
+
+    def build(self, device=None):
+        """The :class:`~warp_organs.simulate.Simulation` of this scene."""
+        import dataclasses as dc
+
+        from ._util import default_device
+        from .boundary import Boundary
+        from .simulate import Simulation
+
+        device = default_device(device)
+        cfg = self.config
+        objs, surfaces = self.build_objects(device)
+        boundary = None
+        if cfg.boundary is not None:
+            bc = cfg.boundary
+            if bc.object is not None:
+                surf = surfaces[bc.object]
+                if surf is None:
+                    raise SceneError(f"{self.path}: boundary.object {bc.object!r} has no surface (particles source)")
+            elif bc.mesh is not None:
+                import trimesh
+
+                surf = trimesh.load(self._file(bc.mesh), force="mesh")
+            else:
+                surf = bc.shape.mesh()
+            boundary = Boundary.from_mesh(surf, device=device)
+        effects = []
+        for e in cfg.effects:
+            if e.name == "obstacles":
+                obs = tuple(dc.replace(ob, mesh=str(self._file(ob.mesh))) if ob.shape == "mesh" else ob
+                            for ob in e.obstacles)
+                e = Obstacles(obs)
+            effects.append(e)
+        try:
+            sim = Simulation(objs, effects, boundary=boundary, device=device, dt=cfg.time.dt, safety=cfg.time.safety)
+        except SceneError:
+            raise
+        except WarpOrgansError as e:
+            if isinstance(e, SimulationUnstable):
+                raise
+            raise SceneError(f"{self.path}: {e}") from None
+        sim._min_substeps = cfg.time.substeps
+        return sim
+
+    # ------------------------------------------------------------------ running
+    def run(self, out=None, device=None, progress: Callable | None = None, *, metrics=None):
+        """Build and simulate the scene; write the USD (``out`` or ``output.usd``) and the metrics CSV.
+
+        Returns a :class:`~warp_organs.simulate.SimulationResult`. On
+        :class:`~warp_organs.errors.SimulationUnstable` the frames simulated so far are still
+        written, then the error propagates.
+        """
+        import time as _t
+
+        from .usd import UsdRecorder
+
+        cfg = self.config
+        t0 = _t.perf_counter()
+        sim = self.build(device)
+        self.info["build_seconds"] = _t.perf_counter() - t0
+        usd_path = out if out is not None else cfg.output.usd
+        csv_path = metrics if metrics is not None else cfg.output.metrics
+        rec = None
+        if usd_path is not None:
+            rec = UsdRecorder(sim, usd_path, cfg.time.fps, iso=cfg.output.iso_surface, iso_layer=cfg.output.iso_layer,
+                              iso_spacing=cfg.output.iso_spacing)
+        frames = []
+
+        def on_frame(s, f, m):
+            if rec is not None:
+                rec(s, f, m)
+            frames.append(f)
+
+        try:
+            res = sim.run(cfg.time.duration, cfg.time.fps, on_frame=on_frame, progress=progress,
+                          min_substeps=cfg.time.substeps, settle=cfg.time.settle)
+        except SimulationUnstable:
+            if rec is not None and frames:
+                rec.save()
+            raise
+        if rec is not None:
+            res.output = rec.save()
+        if csv_path is not None:
+            res.write_csv(csv_path)
+            res.metrics_path = Path(csv_path)
+        res.info = dict(self.info)
+        self.simulation = sim
+        return res
+
+
+def _obstacle_sd(ob: Obstacle, x, scene) -> np.ndarray:
+    """Signed distance [mm] of points to an obstacle at rest (host, float64)."""
+    R = ob.rotation_matrix()
+    pl = (np.asarray(x, float) - np.asarray(ob.position)) @ R
+    if ob.shape == "sphere":
+        return np.linalg.norm(pl, axis=1) - ob.radius
+    if ob.shape == "capsule":
+        q = np.c_[np.zeros((len(pl), 2)), np.clip(pl[:, 2], -ob.half_length, ob.half_length)]
+        return np.linalg.norm(pl - q, axis=1) - ob.radius
+    if ob.shape == "box":
+        q = np.abs(pl) - np.asarray(ob.half_extents)
+        return np.linalg.norm(np.maximum(q, 0), axis=1) + np.minimum(q.max(1), 0)
+    if ob.shape == "plane":
+        return pl[:, 2]
+    import trimesh
+
+    m = trimesh.load(scene._file(ob.mesh), force="mesh")
+    return -trimesh.proximity.signed_distance(m, pl)
+
+
+# ============================================================================ CLI entry
+def _parse_set(item: str):
+    if "=" not in item:
+        raise SceneError(f"--set {item!r}: expected KEY=VALUE (e.g. time.duration=0.5)")
+    k, v = item.split("=", 1)
+    k = k.strip()
+    try:
+        val = tomllib.loads(f"v = {v.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        val = v.strip()
+    return k, val
+
+
+def run_scene_cli(scene_path_or_None, out=None, device=None, seed=None, sets=(), quiet=False) -> int:
+    """``warp-organs run [SCENE] [--out FILE] [--device D] [--seed S] [--set KEY=VALUE ...] [--quiet]``.
+
+    Runs ``scenes/bladder.toml`` when no scene is given. Prints a one-line summary per run (and a
+    progress line per 10% unless quiet). Returns 0 on success, 2 on a bad scene or an unstable
+    simulation (message on stderr, no traceback; frames already simulated are written).
+    """
+    import time as _t
+
+    path = Path(scene_path_or_None) if scene_path_or_None else default_scene_path()
+    try:
+        overrides = dict(_parse_set(s) for s in (sets or ()))
+        if seed is not None:
+            overrides["scene.seed"] = int(seed)
+        scene = load_scene(path, overrides)
+        last = [-1]
+
+        def progress(f, n):
+            if quiet:
+                return
+            pct = int(100 * f / n)
+            if pct // 10 != last[0] // 10 or f == n:
+                last[0] = pct
+                print(f"  frame {f}/{n} ({pct}%)", file=sys.stderr, flush=True)
+
+        t0 = _t.perf_counter()
+        res = scene.run(out=out, device=device, progress=progress)
+        dt = _t.perf_counter() - t0
+        if not quiet:
+            m = res.metrics
+            print(f"{scene.config.name}: {res.frames} frames, {res.steps} steps of {res.dt:.3g} s, "
+                  f"{sum(scene.info['particles'].values())} particles, "
+                  f"volume change {m['volume'][-1] / m['volume'][0] - 1:+.2%}, broken springs "
+                  f"{int(m['broken_springs'][-1])}, escaped {int(m['escaped'][-1])}, {dt:.1f} s"
+                  + (f" -> {res.output}" if res.output else ""))
+        return 0
+    except SimulationUnstable as e:
+        print(f"warp-organs run: unstable: {e}", file=sys.stderr)
+        return 2
+    except WarpOrgansError as e:
+        print(f"warp-organs run: {e}", file=sys.stderr)
+        return 2
