@@ -86,7 +86,7 @@ TORUS_R, TORUS_r = 20.0, 6.0
 
 
 def torus_slices():
-    zs = np.linspace(-5.5, 5.5, 23)
+    zs = np.linspace(-5.8, 5.8, 23)  # end slices near the poles of the tube (r = 6)
     w = np.sqrt(TORUS_r ** 2 - zs ** 2)
     return zs, [(circle(TORUS_R + wi, 64), circle(TORUS_R - wi, 40)) for wi in w]
 
