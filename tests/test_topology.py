@@ -175,3 +175,13 @@ def test_classification_invariant_under_start_point_and_orientation(shift, rever
         assert sorted(zip(a.depth, np.round(a.area, 9))) == sorted(zip(b.depth, np.round(b.area, 9)))
     assert (t0.n_branches, t0.n_holes, t0.n_splits, t0.n_merges) == (2, 1, 0, 0)
     assert (t1.n_branches, t1.n_holes, t1.n_splits, t1.n_merges) == (2, 1, 0, 0)
+
+
+def test_needs_topology_detects_several_contours_and_keyholes():
+    from warp_organs.topology import needs_topology
+
+    zs = [0.0, 2.0]
+    assert not needs_topology(ContourStack.from_arrays(zs, [circle(5.0), circle(4.0)]))
+    assert needs_topology(ContourStack.from_arrays(zs, [[circle(5.0)], [circle(5.0, c=(20, 0)), circle(5.0)]]))
+    key = keyhole(circle(10.0, 32), circle(5.0, 24))
+    assert needs_topology(ContourStack.from_arrays(zs, [circle(10.0), key], allow_touching=True))

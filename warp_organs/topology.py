@@ -40,6 +40,7 @@ __all__ = [
     "signed_area",
     "points_in_polygon",
     "even_odd_inside",
+    "needs_topology",
 ]
 
 KEYHOLE_TOL_MM = 1e-3
@@ -296,6 +297,23 @@ def split_keyholes(polygon: np.ndarray, *, tol_mm: float = KEYHOLE_TOL_MM,
                 f"(a hole outside its outer contour, or a figure-eight crossing itself at a point); "
                 f"redraw the contour on that slice", slice_index=slice_index, z=z)
     return kept
+
+
+def needs_topology(stack, *, tol_mm: float = KEYHOLE_TOL_MM) -> bool:
+    """True when a stack is not one simple contour per slice (several contours, or a keyhole).
+
+    A cheap test for dispatching: ``fit_surface`` handles the False case itself and hands the
+    True case to :func:`warp_organs.branching.fit_contour_surface`.
+    """
+    from scipy.spatial import cKDTree
+
+    for s in stack.slices:
+        if len(s.polygons) != 1:
+            return True
+        p = _dedupe(np.asarray(s.polygons[0], dtype=np.float64), tol_mm)
+        if len(p) >= 4 and len(cKDTree(p).query_pairs(tol_mm)) > 0:
+            return True
+    return False
 
 
 def _where(slice_index, z) -> str:
