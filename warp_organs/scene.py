@@ -338,6 +338,13 @@ class _Ctx:
                     start = occ[k]
         pat_leaf = re.compile(r"(^|[\s{,.])" + re.escape(leaf) + r"\s*=")
         tname = ".".join(table)
+        for i, h in headers:
+            if h == ".".join(names) and i >= start:
+                found = i + 1
+                # a leaf = ... line in the parent table takes precedence
+                break
+        else:
+            found = None
         cands = [i for i, h in headers if h == tname and i >= start] if tname else []
         ends = [i for i, _ in headers]
         for h in cands[:1]:
@@ -345,7 +352,9 @@ class _Ctx:
             for i in range(h + 1, nxt):
                 if pat_leaf.search(self.lines[i]):
                     return i + 1
-            return h + 1
+            return found or h + 1
+        if found:
+            return found
         # inline / dotted: search after start
         for i in range(start, len(self.lines)):
             if pat_leaf.search(self.lines[i]):
@@ -441,6 +450,9 @@ def _build(ctx, cls, table: dict, keypath: list):
         if k not in names:
             raise ctx.error(kp, f"unknown key {k!r} (known: {', '.join(names)})")
         special = _SPECIAL.get((cls.__name__, k))
+        if v is None:  # only from overrides (TOML has no null): "unset"
+            kwargs[k] = None
+            continue
         kwargs[k] = special(ctx, kp, v) if special else _check_type(ctx, kp, v, hints[k])
     try:
         return cls(**kwargs)

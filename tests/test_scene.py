@@ -1,0 +1,218 @@
+"""Scene files: validation errors name the key/file/line and write nothing; bundled scenes run;
+respiration follows the breathing; unstable runs stop with SimulationUnstable; the CLI entry."""
+
+from __future__ import annotations
+
+import textwrap
+
+import numpy as np
+import pytest
+
+from warp_organs.body import connected_components
+from warp_organs.errors import SceneError, SimulationUnstable
+from warp_organs.scene import SCENES_DIR, load_scene, run_scene_cli
+
+SMALL = """
+[scene]
+name = "small"
+
+[time]
+duration = 0.2
+fps = 20
+
+[output]
+usd = "{usd}"
+metrics = "{csv}"
+
+[[objects]]
+name = "ball"
+source = "shape"
+filling = "lattice"
+shape = {{ type = "sphere", radius = 6.0 }}
+lattice = {{ radius = 1.5 }}
+
+[objects.material]
+ks = 100.0
+kd = 0.05
+neighbor_tolerance = 0.5
+
+[[obstacles]]
+name = "finger"
+shape = "sphere"
+radius = 4.0
+position = [0.0, 0.0, 8.5]
+[obstacles.motion]
+type = "linear"
+velocity = [0.0, 0.0, -20.0]
+
+[effects]
+springs = true
+damping = {{ rate = 5.0 }}
+obstacles = true
+prescribed_motion = true
+"""
+
+
+def write(tmp_path, text, name="scene.toml"):
+    p = tmp_path / name
+    p.write_text(textwrap.dedent(text))
+    return p
+
+
+def small_scene(tmp_path, **subs):
+    text = SMALL.format(usd=(tmp_path / "out" / "small.usdc").as_posix(), csv=(tmp_path / "out" / "m.csv").as_posix())
+    for old, new in subs.items():
+        text = text.replace(old.replace("_", " ") if old.startswith("__") else old, new)
+    return write(tmp_path, text)
+
+
+def test_small_scene_runs_and_writes(tmp_path):
+    from pxr import Usd
+
+    from warp_organs.usd import validate_stage
+
+    sc = load_scene(small_scene(tmp_path))
+    assert sc.config.effect_names == ("springs", "damping", "obstacles", "prescribed_motion")
+    res = sc.run()
+    assert res.frames == 4
+    assert res.output.exists() and res.metrics_path.exists()
+    st = Usd.Stage.Open(str(res.output))
+    assert st.GetPrimAtPath("/World/ball") and st.GetPrimAtPath("/World/obstacles/finger")
+    assert validate_stage(st) == []
+    csv = np.loadtxt(res.metrics_path, delimiter=",", skiprows=1)
+    assert csv.shape[0] == 5
+    assert np.allclose(csv[:, 0], res.metrics["time"])
+    assert res.metrics["max_displacement"][-1] > 0.1  # the finger pressed the ball
+    # overrides
+    sc2 = load_scene(small_scene(tmp_path), overrides={"time.duration": 0.1, "objects.0.material.ks": 50.0})
+    assert sc2.config.time.duration == 0.1 and sc2.config.objects[0].material.ks == 50.0
+
+
+BAD = [
+    ("[effects]\nsprings = true\n", "[effects]\nsprings = true\nwobble = true\n", "effects.wobble", "unknown effect"),
+    ("duration = 0.2\n", "duration = 0.2\ndt = -0.001\n", "time.dt", "positive"),
+    ("ks = 100.0", "ks = \"stiff\"", "objects[0].material.ks", "number"),
+    ("radius = 6.0 }", "radius = 6.0, colour = 3 }", "objects[0].shape.colour", "unknown key"),
+    ('shape = "sphere"\nradius = 4.0', 'shape = "mesh"\nmesh = "nowhere.stl"\nradius = 4.0', "obstacles[0].mesh",
+     "not found"),
+    ('source = "shape"', 'source = "mesh"\nmesh = "missing_organ.stl"', "objects[0].mesh", "not found"),
+    ("[time]\n", "[time]\nspeed = 2\n", "time.speed", "unknown key"),
+    ("prescribed_motion = true\n", "", "obstacles[0].motion", "prescribed_motion"),
+]
+
+
+@pytest.mark.parametrize("old,new,key,words", BAD)
+def test_bad_scene_names_key_and_writes_nothing(tmp_path, old, new, key, words):
+    text = SMALL.format(usd=(tmp_path / "out" / "small.usdc").as_posix(), csv=(tmp_path / "out" / "m.csv").as_posix())
+    assert old in text
+    p = write(tmp_path, text.replace(old, new, 1))
+    with pytest.raises(SceneError) as ei:
+        load_scene(p).run()
+    msg = str(ei.value)
+    assert key in msg and words in msg and str(p) in msg, msg
+    assert ei.value.key == key
+    # the line number points at the offending line
+    line = ei.value.line
+    assert line is not None
+    leaf = key.split(".")[-1].split("[")[0]
+    assert leaf in p.read_text().splitlines()[line - 1], (line, msg)
+    assert not (tmp_path / "out").exists()
+
+
+def test_unstable_run_raises_and_keeps_frames(tmp_path):
+    p = small_scene(tmp_path)
+    sc = load_scene(p, overrides={"time.dt": 0.05, "time.fps": 20, "time.duration": 1.0,
+                                  "objects.0.material.ks": 5000.0})
+    with pytest.raises(SimulationUnstable) as ei:
+        sc.run()
+    e = ei.value
+    assert e.step is not None and e.step > 0
+    assert e.particle is not None and e.effect == "springs"
+    assert e.suggested_dt is not None and e.suggested_dt < 0.05
+    from pxr import Usd
+
+    st = Usd.Stage.Open(str(tmp_path / "out" / "small.usdc"))  # frames before the blow-up were kept
+    n = len(st.GetPrimAtPath("/World/ball").GetAttribute("points").GetTimeSamples())
+    assert 1 <= n < 21
+
+
+def test_cli_entry(tmp_path, capsys):
+    p = small_scene(tmp_path)
+    out = tmp_path / "cli.usda"
+    assert run_scene_cli(str(p), str(out), "cpu", 0, ["time.duration=0.1"], True) == 0
+    assert out.exists()
+    assert run_scene_cli(str(p), str(tmp_path / "x.usdc"), "cpu", 0, ["time.dt=-1"], True) == 2
+    assert "time.dt" in capsys.readouterr().err
+    assert not (tmp_path / "x.usdc").exists()
+
+
+def test_bundled_scenes_validate():
+    names = sorted(p.stem for p in SCENES_DIR.glob("*.toml"))
+    for n in ("bladder", "bladder_lj", "fracture", "respiration"):
+        assert n in names
+    for p in SCENES_DIR.glob("*.toml"):
+        if p.stem in ("bladder", "bladder_lj", "fracture", "respiration"):
+            sc = load_scene(p)
+            assert sc.config.objects
+
+
+def test_default_scene_cli(tmp_path):
+    """`warp-organs run` (no scene): the bladder scene, shortened, writes a valid USD file."""
+    from pxr import Usd
+
+    from warp_organs.usd import validate_stage
+
+    out = tmp_path / "bladder.usdc"
+    assert run_scene_cli(None, str(out), "cpu", None, ["time.duration=0.2", f"output.metrics=\"{tmp_path / 'm.csv'}\""],
+                         True) == 0
+    st = Usd.Stage.Open(str(out))
+    pts = st.GetPrimAtPath("/World/bladder")
+    assert pts and len(pts.GetAttribute("points").GetTimeSamples()) == 7
+    assert validate_stage(st) == []
+
+
+def test_fracture_scene_splits():
+    sc = load_scene(SCENES_DIR / "fracture.toml", overrides={"time.duration": 0.5})
+    res = sc.run(out=None, metrics=None)
+    s = sc.simulation.springs
+    k, _ = connected_components(s.n_particles, s.pairs, ~s.broken_mask())
+    assert res.metrics["broken_springs"][-1] > 0
+    assert k >= 2
+
+
+def test_respiration_follows_breathing():
+    """Five breathing cycles (shortened period, coarser tissue): the diaphragm follows the prescribed
+    sinusoid, the organ moves with the breathing period, nothing escapes, nothing blows up."""
+    T = 1.0
+    sc = load_scene(SCENES_DIR / "respiration.toml",
+                    overrides={"obstacles.1.motion.period": T, "time.duration": 5 * T, "time.fps": 20,
+                               "time.settle": 0.5, "objects.2.lattice.radius": 5.0, "output.usd": None})
+    sim = sc.build()
+    organ = sim.objects[1].indices
+    z = []
+    res = sim.run(5 * T, 20, on_frame=lambda s, f, m: z.append(m["_positions"][organ, 2].mean()), settle=0.5)
+    t = res.metrics["time"]
+    assert np.all(np.isfinite(res.positions))
+    assert res.metrics["escaped"].max() == 0
+    # obstacle: A (1 - cos^2(pi t / T)) along z; phase from a least-squares fit
+    dz = res.obstacle_centres[:, 1, 2] - res.obstacle_centres[0, 1, 2]
+    A = 15.0
+    X = np.c_[np.ones_like(t), np.cos(2 * np.pi * t / T), np.sin(2 * np.pi * t / T)]
+    c = np.linalg.lstsq(X, dz, rcond=None)[0]
+    phase = np.arctan2(-c[2], -c[1])  # dz = A/2 - A/2 cos(w t + phase)
+    assert abs(phase) < 0.01 * 2 * np.pi
+    assert np.hypot(c[1], c[2]) == pytest.approx(A / 2, rel=1e-3)
+    # organ: dominant period of its displacement (after the first cycle) is the breathing period
+    zz = np.asarray(z)[t >= T]
+    zz = zz - zz.mean()
+    spec = np.abs(np.fft.rfft(zz * np.hanning(len(zz))))
+    freqs = np.fft.rfftfreq(len(zz), d=t[1] - t[0])
+    f_peak = freqs[1 + np.argmax(spec[1:])]
+    assert f_peak == pytest.approx(1.0 / T, rel=0.15)
+    assert np.ptp(zz) > 1.0  # mm: it really moves
+    # and most of its motion is that one sinusoid (a lag is allowed: the tissue is dynamic)
+    tt = t[t >= T]
+    Y = np.c_[np.ones_like(tt), np.cos(2 * np.pi * tt / T), np.sin(2 * np.pi * tt / T)]
+    fit = Y @ np.linalg.lstsq(Y, zz, rcond=None)[0]
+    r2 = 1 - np.sum((zz - fit) ** 2) / np.sum(zz ** 2)
+    assert r2 > 0.6, r2
