@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from skimage.measure import find_contours
 
 from warp_organs.branching import (
@@ -306,3 +308,34 @@ def test_two_blob_surface_is_a_usable_boundary(device):
     inside = b.contains(np.array([[-12.0, 0.0, 0.0], [12.0, 3.0, 0.0], [0.0, 0.0, 0.0], [-12.0, 0.0, 7.0]]))
     assert np.asarray(inside).tolist() == [True, True, False, False]
     assert b.volume == pytest.approx(cs.report.volume_mm3, rel=1e-6)
+
+
+@settings(max_examples=6, deadline=None)
+@given(seed=st.integers(0, 2 ** 31 - 1))
+def test_random_branching_stacks_give_closed_meshes(seed):
+    """Moving, appearing, touching-free blobs with holes: auto always returns a closed mesh close
+    to the data, or the stack is rejected with a ContourError."""
+    rng = np.random.default_rng(seed)
+    S = int(rng.integers(3, 8))
+    zs = np.cumsum(rng.choice([1.0, 2.0, 3.0], S))
+    nb = int(rng.integers(1, 4))
+    c, r, v = rng.uniform(-15, 15, (nb, 2)), rng.uniform(3, 8, nb), rng.uniform(-3, 3, (nb, 2))
+    start = rng.integers(0, S - 1, nb)
+    polys = []
+    for i in range(S):
+        ps = []
+        for b in range(nb):
+            if start[b] <= i:
+                ps.append(circle(r[b] * (0.8 + 0.4 * rng.random()), 24, c=tuple(c[b] + v[b] * i)))
+                if r[b] > 6 and rng.random() < 0.5:
+                    ps.append(circle(2.0, 16, c=tuple(c[b] + v[b] * i)))
+        polys.append(ps or [circle(4.0, 24)])
+    try:
+        stack = ContourStack.from_arrays(zs, polys)
+    except ContourError:
+        return  # overlapping circles on one plane: rejected by validation, as it should be
+    cs = fit_contour_surface(stack, resolution=(24, 24), implicit_spacing_mm=0.6)
+    r_ = cs.report
+    assert r_.watertight and r_.volume_mm3 > 0
+    assert r_.max_error_mm <= float(np.min(np.diff(zs)))
+    assert r_.n_components >= 1 and r_.genus >= 0
