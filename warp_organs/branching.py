@@ -20,9 +20,11 @@ planar contours, using the topology of :mod:`warp_organs.topology`:
     linear in z, marching cubes. Handles anything; the surface is a grid-resolution mesh rather
     than a smooth spline.
 ``method="auto"`` (default)
-    Branches; when that fails (a fit error, a boolean that does not give a closed manifold, a
-    result farther from the data than one slice gap) the implicit method runs instead and the
-    report says why.
+    Branches, checked: when the branch method fails (a fit error, a boolean that does not give a
+    closed manifold, a mesh farther from the data than the smallest slice gap, or a mesh that
+    departs between slices from the implicit surface by more than the largest slice gap, which
+    is what a spline does when shapes change abruptly from slice to slice, e.g. staircase label
+    contours) the implicit method runs instead and the report says why.
 
 The report (:class:`ContourSurfaceReport`) gives the numbers of branches, splits, merges and
 holes, the method used and why, the data-to-surface distance (max / RMS [mm]), the volume
