@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import ContourError, SurfaceError, WarpOrgansError
-from .topology import StackTopology, TopologyBranch, analyse_topology, KEYHOLE_TOL_MM
+from .topology import KEYHOLE_TOL_MM, StackTopology, analyse_topology
 
 __all__ = ["ContourSurface", "ContourSurfaceReport", "fit_contour_surface", "mesh_genus",
            "mesh_cavities", "data_to_mesh_distances"]
@@ -479,7 +479,7 @@ def _assemble(pieces, resolution, chordal_tolerance_mm=0.1):
     return mesh
 
 
-def _through_bounds(topo: StackTopology, pieces) -> tuple[float, float]:
+def _through_bounds(topo: StackTopology) -> tuple[float, float]:
     """z range [mm] beyond every outer piece, for holes that run through the solid's caps."""
     zs = topo.zs
     lo = zs[0] - 2.0 * _gap_below(zs, 0)
@@ -584,7 +584,7 @@ def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_p
                                    "branch fitting succeeded"))
         try:
             pieces, surfaces, depths = _branch_pieces(topo, degree, control_points, tolerance_mm,
-                                                      float(junction_overlap), _through_bounds(topo, None))
+                                                      float(junction_overlap), _through_bounds(topo))
             if topo.is_simple and surfaces:
                 mesh = _tessellate_piece(surfaces[0], br_res, chordal_tolerance_mm)
             else:
