@@ -236,6 +236,26 @@ def test_plasticity_keeps_dent_elastic_recovers(device):
     assert res_p.metrics["max_displacement"].max() > 2.0  # it was really pressed
 
 
+def test_captured_frames_equal_plain_steps(device):
+    """A frame run as a captured graph (device clock, moving obstacle, pins, springs, volume term)
+    gives exactly the plain step-by-step result."""
+    p = cubic_ball(6.0)
+
+    def run(capture):
+        ob = Obstacle("o", "sphere", position=(0, 0, 11), radius=4,
+                      motion=Motion("sinusoidal", direction=(0, 0, -1), amplitude=4, period=0.2))
+        obj = SimObject("b", p, np.ones(len(p)), Material(ks=100, kd=0.05, neighbor_tolerance=0.5))
+        sim = Simulation([obj], [Springs(), VolumePreservation(), Damping(3.0), Obstacles((ob,)),
+                                 PrescribedMotion(pins=(Pin("b", max=(9, 9, -5.5)),))], device=device, capture=capture)
+        return sim.run(0.15, 20)
+
+    a, b = run(False), run(True)
+    assert a.substeps > 1
+    assert np.array_equal(a.positions, b.positions)
+    assert np.array_equal(a.obstacle_centres, b.obstacle_centres)
+    assert a.metrics["max_displacement"][-1] > 0.1
+
+
 # ----------------------------------------------------------------------------- effects only
 _CHILD = r"""
 import json, sys, numpy as np, trimesh, warp as wp

@@ -172,8 +172,9 @@ def test_default_scene_cli(tmp_path):
 
 
 def test_fracture_scene_splits():
-    sc = load_scene(SCENES_DIR / "fracture.toml", overrides={"time.duration": 0.5})
-    res = sc.run(out=None, metrics=None)
+    sc = load_scene(SCENES_DIR / "fracture.toml", overrides={"time.duration": 0.5, "output.usd": None,
+                                                             "output.metrics": None})
+    res = sc.run()
     s = sc.simulation.springs
     k, _ = connected_components(s.n_particles, s.pairs, ~s.broken_mask())
     assert res.metrics["broken_springs"][-1] > 0

@@ -12,8 +12,8 @@ drives the engine's :class:`~warp_organs.solver.Solver`. One substep:
 3. post-step terms in a fixed order: prescribed motion of pinned particles, obstacles (pose from
    the clock, push-out with restitution/friction), plastic creep, fracture.
 
-A frame is ``substeps`` substeps; on CUDA (or with ``capture=True``) a frame runs as one captured
-graph (the obstacle motion reads the device clock, so nothing on the host changes between
+A frame is ``substeps`` substeps; a frame runs as one captured graph (CUDA graph on GPU, Warp's
+CPU graph on CPU) (the obstacle motion reads the device clock, so nothing on the host changes between
 replays). After every frame the state is checked: NaN/inf, or a particle faster than half its
 radius per substep (runaway), raises :class:`~warp_organs.errors.SimulationUnstable` with the
 step, the particle, the effect that dominated and a suggested dt; frames recorded before stay.
@@ -181,7 +181,9 @@ class Simulation:
     safety : float
         Passed to the terms' ``stable_dt_bound``.
     capture : bool or None
-        Run a frame as a captured graph (default: on CUDA).
+        Run a frame as a captured graph (default True: a CUDA graph on GPU, Warp's replayed
+        graph on CPU, where it also removes most of the Python launch overhead; results are
+        bit-identical to plain stepping).
     escape_margin : float
         Without a wall, a particle is "escaped" when it leaves the rest bounding box grown by this
         fraction of its diagonal.
@@ -249,7 +251,7 @@ class Simulation:
         self.launch_counts: dict[str, int] = {}
         """Kernel key -> launches issued by the effects (captured launches counted once when recorded)."""
         self.springs = None
-        self.capture = (self.device.startswith("cuda")) if capture is None else bool(capture)
+        self.capture = True if capture is None else bool(capture)
         self._graph = None
         self._safety = float(safety)
         self._dt_request = dt
