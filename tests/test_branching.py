@@ -339,3 +339,25 @@ def test_random_branching_stacks_give_closed_meshes(seed):
     assert r_.watertight and r_.volume_mm3 > 0
     assert r_.max_error_mm <= float(np.min(np.diff(zs)))
     assert r_.n_components >= 1 and r_.genus >= 0
+
+
+@pytest.mark.parametrize("method", ["branches", "implicit"])
+def test_through_hole_does_not_cut_bodies_beyond_its_solid(method):
+    """A ring on slices 0-4 (hole open at both ends); a far blob on slices 5-6; a rod on slices
+    7-9 standing inside the ring's hole footprint. The hole is cut through the ring's caps only:
+    the rod stays whole."""
+    zs = np.arange(10, dtype=float) * 2.0
+    polys = []
+    for i in range(10):
+        if i <= 4:
+            polys.append([circle(12.0, 48), circle(6.0, 40)])
+        elif i <= 6:
+            polys.append([circle(3.0, 24, c=(40.0, 0.0))])
+        else:
+            polys.append([circle(3.0, 24)])
+    cs = fit_contour_surface(ContourStack.from_arrays(zs, polys), method=method,
+                             resolution=(48, 40) if method == "branches" else 0.5)
+    r = cs.report
+    assert (r.n_components, r.n_cavities, r.genus) == (3, 0, 1)
+    inside = cs.mesh.contains(np.array([[0.0, 0.0, 16.0], [0.0, 0.0, 4.0], [9.0, 0.0, 4.0], [40.0, 0.0, 11.0]]))
+    assert inside.tolist() == [True, False, True, True]  # rod, ring hole, ring wall, blob

@@ -373,35 +373,50 @@ def _material_continues(topo: StackTopology, node, direction: int) -> bool:
     return len(nb) > 0
 
 
-def _branch_pieces(topo: StackTopology, degree, control_points, tolerance_mm, overlap: float,
-                   z_through: tuple[float, float]) -> tuple[list, list, list]:
-    """Fit every branch and build the tube recipes."""
+def _branch_pieces(topo: StackTopology, degree, control_points, tolerance_mm,
+                   overlap: float) -> tuple[list, list, list]:
+    """Fit every branch and build the tube recipes (in the order of ``topo.branches``)."""
     from .contours import ContourStack
     from .surface import fit_surface
 
     zs = topo.zs
-    pieces, surfaces, depths = [], [], []
-    lo_through, hi_through = z_through
-    for b in topo.branches:
+    node_branch = {n: bi for bi, b in enumerate(topo.branches) for n in b.nodes}
+    extent: dict[int, tuple[float, float]] = {}
+    """z range [mm] each finished tube occupies (control-point hull for spline tubes)."""
+    built: dict[int, tuple] = {}
+
+    def through(node, direction: int, g: float) -> float:
+        # a hole reaching the free end of its solid: cut just beyond that solid's own extent
+        i, a = node
+        p = topo.slices[i].parent[a]
+        ext = extent.get(node_branch.get((i, p), -1))
+        if ext is None:  # no parent tube known: reach half a gap beyond the slice
+            return float(zs[i] + direction * 0.5 * g)
+        margin = 0.05 * g
+        return float(ext[1] + margin) if direction > 0 else float(ext[0] - margin)
+
+    order = sorted(range(len(topo.branches)), key=lambda bi: topo.branches[bi].depth)
+    for bi in order:
+        b = topo.branches[bi]
         i0, i1 = b.first_slice, b.last_slice
         loops = [topo.loop(n) for n in b.nodes]
         g0, g1 = _gap_below(zs, i0), _gap_above(zs, i1)
         cuts, prisms = [], []
         # lower end
         if b.below:
-            lo = zs[i0] - (0.5 + overlap) * g0
-            cut = True
+            lo, cut = zs[i0] - (0.5 + overlap) * g0, True
         elif b.is_hole:
-            lo = zs[i0] - 0.5 * g0 if _material_continues(topo, b.nodes[0], -1) else lo_through
+            lo = (zs[i0] - 0.5 * g0 if _material_continues(topo, b.nodes[0], -1)
+                  else through(b.nodes[0], -1, g0))
             cut = True
         else:
             lo, cut = None, False
         # upper end
         if b.above:
-            hi = zs[i1] + (0.5 + overlap) * g1
-            cut_hi = True
+            hi, cut_hi = zs[i1] + (0.5 + overlap) * g1, True
         elif b.is_hole:
-            hi = zs[i1] + 0.5 * g1 if _material_continues(topo, b.nodes[-1], +1) else hi_through
+            hi = (zs[i1] + 0.5 * g1 if _material_continues(topo, b.nodes[-1], +1)
+                  else through(b.nodes[-1], +1, g1))
             cut_hi = True
         else:
             hi, cut_hi = None, False
@@ -416,8 +431,7 @@ def _branch_pieces(topo: StackTopology, degree, control_points, tolerance_mm, ov
                 kw["control_points"] = (int(control_points[0]),
                                         int(min(control_points[1], len(loops))))
             surface = fit_surface(sub, degree=degree, **kw)
-            surfaces.append(surface)
-            depths.append(b.depth)
+            cz = np.asarray(surface.control_points)[..., 2]
             delta = 0.25 * min(g0, g1)
             if cut:
                 cuts.append((+1.0, float(zs[i0])))
@@ -425,12 +439,18 @@ def _branch_pieces(topo: StackTopology, degree, control_points, tolerance_mm, ov
             if cut_hi:
                 cuts.append((-1.0, float(zs[i1])))
                 prisms.append((loops[-1], float(zs[i1] - delta), float(hi)))
+            extent[bi] = (float(lo) if cut else float(cz.min()), float(hi) if cut_hi else float(cz.max()))
         else:
             # one slice: a prism through it
             lo = zs[i0] - 0.5 * g0 if lo is None else lo
             hi = zs[i1] + 0.5 * g1 if hi is None else hi
             prisms.append((loops[0], float(lo), float(hi)))
-        pieces.append(_Piece(depth=b.depth, surface=surface, cuts=tuple(cuts), prisms=tuple(prisms)))
+            extent[bi] = (float(lo), float(hi))
+        built[bi] = (_Piece(depth=b.depth, surface=surface, cuts=tuple(cuts), prisms=tuple(prisms)),
+                     surface)
+    pieces = [built[bi][0] for bi in range(len(topo.branches))]
+    surfaces = [built[bi][1] for bi in range(len(topo.branches)) if built[bi][1] is not None]
+    depths = [topo.branches[bi].depth for bi in range(len(topo.branches)) if built[bi][1] is not None]
     return pieces, surfaces, depths
 
 
@@ -477,14 +497,6 @@ def _assemble(pieces, resolution, chordal_tolerance_mm=0.1):
         raise SurfaceError(f"mesh boolean failed ({solid.status()})")
     mesh = _from_manifold(solid)
     return mesh
-
-
-def _through_bounds(topo: StackTopology) -> tuple[float, float]:
-    """z range [mm] beyond every outer piece, for holes that run through the solid's caps."""
-    zs = topo.zs
-    lo = zs[0] - 2.0 * _gap_below(zs, 0)
-    hi = zs[-1] + 2.0 * _gap_above(zs, len(zs) - 1)
-    return float(lo), float(hi)
 
 
 # --------------------------------------------------------------------------------------------
@@ -584,7 +596,7 @@ def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_p
                                    "branch fitting succeeded"))
         try:
             pieces, surfaces, depths = _branch_pieces(topo, degree, control_points, tolerance_mm,
-                                                      float(junction_overlap), _through_bounds(topo))
+                                                      float(junction_overlap))
             if topo.is_simple and surfaces:
                 mesh = _tessellate_piece(surfaces[0], br_res, chordal_tolerance_mm)
             else:
