@@ -20,7 +20,7 @@ import numpy as np
 from ._util import default_device
 from .errors import WarpOrgansError
 
-__all__ = ["Material", "Springs", "build_springs", "connected_components"]
+__all__ = ["Material", "SpringNetwork", "build_springs", "connected_components"]
 
 _MODELS = ("springs", "lj", "free")
 
@@ -91,7 +91,7 @@ class Material:
         return self.yield_elongation is not None
 
 
-class Springs:
+class SpringNetwork:
     """Springs of a particle set in per-particle CSR form, on one device.
 
     Attributes are ``wp.array`` of length ``2 P`` (each spring in both rows) unless noted.
@@ -193,7 +193,7 @@ class Springs:
         return (L - rl) / rl
 
     def __repr__(self) -> str:
-        return f"Springs({self.count} springs over {self.n_particles} particles, device={self.device!r})"
+        return f"SpringNetwork({self.count} springs over {self.n_particles} particles, device={self.device!r})"
 
 
 def _pairs_within(positions: np.ndarray, radii: np.ndarray, factor: float) -> np.ndarray:
@@ -212,7 +212,7 @@ def _pairs_within(positions: np.ndarray, radii: np.ndarray, factor: float) -> np
 
 
 def build_springs(source, materials: Material | Sequence[Material] = Material(), groups=None, *,
-                  links: Sequence[tuple[int, int]] = (), device: str | None = None) -> Springs:
+                  links: Sequence[tuple[int, int]] = (), device: str | None = None) -> SpringNetwork:
     """Link neighbouring particles by springs (rest length = current distance).
 
     Parameters
@@ -232,7 +232,7 @@ def build_springs(source, materials: Material | Sequence[Material] = Material(),
 
     Returns
     -------
-    Springs
+    SpringNetwork
     """
     if hasattr(source, "positions_numpy"):
         pos = source.positions_numpy()
@@ -291,7 +291,7 @@ def build_springs(source, materials: Material | Sequence[Material] = Material(),
         return vals[g] if len(g) else np.zeros(0)
 
     rest = np.linalg.norm(pos[pairs[:, 0]] - pos[pairs[:, 1]], axis=1) if len(pairs) else np.zeros(0)
-    return Springs(pairs, rest, prop(lambda m: m.ks), prop(lambda m: m.kd),
+    return SpringNetwork(pairs, rest, prop(lambda m: m.ks), prop(lambda m: m.kd),
                    prop(lambda m: m.fracture_elongation or 0.0), prop(lambda m: m.yield_elongation or 0.0),
                    prop(lambda m: m.creep_rate), n, device)
 

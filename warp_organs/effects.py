@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import ClassVar
 
 import numpy as np
 
@@ -639,7 +639,7 @@ class SpringsTerm:
             groups[sim.objects[k].indices] = k
         mats = [o.material for o in sim.objects]
         self.springs = build_springs((sim.rest_positions, sim.radii), mats, groups, links=links, device=sim.device)
-        """The :class:`~warp_organs.body.Springs` (CSR on the device)."""
+        """The :class:`~warp_organs.body.SpringNetwork` (CSR on the device)."""
         sim.springs = self.springs
         self._row_k = None
 

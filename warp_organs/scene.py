@@ -43,7 +43,7 @@ from typing import Any, Callable
 import numpy as np
 
 from .body import Material
-from .effects import EFFECTS, Motion, Obstacle, Obstacles, Pin, PrescribedMotion
+from .effects import EFFECTS, Obstacle, Obstacles, Pin
 from .errors import SceneError, SimulationUnstable, WarpOrgansError
 
 __all__ = ["TimeConfig", "OutputConfig", "ShapeConfig", "LatticeConfig", "ShellConfig", "ObjectConfig",
