@@ -135,3 +135,18 @@ def test_hole_in_label_becomes_a_hole_contour():
     mc = label_volume_mesh(lab, 1, affine=aff)
     assert cs.report.n_holes == 1 and cs.report.genus == 1
     assert cs.report.volume_mm3 == pytest.approx(mc.volume, rel=0.03)
+
+
+def test_smoothed_mask_routes_agree():
+    """Gaussian smoothing (same sigma in both routes) keeps the two routes consistent."""
+    lab, aff = phantom(shape=(60, 50, 20), origin=(-30.0, -25.0, -30.0))
+    sigma = (1.0, 1.0, 0.5)  # voxels: 1 mm in plane, 1.5 mm across slices
+    mc = label_volume_mesh(lab, 2, affine=aff, smooth_sigma_vox=sigma)
+    stack = read_label_contours(lab, 2, affine=aff, smooth_sigma_vox=sigma)
+    cs = fit_contour_surface(stack, method="implicit")
+    assert mc.is_watertight and cs.report.watertight
+    assert cs.report.volume_mm3 == pytest.approx(mc.volume, rel=0.03)
+    assert hausdorff(cs.mesh, mc)[0] < 1.5 * max(VOX)
+    raw = label_volume_mesh(lab, 2, affine=aff)
+    assert mc.volume == pytest.approx(raw.volume, rel=0.08)  # smoothing at 0.5 roughly keeps volume
+    assert len(mc.vertices) > 0 and mc.area < raw.area  # and removes the staircase
