@@ -359,5 +359,8 @@ def test_through_hole_does_not_cut_bodies_beyond_its_solid(method):
                              resolution=(48, 40) if method == "branches" else 0.5)
     r = cs.report
     assert (r.n_components, r.n_cavities, r.genus) == (3, 0, 1)
-    inside = cs.mesh.contains(np.array([[0.0, 0.0, 16.0], [0.0, 0.0, 4.0], [9.0, 0.0, 4.0], [40.0, 0.0, 11.0]]))
-    assert inside.tolist() == [True, False, True, True]  # rod, ring hole, ring wall, blob
+    from warp_organs.boundary import Boundary
+
+    inside = Boundary.from_mesh(cs.mesh, device="cpu").contains(
+        np.array([[0.0, 0.0, 16.0], [0.0, 0.0, 4.0], [9.0, 0.0, 4.0], [40.0, 0.0, 11.0]]))
+    assert np.asarray(inside).tolist() == [True, False, True, True]  # rod, ring hole, ring wall, blob
