@@ -317,8 +317,23 @@ def test_bad_requests_raise_typed_errors():
                                                       stack.slices[5].polygons[0] + 100.0],
                                                      stack.slices[6].polygons[0]])
     with pytest.raises(ContourError) as e:
-        fit_surface(two, control_points=(8, 3))
+        fit_surface(two, control_points=(8, 3), method="spline")
     assert e.value.slice_index == 1
+    with pytest.raises(SurfaceError, match="method"):
+        fit_surface(stack, method="nurbs")
+
+
+def test_several_contours_per_slice_dispatch_to_branch_reconstruction():
+    """method="auto" hands a multi-contour stack to fit_contour_surface: one closed mesh."""
+    from warp_organs.branching import ContourSurface
+
+    stack = ellipsoid_contours(A, B, C, n_slices=12, n_points=24)
+    shifted = ContourStack.from_arrays(stack.zs, [[s.polygons[0], s.polygons[0] + 100.0] for s in stack.slices])
+    surf = fit_surface(shifted, control_points=(8, 12))
+    assert isinstance(surf, ContourSurface)
+    mesh = surf.tessellate((24, 24))
+    assert mesh.is_watertight and mesh.volume > 0
+    assert len(mesh.split(only_watertight=True)) == 2
 
 
 def test_surface_evaluate_broadcasts_and_wraps(ellipsoid_fit):

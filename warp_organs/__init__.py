@@ -22,6 +22,32 @@ from .phantoms import bladder_contours, ellipsoid_contours
 from .boundary import Boundary
 from .particles import ParticleState
 from .solver import BoundaryContact, LennardJones, Solver
+from . import labels  # registers the .nii / .nii.gz contour reader
+from .labels import label_values, label_volume_mesh, read_label_contours
+from .topology import StackTopology, analyse_topology, split_keyholes
+from .implicit import implicit_mesh, implicit_reconstruction
+from .branching import ContourSurface, ContourSurfaceReport, fit_contour_surface
+from .fill import FillConfig, FillReport, Layer, ParticleBody, fill
+from .body import Material, SpringNetwork, build_springs, connected_components
+from .effects import (
+    EFFECTS,
+    BoundaryWall,
+    Damping,
+    Fracture,
+    Gravity,
+    InterObject,
+    LennardJonesTissue,
+    Motion,
+    Obstacle,
+    Obstacles,
+    Pin,
+    PrescribedMotion,
+    Springs,
+    VolumePreservation,
+)
+from .simulate import SimObject, Simulation, SimulationResult
+from .scene import Scene, SceneConfig, load_scene
+from .usd import UsdRecorder, UsdWriter, validate_stage
 
 __all__ = [
     "__version__",
@@ -46,4 +72,47 @@ __all__ = [
     "BoundaryContact",
     "LennardJones",
     "Solver",
+    "label_values",
+    "label_volume_mesh",
+    "read_label_contours",
+    "StackTopology",
+    "analyse_topology",
+    "split_keyholes",
+    "implicit_mesh",
+    "implicit_reconstruction",
+    "ContourSurface",
+    "ContourSurfaceReport",
+    "fit_contour_surface",
+    "FillConfig",
+    "FillReport",
+    "Layer",
+    "ParticleBody",
+    "fill",
+    "Material",
+    "SpringNetwork",
+    "build_springs",
+    "connected_components",
+    "EFFECTS",
+    "BoundaryWall",
+    "Damping",
+    "Fracture",
+    "Gravity",
+    "InterObject",
+    "LennardJonesTissue",
+    "Motion",
+    "Obstacle",
+    "Obstacles",
+    "Pin",
+    "PrescribedMotion",
+    "Springs",
+    "VolumePreservation",
+    "SimObject",
+    "Simulation",
+    "SimulationResult",
+    "Scene",
+    "SceneConfig",
+    "load_scene",
+    "UsdRecorder",
+    "UsdWriter",
+    "validate_stage",
 ]

@@ -21,11 +21,20 @@ examples:
   warp-organs reconstruct plan.dcm --roi Bladder -o bladder.stl
 """
 
+_EPILOG_RUN = """\
+examples:
+  warp-organs run                                   # scenes/bladder.toml -> bladder.usdc + metrics CSV
+  warp-organs run scenes/respiration.toml -o resp.usdc
+  warp-organs run scenes/bladder.toml --set time.duration=0.5 --seed 3 -o short.usda
+  warp-organs run scenes/fracture.toml --device cpu --quiet
+"""
+
 _EPILOG_INFO = """\
 examples:
   warp-organs info
   warp-organs info plan.dcm          # list the ROIs of an RTSTRUCT
   warp-organs info scenes/data/bladder_contours.json
+  warp-organs info mask.nii.gz      # label values of a label volume
 """
 
 
@@ -51,9 +60,12 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=_EPILOG_RECONSTRUCT,
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    r.add_argument("contours", help="contour file: .json, .npz or DICOM RTSTRUCT (.dcm)")
+    r.add_argument("contours", help="contour file: .json, .npz, DICOM RTSTRUCT (.dcm) or label volume (.nii[.gz])")
     r.add_argument("-o", "--output", required=True, help="mesh file to write (.stl, .obj, .ply, ...)")
     r.add_argument("--roi", default=None, help="RTSTRUCT ROI name or number")
+    r.add_argument("--label", type=int, default=None, help="label value, for a label volume (.nii/.nii.gz)")
+    r.add_argument("--method", choices=("auto", "spline", "branches", "implicit"), default="auto",
+                   help="surface method: one spline surface, branch tubes, or implicit (default: auto)")
     r.add_argument("--degree", nargs=2, type=int, metavar=("K", "L"), default=(3, 3),
                    help="B-spline degree around the contour (K) and across slices (L); default 3 3")
     g = r.add_mutually_exclusive_group()
@@ -63,6 +75,22 @@ def build_parser() -> argparse.ArgumentParser:
                    help="choose control-point counts so the max data-to-surface error is <= MM")
     r.add_argument("--resolution", nargs=2, type=int, metavar=("NU", "NV"), default=None,
                    help="tessellation samples around (NU) and along (NV); default keeps chordal error < 0.1 mm")
+
+    run = sub.add_parser(
+        "run",
+        help="run a scene file: fill, simulate, write USD and metrics",
+        description="Run a TOML scene (objects, obstacles, effects, time, output). Without SCENE runs "
+        "scenes/bladder.toml. Only the effects the scene lists are compiled and launched.",
+        epilog=_EPILOG_RUN,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    run.add_argument("scene", nargs="?", default=None, help="scene file (.toml); default scenes/bladder.toml")
+    run.add_argument("-o", "--out", default=None, help="USD file to write (.usdc binary, .usda text)")
+    run.add_argument("--device", default=None, help="Warp device: cpu, cuda, cuda:1 (default: cuda if present)")
+    run.add_argument("--seed", type=int, default=None, help="random seed (overrides scene.seed)")
+    run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                     help="override a scene value, e.g. --set time.duration=0.5 (repeatable)")
+    run.add_argument("-q", "--quiet", action="store_true", help="no progress output")
 
     i = sub.add_parser(
         "info",
@@ -83,8 +111,9 @@ def _cmd_reconstruct(args) -> int:
     out = Path(args.output)
     if not out.suffix:
         raise WarpOrgansError(f"output '{out}' has no extension: give .stl, .obj, .ply or another trimesh format")
-    stack = read_contours(args.contours, roi=args.roi)
-    kwargs = {"degree": tuple(args.degree)}
+    options = {"label": args.label} if args.label is not None else {}
+    stack = read_contours(args.contours, roi=args.roi, **options)
+    kwargs = {"degree": tuple(args.degree), "method": args.method}
     if args.tolerance is not None:
         kwargs["tolerance_mm"] = args.tolerance
     elif args.control_points is not None:
@@ -131,6 +160,12 @@ def _cmd_info(args) -> int:
     path = Path(args.file)
     if not path.exists():
         raise WarpOrgansError(f"file '{path}' does not exist")
+    name = path.name.lower()
+    if name.endswith((".nii", ".nii.gz")):
+        from . import label_values
+
+        print(f"{path}: label volume, labels {label_values(path)}")
+        return 0
     if path.suffix.lower() == ".dcm":
         from . import list_rois
 
@@ -145,7 +180,16 @@ def _cmd_info(args) -> int:
     stack = read_contours(path)
     zs = stack.zs
     print(f"{path}: {len(stack)} slices, {stack.n_points} points, z {zs.min():.2f} .. {zs.max():.2f} mm")
+    from .topology import analyse_topology
+
+    print(f"topology: {analyse_topology(stack).summary()}")
     return 0
+
+
+def _cmd_run(args) -> int:
+    from .scene import run_scene_cli
+
+    return run_scene_cli(args.scene, args.out, args.device, args.seed, args.set or [], args.quiet)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -158,7 +202,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    handlers = {"reconstruct": _cmd_reconstruct, "info": _cmd_info}
+    handlers = {"reconstruct": _cmd_reconstruct, "info": _cmd_info, "run": _cmd_run}
     try:
         return handlers[args.command](args)
     except WarpOrgansError as e:

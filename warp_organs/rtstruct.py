@@ -172,7 +172,7 @@ def _select(path: Path, rois, roi):
 
 def read_rtstruct(path: str | os.PathLike, roi: str | int | None = None, *, z_tol: float = Z_TOL,
                   plane_tol: float | None = None, min_slices: int = 2,
-                  min_width: float = MIN_WIDTH, allow_touching: bool = False) -> ContourStack:
+                  min_width: float = MIN_WIDTH, allow_touching: bool = True) -> ContourStack:
     """Read one ROI of a DICOM RTSTRUCT as a validated :class:`ContourStack`.
 
     Parameters

@@ -812,8 +812,16 @@ class _Fitter:
 
 def fit_surface(stack, degree=(3, 3), control_points=None, *, tolerance_mm: float | None = None,
                 pole_offset_mm=None, seam_angle: float = 0.0,
-                correction_iterations: int = 0, smoothing: float = 0.0) -> SplineSurface:
-    """Fit a closed B-spline surface to a stack of planar contours (one contour per slice).
+                correction_iterations: int = 0, smoothing: float = 0.0, method: str = "auto"):
+    """Fit a closed B-spline surface to a stack of planar contours.
+
+    With one simple contour per slice this is the paper's single closed biparametric surface
+    (a :class:`SplineSurface`, steps below). A stack with several contours on a slice, holes or
+    keyholes (``method="auto"``), or ``method="branches"`` / ``"implicit"``, is handed to
+    :func:`warp_organs.branching.fit_contour_surface`, which returns a
+    :class:`~warp_organs.branching.ContourSurface` (branch tubes joined by mesh booleans, or the
+    implicit fallback); both have ``tessellate()`` and ``report``. ``method="spline"`` forces the
+    single-surface path (several contours on a slice then raise ContourError).
 
     Steps
     -----
@@ -886,9 +894,12 @@ def fit_surface(stack, degree=(3, 3), control_points=None, *, tolerance_mm: floa
         over consecutive control rows to the least-squares objective, which damps the
         slice-to-slice jitter of hand-drawn contours (0 = plain least squares).
 
+    method : {"auto", "spline", "branches", "implicit"}
+        See above; ``"auto"`` picks the single surface whenever the stack allows it.
+
     Returns
     -------
-    SplineSurface
+    SplineSurface (or ContourSurface, see ``method``)
         With ``report`` (:class:`SurfaceFitReport`): data points, control points, data reduction,
         max / RMS data-to-surface distance [mm]. The distance of each data point is that to its
         closest surface point, found by Gauss-Newton projection started from the point's own
@@ -902,6 +913,13 @@ def fit_surface(stack, degree=(3, 3), control_points=None, *, tolerance_mm: floa
     SurfaceError
         Impossible degree / control-point requests or an unreachable tolerance.
     """
+    if method not in ("auto", "spline", "branches", "implicit"):
+        raise SurfaceError(f"method must be 'auto', 'spline', 'branches' or 'implicit', got {method!r}")
+    if method in ("branches", "implicit") or (method == "auto" and _needs_topology(stack)):
+        from .branching import fit_contour_surface
+
+        return fit_contour_surface(stack, method=method, degree=degree, control_points=control_points,
+                                   tolerance_mm=tolerance_mm)
     t0 = time.perf_counter()
     try:
         k, l = degree
@@ -990,3 +1008,12 @@ def _search(fitter: _Fitter, tol: float, t0: float) -> SplineSurface:
                 f"error {best.report.max_error_mm:.3g} mm; the contours are noisier or more "
                 "detailed than that, so raise tolerance_mm")
         n_u = min(fitter.min_points, max(n_u + 1, int(math.ceil(n_u * 1.25))))
+
+
+def _needs_topology(stack) -> bool:
+    """True when the stack needs the multi-contour path (several contours on a slice, keyholes)."""
+    from .topology import needs_topology
+
+    if not hasattr(stack, "slices"):
+        return False  # not a ContourStack: _prepare raises the typed error
+    return needs_topology(stack)
