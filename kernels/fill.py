@@ -117,13 +117,16 @@ def generate_candidates(
     cls_grid: wp.array(dtype=wp.uint64),
     cls_reach: wp.array(dtype=float),
     n_cls: int,
+    clear_cap: float,
     out_pos: wp.array(dtype=wp.vec3),
     out_opt: wp.array(dtype=int),
+    out_clear: wp.array(dtype=float),
 ):
     """One thread per candidate ``tid = parent_slot * per_parent + k``.
 
-    Writes the candidate centre of the largest feasible radius option to ``out_pos[tid]`` and
-    that option's index to ``out_opt[tid]`` (-1 when no option is feasible).
+    Writes the candidate centre of the largest feasible radius option to ``out_pos[tid]``, that
+    option's index to ``out_opt[tid]`` (-1 when no option is feasible) and its spare clearance
+    ``dist(wall, Pc) - (Rc + ir_c)`` capped at ``clear_cap * Rc`` to ``out_clear[tid]`` [mm].
     """
     tid = wp.tid()
     parent = parent_ids[tid // per_parent]
@@ -133,6 +136,7 @@ def generate_candidates(
     u = random_direction(state, dim)
     out_opt[tid] = -1
     out_pos[tid] = p
+    out_clear[tid] = 0.0
     for o in range(n_opt):
         r = opt_radius[o]
         c = p + u * (alpha * (rp + r))
@@ -143,15 +147,27 @@ def generate_candidates(
                                      cls_reach, n_cls):
                 out_pos[tid] = c
                 out_opt[tid] = o
+                need = r + opt_ir[o]
+                cap = clear_cap * r
+                spare = cap
+                q = wp.mesh_query_point_no_sign(mesh, c, need + cap)
+                if q.result:
+                    d = wp.length(wp.mesh_eval_position(mesh, q.face, q.u, q.v) - c)
+                    spare = wp.min(wp.max(d - need, 0.0), cap)
+                out_clear[tid] = spare
                 return
 
 
 @wp.func
-def key_greater(level_a: int, prio_a: int, id_a: int, level_b: int, prio_b: int, id_b: int):
+def key_greater(level_a: int, clear_a: float, prio_a: int, id_a: int,
+                level_b: int, clear_b: float, prio_b: int, id_b: int):
     """Strict order of candidate keys: smaller option level (bigger radius) first, then the
+    smaller spare clearance to the wall (all 0 when not preferring the boundary), then the
     higher random priority, then the smaller id (total, so the MIS is unique)."""
     if level_a != level_b:
         return level_a < level_b
+    if clear_a != clear_b:
+        return clear_a < clear_b
     if prio_a != prio_b:
         return prio_a > prio_b
     return id_a < id_b
@@ -174,6 +190,7 @@ def resolve_conflicts_step(
     cls_reach: wp.array(dtype=float),
     n_cls: int,
     level: wp.array(dtype=int),
+    clear: wp.array(dtype=float),
     prio: wp.array(dtype=int),
     ident: wp.array(dtype=int),
     state_in: wp.array(dtype=int),
@@ -193,6 +210,7 @@ def resolve_conflicts_step(
     c = cls_pos[tid]
     r = cls_rad[tid]
     lv = level[tid]
+    cl = clear[tid]
     pr = prio[tid]
     me = ident[tid]
     blocked = int(0)
@@ -210,7 +228,7 @@ def resolve_conflicts_step(
                         state_out[tid] = REMOVED
                         return
                     if st == UNDECIDED:
-                        if key_greater(level[s], prio[s], ident[s], lv, pr, me):
+                        if key_greater(level[s], clear[s], prio[s], ident[s], lv, cl, pr, me):
                             blocked = 1
     if blocked == 1:
         state_out[tid] = UNDECIDED

@@ -86,11 +86,15 @@ class Layer:
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name:
             raise FillError(f"Layer name must be a non-empty string, got {self.name!r}")
-        r = float(self.radius)
+        try:
+            r = float(self.radius)
+            ir = float(self.repulsion_intensity)
+        except (TypeError, ValueError):
+            raise FillError(f"layer {self.name!r}: radius and repulsion_intensity must be numbers "
+                            f"of mm, got {self.radius!r}, {self.repulsion_intensity!r}") from None
         if not math.isfinite(r) or r <= 0.0:
             raise FillError(f"layer {self.name!r}: radius must be a positive number of mm, "
                             f"got {self.radius!r}")
-        ir = float(self.repulsion_intensity)
         if not math.isfinite(ir) or ir < 0.0:
             raise FillError(f"layer {self.name!r}: repulsion_intensity must be >= 0 mm, "
                             f"got {self.repulsion_intensity!r}")
@@ -127,7 +131,11 @@ class FillConfig:
     shrink : float
         Schedule: smallest allowed radius ratio between consecutive layers, in (0, 1).
     repulsion_ratio : float
-        Schedule: ir / R for every layer (>= 0).
+        Schedule: ir / R for every layer but the last (>= 0).
+    nested_repulsion : bool
+        Schedule: instead of ``repulsion_ratio``, ``ir_k = 2 R_(k+1)``: each layer stays exactly
+        one diameter of the next layer away from the wall, so the next layer fills that gap
+        (onion shells).
     skin_repulsion_ratio : float, optional
         Schedule: ir / R of the last layer (default 0: the skin may touch the boundary, which
         sets the precision; None = ``repulsion_ratio``).
@@ -138,6 +146,10 @@ class FillConfig:
         Candidate positions tried per parent and round (random directions).
     adaptive : bool
         Adaptive radius (see module docstring).
+    prefer_boundary : bool
+        Batch conflict rule: of two overlapping candidates the one with less spare clearance
+        to the wall (``dist - (R + ir)``, counted up to 2 R) wins, then the random priority.
+        Particles then hug the wall, which is what sets the precision. False = random only.
     adaptive_radius_max : float, optional
         Largest radius an adaptive candidate tries [mm] (default: the first layer's radius).
     lj_epsilon, lj_n, lj_m, lj_repulsive_only, lj_cutoff :
@@ -154,6 +166,9 @@ class FillConfig:
         Step limit of one relaxation (>= 0; 0 disables relaxation).
     relax_check_every : int
         Steps between two equilibrium checks of the relaxation.
+    overlap_tol : float
+        The relaxation goes on (within ``relax_steps_max``) while some pair overlaps by more
+        than this fraction of the smaller radius.
     relax_dt : float, optional
         Relaxation time step [s] (default: the solver's stable estimate).
     rounds_max : int
@@ -181,10 +196,12 @@ class FillConfig:
     radius_min: float = 2.0
     shrink: float = 0.5
     repulsion_ratio: float = 0.5
+    nested_repulsion: bool = False
     skin_repulsion_ratio: float | None = 0.0
     proximity: float = 1.0
     candidates: int = 64
     adaptive: bool = False
+    prefer_boundary: bool = True
     adaptive_radius_max: float | None = None
     lj_epsilon: float = 1.0
     lj_n: int = 12
@@ -192,10 +209,11 @@ class FillConfig:
     lj_repulsive_only: bool = True
     lj_cutoff: float = 2.5
     restitution: float = 0.5
-    damping: float = 50.0
+    damping: float = 10.0
     equilibrium_speed: float | None = None
     relax_steps_max: int = 2000
     relax_check_every: int = 5
+    overlap_tol: float = 0.02
     relax_dt: float | None = None
     rounds_max: int = 500
     seed: int = 0
@@ -268,6 +286,7 @@ class FillConfig:
         num("equilibrium_speed", 0.0, lo_open=True, allow_none=True)
         integer("relax_steps_max", 0)
         integer("relax_check_every", 1)
+        num("overlap_tol", 0.0)
         num("relax_dt", 0.0, lo_open=True, allow_none=True)
         integer("rounds_max", 1)
         integer("seed", 0)
@@ -300,10 +319,12 @@ class FillConfig:
         names = _layer_names(len(radii))
         out = []
         for k, (name, r) in enumerate(zip(names, radii)):
-            ratio = self.repulsion_ratio
+            ir = self.repulsion_ratio * r
+            if self.nested_repulsion and k < len(radii) - 1:
+                ir = 2.0 * radii[k + 1]
             if k == len(radii) - 1 and self.skin_repulsion_ratio is not None:
-                ratio = self.skin_repulsion_ratio
-            out.append(Layer(name, r, ratio * r))
+                ir = self.skin_repulsion_ratio * r
+            out.append(Layer(name, r, ir))
         return tuple(out)
 
     def replace(self, **changes) -> "FillConfig":
@@ -679,15 +700,31 @@ class _Relaxer:
                                repulsion=ir[a:b], layer=int(layer[a]))
 
     def relax(self) -> np.ndarray | None:
-        """Relax to equilibrium; return the new local float32 positions (None = unchanged)."""
+        """Relax to equilibrium; return the new local float32 positions (None = unchanged).
+
+        Runs the solver's ``relax`` (stop when every speed is below ``equilibrium_speed``) and,
+        when something moved, checks the largest overlap: while it exceeds
+        :attr:`FillConfig.overlap_tol` (a slow, overdamped creep of big particles can fall
+        under the speed threshold early) it relaxes again, up to ``relax_steps_max`` steps.
+        """
         if self.solver is None or self.state is None or self.state.count == 0:
             return None
         cfg = self.config
-        steps = self.solver.relax(self.state, dt=cfg.relax_dt, max_steps=cfg.relax_steps_max,
-                                  speed_tol=cfg.equilibrium_speed,
-                                  check_every=cfg.relax_check_every)
-        self.steps += int(steps)
-        if steps == 0:
+        total = 0
+        while total < cfg.relax_steps_max:
+            steps = self.solver.relax(self.state, dt=cfg.relax_dt,
+                                      max_steps=cfg.relax_steps_max - total,
+                                      speed_tol=cfg.equilibrium_speed,
+                                      check_every=cfg.relax_check_every)
+            total += int(steps)
+            if total <= cfg.relax_check_every:
+                break  # at rest after the first check: nothing to relax
+            pos = self.state.positions.numpy()[: self.state.count].astype(np.float64)
+            rad = self.state.radii.numpy()[: self.state.count].astype(np.float64)
+            if _max_overlap(pos, rad) <= cfg.overlap_tol:
+                break
+        self.steps += total
+        if total == 0:
             return None
         return self.state.positions.numpy()[: self.state.count].astype(np.float32)
 
@@ -899,6 +936,8 @@ def _fill_batch(boundary, config, layers, first, data, relaxer, report, seconds,
 
     extent = _bounds_extent(boundary)
     mesh_id = boundary.mesh.id
+    # conflicts go to the candidate nearest the wall (within clear_cap R) when preferred
+    clear_cap = 2.0 if config.prefer_boundary else 0.0
     per = int(config.candidates)
     alpha = float(config.proximity)
     layer_r = np.array([lay.radius for lay in layers], dtype=np.float32)
@@ -923,13 +962,15 @@ def _fill_batch(boundary, config, layers, first, data, relaxer, report, seconds,
                                 bounds_extent=extent, device=device)
             out_pos = wp.empty(n_c, dtype=wp.vec3, device=device)
             out_opt = wp.empty(n_c, dtype=int, device=device)
+            out_clear = wp.empty(n_c, dtype=float, device=device)
             wp.launch(K.generate_candidates, dim=n_c, device=device,
                       inputs=[wp.array(parents, dtype=int, device=device), pos_d, rad_d, per,
                               _round_seed(config.seed, li, rounds, 1), dim, alpha, opt_r, opt_ir,
-                              len(opts), mesh_id, *grids.args()],
-                      outputs=[out_pos, out_opt])
+                              len(opts), mesh_id, *grids.args(), clear_cap],
+                      outputs=[out_pos, out_opt, out_clear])
             opt = out_opt.numpy()
             cpos = out_pos.numpy()
+            clear = out_clear.numpy()
             seconds["candidates"] += time.perf_counter() - t0
             report.candidates_tried += n_c
             feas = np.nonzero(opt >= 0)[0]
@@ -943,7 +984,7 @@ def _fill_batch(boundary, config, layers, first, data, relaxer, report, seconds,
             # ---- conflicts between candidates: deterministic parallel MIS ----------------------
             t0 = time.perf_counter()
             accepted = _resolve_conflicts(cpos[feas], layer_r[np.asarray(opts)][opt[feas]],
-                                          opt[feas], feas.astype(np.int32), extent,
+                                          opt[feas], clear[feas], feas.astype(np.int32), extent,
                                           _round_seed(config.seed, li, rounds, 2), device)
             acc = feas[accepted]  # sorted by candidate id: deterministic order
             seconds["conflicts"] += time.perf_counter() - t0
@@ -964,11 +1005,12 @@ def _fill_batch(boundary, config, layers, first, data, relaxer, report, seconds,
     report.insertion_rounds = total_rounds
 
 
-def _resolve_conflicts(pos: np.ndarray, rad: np.ndarray, level: np.ndarray, ident: np.ndarray,
-                       extent: np.ndarray, seed: int, device: str,
+def _resolve_conflicts(pos: np.ndarray, rad: np.ndarray, level: np.ndarray, clear: np.ndarray,
+                       ident: np.ndarray, extent: np.ndarray, seed: int, device: str,
                        max_iters: int = 256) -> np.ndarray:
     """Indices (into the given feasible candidates, ascending) of a maximal independent set of
-    non-overlapping candidates, preferring bigger radii then random priorities."""
+    non-overlapping candidates, preferring bigger radii, then smaller spare clearance to the
+    wall, then random priorities."""
     import warp as wp
 
     from .kernels import fill as K
@@ -980,6 +1022,7 @@ def _resolve_conflicts(pos: np.ndarray, rad: np.ndarray, level: np.ndarray, iden
                         bounds_extent=extent, device=device)
     order = grids.order
     lv = wp.array(level[order].astype(np.int32), dtype=int, device=device)
+    cl = wp.array(np.asarray(clear, np.float32)[order], dtype=float, device=device)
     ids = wp.array(ident[order].astype(np.int32), dtype=int, device=device)
     prio_all = wp.empty(n, dtype=int, device=device)
     wp.launch(K.random_priorities, dim=n, inputs=[seed], outputs=[prio_all], device=device)
@@ -990,7 +1033,7 @@ def _resolve_conflicts(pos: np.ndarray, rad: np.ndarray, level: np.ndarray, iden
     args = [grids.pos, grids.rad, grids.offset, grids.grid, grids.reach, grids.n_cls]
     for it in range(max_iters):
         wp.launch(K.resolve_conflicts_step, dim=n, device=device,
-                  inputs=[*args, lv, prio, ids, s_a], outputs=[s_b])
+                  inputs=[*args, lv, cl, prio, ids, s_a], outputs=[s_b])
         s_a, s_b = s_b, s_a
         if it % 4 == 3 and not np.any(s_a.numpy() == 0):
             break

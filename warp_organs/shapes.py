@@ -65,7 +65,7 @@ def organ_2d(size: float = 100.0, *, n: int = 240) -> np.ndarray:
     return xy * (float(size) / ext)
 
 
-def two_cavities(left_radius: float = 30.0, right_radius: float = 26.0, gap: float = 24.0,
+def two_cavities(left_radius: float = 30.0, right_radius: float = 28.0, gap: float = 24.0,
                  neck_width: float = 7.0, *, n_arc: int = 160) -> np.ndarray:
     """Two round cavities joined by a straight narrow neck (the paper's Figs. 11 and 12).
 
@@ -101,12 +101,9 @@ def two_cavities(left_radius: float = 30.0, right_radius: float = 26.0, gap: flo
     # bottom edge of the neck (y = -w) runs left -> right, then right circle from pi + a2 ... pi - a2
     t2 = np.linspace(np.pi + a2, 3 * np.pi - a2, int(n_arc))
     right = np.c_[c2 + R2 * np.cos(t2), R2 * np.sin(t2)]
-    neck_n = max(2, int(gap / 2.0))
-    xs0 = c1 + R1 * np.cos(a1)
-    xs1 = c2 - R2 * np.cos(a2)
-    bottom = np.c_[np.linspace(xs0, xs1, neck_n + 2)[1:-1], np.full(neck_n, -w)]
-    top = np.c_[np.linspace(xs1, xs0, neck_n + 2)[1:-1], np.full(neck_n, w)]
-    return np.vstack([left, bottom, right, top])
+    # the neck edges are straight: no vertices between the arcs (collinear vertices only
+    # trouble triangulators)
+    return np.vstack([left, right])
 
 
 def torus(major_radius: float = 40.0, minor_radius: float = 15.0, *, sections: int = 96,

@@ -1,0 +1,201 @@
+"""Unit tests of the filling: configuration, metrics, conflict resolution (no full fills here)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import trimesh
+import warp as wp
+
+from warp_organs.errors import FillError
+from warp_organs.fill import (FillConfig, Layer, _max_overlap, _resolve_conflicts,
+                              distance_to_spheres, fill_metrics)
+
+wp.config.quiet = True
+wp.init()
+devices = ["cpu"] + (["cuda"] if wp.get_cuda_device_count() > 0 else [])
+
+
+# ---------------------------------------------------------------- configuration
+@pytest.mark.parametrize("kw, key", [
+    (dict(proximity=0.0), "proximity"),
+    (dict(proximity=1.2), "proximity"),
+    (dict(radius_min=0.0), "radius_min"),
+    (dict(radius_min=9.0, radius_max=8.0), "radius_min"),
+    (dict(shrink=1.0), "shrink"),
+    (dict(candidates=0), "candidates"),
+    (dict(strategy="parallel"), "strategy"),
+    (dict(restitution=1.5), "restitution"),
+    (dict(lj_n=6, lj_m=6), "lj_n"),
+    (dict(layers=()), "layers"),
+    (dict(layers=(Layer("a", 2.0), Layer("b", 3.0))), "layers"),
+    (dict(layers=(Layer("a", 3.0), Layer("a", 2.0))), "layers"),
+    (dict(seed_points=[[0.0, float("nan"), 0.0]]), "seed_points"),
+])
+def test_config_rejects_bad_values_naming_the_key(kw, key):
+    with pytest.raises(FillError, match=key):
+        FillConfig(**kw)
+
+
+@pytest.mark.parametrize("kw", [dict(radius="x"), dict(radius=-1.0), dict(repulsion_intensity=-0.1)])
+def test_layer_validation(kw):
+    args = dict(name="skin", radius=1.0, repulsion_intensity=0.0)
+    args.update(kw)
+    with pytest.raises(FillError, match="skin"):
+        Layer(**args)
+
+
+@pytest.mark.parametrize("rmax, rmin, shrink", [(8.0, 1.5, 0.5), (12.0, 2.0, 0.3), (5.0, 5.0, 0.5),
+                                                (10.0, 1.0, 0.8)])
+def test_schedule_geometric_from_max_to_min(rmax, rmin, shrink):
+    cfg = FillConfig(radius_max=rmax, radius_min=rmin, shrink=shrink, repulsion_ratio=0.5,
+                     skin_repulsion_ratio=0.1)
+    layers = cfg.resolved_layers()
+    r = np.array([lay.radius for lay in layers])
+    assert r[0] == pytest.approx(rmax) and r[-1] == pytest.approx(rmin)
+    assert np.all(np.diff(r) < 0)
+    ratios = r[1:] / r[:-1]
+    assert np.all(ratios >= shrink - 1e-9)
+    # fewest layers: one layer fewer would need a step below shrink
+    if len(r) > 2:
+        assert (rmin / rmax) ** (1.0 / (len(r) - 2)) < shrink
+    assert layers[0].name == "nucleus"
+    if len(layers) > 1:
+        assert layers[-1].name == "skin"
+    for lay in layers[:-1]:
+        assert lay.repulsion_intensity == pytest.approx(0.5 * lay.radius)
+    assert layers[-1].repulsion_intensity == pytest.approx(0.1 * layers[-1].radius)
+
+
+def test_nested_repulsion_keeps_one_next_diameter_from_the_wall():
+    layers = FillConfig(radius_max=8.0, radius_min=1.5, nested_repulsion=True).resolved_layers()
+    for a, b in zip(layers, layers[1:]):
+        assert a.repulsion_intensity == pytest.approx(2.0 * b.radius)
+    assert layers[-1].repulsion_intensity == 0.0
+
+
+def test_explicit_layers_win_over_schedule():
+    lay = (Layer("nucleus", 6.0, 3.0), Layer("skin", 2.0, 0.0))
+    cfg = FillConfig(layers=lay, radius_max=1.0, radius_min=1.0)
+    assert cfg.resolved_layers() == lay
+
+
+# ---------------------------------------------------------------- metrics
+def test_distance_to_spheres_exact_with_mixed_radii():
+    rng = np.random.default_rng(3)
+    c = rng.uniform(-50, 50, size=(400, 3))
+    r = np.where(rng.random(400) < 0.1, 12.0, 0.6)  # 20:1 mix, few big
+    p = rng.uniform(-60, 60, size=(2000, 3))
+    brute = np.maximum((np.linalg.norm(p[:, None, :] - c[None, :, :], axis=2) - r).min(axis=1), 0)
+    got = distance_to_spheres(p, c, r, k=4)
+    np.testing.assert_allclose(got, brute, rtol=0, atol=1e-9)
+    assert np.any(got == 0.0) and np.any(got > 1.0)
+
+
+def test_max_overlap_of_known_pairs():
+    c = np.array([[0.0, 0, 0], [1.5, 0, 0], [10.0, 0, 0], [10.0, 2.9, 0]])
+    r = np.array([1.0, 1.0, 2.0, 1.0])
+    # pair 0-1: (2 - 1.5) / 1 = 0.5; pair 2-3: (3 - 2.9) / 1 = 0.1
+    assert _max_overlap(c, r) == pytest.approx(0.5)
+    assert _max_overlap(c[2:], r[2:]) == pytest.approx(0.1)
+    assert _max_overlap(np.array([[0.0, 0, 0], [3.0, 0, 0]]), np.array([1.0, 1.0])) == 0.0
+
+
+class _SphereBoundary:
+    """Boundary-like sphere (exact signed distance) for the metric definitions."""
+
+    dim = 3
+    origin = np.zeros(3)
+
+    def __init__(self, radius):
+        self.R = radius
+        self.volume = 4.0 / 3.0 * math.pi * radius ** 3
+
+    def signed_distance(self, p):
+        return np.linalg.norm(np.asarray(p, float), axis=1) - self.R
+
+    def sample_surface(self, n, seed=0):
+        v = np.random.default_rng(seed).normal(size=(n, 3))
+        return self.R * v / np.linalg.norm(v, axis=1, keepdims=True)
+
+    def sample_interior(self, n, seed=0):
+        rng = np.random.default_rng(seed)
+        v = rng.normal(size=(n, 3))
+        v /= np.linalg.norm(v, axis=1, keepdims=True)
+        return v * self.R * rng.random(n)[:, None] ** (1.0 / 3.0)
+
+
+def test_fill_metrics_definitions_on_a_centred_sphere():
+    b = _SphereBoundary(20.0)
+    m = fill_metrics(b, [[0.0, 0.0, 0.0]], [10.0], samples=20000, seed=1)
+    assert m["boundary_error_mean_mm"] == pytest.approx(10.0)
+    assert m["boundary_error_p95_mm"] == pytest.approx(10.0)
+    assert m["boundary_error_max_mm"] == pytest.approx(10.0)
+    assert m["volume_fraction"] == pytest.approx(0.125)
+    assert m["coverage"] == pytest.approx(0.125, abs=0.01)  # 20k samples: sigma 0.0023
+    assert m["escaped"] == 0 and m["protruding"] == 0 and m["max_overlap"] == 0.0
+
+
+def test_fill_metrics_counts_escaped_and_protruding():
+    b = _SphereBoundary(20.0)
+    pos = [[0.0, 0, 0], [19.5, 0, 0], [21.0, 0, 0], [0, 18.0, 0]]
+    rad = [5.0, 1.0, 1.0, 2.0]  # 1: crosses by 0.5 R; 2: outside; 3: tangent (not protruding)
+    m = fill_metrics(b, pos, rad, samples=2000)
+    assert m["escaped"] == 1
+    assert m["protruding"] == 2
+
+
+def test_fill_metrics_on_a_trimesh_boundary_like():
+    # a plain trimesh wrapper (what Boundary exposes) gives the same volume fraction
+    sph = trimesh.creation.icosphere(subdivisions=4, radius=20.0)
+
+    class _Mesh:
+        dim = 3
+        volume = float(sph.volume)
+
+        def signed_distance(self, p):
+            return -trimesh.proximity.signed_distance(sph, np.asarray(p))
+
+        def sample_surface(self, n, seed=0):
+            return trimesh.sample.sample_surface(sph, n, seed=seed)[0]
+
+        def sample_interior(self, n, seed=0):
+            return _SphereBoundary(19.9).sample_interior(n, seed)
+
+    m = fill_metrics(_Mesh(), [[0.0, 0.0, 0.0]], [10.0], samples=3000)
+    assert m["volume_fraction"] == pytest.approx(1000.0 / 8000.0, rel=0.01)
+    assert m["boundary_error_p95_mm"] == pytest.approx(10.0, abs=0.1)
+
+
+# ---------------------------------------------------------------- conflict resolution
+@pytest.mark.parametrize("device", devices)
+def test_conflict_resolution_is_a_maximal_independent_set(device):
+    rng = np.random.default_rng(0)
+    n = 3000
+    pos = np.c_[rng.uniform(0, 60, size=(n, 2)), np.zeros(n)].astype(np.float32)
+    level = rng.integers(0, 2, n).astype(np.int32)
+    rad = np.where(level == 0, 2.0, 1.0).astype(np.float32)
+    clear = np.zeros(n, np.float32)
+    ident = np.arange(n, dtype=np.int32)
+    acc = _resolve_conflicts(pos, rad, level, clear, ident, np.array([60.0, 60.0, 1e-3]), 7,
+                             device)
+    assert np.all(np.diff(acc) > 0)
+    chosen = np.zeros(n, bool)
+    chosen[acc] = True
+    d = np.linalg.norm(pos[:, None, :2] - pos[None, :, :2], axis=2)
+    conflict = d < (rad[:, None] + rad[None, :]) * (1 - 1e-4)
+    np.fill_diagonal(conflict, False)
+    # independent: no two accepted candidates overlap
+    assert not np.any(conflict[np.ix_(acc, acc)])
+    # maximal: every rejected candidate overlaps an accepted one
+    rejected = np.nonzero(~chosen)[0]
+    assert np.all(conflict[np.ix_(rejected, acc)].any(axis=1))
+    # deterministic, and big radii (level 0) win their conflicts against small ones
+    again = _resolve_conflicts(pos, rad, level, clear, ident, np.array([60.0, 60.0, 1e-3]), 7,
+                               device)
+    np.testing.assert_array_equal(acc, again)
+    lost_big = [i for i in rejected if level[i] == 0
+                and not np.any(conflict[i, acc] & (level[acc] == 0))]
+    assert lost_big == []
