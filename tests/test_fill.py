@@ -51,6 +51,7 @@ def test_layer_validation(kw):
                                                 (10.0, 1.0, 0.8)])
 def test_schedule_geometric_from_max_to_min(rmax, rmin, shrink):
     cfg = FillConfig(radius_max=rmax, radius_min=rmin, shrink=shrink, repulsion_ratio=0.5,
+                     nucleus_repulsion_ratio=0.5,
                      skin_repulsion_ratio=0.1)
     layers = cfg.resolved_layers()
     r = np.array([lay.radius for lay in layers])
@@ -69,8 +70,15 @@ def test_schedule_geometric_from_max_to_min(rmax, rmin, shrink):
     assert layers[-1].repulsion_intensity == pytest.approx(0.1 * layers[-1].radius)
 
 
+def test_default_repulsion_nucleus_far_skin_touching():
+    layers = FillConfig(radius_max=8.0, radius_min=1.5).resolved_layers()
+    assert layers[0].repulsion_intensity == pytest.approx(2.0 * layers[1].radius)
+    assert all(lay.repulsion_intensity == 0.0 for lay in layers[1:])
+
+
 def test_nested_repulsion_keeps_one_next_diameter_from_the_wall():
-    layers = FillConfig(radius_max=8.0, radius_min=1.5, nested_repulsion=True).resolved_layers()
+    layers = FillConfig(radius_max=8.0, radius_min=1.5, nested_repulsion=True,
+                        repulsion_ratio=0.3).resolved_layers()
     for a, b in zip(layers, layers[1:]):
         assert a.repulsion_intensity == pytest.approx(2.0 * b.radius)
     assert layers[-1].repulsion_intensity == 0.0

@@ -22,7 +22,8 @@ round creates nothing, the next (smaller) layer starts, down to the minimal radi
 schedule (up to :attr:`FillConfig.adaptive_radius_max`), then the next smaller one, ..., down to
 the current layer's radius, its centre moving outward with its radius (``d = alpha (R + R_try)``),
 and keeps the first radius that passes rules 2 and 3. A grown particle belongs to the layer of
-its radius. This is the paper's "each time a particle is created, try to create a bigger one".
+its radius; for rule 3 it keeps ``max(ir_k, 2 R_current)`` from the wall, so the current layer
+still covers the wall beside it. This is the paper's "each time a particle is created, try to create a bigger one".
 
 Two strategies: ``"batch"`` (default) applies the rules to all parents at once on the device
 (``warp_organs.kernels.fill``: candidates, feasibility, a deterministic parallel maximal
@@ -119,8 +120,12 @@ class FillConfig:
     The layers are either given explicitly (``layers``) or built from the schedule
     ``radius_max -> radius_min``: radii decrease geometrically by a factor >= ``shrink`` per
     layer (the fewest layers such that no step is below ``shrink``), the last one is exactly
-    ``radius_min``, and the repulsion intensity follows the radius, ``ir = repulsion_ratio * R``
-    (``skin_repulsion_ratio`` for the last layer when given). Layer names: nucleus, derm, skin.
+    ``radius_min``, and the repulsion intensity follows the radius: the nucleus has the strong
+    field ``ir_0 = 2 R_1`` (kept one derm diameter from the wall, so the derm fills exactly
+    that gap; or ``nucleus_repulsion_ratio * R_0``), the derm layers ``repulsion_ratio * R``
+    and the skin ``skin_repulsion_ratio * R`` (defaults 0: they approach the wall, which sets
+    the precision). ``nested_repulsion`` gives every layer ``ir_k = 2 R_(k+1)`` (onion shells).
+    Layer names: nucleus, derm, skin.
 
     Parameters
     ----------
@@ -131,9 +136,11 @@ class FillConfig:
     shrink : float
         Schedule: smallest allowed radius ratio between consecutive layers, in (0, 1).
     repulsion_ratio : float
-        Schedule: ir / R for every layer but the last (>= 0).
+        Schedule: ir / R of the derm layers (>= 0, default 0).
+    nucleus_repulsion_ratio : float, optional
+        Schedule: ir / R of the nucleus (default None: ``ir_0 = 2 R_1``).
     nested_repulsion : bool
-        Schedule: instead of ``repulsion_ratio``, ``ir_k = 2 R_(k+1)``: each layer stays exactly
+        Schedule (default True): instead of ``repulsion_ratio``, ``ir_k = 2 R_(k+1)``: each layer stays exactly
         one diameter of the next layer away from the wall, so the next layer fills that gap
         (onion shells).
     skin_repulsion_ratio : float, optional
@@ -195,7 +202,8 @@ class FillConfig:
     radius_max: float = 8.0
     radius_min: float = 2.0
     shrink: float = 0.5
-    repulsion_ratio: float = 0.5
+    repulsion_ratio: float = 0.0
+    nucleus_repulsion_ratio: float | None = None
     nested_repulsion: bool = False
     skin_repulsion_ratio: float | None = 0.0
     proximity: float = 1.0
@@ -272,6 +280,7 @@ class FillConfig:
         num("shrink", 0.0, 1.0, lo_open=True, hi_open=True)
         num("repulsion_ratio", 0.0)
         num("skin_repulsion_ratio", 0.0, allow_none=True)
+        num("nucleus_repulsion_ratio", 0.0, allow_none=True)
         num("proximity", 0.0, 1.0, lo_open=True)
         integer("candidates", 1)
         num("adaptive_radius_max", 0.0, lo_open=True, allow_none=True)
@@ -320,6 +329,9 @@ class FillConfig:
         out = []
         for k, (name, r) in enumerate(zip(names, radii)):
             ir = self.repulsion_ratio * r
+            if k == 0 and len(radii) > 1:
+                ir = (2.0 * radii[1] if self.nucleus_repulsion_ratio is None
+                      else self.nucleus_repulsion_ratio * r)
             if self.nested_repulsion and k < len(radii) - 1:
                 ir = 2.0 * radii[k + 1]
             if k == len(radii) - 1 and self.skin_repulsion_ratio is not None:
@@ -913,6 +925,17 @@ def _options(layers: Sequence[Layer], li: int, config: FillConfig) -> list[int]:
     return [k for k in range(li + 1) if layers[k].radius <= rcap * (1 + 1e-9)] or [li]
 
 
+def _option_ir(layer_r, layer_ir, opts, li) -> np.ndarray:
+    """Repulsion intensity of each option: a particle grown (adaptive) past the current layer
+    ``li`` keeps at least one current-layer diameter from the wall, ``max(ir_k, 2 R_li)``, so
+    the current layer can still cover the wall next to it (same precision as without growth)."""
+    out = np.array([layer_ir[k] for k in opts], dtype=np.float32)
+    for j, k in enumerate(opts):
+        if k < li:
+            out[j] = max(out[j], 2.0 * layer_r[li])
+    return out
+
+
 def _bounds_extent(boundary) -> np.ndarray:
     b = np.asarray(boundary.bounds, dtype=float)
     return np.maximum(b[1] - b[0], 1e-3)
@@ -946,7 +969,7 @@ def _fill_batch(boundary, config, layers, first, data, relaxer, report, seconds,
     for li in range(first, len(layers)):
         opts = _options(layers, li, config)
         opt_r = wp.array(layer_r[opts], dtype=float, device=device)
-        opt_ir = wp.array(layer_ir[opts], dtype=float, device=device)
+        opt_ir = wp.array(_option_ir(layer_r, layer_ir, opts, li), dtype=float, device=device)
         active = np.ones(data.n, dtype=bool)  # every particle is a parent again for a new layer
         rounds = 0
         while rounds < config.rounds_max:
@@ -1092,6 +1115,7 @@ def _fill_sequential(boundary, config, layers, first, data, relaxer, report, sec
     grid = build_grid()
     for li in range(first, len(layers)):
         opts = _options(layers, li, config)
+        opt_ir = _option_ir(layer_r, layer_ir, opts, li).astype(np.float64)
         queue = list(range(data.n))
         rounds = 0
         qi = 0
@@ -1116,7 +1140,7 @@ def _fill_sequential(boundary, config, layers, first, data, relaxer, report, sec
             for k in range(per):
                 for oi, o in enumerate(opts):
                     r = layer_r[o]
-                    if sd[k, oi] > -(r + layer_ir[o]) * (1.0 - 1e-4):
+                    if sd[k, oi] > -(r + opt_ir[oi]) * (1.0 - 1e-4):
                         continue
                     c = cand[k, oi]
                     if overlaps(c, r, parent, grid):

@@ -1,0 +1,178 @@
+"""2D fills (disks in polygons, ``Boundary.from_polygon``): the paper's figures as assertions."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import warp as wp
+
+from warp_organs import shapes
+from warp_organs.boundary import Boundary
+from warp_organs.fill import FillConfig, fill
+
+wp.config.quiet = True
+wp.init()
+devices = ["cpu"] + (["cuda"] if wp.get_cuda_device_count() > 0 else [])
+
+FAST = dict(metric_samples=4000, interior_samples=2000)
+
+
+def _check_valid(body):
+    r = body.report
+    assert np.isfinite(body.positions).all() and np.isfinite(body.radii).all()
+    assert np.all(body.positions[:, 2] == 0.0)
+    assert r.escaped == 0
+    assert r.max_overlap <= 0.05
+    assert r.protruding == 0
+    assert r.n_particles == len(body.radii) == sum(r.n_per_layer.values())
+
+
+@pytest.fixture(scope="module", params=devices)
+def device(request):
+    return request.param
+
+
+@pytest.fixture(scope="module")
+def square(device):
+    return Boundary.from_polygon(shapes.square(100.0), device=device)
+
+
+@pytest.fixture(scope="module")
+def organ(device):
+    return Boundary.from_polygon(shapes.organ_2d(100.0), device=device)
+
+
+@pytest.fixture(scope="module")
+def cavities(device):
+    return Boundary.from_polygon(shapes.two_cavities(30.0, 30.0), device=device)
+
+
+def test_square_layer_by_layer(square):
+    """Fig. 9: each layer adds more, smaller particles and brings the fill closer to the wall."""
+    cfg = FillConfig(radius_max=13.0, radius_min=2.5, shrink=0.3, **FAST)
+    body = fill(square, cfg)
+    _check_valid(body)
+    counts = list(body.report.n_per_layer.values())
+    assert len(counts) == 3 and counts[0] >= 4
+    assert counts[0] < counts[1] < counts[2]
+    # the nucleus is kept far from the wall: R + ir from every edge
+    nuc = body.layers == 0
+    sd = square.signed_distance(body.positions[nuc])
+    lay0 = body.report.n_per_layer and FillConfig(radius_max=13.0, radius_min=2.5, shrink=0.3).resolved_layers()[0]
+    assert np.all(-sd >= (lay0.radius + lay0.repulsion_intensity) * (1 - 1e-4))
+    assert lay0.repulsion_intensity > 0
+    # the skin (ir = 0) reaches the wall; errors shrink layer by layer
+    errs = []
+    for k in range(1, 4):
+        keep = body.layers < k
+        from warp_organs.fill import fill_metrics
+        errs.append(fill_metrics(square, body.positions[keep], body.radii[keep],
+                                 samples=3000)["boundary_error_p95_mm"])
+    assert errs[0] > errs[1] > errs[2]
+    assert errs[2] < 2.0 * 2.5
+
+
+def test_first_particle_at_the_deepest_point(organ):
+    body = fill(organ, FillConfig(radius_max=8.0, radius_min=8.0, **FAST))
+    first = body.positions[0]
+    depth = -organ.signed_distance(first[None])[0]
+    samples = organ.sample_interior(4000, seed=9)
+    assert depth >= 0.97 * (-organ.signed_distance(samples)).max()
+
+
+def test_multi_layer_beats_mono_layer(organ):
+    """Figs. 6 / 7: same skin, big nucleus inside: far fewer particles, same precision."""
+    multi, mono = [], []
+    for seed in (0, 1):
+        multi.append(fill(organ, FillConfig(radius_max=8.0, radius_min=1.5, seed=seed, **FAST)))
+        mono.append(fill(organ, FillConfig(radius_max=1.5, radius_min=1.5, seed=seed, **FAST)))
+    for b in multi + mono:
+        _check_valid(b)
+    n_multi = np.mean([b.report.n_particles for b in multi])
+    n_mono = np.mean([b.report.n_particles for b in mono])
+    p_multi = np.mean([b.report.boundary_error_p95_mm for b in multi])
+    p_mono = np.mean([b.report.boundary_error_p95_mm for b in mono])
+    assert n_multi <= 0.7 * n_mono
+    assert p_multi <= 1.05 * p_mono  # equal precision (seed-to-seed spread of p95 ~ 5 %)
+
+
+def test_adaptive_radius_halves_the_two_cavity_fill(cavities):
+    """Figs. 11 / 12: seeded in the left cavity; only small particles pass the neck; adaptive
+    growth gives the right cavity big particles again."""
+    left = ((-30.0 - 12.0, 0.0, 0.0),)
+    dec, ada = [], []
+    for seed in (0, 1, 2):
+        cfg = FillConfig(radius_max=12.0, radius_min=2.0, seed_points=left, seed=seed, **FAST)
+        dec.append(fill(cavities, cfg))
+        ada.append(fill(cavities, cfg.replace(adaptive=True)))
+    for b in dec + ada:
+        _check_valid(b)
+    d, a = dec[0], ada[0]
+    right_dec = d.positions[:, 0] > 12.0
+    right_ada = a.positions[:, 0] > 12.0
+    assert d.radii[right_dec].max() == pytest.approx(2.0)  # decreasing only: skin only there
+    assert a.radii[right_ada].max() >= 6.0  # adaptive: big ones again
+    assert a.report.adaptive_grown > 0 and a.report.adaptive_saved > 0
+    assert d.report.adaptive_grown == 0
+    n_dec = np.median([b.report.n_particles for b in dec])
+    n_ada = np.median([b.report.n_particles for b in ada])
+    assert n_ada <= 0.6 * n_dec
+    # equal precision: medians over 3 seeds (a single fill's p95 varies by ~10 %)
+    p_dec = np.median([b.report.boundary_error_p95_mm for b in dec])
+    p_ada = np.median([b.report.boundary_error_p95_mm for b in ada])
+    assert p_ada <= 1.05 * p_dec
+
+
+def test_same_seed_bit_identical_different_seed_close(square):
+    cfg = FillConfig(radius_max=10.0, radius_min=3.0, **FAST)
+    a = fill(square, cfg)
+    b = fill(square, cfg)
+    np.testing.assert_array_equal(a.positions, b.positions)
+    np.testing.assert_array_equal(a.radii, b.radii)
+    c = fill(square, cfg.replace(seed=11))
+    assert not np.array_equal(a.positions[: min(a.count, c.count)],
+                              c.positions[: min(a.count, c.count)])
+    assert abs(c.count - a.count) <= 0.1 * a.count
+
+
+def test_batch_and_sequential_reach_comparable_quality(square):
+    cfg = FillConfig(radius_max=10.0, radius_min=3.0, **FAST)
+    bat = fill(square, cfg)
+    seq = fill(square, cfg.replace(strategy="sequential"))
+    _check_valid(seq)
+    assert seq.report.strategy == "sequential"
+    assert abs(bat.count - seq.count) <= 0.15 * seq.count
+    assert abs(bat.report.boundary_error_p95_mm - seq.report.boundary_error_p95_mm) <= \
+        0.2 * seq.report.boundary_error_p95_mm
+
+
+def test_overlapping_births_are_separated_by_relaxation(square):
+    """proximity < 1: candidates are born overlapping their parent; the solver separates them."""
+    body = fill(square, FillConfig(radius_max=6.0, radius_min=3.0, proximity=0.9, **FAST))
+    _check_valid(body)
+    assert body.report.relaxation_steps > 0
+    assert body.report.relaxation == "solver"
+
+
+def test_progress_and_report(square):
+    seen = []
+    body = fill(square, FillConfig(radius_max=10.0, radius_min=5.0, **FAST), progress=seen.append)
+    assert seen and seen[-1]["n_particles"] <= body.count
+    assert sum(e["accepted"] for e in seen) == body.count - 1
+    r = body.report
+    assert r.insertion_rounds == sum(r.rounds_per_layer.values()) >= 2
+    assert set(r.seconds) >= {"seeding", "candidates", "conflicts", "relaxation", "metrics",
+                              "total"}
+    assert 0.0 < r.volume_fraction < 1.0 and 0.0 < r.coverage < 1.0
+    assert "particles" in str(r)
+    d = r.as_dict()
+    assert d["n_particles"] == body.count
+    # masses: disks, density x area
+    np.testing.assert_allclose(body.masses, 1e-3 * np.pi * body.radii ** 2)
+
+
+def test_nothing_fits_raises(square):
+    from warp_organs.errors import FillError
+
+    with pytest.raises(FillError, match="no layer fits"):
+        fill(square, FillConfig(radius_max=60.0, radius_min=55.0, **FAST))
