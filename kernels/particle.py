@@ -17,7 +17,8 @@ Powers are repeated multiplications of ``sr2 = (r0/r)^2`` (even exponents) or ``
 linearly), so overlapped or coincident particles get a finite push; coincident centres
 (``r == 0``) are separated along a fixed direction whose sign depends on the index order (so the
 pair force stays antisymmetric). Pair energy is shifted to 0 at the cutoff. Optional pair damping
-``-gamma mu ((v_i - v_j) . e) e`` along the line of centres (``mu`` reduced mass, ``gamma`` [1/s]).
+``-gamma mu ((v_i - v_j) . e) e`` along the line of centres (``mu`` reduced mass, ``gamma`` [1/s])
+for the first neighbour shell (``r < 1.5 r0``, within the cutoff).
 """
 
 from __future__ import annotations
@@ -136,7 +137,7 @@ def lj_forces_kernel(
                     fm = lj_force_mag(r, r0, eps, n, m, even, clamp_ratio)
                     if force_cap > 0.0:
                         fm = wp.clamp(fm, -force_cap, force_cap)
-                    if gamma > 0.0:
+                    if gamma > 0.0 and r < 1.5 * r0:
                         mj = mass[j]
                         mu = mi * mj / (mi + mj)
                         fm = fm - gamma * mu * wp.dot(vi - v[j], e)

@@ -119,7 +119,7 @@ def test_polygon_2d_distance_area_and_sampling(device):
     assert abs(n[0, 2]) < 1e-6
     s = b.sample_surface(500, seed=3)
     assert np.all(s[:, 2] == 0)
-    assert np.all(np.abs(b.signed_distance(s)) < 1e-4)
+    assert np.all(np.abs(b.signed_distance(s)) < 5e-5)
     inner = b.sample_interior(4000, seed=4)
     assert inner.shape == (4000, 3) and np.all(inner[:, 2] == 0)
     assert np.all(b.signed_distance(inner) < 0)

@@ -357,19 +357,46 @@ def test_origin_mismatch_rejected(device):
         Solver([LennardJones()], boundary=b).simulate(st, 1e-3, 2)
 
 
+def _dimer_run(dev, steps=1000):
+    """27 LJ dimers, well apart, drifting and sinking inside a box: a run that is not chaotic.
+
+    Each dimer oscillates about r0 (damped) while the boundary is queried every step; no dimer
+    meets another or the wall. Round-off differences between devices then stay round-off sized,
+    whereas a granular pile or a wall contact decided one step apart (a threshold event) would
+    let them grow.
+    """
+    b = Boundary.from_mesh(trimesh.creation.box(extents=(40.0, 40.0, 40.0)), device=dev)
+    rng = np.random.default_rng(0)
+    c = np.stack(np.meshgrid(*[np.array([-12.0, 0.0, 12.0])] * 3, indexing="ij"), -1).reshape(-1, 3)
+    axis = rng.normal(size=(27, 3))
+    axis /= np.linalg.norm(axis, axis=1, keepdims=True)
+    x = np.concatenate([c - 0.75 * axis, c + 0.75 * axis])  # 1.5 r0 apart (r0 = 1)
+    v = np.tile(rng.normal(scale=0.5, size=(27, 3)), (2, 1))
+    st = ParticleState(64, device=dev, origin=b.origin)
+    st.add(x, 0.5, velocities=v)
+    s = Solver([LennardJones(epsilon=0.05)], boundary=b, contact=BoundaryContact(restitution=0.5),
+               damping=1.0, gravity=(0.0, 0.0, -0.5))
+    dt = s.stable_dt(st)
+    s.simulate(st, dt, steps)
+    return st.positions_numpy(), st.velocities_numpy(), st.flags_numpy()
+
+
 @pytest.mark.skipif(not HAS_CUDA, reason="needs CUDA")
 def test_cpu_and_cuda_agree():
-    """The same 1,000-step damped run on CPU and CUDA agrees to 1e-4 relative."""
-    res = []
-    for dev in ("cpu", "cuda"):
-        b = Boundary.from_mesh(trimesh.creation.icosphere(3, radius=8.0), device=dev)
-        g = np.stack(np.meshgrid(*[np.arange(-4.0, 4.1, 1.6)] * 3, indexing="ij"), -1).reshape(-1, 3)
-        g = g[np.linalg.norm(g, axis=1) < 6.5]
-        g = g + np.random.default_rng(0).normal(scale=0.05, size=g.shape)
-        st = ParticleState(64, device=dev, origin=b.origin)
-        st.add(g, 0.7)
-        s = Solver([LennardJones(epsilon=0.05)], boundary=b, damping=5.0, gravity=(0, 0, -2000.0))
-        s.simulate(st, s.stable_dt(st), 1000)
-        res.append(st.positions_numpy())
-    scale = np.abs(res[0]).max()
-    assert np.abs(res[0] - res[1]).max() < 1e-4 * scale
+    """The same 1,000-step run (LJ dimers in a box, gravity) on CPU and CUDA agrees to 1e-4 relative."""
+    (xc, vc, fc), (xg, vg, fg) = _dimer_run("cpu"), _dimer_run("cuda")
+    assert np.abs(xc - xg).max() < 1e-4 * np.abs(xc).max()
+    assert np.abs(vc - vg).max() < 1e-4 * np.abs(vc).max()
+
+
+def test_dimer_run_is_reproducible(device):
+    """The reference run of the CPU/CUDA comparison: bit-identical twice; no contact, no encounter."""
+    a, b = _dimer_run(device, 1000), _dimer_run(device, 1000)
+    assert all(np.array_equal(p, q) for p, q in zip(a, b))
+    x = a[0]
+    assert not np.any(a[2] & FLAG_IN_CONTACT) and np.abs(x).max() < 20.0 - 1.0
+    d = np.linalg.norm(x[:, None] - x[None], axis=2)
+    np.fill_diagonal(d, np.inf)
+    d[np.arange(27), np.arange(27) + 27] = np.inf
+    d[np.arange(27) + 27, np.arange(27)] = np.inf
+    assert d.min() > 3.0 * 1.0  # other dimers stay beyond the LJ range (2.5 r0)

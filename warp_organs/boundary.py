@@ -220,11 +220,19 @@ class Boundary:
         H = float(half_height) if half_height is not None else 2.0 * diam
         n = len(p)
         tri = _triangulate_polygon(p)
-        verts = np.vstack([np.c_[p, np.full(n, -H)], np.c_[p, np.full(n, H)]])
+        # side walls in bands: the band around z = 0 (where particles live) is no taller than the
+        # polygon diameter, so closest points on it keep float32 accuracy
+        zs = np.array([-H, -0.5 * diam, 0.5 * diam, H]) if H > 0.5 * diam else np.array([-H, H])
+        nz = len(zs)
+        verts = np.vstack([np.c_[p, np.full(n, z)] for z in zs])
         i = np.arange(n)
         j = (i + 1) % n
-        sides = np.vstack([np.c_[i, j, n + j], np.c_[i, n + j, n + i]])
-        faces = np.vstack([sides, tri[:, ::-1], tri + n])
+        sides = []
+        for k in range(nz - 1):
+            lo, hi = k * n, (k + 1) * n
+            sides += [np.c_[lo + i, lo + j, hi + j], np.c_[lo + i, hi + j, hi + i]]
+        top = (nz - 1) * n
+        faces = np.vstack(sides + [tri[:, ::-1], tri + top])
         m = trimesh.Trimesh(verts, faces, process=False)
         if not m.is_watertight or m.volume <= 0:
             raise BoundaryError("polygon extrusion is not a closed prism: the polygon probably "

@@ -116,7 +116,8 @@ class LennardJones:
     overlap, coincident centres included; 12-6: 161 eps/r0)."""
     pair_damping: float = 0.0
     """Oscillation-free option [1/s]: a dissipative pair force ``-gamma mu ((v_i - v_j) . e) e``
-    along the line of centres ``e`` (``mu`` = reduced mass; DPD without noise). It removes the
+    along the line of centres ``e`` (``mu`` = reduced mass; DPD without noise), for pairs in the
+    first neighbour shell (``r < 1.5 r0``). It removes the
     relative normal motion that makes plain LJ oscillate around r0 while leaving rigid motion
     (translation, rotation) and the equilibrium positions untouched, and it conserves momentum.
     ``gamma = 2 sqrt(k / mu)`` is critical (see :meth:`critical_pair_damping`)."""
@@ -208,7 +209,9 @@ class LennardJones:
         m_min = state._mass(np.array(rmin)).item()
         dt = safety * 2.0 * math.sqrt(m_min / self.stiffness(2.0 * rmin))
         if self.pair_damping > 0:
-            dt = min(dt, 2.0 * safety / self.pair_damping)
+            # explicit pair damping: stable while gamma dt z < 2 with z <= ~18 neighbours within
+            # 1.5 r0; at safety 0.1 this keeps gamma dt z = 1
+            dt = min(dt, 10.0 * safety / (18.0 * self.pair_damping))
         return dt
 
 
@@ -437,8 +440,18 @@ class Solver:
     def _graph(self, state, dt, chunk):
         import warp as wp
 
+        def hkey(t):
+            try:
+                hash(t)
+                return t
+            except TypeError:
+                return id(t)
+
+        # everything baked into the graph's launch parameters
         key = (id(state), state.count, state.capacity, state.positions.ptr, float(dt), chunk,
-               float(state.radius_max), self.boundary.mesh.id if self.boundary is not None else 0)
+               float(state.radius_max), self.boundary.mesh.id if self.boundary is not None else 0,
+               float(self.damping), tuple(self.gravity.tolist()), self.integrator, self.contact,
+               tuple(hkey(t) for t in self.terms))
         g = self._graphs.get(key)
         if g is None:
             self._graphs.clear()
@@ -500,8 +513,11 @@ class Solver:
 
         For LJ, ``k = eps n m / r0^2`` at ``r0 = 2 R_min`` and ``dt = safety * 2 sqrt(m_min / k)``
         (``2 sqrt(m/k)`` is the symplectic-Euler limit ``2/omega`` of one particle on a spring of
-        stiffness k; the default safety 0.1 covers ~12 neighbours, the stiffer overlapped range and
-        explicit pair damping). Explicit Euler with damping c also needs ``dt < 1/c``.
+        stiffness k; the default safety 0.1 covers ~12 neighbours and the stiffer overlapped
+        range). Explicit pair damping gamma also needs ``gamma dt z < 2`` (z <= 18 neighbours in
+        its range): ``dt <= 10 safety / (18 gamma)``; near-critical pair damping therefore costs
+        smaller steps, where the implicit global ``damping`` costs none. Explicit Euler with
+        damping c also needs ``dt < 1/c``.
         """
         dts = [t.stable_dt_bound(state, safety) for t in self.terms if hasattr(t, "stable_dt_bound")]
         dt = min(dts) if dts else math.inf
