@@ -1,0 +1,1432 @@
+"""Radiotherapy outputs: deformation vector fields (DVF) and deformed contours per breathing phase.
+
+A treatment planning system consumes two things no particle viewer gives it: a **deformation
+vector field** on a voxel grid (deformable dose accumulation) and **contours** of the deformed
+organ on the CT planes. This module turns a recorded run into both.
+
+What a run must keep
+--------------------
+:class:`~warp_organs.simulate.SimulationResult` holds metrics and the final state only, so the
+per-frame particle positions are kept in a :class:`Trajectory` (world mm, per frame, plus the rest
+positions, radii, layers, object of each particle, each object's rest surface mesh, the breathing
+period and, when known, the source slice planes and reference voxel grid). Record one with
+:class:`TrajectoryRecorder` (an ``on_frame`` callback of
+:meth:`~warp_organs.simulate.Simulation.run`) or :func:`record_trajectory` (a whole scene), and
+keep it next to the USD as an NPZ side file (:func:`save_trajectory` / :func:`load_trajectory`).
+
+Displacement interpolation (the kernel)
+---------------------------------------
+The displacement of particle *j* at frame *f* is ``u_j = x_j(f) - p_j`` with ``p_j`` its
+reference position (``reference="rest"``: the positions the bodies were filled at, i.e. the
+geometry of the planning CT and of the source contours; or a frame number). At a query point
+``x`` (a voxel centre, a surface vertex) the displacement is a first-order **moving least
+squares** fit (linear MLS: reproduces constant and affine motions exactly, hence any rigid
+motion) over the particles of *one* object, weighted by the compactly supported Wendland C2
+kernel ::
+
+    w_j = (1 - q)^4 (4 q + 1),  q = |x - p_j| / h(x),  w = 0 for q >= 1
+    h(x) = max(support * r(x), 1.5 * d_4(x))
+
+with ``r(x)`` the radius of the nearest particle (``support`` = 2 by default: an SPH-style support
+of two particle radii, i.e. the nearest shell of a 2R-spaced packing) and ``d_4(x)`` the distance
+to the 4th nearest particle (so that at least 4 particles take part even in the gap between the
+outermost particles and the surface mesh). At most the 48 nearest particles take part. Where the
+taking-part particles are flat or one-sided (smallest eigenvalue of their weighted covariance
+below 4e-3 h^2: one particle layer, a skin shell, a pole of the lattice) the support grows by 1.6x
+(at most 4 times) until the linear fit is well posed; a ridge of 1e-6 (relative) on the gradient
+block of the 4 x 4 normal matrix keeps the solve defined in any case. On a 6 mm lattice rotated by
+5 degrees this reproduces the rigid motion within 1e-3 mm, 17 mm beyond the last particle.
+``order=0`` gives the plain Shepard average. Everything is float64 on the host (SciPy k-d tree).
+
+Restriction to the organ: a voxel belongs to object ``k`` when its centre lies inside ``k``'s
+reference surface grown by ``margin`` mm (signed distance through
+:class:`~warp_organs.boundary.Boundary`, on ``device``); inside several surfaces the innermost
+(smallest enclosed volume) object owns it; an object without a surface (particle files) claims
+the voxels within ``r_j + margin`` of one of its particles. Only the owner's particles
+interpolate there, so sliding interfaces stay sharp. Outside every object the field is zero and
+:attr:`DisplacementField.mask` is False.
+
+Convention (ITK): the DVF lives on the **reference** grid and ``x + u(x)`` is where the tissue at
+reference voxel ``x`` is at that frame (reference = fixed image, phase = moving image).
+
+Deformed contours
+-----------------
+The organ surface at a frame is the object's rest surface mesh with every vertex moved by the
+interpolated displacement (same kernel): the mesh keeps its topology, so it stays closed. It is
+cut by the axial planes (:func:`section_mesh`: one intersection point per mesh edge crossing the
+plane, joined face by face, so loops close exactly, no tolerance involved) and the closed loops
+become a validated :class:`~warp_organs.contours.ContourStack`. Default planes: the source slice
+planes when the object came from contours (continued with their spacing over the deformed
+extent), else the reference grid's z planes, else every ``slice_spacing`` mm (default 2).
+
+Files
+-----
+* NIfTI (nibabel): 5D ``(X, Y, Z, 1, 3)`` float32, ``intent_code`` 1007 (NIFTI_INTENT_VECTOR),
+  units mm, the grid affine in the header (RAS, as NIfTI requires; the world frame of
+  warp-organs is DICOM patient LPS by default, ``world="LPS"``) and the vector components in LPS,
+  as ITK/ANTs write displacement fields. ``read_displacement_nifti`` reads it back.
+* MetaImage ``.mha`` (no SimpleITK needed): a text header (``ElementNumberOfChannels = 3``,
+  ``MET_FLOAT``, ``Offset``/``ElementSpacing``/``TransformMatrix`` in LPS) followed by the raw
+  little-endian float32 data, x fastest, components interleaved.
+* RTSTRUCT (pydicom): :func:`write_rtstruct` writes one ROI per phase (``organ_phase03``),
+  ``CLOSED_PLANAR`` contours, patient/study/frame of reference copied from a reference structure
+  set when given.
+
+Units: mm, s.
+"""
+
+from __future__ import annotations
+
+import argparse
+import datetime as _dt
+import math
+import os
+import sys
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Mapping, Sequence
+
+import numpy as np
+
+from ._util import atomic_path, default_device
+from .contours import ContourStack
+from .errors import ContourError, WarpOrgansError
+
+__all__ = [
+    "VoxelGrid",
+    "Trajectory",
+    "TrajectoryRecorder",
+    "DisplacementField",
+    "record_trajectory",
+    "save_trajectory",
+    "load_trajectory",
+    "interpolate_displacement",
+    "displacement_field",
+    "deformed_surface",
+    "section_mesh",
+    "deformed_contours",
+    "contour_volume",
+    "phase_frames",
+    "write_rtstruct",
+    "read_displacement_nifti",
+    "read_mha",
+    "export_result",
+    "add_export_arguments",
+    "export_cli",
+    "TRAJECTORY_FORMAT",
+]
+
+TRAJECTORY_FORMAT = "warp-organs-trajectory"
+"""Value of the ``format`` entry of trajectory NPZ files (version 1)."""
+_K_MAX = 48
+"""Most particles taking part in one interpolated value."""
+_RIDGE = 1.0e-6
+"""Relative ridge on the gradient block of the MLS normal matrix."""
+_MIN_SPREAD = 4.0e-3
+"""Smallest accepted eigenvalue of the weighted neighbour covariance (in units of h^2); below it
+(a flat or one-sided neighbourhood) the support grows by 1.6x, at most ``_GROW_STEPS`` times."""
+_GROW_STEPS = 4
+_LPS_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
+"""LPS <-> RAS (x and y flip)."""
+_RTSS_UID = "1.2.840.10008.5.1.4.1.1.481.3"
+"""SOP Class UID of RT Structure Set Storage."""
+_PALETTE = ((255, 0, 0), (0, 160, 255), (0, 200, 0), (255, 170, 0), (200, 0, 255), (0, 220, 200),
+            (255, 0, 140), (140, 100, 40), (120, 120, 255), (180, 220, 0))
+"""ROI colours, one per object (RGB 0..255); phases of one object shade from full to 55%."""
+
+
+# ============================================================================ voxel grid
+@dataclass(frozen=True)
+class VoxelGrid:
+    """A regular voxel grid in world millimetres (voxel index -> world through :attr:`affine`).
+
+    Parameters
+    ----------
+    origin : (3,) float
+        World position [mm] of the centre of voxel (0, 0, 0).
+    spacing : (3,) float
+        Voxel size [mm] along the three voxel axes (> 0).
+    shape : (3,) int
+        Number of voxels along each axis.
+    direction : (3, 3) float
+        Columns are the unit world directions of the voxel axes (identity: axis-aligned).
+    """
+
+    origin: tuple
+    spacing: tuple
+    shape: tuple
+    direction: tuple = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+
+    def __post_init__(self):
+        o = np.asarray(self.origin, np.float64).reshape(-1)
+        s = np.asarray(self.spacing, np.float64).reshape(-1)
+        n = np.asarray(self.shape).reshape(-1)
+        d = np.asarray(self.direction, np.float64)
+        if o.shape != (3,) or not np.all(np.isfinite(o)):
+            raise WarpOrgansError(f"VoxelGrid.origin must be 3 finite numbers [mm], got {self.origin!r}")
+        if s.shape != (3,) or not np.all(np.isfinite(s)) or np.any(s <= 0):
+            raise WarpOrgansError(f"VoxelGrid.spacing must be 3 positive numbers [mm], got {self.spacing!r}")
+        if n.shape != (3,) or np.any(n < 1) or not np.all(n == np.round(n)):
+            raise WarpOrgansError(f"VoxelGrid.shape must be 3 integers >= 1, got {self.shape!r}")
+        if d.shape != (3, 3) or not np.allclose(d.T @ d, np.eye(3), atol=1e-6):
+            raise WarpOrgansError(f"VoxelGrid.direction must be a 3 x 3 orthonormal matrix, got {self.direction!r}")
+        object.__setattr__(self, "origin", tuple(float(x) for x in o))
+        object.__setattr__(self, "spacing", tuple(float(x) for x in s))
+        object.__setattr__(self, "shape", tuple(int(x) for x in n))
+        object.__setattr__(self, "direction", tuple(tuple(float(x) for x in row) for row in d))
+
+    @property
+    def affine(self) -> np.ndarray:
+        """(4, 4) voxel index (i, j, k, 1) -> world mm."""
+        a = np.eye(4)
+        a[:3, :3] = np.asarray(self.direction) * np.asarray(self.spacing)[None, :]
+        a[:3, 3] = self.origin
+        return a
+
+    @property
+    def size(self) -> int:
+        """Number of voxels."""
+        return int(np.prod(self.shape))
+
+    def centres(self) -> np.ndarray:
+        """World positions [mm] of all voxel centres, shape (X, Y, Z, 3), float64."""
+        ijk = np.stack(np.meshgrid(*[np.arange(n, dtype=np.float64) for n in self.shape], indexing="ij"), -1)
+        a = self.affine
+        return ijk @ a[:3, :3].T + a[:3, 3]
+
+    def z_planes(self) -> np.ndarray | None:
+        """z [mm] of the axial voxel planes when the third axis is the world z axis, else None."""
+        d = np.asarray(self.direction)
+        if abs(abs(d[2, 2]) - 1.0) > 1e-6:
+            return None
+        return self.origin[2] + d[2, 2] * self.spacing[2] * np.arange(self.shape[2])
+
+    @classmethod
+    def from_affine(cls, affine, shape) -> "VoxelGrid":
+        """From a (4, 4) voxel -> world affine without shear and a shape."""
+        a = np.asarray(affine, np.float64)
+        if a.shape != (4, 4):
+            raise WarpOrgansError(f"affine must be 4 x 4, got shape {a.shape}")
+        sp = np.linalg.norm(a[:3, :3], axis=0)
+        if np.any(sp <= 0):
+            raise WarpOrgansError(f"affine is singular (voxel sizes {sp}); fix the image header")
+        return cls(tuple(a[:3, 3]), tuple(sp), tuple(int(x) for x in shape[:3]), tuple(map(tuple, a[:3, :3] / sp)))
+
+    @classmethod
+    def from_bounds(cls, lo, hi, spacing) -> "VoxelGrid":
+        """Axis-aligned grid of voxel size ``spacing`` [mm] whose centres cover ``[lo, hi]`` [mm]."""
+        lo = np.asarray(lo, np.float64)
+        hi = np.asarray(hi, np.float64)
+        sp = np.broadcast_to(np.asarray(spacing, np.float64), (3,))
+        n = np.maximum(1, np.ceil((hi - lo) / sp - 1e-9).astype(int) + 1)
+        centre = 0.5 * (lo + hi)
+        origin = centre - 0.5 * (n - 1) * sp
+        return cls(tuple(origin), tuple(sp), tuple(n))
+
+    @classmethod
+    def from_image(cls, path, *, world: str = "LPS") -> "VoxelGrid":
+        """The grid of a NIfTI image (reference CT or label volume), in ``world`` coordinates
+        (NIfTI affines are RAS; ``world="LPS"`` flips x and y as DICOM patient coordinates need)."""
+        import nibabel as nib
+
+        p = Path(path)
+        if not p.is_file():
+            raise WarpOrgansError(f"{p}: no such reference image; give the CT or label NIfTI the contours came from")
+        img = nib.load(str(p))
+        a = np.asarray(img.affine, np.float64)
+        if _world(world) == "LPS":
+            a = _LPS_RAS @ a
+        return cls.from_affine(a, img.shape[:3])
+
+
+def _world(world: str) -> str:
+    w = str(world).upper()
+    if w not in ("LPS", "RAS"):
+        raise WarpOrgansError(f"world must be 'LPS' (DICOM patient) or 'RAS', got {world!r}")
+    return w
+
+
+# ============================================================================ trajectory
+@dataclass(frozen=True, eq=False)
+class Trajectory:
+    """Particle positions per frame of a run, and what the radiotherapy outputs need besides.
+
+    Attributes
+    ----------
+    times : (F,) float64 [s], frame 0 first.
+    positions : (F, N, 3) float32 world positions [mm] per frame.
+    rest_positions : (N, 3) float64 positions the bodies were filled at [mm].
+    radii : (N,) float64 [mm].
+    object_of : (N,) int32 object number of each particle.
+    layers : (N,) int32 layer index of each particle.
+    object_names : tuple of str.
+    surfaces : tuple, per object ``(vertices (V, 3) float64 [mm], faces (T, 3) int64)`` of its rest
+        surface, or None.
+    period : float or None, breathing period [s] (the sinusoidal motion of the scene).
+    period_start : float, a time [s] at which the breathing cycle starts (motion offset zero).
+    slice_z : tuple, per object the source contour plane heights (S,) [mm], or None.
+    grid : VoxelGrid or None, the source CT / label grid when known.
+    world : "LPS" (DICOM patient coordinates, default) or "RAS".
+    """
+
+    times: np.ndarray
+    positions: np.ndarray
+    rest_positions: np.ndarray
+    radii: np.ndarray
+    object_of: np.ndarray
+    layers: np.ndarray
+    object_names: tuple
+    surfaces: tuple = ()
+    period: float | None = None
+    period_start: float = 0.0
+    slice_z: tuple = ()
+    grid: VoxelGrid | None = None
+    world: str = "LPS"
+
+    def __post_init__(self):
+        pos = np.asarray(self.positions, np.float32)
+        if pos.ndim != 3 or pos.shape[2] != 3 or pos.shape[0] < 1:
+            raise WarpOrgansError(f"Trajectory.positions must be (F, N, 3), got shape {pos.shape}")
+        F, N = pos.shape[:2]
+        t = np.asarray(self.times, np.float64).reshape(-1)
+        if len(t) != F:
+            raise WarpOrgansError(f"Trajectory: {len(t)} times for {F} frames")
+        rest = np.asarray(self.rest_positions, np.float64)
+        rad = np.broadcast_to(np.asarray(self.radii, np.float64), (N,)).copy()
+        obj = np.asarray(self.object_of, np.int32).reshape(-1)
+        lay = np.zeros(N, np.int32) if self.layers is None else np.asarray(self.layers, np.int32).reshape(-1)
+        if rest.shape != (N, 3) or len(obj) != N or len(lay) != N:
+            raise WarpOrgansError(f"Trajectory: rest_positions {rest.shape}, object_of {obj.shape}, layers "
+                                  f"{lay.shape} must match {N} particles")
+        names = tuple(str(n) for n in self.object_names)
+        if N and (obj.min() < 0 or obj.max() >= len(names)):
+            raise WarpOrgansError(f"Trajectory: object numbers {obj.min()}..{obj.max()} for {len(names)} objects")
+        surfs = tuple(self.surfaces) + (None,) * (len(names) - len(self.surfaces))
+        sz = tuple(None if z is None else np.asarray(z, np.float64) for z in self.slice_z)
+        sz = sz + (None,) * (len(names) - len(sz))
+        for k, v in (("times", t), ("positions", pos), ("rest_positions", rest), ("radii", rad)):
+            object.__setattr__(self, k, v)
+        object.__setattr__(self, "object_of", obj)
+        object.__setattr__(self, "layers", lay)
+        object.__setattr__(self, "object_names", names)
+        object.__setattr__(self, "surfaces", surfs)
+        object.__setattr__(self, "slice_z", sz)
+        object.__setattr__(self, "world", _world(self.world))
+        if self.period is not None:
+            object.__setattr__(self, "period", float(self.period))
+
+    @property
+    def n_frames(self) -> int:
+        """Number of recorded frames F (frame 0 included)."""
+        return int(self.positions.shape[0])
+
+    def object_index(self, obj) -> int:
+        """Object number of a name or number (raises naming the objects)."""
+        if isinstance(obj, (int, np.integer)) and not isinstance(obj, bool):
+            if 0 <= int(obj) < len(self.object_names):
+                return int(obj)
+        elif str(obj) in self.object_names:
+            return self.object_names.index(str(obj))
+        raise WarpOrgansError(f"no object {obj!r} in the trajectory; objects: {list(self.object_names)}")
+
+    def indices(self, obj) -> np.ndarray:
+        """Particle indices of an object."""
+        return np.nonzero(self.object_of == self.object_index(obj))[0]
+
+    def frame_index(self, frame) -> int:
+        """Check a frame number (negative counts from the end)."""
+        f = int(frame)
+        if f < 0:
+            f += self.n_frames
+        if not 0 <= f < self.n_frames:
+            raise WarpOrgansError(f"frame {frame} out of range: the trajectory has {self.n_frames} frames (0..{self.n_frames - 1})")
+        return f
+
+    def surface_mesh(self, obj):
+        """The rest surface of an object as a trimesh (None when unknown)."""
+        import trimesh
+
+        s = self.surfaces[self.object_index(obj)]
+        if s is None:
+            return None
+        return trimesh.Trimesh(np.asarray(s[0], np.float64), np.asarray(s[1], np.int64), process=False)
+
+    def reference(self, reference="rest") -> np.ndarray:
+        """(N, 3) reference positions [mm]: ``"rest"`` or a frame number."""
+        if isinstance(reference, str):
+            if reference != "rest":
+                raise WarpOrgansError(f"reference must be 'rest' or a frame number, got {reference!r}")
+            return self.rest_positions
+        return self.positions[self.frame_index(reference)].astype(np.float64)
+
+    # ------------------------------------------------------------------ files
+    def save(self, path) -> Path:
+        """Write the trajectory as a compressed NPZ (atomic); returns the path."""
+        d = {"format": np.array(TRAJECTORY_FORMAT), "version": np.array(1), "times": self.times,
+             "positions": self.positions, "rest_positions": self.rest_positions, "radii": self.radii,
+             "object_of": self.object_of, "layers": self.layers, "object_names": np.array(self.object_names),
+             "period": np.array(np.nan if self.period is None else self.period),
+             "period_start": np.array(self.period_start), "world": np.array(self.world)}
+        for k, s in enumerate(self.surfaces):
+            if s is not None:
+                d[f"surface_{k}_vertices"] = np.asarray(s[0], np.float64)
+                d[f"surface_{k}_faces"] = np.asarray(s[1], np.int64)
+        for k, z in enumerate(self.slice_z):
+            if z is not None:
+                d[f"slice_z_{k}"] = z
+        if self.grid is not None:
+            d["grid_affine"] = self.grid.affine
+            d["grid_shape"] = np.asarray(self.grid.shape)
+        path = Path(path)
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as fh:
+                np.savez_compressed(fh, **d)
+        return path
+
+    @classmethod
+    def load(cls, path) -> "Trajectory":
+        """Read a trajectory NPZ written by :meth:`save`."""
+        p = Path(path)
+        if not p.is_file():
+            raise WarpOrgansError(f"{p}: no such trajectory file; run the scene with a trajectory output "
+                                  f"(save_trajectory) first")
+        try:
+            d = np.load(p, allow_pickle=False)
+        except Exception as e:  # noqa: BLE001 - numpy raises several types
+            raise WarpOrgansError(f"{p}: not a trajectory NPZ ({type(e).__name__}: {e})") from None
+        if "format" not in d or str(d["format"]) != TRAJECTORY_FORMAT:
+            raise WarpOrgansError(f"{p}: not a warp-organs trajectory (no format = {TRAJECTORY_FORMAT!r})")
+        names = tuple(str(x) for x in d["object_names"])
+        surfs = tuple((d[f"surface_{k}_vertices"], d[f"surface_{k}_faces"]) if f"surface_{k}_vertices" in d else None
+                      for k in range(len(names)))
+        sz = tuple(d[f"slice_z_{k}"] if f"slice_z_{k}" in d else None for k in range(len(names)))
+        grid = VoxelGrid.from_affine(d["grid_affine"], d["grid_shape"]) if "grid_affine" in d else None
+        per = float(d["period"])
+        return cls(d["times"], d["positions"], d["rest_positions"], d["radii"], d["object_of"], d["layers"], names,
+                   surfs, None if not math.isfinite(per) else per, float(d["period_start"]), sz, grid, str(d["world"]))
+
+    # ------------------------------------------------------------------ phases
+    def phase_frames(self, phases: int = 10) -> np.ndarray:
+        """Frames of ``phases`` breathing phases (see :func:`phase_frames`)."""
+        return phase_frames(self, phases)
+
+
+def _breathing_period(sim) -> tuple[float | None, float]:
+    """(period [s], a cycle start time [s]) of the first sinusoidal motion of a simulation."""
+    motions = []
+    ob = sim.terms.get("obstacles") if hasattr(sim, "terms") else None
+    if ob is not None and hasattr(ob, "obstacles"):
+        motions += [o.motion for o in ob.obstacles]
+    pins = sim.terms.get("prescribed_motion") if hasattr(sim, "terms") else None
+    if pins is not None and hasattr(pins, "motions"):
+        motions += list(pins.motions)
+    for m in motions:
+        if getattr(m, "type", None) in ("sinusoidal", "respiration") and getattr(m, "amplitude", 0.0) != 0.0:
+            T = float(m.period)
+            return T, float(m.start) - float(m.phase) * T / math.pi
+    return None, 0.0
+
+
+class TrajectoryRecorder:
+    """``on_frame`` callback of :meth:`Simulation.run` that keeps the positions of every frame.
+
+    Parameters
+    ----------
+    sim : Simulation
+    slice_z : dict name -> (S,) plane heights [mm], optional
+        Source contour planes of the objects that came from contours.
+    grid : VoxelGrid, optional
+        The source CT / label grid.
+    world : "LPS" or "RAS"
+        Frame of the world coordinates (DICOM patient LPS by default).
+
+    Use ``sim.run(..., on_frame=rec)`` (chain it with a USD recorder if needed), then
+    :meth:`trajectory`.
+    """
+
+    def __init__(self, sim, *, slice_z: Mapping | None = None, grid: VoxelGrid | None = None, world: str = "LPS"):
+        self.sim = sim
+        self.times: list[float] = []
+        """Recorded frame times [s]."""
+        self.frames: list[np.ndarray] = []
+        """Recorded (N, 3) float32 positions [mm]."""
+        self.slice_z = dict(slice_z or {})
+        self.grid = grid
+        self.world = _world(world)
+
+    def __call__(self, sim, frame: int, metrics: dict) -> None:
+        pos = metrics["_positions"] if "_positions" in metrics else sim.positions()
+        if frame == 0:
+            self.times.clear()
+            self.frames.clear()
+        self.times.append(float(metrics["time"]) if "time" in metrics else float(sim.time))
+        self.frames.append(np.asarray(pos, np.float32).copy())
+
+    def trajectory(self) -> Trajectory:
+        """The recorded :class:`Trajectory`."""
+        sim = self.sim
+        if not self.frames:
+            raise WarpOrgansError("TrajectoryRecorder recorded no frame; pass it as on_frame= to Simulation.run")
+        surfs = []
+        for o in sim.objects:
+            s = getattr(o, "surface", None)
+            surfs.append(None if s is None else (np.asarray(s.vertices, np.float64), np.asarray(s.faces, np.int64)))
+        T, t0 = _breathing_period(sim)
+        names = tuple(o.name for o in sim.objects)
+        sz = tuple(self.slice_z.get(n) for n in names)
+        return Trajectory(np.asarray(self.times), np.stack(self.frames), np.asarray(sim.rest_positions, np.float64),
+                          np.asarray(sim.radii, np.float64), np.asarray(sim.object_of, np.int32),
+                          np.asarray(sim.layers, np.int32), names, tuple(surfs), T, t0, sz, self.grid, self.world)
+
+
+def _scene_slice_z(scene) -> dict:
+    """Source contour plane heights of a scene's contour objects (name -> (S,) mm)."""
+    out = {}
+    for o in scene.config.objects:
+        if o.source != "contours":
+            continue
+        try:
+            if o.contours == "phantom:bladder":
+                from .phantoms import bladder_contours
+
+                st = bladder_contours()
+            else:
+                from .contours import read_contours
+
+                st = read_contours(scene._file(o.contours), roi=o.roi)
+            out[o.name] = st.zs
+        except Exception:  # noqa: BLE001 - the planes are optional metadata
+            continue
+    return out
+
+
+def record_trajectory(scene, device=None, progress=None, *, grid: VoxelGrid | None = None):
+    """Build and run a scene (no USD/CSV output) while recording a :class:`Trajectory`.
+
+    Returns
+    -------
+    (SimulationResult, Trajectory)
+    """
+    sim = scene.build(device)
+    cfg = scene.config
+    rec = TrajectoryRecorder(sim, slice_z=_scene_slice_z(scene), grid=grid)
+    res = sim.run(cfg.time.duration, cfg.time.fps, on_frame=rec, progress=progress,
+                  min_substeps=cfg.time.substeps, settle=cfg.time.settle)
+    traj = rec.trajectory()
+    res.trajectory = traj
+    scene.simulation = sim
+    return res, traj
+
+
+def _as_trajectory(src) -> Trajectory:
+    if isinstance(src, Trajectory):
+        return src
+    if isinstance(src, TrajectoryRecorder):
+        return src.trajectory()
+    if isinstance(src, (str, os.PathLike)):
+        return load_trajectory(src)
+    t = getattr(src, "trajectory", None)
+    if t is None and isinstance(getattr(src, "info", None), dict):
+        t = src.info.get("trajectory")
+    if t is not None:
+        return _as_trajectory(t)
+    raise WarpOrgansError(f"{type(src).__name__} holds no per-frame positions; record a Trajectory "
+                          f"(TrajectoryRecorder as on_frame, or record_trajectory(scene)) or give the "
+                          f"trajectory NPZ")
+
+
+def save_trajectory(src, path) -> Path:
+    """Write the trajectory of a Trajectory / TrajectoryRecorder / result holding one as NPZ."""
+    return _as_trajectory(src).save(path)
+
+
+def load_trajectory(path) -> Trajectory:
+    """Read a trajectory NPZ (:meth:`Trajectory.load`)."""
+    return Trajectory.load(path)
+
+
+# ============================================================================ interpolation
+def interpolate_displacement(reference_points, displacements, radii, query, *, support: float = 2.0,
+                             order: int = 1, chunk: int = 16384) -> np.ndarray:
+    """Displacement [mm] at query points from particle displacements (module docstring: kernel).
+
+    Parameters
+    ----------
+    reference_points : (N, 3) reference particle positions [mm]
+    displacements : (N, 3) particle displacements [mm]
+    radii : (N,) or scalar particle radii [mm]
+    query : (Q, 3) points [mm]
+    support : float
+        Kernel support in particle radii (at least the 4 nearest particles are always used).
+    order : 0 or 1
+        0: Shepard (normalised Wendland weights); 1: linear moving least squares.
+    chunk : int
+        Query points per vectorised batch (bounds memory).
+
+    Returns
+    -------
+    (Q, 3) float64 displacements [mm]
+    """
+    from scipy.spatial import cKDTree
+
+    p = np.asarray(reference_points, np.float64).reshape(-1, 3)
+    u = np.asarray(displacements, np.float64).reshape(-1, 3)
+    r = np.broadcast_to(np.asarray(radii, np.float64), (len(p),))
+    q = np.asarray(query, np.float64).reshape(-1, 3)
+    if len(p) == 0:
+        raise WarpOrgansError("interpolate_displacement: no particles")
+    if order not in (0, 1):
+        raise WarpOrgansError(f"order must be 0 (Shepard) or 1 (linear MLS), got {order!r}")
+    if not support > 0:
+        raise WarpOrgansError(f"support must be > 0 particle radii, got {support!r}")
+    out = np.zeros((len(q), 3))
+    if len(q) == 0:
+        return out
+    tree = cKDTree(p)
+    K = min(_K_MAX, len(p))
+    k4 = min(3, K - 1)
+    for s in range(0, len(q), chunk):
+        x = q[s:s + chunk]
+        d, idx = tree.query(x, k=K)
+        d = d.reshape(len(x), K)
+        idx = idx.reshape(len(x), K)
+        h = np.maximum(np.maximum(support * r[idx[:, 0]], 1.5 * d[:, k4]), 1e-9)
+        val = np.empty((len(x), 3))
+        todo = np.arange(len(x))
+        for it in range(_GROW_STEPS + 1):
+            v, spread = _mls(p, u, x[todo], d[todo], idx[todo], h[todo], order)
+            val[todo] = v
+            if order == 0 or it == _GROW_STEPS:
+                break
+            flat = spread < _MIN_SPREAD
+            if not flat.any():
+                break
+            todo = todo[flat]
+            h[todo] *= 1.6
+        out[s:s + chunk] = val
+    return out
+
+
+def _mls(p, u, x, d, idx, h, order):
+    """Values at x (C, 3) and the smallest weighted spread of the neighbours (C,)."""
+    C, K = d.shape
+    qq = d / h[:, None]
+    w = np.where(qq < 1.0, (1.0 - qq) ** 4 * (4.0 * qq + 1.0), 0.0)
+    uu = u[idx]  # (C, K, 3)
+    sw = w.sum(1)
+    shep = np.einsum("ck,ckd->cd", w, uu) / sw[:, None]
+    if order == 0 or K < 4:
+        return shep, np.ones(C)
+    P = np.concatenate([np.ones((C, K, 1)), (p[idx] - x[:, None, :]) / h[:, None, None]], axis=2)
+    M = np.einsum("ck,cka,ckb->cab", w, P, P)
+    # spread of the neighbours about their weighted centroid (normalised covariance)
+    cen = M[:, 0, 1:] / sw[:, None]
+    cov = M[:, 1:, 1:] / sw[:, None, None] - cen[:, :, None] * cen[:, None, :]
+    spread = np.linalg.eigvalsh(cov)[:, 0]
+    M[:, 1:, 1:] += _RIDGE * sw[:, None, None] * np.eye(3)[None]
+    B = np.einsum("ck,cka,ckd->cad", w, P, uu)
+    try:
+        val = np.linalg.solve(M, B)[:, 0, :]
+    except np.linalg.LinAlgError:
+        return shep, spread
+    bad = ~np.all(np.isfinite(val), axis=1)
+    val[bad] = shep[bad]
+    return val, spread
+
+
+def _object_displacements(traj: Trajectory, k: int, frame: int, reference):
+    idx = np.nonzero(traj.object_of == k)[0]
+    ref = traj.reference(reference)[idx]
+    cur = traj.positions[frame, idx].astype(np.float64)
+    return ref, cur - ref, traj.radii[idx]
+
+
+# ============================================================================ DVF
+@dataclass(frozen=True, eq=False)
+class DisplacementField:
+    """A displacement vector field on a voxel grid (ITK convention, see the module docstring).
+
+    Attributes
+    ----------
+    grid : VoxelGrid (the reference grid)
+    vectors : (X, Y, Z, 3) float32 displacements [mm] in ``world`` coordinates (0 outside the mask)
+    mask : (X, Y, Z) bool, voxels inside an object (+ margin)
+    owner : (X, Y, Z) int16, object number owning each voxel (-1 outside)
+    frame : int or None, time : float or None [s]
+    world : "LPS" or "RAS"
+    """
+
+    grid: VoxelGrid
+    vectors: np.ndarray
+    mask: np.ndarray
+    owner: np.ndarray | None = None
+    frame: int | None = None
+    time: float | None = None
+    world: str = "LPS"
+
+    def write(self, path) -> Path:
+        """Write by suffix: ``.nii`` / ``.nii.gz`` (NIfTI) or ``.mha`` (MetaImage)."""
+        name = str(path).lower()
+        if name.endswith((".nii", ".nii.gz")):
+            return self.write_nifti(path)
+        if name.endswith(".mha"):
+            return self.write_mha(path)
+        raise WarpOrgansError(f"{path}: unknown DVF format; use .nii.gz, .nii or .mha")
+
+    def _lps(self) -> tuple[np.ndarray, np.ndarray]:
+        """(affine in LPS, vectors in LPS)."""
+        a = self.grid.affine
+        v = np.asarray(self.vectors, np.float32)
+        if self.world == "RAS":
+            a = _LPS_RAS @ a
+            v = v * np.array([-1, -1, 1], np.float32)
+        return a, v
+
+    def write_nifti(self, path) -> Path:
+        """NIfTI-1 vector image (atomic): shape (X, Y, Z, 1, 3), intent VECTOR, mm, RAS affine,
+        LPS components (as ITK writes displacement fields)."""
+        import nibabel as nib
+
+        a_lps, v = self._lps()
+        aff = _LPS_RAS @ a_lps
+        img = nib.Nifti1Image(v[:, :, :, None, :].astype(np.float32), aff)
+        hdr = img.header
+        hdr.set_intent("vector", (), name="DISPLACEMENT")
+        hdr.set_xyzt_units("mm", "sec")
+        img.set_sform(aff, code=1)
+        img.set_qform(aff, code=1)
+        hdr["descrip"] = b"warp-organs DVF (ITK: LPS vectors)"
+        path = Path(path)
+        with atomic_path(path) as tmp:
+            tmp2 = tmp.with_name(tmp.name[: -len(tmp.suffix)] + "".join(path.suffixes[-2:])) \
+                if str(path).lower().endswith(".nii.gz") else tmp
+            nib.save(img, str(tmp2))
+            if tmp2 != tmp:
+                os.replace(tmp2, tmp)
+        return path
+
+    def write_mha(self, path) -> Path:
+        """MetaImage vector image (atomic): ``ElementNumberOfChannels = 3``, ``MET_FLOAT``, LPS."""
+        a, v = self._lps()
+        sp = np.linalg.norm(a[:3, :3], axis=0)
+        d = a[:3, :3] / sp
+        tm = " ".join(_g(x) for x in d.T.reshape(-1))  # axis direction vectors one after another
+        nx, ny, nz = self.grid.shape
+        hdr = "\n".join([
+            "ObjectType = Image", "NDims = 3", "BinaryData = True", "BinaryDataByteOrderMSB = False",
+            "CompressedData = False", f"TransformMatrix = {tm}", "Offset = " + " ".join(_g(x) for x in a[:3, 3]),
+            "CenterOfRotation = 0 0 0", "AnatomicalOrientation = RAI",
+            "ElementSpacing = " + " ".join(_g(x) for x in sp), f"DimSize = {nx} {ny} {nz}",
+            "ElementNumberOfChannels = 3", "ElementType = MET_FLOAT", "ElementDataFile = LOCAL"]) + "\n"
+        data = np.ascontiguousarray(np.transpose(v, (2, 1, 0, 3)).astype("<f4"))
+        path = Path(path)
+        with atomic_path(path) as tmp:
+            with open(tmp, "wb") as fh:
+                fh.write(hdr.encode("ascii"))
+                fh.write(data.tobytes())
+        return path
+
+
+def _g(x: float) -> str:
+    return repr(float(x)) if x != int(x) else str(int(x))
+
+
+def read_displacement_nifti(path, *, world: str = "LPS") -> DisplacementField:
+    """Read a NIfTI displacement field written by :meth:`DisplacementField.write_nifti` (or ITK)."""
+    import nibabel as nib
+
+    img = nib.load(str(path))
+    v = np.asarray(img.dataobj, np.float32)
+    if v.ndim == 5:
+        v = v[:, :, :, 0, :]
+    if v.ndim != 4 or v.shape[-1] != 3:
+        raise WarpOrgansError(f"{path}: not a 3-component vector image (shape {v.shape})")
+    a_lps = _LPS_RAS @ np.asarray(img.affine, np.float64)
+    if _world(world) == "RAS":
+        a, v = _LPS_RAS @ a_lps, v * np.array([-1, -1, 1], np.float32)
+    else:
+        a = a_lps
+    mask = np.any(v != 0, axis=-1)
+    return DisplacementField(VoxelGrid.from_affine(a, v.shape[:3]), v, mask, world=_world(world))
+
+
+def read_mha(path) -> tuple[dict, np.ndarray]:
+    """Read a MetaImage ``.mha`` written by :meth:`DisplacementField.write_mha`.
+
+    Returns
+    -------
+    header : dict key -> str
+    data : (X, Y, Z, C) float32 array
+    """
+    raw = Path(path).read_bytes()
+    key = b"ElementDataFile = LOCAL\n"
+    i = raw.find(key)
+    if i < 0:
+        raise WarpOrgansError(f"{path}: no 'ElementDataFile = LOCAL' header line (not a single-file .mha)")
+    hdr = {}
+    for line in raw[: i + len(key)].decode("ascii").splitlines():
+        k, _, val = line.partition("=")
+        hdr[k.strip()] = val.strip()
+    nx, ny, nz = (int(x) for x in hdr["DimSize"].split())
+    c = int(hdr.get("ElementNumberOfChannels", "1"))
+    if hdr.get("ElementType") != "MET_FLOAT":
+        raise WarpOrgansError(f"{path}: ElementType {hdr.get('ElementType')!r}; only MET_FLOAT is read")
+    dt = ">f4" if hdr.get("BinaryDataByteOrderMSB", "False") == "True" else "<f4"
+    data = np.frombuffer(raw[i + len(key):], dtype=dt)
+    if data.size != nx * ny * nz * c:
+        raise WarpOrgansError(f"{path}: {data.size} values for DimSize {nx} {ny} {nz} x {c} channels")
+    return hdr, np.transpose(data.reshape(nz, ny, nx, c), (2, 1, 0, 3)).astype(np.float32)
+
+
+def _selected(traj: Trajectory, objects) -> list[int]:
+    if objects is None:
+        return list(range(len(traj.object_names)))
+    if isinstance(objects, (str, int, np.integer)):
+        objects = [objects]
+    return [traj.object_index(o) for o in objects]
+
+
+def _default_grid(traj: Trajectory, ks, spacing, margin) -> VoxelGrid:
+    if traj.grid is not None and spacing is None:
+        return traj.grid
+    sp = 2.0 if spacing is None else spacing
+    lo, hi = np.full(3, np.inf), np.full(3, -np.inf)
+    for k in ks:
+        s = traj.surfaces[k]
+        if s is not None:
+            v = np.asarray(s[0])
+        else:
+            idx = traj.object_of == k
+            v = np.concatenate([traj.rest_positions[idx] - traj.radii[idx, None],
+                                traj.rest_positions[idx] + traj.radii[idx, None]])
+        lo, hi = np.minimum(lo, v.min(0)), np.maximum(hi, v.max(0))
+    m = float(margin) + float(np.max(sp))
+    return VoxelGrid.from_bounds(lo - m, hi + m, sp)
+
+
+def _reference_surface(traj: Trajectory, k: int, reference, support, order):
+    """Surface of object k at the reference (rest mesh, or rest mesh moved to a reference frame)."""
+    m = traj.surface_mesh(k)
+    if m is None or (isinstance(reference, str) and reference == "rest"):
+        return m
+    return deformed_surface(traj, traj.frame_index(reference), k, support=support, order=order)
+
+
+def displacement_field(src, frame: int, grid: VoxelGrid | str | os.PathLike | None = None, *, objects=None,
+                       reference="rest", support: float = 2.0, order: int = 1, margin: float | None = None,
+                       spacing: float | Sequence[float] | None = None, device=None) -> DisplacementField:
+    """The DVF at a frame on a reference voxel grid (module docstring: kernel and convention).
+
+    Parameters
+    ----------
+    src : Trajectory, trajectory NPZ path, TrajectoryRecorder, or a result holding ``.trajectory``
+    frame : int
+        Frame (negative counts from the end).
+    grid : VoxelGrid or NIfTI path, optional
+        Reference grid; default the trajectory's source grid, else an axis-aligned grid of
+        ``spacing`` mm (default 2) covering the selected objects plus the margin.
+    objects : name, number or list, optional
+        Objects the field covers (default all).
+    reference : "rest" or int
+        Reference state: the fill positions (the planning geometry) or a frame.
+    support, order
+        Kernel (see :func:`interpolate_displacement`).
+    margin : float, optional
+        Grow each object's reference surface by this [mm] (default one voxel, the largest spacing).
+    device : str, optional
+        Warp device of the signed-distance queries.
+
+    Returns
+    -------
+    DisplacementField
+    """
+    from .boundary import Boundary
+
+    traj = _as_trajectory(src)
+    f = traj.frame_index(frame)
+    ks = _selected(traj, objects)
+    if isinstance(grid, (str, os.PathLike)):
+        grid = VoxelGrid.from_image(grid, world=traj.world)
+    if grid is None:
+        grid = _default_grid(traj, ks, spacing, 0.0 if margin is None else margin)
+    margin = float(max(grid.spacing)) if margin is None else float(margin)
+    if not (margin >= 0 and math.isfinite(margin)):
+        raise WarpOrgansError(f"margin must be a finite number >= 0 mm, got {margin!r}")
+    device = default_device(device)
+    x = grid.centres().reshape(-1, 3)
+    Q = len(x)
+    sd = np.full((len(ks), Q), np.inf)
+    vol = np.full(len(ks), np.inf)
+    ref_all = traj.reference(reference)
+    for j, k in enumerate(ks):
+        surf = _reference_surface(traj, k, reference, support, order)
+        if surf is not None:
+            b = Boundary.from_mesh(surf, device=device)
+            lo, hi = b.bounds[0] - margin, b.bounds[1] + margin
+            box = np.all((x >= lo) & (x <= hi), axis=1)
+            if box.any():
+                sd[j, box] = b.signed_distance(x[box])
+            vol[j] = abs(float(surf.volume))
+        else:
+            from scipy.spatial import cKDTree
+
+            idx = np.nonzero(traj.object_of == k)[0]
+            d, nn = cKDTree(ref_all[idx]).query(x, k=1)
+            sd[j] = d - traj.radii[idx][nn]
+    cand = sd <= margin
+    inside = sd <= 0
+    owner = np.full(Q, -1, np.int64)
+    any_in = inside.any(0)
+    if any_in.any():
+        v = np.where(inside[:, any_in], vol[:, None], np.inf)
+        owner[any_in] = np.argmin(v, axis=0)
+    rest = cand.any(0) & ~any_in
+    if rest.any():
+        owner[rest] = np.argmin(np.where(cand[:, rest], sd[:, rest], np.inf), axis=0)
+    vec = np.zeros((Q, 3))
+    for j, k in enumerate(ks):
+        sel = owner == j
+        if sel.any():
+            ref, u, r = _object_displacements(traj, k, f, reference)
+            vec[sel] = interpolate_displacement(ref, u, r, x[sel], support=support, order=order)
+    own = np.where(owner >= 0, np.asarray(ks)[np.maximum(owner, 0)], -1).astype(np.int16)
+    return DisplacementField(grid, vec.reshape(grid.shape + (3,)).astype(np.float32), (owner >= 0).reshape(grid.shape),
+                             own.reshape(grid.shape), f, float(traj.times[f]), traj.world)
+
+
+# ============================================================================ contours
+def deformed_surface(src, frame: int, object=None, *, reference="rest", support: float = 2.0, order: int = 1):
+    """The object's rest surface mesh with each vertex moved by the interpolated displacement.
+
+    The displacement is measured from the rest positions (the surface's own geometry) whatever
+    the DVF reference, so the mesh is where the tissue is at ``frame``. Returns a trimesh.Trimesh
+    (same faces as the rest mesh).
+    """
+    import trimesh
+
+    traj = _as_trajectory(src)
+    k = _single_object(traj, object)
+    f = traj.frame_index(frame)
+    m = traj.surface_mesh(k)
+    if m is None:
+        raise WarpOrgansError(f"object {traj.object_names[k]!r} has no rest surface (it came from a particle "
+                              f"file); deformed contours need the surface it was filled from")
+    ref, u, r = _object_displacements(traj, k, f, "rest")
+    v = np.asarray(m.vertices, np.float64)
+    v2 = v + interpolate_displacement(ref, u, r, v, support=support, order=order)
+    return trimesh.Trimesh(v2, np.asarray(m.faces), process=False)
+
+
+def _single_object(traj: Trajectory, obj) -> int:
+    if obj is None:
+        with_surface = [k for k, s in enumerate(traj.surfaces) if s is not None]
+        if len(traj.object_names) == 1:
+            return 0
+        raise WarpOrgansError(f"the trajectory has {len(traj.object_names)} objects; choose one with "
+                              f"object=NAME (objects: {list(traj.object_names)}, with a surface: "
+                              f"{[traj.object_names[k] for k in with_surface]})")
+    return traj.object_index(obj)
+
+
+def section_mesh(mesh, z_planes, *, source: str | None = None, min_width: float = 0.05,
+                 validate: bool = True) -> ContourStack:
+    """Cut a closed triangle mesh by axial planes into a :class:`ContourStack`.
+
+    Every mesh edge whose end points lie on opposite sides of the plane (a vertex exactly on the
+    plane counts as above: a symbolic perturbation) gives one point; every face crossed gives one
+    segment joining its two crossed edges; on a closed manifold mesh these segments form closed
+    loops, walked by edge id (exact, no distance tolerance). Loops whose area-equivalent width
+    ``2 |A| / perimeter`` is below ``min_width`` [mm] (slivers at a pole) are dropped; planes
+    without loops are left out.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh, closed
+    z_planes : (S,) plane heights [mm]
+    source : str, optional, name in messages
+    min_width : float [mm]
+    validate : bool, validate the polygons (ContourStack.from_arrays, touching allowed)
+
+    Returns
+    -------
+    ContourStack
+    """
+    v = np.asarray(mesh.vertices, np.float64)
+    edges = np.asarray(mesh.edges_unique)
+    fe = np.asarray(mesh.faces_unique_edges)
+    zs, polys = [], []
+    for z in np.asarray(z_planes, np.float64).reshape(-1):
+        d = v[:, 2] - z
+        above = d >= 0
+        cross = above[edges[:, 0]] != above[edges[:, 1]]
+        if not cross.any():
+            continue
+        a, b = edges[cross, 0], edges[cross, 1]
+        t = d[a] / (d[a] - d[b])
+        pts = v[a] + (v[b] - v[a]) * t[:, None]
+        eid = np.full(len(edges), -1)
+        eid[cross] = np.arange(int(cross.sum()))
+        fc = eid[fe]  # (T, 3)
+        hit = (fc >= 0).sum(1)
+        if np.any(hit == 1) or np.any(hit == 3):
+            raise ContourError(f"{source or 'mesh'}: plane z = {z:.6g} mm crosses a face an odd number of times; "
+                               f"the mesh is not a closed manifold")
+        two = fc[hit == 2]
+        segs = np.array([row[row >= 0] for row in two]) if len(two) else np.zeros((0, 2), int)
+        n = len(pts)
+        nb = np.full((n, 2), -1)
+        cnt = np.zeros(n, int)
+        for e1, e2 in segs:
+            if cnt[e1] >= 2 or cnt[e2] >= 2:
+                raise ContourError(f"{source or 'mesh'}: plane z = {z:.6g} mm: an edge is shared by more than two "
+                                   f"faces; the mesh is not manifold")
+            nb[e1, cnt[e1]] = e2
+            cnt[e1] += 1
+            nb[e2, cnt[e2]] = e1
+            cnt[e2] += 1
+        if np.any(cnt != 2):
+            raise ContourError(f"{source or 'mesh'}: plane z = {z:.6g} mm: the section is open; the mesh is not closed")
+        seen = np.zeros(n, bool)
+        loops = []
+        for s0 in range(n):
+            if seen[s0]:
+                continue
+            loop = [s0]
+            seen[s0] = True
+            prev, cur = s0, nb[s0, 0]
+            while cur != s0:
+                loop.append(cur)
+                seen[cur] = True
+                nxt = nb[cur, 0] if nb[cur, 0] != prev else nb[cur, 1]
+                prev, cur = cur, nxt
+            xy = pts[loop, :2]
+            keep = np.r_[True, np.any(np.abs(np.diff(xy, axis=0)) > 1e-9, axis=1)]
+            xy = xy[keep]
+            if len(xy) > 1 and np.all(np.abs(xy[-1] - xy[0]) <= 1e-9):
+                xy = xy[:-1]
+            if len(xy) < 3:
+                continue
+            area = _shoelace(xy)
+            per = float(np.sum(np.linalg.norm(np.diff(np.vstack([xy, xy[:1]]), axis=0), axis=1)))
+            if per <= 0 or 2 * abs(area) / per < min_width:
+                continue
+            loops.append(xy)
+        if loops:
+            zs.append(float(z))
+            polys.append(loops)
+    if len(zs) < 1:
+        raise ContourError(f"{source or 'mesh'}: no plane of {len(np.atleast_1d(z_planes))} cuts the surface "
+                           f"(z range {v[:, 2].min():.6g} .. {v[:, 2].max():.6g} mm)")
+    return ContourStack.from_arrays(zs, polys, source=source, validate=validate, min_slices=1, allow_touching=True)
+
+
+def _shoelace(xy: np.ndarray) -> float:
+    x, y = xy[:, 0], xy[:, 1]
+    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
+
+
+def _planes_covering(zs: np.ndarray, lo: float, hi: float) -> np.ndarray:
+    """Source planes continued with their median spacing so that they cover [lo, hi]."""
+    zs = np.sort(np.asarray(zs, np.float64))
+    if len(zs) < 2:
+        return zs
+    dz = float(np.median(np.diff(zs)))
+    below = zs[0] - dz * np.arange(1, int(max(0, math.ceil((zs[0] - lo) / dz))) + 1)
+    above = zs[-1] + dz * np.arange(1, int(max(0, math.ceil((hi - zs[-1]) / dz))) + 1)
+    return np.concatenate([below[::-1], zs, above])
+
+
+def default_z_planes(traj: Trajectory, k: int, lo: float, hi: float, slice_spacing: float = 2.0) -> np.ndarray:
+    """Planes for the contours of object k whose deformed surface spans z in [lo, hi] [mm]."""
+    if traj.slice_z[k] is not None and len(traj.slice_z[k]) >= 2:
+        z = _planes_covering(traj.slice_z[k], lo, hi)
+    elif traj.grid is not None and traj.grid.z_planes() is not None:
+        gz = np.sort(traj.grid.z_planes())
+        z = _planes_covering(gz, lo, hi) if len(gz) >= 2 else gz
+    else:
+        dz = float(slice_spacing)
+        z = dz * np.arange(math.floor(lo / dz), math.ceil(hi / dz) + 1)
+    return z[(z > lo) & (z < hi)]
+
+
+def deformed_contours(src, frame: int, z_planes=None, *, object=None, support: float = 2.0, order: int = 1,
+                      slice_spacing: float = 2.0) -> ContourStack:
+    """Contours of the deformed organ at a frame: :func:`deformed_surface` cut by axial planes.
+
+    Parameters
+    ----------
+    src : Trajectory (or path / recorder / result holding one)
+    frame : int
+    z_planes : (S,) plane heights [mm], optional
+        Default: the source slice planes (continued with their spacing over the deformed extent),
+        else the reference grid's z planes, else every ``slice_spacing`` mm (multiples of it).
+    object : name or number (required when the trajectory holds several objects)
+
+    Returns
+    -------
+    ContourStack
+        ``source`` is ``"<object> frame <f>"``.
+    """
+    traj = _as_trajectory(src)
+    k = _single_object(traj, object)
+    m = deformed_surface(traj, frame, k, support=support, order=order)
+    lo, hi = float(m.vertices[:, 2].min()), float(m.vertices[:, 2].max())
+    z = default_z_planes(traj, k, lo, hi, slice_spacing) if z_planes is None else np.asarray(z_planes, np.float64)
+    return section_mesh(m, z, source=f"{traj.object_names[k]} frame {traj.frame_index(frame)}")
+
+
+contours = deformed_contours
+"""Alias (``radiotherapy.contours``); do not re-export under this name (it would shadow the
+:mod:`warp_organs.contours` module)."""
+
+
+def _inside_polygon(pt: np.ndarray, poly: np.ndarray) -> bool:
+    x, y = pt
+    px, py = poly[:, 0], poly[:, 1]
+    qx, qy = np.roll(px, -1), np.roll(py, -1)
+    c = ((py > y) != (qy > y)) & (x < (qx - px) * (y - py) / np.where(qy == py, 1e-300, qy - py) + px)
+    return bool(np.count_nonzero(c) % 2)
+
+
+def slice_area(sl) -> float:
+    """Area [mm^2] enclosed on one slice: polygons nested an odd number of times are holes."""
+    polys = list(sl.polygons)
+    tot = 0.0
+    for i, p in enumerate(polys):
+        depth = sum(_inside_polygon(p[0], q) for j, q in enumerate(polys) if j != i)
+        tot += abs(_shoelace(p)) * (-1.0 if depth % 2 else 1.0)
+    return tot
+
+
+def contour_volume(stack: ContourStack, spacing: float | None = None) -> float:
+    """Volume [mm^3] of a contour stack: sum of slice areas times slab thickness.
+
+    With ``spacing`` every slice is a slab of that thickness [mm] (planes of a uniform CT grid
+    that cover the whole organ: the midpoint rule). Without, slab ``k`` spans half-way to its
+    neighbours (the end slabs mirror their inner half).
+    """
+    z = stack.zs
+    a = np.array([slice_area(s) for s in stack.slices])
+    if spacing is not None:
+        return float(a.sum() * float(spacing))
+    if len(z) == 1:
+        raise WarpOrgansError("contour_volume: one slice has no thickness; give spacing=")
+    mid = 0.5 * (z[1:] + z[:-1])
+    lo = np.r_[z[0] - (mid[0] - z[0]), mid]
+    hi = np.r_[mid, z[-1] + (z[-1] - mid[-1])]
+    return float(np.sum(a * (hi - lo)))
+
+
+# ============================================================================ phases
+def phase_frames(src, phases: int = 10) -> np.ndarray:
+    """Frames of ``phases`` breathing phases.
+
+    With a known breathing period T (the scene's sinusoidal motion): the last full cycle of the
+    run, phase k at ``t0 + k T / phases`` (k = 0 .. phases-1, phase 0 = start of a cycle, the
+    motion at rest), each the nearest recorded frame. Without a period, or when the run is shorter
+    than one cycle: ``phases`` frames spread uniformly over the whole run, first and last included.
+    """
+    traj = _as_trajectory(src)
+    phases = int(phases)
+    if phases < 1:
+        raise WarpOrgansError(f"phases must be >= 1, got {phases}")
+    t = traj.times
+    T = traj.period
+    if T is not None and T > 0 and t[-1] - t[0] >= T - 1e-9:
+        n = math.floor((t[-1] - traj.period_start) / T + 1e-9)
+        t0 = traj.period_start + (n - 1) * T
+        while t0 < t[0] - 1e-9:
+            t0 += T
+        want = t0 + T * np.arange(phases) / phases
+    else:
+        want = np.linspace(t[0], t[-1], phases)
+    return np.array([int(np.argmin(np.abs(t - w))) for w in want])
+
+
+# ============================================================================ RTSTRUCT
+def _ds(v: float) -> str:
+    """A DICOM DS string (at most 16 characters) for a coordinate [mm]."""
+    v = float(v)
+    if not math.isfinite(v):
+        raise ContourError(f"cannot write a non-finite coordinate {v!r} to an RTSTRUCT")
+    for dec in range(6, -1, -1):
+        s = f"{v:.{dec}f}"
+        if "." in s:
+            s = s.rstrip("0").rstrip(".")
+        if s in ("-0", ""):
+            s = "0"
+        if len(s) <= 16:
+            return s
+    s = f"{v:.9e}"
+    if len(s) > 16:
+        s = f"{v:.6e}"
+    return s
+
+
+def write_rtstruct(path, stacks_by_phase: Mapping[str, ContourStack], reference=None, *,
+                   colors: Mapping[str, Sequence[int]] | None = None, label: str = "warp-organs",
+                   description: str = "Deformed contours per breathing phase (warp-organs)") -> Path:
+    """Write contour stacks as one ROI each into a new DICOM RTSTRUCT (atomic).
+
+    Parameters
+    ----------
+    path : output file (.dcm)
+    stacks_by_phase : dict ROI name -> ContourStack, e.g. ``{"Bladder_phase03": stack}``
+        Each slice polygon becomes a ``CLOSED_PLANAR`` contour at the slice z (first point not
+        repeated), coordinates [mm] in DICOM patient coordinates, DS values of at most 16 chars.
+    reference : path or pydicom Dataset, optional
+        An RTSTRUCT (or image) of the patient: patient, study and frame of reference (and the
+        referenced study/series of the frame of reference) are copied from it; otherwise new
+        UIDs and an anonymous patient are used.
+    colors : dict ROI name -> (r, g, b) 0..255, optional
+    label : StructureSetLabel (at most 16 characters)
+
+    Returns
+    -------
+    Path
+    """
+    import copy
+
+    import pydicom
+    from pydicom.dataset import Dataset, FileMetaDataset
+    from pydicom.sequence import Sequence as DSeq
+    from pydicom.uid import PYDICOM_IMPLEMENTATION_UID, ExplicitVRLittleEndian, generate_uid
+
+    if not stacks_by_phase:
+        raise ContourError("write_rtstruct: no ROI to write (stacks_by_phase is empty)")
+    ref = None
+    if reference is not None:
+        ref = reference if isinstance(reference, Dataset) else pydicom.dcmread(str(reference), force=True)
+    now = _dt.datetime.now()
+    date, time_ = now.strftime("%Y%m%d"), now.strftime("%H%M%S")
+    sop_uid = generate_uid()
+    meta = FileMetaDataset()
+    meta.MediaStorageSOPClassUID = _RTSS_UID
+    meta.MediaStorageSOPInstanceUID = sop_uid
+    meta.TransferSyntaxUID = ExplicitVRLittleEndian
+    meta.ImplementationClassUID = PYDICOM_IMPLEMENTATION_UID
+    ds = Dataset()
+    ds.file_meta = meta
+    ds.SpecificCharacterSet = "ISO_IR 100"
+    ds.InstanceCreationDate, ds.InstanceCreationTime = date, time_
+    ds.SOPClassUID = _RTSS_UID
+    ds.SOPInstanceUID = sop_uid
+    ds.Modality = "RTSTRUCT"
+    ds.Manufacturer = "warp-organs"
+    ds.SeriesDescription = description[:64]
+    for kw, default in (("PatientName", "Anonymous"), ("PatientID", "warp-organs"), ("PatientBirthDate", ""),
+                        ("PatientSex", ""), ("StudyDate", date), ("StudyTime", time_), ("StudyID", ""),
+                        ("AccessionNumber", ""), ("ReferringPhysicianName", ""), ("StudyDescription", None)):
+        val = ref.get(kw, None) if ref is not None else None
+        if val is None:
+            val = default
+        if val is not None:
+            setattr(ds, kw, val)
+    ds.StudyInstanceUID = ref.StudyInstanceUID if ref is not None and "StudyInstanceUID" in ref else generate_uid()
+    ds.SeriesInstanceUID = generate_uid()
+    ds.SeriesNumber = 1
+    ds.InstanceNumber = 1
+    ds.StructureSetLabel = str(label)[:16]
+    ds.StructureSetName = str(label)[:64]
+    ds.StructureSetDate, ds.StructureSetTime = date, time_
+    # frame of reference
+    rfor = None
+    if ref is not None and "ReferencedFrameOfReferenceSequence" in ref and len(ref.ReferencedFrameOfReferenceSequence):
+        rfor = copy.deepcopy(ref.ReferencedFrameOfReferenceSequence)
+        for_uid = str(rfor[0].FrameOfReferenceUID)
+    else:
+        for_uid = str(ref.FrameOfReferenceUID) if ref is not None and "FrameOfReferenceUID" in ref else generate_uid()
+        it = Dataset()
+        it.FrameOfReferenceUID = for_uid
+        rfor = DSeq([it])
+    ds.FrameOfReferenceUID = for_uid
+    ds.ReferencedFrameOfReferenceSequence = rfor
+    ssroi, roic, obs = [], [], []
+    names = list(stacks_by_phase)
+    for n, name in enumerate(names, start=1):
+        stack = stacks_by_phase[name]
+        if not isinstance(stack, ContourStack):
+            raise ContourError(f"write_rtstruct: ROI {name!r} is a {type(stack).__name__}, not a ContourStack")
+        if not str(name) or len(str(name)) > 64:
+            raise ContourError(f"write_rtstruct: ROI name {name!r} must have 1..64 characters")
+        it = Dataset()
+        it.ROINumber = n
+        it.ReferencedFrameOfReferenceUID = for_uid
+        it.ROIName = str(name)
+        it.ROIGenerationAlgorithm = "AUTOMATIC"
+        ssroi.append(it)
+        rc = Dataset()
+        col = (colors or {}).get(name) if colors else None
+        rc.ROIDisplayColor = [int(c) for c in (col if col is not None else _PALETTE[(n - 1) % len(_PALETTE)])]
+        rc.ReferencedROINumber = n
+        cs = []
+        for sl in stack.slices:
+            zs = _ds(sl.z)
+            for poly in sl.polygons:
+                c = Dataset()
+                c.ContourGeometricType = "CLOSED_PLANAR"
+                c.NumberOfContourPoints = len(poly)
+                vals = []
+                for x, y in np.asarray(poly, np.float64):
+                    vals += [_ds(x), _ds(y), zs]
+                c.ContourData = vals
+                cs.append(c)
+        rc.ContourSequence = DSeq(cs)
+        roic.append(rc)
+        ob = Dataset()
+        ob.ObservationNumber = n
+        ob.ReferencedROINumber = n
+        ob.RTROIInterpretedType = "ORGAN"
+        ob.ROIInterpreter = ""
+        obs.append(ob)
+    ds.StructureSetROISequence = DSeq(ssroi)
+    ds.ROIContourSequence = DSeq(roic)
+    ds.RTROIObservationsSequence = DSeq(obs)
+    ds.ApprovalStatus = "UNAPPROVED"
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        ds.save_as(str(tmp), enforce_file_format=True)
+    return path
+
+
+def phase_colors(names: Sequence[str], objects: Sequence[str], phases: int) -> dict:
+    """ROI colours: one hue per object, phases shading from full to 55% brightness."""
+    out = {}
+    for name in names:
+        obj, _, ph = name.rpartition("_phase")
+        k = list(objects).index(obj) if obj in objects else 0
+        p = int(ph) if ph.isdigit() else 0
+        s = 1.0 - 0.45 * p / max(1, phases - 1)
+        out[name] = tuple(int(round(c * s)) for c in _PALETTE[k % len(_PALETTE)])
+    return out
+
+
+# ============================================================================ export
+def _with_phase(path: Path, k: int) -> Path:
+    name = path.name
+    for suf in (".nii.gz", ".nii", ".mha"):
+        if name.lower().endswith(suf):
+            return path.with_name(f"{name[: -len(suf)]}_phase{k:02d}{name[-len(suf):]}")
+    raise WarpOrgansError(f"{path}: unknown DVF format; use .nii.gz, .nii or .mha")
+
+
+def _find_trajectory(result_path) -> Path:
+    p = Path(result_path)
+    if p.suffix.lower() == ".npz":
+        return p
+    for cand in (p.with_suffix(".npz"), p.with_name(p.stem + ".trajectory.npz")):
+        if cand.is_file():
+            return cand
+    raise WarpOrgansError(f"{p}: no trajectory found (looked for {p.with_suffix('.npz').name} and "
+                          f"{p.stem}.trajectory.npz next to it); the run must save its trajectory NPZ")
+
+
+def export_result(result_path, dvf=None, rtstruct=None, phases: int = 10, *, objects=None, grid=None,
+                  reference=None, spacing=None, margin=None, support: float = 2.0, device=None,
+                  progress=None) -> dict:
+    """Write the radiotherapy outputs of a finished run.
+
+    Parameters
+    ----------
+    result_path : trajectory NPZ, or the run's USD/CSV whose ``.npz`` sibling holds the trajectory
+    dvf : path (.nii.gz / .nii / .mha), optional
+        One DVF per phase, ``out_phase00.nii.gz`` ... (reference grid: ``grid`` or the default).
+    rtstruct : path (.dcm), optional
+        One ROI per object with a surface and phase, ``<object>_phaseKK``.
+    phases : int
+        Number of breathing phases (:func:`phase_frames`).
+    objects : names, optional (default: all objects; all with a surface for the RTSTRUCT)
+    grid : VoxelGrid or NIfTI path, optional
+    reference : RTSTRUCT to copy patient / study / frame of reference from, optional
+
+    Returns
+    -------
+    dict with ``frames``, ``times``, ``dvf`` (list of paths), ``rtstruct`` (path or None),
+    ``volumes`` ({ROI: (contour volume, surface volume) mm^3}).
+    """
+    traj = _as_trajectory(result_path if isinstance(result_path, Trajectory) else _find_trajectory(result_path))
+    frames = phase_frames(traj, phases)
+    out = {"frames": [int(f) for f in frames], "times": [float(traj.times[f]) for f in frames], "dvf": [],
+           "rtstruct": None, "volumes": {}}
+    if isinstance(grid, (str, os.PathLike)):
+        grid = VoxelGrid.from_image(grid, world=traj.world)
+    ks = _selected(traj, objects)
+    if dvf is not None:
+        dvf = Path(dvf)
+        if grid is None:
+            grid = _default_grid(traj, ks, spacing, 0.0 if margin is None else margin)
+        for p, f in enumerate(frames):
+            field_ = displacement_field(traj, int(f), grid, objects=ks, support=support, margin=margin, device=device)
+            target = _with_phase(dvf, p) if len(frames) > 1 else dvf
+            out["dvf"].append(field_.write(target))
+            if progress is not None:
+                progress("dvf", p + 1, len(frames))
+    if rtstruct is not None:
+        kk = [k for k in ks if traj.surfaces[k] is not None]
+        if not kk:
+            raise WarpOrgansError(f"none of the objects {[traj.object_names[k] for k in ks]} has a surface; "
+                                  f"no contours can be cut")
+        stacks = {}
+        for k in kk:
+            for p, f in enumerate(frames):
+                name = f"{traj.object_names[k]}_phase{p:02d}"
+                m = deformed_surface(traj, int(f), k, support=support)
+                lo, hi = float(m.vertices[:, 2].min()), float(m.vertices[:, 2].max())
+                z = default_z_planes(traj, k, lo, hi)
+                st = section_mesh(m, z, source=name)
+                stacks[name] = st
+                dz = np.diff(z)
+                uniform = len(dz) and np.allclose(dz, dz[0], rtol=1e-6)
+                cv = contour_volume(st, float(dz[0]) if uniform else None) if len(st) > 1 or uniform else float("nan")
+                out["volumes"][name] = (cv, abs(float(m.volume)))
+            if progress is not None:
+                progress("rtstruct", kk.index(k) + 1, len(kk))
+        cols = phase_colors(list(stacks), traj.object_names, len(frames))
+        out["rtstruct"] = write_rtstruct(rtstruct, stacks, reference, colors=cols)
+    return out
+
+
+def add_export_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
+    """Add the ``warp-organs export`` arguments to a (sub)parser."""
+    p.add_argument("result", help="trajectory NPZ of a finished run (or its USD, with the .npz next to it)")
+    p.add_argument("--dvf", help="DVF output per phase (.nii.gz, .nii or .mha; _phaseKK is added)")
+    p.add_argument("--rtstruct", help="RTSTRUCT output (.dcm), one ROI per object and phase")
+    p.add_argument("--phases", type=int, default=10, help="number of breathing phases (default 10)")
+    p.add_argument("--objects", help="comma-separated object names (default: all)")
+    p.add_argument("--reference", help="RTSTRUCT to copy patient/study/frame of reference from")
+    p.add_argument("--grid", help="reference image (NIfTI) whose grid the DVF uses")
+    p.add_argument("--spacing", type=float, help="DVF voxel size [mm] when no grid is given (default 2)")
+    p.add_argument("--margin", type=float, help="DVF margin around each object [mm] (default one voxel)")
+    p.add_argument("--device", help="Warp device (cpu, cuda)")
+    p.add_argument("--quiet", action="store_true", help="no summary line")
+    return p
+
+
+def export_cli(args=None) -> int:
+    """``warp-organs export RESULT [--dvf F] [--rtstruct F] [--phases N] ...``; returns the exit code.
+
+    ``args``: an argparse Namespace from :func:`add_export_arguments`, or a list of strings.
+    0 on success, 2 on a bad input (message on stderr, no traceback).
+    """
+    if args is None or isinstance(args, (list, tuple)):
+        args = add_export_arguments(argparse.ArgumentParser(prog="warp-organs export")).parse_args(args)
+    if args.dvf is None and args.rtstruct is None:
+        print("warp-organs export: nothing to write; give --dvf and/or --rtstruct", file=sys.stderr)
+        return 2
+    try:
+        objs = [s.strip() for s in args.objects.split(",") if s.strip()] if getattr(args, "objects", None) else None
+        res = export_result(args.result, args.dvf, args.rtstruct, args.phases, objects=objs,
+                            grid=getattr(args, "grid", None), reference=getattr(args, "reference", None),
+                            spacing=getattr(args, "spacing", None), margin=getattr(args, "margin", None),
+                            device=getattr(args, "device", None))
+    except WarpOrgansError as e:
+        print(f"warp-organs export: {e}", file=sys.stderr)
+        return 2
+    if not getattr(args, "quiet", False):
+        parts = [f"{len(res['frames'])} phases (frames {res['frames']})"]
+        if res["dvf"]:
+            parts.append(f"{len(res['dvf'])} DVF files -> {res['dvf'][0]} ...")
+        if res["rtstruct"] is not None:
+            parts.append(f"{len(res['volumes'])} ROIs -> {res['rtstruct']}")
+        print("warp-organs export: " + ", ".join(parts))
+    return 0
