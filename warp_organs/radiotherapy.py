@@ -929,13 +929,15 @@ def _single_object(traj: Trajectory, obj) -> int:
 
 
 def section_mesh(mesh, z_planes, *, source: str | None = None, min_width: float = 0.05,
-                 validate: bool = True) -> ContourStack:
+                 merge_tol: float = 1e-3, validate: bool = True) -> ContourStack:
     """Cut a closed triangle mesh by axial planes into a :class:`ContourStack`.
 
     Every mesh edge whose end points lie on opposite sides of the plane (a vertex exactly on the
     plane counts as above: a symbolic perturbation) gives one point; every face crossed gives one
     segment joining its two crossed edges; on a closed manifold mesh these segments form closed
-    loops, walked by edge id (exact, no distance tolerance). Loops whose area-equivalent width
+    loops, walked by edge id (exact, no distance tolerance). Consecutive points closer than
+    ``merge_tol`` [mm] (edges meeting at a vertex next to the plane) are merged, so the contours
+    survive rounding to DICOM DS strings unchanged. Loops whose area-equivalent width
     ``2 |A| / perimeter`` is below ``min_width`` [mm] (slivers at a pole) are dropped; planes
     without loops are left out.
 
@@ -945,6 +947,7 @@ def section_mesh(mesh, z_planes, *, source: str | None = None, min_width: float 
     z_planes : (S,) plane heights [mm]
     source : str, optional, name in messages
     min_width : float [mm]
+    merge_tol : float [mm]
     validate : bool, validate the polygons (ContourStack.from_arrays, touching allowed)
 
     Returns
@@ -999,11 +1002,7 @@ def section_mesh(mesh, z_planes, *, source: str | None = None, min_width: float 
                 seen[cur] = True
                 nxt = nb[cur, 0] if nb[cur, 0] != prev else nb[cur, 1]
                 prev, cur = cur, nxt
-            xy = pts[loop, :2]
-            keep = np.r_[True, np.any(np.abs(np.diff(xy, axis=0)) > 1e-9, axis=1)]
-            xy = xy[keep]
-            if len(xy) > 1 and np.all(np.abs(xy[-1] - xy[0]) <= 1e-9):
-                xy = xy[:-1]
+            xy = _merge_close(pts[loop, :2], merge_tol)
             if len(xy) < 3:
                 continue
             area = _shoelace(xy)
@@ -1018,6 +1017,18 @@ def section_mesh(mesh, z_planes, *, source: str | None = None, min_width: float 
         raise ContourError(f"{source or 'mesh'}: no plane of {len(np.atleast_1d(z_planes))} cuts the surface "
                            f"(z range {v[:, 2].min():.6g} .. {v[:, 2].max():.6g} mm)")
     return ContourStack.from_arrays(zs, polys, source=source, validate=validate, min_slices=1, allow_touching=True)
+
+
+def _merge_close(xy: np.ndarray, tol: float) -> np.ndarray:
+    """Drop points closer than tol [mm] to the last kept one (and a last point near the first)."""
+    keep = [0]
+    for i in range(1, len(xy)):
+        if np.hypot(*(xy[i] - xy[keep[-1]])) > tol:
+            keep.append(i)
+    out = xy[keep]
+    while len(out) > 1 and np.hypot(*(out[-1] - out[0])) <= tol:
+        out = out[:-1]
+    return out
 
 
 def _shoelace(xy: np.ndarray) -> float:

@@ -1,0 +1,283 @@
+"""Radiotherapy outputs: DVF of rigid motions, deformed contours of a respiration run (volume per
+phase), RTSTRUCT / NIfTI / MetaImage round trips, the export entry point."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import trimesh
+
+from warp_organs import radiotherapy as rt
+from warp_organs.errors import WarpOrgansError
+from warp_organs.rtstruct import list_rois, read_rtstruct
+from warp_organs.scene import SCENES_DIR, load_scene
+
+RADII = (20.0, 15.0, 18.0)
+"""Semi-axes [mm] of the synthetic organ."""
+
+
+def _organ(R=3.0, centre=(0.0, 8.0, 0.0)):
+    """An ellipsoid surface and a cubic lattice of radius-R particles whose spheres lie inside it."""
+    m = trimesh.creation.icosphere(subdivisions=3)
+    m.vertices = m.vertices * np.array(RADII) + np.asarray(centre)
+    ax = [np.arange(c - a, c + a + 1e-9, 2 * R) for c, a in zip(centre, RADII)]
+    pts = np.stack(np.meshgrid(*ax, indexing="ij"), -1).reshape(-1, 3)
+    pts = pts[-trimesh.proximity.signed_distance(m, pts) <= -R]
+    return m, pts
+
+
+def _traj(m, rest, moved, R=3.0):
+    return rt.Trajectory([0.0, 0.1], [rest, moved], rest, R, np.zeros(len(rest)), None, ("organ",),
+                         ((np.asarray(m.vertices), np.asarray(m.faces)),))
+
+
+# ---------------------------------------------------------------------------- rigid motions
+def test_rigid_translation_dvf(device):
+    """A pure translation gives that translation at every voxel inside the organ (< 0.1 mm; in
+    fact to rounding), zero outside the mask, and the mask covers the whole organ."""
+    m, p = _organ()
+    t = np.array([3.2, -1.7, 5.5])
+    traj = _traj(m, p, p + t)
+    d = rt.displacement_field(traj, 1, spacing=1.5, margin=1.0, device=device)
+    x = d.grid.centres()
+    inside = m.contains(x.reshape(-1, 3)).reshape(d.grid.shape)
+    assert inside.sum() > 3000
+    assert np.all(d.mask[inside])
+    err = np.linalg.norm(d.vectors[d.mask] - t, axis=1)
+    assert err.max() < 0.1 and err.max() < 1e-4
+    assert np.all(d.vectors[~d.mask] == 0)
+    # the mask is the organ + 1 mm, not more: farthest masked voxel centre within ~1 mm of the surface
+    far = -trimesh.proximity.signed_distance(m, x[d.mask & ~inside])
+    assert far.max() <= 1.0 + 1e-6
+    # the deformed surface is the translated surface, its contours the translated contours
+    ms = rt.deformed_surface(traj, 1)
+    assert np.abs(ms.vertices - (m.vertices + t)).max() < 1e-4
+    z = np.arange(-16.0, 16.0, 2.0)
+    c0 = rt.section_mesh(m, z)
+    c1 = rt.deformed_contours(traj, 1, z + t[2])
+    assert len(c0) == len(c1)
+    for a, b in zip(c0, c1):
+        assert abs(b.z - a.z - t[2]) < 1e-9
+        # (vertex counts may differ where a vertex lies on a plane: compare the geometry)
+        assert abs(rt.slice_area(b) - rt.slice_area(a)) < 1e-4 * rt.slice_area(a)
+        pa, pb = a.polygons[0] + t[:2], b.polygons[0]
+        assert np.abs(pa.min(0) - pb.min(0)).max() < 1e-4 and np.abs(pa.max(0) - pb.max(0)).max() < 1e-4
+
+
+def test_rigid_rotation_linear_mls():
+    """Linear MLS reproduces a rotation (an affine motion) at surface vertices far beyond the last
+    particle; the Shepard average (order 0) does not: the first-order kernel matters."""
+    m, p = _organ(centre=(0.0, 0.0, 0.0))
+    a = np.radians(5.0)
+    rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
+    rx = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    rot = rz @ rx
+    off = np.array([1.0, 2.0, 3.0])
+    traj = _traj(m, p, p @ rot.T + off)
+    exact = m.vertices @ rot.T + off
+    e1 = np.abs(rt.deformed_surface(traj, 1, order=1).vertices - exact).max()
+    e0 = np.abs(rt.deformed_surface(traj, 1, order=0).vertices - exact).max()
+    assert e1 < 0.01
+    assert e0 > 0.3
+
+
+def test_section_mesh_box_and_sphere():
+    """Cuts of a box have its exact cross-section; cuts of a sphere are circles of the right radius."""
+    b = trimesh.creation.box(extents=(10.0, 6.0, 8.0))
+    st = rt.section_mesh(b, [-3.0, 0.0, 2.5])
+    assert len(st) == 3
+    for s in st:
+        assert len(s.polygons) == 1
+        assert abs(rt.slice_area(s) - 60.0) < 1e-9
+    assert abs(rt.contour_volume(rt.section_mesh(b, np.arange(-3.5, 4.0, 1.0)), 1.0) - 480.0) < 1e-9
+    sp = trimesh.creation.icosphere(subdivisions=4, radius=10.0)
+    st = rt.section_mesh(sp, [-5.0, 0.0, 7.0])
+    for s in st:
+        r = np.linalg.norm(s.polygons[0], axis=1)
+        assert np.all(np.abs(r - np.sqrt(100.0 - s.z ** 2)) < 0.05)
+    # two disjoint blobs: two loops on one plane
+    two = trimesh.util.concatenate([trimesh.creation.icosphere(2, 3.0),
+                                    trimesh.creation.icosphere(2, 3.0).apply_translation([10, 0, 0])])
+    assert len(rt.section_mesh(two, [0.3])[0].polygons) == 2
+
+
+# ---------------------------------------------------------------------------- respiration run
+@pytest.fixture(scope="module")
+def breathing(tmp_path_factory):
+    """One shortened breathing cycle of the respiration scene (CPU), recorded and saved."""
+    sc = load_scene(SCENES_DIR / "respiration.toml",
+                    overrides={"obstacles.1.motion.period": 1.0, "time.duration": 1.0, "time.fps": 10,
+                               "time.settle": 0.2, "objects.2.lattice.radius": 5.0, "output.usd": None,
+                               "output.metrics": None})
+    res, traj = rt.record_trajectory(sc, device="cpu")
+    path = tmp_path_factory.mktemp("rt") / "respiration.npz"
+    rt.save_trajectory(res, path)
+    return res, traj, path
+
+
+def test_trajectory_roundtrip(breathing):
+    res, traj, path = breathing
+    t2 = rt.load_trajectory(path)
+    assert t2.object_names == ("body", "organ", "tissue")
+    assert np.array_equal(t2.positions, traj.positions) and t2.positions.shape == (11, len(traj.radii), 3)
+    assert np.array_equal(t2.rest_positions, traj.rest_positions)
+    assert t2.period == 1.0 and t2.n_frames == res.frames + 1
+    assert np.array_equal(t2.surfaces[1][1], traj.surfaces[1][1])
+    np.testing.assert_allclose(t2.times, res.metrics["time"])
+
+
+def test_respiration_phase_volumes(breathing):
+    """Per phase, the volume of the deformed contours (sum of slice areas x 2 mm) matches the
+    volume of the deformed organ surface within 3%, and the relative volume change follows the
+    particle-model hull volume of the metrics within 3%; the contours follow the breathing."""
+    res, traj, _ = breathing
+    frames = rt.phase_frames(traj, 10)
+    assert list(frames) == list(range(10))  # the one full cycle, every 0.1 s
+    k = traj.object_index("organ")
+    v_rest = abs(traj.surface_mesh("organ").volume)
+    hull = res.object_volumes[:, k]
+    cz = []
+    for f in frames:
+        ms = rt.deformed_surface(traj, f, "organ")
+        assert ms.is_volume
+        st = rt.deformed_contours(traj, f, object="organ", slice_spacing=2.0)
+        dz = np.diff(st.zs)
+        assert np.allclose(dz, 2.0)
+        vc = rt.contour_volume(st, 2.0)
+        assert abs(vc / ms.volume - 1) < 0.03
+        assert abs((vc / v_rest) - hull[f] / hull[0]) < 0.03
+        cz.append(np.average(st.zs, weights=[rt.slice_area(s) for s in st]))
+        # the contour centroid moves with the organ particles
+        mean_dz = (traj.positions[f, traj.indices("organ"), 2] - traj.rest_positions[traj.indices("organ"), 2]).mean()
+        assert abs((cz[-1] - cz[0]) - (mean_dz - (traj.positions[0, traj.indices("organ"), 2]
+                                                   - traj.rest_positions[traj.indices("organ"), 2]).mean())) < 1.5
+    assert max(cz) - min(cz) > 4.0  # the diaphragm pushes the organ cranially by several mm
+
+
+def test_respiration_dvf_matches_particles(breathing):
+    """At the organ particles' own rest positions the DVF is their displacement (interpolation
+    consistency, < 0.1 mm), and it is zero outside the organ + margin."""
+    _, traj, _ = breathing
+    f = 5
+    d = rt.displacement_field(traj, f, objects="organ", spacing=2.0)
+    idx = traj.indices("organ")
+    u = traj.positions[f, idx] - traj.rest_positions[idx]
+    v = rt.interpolate_displacement(traj.rest_positions[idx], u, traj.radii[idx], traj.rest_positions[idx])
+    assert np.abs(v - u).max() < 0.1
+    assert np.abs(d.vectors[d.mask]).max() > 3.0
+    assert np.all(d.vectors[~d.mask] == 0)
+    assert set(np.unique(d.owner[d.mask])) == {traj.object_index("organ")}
+
+
+# ---------------------------------------------------------------------------- files
+@pytest.fixture(scope="module")
+def phase_stacks(breathing):
+    _, traj, _ = breathing
+    return {f"organ_phase{p:02d}": rt.deformed_contours(traj, int(f), object="organ")
+            for p, f in enumerate(rt.phase_frames(traj, 4))}
+
+
+def test_rtstruct_roundtrip(phase_stacks, tmp_path):
+    """Written and read back with read_rtstruct: same contours within 0.01 mm; valid UIDs, SOP
+    class, DS strings within 16 characters; patient/study/frame of reference from the reference."""
+    import pydicom
+    from pydicom.uid import UID
+
+    ref = tmp_path / "ref.dcm"
+    rt.write_rtstruct(ref, {"planning": next(iter(phase_stacks.values()))})
+    r0 = pydicom.dcmread(ref)
+    out = tmp_path / "phases.dcm"
+    rt.write_rtstruct(out, phase_stacks, reference=ref)
+    ds = pydicom.dcmread(out)
+    assert ds.SOPClassUID == "1.2.840.10008.5.1.4.1.1.481.3" and ds.Modality == "RTSTRUCT"
+    assert ds.file_meta.MediaStorageSOPInstanceUID == ds.SOPInstanceUID
+    for uid in (ds.SOPInstanceUID, ds.SeriesInstanceUID, ds.StudyInstanceUID, ds.FrameOfReferenceUID):
+        assert UID(str(uid)).is_valid
+    assert ds.StudyInstanceUID == r0.StudyInstanceUID and ds.PatientID == r0.PatientID
+    assert ds.FrameOfReferenceUID == r0.FrameOfReferenceUID
+    assert all(it.ReferencedFrameOfReferenceUID == r0.FrameOfReferenceUID for it in ds.StructureSetROISequence)
+    assert ds.SOPInstanceUID != r0.SOPInstanceUID
+    raw = ds.ROIContourSequence[0].ContourSequence[0]["ContourData"]
+    assert all(len(str(v)) <= 16 for v in raw.value)
+    assert [r.name for r in list_rois(out)] == list(phase_stacks)
+    worst = 0.0
+    for name, st in phase_stacks.items():
+        back = read_rtstruct(out, roi=name)
+        assert len(back) == len(st)
+        for a, b in zip(st, back):
+            assert abs(a.z - b.z) < 0.01 and len(a.polygons) == len(b.polygons)
+            for pa, pb in zip(a.polygons, b.polygons):
+                assert pa.shape == pb.shape
+                worst = max(worst, float(np.abs(pa - pb).max()))
+    assert worst < 0.01
+
+
+@pytest.mark.filterwarnings("ignore::DeprecationWarning")
+def test_rtstruct_dicompyler(phase_stacks, tmp_path):
+    """dicompyler-core (when installed) lists the ROIs and their planes."""
+    try:
+        import pydicom.dicomio
+
+        if not hasattr(pydicom.dicomio, "read_file"):  # dicompyler-core 0.5.6 imports the pydicom<3 name
+            pydicom.dicomio.read_file = pydicom.dcmread
+        from dicompylercore import dicomparser
+    except ImportError:
+        pytest.skip("dicompyler-core is not installed or does not import")
+    out = rt.write_rtstruct(tmp_path / "p.dcm", phase_stacks)
+    dp = dicomparser.DicomParser(str(out))
+    s = dp.GetStructures()
+    assert [v["name"] for v in s.values()] == list(phase_stacks)
+    for num, v in s.items():
+        planes = dp.GetStructureCoordinates(num)
+        assert len(planes) == len(phase_stacks[v["name"]])
+        assert not v["empty"]
+
+
+def test_nifti_roundtrip(tmp_path):
+    """NIfTI: 5D (X, Y, Z, 1, 3) float32, intent VECTOR, mm, RAS affine of the LPS grid, data kept."""
+    import nibabel as nib
+
+    g = rt.VoxelGrid((-10.0, 5.0, 2.0), (1.5, 2.0, 2.5), (5, 4, 3))
+    rng = np.random.default_rng(1)
+    v = rng.normal(size=g.shape + (3,)).astype(np.float32)
+    d = rt.DisplacementField(g, v, np.ones(g.shape, bool))
+    p = d.write(tmp_path / "dvf.nii.gz")
+    img = nib.load(p)
+    assert img.shape == (5, 4, 3, 1, 3) and img.get_data_dtype() == np.float32
+    assert int(img.header["intent_code"]) == 1007 and img.header["dim"][5] == 3
+    assert img.header.get_xyzt_units()[0] == "mm"
+    np.testing.assert_allclose(img.affine, np.diag([-1, -1, 1, 1]) @ g.affine)
+    np.testing.assert_array_equal(np.asarray(img.dataobj)[:, :, :, 0, :], v)
+    back = rt.read_displacement_nifti(p)
+    np.testing.assert_allclose(back.grid.affine, g.affine, atol=1e-6)
+    np.testing.assert_array_equal(back.vectors, v)
+
+
+def test_mha_roundtrip(tmp_path):
+    g = rt.VoxelGrid((-10.0, 5.0, 2.0), (1.5, 2.0, 2.5), (5, 4, 3))
+    v = np.arange(np.prod(g.shape) * 3, dtype=np.float32).reshape(g.shape + (3,))
+    p = rt.DisplacementField(g, v, np.ones(g.shape, bool)).write(tmp_path / "dvf.mha")
+    hdr, data = rt.read_mha(p)
+    assert hdr["ElementNumberOfChannels"] == "3" and hdr["DimSize"] == "5 4 3"
+    assert [float(x) for x in hdr["Offset"].split()] == [-10.0, 5.0, 2.0]
+    assert [float(x) for x in hdr["ElementSpacing"].split()] == [1.5, 2.0, 2.5]
+    np.testing.assert_array_equal(data, v)
+    # x fastest, components interleaved: the first voxel then voxel (1, 0, 0)
+    raw = np.frombuffer(p.read_bytes()[-v.nbytes:], "<f4")
+    np.testing.assert_array_equal(raw[:6], np.r_[v[0, 0, 0], v[1, 0, 0]])
+
+
+def test_export_cli(breathing, tmp_path, capsys):
+    """`warp-organs export RESULT --dvf --rtstruct --phases`: one DVF per phase and one ROI per
+    object with a surface and phase; a missing trajectory is an error (exit 2), not a traceback."""
+    _, _, path = breathing
+    rc = rt.export_cli([str(path), "--dvf", str(tmp_path / "d.mha"), "--rtstruct", str(tmp_path / "s.dcm"),
+                        "--phases", "3", "--objects", "organ", "--spacing", "3", "--device", "cpu"])
+    assert rc == 0
+    assert sorted(p.name for p in tmp_path.glob("d_phase*.mha")) == ["d_phase00.mha", "d_phase01.mha",
+                                                                     "d_phase02.mha"]
+    assert [r.name for r in list_rois(tmp_path / "s.dcm")] == ["organ_phase00", "organ_phase01", "organ_phase02"]
+    assert rt.export_cli([str(tmp_path / "missing.usdc"), "--dvf", str(tmp_path / "x.nii.gz")]) == 2
+    assert "no trajectory" in capsys.readouterr().err
+    with pytest.raises(WarpOrgansError, match="holds no per-frame positions"):
+        rt.displacement_field(object(), 0)
