@@ -41,11 +41,11 @@ def bladder(device):
 @pytest.fixture(scope="module")
 def bladder_sweep(bladder):
     return {rmin: fill(bladder, FillConfig(radius_max=8.0, radius_min=rmin, **FAST))
-            for rmin in (3.0, 2.0, 1.3)}
+            for rmin in (3.0, 2.0, 1.4)}
 
 
 def test_bladder_precision_and_validity(bladder, bladder_sweep):
-    body = bladder_sweep[1.3]
+    body = bladder_sweep[1.4]
     _check_valid(body, bladder)
     r = body.report
     assert r.boundary_error_p95_mm <= 2.0
@@ -53,15 +53,15 @@ def test_bladder_precision_and_validity(bladder, bladder_sweep):
     # nucleus kept far from the wall (R + ir), skin reaches it
     nuc = body.layers == 0
     sd = bladder.signed_distance(body.positions)
-    lay0 = FillConfig(radius_max=8.0, radius_min=1.3).resolved_layers()[0]
+    lay0 = FillConfig(radius_max=8.0, radius_min=1.4).resolved_layers()[0]
     assert np.all(-sd[nuc] >= (lay0.radius + lay0.repulsion_intensity) * (1 - 1e-3))
     skin = body.layers == body.layers.max()
     assert np.min(-sd[skin] - body.radii[skin]) < 0.05
 
 
 def test_bladder_error_decreases_with_radius_min(bladder_sweep):
-    p95 = [bladder_sweep[r].report.boundary_error_p95_mm for r in (3.0, 2.0, 1.3)]
-    n = [bladder_sweep[r].report.n_particles for r in (3.0, 2.0, 1.3)]
+    p95 = [bladder_sweep[r].report.boundary_error_p95_mm for r in (3.0, 2.0, 1.4)]
+    n = [bladder_sweep[r].report.n_particles for r in (3.0, 2.0, 1.4)]
     assert p95[0] > p95[1] > p95[2]
     assert n[0] < n[1] < n[2]
 
