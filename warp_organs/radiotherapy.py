@@ -82,7 +82,7 @@ import datetime as _dt
 import math
 import os
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Mapping, Sequence
 
@@ -107,6 +107,8 @@ __all__ = [
     "deformed_contours",
     "contour_volume",
     "phase_frames",
+    "slice_area",
+    "default_z_planes",
     "write_rtstruct",
     "read_displacement_nifti",
     "read_mha",
