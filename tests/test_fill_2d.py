@@ -169,6 +169,13 @@ def test_progress_and_report(square):
     assert d["n_particles"] == body.count
     # masses: disks, density x area
     np.testing.assert_allclose(body.masses, 1e-3 * np.pi * body.radii ** 2)
+    # hand-over to the engine: same particles in a ParticleState
+    state = body.to_state(origin=square.origin, device=square.device)
+    assert state.count == body.count and state.dim == 2
+    np.testing.assert_allclose(state.positions_numpy(), body.positions, atol=1e-4)
+    np.testing.assert_allclose(state.radii_numpy(), body.radii, rtol=1e-6)
+    np.testing.assert_array_equal(state.layer_numpy(), body.layers)
+    np.testing.assert_allclose(state.masses_numpy(), body.masses, rtol=1e-5)
 
 
 def test_nothing_fits_raises(square):
