@@ -369,6 +369,11 @@ class FillReport:
       ``adaptive_saved``: the particles it saved, estimated as
       ``sum((R_grown / R_layer) ** dim - 1)`` over grown particles (each grown particle occupies
       the volume of that many layer-sized ones).
+    - ``insertion_rounds``: batch: parallel insertion rounds (each followed by a relaxation);
+      sequential: parent visits that inserted at least one particle. ``rounds_per_layer`` the
+      same per layer; ``relaxation_steps`` the solver steps of all relaxations.
+    - ``candidates_tried`` / ``candidates_feasible``: candidate positions generated / passing
+      rules 2 and 3 against the existing particles (before conflicts between candidates).
     - ``seconds``: wall time per phase (``seeding``, ``candidates``, ``conflicts``,
       ``relaxation``, ``metrics``, ``total``).
     """
