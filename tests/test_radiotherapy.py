@@ -271,11 +271,20 @@ def test_export_cli(breathing, tmp_path, capsys):
     """`warp-organs export RESULT --dvf --rtstruct --phases`: one DVF per phase and one ROI per
     object with a surface and phase; a missing trajectory is an error (exit 2), not a traceback."""
     _, _, path = breathing
-    rc = rt.export_cli([str(path), "--dvf", str(tmp_path / "d.mha"), "--rtstruct", str(tmp_path / "s.dcm"),
-                        "--phases", "3", "--objects", "organ", "--spacing", "3", "--device", "cpu"])
+    import nibabel as nib
+
+    rc = rt.export_cli([str(path), "--dvf", str(tmp_path / "d.nii.gz"), "--rtstruct", str(tmp_path / "s.dcm"),
+                        "--phases", "3", "--objects", "organ", "--spacing", "3", "--device", "cpu", "--quiet"])
     assert rc == 0
-    assert sorted(p.name for p in tmp_path.glob("d_phase*.mha")) == ["d_phase00.mha", "d_phase01.mha",
-                                                                     "d_phase02.mha"]
+    names = sorted(p.name for p in tmp_path.glob("d_phase*.nii.gz"))
+    assert names == ["d_phase00.nii.gz", "d_phase01.nii.gz", "d_phase02.nii.gz"]
+    traj = rt.load_trajectory(path)
+    f = int(rt.phase_frames(traj, 3)[2])
+    direct = rt.displacement_field(traj, f, objects="organ", spacing=3.0, device="cpu")
+    back = rt.read_displacement_nifti(tmp_path / names[2])
+    np.testing.assert_allclose(back.grid.affine, direct.grid.affine, atol=1e-5)
+    np.testing.assert_allclose(back.vectors, direct.vectors, atol=1e-6)
+    assert nib.load(tmp_path / names[2]).shape[3:] == (1, 3)
     assert [r.name for r in list_rois(tmp_path / "s.dcm")] == ["organ_phase00", "organ_phase01", "organ_phase02"]
     assert rt.export_cli([str(tmp_path / "missing.usdc"), "--dvf", str(tmp_path / "x.nii.gz")]) == 2
     assert "no trajectory" in capsys.readouterr().err
