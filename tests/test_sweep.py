@@ -4,7 +4,6 @@ points recorded, per-GPU worker pinning (mocked device list), the SWEEP.toml for
 from __future__ import annotations
 
 import csv
-import json
 import os
 import signal
 import subprocess

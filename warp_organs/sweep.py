@@ -51,7 +51,7 @@ import time
 import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Callable, Iterable, Mapping, Sequence
+from typing import Callable, Iterable, Mapping, Sequence
 
 from .errors import SceneError, WarpOrgansError
 
@@ -892,12 +892,14 @@ def sweep_cli(path, out=None, workers=None, scheduler=None, gpus=None, quiet=Fal
         print(f"warp-organs sweep: {e}", file=sys.stderr)
         return 2
     if not quiet:
-        where = ", ".join(sorted({str(r.get("device")) for r in res.rows})) or "-"
+        where = ", ".join(sorted({str(r["device"]) for r in res.rows if r.get("device")})) or "-"
         print(f"sweep: {len(res.points)} points, {res.ran} run, {res.skipped} skipped, {res.failed} failed"
               + (f", {res.lost} lost" if res.lost else "") + f" on {where}, {res.wall_seconds:.1f} s -> "
               f"{res.csv_path}" + (f", {res.parquet_path}" if res.parquet_path else ""))
+        params = {p.point_id: p.overrides for p in res.points}
         for r in res.rows:
             if r.get("status") == "failed":
-                print(f"  failed {r['point_id']} ({', '.join(f'{k}={r.get(k)!r}' for k in dict(res.points[0].params))}):"
-                      f" {r.get('error')}", file=sys.stderr)
+                what = ", ".join(f"{k}={v!r}" for k, v in params.get(r["point_id"], {}).items())
+                print(f"  failed {r['point_id']} ({what}, repeat {r.get('repeat')}): {r.get('error')}",
+                      file=sys.stderr)
     return 0 if (res.failed == 0 and res.lost == 0 and res.complete) else 1
