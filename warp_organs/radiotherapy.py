@@ -1239,6 +1239,7 @@ def write_rtstruct(path, stacks_by_phase: Mapping[str, ContourStack], reference=
     ds.SeriesInstanceUID = generate_uid()
     ds.SeriesNumber = 1
     ds.InstanceNumber = 1
+    ds.OperatorsName = ""
     ds.StructureSetLabel = str(label)[:16]
     ds.StructureSetName = str(label)[:64]
     ds.StructureSetDate, ds.StructureSetTime = date, time_
