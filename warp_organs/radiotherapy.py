@@ -98,6 +98,7 @@ __all__ = [
     "TrajectoryRecorder",
     "DisplacementField",
     "record_trajectory",
+    "scene_slice_planes",
     "save_trajectory",
     "load_trajectory",
     "interpolate_displacement",
@@ -481,7 +482,7 @@ class TrajectoryRecorder:
                           np.asarray(sim.layers, np.int32), names, tuple(surfs), T, t0, sz, self.grid, self.world)
 
 
-def _scene_slice_z(scene) -> dict:
+def scene_slice_planes(scene) -> dict:
     """Source contour plane heights of a scene's contour objects (name -> (S,) mm)."""
     out = {}
     for o in scene.config.objects:
@@ -511,7 +512,7 @@ def record_trajectory(scene, device=None, progress=None, *, grid: VoxelGrid | No
     """
     sim = scene.build(device)
     cfg = scene.config
-    rec = TrajectoryRecorder(sim, slice_z=_scene_slice_z(scene), grid=grid)
+    rec = TrajectoryRecorder(sim, slice_z=scene_slice_planes(scene), grid=grid)
     res = sim.run(cfg.time.duration, cfg.time.fps, on_frame=rec, progress=progress,
                   min_substeps=cfg.time.substeps, settle=cfg.time.settle)
     traj = rec.trajectory()
