@@ -101,6 +101,20 @@ def test_section_mesh_box_and_sphere():
     assert len(rt.section_mesh(two, [0.3])[0].polygons) == 2
 
 
+def test_section_of_a_folded_surface():
+    """Where the surface crosses itself (two overlapping spheres: the deformed-mesh failure mode)
+    the plane is re-traced as the outline of the enclosed region: one simple contour with the area
+    of the union of the two discs, and a note naming the plane."""
+    s = trimesh.creation.icosphere(subdivisions=4, radius=10.0)
+    both = trimesh.util.concatenate([s, s.copy().apply_translation([10.0, 0, 0])])
+    st = rt.section_mesh(both, [0.0, 9.0])
+    assert len(st[0].polygons) == 1 and any("z = 0 mm" in n for n in st.notes)
+    r, d = 10.0, 10.0
+    union = 2 * np.pi * r * r - (2 * r * r * np.arccos(d / (2 * r)) - 0.5 * d * np.sqrt(4 * r * r - d * d))
+    assert abs(rt.slice_area(st[0]) / union - 1) < 0.01
+    assert len(st[1].polygons) == 2  # z = 9: the discs no longer overlap, exact loops kept
+
+
 # ---------------------------------------------------------------------------- respiration run
 @pytest.fixture(scope="module")
 def breathing(tmp_path_factory):

@@ -55,7 +55,9 @@ The organ surface at a frame is the object's rest surface mesh with every vertex
 interpolated displacement (same kernel): the mesh keeps its topology, so it stays closed. It is
 cut by the axial planes (:func:`section_mesh`: one intersection point per mesh edge crossing the
 plane, joined face by face, so loops close exactly, no tolerance involved) and the closed loops
-become a validated :class:`~warp_organs.contours.ContourStack`. Default planes: the source slice
+become a validated :class:`~warp_organs.contours.ContourStack`. A plane where the deformed mesh
+folds through itself (a thin shell squeezed by an obstacle) is re-traced as the outline of the
+region the surface encloses (positive winding number, 0.2 mm raster) and named in ``notes``. Default planes: the source slice
 planes when the object came from contours (continued with their spacing over the deformed
 extent), else the reference grid's z planes, else every ``slice_spacing`` mm (default 2).
 
@@ -932,7 +934,7 @@ def _single_object(traj: Trajectory, obj) -> int:
 
 
 def section_mesh(mesh, z_planes, *, source: str | None = None, min_width: float = 0.05,
-                 merge_tol: float = 1e-3, validate: bool = True) -> ContourStack:
+                 merge_tol: float = 1e-3, raster: float = 0.2, validate: bool = True) -> ContourStack:
     """Cut a closed triangle mesh by axial planes into a :class:`ContourStack`.
 
     Every mesh edge whose end points lie on opposite sides of the plane (a vertex exactly on the
@@ -940,7 +942,11 @@ def section_mesh(mesh, z_planes, *, source: str | None = None, min_width: float 
     segment joining its two crossed edges; on a closed manifold mesh these segments form closed
     loops, walked by edge id (exact, no distance tolerance). Consecutive points closer than
     ``merge_tol`` [mm] (edges meeting at a vertex next to the plane) are merged, so the contours
-    survive rounding to DICOM DS strings unchanged. Loops whose area-equivalent width
+    survive rounding to DICOM DS strings unchanged. Where the loops of a plane are not simple (the
+    deformed surface folds through itself there) that plane is re-traced instead: the region of
+    positive winding number of the face-oriented segments is rasterised at ``raster`` mm and its
+    outline traced (marching squares, simplified within raster / 4); ``stack.notes`` names those
+    planes. Loops whose area-equivalent width
     ``2 |A| / perimeter`` is below ``min_width`` [mm] (slivers at a pole) are dropped; planes
     without loops are left out.
 
@@ -951,6 +957,7 @@ def section_mesh(mesh, z_planes, *, source: str | None = None, min_width: float 
     source : str, optional, name in messages
     min_width : float [mm]
     merge_tol : float [mm]
+    raster : float [mm], pixel size of the re-traced (folded) planes
     validate : bool, validate the polygons (ContourStack.from_arrays, touching allowed)
 
     Returns
@@ -960,7 +967,7 @@ def section_mesh(mesh, z_planes, *, source: str | None = None, min_width: float 
     v = np.asarray(mesh.vertices, np.float64)
     edges = np.asarray(mesh.edges_unique)
     fe = np.asarray(mesh.faces_unique_edges)
-    zs, polys = [], []
+    zs, polys, notes = [], [], []
     for z in np.asarray(z_planes, np.float64).reshape(-1):
         d = v[:, 2] - z
         above = d >= 0
@@ -1013,13 +1020,72 @@ def section_mesh(mesh, z_planes, *, source: str | None = None, min_width: float 
             if per <= 0 or 2 * abs(area) / per < min_width:
                 continue
             loops.append(xy)
+        if loops and validate:
+            try:
+                ContourStack.from_arrays([z], [loops], validate=True, min_slices=1, allow_touching=True)
+            except ContourError as e:
+                # the deformed surface folds on this plane: re-trace the region it encloses
+                fidx = np.nonzero(hit == 2)[0]
+                loops = _raster_section(pts, segs, np.asarray(mesh.face_normals)[fidx, :2], raster, min_width)
+                notes.append(f"plane z = {z:.6g} mm: the surface crosses itself there ({_reason(e)}); "
+                             f"contours re-traced from the enclosed region on a {raster:g} mm raster")
         if loops:
             zs.append(float(z))
             polys.append(loops)
     if len(zs) < 1:
         raise ContourError(f"{source or 'mesh'}: no plane of {len(np.atleast_1d(z_planes))} cuts the surface "
                            f"(z range {v[:, 2].min():.6g} .. {v[:, 2].max():.6g} mm)")
-    return ContourStack.from_arrays(zs, polys, source=source, validate=validate, min_slices=1, allow_touching=True)
+    st = ContourStack.from_arrays(zs, polys, source=source, validate=validate, min_slices=1, allow_touching=True)
+    return ContourStack(st.slices, source=source, notes=tuple(notes)) if notes else st
+
+
+def _reason(e: Exception) -> str:
+    parts = str(e).split(": ")
+    return parts[-2] if len(parts) >= 3 else str(e)
+
+
+def _raster_section(pts, segs, normals, h, min_width):
+    """Simple polygons around the region of positive winding number of oriented section segments.
+
+    Each segment is oriented so that the face normal points to its right (outer loops turn
+    counter-clockwise); the winding number of a pixel centre is the signed count of segments a
+    ray towards +x crosses; the region ``winding > 0`` (inside the surface, folds included) is
+    traced at the 0.5 level (marching squares) and simplified within h / 4.
+    """
+    from skimage.measure import approximate_polygon, find_contours
+
+    a, b = pts[segs[:, 0], :2], pts[segs[:, 1], :2]
+    d = b - a
+    flip = d[:, 1] * normals[:, 0] - d[:, 0] * normals[:, 1] < 0
+    a, b = np.where(flip[:, None], b, a), np.where(flip[:, None], a, b)
+    lo = np.minimum(a, b).min(0) - 2 * h
+    hi = np.maximum(a, b).max(0) + 2 * h
+    h = max(h, float(np.max(hi - lo)) / 4000.0)
+    gx = lo[0] + h * np.arange(int(np.ceil((hi[0] - lo[0]) / h)) + 1)
+    gy = lo[1] + h * np.arange(int(np.ceil((hi[1] - lo[1]) / h)) + 1)
+    mask = np.zeros((len(gy), len(gx)), bool)
+    for j, y in enumerate(gy):
+        c = (a[:, 1] <= y) != (b[:, 1] <= y)
+        if not c.any():
+            continue
+        a1, b1 = a[c], b[c]
+        xc = a1[:, 0] + (y - a1[:, 1]) * (b1[:, 0] - a1[:, 0]) / (b1[:, 1] - a1[:, 1])
+        sg = np.where(b1[:, 1] > a1[:, 1], 1, -1)
+        o = np.argsort(xc)
+        xs, suf = xc[o], np.r_[np.cumsum(sg[o][::-1])[::-1], 0]
+        mask[j] = suf[np.searchsorted(xs, gx, side="right")] > 0
+    out = []
+    for c in find_contours(np.pad(mask, 1).astype(np.float64), 0.5):
+        c = approximate_polygon(c, tolerance=0.25)
+        xy = np.c_[lo[0] + h * (c[:, 1] - 1), lo[1] + h * (c[:, 0] - 1)]
+        xy = _merge_close(xy, 1e-3 + 0.0 * h)
+        if len(xy) < 3:
+            continue
+        area = _shoelace(xy)
+        per = float(np.sum(np.linalg.norm(np.diff(np.vstack([xy, xy[:1]]), axis=0), axis=1)))
+        if per > 0 and 2 * abs(area) / per >= max(min_width, h):
+            out.append(xy)
+    return out
 
 
 def _merge_close(xy: np.ndarray, tol: float) -> np.ndarray:
