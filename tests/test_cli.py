@@ -53,3 +53,32 @@ def test_console_script_entry_point(tmp_path):
                        timeout=120)
     assert r.returncode == 0, r.stderr
     assert "warp-organs" in r.stdout and "cpu" in r.stdout
+
+
+def test_run_then_export_writes_usd_dvf_and_rtstruct(tmp_path, monkeypatch, capsys):
+    """`warp-organs run` a short breathing scene, then `warp-organs export` its trajectory."""
+    import nibabel as nib
+
+    from warp_organs import read_rtstruct
+
+    monkeypatch.chdir(tmp_path)
+    scene = ROOT / "scenes" / "respiration.toml"
+    assert main(["run", str(scene), "-o", "resp.usdc", "--set", "time.duration=0.5", "--quiet"]) == 0
+    assert (tmp_path / "resp.usdc").stat().st_size > 0 and (tmp_path / "resp.npz").exists()
+    # outputs are readable by others (not the 0600 of a temp file)
+    assert (tmp_path / "resp.usdc").stat().st_mode & 0o044
+    assert main(["export", "resp.npz", "--dvf", "dvf.nii.gz", "--rtstruct", "phases.dcm", "--phases", "2",
+                 "--objects", "organ"]) == 0
+    img = nib.load(tmp_path / "dvf_phase01.nii.gz")
+    assert img.shape[-1] == 3 and np.isfinite(np.asarray(img.dataobj)).all()
+    stack = read_rtstruct(tmp_path / "phases.dcm", roi="organ_phase01")
+    assert len(stack) >= 2
+
+
+def test_run_bad_set_key_exits_2(tmp_path, capsys):
+    code = main(["run", str(ROOT / "scenes" / "bladder.toml"), "--set", "time.no_such_key=1", "-o",
+                 str(tmp_path / "x.usdc")])
+    assert code == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "no_such_key" in err[0]
+    assert not (tmp_path / "x.usdc").exists()

@@ -48,6 +48,24 @@ from .effects import (
 from .simulate import SimObject, Simulation, SimulationResult
 from .scene import Scene, SceneConfig, load_scene
 from .usd import UsdRecorder, UsdWriter, validate_stage
+from .radiotherapy import (
+    DisplacementField,
+    Trajectory,
+    TrajectoryRecorder,
+    VoxelGrid,
+    contour_volume,
+    deformed_contours,
+    deformed_surface,
+    displacement_field,
+    export_result,
+    load_trajectory,
+    phase_frames,
+    read_displacement_nifti,
+    record_trajectory,
+    save_trajectory,
+    section_mesh,
+    write_rtstruct,
+)
 
 __all__ = [
     "__version__",
@@ -115,4 +133,20 @@ __all__ = [
     "UsdRecorder",
     "UsdWriter",
     "validate_stage",
+    "VoxelGrid",
+    "Trajectory",
+    "TrajectoryRecorder",
+    "DisplacementField",
+    "record_trajectory",
+    "save_trajectory",
+    "load_trajectory",
+    "displacement_field",
+    "deformed_surface",
+    "deformed_contours",
+    "section_mesh",
+    "contour_volume",
+    "phase_frames",
+    "write_rtstruct",
+    "read_displacement_nifti",
+    "export_result",
 ]

@@ -92,6 +92,20 @@ def build_parser() -> argparse.ArgumentParser:
                      help="override a scene value, e.g. --set time.duration=0.5 (repeatable)")
     run.add_argument("-q", "--quiet", action="store_true", help="no progress output")
 
+    from . import radiotherapy
+
+    ex = sub.add_parser(
+        "export",
+        help="deformation vector fields and RTSTRUCT contours per breathing phase from a finished run",
+        description="From a finished run's trajectory (the .npz written next to its USD): one DVF per "
+        "breathing phase (NIfTI or MetaImage, ITK convention, mm) and the deformed contours on the "
+        "original slice planes as a DICOM RTSTRUCT (one ROI per object and phase).",
+        epilog="examples:\n  warp-organs run scenes/respiration.toml -o resp.usdc\n"
+        "  warp-organs export resp.npz --dvf dvf.nii.gz --rtstruct phases.dcm --phases 10\n",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    radiotherapy.add_export_arguments(ex)
+
     i = sub.add_parser(
         "info",
         help="version, Warp devices and cache; or what a contour/mesh file holds",
@@ -186,6 +200,12 @@ def _cmd_info(args) -> int:
     return 0
 
 
+def _cmd_export(args) -> int:
+    from .radiotherapy import export_cli
+
+    return export_cli(args)
+
+
 def _cmd_run(args) -> int:
     from .scene import run_scene_cli
 
@@ -202,7 +222,10 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    handlers = {"reconstruct": _cmd_reconstruct, "info": _cmd_info, "run": _cmd_run}
+    import warp as wp
+
+    wp.config.quiet = True  # no init banner / module-load lines on the terminal
+    handlers = {"reconstruct": _cmd_reconstruct, "info": _cmd_info, "run": _cmd_run, "export": _cmd_export}
     try:
         return handlers[args.command](args)
     except WarpOrgansError as e:

@@ -880,10 +880,14 @@ class Scene:
             rec = UsdRecorder(sim, usd_path, cfg.time.fps, iso=cfg.output.iso_surface, iso_layer=cfg.output.iso_layer,
                               iso_spacing=cfg.output.iso_spacing)
         frames = []
+        from .radiotherapy import TrajectoryRecorder, save_trajectory, scene_slice_planes
+
+        traj_rec = TrajectoryRecorder(sim, slice_z=scene_slice_planes(self))
 
         def on_frame(s, f, m):
             if rec is not None:
                 rec(s, f, m)
+            traj_rec(s, f, m)
             frames.append(f)
 
         try:
@@ -892,9 +896,13 @@ class Scene:
         except SimulationUnstable:
             if rec is not None and frames:
                 rec.save()
+                save_trajectory(traj_rec.trajectory(), Path(usd_path).with_suffix(".npz"))
             raise
+        res.trajectory = traj_rec.trajectory()
         if rec is not None:
             res.output = rec.save()
+            # the trajectory side file: what `warp-organs export` needs (positions per frame)
+            res.trajectory_path = save_trajectory(res.trajectory, Path(usd_path).with_suffix(".npz"))
         if csv_path is not None:
             res.write_csv(csv_path)
             res.metrics_path = Path(csv_path)

@@ -139,6 +139,24 @@ class SimulationResult:
     output: object = None
     metrics_path: object = None
     info: dict = field(default_factory=dict)
+    trajectory: object = None
+    """:class:`~warp_organs.radiotherapy.Trajectory` (positions of every frame) when recorded."""
+    trajectory_path: object = None
+    """Path of the trajectory NPZ side file written next to the USD (or None)."""
+
+    def displacement_field(self, frame, grid=None, **kw):
+        """Deformation vector field of ``frame`` on a voxel grid (see
+        :func:`warp_organs.radiotherapy.displacement_field`)."""
+        from .radiotherapy import displacement_field
+
+        return displacement_field(self, frame, grid, **kw)
+
+    def contours(self, frame, z_planes=None, **kw):
+        """Deformed organ contours of ``frame`` cut by ``z_planes`` [mm] (see
+        :func:`warp_organs.radiotherapy.deformed_contours`)."""
+        from .radiotherapy import deformed_contours
+
+        return deformed_contours(self, frame, z_planes, **kw)
 
     @property
     def frames(self) -> int:
