@@ -27,7 +27,8 @@ from .labels import label_values, label_volume_mesh, read_label_contours
 from .topology import StackTopology, analyse_topology, split_keyholes
 from .implicit import implicit_mesh, implicit_reconstruction
 from .branching import ContourSurface, ContourSurfaceReport, fit_contour_surface
-from .fill import FillConfig, FillReport, Layer, ParticleBody, fill
+from .fill import FillConfig, FillReport, Layer, ParticleBody, distance_to_spheres, fill, fill_metrics
+from . import shapes
 from .body import Material, SpringNetwork, build_springs, connected_components
 from .effects import (
     EFFECTS,
@@ -106,6 +107,9 @@ __all__ = [
     "Layer",
     "ParticleBody",
     "fill",
+    "fill_metrics",
+    "distance_to_spheres",
+    "shapes",
     "Material",
     "SpringNetwork",
     "build_springs",
