@@ -360,8 +360,8 @@ def test_origin_mismatch_rejected(device):
 def _dimer_run(dev, steps=1000):
     """27 LJ dimers, well apart, drifting and sinking inside a box: a run that is not chaotic.
 
-    Each dimer oscillates about r0 (damped) while the boundary is queried every step; no dimer
-    meets another or the wall. Round-off differences between devices then stay round-off sized,
+    Each dimer settles at r0 (critical pair damping: no long phase-sensitive oscillation) while
+    drifting and sinking; the boundary is queried every step; no dimer meets another or the wall. Round-off differences between devices then stay round-off sized,
     whereas a granular pile or a wall contact decided one step apart (a threshold event) would
     let them grow.
     """
@@ -374,8 +374,11 @@ def _dimer_run(dev, steps=1000):
     v = np.tile(rng.normal(scale=0.5, size=(27, 3)), (2, 1))
     st = ParticleState(64, device=dev, origin=b.origin)
     st.add(x, 0.5, velocities=v)
-    s = Solver([LennardJones(epsilon=0.05)], boundary=b, contact=BoundaryContact(restitution=0.5),
-               damping=1.0, gravity=(0.0, 0.0, -0.5))
+    lj = LennardJones(epsilon=0.05)
+    mu = 0.5 * st.masses_numpy()[0]
+    lj = LennardJones(epsilon=0.05, pair_damping=lj.critical_pair_damping(1.0, mu))
+    s = Solver([lj], boundary=b, contact=BoundaryContact(restitution=0.5), damping=0.2,
+               gravity=(0.0, 0.0, -5.0))
     dt = s.stable_dt(st)
     s.simulate(st, dt, steps)
     return st.positions_numpy(), st.velocities_numpy(), st.flags_numpy()
