@@ -313,14 +313,20 @@ def _run_point(task: dict) -> dict:
             reports.append(body.report)
             return body
 
+        from ._util import default_device
+
+        # canonical name ("cuda:0", not "cuda"): the solver compares the boundary's and the state's
+        # device names as strings
+        device = str(wp.get_device(default_device(task.get("device"))))
+        row["device"] = device
         scene = load_scene(task["scene"], task["overrides"])
         _fill_mod.fill = _capturing_fill
         try:
-            res = scene.run(out=task.get("usd"), device=task.get("device"))
+            res = scene.run(out=task.get("usd"), device=device)
         finally:
             _fill_mod.fill = orig
         sim = getattr(scene, "simulation", None)
-        row["device"] = str(getattr(sim, "device", task.get("device") or ""))
+        row["device"] = str(getattr(sim, "device", device))
         from .simulate import METRIC_NAMES
 
         for k in METRIC_NAMES:
