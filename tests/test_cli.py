@@ -23,6 +23,10 @@ def test_help_lists_examples(capsys):
     assert main(["reconstruct", "--help"]) == 0
     out = capsys.readouterr().out
     assert "warp-organs reconstruct scenes/data/bladder_contours.json -o bladder.stl" in out
+    for command in ("run", "sweep", "export", "info"):
+        assert main([command, "--help"]) == 0
+        out = capsys.readouterr().out
+        assert "examples:" in out and f"warp-organs {command}" in out, command
 
 
 def test_missing_file_exits_2_with_one_line(tmp_path, capsys):

@@ -29,6 +29,9 @@ from .implicit import implicit_mesh, implicit_reconstruction
 from .branching import ContourSurface, ContourSurfaceReport, fit_contour_surface
 from .fill import FillConfig, FillReport, Layer, ParticleBody, distance_to_spheres, fill, fill_metrics
 from . import shapes
+from . import plots
+from .sweep import SweepResult, load_sweep_toml
+from .sweep import sweep  # noqa: E402  (the function; the module stays importable as warp_organs.sweep)
 from .body import Material, SpringNetwork, build_springs, connected_components
 from .effects import (
     EFFECTS,
@@ -110,6 +113,10 @@ __all__ = [
     "fill_metrics",
     "distance_to_spheres",
     "shapes",
+    "plots",
+    "sweep",
+    "SweepResult",
+    "load_sweep_toml",
     "Material",
     "SpringNetwork",
     "build_springs",

@@ -11,13 +11,15 @@ __all__ = ["default_device", "atomic_path"]
 
 
 def default_device(device: str | None = None) -> str:
-    """Return ``device`` or, when None, ``"cuda"`` if a CUDA device is present else ``"cpu"``."""
-    if device is not None:
-        return str(device)
+    """Return the canonical name of ``device`` (``"cpu"``, ``"cuda:0"``, ...); when None, the first
+    CUDA device if one is present, else ``"cpu"``."""
     import warp as wp
 
     wp.init()
-    return "cuda" if wp.get_cuda_device_count() > 0 else "cpu"
+    if device is None:
+        device = "cuda" if wp.get_cuda_device_count() > 0 else "cpu"
+    # canonical alias ("cuda" -> "cuda:0"), so device names compare equal across objects
+    return str(wp.get_device(str(device)).alias)
 
 
 @contextlib.contextmanager

@@ -91,6 +91,28 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                      help="override a scene value, e.g. --set time.duration=0.5 (repeatable)")
     run.add_argument("-q", "--quiet", action="store_true", help="no progress output")
+    run.add_argument("--plot", action="store_true",
+                     help="also write PNG plots (metrics over time, fill layers) next to the USD file")
+
+    sw = sub.add_parser(
+        "sweep",
+        help="run a scene over a grid of parameters (local processes, Dask cluster, one worker per GPU)",
+        description="Run the base scene of SWEEP.toml for every grid point and repeat, each in its own "
+        "worker process with its own seed; results in RESULTS/results.csv (+ .parquet). Resumable: "
+        "rerunning with the same output skips finished points.",
+        epilog="examples:\n  warp-organs sweep scenes/sweep_example.toml -o fracture_sweep\n"
+        "  warp-organs sweep scenes/sweep_example.toml -o fracture_sweep --workers 2\n"
+        "  warp-organs sweep SWEEP.toml -o res --gpus all\n"
+        "  warp-organs sweep SWEEP.toml -o res --scheduler tcp://head:8786\n",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    sw.add_argument("sweep_file", help="SWEEP.toml: base scene + [grid] or [[points]] + repeats + [output]")
+    sw.add_argument("-o", "--output", default=None, help="results folder (default: [output] dir of the file)")
+    sw.add_argument("--workers", type=int, default=None, help="worker processes (default: one per CPU core)")
+    sw.add_argument("--scheduler", default=None,
+                    help="existing Dask scheduler address (tcp://host:8786), or 'local' / 'processes'")
+    sw.add_argument("--gpus", default=None, help="all, a count N, or ids like 0,2 (one worker per GPU)")
+    sw.add_argument("-q", "--quiet", action="store_true", help="no progress output")
 
     from . import radiotherapy
 
@@ -209,11 +231,29 @@ def _cmd_export(args) -> int:
 def _cmd_run(args) -> int:
     from .scene import run_scene_cli
 
-    return run_scene_cli(args.scene, args.out, args.device, args.seed, args.set or [], args.quiet)
+    return run_scene_cli(args.scene, args.out, args.device, args.seed, args.set or [], args.quiet,
+                         plot=args.plot)
+
+
+def _cmd_sweep(args) -> int:
+    from .sweep import sweep_cli
+
+    return sweep_cli(args.sweep_file, out=args.output, workers=args.workers, scheduler=args.scheduler,
+                     gpus=args.gpus, quiet=args.quiet)
+
+
+def _quiet_warp(wp) -> None:
+    """Silence Warp's informational output (init banner, module loads); warnings still show."""
+    wp.config.quiet = True
+    if hasattr(wp, "LOG_WARNING") and hasattr(wp.config, "log_level"):
+        wp.config.log_level = wp.LOG_WARNING
 
 
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``warp-organs`` console script; returns the exit code."""
+    import warp as wp
+
+    _quiet_warp(wp)  # no init banner / module-load lines on the terminal
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
@@ -222,10 +262,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    import warp as wp
-
-    wp.config.quiet = True  # no init banner / module-load lines on the terminal
-    handlers = {"reconstruct": _cmd_reconstruct, "info": _cmd_info, "run": _cmd_run, "export": _cmd_export}
+    handlers = {"reconstruct": _cmd_reconstruct, "info": _cmd_info, "run": _cmd_run, "export": _cmd_export, "sweep": _cmd_sweep}
     try:
         return handlers[args.command](args)
     except WarpOrgansError as e:

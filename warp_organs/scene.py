@@ -944,7 +944,8 @@ def _parse_set(item: str):
     return k, val
 
 
-def run_scene_cli(scene_path_or_None, out=None, device=None, seed=None, sets=(), quiet=False) -> int:
+def run_scene_cli(scene_path_or_None, out=None, device=None, seed=None, sets=(), quiet=False,
+                  plot=False) -> int:
     """``warp-organs run [SCENE] [--out FILE] [--device D] [--seed S] [--set KEY=VALUE ...] [--quiet]``.
 
     Runs ``scenes/bladder.toml`` when no scene is given. Prints a one-line summary per run (and a
@@ -979,6 +980,13 @@ def run_scene_cli(scene_path_or_None, out=None, device=None, seed=None, sets=(),
                   f"volume change {m['volume'][-1] / m['volume'][0] - 1:+.2%}, broken springs "
                   f"{int(m['broken_springs'][-1])}, escaped {int(m['escaped'][-1])}, {dt:.1f} s"
                   + (f" -> {res.output}" if res.output else ""))
+        if plot:
+            from .plots import plot_run
+
+            outdir = Path(res.output).parent if res.output else Path(".")
+            for p in plot_run(res, outdir, scene=scene):
+                if not quiet:
+                    print(f"  plot -> {p}")
         return 0
     except SimulationUnstable as e:
         print(f"warp-organs run: unstable: {e}", file=sys.stderr)
