@@ -333,18 +333,25 @@ class Solver:
             self._grids[key] = g
         return g
 
+    @staticmethod
+    def _same_device(a, b) -> bool:
+        import warp as wp
+
+        return wp.get_device(a).alias == wp.get_device(b).alias  # "cuda" == "cuda:0"
+
     def _check(self, state_in, state_out=None) -> None:
-        if self.device is not None and state_in.device != self.device:
+        if self.device is not None and not self._same_device(state_in.device, self.device):
             raise WarpOrgansError(f"Solver on {self.device!r} got a state on {state_in.device!r}")
         b = self.boundary
         if b is not None:
-            if str(b.device) != str(state_in.device):
+            if not self._same_device(b.device, state_in.device):
                 raise WarpOrgansError(f"boundary is on {b.device!r} but the state on {state_in.device!r}; "
                                       "build both on one device")
             if not np.allclose(state_in.origin, b.origin, atol=1e-9):
                 raise WarpOrgansError("ParticleState origin differs from boundary.origin; create it with "
                                       "ParticleState(origin=boundary.origin)")
-        if state_out is not None and state_out is not state_in and state_out.device != state_in.device:
+        if state_out is not None and state_out is not state_in and not self._same_device(state_out.device,
+                                                                                          state_in.device):
             raise WarpOrgansError("step: state_in and state_out are on different devices")
 
     # ------------------------------------------------------------------ stepping
