@@ -150,3 +150,18 @@ def test_smoothed_mask_routes_agree():
     raw = label_volume_mesh(lab, 2, affine=aff)
     assert mc.volume == pytest.approx(raw.volume, rel=0.08)  # smoothing at 0.5 roughly keeps volume
     assert len(mc.vertices) > 0 and mc.area < raw.area  # and removes the staircase
+
+
+def test_boundary_from_label_volume_anisotropic_voxels():
+    """Boundary.from_label_volume meshes the mask in mm: an ellipsoid of semi-axes 10, 10, 12 mm
+    on 1 x 1 x 3 mm voxels has the right volume and contains its centre, not a point outside."""
+    from warp_organs import Boundary
+
+    v = np.zeros((30, 30, 12), np.int16)
+    i, j, k = np.mgrid[:30, :30, :12]
+    v[((i - 15) ** 2 + (j - 15) ** 2) / 100.0 + ((k - 6) * 3.0) ** 2 / 144.0 < 1] = 2
+    aff = np.diag([1.0, 1.0, 3.0, 1.0])
+    b = Boundary.from_label_volume(v, 2, aff, device="cpu")
+    assert abs(b.volume / (4 / 3 * np.pi * 10 * 10 * 12) - 1) < 0.08
+    sd = b.signed_distance(np.array([[15.0, 15.0, 18.0], [15.0, 15.0, 40.0]]))
+    assert sd[0] < -8 and sd[1] > 0

@@ -20,8 +20,8 @@ from .bspline import PeriodicCurve, fit_contour
 from .surface import SplineSurface, SurfaceFitReport, fit_surface
 from .phantoms import bladder_contours, ellipsoid_contours
 from .boundary import Boundary
-from .particles import ParticleState
-from .solver import BoundaryContact, LennardJones, Solver
+from .particles import FLAG_ACTIVE, FLAG_IN_CONTACT, FLAG_PINNED, ParticleState
+from .solver import BoundaryContact, LennardJones, NeighborGrid, Solver, neighbor_pairs
 from . import labels  # registers the .nii / .nii.gz contour reader
 from .labels import label_values, label_volume_mesh, read_label_contours
 from .topology import StackTopology, analyse_topology, split_keyholes
@@ -94,6 +94,11 @@ __all__ = [
     "BoundaryContact",
     "LennardJones",
     "Solver",
+    "NeighborGrid",
+    "neighbor_pairs",
+    "FLAG_ACTIVE",
+    "FLAG_PINNED",
+    "FLAG_IN_CONTACT",
     "label_values",
     "label_volume_mesh",
     "read_label_contours",

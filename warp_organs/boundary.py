@@ -188,6 +188,20 @@ class Boundary:
         return cls.from_mesh(tri, device=device)
 
     @classmethod
+    def from_label_volume(cls, path_or_array: Any, label: int | None = None, affine: Any = None, *,
+                          smooth_sigma_vox: float = 0.0, lps: bool = False,
+                          device: str | None = None) -> "Boundary":
+        """Boundary meshed directly from a label volume (marching cubes in patient mm).
+
+        ``path_or_array``: a NIfTI file or an integer array with ``affine`` (voxel -> mm);
+        anisotropic voxels are respected. See :func:`warp_organs.labels.label_volume_mesh`.
+        """
+        from .labels import label_volume_mesh
+
+        mesh = label_volume_mesh(path_or_array, label, affine, smooth_sigma_vox=smooth_sigma_vox, lps=lps)
+        return cls.from_mesh(mesh, device=device)
+
+    @classmethod
     def from_polygon(cls, xy: Any, *, device: str | None = None, half_height: float | None = None) -> "Boundary":
         """2D boundary: a simple polygon (N, 2) [mm] extruded to a prism ``z in [-H, H]``.
 
