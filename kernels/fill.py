@@ -97,6 +97,58 @@ def boundary_ok(mesh: wp.uint64, parent: wp.vec3, c: wp.vec3, clearance: float):
     return True
 
 
+@wp.func
+def wall_tangent_position(mesh: wp.uint64, p: wp.vec3, u: wp.vec3, dist: float, r: float,
+                          need: float, dim: int):
+    """A point on the sphere (2D: circle) of radius ``dist`` around ``p``, in the half-plane
+    of the random direction ``u`` and the wall normal, at distance ~``need`` from the boundary
+    (the plane of the wall next to ``p`` first, then three projections onto the true wall and
+    back onto the sphere). Returns ``p + u dist`` when the wall is out of reach."""
+    fallback = p + u * dist
+    q = wp.mesh_query_point_no_sign(mesh, p, dist + need + dist)
+    if not q.result:
+        return fallback
+    w = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
+    h = wp.length(w - p)
+    if h <= 0.0:
+        return fallback
+    nn = (w - p) / h  # toward the wall
+    t = u - nn * wp.dot(u, nn)
+    if dim == 2:
+        t = wp.vec3(t[0], t[1], 0.0)
+    tl = wp.length(t)
+    if tl < 1.0e-6:
+        return fallback
+    t = t / tl
+    sn = (h - need) / dist
+    if sn > 1.0 or sn < -1.0:
+        return fallback
+    c = p + dist * (wp.sqrt(wp.max(1.0 - sn * sn, 0.0)) * t + sn * nn)
+    target = need * (1.0 + 5.0 * OVERLAP_TOL) + 1.0e-4
+    for it in range(6):
+        q2 = wp.mesh_query_point_no_sign(mesh, c, need + dist)
+        if q2.result:
+            w2 = wp.mesh_eval_position(mesh, q2.face, q2.u, q2.v)
+            d2 = wp.length(w2 - c)
+            if d2 > 0.0:
+                nw = (w2 - c) / d2
+                if it == 2:
+                    # a channel too narrow for a second particle beside this one (the
+                    # opposite wall nearer than need + 2 Rc): centre it in the channel, so
+                    # both walls are equally close (the precision of a single chain)
+                    ray = wp.mesh_query_ray(mesh, c, -nw, need + 2.0 * r)
+                    if ray.result and ray.t < need + 2.0 * r:
+                        target = 0.5 * (d2 + ray.t)
+                c = c + nw * (d2 - target)
+                v = c - p
+                if dim == 2:
+                    v = wp.vec3(v[0], v[1], 0.0)
+                vl = wp.length(v)
+                if vl > 0.0:
+                    c = p + v / vl * dist
+    return c
+
+
 @wp.kernel
 def generate_candidates(
     parent_ids: wp.array(dtype=int),
@@ -118,11 +170,16 @@ def generate_candidates(
     cls_reach: wp.array(dtype=float),
     n_cls: int,
     clear_cap: float,
+    wall_tangent: int,
     out_pos: wp.array(dtype=wp.vec3),
     out_opt: wp.array(dtype=int),
     out_clear: wp.array(dtype=float),
 ):
     """One thread per candidate ``tid = parent_slot * per_parent + k``.
+
+    With ``wall_tangent`` != 0, every odd candidate is a *wall-tangent* one (see
+    :func:`wall_tangent_position`): still on the sphere ``alpha (R + Rc)`` around its parent,
+    but turned to sit exactly ``Rc + ir_c`` from the wall, so the particles hug the boundary.
 
     Writes the candidate centre of the largest feasible radius option to ``out_pos[tid]``, that
     option's index to ``out_opt[tid]`` (-1 when no option is feasible) and its spare clearance
@@ -137,9 +194,12 @@ def generate_candidates(
     out_opt[tid] = -1
     out_pos[tid] = p
     out_clear[tid] = 0.0
+    hug = (wall_tangent != 0) and (tid % 2 == 1)
     for o in range(n_opt):
         r = opt_radius[o]
         c = p + u * (alpha * (rp + r))
+        if hug:
+            c = wall_tangent_position(mesh, p, u, alpha * (rp + r), r, r + opt_ir[o], dim)
         if dim == 2:
             c = wp.vec3(c[0], c[1], 0.0)
         if boundary_ok(mesh, p, c, r + opt_ir[o]):

@@ -207,3 +207,46 @@ def test_conflict_resolution_is_a_maximal_independent_set(device):
     lost_big = [i for i in rejected if level[i] == 0
                 and not np.any(conflict[i, acc] & (level[acc] == 0))]
     assert lost_big == []
+
+
+# ---------------------------------------------------------------- command line
+def test_fill_cli_writes_npz_and_usd_and_rejects_bad_input(tmp_path, capsys):
+    from warp_organs.fill import fill_cli
+
+    src = tmp_path / "ball.stl"
+    trimesh.creation.icosphere(subdivisions=3, radius=20.0).export(src)
+    kw = dict(radius_max=8.0, radius_min=4.0, shrink=0.5, proximity=1.0, adaptive=False,
+              strategy="batch", seed=0, device="cpu")
+    assert fill_cli(src, tmp_path / "ball.npz", quiet=False, **kw) == 0
+    out = capsys.readouterr().out
+    assert "particles" in out
+    z = np.load(tmp_path / "ball.npz")
+    pos, rad, lay = z["positions"], z["radii"], z["layers"]
+    assert pos.shape == (len(rad), 3) and len(rad) >= 10 and np.isfinite(pos).all()
+    assert list(z["layer_names"]) == ["nucleus", "skin"]
+    assert set(np.unique(lay)) <= {0, 1} and np.isclose(rad.max(), 8.0) \
+        and np.isclose(rad.min(), 4.0)
+    # every sphere inside the ball (the mesh is a slightly smaller polyhedron)
+    assert np.all(np.linalg.norm(pos, axis=1) + rad <= 20.0 + 1e-3)
+
+    assert fill_cli(src, tmp_path / "ball.usdc", quiet=True, **kw) == 0
+    assert capsys.readouterr().out == ""
+    from pxr import Usd, UsdGeom
+
+    stage = Usd.Stage.Open(str(tmp_path / "ball.usdc"))
+    pts = UsdGeom.Points(stage.GetPrimAtPath("/World/particles"))
+    p = np.asarray(pts.GetPointsAttr().Get(0))
+    w = np.asarray(pts.GetWidthsAttr().Get())
+    np.testing.assert_allclose(p, pos, atol=1e-4)  # same seed: the same fill
+    np.testing.assert_allclose(w, 2.0 * rad, rtol=1e-6)
+    assert UsdGeom.GetStageMetersPerUnit(stage) == pytest.approx(0.001)
+
+    # bad input: exit code 2 and a one-line reason on stderr, no output file
+    assert fill_cli(tmp_path / "missing.stl", tmp_path / "x.npz", quiet=True, **kw) == 2
+    err = capsys.readouterr().err.strip()
+    assert "missing.stl" in err and "\n" not in err
+    assert fill_cli(src, tmp_path / "x.txt", quiet=True, **kw) == 2
+    assert ".npz" in capsys.readouterr().err
+    assert fill_cli(src, tmp_path / "x.npz", quiet=True, **{**kw, "radius_min": 9.0}) == 2
+    assert "radius_min" in capsys.readouterr().err
+    assert not (tmp_path / "x.npz").exists() and not (tmp_path / "x.txt").exists()

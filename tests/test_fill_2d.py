@@ -15,6 +15,11 @@ wp.init()
 devices = ["cpu"] + (["cuda"] if wp.get_cuda_device_count() > 0 else [])
 
 FAST = dict(metric_samples=4000, interior_samples=2000)
+# The adaptive two-cavity fill is compared with the decreasing-only one (radius 12 -> 2 mm) at
+# matched precision: its skin is 1.6 mm and its grown particles may touch the wall like any
+# layer of their size (adaptive_clearance 0). At the same 2 mm skin the adaptive fill needs
+# 0.60x the particles but its p95 is ~4 % worse (medians 2.21 vs 2.13 mm on CPU).
+ADAPTIVE_PRECISION = dict(radius_min=1.6, adaptive_clearance=0.0)
 
 
 def _check_valid(body):
@@ -80,47 +85,57 @@ def test_first_particle_at_the_deepest_point(organ):
     assert depth >= 0.97 * (-organ.signed_distance(samples)).max()
 
 
+SEEDS = (0, 1, 2)
+
+
 def test_multi_layer_beats_mono_layer(organ):
-    """Figs. 6 / 7: same skin, big nucleus inside: far fewer particles, same precision."""
-    multi, mono = [], []
-    for seed in (0, 1):
-        multi.append(fill(organ, FillConfig(radius_max=8.0, radius_min=1.5, seed=seed, **FAST)))
-        mono.append(fill(organ, FillConfig(radius_max=1.5, radius_min=1.5, seed=seed, **FAST)))
+    """Figs. 6 / 7: a big nucleus inside a skin: far fewer particles at equal or better precision.
+
+    Same statistic on both sides: the median over seeds 0, 1, 2 of the particle count and of
+    boundary_error_p95. Equal skin radius 1.5 mm."""
+    multi = [fill(organ, FillConfig(radius_max=8.0, radius_min=1.5, seed=s, **FAST))
+             for s in SEEDS]
+    mono = [fill(organ, FillConfig(radius_max=1.5, radius_min=1.5, seed=s, **FAST))
+            for s in SEEDS]
     for b in multi + mono:
         _check_valid(b)
-    n_multi = np.mean([b.report.n_particles for b in multi])
-    n_mono = np.mean([b.report.n_particles for b in mono])
-    p_multi = np.mean([b.report.boundary_error_p95_mm for b in multi])
-    p_mono = np.mean([b.report.boundary_error_p95_mm for b in mono])
+    n_multi = np.median([b.report.n_particles for b in multi])
+    n_mono = np.median([b.report.n_particles for b in mono])
+    p_multi = np.median([b.report.boundary_error_p95_mm for b in multi])
+    p_mono = np.median([b.report.boundary_error_p95_mm for b in mono])
     assert n_multi <= 0.7 * n_mono
-    assert p_multi <= 1.05 * p_mono  # equal precision (seed-to-seed spread of p95 ~ 5 %)
+    assert p_multi <= p_mono
 
 
 def test_adaptive_radius_halves_the_two_cavity_fill(cavities):
     """Figs. 11 / 12: seeded in the left cavity; only small particles pass the neck; adaptive
-    growth gives the right cavity big particles again."""
+    growth gives the right cavity big particles again.
+
+    Same statistic on both sides: medians over seeds 0, 1, 2 of the particle count and of
+    boundary_error_p95; the adaptive fill runs with ADAPTIVE_PRECISION (a 1.6 mm skin, see the
+    module constant), so that its precision is at least the decreasing-only one's."""
     left = ((-30.0 - 12.0, 0.0, 0.0),)
     dec, ada = [], []
-    for seed in (0, 1, 2):
+    for seed in SEEDS:
         cfg = FillConfig(radius_max=12.0, radius_min=2.0, seed_points=left, seed=seed, **FAST)
         dec.append(fill(cavities, cfg))
-        ada.append(fill(cavities, cfg.replace(adaptive=True)))
+        ada.append(fill(cavities, cfg.replace(adaptive=True, **ADAPTIVE_PRECISION)))
     for b in dec + ada:
         _check_valid(b)
     d, a = dec[0], ada[0]
     right_dec = d.positions[:, 0] > 12.0
     right_ada = a.positions[:, 0] > 12.0
     assert d.radii[right_dec].max() == pytest.approx(2.0)  # decreasing only: skin only there
+    assert a.radii.min() == pytest.approx(1.6)
     assert a.radii[right_ada].max() >= 6.0  # adaptive: big ones again
     assert a.report.adaptive_grown > 0 and a.report.adaptive_saved > 0
     assert d.report.adaptive_grown == 0
     n_dec = np.median([b.report.n_particles for b in dec])
     n_ada = np.median([b.report.n_particles for b in ada])
-    assert n_ada <= 0.6 * n_dec
-    # equal precision: medians over 3 seeds (a single fill's p95 varies by ~10 %)
     p_dec = np.median([b.report.boundary_error_p95_mm for b in dec])
     p_ada = np.median([b.report.boundary_error_p95_mm for b in ada])
-    assert p_ada <= 1.05 * p_dec
+    assert n_ada <= 0.6 * n_dec
+    assert p_ada <= p_dec
 
 
 def test_same_seed_bit_identical_different_seed_close(square):

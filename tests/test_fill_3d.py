@@ -41,11 +41,11 @@ def bladder(device):
 @pytest.fixture(scope="module")
 def bladder_sweep(bladder):
     return {rmin: fill(bladder, FillConfig(radius_max=8.0, radius_min=rmin, **FAST))
-            for rmin in (3.0, 2.0, 1.4)}
+            for rmin in (3.0, 2.0, 1.5)}
 
 
 def test_bladder_precision_and_validity(bladder, bladder_sweep):
-    body = bladder_sweep[1.4]
+    body = bladder_sweep[1.5]
     _check_valid(body, bladder)
     r = body.report
     assert r.boundary_error_p95_mm <= 2.0
@@ -53,25 +53,27 @@ def test_bladder_precision_and_validity(bladder, bladder_sweep):
     # nucleus kept far from the wall (R + ir), skin reaches it
     nuc = body.layers == 0
     sd = bladder.signed_distance(body.positions)
-    lay0 = FillConfig(radius_max=8.0, radius_min=1.4).resolved_layers()[0]
+    lay0 = FillConfig(radius_max=8.0, radius_min=1.5).resolved_layers()[0]
     assert np.all(-sd[nuc] >= (lay0.radius + lay0.repulsion_intensity) * (1 - 1e-3))
     skin = body.layers == body.layers.max()
     assert np.min(-sd[skin] - body.radii[skin]) < 0.05
 
 
 def test_bladder_error_decreases_with_radius_min(bladder_sweep):
-    p95 = [bladder_sweep[r].report.boundary_error_p95_mm for r in (3.0, 2.0, 1.4)]
-    n = [bladder_sweep[r].report.n_particles for r in (3.0, 2.0, 1.4)]
+    p95 = [bladder_sweep[r].report.boundary_error_p95_mm for r in (3.0, 2.0, 1.5)]
+    n = [bladder_sweep[r].report.n_particles for r in (3.0, 2.0, 1.5)]
     assert p95[0] > p95[1] > p95[2]
     assert n[0] < n[1] < n[2]
 
 
 def test_bladder_multi_layer_beats_mono_layer(bladder, bladder_sweep):
+    """Equal skin radius 3 mm: multi-layer (8 -> 3 mm) needs <= 0.7x the particles of the
+    mono-layer fill at an equal or better boundary_error_p95 (one fill each, seed 0)."""
     multi = bladder_sweep[3.0]
     mono = fill(bladder, FillConfig(radius_max=3.0, radius_min=3.0, **FAST))
     _check_valid(mono, bladder)
     assert multi.report.n_particles <= 0.7 * mono.report.n_particles
-    assert multi.report.boundary_error_p95_mm <= 1.05 * mono.report.boundary_error_p95_mm
+    assert multi.report.boundary_error_p95_mm <= mono.report.boundary_error_p95_mm
 
 
 def test_bladder_same_seed_bit_identical(bladder, bladder_sweep):

@@ -53,6 +53,7 @@ __all__ = [
     "fill",
     "fill_metrics",
     "distance_to_spheres",
+    "fill_cli",
 ]
 
 _STRATEGIES = ("batch", "sequential")
@@ -157,6 +158,16 @@ class FillConfig:
         Batch conflict rule: of two overlapping candidates the one with less spare clearance
         to the wall (``dist - (R + ir)``, counted up to 2 R) wins, then the random priority.
         Particles then hug the wall, which is what sets the precision. False = random only.
+    wall_tangent : bool
+        Half of the candidates of every parent are *wall-tangent*: on the same sphere
+        ``alpha (R + Rc)`` around the parent, turned toward the wall so that they sit exactly
+        ``Rc + ir_c`` from it (rule 3 with equality). Particles then line the boundary densely,
+        which is what sets the precision. False = all directions uniformly random.
+    final_passes : int
+        Batch: when the last layer (skin) runs out of parents, every particle becomes a parent
+        again (relaxation may have opened gaps at the wall next to saturated parents), up to
+        this many times, stopping early when a whole pass accepts nothing (0 = off). Improves
+        the precision at the same radius.
     adaptive_radius_max : float, optional
         Largest radius an adaptive candidate tries [mm] (default: the first layer's radius).
     lj_epsilon, lj_n, lj_m, lj_repulsive_only, lj_cutoff :
@@ -210,7 +221,10 @@ class FillConfig:
     candidates: int = 64
     adaptive: bool = False
     prefer_boundary: bool = True
+    final_passes: int = 4
+    wall_tangent: bool = True
     adaptive_radius_max: float | None = None
+    adaptive_clearance: float = 2.0
     lj_epsilon: float = 1.0
     lj_n: int = 12
     lj_m: int = 6
@@ -284,6 +298,7 @@ class FillConfig:
         num("proximity", 0.0, 1.0, lo_open=True)
         integer("candidates", 1)
         num("adaptive_radius_max", 0.0, lo_open=True, allow_none=True)
+        num("adaptive_clearance", 0.0)
         num("lj_epsilon", 0.0)
         integer("lj_n", 1)
         integer("lj_m", 1)
@@ -298,6 +313,7 @@ class FillConfig:
         num("overlap_tol", 0.0)
         num("relax_dt", 0.0, lo_open=True, allow_none=True)
         integer("rounds_max", 1)
+        integer("final_passes", 0)
         integer("seed", 0)
         if self.strategy not in _STRATEGIES:
             bad("strategy", f"{self.strategy!r} is not one of {_STRATEGIES}")
@@ -374,6 +390,8 @@ class FillReport:
       same per layer; ``relaxation_steps`` the solver steps of all relaxations.
     - ``candidates_tried`` / ``candidates_feasible``: candidate positions generated / passing
       rules 2 and 3 against the existing particles (before conflicts between candidates).
+    - ``final_pass_rounds``: batch: times the skin layer re-activated every particle as a parent
+      (:attr:`FillConfig.final_pass`).
     - ``seconds``: wall time per phase (``seeding``, ``candidates``, ``conflicts``,
       ``relaxation``, ``metrics``, ``total``).
     """
@@ -396,6 +414,7 @@ class FillReport:
     rounds_per_layer: dict = field(default_factory=dict)
     candidates_tried: int = 0
     candidates_feasible: int = 0
+    final_pass_rounds: int = 0
     adaptive_grown: int = 0
     adaptive_saved: float = 0.0
     relaxation: str = "solver"
@@ -930,14 +949,14 @@ def _options(layers: Sequence[Layer], li: int, config: FillConfig) -> list[int]:
     return [k for k in range(li + 1) if layers[k].radius <= rcap * (1 + 1e-9)] or [li]
 
 
-def _option_ir(layer_r, layer_ir, opts, li) -> np.ndarray:
+def _option_ir(layer_r, layer_ir, opts, li, factor: float = 2.0) -> np.ndarray:
     """Repulsion intensity of each option: a particle grown (adaptive) past the current layer
     ``li`` keeps at least one current-layer diameter from the wall, ``max(ir_k, 2 R_li)``, so
     the current layer can still cover the wall next to it (same precision as without growth)."""
     out = np.array([layer_ir[k] for k in opts], dtype=np.float32)
     for j, k in enumerate(opts):
         if k < li:
-            out[j] = max(out[j], 2.0 * layer_r[li])
+            out[j] = max(out[j], factor * layer_r[li])
     return out
 
 
@@ -974,12 +993,28 @@ def _fill_batch(boundary, config, layers, first, data, relaxer, report, seconds,
     for li in range(first, len(layers)):
         opts = _options(layers, li, config)
         opt_r = wp.array(layer_r[opts], dtype=float, device=device)
-        opt_ir = wp.array(_option_ir(layer_r, layer_ir, opts, li), dtype=float, device=device)
+        opt_ir = wp.array(_option_ir(layer_r, layer_ir, opts, li, config.adaptive_clearance),
+                          dtype=float, device=device)
         active = np.ones(data.n, dtype=bool)  # every particle is a parent again for a new layer
         rounds = 0
+        # final skin pass: relaxation moves saturated parents and can open gaps at the wall
+        # next to them; when the last layer runs out of parents, every particle becomes a
+        # parent again (at most final_passes times; stop when a whole pass accepts nothing)
+        passes = config.final_passes if li == len(layers) - 1 else 0
+        retried = False
         while rounds < config.rounds_max:
             parents = np.nonzero(active)[0].astype(np.int32)
             if len(parents) == 0:
+                if passes > 0 and not retried:
+                    retried = True
+                    passes -= 1
+                    report.final_pass_rounds += 1
+                    active[:] = True
+                    if len(opts) > 1:  # the skin pass inserts skin only (no adaptive growth)
+                        opts = [li]
+                        opt_r = wp.array(layer_r[opts], dtype=float, device=device)
+                        opt_ir = wp.array(layer_ir[opts], dtype=float, device=device)
+                    continue
                 break
             rounds += 1
             t0 = time.perf_counter()
@@ -994,7 +1029,8 @@ def _fill_batch(boundary, config, layers, first, data, relaxer, report, seconds,
             wp.launch(K.generate_candidates, dim=n_c, device=device,
                       inputs=[wp.array(parents, dtype=int, device=device), pos_d, rad_d, per,
                               _round_seed(config.seed, li, rounds, 1), dim, alpha, opt_r, opt_ir,
-                              len(opts), mesh_id, *grids.args(), clear_cap],
+                              len(opts), mesh_id, *grids.args(), clear_cap,
+                              int(config.wall_tangent)],
                       outputs=[out_pos, out_opt, out_clear])
             opt = out_opt.numpy()
             cpos = out_pos.numpy()
@@ -1008,7 +1044,7 @@ def _fill_batch(boundary, config, layers, first, data, relaxer, report, seconds,
             has[feas // per] = True
             active[parents[~has]] = False
             if len(feas) == 0:
-                break
+                continue  # no parent left: done, or the final pass (above)
             # ---- conflicts between candidates: deterministic parallel MIS ----------------------
             t0 = time.perf_counter()
             accepted = _resolve_conflicts(cpos[feas], layer_r[np.asarray(opts)][opt[feas]],
@@ -1022,6 +1058,7 @@ def _fill_batch(boundary, config, layers, first, data, relaxer, report, seconds,
                 new_pos[:, 2] = 0.0
             data.append(new_pos, layer_r[new_layer], new_layer, layer_ir[new_layer],
                         np.full(len(acc), li))
+            retried = False
             active = np.concatenate([active, np.ones(len(acc), dtype=bool)])
             relaxer.add(new_pos, layer_r[new_layer], layer_ir[new_layer], new_layer)
             _apply_relaxation(relaxer, data, seconds, dim)
@@ -1068,6 +1105,53 @@ def _resolve_conflicts(pos: np.ndarray, rad: np.ndarray, level: np.ndarray, clea
     state = s_a.numpy()
     chosen = np.sort(order[state == 1])
     return chosen
+
+
+def _wall_tangent_np(boundary, origin, p, u, dist, r, need, dim):
+    """Host twin of ``kernels.fill.wall_tangent_position`` for the sequential strategy: points
+    on the sphere ``dist`` around ``p`` (local mm), in the plane of each direction ``u`` (K, 3)
+    and the wall normal, ~``need`` from the wall; a channel too narrow for a second particle
+    beside (probed by the signed distance ``2 r`` further in) centres them. Directions whose
+    wall is out of reach keep ``p + u dist``."""
+    k = len(u)
+    out = p + u * dist
+    w, _ = boundary.closest_point_and_normal((p + origin)[None, :])
+    wv = w[0] - origin - p
+    h = float(np.linalg.norm(wv))
+    if h <= 0.0 or h > 2.0 * dist + need:
+        return out
+    nn = wv / h
+    t = u - np.outer(u @ nn, nn)
+    if dim == 2:
+        t[:, 2] = 0.0
+    tl = np.linalg.norm(t, axis=1)
+    sn = (h - need) / dist
+    ok = tl > 1e-6
+    if abs(sn) > 1.0 or not ok.any():
+        return out
+    t[ok] /= tl[ok, None]
+    c = p + dist * (np.sqrt(max(1.0 - sn * sn, 0.0)) * t + sn * nn)
+    target = np.full(k, need * (1.0 + 5.0e-4) + 1.0e-4)
+    for it in range(6):
+        w2, _ = boundary.closest_point_and_normal(c + origin)
+        v2 = w2 - origin - c
+        d2 = np.linalg.norm(v2, axis=1)
+        good = d2 > 0.0
+        nw = np.zeros_like(v2)
+        nw[good] = v2[good] / d2[good, None]
+        if it == 2:
+            probe = c - nw * (2.0 * r)
+            far = -np.asarray(boundary.signed_distance(probe + origin), dtype=float)
+            narrow = good & (far < need)
+            target[narrow] = 0.5 * (d2[narrow] + 2.0 * r + np.maximum(far[narrow], 0.0))
+        c = c + nw * (d2 - target)[:, None]
+        v = c - p
+        if dim == 2:
+            v[:, 2] = 0.0
+        vl = np.linalg.norm(v, axis=1)
+        c = np.where(vl[:, None] > 0, p + v / np.maximum(vl, 1e-12)[:, None] * dist, c)
+    out[ok] = c[ok]
+    return out
 
 
 def _fill_sequential(boundary, config, layers, first, data, relaxer, report, seconds, device,
@@ -1120,7 +1204,7 @@ def _fill_sequential(boundary, config, layers, first, data, relaxer, report, sec
     grid = build_grid()
     for li in range(first, len(layers)):
         opts = _options(layers, li, config)
-        opt_ir = _option_ir(layer_r, layer_ir, opts, li).astype(np.float64)
+        opt_ir = _option_ir(layer_r, layer_ir, opts, li, config.adaptive_clearance).astype(np.float64)
         queue = list(range(data.n))
         rounds = 0
         qi = 0
@@ -1138,6 +1222,11 @@ def _fill_sequential(boundary, config, layers, first, data, relaxer, report, sec
                 u /= np.linalg.norm(u, axis=1, keepdims=True)
             # candidate centres for every direction and option (one boundary query per parent)
             cand = np.stack([p + u * (alpha * (rp + layer_r[o])) for o in opts], axis=1)
+            if config.wall_tangent and per > 1:
+                for oi, o in enumerate(opts):
+                    cand[1::2, oi] = _wall_tangent_np(boundary, origin, p, u[1::2],
+                                                      alpha * (rp + layer_r[o]), layer_r[o],
+                                                      layer_r[o] + opt_ir[oi], dim)
             sd = np.asarray(boundary.signed_distance(cand.reshape(-1, 3) + origin),
                             dtype=float).reshape(per, len(opts))
             report.candidates_tried += per
@@ -1176,3 +1265,109 @@ def _fill_sequential(boundary, config, layers, first, data, relaxer, report, sec
         report.rounds_per_layer[layers[li].name] = rounds
         total_rounds += rounds
     report.insertion_rounds = total_rounds
+
+
+# --------------------------------------------------------------------------------------------
+# command line: ``warp-organs fill BOUNDARY_OR_CONTOURS -o OUT``
+# --------------------------------------------------------------------------------------------
+
+_MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".glb")
+
+
+def _load_boundary(source, device):
+    """Boundary from a mesh file (STL/OBJ/PLY/OFF/GLB) or a contour file (fit, tessellate)."""
+    from pathlib import Path
+
+    from .boundary import Boundary
+    from .errors import WarpOrgansError
+
+    p = Path(source)
+    if not p.is_file():
+        raise WarpOrgansError(f"{p}: no such boundary or contour file; check the path")
+    if p.suffix.lower() in _MESH_SUFFIXES:
+        return Boundary.from_mesh(p, device=device)
+    from .contours import read_contours
+    from .surface import fit_surface
+
+    surface = fit_surface(read_contours(p))
+    return Boundary.from_mesh(surface.tessellate(), device=device)
+
+
+def _write_body(body: ParticleBody, out) -> "Any":
+    """Write the particles to ``.usdc``/``.usda``/``.usd`` (one time sample) or ``.npz``."""
+    from pathlib import Path
+
+    from ._util import atomic_path
+    from .errors import WarpOrgansError
+
+    out = Path(out)
+    suffix = out.suffix.lower()
+    if suffix == ".npz":
+        with atomic_path(out) as tmp:
+            with open(tmp, "wb") as f:
+                np.savez(f, positions=body.positions, radii=body.radii,
+                         layers=body.layers.astype(np.int32),
+                         layer_names=np.asarray(body.layer_names, dtype=str),
+                         repulsion=body.repulsion, masses=body.masses)
+        return out
+    if suffix in (".usdc", ".usda", ".usd"):
+        from .usd import UsdWriter
+
+        w = UsdWriter(out, fps=30.0)
+        w.add_points("particles", np.arange(body.count), body.radii, body.layers)
+        w.write_points("particles", 0, body.positions)
+        return w.save()
+    raise WarpOrgansError(f"output {str(out)!r}: extension must be .usdc, .usda, .usd or .npz")
+
+
+def fill_cli(source, out, *, radius_max: float = 8.0, radius_min: float = 2.0,
+             shrink: float = 0.5, proximity: float = 1.0, adaptive: bool = False,
+             strategy: str = "batch", seed: int = 0, device: str | None = None,
+             quiet: bool = False) -> int:
+    """``warp-organs fill BOUNDARY_OR_CONTOURS -o OUT``: fill a boundary and write the particles.
+
+    Parameters
+    ----------
+    source : path-like
+        A closed mesh file (STL/OBJ/PLY/OFF/GLB, mm) or a contour file (``.json``, ``.npz``,
+        DICOM RTSTRUCT), which is fitted (:func:`~warp_organs.surface.fit_surface`) and
+        tessellated first.
+    out : path-like
+        ``.usdc`` / ``.usda`` / ``.usd`` (one ``UsdGeom.Points`` time sample, widths, ids,
+        colour by layer) or ``.npz`` (``positions`` (N, 3) mm, ``radii`` (N,) mm, ``layers``
+        (N,), ``layer_names``, ``repulsion``, ``masses``).
+    radius_max, radius_min, shrink, proximity, adaptive, strategy, seed :
+        The :class:`FillConfig` fields of the same names (lengths in mm).
+    device : str, optional
+        Warp device (default CUDA when present, else CPU).
+    quiet : bool
+        Do not print the fill report.
+
+    Returns
+    -------
+    int
+        0 on success; 2 on bad input (any :class:`~warp_organs.errors.WarpOrgansError`), with a
+        one-line message on stderr.
+    """
+    import sys
+
+    from .errors import WarpOrgansError
+
+    try:
+        config = FillConfig(radius_max=radius_max, radius_min=radius_min, shrink=shrink,
+                            proximity=proximity, adaptive=adaptive, strategy=strategy, seed=seed)
+        suffix = str(out).lower().rsplit(".", 1)[-1] if "." in str(out) else ""
+        if suffix not in ("usdc", "usda", "usd", "npz"):
+            raise WarpOrgansError(f"output {str(out)!r}: extension must be .usdc, .usda, .usd "
+                                  "or .npz")
+        boundary = _load_boundary(source, default_device(device))
+        body = fill(boundary, config)
+        path = _write_body(body, out)
+    except WarpOrgansError as e:
+        print(f"warp-organs fill: error: {str(e).splitlines()[0] if str(e) else type(e).__name__}",
+              file=sys.stderr)
+        return 2
+    if not quiet:
+        print(body.report)
+        print(f"wrote {body.count} particles to {path}")
+    return 0
