@@ -86,3 +86,24 @@ def test_run_bad_set_key_exits_2(tmp_path, capsys):
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "no_such_key" in err[0]
     assert not (tmp_path / "x.usdc").exists()
+
+
+def test_progress_bars_only_on_a_terminal(monkeypatch):
+    """Bars are off in pipes/CI logs and with --quiet, on for a terminal."""
+    import io
+
+    from warp_organs import _progress
+
+    class Tty(io.StringIO):
+        def isatty(self):
+            return True
+
+    monkeypatch.setattr(sys, "stderr", io.StringIO())
+    assert _progress.frame_bar() is None and _progress.fill_bar() is None
+    monkeypatch.setattr(sys, "stderr", Tty())
+    assert _progress.frame_bar(quiet=True) is None
+    pytest.importorskip("tqdm")
+    bar = _progress.frame_bar()
+    assert bar is not None
+    bar.frames(1, 4)
+    bar.close()

@@ -114,6 +114,21 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--gpus", default=None, help="all, a count N, or ids like 0,2 (one worker per GPU)")
     sw.add_argument("-q", "--quiet", action="store_true", help="no progress output")
 
+    b = sub.add_parser(
+        "bench",
+        help="run a benchmark study from benchmarks/ (surface fit, step throughput, accuracy vs time, ...)",
+        description="Run one of the measuring studies in benchmarks/ (they need the source checkout, "
+        "as with `pip install -e .`). Arguments after the study name go to the study's script; "
+        "each prints its table with the machine and device named.",
+        epilog="examples:\n  warp-organs bench surface --runs 3\n"
+        "  warp-organs bench step --device cpu --sizes 1000 10000\n"
+        "  warp-organs bench gpu                 # step throughput on CUDA\n"
+        "  warp-organs bench accuracy --quick\n  warp-organs bench effects\n",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    b.add_argument("study", choices=sorted(_BENCHMARKS), help="which study")
+    b.add_argument("args", nargs=argparse.REMAINDER, help="arguments for the study's script")
+
     from . import radiotherapy
 
     ex = sub.add_parser(
@@ -165,6 +180,44 @@ def _cmd_reconstruct(args) -> int:
     with atomic_path(out) as tmp:
         mesh.export(tmp, file_type=out.suffix.lstrip(".").lower())
     print(f"wrote    : {out}")
+    return 0
+
+
+_BENCHMARKS = {
+    "surface": ("surface_fit.py", []),
+    "step": ("step_throughput.py", []),
+    "gpu": ("step_throughput.py", ["--device", "cuda"]),
+    "accuracy": ("accuracy_cost.py", []),
+    "effects": ("effects_cost.py", []),
+    "figures": ("fill_figures.py", []),
+    "stability": ("stability_envelope.py", []),
+}
+"""``warp-organs bench STUDY`` -> (script in benchmarks/, extra leading arguments)."""
+
+
+def _cmd_bench(args) -> int:
+    import runpy
+
+    script, extra = _BENCHMARKS[args.study]
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / script
+    if not path.exists():
+        raise WarpOrgansError(f"benchmark script {script} not found next to the package ({path.parent}); "
+                              "the studies ship with the source checkout: clone it and `pip install -e .`")
+    if args.study == "gpu":
+        import warp as wp
+
+        if wp.get_cuda_device_count() == 0:
+            raise WarpOrgansError("`bench gpu` needs a CUDA device and none is visible; "
+                                  "use `warp-organs bench step --device cpu` on this machine")
+    argv = [str(path), *extra, *[a for a in args.args if a != "--"]]
+    old = sys.argv
+    sys.argv = argv
+    try:
+        runpy.run_path(str(path), run_name="__main__")
+    except SystemExit as e:
+        return int(e.code or 0)
+    finally:
+        sys.argv = old
     return 0
 
 
@@ -262,7 +315,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    handlers = {"reconstruct": _cmd_reconstruct, "info": _cmd_info, "run": _cmd_run, "export": _cmd_export, "sweep": _cmd_sweep}
+    handlers = {"reconstruct": _cmd_reconstruct, "info": _cmd_info, "run": _cmd_run, "export": _cmd_export, "sweep": _cmd_sweep, "bench": _cmd_bench}
     try:
         return handlers[args.command](args)
     except WarpOrgansError as e:
