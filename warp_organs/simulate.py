@@ -34,7 +34,7 @@ from ._util import default_device
 from .body import Material
 from .errors import SimulationUnstable, WarpOrgansError
 
-__all__ = ["SimObject", "Simulation", "SimulationResult", "convex_volume", "METRIC_NAMES"]
+__all__ = ["SimObject", "Simulation", "SimulationResult", "convex_volume", "convex_area", "METRIC_NAMES"]
 
 METRIC_NAMES = ("time", "kinetic_energy", "volume", "max_displacement", "broken_springs", "escaped",
                 "max_speed")
@@ -76,6 +76,52 @@ def convex_volume(points: np.ndarray, radii=None) -> float:
         return float(ConvexHull(q).volume)
     except (QhullError, ValueError):
         return 0.0
+
+
+def convex_area(points: np.ndarray, radii=None) -> float:
+    """Area [mm^2] of the convex hull of 2D particles (xy of ``points``; 0 for fewer than 3 /
+    collinear sets); with ``radii`` the hull of the disks (each hull vertex disk sampled in 64
+    directions, an inscribed polygon: 0.16% under the exact hull of one disk). The 2D
+    counterpart of :func:`convex_volume`.
+    """
+    from scipy.spatial import ConvexHull, QhullError
+
+    p = np.asarray(points, dtype=np.float64).reshape(len(points), -1)[:, :2]
+    if len(p) < 3:
+        return 0.0
+    try:
+        hull = ConvexHull(p)
+        if radii is None:
+            return float(hull.volume)
+        a = np.linspace(0.0, 2.0 * math.pi, 64, endpoint=False)
+        dirs = np.c_[np.cos(a), np.sin(a)]
+        r = np.broadcast_to(np.asarray(radii, np.float64), (len(p),))
+        v = hull.vertices
+        q = (p[v][:, None, :] + r[v][:, None, None] * dirs[None]).reshape(-1, 2)
+        return float(ConvexHull(q).volume)
+    except (QhullError, ValueError):
+        return 0.0
+
+
+def _particle_masses(density: float, radii: np.ndarray, dim: int) -> np.ndarray:
+    """Masses [g]: density x (4/3) pi R^3 (spheres), or density x pi R^2 for dim == 2 (disks,
+    density read as g/mm^2, as in :class:`~warp_organs.particles.ParticleState`)."""
+    r = np.asarray(radii, np.float64)
+    return density * math.pi * r * r if dim == 2 else density * 4.0 / 3.0 * math.pi * r ** 3
+
+
+def _simulation_dim(dim, boundary, pos: np.ndarray) -> int:
+    """The simulation's dimension: ``dim`` if given, else the boundary's, else 3; 2D particles must lie at z = 0."""
+    d = int(dim) if dim is not None else (int(boundary.dim) if boundary is not None else 3)
+    if d not in (2, 3):
+        raise WarpOrgansError(f"Simulation: dim must be 2 or 3, got {dim!r}")
+    if boundary is not None and boundary.dim == 2 and d != 2:
+        raise WarpOrgansError("Simulation: a 2D (polygon) boundary needs dim = 2")
+    if d == 2 and len(pos) and np.any(pos[:, 2] != 0.0):
+        bad = int(np.nonzero(pos[:, 2] != 0.0)[0][0])
+        raise WarpOrgansError(f"Simulation: dim = 2 but particle {bad} has z = {pos[bad, 2]:g} mm; 2D particles "
+                              "live in the plane z = 0")
+    return d
 
 
 @dataclass
@@ -205,10 +251,15 @@ class Simulation:
     escape_margin : float
         Without a wall, a particle is "escaped" when it leaves the rest bounding box grown by this
         fraction of its diagonal.
+    dim : int, optional
+        2 for disks in the plane z = 0 (the paper's 2D figures: disk masses density x pi R^2, z
+        motion zeroed by the solver, "volume" metric = hull area [mm^2]); default the
+        boundary's dimension, else 3.
     """
 
     def __init__(self, objects: Sequence[SimObject], effects: Sequence, *, boundary=None, device=None,
-                 dt="auto", safety: float = 0.1, capture: bool | None = None, escape_margin: float = 0.5):
+                 dt="auto", safety: float = 0.1, capture: bool | None = None, escape_margin: float = 0.5,
+                 dim: int | None = None):
         import warp as wp
 
         from .particles import ParticleState
@@ -229,7 +280,9 @@ class Simulation:
         rad = np.concatenate([np.broadcast_to(np.asarray(o.radii, np.float64), (len(o.positions),))
                               for o in self.objects])
         origin = boundary.origin if boundary is not None else 0.5 * (pos.min(0) + pos.max(0))
-        state = ParticleState(capacity=max(len(pos), 16), device=self.device, origin=origin)
+        self.dim: int = _simulation_dim(dim, boundary, pos)
+        """3, or 2: disks in the plane z = 0 (z motion zeroed by the solver)."""
+        state = ParticleState(capacity=max(len(pos), 16), device=self.device, origin=origin, dim=self.dim)
         start = 0
         layers = []
         for k, o in enumerate(self.objects):
@@ -240,7 +293,7 @@ class Simulation:
             o.indices = np.arange(start, start + n)
             start += n
         # per-object densities
-        m = np.concatenate([o.material.density * 4.0 / 3.0 * math.pi * rad[o.indices] ** 3 for o in self.objects])
+        m = np.concatenate([_particle_masses(o.material.density, rad[o.indices], self.dim) for o in self.objects])
         state.masses.assign(np.r_[m, np.zeros(state.capacity - len(m))].astype(np.float32))
         state.inv_masses.assign(np.r_[1.0 / m, np.zeros(state.capacity - len(m))].astype(np.float32))
         self.state = state
@@ -483,7 +536,8 @@ class Simulation:
         pos = self.positions()
         v = self.state.velocities_numpy()
         m = self.state.masses_numpy().astype(np.float64)
-        vols = np.array([convex_volume(pos[o.indices], self.radii[o.indices]) for o in self.objects])
+        hull = convex_area if self.dim == 2 else convex_volume  # 2D: "volume" is the hull area [mm^2]
+        vols = np.array([hull(pos[o.indices], self.radii[o.indices]) for o in self.objects])
         vt = np.full(len(self.objects), np.nan)
         vp = self.terms.get("volume_preservation")
         if vp is not None:
@@ -507,7 +561,7 @@ class Simulation:
     def run(self, duration: float, fps: float = 30.0, *, on_frame: Callable | None = None,
             progress: Callable | None = None, check: bool = True, min_substeps: int = 1,
             settle: float = 0.0) -> SimulationResult:
-        """Simulate ``duration`` [s] as frames of ``1/fps`` s.
+        """Simulate ``duration`` [s] as frames of ``1/fps`` s (0: record frame 0 only).
 
         ``settle`` [s]: first let the bodies come to rest for that long with every prescribed
         motion held at its start (simulated time runs from ``-settle`` to 0, not recorded); frame
@@ -516,11 +570,11 @@ class Simulation:
         ``on_frame(sim, frame, metrics)`` is called for frame 0 (initial state) and after every
         frame; ``progress(frame, n_frames)`` after every frame. Returns the metrics.
         """
-        if not (duration > 0 and math.isfinite(duration)):
-            raise WarpOrgansError(f"duration must be > 0 s, got {duration}")
+        if not (duration >= 0 and math.isfinite(duration)):
+            raise WarpOrgansError(f"duration must be >= 0 s, got {duration}")
         if not fps > 0:
             raise WarpOrgansError(f"fps must be > 0, got {fps}")
-        n_frames = max(1, int(round(duration * fps)))
+        n_frames = 0 if duration == 0 else max(1, int(round(duration * fps)))  # 0: frame 0 only
         self.configure(fps, min_substeps)
         t0 = _time.perf_counter()
         if settle > 0:
