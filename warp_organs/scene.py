@@ -975,7 +975,8 @@ def polygon_xy(spec, args=None) -> np.ndarray:
             raise WarpOrgansError(f"objects.polygon_args: {spec}: {e}") from None
     else:
         if kw:
-            raise WarpOrgansError("objects.polygon_args: only for a named outline (polygon = \"shapes:NAME\")")
+            raise WarpOrgansError("objects.polygon_args: only for a named outline (\"shapes:NAME\"), not for "
+                                  "inline vertices")
         try:
             xy = np.asarray(spec, dtype=np.float64)
         except (TypeError, ValueError):
@@ -1068,7 +1069,7 @@ def _fill_polygon(scene, i, o, device):
             gx, gy = np.meshgrid(np.arange(lo[0], hi[0] + R + 1e-9, 2 * R), ys, indexing="ij")
             gx = gx + R * (np.arange(len(ys)) % 2)[None, :]
         pts = np.c_[gx.ravel(), gy.ravel(), np.zeros(gx.size)]
-        pos = pts[b.signed_distance(pts) <= -R] if len(pts) else pts
+        pos = pts[b.signed_distance(pts) <= -R * (1.0 - 1e-4)] if len(pts) else pts  # float32 slack: touching disks
         rad, lay, names = np.full(len(pos), R), np.zeros(len(pos), np.int32), ("nucleus",)
     else:  # shell: disks spaced ~2R along the outline, 1.05 R inside it
         from scipy.spatial import cKDTree
