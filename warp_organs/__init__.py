@@ -49,8 +49,8 @@ from .effects import (
     Springs,
     VolumePreservation,
 )
-from .simulate import SimObject, Simulation, SimulationResult
-from .scene import Scene, SceneConfig, load_scene
+from .simulate import SimObject, Simulation, SimulationResult, convex_area, convex_volume
+from .scene import Scene, SceneConfig, load_scene, polygon_xy
 from .usd import UsdRecorder, UsdWriter, validate_stage
 from .radiotherapy import (
     DisplacementField,
@@ -146,6 +146,9 @@ __all__ = [
     "Scene",
     "SceneConfig",
     "load_scene",
+    "polygon_xy",
+    "convex_area",
+    "convex_volume",
     "UsdRecorder",
     "UsdWriter",
     "validate_stage",
