@@ -23,7 +23,7 @@ def test_help_lists_examples(capsys):
     assert main(["reconstruct", "--help"]) == 0
     out = capsys.readouterr().out
     assert "warp-organs reconstruct scenes/data/bladder_contours.json -o bladder.stl" in out
-    for command in ("run", "sweep", "export", "info"):
+    for command in ("run", "sweep", "export", "info", "fill", "bench"):
         assert main([command, "--help"]) == 0
         out = capsys.readouterr().out
         assert "examples:" in out and f"warp-organs {command}" in out, command
@@ -107,3 +107,11 @@ def test_progress_bars_only_on_a_terminal(monkeypatch):
     assert bar is not None
     bar.frames(1, 4)
     bar.close()
+
+
+def test_fill_command_writes_npz(tmp_path, capsys):
+    out = tmp_path / "fill.npz"
+    assert main(["fill", str(BLADDER), "-o", str(out), "--radius-max", "8", "--radius-min", "4", "-q"]) == 0
+    data = np.load(out)
+    assert len(data["radii"]) > 20 and data["positions"].shape == (len(data["radii"]), 3)
+    assert main(["fill", str(BLADDER), "-o", str(tmp_path / "x.npz"), "--radius-min", "-1"]) == 2

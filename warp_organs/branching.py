@@ -430,7 +430,7 @@ def _branch_pieces(topo: StackTopology, degree, control_points, tolerance_mm,
             elif control_points is not None:
                 kw["control_points"] = (int(control_points[0]),
                                         int(min(control_points[1], len(loops))))
-            surface = fit_surface(sub, degree=degree, **kw)
+            surface = fit_surface(sub, degree=degree, method="spline", **kw)
             cz = np.asarray(surface.control_points)[..., 2]
             delta = 0.25 * min(g0, g1)
             if cut:

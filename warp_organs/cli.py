@@ -114,6 +114,29 @@ def build_parser() -> argparse.ArgumentParser:
     sw.add_argument("--gpus", default=None, help="all, a count N, or ids like 0,2 (one worker per GPU)")
     sw.add_argument("-q", "--quiet", action="store_true", help="no progress output")
 
+    f = sub.add_parser(
+        "fill",
+        help="fill a boundary (mesh or contours) with layered particles and write them (USD or NPZ)",
+        description="Fill a closed boundary with layered particles (nucleus, derm, skin: radius halves "
+        "from --radius-max down to --radius-min) and write them as USD points (.usdc/.usda) or NPZ; "
+        "prints the fill report (counts per layer, boundary error, coverage, timings).",
+        epilog="examples:\n  warp-organs fill scenes/data/bladder_contours.json -o bladder_fill.usdc\n"
+        "  warp-organs fill bladder.stl -o bladder_fill.npz --radius-max 8 --radius-min 1.5\n"
+        "  warp-organs fill bladder.stl -o fill.usda --strategy sequential --radius-min 3\n",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    f.add_argument("source", help="closed mesh (.stl .obj .ply ...) or contour file (.json .npz .dcm)")
+    f.add_argument("-o", "--output", required=True, help="output: .usdc / .usda (USD points) or .npz")
+    f.add_argument("--radius-max", type=float, default=8.0, help="nucleus radius [mm] (default 8)")
+    f.add_argument("--radius-min", type=float, default=2.0, help="skin radius [mm] (default 2)")
+    f.add_argument("--shrink", type=float, default=0.5, help="radius ratio between layers (default 0.5)")
+    f.add_argument("--proximity", type=float, default=1.0, help="alpha: birth distance alpha (R + Rc) (default 1)")
+    f.add_argument("--adaptive", action="store_true", help="try the biggest radius that fits first")
+    f.add_argument("--strategy", choices=("batch", "sequential"), default="batch")
+    f.add_argument("--seed", type=int, default=0)
+    f.add_argument("--device", default=None, help="cpu, cuda, cuda:1 (default: cuda if present)")
+    f.add_argument("-q", "--quiet", action="store_true", help="no report")
+
     b = sub.add_parser(
         "bench",
         help="run a benchmark study from benchmarks/ (surface fit, step throughput, accuracy vs time, ...)",
@@ -288,6 +311,14 @@ def _cmd_run(args) -> int:
                          plot=args.plot)
 
 
+def _cmd_fill(args) -> int:
+    from .fill import fill_cli
+
+    return fill_cli(args.source, args.output, radius_max=args.radius_max, radius_min=args.radius_min,
+                    shrink=args.shrink, proximity=args.proximity, adaptive=args.adaptive,
+                    strategy=args.strategy, seed=args.seed, device=args.device, quiet=args.quiet)
+
+
 def _cmd_sweep(args) -> int:
     from .sweep import sweep_cli
 
@@ -315,7 +346,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    handlers = {"reconstruct": _cmd_reconstruct, "info": _cmd_info, "run": _cmd_run, "export": _cmd_export, "sweep": _cmd_sweep, "bench": _cmd_bench}
+    handlers = {"reconstruct": _cmd_reconstruct, "info": _cmd_info, "run": _cmd_run, "export": _cmd_export, "sweep": _cmd_sweep, "bench": _cmd_bench, "fill": _cmd_fill}
     try:
         return handlers[args.command](args)
     except WarpOrgansError as e:
