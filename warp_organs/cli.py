@@ -18,7 +18,7 @@ examples:
   warp-organs reconstruct scenes/data/bladder_contours.json -o bladder.stl
   warp-organs reconstruct scenes/data/bladder_contours.json -o bladder.ply --tolerance 0.5
   warp-organs reconstruct scenes/data/bladder_contours.json -o bladder.obj --degree 3 3 --control-points 15 101
-  warp-organs reconstruct plan.dcm --roi Bladder -o bladder.stl
+  warp-organs reconstruct "$(python3 -c 'import pydicom.data as d; print(d.get_testdata_file("rtstruct.dcm"))')" --roi patient -o patient.stl
 """
 
 _EPILOG_RUN = """\
@@ -32,9 +32,8 @@ examples:
 _EPILOG_INFO = """\
 examples:
   warp-organs info
-  warp-organs info plan.dcm          # list the ROIs of an RTSTRUCT
+  warp-organs info "$(python3 -c 'import pydicom.data as d; print(d.get_testdata_file("rtstruct.dcm"))')"   # ROIs of an RTSTRUCT
   warp-organs info scenes/data/bladder_contours.json
-  warp-organs info mask.nii.gz      # label values of a label volume
 """
 
 
@@ -102,8 +101,8 @@ def build_parser() -> argparse.ArgumentParser:
         "rerunning with the same output skips finished points.",
         epilog="examples:\n  warp-organs sweep scenes/sweep_example.toml -o fracture_sweep\n"
         "  warp-organs sweep scenes/sweep_example.toml -o fracture_sweep --workers 2\n"
-        "  warp-organs sweep SWEEP.toml -o res --gpus all\n"
-        "  warp-organs sweep SWEEP.toml -o res --scheduler tcp://head:8786\n",
+        "  warp-organs sweep scenes/sweep_example.toml -o res --gpus all      # one worker per GPU\n"
+        "  warp-organs sweep scenes/sweep_example.toml -o res --scheduler tcp://HOST:8786  # a running Dask scheduler\n",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     sw.add_argument("sweep_file", help="SWEEP.toml: base scene + [grid] or [[points]] + repeats + [output]")
@@ -121,8 +120,9 @@ def build_parser() -> argparse.ArgumentParser:
         "from --radius-max down to --radius-min) and write them as USD points (.usdc/.usda) or NPZ; "
         "prints the fill report (counts per layer, boundary error, coverage, timings).",
         epilog="examples:\n  warp-organs fill scenes/data/bladder_contours.json -o bladder_fill.usdc\n"
+        "  warp-organs reconstruct scenes/data/bladder_contours.json -o bladder.stl\n"
         "  warp-organs fill bladder.stl -o bladder_fill.npz --radius-max 8 --radius-min 1.5\n"
-        "  warp-organs fill bladder.stl -o fill.usda --strategy sequential --radius-min 3\n",
+        "  warp-organs fill bladder.stl -o fill.usda --strategy sequential --radius-min 4\n",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     f.add_argument("source", help="closed mesh (.stl .obj .ply ...) or contour file (.json .npz .dcm)")
@@ -145,7 +145,7 @@ def build_parser() -> argparse.ArgumentParser:
         "each prints its table with the machine and device named.",
         epilog="examples:\n  warp-organs bench surface --runs 3\n"
         "  warp-organs bench step --device cpu --sizes 1000 10000\n"
-        "  warp-organs bench gpu                 # step throughput on CUDA\n"
+        "  warp-organs bench gpu                 # step throughput on CUDA (needs a GPU)\n"
         "  warp-organs bench accuracy --quick\n  warp-organs bench effects\n",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
