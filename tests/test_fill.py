@@ -10,7 +10,7 @@ import trimesh
 import warp as wp
 
 from warp_organs.errors import FillError
-from warp_organs.fill import (FillConfig, Layer, _max_overlap, _resolve_conflicts,
+from warp_organs.fill import (FillConfig, FillReport, Layer, _max_overlap, _resolve_conflicts,
                               distance_to_spheres, fill_metrics)
 
 wp.config.quiet = True
@@ -175,6 +175,80 @@ def test_fill_metrics_on_a_trimesh_boundary_like():
     m = fill_metrics(_Mesh(), [[0.0, 0.0, 0.0]], [10.0], samples=3000)
     assert m["volume_fraction"] == pytest.approx(1000.0 / 8000.0, rel=0.01)
     assert m["boundary_error_p95_mm"] == pytest.approx(10.0, abs=0.1)
+
+
+class _BoxBoundary:
+    """Boundary-like box |x| < hx, |y|, |z| < h (exact signed distance)."""
+
+    dim = 3
+    origin = np.zeros(3)
+
+    def __init__(self, hx, h):
+        self.half = np.array([hx, h, h], dtype=float)
+        self.volume = float(np.prod(2.0 * self.half))
+
+    def signed_distance(self, p):
+        q = np.abs(np.asarray(p, float)) - self.half
+        return np.linalg.norm(np.maximum(q, 0.0), axis=1) + np.minimum(q.max(axis=1), 0.0)
+
+    def sample_interior(self, n, seed=0):
+        return np.random.default_rng(seed).uniform(-self.half, self.half, size=(n, 3))
+
+    def sample_surface(self, n, seed=0):
+        rng = np.random.default_rng(seed)
+        p = rng.uniform(-self.half, self.half, size=(n, 3))
+        axis = rng.integers(0, 3, n)
+        p[np.arange(n), axis] = self.half[axis] * rng.choice([-1.0, 1.0], n)
+        return p
+
+
+def test_fill_metrics_unfilled_shell_around_a_centred_sphere():
+    # one 10 mm sphere in a 20 mm ball, reach 2 mm: the shell |s| > 12 mm is unfilled, one
+    # connected region of volume (1 - 0.6^3) V whose deepest sample is ~8 mm from the wall
+    b = _SphereBoundary(20.0)
+    m = fill_metrics(b, [[0.0, 0.0, 0.0]], [10.0], samples=20000, seed=1, reach=2.0,
+                     max_unfilled_points=500)
+    frac = 1.0 - 0.6 ** 3
+    assert m["unfilled_fraction"] == pytest.approx(frac, abs=0.01)
+    pts = m["unfilled_points"]
+    assert pts.shape == (500, 3)
+    assert np.all(np.linalg.norm(pts, axis=1) > 12.0)
+    assert m["unfilled_components"] == 1 and len(m["unfilled_regions"]) == 1
+    c, vol, depth = m["unfilled_regions"][0]
+    assert np.linalg.norm(c) < 0.5  # a shell: centroid at the centre
+    assert vol == pytest.approx(frac * b.volume, rel=0.02)
+    assert 7.5 < depth <= 8.0
+    # a sphere of radius 19 leaves at most 1 mm < reach anywhere: nothing unfilled
+    m = fill_metrics(b, [[0.0, 0.0, 0.0]], [19.0], samples=5000, reach=2.0)
+    assert m["unfilled_fraction"] == 0.0 and m["unfilled_components"] == 0
+    assert m["unfilled_regions"] == [] and m["unfilled_points"].shape == (0, 3)
+
+
+def test_fill_metrics_unfilled_two_pockets_and_report_text():
+    # a 8 mm sphere at the centre of a 40 x 10 x 10 box covers the whole slice |x| < 3.7 mm;
+    # with reach 1 mm the samples with |s| > 9 mm are unfilled: two pockets, one per end
+    b = _BoxBoundary(20.0, 5.0)
+    m = fill_metrics(b, [[0.0, 0.0, 0.0]], [8.0], samples=20000, seed=3, reach=1.0)
+    assert m["unfilled_components"] == 2, [r[1] for r in m["unfilled_regions"]]
+    (c0, v0, d0), (c1, v1, d1) = m["unfilled_regions"]
+    assert v0 >= v1 and np.sign(c0[0]) == -np.sign(c1[0])
+    assert v0 == pytest.approx(v1, rel=0.08)  # symmetric pockets (20k samples)
+    assert v0 + v1 == pytest.approx(m["unfilled_fraction"] * b.volume, rel=1e-9)
+    for c, d in ((c0, d0), (c1, d1)):
+        assert 9.0 < abs(c[0]) < 20.0 and np.all(np.abs(c[1:]) < 0.5)
+        assert 4.5 < d <= 5.0  # the box's half-width: the deepest unfilled points are on axis
+    pts = m["unfilled_points"]
+    assert np.all(np.abs(pts[:, 0]) > np.sqrt(81.0 - 50.0))
+    # the report says it in one clause, without printing the points
+    rep = FillReport(strategy="batch", device="cpu", dim=3)
+    for k in ("unfilled_fraction", "unfilled_points", "unfilled_components", "unfilled_regions"):
+        setattr(rep, k, m[k])
+    text = str(rep)
+    assert "UNFILLED" in text and "2 region(s)" in text and len(text) < 800
+    d = rep.as_dict()
+    assert len(d["unfilled_points"]) == len(pts) and d["unfilled_regions"][0]["volume_mm3"] == v0
+    rep.unfilled_fraction = 0.005
+    assert "UNFILLED" not in str(rep)
 
 
 # ---------------------------------------------------------------- conflict resolution

@@ -392,6 +392,23 @@ class FillReport:
       rules 2 and 3 against the existing particles (before conflicts between candidates).
     - ``final_pass_rounds``: batch: times the skin layer re-activated every particle as a parent
       (:attr:`FillConfig.final_pass`).
+    - ``unfilled_fraction``: fraction of the uniform interior samples (the ``coverage``
+      samples) that are *unfilled*: farther than ``reach`` from every particle sphere,
+      ``max(0, min_i |s - c_i| - R_i) > reach``, with ``reach = radius_min`` of the fill (the
+      smallest particle radius for :func:`fill_metrics` called without ``reach``). Such a
+      sample is neither covered nor within reach of a skin particle touching the nearest
+      sphere: a feature thinner than a particle (a neck, a slab) or a whole pocket the growth
+      never reached. The unfilled volume is about ``unfilled_fraction * boundary volume``.
+    - ``unfilled_points``: (K, 3) float64 world positions [mm] of those samples (the first
+      2,000 at most; the samples are in random order). Not printed by ``str``.
+    - ``unfilled_components``: connected clusters of *all* unfilled samples, two samples being
+      linked when closer than twice the mean sample spacing ``(volume / samples) ** (1/dim)``
+      (a KD-tree pair query); isolated samples count as clusters of their own.
+    - ``unfilled_regions``: one ``(centroid, volume_mm3, depth_mm)`` tuple per cluster, biggest
+      first: centroid (3,) world mm of its samples, volume estimate
+      ``count / samples * boundary volume`` [mm^3] (2D: mm^2), and the maximal depth
+      ``max(-signed_distance)`` of its samples [mm] (whether a radius-R sphere could fit:
+      ``depth >= R + ir``).
     - ``seconds``: wall time per phase (``seeding``, ``candidates``, ``conflicts``,
       ``relaxation``, ``metrics``, ``total``).
     """
@@ -418,11 +435,20 @@ class FillReport:
     adaptive_grown: int = 0
     adaptive_saved: float = 0.0
     relaxation: str = "solver"
+    unfilled_fraction: float = float("nan")
+    unfilled_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
+    unfilled_components: int = 0
+    unfilled_regions: list = field(default_factory=list)
     seconds: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
-        """Plain dict of every field (JSON-friendly)."""
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+        """Plain dict of every field (JSON-friendly: arrays as nested lists)."""
+        out = {f.name: getattr(self, f.name) for f in fields(self)}
+        out["unfilled_points"] = np.asarray(self.unfilled_points, dtype=float).tolist()
+        out["unfilled_regions"] = [
+            {"centroid": np.asarray(c, dtype=float).tolist(), "volume_mm3": float(v),
+             "depth_mm": float(d)} for c, v, d in self.unfilled_regions]
+        return out
 
     def __str__(self) -> str:
         per = ", ".join(f"{k}={v}" for k, v in self.n_per_layer.items())
@@ -434,7 +460,21 @@ class FillReport:
                 f", coverage {self.coverage:.3f}; escaped {self.escaped}, protruding "
                 f"{self.protruding}, max overlap {self.max_overlap:.4f}; "
                 f"{self.insertion_rounds} rounds, {self.relaxation_steps} relaxation steps; "
-                f"adaptive grown {self.adaptive_grown} (saved ~{self.adaptive_saved:.0f}); {sec}")
+                f"adaptive grown {self.adaptive_grown} (saved ~{self.adaptive_saved:.0f}); "
+                f"{self._unfilled_str()}{sec}")
+
+    def _unfilled_str(self) -> str:
+        """One clause on the unfilled volume when it exceeds 1 % (else empty)."""
+        if not (self.unfilled_fraction > 0.01):
+            return ""
+        big = ""
+        if self.unfilled_regions:
+            c, v, d = self.unfilled_regions[0]
+            big = (f", biggest {v:.3g} mm{'2' if self.dim == 2 else '3'} at "
+                   f"({', '.join(f'{x:.1f}' for x in np.asarray(c)[:self.dim])}) mm, "
+                   f"depth {d:.2f} mm")
+        return (f"UNFILLED {100 * self.unfilled_fraction:.1f} % of the volume in "
+                f"{self.unfilled_components} region(s){big}; ")
 
 
 @dataclass
@@ -577,7 +617,8 @@ def _max_overlap(centres: np.ndarray, radii: np.ndarray) -> float:
     return max(worst, 0.0)
 
 
-def fill_metrics(boundary, positions, radii, *, samples: int = 20000, seed: int = 0) -> dict:
+def fill_metrics(boundary, positions, radii, *, samples: int = 20000, seed: int = 0,
+                 reach: float | None = None, max_unfilled_points: int = 2000) -> dict:
     """Geometric quality of a particle set inside a boundary (definitions in :class:`FillReport`).
 
     Parameters
@@ -592,11 +633,17 @@ def fill_metrics(boundary, positions, radii, *, samples: int = 20000, seed: int 
         Number of boundary and of interior samples.
     seed : int
         Seed of the samples.
+    reach : float, optional
+        Distance [mm] from the nearest sphere surface beyond which an interior sample counts as
+        unfilled (:func:`fill` passes ``radius_min``); default the smallest radius.
+    max_unfilled_points : int
+        Cap on the returned ``unfilled_points``.
 
     Returns
     -------
     dict with boundary_error_mean_mm, boundary_error_p95_mm, boundary_error_max_mm,
-    volume_fraction, coverage, escaped, protruding, max_overlap.
+    volume_fraction, coverage, escaped, protruding, max_overlap, unfilled_fraction,
+    unfilled_points, unfilled_components, unfilled_regions.
     """
     from scipy.spatial import cKDTree
 
@@ -605,9 +652,12 @@ def fill_metrics(boundary, positions, radii, *, samples: int = 20000, seed: int 
     dim = int(getattr(boundary, "dim", 3))
     out: dict[str, Any] = {}
     if len(positions) == 0:
+        inner = np.asarray(boundary.sample_interior(samples, seed=seed + 1), dtype=float)
         return dict(boundary_error_mean_mm=float("inf"), boundary_error_p95_mm=float("inf"),
                     boundary_error_max_mm=float("inf"), volume_fraction=0.0, coverage=0.0,
-                    escaped=0, protruding=0, max_overlap=0.0)
+                    escaped=0, protruding=0, max_overlap=0.0,
+                    **_unfilled_metrics(boundary, inner, np.ones(len(inner), dtype=bool), dim,
+                                        max_unfilled_points))
     if not (np.isfinite(positions).all() and np.isfinite(radii).all()):
         bad = int(np.nonzero(~np.isfinite(positions).all(axis=1) | ~np.isfinite(radii))[0][0])
         raise FillError(f"particle {bad} has a non-finite position or radius; the relaxation "
@@ -624,11 +674,47 @@ def fill_metrics(boundary, positions, radii, *, samples: int = 20000, seed: int 
         vol = float(np.sum(4.0 / 3.0 * np.pi * radii ** 3))
     out["volume_fraction"] = vol / float(boundary.volume)
     inner = np.asarray(boundary.sample_interior(samples, seed=seed + 1), dtype=float)
-    out["coverage"] = float(np.mean(distance_to_spheres(inner, positions, radii, tree=tree) <= 0))
+    gap = distance_to_spheres(inner, positions, radii, tree=tree)
+    out["coverage"] = float(np.mean(gap <= 0))
+    reach = float(radii.min()) if reach is None else float(reach)
+    out.update(_unfilled_metrics(boundary, inner, gap > reach, dim, max_unfilled_points))
     sd = np.asarray(boundary.signed_distance(positions), dtype=float)
     out["escaped"] = int(np.sum(sd > 0.0))
     out["protruding"] = int(np.sum(sd + radii > 0.05 * radii))
     out["max_overlap"] = _max_overlap(positions, radii)
+    return out
+
+
+def _unfilled_metrics(boundary, inner: np.ndarray, mask: np.ndarray, dim: int,
+                      cap: int) -> dict:
+    """unfilled_fraction / _points / _components / _regions of the samples ``inner[mask]``
+    (definitions in :class:`FillReport`)."""
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+    from scipy.spatial import cKDTree
+
+    n = len(inner)
+    pts = inner[mask]
+    out = {"unfilled_fraction": float(len(pts) / n) if n else 0.0,
+           "unfilled_points": pts[:int(cap)].copy(), "unfilled_components": 0,
+           "unfilled_regions": []}
+    if len(pts) == 0:
+        return out
+    volume = float(boundary.volume)
+    spacing = (volume / n) ** (1.0 / dim)
+    pairs = cKDTree(pts).query_pairs(2.0 * spacing, output_type="ndarray")
+    graph = coo_matrix((np.ones(len(pairs)), (pairs[:, 0], pairs[:, 1])),
+                       shape=(len(pts), len(pts)))
+    ncomp, label = connected_components(graph, directed=False)
+    depth = -np.asarray(boundary.signed_distance(pts), dtype=float)
+    count = np.bincount(label, minlength=ncomp)
+    regions = []
+    for c in np.argsort(-count, kind="stable"):
+        sel = label == c
+        regions.append((pts[sel].mean(axis=0), float(count[c]) / n * volume,
+                        float(depth[sel].max())))
+    out["unfilled_components"] = int(ncomp)
+    out["unfilled_regions"] = regions
     return out
 
 
@@ -917,7 +1003,7 @@ def fill(boundary, config: FillConfig | None = None, device=None,
     radii = data.rad.astype(np.float64)
     t0 = time.perf_counter()
     metrics = fill_metrics(boundary, positions, radii, samples=config.metric_samples,
-                           seed=config.seed)
+                           seed=config.seed, reach=layers[-1].radius)
     seconds["metrics"] = time.perf_counter() - t0
     for k, v in metrics.items():
         setattr(report, k, v)

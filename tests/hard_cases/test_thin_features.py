@@ -9,8 +9,9 @@ neck stays empty too, and silently.)
 Protection: rule 3 of the fill (a centre is accepted only if ``dist(wall, P) >= R + ir``, checked
 on the boundary's signed distance) and the wall-constrained relaxation.
 
-The issue also asks that the fill *report* the unfilled region; :class:`FillReport` has no such
-field yet, so that part is an xfail (strict) that documents the missing feature.
+The fill also *reports* the unfilled region: :attr:`FillReport.unfilled_fraction`,
+``unfilled_points`` and ``unfilled_regions`` name the neck and the empty ball (with the volume of
+a ball).
 """
 
 from __future__ import annotations
@@ -49,7 +50,7 @@ def test_thin_neck_left_empty_no_escape(device):
     neck = np.abs(p[:, 0]) < 5.5  # the neck proper (balls end at |x| = 6)
     assert not neck.any(), p[neck]
     # the ball the fill started in is filled (growth from the deepest point cannot cross a neck
-    # narrower than 2 radius_min, so the other ball stays empty: see the xfail below)
+    # narrower than 2 radius_min, so the other ball stays empty: it is reported, see the last test)
     assert max(np.count_nonzero(p[:, 0] < -6), np.count_nonzero(p[:, 0] > 6)) > 20
 
 
@@ -65,21 +66,27 @@ def test_slab_thinner_than_a_particle_is_not_filled(device):
     assert np.all(b.signed_distance(body.positions) < 0)
 
 
-@pytest.mark.xfail(strict=True, raises=(AttributeError, AssertionError), reason=(
-    "FillReport has no unfilled-region field: warp_organs/fill.py should add e.g. "
-    "FillReport.unfilled_volume_fraction (fraction of interior samples farther than radius_min from "
-    "every sphere) and FillReport.unfilled_points (their (K,3) world positions), computed in fill_metrics "
-    "from the same interior samples as 'coverage'; today the second ball of the dumbbell, reachable only "
-    "through the 1 mm neck, is left completely empty and nothing in the report says so (a better fill would "
-    "also seed each pocket that can hold a radius_min sphere, found from the interior samples)"))
 def test_fill_reports_the_unfilled_neck(device):
     b = Boundary.from_mesh(dumbbell(), device=device)
     body = fill(b, FillConfig(**CFG), device=device)
     rep = body.report
-    pts = np.asarray(rep.unfilled_points)
-    assert rep.unfilled_volume_fraction > 0
-    assert np.count_nonzero(np.abs(pts[:, 0]) < 5.5) > 0  # the neck is named as unfilled
-    # and the empty ball too (or it is filled)
     p = body.positions
+    pts = np.asarray(rep.unfilled_points)
+    assert pts.ndim == 2 and pts.shape[1] == 3 and 0 < len(pts) <= 2000
+    assert np.all(b.signed_distance(pts) < 0)  # interior samples
+    assert rep.unfilled_fraction > 0.01 and "UNFILLED" in str(rep)
+    assert np.count_nonzero(np.abs(pts[:, 0]) < 5.5) > 0  # the neck is named as unfilled
+    assert rep.unfilled_components == len(rep.unfilled_regions) >= 1
+    ball = 4.0 / 3.0 * np.pi * 8.0 ** 3
     for side in (-1, 1):
-        assert np.count_nonzero(side * p[:, 0] > 6) > 20 or np.count_nonzero(side * pts[:, 0] > 6) > 0
+        if np.count_nonzero(side * p[:, 0] > 6) > 20:
+            continue  # this ball is filled
+        # an empty ball: one unfilled region holds it, with the volume of a ball and the depth
+        # of its centre (8 mm from the wall), so a nucleus would fit there
+        reg = [r for r in rep.unfilled_regions if side * r[0][0] > 6]
+        assert reg, rep.unfilled_regions[:3]
+        c, vol, depth = max(reg, key=lambda r: r[1])
+        assert vol == pytest.approx(ball, rel=0.15)
+        assert abs(abs(c[0]) - 14.0) < 1.5 and depth > 7.0
+    vols = sum(r[1] for r in rep.unfilled_regions)
+    assert vols == pytest.approx(rep.unfilled_fraction * b.volume, rel=1e-9)
