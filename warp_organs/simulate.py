@@ -18,6 +18,13 @@ replays). After every frame the state is checked: NaN/inf, or a particle faster 
 radius per substep (runaway), raises :class:`~warp_organs.errors.SimulationUnstable` with the
 step, the particle, the effect that dominated and a suggested dt; frames recorded before stay.
 
+With ``dt="auto"`` the substep count also adapts frame by frame to the motion (kinematic bound):
+before each frame the speed of every particle is predicted as its current speed plus what gravity
+can add over the frame (``|g| T``, or ``|g| (1 - exp(-c T)) / c`` with global damping ``c``), and
+the count is raised so that each particle moves at most a quarter of its own radius per substep
+(never below the stiffness count; lowered again, with hysteresis, once the motion slows down; the
+choice depends only on the state, so runs stay bit-identical). A numeric ``dt`` is used as given.
+
 Units: mm, s, g.
 """
 
@@ -41,6 +48,11 @@ METRIC_NAMES = ("time", "kinetic_energy", "volume", "max_displacement", "broken_
 """Columns of :attr:`SimulationResult.metrics` (volume: sum over objects)."""
 
 _POST_ORDER = ("prescribed_motion", "obstacles", "springs", "fracture")
+
+_MAX_ADAPT_FACTOR = 64
+_MAX_ADAPT_EXTRA = 4096
+"""dt "auto": the kinematic substep count is capped at 64 x the stiffness count + 4096 (beyond
+that a particle is running away, which :meth:`Simulation.check` reports)."""
 
 
 _DIRS = None
@@ -169,6 +181,9 @@ class SimulationResult:
     obstacle_centres : (F, n_obstacles, 3) [mm]
     positions : (N, 3) final world positions [mm]
     dt, substeps, steps, wall_seconds
+        dt [s] and substeps of the finest frame (smallest dt; with dt "auto" the substep count
+        adapts per frame, see :attr:`frame_substeps`), substeps taken, wall time [s].
+    frame_substeps : (F - 1,) int array, substeps of each simulated frame
     output : path of the USD file written (or None)
     """
 
@@ -189,6 +204,8 @@ class SimulationResult:
     """:class:`~warp_organs.radiotherapy.Trajectory` (positions of every frame) when recorded."""
     trajectory_path: object = None
     """Path of the trajectory NPZ side file written next to the USD (or None)."""
+    frame_substeps: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    """(F - 1,) substeps of each simulated frame (varies with dt "auto": kinematic bound)."""
 
     def displacement_field(self, frame, grid=None, **kw):
         """Deformation vector field of ``frame`` on a voxel grid (see
@@ -241,7 +258,9 @@ class Simulation:
     device : str, optional
     dt : float or "auto"
         Target time step [s]; "auto" = the smallest of the terms' stable bounds (stiffest spring /
-        LJ / contact with the smallest mass), and an obstacle moving at most R_min/4 per step.
+        LJ / contact with the smallest mass), and an obstacle moving at most R_min/4 per step;
+        with "auto" the substeps per frame are also raised, frame by frame, so that no particle is
+        predicted to move more than a quarter of its radius per substep (see the module docstring).
     safety : float
         Passed to the terms' ``stable_dt_bound``.
     capture : bool or None
@@ -317,8 +336,14 @@ class Simulation:
         self.t_start: float = 0.0
         self.steps: int = 0
         """Substeps taken."""
+        self._clock_steps: int = 0
+        """Substeps since the device clock was last zeroed (time = t_start + _clock_steps dt)."""
         self.dt: float = 0.0
         self.substeps: int = 1
+        self.base_substeps: int = 1
+        """Substeps per frame from the stiffness/prescribed-motion rule (floor of the adaptive count)."""
+        self.frame_dt: float = 0.0
+        """Frame time [s] (set by :meth:`configure`)."""
         self.launch_counts: dict[str, int] = {}
         """Kernel key -> launches issued by the effects (captured launches counted once when recorded)."""
         self.springs = None
@@ -379,7 +404,7 @@ class Simulation:
     @property
     def time(self) -> float:
         """Simulated time [s]."""
-        return self.t_start + self.steps * self.dt
+        return self.t_start + self._clock_steps * self.dt
 
     def stable_dt(self) -> float:
         """The "auto" time step [s] (see the class docstring)."""
@@ -413,20 +438,72 @@ class Simulation:
         target = self.stable_dt() if self._dt_request == "auto" else float(self._dt_request)
         if not target > 0:
             raise WarpOrgansError(f"dt must be > 0 s, got {target}")
-        self.substeps = max(1, int(min_substeps), int(math.ceil(frame_dt / target - 1e-9)))
-        new_dt = frame_dt / self.substeps
-        if self.steps and abs(new_dt - self.dt) > 1e-15:
-            self.t_start = self.time
-            self.clock.zero_()
-            self.steps = 0
-        self.dt = new_dt
+        self.frame_dt = frame_dt
+        self.base_substeps = max(1, int(min_substeps), int(math.ceil(frame_dt / target - 1e-9)))
+        self._set_substeps(self.base_substeps)
         self._graph = None
+
+    def _set_substeps(self, n: int) -> None:
+        """Set ``n`` substeps per frame (dt = frame time / n), restarting the device clock at the
+        current time when dt changes (dt and t_start are baked into the captured graph)."""
+        new_dt = self.frame_dt / n
+        if abs(new_dt - self.dt) > 1e-15:
+            if self._clock_steps:
+                self.t_start = self.time
+                self.clock.zero_()
+                self._clock_steps = 0
+            self._graph = None
+        self.substeps = int(n)
+        self.dt = new_dt
+
+    def kinematic_substeps(self) -> int:
+        """Substeps needed for the next frame so that no particle moves more than a quarter of its
+        radius per substep: ``n >= 4 T max_i(v_i / R_i)`` with the predicted speed ``v_i = |v_i| +
+        |g| T`` (``|g| (1 - exp(-c T)) / c`` with global damping c; pinned particles: ``|v_i|``),
+        T the frame time [s]. Non-finite velocities are skipped (the check reports them)."""
+        st = self.state
+        n = st.count
+        if n == 0 or self.frame_dt <= 0:
+            return 1
+        T = self.frame_dt
+        v = st.velocities.numpy()[:n].astype(np.float64)
+        speed = np.sqrt(np.sum(v * v, axis=1))
+        g = np.array(self.solver.gravity, np.float64)
+        if self.dim == 2:
+            g[2] = 0.0
+        gm = float(np.linalg.norm(g))
+        c = float(self.solver.damping)
+        gain = gm * T if c * T < 1e-6 else gm * (-math.expm1(-c * T)) / c
+        if gain > 0:
+            free = st.inv_masses.numpy()[:n] > 0
+            speed = speed + gain * free
+        ratio = speed / self.radii
+        ratio = ratio[np.isfinite(ratio)]
+        if ratio.size == 0:
+            return 1
+        need = 4.0 * T * float(ratio.max())
+        return max(1, int(math.ceil(need - 1e-9))) if math.isfinite(need) else 1
+
+    def _adapt_substeps(self) -> None:
+        """dt "auto": choose this frame's substep count from the state (deterministic)."""
+        base = self.base_substeps
+        cur = self.substeps
+        target = max(base, min(self.kinematic_substeps(), _MAX_ADAPT_FACTOR * base + _MAX_ADAPT_EXTRA))
+        if target > cur:
+            new = max(target, min(int(math.ceil(1.2 * cur)), _MAX_ADAPT_FACTOR * base + _MAX_ADAPT_EXTRA))
+        elif 2 * target <= cur:  # hysteresis: lower only once clearly oversampled
+            new = max(base, int(math.ceil(1.2 * target)))
+        else:
+            new = cur
+        if new != cur:
+            self._set_substeps(new)
 
     # ------------------------------------------------------------------ stepping
     def substep(self) -> None:
         """One substep (not captured)."""
         self._substep()
         self.steps += 1
+        self._clock_steps += 1
 
     def _substep(self) -> None:
         from .kernels.obstacles import clock_kernel
@@ -444,12 +521,15 @@ class Simulation:
 
         if self.dt <= 0:
             raise WarpOrgansError("call configure(fps) (or run) before stepping")
+        if self._dt_request == "auto":
+            self._adapt_substeps()
         n = self.substeps
         if self.capture and n > 1:
             if self._graph is None:
                 # one plain substep loads every module used and allocates the grid
                 self._substep()
                 self.steps += 1
+                self._clock_steps += 1
                 self.solver.grid_for(self.state).ensure(self.state.count)
                 with wp.ScopedCapture(device=self.device, force_module_load=False) as cap:
                     for _ in range(n):
@@ -458,13 +538,16 @@ class Simulation:
                 for _ in range(n - 1):
                     self._substep()
                 self.steps += n - 1
+                self._clock_steps += n - 1
                 return
             wp.capture_launch(self._graph)
             self.steps += n
+            self._clock_steps += n
         else:
             for _ in range(n):
                 self._substep()
             self.steps += n
+            self._clock_steps += n
 
     # ------------------------------------------------------------------ checks and metrics
     def check(self) -> None:
@@ -579,9 +662,11 @@ class Simulation:
         t0 = _time.perf_counter()
         if settle > 0:
             n_settle = max(1, int(round(settle * fps)))
-            self.t_start = -n_settle * self.substeps * self.dt
+            self.t_start = -n_settle * self.frame_dt
             self.clock.zero_()
             self.steps = 0
+            self._clock_steps = 0
+            self._graph = None
             for _ in range(n_settle):
                 self.step_frame()
                 if check:
@@ -589,10 +674,12 @@ class Simulation:
             self.t_start = 0.0
             self.clock.zero_()
             self.steps = 0
+            self._clock_steps = 0
             self._graph = None if self.needs_clock else self._graph
             self.reference_positions = self.positions()
         rows = {k: [] for k in METRIC_NAMES}
         vols, tracked, cents = [], [], []
+        per_frame: list[int] = []
 
         def record(frame):
             mt = self.measure()
@@ -607,14 +694,18 @@ class Simulation:
         record(0)
         for f in range(1, n_frames + 1):
             self.step_frame()
+            per_frame.append(self.substeps)
             if check:
                 self.check()
             record(f)
             if progress is not None:
                 progress(f, n_frames)
+        finest = max(per_frame) if per_frame else self.substeps
         return SimulationResult(
             metrics={k: np.asarray(v, np.float64) for k, v in rows.items()},
             object_volumes=np.asarray(vols), tracked_volumes=np.asarray(tracked),
-            obstacle_centres=np.asarray(cents), positions=self.positions(), dt=self.dt, substeps=self.substeps,
+            obstacle_centres=np.asarray(cents), positions=self.positions(),
+            dt=self.frame_dt / finest, substeps=finest,
             steps=self.steps, wall_seconds=_time.perf_counter() - t0,
-            object_names=tuple(o.name for o in self.objects))
+            object_names=tuple(o.name for o in self.objects),
+            frame_substeps=np.asarray(per_frame, np.int64))

@@ -7,6 +7,10 @@
   escapes, and no grain sinks into the big sphere or into another grain by more than 30 % of its
   radius at any frame.
 
+- Free fall (same scene, soft LJ epsilon 1e-4, damping 2 1/s): the grains reach ~240 mm/s within
+  the first frame; dt "auto" raises the substeps per frame (kinematic bound, at most R/4 per
+  substep) so that no runaway is reported and the per-frame speed stays below R/2 per substep.
+
 Protections: the hash-grid query for mixed radii (cell = 2 max radius, each particle queries
 ``r_i + r_max``: a small grain sees the big sphere), and the auto-dt rule over the smallest mass
 (the grains are 125000x lighter than the big sphere). With the dt rule removed (fallback
@@ -22,7 +26,6 @@ from scipy.spatial import cKDTree
 
 from warp_organs.body import Material
 from warp_organs.boundary import Boundary
-from warp_organs.errors import SimulationUnstable
 from warp_organs.effects import BoundaryWall, Damping, Gravity, LennardJonesTissue
 from warp_organs.fill import FillConfig, Layer, fill
 from warp_organs.simulate import SimObject, Simulation
@@ -90,11 +93,23 @@ def test_dynamics_with_radius_ratio_50(device):
     assert max(worst) < 0.3, max(worst)
 
 
-@pytest.mark.xfail(strict=True, raises=SimulationUnstable, reason=(
-    "auto dt has no kinematic (speed) bound: Simulation.stable_dt bounds dt by stiffness/mass and by "
-    "prescribed-motion speed only, so 0.1 mm grains in free fall (245 mm/s after one 25 ms frame) move "
-    "2.4 radii per auto substep and Simulation.check raises 'runaway speed' although the physics is fine; "
-    "fix: per-frame adaptive substeps when dt='auto' (predict v + a*frame_dt from the last frame and "
-    "raise substeps so that v*dt <= R/4), or a per-substep speed limiter in the integrator"))
 def test_free_fall_of_small_grains_with_auto_dt(device):
-    _mixed_run(device, 2.0, 1.0e-4)  # a soft LJ: the auto dt is large, nothing limits the fall speed
+    # a soft LJ and little damping: the stiffness dt is large and grains reach ~1 m/s in free fall;
+    # dt "auto" raises the substeps per frame (kinematic bound: at most R/4 per substep) so that
+    # Simulation.check never sees a runaway, and the grains do fall as in free fall
+    box, grains, r, res, worst = _mixed_run(device, 2.0, 1.0e-4)
+    pos = res.positions
+    assert np.isfinite(pos).all()
+    assert res.metrics["escaped"].max() == 0
+    assert np.all(box.signed_distance(pos) < 0)
+    fs = res.frame_substeps
+    assert len(fs) == 6 and fs.max() > fs.min()  # the count really adapted to the motion
+    # every frame: the fastest particle moved at most ~R/4 (< R/2) per substep of that frame
+    dt = 1.0 / 40 / fs
+    assert np.all(res.metrics["max_speed"][1:] * dt <= 0.5 * r.min()), res.metrics["max_speed"][1:] * dt
+    # frame 1 is a free fall from rest under damping c = 2 1/s until the grains meet the (very soft)
+    # sphere: the fastest grain reaches g (1 - exp(-c T)) / c = 239 mm/s, not more, and barely less
+    v1 = 9810.0 * -np.expm1(-2.0 / 40) / 2.0
+    assert 0.9 * v1 <= res.metrics["max_speed"][1] <= 1.001 * v1, (res.metrics["max_speed"][1], v1)
+    assert np.min(grains[:, 2] - pos[1:, 2]) > 0.5  # every grain fell (the gap above the sphere is 0.55 mm)
+    assert res.metrics["time"][-1] == pytest.approx(0.15, rel=1e-9)
