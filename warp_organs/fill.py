@@ -207,6 +207,14 @@ class FillConfig:
         Interior samples used to find the deepest points.
     metric_samples : int
         Uniform boundary and interior samples of the metrics (each).
+    pockets_max : int
+        After the growth ends, at most this many *unreached pockets* get a new nucleus and the
+        growth continues from it (0: off; ignored with ``seed_points``). A pocket is an interior
+        sample (of ``interior_samples``) where a sphere of some layer fits the wall rule
+        (``depth >= R + ir``) with a gap ``>= R + 2 radius_min`` to every existing sphere:
+        room for that sphere and a skin layer, which the growth would have filled had it
+        reached it (e.g. the second ball of a dumbbell behind a neck thinner than a particle).
+        The deepest such sample, biggest layer first, is seeded.
     """
 
     layers: tuple[Layer, ...] | None = None
@@ -245,6 +253,7 @@ class FillConfig:
     seed_points: tuple[tuple[float, float, float], ...] | None = None
     interior_samples: int = 8000
     metric_samples: int = 10000
+    pockets_max: int = 8
 
     def __post_init__(self):
         def bad(key, msg):
@@ -321,6 +330,7 @@ class FillConfig:
         integer("nucleus_seeds", 1)
         integer("interior_samples", 16)
         integer("metric_samples", 16)
+        integer("pockets_max", 0)
         if self.seed_points is not None:
             pts = np.asarray(self.seed_points, dtype=float)
             if pts.ndim != 2 or pts.shape[1] not in (2, 3) or len(pts) == 0 \
@@ -409,6 +419,8 @@ class FillReport:
       ``count / samples * boundary volume`` [mm^3] (2D: mm^2), and the maximal depth
       ``max(-signed_distance)`` of its samples [mm] (whether a radius-R sphere could fit:
       ``depth >= R + ir``).
+    - ``pockets_seeded``: unreached pockets that got a new nucleus after the growth ended
+      (:attr:`FillConfig.pockets_max`); the unfilled metrics are measured after them.
     - ``seconds``: wall time per phase (``seeding``, ``candidates``, ``conflicts``,
       ``relaxation``, ``metrics``, ``total``).
     """
@@ -439,6 +451,7 @@ class FillReport:
     unfilled_points: np.ndarray = field(default_factory=lambda: np.zeros((0, 3)))
     unfilled_components: int = 0
     unfilled_regions: list = field(default_factory=list)
+    pockets_seeded: int = 0
     seconds: dict = field(default_factory=dict)
 
     def as_dict(self) -> dict:
@@ -989,12 +1002,31 @@ def fill(boundary, config: FillConfig | None = None, device=None,
     relaxer.add(data.pos, data.rad, data.ir, data.layer)
     seconds["seeding"] += time.perf_counter() - t0
 
-    if config.strategy == "batch":
-        _fill_batch(boundary, config, layers, first, data, relaxer, report, seconds, device, dim,
-                    progress)
-    else:
-        _fill_sequential(boundary, config, layers, first, data, relaxer, report, seconds, device,
-                         dim, progress)
+    grow = _fill_batch if config.strategy == "batch" else _fill_sequential
+    grow(boundary, config, layers, first, data, relaxer, report, seconds, device, dim, progress)
+
+    # ---- unreached pockets: seed a nucleus in each and grow again -----------------------------
+    for pocket in range(0 if config.seed_points is not None else config.pockets_max):
+        t0 = time.perf_counter()
+        found = _unreached_pocket(boundary, config, layers, first, data, origin, pocket)
+        seconds["seeding"] += time.perf_counter() - t0
+        if found is None:
+            break
+        li, p = found
+        p_local = (p - origin).astype(np.float32)[None, :]
+        if dim == 2:
+            p_local[:, 2] = 0.0
+        lay = layers[li]
+        data.append(p_local, [lay.radius], [li], [lay.repulsion_intensity], [li])
+        relaxer.add(p_local, np.array([lay.radius], dtype=np.float32),
+                    np.array([lay.repulsion_intensity], dtype=np.float32),
+                    np.array([li], dtype=np.int32))
+        report.pockets_seeded += 1
+        before_rounds, before_total = dict(report.rounds_per_layer), report.insertion_rounds
+        grow(boundary, config, layers, li, data, relaxer, report, seconds, device, dim, progress)
+        for k, v in before_rounds.items():
+            report.rounds_per_layer[k] = report.rounds_per_layer.get(k, 0) + v
+        report.insertion_rounds += before_total
 
     # ---- body and metrics ---------------------------------------------------------------------
     positions = data.pos.astype(np.float64) + origin
@@ -1025,6 +1057,27 @@ def fill(boundary, config: FillConfig | None = None, device=None,
                         layer_names=tuple(lay.name for lay in layers),
                         repulsion=data.ir.astype(np.float64), masses=masses, report=report,
                         dim=dim)
+
+
+def _unreached_pocket(boundary, config: FillConfig, layers, first: int, data: "_FillData",
+                      origin: np.ndarray, pocket: int):
+    """(layer index, world position) of a new nucleus in a pocket the growth did not reach, or
+    None (definition in :attr:`FillConfig.pockets_max`)."""
+    if data.n == 0:
+        return None
+    samples = np.asarray(boundary.sample_interior(
+        config.interior_samples, seed=_round_seed(config.seed, 0, pocket, 7)), dtype=float)
+    depth = -np.asarray(boundary.signed_distance(samples), dtype=float)
+    gap = distance_to_spheres(samples, data.pos.astype(np.float64) + origin,
+                              data.rad.astype(np.float64))
+    rmin = layers[-1].radius
+    for li in range(first, len(layers)):
+        lay = layers[li]
+        ok = (depth >= lay.radius + lay.repulsion_intensity) & (gap >= lay.radius + 2.0 * rmin)
+        if ok.any():
+            i = np.nonzero(ok)[0]
+            return li, samples[i[np.argmax(depth[i])]]
+    return None
 
 
 def _options(layers: Sequence[Layer], li: int, config: FillConfig) -> list[int]:
