@@ -33,6 +33,7 @@ devices = ["cpu"] + (["cuda"] if wp.get_cuda_device_count() > 0 else [])
     (dict(layers=(Layer("a", 2.0), Layer("b", 3.0))), "layers"),
     (dict(layers=(Layer("a", 3.0), Layer("a", 2.0))), "layers"),
     (dict(seed_points=[[0.0, float("nan"), 0.0]]), "seed_points"),
+    (dict(pockets_max=-1), "pockets_max"),
 ])
 def test_config_rejects_bad_values_naming_the_key(kw, key):
     with pytest.raises(FillError, match=key):
