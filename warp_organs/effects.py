@@ -21,6 +21,7 @@ Units: mm, s, g (forces g mm s^-2, pressure g mm^-1 s^-2).
 
 from __future__ import annotations
 
+import abc
 import math
 from dataclasses import dataclass, field
 from typing import ClassVar
@@ -308,11 +309,14 @@ def obstacle_mesh(ob: Obstacle, plane_size: float = 200.0):
 
 
 # ============================================================================ effect configs
-class _Effect:
+class _Effect(abc.ABC):
+    """An effect a scene can list: ``build(sim)`` returns the force/constraint terms it adds."""
+
     name: ClassVar[str] = ""
 
-    def build(self, sim):  # pragma: no cover - abstract
-        raise NotImplementedError
+    @abc.abstractmethod
+    def build(self, sim):
+        """Create this effect's terms (and only its kernels) for a :class:`Simulation`."""
 
 
 def _object_indices(sim, names, predicate=None) -> list[int]:
