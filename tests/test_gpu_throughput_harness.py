@@ -1,0 +1,113 @@
+"""The issue-9 measuring harness (benchmarks/gpu_throughput.py) at tiny N: is its in.lj setup LAMMPS's?
+
+LAMMPS in.lj (fcc 0.8442 sigma^-3, cutoff 2.5 sigma, T0 = 1.44, dt = 0.005 tau) prints at step 0
+``E_pair = -6.7733681`` per atom and melts to ``T ~ 0.70`` within 50 steps (its stock log); the
+harness's free cluster must reproduce those in its interior, have ~55 neighbours within the
+cutoff there, conserve energy (NVE) and give finite, self-consistent rates and byte counts.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import warp as wp
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
+import gpu_throughput as gt  # noqa: E402
+
+devices = ["cpu"] + (["cuda"] if wp.get_cuda_device_count() > 0 else [])
+
+LAMMPS_EPAIR_STEP0 = -6.7733681
+"""in.lj thermo output, step 0, E_pair per atom [eps] (LAMMPS log of bench/in.lj)."""
+NEIGHBOURS_INLJ = 4.0 / 3.0 * math.pi * 2.5 ** 3 * 0.8442
+"""Mean neighbours within 2.5 sigma at density 0.8442 (55.25)."""
+
+
+def test_inlj_units_and_lattice():
+    # our r0 = 2^(1/6) sigma is the LJ minimum; cutoff 2.5 sigma in units of r0
+    assert gt.R0_LJ == pytest.approx(2 ** (1 / 6))
+    assert gt.LJ_CUTOFF * gt.R0_LJ == pytest.approx(2.5 * gt.SIGMA)
+    x = gt.fcc_cluster(4000, gt.LJ_A)
+    assert x.shape == (4000, 3)
+    # number density of the central region = 0.8442 sigma^-3 (ball of radius 6 sigma)
+    d = np.linalg.norm(x - np.median(x, axis=0), axis=1)
+    rho = np.count_nonzero(d < 6.0) / (4 / 3 * np.pi * 6.0 ** 3)
+    assert rho == pytest.approx(gt.LJ_RHO, rel=0.05)
+    # fcc nearest-neighbour distance a / sqrt(2) = 1.1877 sigma
+    from scipy.spatial import cKDTree
+
+    dist, _ = cKDTree(x).query(x, k=2)
+    assert np.allclose(dist[:, 1], gt.LJ_A / np.sqrt(2), rtol=1e-9)
+    # same lattice and cutoff as LAMMPS: its step-0 pair energy per atom, in the interior
+    assert gt.interior_lj_pe(x) == pytest.approx(LAMMPS_EPAIR_STEP0, abs=1e-5)
+    nb = gt.mean_neighbours(x, np.full(len(x), gt.R_LJ), gt.LJ_CUTOFF)
+    assert nb["interior"] == pytest.approx(54.0)  # the 4 fcc shells inside 2.5 sigma
+    assert nb["all"] < nb["interior"]  # surface particles have fewer
+
+
+@pytest.mark.parametrize("device", devices)
+def test_inlj_melt_physics(device):
+    """100 NVE steps of the harness's in.lj cluster: melt to T ~ 0.7 like LAMMPS, ~55 neighbours
+    in the interior, energy conserved and equal to a float64 NumPy sum."""
+    from scipy.spatial import cKDTree
+
+    state, solver, dt, params = gt.setup_lj(2000, device)
+    assert params["dt_s"] == 0.005 and params["pair_damping"] == 0.0
+    lj = solver.terms[0]
+    x = state.positions_numpy().astype(np.float64)
+    pairs = cKDTree(x).query_pairs(2.6, output_type="ndarray")
+    r = np.linalg.norm(x[pairs[:, 0]] - x[pairs[:, 1]], axis=1)
+    assert solver.potential_energy(state) == pytest.approx(float(np.sum(lj.potential(r, gt.R0_LJ))), rel=1e-5)
+    e0, t0 = gt.lj_energies(solver, state)
+    assert t0 == pytest.approx(gt.LJ_T, rel=1e-6)
+    solver.simulate(state, dt, 100)
+    e1, t1 = gt.lj_energies(solver, state)
+    assert math.isfinite(e1)
+    assert abs(e1 - e0) < 0.01  # eps per particle (LAMMPS velocity Verlet: 0.008 over 100 steps)
+    assert 0.55 < t1 < 0.9  # LAMMPS: 0.703 at step 50, 0.726 at step 100
+    nb = gt.mean_neighbours(state.positions_numpy(), state.radii_numpy(), gt.LJ_CUTOFF)
+    assert nb["interior"] == pytest.approx(NEIGHBOURS_INLJ, rel=0.10)
+
+
+@pytest.mark.parametrize("device", devices)
+def test_harness_rows_and_outputs(device, tmp_path):
+    """main() at tiny N: every row has its parameters, rates agree with steps/seconds, bytes > 0."""
+    out = tmp_path / "r.json"
+    md = tmp_path / "r.md"
+    rows = gt.main(["--device", device, "--sizes", "1500", "--cases", "lj,organ,springs", "--seconds", "0.05",
+                    "--no-energy", "--out", str(out), "--markdown", str(md)])
+    doc = json.loads(out.read_text())
+    assert doc["machine"]["warp_version"] == wp.__version__
+    bw = doc["copy_bandwidth"]["copy_bandwidth_Bps"]
+    assert bw > 1e8  # any machine copies > 100 MB/s
+    timed = [r for r in doc["rows"] if "skipped" not in r]
+    assert {r["case"] for r in timed} == {"lj", "organ", "springs"}
+    for r in timed:
+        assert r["N"] == 1500 and r["steps"] >= 2 and r["seconds"] > 0 and r["dt_s"] > 0
+        assert r["PS_per_s"] == pytest.approx(r["N"] * r["steps"] / r["seconds"])
+        assert r["achieved_Bps"] == pytest.approx(r["bytes_per_step"] * r["steps"] / r["seconds"])
+        assert r["fraction_of_copy_bw"] == pytest.approx(r["achieved_Bps"] / bw)
+        assert 100 < r["bytes_per_particle_step"] < 2000
+    springs = [r for r in timed if r["case"] == "springs"][0]
+    assert 9.0 < springs["springs_per_particle"] <= 12.0  # 12 fcc nearest neighbours, fewer at the surface
+    lj = [r for r in timed if r["case"] == "lj"]
+    assert all(r["cutoff_sigma"] == 2.5 and r["density_sigma3"] == 0.8442 for r in lj)
+    text = md.read_text()
+    assert "copy bandwidth" in text and "| lj |" in text and "| springs |" in text
+    assert len(rows) == len(doc["rows"])
+
+
+def test_byte_model_and_fill_radius():
+    # plain hash grid: 164 B of state traffic + 88 B grid build + 8 B per cell
+    assert gt.bytes_pair_step(1000, 500, False) == pytest.approx(252 * 1000 + 8 * 500)
+    # Verlet list: no grid build, 4 B per listed neighbour + check + count
+    assert gt.bytes_pair_step(1000, 500, True, 80.0) == pytest.approx((164 + 36 + 320) * 1000)
+    assert gt.bytes_spring_step(10, 12) == pytest.approx(10 * (16 + 60 + 240 + 84))
+    # 1e6 spheres at volume fraction 0.55 of 2e5 mm^3
+    r = gt.mono_radius_for(2.0e5, 1.0e6)
+    assert 1.0e6 * 4 / 3 * np.pi * r ** 3 == pytest.approx(0.55 * 2.0e5)
