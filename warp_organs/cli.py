@@ -352,8 +352,10 @@ def main(argv: list[str] | None = None) -> int:
     except WarpOrgansError as e:
         print(f"warp-organs {args.command}: error: {e}", file=sys.stderr)
         return 2
-    except (FileNotFoundError, IsADirectoryError, PermissionError) as e:
-        print(f"warp-organs {args.command}: error: {e}", file=sys.stderr)
+    except OSError as e:  # missing file, a folder, no permission, name too long, disk full, ...
+        what = f"'{e.filename}': " if getattr(e, "filename", None) else ""
+        print(f"warp-organs {args.command}: error: {what}{e.strerror or e}; check the path and its permissions",
+              file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

@@ -794,9 +794,9 @@ def read_contours(path: str | os.PathLike, roi: str | int | None = None, **optio
         Missing, unreadable or unknown file, bad format, or invalid contours.
     """
     p = Path(path)
-    if not p.is_file():
-        raise ContourError(f"{p}: no such contour file" + (" (it is a directory)" if p.is_dir() else "")
-                           + "; check the path")
+    problem = _file_problem(p)
+    if problem is not None:
+        raise ContourError(f"{p}: no such contour file ({problem}); check the path")
     name = p.name.lower()
     for suf in sorted(_READERS, key=len, reverse=True):
         if name.endswith(suf):
@@ -806,6 +806,19 @@ def read_contours(path: str | os.PathLike, roi: str | int | None = None, **optio
     known = ", ".join(f"{s} ({d})" for s, d in contour_reader_suffixes().items())
     raise ContourError(f"{p}: unknown contour file type {p.suffix or '(no suffix)'!r} and no DICOM signature; "
                        f"supported: {known}")
+
+
+def _file_problem(path: Path) -> str | None:
+    """Why ``path`` is not a regular file ("not found", "it is a directory", the OS reason such as
+    "File name too long"), or None when it is one. Never raises."""
+    try:
+        if path.is_file():
+            return None
+        return "it is a directory" if path.is_dir() else "not found"
+    except ValueError:  # an embedded NUL character
+        return "the path contains a NUL character"
+    except OSError as e:  # ENAMETOOLONG, EACCES on a parent folder, ...
+        return e.strerror or str(e)
 
 
 def _has_dicom_signature(p: Path) -> bool:

@@ -65,8 +65,11 @@ def load_label_volume(path_or_array, affine=None) -> tuple[np.ndarray, np.ndarra
         import nibabel as nib
 
         p = Path(path_or_array)
-        if not p.is_file():
-            raise ContourError(f"{p}: no such label volume file; check the path")
+        from .contours import _file_problem
+
+        problem = _file_problem(p)
+        if problem is not None:
+            raise ContourError(f"{p}: no such label volume file ({problem}); check the path")
         try:
             img = nib.load(str(p))
             data = np.asanyarray(img.dataobj)

@@ -31,7 +31,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from .contours import MIN_WIDTH, Z_TOL, ContourStack, _build_stack, _Plane, cluster_z
+from .contours import MIN_WIDTH, Z_TOL, ContourStack, _build_stack, _file_problem, _Plane, cluster_z
 from .errors import ContourError
 
 __all__ = ["RoiInfo", "list_rois", "read_rtstruct", "CLOSED_TYPES"]
@@ -68,8 +68,9 @@ def _malformed(path: Path):
 def _open(path: Path):
     import pydicom
 
-    if not path.is_file():
-        raise ContourError(f"{path}: no such RTSTRUCT file; check the path")
+    problem = _file_problem(path)
+    if problem is not None:
+        raise ContourError(f"{path}: no such RTSTRUCT file ({problem}); check the path")
     try:
         ds = pydicom.dcmread(str(path), force=True)
     except Exception as e:  # InvalidDicomError, OSError, EOFError, struct.error, NotImplementedError, ...

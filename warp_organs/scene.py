@@ -467,8 +467,47 @@ def _build(ctx, cls, table: dict, keypath: list):
         return cls(**kwargs)
     except WarpOrgansError as e:
         raise _rewrap(ctx, keypath, table, e) from None
-    except TypeError as e:
-        raise ctx.error(keypath, str(e)) from None
+    except (TypeError, ValueError, OverflowError) as e:  # a validator choked on a value of the wrong shape
+        for k, v in kwargs.items():
+            why = _array_problem(v)
+            if why:
+                raise ctx.error(keypath + [k], why) from None
+        raise ctx.error(keypath, f"invalid value ({type(e).__name__}: {e}); check the types and array "
+                        f"shapes of the keys of this table") from None
+
+
+def _array_problem(v) -> str | None:
+    """Why a TOML array (as nested tuples) cannot be a numeric array: ragged rows, mixed rows and
+    numbers, non-numbers; None when it is fine or not an array."""
+    if not isinstance(v, tuple):
+        return None
+
+    def shape(x):
+        if not isinstance(x, tuple):
+            return () if isinstance(x, (int, float)) and not isinstance(x, bool) else None
+        subs = [shape(y) for y in x]
+        if any(sh is None for sh in subs) or len({sh for sh in subs}) > 1:
+            return None
+        return (len(x),) + (subs[0] if subs else ())
+
+    if shape(v) is not None:
+        return None
+    flat = []
+
+    def walk(x):
+        for y in x:
+            walk(y) if isinstance(y, tuple) else flat.append(y)
+
+    walk(v)
+    bad = [y for y in flat if isinstance(y, bool) or not isinstance(y, (int, float))]
+    if bad:
+        return f"must hold numbers only, got {bad[0]!r} in {_toml_repr(v)}"
+    return f"rows of different lengths in {_toml_repr(v)}: every row needs the same number of values"
+
+
+def _toml_repr(v) -> str:
+    s = repr(v).replace("(", "[").replace(",)", "]").replace(")", "]")
+    return s if len(s) <= 80 else s[:77] + "..."
 
 
 def _rewrap(ctx, keypath, table, e):
@@ -575,15 +614,19 @@ def _parse(ctx: _Ctx, data: dict, base_dir: Path) -> SceneConfig:
                         raise ctx.error(["objects", i, key], f"unknown phantom {p!r} (known: phantom:bladder)")
                     continue
                 full = (base_dir / p) if not Path(p).is_absolute() else Path(p)
-                if not full.is_file():
-                    raise ctx.error(["objects", i, key], f"file {str(full)!r} not found")
+                problem = _file_problem(full)
+                if problem is not None:
+                    raise ctx.error(["objects", i, key], f"file {str(full)!r} not found ({problem}); paths are "
+                                    "relative to the scene file")
         if o.source == "particles" and o.filling != "lattice" and "filling" in objs_raw[i]:
             raise ctx.error(["objects", i, "filling"], "source = particles takes no filling")
     for i, ob in enumerate(obstacles):
         if ob.shape == "mesh":
             full = (base_dir / ob.mesh) if not Path(ob.mesh).is_absolute() else Path(ob.mesh)
-            if not full.is_file():
-                raise ctx.error(["obstacles", i, "mesh"], f"file {str(full)!r} not found")
+            problem = _file_problem(full)
+            if problem is not None:
+                raise ctx.error(["obstacles", i, "mesh"], f"file {str(full)!r} not found ({problem}); paths are "
+                                "relative to the scene file")
         if ob.motion.kind != 0 and "prescribed_motion" not in names:
             raise ctx.error(["obstacles", i, "motion"], "this obstacle moves: enable effects.prescribed_motion")
     if obstacles and "obstacles" not in names:
@@ -595,8 +638,10 @@ def _parse(ctx: _Ctx, data: dict, base_dir: Path) -> SceneConfig:
             raise ctx.error(["boundary", "object"], f"{boundary.object!r} is not an object ({obj_names})")
         if boundary.mesh is not None:
             full = (base_dir / boundary.mesh) if not Path(boundary.mesh).is_absolute() else Path(boundary.mesh)
-            if not full.is_file():
-                raise ctx.error(["boundary", "mesh"], f"file {str(full)!r} not found")
+            problem = _file_problem(full)
+            if problem is not None:
+                raise ctx.error(["boundary", "mesh"], f"file {str(full)!r} not found ({problem}); paths are "
+                                "relative to the scene file")
     _check_2d(ctx, objects, boundary)
     if "fracture" in names and "springs" not in names:
         raise ctx.error(["effects", "fracture"], "fracture needs the springs effect")
@@ -619,7 +664,7 @@ def _parse(ctx: _Ctx, data: dict, base_dir: Path) -> SceneConfig:
 def _set_override(ctx, data: dict, key: str, value) -> None:
     parts: list = []
     for p in key.split("."):
-        parts.append(int(p) if p.isdigit() else p)
+        parts.append(int(p) if p.isascii() and p.isdigit() else p)  # not "\u00b2".isdigit(): no int()
     cur = data
     for j, p in enumerate(parts[:-1]):
         nxt = parts[j + 1]
@@ -644,6 +689,13 @@ def _set_override(ctx, data: dict, key: str, value) -> None:
         cur[last] = value
 
 
+def _file_problem(path: Path) -> str | None:
+    """Why ``path`` is not a regular file, or None (:func:`warp_organs.contours._file_problem`)."""
+    from .contours import _file_problem as problem
+
+    return problem(path)
+
+
 def load_scene(path, overrides: dict | None = None) -> "Scene":
     """Read and validate a scene file.
 
@@ -661,9 +713,19 @@ def load_scene(path, overrides: dict | None = None) -> "Scene":
         Naming the key, the file and the line: unknown key/effect, wrong type, bad value, missing file.
     """
     p = Path(path)
-    if not p.is_file():
-        raise SceneError(f"{p}: no such scene file")
-    text = p.read_text(encoding="utf-8")
+    problem = _file_problem(p)
+    if problem is not None:
+        raise SceneError(f"{p}: no such scene file ({problem}); check the path")
+    try:
+        raw = p.read_bytes()
+    except OSError as e:
+        raise SceneError(f"{p}: cannot read the scene file ({e.strerror or e}); check its permissions") from None
+    try:
+        text = raw.decode("utf-8-sig")  # a byte-order mark (some Windows editors write one) is fine
+    except UnicodeDecodeError as e:
+        line = raw.count(b"\n", 0, e.start) + 1
+        raise SceneError(f"{p}, line {line}: not UTF-8 text (byte {e.start} is 0x{raw[e.start]:02x}); TOML "
+                         f"scene files are UTF-8: re-save the file as UTF-8") from None
     ctx = _Ctx(str(p), text)
     try:
         data = tomllib.loads(text)
