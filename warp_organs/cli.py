@@ -27,6 +27,8 @@ examples:
   warp-organs run scenes/respiration.toml -o resp.usdc
   warp-organs run scenes/bladder.toml --set time.duration=0.5 --seed 3 -o short.usda
   warp-organs run scenes/fracture.toml --device cpu --quiet
+  warp-organs run scenes/bladder.toml --checkpoint-every 10   # killed? run it again with --resume:
+  warp-organs run scenes/bladder.toml --checkpoint-every 10 --resume
 """
 
 _EPILOG_INFO = """\
@@ -92,6 +94,13 @@ def build_parser() -> argparse.ArgumentParser:
     run.add_argument("-q", "--quiet", action="store_true", help="no progress output")
     run.add_argument("--plot", action="store_true",
                      help="also write PNG plots (metrics over time, fill layers) next to the USD file")
+    run.add_argument("--checkpoint-every", type=int, default=None, metavar="N",
+                     help="write a resumable checkpoint every N frames (NAME.checkpoint.npz next to the USD; "
+                     "deleted when the run finishes)")
+    run.add_argument("--resume", nargs="?", const=True, default=None, metavar="PATH",
+                     help="continue from a checkpoint (default path: NAME.checkpoint.npz next to the USD; "
+                     "starts from frame 0 if there is none; give it after SCENE); the outputs equal an uninterrupted "
+                     "run's, on the same device")
 
     sw = sub.add_parser(
         "sweep",
@@ -308,7 +317,7 @@ def _cmd_run(args) -> int:
     from .scene import run_scene_cli
 
     return run_scene_cli(args.scene, args.out, args.device, args.seed, args.set or [], args.quiet,
-                         plot=args.plot)
+                         plot=args.plot, checkpoint_every=args.checkpoint_every, resume=args.resume)
 
 
 def _cmd_fill(args) -> int:

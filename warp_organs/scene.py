@@ -731,6 +731,9 @@ def load_scene(path, overrides: dict | None = None) -> "Scene":
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as e:
         raise SceneError(f"{p}: not valid TOML: {e}") from None
+    except RecursionError:  # tomllib recurses once per nesting level of arrays / inline tables
+        raise SceneError(f"{p}: not valid TOML: arrays or inline tables nested too deeply (thousands of "
+                         f"levels); a scene value needs at most a few") from None
     for k, v in (overrides or {}).items():
         _set_override(ctx, data, str(k), v)
     cfg = _parse(ctx, data, p.resolve().parent)
@@ -938,23 +941,106 @@ class Scene:
         return sim
 
     # ------------------------------------------------------------------ running
-    def run(self, out=None, device=None, progress: Callable | None = None, *, metrics=None):
+    def scene_hash(self) -> str:
+        """SHA-256 (hex) of the scene configuration without ``[output]`` (objects, materials,
+        effects, obstacles, time, seed): what a checkpoint must match to be resumed."""
+        import hashlib
+
+        cfg = dataclasses.replace(self.config, output=OutputConfig())
+        return hashlib.sha256(repr(cfg).encode()).hexdigest()
+
+    def checkpoint_path(self, out=None, metrics=None) -> Path:
+        """Default checkpoint file of a run writing USD ``out`` / metrics CSV ``metrics`` (default
+        the scene's ``[output]``): ``NAME.checkpoint.npz`` next to the USD (``bladder.usdc`` ->
+        ``bladder.checkpoint.npz``), else next to the CSV, else ``<scene name>.checkpoint.npz``
+        in the current directory."""
+        usd = out if out is not None else self.config.output.usd
+        csv = metrics if metrics is not None else self.config.output.metrics
+        base = Path(usd) if usd is not None else (Path(csv) if csv is not None else Path(self.config.name))
+        return base.with_name(base.stem + ".checkpoint.npz")
+
+    def _open_checkpoint(self, path: Path, device) -> dict:
+        """Read a checkpoint and check that it belongs to this scene and device (SceneError if not)."""
+        from ._util import default_device
+        from .simulate import read_checkpoint
+
+        try:
+            ck = read_checkpoint(path)
+        except WarpOrgansError as e:
+            raise SceneError(f"{self.path}: resume: {e}") from None
+        meta = ck["meta"]
+        dev = default_device(device)
+        if meta.get("scene_hash") != self.scene_hash():
+            raise SceneError(f"{self.path}: resume: checkpoint {str(path)!r} belongs to another scene "
+                             f"({meta.get('scene')!r} from {meta.get('scene_file')!r}, hash "
+                             f"{str(meta.get('scene_hash'))[:12]}; this scene {self.config.name!r} has "
+                             f"{self.scene_hash()[:12]}): a changed scene file or --set/--seed value; resume with "
+                             "the same scene and settings, or run again without --resume")
+        if meta.get("device") != dev:
+            raise SceneError(f"{self.path}: resume: checkpoint {str(path)!r} was written on device "
+                             f"{meta.get('device')!r}, this run is on {dev!r}; resume on the same device "
+                             f"(--device {meta.get('device')}) for a bit-identical result, or run again without "
+                             "--resume")
+        return ck
+
+    def run(self, out=None, device=None, progress: Callable | None = None, *, metrics=None,
+            checkpoint_every: int | None = None, resume=None):
         """Build and simulate the scene; write the USD (``out`` or ``output.usd``) and the metrics CSV.
 
         Returns a :class:`~warp_organs.simulate.SimulationResult`. On
         :class:`~warp_organs.errors.SimulationUnstable` the frames simulated so far are still
         written, then the error propagates.
+
+        Parameters
+        ----------
+        out, metrics : path, optional
+            USD file and metrics CSV (default: the scene's ``[output]``).
+        device : str, optional
+        progress : callable, optional
+            ``progress(frame, n_frames)`` after every frame.
+        checkpoint_every : int, optional
+            Write a resumable checkpoint every this many frames to :meth:`checkpoint_path` (or to
+            the ``resume`` path), atomically (temp file, then rename): the whole simulation state
+            (particles, effects, clocks, adaptive substeps) and the frames recorded so far.
+        resume : True or path, optional
+            Continue from a checkpoint (True: the default :meth:`checkpoint_path`; when that file
+            does not exist the run starts from frame 0). The USD, trajectory NPZ and metrics CSV
+            then equal those of an uninterrupted run bit for bit, on the same device. The fill is
+            redone (deterministic, checked by the simulation's content hash).
+
+        The checkpoint is deleted once the run has finished and its outputs are written; it is
+        kept when the run stops early (killed, interrupted, :class:`SimulationUnstable`).
+
+        Raises
+        ------
+        SceneError
+            Bad ``checkpoint_every``; a checkpoint that is unreadable, missing (explicit path), of
+            another scene (configuration hash), another device, or another simulation content.
         """
         import time as _t
 
         from .usd import UsdRecorder
 
         cfg = self.config
+        usd_path = out if out is not None else cfg.output.usd
+        csv_path = metrics if metrics is not None else cfg.output.metrics
+        if checkpoint_every is not None and (isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, int)
+                                             or checkpoint_every < 1):
+            raise SceneError(f"{self.path}: checkpoint_every must be a whole number of frames >= 1, got "
+                             f"{checkpoint_every!r}")
+        ck, ck_path = None, None
+        if checkpoint_every is not None or (resume is not None and resume is not False):
+            ck_path = self.checkpoint_path(usd_path, csv_path) if resume in (None, False, True) else Path(resume)
+            if resume is not None and resume is not False:
+                if ck_path.is_file():
+                    ck = self._open_checkpoint(ck_path, device)
+                elif resume is not True:
+                    raise SceneError(f"{self.path}: resume: checkpoint {str(ck_path)!r} does not exist; check the "
+                                     "path, or run without --resume to start from frame 0")
+        self.info.pop("resumed_from_frame", None)
         t0 = _t.perf_counter()
         sim = self.build(device)
         self.info["build_seconds"] = _t.perf_counter() - t0
-        usd_path = out if out is not None else cfg.output.usd
-        csv_path = metrics if metrics is not None else cfg.output.metrics
         rec = None
         if usd_path is not None:
             rec = UsdRecorder(sim, usd_path, cfg.time.fps, iso=cfg.output.iso_surface, iso_layer=cfg.output.iso_layer,
@@ -970,14 +1056,29 @@ class Scene:
             traj_rec(s, f, m)
             frames.append(f)
 
+        ck_meta = {"scene": cfg.name, "scene_file": str(self.path), "scene_hash": self.scene_hash()}
         try:
             res = sim.run(cfg.time.duration, cfg.time.fps, on_frame=on_frame, progress=progress,
-                          min_substeps=cfg.time.substeps, settle=cfg.time.settle)
+                          min_substeps=cfg.time.substeps, settle=cfg.time.settle, checkpoint_every=checkpoint_every,
+                          checkpoint=ck_path, checkpoint_meta=ck_meta, resume=ck)
         except SimulationUnstable:
             if rec is not None and frames:
                 rec.save()
                 save_trajectory(traj_rec.trajectory(), Path(usd_path).with_suffix(".npz"))
             raise
+        except SceneError:
+            raise
+        except WarpOrgansError as e:
+            if ck is None and checkpoint_every is None:
+                raise
+            raise SceneError(f"{self.path}: {e}") from None
+        finally:
+            self.simulation = sim
+            if ck_path is not None:
+                self.info["checkpoint"] = str(ck_path)
+                self.info["checkpoints_written"] = getattr(sim, "checkpoints_written", 0)
+            if ck is not None:
+                self.info["resumed_from_frame"] = int(ck["meta"]["frame"])
         res.trajectory = traj_rec.trajectory()
         if rec is not None:
             res.output = rec.save()
@@ -986,8 +1087,9 @@ class Scene:
         if csv_path is not None:
             res.write_csv(csv_path)
             res.metrics_path = Path(csv_path)
+        if ck_path is not None:  # the outputs are complete: the checkpoint has done its job
+            ck_path.unlink(missing_ok=True)
         res.info = dict(self.info)
-        self.simulation = sim
         return res
 
 
@@ -1196,12 +1298,14 @@ def _parse_set(item: str):
 
 
 def run_scene_cli(scene_path_or_None, out=None, device=None, seed=None, sets=(), quiet=False,
-                  plot=False) -> int:
-    """``warp-organs run [SCENE] [--out FILE] [--device D] [--seed S] [--set KEY=VALUE ...] [--quiet]``.
+                  plot=False, checkpoint_every=None, resume=None) -> int:
+    """``warp-organs run [SCENE] [--out FILE] [--device D] [--seed S] [--set KEY=VALUE ...] [--quiet]
+    [--checkpoint-every N] [--resume [PATH]]``.
 
     Runs ``scenes/bladder.toml`` when no scene is given. Prints a one-line summary per run and,
     on a terminal unless quiet, progress bars for the fill rounds and the simulation frames. Returns 0 on success, 2 on a bad scene or an unstable
     simulation (message on stderr, no traceback; frames already simulated are written).
+    ``checkpoint_every`` / ``resume`` (True or a path) are those of :meth:`Scene.run`.
     """
     import time as _t
 
@@ -1224,8 +1328,11 @@ def run_scene_cli(scene_path_or_None, out=None, device=None, seed=None, sets=(),
                 sbar.frames(f, n)
 
         t0 = _t.perf_counter()
+        if resume is True and not quiet and not scene.checkpoint_path(out).is_file():
+            print(f"warp-organs run: no checkpoint at {scene.checkpoint_path(out)}; starting from frame 0")
         try:
-            res = scene.run(out=out, device=device, progress=progress)
+            res = scene.run(out=out, device=device, progress=progress, checkpoint_every=checkpoint_every,
+                            resume=resume)
         finally:
             for bar in (fbar, sbar):
                 if bar is not None:
@@ -1237,6 +1344,8 @@ def run_scene_cli(scene_path_or_None, out=None, device=None, seed=None, sets=(),
                   f"{sum(scene.info['particles'].values())} particles, "
                   f"volume change {m['volume'][-1] / m['volume'][0] - 1:+.2%}, broken springs "
                   f"{int(m['broken_springs'][-1])}, escaped {int(m['escaped'][-1])}, {dt:.1f} s"
+                  + (f", resumed from frame {res.info['resumed_from_frame']}" if "resumed_from_frame" in res.info
+                     else "")
                   + (f" -> {res.output}" if res.output else ""))
         if plot:
             from .plots import plot_run

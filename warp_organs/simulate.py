@@ -25,23 +25,41 @@ the count is raised so that each particle moves at most a quarter of its own rad
 (never below the stiffness count; lowered again, with hysteresis, once the motion slows down; the
 choice depends only on the state, so runs stay bit-identical). A numeric ``dt`` is used as given.
 
+Checkpoints: ``Simulation.run(checkpoint_every=k, checkpoint=PATH)`` writes, every ``k`` frames,
+an NPZ (temp file then rename) with everything the step loop depends on: every Warp array of the
+particle state, of the device clock and of every effect (spring rest lengths and broken flags,
+the volume PI integrator, obstacle poses and velocities, pin targets, ...; found by walking the
+objects, so a new effect's arrays are included without a list to maintain), the host counters
+(steps, clock, ``t_start``, dt, the adaptive substep count), the solver's Verlet neighbour list
+(its summation order depends on when it was built), the displacement reference and the frames
+recorded so far (local float32 positions, metric rows, volumes, obstacle centres).
+``run(resume=PATH)`` restores it, replays the recorded frames through ``on_frame`` (so USD and
+trajectory recorders rebuild what they had) and continues: the result is bit-identical to an
+uninterrupted run on the same device. The stepping uses no random numbers; the fill's seed is
+covered by :meth:`Simulation.content_hash` (initial arrays + run arguments), which a checkpoint
+must match.
+
 Units: mm, s, g.
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 import math
 import time as _time
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Callable, Sequence
 
 import numpy as np
 
-from ._util import default_device
+from ._util import atomic_path, default_device
 from .body import Material
 from .errors import SimulationUnstable, WarpOrgansError
 
-__all__ = ["SimObject", "Simulation", "SimulationResult", "convex_volume", "convex_area", "METRIC_NAMES"]
+__all__ = ["SimObject", "Simulation", "SimulationResult", "convex_volume", "convex_area", "METRIC_NAMES",
+           "CHECKPOINT_FORMAT", "read_checkpoint"]
 
 METRIC_NAMES = ("time", "kinetic_energy", "volume", "max_displacement", "broken_springs", "escaped",
                 "max_speed")
@@ -56,6 +74,98 @@ that a particle is running away, which :meth:`Simulation.check` reports)."""
 
 
 _DIRS = None
+
+CHECKPOINT_FORMAT = "warp-organs-checkpoint"
+"""``format`` field of a checkpoint's metadata (with ``version`` :data:`_CHECKPOINT_VERSION`)."""
+_CHECKPOINT_VERSION = 1
+_WALK_SKIP = frozenset({"sim", "solver", "boundary", "surface"})
+"""Attributes not followed when collecting a simulation's device arrays (back references and
+static geometry whose handles are rebuilt identically)."""
+
+
+def _device_arrays(sim) -> dict:
+    """name -> ``wp.array``: every Warp array of the simulation's mutable parts.
+
+    Walks ``sim.clock``, ``sim.object_ids``, the :class:`~warp_organs.particles.ParticleState`
+    and every effect term (their attributes, lists, dicts and nested warp_organs objects such
+    as the spring network and motion tables), in a deterministic order; an array reachable twice
+    is listed once, under its first name. ``uint64`` arrays are left out: they hold mesh ids
+    (addresses valid in this process only), which a rebuilt simulation has re-created.
+    """
+    import warp as wp
+
+    out: dict = {}
+    seen: set = set()
+
+    def walk(name, obj, depth):
+        if isinstance(obj, wp.array):
+            if id(obj) not in seen:
+                seen.add(id(obj))
+                if obj.dtype is not wp.uint64:
+                    out[name] = obj
+            return
+        if depth > 8:
+            return
+        if isinstance(obj, (list, tuple)):
+            for i, v in enumerate(obj):
+                walk(f"{name}.{i}", v, depth + 1)
+            return
+        if isinstance(obj, dict):
+            for k, v in obj.items():
+                walk(f"{name}.{k}", v, depth + 1)
+            return
+        if not (type(obj).__module__ or "").startswith("warp_organs") or id(obj) in seen:
+            return
+        seen.add(id(obj))
+        for k, v in getattr(obj, "__dict__", {}).items():
+            if k not in _WALK_SKIP:
+                walk(f"{name}.{k}", v, depth + 1)
+
+    walk("sim.clock", sim.clock, 0)
+    walk("sim.object_ids", sim.object_ids, 0)
+    walk("state", sim.state, 0)
+    for tname, term in sim.terms.items():
+        walk(f"terms.{tname}", term, 0)
+    return out
+
+
+def read_checkpoint(path) -> dict:
+    """Load a checkpoint written by :meth:`Simulation.run` (``checkpoint_every=``).
+
+    Returns a dict: ``"meta"`` (the JSON metadata: frame, counters, device, hashes) and every
+    stored array by name (``dev.*`` device arrays, ``hist.*`` recorded frames, ``host.*``).
+
+    Raises
+    ------
+    WarpOrgansError
+        The file is missing, truncated, not an NPZ or not a warp-organs checkpoint (the message
+        names the file; delete it and run again without resume).
+    """
+    p = Path(path)
+    if not p.is_file():
+        raise WarpOrgansError(f"checkpoint {str(p)!r} does not exist; run without resume to start from frame 0")
+    try:
+        with np.load(p, allow_pickle=False) as z:
+            data = {k: z[k] for k in z.files}
+        meta = json.loads(str(data.pop("meta")))
+    except Exception as e:  # noqa: BLE001 - any unreadable file is the same user error
+        raise WarpOrgansError(f"checkpoint {str(p)!r} is unreadable ({type(e).__name__}: {e}); it is truncated or "
+                              "not a warp-organs checkpoint: delete it and run again without resume") from None
+    if not isinstance(meta, dict) or meta.get("format") != CHECKPOINT_FORMAT:
+        raise WarpOrgansError(f"checkpoint {str(p)!r} is not a warp-organs checkpoint (no format "
+                              f"{CHECKPOINT_FORMAT!r}); delete it and run again without resume")
+    if meta.get("version") != _CHECKPOINT_VERSION:
+        raise WarpOrgansError(f"checkpoint {str(p)!r} has format version {meta.get('version')!r}, this warp-organs "
+                              f"reads version {_CHECKPOINT_VERSION}; run again without resume")
+    need = ("frame", "n_frames", "steps", "clock_steps", "t_start", "dt", "substeps", "base_substeps",
+            "device", "sim_hash", "count")
+    missing = [k for k in need if k not in meta]
+    if missing or "hist.positions" not in data:
+        raise WarpOrgansError(f"checkpoint {str(p)!r} is incomplete (missing {missing or ['hist.positions']}); "
+                              "delete it and run again without resume")
+    data["meta"] = meta
+    data["path"] = str(p)
+    return data
 
 
 def convex_volume(points: np.ndarray, radii=None) -> float:
@@ -616,7 +726,8 @@ class Simulation:
 
     def measure(self) -> dict:
         """Metrics of the current state (host, float64)."""
-        pos = self.positions()
+        local = self.state._np("positions").copy()
+        pos = local.astype(np.float64) + self.state.origin  # = positions(), keeping the exact float32 local copy
         v = self.state.velocities_numpy()
         m = self.state.masses_numpy().astype(np.float64)
         hull = convex_area if self.dim == 2 else convex_volume  # 2D: "volume" is the hull area [mm^2]
@@ -637,13 +748,115 @@ class Simulation:
             "broken_springs": float(self.springs.broken_count()) if self.springs is not None else 0.0,
             "escaped": float(np.count_nonzero(self.escaped(pos))),
             "max_speed": float(np.sqrt(np.max(np.sum(v * v, axis=1)))),
-            "_volumes": vols, "_tracked": vt, "_centres": cen, "_positions": pos,
+            "_volumes": vols, "_tracked": vt, "_centres": cen, "_positions": pos, "_local": local,
         }
+
+    # ------------------------------------------------------------------ checkpoints
+    def content_hash(self, **run_args) -> str:
+        """SHA-256 (hex) of what decides this simulation's trajectory: the device, every device
+        array (:func:`_device_arrays`: particles, springs, motions, ...), the rest positions,
+        radii, layers and object names, the effects and the dt rule, plus ``run_args`` (duration,
+        fps, ...). Computed before the first step; a checkpoint resumes only a simulation with the
+        same hash."""
+        h = hashlib.sha256()
+
+        def put(x):
+            h.update(repr(x).encode())
+
+        put((CHECKPOINT_FORMAT, _CHECKPOINT_VERSION, self.device, self.dim, [o.name for o in self.objects],
+             self.effect_names, repr(self._dt_request), self._safety, self.escape_margin, self.wall_active,
+             float(self.solver.damping), self.solver.gravity.tolist(), sorted(run_args.items())))
+        for a in (self.rest_positions, self.radii, self.layers, self.object_of, self.state.origin):
+            h.update(np.ascontiguousarray(a).tobytes())
+        for name, arr in _device_arrays(self).items():
+            a = arr.numpy()
+            put((name, str(a.dtype), a.shape))
+            h.update(np.ascontiguousarray(a).tobytes())
+        return h.hexdigest()
+
+    def _restore(self, ck: dict, sim_hash: str, n_frames: int) -> int:
+        """Load checkpoint ``ck`` (:func:`read_checkpoint`) into this configured simulation; returns its frame."""
+        meta = ck["meta"]
+        where = f"checkpoint {ck.get('path', '')!r}"
+        if meta["device"] != self.device:
+            raise WarpOrgansError(f"{where} was written on device {meta['device']!r}, this run is on {self.device!r}: "
+                                  f"resume on {meta['device']!r} (--device {meta['device']}) for a bit-identical "
+                                  "result, or run again without resume")
+        if meta["sim_hash"] != sim_hash:
+            raise WarpOrgansError(f"{where} belongs to a different simulation (content hash {meta['sim_hash'][:12]} "
+                                  f"vs {sim_hash[:12]}: other particles, effects, materials or time settings); "
+                                  "run again without resume")
+        if int(meta["n_frames"]) != n_frames or int(meta["count"]) != self.state.count:
+            raise WarpOrgansError(f"{where} has {meta['n_frames']} frames of {meta['count']} particles, this run "
+                                  f"{n_frames} of {self.state.count}; run again without resume")
+        if int(meta["base_substeps"]) != self.base_substeps:
+            raise WarpOrgansError(f"{where}: stiffness substeps {meta['base_substeps']} differ from this run's "
+                                  f"{self.base_substeps}; run again without resume")
+        arrays = _device_arrays(self)
+        for name, arr in arrays.items():
+            key = "dev." + name
+            if key not in ck:
+                raise WarpOrgansError(f"{where} lacks the device array {name!r}; run again without resume")
+            a = ck[key]
+            if tuple(a.shape) != tuple(arr.numpy().shape):
+                raise WarpOrgansError(f"{where}: array {name!r} has shape {a.shape}, expected "
+                                      f"{arr.numpy().shape}; run again without resume")
+            arr.assign(a)
+        self.reference_positions = np.asarray(ck["host.reference_positions"], np.float64).copy()
+        self.state._radii_host = np.asarray(ck["host.radii_host"]).copy()
+        self.steps = int(meta["steps"])
+        self._clock_steps = int(meta["clock_steps"])
+        self.t_start = float(meta["t_start"])
+        self.substeps = int(meta["substeps"])
+        self.dt = float(meta["dt"])
+        self._graph = None
+        # the solver's Verlet list: its summation order depends on when it was built, so the
+        # checkpoint carries it; without one (or a solver without lists) rebuild it from scratch
+        grid = self.solver.grid_for(self.state)
+        nbr = {k[len("nbr."):]: ck[k] for k in ck if isinstance(k, str) and k.startswith("nbr.")}
+        if nbr and hasattr(grid, "load_state_dict"):
+            grid.load_state_dict(self.state, nbr)
+        else:
+            reset = getattr(self.solver, "reset_neighbors", None)
+            if callable(reset):
+                reset()
+        return int(meta["frame"])
+
+    def _write_checkpoint(self, path, frame: int, n_frames: int, sim_hash: str, hist: dict, meta: dict) -> Path:
+        """Write the checkpoint of the state after ``frame`` (atomic: temp file, then rename)."""
+        m = dict(meta)
+        m.update(format=CHECKPOINT_FORMAT, version=_CHECKPOINT_VERSION, frame=int(frame), n_frames=int(n_frames),
+                 steps=int(self.steps), clock_steps=int(self._clock_steps), t_start=float(self.t_start),
+                 dt=float(self.dt), substeps=int(self.substeps), base_substeps=int(self.base_substeps),
+                 frame_dt=float(self.frame_dt), device=self.device, sim_hash=sim_hash, count=int(self.state.count))
+        data = {"meta": np.array(json.dumps(m))}
+        for name, arr in _device_arrays(self).items():
+            data["dev." + name] = arr.numpy()
+        grid = self.solver.grid_for(self.state)
+        if hasattr(grid, "state_dict"):
+            for k, v in grid.state_dict().items():
+                data["nbr." + k] = np.asarray(v)
+        data["host.reference_positions"] = np.asarray(self.reference_positions, np.float64)
+        data["host.radii_host"] = np.asarray(self.state._radii_host)
+        data["hist.positions"] = np.stack(hist["positions"])
+        for k in METRIC_NAMES:
+            data["hist.metric." + k] = np.asarray(hist["rows"][k], np.float64)
+        n_rec, n_obj = len(hist["positions"]), len(self.objects)
+        n_ob = len(hist["cents"][0]) if hist["cents"] else 0
+        data["hist.volumes"] = np.asarray(hist["vols"], np.float64).reshape(n_rec, n_obj)
+        data["hist.tracked"] = np.asarray(hist["tracked"], np.float64).reshape(n_rec, n_obj)
+        data["hist.centres"] = np.asarray(hist["cents"], np.float64).reshape(n_rec, n_ob, 3)
+        data["hist.frame_substeps"] = np.asarray(hist["per_frame"], np.int64)
+        path = Path(path)
+        with atomic_path(path) as tmp:
+            np.savez(tmp, **data)
+        return path
 
     # ------------------------------------------------------------------ driver
     def run(self, duration: float, fps: float = 30.0, *, on_frame: Callable | None = None,
             progress: Callable | None = None, check: bool = True, min_substeps: int = 1,
-            settle: float = 0.0) -> SimulationResult:
+            settle: float = 0.0, checkpoint_every: int | None = None, checkpoint=None,
+            checkpoint_meta: dict | None = None, resume=None) -> SimulationResult:
         """Simulate ``duration`` [s] as frames of ``1/fps`` s (0: record frame 0 only).
 
         ``settle`` [s]: first let the bodies come to rest for that long with every prescribed
@@ -652,34 +865,53 @@ class Simulation:
 
         ``on_frame(sim, frame, metrics)`` is called for frame 0 (initial state) and after every
         frame; ``progress(frame, n_frames)`` after every frame. Returns the metrics.
+
+        Checkpoints (see the module docstring): with ``checkpoint_every = k`` (frames) the state
+        after every k-th frame (not the last) is written to ``checkpoint`` (an ``.npz`` path,
+        atomically), with ``checkpoint_meta`` (JSON-able dict) in its metadata. ``resume`` (a
+        path, or the dict of :func:`read_checkpoint`) continues such a run: the same simulation
+        (same :meth:`content_hash`, device and run arguments) is restored to the checkpoint's frame,
+        ``on_frame`` is called again for every recorded frame 0..k (from the stored positions and
+        metrics; ``metrics["_positions"]`` equal to the original ones bit for bit) and the run
+        goes on; the result equals the uninterrupted run's bit for bit (on the same device). The
+        settling of ``settle`` is not repeated (its end state is in the checkpoint).
+
+        Raises
+        ------
+        WarpOrgansError
+            Bad arguments; a checkpoint of another simulation / device / length, or unreadable.
+        SimulationUnstable
+            NaN/inf or a runaway particle (frames recorded before stay with ``on_frame``).
         """
         if not (duration >= 0 and math.isfinite(duration)):
             raise WarpOrgansError(f"duration must be >= 0 s, got {duration}")
         if not fps > 0:
             raise WarpOrgansError(f"fps must be > 0, got {fps}")
+        if checkpoint_every is not None:
+            if isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, (int, np.integer)) \
+                    or checkpoint_every < 1:
+                raise WarpOrgansError(f"checkpoint_every must be a whole number of frames >= 1, got {checkpoint_every!r}")
+            if checkpoint is None:
+                raise WarpOrgansError("checkpoint_every needs checkpoint= (the .npz path to write)")
         n_frames = 0 if duration == 0 else max(1, int(round(duration * fps)))  # 0: frame 0 only
+        keep = checkpoint_every is not None or resume is not None
+        sim_hash = (self.content_hash(duration=float(duration), fps=float(fps), min_substeps=int(min_substeps),
+                                      settle=float(settle), check=bool(check)) if keep else "")
+        ck = None
+        if resume is not None:
+            ck = resume if isinstance(resume, dict) else read_checkpoint(resume)
         self.configure(fps, min_substeps)
         t0 = _time.perf_counter()
-        if settle > 0:
-            n_settle = max(1, int(round(settle * fps)))
-            self.t_start = -n_settle * self.frame_dt
-            self.clock.zero_()
-            self.steps = 0
-            self._clock_steps = 0
-            self._graph = None
-            for _ in range(n_settle):
-                self.step_frame()
-                if check:
-                    self.check()
-            self.t_start = 0.0
-            self.clock.zero_()
-            self.steps = 0
-            self._clock_steps = 0
-            self._graph = None if self.needs_clock else self._graph
-            self.reference_positions = self.positions()
         rows = {k: [] for k in METRIC_NAMES}
         vols, tracked, cents = [], [], []
         per_frame: list[int] = []
+        hist_pos: list = []
+        hist = {"positions": hist_pos, "rows": rows, "vols": vols, "tracked": tracked, "cents": cents,
+                "per_frame": per_frame}
+        self.checkpoints_written = 0
+        """Checkpoints written by the last :meth:`run`."""
+        self.resumed_frame = None
+        """Frame the last :meth:`run` resumed from (None: started at frame 0)."""
 
         def record(frame):
             mt = self.measure()
@@ -688,11 +920,57 @@ class Simulation:
             vols.append(mt["_volumes"])
             tracked.append(mt["_tracked"])
             cents.append(mt["_centres"])
+            if keep:
+                hist_pos.append(mt["_local"])
             if on_frame is not None:
                 on_frame(self, frame, mt)
 
-        record(0)
-        for f in range(1, n_frames + 1):
+        if ck is not None:
+            start = self._restore(ck, sim_hash, n_frames)
+            self.resumed_frame = start
+            pos_h = ck["hist.positions"]
+            n_obj = len(self.objects)
+            if len(pos_h) != start + 1 or len(ck["hist.frame_substeps"]) != start:
+                raise WarpOrgansError(f"checkpoint {ck.get('path', '')!r}: {len(pos_h)} recorded frames for frame "
+                                      f"{start}; delete it and run again without resume")
+            for f in range(start + 1):  # replay the recorded frames for the recorders
+                mt = {k: float(ck["hist.metric." + k][f]) for k in METRIC_NAMES}
+                mt.update(_volumes=ck["hist.volumes"][f].reshape(n_obj).copy(),
+                          _tracked=ck["hist.tracked"][f].reshape(n_obj).copy(),
+                          _centres=ck["hist.centres"][f].copy(), _local=pos_h[f].copy())
+                mt["_positions"] = mt["_local"].astype(np.float64) + self.state.origin
+                for k in METRIC_NAMES:
+                    rows[k].append(mt[k])
+                vols.append(mt["_volumes"])
+                tracked.append(mt["_tracked"])
+                cents.append(mt["_centres"])
+                hist_pos.append(mt["_local"])
+                if on_frame is not None:
+                    on_frame(self, f, mt)
+            per_frame.extend(int(x) for x in ck["hist.frame_substeps"])
+            if progress is not None and start > 0:
+                progress(start, n_frames)
+        else:
+            if settle > 0:
+                n_settle = max(1, int(round(settle * fps)))
+                self.t_start = -n_settle * self.frame_dt
+                self.clock.zero_()
+                self.steps = 0
+                self._clock_steps = 0
+                self._graph = None
+                for _ in range(n_settle):
+                    self.step_frame()
+                    if check:
+                        self.check()
+                self.t_start = 0.0
+                self.clock.zero_()
+                self.steps = 0
+                self._clock_steps = 0
+                self._graph = None if self.needs_clock else self._graph
+                self.reference_positions = self.positions()
+            record(0)
+            start = 0
+        for f in range(start + 1, n_frames + 1):
             self.step_frame()
             per_frame.append(self.substeps)
             if check:
@@ -700,6 +978,9 @@ class Simulation:
             record(f)
             if progress is not None:
                 progress(f, n_frames)
+            if checkpoint_every is not None and f % checkpoint_every == 0 and f < n_frames:
+                self._write_checkpoint(checkpoint, f, n_frames, sim_hash, hist, dict(checkpoint_meta or {}))
+                self.checkpoints_written += 1
         finest = max(per_frame) if per_frame else self.substeps
         return SimulationResult(
             metrics={k: np.asarray(v, np.float64) for k, v in rows.items()},
