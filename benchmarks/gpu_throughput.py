@@ -37,8 +37,8 @@ Cases (each at N = 1e4, 1e5, 1e6, 4e6 and 1.6e7 if the device memory allows; ``-
     ``warp_organs.fill`` of the bladder phantom (``Boundary.from_surface(fit_surface(
     bladder_contours()))``) with the multi-layer config of ``accuracy_cost.py``
     (``FillConfig(radius_max=8, radius_min=1)``), and a mono-layer fill whose radius is chosen
-    for ~1e6 particles at volume fraction 0.55 (``--fill-target``). ``--quick``: radius_min 3 mm
-    and ~3000 particles.
+    for ~1e6 particles at volume fraction 0.55 (``--fill-target``). ``--quick``: radius_min 4 mm
+    and ~500 particles.
 
 Timing: kernels are compiled and the captured graph recorded (``Solver.simulate``, CUDA graph /
 Warp CPU graph of ``capture_chunk`` steps) before the clock starts; the timed loop is whole graph
@@ -68,7 +68,9 @@ It is compared with the device's measured copy bandwidth in the same run (``wp.c
 array on CUDA, 200 MB on CPU; bytes read + written / s).
 
 Output: a markdown table (stdout and ``--markdown FILE``) and every parameter of every row
-(``--out FILE``: ``.json`` or ``.csv``).
+(``--out FILE``: ``.json`` or ``.csv``). "host CPU" = process CPU time / wall time of the timed
+loop: on CPU, below 100 % means the core was shared with other work (the machine's load is in
+the header); on CUDA it shows how busy the host is launching graphs / waiting.
 """
 
 from __future__ import annotations
@@ -76,6 +78,7 @@ from __future__ import annotations
 import argparse
 import ast
 import csv
+import gc
 import inspect
 import json
 import math
@@ -234,11 +237,26 @@ def _keep_closest(points: np.ndarray, centre: np.ndarray, n: int) -> np.ndarray:
     return points[sel]
 
 
+_LATTICE_CACHE: dict = {}
+
+
 def fcc_cluster(n: int, a: float) -> np.ndarray:
     """``n`` fcc lattice sites (constant ``a`` [mm]) closest to a lattice site, centred at 0.
 
-    Returns (n, 3) float64 [mm] in lattice order.
+    Returns (n, 3) float64 [mm] in lattice order (read-only; the last lattice is cached, so the
+    variants of one size share it).
     """
+    key = (int(n), float(a))
+    if key in _LATTICE_CACHE:
+        return _LATTICE_CACHE[key]
+    x = _fcc_cluster(n, a)
+    x.setflags(write=False)
+    _LATTICE_CACHE.clear()
+    _LATTICE_CACHE[key] = x
+    return x
+
+
+def _fcc_cluster(n: int, a: float) -> np.ndarray:
     m = int(math.ceil((n / 4.0 * 6.0 / math.pi) ** (1.0 / 3.0))) + 2
     base = np.array([[0.0, 0.0, 0.0], [0.5, 0.5, 0.0], [0.5, 0.0, 0.5], [0.0, 0.5, 0.5]])
     idx = np.arange(m, dtype=np.float64)
@@ -277,13 +295,16 @@ def organ_case(n: int, seed: int = 0):
 
 # ------------------------------------------------------------------------------------ measuring
 def mean_neighbours(x: np.ndarray, radii: np.ndarray, factor: float, *, extra: float = 0.0, sample: int = 5000,
-                    seed: int = 0, max_tree: int = 4_200_000) -> dict:
-    """Mean number of neighbours ``j != i`` with ``|x_i - x_j| < factor (R_i + R_j) + extra`` (host, cKDTree).
+                    seed: int = 0, max_tree: int = 1_100_000) -> dict:
+    """Mean number of neighbours ``j != i`` with ``|x_i - x_j| < factor (R_i + R_j)`` (host, cKDTree).
 
-    Returns ``{"interior": ..., "all": ...}``: interior = a sample of particles deeper than two
-    interaction ranges inside the cluster (cluster radius estimated from the 90 % quantile of
-    the distances to the median centre, ``R = d_90 / 0.9^(1/3)``); all = a random sample of every
-    particle (skipped, NaN, when N > ``max_tree``). NaN where no particle qualifies.
+    Returns ``{"interior": ..., "all": ..., "cluster_radius": ...}`` and, when ``extra`` [mm] >
+    0, also ``"list_interior"`` / ``"list_all"``: the same counts within ``factor (R_i + R_j) +
+    extra`` (a Verlet list with skin ``extra``). Interior = the ``sample`` particles closest to
+    the centre among those deeper than two interaction ranges inside the cluster (cluster radius
+    estimated from the 90 % quantile of the distances to the median centre, ``R = d_90 /
+    0.9^(1/3)``); all = a random sample of every particle (skipped, NaN, when N > ``max_tree``).
+    NaN where no particle qualifies.
     """
     from scipy.spatial import cKDTree
 
@@ -296,30 +317,36 @@ def mean_neighbours(x: np.ndarray, radii: np.ndarray, factor: float, *, extra: f
     c = np.median(x, axis=0)
     d = np.linalg.norm(x - c, axis=1)
     r_cl = float(np.quantile(d, 0.9)) / 0.9 ** (1.0 / 3.0)
+    extras = (0.0, extra) if extra > 0 else (0.0,)
 
     def count(idx, pool):
         if len(idx) == 0:
-            return math.nan
+            return [math.nan] * len(extras)
         tree = cKDTree(x[pool])
-        total = 0
+        totals = [0] * len(extras)
         lists = tree.query_ball_point(x[idx], factor * (radii[idx] + rmax) + extra)
         for i, lst in zip(idx, lists):
             j = pool[np.asarray(lst, dtype=np.int64)]
+            j = j[j != i]
             dd = np.linalg.norm(x[j] - x[i], axis=1)
-            total += int(np.count_nonzero((dd < factor * (radii[i] + radii[j]) + extra) & (j != i)))
-        return total / len(idx)
+            rc = factor * (radii[i] + radii[j])
+            for k, e in enumerate(extras):
+                totals[k] += int(np.count_nonzero(dd < rc + e))
+        return [t / len(idx) for t in totals]
 
     inner = np.nonzero(d < r_cl - 2.0 * reach)[0]
     if len(inner) > sample:
-        inner = np.sort(rng.choice(inner, sample, replace=False))
+        inner = np.sort(inner[np.argpartition(d[inner], sample - 1)[:sample]])
     r_in = float(d[inner].max()) if len(inner) else 0.0
     pool = np.nonzero(d < r_in + 1.01 * reach)[0] if len(inner) else inner
-    out = {"interior": count(inner, pool), "cluster_radius": r_cl}
+    ci = count(inner, pool)
     if n <= max_tree:
-        s = np.sort(rng.choice(n, min(sample, n), replace=False))
-        out["all"] = count(s, np.arange(n))
+        ca = count(np.sort(rng.choice(n, min(sample, n), replace=False)), np.arange(n))
     else:
-        out["all"] = math.nan
+        ca = [math.nan] * len(extras)
+    out = {"interior": ci[0], "all": ca[0], "cluster_radius": r_cl}
+    if extra > 0:
+        out["list_interior"], out["list_all"] = ci[1], ca[1]
     return out
 
 
@@ -438,6 +465,7 @@ def _finish(row: dict, n: int, timing: dict, nbytes: float, bw: float) -> dict:
     row["bytes_per_particle_step"] = nbytes / n
     row["achieved_Bps"] = nbytes * timing["steps"] / timing["seconds"]
     row["fraction_of_copy_bw"] = row["achieved_Bps"] / bw if bw > 0 else math.nan
+    row["host_cpu_fraction"] = timing.get("cpu_s", math.nan) / timing["seconds"]
     return row
 
 
@@ -449,17 +477,15 @@ def uses_list(solver) -> bool:
 def _pair_stats(row: dict, solver, state, factor: float, seed: int) -> float:
     """Fill the neighbour columns of ``row`` after a run; returns the cluster radius [mm]."""
     x, r = state.positions_numpy(), state.radii_numpy()
-    nb = mean_neighbours(x, r, factor, seed=seed)
+    row["neighbor_list"] = uses_list(solver)
+    skin = float(getattr(solver.grid_for(state), "skin", 0.0) or 0.0) if row["neighbor_list"] else 0.0
+    nb = mean_neighbours(x, r, factor, extra=skin, seed=seed)
     row["neighbours_interior"] = nb["interior"]
     row["neighbours_all"] = nb["all"]
-    row["neighbor_list"] = uses_list(solver)
-    row["skin_mm"] = 0.0
+    row["skin_mm"] = skin
     row["list_length"] = math.nan
     if row["neighbor_list"]:
-        skin = float(getattr(solver.grid_for(state), "skin", 0.0) or 0.0)
-        row["skin_mm"] = skin
-        nl = mean_neighbours(x, r, factor, extra=skin, seed=seed)
-        row["list_length"] = nl["all"] if math.isfinite(nl["all"]) else nl["interior"]
+        row["list_length"] = nb["list_all"] if math.isfinite(nb["list_all"]) else nb["list_interior"]
         row["list_width"] = int(getattr(solver.grid_for(state), "max_nb", 0) or 0)
     return nb["cluster_radius"]
 
@@ -639,14 +665,15 @@ def markdown(info: dict, bw: dict, rows: list[dict], command: str) -> str:
     steps = [r for r in rows if r["case"] != "fill"]
     if steps:
         lines += ["| case | variant | N | neighbours (interior / all) | ms/step | PS/s | est. GB/s | "
-                  "% of copy BW | B/particle-step | steps | dt |",
-                  "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+                  "% of copy BW | B/particle-step | steps | dt | host CPU |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
         for r in steps:
             lines.append(
                 f"| {r['case']} | {r['variant']} | {r['N']:,} | {_fmt(r['neighbours_interior'], '.1f')} / "
                 f"{_fmt(r['neighbours_all'], '.1f')} | {_fmt(r['ms_per_step'], '.4g')} | {_fmt(r['PS_per_s'])} | "
                 f"{_fmt(r['achieved_Bps'] / 1e9, '.3g')} | {_fmt(100 * r['fraction_of_copy_bw'], '.1f')} | "
-                f"{_fmt(r['bytes_per_particle_step'], '.0f')} | {r['steps']} | {_fmt(r['dt_s'], '.3g')} |")
+                f"{_fmt(r['bytes_per_particle_step'], '.0f')} | {r['steps']} | {_fmt(r['dt_s'], '.3g')} | "
+                f"{_fmt(100 * r.get('host_cpu_fraction', math.nan), '.0f')} % |")
         lines.append("")
     lj = [r for r in rows if r["case"] == "lj" and "E_per_particle_start" in r]
     if lj:
@@ -740,7 +767,8 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--cases", default=",".join(CASES), help=f"comma list of {', '.join(CASES)}")
     p.add_argument("--seconds", type=float, default=1.0, help="minimum timed seconds per case (>= 0.5 advised)")
     p.add_argument("--quick", action="store_true",
-                   help="tiny version: CPU sizes 2000 and 10000, 0.5 s, fill at radius_min 3 mm and ~500 particles")
+                   help="short version: sizes 2e3 1e4 on CPU (1e4 1e5 1e6 on CUDA), 0.5 s, "
+                        "fill at radius_min 4 mm and ~500 particles")
     p.add_argument("--variants", default="auto", choices=("auto", "both", "on", "off", "default"),
                    help="neighbor_list variants when Solver has that option (auto = both)")
     p.add_argument("--solver-option", action="append", metavar="KEY=VALUE",
@@ -767,8 +795,8 @@ def main(argv=None) -> list[dict]:
             raise SystemExit(f"unknown case {c!r}; choose from {CASES}")
     if a.sizes:
         sizes = [int(s) for s in a.sizes]
-    elif a.quick and not is_cuda:
-        sizes = [2000, 10_000]
+    elif a.quick:
+        sizes = [10_000, 100_000, 1_000_000] if is_cuda else [2000, 10_000]
     else:
         sizes = list(DEFAULT_SIZES_CUDA if is_cuda else DEFAULT_SIZES_CPU)
     seconds = 0.5 if a.quick and a.seconds == 1.0 else a.seconds
@@ -821,6 +849,7 @@ def main(argv=None) -> list[dict]:
                 rate_est[key] = r["PS_per_s"]
                 rows.append(r)
                 log(r)
+                gc.collect()
     if "fill" in cases:
         from warp_organs.fill import FillConfig
 
