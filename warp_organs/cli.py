@@ -194,6 +194,10 @@ def _cmd_reconstruct(args) -> int:
     out = Path(args.output)
     if not out.suffix:
         raise WarpOrgansError(f"output '{out}' has no extension: give .stl, .obj, .ply or another trimesh format")
+    fmt = out.suffix.lstrip(".").lower()
+    if fmt not in _MESH_FORMATS:  # checked before the fit: e.g. .xyz is a point-cloud format
+        raise WarpOrgansError(f"output '{out}': .{fmt} is not a mesh format warp-organs writes; give one of "
+                              + ", ".join("." + f for f in _MESH_FORMATS))
     options = {"label": args.label} if args.label is not None else {}
     stack = read_contours(args.contours, roi=args.roi, **options)
     kwargs = {"degree": tuple(args.degree), "method": args.method}
@@ -209,11 +213,18 @@ def _cmd_reconstruct(args) -> int:
         print(f"{key:<9}: {value}")
     print(f"mesh     : {len(mesh.vertices)} vertices, {len(mesh.faces)} faces, watertight={mesh.is_watertight}, "
           f"volume={mesh.volume:.1f} mm^3")
-    with atomic_path(out) as tmp:
-        mesh.export(tmp, file_type=out.suffix.lstrip(".").lower())
+    try:
+        with atomic_path(out) as tmp:
+            mesh.export(tmp, file_type=fmt)
+    except ImportError as e:  # .3mf needs lxml, .dae pycollada
+        raise WarpOrgansError(f"output '{out}': writing .{fmt} needs an optional package ({e}); install it "
+                              "or write .stl / .obj / .ply") from None
     print(f"wrote    : {out}")
     return 0
 
+
+_MESH_FORMATS = ("stl", "obj", "ply", "off", "glb", "3mf", "dae")
+"""Mesh file extensions ``reconstruct -o`` writes (through trimesh; .3mf and .dae need lxml / pycollada)."""
 
 _BENCHMARKS = {
     "surface": ("surface_fit.py", []),
@@ -342,6 +353,19 @@ def _quiet_warp(wp) -> None:
         wp.config.log_level = wp.LOG_WARNING
 
 
+def _check_device(name: str) -> None:
+    """Raise WarpOrgansError naming the available devices when ``--device NAME`` is not a Warp device here."""
+    import warp as wp
+
+    wp.init()
+    try:
+        wp.get_device(str(name))
+    except (ValueError, RuntimeError) as e:  # "Invalid device identifier", "CUDA is not supported", ...
+        avail = ", ".join(d.alias for d in wp.get_devices())
+        raise WarpOrgansError(f"--device {name!r} is not a Warp device on this machine ({e}); available: {avail}") \
+            from None
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``warp-organs`` console script; returns the exit code."""
     import warp as wp
@@ -357,6 +381,8 @@ def main(argv: list[str] | None = None) -> int:
         return 0
     handlers = {"reconstruct": _cmd_reconstruct, "info": _cmd_info, "run": _cmd_run, "export": _cmd_export, "sweep": _cmd_sweep, "bench": _cmd_bench, "fill": _cmd_fill}
     try:
+        if getattr(args, "device", None) is not None:
+            _check_device(args.device)
         return handlers[args.command](args)
     except WarpOrgansError as e:
         print(f"warp-organs {args.command}: error: {e}", file=sys.stderr)
@@ -365,6 +391,10 @@ def main(argv: list[str] | None = None) -> int:
         what = f"'{e.filename}': " if getattr(e, "filename", None) else ""
         print(f"warp-organs {args.command}: error: {what}{e.strerror or e}; check the path and its permissions",
               file=sys.stderr)
+        return 2
+    except UnicodeDecodeError as e:  # a text input file (TOML, JSON) that is not UTF-8
+        print(f"warp-organs {args.command}: error: an input file is not UTF-8 text ({e.reason} at byte {e.start}); "
+              "re-save it as UTF-8", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

@@ -703,6 +703,32 @@ def load_scene(path, overrides: dict | None = None) -> "Scene":
     ----------
     path : str or Path
         The TOML scene file.
+def _read_toml(p: Path, kind: str = "scene") -> tuple[str, dict]:
+    """Text and parsed table of a TOML ``kind`` file (scene, sweep); SceneError naming the file (and
+    the line) when it is missing, unreadable, not UTF-8, not TOML or nested too deeply."""
+    problem = _file_problem(p)
+    if problem is not None:
+        raise SceneError(f"{p}: no such {kind} file ({problem}); check the path")
+    try:
+        raw = p.read_bytes()
+    except OSError as e:
+        raise SceneError(f"{p}: cannot read the {kind} file ({e.strerror or e}); check its permissions") from None
+    try:
+        text = raw.decode("utf-8-sig")  # a byte-order mark (some Windows editors write one) is fine
+    except UnicodeDecodeError as e:
+        line = raw.count(b"\n", 0, e.start) + 1
+        raise SceneError(f"{p}, line {line}: not UTF-8 text (byte {e.start} is 0x{raw[e.start]:02x}); TOML "
+                         f"{kind} files are UTF-8: re-save the file as UTF-8") from None
+    try:
+        data = tomllib.loads(text)
+    except tomllib.TOMLDecodeError as e:
+        raise SceneError(f"{p}: not valid TOML: {e}") from None
+    except RecursionError:  # tomllib recurses once per nesting level of arrays / inline tables
+        raise SceneError(f"{p}: not valid TOML: arrays or inline tables nested too deeply (thousands of "
+                         f"levels); a {kind} value needs at most a few") from None
+    return text, data
+
+
     overrides : dict, optional
         Dotted keys -> values applied before validation, e.g. ``{"time.duration": 0.5,
         "objects.0.material.ks": 80.0}`` (array items by index).
@@ -713,19 +739,7 @@ def load_scene(path, overrides: dict | None = None) -> "Scene":
         Naming the key, the file and the line: unknown key/effect, wrong type, bad value, missing file.
     """
     p = Path(path)
-    problem = _file_problem(p)
-    if problem is not None:
-        raise SceneError(f"{p}: no such scene file ({problem}); check the path")
-    try:
-        raw = p.read_bytes()
-    except OSError as e:
-        raise SceneError(f"{p}: cannot read the scene file ({e.strerror or e}); check its permissions") from None
-    try:
-        text = raw.decode("utf-8-sig")  # a byte-order mark (some Windows editors write one) is fine
-    except UnicodeDecodeError as e:
-        line = raw.count(b"\n", 0, e.start) + 1
-        raise SceneError(f"{p}, line {line}: not UTF-8 text (byte {e.start} is 0x{raw[e.start]:02x}); TOML "
-                         f"scene files are UTF-8: re-save the file as UTF-8") from None
+    text, data = _read_toml(p, "scene")
     ctx = _Ctx(str(p), text)
     try:
         data = tomllib.loads(text)
