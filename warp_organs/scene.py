@@ -696,13 +696,6 @@ def _file_problem(path: Path) -> str | None:
     return problem(path)
 
 
-def load_scene(path, overrides: dict | None = None) -> "Scene":
-    """Read and validate a scene file.
-
-    Parameters
-    ----------
-    path : str or Path
-        The TOML scene file.
 def _read_toml(p: Path, kind: str = "scene") -> tuple[str, dict]:
     """Text and parsed table of a TOML ``kind`` file (scene, sweep); SceneError naming the file (and
     the line) when it is missing, unreadable, not UTF-8, not TOML or nested too deeply."""
@@ -729,6 +722,13 @@ def _read_toml(p: Path, kind: str = "scene") -> tuple[str, dict]:
     return text, data
 
 
+def load_scene(path, overrides: dict | None = None) -> "Scene":
+    """Read and validate a scene file.
+
+    Parameters
+    ----------
+    path : str or Path
+        The TOML scene file.
     overrides : dict, optional
         Dotted keys -> values applied before validation, e.g. ``{"time.duration": 0.5,
         "objects.0.material.ks": 80.0}`` (array items by index).
@@ -741,13 +741,6 @@ def _read_toml(p: Path, kind: str = "scene") -> tuple[str, dict]:
     p = Path(path)
     text, data = _read_toml(p, "scene")
     ctx = _Ctx(str(p), text)
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as e:
-        raise SceneError(f"{p}: not valid TOML: {e}") from None
-    except RecursionError:  # tomllib recurses once per nesting level of arrays / inline tables
-        raise SceneError(f"{p}: not valid TOML: arrays or inline tables nested too deeply (thousands of "
-                         f"levels); a scene value needs at most a few") from None
     for k, v in (overrides or {}).items():
         _set_override(ctx, data, str(k), v)
     cfg = _parse(ctx, data, p.resolve().parent)
