@@ -250,6 +250,7 @@ def test_sigkill_and_resume_subprocess(tmp_path):
     t_end = time.monotonic() + 300
     while not ck_path.exists() and run.poll() is None and time.monotonic() < t_end:
         time.sleep(0.005)
+    time.sleep(0.1)  # kill between two checkpoints: the resumed run redoes the frames after the last one
     assert run.poll() is None, f"the run ended before it could be killed: {run.communicate()}"
     os.kill(run.pid, signal.SIGKILL)
     run.communicate(timeout=60)
@@ -327,6 +328,8 @@ def test_foreign_and_corrupted_checkpoints_are_refused(tmp_path, capsys):
     assert run_scene_cli(str(p), device="cpu", quiet=True, resume=str(ck)) == 2
     err = capsys.readouterr().err
     assert "unreadable" in err and "Traceback" not in err
+    assert run_scene_cli(str(p), device="cpu", quiet=True, checkpoint_every=0) == 2
+    assert "checkpoint_every" in capsys.readouterr().err
 
 
 def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):

@@ -28,6 +28,13 @@ relative to the current directory. ``contours = "phantom:bladder"`` uses the bui
 phantom. Any mistake (unknown key or effect, wrong type, negative dt, missing file, bad value)
 raises :class:`~warp_organs.errors.SceneError` naming the key, the file and its line, before
 anything is computed or written.
+
+Long runs can be made resumable: ``Scene.run(checkpoint_every=k)`` (``warp-organs run
+--checkpoint-every k``) writes ``NAME.checkpoint.npz`` next to the USD every k frames (atomically),
+and ``Scene.run(resume=True)`` (``--resume``) continues from it after a crash or a kill; the USD,
+trajectory NPZ and metrics CSV then equal those of an uninterrupted run bit for bit on the same
+device. A checkpoint of another scene (configuration hash), device or simulation content is
+refused with a :class:`~warp_organs.errors.SceneError`; it is deleted once the run has finished.
 """
 
 from __future__ import annotations
