@@ -1347,6 +1347,12 @@ def run_scene_cli(scene_path_or_None, out=None, device=None, seed=None, sets=(),
         try:
             res = scene.run(out=out, device=device, progress=progress, checkpoint_every=checkpoint_every,
                             resume=resume)
+        except KeyboardInterrupt:
+            ck = scene.checkpoint_path(out) if resume in (None, False, True) else Path(resume)
+            if checkpoint_every is not None and ck.is_file():
+                print(f"warp-organs run: interrupted; the checkpoint {ck} is kept: run the same command with "
+                      "--resume to continue", file=sys.stderr)
+            raise
         finally:
             for bar in (fbar, sbar):
                 if bar is not None:

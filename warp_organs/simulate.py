@@ -689,7 +689,8 @@ class Simulation:
 
         st = self.state
         best, best_f = None, -1.0
-        grid = self.solver.grid_for(st)
+        # a diagnostics grid when the solver has one: never disturbs the step's Verlet list
+        grid = getattr(self.solver, "_scratch_grid", self.solver.grid_for)(st)
         rf = max([float(getattr(t, "range_factor", 0.0)) for t in self.force_terms] or [0.0])
         try:
             if rf > 0:
