@@ -770,7 +770,8 @@ def main(argv=None) -> list[dict]:
                    help="short version: sizes 2e3 1e4 on CPU (1e4 1e5 1e6 on CUDA), 0.5 s, "
                         "fill at radius_min 4 mm and ~500 particles")
     p.add_argument("--variants", default="auto", choices=("auto", "both", "on", "off", "default"),
-                   help="neighbor_list variants when Solver has that option (auto = both)")
+                   help="neighbor_list variants when Solver has that option (auto/both = False and True "
+                        "side by side, on/off = one of them, default = the Solver's default)")
     p.add_argument("--solver-option", action="append", metavar="KEY=VALUE",
                    help="extra Solver keyword for the lj/organ cases (repeatable), e.g. --solver-option skin=0.3")
     p.add_argument("--fill-radius-min", type=float, help="radius_min of the multi-layer bladder fill [mm] (1.0)")
@@ -806,7 +807,7 @@ def main(argv=None) -> list[dict]:
     print(f"{info['device_name']}: copy bandwidth {bw['copy_bandwidth_Bps'] / 1e9:.1f} GB/s", flush=True)
     variants = solver_variants("off" if a.variants == "default" else a.variants, _parse_options(a.solver_option))
     if a.variants == "default":
-        variants = [("hash grid", _parse_options(a.solver_option))]
+        variants = [("solver default", _parse_options(a.solver_option))]
     rows: list[dict] = []
     rate_est: dict = {}
 
