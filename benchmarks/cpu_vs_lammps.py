@@ -205,6 +205,7 @@ def main(argv=None):
              f"{best_l['mpi_tasks_x_omp_threads'].replace('x', ' MPI task x ')} OpenMP thread",
              f"Warp           : {wp.__version__} CPU backend (kernels run as a serial loop in the calling thread)",
              f"Python         : {sys.version.split()[0]}",
+             f"code           : {gt.git_state()}",
              f"command        : python3 benchmarks/cpu_vs_lammps.py {' '.join(sys.argv[1:] if argv is None else argv)}",
              "",
              f"N = {n:,}, fcc density 0.8442, cutoff 2.5 sigma, dt 0.005 tau, T0 = 1.44; LAMMPS periodic box "

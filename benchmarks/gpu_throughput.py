@@ -142,6 +142,20 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def git_state() -> str:
+    """``<short commit>`` of the checkout, plus ``+uncommitted: files`` for modified engine files."""
+    root = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
+    try:
+        head = subprocess.run(["git", "-C", root, "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "-C", root, "status", "--porcelain", "--", "warp_organs", "kernels"],
+                               capture_output=True, text=True, timeout=10).stdout.split("\n")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    files = [ln[3:] for ln in dirty if ln.strip()]
+    return head + (f" +uncommitted: {' '.join(files)}" if files else "")
+
+
 def machine_info(device: str) -> dict:
     """Device name, Warp/NumPy/Python versions, CPU model, load, solver options."""
     import warp as wp
@@ -159,6 +173,7 @@ def machine_info(device: str) -> dict:
         "cpu_cores": os.cpu_count(),
         "load_average": " ".join(f"{x:.2f}" for x in os.getloadavg()),
         "solver_options": ",".join(inspect.signature(Solver).parameters),
+        "git": git_state(),
         "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
     }
     if d.is_cuda:
@@ -658,7 +673,7 @@ def markdown(info: dict, bw: dict, rows: list[dict], command: str) -> str:
     lines = [f"### {info['device_name']} ({info['device']})", "",
              f"Warp {info['warp_version']}, NumPy {info['numpy_version']}, Python {info['python_version']}; "
              f"CPU {info['cpu_model']} ({info['cpu_cores']} cores), load {info['load_average']}; "
-             f"{info['date_utc']} UTC.", "",
+             f"{info['date_utc']} UTC; code {info['git']}.", "",
              f"Measured copy bandwidth (wp.copy of {bw['copy_bytes'] / 1e6:.0f} MB, read + write): "
              f"**{bw['copy_bandwidth_Bps'] / 1e9:.1f} GB/s**.", "",
              f"Command: `{command}`", ""]
