@@ -99,17 +99,16 @@ def boundary_ok(mesh: wp.uint64, parent: wp.vec3, c: wp.vec3, clearance: float):
 
 @wp.func
 def wall_tangent_position(mesh: wp.uint64, p: wp.vec3, u: wp.vec3, dist: float, r: float,
-                          need: float, dim: int):
+                          need: float, dim: int, h: float, w: wp.vec3):
     """A point on the sphere (2D: circle) of radius ``dist`` around ``p``, in the half-plane
     of the random direction ``u`` and the wall normal, at distance ~``need`` from the boundary
-    (the plane of the wall next to ``p`` first, then three projections onto the true wall and
-    back onto the sphere). Returns ``p + u dist`` when the wall is out of reach."""
+    (the plane of the wall next to ``p`` first, then up to six projections onto the true wall
+    and back onto the sphere, stopping once a correction is below 1e-5 ``need``). ``h`` and ``w`` are the parent's wall distance and closest wall point
+    (:func:`parent_wall`). Returns ``p + u dist`` when the wall is out of reach
+    (``h > 2 dist + need``)."""
     fallback = p + u * dist
-    q = wp.mesh_query_point_no_sign(mesh, p, dist + need + dist)
-    if not q.result:
+    if h > dist + need + dist:
         return fallback
-    w = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
-    h = wp.length(w - p)
     if h <= 0.0:
         return fallback
     nn = (w - p) / h  # toward the wall
@@ -125,10 +124,13 @@ def wall_tangent_position(mesh: wp.uint64, p: wp.vec3, u: wp.vec3, dist: float, 
         return fallback
     c = p + dist * (wp.sqrt(wp.max(1.0 - sn * sn, 0.0)) * t + sn * nn)
     target = need * (1.0 + 5.0 * OVERLAP_TOL) + 1.0e-4
+    wb = w  # last wall point found: |c - wb| bounds the next query (a tight BVH search)
     for it in range(6):
-        q2 = wp.mesh_query_point_no_sign(mesh, c, need + dist)
+        bound = wp.min(need + dist, wp.length(c - wb) * (1.0 + 1.0e-4) + 1.0e-5)
+        q2 = wp.mesh_query_point_no_sign(mesh, c, bound)
         if q2.result:
             w2 = wp.mesh_eval_position(mesh, q2.face, q2.u, q2.v)
+            wb = w2
             d2 = wp.length(w2 - c)
             if d2 > 0.0:
                 nw = (w2 - c) / d2
@@ -139,14 +141,41 @@ def wall_tangent_position(mesh: wp.uint64, p: wp.vec3, u: wp.vec3, dist: float, 
                     ray = wp.mesh_query_ray(mesh, c, -nw, need + 2.0 * r)
                     if ray.result and ray.t < need + 2.0 * r:
                         target = 0.5 * (d2 + ray.t)
-                c = c + nw * (d2 - target)
+                step = d2 - target
+                c = c + nw * step
                 v = c - p
                 if dim == 2:
                     v = wp.vec3(v[0], v[1], 0.0)
                 vl = wp.length(v)
                 if vl > 0.0:
                     c = p + v / vl * dist
+                if it >= 2 and wp.abs(step) < 1.0e-5 * need:
+                    break  # converged (past the channel test of iteration 2)
     return c
+
+
+@wp.kernel
+def parent_wall(
+    mesh: wp.uint64,
+    parent_ids: wp.array(dtype=int),
+    positions: wp.array(dtype=wp.vec3),
+    max_dist: float,
+    out_h: wp.array(dtype=float),
+    out_w: wp.array(dtype=wp.vec3),
+):
+    """Wall distance ``h`` (unsigned, capped at ``max_dist``) and closest wall point ``w`` of each
+    parent slot [mm]: one mesh query per parent instead of several per candidate. The open ball
+    of radius ``h`` around an (inside) parent holds no boundary, so a candidate at distance
+    ``L < h`` from it is inside with wall distance ``>= h - L``."""
+    tid = wp.tid()
+    p = positions[parent_ids[tid]]
+    out_h[tid] = max_dist
+    out_w[tid] = p
+    q = wp.mesh_query_point_no_sign(mesh, p, max_dist)
+    if q.result:
+        w = wp.mesh_eval_position(mesh, q.face, q.u, q.v)
+        out_h[tid] = wp.length(w - p)
+        out_w[tid] = w
 
 
 @wp.kernel
@@ -154,6 +183,8 @@ def generate_candidates(
     parent_ids: wp.array(dtype=int),
     positions: wp.array(dtype=wp.vec3),
     radii: wp.array(dtype=float),
+    parent_h: wp.array(dtype=float),
+    parent_w: wp.array(dtype=wp.vec3),
     per_parent: int,
     seed: int,
     dim: int,
@@ -181,14 +212,22 @@ def generate_candidates(
     :func:`wall_tangent_position`): still on the sphere ``alpha (R + Rc)`` around its parent,
     but turned to sit exactly ``Rc + ir_c`` from the wall, so the particles hug the boundary.
 
+    Rule 2 (hash grids) is tested before rule 3; rule 3 and the spare clearance skip their mesh
+    queries when the parent's wall distance ``parent_h`` already proves them (the candidate at
+    ``L`` from its parent has wall distance ``>= parent_h - L``), so the candidates of deep
+    parents cost no mesh query at all.
+
     Writes the candidate centre of the largest feasible radius option to ``out_pos[tid]``, that
     option's index to ``out_opt[tid]`` (-1 when no option is feasible) and its spare clearance
     ``dist(wall, Pc) - (Rc + ir_c)`` capped at ``clear_cap * Rc`` to ``out_clear[tid]`` [mm].
     """
     tid = wp.tid()
-    parent = parent_ids[tid // per_parent]
+    slot = tid // per_parent
+    parent = parent_ids[slot]
     p = positions[parent]
     rp = radii[parent]
+    h = parent_h[slot]
+    w = parent_w[slot]
     state = wp.rand_init(seed, tid)
     u = random_direction(state, dim)
     out_opt[tid] = -1
@@ -197,25 +236,31 @@ def generate_candidates(
     hug = (wall_tangent != 0) and (tid % 2 == 1)
     for o in range(n_opt):
         r = opt_radius[o]
+        need = r + opt_ir[o]
         c = p + u * (alpha * (rp + r))
         if hug:
-            c = wall_tangent_position(mesh, p, u, alpha * (rp + r), r, r + opt_ir[o], dim)
+            c = wall_tangent_position(mesh, p, u, alpha * (rp + r), r, need, dim, h, w)
         if dim == 2:
             c = wp.vec3(c[0], c[1], 0.0)
-        if boundary_ok(mesh, p, c, r + opt_ir[o]):
-            if not overlaps_existing(c, r, parent, cls_pos, cls_rad, cls_id, cls_offset, cls_grid,
-                                     cls_reach, n_cls):
-                out_pos[tid] = c
-                out_opt[tid] = o
-                need = r + opt_ir[o]
-                cap = clear_cap * r
-                spare = cap
-                q = wp.mesh_query_point_no_sign(mesh, c, need + cap)
-                if q.result:
-                    d = wp.length(wp.mesh_eval_position(mesh, q.face, q.u, q.v) - c)
-                    spare = wp.min(wp.max(d - need, 0.0), cap)
-                out_clear[tid] = spare
-                return
+        if overlaps_existing(c, r, parent, cls_pos, cls_rad, cls_id, cls_offset, cls_grid,
+                             cls_reach, n_cls):
+            continue
+        # lower bound of the candidate's wall distance from the parent's (float32 slack)
+        lower = h - wp.length(c - p) - 1.0e-5 * (h + need)
+        if lower < need:
+            if not boundary_ok(mesh, p, c, need):
+                continue
+        out_pos[tid] = c
+        out_opt[tid] = o
+        cap = clear_cap * r
+        spare = cap
+        if lower < need + cap:
+            q = wp.mesh_query_point_no_sign(mesh, c, need + cap)
+            if q.result:
+                d = wp.length(wp.mesh_eval_position(mesh, q.face, q.u, q.v) - c)
+                spare = wp.min(wp.max(d - need, 0.0), cap)
+        out_clear[tid] = spare
+        return
 
 
 @wp.func
@@ -311,3 +356,231 @@ def clearance_to_boundary(
         out[tid] = wp.length(wp.mesh_eval_position(mesh, q.face, q.u, q.v) - c)
     else:
         out[tid] = max_dist
+
+
+# --------------------------------------------------------------------------------------------
+# device-resident round plumbing: class sort, compaction, counts (no host loop per item)
+# --------------------------------------------------------------------------------------------
+
+
+@wp.kernel
+def sort_keys_init(cls: wp.array(dtype=int), keys: wp.array(dtype=int),
+                   values: wp.array(dtype=int)):
+    """``keys[i] = cls[i]``, ``values[i] = i`` (input of the stable class radix sort)."""
+    i = wp.tid()
+    keys[i] = cls[i]
+    values[i] = i
+
+
+@wp.kernel
+def gather_class_sorted(order: wp.array(dtype=int), positions: wp.array(dtype=wp.vec3),
+                        radii: wp.array(dtype=float), out_pos: wp.array(dtype=wp.vec3),
+                        out_rad: wp.array(dtype=float), out_id: wp.array(dtype=int)):
+    """Class-sorted copies: ``out[s] = in[order[s]]``, ``out_id[s] = order[s]``."""
+    s = wp.tid()
+    i = order[s]
+    out_pos[s] = positions[i]
+    out_rad[s] = radii[i]
+    out_id[s] = i
+
+
+@wp.kernel
+def compact_flagged(flags: wp.array(dtype=int), prefix: wp.array(dtype=int),
+                    out_ids: wp.array(dtype=int)):
+    """``out_ids[prefix[i]] = i`` for every flagged ``i`` (ascending: exclusive scan)."""
+    i = wp.tid()
+    if flags[i] != 0:
+        out_ids[prefix[i]] = i
+
+
+@wp.kernel
+def parent_saturation(out_opt: wp.array(dtype=int), per_parent: int,
+                      parent_ids: wp.array(dtype=int), active: wp.array(dtype=int),
+                      counts: wp.array(dtype=int), slot_saturated: int,
+                      sat_round: wp.array(dtype=int), round_id: int):
+    """A parent slot without any feasible candidate is saturated: ``active[parent] = 0``,
+    ``sat_round[parent] = round_id`` and ``counts[slot_saturated] += 1`` (integer atomic:
+    exact, order-independent)."""
+    k = wp.tid()
+    base = k * per_parent
+    for j in range(per_parent):
+        if out_opt[base + j] >= 0:
+            return
+    parent = parent_ids[k]
+    active[parent] = 0
+    sat_round[parent] = round_id
+    wp.atomic_add(counts, slot_saturated, 1)
+
+
+@wp.kernel
+def stamp_moved(positions: wp.array(dtype=wp.vec3), ref_pos: wp.array(dtype=wp.vec3),
+                changed: wp.array(dtype=int), eps: float, round_id: int):
+    """A particle that moved more than ``eps`` [mm] from its reference position gets
+    ``changed = round_id`` and a new reference (slow drifts add up)."""
+    i = wp.tid()
+    x = positions[i]
+    if wp.length(x - ref_pos[i]) > eps:
+        changed[i] = round_id
+        ref_pos[i] = x
+
+
+@wp.kernel
+def reactivate_changed(
+    cls_pos: wp.array(dtype=wp.vec3),
+    cls_rad: wp.array(dtype=float),
+    cls_id: wp.array(dtype=int),
+    cls_offset: wp.array(dtype=int),
+    cls_grid: wp.array(dtype=wp.uint64),
+    cls_reach: wp.array(dtype=float),
+    n_cls: int,
+    sat_round: wp.array(dtype=int),
+    changed: wp.array(dtype=int),
+    extra: float,
+    active: wp.array(dtype=int),
+    counter: wp.array(dtype=int),
+):
+    """Final pass: a saturated particle ``i`` becomes a parent again when itself or a particle
+    ``j`` that can block one of its candidates (``|x_i - x_j| < R_i + extra + R_j``, ``extra``
+    = a candidate diameter) moved after ``i`` was found saturated. Births only add
+    constraints, so only motion can open room. ``counter[0]`` counts the parents."""
+    s = wp.tid()
+    i = cls_id[s]
+    since = sat_round[i]
+    hit = int(0)
+    if changed[i] > since:
+        hit = 1
+    c = cls_pos[s]
+    r = cls_rad[s]
+    l = int(0)
+    while l < n_cls and hit == 0:
+        off = cls_offset[l]
+        query = wp.hash_grid_query(cls_grid[l], c, r + extra + cls_reach[l])
+        j = int(0)
+        while wp.hash_grid_query_next(query, j):
+            t = off + j
+            if changed[cls_id[t]] > since:
+                if wp.length(cls_pos[t] - c) < r + extra + cls_rad[t]:
+                    hit = 1
+        l += 1
+    if hit == 1:
+        active[i] = 1
+        wp.atomic_add(counter, 0, 1)
+
+
+@wp.kernel
+def level_flags(out_opt: wp.array(dtype=int), n_c: int, n_opt: int,
+                flags: wp.array(dtype=int)):
+    """``flags[o n_c + i] = (out_opt[i] == o)``: one block per option level, so one exclusive
+    scan sorts the feasible candidates by level, stably by candidate id."""
+    i = wp.tid()
+    o = out_opt[i]
+    for l in range(n_opt):
+        v = int(0)
+        if o == l:
+            v = 1
+        flags[l * n_c + i] = v
+
+
+@wp.kernel
+def level_counts(flags: wp.array(dtype=int), prefix: wp.array(dtype=int), n_c: int,
+                 n_opt: int, counts: wp.array(dtype=int)):
+    """``counts[l]`` = first sorted slot of level ``l``; ``counts[n_opt]`` = feasible total."""
+    l = wp.tid()
+    if l < n_opt:
+        counts[l] = prefix[l * n_c]
+    else:
+        last = n_opt * n_c - 1
+        counts[n_opt] = prefix[last] + flags[last]
+
+
+@wp.kernel
+def compact_feasible(out_opt: wp.array(dtype=int), out_pos: wp.array(dtype=wp.vec3),
+                     out_clear: wp.array(dtype=float), prefix: wp.array(dtype=int), n_c: int,
+                     n_opt: int, opt_radius: wp.array(dtype=float), seed: int,
+                     f_pos: wp.array(dtype=wp.vec3), f_rad: wp.array(dtype=float),
+                     f_level: wp.array(dtype=int), f_clear: wp.array(dtype=float),
+                     f_prio: wp.array(dtype=int), f_id: wp.array(dtype=int)):
+    """Feasible candidates, sorted by level then id, with the MIS keys: the random priority is
+    drawn from the candidate's rank among all feasible candidates in id order."""
+    i = wp.tid()
+    o = out_opt[i]
+    if o < 0:
+        return
+    rank = int(0)
+    for l in range(n_opt):
+        rank += prefix[l * n_c + i] - prefix[l * n_c]
+    s = prefix[o * n_c + i]
+    f_pos[s] = out_pos[i]
+    f_rad[s] = opt_radius[o]
+    f_level[s] = o
+    f_clear[s] = out_clear[i]
+    state = wp.rand_init(seed, rank)
+    f_prio[s] = wp.randi(state)
+    f_id[s] = i
+
+
+@wp.kernel
+def count_undecided(state: wp.array(dtype=int), counter: wp.array(dtype=int)):
+    """``counter[0] += 1`` per undecided candidate (integer atomic)."""
+    i = wp.tid()
+    if state[i] == UNDECIDED:
+        wp.atomic_add(counter, 0, 1)
+
+
+@wp.kernel
+def scatter_accepted(state: wp.array(dtype=int), f_id: wp.array(dtype=int),
+                     flags: wp.array(dtype=int)):
+    """``flags[candidate id] = 1`` for every accepted (sorted) candidate."""
+    s = wp.tid()
+    if state[s] == ACCEPTED:
+        flags[f_id[s]] = 1
+
+
+@wp.kernel
+def compact_accepted(flags: wp.array(dtype=int), prefix: wp.array(dtype=int),
+                     out_pos: wp.array(dtype=wp.vec3), out_opt: wp.array(dtype=int),
+                     new_pos: wp.array(dtype=wp.vec3), new_opt: wp.array(dtype=int)):
+    """Accepted candidates in candidate-id order (the deterministic insertion order)."""
+    i = wp.tid()
+    if flags[i] != 0:
+        k = prefix[i]
+        new_pos[k] = out_pos[i]
+        new_opt[k] = out_opt[i]
+
+
+@wp.kernel
+def flagged_total(flags: wp.array(dtype=int), prefix: wp.array(dtype=int), n: int,
+                  out: wp.array(dtype=int), slot: int):
+    """``out[slot]`` = number of flagged entries (last exclusive prefix + last flag)."""
+    out[slot] = prefix[n - 1] + flags[n - 1]
+
+
+@wp.kernel
+def max_overlap_sorted(
+    cls_pos: wp.array(dtype=wp.vec3),
+    cls_rad: wp.array(dtype=float),
+    cls_offset: wp.array(dtype=int),
+    cls_grid: wp.array(dtype=wp.uint64),
+    cls_reach: wp.array(dtype=float),
+    n_cls: int,
+    out: wp.array(dtype=float),
+):
+    """``out[0] = max(out[0], (Ri + Rj - d) / min(Ri, Rj))`` over the overlapping pairs of the
+    class-sorted particles (``atomic_max`` is exact and order-independent)."""
+    tid = wp.tid()
+    c = cls_pos[tid]
+    r = cls_rad[tid]
+    worst = float(0.0)
+    for l in range(n_cls):
+        off = cls_offset[l]
+        query = wp.hash_grid_query(cls_grid[l], c, r + cls_reach[l])
+        j = int(0)
+        while wp.hash_grid_query_next(query, j):
+            s = off + j
+            if s != tid:
+                rs = cls_rad[s]
+                d = wp.length(cls_pos[s] - c)
+                ov = (r + rs - d) / wp.min(r, rs)
+                worst = wp.max(worst, ov)
+    if worst > 0.0:
+        wp.atomic_max(out, 0, worst)

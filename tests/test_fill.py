@@ -284,6 +284,129 @@ def test_conflict_resolution_is_a_maximal_independent_set(device):
     assert lost_big == []
 
 
+# ---------------------------------------------------------------- device round plumbing
+def _sphere_boundary(device, radius=20.0):
+    from warp_organs.boundary import Boundary
+
+    return Boundary.from_mesh(trimesh.creation.icosphere(subdivisions=4, radius=radius),
+                              device=device)
+
+
+def _device_grids(pos, rad, layer, reach, device):
+    from warp_organs.fill import _Buffers, _DeviceClassGrids
+
+    g = _DeviceClassGrids(np.asarray(reach, np.float32), np.array([60.0, 60.0, 60.0]), device,
+                          _Buffers(device), "t_")
+    g.build(wp.array(pos.astype(np.float32), dtype=wp.vec3, device=device),
+            wp.array(rad.astype(np.float32), dtype=float, device=device),
+            wp.array(layer.astype(np.int32), dtype=int, device=device), len(rad),
+            np.bincount(layer, minlength=len(reach)))
+    return g
+
+
+@pytest.mark.parametrize("device", devices)
+def test_device_class_grids_sort_and_max_overlap_match_the_host(device):
+    rng = np.random.default_rng(3)
+    n = 600
+    layer = rng.integers(0, 3, n)
+    reach = np.array([3.0, 1.5, 0.5])
+    rad = reach[layer]
+    pos = rng.uniform(-25, 25, size=(n, 3))
+    g = _device_grids(pos, rad, layer, reach, device)
+    ids = g.id.numpy()
+    # a stable sort by class: ascending ids within each class, classes in order
+    np.testing.assert_array_equal(ids, np.argsort(layer, kind="stable"))
+    np.testing.assert_allclose(g.pos.numpy(), pos[ids].astype(np.float32))
+    assert g.max_overlap() == pytest.approx(_max_overlap(pos, rad), rel=1e-5)
+    # no overlap at all: exactly 0
+    far = np.c_[np.arange(50) * 7.0, np.zeros(50), np.zeros(50)] - 170.0
+    g0 = _device_grids(far, np.full(50, 3.0), np.zeros(50, int), reach, device)
+    assert g0.max_overlap() == 0.0
+
+
+@pytest.mark.parametrize("device", devices)
+def test_feasible_candidates_obey_rules_2_and_3(device):
+    """Candidates that skip their mesh queries (parent far enough from the wall) and the
+    wall-tangent ones are checked on the host: inside with dist >= R + ir, no overlap."""
+    from scipy.spatial import cKDTree
+
+    from warp_organs.fill import _Buffers, _DeviceClassGrids, _wall_distance
+    from warp_organs.kernels import fill as K
+
+    b = _sphere_boundary(device)
+    rng = np.random.default_rng(1)
+    # a loose random packing of R = 2 spheres inside the R = 20 ball
+    pts = []
+    while len(pts) < 150:
+        p = rng.uniform(-17, 17, 3)
+        if np.linalg.norm(p) < 17.5 and all(np.linalg.norm(p - q) >= 4.0 for q in pts):
+            pts.append(p)
+    pos = np.asarray(pts) - np.asarray(b.origin)
+    n, per, r, ir = len(pos), 16, 2.0, 0.5
+    rad = np.full(n, 2.0)
+    g = _device_grids(pos, rad, np.zeros(n, int), [2.0], device)
+    arr = lambda a, t: wp.array(a, dtype=t, device=device)  # noqa: E731
+    parents = arr(np.arange(n, dtype=np.int32), int)
+    p_d, r_d = arr(pos.astype(np.float32), wp.vec3), arr(rad.astype(np.float32), float)
+    h, w = wp.empty(n, dtype=float, device=device), wp.empty(n, dtype=wp.vec3, device=device)
+    wp.launch(K.parent_wall, dim=n, inputs=[b.mesh.id, parents, p_d, 30.0], outputs=[h, w],
+              device=device)
+    np.testing.assert_allclose(h.numpy(), np.minimum(_wall_distance(b, pos + b.origin), 30.0),
+                               atol=1e-4)
+    out_pos = wp.empty(n * per, dtype=wp.vec3, device=device)
+    out_opt = wp.empty(n * per, dtype=int, device=device)
+    out_clear = wp.empty(n * per, dtype=float, device=device)
+    wp.launch(K.generate_candidates, dim=n * per, device=device,
+              inputs=[parents, p_d, r_d, h, w, per, 11, 3, 1.0, arr([r], float), arr([ir], float),
+                      1, b.mesh.id, *g.args(), 2.0, 1],
+              outputs=[out_pos, out_opt, out_clear])
+    ok = out_opt.numpy() >= 0
+    c = out_pos.numpy()[ok].astype(np.float64)
+    assert ok.sum() > 100
+    sd = b.signed_distance(c + b.origin)
+    assert np.all(sd <= -(r + ir) * (1 - 2e-4))
+    d, _ = cKDTree(pos).query(c, k=2)
+    # the parent is tangent (alpha = 1): the nearest other sphere is >= 2 R away
+    assert np.all(d >= 2 * r * (1 - 2e-4))
+    # spare clearance = dist - (R + ir), capped at 2 R
+    np.testing.assert_allclose(out_clear.numpy()[ok], np.clip(-sd - (r + ir), 0.0, 2 * r),
+                               atol=2e-3)
+
+
+@pytest.mark.parametrize("device", devices)
+def test_final_pass_reactivates_exactly_the_neighbours_of_motion(device):
+    from scipy.spatial import cKDTree
+
+    from warp_organs.kernels import fill as K
+
+    rng = np.random.default_rng(5)
+    n = 400
+    layer = rng.integers(0, 2, n)
+    reach = np.array([2.0, 1.0])
+    rad = reach[layer]
+    pos = rng.uniform(-20, 20, size=(n, 3))
+    g = _device_grids(pos, rad, layer, reach, device)
+    sat = rng.integers(0, 10, n)
+    changed = np.where(rng.random(n) < 0.03, rng.integers(0, 12, n), -1)
+    extra = 2.0
+    active = wp.zeros(n, dtype=int, device=device)
+    counter = wp.zeros(1, dtype=int, device=device)
+    wp.launch(K.reactivate_changed, dim=n, device=device,
+              inputs=[*g.args(), wp.array(sat.astype(np.int32), dtype=int, device=device),
+                      wp.array(changed.astype(np.int32), dtype=int, device=device), extra,
+                      active, counter])
+    tree = cKDTree(pos)
+    want = np.zeros(n, bool)
+    for i in range(n):
+        for j in tree.query_ball_point(pos[i], rad[i] + extra + reach.max()):
+            if changed[j] > sat[i] and (j == i or np.linalg.norm(pos[i] - pos[j])
+                                        < rad[i] + extra + rad[j]):
+                want[i] = True
+    assert 0 < want.sum() < n
+    np.testing.assert_array_equal(active.numpy().astype(bool), want)
+    assert int(counter.numpy()[0]) == want.sum()
+
+
 # ---------------------------------------------------------------- command line
 def test_fill_cli_writes_npz_and_usd_and_rejects_bad_input(tmp_path, capsys):
     from warp_organs.fill import fill_cli

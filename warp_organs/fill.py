@@ -736,56 +736,131 @@ def _unfilled_metrics(boundary, inner: np.ndarray, mask: np.ndarray, dim: int,
 # --------------------------------------------------------------------------------------------
 
 
-class _ClassGrids:
-    """Positions sorted by radius class with one ``wp.HashGrid`` per non-empty class."""
+class _Buffers:
+    """Grow-only scratch device arrays, reused from round to round (no allocation per round)."""
 
-    def __init__(self, pos_local: np.ndarray, radii: np.ndarray, cls: np.ndarray,
-                 class_reach: np.ndarray, ids: np.ndarray, *, bounds_extent: np.ndarray,
-                 device: str):
+    def __init__(self, device: str):
+        self.device = device
+        self._arrays: dict = {}
+
+    def get(self, name: str, n: int, dtype):
+        """A view of ``n`` elements of the scratch array ``name`` (contents undefined)."""
         import warp as wp
 
-        order = np.argsort(cls, kind="stable")
-        cls_sorted = cls[order]
-        self.n = len(order)
-        present = np.unique(cls_sorted) if self.n else np.zeros(0, dtype=int)
-        starts = []
-        reach = []
-        self._grids = []
-        pos_sorted = np.ascontiguousarray(pos_local[order], dtype=np.float32)
-        if self.n == 0:  # kernels need non-empty arrays
-            pos_sorted = np.zeros((1, 3), dtype=np.float32)
-        self.pos = wp.array(pos_sorted, dtype=wp.vec3, device=device)
-        rad_sorted = np.ascontiguousarray(radii[order], dtype=np.float32)
-        self.rad = wp.array(rad_sorted if self.n else np.zeros(1, np.float32), dtype=float,
-                            device=device)
-        id_sorted = np.ascontiguousarray(ids[order], dtype=np.int32)
-        self.ids_np = id_sorted
-        self.id = wp.array(id_sorted if self.n else np.zeros(1, np.int32), dtype=int,
-                           device=device)
-        grid_ids = []
-        for c in present:
-            lo = int(np.searchsorted(cls_sorted, c, side="left"))
-            hi = int(np.searchsorted(cls_sorted, c, side="right"))
-            cell = 2.0 * float(class_reach[c])
-            dims = [int(min(128, max(1, math.ceil(e / cell)))) for e in bounds_extent]
-            grid = wp.HashGrid(*dims, device=device)
-            grid.build(self.pos[lo:hi], cell)
-            self._grids.append(grid)
-            grid_ids.append(grid.id)
-            starts.append(lo)
-            reach.append(float(class_reach[c]))
-        # start of each present class in the sorted arrays (grid j indices are relative to it)
-        self.offset = wp.array(np.asarray(starts if starts else [0], dtype=np.int32),
-                               dtype=int, device=device)
-        self.grid = wp.array(np.asarray(grid_ids if grid_ids else [0], dtype=np.uint64),
-                             dtype=wp.uint64, device=device)
-        self.reach = wp.array(np.asarray(reach if reach else [0.0], dtype=np.float32),
-                              dtype=float, device=device)
+        n = int(n)
+        a = self._arrays.get(name)
+        if a is None or a.shape[0] < n:
+            cap = max(n, 16) if a is None else max(n, 2 * a.shape[0])
+            a = wp.empty(cap, dtype=dtype, device=self.device)
+            self._arrays[name] = a
+        return a[:n]
+
+
+class _DeviceClassGrids:
+    """Class-sorted device copies of a point set with one ``wp.HashGrid`` per non-empty radius
+    class (the layout the kernels of ``warp_organs.kernels.fill`` query).
+
+    The class sort is a stable device radix sort, the class sizes come from the host (which
+    knows them without reading the device), the hash grids are built once and rebuilt in place.
+    """
+
+    def __init__(self, class_reach: np.ndarray, extent: np.ndarray, device: str,
+                 buffers: _Buffers, name: str):
+        self.reach_np = np.asarray(class_reach, dtype=np.float32)
+        self.extent = np.asarray(extent, dtype=float)
+        self.device = device
+        self.buf = buffers
+        self.name = name
+        self._grids: dict = {}
+        self.n = 0
+        self.n_cls = 0
+        self.pos = self.rad = self.id = None
+        self.offset = self.grid = self.reach = None
+        self._meta_key = None
+
+    def _grid(self, c: int):
+        import warp as wp
+
+        g = self._grids.get(c)
+        if g is None:
+            cell = 2.0 * float(self.reach_np[c])
+            dims = [int(min(128, max(1, math.ceil(e / cell)))) for e in self.extent]
+            g = wp.HashGrid(*dims, device=self.device)
+            self._grids[c] = g
+        return g
+
+    def build(self, positions, radii, cls, n: int, class_counts: np.ndarray) -> None:
+        """Sort ``n`` points by class (device radix sort) and build the class grids.
+
+        ``positions`` / ``radii`` / ``cls`` are device arrays with at least ``n`` entries,
+        ``class_counts`` the (host) number of points of each class.
+        """
+        import warp as wp
+
+        from .kernels import fill as K
+
+        n = int(n)
+        pos = self.buf.get(self.name + "pos", max(n, 1), wp.vec3)
+        rad = self.buf.get(self.name + "rad", max(n, 1), float)
+        ids = self.buf.get(self.name + "id", max(n, 1), int)
+        if n > 0:
+            keys = self.buf.get(self.name + "keys", 2 * n, int)
+            vals = self.buf.get(self.name + "vals", 2 * n, int)
+            wp.launch(K.sort_keys_init, dim=n, inputs=[cls], outputs=[keys, vals],
+                      device=self.device)
+            if np.count_nonzero(class_counts) > 1:
+                wp.utils.radix_sort_pairs(keys, vals, n)
+            wp.launch(K.gather_class_sorted, dim=n, inputs=[vals, positions, radii],
+                      outputs=[pos, rad, ids], device=self.device)
+        self._finish(pos, rad, ids, n, class_counts)
+
+    def build_sorted(self, pos, rad, ids, n: int, class_counts: np.ndarray) -> None:
+        """Build the class grids over points already sorted by class."""
+        self._finish(pos, rad, ids, int(n), class_counts)
+
+    def _finish(self, pos, rad, ids, n, class_counts):
+        import warp as wp
+
+        self.pos, self.rad, self.id, self.n = pos, rad, ids, n
+        starts, grid_ids, reach = [], [], []
+        lo = 0
+        for c, cnt in enumerate(np.asarray(class_counts, dtype=np.int64)):
+            if cnt > 0:
+                g = self._grid(c)
+                g.build(pos[lo:lo + int(cnt)], 2.0 * float(self.reach_np[c]))
+                starts.append(lo)
+                grid_ids.append(g.id)
+                reach.append(float(self.reach_np[c]))
+            lo += int(cnt)
+        key = (tuple(starts), tuple(grid_ids))
+        if key != self._meta_key:  # tiny uploads only when the class layout changed
+            dev = self.device
+            self.offset = wp.array(np.asarray(starts or [0], dtype=np.int32), dtype=int,
+                                   device=dev)
+            self.grid = wp.array(np.asarray(grid_ids or [0], dtype=np.uint64), dtype=wp.uint64,
+                                 device=dev)
+            self.reach = wp.array(np.asarray(reach or [0.0], dtype=np.float32), dtype=float,
+                                  device=dev)
+            self._meta_key = key
         self.n_cls = len(grid_ids)
-        self.order = order
 
     def args(self):
         return [self.pos, self.rad, self.id, self.offset, self.grid, self.reach, self.n_cls]
+
+    def max_overlap(self) -> float:
+        """max over pairs of ``(Ri + Rj - d) / min(Ri, Rj)`` (0 when none overlap); one read."""
+        import warp as wp
+
+        from .kernels import fill as K
+
+        if self.n < 2:
+            return 0.0
+        out = self.buf.get(self.name + "ovl", 1, float)
+        out.zero_()
+        wp.launch(K.max_overlap_sorted, dim=self.n,
+                  inputs=[self.pos, self.rad, self.offset, self.grid, self.reach, self.n_cls],
+                  outputs=[out], device=self.device)
+        return float(out.numpy()[0])
 
 
 # --------------------------------------------------------------------------------------------
@@ -897,7 +972,48 @@ def _round_seed(seed: int, layer: int, rnd: int, salt: int) -> int:
     return int(ss.generate_state(1, dtype=np.uint32)[0] & 0x7FFFFFFF)
 
 
-def _deepest_points(boundary, config: FillConfig, layer: Layer, dim: int) -> np.ndarray:
+def _wall_distance(boundary, points: np.ndarray) -> np.ndarray:
+    """Unsigned distance [mm] from world points to the boundary surface (one mesh query each,
+    no sign: for interior points this is ``-signed_distance``, without the winding number)."""
+    import warp as wp
+
+    from .kernels import fill as K
+
+    points = np.asarray(points, dtype=float).reshape(-1, 3)
+    if len(points) == 0:
+        return np.zeros(0)
+    origin = np.asarray(boundary.origin, dtype=float)
+    lo, hi = (np.asarray(b, dtype=float) for b in boundary.bounds)
+    far = float(np.abs(points - origin).max() + 4.0 * np.linalg.norm(hi - lo) + 1.0)
+    dev = str(getattr(boundary, "device", "cpu"))
+    pts = wp.array((points - origin).astype(np.float32), dtype=wp.vec3, device=dev)
+    out = wp.empty(len(points), dtype=float, device=dev)
+    wp.launch(K.clearance_to_boundary, dim=len(points), inputs=[boundary.mesh.id, pts, far],
+              outputs=[out], device=dev)
+    return out.numpy().astype(np.float64)
+
+
+class _Interior:
+    """The fill's interior samples (``interior_samples``, seed ``seed``) and their depth
+    ``-signed_distance`` [mm], drawn once (lazily) and shared by the seeding of the first
+    nucleus and the search for unreached pockets."""
+
+    def __init__(self, boundary, config: FillConfig):
+        self.boundary = boundary
+        self.config = config
+        self._samples = None
+        self._depth = None
+
+    def get(self) -> tuple[np.ndarray, np.ndarray]:
+        if self._samples is None:
+            self._samples = np.asarray(self.boundary.sample_interior(
+                self.config.interior_samples, seed=self.config.seed), dtype=float)
+            self._depth = _wall_distance(self.boundary, self._samples)
+        return self._samples, self._depth
+
+
+def _deepest_points(boundary, config: FillConfig, layer: Layer, dim: int,
+                    interior: "_Interior | None" = None) -> np.ndarray:
     """World positions of the first particle(s): the deepest interior samples."""
     if config.seed_points is not None:
         pts = np.asarray(config.seed_points, dtype=float)
@@ -906,9 +1022,7 @@ def _deepest_points(boundary, config: FillConfig, layer: Layer, dim: int) -> np.
         if dim == 2:
             pts[:, 2] = 0.0
         return pts
-    samples = np.asarray(boundary.sample_interior(config.interior_samples, seed=config.seed),
-                         dtype=float)
-    depth = -np.asarray(boundary.signed_distance(samples), dtype=float)
+    samples, depth = (interior or _Interior(boundary, config)).get()
     order = np.argsort(-depth, kind="stable")
     chosen: list[np.ndarray] = []
     need = layer.radius + layer.repulsion_intensity
@@ -973,14 +1087,14 @@ def fill(boundary, config: FillConfig | None = None, device=None,
     data = _FillData()
     origin = np.asarray(boundary.origin, dtype=float)
     first = None
+    interior = _Interior(boundary, config)
     for li, lay in enumerate(layers):
-        pts = _deepest_points(boundary, config, lay, dim)
+        pts = _deepest_points(boundary, config, lay, dim, interior)
         if len(pts):
             first = li
             break
     if first is None:
-        sd_max = -float(np.min(boundary.signed_distance(
-            boundary.sample_interior(config.interior_samples, seed=config.seed))))
+        sd_max = float(np.max(interior.get()[1]))
         raise FillError(f"no layer fits: the deepest interior point found is {sd_max:.3f} mm "
                         f"from the boundary but the smallest layer {layers[-1].name!r} needs "
                         f"R + ir = {layers[-1].radius + layers[-1].repulsion_intensity:.3f} mm; "
@@ -1008,7 +1122,7 @@ def fill(boundary, config: FillConfig | None = None, device=None,
     # ---- unreached pockets: seed a nucleus in each and grow again -----------------------------
     for pocket in range(0 if config.seed_points is not None else config.pockets_max):
         t0 = time.perf_counter()
-        found = _unreached_pocket(boundary, config, layers, first, data, origin, pocket)
+        found = _unreached_pocket(boundary, config, layers, first, data, origin, interior)
         seconds["seeding"] += time.perf_counter() - t0
         if found is None:
             break
@@ -1060,14 +1174,13 @@ def fill(boundary, config: FillConfig | None = None, device=None,
 
 
 def _unreached_pocket(boundary, config: FillConfig, layers, first: int, data: "_FillData",
-                      origin: np.ndarray, pocket: int):
+                      origin: np.ndarray, interior: _Interior):
     """(layer index, world position) of a new nucleus in a pocket the growth did not reach, or
-    None (definition in :attr:`FillConfig.pockets_max`)."""
+    None (definition in :attr:`FillConfig.pockets_max`); searched among the fill's interior
+    samples (those of the seeding)."""
     if data.n == 0:
         return None
-    samples = np.asarray(boundary.sample_interior(
-        config.interior_samples, seed=_round_seed(config.seed, 0, pocket, 7)), dtype=float)
-    depth = -np.asarray(boundary.signed_distance(samples), dtype=float)
+    samples, depth = interior.get()
     gap = distance_to_spheres(samples, data.pos.astype(np.float64) + origin,
                               data.rad.astype(np.float64))
     rmin = layers[-1].radius
@@ -1114,12 +1227,51 @@ def _apply_relaxation(relaxer: _Relaxer, data: _FillData, seconds: dict, dim: in
     seconds["relaxation"] += time.perf_counter() - t0
 
 
-def _fill_batch(boundary, config, layers, first, data, relaxer, report, seconds, device, dim,
-                progress):
+def _mis_device(grids: _DeviceClassGrids, level, clear, prio, ident, n: int, buf: _Buffers,
+                device: str, max_iters: int = 256):
+    """Parallel maximal independent set of the class-sorted candidates in ``grids`` (keys in
+    :func:`warp_organs.kernels.fill.key_greater`); returns the device state array (1 accepted).
+    Convergence is read back every 4 iterations (one integer)."""
     import warp as wp
 
     from .kernels import fill as K
 
+    s_a = buf.get("mis_a", n, int)
+    s_b = buf.get("mis_b", n, int)
+    s_a.zero_()
+    counter = buf.get("mis_count", 1, int)
+    args = [grids.pos, grids.rad, grids.offset, grids.grid, grids.reach, grids.n_cls]
+    for it in range(max_iters):
+        wp.launch(K.resolve_conflicts_step, dim=n, device=device,
+                  inputs=[*args, level, clear, prio, ident, s_a], outputs=[s_b])
+        s_a, s_b = s_b, s_a
+        if it % 4 == 3:
+            counter.zero_()
+            wp.launch(K.count_undecided, dim=n, inputs=[s_a], outputs=[counter], device=device)
+            if int(counter.numpy()[0]) == 0:
+                break
+    return s_a
+
+
+def _fill_batch(boundary, config, layers, first, data, relaxer, report, seconds, device, dim,
+                progress):
+    """The rules applied to all parents at once, every per-item step on the device.
+
+    One round: compact the active parents (scan), one wall query per parent (its clearance
+    proves most candidates clear of the wall), candidates (rules 2 and 3), saturated parents
+    switched off, feasible candidates compacted by option level (scan), parallel maximal
+    independent set, accepted candidates compacted in id order (scan), appended, relaxation.
+    The host reads a few integers per round (counts) and the accepted candidates; the particle
+    arrays and hash grids stay on the device (``relaxer.state``).
+    """
+    import warp as wp
+
+    from .kernels import fill as K
+
+    state = relaxer.state
+    if state is None:
+        raise FillError("strategy='batch' needs the particle engine (warp_organs.solver); "
+                        "use strategy='sequential'")
     extent = _bounds_extent(boundary)
     mesh_id = boundary.mesh.id
     # conflicts go to the candidate nearest the wall (within clear_cap R) when preferred
@@ -1128,122 +1280,271 @@ def _fill_batch(boundary, config, layers, first, data, relaxer, report, seconds,
     alpha = float(config.proximity)
     layer_r = np.array([lay.radius for lay in layers], dtype=np.float32)
     layer_ir = np.array([lay.repulsion_intensity for lay in layers], dtype=np.float32)
+    n_layers = len(layers)
+    buf = _Buffers(device)
+    pgrids = _DeviceClassGrids(layer_r, extent, device, buf, "p_")
+    # per-particle device arrays that persist from round to round (grown by doubling):
+    # active parent flag, round it was found saturated, round it last moved, reference position
+    store = {"active": int, "sat": int, "changed": int, "ref": wp.vec3}
+    store = {k: [wp.zeros(max(2 * data.n, 1024), dtype=t, device=device), t]
+             for k, t in store.items()}
+
+    def view(name, n):
+        a, t = store[name]
+        if a.shape[0] < n:
+            grown = wp.zeros(max(n, 2 * a.shape[0]), dtype=t, device=device)
+            wp.copy(grown, a, count=a.shape[0])
+            store[name][0] = a = grown
+        return a[:n]
+
+    def active_view(n):
+        return view("active", n)
+
+    def born(start, n):
+        """Book-keeping of particles start..n-1 just added to the state."""
+        if n > start:
+            view("sat", n)[start:].fill_(-1)
+            view("changed", n)[start:].fill_(-1)
+            wp.copy(view("ref", n), state.positions, dest_offset=start, src_offset=start,
+                    count=n - start)
+
+    born(0, data.n)
+    # motion below this is no change for the final passes' re-activation [mm]
+    move_eps = 0.01 * float(layer_r[-1])
+    g_round = [0]  # global round counter (all layers, all passes)
+
+    def rebuild_grids():
+        counts = np.bincount(data.layer, minlength=n_layers)
+        pgrids.build(state.positions, state.radii, state.layer, data.n, counts)
+
+    def relax_to_rest(max_steps):
+        # Solver.relax (same rule: steps of dt until every speed < tol, checked every
+        # relax_check_every steps), but the first check runs uncaptured: most rounds are at
+        # rest after it, and a captured graph (one per particle count) would be used once
+        solver = relaxer.solver
+        dt = solver.stable_dt(state) if config.relax_dt is None else float(config.relax_dt)
+        tol = (1e-3 * state.radius_min / dt if config.equilibrium_speed is None
+               else float(config.equilibrium_speed))
+        steps = 0
+        while steps < max_steps:
+            k = min(config.relax_check_every, max_steps - steps)
+            solver.simulate(state, dt, k, capture=steps > 0, check=False)
+            steps += k
+            if solver.max_speed(state) < tol:
+                break
+        solver.check_finite(state)
+        return steps
+
+    def relax_round():
+        # the engine's relaxation; the overlap check runs on the device on the class grids,
+        # which the next round's candidates reuse
+        t0 = time.perf_counter()
+        current = False
+        if relaxer.solver is not None and state.count:
+            cfg = config
+            total = 0
+            while total < cfg.relax_steps_max:
+                steps = relax_to_rest(cfg.relax_steps_max - total)
+                total += int(steps)
+                current = False
+                if total <= cfg.relax_check_every:
+                    break  # at rest after the first check: nothing to relax
+                rebuild_grids()
+                current = True
+                if pgrids.max_overlap() <= cfg.overlap_tol:
+                    break
+            relaxer.steps += total
+            if total > 0:
+                wp.launch(K.stamp_moved, dim=state.count, device=device,
+                          inputs=[state.positions, view("ref", state.count),
+                                  view("changed", state.count), move_eps,
+                                  2 * g_round[0] + 1])  # after this round's saturations
+        if not current:
+            rebuild_grids()
+        seconds["relaxation"] += time.perf_counter() - t0
+
+    rebuild_grids()
     total_rounds = 0
-    for li in range(first, len(layers)):
-        opts = _options(layers, li, config)
-        opt_r = wp.array(layer_r[opts], dtype=float, device=device)
-        opt_ir = wp.array(_option_ir(layer_r, layer_ir, opts, li, config.adaptive_clearance),
-                          dtype=float, device=device)
-        active = np.ones(data.n, dtype=bool)  # every particle is a parent again for a new layer
+    for li in range(first, n_layers):
+        def set_options(opts, grown_clearance=True):
+            ir = (_option_ir(layer_r, layer_ir, opts, li, config.adaptive_clearance)
+                  if grown_clearance else layer_ir[opts])
+            o_r = np.asarray(layer_r[opts], dtype=np.float32)
+            o_ir = np.asarray(ir, dtype=np.float32)
+            return (list(opts), o_r, o_ir, wp.array(o_r, dtype=float, device=device),
+                    wp.array(o_ir, dtype=float, device=device),
+                    _DeviceClassGrids(o_r, extent, device, buf, "c_"))
+
+        opts, opt_r_np, opt_ir_np, opt_r, opt_ir, cgrids = set_options(_options(layers, li, config))
+        n = data.n
+        active_view(n).fill_(1)  # every particle is a parent again for a new layer
+        n_par = n
         rounds = 0
         # final skin pass: relaxation moves saturated parents and can open gaps at the wall
         # next to them; when the last layer runs out of parents, every particle becomes a
         # parent again (at most final_passes times; stop when a whole pass accepts nothing)
-        passes = config.final_passes if li == len(layers) - 1 else 0
+        passes = config.final_passes if li == n_layers - 1 else 0
         retried = False
         while rounds < config.rounds_max:
-            parents = np.nonzero(active)[0].astype(np.int32)
-            if len(parents) == 0:
+            n = data.n
+            if n_par == 0:
                 if passes > 0 and not retried:
                     retried = True
                     passes -= 1
                     report.final_pass_rounds += 1
-                    active[:] = True
                     if len(opts) > 1:  # the skin pass inserts skin only (no adaptive growth)
-                        opts = [li]
-                        opt_r = wp.array(layer_r[opts], dtype=float, device=device)
-                        opt_ir = wp.array(layer_ir[opts], dtype=float, device=device)
+                        opts, opt_r_np, opt_ir_np, opt_r, opt_ir, cgrids = set_options(
+                            [li], grown_clearance=False)
+                    # parents again: the particles next to which something moved since they
+                    # were found saturated (only motion opens room; an unchanged neighbourhood
+                    # was already tried)
+                    t0 = time.perf_counter()
+                    counter = buf.get("react", 1, int)
+                    counter.zero_()
+                    wp.launch(K.reactivate_changed, dim=n, device=device,
+                              inputs=[*pgrids.args(), view("sat", n), view("changed", n),
+                                      2.0 * float(opt_r_np.max()), active_view(n), counter])
+                    n_par = int(counter.numpy()[0])
+                    seconds["candidates"] += time.perf_counter() - t0
                     continue
                 break
             rounds += 1
+            g_round[0] += 1
             t0 = time.perf_counter()
-            n_c = len(parents) * per
-            pos_d = wp.array(data.pos, dtype=wp.vec3, device=device)
-            rad_d = wp.array(data.rad, dtype=float, device=device)
-            grids = _ClassGrids(data.pos, data.rad, data.layer, layer_r, np.arange(data.n),
-                                bounds_extent=extent, device=device)
-            out_pos = wp.empty(n_c, dtype=wp.vec3, device=device)
-            out_opt = wp.empty(n_c, dtype=int, device=device)
-            out_clear = wp.empty(n_c, dtype=float, device=device)
+            n_opt = len(opts)
+            n_c = n_par * per
+            active = active_view(n)
+            # ---- parents: compaction of the active flags ----------------------------------
+            pfx = buf.get("par_pfx", n, int)
+            wp.utils.array_scan(active, pfx, inclusive=False)
+            parents = buf.get("parents", n_par, int)
+            wp.launch(K.compact_flagged, dim=n, inputs=[active, pfx], outputs=[parents],
+                      device=device)
+            # ---- one wall query per parent, then the candidates (rules 2 and 3) ------------
+            h_max = float(np.max(2.0 * alpha * (float(data.rad.max()) + opt_r_np) + opt_r_np
+                                 + opt_ir_np + clear_cap * opt_r_np))
+            par_h = buf.get("par_h", n_par, float)
+            par_w = buf.get("par_w", n_par, wp.vec3)
+            wp.launch(K.parent_wall, dim=n_par, device=device,
+                      inputs=[mesh_id, parents, state.positions, h_max], outputs=[par_h, par_w])
+            out_pos = buf.get("c_pos", n_c, wp.vec3)
+            out_opt = buf.get("c_opt", n_c, int)
+            out_clear = buf.get("c_clear", n_c, float)
             wp.launch(K.generate_candidates, dim=n_c, device=device,
-                      inputs=[wp.array(parents, dtype=int, device=device), pos_d, rad_d, per,
+                      inputs=[parents, state.positions, state.radii, par_h, par_w, per,
                               _round_seed(config.seed, li, rounds, 1), dim, alpha, opt_r, opt_ir,
-                              len(opts), mesh_id, *grids.args(), clear_cap,
+                              n_opt, mesh_id, *pgrids.args(), clear_cap,
                               int(config.wall_tangent)],
                       outputs=[out_pos, out_opt, out_clear])
-            opt = out_opt.numpy()
-            cpos = out_pos.numpy()
-            clear = out_clear.numpy()
+            # ---- saturated parents off; feasible candidates sorted by level (one scan) -----
+            counts = buf.get("counts", n_opt + 2, int)
+            counts.zero_()
+            wp.launch(K.parent_saturation, dim=n_par, device=device,
+                      inputs=[out_opt, per, parents, active, counts, n_opt + 1, view("sat", n),
+                              2 * g_round[0]])
+            lflags = buf.get("lflags", n_opt * n_c, int)
+            lpfx = buf.get("lpfx", n_opt * n_c, int)
+            wp.launch(K.level_flags, dim=n_c, inputs=[out_opt, n_c, n_opt], outputs=[lflags],
+                      device=device)
+            wp.utils.array_scan(lflags, lpfx, inclusive=False)
+            wp.launch(K.level_counts, dim=n_opt + 1, inputs=[lflags, lpfx, n_c, n_opt],
+                      outputs=[counts], device=device)
+            c_host = counts.numpy()  # the round's first read: a few integers
+            n_f = int(c_host[n_opt])
+            n_par -= int(c_host[n_opt + 1])
             seconds["candidates"] += time.perf_counter() - t0
             report.candidates_tried += n_c
-            feas = np.nonzero(opt >= 0)[0]
-            report.candidates_feasible += len(feas)
-            # parents without any feasible candidate are saturated for this layer
-            has = np.zeros(len(parents), dtype=bool)
-            has[feas // per] = True
-            active[parents[~has]] = False
-            if len(feas) == 0:
+            report.candidates_feasible += n_f
+            if n_f == 0:
                 continue  # no parent left: done, or the final pass (above)
-            # ---- conflicts between candidates: deterministic parallel MIS ----------------------
+            # ---- conflicts between candidates: deterministic parallel MIS ------------------
             t0 = time.perf_counter()
-            accepted = _resolve_conflicts(cpos[feas], layer_r[np.asarray(opts)][opt[feas]],
-                                          opt[feas], clear[feas], feas.astype(np.int32), extent,
-                                          _round_seed(config.seed, li, rounds, 2), device)
-            acc = feas[accepted]  # sorted by candidate id: deterministic order
+            f_pos = buf.get("f_pos", n_f, wp.vec3)
+            f_rad = buf.get("f_rad", n_f, float)
+            f_level = buf.get("f_level", n_f, int)
+            f_clear = buf.get("f_clear", n_f, float)
+            f_prio = buf.get("f_prio", n_f, int)
+            f_id = buf.get("f_id", n_f, int)
+            wp.launch(K.compact_feasible, dim=n_c, device=device,
+                      inputs=[out_opt, out_pos, out_clear, lpfx, n_c, n_opt, opt_r,
+                              _round_seed(config.seed, li, rounds, 2)],
+                      outputs=[f_pos, f_rad, f_level, f_clear, f_prio, f_id])
+            per_level = np.diff(np.r_[c_host[:n_opt], n_f])
+            cgrids.build_sorted(f_pos, f_rad, f_id, n_f, per_level)
+            mis = _mis_device(cgrids, f_level, f_clear, f_prio, f_id, n_f, buf, device)
+            aflags = buf.get("a_flags", n_c, int)
+            aflags.zero_()
+            wp.launch(K.scatter_accepted, dim=n_f, inputs=[mis, f_id], outputs=[aflags],
+                      device=device)
+            apfx = buf.get("a_pfx", n_c, int)
+            wp.utils.array_scan(aflags, apfx, inclusive=False)
+            new_pos = buf.get("new_pos", n_f, wp.vec3)
+            new_opt = buf.get("new_opt", n_f, int)
+            wp.launch(K.compact_accepted, dim=n_c, inputs=[aflags, apfx, out_pos, out_opt],
+                      outputs=[new_pos, new_opt], device=device)
+            tot = buf.get("a_total", 1, int)
+            wp.launch(K.flagged_total, dim=1, inputs=[aflags, apfx, n_c], outputs=[tot, 0],
+                      device=device)
+            k_acc = int(tot.numpy()[0])
+            npos = new_pos[:k_acc].numpy().astype(np.float32)  # the accepted ones only
+            nopt = new_opt[:k_acc].numpy()
             seconds["conflicts"] += time.perf_counter() - t0
-            new_layer = np.asarray(opts, dtype=np.int32)[opt[acc]]
-            new_pos = cpos[acc]
+            new_layer = np.asarray(opts, dtype=np.int32)[nopt]
             if dim == 2:
-                new_pos[:, 2] = 0.0
-            data.append(new_pos, layer_r[new_layer], new_layer, layer_ir[new_layer],
-                        np.full(len(acc), li))
+                npos[:, 2] = 0.0
+            data.append(npos, layer_r[new_layer], new_layer, layer_ir[new_layer],
+                        np.full(k_acc, li))
             retried = False
-            active = np.concatenate([active, np.ones(len(acc), dtype=bool)])
-            relaxer.add(new_pos, layer_r[new_layer], layer_ir[new_layer], new_layer)
-            _apply_relaxation(relaxer, data, seconds, dim)
+            active_view(data.n)[n:].fill_(1)
+            n_par += k_acc
+            relaxer.add(npos, layer_r[new_layer], layer_ir[new_layer], new_layer)
+            born(n, data.n)
+            relax_round()
             if progress is not None:
                 progress({"strategy": "batch", "layer": layers[li].name, "round": rounds,
-                          "accepted": int(len(acc)), "n_particles": data.n})
+                          "accepted": int(k_acc), "n_particles": data.n})
         report.rounds_per_layer[layers[li].name] = rounds
         total_rounds += rounds
     report.insertion_rounds = total_rounds
+    # the host mirror's positions: one read at the end
+    pos = state.positions.numpy()[: data.n].astype(np.float32)
+    if dim == 2:
+        pos[:, 2] = 0.0
+    data.pos = pos
 
 
 def _resolve_conflicts(pos: np.ndarray, rad: np.ndarray, level: np.ndarray, clear: np.ndarray,
                        ident: np.ndarray, extent: np.ndarray, seed: int, device: str,
                        max_iters: int = 256) -> np.ndarray:
     """Indices (into the given feasible candidates, ascending) of a maximal independent set of
-    non-overlapping candidates, preferring bigger radii, then smaller spare clearance to the
-    wall, then random priorities."""
+    non-overlapping candidates, preferring bigger radii (smaller ``level``), then smaller spare
+    clearance to the wall, then random priorities (host entry point of the device MIS that
+    :func:`fill` runs)."""
     import warp as wp
 
     from .kernels import fill as K
 
     n = len(pos)
+    if n == 0:
+        return np.zeros(0, dtype=np.int64)
+    level = np.asarray(level, dtype=np.int32)
     classes, cls = np.unique(level, return_inverse=True)
-    reach = np.array([rad[level == c].max() for c in classes], dtype=np.float32)
-    grids = _ClassGrids(pos, rad, cls.astype(np.int32), reach, np.arange(n),
-                        bounds_extent=extent, device=device)
-    order = grids.order
-    lv = wp.array(level[order].astype(np.int32), dtype=int, device=device)
-    cl = wp.array(np.asarray(clear, np.float32)[order], dtype=float, device=device)
-    ids = wp.array(ident[order].astype(np.int32), dtype=int, device=device)
+    order = np.argsort(cls, kind="stable")
+    reach = np.array([np.asarray(rad)[level == c].max() for c in classes], dtype=np.float32)
+    counts = np.bincount(cls, minlength=len(classes))
+    buf = _Buffers(device)
+    grids = _DeviceClassGrids(reach, extent, device, buf, "c_")
+    sp = wp.array(np.asarray(pos, np.float32)[order], dtype=wp.vec3, device=device)
+    sr = wp.array(np.asarray(rad, np.float32)[order], dtype=float, device=device)
+    ids = wp.array(np.asarray(ident, np.int32)[order], dtype=int, device=device)
+    grids.build_sorted(sp, sr, ids, n, counts)
     prio_all = wp.empty(n, dtype=int, device=device)
     wp.launch(K.random_priorities, dim=n, inputs=[seed], outputs=[prio_all], device=device)
-    # priority of candidate = random stream at its candidate id's rank: reorder by class sort
     prio = wp.array(prio_all.numpy()[order], dtype=int, device=device)
-    s_a = wp.zeros(n, dtype=int, device=device)
-    s_b = wp.zeros(n, dtype=int, device=device)
-    args = [grids.pos, grids.rad, grids.offset, grids.grid, grids.reach, grids.n_cls]
-    for it in range(max_iters):
-        wp.launch(K.resolve_conflicts_step, dim=n, device=device,
-                  inputs=[*args, lv, cl, prio, ids, s_a], outputs=[s_b])
-        s_a, s_b = s_b, s_a
-        if it % 4 == 3 and not np.any(s_a.numpy() == 0):
-            break
-    state = s_a.numpy()
-    chosen = np.sort(order[state == 1])
-    return chosen
+    lv = wp.array(level[order], dtype=int, device=device)
+    cl = wp.array(np.asarray(clear, np.float32)[order], dtype=float, device=device)
+    state = _mis_device(grids, lv, cl, prio, ids, n, buf, device, max_iters)
+    return np.sort(order[state.numpy() == 1])
 
 
 def _wall_tangent_np(boundary, origin, p, u, dist, r, need, dim):
