@@ -693,7 +693,8 @@ def markdown(info: dict, bw: dict, rows: list[dict], command: str) -> str:
     lj = [r for r in rows if r["case"] == "lj" and "E_per_particle_start" in r]
     if lj:
         lines += ["in.lj sanity (free cluster, NVE): total energy per particle and temperature, start -> end "
-                  "of the timed run:", ""]
+                  "of the timed run (semi-implicit Euler is first order: E/N moves by O(dt |v| |F|) ~ 0.05 eps "
+                  "while the lattice melts, T 1.44 -> ~0.7 as in LAMMPS's log, then stays within ~1e-3 eps):", ""]
         for r in lj:
             lines.append(f"- N = {r['N']:,} ({r['variant']}): E/N {r['E_per_particle_start']:.4f} -> "
                          f"{r['E_per_particle_end']:.4f} eps, T {r['T_start']:.3f} -> {r['T_end']:.3f}, "
