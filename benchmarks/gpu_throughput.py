@@ -6,7 +6,8 @@
     python3 benchmarks/gpu_throughput.py --cases lj --sizes 10000 100000 1000000
     warp-organs bench gpu [same options]
 
-Cases (each at N = 1e4, 1e5, 1e6, 4e6 and 1.6e7 if the device memory allows; ``--sizes``):
+Cases (each at N = 1e4, 1e5, 1e6, 4e6, and 1.6e7 for ``lj``, if the device memory allows;
+``--sizes`` sets them for every case; CPU default 1e4, 1e5):
 
 ``lj``
     LAMMPS ``in.lj`` in our model: plain 12-6 Lennard-Jones, NVE (semi-implicit Euler, no
@@ -122,6 +123,9 @@ R_SPRING = 0.5
 
 CASES = ("lj", "organ", "springs", "fill")
 DEFAULT_SIZES_CUDA = (10_000, 100_000, 1_000_000, 4_000_000, 16_000_000)
+DEFAULT_MAX_N = {"lj": 16_000_000, "organ": 4_000_000, "springs": 4_000_000}
+"""Largest default N per case (an explicit ``--sizes`` overrides): the spring network is built on
+the host (cKDTree pairs, ~9 s per 1e6 particles), 1.6e7 would cost minutes of device time."""
 DEFAULT_SIZES_CPU = (10_000, 100_000)
 
 _STATE_BYTES = 64
@@ -839,7 +843,7 @@ def main(argv=None) -> list[dict]:
 
     for case in [c for c in cases if c != "fill"]:
         vlist = variants if case in ("lj", "organ") else [("-", {})]
-        for n in sizes:
+        for n in (sizes if a.sizes else [m for m in sizes if m <= DEFAULT_MAX_N[case]]):
             for label, kw in vlist:
                 need = estimate_bytes(case, n, bool(kw.get("neighbor_list", False)))
                 if need > 0.7 * free_bytes(dev):
