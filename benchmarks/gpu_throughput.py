@@ -19,10 +19,12 @@ Cases (each at N = 1e4, 1e5, 1e6, 4e6, and 1.6e7 for ``lj``, if the device memor
     = 2.2272)`` (in units of r0). The fcc lattice constant is ``(4 / 0.8442)^(1/3) = 1.6796``
     sigma, nearest neighbours at 1.1877 sigma; 54 lattice neighbours lie within 2.5 sigma (55.3
     in the melt). Our engine has **no periodic boundary**: the system is a free spherical
-    cluster cut from the lattice (surface fraction ~4 % at 1e6, ~20 % at 1e4); the melt
-    (T ~ 0.7 after melting, near liquid-vapour coexistence at this density) keeps its density
-    for the length of a run, a few surface atoms evaporate. The measured mean neighbour count
-    (interior and whole cluster) is reported.
+    cluster cut from the lattice. 44 % of the particles lie within one cutoff of its surface at
+    1e4, 23 % at 1e5, 11 % at 1e6, 4.5 % at 1.6e7; they have fewer neighbours, so the mean over
+    all particles is ~9, 5, 2 and 1 % below the interior's 55. The melt (T ~ 0.7 after
+    melting, a liquid close to its coexistence density) keeps its density over a run; a few
+    surface atoms evaporate. Both mean neighbour counts (interior, all) are measured and
+    reported.
 ``organ``
     The organ case of ``step_throughput.py``: radii log-uniform in [R/10, R] (10:1 mix, R = 0.5
     mm), jittered cubic lattice of spacing 2.2 R inside an icosphere wall
