@@ -96,8 +96,11 @@ def import_lammps():
             if p.exists():
                 ctypes.CDLL(str(p), mode=ctypes.RTLD_GLOBAL)
                 break
-    from lammps import lammps
-
+    try:
+        from lammps import lammps
+    except ImportError as e:
+        raise SystemExit(f"cpu_vs_lammps needs the LAMMPS Python module ({e}); install it into this "
+                         "environment with `pip install lammps mpich` (not a project dependency)") from e
     return lammps
 
 
