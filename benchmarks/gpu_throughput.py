@@ -130,6 +130,10 @@ DEFAULT_MAX_N = {"lj": 16_000_000, "organ": 4_000_000, "springs": 4_000_000}
 the host (cKDTree pairs, ~9 s per 1e6 particles), 1.6e7 would cost minutes of device time."""
 DEFAULT_SIZES_CPU = (10_000, 100_000)
 
+KERNEL_STEPS = 0
+"""When > 0 (``--kernels``), every step case also records a per-kernel GPU time breakdown of
+this many plain steps (:func:`kernel_breakdown`) in its row (``kernels``)."""
+
 _STATE_BYTES = 64
 """Device bytes per particle slot of a ParticleState (positions, velocities, forces 12 B each;
 radii, masses, inv_masses, repulsion, layer, flags, clearance 4 B each)."""
@@ -433,6 +437,34 @@ def time_loop(solver, state, dt: float, seconds: float, max_chunk: int = 200) ->
             "cpu_s": cpu}
 
 
+def kernel_breakdown(solver, state, dt: float, steps: int = 20) -> list[dict]:
+    """Per-activity GPU time of plain (uncaptured) steps, from Warp's CUDA activity timing.
+
+    ``wp.timing_begin`` records every kernel (Warp's and built-in ones such as the hash-grid
+    sort), memcpy and memset; ``steps`` plain ``Solver.step`` calls are timed after one warm-up
+    step. Returns ``[{"activity", "us_per_step", "launches_per_step"}]``, largest first; [] on
+    CPU (Warp's activity timing is CUDA only). Uncaptured steps pay launch latency between
+    kernels, which this GPU time does not include.
+    """
+    import warp as wp
+
+    if not wp.get_device(state.device).is_cuda:
+        return []
+    solver.step(state, state, dt)
+    wp.synchronize_device(state.device)
+    wp.timing_begin(cuda_filter=wp.TIMING_KERNEL | wp.TIMING_KERNEL_BUILTIN | wp.TIMING_MEMCPY | wp.TIMING_MEMSET)
+    for _ in range(steps):
+        solver.step(state, state, dt)
+    res = wp.timing_end()
+    agg: dict = {}
+    for r in res:
+        t, c = agg.get(r.name, (0.0, 0))
+        agg[r.name] = (t + float(r.elapsed), c + 1)
+    out = [{"activity": k, "us_per_step": 1e3 * t / steps, "launches_per_step": c / steps}
+           for k, (t, c) in agg.items()]
+    return sorted(out, key=lambda d: -d["us_per_step"])
+
+
 def grid_cells(solver, state) -> int:
     """Cells of the solver's hash grid (from ``grid_for(state).dims`` when available)."""
     try:
@@ -477,6 +509,14 @@ def solver_variants(choice: str = "auto", extra: dict | None = None) -> list[tup
         return [(f"neighbor_list={choice == 'on'}", {**extra, "neighbor_list": choice == "on"})]
     return [("hash grid" + ("" if not extra else " " + ",".join(f"{k}={v}" for k, v in extra.items())),
              extra)]
+
+
+def _breakdown(row: dict, solver, state, dt: float) -> None:
+    if KERNEL_STEPS > 0:
+        try:
+            row["kernels"] = kernel_breakdown(solver, state, dt, KERNEL_STEPS)
+        except Exception as e:  # noqa: BLE001 - a profiling failure must not lose the timing
+            row["kernels_error"] = f"{type(e).__name__}: {e}"
 
 
 def _finish(row: dict, n: int, timing: dict, nbytes: float, bw: float) -> dict:
@@ -559,6 +599,7 @@ def bench_lj(device: str, n: int, seconds: float, bw: float, variant=("hash grid
     if energies:
         row["E_per_particle_end"], row["T_end"] = lj_energies(solver, st)
     row["steps_total"] = solver.steps_taken
+    _breakdown(row, solver, st, dt)
     row["cluster_radius_mm"] = _pair_stats(row, solver, st, LJ_CUTOFF, seed)
     return _finish(row, n, timing, _pair_bytes(row, solver, st), bw)
 
@@ -590,6 +631,7 @@ def bench_organ(device: str, n: int, seconds: float, bw: float, variant=("hash g
            "pair_damping": gamma, "boundary": f"icosphere(4) r={rb:.2f} mm", "restitution": 0.5, "dt_s": dt,
            "integrator": "semi_implicit", "setup_s": setup_s}
     timing = time_loop(solver, st, dt, seconds)
+    _breakdown(row, solver, st, dt)
     _pair_stats(row, solver, st, 2.5, seed)
     return _finish(row, n, timing, _pair_bytes(row, solver, st), bw)
 
@@ -622,6 +664,7 @@ def bench_springs(device: str, n: int, seconds: float, bw: float, seed: int = 0)
            "density_g_mm3": mat.density, "springs": springs.count, "springs_per_particle": k, "dt_s": dt,
            "boundary": "none", "integrator": "semi_implicit", "setup_s": setup_s}
     timing = time_loop(solver, st, dt, seconds)
+    _breakdown(row, solver, st, dt)
     row["neighbours_interior"] = math.nan
     row["neighbours_all"] = k
     return _finish(row, n, timing, bytes_spring_step(n, k), bw)
@@ -706,6 +749,19 @@ def markdown(info: dict, bw: dict, rows: list[dict], command: str) -> str:
                          f"{r['E_per_particle_end']:.4f} eps, T {r['T_start']:.3f} -> {r['T_end']:.3f}, "
                          f"{r['steps_total']} steps")
         lines.append("")
+    prof = [r for r in rows if r.get("kernels")]
+    if prof:
+        lines += ["GPU time per step by activity (plain uncaptured steps, Warp CUDA activity timing; the "
+                  "top 6 of each case):", "",
+                  "| case | variant | N | activity | us/step | launches/step |", "|---|---|---:|---|---:|---:|"]
+        for r in prof:
+            for k in r["kernels"][:6]:
+                lines.append(f"| {r['case']} | {r['variant']} | {r['N']:,} | {k['activity']} | "
+                             f"{k['us_per_step']:.2f} | {k['launches_per_step']:.2g} |")
+        lines.append("")
+    for r in rows:
+        if r.get("kernels_error"):
+            lines.append(f"- kernel breakdown failed for {r['case']} N = {r['N']:,}: {r['kernels_error']}")
     fills = [r for r in rows if r["case"] == "fill"]
     if fills:
         lines += ["| fill | radius_min mm | layers | particles | fill s | particles/s | relaxation steps | "
@@ -741,7 +797,8 @@ def write_out(path: str, info: dict, bw: dict, rows: list[dict]) -> None:
         _atomic_write(path, json.dumps(doc, indent=1) + "\n")
         return
     keys: list[str] = []
-    full = [{**{f"machine_{k}": v for k, v in info.items()}, **bw, **r} for r in rows]
+    full = [{**{f"machine_{k}": v for k, v in info.items()}, **bw,
+             **{k: (json.dumps(v) if isinstance(v, (list, dict)) else v) for k, v in r.items()}} for r in rows]
     for r in full:
         for k in r:
             if k not in keys:
@@ -801,12 +858,16 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--cpu-budget", type=float, default=120.0,
                    help="CPU: skip a case whose estimated run exceeds this [s]")
     p.add_argument("--no-energy", action="store_true", help="skip the in.lj energy/temperature check")
+    p.add_argument("--kernels", type=int, nargs="?", const=20, default=0, metavar="STEPS",
+                   help="CUDA: also record a per-kernel GPU time breakdown of STEPS plain steps (default 20)")
     p.add_argument("--markdown", help="also write the markdown report to this file")
     p.add_argument("--out", help="write every row with its parameters (.json or .csv)")
     a = p.parse_args(argv)
 
     import warp as wp
 
+    global KERNEL_STEPS
+    KERNEL_STEPS = int(a.kernels)
     wp.config.quiet = True
     wp.init()
     dev = a.device or ("cuda" if wp.get_cuda_device_count() > 0 else "cpu")
