@@ -3,7 +3,7 @@
     python3 benchmarks/gpu_throughput.py                        # CUDA if present, else CPU (small sizes)
     python3 benchmarks/gpu_throughput.py --device cuda --markdown gpu.md --out gpu.json
     python3 benchmarks/gpu_throughput.py --device cpu --quick   # tiny CPU version (~1 min)
-    python3 benchmarks/gpu_throughput.py --cases lj --sizes 10000 100000 1000000
+    python3 benchmarks/gpu_throughput.py --cases lj --sizes 1e5 1e6 --kernels   # before/after a change
     warp-organs bench gpu [same options]
 
 Cases (each at N = 1e4, 1e5, 1e6, 4e6, and 1.6e7 for ``lj``, if the device memory allows;
