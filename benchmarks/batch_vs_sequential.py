@@ -24,7 +24,7 @@ def main(argv=None) -> int:
     from accuracy_cost import machine_of, scenes
 
     from warp_organs._util import default_device
-    from warp_organs.fill import FillConfig, fill
+    from warp_organs.fill import FillConfig, fill, fill_metrics
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default=None)
@@ -43,16 +43,22 @@ def main(argv=None) -> int:
                            interior_samples=500), device=device)
     rows = {}
     for strat in strategies:
+        cfg = FillConfig(radius_max=rmax, radius_min=args.radius, strategy=strat)
+        # the fill is timed with the smallest metric sample; its metrics are then computed
+        # exactly as fill() does (same function, samples, seed and reach), outside the timers
         c0 = time.process_time()
-        r = fill(b, FillConfig(radius_max=rmax, radius_min=args.radius, strategy=strat), device=device).report
+        body = fill(b, cfg.replace(metric_samples=16), device=device)
         cpu = time.process_time() - c0
+        r = body.report
+        m = fill_metrics(b, body.positions, body.radii, samples=cfg.metric_samples, seed=cfg.seed,
+                         reach=cfg.resolved_layers()[-1].radius)
         wall = r.seconds["total"] - r.seconds["metrics"]
-        cpu_fill = cpu - r.seconds["metrics"]  # metrics are host NumPy: CPU ~ wall
-        rows[strat] = (r.n_particles, r.boundary_error_p95_mm, wall, cpu_fill)
+        rows[strat] = (r.n_particles, m["boundary_error_p95_mm"], wall, cpu)
         phases = ", ".join(f"{k} {v:.2f}" for k, v in r.seconds.items() if k not in ("total", "metrics"))
-        print(f"{strat:<10}: {r.n_particles} particles, p95 {r.boundary_error_p95_mm:.2f} mm, "
-              f"fill {wall:.2f} s wall / {cpu_fill:.2f} s CPU ({phases}; {r.insertion_rounds} rounds, "
-              f"{r.relaxation_steps} relaxation steps)", flush=True)
+        print(f"{strat:<10}: {r.n_particles} particles, p95 {m['boundary_error_p95_mm']:.2f} mm, "
+              f"escaped {m['escaped']}, max overlap {m['max_overlap']:.4f}; fill {wall:.2f} s wall / "
+              f"{cpu:.2f} s CPU ({phases}; {r.insertion_rounds} rounds, {r.relaxation_steps} "
+              "relaxation steps)", flush=True)
     if "batch" in rows and "sequential" in rows:
         nb, pb, tb, cb = rows["batch"]
         ns, ps, ts, cs = rows["sequential"]

@@ -436,21 +436,30 @@ def reactivate_changed(
     sat_round: wp.array(dtype=int),
     changed: wp.array(dtype=int),
     extra: float,
+    wall_h: wp.array(dtype=float),
+    alpha: float,
+    rc: float,
+    need: float,
     active: wp.array(dtype=int),
     counter: wp.array(dtype=int),
 ):
     """Final pass: a saturated particle ``i`` becomes a parent again when itself or a particle
     ``j`` that can block one of its candidates (``|x_i - x_j| < R_i + extra + R_j``, ``extra``
     = a candidate diameter) moved after ``i`` was found saturated. Births only add
-    constraints, so only motion can open room. ``counter[0]`` counts the parents."""
+    constraints, so only motion can open room. A particle whose wall distance ``wall_h[i]``
+    is below ``2 alpha (R_i + rc) + need`` (it has wall-tangent candidates of radius ``rc``
+    needing ``need`` from the wall: the wall is where the precision is made) is a parent again
+    in any case (``need < 0``: never). ``counter[0]`` counts the parents."""
     s = wp.tid()
     i = cls_id[s]
     since = sat_round[i]
+    c = cls_pos[s]
+    r = cls_rad[s]
     hit = int(0)
     if changed[i] > since:
         hit = 1
-    c = cls_pos[s]
-    r = cls_rad[s]
+    if need >= 0.0 and wall_h[i] < 2.0 * alpha * (r + rc) + need:
+        hit = 1
     l = int(0)
     while l < n_cls and hit == 0:
         off = cls_offset[l]
@@ -584,3 +593,10 @@ def max_overlap_sorted(
                 worst = wp.max(worst, ov)
     if worst > 0.0:
         wp.atomic_max(out, 0, worst)
+
+
+@wp.kernel
+def iota(out: wp.array(dtype=int)):
+    """``out[i] = i``."""
+    i = wp.tid()
+    out[i] = i

@@ -389,22 +389,28 @@ def test_final_pass_reactivates_exactly_the_neighbours_of_motion(device):
     sat = rng.integers(0, 10, n)
     changed = np.where(rng.random(n) < 0.03, rng.integers(0, 12, n), -1)
     extra = 2.0
-    active = wp.zeros(n, dtype=int, device=device)
-    counter = wp.zeros(1, dtype=int, device=device)
-    wp.launch(K.reactivate_changed, dim=n, device=device,
-              inputs=[*g.args(), wp.array(sat.astype(np.int32), dtype=int, device=device),
-                      wp.array(changed.astype(np.int32), dtype=int, device=device), extra,
-                      active, counter])
+    wall_h = rng.uniform(0.0, 60.0, n)
+    alpha, rc, need = 0.9, 1.0, 1.5
     tree = cKDTree(pos)
-    want = np.zeros(n, bool)
+    moved = np.zeros(n, bool)
     for i in range(n):
         for j in tree.query_ball_point(pos[i], rad[i] + extra + reach.max()):
             if changed[j] > sat[i] and (j == i or np.linalg.norm(pos[i] - pos[j])
                                         < rad[i] + extra + rad[j]):
-                want[i] = True
-    assert 0 < want.sum() < n
-    np.testing.assert_array_equal(active.numpy().astype(bool), want)
-    assert int(counter.numpy()[0]) == want.sum()
+                moved[i] = True
+    near_wall = wall_h < 2.0 * alpha * (rad + rc) + need
+    for use_wall, want in ((False, moved), (True, moved | near_wall)):
+        active = wp.zeros(n, dtype=int, device=device)
+        counter = wp.zeros(1, dtype=int, device=device)
+        wp.launch(K.reactivate_changed, dim=n, device=device,
+                  inputs=[*g.args(), wp.array(sat.astype(np.int32), dtype=int, device=device),
+                          wp.array(changed.astype(np.int32), dtype=int, device=device), extra,
+                          wp.array(wall_h.astype(np.float32), dtype=float, device=device),
+                          alpha, rc, need if use_wall else -1.0, active, counter])
+        assert 0 < want.sum() < n
+        np.testing.assert_array_equal(active.numpy().astype(bool), want)
+        assert int(counter.numpy()[0]) == want.sum()
+    assert (moved | near_wall).sum() > moved.sum()
 
 
 # ---------------------------------------------------------------- command line

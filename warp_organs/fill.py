@@ -164,10 +164,14 @@ class FillConfig:
         ``Rc + ir_c`` from it (rule 3 with equality). Particles then line the boundary densely,
         which is what sets the precision. False = all directions uniformly random.
     final_passes : int
-        Batch: when the last layer (skin) runs out of parents, every particle becomes a parent
-        again (relaxation may have opened gaps at the wall next to saturated parents), up to
-        this many times, stopping early when a whole pass accepts nothing (0 = off). Improves
-        the precision at the same radius.
+        Batch: when the last layer (skin) runs out of parents, particles become parents again,
+        up to this many times, stopping early when a whole pass accepts nothing (0 = off):
+        every particle within wall-tangent reach of the wall (wall distance
+        ``< 2 alpha (R_max + Rc) + Rc + ir_c``; fresh random directions there, where the
+        precision is made) and every particle next to which another moved by more than
+        ``0.01 radius_min`` since it was found saturated (relaxation may have opened a gap;
+        elsewhere nothing changed, so nothing is retried). Improves the precision at the same
+        radius.
     adaptive_radius_max : float, optional
         Largest radius an adaptive candidate tries [mm] (default: the first layer's radius).
     lj_epsilon, lj_n, lj_m, lj_repulsive_only, lj_cutoff :
@@ -400,8 +404,8 @@ class FillReport:
       same per layer; ``relaxation_steps`` the solver steps of all relaxations.
     - ``candidates_tried`` / ``candidates_feasible``: candidate positions generated / passing
       rules 2 and 3 against the existing particles (before conflicts between candidates).
-    - ``final_pass_rounds``: batch: times the skin layer re-activated every particle as a parent
-      (:attr:`FillConfig.final_pass`).
+    - ``final_pass_rounds``: batch: times the skin layer re-activated particles as parents
+      (:attr:`FillConfig.final_passes`).
     - ``unfilled_fraction``: fraction of the uniform interior samples (the ``coverage``
       samples) that are *unfilled*: farther than ``reach`` from every particle sphere,
       ``max(0, min_i |s - c_i| - R_i) > reach``, with ``reach = radius_min`` of the fill (the
@@ -631,7 +635,8 @@ def _max_overlap(centres: np.ndarray, radii: np.ndarray) -> float:
 
 
 def fill_metrics(boundary, positions, radii, *, samples: int = 20000, seed: int = 0,
-                 reach: float | None = None, max_unfilled_points: int = 2000) -> dict:
+                 reach: float | None = None, max_unfilled_points: int = 2000,
+                 max_overlap: float | None = None) -> dict:
     """Geometric quality of a particle set inside a boundary (definitions in :class:`FillReport`).
 
     Parameters
@@ -651,6 +656,9 @@ def fill_metrics(boundary, positions, radii, *, samples: int = 20000, seed: int 
         unfilled (:func:`fill` passes ``radius_min``); default the smallest radius.
     max_unfilled_points : int
         Cap on the returned ``unfilled_points``.
+    max_overlap : float, optional
+        The ``max_overlap`` value when already known (:func:`fill` measures it on the device,
+        float32); default: computed here (KD-tree, float64).
 
     Returns
     -------
@@ -694,7 +702,8 @@ def fill_metrics(boundary, positions, radii, *, samples: int = 20000, seed: int 
     sd = np.asarray(boundary.signed_distance(positions), dtype=float)
     out["escaped"] = int(np.sum(sd > 0.0))
     out["protruding"] = int(np.sum(sd + radii > 0.05 * radii))
-    out["max_overlap"] = _max_overlap(positions, radii)
+    out["max_overlap"] = (_max_overlap(positions, radii) if max_overlap is None
+                          else float(max_overlap))
     return out
 
 
@@ -901,13 +910,9 @@ class _Relaxer:
         if self.state is None:
             return
         origin = np.asarray(self.boundary.origin, dtype=float)
-        layer = np.asarray(layer)
-        # contiguous runs of one layer, so the state keeps the fill's particle order
-        cuts = np.r_[0, np.nonzero(np.diff(layer))[0] + 1, len(layer)]
-        for a, b in zip(cuts[:-1], cuts[1:]):
-            if b > a:
-                self.state.add(pos_local[a:b].astype(np.float64) + origin, radii[a:b],
-                               repulsion=ir[a:b], layer=int(layer[a]))
+        # one call with per-particle layers: the state keeps the fill's particle order
+        self.state.add(np.asarray(pos_local, dtype=np.float64) + origin, radii, repulsion=ir,
+                       layer=np.asarray(layer, dtype=np.int64))
 
     def relax(self) -> np.ndarray | None:
         """Relax to equilibrium; return the new local float32 positions (None = unchanged).
@@ -1149,7 +1154,8 @@ def fill(boundary, config: FillConfig | None = None, device=None,
     radii = data.rad.astype(np.float64)
     t0 = time.perf_counter()
     metrics = fill_metrics(boundary, positions, radii, samples=config.metric_samples,
-                           seed=config.seed, reach=layers[-1].radius)
+                           seed=config.seed, reach=layers[-1].radius,
+                           max_overlap=_device_max_overlap(data, layers, boundary, device))
     seconds["metrics"] = time.perf_counter() - t0
     for k, v in metrics.items():
         setattr(report, k, v)
@@ -1171,6 +1177,22 @@ def fill(boundary, config: FillConfig | None = None, device=None,
                         layer_names=tuple(lay.name for lay in layers),
                         repulsion=data.ir.astype(np.float64), masses=masses, report=report,
                         dim=dim)
+
+
+def _device_max_overlap(data: "_FillData", layers, boundary, device: str) -> float:
+    """``max_overlap`` of the fill's particles on the device (class hash grids, one read):
+    what ``_max_overlap`` computes on the host, without a KD-tree over a million centres."""
+    import warp as wp
+
+    if data.n < 2:
+        return 0.0
+    layer_r = np.array([lay.radius for lay in layers], dtype=np.float32)
+    g = _DeviceClassGrids(layer_r, _bounds_extent(boundary), device, _Buffers(device), "m_")
+    g.build(wp.array(data.pos, dtype=wp.vec3, device=device),
+            wp.array(data.rad, dtype=float, device=device),
+            wp.array(data.layer, dtype=int, device=device), data.n,
+            np.bincount(data.layer, minlength=len(layers)))
+    return g.max_overlap()
 
 
 def _unreached_pocket(boundary, config: FillConfig, layers, first: int, data: "_FillData",
@@ -1395,15 +1417,27 @@ def _fill_batch(boundary, config, layers, first, data, relaxer, report, seconds,
                     if len(opts) > 1:  # the skin pass inserts skin only (no adaptive growth)
                         opts, opt_r_np, opt_ir_np, opt_r, opt_ir, cgrids = set_options(
                             [li], grown_clearance=False)
-                    # parents again: the particles next to which something moved since they
-                    # were found saturated (only motion opens room; an unchanged neighbourhood
-                    # was already tried)
+                    # parents again: the particles that have wall-tangent candidates (wall
+                    # distance < 2 d + R + ir: the wall is where the precision is made; fresh
+                    # random directions), and any particle next to which something moved since
+                    # it was found saturated (only motion opens room in the interior)
                     t0 = time.perf_counter()
                     counter = buf.get("react", 1, int)
                     counter.zero_()
+                    all_ids = buf.get("all_ids", n, int)
+                    wp.launch(K.iota, dim=n, outputs=[all_ids], device=device)
+                    rc = float(opt_r_np[0])
+                    need = float(opt_r_np[0] + opt_ir_np[0]) if config.wall_tangent else -1.0
+                    wall_h = buf.get("wall_h", n, float)
+                    wall_w = buf.get("wall_w", n, wp.vec3)
+                    wp.launch(K.parent_wall, dim=n, device=device,
+                              inputs=[mesh_id, all_ids, state.positions,
+                                      2.0 * alpha * (float(data.rad.max()) + rc) + abs(need)],
+                              outputs=[wall_h, wall_w])
                     wp.launch(K.reactivate_changed, dim=n, device=device,
                               inputs=[*pgrids.args(), view("sat", n), view("changed", n),
-                                      2.0 * float(opt_r_np.max()), active_view(n), counter])
+                                      2.0 * rc, wall_h, alpha, rc, need, active_view(n),
+                                      counter])
                     n_par = int(counter.numpy()[0])
                     seconds["candidates"] += time.perf_counter() - t0
                     continue
