@@ -406,6 +406,11 @@ class Target:
     def file_bytes(self, data: bytes, mutate: bool) -> bytes | None:
         """The file content for input ``data``: the bytes themselves (``mutate=False``, libFuzzer
         mutates), a mutated seed (``mutate=True``), or a structurally mutated document."""
+        with warnings.catch_warnings():  # pydicom warns about the odd values the mutators set
+            warnings.simplefilter("ignore")
+            return self._file_bytes(data, mutate)
+
+    def _file_bytes(self, data: bytes, mutate: bool) -> bytes | None:
         c = Choices(data)
         if self.name in ("json", "npz", "rtstruct", "scene"):
             if not mutate:
@@ -431,9 +436,7 @@ class Target:
             ds = mutate_dataset(copy.deepcopy(self.dataset), c)
             buf = io.BytesIO()
             try:
-                with warnings.catch_warnings():
-                    warnings.simplefilter("ignore")
-                    ds.save_as(buf, enforce_file_format=False)
+                ds.save_as(buf, enforce_file_format=False)
             except Exception:
                 return None
             return buf.getvalue()

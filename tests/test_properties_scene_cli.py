@@ -453,9 +453,29 @@ def argv_lists(draw, d: Path):
             argv += ["--spacing", draw(num)]
         if draw(st.booleans()):
             argv += ["--device", draw(st.sampled_from(DEVICES))]
-    if draw(st.integers(0, 5)) == 0:  # an unknown flag or a stray value somewhere
-        argv.insert(draw(st.integers(1, len(argv))), draw(unknown))
+    if draw(st.integers(0, 5)) == 0:  # an unknown flag or a stray value (at the end for run: "run -o SCENE"
+        # would run the default scene)
+        argv.insert(len(argv) if cmd == "run" else draw(st.integers(1, len(argv))), draw(unknown))
     return argv
+
+
+class LongWorkStarted(Exception):
+    """A drawn command line reached a simulation, a fill or a sweep: the generator is wrong."""
+
+
+def _no_long_work(monkeypatch):
+    """Make Scene.run, fill and sweep raise at once (exit 1 with a traceback: the test fails in
+    milliseconds instead of simulating for minutes)."""
+    import importlib
+
+    def refuse(*a, **k):
+        raise LongWorkStarted("this command line started a simulation / fill / sweep")
+
+    # the modules (the package re-exports functions of the same names: warp_organs.fill is the function)
+    scene_mod, fill_mod, sweep_mod = (importlib.import_module(f"warp_organs.{m}") for m in ("scene", "fill", "sweep"))
+    monkeypatch.setattr(scene_mod.Scene, "run", refuse)
+    monkeypatch.setattr(fill_mod, "fill", refuse)
+    monkeypatch.setattr(sweep_mod, "sweep", refuse)
 
 
 def _main(argv):
@@ -482,6 +502,7 @@ def _check_cli(argv):
 @given(data=st.data())
 def test_random_command_lines_exit_0_or_2_with_a_message(files, data, monkeypatch):
     monkeypatch.chdir(files)
+    _no_long_work(monkeypatch)
     argv = data.draw(argv_lists(files), label="argv")
     _check_cli(argv)
 
@@ -496,6 +517,8 @@ def test_cli_typed_errors_on_odd_arguments(files, monkeypatch):
          "xyz"),
         (["fill", _p(files, "tiny.json"), "-o", "f.npz", "--device", "tpu"], "tpu"),
         (["run", _p(files, "bogus.toml"), "--set", "objects.\u00b2.name=x"], "objects"),
+        (["reconstruct", _p(files, "tiny.json"), "-o", "x.stl", "--label", "0"], "NIfTI label volume"),
+        (["reconstruct", _p(files, "rtstruct.dcm"), "-o", "x.stl", "--label", "1"], "leave it out"),
     ]
     for argv, match in cases:
         code, out, err = _check_cli(argv)

@@ -363,6 +363,21 @@ def _where(k: int, z: float, label: str | None = None) -> str:
     return f"{w}, {label}" if label else w
 
 
+def _short(v, limit: int = 80) -> str:
+    """A value as a message shows it: 0-d arrays as their item, other arrays by shape and dtype,
+    anything else as a repr cut to ``limit`` characters (a file may hold megabytes where one
+    number was expected)."""
+    if isinstance(v, np.ndarray):
+        if v.ndim == 0:
+            v = v.item()
+        else:
+            return f"an array of shape {v.shape} dtype {v.dtype}"
+    if isinstance(v, np.generic):
+        v = v.item()
+    r = repr(v)
+    return r if len(r) <= limit else r[:limit - 4] + " ..."
+
+
 def _frozen(a: np.ndarray) -> np.ndarray:
     a = np.ascontiguousarray(a, dtype=np.float64)
     a.setflags(write=False)
@@ -455,7 +470,7 @@ def _build_stack(planes: list[_Plane], *, source, validate, min_slices, z_tol, m
         z = _as_float(pl.z)
         if z is None or not math.isfinite(z):
             # no z order exists yet: slice_index is the entry's input position here
-            raise ContourError(f"{pre}{pl.label} has z = {pl.z!r}, which is not a finite number; give "
+            raise ContourError(f"{pre}{pl.label} has z = {_short(pl.z)}, which is not a finite number; give "
                                f"every slice its plane height in mm", slice_index=pl.index,
                                z=z if z is not None else None)
         zraw.append(z)
@@ -837,8 +852,15 @@ def _no_roi(path: Path, roi, kind: str) -> None:
 
 
 def _read_dcm(path, roi=None, **options):
+    import inspect
+
     from .rtstruct import read_rtstruct
 
+    allowed = [k for k, p in inspect.signature(read_rtstruct).parameters.items() if p.kind == p.KEYWORD_ONLY]
+    unknown = set(options) - set(allowed)
+    if unknown:
+        raise ContourError(f"{path}: unexpected option(s) {', '.join(sorted(unknown))} for a DICOM RTSTRUCT; "
+                           f"accepted: roi, {', '.join(allowed)}" + _option_hint(unknown))
     return read_rtstruct(path, roi=roi, **options)
 
 
@@ -876,14 +898,14 @@ def contours_from_json_dict(doc, *, source: str | None = None, **options) -> Con
         raise ContourError(f"{pre}missing key(s) {', '.join(missing)}; a contour file looks like "
                            f'{{"format": "{CONTOUR_FORMAT}", "version": 1, "units": "mm", "slices": [...]}}')
     if doc["format"] != CONTOUR_FORMAT:
-        raise ContourError(f"{pre}format is {doc['format']!r}, expected {CONTOUR_FORMAT!r}")
+        raise ContourError(f"{pre}format is {_short(doc['format'])}, expected {CONTOUR_FORMAT!r}")
     v = doc["version"]
     if type(v) is not int or v != CONTOUR_FORMAT_VERSION:
-        raise ContourError(f"{pre}version {v!r} is not supported (this warp-organs reads version "
+        raise ContourError(f"{pre}version {_short(v)} is not supported (this warp-organs reads version "
                            f"{CONTOUR_FORMAT_VERSION}); upgrade warp-organs or rewrite the file")
     units = doc["units"]
     if not isinstance(units, str) or units not in _UNITS:
-        raise ContourError(f"{pre}units {units!r} not supported; use one of {', '.join(_UNITS)}")
+        raise ContourError(f"{pre}units {_short(units)} not supported; use one of {', '.join(_UNITS)}")
     scale = _UNITS[units]
     sl = doc["slices"]
     if not isinstance(sl, list):
@@ -914,15 +936,24 @@ def contours_from_json_dict(doc, *, source: str | None = None, **options) -> Con
                     pass  # reported by the validation below
             polys.append(c)
         planes.append(_Plane(z, polys, [f"{lab}.contours[{j}]" for j in range(len(polys))], lab, i))
-    return _build_stack(planes, source=source, validate=True, **_validation_options(options))
+    return _build_stack(planes, source=source, validate=True, **_validation_options(options, source, "JSON"))
 
 
-def _validation_options(options: dict) -> dict:
+def _validation_options(options: dict, source: str | None = None, kind: str = "warp-organs") -> dict:
     allowed = {"min_slices": 2, "z_tol": Z_TOL, "min_width": MIN_WIDTH, "allow_touching": False}
     unknown = set(options) - set(allowed)
     if unknown:
-        raise TypeError(f"unexpected option(s) {', '.join(sorted(unknown))}; accepted: {', '.join(allowed)}")
+        raise ContourError(f"{_prefix(source)}unexpected option(s) {', '.join(sorted(unknown))} for a {kind} contour "
+                           f"file; accepted: {', '.join(allowed)}" + _option_hint(unknown))
     return {**allowed, **options}
+
+
+def _option_hint(unknown) -> str:
+    """The remedy for reader options that belong to another format (e.g. ``--label`` on a JSON file)."""
+    if "label" in unknown:
+        return ("; label= (--label) picks a label of a NIfTI label volume (.nii / .nii.gz): leave it out for "
+                "this file")
+    return ""
 
 
 def read_contours_npz(path: str | os.PathLike, roi=None, **options) -> ContourStack:
@@ -946,15 +977,15 @@ def read_contours_npz(path: str | os.PathLike, roi=None, **options) -> ContourSt
                            f"contour_offsets, contour_slice (see ContourStack.write_npz)")
     fmt = data["format"]
     if fmt.shape != () or fmt.dtype.kind not in "US" or str(fmt[()]) != CONTOUR_FORMAT:
-        raise ContourError(f"{pre}format is {fmt!r}, expected {CONTOUR_FORMAT!r}")
+        raise ContourError(f"{pre}format is {_short(fmt)}, expected {CONTOUR_FORMAT!r}")
     ver = data["version"]
     if ver.shape != () or ver.dtype.kind not in "iu" or int(ver) != CONTOUR_FORMAT_VERSION:
-        raise ContourError(f"{pre}version {ver!r} is not supported (expected {CONTOUR_FORMAT_VERSION})")
+        raise ContourError(f"{pre}version {_short(ver)} is not supported (expected {CONTOUR_FORMAT_VERSION})")
     scale = 1.0
     if "units" in data:
         u = data["units"]
         if u.shape != () or u.dtype.kind not in "US" or str(u[()]) not in _UNITS:
-            raise ContourError(f"{pre}units {u!r} not supported; use one of {', '.join(_UNITS)}")
+            raise ContourError(f"{pre}units {_short(u)} not supported; use one of {', '.join(_UNITS)}")
         scale = _UNITS[str(u[()])]
     z, pts, off, csl = data["z"], data["points"], data["contour_offsets"], data["contour_slice"]
     if z.ndim != 1 or z.dtype.kind not in "fiu":
@@ -962,7 +993,8 @@ def read_contours_npz(path: str | os.PathLike, roi=None, **options) -> ContourSt
     if pts.ndim != 2 or pts.shape[1] != 2 or pts.dtype.kind not in "fiu":
         raise ContourError(f"{pre}points must be a (P, 2) float array, got shape {pts.shape} dtype {pts.dtype}")
     if off.ndim != 1 or off.dtype.kind not in "iu" or len(off) < 1:
-        raise ContourError(f"{pre}contour_offsets must be a 1-D integer array of length C + 1")
+        raise ContourError(f"{pre}contour_offsets must be a 1-D integer array of length C + 1 (C contours), got "
+                           f"{_short(off)}")
     n_c = len(off) - 1
     if csl.ndim != 1 or csl.dtype.kind not in "iu" or len(csl) != n_c:
         raise ContourError(f"{pre}contour_slice must be a 1-D integer array of length C = {n_c} "
@@ -982,7 +1014,7 @@ def read_contours_npz(path: str | os.PathLike, roi=None, **options) -> ContourSt
         by_slice[int(s)].append(c)
     planes = [_Plane(z[i], [pts[off[c]:off[c + 1]] for c in cs], [f"contour {c}" for c in cs], f"z[{i}]", i)
               for i, cs in enumerate(by_slice)]
-    return _build_stack(planes, source=str(path), validate=True, **_validation_options(options))
+    return _build_stack(planes, source=str(path), validate=True, **_validation_options(options, str(path), "NPZ"))
 
 
 register_contour_reader(".json", read_contours_json, "warp-organs JSON contours")

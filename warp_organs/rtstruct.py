@@ -270,7 +270,8 @@ def _read_roi(path: Path, num: int, name: str, items, *, z_tol, plane_tol, min_s
         where = f"slice {k} (z = {kz:.10g} mm), " if k is not None else ""
         if not np.isfinite(z).all():
             j = int(np.argmax(~np.isfinite(z)))
-            raise ContourError(f"{source}: {where}{what}: point {j} has z = {z[j]!r}; fix the structure set",
+            raise ContourError(f"{source}: {where}{what}: point {j} has z = {float(z[j])!r}, not a finite number; "
+                               f"fix the structure set",
                                slice_index=int(k) if k is not None else None, z=kz)
         spread = float(z.max() - z.min())
         if spread > plane_tol:
