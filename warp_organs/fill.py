@@ -1402,9 +1402,9 @@ def _fill_batch(boundary, config, layers, first, data, relaxer, report, seconds,
         active_view(n).fill_(1)  # every particle is a parent again for a new layer
         n_par = n
         rounds = 0
-        # final skin pass: relaxation moves saturated parents and can open gaps at the wall
-        # next to them; when the last layer runs out of parents, every particle becomes a
-        # parent again (at most final_passes times; stop when a whole pass accepts nothing)
+        # final skin passes: when the last layer runs out of parents, the particles near the
+        # wall and those next to motion become parents again (FillConfig.final_passes; at most
+        # final_passes times, stopping when a whole pass accepts nothing)
         passes = config.final_passes if li == n_layers - 1 else 0
         retried = False
         while rounds < config.rounds_max:
