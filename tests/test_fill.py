@@ -353,6 +353,9 @@ def test_feasible_candidates_obey_rules_2_and_3(device):
               device=device)
     np.testing.assert_allclose(h.numpy(), np.minimum(_wall_distance(b, pos + b.origin), 30.0),
                                atol=1e-4)
+    # the seeding's depth (unsigned query) is -signed_distance for interior points
+    inner = b.sample_interior(500, seed=2)
+    np.testing.assert_allclose(_wall_distance(b, inner), -b.signed_distance(inner), atol=1e-4)
     out_pos = wp.empty(n * per, dtype=wp.vec3, device=device)
     out_opt = wp.empty(n * per, dtype=int, device=device)
     out_clear = wp.empty(n * per, dtype=float, device=device)
