@@ -101,6 +101,9 @@ def inter_object_kernel(
     stiffness: float,
     gamma: float,
     same_object: int,
+    pad_base: float,
+    pad_q: wp.array(dtype=int),
+    pad_unit: float,
     f: wp.array(dtype=wp.vec3),
 ):
     """Repulsion between overlapping particles of different objects (WCA LJ or linear penalty);
@@ -118,7 +121,8 @@ def inter_object_kernel(
     Ri = radius[i]
     mi = mass[i]
     fi = wp.vec3(0.0, 0.0, 0.0)
-    query = wp.hash_grid_query(grid, xi, Ri + r_max)
+    # a Verlet grid may be up to one rebuild interval old: pad by the distance moved since
+    query = wp.hash_grid_query(grid, xi, Ri + r_max + wp.max(pad_base, float(pad_q[0]) * pad_unit))
     j = int(0)
     while wp.hash_grid_query_next(query, j):
         if j != i and (obj[j] != oi or same_object != 0):

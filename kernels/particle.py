@@ -53,6 +53,10 @@ def lj_scaled_powers(r: float, r0: float, n: int, m: int, even: int):
 def lj_force_mag(r: float, r0: float, eps: float, n: int, m: int, even: int, clamp_ratio: float):
     """Signed LJ force magnitude (> 0 repulsive) with the distance clamp at ``clamp_ratio r0``."""
     rr = wp.max(r, clamp_ratio * r0)
+    if n == 12 and m == 6:  # the paper's 12-6: three multiplications instead of two power loops
+        s2 = (r0 * r0) / (rr * rr)
+        s6 = s2 * s2 * s2
+        return 12.0 * eps / rr * (s6 * s6 - s6)
     pn, pm = lj_scaled_powers(rr, r0, n, m, even)
     return eps * float(n * m) / (float(n - m) * rr) * (pn - pm)
 

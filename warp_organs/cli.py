@@ -154,7 +154,8 @@ def build_parser() -> argparse.ArgumentParser:
         "each prints its table with the machine and device named.",
         epilog="examples:\n  warp-organs bench surface --runs 3\n"
         "  warp-organs bench step --device cpu --sizes 1000 10000\n"
-        "  warp-organs bench gpu                 # step throughput on CUDA (needs a GPU)\n"
+        "  warp-organs bench gpu                 # LJ / organ / spring steps and fills on CUDA (needs a GPU)\n"
+        "  warp-organs bench gpu -- --device cpu --quick\n"
         "  warp-organs bench accuracy --quick\n  warp-organs bench effects\n",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
@@ -229,7 +230,8 @@ _MESH_FORMATS = ("stl", "obj", "ply", "off", "glb", "3mf", "dae")
 _BENCHMARKS = {
     "surface": ("surface_fit.py", []),
     "step": ("step_throughput.py", []),
-    "gpu": ("step_throughput.py", ["--device", "cuda"]),
+    "gpu": ("gpu_throughput.py", []),
+    "lammps": ("cpu_vs_lammps.py", []),
     "accuracy": ("accuracy_cost.py", []),
     "effects": ("effects_cost.py", []),
     "figures": ("fill_figures.py", []),
@@ -246,7 +248,7 @@ def _cmd_bench(args) -> int:
     if not path.exists():
         raise WarpOrgansError(f"benchmark script {script} not found next to the package ({path.parent}); "
                               "the studies ship with the source checkout: clone it and `pip install -e .`")
-    if args.study == "gpu":
+    if args.study == "gpu" and "--device" not in args.args:
         import warp as wp
 
         if wp.get_cuda_device_count() == 0:

@@ -773,6 +773,9 @@ class ObjectLJTerm:
     def apply(self, solver, state, forces, grid):
         from .kernels.effects import object_lj_kernel
 
+        if grid.has_list:  # the engine's Verlet-list LJ, restricted to pairs inside masked objects
+            self.lj.apply(solver, state, forces, grid, obj=self.sim.object_ids, obj_mask=self.mask)
+            return
         even, _ = self.lj._params()
         c = self.cfg
         _launch(self.sim, object_lj_kernel, state.count,
@@ -801,7 +804,9 @@ class InterObjectTerm:
         _launch(self.sim, inter_object_kernel, state.count,
                 [grid.grid.id, state.positions, state.velocities, state.radii, state.masses, state.flags,
                  self.sim.object_ids, float(state.radius_max), _IO_MODES[c.mode], float(c.epsilon),
-                 float(c.stiffness), float(c.damping), int(c.self_contact)], [forces])
+                 float(c.stiffness), float(c.damping), int(c.self_contact), float(grid.pad_base), grid.pad_q,
+                 float(grid.pad_unit)],
+                [forces])
 
     def stable_dt_bound(self, state, safety):
         rmin = state.radius_min

@@ -634,17 +634,23 @@ class Simulation:
         if self._dt_request == "auto":
             self._adapt_substeps()
         n = self.substeps
+        # a frame is one block of the solver's Verlet schedule (list rebuilt at its first
+        # substep), captured or not, so both paths give bit-identical results
+        self.solver.begin_block(self.state)
         if self.capture and n > 1:
             if self._graph is None:
                 # one plain substep loads every module used and allocates the grid
                 self._substep()
                 self.steps += 1
                 self._clock_steps += 1
-                self.solver.grid_for(self.state).ensure(self.state.count)
+                self.solver.prepare(self.state)
                 with wp.ScopedCapture(device=self.device, force_module_load=False) as cap:
+                    self.solver.begin_block(self.state)
                     for _ in range(n):
                         self._substep()
                 self._graph = cap.graph
+                self.solver.begin_block(self.state)
+                self.solver.grid_for(self.state).phase = 1  # substep 0 of this frame ran above
                 for _ in range(n - 1):
                     self._substep()
                 self.steps += n - 1

@@ -38,22 +38,47 @@ def grid_dims_for(n: int, dim: int = 3) -> tuple[int, int, int]:
 
 
 class NeighborGrid:
-    """A ``wp.HashGrid`` over the particle centres, sized for the state and the query range.
+    """A ``wp.HashGrid`` over the particle centres, optionally with a Verlet list and a skin.
 
-    The cell width is ``cell_scale`` x the largest query radius ``factor (R_max + R_max)``; each
-    particle queries radius ``factor (R_i + R_max)``. Correctness does not depend on the cell
-    size (Warp never visits a cell twice and every candidate's distance is tested), only speed
-    does. Auto (None): 2.0 for contact-range terms (``factor <= 1``: at most 2 cells per axis,
-    few candidates anyway; 1.5x faster on CPU than 1.0) and 1.0 for longer ranges (LJ cutoff
-    2.5: fewer candidates; 1.5-3x faster on CPU than 2.0). Mixed radii are exact for
-    any ratio (tested at 20:1); past ~10:1 small particles see many candidates (one grid per size
-    class would be faster; not done).
+    Plain mode (``verlet=False``): the grid is rebuilt at every :meth:`update` and terms query it
+    directly. The cell width is ``cell_scale`` x the largest query radius ``factor (R_max +
+    R_max)``; each particle queries radius ``factor (R_i + R_max)``. Correctness does not depend
+    on the cell size (Warp never visits a cell twice and every candidate's distance is tested),
+    only speed does. Auto (None): 2.0 for contact-range terms (``factor <= 1``: at most 2 cells
+    per axis, few candidates anyway; 1.5x faster on CPU than 1.0) and 1.0 for longer ranges (LJ
+    cutoff 2.5: fewer candidates; 1.5-3x faster on CPU than 2.0). Mixed radii are exact for any
+    ratio (tested at 20:1).
+
+    Verlet mode (``verlet=True``, the solver's default): the grid and a per-particle list of
+    every active ``j`` within ``factor (R_i + R_j) + skin`` are rebuilt together on a fixed
+    schedule: at the start of every block (a captured chunk of steps, or the same chunk run
+    uncaptured; a frame of a scene) and every :attr:`rebuild_every` steps within it. Between
+    builds a device-side check flags any particle that moved more than ``skin / 2`` (or changed
+    radius, or was (de)activated): the list may then miss pairs, so for that step the force
+    kernel gathers from the grid of the last build with its query radius padded by the largest
+    distance moved (exact, slower). The schedule depends only on step counts, so a captured
+    graph and the plain loop give bit-identical results, and no conditional graph node is needed
+    (Warp's grid build allocates sort scratch, which conditional bodies cannot). After each
+    checked run the host adapts :attr:`rebuild_every` to the measured displacements (halved
+    after a step that needed the fallback, doubled while particles moved less than a quarter of
+    the skin per interval, 1 ... :attr:`max_rebuild_every`). ``skin = skin_factor x 2 R_min``
+    [mm]. List width ``max_nb`` is sized from the measured neighbour counts (about 1.15x the
+    99th percentile, at most :attr:`max_width`); particles with more neighbours gather from the
+    grid (exact, slower). Direct grid queries by other terms add ``pad_base`` (= ``skin / 2``,
+    or the fallback's pad) to their radius.
     """
 
     cell_scale: float | None = None
     """Cell width / largest query radius (None = auto, see above)."""
+    max_width: int = 160
+    """Largest list width (slots per particle): 4 bytes per slot per particle of device memory."""
 
-    def __init__(self, device: str, dim: int = 3):
+    max_rebuild_every: int = 40
+    """Verlet mode: longest rebuild interval [steps]."""
+
+    def __init__(self, device: str, dim: int = 3, *, verlet: bool = False, skin_factor: float = 0.3):
+        import warp as wp
+
         self.device = device
         self.dim = dim
         self.grid = None
@@ -62,6 +87,48 @@ class NeighborGrid:
         self.cell: float = 0.0
         """Cell width [mm] of the last build."""
         self.reserved: int = 0
+        self.verlet: bool = bool(verlet)
+        """Whether a Verlet list is kept (see the class docstring)."""
+        self.skin_factor: float = float(skin_factor)
+        """Skin in units of the smallest pair distance ``2 R_min``."""
+        self.skin: float = 0.0
+        """Skin [mm] of the current list (0 in plain mode)."""
+        self.pad_base: float = 0.0
+        """``skin / 2`` [mm]: how far a particle may have moved since the grid was built when no
+        fallback is flagged (0 in plain mode)."""
+        self.pad_unit: float = 1.0
+        """Unit [mm] of :attr:`pad_q`."""
+        self.pad_q = wp.zeros(1, dtype=int, device=device)
+        """Device int: the largest distance [pad_unit] moved since the build by a particle that
+        outran ``skin / 2`` (0 when none did)."""
+        self.rebuild_every: int = 10
+        """Steps between scheduled rebuilds within a block (adapted, see the class docstring)."""
+        self.phase: int = 0
+        """Steps since the start of the current block."""
+        self.max_nb: int = 0
+        """Slots per particle of the list."""
+        self.stride: int = 0
+        self.version: int = 0
+        """Increments whenever the list arrays are reallocated (captured graphs must be re-captured)."""
+        self.builds: int = 0
+        """Host-side (full) builds so far; :attr:`build_count` counts every build on the device."""
+        self._key = None
+        self._want = 0
+        self._factor = 0.0
+        self.x_ref = self.r_ref = self.order = self.nnb = self.nbr = None
+        self.flag = wp.zeros(1, dtype=int, device=device) if verlet else None
+        """Device int: 1 when this step must use the exact grid fallback (someone outran skin / 2)."""
+        self.stats = wp.zeros(4, dtype=int, device=device) if verlet else None
+        """Device ints: [0] largest overflowing count, [1] overflowing particles (last build), [2]
+        largest displacement between builds [pad_unit] and [3] fallback steps, since the last
+        host check."""
+        self.build_count = wp.zeros(1, dtype=int, device=device) if verlet else None
+        """Device counter of list builds: ``build_count.numpy()[0]``."""
+
+    @property
+    def has_list(self) -> bool:
+        """True when a valid Verlet list is attached (terms may use it)."""
+        return self.verlet and self._key is not None
 
     def ensure(self, n: int) -> None:
         """Create/resize the grid for ``n`` points (call before graph capture)."""
@@ -76,17 +143,197 @@ class NeighborGrid:
             self.grid.reserve(n)
             self.reserved = n
 
-    def build(self, state, factor: float) -> None:
-        """Bucket ``state``'s valid centres with cell width ``cell_scale * 2 factor R_max``."""
-        self.ensure(state.count)
+    def _cell(self, state, factor: float) -> float:
         scale = self.cell_scale if self.cell_scale is not None else (2.0 if factor <= 1.0 else 1.0)
-        self.cell = max(scale * 2.0 * factor * state.radius_max, 1e-6)
+        return max(scale * (2.0 * factor * state.radius_max + self.skin), 1e-6)
+
+    def build(self, state, factor: float) -> None:
+        """Bucket ``state``'s valid centres now (plain mode), or rebuild grid + list now (Verlet)."""
+        if self.verlet:
+            self._key = None
+            self.ready(state, factor)
+            return
+        self.ensure(state.count)
+        self.cell = self._cell(state, factor)
         self.grid.build(state.positions[: state.count], self.cell)
 
+    # ------------------------------------------------------------------ Verlet list
+    def _list_key(self, state, factor):
+        return (state.count, state.capacity, state.positions.ptr, state.radii.ptr, float(factor),
+                float(state.radius_max), float(state.radius_min))
+
+    def ready(self, state, factor: float) -> bool:
+        """Host-side full build if the state's size, arrays, radius range or range factor
+        changed since the last one (never inside a capture). Returns True if it built."""
+        key = self._list_key(state, factor)
+        if key == self._key:
+            return False
+        self._prepare(state, factor, key)
+        return True
+
+    def begin_block(self) -> None:
+        """Start a block: the next :meth:`update` rebuilds (see the class docstring)."""
+        self.phase = 0
+
+    def update(self, state, factor: float) -> None:
+        """Make the grid (and list) valid for ``state``'s current positions (once per step).
+
+        Plain mode: rebuild the grid. Verlet mode: the scheduled rebuild, or the device-side
+        displacement check (launches only: capturable, no host sync).
+        """
+        import warp as wp
+
+        from .kernels.neighbors import nlist_check_kernel
+
+        if not self.verlet:
+            self.build(state, factor)
+            return
+        if self.ready(state, factor):
+            self.phase = 1
+            return
+        if self.phase % self.rebuild_every == 0:
+            self._rebuild(state)
+        else:
+            wp.launch(nlist_check_kernel, dim=state.count,
+                      inputs=[state.positions, state.radii, state.flags, self.x_ref, self.r_ref,
+                              float(self.pad_base), float(self.pad_unit)],
+                      outputs=[self.flag, self.pad_q], device=self.device)
+        self.phase += 1
+
+    def _alloc(self, cap: int, max_nb: int) -> None:
+        import warp as wp
+
+        dev = self.device
+        if self.x_ref is None or self.x_ref.shape[0] < cap:
+            self.x_ref = wp.zeros(cap, dtype=wp.vec3, device=dev)
+            self.r_ref = wp.zeros(cap, dtype=float, device=dev)
+            self.order = wp.zeros(cap, dtype=int, device=dev)
+            self.nnb = wp.zeros(cap, dtype=int, device=dev)
+            self.nbr = None
+        if self.nbr is None or self.max_nb != max_nb or self.stride != cap:
+            self.nbr = wp.zeros(max(max_nb * cap, 1), dtype=int, device=dev)
+            self.max_nb = max_nb
+            self.stride = cap
+        self.version += 1
+
+    def _rebuild(self, state) -> None:
+        """Rebuild grid and list from the current positions (launches only: capturable)."""
+        import warp as wp
+
+        from .kernels.neighbors import fallback_count_kernel, nlist_build_kernel, zero_ints_kernel
+
+        n = state.count
+        wp.launch(fallback_count_kernel, dim=1, inputs=[self.flag], outputs=[self.stats], device=self.device)
+        self.grid.build(state.positions[:n], self.cell)
+        wp.launch(zero_ints_kernel, dim=2, outputs=[self.stats], device=self.device)
+        wp.launch(nlist_build_kernel, dim=n,
+                  inputs=[self.grid.id, state.positions, state.radii, state.flags, float(state.radius_max),
+                          float(self._factor), float(self.skin), float(self.pad_unit), int(self.max_nb),
+                          int(self.stride)],
+                  outputs=[self.x_ref, self.r_ref, self.order, self.nnb, self.nbr, self.stats, self.build_count],
+                  device=self.device)
+        wp.launch(zero_ints_kernel, dim=1, outputs=[self.flag], device=self.device)
+        wp.launch(zero_ints_kernel, dim=1, outputs=[self.pad_q], device=self.device)
+
+    def _prepare(self, state, factor: float, key) -> None:
+        """Host-side full build, sizing the list width from the measured neighbour counts."""
+        import warp as wp
+
+        if wp.get_device(self.device).is_capturing:
+            raise WarpOrgansError("NeighborGrid: the particle set changed during graph capture; "
+                                  "call Solver.prepare(state) before capturing")
+        self.ensure(state.count)
+        self._factor = float(factor)
+        self.skin = self.skin_factor * 2.0 * state.radius_min
+        self.pad_base = 0.5 * self.skin
+        self.pad_unit = max(self.skin / 64.0, 1e-9)
+        self.cell = self._cell(state, factor)
+        cap = state.capacity
+        width = max(self.max_nb, self._want, 32)
+        self._want = 0
+        self._alloc(cap, width)
+        self.x_ref.zero_()
+        self._rebuild(state)
+        counts = self.nnb.numpy()[: state.count]
+        if counts.size:
+            want = int(min(max(8, math.ceil(1.15 * float(np.percentile(counts, 99)) / 8.0) * 8), self.max_width))
+            if want > self.max_nb or (self.max_nb > 64 and want < self.max_nb // 2):
+                self._alloc(cap, want)
+                self._rebuild(state)
+        self.stats.zero_()
+        self.builds += 1
+        self._key = key
+
+    def adapt(self, count: int) -> None:
+        """Host check after a run: adapt :attr:`rebuild_every`; widen an overflowing list."""
+        if not self.has_list:
+            return
+        s = self.stats.numpy()
+        self.stats.zero_()
+        if int(s[1]) > 0.01 * max(count, 1) and self.max_nb < self.max_width:
+            self._want = int(min(math.ceil(1.15 * int(s[0]) / 8.0) * 8, self.max_width))
+            self._key = None
+        moved = int(s[2]) * self.pad_unit
+        if int(s[3]) > 0:
+            self.rebuild_every = max(1, self.rebuild_every // 2)
+        elif moved < 0.25 * self.skin:
+            self.rebuild_every = min(self.max_rebuild_every, 2 * self.rebuild_every)
+
+    _STATE_KEYS = ("x_ref", "r_ref", "order", "nnb", "nbr", "pad_q", "flag", "stats")
+
+    def state_dict(self) -> dict:
+        """Host copies of the list bookkeeping (for checkpoints): restoring them with
+        :meth:`load_state_dict` makes a resumed run identical to an uninterrupted one."""
+        if not self.has_list:
+            return {}
+        d = {name: getattr(self, name).numpy() for name in self._STATE_KEYS}
+        d.update({"max_nb": np.int64(self.max_nb), "stride": np.int64(self.stride), "skin": np.float64(self.skin),
+                  "factor": np.float64(self._factor), "pad_unit": np.float64(self.pad_unit),
+                  "rebuild_every": np.int64(self.rebuild_every), "phase": np.int64(self.phase)})
+        return d
+
+    def load_state_dict(self, state, d: dict) -> None:
+        """Restore :meth:`state_dict` output for ``state`` (same count and capacity)."""
+        import warp as wp
+
+        if not d or not self.verlet:
+            return
+        factor = float(d["factor"])
+        self._prepare(state, factor, self._list_key(state, factor))  # allocates, sets the cell size
+        if int(d["stride"]) != self.stride or int(d["max_nb"]) != self.max_nb:
+            self._alloc(int(d["stride"]), int(d["max_nb"]))
+        for name in self._STATE_KEYS:
+            if name in d:
+                arr = getattr(self, name)
+                wp.copy(arr, wp.array(np.asarray(d[name]), dtype=arr.dtype, device=self.device))
+        self.skin = float(d["skin"])
+        self.pad_base = 0.5 * self.skin
+        self.pad_unit = float(d["pad_unit"])
+        self.rebuild_every = int(d["rebuild_every"])
+        self.phase = int(d["phase"])
+        # the grid buckets the positions of the last build, as in the uninterrupted run
+        self.grid.build(self.x_ref[: state.count], self.cell)
+
     def nbytes(self) -> int:
-        """Device bytes of the grid: 24 B per reserved point (ids, cells, sort scratch) + 8 B per cell."""
+        """Device bytes: grid (24 B per reserved point + 8 B per cell) + list (4 B per slot + 24 B)."""
         dx, dy, dz = self.dims
-        return int(24 * math.ceil(self.reserved * 1.0) + 8 * dx * dy * dz)
+        b = int(24 * math.ceil(self.reserved * 1.0) + 8 * dx * dy * dz)
+        if self.verlet and self.nbr is not None:
+            b += 4 * self.nbr.shape[0] + 24 * self.x_ref.shape[0]
+        return b
+
+
+_EMPTY_I32: dict = {}
+
+
+def _empty_int32(device):
+    """A cached zero-length int32 array on ``device`` (placeholder kernel argument)."""
+    import warp as wp
+
+    key = str(device)
+    if key not in _EMPTY_I32:
+        _EMPTY_I32[key] = wp.zeros(1, dtype=wp.int32, device=device)
+    return _EMPTY_I32[key]
 
 
 # ---------------------------------------------------------------------------- force terms
@@ -172,13 +419,36 @@ class LennardJones:
         cap = -1.0 if self.force_cap is None else float(self.force_cap)
         return even, cap
 
-    def apply(self, solver: "Solver", state, forces, grid: NeighborGrid) -> None:
-        """Add this term's force on every particle of ``state`` into ``forces`` (gather)."""
+    def apply(self, solver: "Solver", state, forces, grid: NeighborGrid, *, gravity=None, obj=None,
+              obj_mask=None) -> None:
+        """Add this term's force on every particle of ``state`` into ``forces`` (gather).
+
+        With ``gravity`` (a (3,) vector [mm/s^2]) the force array is initialised to ``m g`` in
+        the same kernel (Verlet list only; otherwise it must already hold it). ``obj`` /
+        ``obj_mask`` (int32 device arrays: object id per particle, 1 per object that interacts)
+        restrict the pairs to particles of one masked object.
+        """
         import warp as wp
 
+        from .kernels.neighbors import lj_list_forces_kernel
         from .kernels.particle import lj_forces_kernel
 
         even, cap = self._params()
+        if grid.has_list:
+            use_mask = int(obj is not None)
+            if obj is None:
+                obj = obj_mask = _empty_int32(state.device)  # unused when use_mask == 0
+            g = (0.0, 0.0, 0.0) if gravity is None else tuple(float(c) for c in gravity)
+            wp.launch(lj_list_forces_kernel, dim=state.count,
+                      inputs=[grid.order, grid.nnb, grid.nbr, int(grid.stride), int(grid.max_nb), grid.grid.id,
+                              grid.flag, float(grid.pad_base), grid.pad_q, float(grid.pad_unit), state.positions, state.velocities, state.radii, state.masses,
+                              state.flags, obj, obj_mask, use_mask, float(state.radius_max), float(self.epsilon),
+                              int(self.n), int(self.m), even, float(self.range_factor), float(self.clamp_ratio), cap,
+                              float(self.pair_damping), int(gravity is not None), wp.vec3(*g)],
+                      outputs=[forces], device=state.device)
+            return
+        if gravity is not None or obj is not None:
+            raise WarpOrgansError("LennardJones.apply: gravity/obj need a Verlet-list grid")
         wp.launch(lj_forces_kernel, dim=state.count,
                   inputs=[grid.grid.id, state.positions, state.velocities, state.radii, state.masses,
                           state.flags, float(state.radius_max), float(self.epsilon), int(self.n), int(self.m),
@@ -273,11 +543,21 @@ class Solver:
         Default: the state's device.
     capture_chunk : int
         Steps per captured CUDA graph in :meth:`simulate`.
+    neighbor_list : bool
+        Keep a Verlet neighbour list with a skin (default): the hash grid and the list are
+        rebuilt only when a particle moved more than half the skin, and LJ forces loop over the
+        list (same pairs, several times fewer distance tests). False = rebuild the grid at every
+        step and query it (less memory: no list).
+    neighbor_skin : float
+        Skin of the list in units of the smallest pair distance ``2 R_min`` (0.3 ~ LAMMPS's
+        0.3 sigma for in.lj). Speed only: results do not depend on it beyond float rounding of
+        the summation order.
     """
 
     def __init__(self, terms: Sequence = (), *, boundary=None, integrator: str = "semi_implicit",
                  damping: float = 0.0, gravity=(0.0, 0.0, 0.0), contact: BoundaryContact | None = None,
-                 device: str | None = None, capture_chunk: int = 50):
+                 device: str | None = None, capture_chunk: int = 50, neighbor_list: bool = True,
+                 neighbor_skin: float = 0.3):
         import warp as wp
 
         wp.init()
@@ -309,6 +589,12 @@ class Solver:
         """Gravity [mm/s^2]."""
         self.device: str | None = device if device is None else default_device(device)
         self.capture_chunk: int = int(capture_chunk)
+        if not (neighbor_skin > 0 and math.isfinite(neighbor_skin)):
+            raise WarpOrgansError(f"Solver: neighbor_skin must be > 0 (x 2 R_min), got {neighbor_skin}")
+        self.neighbor_list: bool = bool(neighbor_list)
+        """Whether the step keeps a Verlet list (see the class docstring)."""
+        self.neighbor_skin: float = float(neighbor_skin)
+        """Verlet skin in units of ``2 R_min``."""
         self._grids: dict = {}
         self._graphs: dict = {}
         self.steps_taken: int = 0
@@ -329,9 +615,42 @@ class Solver:
         key = (state.device, self._dim(state))
         g = self._grids.get(key)
         if g is None:
+            g = NeighborGrid(state.device, self._dim(state), verlet=self.neighbor_list,
+                             skin_factor=self.neighbor_skin)
+            self._grids[key] = g
+        return g
+
+    def _scratch_grid(self, state) -> NeighborGrid:
+        """A plain grid for diagnostics (energies, pair lists): never disturbs the step's list."""
+        key = ("scratch", state.device, self._dim(state))
+        g = self._grids.get(key)
+        if g is None:
             g = NeighborGrid(state.device, self._dim(state))
             self._grids[key] = g
         return g
+
+    def reset_neighbors(self) -> None:
+        """Forget the Verlet lists (the next step rebuilds them from the current positions)."""
+        for g in self._grids.values():
+            g._key = None
+        self._graphs.clear()
+
+    def prepare(self, state) -> None:
+        """Host-side set-up of the neighbour structures for ``state`` (call before capturing
+        a graph of steps; a no-op when nothing changed)."""
+        if self.terms and state.count:
+            factor = self._range_factor()
+            g = self.grid_for(state)
+            if factor > 0 and g.verlet:
+                g.ready(state, factor)
+            else:
+                g.ensure(state.count)
+
+    def begin_block(self, state) -> None:
+        """Start a block of steps: the Verlet list is rebuilt at its first step (see
+        :class:`NeighborGrid`). :meth:`simulate` calls it per chunk; scenes per frame."""
+        if self.terms:
+            self.grid_for(state).begin_block()
 
     @staticmethod
     def _same_device(a, b) -> bool:
@@ -405,14 +724,20 @@ class Solver:
         g = self.gravity.copy()
         if self._dim(state) == 2:
             g[2] = 0.0
-        wp.launch(init_forces_kernel, dim=n, inputs=[state.masses, wp.vec3(*g.tolist())], outputs=[forces],
-                  device=state.device)
+        grid = None
         if self.terms:
             grid = self.grid_for(state)
             factor = self._range_factor()
             if factor > 0:
-                grid.build(state, factor)
-            for t in self.terms:
+                grid.update(state, factor)
+        fused = grid is not None and grid.has_list and isinstance(self.terms[0], LennardJones)
+        if not fused:
+            wp.launch(init_forces_kernel, dim=n, inputs=[state.masses, wp.vec3(*g.tolist())], outputs=[forces],
+                      device=state.device)
+        for k, t in enumerate(self.terms):
+            if k == 0 and fused:
+                t.apply(self, state, forces, grid, gravity=g)  # f = m g + F_LJ in one kernel
+            else:
                 t.apply(self, state, forces, grid)
         return forces
 
@@ -436,13 +761,20 @@ class Solver:
             for _ in range(n_steps // chunk):
                 wp.capture_launch(graph)
             self.steps_taken += (n_steps // chunk) * chunk
+            self.begin_block(state)
             for _ in range(n_steps % chunk):
                 self.step(state, state, dt)
         else:
-            for _ in range(n_steps):
+            # the same blocks as the captured path, so both give bit-identical results
+            chunk = max(1, min(self.capture_chunk, n_steps)) if n_steps >= 2 else 1
+            for k in range(n_steps):
+                if k % chunk == 0:
+                    self.begin_block(state)
                 self.step(state, state, dt)
         if check:
             self.check_finite(state)
+            if self.neighbor_list and self.terms:
+                self.grid_for(state).adapt(state.count)
 
     def _graph(self, state, dt, chunk):
         import warp as wp
@@ -455,21 +787,26 @@ class Solver:
                 return id(t)
 
         # everything baked into the graph's launch parameters
-        key = (id(state), state.count, state.capacity, state.positions.ptr, float(dt), chunk,
+        self.prepare(state)
+        grid = self.grid_for(state)
+        key = (id(state), state.count, state.capacity, state.positions.ptr, float(dt), chunk, grid.version,
+               grid._key, grid.rebuild_every,
                float(state.radius_max), self.boundary.mesh.id if self.boundary is not None else 0,
                float(self.damping), tuple(self.gravity.tolist()), self.integrator, self.contact,
                tuple(hkey(t) for t in self.terms))
         g = self._graphs.get(key)
         if g is None:
             self._graphs.clear()
-            self.grid_for(state).ensure(state.count)
             from .kernels import integrate as _ki
+            from .kernels import neighbors as _kn
             from .kernels import particle as _kp
 
             wp.load_module(_kp, device=state.device)
             wp.load_module(_ki, device=state.device)
+            wp.load_module(_kn, device=state.device)
             before = self.steps_taken
             with wp.ScopedCapture(device=state.device, force_module_load=False) as cap:
+                self.begin_block(state)
                 for _ in range(chunk):
                     self.step(state, state, dt)
             self.steps_taken = before
@@ -567,7 +904,7 @@ class Solver:
             return 0.0
         e = 0.0
         if self.terms:
-            grid = self.grid_for(state)
+            grid = self._scratch_grid(state)
             factor = self._range_factor()
             if factor > 0:
                 grid.build(state, factor)
@@ -585,7 +922,7 @@ class Solver:
         ``factor`` defaults to the terms' range (LJ cutoff). Uses the same hash grid as the step.
         """
         f = self._range_factor() if factor is None else float(factor)
-        return neighbor_pairs(state, f, grid=self.grid_for(state))
+        return neighbor_pairs(state, f, grid=self._scratch_grid(state))
 
 
 def neighbor_pairs(state, factor: float, *, grid: NeighborGrid | None = None) -> np.ndarray:
