@@ -32,7 +32,6 @@ Prints a table (inputs tried, results, typed errors, findings, coverage) and wri
 from __future__ import annotations
 
 import argparse
-import contextlib
 import copy
 import hashlib
 import io

@@ -134,3 +134,34 @@ def test_atheris_driver_smoke(tmp_path):
     for r in rows.values():
         assert int(r[1]) == 150 and int(r[3]) + int(r[4]) + int(r[5]) == 150  # inputs = ok + typed + skipped
         assert int(r[7]) > 50  # libFuzzer saw coverage features
+
+
+CRASHES = ROOT / "benchmarks" / "results" / "fuzz_crashes"
+
+
+@pytest.mark.parametrize("repro", sorted(CRASHES.glob("*.bin")), ids=lambda p: p.stem)
+def test_saved_fuzz_findings_now_raise_typed_errors(targets, repro):
+    """Every input the long fuzz saved as a finding is read or raises a typed error after the fix."""
+    name = repro.stem.rsplit("-", 1)[0]
+    t = targets[name]
+    t.path.write_bytes(repro.read_bytes())
+    try:
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")
+            read_contours(t.path) if name != "scene" else __import__("warp_organs").load_scene(t.path)
+    except WarpOrgansError as e:
+        assert str(e) and fz._masked_bug(e) is None
+
+
+def test_npz_member_without_npy_header_is_a_contour_error(tmp_path):
+    """Fuzz finding: np.load returns the raw bytes of a zip member without the .npy magic, and the
+    reader then failed with AttributeError ('bytes' object has no attribute 'shape')."""
+    import zipfile
+
+    s = fz._tiny_stack()
+    good = s.write_npz(tmp_path / "good.npz")
+    with zipfile.ZipFile(good) as zin, zipfile.ZipFile(tmp_path / "bad.npz", "w") as zout:
+        for item in zin.infolist():
+            zout.writestr(item, b"1" if item.filename == "version.npy" else zin.read(item))
+    with pytest.raises(ContourError, match=r"bad.npz: member 'version' is not a NumPy array .*write_npz"):
+        read_contours(tmp_path / "bad.npz")

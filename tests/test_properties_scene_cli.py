@@ -20,7 +20,6 @@ import dataclasses
 import io
 import json
 import math
-import os
 import re
 import shutil
 import tomllib
@@ -33,7 +32,7 @@ from hypothesis import strategies as st
 
 from warp_organs.cli import main
 from warp_organs.effects import EFFECTS
-from warp_organs.errors import SceneError, WarpOrgansError
+from warp_organs.errors import SceneError
 from warp_organs.scene import SceneConfig, load_scene
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -971,6 +971,11 @@ def read_contours_npz(path: str | os.PathLike, roi=None, **options) -> ContourSt
     except Exception as e:  # zipfile.BadZipFile, ValueError (pickled), OSError, EOFError, ...
         raise ContourError(f"{pre}not a readable NPZ file ({type(e).__name__}: {e}); "
                            f"write it with ContourStack.write_npz") from None
+    for k, v in data.items():  # np.load hands back the raw bytes of a member without the .npy header
+        if not isinstance(v, np.ndarray):
+            raise ContourError(f"{pre}member {k!r} is not a NumPy array ({len(v)} bytes without a .npy header): "
+                               f"the file is damaged or was not written by NumPy; write it with "
+                               f"ContourStack.write_npz")
     missing = [k for k in ("format", "version", "z", "points", "contour_offsets", "contour_slice") if k not in data]
     if missing:
         raise ContourError(f"{pre}missing key(s) {', '.join(missing)}; expected format, version, z, points, "
