@@ -278,6 +278,67 @@ def test_garbage_scene_files_raise_scene_error(scene_dir, text):
     _load_expecting_typed(path)
 
 
+@st.composite
+def overrides(draw):
+    """(shipped scene, {dotted key: value}) with keys from the scene's own paths, odd indices and
+    unknown names, and values from the bad-value pool (None: "unset") or parsed --set text."""
+    from warp_organs.scene import _parse_set
+
+    name = draw(st.sampled_from(sorted(n for n in SCENE_DATA if n != "sweep_example.toml")))
+    keys = [".".join(map(str, p)) for p, _ in _paths(SCENE_DATA[name]) if p]
+    out = {}
+    for _ in range(draw(st.integers(1, 3))):
+        k = draw(st.one_of(st.sampled_from(keys), st.sampled_from(keys).map(lambda k: k + "." + "bogus"),
+                           st.sampled_from(["objects.5.name", "objects.\u0663.name", "objects.-1", "", ".", "a..b",
+                                            "time", "effects.x.y", "objects.0.fill.layers.0.radius"])))
+        if draw(st.booleans()):
+            out[k] = draw(st.sampled_from(BAD_VALUES + [None]))
+        else:
+            try:
+                out[k] = _parse_set(f"{k}={draw(st.sampled_from(SET_ITEMS)).split('=', 1)[-1]}")[1]
+            except SceneError:
+                continue
+    return name, out
+
+
+@settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.too_slow,
+                                                                  HealthCheck.function_scoped_fixture])
+@given(case=overrides())
+def test_scene_overrides_load_or_raise_scene_error(scene_dir, case):
+    """``--set KEY=VALUE`` overrides on the shipped scenes: a valid scene or a SceneError."""
+    name, ov = case
+    path = scene_dir / name
+    if not path.exists():
+        path.write_bytes((ROOT / "scenes" / name).read_bytes())
+    try:
+        scene = load_scene(path, ov)
+    except SceneError as e:
+        assert str(e)
+        return
+    _check_loaded(scene, path)
+
+
+def test_nan_anywhere_in_a_shipped_scene_is_a_scene_error():
+    """Every number of every shipped scene set to NaN (and array entries to +-inf) is refused at load
+    time, naming the key (found by the override property test: shape sizes, motion offsets and
+    times, lennard_jones.pair_damping took NaN)."""
+    n = 0
+    for name, doc in SCENE_DATA.items():
+        if name == "sweep_example.toml":
+            continue
+        for p, v in _paths(doc):
+            if isinstance(v, bool) or not isinstance(v, (int, float)):
+                continue
+            key = ".".join(map(str, p))
+            in_array = isinstance(p[-1], int)
+            for val in (math.nan,) + ((math.inf, -math.inf) if in_array else ()):
+                n += 1
+                with pytest.raises(SceneError) as e:
+                    load_scene(ROOT / "scenes" / name, {key: val})
+                assert name in str(e.value) and ("nan" in str(e.value) or "inf" in str(e.value)), str(e.value)
+    assert n > 150
+
+
 def test_scene_loader_typed_errors_on_odd_files(scene_dir):
     """Regressions found by the property test: each raised a non-typed exception before the fix."""
     cases = {

@@ -158,6 +158,8 @@ class ShapeConfig:
             v = getattr(self, k)
             if len(v) != 3 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
                 raise WarpOrgansError(f"shape.{k} must be 3 numbers, got {v!r}")
+            if not all(math.isfinite(x) for x in v):
+                raise WarpOrgansError(f"shape.{k} must be 3 finite numbers [mm], got {v!r}")
             if k != "center" and min(v) <= 0:
                 raise WarpOrgansError(f"shape.{k} must be > 0, got {v!r}")
 
@@ -409,7 +411,19 @@ def _check_type(ctx, keypath, val, tp):
     """Convert / check a TOML value against an annotation; returns the converted value."""
     origin = typing.get_origin(tp)
     args = typing.get_args(tp)
+    if isinstance(val, float) and math.isnan(val):  # TOML `nan`: never a length, time or stiffness
+        raise ctx.error(keypath, "must be a number, got nan; give a finite value")
+    if isinstance(val, list):
+        bad = _first_nonfinite(val)
+        if bad is not None:  # arrays hold coordinates [mm], times [s], offsets: finite by nature
+            raise ctx.error(keypath, f"must hold finite numbers, got {bad} in {_toml_repr(_tuplify(val))}"
+                            + ("" if math.isnan(bad) else "; for an unbounded side (a pin box) use a large "
+                               "number such as 1e9 mm"))
     if tp is Any:
+        if isinstance(val, dict):  # a free-form table (objects.polygon_args): its numbers are lengths [mm]
+            for k, x in val.items():
+                if isinstance(x, float) and math.isnan(x):
+                    raise ctx.error(keypath + [k], "must be a number, got nan; give a finite value")
         return _tuplify(val)
     if origin in (typing.Union, getattr(__import__("types"), "UnionType", None)):
         non_none = [a for a in args if a is not type(None)]
@@ -445,6 +459,18 @@ def _check_type(ctx, keypath, val, tp):
             raise ctx.error(keypath, f"must be an array, got {type(val).__name__} {val!r}")
         return _tuplify(val)
     return val
+
+
+def _first_nonfinite(v):
+    """The first NaN or infinite float inside a (nested) TOML array, or None."""
+    for x in v:
+        if isinstance(x, list):
+            bad = _first_nonfinite(x)
+            if bad is not None:
+                return bad
+        elif isinstance(x, float) and not math.isfinite(x):
+            return x
+    return None
 
 
 def _tuplify(v):
