@@ -208,9 +208,10 @@ def generate_candidates(
 ):
     """One thread per candidate ``tid = parent_slot * per_parent + k``.
 
-    With ``wall_tangent`` != 0, every odd candidate is a *wall-tangent* one (see
-    :func:`wall_tangent_position`): still on the sphere ``alpha (R + Rc)`` around its parent,
-    but turned to sit exactly ``Rc + ir_c`` from the wall, so the particles hug the boundary.
+    With ``wall_tangent`` = k > 0, every k-th candidate (``tid % k == k - 1``; k = 2: every
+    odd one) is a *wall-tangent* one (see :func:`wall_tangent_position`): still on the sphere
+    ``alpha (R + Rc)`` around its parent, but turned to sit exactly ``Rc + ir_c`` from the
+    wall, so the particles hug the boundary. 0: none.
 
     Rule 2 (hash grids) is tested before rule 3; rule 3 and the spare clearance skip their mesh
     queries when the parent's wall distance ``parent_h`` already proves them (the candidate at
@@ -233,7 +234,7 @@ def generate_candidates(
     out_opt[tid] = -1
     out_pos[tid] = p
     out_clear[tid] = 0.0
-    hug = (wall_tangent != 0) and (tid % 2 == 1)
+    hug = (wall_tangent > 0) and (tid % wall_tangent == wall_tangent - 1)
     for o in range(n_opt):
         r = opt_radius[o]
         need = r + opt_ir[o]

@@ -361,7 +361,7 @@ def test_feasible_candidates_obey_rules_2_and_3(device):
     out_clear = wp.empty(n * per, dtype=float, device=device)
     wp.launch(K.generate_candidates, dim=n * per, device=device,
               inputs=[parents, p_d, r_d, h, w, per, 11, 3, 1.0, arr([r], float), arr([ir], float),
-                      1, b.mesh.id, *g.args(), 2.0, 1],
+                      1, b.mesh.id, *g.args(), 2.0, 2],
               outputs=[out_pos, out_opt, out_clear])
     ok = out_opt.numpy() >= 0
     c = out_pos.numpy()[ok].astype(np.float64)

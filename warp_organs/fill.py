@@ -914,10 +914,33 @@ class _Relaxer:
         self.state.add(np.asarray(pos_local, dtype=np.float64) + origin, radii, repulsion=ir,
                        layer=np.asarray(layer, dtype=np.int64))
 
+    def relax_to_rest(self, max_steps: int) -> int:
+        """Steps of the engine until every speed is below the equilibrium threshold (checked
+        every ``relax_check_every`` steps, at most ``max_steps``); returns the steps taken.
+
+        The rule of ``Solver.relax``, with the first check's steps run uncaptured: most
+        relaxations of a fill are at rest after it, and the particle count changes between
+        two relaxations, so a captured graph (one per count) would be replayed once only.
+        Both strategies relax this way.
+        """
+        cfg, solver, state = self.config, self.solver, self.state
+        dt = solver.stable_dt(state) if cfg.relax_dt is None else float(cfg.relax_dt)
+        tol = (1e-3 * state.radius_min / dt if cfg.equilibrium_speed is None
+               else float(cfg.equilibrium_speed))
+        steps = 0
+        while steps < max_steps:
+            k = min(cfg.relax_check_every, max_steps - steps)
+            solver.simulate(state, dt, k, capture=steps > 0, check=False)
+            steps += k
+            if solver.max_speed(state) < tol:
+                break
+        solver.check_finite(state)
+        return steps
+
     def relax(self) -> np.ndarray | None:
         """Relax to equilibrium; return the new local float32 positions (None = unchanged).
 
-        Runs the solver's ``relax`` (stop when every speed is below ``equilibrium_speed``) and,
+        Runs :meth:`relax_to_rest` (stop when every speed is below ``equilibrium_speed``) and,
         when something moved, checks the largest overlap: while it exceeds
         :attr:`FillConfig.overlap_tol` (a slow, overdamped creep of big particles can fall
         under the speed threshold early) it relaxes again, up to ``relax_steps_max`` steps.
@@ -927,10 +950,7 @@ class _Relaxer:
         cfg = self.config
         total = 0
         while total < cfg.relax_steps_max:
-            steps = self.solver.relax(self.state, dt=cfg.relax_dt,
-                                      max_steps=cfg.relax_steps_max - total,
-                                      speed_tol=cfg.equilibrium_speed,
-                                      check_every=cfg.relax_check_every)
+            steps = self.relax_to_rest(cfg.relax_steps_max - total)
             total += int(steps)
             if total <= cfg.relax_check_every:
                 break  # at rest after the first check: nothing to relax
@@ -1339,24 +1359,6 @@ def _fill_batch(boundary, config, layers, first, data, relaxer, report, seconds,
         counts = np.bincount(data.layer, minlength=n_layers)
         pgrids.build(state.positions, state.radii, state.layer, data.n, counts)
 
-    def relax_to_rest(max_steps):
-        # Solver.relax (same rule: steps of dt until every speed < tol, checked every
-        # relax_check_every steps), but the first check runs uncaptured: most rounds are at
-        # rest after it, and a captured graph (one per particle count) would be used once
-        solver = relaxer.solver
-        dt = solver.stable_dt(state) if config.relax_dt is None else float(config.relax_dt)
-        tol = (1e-3 * state.radius_min / dt if config.equilibrium_speed is None
-               else float(config.equilibrium_speed))
-        steps = 0
-        while steps < max_steps:
-            k = min(config.relax_check_every, max_steps - steps)
-            solver.simulate(state, dt, k, capture=steps > 0, check=False)
-            steps += k
-            if solver.max_speed(state) < tol:
-                break
-        solver.check_finite(state)
-        return steps
-
     def relax_round():
         # the engine's relaxation; the overlap check runs on the device on the class grids,
         # which the next round's candidates reuse
@@ -1366,7 +1368,7 @@ def _fill_batch(boundary, config, layers, first, data, relaxer, report, seconds,
             cfg = config
             total = 0
             while total < cfg.relax_steps_max:
-                steps = relax_to_rest(cfg.relax_steps_max - total)
+                steps = relaxer.relax_to_rest(cfg.relax_steps_max - total)
                 total += int(steps)
                 current = False
                 if total <= cfg.relax_check_every:
@@ -1407,6 +1409,7 @@ def _fill_batch(boundary, config, layers, first, data, relaxer, report, seconds,
         # final_passes times, stopping when a whole pass accepts nothing)
         passes = config.final_passes if li == n_layers - 1 else 0
         retried = False
+        hug_every = 2  # every other candidate is wall-tangent (one in four in the final passes)
         while rounds < config.rounds_max:
             n = data.n
             if n_par == 0:
@@ -1414,6 +1417,10 @@ def _fill_batch(boundary, config, layers, first, data, relaxer, report, seconds,
                     retried = True
                     passes -= 1
                     report.final_pass_rounds += 1
+                    # the wall-tangent candidates of a parent lie on one circle (sphere around
+                    # it x offset wall) a few particles long, already sampled 32 times: a
+                    # quarter of the candidates re-sample it, the rest probe the sphere
+                    hug_every = 4
                     if len(opts) > 1:  # the skin pass inserts skin only (no adaptive growth)
                         opts, opt_r_np, opt_ir_np, opt_r, opt_ir, cgrids = set_options(
                             [li], grown_clearance=False)
@@ -1468,7 +1475,7 @@ def _fill_batch(boundary, config, layers, first, data, relaxer, report, seconds,
                       inputs=[parents, state.positions, state.radii, par_h, par_w, per,
                               _round_seed(config.seed, li, rounds, 1), dim, alpha, opt_r, opt_ir,
                               n_opt, mesh_id, *pgrids.args(), clear_cap,
-                              int(config.wall_tangent)],
+                              hug_every if config.wall_tangent else 0],
                       outputs=[out_pos, out_opt, out_clear])
             # ---- saturated parents off; feasible candidates sorted by level (one scan) -----
             counts = buf.get("counts", n_opt + 2, int)
