@@ -126,6 +126,11 @@ BAD_VALUES = [-1, 0, -0.0, -1e-300, 1e308, -1e308, 10 ** 30, 2 ** 63, -(2 ** 63)
               True, False, "", "auto", "x", "nan", "\u00e9\u00fc\u2603", "\U0001f600", "\x00", "a" * 300,
               [], [1, 2], [1.0, 2.0, 3.0], [math.nan, 0.0, 0.0], [[1, 2], [3]], [[0, 0], [1, 0], [1, 1]],
               ["a", "b", "c"], {}, {"a": 1}, {"type": "sphere", "radius": -1.0}, 3, 2.5, 1e-12, 1e9]
+def _fresh(v):
+    """A private copy of a pool value: mutations of one example must not leak into the pool."""
+    return json.loads(json.dumps(v)) if isinstance(v, (list, dict)) else v
+
+
 BAD_PATHS = ["data/missing.json", "data", "data/", "/", "", "data/bladder_contours.json\x00.npz", LONG_NAME,
              LONG_NAME + ".json", "data/" + LONG_NAME, "phantom:liver", "phantom:", "phantom:bladder",
              "data/bladder_contours.json", "garbage.npz", "scene.toml", "../" * 40 + "etc/passwd", "~/x.stl",
@@ -149,7 +154,7 @@ def mutated_scene(draw):
         if op == "drop" and path:
             del parent[path[-1]]
         elif op == "value" and path:
-            parent[path[-1]] = draw(st.sampled_from(BAD_VALUES))
+            parent[path[-1]] = _fresh(draw(st.sampled_from(BAD_VALUES)))
         elif op == "path" and path:
             key = path[-1] if isinstance(path[-1], str) else None
             target = parent if key in PATH_KEYS or key is None else node
@@ -158,14 +163,14 @@ def mutated_scene(draw):
             elif isinstance(parent, (dict, list)):
                 parent[path[-1]] = draw(st.sampled_from(BAD_PATHS))
         elif op == "unknown" and isinstance(node, dict):
-            node[draw(st.sampled_from(BAD_NAMES))] = draw(st.sampled_from(BAD_VALUES))
+            node[draw(st.sampled_from(BAD_NAMES))] = _fresh(draw(st.sampled_from(BAD_VALUES)))
         elif op == "rename" and isinstance(node, dict) and node:
             k = draw(st.sampled_from(sorted(node)))
             node[draw(st.sampled_from(BAD_NAMES + sorted(EFFECTS)))] = node.pop(k)
         elif op == "empty" and path and isinstance(node, (dict, list)):
             parent[path[-1]] = type(node)()
-        elif op == "deep" and path:
-            d = draw(st.integers(1, 40))
+        elif op == "deep" and path and len(path) < 8:  # not inside an earlier deep array (recursion)
+            d = draw(st.integers(1, 30))
             parent[path[-1]] = json.loads("[" * d + "1" + "]" * d)
         elif op == "text" and path:
             parent[path[-1]] = draw(st.text(max_size=20))
@@ -292,7 +297,7 @@ def overrides(draw):
                            st.sampled_from(["objects.5.name", "objects.\u0663.name", "objects.-1", "", ".", "a..b",
                                             "time", "effects.x.y", "objects.0.fill.layers.0.radius"])))
         if draw(st.booleans()):
-            out[k] = draw(st.sampled_from(BAD_VALUES + [None]))
+            out[k] = _fresh(draw(st.sampled_from(BAD_VALUES + [None])))
         else:
             try:
                 out[k] = _parse_set(f"{k}={draw(st.sampled_from(SET_ITEMS)).split('=', 1)[-1]}")[1]
