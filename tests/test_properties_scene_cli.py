@@ -363,8 +363,10 @@ def test_scene_loader_typed_errors_on_odd_files(scene_dir):
         load_scene(scene_dir / "long.toml")
     with pytest.raises(SceneError, match="no such scene file"):
         load_scene(scene_dir / (LONG_NAME + ".toml"))
-    with pytest.raises(SceneError):
-        load_scene(scene_dir / "bladder.toml", {"objects.\u00b2.name": "x"})  # a Unicode digit is no index
+    with pytest.raises(SceneError, match="override 'objects.\u00b2.name'"):  # a Unicode digit is no index
+        load_scene(ROOT / "scenes" / "bladder.toml", {"objects.\u00b2.name": "x"})
+    with pytest.raises(SceneError, match=r"obstacles\[0\]\.motion\.times: holds NaN"):  # NumPy reads "nan"
+        load_scene(ROOT / "scenes" / "bladder.toml", {"obstacles.0.motion.times": ["nan", 0.8, 1.2, 1.8]})
 
 
 # ============================================================================ command lines

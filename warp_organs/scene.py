@@ -497,7 +497,7 @@ def _build(ctx, cls, table: dict, keypath: list):
             continue
         kwargs[k] = special(ctx, kp, v) if special else _check_type(ctx, kp, v, hints[k])
     try:
-        return cls(**kwargs)
+        obj = cls(**kwargs)
     except WarpOrgansError as e:
         raise _rewrap(ctx, keypath, table, e) from None
     except (TypeError, ValueError, OverflowError) as e:  # a validator choked on a value of the wrong shape
@@ -507,6 +507,23 @@ def _build(ctx, cls, table: dict, keypath: list):
                 raise ctx.error(keypath + [k], why) from None
         raise ctx.error(keypath, f"invalid value ({type(e).__name__}: {e}); check the types and array "
                         f"shapes of the keys of this table") from None
+    for k in kwargs:  # a NaN / inf a validator let through (e.g. the string "nan" made a float by NumPy)
+        if _not_finite(getattr(obj, k, None)):
+            raise ctx.error(keypath + [k], f"holds NaN or inf (given as {_toml_repr(_tuplify(table[k]))}); give "
+                            f"finite numbers")
+    return obj
+
+
+def _not_finite(v, in_array: bool = False) -> bool:
+    """True when a built field value holds a NaN, or an inf inside an array (tuple, NumPy array); a
+    scalar inf may mean "never" (e.g. fracture_elongation) and is left to the field's validator."""
+    if isinstance(v, (float, np.floating)):
+        return bool(np.isnan(v)) or (in_array and bool(np.isinf(v)))
+    if isinstance(v, np.ndarray):
+        return v.dtype.kind in "fc" and not bool(np.isfinite(v).all())
+    if isinstance(v, (tuple, list)):
+        return any(_not_finite(x, True) for x in v)
+    return False
 
 
 def _array_problem(v) -> str | None:
