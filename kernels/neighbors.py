@@ -162,7 +162,13 @@ def lj_pair_force(
     rc = cutoff * r0
     r2 = wp.dot(d, d)
     out = wp.vec3(0.0, 0.0, 0.0)
-    if r2 < rc * rc:
+    rcl = clamp_ratio * r0
+    if n == 12 and m == 6 and gamma == 0.0 and force_cap <= 0.0 and r2 < rc * rc and r2 > rcl * rcl:
+        # the common case, as MD codes write it: F/r from r^2 alone (no sqrt, no division by r)
+        s2 = (r0 * r0) / r2
+        s6 = s2 * s2 * s2
+        out = (12.0 * eps * (s6 * s6 - s6) / r2) * d
+    elif r2 < rc * rc:
         r = wp.sqrt(r2)
         e = pair_direction(d, r, i, j)
         fm = lj_force_mag(r, r0, eps, n, m, even, clamp_ratio)

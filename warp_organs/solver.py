@@ -265,7 +265,8 @@ class NeighborGrid:
         self._key = key
 
     def adapt(self, count: int) -> None:
-        """Host check after a run: adapt :attr:`rebuild_every`; widen an overflowing list."""
+        """Host check after a block (one small readback): adapt :attr:`rebuild_every` to the
+        measured displacements and widen an overflowing list (takes effect at the next build)."""
         if not self.has_list:
             return
         s = self.stats.numpy()
@@ -273,11 +274,14 @@ class NeighborGrid:
         if int(s[1]) > 0.01 * max(count, 1) and self.max_nb < self.max_width:
             self._want = int(min(math.ceil(1.15 * int(s[0]) / 8.0) * 8, self.max_width))
             self._key = None
-        moved = int(s[2]) * self.pad_unit
-        if int(s[3]) > 0:
-            self.rebuild_every = max(1, self.rebuild_every // 2)
+        k = self.rebuild_every
+        moved = int(s[2]) * self.pad_unit  # largest distance moved between two builds [mm]
+        if int(s[3]) > 0:  # someone outran half the skin: rebuild before that happens
+            rate = moved / k
+            fit = int(0.4 * self.skin / rate) if rate > 0 else k // 2
+            self.rebuild_every = max(1, min(k // 2, fit))
         elif moved < 0.25 * self.skin:
-            self.rebuild_every = min(self.max_rebuild_every, 2 * self.rebuild_every)
+            self.rebuild_every = min(self.max_rebuild_every, 2 * k)
 
     _STATE_KEYS = ("x_ref", "r_ref", "order", "nnb", "nbr", "pad_q", "flag", "stats")
 
@@ -755,26 +759,32 @@ class Solver:
         n_steps = int(n_steps)
         if n_steps <= 0 or state.count == 0:
             return
+        # blocks of `chunk` steps; after each, the Verlet schedule adapts (one small readback).
+        # The plain loop runs the same blocks, so both paths give bit-identical results.
+        verlet = self.neighbor_list and bool(self.terms) and self._range_factor() > 0
+        chunk = max(1, min(self.capture_chunk, n_steps)) if n_steps >= 2 else 1
         if capture and n_steps >= 2:
-            chunk = max(1, min(self.capture_chunk, n_steps))
-            graph = self._graph(state, dt, chunk)
             for _ in range(n_steps // chunk):
-                wp.capture_launch(graph)
-            self.steps_taken += (n_steps // chunk) * chunk
-            self.begin_block(state)
-            for _ in range(n_steps % chunk):
-                self.step(state, state, dt)
+                wp.capture_launch(self._graph(state, dt, chunk))
+                self.steps_taken += chunk
+                if verlet:
+                    self.grid_for(state).adapt(state.count)
+            rest = n_steps % chunk
+            if rest:
+                self.begin_block(state)
+                for _ in range(rest):
+                    self.step(state, state, dt)
+                if verlet:
+                    self.grid_for(state).adapt(state.count)
         else:
-            # the same blocks as the captured path, so both give bit-identical results
-            chunk = max(1, min(self.capture_chunk, n_steps)) if n_steps >= 2 else 1
             for k in range(n_steps):
                 if k % chunk == 0:
                     self.begin_block(state)
                 self.step(state, state, dt)
+                if verlet and ((k + 1) % chunk == 0 or k + 1 == n_steps):
+                    self.grid_for(state).adapt(state.count)
         if check:
             self.check_finite(state)
-            if self.neighbor_list and self.terms:
-                self.grid_for(state).adapt(state.count)
 
     def _graph(self, state, dt, chunk):
         import warp as wp
@@ -796,7 +806,8 @@ class Solver:
                tuple(hkey(t) for t in self.terms))
         g = self._graphs.get(key)
         if g is None:
-            self._graphs.clear()
+            if len(self._graphs) >= 8:  # a few rebuild intervals / sizes live side by side
+                self._graphs.pop(next(iter(self._graphs)))
             from .kernels import integrate as _ki
             from .kernels import neighbors as _kn
             from .kernels import particle as _kp
