@@ -19,7 +19,13 @@ def default_device(device: str | None = None) -> str:
     if device is None:
         device = "cuda" if wp.get_cuda_device_count() > 0 else "cpu"
     # canonical alias ("cuda" -> "cuda:0"), so device names compare equal across objects
-    return str(wp.get_device(str(device)).alias)
+    try:
+        return str(wp.get_device(str(device)).alias)
+    except (ValueError, RuntimeError) as e:
+        from .errors import WarpOrgansError
+
+        known = ", ".join(str(d.alias) for d in wp.get_devices())
+        raise WarpOrgansError(f"unknown or unavailable device {device!r} ({e}); available: {known}") from None
 
 
 @contextlib.contextmanager

@@ -269,7 +269,7 @@ class NeighborGrid:
         measured displacements and widen an overflowing list (takes effect at the next build)."""
         if not self.has_list:
             return
-        s = self.stats.numpy()
+        s = self.stats.numpy().copy()  # a view on CPU: copy before zeroing
         self.stats.zero_()
         if int(s[1]) > 0.01 * max(count, 1) and self.max_nb < self.max_width:
             self._want = int(min(math.ceil(1.15 * int(s[0]) / 8.0) * 8, self.max_width))
@@ -290,7 +290,7 @@ class NeighborGrid:
         :meth:`load_state_dict` makes a resumed run identical to an uninterrupted one."""
         if not self.has_list:
             return {}
-        d = {name: getattr(self, name).numpy() for name in self._STATE_KEYS}
+        d = {name: getattr(self, name).numpy().copy() for name in self._STATE_KEYS}
         d.update({"max_nb": np.int64(self.max_nb), "stride": np.int64(self.stride), "skin": np.float64(self.skin),
                   "factor": np.float64(self._factor), "pad_unit": np.float64(self.pad_unit),
                   "rebuild_every": np.int64(self.rebuild_every), "phase": np.int64(self.phase)})

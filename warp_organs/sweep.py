@@ -48,7 +48,6 @@ import socket
 import sys
 import threading
 import time
-import tomllib
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Mapping, Sequence
@@ -817,13 +816,10 @@ def load_sweep_toml(path) -> dict:
     SceneError
         Naming the file and the key: not TOML, unknown table/key, missing scene, bad grid.
     """
+    from .scene import _read_toml
+
     p = Path(path)
-    if not p.is_file():
-        raise SceneError(f"{p}: no such sweep file")
-    try:
-        data = tomllib.loads(p.read_text(encoding="utf-8"))
-    except tomllib.TOMLDecodeError as e:
-        raise SceneError(f"{p}: not valid TOML: {e}") from None
+    _, data = _read_toml(p, "sweep")  # SceneError: missing, unreadable, not UTF-8, not TOML, too deep
     known = ("sweep", "set", "grid", "points", "output")
     for k in data:
         if k not in known:
