@@ -182,6 +182,12 @@ def lj_pair_force(
     return out
 
 
+@wp.func
+def to_d(a: wp.vec3):
+    """float32 -> float64 vector."""
+    return wp.vec3d(wp.float64(a[0]), wp.float64(a[1]), wp.float64(a[2]))
+
+
 @wp.kernel
 def lj_list_forces_kernel(
     order: wp.array(dtype=int),
@@ -219,7 +225,9 @@ def lj_list_forces_kernel(
 
     With ``init`` the kernel writes ``f = m g + F_LJ`` (the start of the step's force sum fused
     in). With ``use_mask`` only pairs inside one object whose ``obj_mask`` is set interact (the
-    scene's per-object LJ tissue).
+    scene's per-object LJ tissue). The pair forces are summed in float64 and rounded once, so
+    the antisymmetric pair forces cancel to float32 rounding of the totals (a body at rest keeps
+    its centre of mass: tests/hard_cases/test_lj_at_rest.py).
     """
     tid = wp.tid()
     i = order[tid]
@@ -243,14 +251,14 @@ def lj_list_forces_kernel(
     xi = x[i]
     vi = v[i]
     Ri = radius[i]
-    fi = wp.vec3(0.0, 0.0, 0.0)
+    fi = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))  # float64 sum: pair forces cancel better
     cnt = nnb[tid]
     if cnt <= max_nb and flag[0] == 0:
         for k in range(cnt):
             j = nbr[k * stride + tid]  # active at build time; (de)activation triggers a rebuild
             if use_mask == 0 or obj[j] == oi:
-                fi = fi + lj_pair_force(i, j, xi, vi, Ri, mi, x, v, radius, mass, eps, n, m, even, cutoff,
-                                        clamp_ratio, force_cap, gamma)
+                fi = fi + to_d(lj_pair_force(i, j, xi, vi, Ri, mi, x, v, radius, mass, eps, n, m, even, cutoff,
+                                             clamp_ratio, force_cap, gamma))
     else:
         # list overflow, or some particle outran half the skin: exact gather from the grid of
         # the last build, its radius padded by the largest distance moved since then
@@ -260,6 +268,6 @@ def lj_list_forces_kernel(
         while wp.hash_grid_query_next(query, j):
             if j != i and (flags[j] & FLAG_ACTIVE) != wp.uint32(0):
                 if use_mask == 0 or obj[j] == oi:
-                    fi = fi + lj_pair_force(i, j, xi, vi, Ri, mi, x, v, radius, mass, eps, n, m, even, cutoff,
-                                            clamp_ratio, force_cap, gamma)
-    f[i] = base + fi
+                    fi = fi + to_d(lj_pair_force(i, j, xi, vi, Ri, mi, x, v, radius, mass, eps, n, m, even,
+                                                 cutoff, clamp_ratio, force_cap, gamma))
+    f[i] = base + wp.vec3(float(fi[0]), float(fi[1]), float(fi[2]))
