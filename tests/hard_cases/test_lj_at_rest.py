@@ -7,8 +7,10 @@ has relaxed, its kinetic energy must stay at rounding level.
 
 Protections: the engine works in a LOCAL frame (``world = local + origin``, origin at the body's
 centre), so float32 positions are O(body size) and not O(600 mm); pair forces are gathered
-antisymmetrically (momentum conserved). With the origin forced to 0 the same run drifts 1.35e-3 mm
-and its kinetic energy sits at ~1e-5 (float32 noise heating) instead of ~1e-10.
+antisymmetrically and summed in float64 (momentum conserved: the centre of mass does not move at
+all here). With the origin forced to 0 the same run's kinetic energy sits at ~5e-6 (float32 noise
+heating) instead of ~4e-11, which the kinetic-energy bound below catches; with float32 pair sums
+(before the Verlet-list kernel) the centre drifted 0.8e-3 (grid) to 2e-3 mm (list).
 """
 
 from __future__ import annotations
