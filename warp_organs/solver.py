@@ -214,7 +214,7 @@ class NeighborGrid:
             self.nbr = wp.zeros(max(max_nb * cap, 1), dtype=int, device=dev)
             self.max_nb = max_nb
             self.stride = cap
-        self.version += 1
+            self.version += 1  # only a real reallocation invalidates captured graphs
 
     def _rebuild(self, state) -> None:
         """Rebuild grid and list from the current positions (launches only: capturable)."""
