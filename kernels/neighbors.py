@@ -5,16 +5,20 @@ about 6x the interaction sphere, so most candidates are rejected. A Verlet list 
 particle, every ``j`` within ``factor (R_i + R_j) + skin`` at build time; while no particle has
 moved more than ``skin / 2`` since then, every pair within ``factor (R_i + R_j)`` now is in the
 list (both ends moved at most ``skin / 2``), so the force loop visits only those ~1.3x-too-many
-entries. The solver checks the displacement on the device each step and rebuilds the grid and
-the list only when the check fails (a conditional graph node inside captured loops).
+entries. Each step a check kernel flags a particle that moved more than ``skin / 2`` since the
+build, and the build kernel, launched every step after the grid is rebuilt, returns at once
+unless the flag is set (``warp_organs.solver.NeighborGrid``): the list is rebuilt exactly when
+needed, inside captured graphs, with no host sync and no conditional graph node.
 
-Layout: ``nbr[k * stride + t]`` is the ``k``-th neighbour of the particle handled by thread ``t``
-(``order[t]``, the hash-grid cell order at build time), so neighbouring threads read neighbouring
-words. A particle with more than ``max_nb`` neighbours keeps a count above ``max_nb`` and its
-force is gathered from the hash grid of the last build instead, with the query radius padded by
-``skin / 2`` (or by the largest displacement when some particle outran that): slower for those
-particles, never wrong. Every kernel here writes only its own slots
-(gather style; the two integer atomics only compute a maximum and a count, which do not depend on
+Layout: slot ``k`` of the particle handled by thread ``t`` (``order[t]``, the hash-grid cell
+order at build time) is ``nbr[k * slot_k + t * slot_t]``. On CUDA ``slot_k`` is the capacity and
+``slot_t = 1`` (neighbouring threads read neighbouring words: coalesced); on the CPU, where one
+core walks the threads in turn, ``slot_k = 1`` and ``slot_t`` is the list width (one particle's
+slots are contiguous: 1.5x faster there than the strided layout, which touches a new page per
+slot). A particle with more than ``max_nb`` neighbours keeps a count above ``max_nb`` and its
+force is gathered from the hash grid instead (rebuilt from the current positions every step:
+exact): slower for those particles, never wrong. Every kernel here writes only its own slots
+(gather style; the integer atomics only compute maxima and counts, which do not depend on
 order), so runs are bit-for-bit repeatable on one device.
 """
 
@@ -44,34 +48,28 @@ def nlist_check_kernel(
     x_ref: wp.array(dtype=wp.vec3),
     r_ref: wp.array(dtype=float),
     half_skin: float,
-    pad_unit: float,
     flag: wp.array(dtype=int),
-    pad_q: wp.array(dtype=int),
 ):
-    """Per step between builds: a particle that moved more than ``skin / 2`` since the build (or
-    changed radius, or was (de)activated) sets ``flag[0] = 1`` (the list may miss pairs now) and
-    raises ``pad_q[0]`` to its displacement in units of ``pad_unit``, rounded up (an integer
-    maximum: order-independent; only such particles touch it, so it rarely contends)."""
+    """A particle that moved more than ``skin / 2`` since the last list build (or changed
+    radius, or was (de)activated) sets ``flag[0] = 1``: the list may miss pairs, rebuild it
+    (every writer stores the same value, so the result does not depend on order)."""
     i = wp.tid()
-    d = wp.length(x[i] - x_ref[i])
-    if d > half_skin or ref_radius(radius[i], flags[i]) != r_ref[i]:
+    if wp.length(x[i] - x_ref[i]) > half_skin or ref_radius(radius[i], flags[i]) != r_ref[i]:
         flag[0] = 1
-        q = int(wp.ceil(wp.min(d / pad_unit, 1.0e9))) + 1
-        if q > pad_q[0]:
-            wp.atomic_max(pad_q, 0, q)
-
-
-@wp.kernel
-def fallback_count_kernel(flag: wp.array(dtype=int), stats: wp.array(dtype=int)):
-    """One thread, before a rebuild: count the build intervals that needed the exact fallback."""
-    if flag[0] != 0:
-        stats[3] = stats[3] + 1
 
 
 @wp.kernel
 def zero_ints_kernel(a: wp.array(dtype=int)):
-    """``a[:] = 0`` (a kernel, not a memset: conditional graph bodies get kernels only)."""
+    """``a[:] = 0`` (a kernel, so a captured loop is kernels only)."""
     a[wp.tid()] = 0
+
+
+@wp.kernel
+def nlist_reset_kernel(flag: wp.array(dtype=int), stats: wp.array(dtype=int)):
+    """One thread, before a gated build: restart the overflow statistics if the build runs."""
+    if flag[0] != 0:
+        stats[0] = 0
+        stats[1] = 0
 
 
 @wp.kernel
@@ -85,7 +83,9 @@ def nlist_build_kernel(
     skin: float,
     pad_unit: float,
     max_nb: int,
-    stride: int,
+    slot_k: int,
+    slot_t: int,
+    flag: wp.array(dtype=int),
     x_ref: wp.array(dtype=wp.vec3),
     r_ref: wp.array(dtype=float),
     order: wp.array(dtype=int),
@@ -94,18 +94,24 @@ def nlist_build_kernel(
     stats: wp.array(dtype=int),
     builds: wp.array(dtype=int),
 ):
-    """List every active ``j != i`` within ``factor (R_i + R_j) + skin`` (grid just built).
+    """If ``flag[0]`` is set: list every active ``j != i`` within ``factor (R_i + R_j) + skin``
+    (grid just built from the current positions); otherwise return at once (a gated build: an
+    ordinary node of a captured graph).
 
     Before overwriting ``x_ref`` it records in ``stats[2]`` the largest distance moved since the
-    previous build (units of ``pad_unit``), which the solver uses to choose the rebuild interval.
-
-    ``stats[0]`` = largest neighbour count among the particles with more than ``max_nb``,
-    ``stats[1]`` = how many there are (atomics only on overflow: no contention; zeroed before the
-    launch). ``builds[0]`` counts the builds (thread 0 only).
+    previous build (units of ``pad_unit``). ``stats[0]`` = largest neighbour count among the
+    particles with more than ``max_nb``, ``stats[1]`` = how many there are at the last build
+    (reset by :func:`nlist_reset_kernel`; atomics only on overflow: no contention), ``stats[3]`` counts the builds
+    the displacement check triggered (``flag[0] == 1``) and ``builds[0]`` all builds (thread 0).
     """
     tid = wp.tid()
+    fl = flag[0]
+    if fl == 0:
+        return
     if tid == 0:
         builds[0] = builds[0] + 1
+        if fl == 1:
+            stats[3] = stats[3] + 1
     i = wp.hash_grid_point_id(grid, tid)
     order[tid] = i
     if i < 0:
@@ -118,17 +124,22 @@ def nlist_build_kernel(
         wp.atomic_max(stats, 2, moved)
     x_ref[i] = xi
     r_ref[i] = ref_radius(Ri, flags[i])
-    query = wp.hash_grid_query(grid, xi, factor * (Ri + r_max) + skin)
+    rq = factor * (Ri + r_max) + skin
+    rq2 = rq * rq
+    base = tid * slot_t
+    query = wp.hash_grid_query(grid, xi, rq)
     j = int(0)
     k = int(0)
     while wp.hash_grid_query_next(query, j):
-        if j != i and (flags[j] & FLAG_ACTIVE) != wp.uint32(0):
-            d = xi - x[j]
-            rc = factor * (Ri + radius[j]) + skin
-            if wp.dot(d, d) < rc * rc:
-                if k < max_nb:
-                    nbr[k * stride + tid] = j
-                k += 1
+        d = xi - x[j]
+        r2 = wp.dot(d, d)
+        if r2 < rq2 and j != i:  # most candidates fail here, before radius and flags are read
+            if (flags[j] & FLAG_ACTIVE) != wp.uint32(0):
+                rc = factor * (Ri + radius[j]) + skin
+                if r2 < rc * rc:
+                    if k < max_nb:
+                        nbr[base + k * slot_k] = j
+                    k += 1
     nnb[tid] = k
     if k > max_nb:
         wp.atomic_max(stats, 0, k)
@@ -193,13 +204,10 @@ def lj_list_forces_kernel(
     order: wp.array(dtype=int),
     nnb: wp.array(dtype=int),
     nbr: wp.array(dtype=int),
-    stride: int,
+    slot_k: int,
+    slot_t: int,
     max_nb: int,
     grid: wp.uint64,
-    flag: wp.array(dtype=int),
-    pad_base: float,
-    pad_q: wp.array(dtype=int),
-    pad_unit: float,
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
     radius: wp.array(dtype=float),
@@ -227,7 +235,8 @@ def lj_list_forces_kernel(
     in). With ``use_mask`` only pairs inside one object whose ``obj_mask`` is set interact (the
     scene's per-object LJ tissue). The pair forces are summed in float64 and rounded once, so
     the antisymmetric pair forces cancel to float32 rounding of the totals (a body at rest keeps
-    its centre of mass: tests/hard_cases/test_lj_at_rest.py).
+    its centre of mass: tests/hard_cases/test_lj_at_rest.py). The common 12-6 case without pair
+    damping or force cap runs in :func:`lj126_list_forces_kernel` instead.
     """
     tid = wp.tid()
     i = order[tid]
@@ -253,17 +262,16 @@ def lj_list_forces_kernel(
     Ri = radius[i]
     fi = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))  # float64 sum: pair forces cancel better
     cnt = nnb[tid]
-    if cnt <= max_nb and flag[0] == 0:
+    row = tid * slot_t
+    if cnt <= max_nb:
         for k in range(cnt):
-            j = nbr[k * stride + tid]  # active at build time; (de)activation triggers a rebuild
+            j = nbr[row + k * slot_k]
             if use_mask == 0 or obj[j] == oi:
                 fi = fi + to_d(lj_pair_force(i, j, xi, vi, Ri, mi, x, v, radius, mass, eps, n, m, even, cutoff,
                                              clamp_ratio, force_cap, gamma))
     else:
-        # list overflow, or some particle outran half the skin: exact gather from the grid of
-        # the last build, its radius padded by the largest distance moved since then
-        pad = wp.max(pad_base, float(pad_q[0]) * pad_unit)
-        query = wp.hash_grid_query(grid, xi, cutoff * (Ri + r_max) + pad)
+        # list overflow: exact gather from the grid (built from this step's positions)
+        query = wp.hash_grid_query(grid, xi, cutoff * (Ri + r_max))
         j = int(0)
         while wp.hash_grid_query_next(query, j):
             if j != i and (flags[j] & FLAG_ACTIVE) != wp.uint32(0):
@@ -271,3 +279,106 @@ def lj_list_forces_kernel(
                     fi = fi + to_d(lj_pair_force(i, j, xi, vi, Ri, mi, x, v, radius, mass, eps, n, m, even,
                                                  cutoff, clamp_ratio, force_cap, gamma))
     f[i] = base + wp.vec3(float(fi[0]), float(fi[1]), float(fi[2]))
+
+
+@wp.func
+def lj126_pair(d: wp.vec3, r0: float, c2: float, l2: float, e12: float, fclamp: float, i: int, j: int):
+    """12-6 LJ force of ``j`` on ``i`` (``d = x_i - x_j``, ``r0 = R_i + R_j``): zero beyond
+    ``sqrt(c2) r0``; F/r from r^2 with one reciprocal down to ``sqrt(l2) r0`` (the clamp), the
+    clamp's constant magnitude ``fclamp / r0`` inside it (as :func:`lj_force_mag`)."""
+    r02 = r0 * r0
+    r2 = wp.dot(d, d)
+    out = wp.vec3(0.0, 0.0, 0.0)
+    if r2 > l2 * r02:  # almost always: a well-predicted branch; the cutoff test is a select
+        inv = 1.0 / r2
+        s2 = r02 * inv
+        s6 = s2 * s2 * s2
+        out = wp.where(r2 < c2 * r02, e12 * (s6 * s6 - s6) * inv, 0.0) * d
+    elif l2 < c2:  # inside the clamp radius (which lies inside the cutoff)
+        out = (fclamp / r0) * pair_direction(d, wp.sqrt(r2), i, j)
+    return out
+
+
+@wp.kernel
+def lj126_list_forces_kernel(
+    order: wp.array(dtype=int),
+    nnb: wp.array(dtype=int),
+    nbr: wp.array(dtype=int),
+    slot_k: int,
+    slot_t: int,
+    max_nb: int,
+    grid: wp.uint64,
+    x: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=float),
+    mass: wp.array(dtype=float),
+    flags: wp.array(dtype=wp.uint32),
+    obj: wp.array(dtype=wp.int32),
+    obj_mask: wp.array(dtype=wp.int32),
+    use_mask: int,
+    r_max: float,
+    cutoff: float,
+    e12: float,
+    fclamp: float,
+    l2: float,
+    init: int,
+    gravity: wp.vec3,
+    f: wp.array(dtype=wp.vec3),
+):
+    """:func:`lj_list_forces_kernel` for the common case (12-6, no pair damping, no force cap,
+    clamp ratio > 0): the same forces (``e12 = 12 eps``, ``fclamp = 12 eps (c^-12 - c^-6) / c``
+    with ``c`` the clamp ratio, ``l2 = c^2``), in a loop without the general case's code, which
+    on CUDA also means fewer registers per thread. Float64 sums, as there."""
+    tid = wp.tid()
+    i = order[tid]
+    if i < 0:
+        return
+    mi = mass[i]
+    base = wp.vec3(0.0, 0.0, 0.0)
+    if init != 0:
+        base = mi * gravity
+    else:
+        base = f[i]
+    if (flags[i] & FLAG_ACTIVE) == wp.uint32(0):
+        f[i] = base
+        return
+    oi = int(0)
+    if use_mask != 0:
+        oi = obj[i]
+        if obj_mask[oi] == 0:
+            f[i] = base
+            return
+    xi = x[i]
+    Ri = radius[i]
+    c2 = cutoff * cutoff
+    fx = wp.float64(0.0)  # three float64 scalars: cheaper than a vec3d sum on the CPU
+    fy = wp.float64(0.0)
+    fz = wp.float64(0.0)
+    cnt = nnb[tid]
+    if cnt <= max_nb:
+        row = tid * slot_t
+        if use_mask == 0:  # the loop without the per-entry object test
+            for k in range(cnt):
+                j = nbr[row + k * slot_k]
+                p = lj126_pair(xi - x[j], Ri + radius[j], c2, l2, e12, fclamp, i, j)
+                fx += wp.float64(p[0])
+                fy += wp.float64(p[1])
+                fz += wp.float64(p[2])
+        else:
+            for k in range(cnt):
+                j = nbr[row + k * slot_k]
+                if obj[j] == oi:
+                    p = lj126_pair(xi - x[j], Ri + radius[j], c2, l2, e12, fclamp, i, j)
+                    fx += wp.float64(p[0])
+                    fy += wp.float64(p[1])
+                    fz += wp.float64(p[2])
+    else:
+        query = wp.hash_grid_query(grid, xi, cutoff * (Ri + r_max))
+        j = int(0)
+        while wp.hash_grid_query_next(query, j):
+            if j != i and (flags[j] & FLAG_ACTIVE) != wp.uint32(0):
+                if use_mask == 0 or obj[j] == oi:
+                    p = lj126_pair(xi - x[j], Ri + radius[j], c2, l2, e12, fclamp, i, j)
+                    fx += wp.float64(p[0])
+                    fy += wp.float64(p[1])
+                    fz += wp.float64(p[2])
+    f[i] = base + wp.vec3(float(fx), float(fy), float(fz))

@@ -634,9 +634,8 @@ class Simulation:
         if self._dt_request == "auto":
             self._adapt_substeps()
         n = self.substeps
-        # a frame is one block of the solver's Verlet schedule (list rebuilt at its first
-        # substep), captured or not, so both paths give bit-identical results
-        self.solver.begin_block(self.state)
+        # captured or not, the same launches run (the Verlet list rebuilds itself on the device
+        # when the displacement check asks), so both paths give bit-identical results
         if self.capture and n > 1:
             if self._graph is None:
                 # one plain substep loads every module used and allocates the grid
@@ -645,12 +644,9 @@ class Simulation:
                 self._clock_steps += 1
                 self.solver.prepare(self.state)
                 with wp.ScopedCapture(device=self.device, force_module_load=False) as cap:
-                    self.solver.begin_block(self.state)
                     for _ in range(n):
                         self._substep()
                 self._graph = cap.graph
-                self.solver.begin_block(self.state)
-                self.solver.grid_for(self.state).phase = 1  # substep 0 of this frame ran above
                 for _ in range(n - 1):
                     self._substep()
                 self.steps += n - 1

@@ -49,23 +49,23 @@ class NeighborGrid:
     cutoff 2.5: fewer candidates; 1.5-3x faster on CPU than 2.0). Mixed radii are exact for any
     ratio (tested at 20:1).
 
-    Verlet mode (``verlet=True``, the solver's default): the grid and a per-particle list of
-    every active ``j`` within ``factor (R_i + R_j) + skin`` are rebuilt together on a fixed
-    schedule: at the start of every block (a captured chunk of steps, or the same chunk run
-    uncaptured; a frame of a scene) and every :attr:`rebuild_every` steps within it. Between
-    builds a device-side check flags any particle that moved more than ``skin / 2`` (or changed
-    radius, or was (de)activated): the list may then miss pairs, so for that step the force
-    kernel gathers from the grid of the last build with its query radius padded by the largest
-    distance moved (exact, slower). The schedule depends only on step counts, so a captured
-    graph and the plain loop give bit-identical results, and no conditional graph node is needed
-    (Warp's grid build allocates sort scratch, which conditional bodies cannot). After each
-    checked run the host adapts :attr:`rebuild_every` to the measured displacements (halved
-    after a step that needed the fallback, doubled while particles moved less than a quarter of
-    the skin per interval, 1 ... :attr:`max_rebuild_every`). ``skin = skin_factor x 2 R_min``
-    [mm]. List width ``max_nb`` is sized from the measured neighbour counts (about 1.15x the
-    99th percentile, at most :attr:`max_width`); particles with more neighbours gather from the
-    grid (exact, slower). Direct grid queries by other terms add ``pad_base`` (= ``skin / 2``,
-    or the fallback's pad) to their radius.
+    Verlet mode (``verlet=True``, the solver's default): a per-particle list of every active
+    ``j`` within ``factor (R_i + R_j) + skin``, rebuilt exactly when it may miss a pair, with no
+    host involvement (the same launches every step, so captured graphs - CUDA or Warp's CPU
+    replay - and plain loops give bit-identical results). Each step: a check kernel flags any
+    particle that moved more than ``skin / 2`` (or changed radius, or was (de)activated) since
+    the last list build; the grid is rebuilt from the current positions (cheap: one sort, a few
+    % of a step); the list build kernel returns at once unless the flag is set, and rebuilds
+    the list otherwise. So every step's list holds every pair within ``factor (R_i + R_j)``
+    (no particle moved more than ``skin / 2`` since it was built), as MD codes do with
+    ``neigh_modify check yes``, and the grid is always current, so direct grid queries by other
+    terms need no padding (``pad_base`` = 0). Why not a conditional graph node around the grid
+    build: ``wp.capture_if`` around ``HashGrid.build`` fails at CUDA graph instantiation (its
+    sort's scratch and memset nodes; measured on an H200), while a kernel that returns early is
+    an ordinary node. ``skin = skin_factor x 2 R_min`` [mm]. List width ``max_nb`` is sized from
+    the measured neighbour counts (about 1.15x the 99th percentile, at most :attr:`max_width`);
+    particles with more neighbours gather from the (current) grid instead (exact, slower), and
+    :meth:`adapt` widens the list when more than 1 % overflow.
     """
 
     cell_scale: float | None = None
@@ -73,8 +73,6 @@ class NeighborGrid:
     max_width: int = 160
     """Largest list width (slots per particle): 4 bytes per slot per particle of device memory."""
 
-    max_rebuild_every: int = 40
-    """Verlet mode: longest rebuild interval [steps]."""
 
     def __init__(self, device: str, dim: int = 3, *, verlet: bool = False, skin_factor: float = 0.3):
         import warp as wp
@@ -94,17 +92,13 @@ class NeighborGrid:
         self.skin: float = 0.0
         """Skin [mm] of the current list (0 in plain mode)."""
         self.pad_base: float = 0.0
-        """``skin / 2`` [mm]: how far a particle may have moved since the grid was built when no
-        fallback is flagged (0 in plain mode)."""
+        """Padding [mm] direct grid queries add to their radius: 0 (the grid is rebuilt from
+        the current positions every step in both modes)."""
         self.pad_unit: float = 1.0
-        """Unit [mm] of :attr:`pad_q`."""
+        """Unit [mm] of the displacement statistic ``stats[2]``."""
         self.pad_q = wp.zeros(1, dtype=int, device=device)
-        """Device int: the largest distance [pad_unit] moved since the build by a particle that
-        outran ``skin / 2`` (0 when none did)."""
-        self.rebuild_every: int = 10
-        """Steps between scheduled rebuilds within a block (adapted, see the class docstring)."""
-        self.phase: int = 0
-        """Steps since the start of the current block."""
+        """Device int padding [pad_unit] of direct grid queries (kept 0; kernels that take it
+        stay valid for a stale grid)."""
         self.max_nb: int = 0
         """Slots per particle of the list."""
         self.stride: int = 0
@@ -117,13 +111,25 @@ class NeighborGrid:
         self._factor = 0.0
         self.x_ref = self.r_ref = self.order = self.nnb = self.nbr = None
         self.flag = wp.zeros(1, dtype=int, device=device) if verlet else None
-        """Device int: 1 when this step must use the exact grid fallback (someone outran skin / 2)."""
+        """Device int: nonzero when this step's list build must run (1: the displacement check
+        failed, 2: a host-side build); zeroed after the build."""
         self.stats = wp.zeros(4, dtype=int, device=device) if verlet else None
         """Device ints: [0] largest overflowing count, [1] overflowing particles (last build), [2]
-        largest displacement between builds [pad_unit] and [3] fallback steps, since the last
-        host check."""
+        largest displacement between two builds [pad_unit] and [3] builds the displacement
+        check triggered, since the last :meth:`adapt`."""
         self.build_count = wp.zeros(1, dtype=int, device=device) if verlet else None
         """Device counter of list builds: ``build_count.numpy()[0]``."""
+        self.last_stats = np.zeros(4, dtype=np.int64)
+        """``stats`` as read by the last :meth:`adapt`."""
+        self._row_major = not wp.get_device(device).is_cuda
+
+    @property
+    def slots(self) -> tuple[int, int]:
+        """``(slot_k, slot_t)``: slot ``k`` of thread ``t`` is ``nbr[k * slot_k + t * slot_t]``
+        (CUDA: strided, coalesced across threads; CPU: each particle's slots contiguous)."""
+        if self._row_major:
+            return 1, int(self.max_nb)
+        return int(self.stride), 1
 
     @property
     def has_list(self) -> bool:
@@ -171,15 +177,11 @@ class NeighborGrid:
         self._prepare(state, factor, key)
         return True
 
-    def begin_block(self) -> None:
-        """Start a block: the next :meth:`update` rebuilds (see the class docstring)."""
-        self.phase = 0
-
     def update(self, state, factor: float) -> None:
         """Make the grid (and list) valid for ``state``'s current positions (once per step).
 
-        Plain mode: rebuild the grid. Verlet mode: the scheduled rebuild, or the device-side
-        displacement check (launches only: capturable, no host sync).
+        Plain mode: rebuild the grid. Verlet mode: displacement check, grid rebuild, list build
+        gated on the check (launches only: capturable, no host sync; see the class docstring).
         """
         import warp as wp
 
@@ -189,16 +191,11 @@ class NeighborGrid:
             self.build(state, factor)
             return
         if self.ready(state, factor):
-            self.phase = 1
             return
-        if self.phase % self.rebuild_every == 0:
-            self._rebuild(state)
-        else:
-            wp.launch(nlist_check_kernel, dim=state.count,
-                      inputs=[state.positions, state.radii, state.flags, self.x_ref, self.r_ref,
-                              float(self.pad_base), float(self.pad_unit)],
-                      outputs=[self.flag, self.pad_q], device=self.device)
-        self.phase += 1
+        wp.launch(nlist_check_kernel, dim=state.count,
+                  inputs=[state.positions, state.radii, state.flags, self.x_ref, self.r_ref, float(0.5 * self.skin)],
+                  outputs=[self.flag], device=self.device)
+        self._rebuild(state)
 
     def _alloc(self, cap: int, max_nb: int) -> None:
         import warp as wp
@@ -217,23 +214,27 @@ class NeighborGrid:
             self.version += 1  # only a real reallocation invalidates captured graphs
 
     def _rebuild(self, state) -> None:
-        """Rebuild grid and list from the current positions (launches only: capturable)."""
+        """Grid from the current positions; list too if ``flag`` is set (launches only)."""
         import warp as wp
 
-        from .kernels.neighbors import fallback_count_kernel, nlist_build_kernel, zero_ints_kernel
+        from .kernels.neighbors import nlist_build_kernel, nlist_reset_kernel, zero_ints_kernel
 
         n = state.count
-        wp.launch(fallback_count_kernel, dim=1, inputs=[self.flag], outputs=[self.stats], device=self.device)
         self.grid.build(state.positions[:n], self.cell)
-        wp.launch(zero_ints_kernel, dim=2, outputs=[self.stats], device=self.device)
+        wp.launch(nlist_reset_kernel, dim=1, inputs=[self.flag], outputs=[self.stats], device=self.device)
         wp.launch(nlist_build_kernel, dim=n,
                   inputs=[self.grid.id, state.positions, state.radii, state.flags, float(state.radius_max),
                           float(self._factor), float(self.skin), float(self.pad_unit), int(self.max_nb),
-                          int(self.stride)],
+                          *self.slots, self.flag],
                   outputs=[self.x_ref, self.r_ref, self.order, self.nnb, self.nbr, self.stats, self.build_count],
                   device=self.device)
         wp.launch(zero_ints_kernel, dim=1, outputs=[self.flag], device=self.device)
-        wp.launch(zero_ints_kernel, dim=1, outputs=[self.pad_q], device=self.device)
+
+    def _build_now(self, state) -> None:
+        """Host-side: rebuild grid and list unconditionally (overflow statistics restarted)."""
+        self.stats.zero_()
+        self.flag.fill_(2)
+        self._rebuild(state)
 
     def _prepare(self, state, factor: float, key) -> None:
         """Host-side full build, sizing the list width from the measured neighbour counts."""
@@ -245,7 +246,6 @@ class NeighborGrid:
         self.ensure(state.count)
         self._factor = float(factor)
         self.skin = self.skin_factor * 2.0 * state.radius_min
-        self.pad_base = 0.5 * self.skin
         self.pad_unit = max(self.skin / 64.0, 1e-9)
         self.cell = self._cell(state, factor)
         cap = state.capacity
@@ -253,37 +253,30 @@ class NeighborGrid:
         self._want = 0
         self._alloc(cap, width)
         self.x_ref.zero_()
-        self._rebuild(state)
+        self._build_now(state)
         counts = self.nnb.numpy()[: state.count]
         if counts.size:
             want = int(min(max(8, math.ceil(1.15 * float(np.percentile(counts, 99)) / 8.0) * 8), self.max_width))
             if want > self.max_nb or (self.max_nb > 64 and want < self.max_nb // 2):
                 self._alloc(cap, want)
-                self._rebuild(state)
+                self._build_now(state)
         self.stats.zero_()
         self.builds += 1
         self._key = key
 
     def adapt(self, count: int) -> None:
-        """Host check after a block (one small readback): adapt :attr:`rebuild_every` to the
-        measured displacements and widen an overflowing list (takes effect at the next build)."""
+        """Host check after a block (one small readback): widen an overflowing list (more than
+        1 % of the particles gather from the grid; takes effect at the next host build)."""
         if not self.has_list:
             return
         s = self.stats.numpy().copy()  # a view on CPU: copy before zeroing
         self.stats.zero_()
+        self.last_stats = s
         if int(s[1]) > 0.01 * max(count, 1) and self.max_nb < self.max_width:
             self._want = int(min(math.ceil(1.15 * int(s[0]) / 8.0) * 8, self.max_width))
             self._key = None
-        k = self.rebuild_every
-        moved = int(s[2]) * self.pad_unit  # largest distance moved between two builds [mm]
-        if int(s[3]) > 0:  # someone outran half the skin: rebuild before that happens
-            rate = moved / k
-            fit = int(0.4 * self.skin / rate) if rate > 0 else k // 2
-            self.rebuild_every = max(1, min(k // 2, fit))
-        elif moved < 0.25 * self.skin:
-            self.rebuild_every = min(self.max_rebuild_every, 2 * k)
 
-    _STATE_KEYS = ("x_ref", "r_ref", "order", "nnb", "nbr", "pad_q", "flag", "stats")
+    _STATE_KEYS = ("x_ref", "r_ref", "order", "nnb", "nbr", "flag", "stats")
 
     def state_dict(self) -> dict:
         """Host copies of the list bookkeeping (for checkpoints): restoring them with
@@ -292,8 +285,7 @@ class NeighborGrid:
             return {}
         d = {name: getattr(self, name).numpy().copy() for name in self._STATE_KEYS}
         d.update({"max_nb": np.int64(self.max_nb), "stride": np.int64(self.stride), "skin": np.float64(self.skin),
-                  "factor": np.float64(self._factor), "pad_unit": np.float64(self.pad_unit),
-                  "rebuild_every": np.int64(self.rebuild_every), "phase": np.int64(self.phase)})
+                  "factor": np.float64(self._factor), "pad_unit": np.float64(self.pad_unit)})
         return d
 
     def load_state_dict(self, state, d: dict) -> None:
@@ -311,12 +303,8 @@ class NeighborGrid:
                 arr = getattr(self, name)
                 wp.copy(arr, wp.array(np.asarray(d[name]), dtype=arr.dtype, device=self.device))
         self.skin = float(d["skin"])
-        self.pad_base = 0.5 * self.skin
         self.pad_unit = float(d["pad_unit"])
-        self.rebuild_every = int(d["rebuild_every"])
-        self.phase = int(d["phase"])
-        # the grid buckets the positions of the last build, as in the uninterrupted run
-        self.grid.build(self.x_ref[: state.count], self.cell)
+        self.grid.build(state.positions[: state.count], self.cell)  # as after the last step
 
     def nbytes(self) -> int:
         """Device bytes: grid (24 B per reserved point + 8 B per cell) + list (4 B per slot + 24 B)."""
@@ -434,7 +422,7 @@ class LennardJones:
         """
         import warp as wp
 
-        from .kernels.neighbors import lj_list_forces_kernel
+        from .kernels.neighbors import lj126_list_forces_kernel, lj_list_forces_kernel
         from .kernels.particle import lj_forces_kernel
 
         even, cap = self._params()
@@ -443,12 +431,23 @@ class LennardJones:
             if obj is None:
                 obj = obj_mask = _empty_int32(state.device)  # unused when use_mask == 0
             g = (0.0, 0.0, 0.0) if gravity is None else tuple(float(c) for c in gravity)
+            g = wp.vec3(*g)
+            c = float(self.clamp_ratio)
+            if self.n == 12 and self.m == 6 and float(self.pair_damping) == 0.0 and cap <= 0.0 and c > 0.0:
+                fclamp = 12.0 * float(self.epsilon) * (c ** -12 - c ** -6) / c
+                wp.launch(lj126_list_forces_kernel, dim=state.count,
+                          inputs=[grid.order, grid.nnb, grid.nbr, *grid.slots, int(grid.max_nb), grid.grid.id,
+                                  state.positions, state.radii, state.masses, state.flags, obj, obj_mask, use_mask,
+                                  float(state.radius_max), float(self.range_factor), 12.0 * float(self.epsilon),
+                                  fclamp, c * c, int(gravity is not None), g],
+                          outputs=[forces], device=state.device)
+                return
             wp.launch(lj_list_forces_kernel, dim=state.count,
-                      inputs=[grid.order, grid.nnb, grid.nbr, int(grid.stride), int(grid.max_nb), grid.grid.id,
-                              grid.flag, float(grid.pad_base), grid.pad_q, float(grid.pad_unit), state.positions, state.velocities, state.radii, state.masses,
+                      inputs=[grid.order, grid.nnb, grid.nbr, *grid.slots, int(grid.max_nb), grid.grid.id,
+                              state.positions, state.velocities, state.radii, state.masses,
                               state.flags, obj, obj_mask, use_mask, float(state.radius_max), float(self.epsilon),
                               int(self.n), int(self.m), even, float(self.range_factor), float(self.clamp_ratio), cap,
-                              float(self.pair_damping), int(gravity is not None), wp.vec3(*g)],
+                              float(self.pair_damping), int(gravity is not None), g],
                       outputs=[forces], device=state.device)
             return
         if gravity is not None or obj is not None:
@@ -650,12 +649,6 @@ class Solver:
             else:
                 g.ensure(state.count)
 
-    def begin_block(self, state) -> None:
-        """Start a block of steps: the Verlet list is rebuilt at its first step (see
-        :class:`NeighborGrid`). :meth:`simulate` calls it per chunk; scenes per frame."""
-        if self.terms:
-            self.grid_for(state).begin_block()
-
     @staticmethod
     def _same_device(a, b) -> bool:
         import warp as wp
@@ -759,8 +752,8 @@ class Solver:
         n_steps = int(n_steps)
         if n_steps <= 0 or state.count == 0:
             return
-        # blocks of `chunk` steps; after each, the Verlet schedule adapts (one small readback).
-        # The plain loop runs the same blocks, so both paths give bit-identical results.
+        # blocks of `chunk` steps; after each, an overflowing Verlet list is widened (one small
+        # readback). The plain loop runs the same blocks, so both paths give bit-identical results.
         verlet = self.neighbor_list and bool(self.terms) and self._range_factor() > 0
         chunk = max(1, min(self.capture_chunk, n_steps)) if n_steps >= 2 else 1
         if capture and n_steps >= 2:
@@ -771,15 +764,12 @@ class Solver:
                     self.grid_for(state).adapt(state.count)
             rest = n_steps % chunk
             if rest:
-                self.begin_block(state)
                 for _ in range(rest):
                     self.step(state, state, dt)
                 if verlet:
                     self.grid_for(state).adapt(state.count)
         else:
             for k in range(n_steps):
-                if k % chunk == 0:
-                    self.begin_block(state)
                 self.step(state, state, dt)
                 if verlet and ((k + 1) % chunk == 0 or k + 1 == n_steps):
                     self.grid_for(state).adapt(state.count)
@@ -800,7 +790,7 @@ class Solver:
         self.prepare(state)
         grid = self.grid_for(state)
         key = (id(state), state.count, state.capacity, state.positions.ptr, float(dt), chunk, grid.version,
-               grid._key, grid.rebuild_every,
+               grid._key,
                float(state.radius_max), self.boundary.mesh.id if self.boundary is not None else 0,
                float(self.damping), tuple(self.gravity.tolist()), self.integrator, self.contact,
                tuple(hkey(t) for t in self.terms))
@@ -817,7 +807,6 @@ class Solver:
             wp.load_module(_kn, device=state.device)
             before = self.steps_taken
             with wp.ScopedCapture(device=state.device, force_module_load=False) as cap:
-                self.begin_block(state)
                 for _ in range(chunk):
                     self.step(state, state, dt)
             self.steps_taken = before
