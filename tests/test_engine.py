@@ -403,3 +403,24 @@ def test_dimer_run_is_reproducible(device):
     d[np.arange(27), np.arange(27) + 27] = np.inf
     d[np.arange(27) + 27, np.arange(27)] = np.inf
     assert d.min() > 3.0 * 1.0  # other dimers stay beyond the LJ range (2.5 r0)
+
+
+def test_host_copies_are_exact_and_independent(device):
+    """Frame read-back (``positions_numpy`` etc., pinned staging on CUDA): exact values, and a
+    copy taken before the next step is not changed by it."""
+    import warp as wp
+
+    rng = np.random.default_rng(3)
+    x0 = rng.uniform(-5.0, 5.0, size=(40, 3))
+    st = ParticleState(64, device=device)
+    st.add(x0, 0.5)
+    a = st.positions_numpy()
+    assert np.array_equal(a, x0.astype(np.float32).astype(np.float64))
+    x1 = (x0 + 1.0).astype(np.float32)
+    wp.copy(st.positions, wp.array(x1, dtype=wp.vec3, device=device), count=40)
+    b = st.positions_numpy()
+    assert np.array_equal(a, x0.astype(np.float32).astype(np.float64))  # the first copy kept its values
+    assert np.array_equal(b, x1.astype(np.float64))
+    assert np.array_equal(st.flags_numpy() & 1, np.ones(40, np.uint32))  # every particle ACTIVE
+    if wp.get_device(device).is_cuda:
+        assert st._pinned["positions"].pinned

@@ -283,7 +283,24 @@ class ParticleState:
         return float(self._radii_host.min()) if self.count else 0.0
 
     def _np(self, name):
-        return getattr(self, name).numpy()[: self.count]
+        """Host view of the first ``count`` entries of array ``name``. On the CPU a view of the
+        device array itself; on CUDA a view of a page-locked (pinned) host buffer kept per array
+        and refilled by one DMA copy (no pageable staging, no allocation per frame). Valid until
+        the next call for the same array: callers copy what they keep."""
+        import warp as wp
+
+        arr = getattr(self, name)
+        if not wp.get_device(arr.device).is_cuda:
+            return arr.numpy()[: self.count]
+        bufs = self.__dict__.setdefault("_pinned", {})
+        buf = bufs.get(name)
+        if buf is None or buf.shape[0] < arr.shape[0] or buf.dtype != arr.dtype:
+            buf = wp.empty(arr.shape[0], dtype=arr.dtype, device="cpu", pinned=True)
+            bufs[name] = buf
+        if self.count:
+            wp.copy(buf, arr, count=self.count)
+            wp.synchronize_device(arr.device)  # the copy is asynchronous to the host
+        return buf.numpy()[: self.count]
 
     def positions_numpy(self) -> np.ndarray:
         """World centres (count, 3) float64 [mm]."""

@@ -78,9 +78,10 @@ _DIRS = None
 CHECKPOINT_FORMAT = "warp-organs-checkpoint"
 """``format`` field of a checkpoint's metadata (with ``version`` :data:`_CHECKPOINT_VERSION`)."""
 _CHECKPOINT_VERSION = 1
-_WALK_SKIP = frozenset({"sim", "solver", "boundary", "surface"})
-"""Attributes not followed when collecting a simulation's device arrays (back references and
-static geometry whose handles are rebuilt identically)."""
+_WALK_SKIP = frozenset({"sim", "solver", "boundary", "surface", "_pinned"})
+"""Attributes not followed when collecting a simulation's device arrays (back references,
+static geometry whose handles are rebuilt identically, and the state's pinned host staging
+buffers)."""
 
 
 def _device_arrays(sim) -> dict:
