@@ -65,6 +65,42 @@ def zero_ints_kernel(a: wp.array(dtype=int)):
 
 
 @wp.kernel
+def nlist_order_kernel(grid: wp.uint64, flag: wp.array(dtype=int), order: wp.array(dtype=int),
+                       inv: wp.array(dtype=int)):
+    """Gated like the build: ``order[t]`` = the particle at position ``t`` of the grid's cell
+    order, ``inv[order[t]] = t`` (its slot in the cell-ordered copy)."""
+    t = wp.tid()
+    if flag[0] == 0:
+        return
+    i = wp.hash_grid_point_id(grid, t)
+    order[t] = i
+    if i >= 0:
+        inv[i] = t
+
+
+@wp.kernel
+def nlist_inverse_kernel(order: wp.array(dtype=int), inv: wp.array(dtype=int)):
+    """``inv[order[t]] = t`` (after restoring ``order`` from a checkpoint)."""
+    t = wp.tid()
+    i = order[t]
+    if i >= 0:
+        inv[i] = t
+
+
+@wp.kernel
+def nlist_gather_kernel(order: wp.array(dtype=int), x: wp.array(dtype=wp.vec3), radius: wp.array(dtype=float),
+                        xr: wp.array(dtype=wp.vec4)):
+    """Every step, after the (gated) build: ``xr[t] = (x, R)`` of particle ``order[t]``, the
+    cell-ordered copy the 12-6 list kernel reads (neighbours of neighbouring threads share cache
+    lines, one 16-byte load per list entry instead of a 12- and a 4-byte gather)."""
+    t = wp.tid()
+    i = order[t]
+    if i >= 0:
+        p = x[i]
+        xr[t] = wp.vec4(p[0], p[1], p[2], radius[i])
+
+
+@wp.kernel
 def nlist_reset_kernel(flag: wp.array(dtype=int), stats: wp.array(dtype=int)):
     """One thread, before a gated build: restart the overflow statistics if the build runs."""
     if flag[0] != 0:
@@ -86,17 +122,19 @@ def nlist_build_kernel(
     slot_k: int,
     slot_t: int,
     flag: wp.array(dtype=int),
+    order: wp.array(dtype=int),
+    inv: wp.array(dtype=int),
     x_ref: wp.array(dtype=wp.vec3),
     r_ref: wp.array(dtype=float),
-    order: wp.array(dtype=int),
     nnb: wp.array(dtype=int),
     nbr: wp.array(dtype=int),
     stats: wp.array(dtype=int),
     builds: wp.array(dtype=int),
 ):
     """If ``flag[0]`` is set: list every active ``j != i`` within ``factor (R_i + R_j) + skin``
-    (grid just built from the current positions); otherwise return at once (a gated build: an
-    ordinary node of a captured graph).
+    (grid just built from the current positions; ``order``/``inv`` just set by
+    :func:`nlist_order_kernel`), storing each neighbour's cell-order slot ``inv[j]``; otherwise
+    return at once (a gated build: an ordinary node of a captured graph).
 
     Before overwriting ``x_ref`` it records in ``stats[2]`` the largest distance moved since the
     previous build (units of ``pad_unit``). ``stats[0]`` = largest neighbour count among the
@@ -112,8 +150,7 @@ def nlist_build_kernel(
         builds[0] = builds[0] + 1
         if fl == 1:
             stats[3] = stats[3] + 1
-    i = wp.hash_grid_point_id(grid, tid)
-    order[tid] = i
+    i = order[tid]
     if i < 0:
         nnb[tid] = 0
         return
@@ -138,7 +175,7 @@ def nlist_build_kernel(
                 rc = factor * (Ri + radius[j]) + skin
                 if r2 < rc * rc:
                     if k < max_nb:
-                        nbr[base + k * slot_k] = j
+                        nbr[base + k * slot_k] = inv[j]
                     k += 1
     nnb[tid] = k
     if k > max_nb:
@@ -265,7 +302,7 @@ def lj_list_forces_kernel(
     row = tid * slot_t
     if cnt <= max_nb:
         for k in range(cnt):
-            j = nbr[row + k * slot_k]
+            j = order[nbr[row + k * slot_k]]
             if use_mask == 0 or obj[j] == oi:
                 fi = fi + to_d(lj_pair_force(i, j, xi, vi, Ri, mi, x, v, radius, mass, eps, n, m, even, cutoff,
                                              clamp_ratio, force_cap, gamma))
@@ -282,10 +319,13 @@ def lj_list_forces_kernel(
 
 
 @wp.func
-def lj126_pair(d: wp.vec3, r0: float, c2: float, l2: float, e12: float, fclamp: float, i: int, j: int):
+def lj126_pair(d: wp.vec3, r0: float, c2: float, l2: float, e12: float, fclamp: float, i: int, u: int,
+               order: wp.array(dtype=int), mapped: int):
     """12-6 LJ force of ``j`` on ``i`` (``d = x_i - x_j``, ``r0 = R_i + R_j``): zero beyond
     ``sqrt(c2) r0``; F/r from r^2 with one reciprocal down to ``sqrt(l2) r0`` (the clamp), the
-    clamp's constant magnitude ``fclamp / r0`` inside it (as :func:`lj_force_mag`)."""
+    clamp's constant magnitude ``fclamp / r0`` inside it (as :func:`lj_force_mag`). ``j`` is
+    ``order[u]`` when ``mapped`` (a list entry), else ``u``; it is read only for coincident
+    centres (:func:`pair_direction`'s index-ordered fallback direction)."""
     r02 = r0 * r0
     r2 = wp.dot(d, d)
     out = wp.vec3(0.0, 0.0, 0.0)
@@ -295,6 +335,9 @@ def lj126_pair(d: wp.vec3, r0: float, c2: float, l2: float, e12: float, fclamp: 
         s6 = s2 * s2 * s2
         out = wp.where(r2 < c2 * r02, e12 * (s6 * s6 - s6) * inv, 0.0) * d
     elif l2 < c2:  # inside the clamp radius (which lies inside the cutoff)
+        j = u
+        if mapped != 0:
+            j = order[u]
         out = (fclamp / r0) * pair_direction(d, wp.sqrt(r2), i, j)
     return out
 
@@ -308,6 +351,7 @@ def lj126_list_forces_kernel(
     slot_t: int,
     max_nb: int,
     grid: wp.uint64,
+    xr: wp.array(dtype=wp.vec4),
     x: wp.array(dtype=wp.vec3),
     radius: wp.array(dtype=float),
     mass: wp.array(dtype=float),
@@ -327,7 +371,8 @@ def lj126_list_forces_kernel(
     """:func:`lj_list_forces_kernel` for the common case (12-6, no pair damping, no force cap,
     clamp ratio > 0): the same forces (``e12 = 12 eps``, ``fclamp = 12 eps (c^-12 - c^-6) / c``
     with ``c`` the clamp ratio, ``l2 = c^2``), in a loop without the general case's code, which
-    on CUDA also means fewer registers per thread. Float64 sums, as there."""
+    on CUDA also means fewer registers per thread, reading positions and radii from the
+    cell-ordered copy ``xr`` (:func:`nlist_gather_kernel`). Float64 sums, as there."""
     tid = wp.tid()
     i = order[tid]
     if i < 0:
@@ -347,8 +392,9 @@ def lj126_list_forces_kernel(
         if obj_mask[oi] == 0:
             f[i] = base
             return
-    xi = x[i]
-    Ri = radius[i]
+    xri = xr[tid]
+    xi = wp.vec3(xri[0], xri[1], xri[2])
+    Ri = xri[3]
     c2 = cutoff * cutoff
     fx = wp.float64(0.0)  # three float64 scalars: cheaper than a vec3d sum on the CPU
     fy = wp.float64(0.0)
@@ -358,16 +404,18 @@ def lj126_list_forces_kernel(
         row = tid * slot_t
         if use_mask == 0:  # the loop without the per-entry object test
             for k in range(cnt):
-                j = nbr[row + k * slot_k]
-                p = lj126_pair(xi - x[j], Ri + radius[j], c2, l2, e12, fclamp, i, j)
+                u = nbr[row + k * slot_k]
+                q = xr[u]
+                p = lj126_pair(xi - wp.vec3(q[0], q[1], q[2]), Ri + q[3], c2, l2, e12, fclamp, i, u, order, 1)
                 fx += wp.float64(p[0])
                 fy += wp.float64(p[1])
                 fz += wp.float64(p[2])
         else:
             for k in range(cnt):
-                j = nbr[row + k * slot_k]
-                if obj[j] == oi:
-                    p = lj126_pair(xi - x[j], Ri + radius[j], c2, l2, e12, fclamp, i, j)
+                u = nbr[row + k * slot_k]
+                if obj[order[u]] == oi:
+                    q = xr[u]
+                    p = lj126_pair(xi - wp.vec3(q[0], q[1], q[2]), Ri + q[3], c2, l2, e12, fclamp, i, u, order, 1)
                     fx += wp.float64(p[0])
                     fy += wp.float64(p[1])
                     fz += wp.float64(p[2])
@@ -377,7 +425,7 @@ def lj126_list_forces_kernel(
         while wp.hash_grid_query_next(query, j):
             if j != i and (flags[j] & FLAG_ACTIVE) != wp.uint32(0):
                 if use_mask == 0 or obj[j] == oi:
-                    p = lj126_pair(xi - x[j], Ri + radius[j], c2, l2, e12, fclamp, i, j)
+                    p = lj126_pair(xi - x[j], Ri + radius[j], c2, l2, e12, fclamp, i, j, order, 0)
                     fx += wp.float64(p[0])
                     fy += wp.float64(p[1])
                     fz += wp.float64(p[2])

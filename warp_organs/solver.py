@@ -110,6 +110,11 @@ class NeighborGrid:
         self._want = 0
         self._factor = 0.0
         self.x_ref = self.r_ref = self.order = self.nnb = self.nbr = None
+        self.inv = None
+        """``inv[i]``: slot of particle ``i`` in the cell order of the last list build (list
+        entries are such slots)."""
+        self.xr = None
+        """``(x, R)`` of every particle in cell order, refreshed every step (vec4)."""
         self.flag = wp.zeros(1, dtype=int, device=device) if verlet else None
         """Device int: nonzero when this step's list build must run (1: the displacement check
         failed, 2: a host-side build); zeroed after the build."""
@@ -205,6 +210,8 @@ class NeighborGrid:
             self.x_ref = wp.zeros(cap, dtype=wp.vec3, device=dev)
             self.r_ref = wp.zeros(cap, dtype=float, device=dev)
             self.order = wp.zeros(cap, dtype=int, device=dev)
+            self.inv = wp.zeros(cap, dtype=int, device=dev)
+            self.xr = wp.zeros(cap, dtype=wp.vec4, device=dev)
             self.nnb = wp.zeros(cap, dtype=int, device=dev)
             self.nbr = None
         if self.nbr is None or self.max_nb != max_nb or self.stride != cap:
@@ -217,18 +224,29 @@ class NeighborGrid:
         """Grid from the current positions; list too if ``flag`` is set (launches only)."""
         import warp as wp
 
-        from .kernels.neighbors import nlist_build_kernel, nlist_reset_kernel, zero_ints_kernel
+        from .kernels.neighbors import (
+            nlist_build_kernel,
+            nlist_gather_kernel,
+            nlist_order_kernel,
+            nlist_reset_kernel,
+            zero_ints_kernel,
+        )
 
         n = state.count
+        dev = self.device
         self.grid.build(state.positions[:n], self.cell)
-        wp.launch(nlist_reset_kernel, dim=1, inputs=[self.flag], outputs=[self.stats], device=self.device)
+        wp.launch(nlist_reset_kernel, dim=1, inputs=[self.flag], outputs=[self.stats], device=dev)
+        wp.launch(nlist_order_kernel, dim=n, inputs=[self.grid.id, self.flag], outputs=[self.order, self.inv],
+                  device=dev)
         wp.launch(nlist_build_kernel, dim=n,
                   inputs=[self.grid.id, state.positions, state.radii, state.flags, float(state.radius_max),
                           float(self._factor), float(self.skin), float(self.pad_unit), int(self.max_nb),
-                          *self.slots, self.flag],
-                  outputs=[self.x_ref, self.r_ref, self.order, self.nnb, self.nbr, self.stats, self.build_count],
-                  device=self.device)
-        wp.launch(zero_ints_kernel, dim=1, outputs=[self.flag], device=self.device)
+                          *self.slots, self.flag, self.order, self.inv],
+                  outputs=[self.x_ref, self.r_ref, self.nnb, self.nbr, self.stats, self.build_count],
+                  device=dev)
+        wp.launch(zero_ints_kernel, dim=1, outputs=[self.flag], device=dev)
+        wp.launch(nlist_gather_kernel, dim=n, inputs=[self.order, state.positions, state.radii], outputs=[self.xr],
+                  device=dev)
 
     def _build_now(self, state) -> None:
         """Host-side: rebuild grid and list unconditionally (overflow statistics restarted)."""
@@ -304,14 +322,22 @@ class NeighborGrid:
                 wp.copy(arr, wp.array(np.asarray(d[name]), dtype=arr.dtype, device=self.device))
         self.skin = float(d["skin"])
         self.pad_unit = float(d["pad_unit"])
-        self.grid.build(state.positions[: state.count], self.cell)  # as after the last step
+        from .kernels.neighbors import nlist_gather_kernel, nlist_inverse_kernel
+
+        n = state.count
+        self.grid.build(state.positions[:n], self.cell)  # as after the last step
+        wp.launch(nlist_inverse_kernel, dim=n, inputs=[self.order], outputs=[self.inv], device=self.device)
+        wp.launch(nlist_gather_kernel, dim=n, inputs=[self.order, state.positions, state.radii], outputs=[self.xr],
+                  device=self.device)
 
     def nbytes(self) -> int:
-        """Device bytes: grid (24 B per reserved point + 8 B per cell) + list (4 B per slot + 24 B)."""
+        """Device bytes: grid (24 B per reserved point + 8 B per cell) + list (4 B per slot + 44 B
+        per particle: reference position and radius, cell order and its inverse, count, and the
+        cell-ordered (x, R) copy)."""
         dx, dy, dz = self.dims
         b = int(24 * math.ceil(self.reserved * 1.0) + 8 * dx * dy * dz)
         if self.verlet and self.nbr is not None:
-            b += 4 * self.nbr.shape[0] + 24 * self.x_ref.shape[0]
+            b += 4 * self.nbr.shape[0] + 44 * self.x_ref.shape[0]
         return b
 
 
@@ -437,7 +463,8 @@ class LennardJones:
                 fclamp = 12.0 * float(self.epsilon) * (c ** -12 - c ** -6) / c
                 wp.launch(lj126_list_forces_kernel, dim=state.count,
                           inputs=[grid.order, grid.nnb, grid.nbr, *grid.slots, int(grid.max_nb), grid.grid.id,
-                                  state.positions, state.radii, state.masses, state.flags, obj, obj_mask, use_mask,
+                                  grid.xr, state.positions, state.radii, state.masses, state.flags, obj, obj_mask,
+                                  use_mask,
                                   float(state.radius_max), float(self.range_factor), 12.0 * float(self.epsilon),
                                   fclamp, c * c, int(gravity is not None), g],
                           outputs=[forces], device=state.device)
