@@ -61,9 +61,11 @@ is a lower bound of the real traffic; it is what "achieved bandwidth" usually me
   radix sort of the (key, id) pairs: 4 passes x 16 B read + written, cell bounds: read sorted
   keys 4, clear and write cell start/end 8 B x cells / N;
 - Verlet neighbour list (``neighbor_list=True``): the displacement check (read x, R and their
-  reference copies, 32 B), the list count 4 B and a 4 B index per listed neighbour (the mean
-  number of neighbours within ``cutoff r0 + skin``, measured on the host with the solver's
-  ``skin``); the grid + list rebuilds are amortised over the rebuild interval and NOT counted;
+  reference copies, 32 B), the hash-grid build (every step, as above), the cell-ordered copy
+  (read order, x, R, write (x, R): 36 B), the list count 4 B and a 4 B index per listed neighbour
+  (the mean number of neighbours within ``cutoff r0 + skin``, measured on the host with the
+  solver's ``skin``); the list builds themselves (``list_builds_per_step`` in the row) are NOT
+  counted;
 - springs: flags, offsets 4 + 8, x, v 24, f 24, per spring entry (broken, neighbour, rest, ks,
   kd) 20 B x springs per particle.
 
@@ -484,10 +486,9 @@ def bytes_pair_step(n: int, cells: int, neighbor_list: bool, list_length: float 
 
     ``list_length``: mean entries per particle of the Verlet list (``neighbor_list=True``)."""
     per = 16 + 64 + 84
-    if neighbor_list:
-        per += 32 + 4 + 4.0 * (list_length if math.isfinite(list_length) else 0.0)
-        return per * n
     grid = 12 + 8 + 4 * 16 + 4
+    if neighbor_list:
+        per += 32 + 36 + 4 + 4.0 * (list_length if math.isfinite(list_length) else 0.0)
     return (per + grid) * n + 8.0 * cells
 
 
@@ -547,7 +548,12 @@ def _pair_stats(row: dict, solver, state, factor: float, seed: int) -> float:
     row["list_length"] = math.nan
     if row["neighbor_list"]:
         row["list_length"] = nb["list_all"] if math.isfinite(nb["list_all"]) else nb["list_interior"]
-        row["list_width"] = int(getattr(solver.grid_for(state), "max_nb", 0) or 0)
+        g = solver.grid_for(state)
+        row["list_width"] = int(getattr(g, "max_nb", 0) or 0)
+        counter = getattr(g, "build_count", None)
+        if counter is not None and getattr(solver, "steps_taken", 0):
+            row["list_builds"] = int(counter.numpy()[0])
+            row["list_builds_per_step"] = row["list_builds"] / max(int(solver.steps_taken), 1)
     return nb["cluster_radius"]
 
 

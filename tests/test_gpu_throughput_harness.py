@@ -105,8 +105,9 @@ def test_harness_rows_and_outputs(device, tmp_path):
 def test_byte_model_and_fill_radius():
     # plain hash grid: 164 B of state traffic + 88 B grid build + 8 B per cell
     assert gt.bytes_pair_step(1000, 500, False) == pytest.approx(252 * 1000 + 8 * 500)
-    # Verlet list: no grid build, 4 B per listed neighbour + check + count
-    assert gt.bytes_pair_step(1000, 500, True, 80.0) == pytest.approx((164 + 36 + 320) * 1000)
+    # Verlet list: the same grid build (every step), check 32 + cell-ordered copy 36 + count 4,
+    # and 4 B per listed neighbour
+    assert gt.bytes_pair_step(1000, 500, True, 80.0) == pytest.approx((252 + 72 + 320) * 1000 + 8 * 500)
     assert gt.bytes_spring_step(10, 12) == pytest.approx(10 * (16 + 60 + 240 + 84))
     # 1e6 spheres at volume fraction 0.55 of 2e5 mm^3
     r = gt.mono_radius_for(2.0e5, 1.0e6)

@@ -77,7 +77,9 @@ _DIRS = None
 
 CHECKPOINT_FORMAT = "warp-organs-checkpoint"
 """``format`` field of a checkpoint's metadata (with ``version`` :data:`_CHECKPOINT_VERSION`)."""
-_CHECKPOINT_VERSION = 1
+_CHECKPOINT_VERSION = 2
+"""2: Verlet list entries are cell-order slots and the rebuild is gated on the device (version 1
+stored particle indices and a rebuild schedule: refused, not misread)."""
 _WALK_SKIP = frozenset({"sim", "solver", "boundary", "surface", "_pinned"})
 """Attributes not followed when collecting a simulation's device arrays (back references,
 static geometry whose handles are rebuilt identically, and the state's pinned host staging

@@ -73,7 +73,6 @@ class NeighborGrid:
     max_width: int = 160
     """Largest list width (slots per particle): 4 bytes per slot per particle of device memory."""
 
-
     def __init__(self, device: str, dim: int = 3, *, verlet: bool = False, skin_factor: float = 0.3):
         import warp as wp
 
