@@ -59,19 +59,17 @@ def nlist_check_kernel(
 
 
 @wp.kernel
-def zero_ints_kernel(a: wp.array(dtype=int)):
-    """``a[:] = 0`` (a kernel, so a captured loop is kernels only)."""
-    a[wp.tid()] = 0
-
-
-@wp.kernel
 def nlist_order_kernel(grid: wp.uint64, flag: wp.array(dtype=int), order: wp.array(dtype=int),
-                       inv: wp.array(dtype=int)):
+                       inv: wp.array(dtype=int), stats: wp.array(dtype=int)):
     """Gated like the build: ``order[t]`` = the particle at position ``t`` of the grid's cell
-    order, ``inv[order[t]] = t`` (its slot in the cell-ordered copy)."""
+    order, ``inv[order[t]] = t`` (its slot in the cell-ordered copy); thread 0 restarts the
+    overflow statistics ``stats[0:2]`` of the build that follows."""
     t = wp.tid()
     if flag[0] == 0:
         return
+    if t == 0:
+        stats[0] = 0
+        stats[1] = 0
     i = wp.hash_grid_point_id(grid, t)
     order[t] = i
     if i >= 0:
@@ -89,23 +87,18 @@ def nlist_inverse_kernel(order: wp.array(dtype=int), inv: wp.array(dtype=int)):
 
 @wp.kernel
 def nlist_gather_kernel(order: wp.array(dtype=int), x: wp.array(dtype=wp.vec3), radius: wp.array(dtype=float),
-                        xr: wp.array(dtype=wp.vec4)):
+                        xr: wp.array(dtype=wp.vec4), flag: wp.array(dtype=int)):
     """Every step, after the (gated) build: ``xr[t] = (x, R)`` of particle ``order[t]``, the
     cell-ordered copy the 12-6 list kernel reads (neighbours of neighbouring threads share cache
-    lines, one 16-byte load per list entry instead of a 12- and a 4-byte gather)."""
+    lines, one 16-byte load per list entry instead of a 12- and a 4-byte gather). Thread 0 clears
+    the rebuild flag (the build, which read it, has finished)."""
     t = wp.tid()
+    if t == 0:
+        flag[0] = 0
     i = order[t]
     if i >= 0:
         p = x[i]
         xr[t] = wp.vec4(p[0], p[1], p[2], radius[i])
-
-
-@wp.kernel
-def nlist_reset_kernel(flag: wp.array(dtype=int), stats: wp.array(dtype=int)):
-    """One thread, before a gated build: restart the overflow statistics if the build runs."""
-    if flag[0] != 0:
-        stats[0] = 0
-        stats[1] = 0
 
 
 @wp.kernel
@@ -139,7 +132,7 @@ def nlist_build_kernel(
     Before overwriting ``x_ref`` it records in ``stats[2]`` the largest distance moved since the
     previous build (units of ``pad_unit``). ``stats[0]`` = largest neighbour count among the
     particles with more than ``max_nb``, ``stats[1]`` = how many there are at the last build
-    (reset by :func:`nlist_reset_kernel`; atomics only on overflow: no contention), ``stats[3]`` counts the builds
+    (reset by :func:`nlist_order_kernel`; atomics only on overflow: no contention), ``stats[3]`` counts the builds
     the displacement check triggered (``flag[0] == 1``) and ``builds[0]`` all builds (thread 0).
     """
     tid = wp.tid()

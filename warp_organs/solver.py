@@ -223,29 +223,21 @@ class NeighborGrid:
         """Grid from the current positions; list too if ``flag`` is set (launches only)."""
         import warp as wp
 
-        from .kernels.neighbors import (
-            nlist_build_kernel,
-            nlist_gather_kernel,
-            nlist_order_kernel,
-            nlist_reset_kernel,
-            zero_ints_kernel,
-        )
+        from .kernels.neighbors import nlist_build_kernel, nlist_gather_kernel, nlist_order_kernel
 
         n = state.count
         dev = self.device
         self.grid.build(state.positions[:n], self.cell)
-        wp.launch(nlist_reset_kernel, dim=1, inputs=[self.flag], outputs=[self.stats], device=dev)
-        wp.launch(nlist_order_kernel, dim=n, inputs=[self.grid.id, self.flag], outputs=[self.order, self.inv],
-                  device=dev)
+        wp.launch(nlist_order_kernel, dim=n, inputs=[self.grid.id, self.flag],
+                  outputs=[self.order, self.inv, self.stats], device=dev)
         wp.launch(nlist_build_kernel, dim=n,
                   inputs=[self.grid.id, state.positions, state.radii, state.flags, float(state.radius_max),
                           float(self._factor), float(self.skin), float(self.pad_unit), int(self.max_nb),
                           *self.slots, self.flag, self.order, self.inv],
                   outputs=[self.x_ref, self.r_ref, self.nnb, self.nbr, self.stats, self.build_count],
                   device=dev)
-        wp.launch(zero_ints_kernel, dim=1, outputs=[self.flag], device=dev)
-        wp.launch(nlist_gather_kernel, dim=n, inputs=[self.order, state.positions, state.radii], outputs=[self.xr],
-                  device=dev)
+        wp.launch(nlist_gather_kernel, dim=n, inputs=[self.order, state.positions, state.radii],
+                  outputs=[self.xr, self.flag], device=dev)
 
     def _build_now(self, state) -> None:
         """Host-side: rebuild grid and list unconditionally (overflow statistics restarted)."""
@@ -326,8 +318,8 @@ class NeighborGrid:
         n = state.count
         self.grid.build(state.positions[:n], self.cell)  # as after the last step
         wp.launch(nlist_inverse_kernel, dim=n, inputs=[self.order], outputs=[self.inv], device=self.device)
-        wp.launch(nlist_gather_kernel, dim=n, inputs=[self.order, state.positions, state.radii], outputs=[self.xr],
-                  device=self.device)
+        wp.launch(nlist_gather_kernel, dim=n, inputs=[self.order, state.positions, state.radii],
+                  outputs=[self.xr, self.flag], device=self.device)
 
     def nbytes(self) -> int:
         """Device bytes: grid (24 B per reserved point + 8 B per cell) + list (4 B per slot + 44 B
