@@ -229,6 +229,29 @@ def to_d(a: wp.vec3):
     return wp.vec3d(wp.float64(a[0]), wp.float64(a[1]), wp.float64(a[2]))
 
 
+@wp.func
+def list_force_start(i: int, mi: float, init: int, gravity: wp.vec3, flags: wp.array(dtype=wp.uint32),
+                     obj: wp.array(dtype=wp.int32), obj_mask: wp.array(dtype=wp.int32), use_mask: int,
+                     f: wp.array(dtype=wp.vec3)):
+    """Start of a list force kernel for particle ``i``: ``(base, object id, live)``. ``base`` is
+    ``m g`` (``init``) or the force so far; ``live = 0`` when ``i`` is inactive or its object is
+    masked out (the kernel then stores ``base`` and stops)."""
+    base = wp.vec3(0.0, 0.0, 0.0)
+    if init != 0:
+        base = mi * gravity
+    else:
+        base = f[i]
+    live = int(1)
+    oi = int(0)
+    if (flags[i] & FLAG_ACTIVE) == wp.uint32(0):
+        live = 0
+    elif use_mask != 0:
+        oi = obj[i]
+        if obj_mask[oi] == 0:
+            live = 0
+    return base, oi, live
+
+
 @wp.kernel
 def lj_list_forces_kernel(
     order: wp.array(dtype=int),
@@ -273,20 +296,10 @@ def lj_list_forces_kernel(
     if i < 0:
         return
     mi = mass[i]
-    base = wp.vec3(0.0, 0.0, 0.0)
-    if init != 0:
-        base = mi * gravity
-    else:
-        base = f[i]
-    if (flags[i] & FLAG_ACTIVE) == wp.uint32(0):
+    base, oi, live = list_force_start(i, mi, init, gravity, flags, obj, obj_mask, use_mask, f)
+    if live == 0:
         f[i] = base
         return
-    oi = int(0)
-    if use_mask != 0:
-        oi = obj[i]
-        if obj_mask[oi] == 0:
-            f[i] = base
-            return
     xi = x[i]
     vi = v[i]
     Ri = radius[i]
@@ -371,20 +384,10 @@ def lj126_list_forces_kernel(
     if i < 0:
         return
     mi = mass[i]
-    base = wp.vec3(0.0, 0.0, 0.0)
-    if init != 0:
-        base = mi * gravity
-    else:
-        base = f[i]
-    if (flags[i] & FLAG_ACTIVE) == wp.uint32(0):
+    base, oi, live = list_force_start(i, mi, init, gravity, flags, obj, obj_mask, use_mask, f)
+    if live == 0:
         f[i] = base
         return
-    oi = int(0)
-    if use_mask != 0:
-        oi = obj[i]
-        if obj_mask[oi] == 0:
-            f[i] = base
-            return
     xri = xr[tid]
     xi = wp.vec3(xri[0], xri[1], xri[2])
     Ri = xri[3]
