@@ -397,18 +397,21 @@ def lj126_list_forces_kernel(
     fz = wp.float64(0.0)
     cnt = nnb[tid]
     if cnt <= max_nb:
-        row = tid * slot_t
+        at = tid * slot_t  # entry k at at + k slot_k; while loops: Warp's CPU code for range() costs ~25 %
+        end = at + cnt * slot_k
         if use_mask == 0:  # the loop without the per-entry object test
-            for k in range(cnt):
-                u = nbr[row + k * slot_k]
+            while at != end:
+                u = nbr[at]
+                at += slot_k
                 q = xr[u]
                 p = lj126_pair(xi - wp.vec3(q[0], q[1], q[2]), Ri + q[3], c2, l2, e12, fclamp, i, u, order, 1)
                 fx += wp.float64(p[0])
                 fy += wp.float64(p[1])
                 fz += wp.float64(p[2])
         else:
-            for k in range(cnt):
-                u = nbr[row + k * slot_k]
+            while at != end:
+                u = nbr[at]
+                at += slot_k
                 if obj[order[u]] == oi:
                     q = xr[u]
                     p = lj126_pair(xi - wp.vec3(q[0], q[1], q[2]), Ri + q[3], c2, l2, e12, fclamp, i, u, order, 1)
