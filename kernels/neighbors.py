@@ -58,12 +58,57 @@ def nlist_check_kernel(
         flag[0] = 1
 
 
+@wp.func
+def cell_coord(v: float):
+    """Virtual cell coordinate of a scaled coordinate: ``floor``, as ``wp.HashGrid`` bins."""
+    return int(wp.clamp(wp.floor(v), -2.0e9, 2.0e9))
+
+
+@wp.func
+def cell_index(cx: int, cy: int, cz: int, dims: wp.vec3i):
+    """Physical cell of virtual cell ``(cx, cy, cz)``: each coordinate wrapped into ``[0, dim)``
+    (the hash grid's ``hash_grid_index``), x fastest."""
+    x = cx % dims[0]
+    y = cy % dims[1]
+    z = cz % dims[2]
+    if x < 0:
+        x += dims[0]
+    if y < 0:
+        y += dims[1]
+    if z < 0:
+        z += dims[2]
+    return (z * dims[1] + y) * dims[0] + x
+
+
+@wp.func
+def point_cell(p: wp.vec3, inv_w: float, dims: wp.vec3i):
+    """Physical cell of point ``p`` in a grid of cell width ``1 / inv_w``."""
+    return cell_index(cell_coord(p[0] * inv_w), cell_coord(p[1] * inv_w), cell_coord(p[2] * inv_w), dims)
+
+
+@wp.func
+def query_end(start: int, end: int, dim: int):
+    """Last virtual cell of a query range, at most ``dim`` cells (no physical cell twice)."""
+    if end - start >= dim:
+        return start + dim - 1
+    return end
+
+
 @wp.kernel
-def nlist_order_kernel(grid: wp.uint64, flag: wp.array(dtype=int), order: wp.array(dtype=int),
-                       inv: wp.array(dtype=int), stats: wp.array(dtype=int)):
+def nlist_order_kernel(grid: wp.uint64, flag: wp.array(dtype=int), x: wp.array(dtype=wp.vec3), cell_w: float,
+                       dims: wp.vec3i, n: int, order: wp.array(dtype=int), inv: wp.array(dtype=int),
+                       ckey: wp.array(dtype=int), cstart: wp.array(dtype=int), cend: wp.array(dtype=int),
+                       stats: wp.array(dtype=int), cell_bad: wp.array(dtype=int)):
     """Gated like the build: ``order[t]`` = the particle at position ``t`` of the grid's cell
     order, ``inv[order[t]] = t`` (its slot in the cell-ordered copy); thread 0 restarts the
-    overflow statistics ``stats[0:2]`` of the build that follows."""
+    overflow statistics ``stats[0:2]`` of the build that follows.
+
+    Also the cell index of the build: ``ckey[t]`` = cell of slot ``t``, and for each cell
+    present its run of slots ``[cstart[c], cend[c])`` (written by the run's first and last slot;
+    never cleared, so the build accepts ``cstart[c]`` only if it starts a run of cell ``c`` now).
+    The cells are recomputed here with the grid's own binning (:func:`point_cell`, same float
+    operations); should a slot's cell ever sort below its predecessor's (the grid binned it
+    differently), ``cell_bad[0] = 1`` and the build queries the grid instead."""
     t = wp.tid()
     if flag[0] == 0:
         return
@@ -72,8 +117,40 @@ def nlist_order_kernel(grid: wp.uint64, flag: wp.array(dtype=int), order: wp.arr
         stats[1] = 0
     i = wp.hash_grid_point_id(grid, t)
     order[t] = i
-    if i >= 0:
-        inv[i] = t
+    if i < 0:
+        cell_bad[0] = 1
+        return
+    inv[i] = t
+    inv_w = 1.0 / cell_w
+    c = point_cell(x[i], inv_w, dims)
+    ckey[t] = c
+    first = int(1)
+    if t > 0:
+        ip = wp.hash_grid_point_id(grid, t - 1)
+        if ip >= 0:
+            cp = point_cell(x[ip], inv_w, dims)
+            if cp == c:
+                first = 0
+            elif cp > c:
+                cell_bad[0] = 1
+    if first == 1:
+        cstart[c] = t
+    last = int(1)
+    if t + 1 < n:
+        nx = wp.hash_grid_point_id(grid, t + 1)
+        if nx >= 0:
+            if point_cell(x[nx], inv_w, dims) == c:
+                last = 0
+    if last == 1:
+        cend[c] = t + 1
+
+
+@wp.kernel
+def nlist_clear_kernel(flag: wp.array(dtype=int), cell_bad: wp.array(dtype=int)):
+    """Last launch of a step's list update (one thread): clear the rebuild flag and the cell
+    index's error flag (every kernel that read them has finished)."""
+    flag[0] = 0
+    cell_bad[0] = 0
 
 
 @wp.kernel
@@ -87,14 +164,12 @@ def nlist_inverse_kernel(order: wp.array(dtype=int), inv: wp.array(dtype=int)):
 
 @wp.kernel
 def nlist_gather_kernel(order: wp.array(dtype=int), x: wp.array(dtype=wp.vec3), radius: wp.array(dtype=float),
-                        xr: wp.array(dtype=wp.vec4), flag: wp.array(dtype=int)):
-    """Every step, after the (gated) build: ``xr[t] = (x, R)`` of particle ``order[t]``, the
-    cell-ordered copy the 12-6 list kernel reads (neighbours of neighbouring threads share cache
-    lines, one 16-byte load per list entry instead of a 12- and a 4-byte gather). Thread 0 clears
-    the rebuild flag (the build, which read it, has finished)."""
+                        xr: wp.array(dtype=wp.vec4)):
+    """Every step, after the (gated) cell order: ``xr[t] = (x, R)`` of particle ``order[t]``, the
+    cell-ordered copy the list build and the 12-6 list kernel read (neighbours of neighbouring
+    threads share cache lines, one 16-byte load per candidate or entry instead of a 12- and a
+    4-byte gather)."""
     t = wp.tid()
-    if t == 0:
-        flag[0] = 0
     i = order[t]
     if i >= 0:
         p = x[i]
@@ -117,6 +192,14 @@ def nlist_build_kernel(
     flag: wp.array(dtype=int),
     order: wp.array(dtype=int),
     inv: wp.array(dtype=int),
+    xr: wp.array(dtype=wp.vec4),
+    ckey: wp.array(dtype=int),
+    cstart: wp.array(dtype=int),
+    cend: wp.array(dtype=int),
+    cell_bad: wp.array(dtype=int),
+    cell_w: float,
+    dims: wp.vec3i,
+    n: int,
     x_ref: wp.array(dtype=wp.vec3),
     r_ref: wp.array(dtype=float),
     nnb: wp.array(dtype=int),
@@ -125,9 +208,16 @@ def nlist_build_kernel(
     builds: wp.array(dtype=int),
 ):
     """If ``flag[0]`` is set: list every active ``j != i`` within ``factor (R_i + R_j) + skin``
-    (grid just built from the current positions; ``order``/``inv`` just set by
-    :func:`nlist_order_kernel`), storing each neighbour's cell-order slot ``inv[j]``; otherwise
-    return at once (a gated build: an ordinary node of a captured graph).
+    (grid just built from the current positions; ``order``, ``inv`` and the cell index just set
+    by :func:`nlist_order_kernel`, ``xr`` by :func:`nlist_gather_kernel`), storing each
+    neighbour's cell-order slot; otherwise return at once (a gated build: an ordinary node of a
+    captured graph).
+
+    Candidates come from the cell index: for each cell the query box touches (the grid's cell
+    range, at most ``dim`` cells per axis), the contiguous run of slots ``[cstart, cend)`` of the
+    copy ``xr``, so a candidate costs one sequential 16-byte load and its slot is known without
+    a lookup. If the index is flagged bad (``cell_bad[0]``), the grid is queried instead (same
+    set of neighbours, found in another order).
 
     Before overwriting ``x_ref`` it records in ``stats[2]`` the largest distance moved since the
     previous build (units of ``pad_unit``). ``stats[0]`` = largest neighbour count among the
@@ -157,19 +247,59 @@ def nlist_build_kernel(
     rq = factor * (Ri + r_max) + skin
     rq2 = rq * rq
     base = tid * slot_t
-    query = wp.hash_grid_query(grid, xi, rq)
-    j = int(0)
     k = int(0)
-    while wp.hash_grid_query_next(query, j):
-        d = xi - x[j]
-        r2 = wp.dot(d, d)
-        if r2 < rq2 and j != i:  # most candidates fail here, before radius and flags are read
-            if (flags[j] & FLAG_ACTIVE) != wp.uint32(0):
-                rc = factor * (Ri + radius[j]) + skin
-                if r2 < rc * rc:
-                    if k < max_nb:
-                        nbr[base + k * slot_k] = inv[j]
-                    k += 1
+    if cell_bad[0] == 0:
+        inv_w = 1.0 / cell_w
+        x0 = cell_coord((xi[0] - rq) * inv_w)
+        y0 = cell_coord((xi[1] - rq) * inv_w)
+        z0 = cell_coord((xi[2] - rq) * inv_w)
+        x1 = query_end(x0, cell_coord((xi[0] + rq) * inv_w), dims[0])
+        y1 = query_end(y0, cell_coord((xi[1] + rq) * inv_w), dims[1])
+        z1 = query_end(z0, cell_coord((xi[2] + rq) * inv_w), dims[2])
+        cz = z0
+        while cz <= z1:
+            cy = y0
+            while cy <= y1:
+                cx = x0
+                while cx <= x1:
+                    c = cell_index(cx, cy, cz, dims)
+                    u = cstart[c]
+                    cx += 1
+                    if u < 0 or u >= n:
+                        continue
+                    if ckey[u] != c:
+                        continue
+                    if u > 0:
+                        if ckey[u - 1] == c:
+                            continue  # a stale start: cell c is not at u this build
+                    e = cend[c]
+                    while u < e:
+                        q = xr[u]
+                        d = xi - wp.vec3(q[0], q[1], q[2])
+                        r2 = wp.dot(d, d)
+                        if r2 < rq2 and u != tid:  # most candidates fail here
+                            rc = factor * (Ri + q[3]) + skin
+                            if r2 < rc * rc:
+                                if (flags[order[u]] & FLAG_ACTIVE) != wp.uint32(0):
+                                    if k < max_nb:
+                                        nbr[base + k * slot_k] = u
+                                    k += 1
+                        u += 1
+                cy += 1
+            cz += 1
+    else:
+        query = wp.hash_grid_query(grid, xi, rq)
+        j = int(0)
+        while wp.hash_grid_query_next(query, j):
+            d = xi - x[j]
+            r2 = wp.dot(d, d)
+            if r2 < rq2 and j != i:  # most candidates fail here, before radius and flags are read
+                if (flags[j] & FLAG_ACTIVE) != wp.uint32(0):
+                    rc = factor * (Ri + radius[j]) + skin
+                    if r2 < rc * rc:
+                        if k < max_nb:
+                            nbr[base + k * slot_k] = inv[j]
+                        k += 1
     nnb[tid] = k
     if k > max_nb:
         wp.atomic_max(stats, 0, k)

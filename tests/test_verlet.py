@@ -101,3 +101,74 @@ def test_hot_run_captured_equals_plain_and_rebuilds_on_device(device):
         assert int(g.last_stats[1]) == 0  # no particle overflowed its list
     assert np.array_equal(out[0][0], out[1][0])
     assert out[0][1] == out[1][1] and out[0][1] >= 3  # rebuilt on the device, the same times
+
+
+def _list_sets(g, n):
+    """Neighbour sets (particle indices) per particle of the current list."""
+    nnb = g.nnb.numpy()[:n]
+    nbr = g.nbr.numpy()
+    order = g.order.numpy()[:n]
+    sk, stt = g.slots
+    out = {}
+    for t in range(n):
+        assert nnb[t] <= g.max_nb
+        out[int(order[t])] = frozenset(int(order[nbr[k * sk + t * stt]]) for k in range(nnb[t]))
+    return out
+
+
+def test_cell_index_build_equals_grid_query_build(device):
+    """The list build walks the cell index (runs of cell-ordered slots); the grid query it
+    replaced (taken when the index is flagged bad) finds exactly the same neighbour sets, also
+    when the hash grid wraps (particles spread over many grid periods: unrelated cells share a
+    bucket) and in 2D."""
+    rng = np.random.default_rng(3)
+    cases = []
+    st = _gas(device, n=1200, seed=3)
+    cases.append(st)
+    x = st.positions.numpy()[: st.count].astype(np.float64)
+    s0 = Solver([LennardJones(epsilon=0.05)], neighbor_list=True, device=device)
+    s0.compute_forces(st)
+    g0 = s0.grid_for(st)
+    period = np.array(g0.dims, dtype=np.float64) * g0.cell  # the grid wraps after this many mm
+    spread = ParticleState(16, device=device)  # 6 interleaved copies, whole periods apart: shared buckets
+    spread.add(x + rng.integers(0, 6, size=(x.shape[0], 1)) * period * np.array([7.0, 3.0, 5.0]),
+               st.radii_numpy())
+    cases.append(spread)
+    k = 35
+    g2 = np.stack(np.meshgrid(np.arange(k) * 2.1, np.arange(k) * 2.1, indexing="ij"), -1).reshape(-1, 2)
+    flat = ParticleState(16, device=device, dim=2)
+    flat.add(np.c_[g2 + rng.uniform(-0.15, 0.15, size=g2.shape), np.zeros(len(g2))],
+             np.where(rng.random(len(g2)) < 0.5, 0.5, 1.0))
+    cases.append(flat)
+    lj = LennardJones(epsilon=0.05)
+    for st in cases:
+        s = Solver([lj], neighbor_list=True, device=device)
+        s.compute_forces(st)  # host build: with the cell index
+        g = s.grid_for(st)
+        assert int(g.cell_bad.numpy()[0]) == 0
+        a = _list_sets(g, st.count)
+        if st is spread:  # the case does wrap: more occupied virtual cells than physical buckets
+            xs = st.positions.numpy()[: st.count].astype(np.float32)
+            virtual = np.unique(np.floor(xs * np.float32(1.0 / np.float32(g.cell))), axis=0).shape[0]
+            assert virtual > np.unique(g.ckey.numpy()[: st.count]).size
+        # the same build through the grid queries: the index flagged bad by hand
+        g.stats.zero_()
+        g.flag.fill_(2)
+        import warp_organs.kernels.neighbors as nk
+        n = st.count
+        dims = wp.vec3i(*g.dims)
+        g.grid.build(st.positions[:n], g.cell)
+        wp.launch(nk.nlist_order_kernel, dim=n, inputs=[g.grid.id, g.flag, st.positions, float(g.cell), dims, n],
+                  outputs=[g.order, g.inv, g.ckey, g.cstart, g.cend, g.stats, g.cell_bad], device=device)
+        assert int(g.cell_bad.numpy()[0]) == 0, "the cell index disagrees with the grid's binning"
+        g.cell_bad.fill_(1)
+        wp.launch(nk.nlist_gather_kernel, dim=n, inputs=[g.order, st.positions, st.radii], outputs=[g.xr],
+                  device=device)
+        wp.launch(nk.nlist_build_kernel, dim=n,
+                  inputs=[g.grid.id, st.positions, st.radii, st.flags, float(st.radius_max), float(g._factor),
+                          float(g.skin), float(g.pad_unit), int(g.max_nb), *g.slots, g.flag, g.order, g.inv, g.xr,
+                          g.ckey, g.cstart, g.cend, g.cell_bad, float(g.cell), dims, n],
+                  outputs=[g.x_ref, g.r_ref, g.nnb, g.nbr, g.stats, g.build_count], device=device)
+        b = _list_sets(g, st.count)
+        assert a == b
+        assert sum(len(v) for v in a.values()) > 4 * st.count  # a dense list, not an empty one

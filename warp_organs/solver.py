@@ -114,6 +114,11 @@ class NeighborGrid:
         entries are such slots)."""
         self.xr = None
         """``(x, R)`` of every particle in cell order, refreshed every step (vec4)."""
+        self.ckey = self.cstart = self.cend = None
+        """Cell index of the list build (:func:`~warp_organs.kernels.neighbors.nlist_order_kernel`):
+        cell of each slot, and each cell's run of slots (one entry per grid cell)."""
+        self.cell_bad = wp.zeros(1, dtype=int, device=device) if verlet else None
+        """Device int: 1 if this build's cell index is unusable (the build then queries the grid)."""
         self.flag = wp.zeros(1, dtype=int, device=device) if verlet else None
         """Device int: nonzero when this step's list build must run (1: the displacement check
         failed, 2: a host-side build); zeroed after the build."""
@@ -211,8 +216,14 @@ class NeighborGrid:
             self.order = wp.zeros(cap, dtype=int, device=dev)
             self.inv = wp.zeros(cap, dtype=int, device=dev)
             self.xr = wp.zeros(cap, dtype=wp.vec4, device=dev)
+            self.ckey = wp.zeros(cap, dtype=int, device=dev)
             self.nnb = wp.zeros(cap, dtype=int, device=dev)
             self.nbr = None
+        cells = int(np.prod(self.dims))
+        if self.cstart is None or self.cstart.shape[0] != cells:
+            self.cstart = wp.full(cells, -1, dtype=int, device=dev)
+            self.cend = wp.zeros(cells, dtype=int, device=dev)
+            self.version += 1
         if self.nbr is None or self.max_nb != max_nb or self.stride != cap:
             self.nbr = wp.zeros(max(max_nb * cap, 1), dtype=int, device=dev)
             self.max_nb = max_nb
@@ -223,21 +234,27 @@ class NeighborGrid:
         """Grid from the current positions; list too if ``flag`` is set (launches only)."""
         import warp as wp
 
-        from .kernels.neighbors import nlist_build_kernel, nlist_gather_kernel, nlist_order_kernel
+        from .kernels.neighbors import (nlist_build_kernel, nlist_clear_kernel, nlist_gather_kernel,
+                                        nlist_order_kernel)
 
         n = state.count
         dev = self.device
+        dims = wp.vec3i(*self.dims)
         self.grid.build(state.positions[:n], self.cell)
-        wp.launch(nlist_order_kernel, dim=n, inputs=[self.grid.id, self.flag],
-                  outputs=[self.order, self.inv, self.stats], device=dev)
+        wp.launch(nlist_order_kernel, dim=n,
+                  inputs=[self.grid.id, self.flag, state.positions, float(self.cell), dims, n],
+                  outputs=[self.order, self.inv, self.ckey, self.cstart, self.cend, self.stats, self.cell_bad],
+                  device=dev)
+        wp.launch(nlist_gather_kernel, dim=n, inputs=[self.order, state.positions, state.radii],
+                  outputs=[self.xr], device=dev)
         wp.launch(nlist_build_kernel, dim=n,
                   inputs=[self.grid.id, state.positions, state.radii, state.flags, float(state.radius_max),
                           float(self._factor), float(self.skin), float(self.pad_unit), int(self.max_nb),
-                          *self.slots, self.flag, self.order, self.inv],
+                          *self.slots, self.flag, self.order, self.inv, self.xr, self.ckey, self.cstart,
+                          self.cend, self.cell_bad, float(self.cell), dims, n],
                   outputs=[self.x_ref, self.r_ref, self.nnb, self.nbr, self.stats, self.build_count],
                   device=dev)
-        wp.launch(nlist_gather_kernel, dim=n, inputs=[self.order, state.positions, state.radii],
-                  outputs=[self.xr, self.flag], device=dev)
+        wp.launch(nlist_clear_kernel, dim=1, inputs=[self.flag, self.cell_bad], device=dev)
 
     def _build_now(self, state) -> None:
         """Host-side: rebuild grid and list unconditionally (overflow statistics restarted)."""
@@ -319,7 +336,7 @@ class NeighborGrid:
         self.grid.build(state.positions[:n], self.cell)  # as after the last step
         wp.launch(nlist_inverse_kernel, dim=n, inputs=[self.order], outputs=[self.inv], device=self.device)
         wp.launch(nlist_gather_kernel, dim=n, inputs=[self.order, state.positions, state.radii],
-                  outputs=[self.xr, self.flag], device=self.device)
+                  outputs=[self.xr], device=self.device)
 
     def nbytes(self) -> int:
         """Device bytes: grid (24 B per reserved point + 8 B per cell) + list (4 B per slot + 44 B
