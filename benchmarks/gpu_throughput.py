@@ -866,6 +866,8 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--no-energy", action="store_true", help="skip the in.lj energy/temperature check")
     p.add_argument("--kernels", type=int, nargs="?", const=20, default=0, metavar="STEPS",
                    help="CUDA: also record a per-kernel GPU time breakdown of STEPS plain steps (default 20)")
+    p.add_argument("--lanes", type=int, nargs="+", metavar="L",
+                   help="also run the list variant with Solver(list_lanes=L) for each L, side by side")
     p.add_argument("--markdown", help="also write the markdown report to this file")
     p.add_argument("--out", help="write every row with its parameters (.json or .csv)")
     a = p.parse_args(argv)
@@ -897,6 +899,10 @@ def main(argv=None) -> list[dict]:
     variants = solver_variants("off" if a.variants == "default" else a.variants, _parse_options(a.solver_option))
     if a.variants == "default":
         variants = [("solver default", _parse_options(a.solver_option))]
+    if a.lanes:
+        variants = [v for v in variants if not v[1].get("neighbor_list", True)] + [
+            (label + ("" if lanes == 1 else f",list_lanes={lanes}"), {**kw, "list_lanes": lanes})
+            for label, kw in variants if kw.get("neighbor_list", True) for lanes in a.lanes]
     rows: list[dict] = []
     rate_est: dict = {}
 

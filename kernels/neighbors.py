@@ -164,7 +164,7 @@ def nlist_inverse_kernel(order: wp.array(dtype=int), inv: wp.array(dtype=int)):
 
 @wp.kernel
 def nlist_gather_kernel(order: wp.array(dtype=int), x: wp.array(dtype=wp.vec3), radius: wp.array(dtype=float),
-                        xr: wp.array(dtype=wp.vec4)):
+                        flags: wp.array(dtype=wp.uint32), xr: wp.array(dtype=wp.vec4)):
     """Every step, after the (gated) cell order: ``xr[t] = (x, R)`` of particle ``order[t]``, the
     cell-ordered copy the list build and the 12-6 list kernel read (neighbours of neighbouring
     threads share cache lines, one 16-byte load per candidate or entry instead of a 12- and a
@@ -173,7 +173,7 @@ def nlist_gather_kernel(order: wp.array(dtype=int), x: wp.array(dtype=wp.vec3), 
     i = order[t]
     if i >= 0:
         p = x[i]
-        xr[t] = wp.vec4(p[0], p[1], p[2], radius[i])
+        xr[t] = wp.vec4(p[0], p[1], p[2], ref_radius(radius[i], flags[i]))
 
 
 @wp.kernel
@@ -248,6 +248,7 @@ def nlist_build_kernel(
     rq2 = rq * rq
     base = tid * slot_t
     k = int(0)
+    last = wp.max(max_nb - 1, 0)
     if cell_bad[0] == 0:
         inv_w = 1.0 / cell_w
         x0 = cell_coord((xi[0] - rq) * inv_w)
@@ -273,17 +274,13 @@ def nlist_build_kernel(
                         if ckey[u - 1] == c:
                             continue  # a stale start: cell c is not at u this build
                     e = cend[c]
-                    while u < e:
+                    while u < e:  # branch-free: the store is unconditional, the count advances if kept
                         q = xr[u]
                         d = xi - wp.vec3(q[0], q[1], q[2])
-                        r2 = wp.dot(d, d)
-                        if r2 < rq2 and u != tid:  # most candidates fail here
-                            rc = factor * (Ri + q[3]) + skin
-                            if r2 < rc * rc:
-                                if (flags[order[u]] & FLAG_ACTIVE) != wp.uint32(0):
-                                    if k < max_nb:
-                                        nbr[base + k * slot_k] = u
-                                    k += 1
+                        rc = factor * (Ri + q[3]) + skin  # q[3] < 0: inactive (never kept)
+                        keep = wp.where(wp.dot(d, d) < rc * rc, 1, 0) * wp.where(u != tid, 1, 0) * wp.where(q[3] >= 0.0, 1, 0)
+                        nbr[base + wp.min(k, last) * slot_k] = u
+                        k += keep
                         u += 1
                 cy += 1
             cz += 1
@@ -559,3 +556,116 @@ def lj126_list_forces_kernel(
                     fy += wp.float64(p[1])
                     fz += wp.float64(p[2])
     f[i] = base + wp.vec3(float(fx), float(fy), float(fz))
+
+
+@wp.kernel
+def lj126_list_partial_kernel(
+    lanes: int,
+    n: int,
+    order: wp.array(dtype=int),
+    nnb: wp.array(dtype=int),
+    nbr: wp.array(dtype=int),
+    slot_k: int,
+    slot_t: int,
+    max_nb: int,
+    grid: wp.uint64,
+    xr: wp.array(dtype=wp.vec4),
+    x: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=float),
+    flags: wp.array(dtype=wp.uint32),
+    obj: wp.array(dtype=wp.int32),
+    obj_mask: wp.array(dtype=wp.int32),
+    use_mask: int,
+    r_max: float,
+    cutoff: float,
+    e12: float,
+    fclamp: float,
+    l2: float,
+    part: wp.array(dtype=wp.vec3d),
+):
+    """:func:`lj126_list_forces_kernel` split over ``lanes`` threads per particle (launch
+    ``lanes * n``; thread ``g``: particle slot ``g // lanes``, lane ``g % lanes``, adjacent on
+    CUDA so one particle's lanes share a warp): lane ``l`` sums list entries ``l, l + lanes, ...``
+    in float64 into ``part[l * n + t]``; :func:`lj126_list_reduce_kernel` adds the lanes in a
+    fixed order (no atomics: bit-for-bit repeatable). More threads in flight for the same
+    work, for small systems that cannot fill the GPU one thread per particle. A list overflow
+    is gathered from the grid by lane 0."""
+    g = wp.tid()
+    tid = g / lanes
+    lane = g - tid * lanes
+    fx = wp.float64(0.0)
+    fy = wp.float64(0.0)
+    fz = wp.float64(0.0)
+    i = order[tid]
+    live = int(0)
+    oi = int(0)
+    if i >= 0:
+        if (flags[i] & FLAG_ACTIVE) != wp.uint32(0):
+            live = 1
+            if use_mask != 0:
+                oi = obj[i]
+                if obj_mask[oi] == 0:
+                    live = 0
+    if live != 0:
+        xri = xr[tid]
+        xi = wp.vec3(xri[0], xri[1], xri[2])
+        Ri = xri[3]
+        c2 = cutoff * cutoff
+        cnt = nnb[tid]
+        if cnt <= max_nb:
+            at = tid * slot_t + lane * slot_k
+            end = tid * slot_t + cnt * slot_k
+            step = lanes * slot_k
+            while at < end:
+                u = nbr[at]
+                at += step
+                if use_mask == 0 or obj[order[u]] == oi:
+                    q = xr[u]
+                    p = lj126_pair(xi - wp.vec3(q[0], q[1], q[2]), Ri + q[3], c2, l2, e12, fclamp, i, u, order, 1)
+                    fx += wp.float64(p[0])
+                    fy += wp.float64(p[1])
+                    fz += wp.float64(p[2])
+        elif lane == 0:
+            query = wp.hash_grid_query(grid, xi, cutoff * (Ri + r_max))
+            j = int(0)
+            while wp.hash_grid_query_next(query, j):
+                if j != i and (flags[j] & FLAG_ACTIVE) != wp.uint32(0):
+                    if use_mask == 0 or obj[j] == oi:
+                        p = lj126_pair(xi - x[j], Ri + radius[j], c2, l2, e12, fclamp, i, j, order, 0)
+                        fx += wp.float64(p[0])
+                        fy += wp.float64(p[1])
+                        fz += wp.float64(p[2])
+    part[lane * n + tid] = wp.vec3d(fx, fy, fz)
+
+
+@wp.kernel
+def lj126_list_reduce_kernel(
+    lanes: int,
+    n: int,
+    order: wp.array(dtype=int),
+    mass: wp.array(dtype=float),
+    flags: wp.array(dtype=wp.uint32),
+    obj: wp.array(dtype=wp.int32),
+    obj_mask: wp.array(dtype=wp.int32),
+    use_mask: int,
+    init: int,
+    gravity: wp.vec3,
+    part: wp.array(dtype=wp.vec3d),
+    f: wp.array(dtype=wp.vec3),
+):
+    """``f[i] = base + sum of the lanes' partial sums`` (lane 0 first; float64), for the
+    particle of slot ``t`` (see :func:`lj126_list_partial_kernel`)."""
+    tid = wp.tid()
+    i = order[tid]
+    if i < 0:
+        return
+    base, oi, live = list_force_start(i, mass[i], init, gravity, flags, obj, obj_mask, use_mask, f)
+    if live == 0:
+        f[i] = base
+        return
+    s = part[tid]
+    lane = int(1)
+    while lane < lanes:
+        s = s + part[lane * n + tid]
+        lane += 1
+    f[i] = base + wp.vec3(float(s[0]), float(s[1]), float(s[2]))

@@ -162,7 +162,7 @@ def test_cell_index_build_equals_grid_query_build(device):
                   outputs=[g.order, g.inv, g.ckey, g.cstart, g.cend, g.stats, g.cell_bad], device=device)
         assert int(g.cell_bad.numpy()[0]) == 0, "the cell index disagrees with the grid's binning"
         g.cell_bad.fill_(1)
-        wp.launch(nk.nlist_gather_kernel, dim=n, inputs=[g.order, st.positions, st.radii], outputs=[g.xr],
+        wp.launch(nk.nlist_gather_kernel, dim=n, inputs=[g.order, st.positions, st.radii, st.flags], outputs=[g.xr],
                   device=device)
         wp.launch(nk.nlist_build_kernel, dim=n,
                   inputs=[g.grid.id, st.positions, st.radii, st.flags, float(st.radius_max), float(g._factor),
@@ -172,3 +172,57 @@ def test_cell_index_build_equals_grid_query_build(device):
         b = _list_sets(g, st.count)
         assert a == b
         assert sum(len(v) for v in a.values()) > 4 * st.count  # a dense list, not an empty one
+
+
+def test_list_lanes_same_forces_and_repeatable(device):
+    """``Solver(list_lanes=L)`` splits each particle's list over L threads and adds the partial
+    sums in a fixed order: the forces equal the one-thread kernel's to float rounding (with
+    gravity and an object mask, both handled by the reduction), a 50-step hot run is
+    bit-for-bit repeatable, and invalid lane counts are refused."""
+    import pytest
+
+    from warp_organs.errors import WarpOrgansError
+
+    st0 = _gas(device, n=900, seed=5)
+    x0 = st0.positions.numpy()[: st0.count].copy()
+    lj = LennardJones(epsilon=0.05)
+    ref = None
+    for lanes in (1, 2, 4, 8):
+        st = _gas(device, n=900, seed=5)
+        s = Solver([lj], neighbor_list=True, device=device, list_lanes=lanes, gravity=(0.0, 0.0, -9.81))
+        f = _forces(s, st)
+        g = s.grid_for(st)
+        assert (g.part is None) == (lanes == 1)
+        if ref is None:
+            ref = f
+        else:
+            assert np.abs(f - ref).max() <= 1e-5 * np.abs(ref).max()
+        assert np.abs(ref).max() > 0.0
+    masked = []
+    for lanes in (1, 4):  # an object mask: objects 0 and 1 interleaved, only object 0 interacts
+        st = _gas(device, n=900, seed=5)
+        s = Solver([lj], neighbor_list=True, device=device, list_lanes=lanes)
+        s.compute_forces(st)
+        g = s.grid_for(st)
+        obj = wp.array((np.arange(st.capacity) % 2).astype(np.int32), dtype=wp.int32, device=device)
+        mask = wp.array(np.array([1, 0], dtype=np.int32), dtype=wp.int32, device=device)
+        f = wp.zeros(st.capacity, dtype=wp.vec3, device=device)
+        lj.apply(s, st, f, g, obj=obj, obj_mask=mask)
+        masked.append(f.numpy()[: st.count].astype(np.float64))
+    assert np.all(masked[0][1::2] == 0.0) and np.abs(masked[0][0::2]).max() > 0.0
+    assert np.abs(masked[1] - masked[0]).max() <= 1e-5 * np.abs(masked[0]).max()
+    with pytest.raises(WarpOrgansError, match="list_lanes"):
+        Solver([lj], list_lanes=3)
+
+    def hot(lanes):
+        st = _gas(device, n=900, seed=5)
+        v = np.random.default_rng(2).normal(scale=2.0, size=(st.count, 3)).astype(np.float32)
+        wp.copy(st.velocities, wp.array(v, dtype=wp.vec3, device=device), count=st.count)
+        s = Solver([lj], neighbor_list=True, device=device, list_lanes=lanes)
+        s.simulate(st, 2e-3, 50)
+        return st.positions.numpy()[: st.count].copy()
+
+    a, b = hot(4), hot(4)
+    assert np.array_equal(a, b)
+    c = hot(1)
+    assert np.abs(a - c).max() < 1e-3 and not np.array_equal(a, x0)

@@ -73,7 +73,8 @@ class NeighborGrid:
     max_width: int = 160
     """Largest list width (slots per particle): 4 bytes per slot per particle of device memory."""
 
-    def __init__(self, device: str, dim: int = 3, *, verlet: bool = False, skin_factor: float = 0.3):
+    def __init__(self, device: str, dim: int = 3, *, verlet: bool = False, skin_factor: float = 0.3,
+                 lanes: int = 1):
         import warp as wp
 
         self.device = device
@@ -87,6 +88,10 @@ class NeighborGrid:
         self.verlet: bool = bool(verlet)
         """Whether a Verlet list is kept (see the class docstring)."""
         self.skin_factor: float = float(skin_factor)
+        self.lanes: int = int(lanes)
+        """Threads per particle of the 12-6 list force (``Solver(list_lanes=)``)."""
+        self.part = None
+        """Per-lane float64 partial forces (``lanes x capacity`` vec3d) when ``lanes > 1``."""
         """Skin in units of the smallest pair distance ``2 R_min``."""
         self.skin: float = 0.0
         """Skin [mm] of the current list (0 in plain mode)."""
@@ -217,6 +222,7 @@ class NeighborGrid:
             self.inv = wp.zeros(cap, dtype=int, device=dev)
             self.xr = wp.zeros(cap, dtype=wp.vec4, device=dev)
             self.ckey = wp.zeros(cap, dtype=int, device=dev)
+            self.part = wp.zeros(self.lanes * cap, dtype=wp.vec3d, device=dev) if self.lanes > 1 else None
             self.nnb = wp.zeros(cap, dtype=int, device=dev)
             self.nbr = None
         cells = int(np.prod(self.dims))
@@ -245,7 +251,7 @@ class NeighborGrid:
                   inputs=[self.grid.id, self.flag, state.positions, float(self.cell), dims, n],
                   outputs=[self.order, self.inv, self.ckey, self.cstart, self.cend, self.stats, self.cell_bad],
                   device=dev)
-        wp.launch(nlist_gather_kernel, dim=n, inputs=[self.order, state.positions, state.radii],
+        wp.launch(nlist_gather_kernel, dim=n, inputs=[self.order, state.positions, state.radii, state.flags],
                   outputs=[self.xr], device=dev)
         wp.launch(nlist_build_kernel, dim=n,
                   inputs=[self.grid.id, state.positions, state.radii, state.flags, float(state.radius_max),
@@ -335,17 +341,20 @@ class NeighborGrid:
         n = state.count
         self.grid.build(state.positions[:n], self.cell)  # as after the last step
         wp.launch(nlist_inverse_kernel, dim=n, inputs=[self.order], outputs=[self.inv], device=self.device)
-        wp.launch(nlist_gather_kernel, dim=n, inputs=[self.order, state.positions, state.radii],
+        wp.launch(nlist_gather_kernel, dim=n, inputs=[self.order, state.positions, state.radii, state.flags],
                   outputs=[self.xr], device=self.device)
 
     def nbytes(self) -> int:
-        """Device bytes: grid (24 B per reserved point + 8 B per cell) + list (4 B per slot + 44 B
-        per particle: reference position and radius, cell order and its inverse, count, and the
-        cell-ordered (x, R) copy)."""
+        """Device bytes: grid (24 B per reserved point + 8 B per cell) + list (4 B per slot + 48 B
+        per particle: reference position and radius, cell order and its inverse, cell, count, and
+        the cell-ordered (x, R) copy; 8 B per cell of the cell index; 24 B per lane and particle
+        of partial forces when ``lanes > 1``)."""
         dx, dy, dz = self.dims
         b = int(24 * math.ceil(self.reserved * 1.0) + 8 * dx * dy * dz)
         if self.verlet and self.nbr is not None:
-            b += 4 * self.nbr.shape[0] + 44 * self.x_ref.shape[0]
+            b += 4 * self.nbr.shape[0] + 48 * self.x_ref.shape[0] + 8 * self.cstart.shape[0]
+            if self.part is not None:
+                b += 24 * self.part.shape[0]
         return b
 
 
@@ -456,7 +465,8 @@ class LennardJones:
         """
         import warp as wp
 
-        from .kernels.neighbors import lj126_list_forces_kernel, lj_list_forces_kernel
+        from .kernels.neighbors import (lj126_list_forces_kernel, lj126_list_partial_kernel,
+                                        lj126_list_reduce_kernel, lj_list_forces_kernel)
         from .kernels.particle import lj_forces_kernel
 
         even, cap = self._params()
@@ -469,6 +479,19 @@ class LennardJones:
             c = float(self.clamp_ratio)
             if self.n == 12 and self.m == 6 and float(self.pair_damping) == 0.0 and cap <= 0.0 and c > 0.0:
                 fclamp = 12.0 * float(self.epsilon) * (c ** -12 - c ** -6) / c
+                if grid.lanes > 1:
+                    n, L = state.count, grid.lanes
+                    wp.launch(lj126_list_partial_kernel, dim=L * n,
+                              inputs=[L, n, grid.order, grid.nnb, grid.nbr, *grid.slots, int(grid.max_nb),
+                                      grid.grid.id, grid.xr, state.positions, state.radii, state.flags, obj,
+                                      obj_mask, use_mask, float(state.radius_max), float(self.range_factor),
+                                      12.0 * float(self.epsilon), fclamp, c * c],
+                              outputs=[grid.part], device=state.device)
+                    wp.launch(lj126_list_reduce_kernel, dim=n,
+                              inputs=[L, n, grid.order, state.masses, state.flags, obj, obj_mask, use_mask,
+                                      int(gravity is not None), g, grid.part],
+                              outputs=[forces], device=state.device)
+                    return
                 wp.launch(lj126_list_forces_kernel, dim=state.count,
                           inputs=[grid.order, grid.nnb, grid.nbr, *grid.slots, int(grid.max_nb), grid.grid.id,
                                   grid.xr, state.positions, state.radii, state.masses, state.flags, obj, obj_mask,
@@ -590,12 +613,17 @@ class Solver:
         Skin of the list in units of the smallest pair distance ``2 R_min`` (0.3 ~ LAMMPS's
         0.3 sigma for in.lj). Speed only: results do not depend on it beyond float rounding of
         the summation order.
+    list_lanes : int
+        Threads per particle of the 12-6 LJ list force (1, 2, 4 or 8; default 1). Above 1 each
+        thread sums every ``list_lanes``-th list entry and a second kernel adds the partial sums
+        in a fixed order: more threads in flight on a GPU that one thread per particle leaves
+        idle (small systems). Speed only, like the skin.
     """
 
     def __init__(self, terms: Sequence = (), *, boundary=None, integrator: str = "semi_implicit",
                  damping: float = 0.0, gravity=(0.0, 0.0, 0.0), contact: BoundaryContact | None = None,
                  device: str | None = None, capture_chunk: int = 50, neighbor_list: bool = True,
-                 neighbor_skin: float = 0.3):
+                 neighbor_skin: float = 0.3, list_lanes: int = 1):
         import warp as wp
 
         wp.init()
@@ -633,6 +661,10 @@ class Solver:
         """Whether the step keeps a Verlet list (see the class docstring)."""
         self.neighbor_skin: float = float(neighbor_skin)
         """Verlet skin in units of ``2 R_min``."""
+        if int(list_lanes) not in (1, 2, 4, 8) or int(list_lanes) != list_lanes:
+            raise WarpOrgansError(f"Solver: list_lanes must be 1, 2, 4 or 8, got {list_lanes}")
+        self.list_lanes: int = int(list_lanes)
+        """Threads per particle of the 12-6 list force."""
         self._grids: dict = {}
         self._graphs: dict = {}
         self.steps_taken: int = 0
@@ -654,7 +686,7 @@ class Solver:
         g = self._grids.get(key)
         if g is None:
             g = NeighborGrid(state.device, self._dim(state), verlet=self.neighbor_list,
-                             skin_factor=self.neighbor_skin)
+                             skin_factor=self.neighbor_skin, lanes=self.list_lanes)
             self._grids[key] = g
         return g
 
