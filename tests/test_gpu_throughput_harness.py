@@ -112,3 +112,12 @@ def test_byte_model_and_fill_radius():
     # 1e6 spheres at volume fraction 0.55 of 2e5 mm^3
     r = gt.mono_radius_for(2.0e5, 1.0e6)
     assert 1.0e6 * 4 / 3 * np.pi * r ** 3 == pytest.approx(0.55 * 2.0e5)
+
+
+def test_harness_lanes_side_by_side():
+    """--lanes L...: one list row per lane count (the variant label says which), same N."""
+    rows = gt.main(["--device", "cpu", "--sizes", "1000", "--cases", "lj", "--seconds", "0.05", "--variants", "on",
+                    "--lanes", "1", "4", "--no-energy"])
+    timed = [r for r in rows if "skipped" not in r]
+    assert [r["variant"] for r in timed] == ["neighbor_list=True", "neighbor_list=True,list_lanes=4"]
+    assert all(r["N"] == 1000 and r["PS_per_s"] > 0 for r in timed)
