@@ -248,7 +248,6 @@ def nlist_build_kernel(
     rq2 = rq * rq
     base = tid * slot_t
     k = int(0)
-    last = wp.max(max_nb - 1, 0)
     if cell_bad[0] == 0:
         inv_w = 1.0 / cell_w
         x0 = cell_coord((xi[0] - rq) * inv_w)
@@ -279,7 +278,8 @@ def nlist_build_kernel(
                         d = xi - wp.vec3(q[0], q[1], q[2])
                         rc = factor * (Ri + q[3]) + skin  # q[3] < 0: inactive (never kept)
                         keep = wp.where(wp.dot(d, d) < rc * rc, 1, 0) * wp.where(u != tid, 1, 0) * wp.where(q[3] >= 0.0, 1, 0)
-                        nbr[base + wp.min(k, last) * slot_k] = u
+                        if k < max_nb:  # slot k is the next free one: a rejected candidate is overwritten
+                            nbr[base + k * slot_k] = u
                         k += keep
                         u += 1
                 cy += 1
@@ -475,87 +475,88 @@ def lj126_pair(d: wp.vec3, r0: float, c2: float, l2: float, e12: float, fclamp: 
     return out
 
 
-@wp.kernel
-def lj126_list_forces_kernel(
-    order: wp.array(dtype=int),
-    nnb: wp.array(dtype=int),
-    nbr: wp.array(dtype=int),
-    slot_k: int,
-    slot_t: int,
-    max_nb: int,
-    grid: wp.uint64,
-    xr: wp.array(dtype=wp.vec4),
-    x: wp.array(dtype=wp.vec3),
-    radius: wp.array(dtype=float),
-    mass: wp.array(dtype=float),
-    flags: wp.array(dtype=wp.uint32),
-    obj: wp.array(dtype=wp.int32),
-    obj_mask: wp.array(dtype=wp.int32),
-    use_mask: int,
-    r_max: float,
-    cutoff: float,
-    e12: float,
-    fclamp: float,
-    l2: float,
-    init: int,
-    gravity: wp.vec3,
-    f: wp.array(dtype=wp.vec3),
-):
-    """:func:`lj_list_forces_kernel` for the common case (12-6, no pair damping, no force cap,
-    clamp ratio > 0): the same forces (``e12 = 12 eps``, ``fclamp = 12 eps (c^-12 - c^-6) / c``
-    with ``c`` the clamp ratio, ``l2 = c^2``), in a loop without the general case's code, which
-    on CUDA also means fewer registers per thread, reading positions and radii from the
-    cell-ordered copy ``xr`` (:func:`nlist_gather_kernel`). Float64 sums, as there."""
-    tid = wp.tid()
-    i = order[tid]
-    if i < 0:
-        return
-    mi = mass[i]
-    base, oi, live = list_force_start(i, mi, init, gravity, flags, obj, obj_mask, use_mask, f)
-    if live == 0:
-        f[i] = base
-        return
-    xri = xr[tid]
-    xi = wp.vec3(xri[0], xri[1], xri[2])
-    Ri = xri[3]
-    c2 = cutoff * cutoff
-    fx = wp.float64(0.0)  # three float64 scalars: cheaper than a vec3d sum on the CPU
-    fy = wp.float64(0.0)
-    fz = wp.float64(0.0)
-    cnt = nnb[tid]
-    if cnt <= max_nb:
-        at = tid * slot_t  # entry k at at + k slot_k; while loops: Warp's CPU code for range() costs ~25 %
-        end = at + cnt * slot_k
-        if use_mask == 0:  # the loop without the per-entry object test
-            while at != end:
-                u = nbr[at]
-                at += slot_k
-                q = xr[u]
-                p = lj126_pair(xi - wp.vec3(q[0], q[1], q[2]), Ri + q[3], c2, l2, e12, fclamp, i, u, order, 1)
-                fx += wp.float64(p[0])
-                fy += wp.float64(p[1])
-                fz += wp.float64(p[2])
-        else:
-            while at != end:
-                u = nbr[at]
-                at += slot_k
-                if obj[order[u]] == oi:
+def _make_lj126_list_forces(masked: bool):
+    MASKED = masked
+
+    def _lj126_list_forces(
+        order: wp.array(dtype=int),
+        nnb: wp.array(dtype=int),
+        nbr: wp.array(dtype=int),
+        slot_k: int,
+        slot_t: int,
+        max_nb: int,
+        xr: wp.array(dtype=wp.vec4),
+        mass: wp.array(dtype=float),
+        flags: wp.array(dtype=wp.uint32),
+        obj: wp.array(dtype=wp.int32),
+        obj_mask: wp.array(dtype=wp.int32),
+        use_mask: int,
+        cutoff: float,
+        e12: float,
+        fclamp: float,
+        l2: float,
+        init: int,
+        gravity: wp.vec3,
+        f: wp.array(dtype=wp.vec3),
+    ):
+        """:func:`lj_list_forces_kernel` for the common case (12-6, no pair damping, no force cap,
+        clamp ratio > 0): the same forces (``e12 = 12 eps``, ``fclamp = 12 eps (c^-12 - c^-6) / c``
+        with ``c`` the clamp ratio, ``l2 = c^2``), in a loop without the general case's code, which
+        on CUDA also means fewer registers per thread, reading positions and radii from the
+        cell-ordered copy ``xr`` (:func:`nlist_gather_kernel`). Float64 sums, as there. A particle
+        whose list overflowed gets its base force only; :func:`lj126_overflow_kernel`, launched
+        next, adds its pairs from the grid.
+
+        Two kernels from this source (``wp.static``): ``lj126_list_forces_kernel`` without object
+        masks (``use_mask`` must be 0) and ``lj126_list_forces_masked_kernel`` with them; the
+        unmasked loop alone needs 40 registers per thread on sm_90 instead of 50 (ptxas), so more
+        warps are in flight."""
+        tid = wp.tid()
+        i = order[tid]
+        if i < 0:
+            return
+        mi = mass[i]
+        base, oi, live = list_force_start(i, mi, init, gravity, flags, obj, obj_mask, use_mask, f)
+        if live == 0:
+            f[i] = base
+            return
+        xri = xr[tid]
+        xi = wp.vec3(xri[0], xri[1], xri[2])
+        Ri = xri[3]
+        c2 = cutoff * cutoff
+        fx = wp.float64(0.0)  # three float64 scalars: cheaper than a vec3d sum on the CPU
+        fy = wp.float64(0.0)
+        fz = wp.float64(0.0)
+        cnt = nnb[tid]
+        if cnt <= max_nb:
+            at = tid * slot_t  # entry k at at + k slot_k; while loops: Warp's CPU code for range() costs ~25 %
+            end = at + cnt * slot_k
+            if wp.static(not MASKED):  # the loop without the per-entry object test
+                while at != end:
+                    u = nbr[at]
+                    at += slot_k
                     q = xr[u]
                     p = lj126_pair(xi - wp.vec3(q[0], q[1], q[2]), Ri + q[3], c2, l2, e12, fclamp, i, u, order, 1)
                     fx += wp.float64(p[0])
                     fy += wp.float64(p[1])
                     fz += wp.float64(p[2])
-    else:
-        query = wp.hash_grid_query(grid, xi, cutoff * (Ri + r_max))
-        j = int(0)
-        while wp.hash_grid_query_next(query, j):
-            if j != i and (flags[j] & FLAG_ACTIVE) != wp.uint32(0):
-                if use_mask == 0 or obj[j] == oi:
-                    p = lj126_pair(xi - x[j], Ri + radius[j], c2, l2, e12, fclamp, i, j, order, 0)
-                    fx += wp.float64(p[0])
-                    fy += wp.float64(p[1])
-                    fz += wp.float64(p[2])
-    f[i] = base + wp.vec3(float(fx), float(fy), float(fz))
+            else:
+                while at != end:
+                    u = nbr[at]
+                    at += slot_k
+                    if obj[order[u]] == oi:
+                        q = xr[u]
+                        p = lj126_pair(xi - wp.vec3(q[0], q[1], q[2]), Ri + q[3], c2, l2, e12, fclamp, i, u, order, 1)
+                        fx += wp.float64(p[0])
+                        fy += wp.float64(p[1])
+                        fz += wp.float64(p[2])
+        f[i] = base + wp.vec3(float(fx), float(fy), float(fz))
+
+    return wp.kernel(_lj126_list_forces, name="lj126_list_forces_masked_kernel" if masked else "lj126_list_forces_kernel")
+
+
+lj126_list_forces_kernel = _make_lj126_list_forces(False)
+lj126_list_forces_masked_kernel = _make_lj126_list_forces(True)
 
 
 @wp.kernel
@@ -568,15 +569,11 @@ def lj126_list_partial_kernel(
     slot_k: int,
     slot_t: int,
     max_nb: int,
-    grid: wp.uint64,
     xr: wp.array(dtype=wp.vec4),
-    x: wp.array(dtype=wp.vec3),
-    radius: wp.array(dtype=float),
     flags: wp.array(dtype=wp.uint32),
     obj: wp.array(dtype=wp.int32),
     obj_mask: wp.array(dtype=wp.int32),
     use_mask: int,
-    r_max: float,
     cutoff: float,
     e12: float,
     fclamp: float,
@@ -588,8 +585,8 @@ def lj126_list_partial_kernel(
     CUDA so one particle's lanes share a warp): lane ``l`` sums list entries ``l, l + lanes, ...``
     in float64 into ``part[l * n + t]``; :func:`lj126_list_reduce_kernel` adds the lanes in a
     fixed order (no atomics: bit-for-bit repeatable). More threads in flight for the same
-    work, for small systems that cannot fill the GPU one thread per particle. A list overflow
-    is gathered from the grid by lane 0."""
+    work, for small systems that cannot fill the GPU one thread per particle. Overflowed lists
+    are left to :func:`lj126_overflow_kernel`, as in the one-lane kernel."""
     g = wp.tid()
     tid = g / lanes
     lane = g - tid * lanes
@@ -625,16 +622,6 @@ def lj126_list_partial_kernel(
                     fx += wp.float64(p[0])
                     fy += wp.float64(p[1])
                     fz += wp.float64(p[2])
-        elif lane == 0:
-            query = wp.hash_grid_query(grid, xi, cutoff * (Ri + r_max))
-            j = int(0)
-            while wp.hash_grid_query_next(query, j):
-                if j != i and (flags[j] & FLAG_ACTIVE) != wp.uint32(0):
-                    if use_mask == 0 or obj[j] == oi:
-                        p = lj126_pair(xi - x[j], Ri + radius[j], c2, l2, e12, fclamp, i, j, order, 0)
-                        fx += wp.float64(p[0])
-                        fy += wp.float64(p[1])
-                        fz += wp.float64(p[2])
     part[lane * n + tid] = wp.vec3d(fx, fy, fz)
 
 
@@ -669,3 +656,58 @@ def lj126_list_reduce_kernel(
         s = s + part[lane * n + tid]
         lane += 1
     f[i] = base + wp.vec3(float(s[0]), float(s[1]), float(s[2]))
+
+
+@wp.kernel
+def lj126_overflow_kernel(
+    order: wp.array(dtype=int),
+    nnb: wp.array(dtype=int),
+    max_nb: int,
+    grid: wp.uint64,
+    x: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=float),
+    flags: wp.array(dtype=wp.uint32),
+    obj: wp.array(dtype=wp.int32),
+    obj_mask: wp.array(dtype=wp.int32),
+    use_mask: int,
+    r_max: float,
+    cutoff: float,
+    e12: float,
+    fclamp: float,
+    l2: float,
+    f: wp.array(dtype=wp.vec3),
+):
+    """After :func:`lj126_list_forces_kernel` (or the lanes' reduction), which leave a particle
+    whose list overflowed (count above ``max_nb``) at its base force: add its 12-6 force gathered
+    from the hash grid (rebuilt from this step's positions: exact). Every other thread returns at
+    once. A kernel of its own so the list loop carries no grid-query state: 77 -> 50 registers
+    per thread on sm_90 (ptxas), more warps in flight."""
+    tid = wp.tid()
+    if nnb[tid] <= max_nb:
+        return
+    i = order[tid]
+    if i < 0:
+        return
+    if (flags[i] & FLAG_ACTIVE) == wp.uint32(0):
+        return
+    oi = int(0)
+    if use_mask != 0:
+        oi = obj[i]
+        if obj_mask[oi] == 0:
+            return
+    xi = x[i]
+    Ri = radius[i]
+    c2 = cutoff * cutoff
+    fx = wp.float64(0.0)
+    fy = wp.float64(0.0)
+    fz = wp.float64(0.0)
+    query = wp.hash_grid_query(grid, xi, cutoff * (Ri + r_max))
+    j = int(0)
+    while wp.hash_grid_query_next(query, j):
+        if j != i and (flags[j] & FLAG_ACTIVE) != wp.uint32(0):
+            if use_mask == 0 or obj[j] == oi:
+                p = lj126_pair(xi - x[j], Ri + radius[j], c2, l2, e12, fclamp, i, j, order, 0)
+                fx += wp.float64(p[0])
+                fy += wp.float64(p[1])
+                fz += wp.float64(p[2])
+    f[i] = f[i] + wp.vec3(float(fx), float(fy), float(fz))

@@ -226,3 +226,25 @@ def test_list_lanes_same_forces_and_repeatable(device):
     assert np.array_equal(a, b)
     c = hot(1)
     assert np.abs(a - c).max() < 1e-3 and not np.array_equal(a, x0)
+
+
+def test_overflowing_lists_gather_from_the_grid(device):
+    """A list too narrow for most particles (16 slots for ~60 neighbours): the overflowing
+    particles get their pairs from the hash grid (a kernel of its own after the list loop), so
+    the forces still equal the exact grid path, with one lane or four, and the overflow is
+    counted for :meth:`NeighborGrid.adapt`."""
+    lj = LennardJones(epsilon=0.05)
+    st = _gas(device, n=1000, seed=7)
+    fg = _forces(Solver([lj], neighbor_list=False, device=device), st)
+    for lanes in (1, 4):
+        s = Solver([lj], neighbor_list=True, device=device, list_lanes=lanes, gravity=(0.0, 0.0, -9.81))
+        _forces(s, st)
+        g = s.grid_for(st)
+        g._alloc(st.capacity, 16)
+        g._build_now(st)
+        over = int((g.nnb.numpy()[: st.count] > g.max_nb).sum())
+        assert over > 0.5 * st.count and int(g.stats.numpy()[1]) == over
+        fl = _forces(s, st)
+        assert int(g.max_nb) == 16  # no host rebuild widened it behind our back
+        grav = st.masses_numpy()[:, None] * np.array([0.0, 0.0, -9.81])
+        assert np.abs(fl - grav - fg).max() <= 1e-4 * np.abs(fg).max()

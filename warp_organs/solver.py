@@ -465,8 +465,9 @@ class LennardJones:
         """
         import warp as wp
 
-        from .kernels.neighbors import (lj126_list_forces_kernel, lj126_list_partial_kernel,
-                                        lj126_list_reduce_kernel, lj_list_forces_kernel)
+        from .kernels.neighbors import (lj126_list_forces_kernel, lj126_list_forces_masked_kernel,
+                                        lj126_list_partial_kernel, lj126_list_reduce_kernel, lj126_overflow_kernel,
+                                        lj_list_forces_kernel)
         from .kernels.particle import lj_forces_kernel
 
         even, cap = self._params()
@@ -479,25 +480,26 @@ class LennardJones:
             c = float(self.clamp_ratio)
             if self.n == 12 and self.m == 6 and float(self.pair_damping) == 0.0 and cap <= 0.0 and c > 0.0:
                 fclamp = 12.0 * float(self.epsilon) * (c ** -12 - c ** -6) / c
-                if grid.lanes > 1:
-                    n, L = state.count, grid.lanes
+                n, L = state.count, grid.lanes
+                coef = [float(self.range_factor), 12.0 * float(self.epsilon), fclamp, c * c]
+                if L > 1:
                     wp.launch(lj126_list_partial_kernel, dim=L * n,
-                              inputs=[L, n, grid.order, grid.nnb, grid.nbr, *grid.slots, int(grid.max_nb),
-                                      grid.grid.id, grid.xr, state.positions, state.radii, state.flags, obj,
-                                      obj_mask, use_mask, float(state.radius_max), float(self.range_factor),
-                                      12.0 * float(self.epsilon), fclamp, c * c],
+                              inputs=[L, n, grid.order, grid.nnb, grid.nbr, *grid.slots, int(grid.max_nb), grid.xr,
+                                      state.flags, obj, obj_mask, use_mask, *coef],
                               outputs=[grid.part], device=state.device)
                     wp.launch(lj126_list_reduce_kernel, dim=n,
                               inputs=[L, n, grid.order, state.masses, state.flags, obj, obj_mask, use_mask,
                                       int(gravity is not None), g, grid.part],
                               outputs=[forces], device=state.device)
-                    return
-                wp.launch(lj126_list_forces_kernel, dim=state.count,
-                          inputs=[grid.order, grid.nnb, grid.nbr, *grid.slots, int(grid.max_nb), grid.grid.id,
-                                  grid.xr, state.positions, state.radii, state.masses, state.flags, obj, obj_mask,
-                                  use_mask,
-                                  float(state.radius_max), float(self.range_factor), 12.0 * float(self.epsilon),
-                                  fclamp, c * c, int(gravity is not None), g],
+                else:
+                    wp.launch(lj126_list_forces_masked_kernel if use_mask else lj126_list_forces_kernel, dim=n,
+                              inputs=[grid.order, grid.nnb, grid.nbr, *grid.slots, int(grid.max_nb), grid.xr,
+                                      state.masses, state.flags, obj, obj_mask, use_mask, *coef,
+                                      int(gravity is not None), g],
+                              outputs=[forces], device=state.device)
+                wp.launch(lj126_overflow_kernel, dim=n,
+                          inputs=[grid.order, grid.nnb, int(grid.max_nb), grid.grid.id, state.positions, state.radii,
+                                  state.flags, obj, obj_mask, use_mask, float(state.radius_max), *coef],
                           outputs=[forces], device=state.device)
                 return
             wp.launch(lj_list_forces_kernel, dim=state.count,
