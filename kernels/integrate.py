@@ -35,104 +35,118 @@ INTEGRATOR_SEMI_IMPLICIT = 0
 INTEGRATOR_EXPLICIT = 1
 
 
-@wp.kernel
-def integrate_kernel(
-    x_in: wp.array(dtype=wp.vec3),
-    v_in: wp.array(dtype=wp.vec3),
-    f: wp.array(dtype=wp.vec3),
-    inv_mass: wp.array(dtype=float),
-    radius: wp.array(dtype=float),
-    flags_in: wp.array(dtype=wp.uint32),
-    clearance_in: wp.array(dtype=float),
-    dt: float,
-    damping: float,
-    integrator: int,
-    dim: int,
-    use_boundary: int,
-    mesh: wp.uint64,
-    restitution: float,
-    friction: float,
-    margin_abs: float,
-    margin_rel: float,
-    skin_rel: float,
-    x_out: wp.array(dtype=wp.vec3),
-    v_out: wp.array(dtype=wp.vec3),
-    flags_out: wp.array(dtype=wp.uint32),
-    clearance_out: wp.array(dtype=float),
-):
-    i = wp.tid()
-    fl = flags_in[i]
-    x0 = x_in[i]
-    v = v_in[i]
-    c = clearance_in[i]
-    if (fl & FLAG_ACTIVE) == wp.uint32(0) or (fl & FLAG_PINNED) != wp.uint32(0):
-        x_out[i] = x0
-        if (fl & FLAG_PINNED) != wp.uint32(0):
-            v = wp.vec3(0.0, 0.0, 0.0)
+def _make_integrate(walls: bool):
+    WALLS = walls
+
+    def _integrate(
+        x_in: wp.array(dtype=wp.vec3),
+        v_in: wp.array(dtype=wp.vec3),
+        f: wp.array(dtype=wp.vec3),
+        inv_mass: wp.array(dtype=float),
+        radius: wp.array(dtype=float),
+        flags_in: wp.array(dtype=wp.uint32),
+        clearance_in: wp.array(dtype=float),
+        dt: float,
+        damping: float,
+        integrator: int,
+        dim: int,
+        use_boundary: int,
+        mesh: wp.uint64,
+        restitution: float,
+        friction: float,
+        margin_abs: float,
+        margin_rel: float,
+        skin_rel: float,
+        x_out: wp.array(dtype=wp.vec3),
+        v_out: wp.array(dtype=wp.vec3),
+        flags_out: wp.array(dtype=wp.uint32),
+        clearance_out: wp.array(dtype=float),
+    ):
+        i = wp.tid()
+        fl = flags_in[i]
+        x0 = x_in[i]
+        v = v_in[i]
+        c = clearance_in[i]
+        if (fl & FLAG_ACTIVE) == wp.uint32(0) or (fl & FLAG_PINNED) != wp.uint32(0):
+            x_out[i] = x0
+            if (fl & FLAG_PINNED) != wp.uint32(0):
+                v = wp.vec3(0.0, 0.0, 0.0)
+            v_out[i] = v
+            flags_out[i] = fl
+            clearance_out[i] = c
+            return
+        F = f[i]
+        w = inv_mass[i]
+        R = radius[i]
+        margin = margin_abs
+        if margin < 0.0:
+            margin = margin_rel * R
+        if dim == 2:
+            F = wp.vec3(F[0], F[1], 0.0)
+            v = wp.vec3(v[0], v[1], 0.0)
+
+        # 1. sliding contact: f_c = -(n.f) n for a resting particle pushed into the wall
+        # (also for a particle whose wall distance is unknown yet: c < 0 on a fresh state)
+        if wp.static(WALLS):
+            if use_boundary != 0 and ((fl & FLAG_IN_CONTACT) != wp.uint32(0) or c < 0.0):
+                found, d, n = wall_closest(mesh, x0, R + margin, dim)
+                if found != 0:
+                    fn = wp.dot(F, n)
+                    vn = wp.dot(v, n)
+                    if fn > 0.0 and vn > -2.0 * dt * fn * w:
+                        F = F - fn * n
+                        v = v - vn * n
+                        if friction > 0.0:
+                            vt = v
+                            svt = wp.length(vt)
+                            fmax = friction * fn
+                            if svt > 0.0:
+                                fr = wp.min(fmax, svt / (dt * w))
+                                F = F - fr * (vt / svt)
+                            else:
+                                ft = wp.length(F)
+                                if ft > 0.0:
+                                    F = F * wp.max(0.0, 1.0 - fmax / ft)
+                else:
+                    fl = fl & ~FLAG_IN_CONTACT
+
+        # 2. integration
+        a = F * w
+        x1 = x0
+        if integrator == 1:
+            x1 = x0 + dt * v
+            v = v + dt * (a - damping * v)
+        else:
+            v = (v + dt * a) / (1.0 + damping * dt)
+            x1 = x0 + dt * v
+        if dim == 2:
+            v = wp.vec3(v[0], v[1], 0.0)
+            x1 = wp.vec3(x1[0], x1[1], x0[2])
+
+        # 3. collision with the wall, skipped while provably clear of it
+        if wp.static(WALLS):
+            if use_boundary != 0:
+                c = c - wp.length(x1 - x0)
+                if c <= 0.0:
+                    x1, v, c, contact = resolve_wall(mesh, x0, x1, v, R, restitution, margin, skin_rel * R, dim)
+                    if contact != 0:
+                        fl = fl | FLAG_IN_CONTACT
+                    else:
+                        fl = fl & ~FLAG_IN_CONTACT
+                    if dim == 2:
+                        x1 = wp.vec3(x1[0], x1[1], x0[2])
+                        v = wp.vec3(v[0], v[1], 0.0)
+        x_out[i] = x1
         v_out[i] = v
         flags_out[i] = fl
         clearance_out[i] = c
-        return
-    F = f[i]
-    w = inv_mass[i]
-    R = radius[i]
-    margin = margin_abs
-    if margin < 0.0:
-        margin = margin_rel * R
-    if dim == 2:
-        F = wp.vec3(F[0], F[1], 0.0)
-        v = wp.vec3(v[0], v[1], 0.0)
 
-    # 1. sliding contact: f_c = -(n.f) n for a resting particle pushed into the wall
-    # (also for a particle whose wall distance is unknown yet: c < 0 on a fresh state)
-    if use_boundary != 0 and ((fl & FLAG_IN_CONTACT) != wp.uint32(0) or c < 0.0):
-        found, d, n = wall_closest(mesh, x0, R + margin, dim)
-        if found != 0:
-            fn = wp.dot(F, n)
-            vn = wp.dot(v, n)
-            if fn > 0.0 and vn > -2.0 * dt * fn * w:
-                F = F - fn * n
-                v = v - vn * n
-                if friction > 0.0:
-                    vt = v
-                    svt = wp.length(vt)
-                    fmax = friction * fn
-                    if svt > 0.0:
-                        fr = wp.min(fmax, svt / (dt * w))
-                        F = F - fr * (vt / svt)
-                    else:
-                        ft = wp.length(F)
-                        if ft > 0.0:
-                            F = F * wp.max(0.0, 1.0 - fmax / ft)
-        else:
-            fl = fl & ~FLAG_IN_CONTACT
+    return wp.kernel(_integrate, name="integrate_kernel" if walls else "integrate_free_kernel")
 
-    # 2. integration
-    a = F * w
-    x1 = x0
-    if integrator == 1:
-        x1 = x0 + dt * v
-        v = v + dt * (a - damping * v)
-    else:
-        v = (v + dt * a) / (1.0 + damping * dt)
-        x1 = x0 + dt * v
-    if dim == 2:
-        v = wp.vec3(v[0], v[1], 0.0)
-        x1 = wp.vec3(x1[0], x1[1], x0[2])
 
-    # 3. collision with the wall, skipped while provably clear of it
-    if use_boundary != 0:
-        c = c - wp.length(x1 - x0)
-        if c <= 0.0:
-            x1, v, c, contact = resolve_wall(mesh, x0, x1, v, R, restitution, margin, skin_rel * R, dim)
-            if contact != 0:
-                fl = fl | FLAG_IN_CONTACT
-            else:
-                fl = fl & ~FLAG_IN_CONTACT
-            if dim == 2:
-                x1 = wp.vec3(x1[0], x1[1], x0[2])
-                v = wp.vec3(v[0], v[1], 0.0)
-    x_out[i] = x1
-    v_out[i] = v
-    flags_out[i] = fl
-    clearance_out[i] = c
+integrate_kernel = _make_integrate(True)
+"""The step with a wall (``use_boundary = 1``: contact, collision, clearance)."""
+integrate_free_kernel = _make_integrate(False)
+"""The same step without a wall (``wp.static``: no mesh-query code in this kernel, so fewer
+registers per thread; a scene without a boundary runs none of it). ``use_boundary`` and
+``mesh`` are ignored."""

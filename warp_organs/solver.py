@@ -749,7 +749,7 @@ class Solver:
         """
         import warp as wp
 
-        from .kernels.integrate import integrate_kernel
+        from .kernels.integrate import integrate_free_kernel, integrate_kernel
 
         if state_out is not state_in:
             self._check(state_in, state_out)
@@ -763,7 +763,7 @@ class Solver:
         c = self.contact
         b = self.boundary
         margin_abs = -1.0 if c.margin is None else float(c.margin)
-        wp.launch(integrate_kernel, dim=n,
+        wp.launch(integrate_kernel if b is not None else integrate_free_kernel, dim=n,
                   inputs=[state_in.positions, state_in.velocities, forces, state_in.inv_masses, state_in.radii,
                           state_in.flags, state_in.clearance, float(dt), float(self.damping),
                           _INTEGRATORS[self.integrator], dim, int(b is not None),
