@@ -65,19 +65,19 @@ def cell_coord(v: float):
 
 
 @wp.func
+def wrap_coord(c: int, dim: int):
+    """``c`` wrapped into ``[0, dim)`` (non-negative modulo)."""
+    w = c % dim
+    if w < 0:
+        w += dim
+    return w
+
+
+@wp.func
 def cell_index(cx: int, cy: int, cz: int, dims: wp.vec3i):
     """Physical cell of virtual cell ``(cx, cy, cz)``: each coordinate wrapped into ``[0, dim)``
     (the hash grid's ``hash_grid_index``), x fastest."""
-    x = cx % dims[0]
-    y = cy % dims[1]
-    z = cz % dims[2]
-    if x < 0:
-        x += dims[0]
-    if y < 0:
-        y += dims[1]
-    if z < 0:
-        z += dims[2]
-    return (z * dims[1] + y) * dims[0] + x
+    return (wrap_coord(cz, dims[2]) * dims[1] + wrap_coord(cy, dims[1])) * dims[0] + wrap_coord(cx, dims[0])
 
 
 @wp.func
@@ -256,34 +256,46 @@ def nlist_build_kernel(
         x1 = query_end(x0, cell_coord((xi[0] + rq) * inv_w), dims[0])
         y1 = query_end(y0, cell_coord((xi[1] + rq) * inv_w), dims[1])
         z1 = query_end(z0, cell_coord((xi[2] + rq) * inv_w), dims[2])
+        # wrapped coordinates advance by one with a compare, no integer division per cell
+        wz = wrap_coord(z0, dims[2])
+        wy0 = wrap_coord(y0, dims[1])
+        wx0 = wrap_coord(x0, dims[0])
         cz = z0
         while cz <= z1:
+            wy = wy0
             cy = y0
             while cy <= y1:
+                row = (wz * dims[1] + wy) * dims[0]
+                wx = wx0
                 cx = x0
                 while cx <= x1:
-                    c = cell_index(cx, cy, cz, dims)
+                    c = row + wx
                     u = cstart[c]
+                    if u >= 0 and u < n:
+                        if ckey[u] == c and (u == 0 or ckey[wp.max(u - 1, 0)] != c):  # a start of this build
+                            e = cend[c]
+                            while u < e:  # branch-free: the store is unconditional, the count advances if kept
+                                q = xr[u]
+                                d = xi - wp.vec3(q[0], q[1], q[2])
+                                rc = factor * (Ri + q[3]) + skin  # q[3] < 0: inactive (never kept)
+                                keep = wp.where(wp.dot(d, d) < rc * rc, 1, 0) * wp.where(u != tid, 1, 0) * wp.where(
+                                    q[3] >= 0.0, 1, 0)
+                                if k < max_nb:  # slot k is the next free one: a rejected candidate is overwritten
+                                    nbr[base + k * slot_k] = u
+                                k += keep
+                                u += 1
                     cx += 1
-                    if u < 0 or u >= n:
-                        continue
-                    if ckey[u] != c:
-                        continue
-                    if u > 0:
-                        if ckey[u - 1] == c:
-                            continue  # a stale start: cell c is not at u this build
-                    e = cend[c]
-                    while u < e:  # branch-free: the store is unconditional, the count advances if kept
-                        q = xr[u]
-                        d = xi - wp.vec3(q[0], q[1], q[2])
-                        rc = factor * (Ri + q[3]) + skin  # q[3] < 0: inactive (never kept)
-                        keep = wp.where(wp.dot(d, d) < rc * rc, 1, 0) * wp.where(u != tid, 1, 0) * wp.where(q[3] >= 0.0, 1, 0)
-                        if k < max_nb:  # slot k is the next free one: a rejected candidate is overwritten
-                            nbr[base + k * slot_k] = u
-                        k += keep
-                        u += 1
+                    wx += 1
+                    if wx == dims[0]:
+                        wx = 0
                 cy += 1
+                wy += 1
+                if wy == dims[1]:
+                    wy = 0
             cz += 1
+            wz += 1
+            if wz == dims[2]:
+                wz = 0
     else:
         query = wp.hash_grid_query(grid, xi, rq)
         j = int(0)
