@@ -424,3 +424,31 @@ def test_host_copies_are_exact_and_independent(device):
     assert np.array_equal(st.flags_numpy() & 1, np.ones(40, np.uint32))  # every particle ACTIVE
     if wp.get_device(device).is_cuda:
         assert st._pinned["positions"].pinned
+
+
+def test_wall_free_step_kernel_equals_the_wall_kernel(device):
+    """Without a boundary the solver steps with ``integrate_free_kernel`` (no mesh-query code);
+    it gives bit-for-bit what the wall kernel gives with ``use_boundary = 0``, for both
+    integrators and with damping."""
+    import warp as wp
+
+    from warp_organs.kernels.integrate import integrate_free_kernel, integrate_kernel
+
+    rng = np.random.default_rng(4)
+    n = 500
+    st = ParticleState(n, device=device)
+    st.add(rng.uniform(-5, 5, size=(n, 3)), 0.3, velocities=rng.normal(size=(n, 3)))
+    f = wp.array(rng.normal(size=(n, 3)).astype(np.float32), dtype=wp.vec3, device=device)
+    for integrator in (0, 1):
+        outs = []
+        for k in (integrate_kernel, integrate_free_kernel):
+            xo = wp.zeros(n, dtype=wp.vec3, device=device)
+            vo = wp.zeros(n, dtype=wp.vec3, device=device)
+            fo = wp.zeros(n, dtype=wp.uint32, device=device)
+            co = wp.zeros(n, dtype=float, device=device)
+            wp.launch(k, dim=n, inputs=[st.positions, st.velocities, f, st.inv_masses, st.radii, st.flags,
+                                        st.clearance, 1e-3, 0.5, integrator, 3, 0, wp.uint64(0), 0.5, 0.0,
+                                        -1.0, 0.1, 0.5], outputs=[xo, vo, fo, co], device=device)
+            outs.append([a.numpy() for a in (xo, vo, fo, co)])
+        assert all(np.array_equal(a, b) for a, b in zip(*outs))
+        assert not np.array_equal(outs[0][0], st.positions.numpy()[:n])  # it moved
