@@ -200,6 +200,7 @@ def nlist_build_kernel(
     cell_w: float,
     dims: wp.vec3i,
     n: int,
+    store_all: int,
     x_ref: wp.array(dtype=wp.vec3),
     r_ref: wp.array(dtype=float),
     nnb: wp.array(dtype=int),
@@ -218,6 +219,13 @@ def nlist_build_kernel(
     copy ``xr``, so a candidate costs one sequential 16-byte load and its slot is known without
     a lookup. If the index is flagged bad (``cell_bad[0]``), the grid is queried instead (same
     set of neighbours, found in another order).
+
+    ``store_all = 1`` (the CPU) writes every candidate into the next free slot and advances the
+    count only if it is kept: no branch on the distance test, which a serial core mispredicts
+    (51 vs 71 ms per build at N = 32k). On CUDA (``store_all = 0``) only kept candidates are
+    stored: the threads of a warp sit at different slot counts, so each store is a scattered
+    sector write, and storing all ~430 candidates instead of ~72 made a build 7x slower on an H100
+    (measured: ~4 ms per build at N = 1e6 against the grid query's ~0.5 ms).
 
     Before overwriting ``x_ref`` it records in ``stats[2]`` the largest distance moved since the
     previous build (units of ``pad_unit``). ``stats[0]`` = largest neighbour count among the
@@ -280,9 +288,14 @@ def nlist_build_kernel(
                                 rc = factor * (Ri + q[3]) + skin  # q[3] < 0: inactive (never kept)
                                 keep = wp.where(wp.dot(d, d) < rc * rc, 1, 0) * wp.where(u != tid, 1, 0) * wp.where(
                                     q[3] >= 0.0, 1, 0)
-                                if k < max_nb:  # slot k is the next free one: a rejected candidate is overwritten
-                                    nbr[base + k * slot_k] = u
-                                k += keep
+                                if store_all != 0:  # CPU: store first, branch-free (a rejected one is overwritten)
+                                    if k < max_nb:
+                                        nbr[base + k * slot_k] = u
+                                    k += keep
+                                elif keep != 0:  # CUDA: store only the kept (threads' slots differ: scattered stores)
+                                    if k < max_nb:
+                                        nbr[base + k * slot_k] = u
+                                    k += 1
                                 u += 1
                     cx += 1
                     wx += 1

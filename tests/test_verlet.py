@@ -120,7 +120,8 @@ def test_cell_index_build_equals_grid_query_build(device):
     """The list build walks the cell index (runs of cell-ordered slots); the grid query it
     replaced (taken when the index is flagged bad) finds exactly the same neighbour sets, also
     when the hash grid wraps (particles spread over many grid periods: unrelated cells share a
-    bucket) and in 2D."""
+    bucket) and in 2D; so does the build's other store mode (CPU: store every candidate;
+    CUDA: store the kept only), run here on whichever device this is."""
     rng = np.random.default_rng(3)
     cases = []
     st = _gas(device, n=1200, seed=3)
@@ -161,16 +162,17 @@ def test_cell_index_build_equals_grid_query_build(device):
         wp.launch(nk.nlist_order_kernel, dim=n, inputs=[g.grid.id, g.flag, st.positions, float(g.cell), dims, n],
                   outputs=[g.order, g.inv, g.ckey, g.cstart, g.cend, g.stats, g.cell_bad], device=device)
         assert int(g.cell_bad.numpy()[0]) == 0, "the cell index disagrees with the grid's binning"
-        g.cell_bad.fill_(1)
         wp.launch(nk.nlist_gather_kernel, dim=n, inputs=[g.order, st.positions, st.radii, st.flags], outputs=[g.xr],
                   device=device)
-        wp.launch(nk.nlist_build_kernel, dim=n,
-                  inputs=[g.grid.id, st.positions, st.radii, st.flags, float(st.radius_max), float(g._factor),
-                          float(g.skin), float(g.pad_unit), int(g.max_nb), *g.slots, g.flag, g.order, g.inv, g.xr,
-                          g.ckey, g.cstart, g.cend, g.cell_bad, float(g.cell), dims, n],
-                  outputs=[g.x_ref, g.r_ref, g.nnb, g.nbr, g.stats, g.build_count], device=device)
-        b = _list_sets(g, st.count)
-        assert a == b
+        for bad, store_all in ((0, 1 - g.store_all), (1, g.store_all)):  # the other store mode; the fallback
+            g.cell_bad.fill_(bad)
+            g.flag.fill_(2)
+            wp.launch(nk.nlist_build_kernel, dim=n,
+                      inputs=[g.grid.id, st.positions, st.radii, st.flags, float(st.radius_max), float(g._factor),
+                              float(g.skin), float(g.pad_unit), int(g.max_nb), *g.slots, g.flag, g.order, g.inv,
+                              g.xr, g.ckey, g.cstart, g.cend, g.cell_bad, float(g.cell), dims, n, store_all],
+                      outputs=[g.x_ref, g.r_ref, g.nnb, g.nbr, g.stats, g.build_count], device=device)
+            assert _list_sets(g, st.count) == a, f"cell_bad={bad} store_all={store_all}"
         assert sum(len(v) for v in a.values()) > 4 * st.count  # a dense list, not an empty one
 
 
@@ -236,10 +238,11 @@ def test_overflowing_lists_gather_from_the_grid(device):
     lj = LennardJones(epsilon=0.05)
     st = _gas(device, n=1000, seed=7)
     fg = _forces(Solver([lj], neighbor_list=False, device=device), st)
-    for lanes in (1, 4):
+    for lanes, store_all in ((1, 1), (4, 0)):  # both list-build store modes, on any device
         s = Solver([lj], neighbor_list=True, device=device, list_lanes=lanes, gravity=(0.0, 0.0, -9.81))
         _forces(s, st)
         g = s.grid_for(st)
+        g.store_all = store_all
         g._alloc(st.capacity, 16)
         g._build_now(st)
         over = int((g.nnb.numpy()[: st.count] > g.max_nb).sum())

@@ -136,6 +136,9 @@ class NeighborGrid:
         self.last_stats = np.zeros(4, dtype=np.int64)
         """``stats`` as read by the last :meth:`adapt`."""
         self._row_major = not wp.get_device(device).is_cuda
+        self.store_all: int = int(self._row_major)
+        """List build: 1 = store every candidate, count the kept (CPU: branch-free), 0 = store the
+        kept only (CUDA: scattered stores cost more than the branch)."""
 
     @property
     def slots(self) -> tuple[int, int]:
@@ -257,7 +260,7 @@ class NeighborGrid:
                   inputs=[self.grid.id, state.positions, state.radii, state.flags, float(state.radius_max),
                           float(self._factor), float(self.skin), float(self.pad_unit), int(self.max_nb),
                           *self.slots, self.flag, self.order, self.inv, self.xr, self.ckey, self.cstart,
-                          self.cend, self.cell_bad, float(self.cell), dims, n],
+                          self.cend, self.cell_bad, float(self.cell), dims, n, self.store_all],
                   outputs=[self.x_ref, self.r_ref, self.nnb, self.nbr, self.stats, self.build_count],
                   device=dev)
         wp.launch(nlist_clear_kernel, dim=1, inputs=[self.flag, self.cell_bad], device=dev)
