@@ -224,8 +224,8 @@ def nlist_build_kernel(
     count only if it is kept: no branch on the distance test, which a serial core mispredicts
     (51 vs 71 ms per build at N = 32k). On CUDA (``store_all = 0``) only kept candidates are
     stored: the threads of a warp sit at different slot counts, so each store is a scattered
-    sector write, and storing all ~430 candidates instead of ~72 made a build 7x slower on an H100
-    (measured: ~4 ms per build at N = 1e6 against the grid query's ~0.5 ms).
+    sector write: storing all ~430 candidates instead of the ~72 kept took ~4 ms per build at
+    N = 1e6 on an H100 (the earlier grid-query build, kept-only stores: ~0.5 ms on an H200).
 
     Before overwriting ``x_ref`` it records in ``stats[2]`` the largest distance moved since the
     previous build (units of ``pad_unit``). ``stats[0]`` = largest neighbour count among the
