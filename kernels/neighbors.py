@@ -500,6 +500,30 @@ def lj126_pair(d: wp.vec3, r0: float, c2: float, l2: float, e12: float, fclamp: 
     return out
 
 
+@wp.func
+def lj126_row_sum(at: int, end: int, step: int, nbr: wp.array(dtype=int), xr: wp.array(dtype=wp.vec4),
+                  order: wp.array(dtype=int), obj: wp.array(dtype=wp.int32), oi: int, masked: int, xi: wp.vec3,
+                  Ri: float, c2: float, l2: float, e12: float, fclamp: float, i: int):
+    """Float64 sum of the 12-6 forces of list entries ``nbr[at], nbr[at + step], ...`` (before
+    ``end``) on particle ``i`` at ``xi`` with radius ``Ri``; with ``masked`` only entries of
+    object ``oi``. Three float64 scalars: cheaper than a vec3d sum on the CPU; a while loop:
+    Warp's CPU code for ``range()`` costs ~25 %. Called with a literal ``masked``, the compiler
+    drops the object test."""
+    fx = wp.float64(0.0)
+    fy = wp.float64(0.0)
+    fz = wp.float64(0.0)
+    while at < end:
+        u = nbr[at]
+        at += step
+        if masked == 0 or obj[order[u]] == oi:
+            q = xr[u]
+            p = lj126_pair(xi - wp.vec3(q[0], q[1], q[2]), Ri + q[3], c2, l2, e12, fclamp, i, u, order, 1)
+            fx += wp.float64(p[0])
+            fy += wp.float64(p[1])
+            fz += wp.float64(p[2])
+    return wp.vec3d(fx, fy, fz)
+
+
 def _make_lj126_list_forces(masked: bool):
     MASKED = masked
 
@@ -548,34 +572,14 @@ def _make_lj126_list_forces(masked: bool):
         xri = xr[tid]
         xi = wp.vec3(xri[0], xri[1], xri[2])
         Ri = xri[3]
-        c2 = cutoff * cutoff
-        fx = wp.float64(0.0)  # three float64 scalars: cheaper than a vec3d sum on the CPU
-        fy = wp.float64(0.0)
-        fz = wp.float64(0.0)
         cnt = nnb[tid]
-        if cnt <= max_nb:
-            at = tid * slot_t  # entry k at at + k slot_k; while loops: Warp's CPU code for range() costs ~25 %
-            end = at + cnt * slot_k
-            if wp.static(not MASKED):  # the loop without the per-entry object test
-                while at != end:
-                    u = nbr[at]
-                    at += slot_k
-                    q = xr[u]
-                    p = lj126_pair(xi - wp.vec3(q[0], q[1], q[2]), Ri + q[3], c2, l2, e12, fclamp, i, u, order, 1)
-                    fx += wp.float64(p[0])
-                    fy += wp.float64(p[1])
-                    fz += wp.float64(p[2])
-            else:
-                while at != end:
-                    u = nbr[at]
-                    at += slot_k
-                    if obj[order[u]] == oi:
-                        q = xr[u]
-                        p = lj126_pair(xi - wp.vec3(q[0], q[1], q[2]), Ri + q[3], c2, l2, e12, fclamp, i, u, order, 1)
-                        fx += wp.float64(p[0])
-                        fy += wp.float64(p[1])
-                        fz += wp.float64(p[2])
-        f[i] = base + wp.vec3(float(fx), float(fy), float(fz))
+        if cnt > max_nb:
+            f[i] = base
+            return
+        at = tid * slot_t
+        fs = lj126_row_sum(at, at + cnt * slot_k, slot_k, nbr, xr, order, obj, oi, wp.static(1 if MASKED else 0),
+                           xi, Ri, cutoff * cutoff, l2, e12, fclamp, i)
+        f[i] = base + wp.vec3(float(fs[0]), float(fs[1]), float(fs[2]))
 
     return wp.kernel(_lj126_list_forces, name="lj126_list_forces_masked_kernel" if masked else "lj126_list_forces_kernel")
 
@@ -615,9 +619,7 @@ def lj126_list_partial_kernel(
     g = wp.tid()
     tid = g / lanes
     lane = g - tid * lanes
-    fx = wp.float64(0.0)
-    fy = wp.float64(0.0)
-    fz = wp.float64(0.0)
+    fs = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
     i = order[tid]
     live = int(0)
     oi = int(0)
@@ -629,25 +631,13 @@ def lj126_list_partial_kernel(
                 if obj_mask[oi] == 0:
                     live = 0
     if live != 0:
-        xri = xr[tid]
-        xi = wp.vec3(xri[0], xri[1], xri[2])
-        Ri = xri[3]
-        c2 = cutoff * cutoff
         cnt = nnb[tid]
         if cnt <= max_nb:
-            at = tid * slot_t + lane * slot_k
-            end = tid * slot_t + cnt * slot_k
-            step = lanes * slot_k
-            while at < end:
-                u = nbr[at]
-                at += step
-                if use_mask == 0 or obj[order[u]] == oi:
-                    q = xr[u]
-                    p = lj126_pair(xi - wp.vec3(q[0], q[1], q[2]), Ri + q[3], c2, l2, e12, fclamp, i, u, order, 1)
-                    fx += wp.float64(p[0])
-                    fy += wp.float64(p[1])
-                    fz += wp.float64(p[2])
-    part[lane * n + tid] = wp.vec3d(fx, fy, fz)
+            xri = xr[tid]
+            fs = lj126_row_sum(tid * slot_t + lane * slot_k, tid * slot_t + cnt * slot_k, lanes * slot_k, nbr, xr,
+                               order, obj, oi, use_mask, wp.vec3(xri[0], xri[1], xri[2]), xri[3], cutoff * cutoff,
+                               l2, e12, fclamp, i)
+    part[lane * n + tid] = fs
 
 
 @wp.kernel
