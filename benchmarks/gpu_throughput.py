@@ -66,7 +66,7 @@ is a lower bound of the real traffic; it is what "achieved bandwidth" usually me
   (the mean number of neighbours within ``cutoff r0 + skin``, measured on the host with the
   solver's ``skin``); the list builds themselves (``list_builds_per_step`` in the row) are NOT
   counted;
-- springs: flags, offsets 4 + 8, x, v 24, f 24, per spring entry (broken, neighbour, rest, ks,
+- springs: flags 4, row start and count 8 (+ 4), x, v 24, f 24, per spring entry (broken, neighbour, rest, ks,
   kd) 20 B x springs per particle.
 
 It is compared with the device's measured copy bandwidth in the same run (``wp.copy`` of a 2 GB
@@ -642,8 +642,9 @@ def bench_organ(device: str, n: int, seconds: float, bw: float, variant=("hash g
     return _finish(row, n, timing, _pair_bytes(row, solver, st), bw)
 
 
-def bench_springs(device: str, n: int, seconds: float, bw: float, seed: int = 0) -> dict:
-    """~12 springs per particle on an fcc lattice, via the ``springs`` effect; one result row."""
+def bench_springs(device: str, n: int, seconds: float, bw: float, seed: int = 0, layout: str | None = None) -> dict:
+    """~12 springs per particle on an fcc lattice, via the ``springs`` effect (rows in ``layout``:
+    "csr", "sliced", None = the device default); one result row."""
     import warp as wp
 
     from warp_organs.body import Material
@@ -654,7 +655,8 @@ def bench_springs(device: str, n: int, seconds: float, bw: float, seed: int = 0)
     a = 2.0 * R_SPRING * math.sqrt(2.0)  # nearest neighbours touch: a / sqrt 2 = 2 R
     x = fcc_cluster(n, a)
     mat = Material(model="springs", ks=50.0, kd=0.05, neighbor_tolerance=0.2)
-    sim = Simulation([SimObject("lattice", x, np.full(n, R_SPRING), mat)], [Springs()], device=device)
+    sim = Simulation([SimObject("lattice", x, np.full(n, R_SPRING), mat)], [Springs(layout=layout)],
+                     device=device)
     st = sim.state
     rng = np.random.default_rng(seed)
     v = np.zeros((st.capacity, 3), np.float32)
@@ -665,9 +667,10 @@ def bench_springs(device: str, n: int, seconds: float, bw: float, seed: int = 0)
     springs = sim.springs
     k = 2.0 * springs.count / n
     setup_s = time.perf_counter() - t_setup
-    row = {"case": "springs", "variant": "CSR gather", "N": n, "radius_mm": R_SPRING, "lattice": "fcc",
+    row = {"case": "springs", "variant": f"{springs.layout} rows", "N": n, "radius_mm": R_SPRING, "lattice": "fcc",
            "lattice_constant_mm": a, "ks": mat.ks, "kd": mat.kd, "neighbor_tolerance": mat.neighbor_tolerance,
-           "density_g_mm3": mat.density, "springs": springs.count, "springs_per_particle": k, "dt_s": dt,
+           "density_g_mm3": mat.density, "springs": springs.count, "springs_per_particle": k, "layout": springs.layout,
+           "spring_slots": springs.entries, "dt_s": dt,
            "boundary": "none", "integrator": "semi_implicit", "setup_s": setup_s}
     timing = time_loop(solver, st, dt, seconds)
     _breakdown(row, solver, st, dt)
@@ -868,6 +871,9 @@ def main(argv=None) -> list[dict]:
                    help="CUDA: also record a per-kernel GPU time breakdown of STEPS plain steps (default 20)")
     p.add_argument("--lanes", type=int, nargs="+", metavar="L",
                    help="also run the list variant with Solver(list_lanes=L) for each L, side by side")
+    p.add_argument("--spring-layouts", default="auto", metavar="L,...",
+                   help="springs case: row layouts side by side, comma list of csr, sliced "
+                        "(auto: sliced,csr on CUDA, csr on the CPU)")
     p.add_argument("--markdown", help="also write the markdown report to this file")
     p.add_argument("--out", help="write every row with its parameters (.json or .csv)")
     a = p.parse_args(argv)
@@ -917,7 +923,12 @@ def main(argv=None) -> list[dict]:
                   f"nb {r['neighbours_interior']:.1f}/{r['neighbours_all']:.1f}", flush=True)
 
     for case in [c for c in cases if c != "fill"]:
-        vlist = variants if case in ("lj", "organ") else [("-", {})]
+        if case in ("lj", "organ"):
+            vlist = variants
+        else:
+            lays = [x.strip() for x in a.spring_layouts.split(",")] if a.spring_layouts != "auto" else (
+                ["sliced", "csr"] if is_cuda else ["csr"])
+            vlist = [(f"{lay} rows", {"layout": lay}) for lay in lays]
         for n in (sizes if a.sizes else [m for m in sizes if m <= DEFAULT_MAX_N[case]]):
             for label, kw in vlist:
                 need = estimate_bytes(case, n, bool(kw.get("neighbor_list", False)))
@@ -941,7 +952,7 @@ def main(argv=None) -> list[dict]:
                 elif case == "organ":
                     r = bench_organ(dev, n, seconds, bw["copy_bandwidth_Bps"], (label, kw))
                 else:
-                    r = bench_springs(dev, n, seconds, bw["copy_bandwidth_Bps"])
+                    r = bench_springs(dev, n, seconds, bw["copy_bandwidth_Bps"], layout=kw["layout"])
                 rate_est[key] = r["PS_per_s"]
                 rows.append(r)
                 log(r)

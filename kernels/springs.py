@@ -1,12 +1,16 @@
-"""Spring kernels: per-particle CSR gather of spring forces, fracture flags, plastic creep.
+"""Spring kernels: per-particle gather of spring forces, fracture flags, plastic creep.
 
 The paper's spring between particles 1 and 2 (``r = P1 - P2``, ``v = v1 - v2``, rest length l)::
 
     f_{1->2} = -[ks (|r| - l) + kd (v . r) / |r|] r / |r|,      f_{2->1} = -f_{1->2}
 
-Every spring is stored twice, once in the row of each end (CSR ``offsets``/``neighbor``), so the
-thread of particle ``i`` sums the springs of its own row and writes only ``f[i]``: no atomics,
-run-to-run deterministic. The two copies of a spring always agree: the length ``|x_i - x_j|`` is
+Every spring is stored twice, once in the row of each end, so the thread of particle ``i`` sums
+the springs of its own row and writes only ``f[i]``: no atomics, run-to-run deterministic. Row
+``i`` is the entries ``row_start[i] + s * stride`` for ``s < row_count[i]``
+(:class:`~warp_organs.body.SpringNetwork`): ``stride`` 1 is compressed sparse rows (the CPU
+layout: a thread reads its row sequentially), ``stride`` 32 is a sliced layout (CUDA: chunks of
+32 rows, entry ``s`` of the 32 rows side by side, so a warp's loads of entry ``s`` are one
+128-byte line per array instead of 32 lines 48 bytes apart). The kernels are the same for both. The two copies of a spring always agree: the length ``|x_i - x_j|`` is
 bit-identical from both ends (negated components, same squares) and the fracture / creep
 updates are the same arithmetic on the same values.
 
@@ -28,7 +32,9 @@ def spring_forces_kernel(
     x: wp.array(dtype=wp.vec3),
     v: wp.array(dtype=wp.vec3),
     flags: wp.array(dtype=wp.uint32),
-    offsets: wp.array(dtype=wp.int32),
+    row_start: wp.array(dtype=wp.int32),
+    row_count: wp.array(dtype=wp.int32),
+    stride: int,
     neighbor: wp.array(dtype=wp.int32),
     rest: wp.array(dtype=float),
     ks: wp.array(dtype=float),
@@ -43,7 +49,9 @@ def spring_forces_kernel(
     xi = x[i]
     vi = v[i]
     acc = wp.vec3(0.0, 0.0, 0.0)
-    for k in range(offsets[i], offsets[i + 1]):
+    k = row_start[i]
+    end = k + row_count[i] * stride
+    while k < end:
         if broken[k] == 0:
             j = neighbor[k]
             d = xi - x[j]
@@ -52,13 +60,16 @@ def spring_forces_kernel(
                 e = d / L
                 fm = ks[k] * (L - rest[k]) + kd[k] * wp.dot(vi - v[j], e)
                 acc = acc - fm * e
+        k += stride
     f[i] = f[i] + acc
 
 
 @wp.kernel
 def spring_fracture_kernel(
     x: wp.array(dtype=wp.vec3),
-    offsets: wp.array(dtype=wp.int32),
+    row_start: wp.array(dtype=wp.int32),
+    row_count: wp.array(dtype=wp.int32),
+    stride: int,
     neighbor: wp.array(dtype=wp.int32),
     rest: wp.array(dtype=float),
     threshold: wp.array(dtype=float),
@@ -70,7 +81,9 @@ def spring_fracture_kernel(
     """
     i = wp.tid()
     xi = x[i]
-    for k in range(offsets[i], offsets[i + 1]):
+    k = row_start[i]
+    end = k + row_count[i] * stride
+    while k < end:
         th = threshold[k]
         if broken[k] == 0 and th > 0.0:
             L = wp.length(xi - x[neighbor[k]])
@@ -78,12 +91,15 @@ def spring_fracture_kernel(
             if L - l0 > th * l0:
                 broken[k] = 1
                 break_elongation[k] = (L - l0) / l0
+        k += stride
 
 
 @wp.kernel
 def spring_plasticity_kernel(
     x: wp.array(dtype=wp.vec3),
-    offsets: wp.array(dtype=wp.int32),
+    row_start: wp.array(dtype=wp.int32),
+    row_count: wp.array(dtype=wp.int32),
+    stride: int,
     neighbor: wp.array(dtype=wp.int32),
     yield_elongation: wp.array(dtype=float),
     creep_rate: wp.array(dtype=float),
@@ -99,7 +115,9 @@ def spring_plasticity_kernel(
     """
     i = wp.tid()
     xi = x[i]
-    for k in range(offsets[i], offsets[i + 1]):
+    k = row_start[i]
+    end = k + row_count[i] * stride
+    while k < end:
         y = yield_elongation[k]
         if broken[k] == 0 and y > 0.0:
             L = wp.length(xi - x[neighbor[k]])
@@ -110,12 +128,15 @@ def spring_plasticity_kernel(
                 rest[k] = l0 + a * (L / (1.0 + y) - l0)
             elif s < -y * l0:
                 rest[k] = l0 + a * (L / (1.0 - y) - l0)
+        k += stride
 
 
 @wp.kernel
 def spring_energy_kernel(
     x: wp.array(dtype=wp.vec3),
-    offsets: wp.array(dtype=wp.int32),
+    row_start: wp.array(dtype=wp.int32),
+    row_count: wp.array(dtype=wp.int32),
+    stride: int,
     neighbor: wp.array(dtype=wp.int32),
     rest: wp.array(dtype=float),
     ks: wp.array(dtype=float),
@@ -126,24 +147,32 @@ def spring_energy_kernel(
     i = wp.tid()
     xi = x[i]
     e = float(0.0)
-    for k in range(offsets[i], offsets[i + 1]):
+    k = row_start[i]
+    end = k + row_count[i] * stride
+    while k < end:
         if broken[k] == 0:
             s = wp.length(xi - x[neighbor[k]]) - rest[k]
             e = e + 0.25 * ks[k] * s * s
+        k += stride
     out[i] = e
 
 
 @wp.kernel
 def spring_strain_kernel(
     x: wp.array(dtype=wp.vec3),
-    offsets: wp.array(dtype=wp.int32),
+    row_start: wp.array(dtype=wp.int32),
+    row_count: wp.array(dtype=wp.int32),
+    stride: int,
     neighbor: wp.array(dtype=wp.int32),
     rest: wp.array(dtype=float),
     out: wp.array(dtype=float),
 ):
-    """Relative elongation ``(L - l) / l`` of every CSR entry (diagnostics)."""
+    """Relative elongation ``(L - l) / l`` of every entry, at its device slot (diagnostics)."""
     i = wp.tid()
     xi = x[i]
-    for k in range(offsets[i], offsets[i + 1]):
+    k = row_start[i]
+    end = k + row_count[i] * stride
+    while k < end:
         l0 = rest[k]
         out[k] = (wp.length(xi - x[neighbor[k]]) - l0) / l0
+        k += stride

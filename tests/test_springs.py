@@ -22,10 +22,11 @@ def test_build_springs_csr_and_groups():
     # simple cubic 3x3x3: 3 * (2*3*3) nearest-neighbour links, no diagonals (2.83 > 2.4)
     assert s.count == 54
     assert np.allclose(s.rest0, 2.0)
-    offs = s.offsets.numpy()
-    assert offs[-1] == 2 * s.count
+    cnt = s.row_count.numpy()
+    assert cnt.sum() == 2 * s.count and s.layout == "csr" and s.stride == 1
+    assert np.array_equal(s.row_start.numpy(), np.concatenate([[0], np.cumsum(cnt)[:-1]]))
     # centre particle (index 13) has 6 neighbours
-    assert offs[14] - offs[13] == 6
+    assert cnt[13] == 6
     s2 = build_springs((p, r), Material(neighbor_tolerance=0.5), device="cpu")
     assert s2.count > s.count  # face diagonals now linked
     # two groups never linked together
@@ -113,3 +114,66 @@ def test_fracture_notched_bar_splits(device):
     # broken springs sit at the notch (within one layer of it)
     zb = 0.5 * (p[s.pairs[broken, 0], 2] + p[s.pairs[broken, 1], 2])
     assert np.all(np.abs(zb - zc) <= 2.0 + 1e-9)
+
+
+def test_sliced_layout_rows_and_padding():
+    """The sliced layout holds the same rows as CSR: row i's entry s at row_start[i] + 32 s,
+    chunks of 32 rows as wide as their longest row, every entry in exactly one slot."""
+    rng = np.random.default_rng(3)
+    p = lattice(5, 4, 7) + rng.normal(0.0, 0.25, (140, 3))  # 140 rows: 4 full chunks + 12
+    r = np.ones(len(p))
+    a = build_springs((p, r), Material(neighbor_tolerance=0.3), device="cpu", layout="csr")
+    b = build_springs((p, r), Material(neighbor_tolerance=0.3), device="cpu", layout="sliced")
+    assert b.stride == 32 and np.array_equal(a.row_count.numpy(), b.row_count.numpy())
+    cnt = a.row_count.numpy()
+    assert cnt.min() < cnt.max()  # rows of different lengths: real padding
+    assert len(np.unique(b.entry_slot)) == 2 * b.count and b.entry_slot.max() < b.entries
+    widths = [cnt[c:c + 32].max() for c in range(0, len(p), 32)]
+    assert b.entries == 32 * sum(widths)
+    start = b.row_start.numpy()
+    for i in (0, 31, 32, 100, 139):
+        sl = start[i] + 32 * np.arange(cnt[i])
+        assert np.array_equal(b.neighbor.numpy()[sl], a.neighbor.numpy()[a.row_start.numpy()[i]:][:cnt[i]])
+    for name in ("neighbor", "rest", "ks", "kd", "fracture"):
+        assert np.array_equal(a.entry_values(getattr(a, name)), b.entry_values(getattr(b, name)))
+
+
+@pytest.mark.parametrize("plastic", [False, True])
+def test_sliced_and_csr_layouts_step_bit_for_bit(device, plastic):
+    """Same springs, forces, fracture and creep from both layouts, bit for bit (each thread sums
+    its row in the same order)."""
+    rng = np.random.default_rng(5)
+    p = lattice(4, 3, 9) + rng.normal(0.0, 0.2, (108, 3))
+    zmax = p[:, 2].max()
+    extra = dict(yield_elongation=0.02, creep_rate=30.0) if plastic else dict(fracture_elongation=0.12)
+    mat = Material(ks=200.0, kd=0.05, neighbor_tolerance=0.45, **extra)
+    pins = (Pin("bar", max=(10, 10, 0.5)),
+            Pin("bar", min=(-1, -1, zmax - 1.0), motion=Motion("linear", velocity=(0, 0, 12.0))))
+    out = {}
+    for layout in ("csr", "sliced"):
+        obj = SimObject("bar", p, np.ones(len(p)), mat)
+        effects = [Springs(layout=layout), Damping(10.0), Gravity((0, 0, -9810.0)), PrescribedMotion(pins=pins)]
+        if not plastic:
+            effects.insert(1, Fracture())
+        sim = Simulation([obj], effects, device=device)
+        res = sim.run(0.3, fps=10)
+        s = sim.springs
+        assert s.layout == layout
+        out[layout] = (res.positions, s.broken_mask(), s.rest_lengths(), s.break_elongations(),
+                       sim.terms["springs"].energy(None, sim.state, None))
+    a, b = out["csr"], out["sliced"]
+    if plastic:
+        assert np.any(a[2] != sim.springs.rest0)  # creep happened
+    else:
+        assert a[1].any() and not a[1].all()  # some, not all, springs broke
+    for x, y in zip(a, b):
+        assert np.array_equal(np.asarray(x), np.asarray(y))
+
+
+def test_springs_layout_is_checked():
+    from warp_organs.errors import WarpOrgansError
+
+    with pytest.raises(WarpOrgansError, match="layout"):
+        Springs(layout="ell")
+    with pytest.raises(WarpOrgansError, match="layout"):
+        build_springs((lattice(2, 2, 2), np.ones(8)), device="cpu", layout="coo")

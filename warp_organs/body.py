@@ -1,10 +1,13 @@
-"""Body construction: springs between neighbouring particles, stored per particle (CSR).
+"""Body construction: springs between neighbouring particles, stored per particle.
 
 The paper's "not very deformable" organ links every pair of neighbouring particles ``i, j`` with
 ``|x_i - x_j| < (1 + tol)(R_i + R_j)`` by a spring whose rest length is their distance at
-construction. Each spring is stored in the rows of both its ends (compressed sparse rows:
-``offsets[i] .. offsets[i+1]`` index the springs of particle ``i``), which is what the
-gather-style kernels of :mod:`warp_organs.kernels.springs` read.
+construction. Each spring is stored in the rows of both its ends (row ``i`` is the device slots
+``row_start[i] + s * stride``, ``s < row_count[i]``), which is what the gather-style kernels of
+:mod:`warp_organs.kernels.springs` read. Two layouts of the same rows: ``"csr"`` (stride 1,
+compressed sparse rows; the CPU default) and ``"sliced"`` (stride 32: rows in chunks of 32, the
+entries ``s`` of a chunk's 32 rows side by side, the chunk as wide as its longest row; the CUDA
+default, so the 32 threads of a warp read entry ``s`` from one 128-byte line per array).
 
 Units: mm, s, g. ``ks`` [g s^-2] (= mN/m... i.e. g mm s^-2 per mm), ``kd`` [g s^-1].
 """
@@ -91,16 +94,32 @@ class Material:
         return self.yield_elongation is not None
 
 
-class SpringNetwork:
-    """Springs of a particle set in per-particle CSR form, on one device.
+LAYOUTS = ("csr", "sliced")
+SLICE = 32
+"""Rows per chunk of the ``"sliced"`` layout (a CUDA warp)."""
 
-    Attributes are ``wp.array`` of length ``2 P`` (each spring in both rows) unless noted.
+
+class SpringNetwork:
+    """Springs of a particle set, one row per particle, on one device.
+
+    Per-entry attributes are ``wp.array`` of :attr:`entries` device slots (each spring in both
+    rows, 2 P entries, plus the padding of the sliced layout, never read by a kernel).
+    :attr:`spring_of_entry`, :attr:`row_of_entry` and :attr:`entry_slot` list the 2 P entries in
+    row order (the CSR order) on the host; ``a.numpy()[entry_slot]`` is a per-entry array in that
+    order, whatever the layout.
     """
 
     def __init__(self, pairs: np.ndarray, rest: np.ndarray, ks: np.ndarray, kd: np.ndarray,
                  fracture: np.ndarray, yield_: np.ndarray, creep: np.ndarray, n_particles: int,
-                 device: str):
+                 device: str, layout: str | None = None):
         import warp as wp
+
+        if layout is None:
+            layout = "sliced" if wp.get_device(device).is_cuda else "csr"
+        if layout not in LAYOUTS:
+            raise WarpOrgansError(f"SpringNetwork: layout must be one of {list(LAYOUTS)}, got {layout!r}")
+        self.layout: str = layout
+        """``"csr"`` (stride 1) or ``"sliced"`` (stride :data:`SLICE`), see the module docstring."""
 
         P = len(pairs)
         self.n_particles: int = int(n_particles)
@@ -116,24 +135,49 @@ class SpringNetwork:
         order = np.lexsort((cols, rows))
         rows, cols, sid = rows[order], cols[order], sid[order]
         counts = np.bincount(rows, minlength=n_particles) if P else np.zeros(n_particles, np.int64)
-        offsets = np.zeros(n_particles + 1, np.int32)
+        offsets = np.zeros(n_particles + 1, np.int64)
         np.cumsum(counts, out=offsets[1:])
+        rank = np.arange(2 * P) - offsets[rows]
+        if layout == "csr":
+            self.stride: int = 1
+            """Slot step between consecutive entries of a row (1 or :data:`SLICE`)."""
+            starts = offsets[:-1]
+            n_slots = 2 * P
+        else:
+            self.stride = SLICE
+            n_chunks = -(-n_particles // SLICE)
+            cpad = np.zeros(n_chunks * SLICE, np.int64)
+            cpad[:n_particles] = counts
+            width = cpad.reshape(n_chunks, SLICE).max(axis=1) if n_chunks else np.zeros(0, np.int64)
+            base = np.zeros(n_chunks, np.int64)
+            base[1:] = np.cumsum(width * SLICE)[:-1]
+            p = np.arange(n_particles)
+            starts = base[p // SLICE] + p % SLICE
+            n_slots = int(width.sum()) * SLICE
+        slot = starts[rows] + rank * self.stride
+        self.entries: int = max(n_slots, 1)
+        """Device slots of every per-entry array (2 P for csr; plus padding for sliced)."""
         self.spring_of_entry: np.ndarray = sid
-        """(2P,) index into ``pairs`` of each CSR entry."""
+        """(2P,) index into ``pairs`` of each entry (row order)."""
         self.row_of_entry: np.ndarray = rows
-        """(2P,) row (particle) of each CSR entry."""
+        """(2P,) row (particle) of each entry (row order)."""
+        self.entry_slot: np.ndarray = slot.astype(np.int64)
+        """(2P,) device slot of each entry (row order)."""
+        self.row_counts: np.ndarray = counts.astype(np.int64)
+        """(n,) springs per particle (host copy)."""
 
-        def arr(a, dt):
-            a = np.asarray(a)
-            if len(a) == 0:
-                a = np.zeros(1, dtype=a.dtype)
+        def arr(vals, dt, pad=0):
+            a = np.full(self.entries, pad, dtype=np.asarray(vals).dtype)
+            a[slot] = vals
             return wp.array(a, dtype=dt, device=device)
 
-        self.offsets = wp.array(offsets, dtype=wp.int32, device=device)
-        """(n+1,) int32 row starts."""
+        self.row_start = wp.array(starts.astype(np.int32), dtype=wp.int32, device=device)
+        """(n,) int32 slot of each row's first entry."""
+        self.row_count = wp.array(counts.astype(np.int32), dtype=wp.int32, device=device)
+        """(n,) int32 entries of each row."""
         self.neighbor = arr(cols.astype(np.int32), wp.int32)
         """Other end of each entry (int32)."""
-        self.rest = arr(rest[sid].astype(np.float32), float)
+        self.rest = arr(rest[sid].astype(np.float32), float, 1.0)
         """Current rest length [mm] (changes with plasticity)."""
         self.ks = arr(ks[sid].astype(np.float32), float)
         """Stiffness [g s^-2]."""
@@ -145,9 +189,9 @@ class SpringNetwork:
         """Yield relative elongation (<= 0: elastic)."""
         self.creep_rate = arr(creep[sid].astype(np.float32), float)
         """Creep rate [1/s]."""
-        self.broken = wp.zeros(max(2 * P, 1), dtype=wp.int32, device=device)
+        self.broken = wp.zeros(self.entries, dtype=wp.int32, device=device)
         """1 where the spring is broken."""
-        self.break_elongation = wp.zeros(max(2 * P, 1), dtype=float, device=device)
+        self.break_elongation = wp.zeros(self.entries, dtype=float, device=device)
         """Relative elongation at the moment of breaking (0 while intact)."""
         self.count: int = P
         """Number of springs P."""
@@ -158,7 +202,7 @@ class SpringNetwork:
         """(P,) bool: spring broken (either row flag)."""
         if self.count == 0:
             return np.zeros(0, bool)
-        b = self.broken.numpy()[: 2 * self.count]
+        b = self.entry_values(self.broken)
         out = np.zeros(self.count, bool)
         np.logical_or.at(out, self.spring_of_entry, b != 0)
         return out
@@ -171,7 +215,7 @@ class SpringNetwork:
         """(P,) relative elongation each spring had when it broke (0 for intact ones)."""
         if self.count == 0:
             return np.zeros(0)
-        b = self.break_elongation.numpy()[: 2 * self.count].astype(np.float64)
+        b = self.entry_values(self.break_elongation).astype(np.float64)
         out = np.zeros(self.count)
         np.maximum.at(out, self.spring_of_entry, b)
         return out
@@ -180,7 +224,7 @@ class SpringNetwork:
         """(P,) current rest lengths [mm]."""
         if self.count == 0:
             return np.zeros(0)
-        r = self.rest.numpy()[: 2 * self.count].astype(np.float64)
+        r = self.entry_values(self.rest).astype(np.float64)
         out = np.zeros(self.count)
         out[self.spring_of_entry] = r
         return out
@@ -192,8 +236,17 @@ class SpringNetwork:
         rl = self.rest_lengths()
         return (L - rl) / rl
 
+    def entry_values(self, a) -> np.ndarray:
+        """Host copy of the per-entry device array ``a`` in row order (2P,)."""
+        return a.numpy()[self.entry_slot]
+
+    def row_args(self) -> list:
+        """``[row_start, row_count, stride]``: the row arguments of every spring kernel."""
+        return [self.row_start, self.row_count, self.stride]
+
     def __repr__(self) -> str:
-        return f"SpringNetwork({self.count} springs over {self.n_particles} particles, device={self.device!r})"
+        return (f"SpringNetwork({self.count} springs over {self.n_particles} particles, layout={self.layout!r}, "
+                f"device={self.device!r})")
 
 
 def _pairs_within(positions: np.ndarray, radii: np.ndarray, factor: float) -> np.ndarray:
@@ -212,7 +265,8 @@ def _pairs_within(positions: np.ndarray, radii: np.ndarray, factor: float) -> np
 
 
 def build_springs(source, materials: Material | Sequence[Material] = Material(), groups=None, *,
-                  links: Sequence[tuple[int, int]] = (), device: str | None = None) -> SpringNetwork:
+                  links: Sequence[tuple[int, int]] = (), device: str | None = None,
+                  layout: str | None = None) -> SpringNetwork:
     """Link neighbouring particles by springs (rest length = current distance).
 
     Parameters
@@ -228,7 +282,10 @@ def build_springs(source, materials: Material | Sequence[Material] = Material(),
         Also link neighbouring particles of these two groups (e.g. a tissue attached to an
         organ), with the softer (smaller ks) material of the two and its tolerance.
     device : str, optional
-        Warp device of the CSR arrays (default: the state's device, else the default device).
+        Warp device of the spring arrays (default: the state's device, else the default device).
+    layout : {"csr", "sliced"}, optional
+        Device layout of the rows (default: "sliced" on CUDA, "csr" on the CPU; see the module
+        docstring). The same springs, forces and results either way.
 
     Returns
     -------
@@ -293,7 +350,7 @@ def build_springs(source, materials: Material | Sequence[Material] = Material(),
     rest = np.linalg.norm(pos[pairs[:, 0]] - pos[pairs[:, 1]], axis=1) if len(pairs) else np.zeros(0)
     return SpringNetwork(pairs, rest, prop(lambda m: m.ks), prop(lambda m: m.kd),
                    prop(lambda m: m.fracture_elongation or 0.0), prop(lambda m: m.yield_elongation or 0.0),
-                   prop(lambda m: m.creep_rate), n, device)
+                   prop(lambda m: m.creep_rate), n, device, layout)
 
 
 def connected_components(n: int, pairs: np.ndarray, keep=None) -> tuple[int, np.ndarray]:

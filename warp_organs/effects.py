@@ -351,9 +351,14 @@ class Springs(_Effect):
     attach: tuple = ()
     """Pairs of object names ``[["tissue", "organ"], ...]`` whose touching particles are also
     linked (anatomical attachment), with the softer material of the two."""
+    layout: str | None = None
+    """Device layout of the spring rows: "csr" or "sliced" (None: sliced on CUDA, csr on the
+    CPU; :mod:`warp_organs.body`). Same springs and results either way, only speed differs."""
 
     def __post_init__(self):
         object.__setattr__(self, "objects", _names(self.objects))
+        if self.layout not in (None, "csr", "sliced"):
+            raise WarpOrgansError(f"springs layout must be 'csr' or 'sliced' (or omitted), got {self.layout!r}")
         att = tuple(tuple(a) for a in self.attach)
         if not all(len(a) == 2 and all(isinstance(x, str) for x in a) for a in att):
             raise WarpOrgansError(f"springs attach must be pairs of object names, got {self.attach!r}")
@@ -367,7 +372,7 @@ class Springs(_Effect):
             if sim.objects[ia].material.model != "springs" or sim.objects[ib].material.model != "springs":
                 raise WarpOrgansError(f"springs attach {a!r}-{b!r}: both objects need material model 'springs'")
             links.append((ia, ib))
-        return SpringsTerm(sim, objs, links)
+        return SpringsTerm(sim, objs, links, layout=self.layout)
 
 
 @dataclass(frozen=True)
@@ -630,11 +635,11 @@ class OptionTerm:
 
 
 class SpringsTerm:
-    """Spring forces (gather over per-particle CSR) and plastic creep."""
+    """Spring forces (gather over each particle's row of springs) and plastic creep."""
 
     name = "springs"
 
-    def __init__(self, sim, object_ids, links=()):
+    def __init__(self, sim, object_ids, links=(), layout=None):
         from .body import build_springs
 
         self.sim = sim
@@ -642,8 +647,9 @@ class SpringsTerm:
         for k in set(object_ids) | {x for ln in links for x in ln}:
             groups[sim.objects[k].indices] = k
         mats = [o.material for o in sim.objects]
-        self.springs = build_springs((sim.rest_positions, sim.radii), mats, groups, links=links, device=sim.device)
-        """The :class:`~warp_organs.body.SpringNetwork` (CSR on the device)."""
+        self.springs = build_springs((sim.rest_positions, sim.radii), mats, groups, links=links, device=sim.device,
+                                     layout=layout)
+        """The :class:`~warp_organs.body.SpringNetwork` (rows on the device)."""
         sim.springs = self.springs
         self._row_k = None
 
@@ -654,7 +660,7 @@ class SpringsTerm:
         if s.count == 0:
             return
         _launch(self.sim, spring_forces_kernel, state.count,
-                [state.positions, state.velocities, state.flags, s.offsets, s.neighbor, s.rest, s.ks, s.kd,
+                [state.positions, state.velocities, state.flags, *s.row_args(), s.neighbor, s.rest, s.ks, s.kd,
                  s.broken], [forces])
 
     def post_step(self, sim, dt):
@@ -664,7 +670,7 @@ class SpringsTerm:
         if s.count and s.has_plasticity:
             st = sim.state
             _launch(sim, spring_plasticity_kernel, st.count,
-                    [st.positions, s.offsets, s.neighbor, s.yield_elongation, s.creep_rate, s.broken, float(dt)],
+                    [st.positions, *s.row_args(), s.neighbor, s.yield_elongation, s.creep_rate, s.broken, float(dt)],
                     [s.rest])
 
     def stiffness_per_particle(self) -> np.ndarray:
@@ -672,7 +678,7 @@ class SpringsTerm:
         s = self.springs
         k = np.zeros(s.n_particles)
         if s.count:
-            ks = s.ks.numpy()[: 2 * s.count].astype(np.float64)
+            ks = s.entry_values(s.ks).astype(np.float64)
             np.add.at(k, s.row_of_entry, ks)
         return k
 
@@ -688,7 +694,7 @@ class SpringsTerm:
         lam = float(np.max(4.0 * K / m))
         dt = 5.0 * safety * 2.0 / math.sqrt(lam) if lam > 0 else math.inf
         kd = np.zeros(s.n_particles)
-        np.add.at(kd, s.row_of_entry, s.kd.numpy()[: 2 * s.count].astype(np.float64))
+        np.add.at(kd, s.row_of_entry, s.entry_values(s.kd).astype(np.float64))
         c = float(np.max(2.0 * kd / m))
         if c > 0:
             dt = min(dt, 5.0 * safety * 2.0 / c)
@@ -704,7 +710,7 @@ class SpringsTerm:
             return 0.0
         out = wp.zeros(state.count, dtype=float, device=state.device)
         wp.launch(spring_energy_kernel, dim=state.count,
-                  inputs=[state.positions, s.offsets, s.neighbor, s.rest, s.ks, s.broken], outputs=[out],
+                  inputs=[state.positions, *s.row_args(), s.neighbor, s.rest, s.ks, s.broken], outputs=[out],
                   device=state.device)
         return float(out.numpy().astype(np.float64).sum())
 
@@ -721,7 +727,7 @@ class FractureTerm:
             raise WarpOrgansError("effect 'fracture' needs the 'springs' effect (list springs before fracture)")
         s = sim.springs
         if elongation is not None and s.count:
-            s.fracture = wp.full(2 * s.count, float(elongation), dtype=float, device=sim.device)
+            s.fracture = wp.full(s.entries, float(elongation), dtype=float, device=sim.device)
             s.has_fracture = True
         self.springs = s
 
@@ -732,7 +738,7 @@ class FractureTerm:
         if s.count and s.has_fracture:
             st = sim.state
             _launch(sim, spring_fracture_kernel, st.count,
-                    [st.positions, s.offsets, s.neighbor, s.rest, s.fracture], [s.broken, s.break_elongation])
+                    [st.positions, *s.row_args(), s.neighbor, s.rest, s.fracture], [s.broken, s.break_elongation])
 
 
 class EngineLJTerm:
