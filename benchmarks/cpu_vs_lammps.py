@@ -33,6 +33,7 @@ from __future__ import annotations
 import argparse
 import csv
 import ctypes
+import inspect
 import io
 import math
 import os
@@ -150,6 +151,12 @@ def run_ours(n: int, variant, seconds: float) -> dict:
             "pe_per_atom_step0": pe_lattice, "E_per_particle_end": e, "T_end": temp, **params}
 
 
+def gt_solver():
+    from warp_organs.solver import Solver
+
+    return Solver
+
+
 def rates(r: dict) -> dict:
     ps = r["N"] * r["steps"] / r["seconds"]
     r["PS_per_s"] = ps
@@ -183,6 +190,11 @@ def main(argv=None):
     n = 32000 * a.nx ** 3
     load_before = uptime()
     variants = gt.solver_variants(a.variants)
+    if a.variants in ("auto", "both") and "neighbor_half" in inspect.signature(gt_solver()).parameters:
+        # the list on the CPU is a half list by default: show the full list side by side
+        variants = [(lab + (",neighbor_half=True" if kw.get("neighbor_list") else ""),
+                     {**kw, "neighbor_half": True} if kw.get("neighbor_list") else kw) for lab, kw in variants]
+        variants.append(("neighbor_list=True,neighbor_half=False", {"neighbor_list": True, "neighbor_half": False}))
     runs = []
     for k in range(a.repeats):
         r = rates(run_lammps(a.nx, a.steps))

@@ -201,6 +201,7 @@ def nlist_build_kernel(
     dims: wp.vec3i,
     n: int,
     store_all: int,
+    half: int,
     x_ref: wp.array(dtype=wp.vec3),
     r_ref: wp.array(dtype=float),
     nnb: wp.array(dtype=int),
@@ -219,6 +220,10 @@ def nlist_build_kernel(
     copy ``xr``, so a candidate costs one sequential 16-byte load and its slot is known without
     a lookup. If the index is flagged bad (``cell_bad[0]``), the grid is queried instead (same
     set of neighbours, found in another order).
+
+    ``half = 1`` (the CPU's half lists, :func:`lj126_half_forces_kernel`) keeps only neighbours
+    in later slots (``u > t``): each pair once, and a cell's run is entered at ``t + 1``, so half
+    the candidates are never read.
 
     ``store_all = 1`` (the CPU) writes every candidate into the next free slot and advances the
     count only if it is kept: no branch on the distance test, which a serial core mispredicts
@@ -252,6 +257,9 @@ def nlist_build_kernel(
         wp.atomic_max(stats, 2, moved)
     x_ref[i] = xi
     r_ref[i] = ref_radius(Ri, flags[i])
+    if (flags[i] & FLAG_ACTIVE) == wp.uint32(0):  # an inactive particle's row is never read
+        nnb[tid] = 0
+        return
     rq = factor * (Ri + r_max) + skin
     rq2 = rq * rq
     base = tid * slot_t
@@ -282,6 +290,8 @@ def nlist_build_kernel(
                     if u >= 0 and u < n:
                         if ckey[u] == c and (u == 0 or ckey[wp.max(u - 1, 0)] != c):  # a start of this build
                             e = cend[c]
+                            if half != 0:
+                                u = wp.max(u, tid + 1)
                             while u < e:  # branch-free: the store is unconditional, the count advances if kept
                                 q = xr[u]
                                 d = xi - wp.vec3(q[0], q[1], q[2])
@@ -315,7 +325,7 @@ def nlist_build_kernel(
         while wp.hash_grid_query_next(query, j):
             d = xi - x[j]
             r2 = wp.dot(d, d)
-            if r2 < rq2 and j != i:  # most candidates fail here, before radius and flags are read
+            if r2 < rq2 and j != i and (half == 0 or inv[j] > tid):  # most fail here, before radius and flags
                 if (flags[j] & FLAG_ACTIVE) != wp.uint32(0):
                     rc = factor * (Ri + radius[j]) + skin
                     if r2 < rc * rc:
@@ -690,13 +700,20 @@ def lj126_overflow_kernel(
     e12: float,
     fclamp: float,
     l2: float,
+    half: int,
+    inv: wp.array(dtype=int),
+    facc: wp.array(dtype=wp.vec3d),
     f: wp.array(dtype=wp.vec3),
 ):
     """After :func:`lj126_list_forces_kernel` (or the lanes' reduction), which leave a particle
     whose list overflowed (count above ``max_nb``) at its base force: add its 12-6 force gathered
     from the hash grid (rebuilt from this step's positions: exact). Every other thread returns at
     once. A kernel of its own so the list loop carries no grid-query state: 77 -> 50 registers
-    per thread on sm_90 (ptxas), more warps in flight."""
+    per thread on sm_90 (ptxas), more warps in flight.
+
+    With ``half`` (half lists, before :func:`lj126_half_finish_kernel`): only the pairs with
+    neighbours in later slots (``inv[j] > t``), as the row would have held, each added to the
+    slot sums ``facc`` of both ends."""
     tid = wp.tid()
     if nnb[tid] <= max_nb:
         return
@@ -720,9 +737,105 @@ def lj126_overflow_kernel(
     j = int(0)
     while wp.hash_grid_query_next(query, j):
         if j != i and (flags[j] & FLAG_ACTIVE) != wp.uint32(0):
-            if use_mask == 0 or obj[j] == oi:
+            if (use_mask == 0 or obj[j] == oi) and (half == 0 or inv[j] > tid):
                 p = lj126_pair(xi - x[j], Ri + radius[j], c2, l2, e12, fclamp, i, j, order, 0)
                 fx += wp.float64(p[0])
                 fy += wp.float64(p[1])
                 fz += wp.float64(p[2])
-    f[i] = f[i] + wp.vec3(float(fx), float(fy), float(fz))
+                if half != 0:
+                    wp.atomic_sub(facc, inv[j], to_d(p))
+    if half != 0:
+        wp.atomic_add(facc, tid, wp.vec3d(fx, fy, fz))
+    else:
+        f[i] = f[i] + wp.vec3(float(fx), float(fy), float(fz))
+
+
+@wp.kernel
+def lj126_half_forces_kernel(
+    order: wp.array(dtype=int),
+    nnb: wp.array(dtype=int),
+    nbr: wp.array(dtype=int),
+    slot_k: int,
+    slot_t: int,
+    max_nb: int,
+    xr: wp.array(dtype=wp.vec4),
+    flags: wp.array(dtype=wp.uint32),
+    obj: wp.array(dtype=wp.int32),
+    obj_mask: wp.array(dtype=wp.int32),
+    use_mask: int,
+    cutoff: float,
+    e12: float,
+    fclamp: float,
+    l2: float,
+    facc: wp.array(dtype=wp.vec3d),
+):
+    """The 12-6 list force over half lists (the CPU): row ``t`` holds each neighbour in a later
+    slot once; the pair force is added to the float64 slot sum ``facc[t]`` and subtracted from
+    ``facc[u]`` (Newton's third law: half the pair evaluations of a full list). Deterministic
+    because Warp runs a CPU launch as one serial loop over the threads in order (the scatter
+    order is fixed); on CUDA the same scatter would depend on atomic order, so CUDA keeps full
+    lists and the gather (:func:`lj126_list_forces_kernel`). ``lj126_pair(-d) = -lj126_pair(d)``
+    exactly, so both ends get the same force to the bit. Overflowing rows are left to
+    :func:`lj126_overflow_kernel` (``half = 1``); :func:`lj126_half_finish_kernel` then writes
+    the forces."""
+    tid = wp.tid()
+    i = order[tid]
+    if i < 0:
+        return
+    cnt = nnb[tid]
+    if cnt > max_nb or (flags[i] & FLAG_ACTIVE) == wp.uint32(0):
+        return
+    oi = int(0)
+    if use_mask != 0:
+        oi = obj[i]
+        if obj_mask[oi] == 0:
+            return
+    xri = xr[tid]
+    xi = wp.vec3(xri[0], xri[1], xri[2])
+    Ri = xri[3]
+    c2 = cutoff * cutoff
+    fx = wp.float64(0.0)
+    fy = wp.float64(0.0)
+    fz = wp.float64(0.0)
+    at = tid * slot_t
+    end = at + cnt * slot_k
+    while at < end:
+        u = nbr[at]
+        at += slot_k
+        if use_mask == 0 or obj[order[u]] == oi:
+            q = xr[u]
+            p = lj126_pair(xi - wp.vec3(q[0], q[1], q[2]), Ri + q[3], c2, l2, e12, fclamp, i, u, order, 1)
+            pd = to_d(p)
+            fx += pd[0]
+            fy += pd[1]
+            fz += pd[2]
+            wp.atomic_sub(facc, u, pd)
+    wp.atomic_add(facc, tid, wp.vec3d(fx, fy, fz))
+
+
+@wp.kernel
+def lj126_half_finish_kernel(
+    order: wp.array(dtype=int),
+    mass: wp.array(dtype=float),
+    flags: wp.array(dtype=wp.uint32),
+    obj: wp.array(dtype=wp.int32),
+    obj_mask: wp.array(dtype=wp.int32),
+    use_mask: int,
+    init: int,
+    gravity: wp.vec3,
+    facc: wp.array(dtype=wp.vec3d),
+    f: wp.array(dtype=wp.vec3),
+):
+    """End of the half-list force: ``f[i] = base + facc[t]`` (``base`` = ``m g`` or the force so
+    far, as :func:`list_force_start`) and ``facc[t] = 0`` for the next step."""
+    tid = wp.tid()
+    i = order[tid]
+    if i < 0:
+        return
+    base, oi, live = list_force_start(i, mass[i], init, gravity, flags, obj, obj_mask, use_mask, f)
+    s = facc[tid]
+    facc[tid] = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+    if live == 0:
+        f[i] = base
+        return
+    f[i] = base + wp.vec3(float(s[0]), float(s[1]), float(s[2]))

@@ -143,7 +143,7 @@ def test_cell_index_build_equals_grid_query_build(device):
     cases.append(flat)
     lj = LennardJones(epsilon=0.05)
     for st in cases:
-        s = Solver([lj], neighbor_list=True, device=device)
+        s = Solver([lj], neighbor_list=True, device=device, neighbor_half=False)
         s.compute_forces(st)  # host build: with the cell index
         g = s.grid_for(st)
         assert int(g.cell_bad.numpy()[0]) == 0
@@ -164,15 +164,19 @@ def test_cell_index_build_equals_grid_query_build(device):
         assert int(g.cell_bad.numpy()[0]) == 0, "the cell index disagrees with the grid's binning"
         wp.launch(nk.nlist_gather_kernel, dim=n, inputs=[g.order, st.positions, st.radii, st.flags], outputs=[g.xr],
                   device=device)
-        for bad, store_all in ((0, 1 - g.store_all), (1, g.store_all)):  # the other store mode; the fallback
+        inv = g.inv.numpy()
+        a_half = {i: frozenset(j for j in js if inv[j] > inv[i]) for i, js in a.items()}  # later slots only
+        for bad, store_all, half in ((0, 1 - g.store_all, 0), (1, g.store_all, 0), (0, 1, 1), (0, 0, 1),
+                                     (1, 1, 1)):  # the other store mode; the fallback; half lists
             g.cell_bad.fill_(bad)
             g.flag.fill_(2)
             wp.launch(nk.nlist_build_kernel, dim=n,
                       inputs=[g.grid.id, st.positions, st.radii, st.flags, float(st.radius_max), float(g._factor),
                               float(g.skin), float(g.pad_unit), int(g.max_nb), *g.slots, g.flag, g.order, g.inv,
-                              g.xr, g.ckey, g.cstart, g.cend, g.cell_bad, float(g.cell), dims, n, store_all],
+                              g.xr, g.ckey, g.cstart, g.cend, g.cell_bad, float(g.cell), dims, n, store_all, half],
                       outputs=[g.x_ref, g.r_ref, g.nnb, g.nbr, g.stats, g.build_count], device=device)
-            assert _list_sets(g, st.count) == a, f"cell_bad={bad} store_all={store_all}"
+            assert _list_sets(g, st.count) == (a_half if half else a), f"cell_bad={bad} store_all={store_all} {half=}"
+        assert sum(len(v) for v in a_half.values()) * 2 == sum(len(v) for v in a.values())  # each pair once
         assert sum(len(v) for v in a.values()) > 4 * st.count  # a dense list, not an empty one
 
 
@@ -238,16 +242,97 @@ def test_overflowing_lists_gather_from_the_grid(device):
     lj = LennardJones(epsilon=0.05)
     st = _gas(device, n=1000, seed=7)
     fg = _forces(Solver([lj], neighbor_list=False, device=device), st)
-    for lanes, store_all in ((1, 1), (4, 0)):  # both list-build store modes, on any device
-        s = Solver([lj], neighbor_list=True, device=device, list_lanes=lanes, gravity=(0.0, 0.0, -9.81))
+    modes = [(1, 1, False), (4, 0, False)]  # both list-build store modes, on any device
+    if not wp.get_device(device).is_cuda:
+        modes.append((1, 1, True))  # half lists (CPU): overflowing rows scatter to both ends too
+    for lanes, store_all, half in modes:
+        s = Solver([lj], neighbor_list=True, device=device, list_lanes=lanes, gravity=(0.0, 0.0, -9.81),
+                   neighbor_half=half)
         _forces(s, st)
         g = s.grid_for(st)
+        assert g.half == half
+        width = 8 if half else 16
         g.store_all = store_all
-        g._alloc(st.capacity, 16)
+        g._alloc(st.capacity, width)
         g._build_now(st)
         over = int((g.nnb.numpy()[: st.count] > g.max_nb).sum())
         assert over > 0.5 * st.count and int(g.stats.numpy()[1]) == over
         fl = _forces(s, st)
-        assert int(g.max_nb) == 16  # no host rebuild widened it behind our back
+        assert int(g.max_nb) == width  # no host rebuild widened it behind our back
         grav = st.masses_numpy()[:, None] * np.array([0.0, 0.0, -9.81])
         assert np.abs(fl - grav - fg).max() <= 1e-4 * np.abs(fg).max()
+
+
+def test_half_lists_equal_full_lists(device):
+    """Half lists (the CPU default for 12-6 LJ: each pair once, its force added to both ends)
+    give the full lists' forces - with mixed radii, inactive particles, an object mask, gravity
+    and in 2D - conserve momentum to float64 rounding, and a hot run is bit-for-bit repeatable
+    and identical captured or plain. The choice is automatic: off for terms that need full
+    lists (pair damping) and on CUDA, where a forced half list is refused."""
+    import pytest
+
+    from warp_organs.errors import WarpOrgansError
+
+    lj = LennardJones(epsilon=0.05)
+    if wp.get_device(device).is_cuda:
+        assert not Solver([lj], device=device)._half(device)
+        with pytest.raises(WarpOrgansError, match="half"):
+            Solver([lj], device=device, neighbor_half=True).compute_forces(_gas(device, n=200))
+        return
+    assert Solver([lj], device=device)._half(device)
+    damped = LennardJones(epsilon=0.05, pair_damping=0.1)
+    assert not Solver([damped], device=device)._half(device)
+    assert not Solver([lj], device=device, list_lanes=4)._half(device)
+    with pytest.raises(WarpOrgansError, match="neighbor_half"):
+        Solver([damped], device=device, neighbor_half=True)._half(device)
+
+    def states():
+        st = _gas(device, n=1200, seed=11)
+        rng = np.random.default_rng(4)
+        st.add(rng.uniform(0.0, 20.0, size=(40, 3)), np.full(40, 0.7), flags=0)  # inactive: no forces
+        flat = ParticleState(16, device=device, dim=2)
+        g2 = np.stack(np.meshgrid(np.arange(30) * 2.1, np.arange(30) * 2.1, indexing="ij"), -1).reshape(-1, 2)
+        flat.add(np.c_[g2 + rng.uniform(-0.15, 0.15, size=g2.shape), np.zeros(len(g2))],
+                 np.where(rng.random(len(g2)) < 0.5, 0.5, 1.0))
+        return st, flat
+
+    for st_full, st_half in zip(states(), states()):
+        full = Solver([lj], device=device, neighbor_half=False, gravity=(0.0, 0.0, -9.81))
+        half = Solver([lj], device=device, gravity=(0.0, 0.0, -9.81))
+        ff, fh = _forces(full, st_full), _forces(half, st_half)
+        assert half.grid_for(st_half).half and not full.grid_for(st_full).half
+        assert np.abs(fh - ff).max() <= 1e-6 * np.abs(ff).max() and np.abs(ff).max() > 0
+        grav = st_half.masses_numpy()[:, None] * np.array([0.0, 0.0, 0.0 if st_half.dim == 2 else -9.81])
+        active = (st_half.flags_numpy()[: st_half.count] & 1) != 0
+        assert np.allclose(fh[~active], grav[~active], rtol=1e-6, atol=0.0)  # inactive: m g only
+        f_lj = (fh - grav)[active]
+        assert np.abs(f_lj.sum(axis=0)).max() <= 1e-5 * np.abs(f_lj).max()  # Newton's third law
+        nn = half.grid_for(st_half).nnb.numpy()[: st_half.count].sum()
+        assert 2 * nn == full.grid_for(st_full).nnb.numpy()[: st_full.count].sum()  # each pair once
+    # an object mask (only object 0 interacts): same as the full list's masked kernel
+    out = []
+    for flag in (False, True):
+        st = _gas(device, n=900, seed=5)
+        s = Solver([lj], device=device, neighbor_half=flag)
+        s.compute_forces(st)
+        g = s.grid_for(st)
+        obj = wp.array((np.arange(st.capacity) % 2).astype(np.int32), dtype=wp.int32, device=device)
+        mask = wp.array(np.array([1, 0], dtype=np.int32), dtype=wp.int32, device=device)
+        f = wp.zeros(st.capacity, dtype=wp.vec3, device=device)
+        lj.apply(s, st, f, g, obj=obj, obj_mask=mask)
+        out.append(f.numpy()[: st.count].astype(np.float64))
+    assert np.all(out[1][1::2] == 0.0) and np.abs(out[1][0::2]).max() > 0.0
+    assert np.abs(out[1] - out[0]).max() <= 1e-6 * np.abs(out[0]).max()
+
+    def hot(half, capture):
+        st = _gas(device, n=900, seed=5)
+        v = np.random.default_rng(2).normal(scale=2.0, size=(st.count, 3)).astype(np.float32)
+        wp.copy(st.velocities, wp.array(v, dtype=wp.vec3, device=device), count=st.count)
+        s = Solver([lj], device=device, neighbor_half=half, capture_chunk=10)
+        s.simulate(st, 2e-3, 60, capture=capture)
+        assert int(s.grid_for(st).build_count.numpy()[0]) > 2  # the list was rebuilt on the way
+        return st.positions.numpy()[: st.count].copy()
+
+    a = hot(True, True)
+    assert np.array_equal(a, hot(True, True)) and np.array_equal(a, hot(True, False))
+    assert np.abs(a - hot(False, True)).max() < 1e-3

@@ -750,6 +750,10 @@ class EngineLJTerm:
         self.lj = lj
         self.range_factor = lj.range_factor
 
+    @property
+    def half_list_ok(self) -> bool:
+        return self.lj.half_list_ok
+
     def apply(self, solver, state, forces, grid):
         self.lj.apply(solver, state, forces, grid)
 
@@ -775,6 +779,10 @@ class ObjectLJTerm:
         mask = np.zeros(max(len(sim.objects), 1), np.int32)
         mask[objs] = 1
         self.mask = wp.array(mask, dtype=wp.int32, device=sim.device)
+
+    @property
+    def half_list_ok(self) -> bool:
+        return self.lj.half_list_ok
 
     def apply(self, solver, state, forces, grid):
         from .kernels.effects import object_lj_kernel

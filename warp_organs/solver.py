@@ -74,7 +74,7 @@ class NeighborGrid:
     """Largest list width (slots per particle): 4 bytes per slot per particle of device memory."""
 
     def __init__(self, device: str, dim: int = 3, *, verlet: bool = False, skin_factor: float = 0.3,
-                 lanes: int = 1):
+                 lanes: int = 1, half: bool = False):
         import warp as wp
 
         self.device = device
@@ -92,6 +92,14 @@ class NeighborGrid:
         """Threads per particle of the 12-6 list force (``Solver(list_lanes=)``)."""
         self.part = None
         """Per-lane float64 partial forces (``lanes x capacity`` vec3d) when ``lanes > 1``."""
+        if half and (lanes != 1 or wp.get_device(device).is_cuda):
+            raise WarpOrgansError("NeighborGrid: half lists need the CPU and lanes = 1 (their force scatters to "
+                                  "both ends: deterministic only in the CPU's serial launches)")
+        self.half: bool = bool(half) and bool(verlet)
+        """Half lists (each pair once, in the row of its earlier slot; the CPU, see
+        :func:`~warp_organs.kernels.neighbors.lj126_half_forces_kernel`), else full lists."""
+        self.facc = None
+        """Float64 force sum per slot of the half-list force (capacity vec3d), zero between steps."""
         """Skin in units of the smallest pair distance ``2 R_min``."""
         self.skin: float = 0.0
         """Skin [mm] of the current list (0 in plain mode)."""
@@ -226,6 +234,7 @@ class NeighborGrid:
             self.xr = wp.zeros(cap, dtype=wp.vec4, device=dev)
             self.ckey = wp.zeros(cap, dtype=int, device=dev)
             self.part = wp.zeros(self.lanes * cap, dtype=wp.vec3d, device=dev) if self.lanes > 1 else None
+            self.facc = wp.zeros(cap, dtype=wp.vec3d, device=dev) if self.half else None
             self.nnb = wp.zeros(cap, dtype=int, device=dev)
             self.nbr = None
         cells = int(np.prod(self.dims))
@@ -260,7 +269,7 @@ class NeighborGrid:
                   inputs=[self.grid.id, state.positions, state.radii, state.flags, float(state.radius_max),
                           float(self._factor), float(self.skin), float(self.pad_unit), int(self.max_nb),
                           *self.slots, self.flag, self.order, self.inv, self.xr, self.ckey, self.cstart,
-                          self.cend, self.cell_bad, float(self.cell), dims, n, self.store_all],
+                          self.cend, self.cell_bad, float(self.cell), dims, n, self.store_all, int(self.half)],
                   outputs=[self.x_ref, self.r_ref, self.nnb, self.nbr, self.stats, self.build_count],
                   device=dev)
         wp.launch(nlist_clear_kernel, dim=1, inputs=[self.flag, self.cell_bad], device=dev)
@@ -361,17 +370,18 @@ class NeighborGrid:
         return b
 
 
-_EMPTY_I32: dict = {}
+_EMPTY: dict = {}
 
 
-def _empty_int32(device):
-    """A cached zero-length int32 array on ``device`` (placeholder kernel argument)."""
+def _empty_int32(device, dtype=None):
+    """A cached one-element array on ``device`` (placeholder kernel argument; int32 by default)."""
     import warp as wp
 
-    key = str(device)
-    if key not in _EMPTY_I32:
-        _EMPTY_I32[key] = wp.zeros(1, dtype=wp.int32, device=device)
-    return _EMPTY_I32[key]
+    dtype = wp.int32 if dtype is None else dtype
+    key = (str(device), dtype)
+    if key not in _EMPTY:
+        _EMPTY[key] = wp.zeros(1, dtype=dtype, device=device)
+    return _EMPTY[key]
 
 
 # ---------------------------------------------------------------------------- force terms
@@ -457,6 +467,13 @@ class LennardJones:
         cap = -1.0 if self.force_cap is None else float(self.force_cap)
         return even, cap
 
+    @property
+    def half_list_ok(self) -> bool:
+        """True when the list force is the 12-6 fast path (12-6, no pair damping, no force cap,
+        clamp ratio > 0), which also runs over half lists (:class:`NeighborGrid` ``half``)."""
+        return (self.n == 12 and self.m == 6 and float(self.pair_damping) == 0.0 and self._params()[1] <= 0.0
+                and float(self.clamp_ratio) > 0.0)
+
     def apply(self, solver: "Solver", state, forces, grid: NeighborGrid, *, gravity=None, obj=None,
               obj_mask=None) -> None:
         """Add this term's force on every particle of ``state`` into ``forces`` (gather).
@@ -468,7 +485,8 @@ class LennardJones:
         """
         import warp as wp
 
-        from .kernels.neighbors import (lj126_list_forces_kernel, lj126_list_forces_masked_kernel,
+        from .kernels.neighbors import (lj126_half_finish_kernel, lj126_half_forces_kernel,
+                                        lj126_list_forces_kernel, lj126_list_forces_masked_kernel,
                                         lj126_list_partial_kernel, lj126_list_reduce_kernel, lj126_overflow_kernel,
                                         lj_list_forces_kernel)
         from .kernels.particle import lj_forces_kernel
@@ -481,10 +499,28 @@ class LennardJones:
             g = (0.0, 0.0, 0.0) if gravity is None else tuple(float(c) for c in gravity)
             g = wp.vec3(*g)
             c = float(self.clamp_ratio)
-            if self.n == 12 and self.m == 6 and float(self.pair_damping) == 0.0 and cap <= 0.0 and c > 0.0:
+            if grid.half and not self.half_list_ok:
+                raise WarpOrgansError("LennardJones: this term needs full neighbour lists (not the 12-6 fast "
+                                      "path); build the solver with neighbor_half=False")
+            if self.half_list_ok:
                 fclamp = 12.0 * float(self.epsilon) * (c ** -12 - c ** -6) / c
                 n, L = state.count, grid.lanes
                 coef = [float(self.range_factor), 12.0 * float(self.epsilon), fclamp, c * c]
+                facc = grid.facc if grid.half else _empty_int32(state.device, wp.vec3d)
+                over = [grid.order, grid.nnb, int(grid.max_nb), grid.grid.id, state.positions, state.radii,
+                        state.flags, obj, obj_mask, use_mask, float(state.radius_max), *coef, int(grid.half),
+                        grid.inv, facc]
+                if grid.half:  # CPU: each pair once, scattered to both ends (serial launch: fixed order)
+                    wp.launch(lj126_half_forces_kernel, dim=n,
+                              inputs=[grid.order, grid.nnb, grid.nbr, *grid.slots, int(grid.max_nb), grid.xr,
+                                      state.flags, obj, obj_mask, use_mask, *coef], outputs=[grid.facc],
+                              device=state.device)
+                    wp.launch(lj126_overflow_kernel, dim=n, inputs=over, outputs=[forces], device=state.device)
+                    wp.launch(lj126_half_finish_kernel, dim=n,
+                              inputs=[grid.order, state.masses, state.flags, obj, obj_mask, use_mask,
+                                      int(gravity is not None), g, grid.facc],
+                              outputs=[forces], device=state.device)
+                    return
                 if L > 1:
                     wp.launch(lj126_list_partial_kernel, dim=L * n,
                               inputs=[L, n, grid.order, grid.nnb, grid.nbr, *grid.slots, int(grid.max_nb), grid.xr,
@@ -500,10 +536,7 @@ class LennardJones:
                                       state.masses, state.flags, obj, obj_mask, use_mask, *coef,
                                       int(gravity is not None), g],
                               outputs=[forces], device=state.device)
-                wp.launch(lj126_overflow_kernel, dim=n,
-                          inputs=[grid.order, grid.nnb, int(grid.max_nb), grid.grid.id, state.positions, state.radii,
-                                  state.flags, obj, obj_mask, use_mask, float(state.radius_max), *coef],
-                          outputs=[forces], device=state.device)
+                wp.launch(lj126_overflow_kernel, dim=n, inputs=over, outputs=[forces], device=state.device)
                 return
             wp.launch(lj_list_forces_kernel, dim=state.count,
                       inputs=[grid.order, grid.nnb, grid.nbr, *grid.slots, int(grid.max_nb), grid.grid.id,
@@ -623,12 +656,18 @@ class Solver:
         thread sums every ``list_lanes``-th list entry and a second kernel adds the partial sums
         in a fixed order: more threads in flight on a GPU that one thread per particle leaves
         idle (small systems). Speed only, like the skin.
+    neighbor_half : bool, optional
+        Half Verlet lists (each pair once; its force added to both ends, Newton's third law):
+        half the pair evaluations and list candidates. None (default) = on for the CPU when
+        every term that reads the list is the 12-6 fast path and ``list_lanes`` is 1, off on
+        CUDA (there the scatter would depend on atomic order: full lists and a gather keep runs
+        repeatable). Speed only: results differ from full lists by float64 summation order.
     """
 
     def __init__(self, terms: Sequence = (), *, boundary=None, integrator: str = "semi_implicit",
                  damping: float = 0.0, gravity=(0.0, 0.0, 0.0), contact: BoundaryContact | None = None,
                  device: str | None = None, capture_chunk: int = 50, neighbor_list: bool = True,
-                 neighbor_skin: float = 0.3, list_lanes: int = 1):
+                 neighbor_skin: float = 0.3, list_lanes: int = 1, neighbor_half: bool | None = None):
         import warp as wp
 
         wp.init()
@@ -670,6 +709,11 @@ class Solver:
             raise WarpOrgansError(f"Solver: list_lanes must be 1, 2, 4 or 8, got {list_lanes}")
         self.list_lanes: int = int(list_lanes)
         """Threads per particle of the 12-6 list force."""
+        if neighbor_half not in (None, True, False):
+            raise WarpOrgansError(f"Solver: neighbor_half must be None (auto), True or False, got {neighbor_half!r}")
+        self.neighbor_half: bool | None = neighbor_half
+        """Half lists: None = on the CPU when every list user is the 12-6 fast path (see the
+        class docstring); True / False forces it (True: CPU only)."""
         self._grids: dict = {}
         self._graphs: dict = {}
         self.steps_taken: int = 0
@@ -691,9 +735,21 @@ class Solver:
         g = self._grids.get(key)
         if g is None:
             g = NeighborGrid(state.device, self._dim(state), verlet=self.neighbor_list,
-                             skin_factor=self.neighbor_skin, lanes=self.list_lanes)
+                             skin_factor=self.neighbor_skin, lanes=self.list_lanes, half=self._half(state.device))
             self._grids[key] = g
         return g
+
+    def _half(self, device) -> bool:
+        """Whether this solver's list on ``device`` is a half list (``neighbor_half``)."""
+        import warp as wp
+
+        ok = self.list_lanes == 1 and all(getattr(t, "half_list_ok", True) for t in self.terms)
+        if self.neighbor_half is None:
+            return ok and not wp.get_device(device).is_cuda
+        if self.neighbor_half and not ok:
+            raise WarpOrgansError("Solver: neighbor_half=True needs list_lanes=1 and only 12-6 fast-path "
+                                  "Lennard-Jones terms reading the list (no pair damping or force cap)")
+        return bool(self.neighbor_half)
 
     def _scratch_grid(self, state) -> NeighborGrid:
         """A plain grid for diagnostics (energies, pair lists): never disturbs the step's list."""
