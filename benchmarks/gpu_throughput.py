@@ -874,6 +874,9 @@ def main(argv=None) -> list[dict]:
     p.add_argument("--spring-layouts", default="auto", metavar="L,...",
                    help="springs case: row layouts side by side, comma list of csr, sliced "
                         "(auto: sliced,csr on CUDA, csr on the CPU)")
+    p.add_argument("--sweep", action="append", metavar="KEY=V1,V2",
+                   help="run the list variant once per value of this Solver keyword, side by side "
+                        "(repeatable: the product), e.g. --sweep list_unroll=1,4")
     p.add_argument("--markdown", help="also write the markdown report to this file")
     p.add_argument("--out", help="write every row with its parameters (.json or .csv)")
     a = p.parse_args(argv)
@@ -909,6 +912,14 @@ def main(argv=None) -> list[dict]:
         variants = [v for v in variants if not v[1].get("neighbor_list", True)] + [
             (label + ("" if lanes == 1 else f",list_lanes={lanes}"), {**kw, "list_lanes": lanes})
             for label, kw in variants if kw.get("neighbor_list", True) for lanes in a.lanes]
+    for item in a.sweep or []:
+        if "=" not in item:
+            raise SystemExit(f"--sweep wants key=v1,v2,..., got {item!r}")
+        key, vals = item.split("=", 1)
+        vals = [_parse_options([f"{key}={v}"])[key] for v in vals.split(",") if v.strip()]
+        variants = [v for v in variants if not v[1].get("neighbor_list", True)] + [
+            (f"{label},{key}={val}", {**kw, key: val})
+            for label, kw in variants if kw.get("neighbor_list", True) for val in vals]
     rows: list[dict] = []
     rate_est: dict = {}
 

@@ -513,15 +513,15 @@ def lj126_pair(d: wp.vec3, r0: float, c2: float, l2: float, e12: float, fclamp: 
 @wp.func
 def lj126_row_sum(at: int, end: int, step: int, nbr: wp.array(dtype=int), xr: wp.array(dtype=wp.vec4),
                   order: wp.array(dtype=int), obj: wp.array(dtype=wp.int32), oi: int, masked: int, xi: wp.vec3,
-                  Ri: float, c2: float, l2: float, e12: float, fclamp: float, i: int):
-    """Float64 sum of the 12-6 forces of list entries ``nbr[at], nbr[at + step], ...`` (before
-    ``end``) on particle ``i`` at ``xi`` with radius ``Ri``; with ``masked`` only entries of
-    object ``oi``. Three float64 scalars: cheaper than a vec3d sum on the CPU; a while loop:
-    Warp's CPU code for ``range()`` costs ~25 %. Called with a literal ``masked``, the compiler
-    drops the object test."""
-    fx = wp.float64(0.0)
-    fy = wp.float64(0.0)
-    fz = wp.float64(0.0)
+                  Ri: float, c2: float, l2: float, e12: float, fclamp: float, i: int, acc: wp.vec3d):
+    """``acc`` + the float64 sum of the 12-6 forces of list entries ``nbr[at], nbr[at + step],
+    ...`` (before ``end``) on particle ``i`` at ``xi`` with radius ``Ri``; with ``masked`` only
+    entries of object ``oi``. Three float64 scalars: cheaper than a vec3d sum on the CPU; a while
+    loop: Warp's CPU code for ``range()`` costs ~25 %. Called with a literal ``masked``, the
+    compiler drops the object test."""
+    fx = acc[0]
+    fy = acc[1]
+    fz = acc[2]
     while at < end:
         u = nbr[at]
         at += step
@@ -534,8 +534,55 @@ def lj126_row_sum(at: int, end: int, step: int, nbr: wp.array(dtype=int), xr: wp
     return wp.vec3d(fx, fy, fz)
 
 
-def _make_lj126_list_forces(masked: bool):
+@wp.func
+def lj126_row_sum4(at: int, end: int, step: int, nbr: wp.array(dtype=int), xr: wp.array(dtype=wp.vec4),
+                   order: wp.array(dtype=int), xi: wp.vec3, Ri: float, c2: float, l2: float, e12: float,
+                   fclamp: float, i: int):
+    """:func:`lj126_row_sum` (no object mask) four entries per iteration: the four index loads,
+    then the four position loads, are independent, so a GPU thread has four of each in flight
+    instead of one dependent index -> position pair per entry (the loop's latency bound when one
+    thread per particle leaves the GPU half empty, N ~ 1e5). The same additions in the same
+    order as :func:`lj126_row_sum`: bit-for-bit the same sums. The last < 4 entries go through
+    :func:`lj126_row_sum`."""
+    fx = wp.float64(0.0)
+    fy = wp.float64(0.0)
+    fz = wp.float64(0.0)
+    last = end - 3 * step
+    while at < last:
+        u0 = nbr[at]
+        u1 = nbr[at + step]
+        u2 = nbr[at + 2 * step]
+        u3 = nbr[at + 3 * step]
+        at += 4 * step
+        q0 = xr[u0]
+        q1 = xr[u1]
+        q2 = xr[u2]
+        q3 = xr[u3]
+        p0 = lj126_pair(xi - wp.vec3(q0[0], q0[1], q0[2]), Ri + q0[3], c2, l2, e12, fclamp, i, u0, order, 1)
+        p1 = lj126_pair(xi - wp.vec3(q1[0], q1[1], q1[2]), Ri + q1[3], c2, l2, e12, fclamp, i, u1, order, 1)
+        p2 = lj126_pair(xi - wp.vec3(q2[0], q2[1], q2[2]), Ri + q2[3], c2, l2, e12, fclamp, i, u2, order, 1)
+        p3 = lj126_pair(xi - wp.vec3(q3[0], q3[1], q3[2]), Ri + q3[3], c2, l2, e12, fclamp, i, u3, order, 1)
+        fx += wp.float64(p0[0])
+        fy += wp.float64(p0[1])
+        fz += wp.float64(p0[2])
+        fx += wp.float64(p1[0])
+        fy += wp.float64(p1[1])
+        fz += wp.float64(p1[2])
+        fx += wp.float64(p2[0])
+        fy += wp.float64(p2[1])
+        fz += wp.float64(p2[2])
+        fx += wp.float64(p3[0])
+        fy += wp.float64(p3[1])
+        fz += wp.float64(p3[2])
+    return lj126_row_sum(at, end, step, nbr, xr, order, order, 0, 0, xi, Ri, c2, l2, e12, fclamp, i,
+                         wp.vec3d(fx, fy, fz))
+
+
+def _make_lj126_list_forces(masked: bool, unroll: int = 1):
     MASKED = masked
+    UNROLL4 = unroll == 4
+    if masked and UNROLL4:
+        raise ValueError("the 4-way unrolled 12-6 loop has no object mask")
 
     def _lj126_list_forces(
         order: wp.array(dtype=int),
@@ -587,15 +634,24 @@ def _make_lj126_list_forces(masked: bool):
             f[i] = base
             return
         at = tid * slot_t
-        fs = lj126_row_sum(at, at + cnt * slot_k, slot_k, nbr, xr, order, obj, oi, wp.static(1 if MASKED else 0),
-                           xi, Ri, cutoff * cutoff, l2, e12, fclamp, i)
+        fs = wp.vec3d()
+        if wp.static(UNROLL4):
+            fs = lj126_row_sum4(at, at + cnt * slot_k, slot_k, nbr, xr, order, xi, Ri, cutoff * cutoff, l2, e12,
+                                fclamp, i)
+        else:
+            fs = lj126_row_sum(at, at + cnt * slot_k, slot_k, nbr, xr, order, obj, oi, wp.static(1 if MASKED else 0),
+                               xi, Ri, cutoff * cutoff, l2, e12, fclamp, i, wp.vec3d())
         f[i] = base + wp.vec3(float(fs[0]), float(fs[1]), float(fs[2]))
 
-    return wp.kernel(_lj126_list_forces, name="lj126_list_forces_masked_kernel" if masked else "lj126_list_forces_kernel")
+    name = "lj126_list_forces_masked_kernel" if masked else (
+        "lj126_list_forces_unroll4_kernel" if UNROLL4 else "lj126_list_forces_kernel")
+    return wp.kernel(_lj126_list_forces, name=name)
 
 
 lj126_list_forces_kernel = _make_lj126_list_forces(False)
 lj126_list_forces_masked_kernel = _make_lj126_list_forces(True)
+lj126_list_forces_unroll4_kernel = _make_lj126_list_forces(False, 4)
+"""The unmasked 12-6 list loop four entries per iteration (``Solver(list_unroll=4)``)."""
 
 
 @wp.kernel
@@ -646,7 +702,7 @@ def lj126_list_partial_kernel(
             xri = xr[tid]
             fs = lj126_row_sum(tid * slot_t + lane * slot_k, tid * slot_t + cnt * slot_k, lanes * slot_k, nbr, xr,
                                order, obj, oi, use_mask, wp.vec3(xri[0], xri[1], xri[2]), xri[3], cutoff * cutoff,
-                               l2, e12, fclamp, i)
+                               l2, e12, fclamp, i, wp.vec3d())
     part[lane * n + tid] = fs
 
 

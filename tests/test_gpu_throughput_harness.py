@@ -121,3 +121,13 @@ def test_harness_lanes_side_by_side():
     timed = [r for r in rows if "skipped" not in r]
     assert [r["variant"] for r in timed] == ["neighbor_list=True", "neighbor_list=True,list_lanes=4"]
     assert all(r["N"] == 1000 and r["PS_per_s"] > 0 for r in timed)
+
+
+def test_harness_sweep_side_by_side():
+    """--sweep KEY=V1,V2: one list row per value (labelled), the product over repeated sweeps."""
+    rows = gt.main(["--device", "cpu", "--sizes", "1000", "--cases", "lj", "--seconds", "0.05", "--variants", "on",
+                    "--sweep", "list_unroll=1,4", "--sweep", "neighbor_half=False", "--no-energy"])
+    timed = [r for r in rows if "skipped" not in r]
+    assert [r["variant"] for r in timed] == ["neighbor_list=True,list_unroll=1,neighbor_half=False",
+                                             "neighbor_list=True,list_unroll=4,neighbor_half=False"]
+    assert all(r["N"] == 1000 and r["PS_per_s"] > 0 for r in timed)

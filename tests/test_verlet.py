@@ -336,3 +336,29 @@ def test_half_lists_equal_full_lists(device):
     a = hot(True, True)
     assert np.array_equal(a, hot(True, True)) and np.array_equal(a, hot(True, False))
     assert np.abs(a - hot(False, True)).max() < 1e-3
+
+
+def test_unrolled_list_loop_is_bit_for_bit(device):
+    """``Solver(list_unroll=4)`` (four list entries per iteration, the rest one by one) adds the
+    same forces in the same order as the one-entry loop: bit-for-bit equal forces and hot runs,
+    for lists of every length mod 4; invalid values are refused."""
+    import pytest
+
+    from warp_organs.errors import WarpOrgansError
+
+    lj = LennardJones(epsilon=0.05)
+    runs = []
+    for unroll in (1, 4):
+        st = _gas(device, n=700, seed=9)
+        v = np.random.default_rng(3).normal(scale=2.0, size=(st.count, 3)).astype(np.float32)
+        wp.copy(st.velocities, wp.array(v, dtype=wp.vec3, device=device), count=st.count)
+        s = Solver([lj], device=device, neighbor_half=False, list_unroll=unroll, gravity=(0.0, 0.0, -9.81))
+        f = _forces(s, st)
+        counts = s.grid_for(st).nnb.numpy()[: st.count]
+        assert set(np.unique(counts % 4)) == {0, 1, 2, 3}  # every remainder path taken
+        s.simulate(st, 2e-3, 40)
+        runs.append((f, st.positions.numpy()[: st.count].copy()))
+    assert np.array_equal(runs[0][0], runs[1][0]) and np.abs(runs[0][0]).max() > 0
+    assert np.array_equal(runs[0][1], runs[1][1])
+    with pytest.raises(WarpOrgansError, match="list_unroll"):
+        Solver([lj], list_unroll=2)

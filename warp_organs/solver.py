@@ -487,6 +487,7 @@ class LennardJones:
 
         from .kernels.neighbors import (lj126_half_finish_kernel, lj126_half_forces_kernel,
                                         lj126_list_forces_kernel, lj126_list_forces_masked_kernel,
+                                        lj126_list_forces_unroll4_kernel,
                                         lj126_list_partial_kernel, lj126_list_reduce_kernel, lj126_overflow_kernel,
                                         lj_list_forces_kernel)
         from .kernels.particle import lj_forces_kernel
@@ -531,7 +532,9 @@ class LennardJones:
                                       int(gravity is not None), g, grid.part],
                               outputs=[forces], device=state.device)
                 else:
-                    wp.launch(lj126_list_forces_masked_kernel if use_mask else lj126_list_forces_kernel, dim=n,
+                    kern = lj126_list_forces_masked_kernel if use_mask else (
+                        lj126_list_forces_unroll4_kernel if solver.list_unroll == 4 else lj126_list_forces_kernel)
+                    wp.launch(kern, dim=n,
                               inputs=[grid.order, grid.nnb, grid.nbr, *grid.slots, int(grid.max_nb), grid.xr,
                                       state.masses, state.flags, obj, obj_mask, use_mask, *coef,
                                       int(gravity is not None), g],
@@ -656,6 +659,11 @@ class Solver:
         thread sums every ``list_lanes``-th list entry and a second kernel adds the partial sums
         in a fixed order: more threads in flight on a GPU that one thread per particle leaves
         idle (small systems). Speed only, like the skin.
+    list_unroll : int
+        1 or 4: entries per iteration of the full-list 12-6 loop (one lane, no object mask). 4
+        issues four independent index loads, then four position loads, per iteration: more
+        memory requests in flight per GPU thread. The same sums in the same order (bit-for-bit
+        equal forces); speed only.
     neighbor_half : bool, optional
         Half Verlet lists (each pair once; its force added to both ends, Newton's third law):
         half the pair evaluations and list candidates. None (default) = on for the CPU when
@@ -667,7 +675,8 @@ class Solver:
     def __init__(self, terms: Sequence = (), *, boundary=None, integrator: str = "semi_implicit",
                  damping: float = 0.0, gravity=(0.0, 0.0, 0.0), contact: BoundaryContact | None = None,
                  device: str | None = None, capture_chunk: int = 50, neighbor_list: bool = True,
-                 neighbor_skin: float = 0.3, list_lanes: int = 1, neighbor_half: bool | None = None):
+                 neighbor_skin: float = 0.3, list_lanes: int = 1, neighbor_half: bool | None = None,
+                 list_unroll: int = 1):
         import warp as wp
 
         wp.init()
@@ -709,6 +718,10 @@ class Solver:
             raise WarpOrgansError(f"Solver: list_lanes must be 1, 2, 4 or 8, got {list_lanes}")
         self.list_lanes: int = int(list_lanes)
         """Threads per particle of the 12-6 list force."""
+        if list_unroll not in (1, 4) or isinstance(list_unroll, bool):
+            raise WarpOrgansError(f"Solver: list_unroll must be 1 or 4, got {list_unroll!r}")
+        self.list_unroll: int = int(list_unroll)
+        """Entries per iteration of the full-list 12-6 loop without object mask (1 or 4)."""
         if neighbor_half not in (None, True, False):
             raise WarpOrgansError(f"Solver: neighbor_half must be None (auto), True or False, got {neighbor_half!r}")
         self.neighbor_half: bool | None = neighbor_half
