@@ -66,6 +66,10 @@ class NeighborGrid:
     the measured neighbour counts (about 1.15x the 99th percentile, at most :attr:`max_width`);
     particles with more neighbours gather from the (current) grid instead (exact, slower), and
     :meth:`adapt` widens the list when more than 1 % overflow.
+
+    ``half=True`` (the CPU, ``Solver(neighbor_half=)``): each pair is listed once, in the row of
+    its earlier cell-order slot, and the 12-6 force kernel adds it to both ends
+    (:func:`~warp_organs.kernels.neighbors.lj126_half_forces_kernel`); CUDA keeps full lists.
     """
 
     cell_scale: float | None = None
