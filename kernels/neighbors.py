@@ -895,3 +895,204 @@ def lj126_half_finish_kernel(
         f[i] = base
         return
     f[i] = base + wp.vec3(float(s[0]), float(s[1]), float(s[2]))
+
+
+# ---------------------------------------------------------------- own cell grid (neighbor_grid="cells")
+# A counting sort of the particles by the hash grid's own cells (:func:`point_cell`), built from
+# kernels only, so the whole list rebuild can sit in a conditional graph node and a step without
+# a rebuild launches none of it (``wp.HashGrid.build`` cannot: its sort allocates scratch). The
+# resulting cell order equals the hash grid's (cells ascending, particles ascending within a
+# cell, which is what its stable radix sort of ids 0..n-1 gives), so lists and forces are the same.
+SCAN_CHUNK = wp.constant(64)
+
+
+@wp.kernel
+def cells_count_kernel(x: wp.array(dtype=wp.vec3), cell_w: float, dims: wp.vec3i, pcell: wp.array(dtype=int),
+                       rank: wp.array(dtype=int), ccount: wp.array(dtype=int)):
+    """Cell of every particle and its (arrival-order) rank among the particles of that cell."""
+    i = wp.tid()
+    c = point_cell(x[i], 1.0 / cell_w, dims)
+    pcell[i] = c
+    rank[i] = wp.atomic_add(ccount, c, 1)
+
+
+@wp.kernel
+def chunk_sum_kernel(a: wp.array(dtype=int), n: int, out: wp.array(dtype=int)):
+    """``out[b]`` = sum of ``a`` over chunk ``b`` (``SCAN_CHUNK`` entries): one level of the scan."""
+    b = wp.tid()
+    k = b * SCAN_CHUNK
+    e = wp.min(k + SCAN_CHUNK, n)
+    s = int(0)
+    while k < e:
+        s += a[k]
+        k += 1
+    out[b] = s
+
+
+@wp.kernel
+def serial_scan_kernel(a: wp.array(dtype=int), n: int):
+    """Top of the scan (one thread): exclusive prefix sums of ``a[:n]`` in place."""
+    s = int(0)
+    k = int(0)
+    while k < n:
+        v = a[k]
+        a[k] = s
+        s += v
+        k += 1
+
+
+@wp.kernel
+def chunk_scan_kernel(a: wp.array(dtype=int), n: int, base: wp.array(dtype=int), out: wp.array(dtype=int),
+                      write_end: int, end: wp.array(dtype=int)):
+    """``out[k]`` = ``base[b]`` + the sum of ``a`` before ``k`` in its chunk ``b`` (exclusive prefix
+    sums, given the chunks' own); with ``write_end`` also ``end[k] = out[k] + a[k]``."""
+    b = wp.tid()
+    k = b * SCAN_CHUNK
+    e = wp.min(k + SCAN_CHUNK, n)
+    s = base[b]
+    while k < e:
+        v = a[k]
+        out[k] = s
+        s += v
+        if write_end != 0:
+            end[k] = s
+        k += 1
+
+
+@wp.kernel
+def cells_scatter_kernel(pcell: wp.array(dtype=int), rank: wp.array(dtype=int), cstart: wp.array(dtype=int),
+                         order: wp.array(dtype=int)):
+    """Particle ``i`` into slot ``cstart[cell] + rank`` (in-cell order still arrival order)."""
+    i = wp.tid()
+    order[cstart[pcell[i]] + rank[i]] = i
+
+
+@wp.kernel
+def cells_sort_kernel(pcell: wp.array(dtype=int), rank: wp.array(dtype=int), cstart: wp.array(dtype=int),
+                      cend: wp.array(dtype=int), order: wp.array(dtype=int)):
+    """The particle of rank 0 of each cell sorts the cell's run of ``order`` ascending (insertion
+    sort; runs of ~20): the order no longer depends on the atomics' arrival order."""
+    i = wp.tid()
+    if rank[i] != 0:
+        return
+    c = pcell[i]
+    s = cstart[c]
+    e = cend[c]
+    k = s + 1
+    while k < e:
+        v = order[k]
+        m = k - 1
+        while m >= s and order[m] > v:
+            order[m + 1] = order[m]
+            m -= 1
+        order[m + 1] = v
+        k += 1
+
+
+@wp.kernel
+def cells_index_kernel(order: wp.array(dtype=int), pcell: wp.array(dtype=int), inv: wp.array(dtype=int),
+                       ckey: wp.array(dtype=int), stats: wp.array(dtype=int)):
+    """``inv[order[t]] = t`` and ``ckey[t]`` = the cell of slot ``t``; thread 0 restarts the overflow
+    statistics of the build that follows (as :func:`nlist_order_kernel`)."""
+    t = wp.tid()
+    if t == 0:
+        stats[0] = 0
+        stats[1] = 0
+    i = order[t]
+    inv[i] = t
+    ckey[t] = pcell[i]
+
+
+@wp.kernel
+def cells_reset_kernel(pcell: wp.array(dtype=int), ccount: wp.array(dtype=int), flag: wp.array(dtype=int),
+                       cell_bad: wp.array(dtype=int)):
+    """End of a rebuild: zero the counts of the occupied cells (ready for the next build) and the
+    rebuild flag."""
+    i = wp.tid()
+    ccount[pcell[i]] = 0
+    if i == 0:
+        flag[0] = 0
+        cell_bad[0] = 0
+
+
+@wp.kernel
+def lj126_overflow_cells_kernel(
+    order: wp.array(dtype=int),
+    nnb: wp.array(dtype=int),
+    max_nb: int,
+    xr: wp.array(dtype=wp.vec4),
+    ckey: wp.array(dtype=int),
+    cstart: wp.array(dtype=int),
+    cend: wp.array(dtype=int),
+    cell_w: float,
+    dims: wp.vec3i,
+    n: int,
+    flags: wp.array(dtype=wp.uint32),
+    obj: wp.array(dtype=wp.int32),
+    obj_mask: wp.array(dtype=wp.int32),
+    use_mask: int,
+    r_max: float,
+    skin: float,
+    cutoff: float,
+    e12: float,
+    fclamp: float,
+    l2: float,
+    half: int,
+    facc: wp.array(dtype=wp.vec3d),
+    f: wp.array(dtype=wp.vec3),
+):
+    """:func:`lj126_overflow_kernel` for the own cell grid (no hash grid between rebuilds): an
+    overflowing row gathers its pairs from the cell index of the last build, walked with the
+    query radius + ``skin`` (every particle moved less than ``skin / 2`` since, so none within
+    the cutoff is missed), at the current positions ``xr``."""
+    tid = wp.tid()
+    if nnb[tid] <= max_nb:
+        return
+    i = order[tid]
+    if (flags[i] & FLAG_ACTIVE) == wp.uint32(0):
+        return
+    oi = int(0)
+    if use_mask != 0:
+        oi = obj[i]
+        if obj_mask[oi] == 0:
+            return
+    xri = xr[tid]
+    xi = wp.vec3(xri[0], xri[1], xri[2])
+    Ri = xri[3]
+    c2 = cutoff * cutoff
+    rq = cutoff * (Ri + r_max) + skin
+    fx = wp.float64(0.0)
+    fy = wp.float64(0.0)
+    fz = wp.float64(0.0)
+    inv_w = 1.0 / cell_w
+    x0 = cell_coord((xi[0] - rq) * inv_w)
+    y0 = cell_coord((xi[1] - rq) * inv_w)
+    z0 = cell_coord((xi[2] - rq) * inv_w)
+    x1 = query_end(x0, cell_coord((xi[0] + rq) * inv_w), dims[0])
+    y1 = query_end(y0, cell_coord((xi[1] + rq) * inv_w), dims[1])
+    z1 = query_end(z0, cell_coord((xi[2] + rq) * inv_w), dims[2])
+    for cz in range(z0, z1 + 1):
+        for cy in range(y0, y1 + 1):
+            for cx in range(x0, x1 + 1):
+                c = cell_index(cx, cy, cz, dims)
+                u = cstart[c]
+                if u >= 0 and u < n:
+                    if ckey[u] == c and (u == 0 or ckey[wp.max(u - 1, 0)] != c):
+                        e = cend[c]
+                        if half != 0:
+                            u = wp.max(u, tid + 1)
+                        while u < e:
+                            q = xr[u]
+                            if u != tid and q[3] >= 0.0 and (use_mask == 0 or obj[order[u]] == oi):
+                                p = lj126_pair(xi - wp.vec3(q[0], q[1], q[2]), Ri + q[3], c2, l2, e12, fclamp, i,
+                                               u, order, 1)
+                                fx += wp.float64(p[0])
+                                fy += wp.float64(p[1])
+                                fz += wp.float64(p[2])
+                                if half != 0:
+                                    wp.atomic_sub(facc, u, to_d(p))
+                            u += 1
+    if half != 0:
+        wp.atomic_add(facc, tid, wp.vec3d(fx, fy, fz))
+    else:
+        f[i] = f[i] + wp.vec3(float(fx), float(fy), float(fz))

@@ -362,3 +362,99 @@ def test_unrolled_list_loop_is_bit_for_bit(device):
     assert np.array_equal(runs[0][1], runs[1][1])
     with pytest.raises(WarpOrgansError, match="list_unroll"):
         Solver([lj], list_unroll=2)
+
+
+def test_own_cell_grid_equals_hash_grid(device):
+    """``Solver(neighbor_grid="cells")``: the list rebuild runs on a counting sort of this
+    package's kernels inside ``wp.capture_if`` (no hash grid at all between rebuilds). Same cell
+    order as the hash grid, so the same lists, forces and hot runs bit for bit - half and full
+    lists, a grid that wraps, 2D, overflowing rows (gathered from the last build's cell index)
+    - captured or plain, and a run resumed from the list's state dict continues identically.
+    Terms that query the grid are refused."""
+    import pytest
+
+    from warp_organs.errors import WarpOrgansError
+
+    lj = LennardJones(epsilon=0.05)
+
+    def gas():
+        return _gas(device, n=1100, seed=12)
+
+    def spread():  # interleaved copies whole grid periods apart: unrelated cells share buckets
+        st = gas()
+        x = st.positions.numpy()[: st.count].astype(np.float64)
+        g = Solver([lj], device=device).grid_for(st)
+        g.ensure(st.count)
+        period = np.array(g.dims, dtype=np.float64) * 5.3  # cell = 2.5 (2 R_max) + skin 0.3
+        out = ParticleState(16, device=device)
+        out.add(x + np.random.default_rng(1).integers(0, 5, size=(len(x), 1)) * period * np.array([7.0, 3.0, 5.0]),
+                st.radii_numpy())
+        return out
+
+    def flat():
+        g2 = np.stack(np.meshgrid(np.arange(28) * 2.1, np.arange(28) * 2.1, indexing="ij"), -1).reshape(-1, 2)
+        st = ParticleState(16, device=device, dim=2)
+        st.add(np.c_[g2 + np.random.default_rng(2).uniform(-0.15, 0.15, size=g2.shape), np.zeros(len(g2))],
+               np.where(np.random.default_rng(3).random(len(g2)) < 0.5, 0.5, 1.0))
+        return st
+
+    halves = (False, True) if not wp.get_device(device).is_cuda else (False,)
+    for make in (gas, spread, flat):
+        for half in halves:
+            res = []
+            for mode in ("hash", "cells"):
+                st = make()
+                wp.copy(st.velocities, wp.array(np.random.default_rng(4).normal(scale=2.0, size=(st.count, 3))
+                                                 .astype(np.float32), dtype=wp.vec3, device=device), count=st.count)
+                s = Solver([lj], device=device, neighbor_grid=mode, neighbor_half=half, capture_chunk=10,
+                           gravity=(0.0, 0.0, -9.81))
+                f = _forces(s, st)
+                g = s.grid_for(st)
+                assert g.cells == (mode == "cells")
+                order = g.order.numpy()[: st.count].copy()
+                s.simulate(st, 2e-3, 40)
+                assert int(g.build_count.numpy()[0]) > 2
+                res.append((f, order, st.positions.numpy()[: st.count].copy()))
+            (fa, oa, xa), (fb, ob, xb) = res
+            assert np.array_equal(oa, ob), (make.__name__, half)
+            assert np.array_equal(fa, fb) and np.array_equal(xa, xb), (make.__name__, half)
+    # overflowing rows: 8 slots, most rows overflow; the cell-index gather equals the hash path
+    for half in halves:
+        res = []
+        for mode in ("hash", "cells"):
+            st = gas()
+            s = Solver([lj], device=device, neighbor_grid=mode, neighbor_half=half)
+            _forces(s, st)
+            g = s.grid_for(st)
+            g._alloc(st.capacity, 8)
+            g._build_now(st)
+            assert int((g.nnb.numpy()[: st.count] > 8).sum()) > 0.5 * st.count
+            res.append(_forces(s, st))
+        assert np.abs(res[1] - res[0]).max() <= 1e-6 * np.abs(res[0]).max()
+    # resume from the list's state dict: identical to the uninterrupted run
+    def run(steps, resume=None):
+        st = gas()
+        s = Solver([lj], device=device, neighbor_grid="cells", capture_chunk=10)
+        if resume is not None:
+            x, vel, d = resume
+            wp.copy(st.positions, wp.array(x, dtype=wp.vec3, device=device), count=st.count)
+            wp.copy(st.velocities, wp.array(vel, dtype=wp.vec3, device=device), count=st.count)
+            s.grid_for(st).load_state_dict(st, d)
+        else:
+            wp.copy(st.velocities, wp.array(np.random.default_rng(4).normal(scale=2.0, size=(st.count, 3))
+                                             .astype(np.float32), dtype=wp.vec3, device=device), count=st.count)
+        s.simulate(st, 2e-3, steps)
+        return st, s
+
+    st_a, _ = run(60)
+    st_b, s_b = run(30)
+    snap = (st_b.positions.numpy()[: st_b.count].copy(), st_b.velocities.numpy()[: st_b.count].copy(),
+            s_b.grid_for(st_b).state_dict())
+    assert "cstart" in snap[2]
+    st_c, _ = run(30, resume=snap)
+    assert np.array_equal(st_a.positions.numpy()[: st_a.count], st_c.positions.numpy()[: st_c.count])
+    with pytest.raises(WarpOrgansError, match="neighbor_grid"):
+        Solver([lj], device=device, neighbor_grid="octree")
+    with pytest.raises(WarpOrgansError, match="cells"):
+        Solver([LennardJones(epsilon=0.05, pair_damping=0.1)], device=device,
+               neighbor_grid="cells").compute_forces(gas())

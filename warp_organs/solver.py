@@ -78,7 +78,7 @@ class NeighborGrid:
     """Largest list width (slots per particle): 4 bytes per slot per particle of device memory."""
 
     def __init__(self, device: str, dim: int = 3, *, verlet: bool = False, skin_factor: float = 0.3,
-                 lanes: int = 1, half: bool = False):
+                 lanes: int = 1, half: bool = False, cells: bool = False):
         import warp as wp
 
         self.device = device
@@ -104,6 +104,12 @@ class NeighborGrid:
         :func:`~warp_organs.kernels.neighbors.lj126_half_forces_kernel`), else full lists."""
         self.facc = None
         """Float64 force sum per slot of the half-list force (capacity vec3d), zero between steps."""
+        self.cells: bool = bool(cells) and bool(verlet)
+        """Own cell grid (``Solver(neighbor_grid="cells")``): the list rebuild, cell sort
+        included, runs inside ``wp.capture_if`` on the rebuild flag, and no hash grid is built
+        (see :meth:`_rebuild_cells`)."""
+        self.pcell = self.rank = self.ccount = None
+        self._scan: list = []
         """Skin in units of the smallest pair distance ``2 R_min``."""
         self.skin: float = 0.0
         """Skin [mm] of the current list (0 in plain mode)."""
@@ -246,6 +252,17 @@ class NeighborGrid:
             self.cstart = wp.full(cells, -1, dtype=int, device=dev)
             self.cend = wp.zeros(cells, dtype=int, device=dev)
             self.version += 1
+            if self.cells:
+                self.ccount = wp.zeros(cells, dtype=int, device=dev)
+                self._scan = []  # scan levels: chunk sums until one thread can scan the rest
+                m = cells
+                while not self._scan or m > 1024:
+                    m = -(-m // 64)
+                    self._scan.append(wp.zeros(m, dtype=int, device=dev))
+        if self.cells and (self.pcell is None or self.pcell.shape[0] != self.x_ref.shape[0]):
+            self.pcell = wp.zeros(self.x_ref.shape[0], dtype=int, device=dev)
+            self.rank = wp.zeros(self.x_ref.shape[0], dtype=int, device=dev)
+            self.version += 1
         if self.nbr is None or self.max_nb != max_nb or self.stride != cap:
             self.nbr = wp.zeros(max(max_nb * cap, 1), dtype=int, device=dev)
             self.max_nb = max_nb
@@ -262,6 +279,11 @@ class NeighborGrid:
         n = state.count
         dev = self.device
         dims = wp.vec3i(*self.dims)
+        if self.cells:
+            wp.capture_if(self.flag, on_true=self._rebuild_cells, state=state)
+            wp.launch(nlist_gather_kernel, dim=n, inputs=[self.order, state.positions, state.radii, state.flags],
+                      outputs=[self.xr], device=dev)
+            return
         self.grid.build(state.positions[:n], self.cell)
         wp.launch(nlist_order_kernel, dim=n,
                   inputs=[self.grid.id, self.flag, state.positions, float(self.cell), dims, n],
@@ -277,6 +299,53 @@ class NeighborGrid:
                   outputs=[self.x_ref, self.r_ref, self.nnb, self.nbr, self.stats, self.build_count],
                   device=dev)
         wp.launch(nlist_clear_kernel, dim=1, inputs=[self.flag, self.cell_bad], device=dev)
+
+    def _rebuild_cells(self, state) -> None:
+        """The list rebuild on the own cell grid, kernels only (the body of a conditional graph
+        node; also called directly on the host): count particles per cell, exclusive scan of the
+        counts (chunks of 64 per thread, level by level, one thread for the last <= 1024), scatter
+        into cell order, sort each cell's run (deterministic order, equal to the hash grid's),
+        index, gather the cell-ordered copy, build the list, reset the counts and the flag."""
+        import warp as wp
+
+        from .kernels.neighbors import (cells_count_kernel, cells_index_kernel, cells_reset_kernel,
+                                        cells_scatter_kernel, cells_sort_kernel, chunk_scan_kernel, chunk_sum_kernel,
+                                        nlist_build_kernel, nlist_gather_kernel, serial_scan_kernel)
+
+        n = state.count
+        dev = self.device
+        dims = wp.vec3i(*self.dims)
+        D = self.ccount.shape[0]
+        wp.launch(cells_count_kernel, dim=n, inputs=[state.positions, float(self.cell), dims],
+                  outputs=[self.pcell, self.rank, self.ccount], device=dev)
+        levels = [(self.ccount, D)] + [(a, a.shape[0]) for a in self._scan]
+        for (a, m), (b, _) in zip(levels[:-1], levels[1:]):
+            wp.launch(chunk_sum_kernel, dim=b.shape[0], inputs=[a, m], outputs=[b], device=dev)
+        top, mt = levels[-1]
+        wp.launch(serial_scan_kernel, dim=1, inputs=[top, mt], device=dev)
+        for k in range(len(levels) - 2, -1, -1):  # down: each level's prefixes from the one above
+            a, m = levels[k]
+            base = levels[k + 1][0]
+            out = self.cstart if k == 0 else a  # in place above the counts (each entry read first)
+            wp.launch(chunk_scan_kernel, dim=base.shape[0], inputs=[a, m, base, out, int(k == 0), self.cend],
+                      device=dev)
+        wp.launch(cells_scatter_kernel, dim=n, inputs=[self.pcell, self.rank, self.cstart], outputs=[self.order],
+                  device=dev)
+        wp.launch(cells_sort_kernel, dim=n, inputs=[self.pcell, self.rank, self.cstart, self.cend],
+                  outputs=[self.order], device=dev)
+        wp.launch(cells_index_kernel, dim=n, inputs=[self.order, self.pcell], outputs=[self.inv, self.ckey, self.stats],
+                  device=dev)
+        wp.launch(nlist_gather_kernel, dim=n, inputs=[self.order, state.positions, state.radii, state.flags],
+                  outputs=[self.xr], device=dev)
+        wp.launch(nlist_build_kernel, dim=n,
+                  inputs=[self.grid.id, state.positions, state.radii, state.flags, float(state.radius_max),
+                          float(self._factor), float(self.skin), float(self.pad_unit), int(self.max_nb),
+                          *self.slots, self.flag, self.order, self.inv, self.xr, self.ckey, self.cstart,
+                          self.cend, self.cell_bad, float(self.cell), dims, n, self.store_all, int(self.half)],
+                  outputs=[self.x_ref, self.r_ref, self.nnb, self.nbr, self.stats, self.build_count],
+                  device=dev)
+        wp.launch(cells_reset_kernel, dim=n, inputs=[self.pcell], outputs=[self.ccount, self.flag, self.cell_bad],
+                  device=dev)
 
     def _build_now(self, state) -> None:
         """Host-side: rebuild grid and list unconditionally (overflow statistics restarted)."""
@@ -326,12 +395,16 @@ class NeighborGrid:
 
     _STATE_KEYS = ("x_ref", "r_ref", "order", "nnb", "nbr", "flag", "stats")
 
+    def _state_keys(self) -> tuple:
+        # the own cell grid's overflow gather reads the last build's cell index between builds
+        return self._STATE_KEYS + (("ckey", "cstart", "cend") if self.cells else ())
+
     def state_dict(self) -> dict:
         """Host copies of the list bookkeeping (for checkpoints): restoring them with
         :meth:`load_state_dict` makes a resumed run identical to an uninterrupted one."""
         if not self.has_list:
             return {}
-        d = {name: getattr(self, name).numpy().copy() for name in self._STATE_KEYS}
+        d = {name: getattr(self, name).numpy().copy() for name in self._state_keys()}
         d.update({"max_nb": np.int64(self.max_nb), "stride": np.int64(self.stride), "skin": np.float64(self.skin),
                   "factor": np.float64(self._factor), "pad_unit": np.float64(self.pad_unit)})
         return d
@@ -346,7 +419,7 @@ class NeighborGrid:
         self._prepare(state, factor, self._list_key(state, factor))  # allocates, sets the cell size
         if int(d["stride"]) != self.stride or int(d["max_nb"]) != self.max_nb:
             self._alloc(int(d["stride"]), int(d["max_nb"]))
-        for name in self._STATE_KEYS:
+        for name in self._state_keys():
             if name in d:
                 arr = getattr(self, name)
                 wp.copy(arr, wp.array(np.asarray(d[name]), dtype=arr.dtype, device=self.device))
@@ -492,7 +565,8 @@ class LennardJones:
         from .kernels.neighbors import (lj126_half_finish_kernel, lj126_half_forces_kernel,
                                         lj126_list_forces_kernel, lj126_list_forces_masked_kernel,
                                         lj126_list_forces_unroll4_kernel,
-                                        lj126_list_partial_kernel, lj126_list_reduce_kernel, lj126_overflow_kernel,
+                                        lj126_list_partial_kernel, lj126_list_reduce_kernel,
+                                        lj126_overflow_cells_kernel, lj126_overflow_kernel,
                                         lj_list_forces_kernel)
         from .kernels.particle import lj_forces_kernel
 
@@ -504,7 +578,7 @@ class LennardJones:
             g = (0.0, 0.0, 0.0) if gravity is None else tuple(float(c) for c in gravity)
             g = wp.vec3(*g)
             c = float(self.clamp_ratio)
-            if grid.half and not self.half_list_ok:
+            if (grid.half or grid.cells) and not self.half_list_ok:
                 raise WarpOrgansError("LennardJones: this term needs full neighbour lists (not the 12-6 fast "
                                       "path); build the solver with neighbor_half=False")
             if self.half_list_ok:
@@ -512,15 +586,22 @@ class LennardJones:
                 n, L = state.count, grid.lanes
                 coef = [float(self.range_factor), 12.0 * float(self.epsilon), fclamp, c * c]
                 facc = grid.facc if grid.half else _empty_int32(state.device, wp.vec3d)
-                over = [grid.order, grid.nnb, int(grid.max_nb), grid.grid.id, state.positions, state.radii,
-                        state.flags, obj, obj_mask, use_mask, float(state.radius_max), *coef, int(grid.half),
-                        grid.inv, facc]
+                if grid.cells:  # no hash grid between rebuilds: the last build's cell index
+                    overflow = lj126_overflow_cells_kernel
+                    over = [grid.order, grid.nnb, int(grid.max_nb), grid.xr, grid.ckey, grid.cstart, grid.cend,
+                            float(grid.cell), wp.vec3i(*grid.dims), n, state.flags, obj, obj_mask, use_mask,
+                            float(state.radius_max), float(grid.skin), *coef, int(grid.half), facc]
+                else:
+                    overflow = lj126_overflow_kernel
+                    over = [grid.order, grid.nnb, int(grid.max_nb), grid.grid.id, state.positions, state.radii,
+                            state.flags, obj, obj_mask, use_mask, float(state.radius_max), *coef, int(grid.half),
+                            grid.inv, facc]
                 if grid.half:  # CPU: each pair once, scattered to both ends (serial launch: fixed order)
                     wp.launch(lj126_half_forces_kernel, dim=n,
                               inputs=[grid.order, grid.nnb, grid.nbr, *grid.slots, int(grid.max_nb), grid.xr,
                                       state.flags, obj, obj_mask, use_mask, *coef], outputs=[grid.facc],
                               device=state.device)
-                    wp.launch(lj126_overflow_kernel, dim=n, inputs=over, outputs=[forces], device=state.device)
+                    wp.launch(overflow, dim=n, inputs=over, outputs=[forces], device=state.device)
                     wp.launch(lj126_half_finish_kernel, dim=n,
                               inputs=[grid.order, state.masses, state.flags, obj, obj_mask, use_mask,
                                       int(gravity is not None), g, grid.facc],
@@ -543,7 +624,7 @@ class LennardJones:
                                       state.masses, state.flags, obj, obj_mask, use_mask, *coef,
                                       int(gravity is not None), g],
                               outputs=[forces], device=state.device)
-                wp.launch(lj126_overflow_kernel, dim=n, inputs=over, outputs=[forces], device=state.device)
+                wp.launch(overflow, dim=n, inputs=over, outputs=[forces], device=state.device)
                 return
             wp.launch(lj_list_forces_kernel, dim=state.count,
                       inputs=[grid.order, grid.nnb, grid.nbr, *grid.slots, int(grid.max_nb), grid.grid.id,
@@ -668,6 +749,14 @@ class Solver:
         issues four independent index loads, then four position loads, per iteration: more
         memory requests in flight per GPU thread. The same sums in the same order (bit-for-bit
         equal forces); speed only.
+    neighbor_grid : {"hash", "cells"}
+        What the Verlet list is built from. "hash" (default): Warp's hash grid, rebuilt from the
+        current positions every step (other terms may query it). "cells": a counting sort into
+        the same cells made of this package's kernels, run only with the list rebuild inside a
+        conditional graph node (``wp.capture_if`` on the device's rebuild flag), so a step
+        without a rebuild launches no sort, no grid and no build at all; needs every force term
+        to be a 12-6 fast-path Lennard-Jones term (nothing else queries the grid). The same cell
+        order, lists and forces as "hash". Speed only.
     neighbor_half : bool, optional
         Half Verlet lists (each pair once; its force added to both ends, Newton's third law):
         half the pair evaluations and list candidates. None (default) = on for the CPU when
@@ -680,7 +769,7 @@ class Solver:
                  damping: float = 0.0, gravity=(0.0, 0.0, 0.0), contact: BoundaryContact | None = None,
                  device: str | None = None, capture_chunk: int = 50, neighbor_list: bool = True,
                  neighbor_skin: float = 0.3, list_lanes: int = 1, neighbor_half: bool | None = None,
-                 list_unroll: int = 1):
+                 list_unroll: int = 1, neighbor_grid: str = "hash"):
         import warp as wp
 
         wp.init()
@@ -722,6 +811,10 @@ class Solver:
             raise WarpOrgansError(f"Solver: list_lanes must be 1, 2, 4 or 8, got {list_lanes}")
         self.list_lanes: int = int(list_lanes)
         """Threads per particle of the 12-6 list force."""
+        if neighbor_grid not in ("hash", "cells"):
+            raise WarpOrgansError(f"Solver: neighbor_grid must be 'hash' or 'cells', got {neighbor_grid!r}")
+        self.neighbor_grid: str = neighbor_grid
+        """"hash" (Warp's hash grid, rebuilt every step) or "cells" (own cell grid, rebuilt with the list)."""
         if list_unroll not in (1, 4) or isinstance(list_unroll, bool):
             raise WarpOrgansError(f"Solver: list_unroll must be 1 or 4, got {list_unroll!r}")
         self.list_unroll: int = int(list_unroll)
@@ -752,9 +845,20 @@ class Solver:
         g = self._grids.get(key)
         if g is None:
             g = NeighborGrid(state.device, self._dim(state), verlet=self.neighbor_list,
-                             skin_factor=self.neighbor_skin, lanes=self.list_lanes, half=self._half(state.device))
+                             skin_factor=self.neighbor_skin, lanes=self.list_lanes, half=self._half(state.device),
+                             cells=self._cells())
             self._grids[key] = g
         return g
+
+    def _cells(self) -> bool:
+        """Whether the list is built on the own cell grid (``neighbor_grid="cells"``)."""
+        if self.neighbor_grid != "cells" or not self.neighbor_list:
+            return False
+        if not self.terms or not all(getattr(t, "half_list_ok", False) for t in self.terms):
+            raise WarpOrgansError("Solver: neighbor_grid='cells' needs every force term to be a 12-6 Lennard-Jones "
+                                  "term without pair damping or force cap (other terms query the hash grid); "
+                                  "use neighbor_grid='hash'")
+        return True
 
     def _half(self, device) -> bool:
         """Whether this solver's list on ``device`` is a half list (``neighbor_half``)."""
