@@ -195,6 +195,9 @@ def main(argv=None):
         variants = [(lab + (",neighbor_half=True" if kw.get("neighbor_list") else ""),
                      {**kw, "neighbor_half": True} if kw.get("neighbor_list") else kw) for lab, kw in variants]
         variants.append(("neighbor_list=True,neighbor_half=False", {"neighbor_list": True, "neighbor_half": False}))
+        if "neighbor_grid" in inspect.signature(gt_solver()).parameters:  # the own cell grid, opt-in
+            variants.append(("neighbor_list=True,neighbor_half=True,neighbor_grid=cells",
+                             {"neighbor_list": True, "neighbor_half": True, "neighbor_grid": "cells"}))
     runs = []
     for k in range(a.repeats):
         r = rates(run_lammps(a.nx, a.steps))

@@ -92,6 +92,7 @@ class NeighborGrid:
         self.verlet: bool = bool(verlet)
         """Whether a Verlet list is kept (see the class docstring)."""
         self.skin_factor: float = float(skin_factor)
+        """Skin in units of the smallest pair distance ``2 R_min``."""
         self.lanes: int = int(lanes)
         """Threads per particle of the 12-6 list force (``Solver(list_lanes=)``)."""
         self.part = None
@@ -109,8 +110,8 @@ class NeighborGrid:
         included, runs inside ``wp.capture_if`` on the rebuild flag, and no hash grid is built
         (see :meth:`_rebuild_cells`)."""
         self.pcell = self.rank = self.ccount = None
+        """Own cell grid: cell and in-cell arrival rank of each particle, particles per cell."""
         self._scan: list = []
-        """Skin in units of the smallest pair distance ``2 R_min``."""
         self.skin: float = 0.0
         """Skin [mm] of the current list (0 in plain mode)."""
         self.pad_base: float = 0.0
@@ -180,7 +181,7 @@ class NeighborGrid:
             self.grid = wp.HashGrid(*dims, device=self.device)
             self.dims = dims
             self.reserved = 0
-        if n > self.reserved:
+        if n > self.reserved and not self.cells:  # the own cell grid never builds the hash grid
             self.grid.reserve(n)
             self.reserved = n
 
@@ -273,32 +274,47 @@ class NeighborGrid:
         """Grid from the current positions; list too if ``flag`` is set (launches only)."""
         import warp as wp
 
-        from .kernels.neighbors import (nlist_build_kernel, nlist_clear_kernel, nlist_gather_kernel,
-                                        nlist_order_kernel)
+        from .kernels.neighbors import nlist_clear_kernel, nlist_order_kernel
 
         n = state.count
         dev = self.device
         dims = wp.vec3i(*self.dims)
         if self.cells:
             wp.capture_if(self.flag, on_true=self._rebuild_cells, state=state)
-            wp.launch(nlist_gather_kernel, dim=n, inputs=[self.order, state.positions, state.radii, state.flags],
-                      outputs=[self.xr], device=dev)
+            self._gather(state)
             return
         self.grid.build(state.positions[:n], self.cell)
         wp.launch(nlist_order_kernel, dim=n,
                   inputs=[self.grid.id, self.flag, state.positions, float(self.cell), dims, n],
                   outputs=[self.order, self.inv, self.ckey, self.cstart, self.cend, self.stats, self.cell_bad],
                   device=dev)
-        wp.launch(nlist_gather_kernel, dim=n, inputs=[self.order, state.positions, state.radii, state.flags],
-                  outputs=[self.xr], device=dev)
-        wp.launch(nlist_build_kernel, dim=n,
+        self._gather(state)
+        self._build_list(state)
+        wp.launch(nlist_clear_kernel, dim=1, inputs=[self.flag, self.cell_bad], device=dev)
+
+    def _gather(self, state) -> None:
+        """The cell-ordered copy ``xr = (x, R)`` at the current positions."""
+        import warp as wp
+
+        from .kernels.neighbors import nlist_gather_kernel
+
+        wp.launch(nlist_gather_kernel, dim=state.count, inputs=[self.order, state.positions, state.radii, state.flags],
+                  outputs=[self.xr], device=self.device)
+
+    def _build_list(self, state) -> None:
+        """The (flag-gated) list build from the current cell order and index."""
+        import warp as wp
+
+        from .kernels.neighbors import nlist_build_kernel
+
+        wp.launch(nlist_build_kernel, dim=state.count,
                   inputs=[self.grid.id, state.positions, state.radii, state.flags, float(state.radius_max),
                           float(self._factor), float(self.skin), float(self.pad_unit), int(self.max_nb),
                           *self.slots, self.flag, self.order, self.inv, self.xr, self.ckey, self.cstart,
-                          self.cend, self.cell_bad, float(self.cell), dims, n, self.store_all, int(self.half)],
+                          self.cend, self.cell_bad, float(self.cell), wp.vec3i(*self.dims), state.count,
+                          self.store_all, int(self.half)],
                   outputs=[self.x_ref, self.r_ref, self.nnb, self.nbr, self.stats, self.build_count],
-                  device=dev)
-        wp.launch(nlist_clear_kernel, dim=1, inputs=[self.flag, self.cell_bad], device=dev)
+                  device=self.device)
 
     def _rebuild_cells(self, state) -> None:
         """The list rebuild on the own cell grid, kernels only (the body of a conditional graph
@@ -310,7 +326,7 @@ class NeighborGrid:
 
         from .kernels.neighbors import (cells_count_kernel, cells_index_kernel, cells_reset_kernel,
                                         cells_scatter_kernel, cells_sort_kernel, chunk_scan_kernel, chunk_sum_kernel,
-                                        nlist_build_kernel, nlist_gather_kernel, serial_scan_kernel)
+                                        serial_scan_kernel)
 
         n = state.count
         dev = self.device
@@ -335,15 +351,8 @@ class NeighborGrid:
                   outputs=[self.order], device=dev)
         wp.launch(cells_index_kernel, dim=n, inputs=[self.order, self.pcell], outputs=[self.inv, self.ckey, self.stats],
                   device=dev)
-        wp.launch(nlist_gather_kernel, dim=n, inputs=[self.order, state.positions, state.radii, state.flags],
-                  outputs=[self.xr], device=dev)
-        wp.launch(nlist_build_kernel, dim=n,
-                  inputs=[self.grid.id, state.positions, state.radii, state.flags, float(state.radius_max),
-                          float(self._factor), float(self.skin), float(self.pad_unit), int(self.max_nb),
-                          *self.slots, self.flag, self.order, self.inv, self.xr, self.ckey, self.cstart,
-                          self.cend, self.cell_bad, float(self.cell), dims, n, self.store_all, int(self.half)],
-                  outputs=[self.x_ref, self.r_ref, self.nnb, self.nbr, self.stats, self.build_count],
-                  device=dev)
+        self._gather(state)
+        self._build_list(state)
         wp.launch(cells_reset_kernel, dim=n, inputs=[self.pcell], outputs=[self.ccount, self.flag, self.cell_bad],
                   device=dev)
 
@@ -425,13 +434,13 @@ class NeighborGrid:
                 wp.copy(arr, wp.array(np.asarray(d[name]), dtype=arr.dtype, device=self.device))
         self.skin = float(d["skin"])
         self.pad_unit = float(d["pad_unit"])
-        from .kernels.neighbors import nlist_gather_kernel, nlist_inverse_kernel
+        from .kernels.neighbors import nlist_inverse_kernel
 
         n = state.count
-        self.grid.build(state.positions[:n], self.cell)  # as after the last step
+        if not self.cells:
+            self.grid.build(state.positions[:n], self.cell)  # as after the last step
         wp.launch(nlist_inverse_kernel, dim=n, inputs=[self.order], outputs=[self.inv], device=self.device)
-        wp.launch(nlist_gather_kernel, dim=n, inputs=[self.order, state.positions, state.radii, state.flags],
-                  outputs=[self.xr], device=self.device)
+        self._gather(state)
 
     def nbytes(self) -> int:
         """Device bytes: grid (24 B per reserved point + 8 B per cell) + list (4 B per slot + 48 B
