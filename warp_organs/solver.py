@@ -255,10 +255,12 @@ class NeighborGrid:
             self.version += 1
             if self.cells:
                 self.ccount = wp.zeros(cells, dtype=int, device=dev)
+                from .kernels.neighbors import SCAN_CHUNK
+
                 self._scan = []  # scan levels: chunk sums until one thread can scan the rest
                 m = cells
                 while not self._scan or m > 1024:
-                    m = -(-m // 64)
+                    m = -(-m // SCAN_CHUNK)
                     self._scan.append(wp.zeros(m, dtype=int, device=dev))
         if self.cells and (self.pcell is None or self.pcell.shape[0] != self.x_ref.shape[0]):
             self.pcell = wp.zeros(self.x_ref.shape[0], dtype=int, device=dev)
