@@ -961,32 +961,31 @@ def chunk_scan_kernel(a: wp.array(dtype=int), n: int, base: wp.array(dtype=int),
 
 @wp.kernel
 def cells_scatter_kernel(pcell: wp.array(dtype=int), rank: wp.array(dtype=int), cstart: wp.array(dtype=int),
-                         order: wp.array(dtype=int)):
-    """Particle ``i`` into slot ``cstart[cell] + rank`` (in-cell order still arrival order)."""
+                         arrival: wp.array(dtype=int)):
+    """Particle ``i`` into slot ``cstart[cell] + rank`` of ``arrival`` (in-cell order = the atomics'
+    arrival order, not yet deterministic)."""
     i = wp.tid()
-    order[cstart[pcell[i]] + rank[i]] = i
+    arrival[cstart[pcell[i]] + rank[i]] = i
 
 
 @wp.kernel
-def cells_sort_kernel(pcell: wp.array(dtype=int), rank: wp.array(dtype=int), cstart: wp.array(dtype=int),
-                      cend: wp.array(dtype=int), order: wp.array(dtype=int)):
-    """The particle of rank 0 of each cell sorts the cell's run of ``order`` ascending (insertion
-    sort; runs of ~20): the order no longer depends on the atomics' arrival order."""
+def cells_order_kernel(pcell: wp.array(dtype=int), cstart: wp.array(dtype=int), cend: wp.array(dtype=int),
+                       arrival: wp.array(dtype=int), order: wp.array(dtype=int)):
+    """Particle ``i`` into slot ``cstart[cell]`` + (number of particles of its cell with a smaller
+    index): cells ascending, particles ascending within a cell, whatever the arrival order. One
+    pass over its cell's run per particle (runs of ~20 at in.lj density; a crowded cell costs
+    its own particles, in parallel)."""
     i = wp.tid()
-    if rank[i] != 0:
-        return
     c = pcell[i]
     s = cstart[c]
     e = cend[c]
-    k = s + 1
+    below = int(0)
+    k = s
     while k < e:
-        v = order[k]
-        m = k - 1
-        while m >= s and order[m] > v:
-            order[m + 1] = order[m]
-            m -= 1
-        order[m + 1] = v
+        if arrival[k] < i:
+            below += 1
         k += 1
+    order[s + below] = i
 
 
 @wp.kernel

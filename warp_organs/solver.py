@@ -322,12 +322,13 @@ class NeighborGrid:
         """The list rebuild on the own cell grid, kernels only (the body of a conditional graph
         node; also called directly on the host): count particles per cell, exclusive scan of the
         counts (chunks of 64 per thread, level by level, one thread for the last <= 1024), scatter
-        into cell order, sort each cell's run (deterministic order, equal to the hash grid's),
-        index, gather the cell-ordered copy, build the list, reset the counts and the flag."""
+        in arrival order, place each particle by its index rank within its cell (deterministic,
+        equal to the hash grid's order), index, gather the cell-ordered copy, build the list,
+        reset the counts and the flag."""
         import warp as wp
 
         from .kernels.neighbors import (cells_count_kernel, cells_index_kernel, cells_reset_kernel,
-                                        cells_scatter_kernel, cells_sort_kernel, chunk_scan_kernel, chunk_sum_kernel,
+                                        cells_order_kernel, cells_scatter_kernel, chunk_scan_kernel, chunk_sum_kernel,
                                         serial_scan_kernel)
 
         n = state.count
@@ -347,9 +348,10 @@ class NeighborGrid:
             out = self.cstart if k == 0 else a  # in place above the counts (each entry read first)
             wp.launch(chunk_scan_kernel, dim=base.shape[0], inputs=[a, m, base, out, int(k == 0), self.cend],
                       device=dev)
-        wp.launch(cells_scatter_kernel, dim=n, inputs=[self.pcell, self.rank, self.cstart], outputs=[self.order],
+        # arrival order into inv (free until the index below rewrites it), then the sorted order
+        wp.launch(cells_scatter_kernel, dim=n, inputs=[self.pcell, self.rank, self.cstart], outputs=[self.inv],
                   device=dev)
-        wp.launch(cells_sort_kernel, dim=n, inputs=[self.pcell, self.rank, self.cstart, self.cend],
+        wp.launch(cells_order_kernel, dim=n, inputs=[self.pcell, self.cstart, self.cend, self.inv],
                   outputs=[self.order], device=dev)
         wp.launch(cells_index_kernel, dim=n, inputs=[self.order, self.pcell], outputs=[self.inv, self.ckey, self.stats],
                   device=dev)
