@@ -458,3 +458,34 @@ def test_own_cell_grid_equals_hash_grid(device):
     with pytest.raises(WarpOrgansError, match="cells"):
         Solver([LennardJones(epsilon=0.05, pair_damping=0.1)], device=device,
                neighbor_grid="cells").compute_forces(gas())
+
+
+def test_own_cell_grid_capture_failure_is_explained(device, monkeypatch):
+    """Should a device refuse the conditional graph node of ``neighbor_grid="cells"``, the
+    capture error comes back typed, naming the way out; the hash-grid path re-raises as is."""
+    import pytest
+
+    from warp_organs.errors import WarpOrgansError
+
+    class Refused:
+        def __init__(self, *a, **k):
+            pass
+
+        def __enter__(self):
+            raise RuntimeError("conditional node not supported")
+
+        def __exit__(self, *a):
+            return False
+
+    lj = LennardJones(epsilon=0.05)
+    st = _gas(device, n=300, seed=1)
+    s = Solver([lj], device=device, neighbor_grid="cells", capture_chunk=4)
+    s.compute_forces(st)
+    monkeypatch.setattr(wp, "ScopedCapture", Refused)
+    with pytest.raises(WarpOrgansError, match="neighbor_grid='hash'"):
+        s.simulate(st, 1e-3, 8)
+    assert s.steps_taken == 0
+    h = Solver([lj], device=device, capture_chunk=4)
+    h.compute_forces(st)
+    with pytest.raises(RuntimeError, match="conditional node"):
+        h.simulate(st, 1e-3, 8)

@@ -1068,10 +1068,19 @@ class Solver:
             wp.load_module(_ki, device=state.device)
             wp.load_module(_kn, device=state.device)
             before = self.steps_taken
-            with wp.ScopedCapture(device=state.device, force_module_load=False) as cap:
-                for _ in range(chunk):
-                    self.step(state, state, dt)
-            self.steps_taken = before
+            try:
+                with wp.ScopedCapture(device=state.device, force_module_load=False) as cap:
+                    for _ in range(chunk):
+                        self.step(state, state, dt)
+            except Exception as e:  # noqa: BLE001 - re-raised typed, naming the way out
+                if not grid.cells:
+                    raise
+                raise WarpOrgansError(
+                    f"Solver(neighbor_grid='cells'): capturing the conditional list rebuild failed on "
+                    f"{state.device} ({type(e).__name__}: {e}); conditional graph nodes need CUDA 12.4+ "
+                    "(driver and toolkit). Use neighbor_grid='hash' (the default)") from e
+            finally:
+                self.steps_taken = before
             g = cap.graph
             self._graphs[key] = g
         return g
