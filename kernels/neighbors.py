@@ -1003,6 +1003,14 @@ def cells_index_kernel(order: wp.array(dtype=int), pcell: wp.array(dtype=int), i
 
 
 @wp.kernel
+def cells_overflow_flag_kernel(stats: wp.array(dtype=int), over: wp.array(dtype=int)):
+    """Right after a build (one thread): ``over[0]`` = the rows that overflowed in it (``stats[1]``,
+    which the host's :meth:`~warp_organs.solver.NeighborGrid.adapt` zeroes later; ``over`` stays
+    until the next build), the condition of the overflow gather's conditional node."""
+    over[0] = stats[1]
+
+
+@wp.kernel
 def cells_reset_kernel(pcell: wp.array(dtype=int), ccount: wp.array(dtype=int), flag: wp.array(dtype=int),
                        cell_bad: wp.array(dtype=int)):
     """End of a rebuild: zero the counts of the occupied cells (ready for the next build) and the

@@ -429,6 +429,9 @@ def test_own_cell_grid_equals_hash_grid(device):
             g._alloc(st.capacity, 8)
             g._build_now(st)
             assert int((g.nnb.numpy()[: st.count] > 8).sum()) > 0.5 * st.count
+            if mode == "cells":
+                assert int(g.over.numpy()[0]) > 0.5 * st.count
+                g.stats.zero_()  # as adapt() does: the overflow gather must still run until the next build
             res.append(_forces(s, st))
         assert np.abs(res[1] - res[0]).max() <= 1e-6 * np.abs(res[0]).max()
     # resume from the list's state dict: identical to the uninterrupted run

@@ -111,6 +111,9 @@ class NeighborGrid:
         (see :meth:`_rebuild_cells`)."""
         self.pcell = self.rank = self.ccount = None
         """Own cell grid: cell and in-cell arrival rank of each particle, particles per cell."""
+        self.over = wp.zeros(1, dtype=int, device=device) if self.cells else None
+        """Own cell grid: rows that overflowed at the last build (the overflow gather runs only
+        then, in a conditional graph node)."""
         self._scan: list = []
         self.skin: float = 0.0
         """Skin [mm] of the current list (0 in plain mode)."""
@@ -327,7 +330,8 @@ class NeighborGrid:
         reset the counts and the flag."""
         import warp as wp
 
-        from .kernels.neighbors import (cells_count_kernel, cells_index_kernel, cells_reset_kernel,
+        from .kernels.neighbors import (cells_count_kernel, cells_index_kernel, cells_overflow_flag_kernel,
+                                        cells_reset_kernel,
                                         cells_order_kernel, cells_scatter_kernel, chunk_scan_kernel, chunk_sum_kernel,
                                         serial_scan_kernel)
 
@@ -357,6 +361,7 @@ class NeighborGrid:
                   device=dev)
         self._gather(state)
         self._build_list(state)
+        wp.launch(cells_overflow_flag_kernel, dim=1, inputs=[self.stats], outputs=[self.over], device=dev)
         wp.launch(cells_reset_kernel, dim=n, inputs=[self.pcell], outputs=[self.ccount, self.flag, self.cell_bad],
                   device=dev)
 
@@ -410,7 +415,7 @@ class NeighborGrid:
 
     def _state_keys(self) -> tuple:
         # the own cell grid's overflow gather reads the last build's cell index between builds
-        return self._STATE_KEYS + (("ckey", "cstart", "cend") if self.cells else ())
+        return self._STATE_KEYS + (("ckey", "cstart", "cend", "over") if self.cells else ())
 
     def state_dict(self) -> dict:
         """Host copies of the list bookkeeping (for checkpoints): restoring them with
@@ -614,7 +619,7 @@ class LennardJones:
                               inputs=[grid.order, grid.nnb, grid.nbr, *grid.slots, int(grid.max_nb), grid.xr,
                                       state.flags, obj, obj_mask, use_mask, *coef], outputs=[grid.facc],
                               device=state.device)
-                    wp.launch(overflow, dim=n, inputs=over, outputs=[forces], device=state.device)
+                    self._overflow(grid, overflow, n, over, forces, state.device)
                     wp.launch(lj126_half_finish_kernel, dim=n,
                               inputs=[grid.order, state.masses, state.flags, obj, obj_mask, use_mask,
                                       int(gravity is not None), g, grid.facc],
@@ -637,7 +642,7 @@ class LennardJones:
                                       state.masses, state.flags, obj, obj_mask, use_mask, *coef,
                                       int(gravity is not None), g],
                               outputs=[forces], device=state.device)
-                wp.launch(overflow, dim=n, inputs=over, outputs=[forces], device=state.device)
+                self._overflow(grid, overflow, n, over, forces, state.device)
                 return
             wp.launch(lj_list_forces_kernel, dim=state.count,
                       inputs=[grid.order, grid.nnb, grid.nbr, *grid.slots, int(grid.max_nb), grid.grid.id,
@@ -655,6 +660,20 @@ class LennardJones:
                           even, float(self.range_factor), float(self.clamp_ratio), cap,
                           float(self.pair_damping)],
                   outputs=[forces], device=state.device)
+
+    @staticmethod
+    def _overflow(grid, kernel, n, inputs, forces, device) -> None:
+        """The overflow gather: every step on the hash grid (a kernel that returns at once for
+        rows that fit); on the own cell grid only if the last build overflowed (conditional node)."""
+        import warp as wp
+
+        def launch():
+            wp.launch(kernel, dim=n, inputs=inputs, outputs=[forces], device=device)
+
+        if grid.cells:
+            wp.capture_if(grid.over, on_true=launch)
+        else:
+            launch()
 
     def energy(self, solver: "Solver", state, grid: NeighborGrid) -> float:
         """Total shifted pair energy [g mm^2 s^-2] (float64 host sum of per-particle halves)."""
