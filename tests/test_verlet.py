@@ -103,6 +103,20 @@ def test_hot_run_captured_equals_plain_and_rebuilds_on_device(device):
     assert out[0][1] == out[1][1] and out[0][1] >= 3  # rebuilt on the device, the same times
 
 
+def _masked_forces(device, lj, **solver_kw):
+    """``lj``'s list forces with an object mask: objects 0 and 1 interleaved, only object 0
+    interacts (the 900-particle gas, seed 5)."""
+    st = _gas(device, n=900, seed=5)
+    s = Solver([lj], neighbor_list=True, device=device, **solver_kw)
+    s.compute_forces(st)
+    g = s.grid_for(st)
+    obj = wp.array((np.arange(st.capacity) % 2).astype(np.int32), dtype=wp.int32, device=device)
+    mask = wp.array(np.array([1, 0], dtype=np.int32), dtype=wp.int32, device=device)
+    f = wp.zeros(st.capacity, dtype=wp.vec3, device=device)
+    lj.apply(s, st, f, g, obj=obj, obj_mask=mask)
+    return f.numpy()[: st.count].astype(np.float64)
+
+
 def _list_sets(g, n):
     """Neighbour sets (particle indices) per particle of the current list."""
     nnb = g.nnb.numpy()[:n]
@@ -204,17 +218,7 @@ def test_list_lanes_same_forces_and_repeatable(device):
         else:
             assert np.abs(f - ref).max() <= 1e-5 * np.abs(ref).max()
         assert np.abs(ref).max() > 0.0
-    masked = []
-    for lanes in (1, 4):  # an object mask: objects 0 and 1 interleaved, only object 0 interacts
-        st = _gas(device, n=900, seed=5)
-        s = Solver([lj], neighbor_list=True, device=device, list_lanes=lanes)
-        s.compute_forces(st)
-        g = s.grid_for(st)
-        obj = wp.array((np.arange(st.capacity) % 2).astype(np.int32), dtype=wp.int32, device=device)
-        mask = wp.array(np.array([1, 0], dtype=np.int32), dtype=wp.int32, device=device)
-        f = wp.zeros(st.capacity, dtype=wp.vec3, device=device)
-        lj.apply(s, st, f, g, obj=obj, obj_mask=mask)
-        masked.append(f.numpy()[: st.count].astype(np.float64))
+    masked = [_masked_forces(device, lj, list_lanes=lanes) for lanes in (1, 4)]
     assert np.all(masked[0][1::2] == 0.0) and np.abs(masked[0][0::2]).max() > 0.0
     assert np.abs(masked[1] - masked[0]).max() <= 1e-5 * np.abs(masked[0]).max()
     with pytest.raises(WarpOrgansError, match="list_lanes"):
@@ -310,17 +314,7 @@ def test_half_lists_equal_full_lists(device):
         nn = half.grid_for(st_half).nnb.numpy()[: st_half.count].sum()
         assert 2 * nn == full.grid_for(st_full).nnb.numpy()[: st_full.count].sum()  # each pair once
     # an object mask (only object 0 interacts): same as the full list's masked kernel
-    out = []
-    for flag in (False, True):
-        st = _gas(device, n=900, seed=5)
-        s = Solver([lj], device=device, neighbor_half=flag)
-        s.compute_forces(st)
-        g = s.grid_for(st)
-        obj = wp.array((np.arange(st.capacity) % 2).astype(np.int32), dtype=wp.int32, device=device)
-        mask = wp.array(np.array([1, 0], dtype=np.int32), dtype=wp.int32, device=device)
-        f = wp.zeros(st.capacity, dtype=wp.vec3, device=device)
-        lj.apply(s, st, f, g, obj=obj, obj_mask=mask)
-        out.append(f.numpy()[: st.count].astype(np.float64))
+    out = [_masked_forces(device, lj, neighbor_half=flag) for flag in (False, True)]
     assert np.all(out[1][1::2] == 0.0) and np.abs(out[1][0::2]).max() > 0.0
     assert np.abs(out[1] - out[0]).max() <= 1e-6 * np.abs(out[0]).max()
 

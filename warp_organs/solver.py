@@ -788,7 +788,9 @@ class Solver:
         conditional graph node (``wp.capture_if`` on the device's rebuild flag), so a step
         without a rebuild launches no sort, no grid and no build at all; needs every force term
         to be a 12-6 fast-path Lennard-Jones term (nothing else queries the grid). The same cell
-        order, lists and forces as "hash". Speed only.
+        order, lists and forces as "hash". Speed only. Meant for captured loops
+        (:meth:`simulate`): on CUDA an uncaptured :meth:`step` reads each conditional's flag on
+        the host (a sync per step); on the CPU that read is free.
     neighbor_half : bool, optional
         Half Verlet lists (each pair once; its force added to both ends, Newton's third law):
         half the pair evaluations and list candidates. None (default) = on for the CPU when
