@@ -35,6 +35,44 @@ INTEGRATOR_SEMI_IMPLICIT = 0
 INTEGRATOR_EXPLICIT = 1
 
 
+@wp.func
+def held(fl: wp.uint32):
+    """True for a particle the step does not move: inactive or pinned."""
+    return (fl & FLAG_ACTIVE) == wp.uint32(0) or (fl & FLAG_PINNED) != wp.uint32(0)
+
+
+@wp.func
+def held_velocity(v: wp.vec3, fl: wp.uint32):
+    """Velocity a held particle keeps: zero if pinned, else unchanged (an inactive one)."""
+    if (fl & FLAG_PINNED) != wp.uint32(0):
+        return wp.vec3(0.0, 0.0, 0.0)
+    return v
+
+
+@wp.func
+def planar(a: wp.vec3):
+    """``a`` with its z component zeroed (2D)."""
+    return wp.vec3(a[0], a[1], 0.0)
+
+
+@wp.func
+def euler_advance(x0: wp.vec3, v: wp.vec3, a: wp.vec3, dt: float, damping: float, integrator: int, dim: int):
+    """Step 2 of the module docstring: ``(x1, v1)`` from ``x0``, ``v`` and the acceleration ``a``
+    (semi-implicit or explicit Euler with damping; in 2D z keeps ``x0``'s value, ``v_z = 0``)."""
+    x1 = x0
+    if integrator == 1:
+        x1 = x0 + dt * v
+        v = v + dt * (a - damping * v)
+    else:
+        v = (v + dt * a) / (1.0 + damping * dt)
+        x1 = x0 + dt * v
+    if dim == 2:
+        v = planar(v)
+        x1 = wp.vec3(x1[0], x1[1], x0[2])
+    return x1, v
+
+
+
 def _make_integrate(walls: bool):
     WALLS = walls
 
@@ -67,11 +105,9 @@ def _make_integrate(walls: bool):
         x0 = x_in[i]
         v = v_in[i]
         c = clearance_in[i]
-        if (fl & FLAG_ACTIVE) == wp.uint32(0) or (fl & FLAG_PINNED) != wp.uint32(0):
+        if held(fl):
             x_out[i] = x0
-            if (fl & FLAG_PINNED) != wp.uint32(0):
-                v = wp.vec3(0.0, 0.0, 0.0)
-            v_out[i] = v
+            v_out[i] = held_velocity(v, fl)
             flags_out[i] = fl
             clearance_out[i] = c
             return
@@ -82,8 +118,8 @@ def _make_integrate(walls: bool):
         if margin < 0.0:
             margin = margin_rel * R
         if dim == 2:
-            F = wp.vec3(F[0], F[1], 0.0)
-            v = wp.vec3(v[0], v[1], 0.0)
+            F = planar(F)
+            v = planar(v)
 
         # 1. sliding contact: f_c = -(n.f) n for a resting particle pushed into the wall
         # (also for a particle whose wall distance is unknown yet: c < 0 on a fresh state)
@@ -111,17 +147,7 @@ def _make_integrate(walls: bool):
                     fl = fl & ~FLAG_IN_CONTACT
 
         # 2. integration
-        a = F * w
-        x1 = x0
-        if integrator == 1:
-            x1 = x0 + dt * v
-            v = v + dt * (a - damping * v)
-        else:
-            v = (v + dt * a) / (1.0 + damping * dt)
-            x1 = x0 + dt * v
-        if dim == 2:
-            v = wp.vec3(v[0], v[1], 0.0)
-            x1 = wp.vec3(x1[0], x1[1], x0[2])
+        x1, v = euler_advance(x0, v, F * w, dt, damping, integrator, dim)
 
         # 3. collision with the wall, skipped while provably clear of it
         if wp.static(WALLS):
@@ -135,7 +161,7 @@ def _make_integrate(walls: bool):
                         fl = fl & ~FLAG_IN_CONTACT
                     if dim == 2:
                         x1 = wp.vec3(x1[0], x1[1], x0[2])
-                        v = wp.vec3(v[0], v[1], 0.0)
+                        v = planar(v)
         x_out[i] = x1
         v_out[i] = v
         flags_out[i] = fl

@@ -27,6 +27,7 @@ from __future__ import annotations
 import warp as wp
 
 from .contact import FLAG_ACTIVE
+from .integrate import euler_advance, held, held_velocity, planar
 from .particle import lj_force_mag, pair_direction
 
 wp.set_module_options({"enable_backward": False})
@@ -174,6 +175,24 @@ def nlist_gather_kernel(order: wp.array(dtype=int), x: wp.array(dtype=wp.vec3), 
     if i >= 0:
         p = x[i]
         xr[t] = wp.vec4(p[0], p[1], p[2], ref_radius(radius[i], flags[i]))
+
+
+@wp.kernel
+def nlist_gather_check_kernel(order: wp.array(dtype=int), x: wp.array(dtype=wp.vec3), radius: wp.array(dtype=float),
+                              flags: wp.array(dtype=wp.uint32), x_ref: wp.array(dtype=wp.vec3),
+                              r_ref: wp.array(dtype=float), half_skin: float, xr: wp.array(dtype=wp.vec4),
+                              flag: wp.array(dtype=int)):
+    """:func:`nlist_gather_kernel` and :func:`nlist_check_kernel` in one pass, for the own cell
+    grid (where ``order`` is a permutation of every particle, so each is checked once): the
+    cell-ordered copy at the current positions in the last build's order, and the rebuild
+    flag. A rebuild that follows (conditional node) gathers again in its new order."""
+    t = wp.tid()
+    i = order[t]
+    p = x[i]
+    R = ref_radius(radius[i], flags[i])
+    xr[t] = wp.vec4(p[0], p[1], p[2], R)
+    if wp.length(p - x_ref[i]) > half_skin or R != r_ref[i]:
+        flag[0] = 1
 
 
 @wp.kernel
@@ -654,6 +673,93 @@ lj126_list_forces_unroll4_kernel = _make_lj126_list_forces(False, 4)
 """The unmasked 12-6 list loop four entries per iteration (``Solver(list_unroll=4)``)."""
 
 
+def _make_lj126_list_step(unroll: int):
+    UNROLL4 = unroll == 4
+
+    def _lj126_list_step(
+        order: wp.array(dtype=int),
+        nnb: wp.array(dtype=int),
+        nbr: wp.array(dtype=int),
+        slot_k: int,
+        slot_t: int,
+        max_nb: int,
+        xr: wp.array(dtype=wp.vec4),
+        mass: wp.array(dtype=float),
+        cutoff: float,
+        e12: float,
+        fclamp: float,
+        l2: float,
+        gravity: wp.vec3,
+        x_in: wp.array(dtype=wp.vec3),
+        v_in: wp.array(dtype=wp.vec3),
+        inv_mass: wp.array(dtype=float),
+        flags_in: wp.array(dtype=wp.uint32),
+        clearance_in: wp.array(dtype=float),
+        dt: float,
+        damping: float,
+        integrator: int,
+        dim: int,
+        f: wp.array(dtype=wp.vec3),
+        x_out: wp.array(dtype=wp.vec3),
+        v_out: wp.array(dtype=wp.vec3),
+        flags_out: wp.array(dtype=wp.uint32),
+        clearance_out: wp.array(dtype=float),
+    ):
+        """A whole step of a solver whose only force is one 12-6 fast-path LJ term and which has
+        no wall, in one kernel: ``f = m g + F_LJ`` from the full list (as
+        :func:`lj126_list_forces_kernel`), stored in ``f``, then the wall-free integration of
+        :func:`~warp_organs.kernels.integrate.integrate_free_kernel` (the same functions, so the
+        same float operations: bit-for-bit the two-kernel step). Race-free in place because
+        every thread reads other particles only from the cell-ordered copy ``xr``, gathered
+        before this launch, and writes its own particle only. A row that overflowed reads the
+        force :func:`lj126_overflow_cells_kernel` (``init = 1``) stored before this launch.
+        Needs ``order`` to cover every particle (the own cell grid's order)."""
+        tid = wp.tid()
+        i = order[tid]
+        fl = flags_in[i]
+        x0 = x_in[i]
+        v = v_in[i]
+        c = clearance_in[i]
+        F = mass[i] * gravity
+        if (fl & FLAG_ACTIVE) != wp.uint32(0):
+            cnt = nnb[tid]
+            if cnt > max_nb:
+                F = f[i]
+            else:
+                xri = xr[tid]
+                xi = wp.vec3(xri[0], xri[1], xri[2])
+                at = tid * slot_t
+                fs = wp.vec3d()
+                if wp.static(UNROLL4):
+                    fs = lj126_row_sum4(at, at + cnt * slot_k, slot_k, nbr, xr, order, xi, xri[3], cutoff * cutoff,
+                                        l2, e12, fclamp, i)
+                else:
+                    fs = lj126_row_sum(at, at + cnt * slot_k, slot_k, nbr, xr, order, order, 0, 0, xi, xri[3],
+                                       cutoff * cutoff, l2, e12, fclamp, i, wp.vec3d())
+                F = F + wp.vec3(float(fs[0]), float(fs[1]), float(fs[2]))
+        f[i] = F
+        if held(fl):
+            x_out[i] = x0
+            v_out[i] = held_velocity(v, fl)
+        else:
+            if dim == 2:
+                F = planar(F)
+                v = planar(v)
+            x1, v1 = euler_advance(x0, v, F * inv_mass[i], dt, damping, integrator, dim)
+            x_out[i] = x1
+            v_out[i] = v1
+        flags_out[i] = fl
+        clearance_out[i] = c
+
+    return wp.kernel(_lj126_list_step, name="lj126_list_step_unroll4_kernel" if UNROLL4 else "lj126_list_step_kernel")
+
+
+lj126_list_step_kernel = _make_lj126_list_step(1)
+"""Force + wall-free integration in one launch (``Solver(fused_step=)``), one entry per iteration."""
+lj126_list_step_unroll4_kernel = _make_lj126_list_step(4)
+"""The same, four list entries per iteration (``list_unroll=4``)."""
+
+
 @wp.kernel
 def lj126_list_partial_kernel(
     lanes: int,
@@ -1045,13 +1151,18 @@ def lj126_overflow_cells_kernel(
     fclamp: float,
     l2: float,
     half: int,
+    init: int,
+    gravity: wp.vec3,
+    mass: wp.array(dtype=float),
     facc: wp.array(dtype=wp.vec3d),
     f: wp.array(dtype=wp.vec3),
 ):
     """:func:`lj126_overflow_kernel` for the own cell grid (no hash grid between rebuilds): an
     overflowing row gathers its pairs from the cell index of the last build, walked with the
     query radius + ``skin`` (every particle moved less than ``skin / 2`` since, so none within
-    the cutoff is missed), at the current positions ``xr``."""
+    the cutoff is missed), at the current positions ``xr``. With ``init`` (before the fused
+    step kernel :func:`lj126_list_step_kernel`, which then integrates these rows' forces) it
+    writes ``f = m g + F`` instead of adding ``F`` to the base force the list kernel stored."""
     tid = wp.tid()
     if nnb[tid] <= max_nb:
         return
@@ -1102,4 +1213,7 @@ def lj126_overflow_cells_kernel(
     if half != 0:
         wp.atomic_add(facc, tid, wp.vec3d(fx, fy, fz))
     else:
-        f[i] = f[i] + wp.vec3(float(fx), float(fy), float(fz))
+        base = f[i]
+        if init != 0:
+            base = mass[i] * gravity
+        f[i] = base + wp.vec3(float(fx), float(fy), float(fz))

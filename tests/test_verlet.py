@@ -9,6 +9,7 @@ exact hash-grid path (``neighbor_list=False``) at the same positions.
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import warp as wp
 
 from warp_organs.particles import ParticleState
@@ -358,6 +359,116 @@ def test_unrolled_list_loop_is_bit_for_bit(device):
         Solver([lj], list_unroll=2)
 
 
+def test_fused_step_is_bit_for_bit(device):
+    """``Solver(fused_step=)``: with one 12-6 LJ term on full cell-grid lists and no wall, the
+    force and the integration run in one kernel. Positions, velocities and forces equal the
+    two-kernel step bit for bit - 3D and 2D, both integrators with damping and gravity, inactive
+    and pinned particles, one and four entries per iteration, overflowing rows, captured and
+    plain steps, into a second state - and the automatic choice takes it only where it applies."""
+    import pytest
+
+    from warp_organs.errors import WarpOrgansError
+    from warp_organs.kernels.contact import FLAG_ACTIVE, FLAG_PINNED
+
+    lj = LennardJones(epsilon=0.05)
+
+    def make(dim):
+        rng = np.random.default_rng(5)
+        if dim == 3:
+            st = _gas(device, n=900, seed=5)
+        else:
+            g2 = np.stack(np.meshgrid(np.arange(26) * 2.1, np.arange(26) * 2.1, indexing="ij"), -1).reshape(-1, 2)
+            st = ParticleState(16, device=device, dim=2)
+            st.add(np.c_[g2 + rng.uniform(-0.15, 0.15, size=g2.shape), np.zeros(len(g2))],
+                   np.where(rng.random(len(g2)) < 0.5, 0.5, 1.0))
+        lo = st.positions.numpy()[: st.count].min(0)
+        plane = np.array([1.0, 1.0, 1.0 if dim == 3 else 0.0])
+        st.add(lo + rng.uniform(0.0, 15.0, size=(30, 3)) * plane, np.full(30, 0.7), flags=0)  # inactive
+        st.add(lo + rng.uniform(-3.0, -1.0, size=(10, 3)) * plane, np.full(10, 0.5),
+               flags=int(FLAG_ACTIVE) | int(FLAG_PINNED))
+        v = rng.normal(scale=2.0, size=(st.count, 3)).astype(np.float32)
+        wp.copy(st.velocities, wp.array(v, dtype=wp.vec3, device=device), count=st.count)
+        return st
+
+    def snap(st):
+        return (st.positions.numpy()[: st.count].copy(), st.velocities.numpy()[: st.count].copy(),
+                st.forces.numpy()[: st.count].copy())
+
+    for dim in (3, 2):
+        for integrator, damping in (("semi_implicit", 0.0), ("explicit", 3.0)):
+            for unroll in (1, 4):
+                out = []
+                for fused in (False, True):
+                    st = make(dim)
+                    x0 = st.positions.numpy()[: st.count].copy()
+                    s = Solver([lj], device=device, neighbor_grid="cells", neighbor_half=False, fused_step=fused,
+                               list_unroll=unroll, integrator=integrator, damping=damping, capture_chunk=10,
+                               gravity=(0.0, -9.81, -9.81))
+                    s.simulate(st, 2e-3, 40)
+                    assert s._fused(s.grid_for(st)) == fused
+                    assert int(s.grid_for(st).build_count.numpy()[0]) > 2
+                    for _ in range(3):
+                        s.step(st, st, 2e-3)
+                    second = ParticleState(st.capacity, device=device, dim=st.dim)
+                    second.add(np.zeros((st.count, 3)), np.ones(st.count))
+                    s.step(st, second, 2e-3)
+                    x = st.positions.numpy()[: st.count]
+                    pinned = (st.flags_numpy()[: st.count] & int(FLAG_PINNED)) != 0
+                    inactive = (st.flags_numpy()[: st.count] & int(FLAG_ACTIVE)) == 0
+                    assert pinned.sum() == 10 and inactive.sum() == 30
+                    assert np.array_equal(x[pinned | inactive], x0[pinned | inactive])
+                    out.append(snap(st) + snap(second))
+                a, b = out
+                assert all(np.array_equal(p, q) for p, q in zip(a, b)), (dim, integrator, unroll)
+                assert np.abs(a[0] - make(dim).positions.numpy()[: a[0].shape[0]]).max() > 0.01
+    # overflowing rows (8 slots): their forces come from the cell-index gather before the kernel
+    res = []
+    for fused in (False, True):
+        st = make(3)
+        s = Solver([lj], device=device, neighbor_grid="cells", neighbor_half=False, fused_step=fused,
+                   gravity=(0.0, 0.0, -9.81))
+        s.step(st, st, 2e-3)
+        g = s.grid_for(st)
+        g._alloc(st.capacity, 8)
+        g._build_now(st)
+        assert int(g.over.numpy()[0]) > 0.5 * st.count
+        for _ in range(5):
+            s.step(st, st, 2e-3)
+        res.append(snap(st))
+    assert all(np.array_equal(p, q) for p, q in zip(*res))
+    # automatic: taken with the cell grid on full lists only; required where impossible: refused
+    st = make(3)
+    assert Solver([lj], device=device, neighbor_grid="cells", neighbor_half=False)._fused(
+        Solver([lj], device=device, neighbor_grid="cells", neighbor_half=False).grid_for(st))
+    assert not Solver([lj], device=device, neighbor_grid="hash")._fused(
+        Solver([lj], device=device, neighbor_grid="hash").grid_for(st))
+    with pytest.raises(WarpOrgansError, match="fused_step"):
+        Solver([lj], device=device, neighbor_grid="hash", fused_step=True).step(st, st, 1e-3)
+    with pytest.raises(WarpOrgansError, match="fused_step"):
+        Solver([lj, LennardJones(epsilon=0.01)], device=device, neighbor_grid="cells", neighbor_half=False,
+               fused_step=True).step(st, st, 1e-3)
+    with pytest.raises(WarpOrgansError, match="fused_step"):
+        Solver([lj], fused_step=1)
+
+
+@pytest.mark.skipif(not wp.get_cuda_device_count(), reason="needs CUDA")
+def test_fused_cuda_step_agrees_with_cpu():
+    """The CUDA defaults for a pure-LJ solver (own cell grid, fused force + integration, 4-entry
+    loop, full lists) against the CPU's (hash grid, half lists, two kernels): a 1,000-step damped
+    gas under gravity agrees to 1e-4 relative."""
+    out = {}
+    for dev in ("cpu", "cuda:0"):
+        st = _gas(dev, n=700, seed=21)
+        v = np.random.default_rng(3).normal(scale=2.0, size=(st.count, 3)).astype(np.float32)
+        wp.copy(st.velocities, wp.array(v, dtype=wp.vec3, device=dev), count=st.count)
+        s = Solver([LennardJones(epsilon=0.05)], device=dev, damping=2.0, gravity=(0.0, 0.0, -9.81))
+        s.simulate(st, 2e-3, 1000)
+        g = s.grid_for(st)
+        assert s._fused(g) == g.cells == (dev != "cpu")
+        out[dev] = st.positions.numpy()[: st.count].copy()
+    assert np.abs(out["cpu"] - out["cuda:0"]).max() < 1e-4 * np.abs(out["cpu"]).max()
+
+
 def test_own_cell_grid_equals_hash_grid(device):
     """``Solver(neighbor_grid="cells")``: the list rebuild runs on a counting sort of this
     package's kernels inside ``wp.capture_if`` (no hash grid at all between rebuilds). Same cell
@@ -482,7 +593,20 @@ def test_own_cell_grid_capture_failure_is_explained(device, monkeypatch):
     with pytest.raises(WarpOrgansError, match="neighbor_grid='hash'"):
         s.simulate(st, 1e-3, 8)
     assert s.steps_taken == 0
-    h = Solver([lj], device=device, capture_chunk=4)
+    h = Solver([lj], device=device, neighbor_grid="hash", capture_chunk=4)
     h.compute_forces(st)
     with pytest.raises(RuntimeError, match="conditional node"):
         h.simulate(st, 1e-3, 8)
+    # the automatic choice ("cells" where the device is CUDA, here forced) falls back to the hash
+    # grid with a warning; its capture is then refused as is
+    cuda = wp.get_device(device).is_cuda
+    a = Solver([lj], device=device)
+    assert a.grid_for(st).cells == cuda and a._unroll(device) == (4 if cuda else 1)
+    monkeypatch.setattr(Solver, "_cells_by_default", staticmethod(lambda d: True))
+    a = Solver([lj], device=device, capture_chunk=4)
+    a.compute_forces(st)
+    assert a.grid_for(st).cells
+    with pytest.warns(RuntimeWarning, match="neighbor_grid='hash'"):
+        with pytest.raises(RuntimeError, match="conditional node"):
+            a.simulate(st, 1e-3, 8)
+    assert not a.grid_for(st).cells and a.steps_taken == 0

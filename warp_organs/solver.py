@@ -16,6 +16,7 @@ Units: mm, s, g. Forces g mm s^-2, energies g mm^2 s^-2 (= nJ), damping 1/s.
 from __future__ import annotations
 
 import math
+import warnings
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -224,12 +225,18 @@ class NeighborGrid:
         """
         import warp as wp
 
-        from .kernels.neighbors import nlist_check_kernel
+        from .kernels.neighbors import nlist_check_kernel, nlist_gather_check_kernel
 
         if not self.verlet:
             self.build(state, factor)
             return
         if self.ready(state, factor):
+            return
+        if self.cells:  # gather + check in one pass; a rebuild re-gathers in its new order
+            wp.launch(nlist_gather_check_kernel, dim=state.count,
+                      inputs=[self.order, state.positions, state.radii, state.flags, self.x_ref, self.r_ref,
+                              float(0.5 * self.skin)], outputs=[self.xr, self.flag], device=self.device)
+            self._rebuild(state)
             return
         wp.launch(nlist_check_kernel, dim=state.count,
                   inputs=[state.positions, state.radii, state.flags, self.x_ref, self.r_ref, float(0.5 * self.skin)],
@@ -284,9 +291,8 @@ class NeighborGrid:
         n = state.count
         dev = self.device
         dims = wp.vec3i(*self.dims)
-        if self.cells:
+        if self.cells:  # the rebuild gathers; without one, update() gathered already
             wp.capture_if(self.flag, on_true=self._rebuild_cells, state=state)
-            self._gather(state)
             return
         self.grid.build(state.positions[:n], self.cell)
         wp.launch(nlist_order_kernel, dim=n,
@@ -446,6 +452,8 @@ class NeighborGrid:
         from .kernels.neighbors import nlist_inverse_kernel
 
         n = state.count
+        if self.cells and not all(k in d for k in ("ckey", "cstart", "cend", "over")):
+            self.flag.fill_(2)  # written on the hash grid: no cell index to resume from, rebuild first
         if not self.cells:
             self.grid.build(state.positions[:n], self.cell)  # as after the last step
         wp.launch(nlist_inverse_kernel, dim=n, inputs=[self.order], outputs=[self.inv], device=self.device)
@@ -608,7 +616,8 @@ class LennardJones:
                     overflow = lj126_overflow_cells_kernel
                     over = [grid.order, grid.nnb, int(grid.max_nb), grid.xr, grid.ckey, grid.cstart, grid.cend,
                             float(grid.cell), wp.vec3i(*grid.dims), n, state.flags, obj, obj_mask, use_mask,
-                            float(state.radius_max), float(grid.skin), *coef, int(grid.half), facc]
+                            float(state.radius_max), float(grid.skin), *coef, int(grid.half), 0, g, state.masses,
+                            facc]
                 else:
                     overflow = lj126_overflow_kernel
                     over = [grid.order, grid.nnb, int(grid.max_nb), grid.grid.id, state.positions, state.radii,
@@ -636,7 +645,7 @@ class LennardJones:
                               outputs=[forces], device=state.device)
                 else:
                     kern = lj126_list_forces_masked_kernel if use_mask else (
-                        lj126_list_forces_unroll4_kernel if solver.list_unroll == 4 else lj126_list_forces_kernel)
+                        lj126_list_forces_unroll4_kernel if solver._unroll(state.device) == 4 else lj126_list_forces_kernel)
                     wp.launch(kern, dim=n,
                               inputs=[grid.order, grid.nnb, grid.nbr, *grid.slots, int(grid.max_nb), grid.xr,
                                       state.masses, state.flags, obj, obj_mask, use_mask, *coef,
@@ -674,6 +683,37 @@ class LennardJones:
             wp.capture_if(grid.over, on_true=launch)
         else:
             launch()
+
+    def step_fused(self, solver: "Solver", state_in, state_out, grid: NeighborGrid, gravity, dt: float,
+                   dim: int) -> None:
+        """The whole step of a solver whose only term this is (``Solver.fused_step``): the
+        overflow gather (own cell grid, conditional) stores ``m g + F`` of overflowing rows,
+        then :func:`~warp_organs.kernels.neighbors.lj126_list_step_kernel` computes every other
+        row's force and integrates all particles (no wall) into ``state_out``."""
+        import warp as wp
+
+        from .kernels.neighbors import (lj126_list_step_kernel, lj126_list_step_unroll4_kernel,
+                                        lj126_overflow_cells_kernel)
+
+        n, dev = state_in.count, state_in.device
+        c = float(self.clamp_ratio)
+        coef = [float(self.range_factor), 12.0 * float(self.epsilon), 12.0 * float(self.epsilon) * (c ** -12 - c ** -6) / c,
+                c * c]
+        g = wp.vec3(*(float(x) for x in gravity))
+        none = _empty_int32(dev)
+        forces = state_out.forces
+        over = [grid.order, grid.nnb, int(grid.max_nb), grid.xr, grid.ckey, grid.cstart, grid.cend, float(grid.cell),
+                wp.vec3i(*grid.dims), n, state_in.flags, none, none, 0, float(state_in.radius_max), float(grid.skin),
+                *coef, 0, 1, g, state_in.masses, _empty_int32(dev, wp.vec3d)]
+        self._overflow(grid, lj126_overflow_cells_kernel, n, over, forces, dev)
+        kern = lj126_list_step_unroll4_kernel if solver._unroll(dev) == 4 else lj126_list_step_kernel
+        wp.launch(kern, dim=n,
+                  inputs=[grid.order, grid.nnb, grid.nbr, *grid.slots, int(grid.max_nb), grid.xr, state_in.masses,
+                          *coef, g, state_in.positions, state_in.velocities, state_in.inv_masses, state_in.flags,
+                          state_in.clearance, float(dt), float(solver.damping), _INTEGRATORS[solver.integrator],
+                          int(dim)],
+                  outputs=[forces, state_out.positions, state_out.velocities, state_out.flags, state_out.clearance],
+                  device=dev)
 
     def energy(self, solver: "Solver", state, grid: NeighborGrid) -> float:
         """Total shifted pair energy [g mm^2 s^-2] (float64 host sum of per-particle halves)."""
@@ -776,13 +816,14 @@ class Solver:
         thread sums every ``list_lanes``-th list entry and a second kernel adds the partial sums
         in a fixed order: more threads in flight on a GPU that one thread per particle leaves
         idle (small systems). Speed only, like the skin.
-    list_unroll : int
+    list_unroll : int, optional
         1 or 4: entries per iteration of the full-list 12-6 loop (one lane, no object mask). 4
         issues four independent index loads, then four position loads, per iteration: more
         memory requests in flight per GPU thread. The same sums in the same order (bit-for-bit
-        equal forces); speed only.
-    neighbor_grid : {"hash", "cells"}
-        What the Verlet list is built from. "hash" (default): Warp's hash grid, rebuilt from the
+        equal forces); speed only. None (default): 4 on CUDA (measured faster on an H100 at
+        1e5 and 1e6 particles), 1 on the CPU.
+    neighbor_grid : {"hash", "cells"}, optional
+        What the Verlet list is built from. "hash": Warp's hash grid, rebuilt from the
         current positions every step (other terms may query it). "cells": a counting sort into
         the same cells made of this package's kernels, run only with the list rebuild inside a
         conditional graph node (``wp.capture_if`` on the device's rebuild flag), so a step
@@ -790,7 +831,14 @@ class Solver:
         to be a 12-6 fast-path Lennard-Jones term (nothing else queries the grid). The same cell
         order, lists and forces as "hash". Speed only. Meant for captured loops
         (:meth:`simulate`): on CUDA an uncaptured :meth:`step` reads each conditional's flag on
-        the host (a sync per step); on the CPU that read is free.
+        the host (a sync per step); on the CPU that read is free. None (default): "cells" on
+        CUDA when every term allows it (falling back to "hash" should the device refuse the
+        conditional node at capture), else "hash".
+    fused_step : bool, optional
+        One kernel for force and integration when the only force term is a 12-6 fast-path LJ
+        term on full lists of the own cell grid (``neighbor_grid="cells"``, one lane, no wall):
+        bit-for-bit the two-kernel step, one launch and one pass over the particles fewer.
+        None (default) = whenever possible; False = never; True = required (refused otherwise).
     neighbor_half : bool, optional
         Half Verlet lists (each pair once; its force added to both ends, Newton's third law):
         half the pair evaluations and list candidates. None (default) = on for the CPU when
@@ -803,7 +851,8 @@ class Solver:
                  damping: float = 0.0, gravity=(0.0, 0.0, 0.0), contact: BoundaryContact | None = None,
                  device: str | None = None, capture_chunk: int = 50, neighbor_list: bool = True,
                  neighbor_skin: float = 0.3, list_lanes: int = 1, neighbor_half: bool | None = None,
-                 list_unroll: int = 1, neighbor_grid: str = "hash"):
+                 list_unroll: int | None = None, neighbor_grid: str | None = None,
+                 fused_step: bool | None = None):
         import warp as wp
 
         wp.init()
@@ -845,14 +894,23 @@ class Solver:
             raise WarpOrgansError(f"Solver: list_lanes must be 1, 2, 4 or 8, got {list_lanes}")
         self.list_lanes: int = int(list_lanes)
         """Threads per particle of the 12-6 list force."""
-        if neighbor_grid not in ("hash", "cells"):
-            raise WarpOrgansError(f"Solver: neighbor_grid must be 'hash' or 'cells', got {neighbor_grid!r}")
-        self.neighbor_grid: str = neighbor_grid
-        """"hash" (Warp's hash grid, rebuilt every step) or "cells" (own cell grid, rebuilt with the list)."""
-        if list_unroll not in (1, 4) or isinstance(list_unroll, bool):
-            raise WarpOrgansError(f"Solver: list_unroll must be 1 or 4, got {list_unroll!r}")
-        self.list_unroll: int = int(list_unroll)
-        """Entries per iteration of the full-list 12-6 loop without object mask (1 or 4)."""
+        if neighbor_grid not in (None, "hash", "cells"):
+            raise WarpOrgansError(f"Solver: neighbor_grid must be None (auto), 'hash' or 'cells', "
+                                  f"got {neighbor_grid!r}")
+        self.neighbor_grid: str | None = neighbor_grid
+        """"hash" (Warp's hash grid, rebuilt every step), "cells" (own cell grid, rebuilt with the
+        list) or None (auto: "cells" on CUDA where allowed)."""
+        if list_unroll not in (None, 1, 4) or isinstance(list_unroll, bool):
+            raise WarpOrgansError(f"Solver: list_unroll must be None (auto), 1 or 4, got {list_unroll!r}")
+        self.list_unroll: int | None = None if list_unroll is None else int(list_unroll)
+        """Entries per iteration of the full-list 12-6 loop without object mask (1, 4; None =
+        4 on CUDA, 1 on the CPU)."""
+        if fused_step is not None and not isinstance(fused_step, bool):
+            raise WarpOrgansError(f"Solver: fused_step must be None (auto), True or False, got {fused_step!r}")
+        self.fused_step: bool | None = fused_step
+        """One-kernel force + integration: None = where possible, True = required, False = never."""
+        self._cells_refused: bool = False
+        """Set when the device refused the conditional node of an automatic "cells" choice."""
         if neighbor_half not in (None, True, False):
             raise WarpOrgansError(f"Solver: neighbor_half must be None (auto), True or False, got {neighbor_half!r}")
         self.neighbor_half: bool | None = neighbor_half
@@ -880,19 +938,49 @@ class Solver:
         if g is None:
             g = NeighborGrid(state.device, self._dim(state), verlet=self.neighbor_list,
                              skin_factor=self.neighbor_skin, lanes=self.list_lanes, half=self._half(state.device),
-                             cells=self._cells())
+                             cells=self._cells(state.device))
             self._grids[key] = g
         return g
 
-    def _cells(self) -> bool:
-        """Whether the list is built on the own cell grid (``neighbor_grid="cells"``)."""
-        if self.neighbor_grid != "cells" or not self.neighbor_list:
+    def _cells(self, device) -> bool:
+        """Whether the list on ``device`` is built on the own cell grid (``neighbor_grid``)."""
+        if self.neighbor_grid == "hash" or not self.neighbor_list:
             return False
-        if not self.terms or not all(getattr(t, "half_list_ok", False) for t in self.terms):
+        ok = bool(self.terms) and all(getattr(t, "half_list_ok", False) for t in self.terms)
+        if self.neighbor_grid is None:
+            return ok and self._cells_by_default(device) and not self._cells_refused
+        if not ok:
             raise WarpOrgansError("Solver: neighbor_grid='cells' needs every force term to be a 12-6 Lennard-Jones "
                                   "term without pair damping or force cap (other terms query the hash grid); "
                                   "use neighbor_grid='hash'")
         return True
+
+    @staticmethod
+    def _cells_by_default(device) -> bool:
+        """The automatic ``neighbor_grid``: "cells" on CUDA (where the rebuild's launches cost
+        most), "hash" on the CPU (checkpoints written there keep resuming bit for bit)."""
+        import warp as wp
+
+        return wp.get_device(device).is_cuda
+
+    def _unroll(self, device) -> int:
+        """Entries per iteration of the 12-6 full-list loop on ``device`` (``list_unroll``)."""
+        import warp as wp
+
+        if self.list_unroll is None:
+            return 4 if wp.get_device(device).is_cuda else 1
+        return self.list_unroll
+
+    def _fused(self, grid) -> bool:
+        """Whether a step on ``grid`` runs as the one-kernel force + integration (``fused_step``)."""
+        ok = (grid is not None and grid.cells and not grid.half and grid.lanes == 1 and self.boundary is None
+              and len(self.terms) == 1 and type(self.terms[0]) is LennardJones and self.terms[0].half_list_ok
+              and self._range_factor() > 0)
+        if self.fused_step and not ok:
+            raise WarpOrgansError("Solver: fused_step=True needs a single 12-6 fast-path LennardJones term, no "
+                                  "boundary, neighbor_grid='cells', full lists (neighbor_half=False on the CPU) "
+                                  "and list_lanes=1")
+        return ok and self.fused_step is not False
 
     def _half(self, device) -> bool:
         """Whether this solver's list on ``device`` is a half list (``neighbor_half``)."""
@@ -973,6 +1061,15 @@ class Solver:
             return
         dev = state_in.device
         dim = self._dim(state_in)
+        grid = self.grid_for(state_in) if self.terms and self.neighbor_list else None
+        if (grid is not None or self.fused_step) and self._fused(grid):  # force + integration in one kernel
+            grid.update(state_in, self._range_factor())
+            g = self.gravity.copy()
+            if dim == 2:
+                g[2] = 0.0
+            self.terms[0].step_fused(self, state_in, state_out, grid, g, dt, dim)
+            self.steps_taken += 1
+            return
         forces = self.compute_forces(state_in, state_out.forces)
         c = self.contact
         b = self.boundary
@@ -1096,6 +1193,15 @@ class Solver:
             except Exception as e:  # noqa: BLE001 - re-raised typed, naming the way out
                 if not grid.cells:
                     raise
+                if self.neighbor_grid is None:  # an automatic choice: fall back to the hash grid
+                    self.steps_taken = before
+                    warnings.warn(f"Solver: {state.device} refused the conditional graph node of the cells "
+                                  f"list rebuild ({type(e).__name__}: {e}); using neighbor_grid='hash'",
+                                  RuntimeWarning, stacklevel=3)
+                    self._cells_refused = True
+                    self._grids.pop((state.device, self._dim(state)), None)
+                    self._graphs.clear()
+                    return self._graph(state, dt, chunk)
                 raise WarpOrgansError(
                     f"Solver(neighbor_grid='cells'): capturing the conditional list rebuild failed on "
                     f"{state.device} ({type(e).__name__}: {e}); conditional graph nodes need CUDA 12.4+ "
