@@ -8,7 +8,10 @@ list (both ends moved at most ``skin / 2``), so the force loop visits only those
 entries. Each step a check kernel flags a particle that moved more than ``skin / 2`` since the
 build, and the build kernel, launched every step after the grid is rebuilt, returns at once
 unless the flag is set (``warp_organs.solver.NeighborGrid``): the list is rebuilt exactly when
-needed, inside captured graphs, with no host sync and no conditional graph node.
+needed, inside captured graphs, with no host sync and no conditional graph node. The own cell
+grid (``neighbor_grid="cells"``) instead runs its whole rebuild in a conditional node and merges
+the check into the per-step gather (:func:`nlist_gather_check_kernel`); with one 12-6 term and no
+wall, force and integration are one kernel (:func:`lj126_list_step_kernel`).
 
 Layout: slot ``k`` of the particle handled by thread ``t`` (``order[t]``, the hash-grid cell
 order at build time) is ``nbr[k * slot_k + t * slot_t]``. On CUDA ``slot_k`` is the capacity and

@@ -71,6 +71,14 @@ class NeighborGrid:
     ``half=True`` (the CPU, ``Solver(neighbor_half=)``): each pair is listed once, in the row of
     its earlier cell-order slot, and the 12-6 force kernel adds it to both ends
     (:func:`~warp_organs.kernels.neighbors.lj126_half_forces_kernel`); CUDA keeps full lists.
+
+    ``cells=True`` (``Solver(neighbor_grid="cells")``, the CUDA default for pure-LJ solvers): no
+    hash grid; one kernel gathers the cell-ordered copy and runs the displacement check
+    (:func:`~warp_organs.kernels.neighbors.nlist_gather_check_kernel`), and the whole rebuild -
+    counting sort, cell index, gather, list build - is the body of a conditional graph node on
+    the flag (:meth:`_rebuild_cells`). With a lone 12-6 term and no wall the solver then runs
+    force and integration as one kernel (``Solver(fused_step=)``): a step without a rebuild is
+    two kernel launches and two conditional nodes.
     """
 
     cell_scale: float | None = None
