@@ -1012,7 +1012,12 @@ def lj126_half_finish_kernel(
 # a rebuild launches none of it (``wp.HashGrid.build`` cannot: its sort allocates scratch). The
 # resulting cell order equals the hash grid's (cells ascending, particles ascending within a
 # cell, which is what its stable radix sort of ids 0..n-1 gives), so lists and forces are the same.
-SCAN_CHUNK = wp.constant(64)
+SCAN_CHUNK = wp.constant(16)
+"""Entries per thread of one scan level. A literal-bound ``range`` loop, which Warp unrolls: the
+16 loads of a thread are independent and in flight together (a 64-entry ``while`` loop paid
+one memory latency per entry: ~40 us per level for the 804k cells of N = 1e5 on an H100)."""
+SCAN_TOP = 64
+"""The top level of the scan (one thread, :func:`serial_scan_kernel`) has at most this many entries."""
 
 
 @wp.kernel
@@ -1029,12 +1034,11 @@ def cells_count_kernel(x: wp.array(dtype=wp.vec3), cell_w: float, dims: wp.vec3i
 def chunk_sum_kernel(a: wp.array(dtype=int), n: int, out: wp.array(dtype=int)):
     """``out[b]`` = sum of ``a`` over chunk ``b`` (``SCAN_CHUNK`` entries): one level of the scan."""
     b = wp.tid()
-    k = b * SCAN_CHUNK
-    e = wp.min(k + SCAN_CHUNK, n)
+    k0 = b * SCAN_CHUNK
     s = int(0)
-    while k < e:
-        s += a[k]
-        k += 1
+    for j in range(SCAN_CHUNK):
+        if k0 + j < n:
+            s += a[k0 + j]
     out[b] = s
 
 
@@ -1056,16 +1060,16 @@ def chunk_scan_kernel(a: wp.array(dtype=int), n: int, base: wp.array(dtype=int),
     """``out[k]`` = ``base[b]`` + the sum of ``a`` before ``k`` in its chunk ``b`` (exclusive prefix
     sums, given the chunks' own); with ``write_end`` also ``end[k] = out[k] + a[k]``."""
     b = wp.tid()
-    k = b * SCAN_CHUNK
-    e = wp.min(k + SCAN_CHUNK, n)
+    k0 = b * SCAN_CHUNK
     s = base[b]
-    while k < e:
-        v = a[k]
-        out[k] = s
-        s += v
-        if write_end != 0:
-            end[k] = s
-        k += 1
+    for j in range(SCAN_CHUNK):
+        k = k0 + j
+        if k < n:
+            v = a[k]
+            out[k] = s
+            s += v
+            if write_end != 0:
+                end[k] = s
 
 
 @wp.kernel

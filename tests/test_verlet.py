@@ -362,7 +362,7 @@ def test_unrolled_list_loop_is_bit_for_bit(device):
 def test_fused_step_is_bit_for_bit(device):
     """``Solver(fused_step=)``: with one 12-6 LJ term on full cell-grid lists and no wall, the
     force and the integration run in one kernel. Positions, velocities and forces equal the
-    two-kernel step bit for bit - 3D and 2D, both integrators with damping and gravity, inactive
+    two-kernel step bit for bit on the CPU (to float rounding on CUDA) - 3D and 2D, both integrators with damping and gravity, inactive
     and pinned particles, one and four entries per iteration, overflowing rows, captured and
     plain steps, into a second state - and the automatic choice takes it only where it applies."""
     import pytest
@@ -389,6 +389,13 @@ def test_fused_step_is_bit_for_bit(device):
         v = rng.normal(scale=2.0, size=(st.count, 3)).astype(np.float32)
         wp.copy(st.velocities, wp.array(v, dtype=wp.vec3, device=device), count=st.count)
         return st
+
+    cuda = wp.get_device(device).is_cuda
+
+    def same(p, q):  # CPU: bit for bit; CUDA: float rounding (multiply-adds contracted per kernel)
+        if not cuda:
+            return np.array_equal(p, q)
+        return np.abs(p - q).max() <= 1e-5 * max(np.abs(p).max(), 1.0)
 
     def snap(st):
         return (st.positions.numpy()[: st.count].copy(), st.velocities.numpy()[: st.count].copy(),
@@ -419,7 +426,7 @@ def test_fused_step_is_bit_for_bit(device):
                     assert np.array_equal(x[pinned | inactive], x0[pinned | inactive])
                     out.append(snap(st) + snap(second))
                 a, b = out
-                assert all(np.array_equal(p, q) for p, q in zip(a, b)), (dim, integrator, unroll)
+                assert all(same(p, q) for p, q in zip(a, b)), (dim, integrator, unroll)
                 assert np.abs(a[0] - make(dim).positions.numpy()[: a[0].shape[0]]).max() > 0.01
     # overflowing rows (8 slots): their forces come from the cell-index gather before the kernel
     res = []
@@ -435,11 +442,11 @@ def test_fused_step_is_bit_for_bit(device):
         for _ in range(5):
             s.step(st, st, 2e-3)
         res.append(snap(st))
-    assert all(np.array_equal(p, q) for p, q in zip(*res))
+    assert all(same(p, q) for p, q in zip(*res))
     # automatic: taken with the cell grid on full lists only; required where impossible: refused
     st = make(3)
-    assert Solver([lj], device=device, neighbor_grid="cells", neighbor_half=False)._fused(
-        Solver([lj], device=device, neighbor_grid="cells", neighbor_half=False).grid_for(st))
+    auto = Solver([lj], device=device, neighbor_grid="cells", neighbor_half=False)
+    assert auto._fused(auto.grid_for(st), st.count) and not auto._fused(auto.grid_for(st), auto.fused_max_n + 1)
     assert not Solver([lj], device=device, neighbor_grid="hash")._fused(
         Solver([lj], device=device, neighbor_grid="hash").grid_for(st))
     with pytest.raises(WarpOrgansError, match="fused_step"):
@@ -454,17 +461,19 @@ def test_fused_step_is_bit_for_bit(device):
 @pytest.mark.skipif(not wp.get_cuda_device_count(), reason="needs CUDA")
 def test_fused_cuda_step_agrees_with_cpu():
     """The CUDA defaults for a pure-LJ solver (own cell grid, fused force + integration, 4-entry
-    loop, full lists) against the CPU's (hash grid, half lists, two kernels): a 1,000-step damped
-    gas under gravity agrees to 1e-4 relative."""
+    loop, full lists) against the CPU's (hash grid, half lists, two kernels): a 100-step damped
+    gas under gravity agrees to 1e-4 relative. (A gas is chaotic: float rounding grows e-fold
+    in ~75 steps here, on any pair of code paths, so 1,000 steps compare only statistically; the
+    1,000-step CPU/CUDA agreement is test_engine's dimer run.)"""
     out = {}
     for dev in ("cpu", "cuda:0"):
         st = _gas(dev, n=700, seed=21)
         v = np.random.default_rng(3).normal(scale=2.0, size=(st.count, 3)).astype(np.float32)
         wp.copy(st.velocities, wp.array(v, dtype=wp.vec3, device=dev), count=st.count)
         s = Solver([LennardJones(epsilon=0.05)], device=dev, damping=2.0, gravity=(0.0, 0.0, -9.81))
-        s.simulate(st, 2e-3, 1000)
+        s.simulate(st, 2e-3, 100)
         g = s.grid_for(st)
-        assert s._fused(g) == g.cells == (dev != "cpu")
+        assert s._fused(g, st.count) == g.cells == (dev != "cpu")
         out[dev] = st.positions.numpy()[: st.count].copy()
     assert np.abs(out["cpu"] - out["cuda:0"]).max() < 1e-4 * np.abs(out["cpu"]).max()
 
@@ -512,7 +521,7 @@ def test_own_cell_grid_equals_hash_grid(device):
                 wp.copy(st.velocities, wp.array(np.random.default_rng(4).normal(scale=2.0, size=(st.count, 3))
                                                  .astype(np.float32), dtype=wp.vec3, device=device), count=st.count)
                 s = Solver([lj], device=device, neighbor_grid=mode, neighbor_half=half, capture_chunk=10,
-                           gravity=(0.0, 0.0, -9.81))
+                           gravity=(0.0, 0.0, -9.81), fused_step=False)  # the grid's claim, not the fusion's
                 f = _forces(s, st)
                 g = s.grid_for(st)
                 assert g.cells == (mode == "cells")

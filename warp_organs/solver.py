@@ -273,11 +273,11 @@ class NeighborGrid:
             self.version += 1
             if self.cells:
                 self.ccount = wp.zeros(cells, dtype=int, device=dev)
-                from .kernels.neighbors import SCAN_CHUNK
+                from .kernels.neighbors import SCAN_CHUNK, SCAN_TOP
 
                 self._scan = []  # scan levels: chunk sums until one thread can scan the rest
                 m = cells
-                while not self._scan or m > 1024:
+                while not self._scan or m > SCAN_TOP:
                     m = -(-m // SCAN_CHUNK)
                     self._scan.append(wp.zeros(m, dtype=int, device=dev))
         if self.cells and (self.pcell is None or self.pcell.shape[0] != self.x_ref.shape[0]):
@@ -338,7 +338,7 @@ class NeighborGrid:
     def _rebuild_cells(self, state) -> None:
         """The list rebuild on the own cell grid, kernels only (the body of a conditional graph
         node; also called directly on the host): count particles per cell, exclusive scan of the
-        counts (chunks of 64 per thread, level by level, one thread for the last <= 1024), scatter
+        counts (chunks of 16 per thread, level by level, one thread for the last <= 64), scatter
         in arrival order, place each particle by its index rank within its cell (deterministic,
         equal to the hash grid's order), index, gather the cell-ordered copy, build the list,
         reset the counts and the flag."""
@@ -845,8 +845,10 @@ class Solver:
     fused_step : bool, optional
         One kernel for force and integration when the only force term is a 12-6 fast-path LJ
         term on full lists of the own cell grid (``neighbor_grid="cells"``, one lane, no wall):
-        bit-for-bit the two-kernel step, one launch and one pass over the particles fewer.
-        None (default) = whenever possible; False = never; True = required (refused otherwise).
+        one launch and one pass over the particles fewer; the same operations as the two-kernel
+        step (bit-for-bit equal on the CPU; on CUDA equal to float rounding, as the compiler
+        contracts multiply-adds per kernel). None (default) = where possible up to
+        :attr:`fused_max_n` particles; False = never; True = required (refused otherwise).
     neighbor_half : bool, optional
         Half Verlet lists (each pair once; its force added to both ends, Newton's third law):
         half the pair evaluations and list candidates. None (default) = on for the CPU when
@@ -854,6 +856,12 @@ class Solver:
         CUDA (there the scatter would depend on atomic order: full lists and a gather keep runs
         repeatable). Speed only: results differ from full lists by float64 summation order.
     """
+
+    fused_max_n: int = 250_000
+    """Largest particle count the automatic ``fused_step`` fuses. The fused kernel reads and
+    writes each particle's state in cell order (a gather), the separate integrate kernel in
+    index order (coalesced): while the state fits the GPU's L2 cache the saved launch wins,
+    beyond it the scattered accesses lose (H100: -2.5 % time at 1e5, +6 % at 1e6)."""
 
     def __init__(self, terms: Sequence = (), *, boundary=None, integrator: str = "semi_implicit",
                  damping: float = 0.0, gravity=(0.0, 0.0, 0.0), contact: BoundaryContact | None = None,
@@ -979,8 +987,9 @@ class Solver:
             return 4 if wp.get_device(device).is_cuda else 1
         return self.list_unroll
 
-    def _fused(self, grid) -> bool:
-        """Whether a step on ``grid`` runs as the one-kernel force + integration (``fused_step``)."""
+    def _fused(self, grid, n: int = 0) -> bool:
+        """Whether a step of ``n`` particles on ``grid`` runs as the one-kernel force +
+        integration (``fused_step``; automatic up to :attr:`fused_max_n` particles)."""
         ok = (grid is not None and grid.cells and not grid.half and grid.lanes == 1 and self.boundary is None
               and len(self.terms) == 1 and type(self.terms[0]) is LennardJones and self.terms[0].half_list_ok
               and self._range_factor() > 0)
@@ -988,7 +997,7 @@ class Solver:
             raise WarpOrgansError("Solver: fused_step=True needs a single 12-6 fast-path LennardJones term, no "
                                   "boundary, neighbor_grid='cells', full lists (neighbor_half=False on the CPU) "
                                   "and list_lanes=1")
-        return ok and self.fused_step is not False
+        return ok and (self.fused_step is True or (self.fused_step is None and n <= self.fused_max_n))
 
     def _half(self, device) -> bool:
         """Whether this solver's list on ``device`` is a half list (``neighbor_half``)."""
@@ -1070,7 +1079,7 @@ class Solver:
         dev = state_in.device
         dim = self._dim(state_in)
         grid = self.grid_for(state_in) if self.terms and self.neighbor_list else None
-        if (grid is not None or self.fused_step) and self._fused(grid):  # force + integration in one kernel
+        if (grid is not None or self.fused_step) and self._fused(grid, n):  # force + integration in one kernel
             grid.update(state_in, self._range_factor())
             g = self.gravity.copy()
             if dim == 2:
