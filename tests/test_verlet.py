@@ -446,7 +446,7 @@ def test_fused_step_is_bit_for_bit(device):
     # automatic: taken with the cell grid on full lists only; required where impossible: refused
     st = make(3)
     auto = Solver([lj], device=device, neighbor_grid="cells", neighbor_half=False)
-    assert auto._fused(auto.grid_for(st), st.count) and not auto._fused(auto.grid_for(st), auto.fused_max_n + 1)
+    assert auto._fused(auto.grid_for(st))
     assert not Solver([lj], device=device, neighbor_grid="hash")._fused(
         Solver([lj], device=device, neighbor_grid="hash").grid_for(st))
     with pytest.raises(WarpOrgansError, match="fused_step"):
@@ -473,7 +473,7 @@ def test_fused_cuda_step_agrees_with_cpu():
         s = Solver([LennardJones(epsilon=0.05)], device=dev, damping=2.0, gravity=(0.0, 0.0, -9.81))
         s.simulate(st, 2e-3, 100)
         g = s.grid_for(st)
-        assert s._fused(g, st.count) == g.cells == (dev != "cpu")
+        assert s._fused(g) == g.cells == (dev != "cpu")
         out[dev] = st.positions.numpy()[: st.count].copy()
     assert np.abs(out["cpu"] - out["cuda:0"]).max() < 1e-4 * np.abs(out["cpu"]).max()
 

@@ -847,8 +847,9 @@ class Solver:
         term on full lists of the own cell grid (``neighbor_grid="cells"``, one lane, no wall):
         one launch and one pass over the particles fewer; the same operations as the two-kernel
         step (bit-for-bit equal on the CPU; on CUDA equal to float rounding, as the compiler
-        contracts multiply-adds per kernel). None (default) = where possible up to
-        :attr:`fused_max_n` particles; False = never; True = required (refused otherwise).
+        contracts multiply-adds per kernel). H100, in.lj: 0.0936 vs 0.0967 ms/step at 1e5, 0.70
+        vs 0.72 at 1e6, 3.69 vs 3.78 at 4e6. None (default) = where possible; False = never;
+        True = required (refused otherwise).
     neighbor_half : bool, optional
         Half Verlet lists (each pair once; its force added to both ends, Newton's third law):
         half the pair evaluations and list candidates. None (default) = on for the CPU when
@@ -856,12 +857,6 @@ class Solver:
         CUDA (there the scatter would depend on atomic order: full lists and a gather keep runs
         repeatable). Speed only: results differ from full lists by float64 summation order.
     """
-
-    fused_max_n: int = 250_000
-    """Largest particle count the automatic ``fused_step`` fuses. The fused kernel reads and
-    writes each particle's state in cell order (a gather), the separate integrate kernel in
-    index order (coalesced): while the state fits the GPU's L2 cache the saved launch wins,
-    beyond it the scattered accesses lose (H100: -2.5 % time at 1e5, +6 % at 1e6)."""
 
     def __init__(self, terms: Sequence = (), *, boundary=None, integrator: str = "semi_implicit",
                  damping: float = 0.0, gravity=(0.0, 0.0, 0.0), contact: BoundaryContact | None = None,
@@ -987,9 +982,8 @@ class Solver:
             return 4 if wp.get_device(device).is_cuda else 1
         return self.list_unroll
 
-    def _fused(self, grid, n: int = 0) -> bool:
-        """Whether a step of ``n`` particles on ``grid`` runs as the one-kernel force +
-        integration (``fused_step``; automatic up to :attr:`fused_max_n` particles)."""
+    def _fused(self, grid) -> bool:
+        """Whether a step on ``grid`` runs as the one-kernel force + integration (``fused_step``)."""
         ok = (grid is not None and grid.cells and not grid.half and grid.lanes == 1 and self.boundary is None
               and len(self.terms) == 1 and type(self.terms[0]) is LennardJones and self.terms[0].half_list_ok
               and self._range_factor() > 0)
@@ -997,7 +991,7 @@ class Solver:
             raise WarpOrgansError("Solver: fused_step=True needs a single 12-6 fast-path LennardJones term, no "
                                   "boundary, neighbor_grid='cells', full lists (neighbor_half=False on the CPU) "
                                   "and list_lanes=1")
-        return ok and (self.fused_step is True or (self.fused_step is None and n <= self.fused_max_n))
+        return ok and self.fused_step is not False
 
     def _half(self, device) -> bool:
         """Whether this solver's list on ``device`` is a half list (``neighbor_half``)."""
@@ -1079,7 +1073,7 @@ class Solver:
         dev = state_in.device
         dim = self._dim(state_in)
         grid = self.grid_for(state_in) if self.terms and self.neighbor_list else None
-        if (grid is not None or self.fused_step) and self._fused(grid, n):  # force + integration in one kernel
+        if (grid is not None or self.fused_step) and self._fused(grid):  # force + integration in one kernel
             grid.update(state_in, self._range_factor())
             g = self.gravity.copy()
             if dim == 2:
