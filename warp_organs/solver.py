@@ -1216,7 +1216,8 @@ class Solver:
                 raise WarpOrgansError(
                     f"Solver(neighbor_grid='cells'): capturing the conditional list rebuild failed on "
                     f"{state.device} ({type(e).__name__}: {e}); conditional graph nodes need CUDA 12.4+ "
-                    "(driver and toolkit). Use neighbor_grid='hash' (the default)") from e
+                    "(driver and toolkit). Use neighbor_grid='hash' (or None: the automatic choice falls back "
+                    "to it)") from e
             finally:
                 self.steps_taken = before
             g = cap.graph
