@@ -578,6 +578,13 @@ class LennardJones:
         cap = -1.0 if self.force_cap is None else float(self.force_cap)
         return even, cap
 
+    def _coef126(self) -> list:
+        """The 12-6 fast-path kernels' ``cutoff, e12, fclamp, l2``: range, ``12 eps``, the clamp's
+        force ``12 eps (c^-12 - c^-6) / c`` and ``c^2`` for the clamp ratio ``c``."""
+        c = float(self.clamp_ratio)
+        return [float(self.range_factor), 12.0 * float(self.epsilon), 12.0 * float(self.epsilon) * (c ** -12 - c ** -6) / c,
+                c * c]
+
     @property
     def half_list_ok(self) -> bool:
         """True when the list force is the 12-6 fast path (12-6, no pair damping, no force cap,
@@ -611,14 +618,12 @@ class LennardJones:
                 obj = obj_mask = _empty_int32(state.device)  # unused when use_mask == 0
             g = (0.0, 0.0, 0.0) if gravity is None else tuple(float(c) for c in gravity)
             g = wp.vec3(*g)
-            c = float(self.clamp_ratio)
             if (grid.half or grid.cells) and not self.half_list_ok:
                 raise WarpOrgansError("LennardJones: this term needs full neighbour lists (not the 12-6 fast "
                                       "path); build the solver with neighbor_half=False")
             if self.half_list_ok:
-                fclamp = 12.0 * float(self.epsilon) * (c ** -12 - c ** -6) / c
                 n, L = state.count, grid.lanes
-                coef = [float(self.range_factor), 12.0 * float(self.epsilon), fclamp, c * c]
+                coef = self._coef126()
                 facc = grid.facc if grid.half else _empty_int32(state.device, wp.vec3d)
                 if grid.cells:  # no hash grid between rebuilds: the last build's cell index
                     overflow = lj126_overflow_cells_kernel
@@ -704,9 +709,7 @@ class LennardJones:
                                         lj126_overflow_cells_kernel)
 
         n, dev = state_in.count, state_in.device
-        c = float(self.clamp_ratio)
-        coef = [float(self.range_factor), 12.0 * float(self.epsilon), 12.0 * float(self.epsilon) * (c ** -12 - c ** -6) / c,
-                c * c]
+        coef = self._coef126()
         g = wp.vec3(*(float(x) for x in gravity))
         none = _empty_int32(dev)
         forces = state_out.forces
