@@ -1,0 +1,457 @@
+"""Reconstruct every ROI of a structure set and tabulate cost and accuracy (issue 19, item 4).
+
+Sources: an RTSTRUCT (every ROI with closed contours, or ``--roi A,B``), a label volume
+(``.nii``/``.nii.gz``: every non-zero label, or ``--label 5,2``), or a synthetic stack of
+:mod:`warp_organs.phantoms_rt` (``--synthetic body|tube|sparse``). Each ROI runs in its own child
+process (one at a time), so ``peak MB`` is that ROI's own peak resident set (``ru_maxrss`` of the
+child: imports + data + fit + tessellation), ``base MB`` the child's RSS just before the fit, and
+a runaway ROI is stopped by ``--timeout`` [s] and an address-space limit ``--max-gb``
+(``RLIMIT_AS``) without taking the machine down.
+
+Per ROI: slices, contours, points; the method ``fit_surface`` chose and why; the report's errors
+(a) contour -> surface, (b) the surface's section on each slice plane -> contour, (c) between
+slices, each max / p95 [mm]; the mesh volume against the contour slab volume (sum over slices of
+the even-odd contour area x slab thickness, computed here from the contours); for label volumes
+also the voxel volume; seconds of ``fit_surface`` + ``tessellate``; peak MB. With ``--check``,
+(a) and (b) are measured again here, independently of the report, on the tessellated mesh:
+contour polylines sampled every 0.25 mm -> mesh (Warp BVH closest point) and the mesh's own
+planar section on each slice (trimesh) -> contour edges.
+
+    python benchmarks/structure_set.py STRUCT.dcm [--roi BODY,Heart]
+    python benchmarks/structure_set.py labels.nii.gz --label 5,2,3 --names 5=liver,2=kidney_r
+    python benchmarks/structure_set.py --synthetic body --out body.csv
+    taskset -c 0 python benchmarks/structure_set.py --synthetic tube      # one core
+
+Writes a Markdown table to stdout; ``--out X.csv`` / ``X.json`` also writes every field.
+Lengths are millimetres, volumes litres in the table (mm^3 in CSV/JSON), times seconds.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import math
+import os
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+_HERE = Path(__file__).resolve()
+
+TOTALSEG_NAMES = {1: "spleen", 2: "kidney_right", 3: "kidney_left", 4: "gallbladder", 5: "liver",
+                  6: "stomach", 7: "pancreas", 18: "small_bowel", 19: "duodenum", 20: "colon",
+                  21: "urinary_bladder"}
+"""Label names of TotalSegmentator's ``total`` task (v2) for the labels the README uses."""
+
+ERR_KEYS = ("contour_to_surface", "surface_to_contour", "between_slices")
+
+
+# ------------------------------------------------------------------------------- loading
+
+def _names_arg(spec: str | None) -> dict[int, str]:
+    """``"5=liver,2=kidney"`` or a CSV file with ``id,label[,hemisphere]`` columns."""
+    if not spec:
+        return {}
+    p = Path(spec)
+    if p.is_file():
+        out = {}
+        with open(p, newline="") as fh:
+            for row in csv.DictReader(fh):
+                name = row.get("label") or row.get("name") or ""
+                hemi = row.get("hemisphere")
+                out[int(row["id"])] = f"{name}_{hemi}" if hemi and hemi not in ("B", "") else name
+        return out
+    out = {}
+    for item in spec.split(","):
+        k, _, v = item.partition("=")
+        out[int(k)] = v.strip()
+    return out
+
+
+def _canonical_image(path: str):
+    """The NIfTI image reoriented to the closest canonical (RAS) axes, so its slices are axial."""
+    import nibabel as nib
+
+    return nib.as_closest_canonical(nib.load(path))
+
+
+def list_items(args) -> list[dict]:
+    """The ROIs to reconstruct: one dict per ROI (what a worker needs to load it)."""
+    items = []
+    if args.synthetic:
+        if args.synthetic == "body":
+            items.append({"kind": "synthetic", "name": "body", "label": "body outline (150 x 800, arms)"})
+        elif args.synthetic == "tube":
+            items.append({"kind": "synthetic", "name": "tube", "label": "branching tube (colon-like)"})
+        elif args.synthetic == "sparse":
+            from warp_organs.phantoms_rt import SPARSE_SHAPES
+
+            for s in SPARSE_SHAPES:
+                items.append({"kind": "synthetic", "name": "sparse:" + s, "label": f"sparse {s}"})
+        else:
+            raise SystemExit(f"--synthetic must be body, tube or sparse, got {args.synthetic!r}")
+        return items
+    src = args.source
+    if src is None:
+        raise SystemExit("give a SOURCE file (RTSTRUCT .dcm or label volume .nii/.nii.gz) or --synthetic")
+    low = src.lower()
+    if low.endswith(".nii") or low.endswith(".nii.gz"):
+        import numpy as np
+
+        names = dict(TOTALSEG_NAMES) if "example_seg" in Path(src).name else {}
+        names.update(_names_arg(args.names))
+        if args.label:
+            labels = [int(v) for v in str(args.label).split(",")]
+        else:
+            from warp_organs.labels import label_values
+
+            labels = label_values(_canonical_image(src))
+        img = _canonical_image(src)
+        data = np.asanyarray(img.dataobj)
+        vox = abs(float(np.linalg.det(img.affine[:3, :3])))
+        for lab in labels:
+            n = int(np.count_nonzero(np.rint(data) == lab))
+            items.append({"kind": "label", "path": src, "roi": int(lab),
+                          "label": names.get(int(lab), f"label {lab}"), "voxel_mm3": n * vox})
+        return items
+    from warp_organs import list_rois
+
+    wanted = None if not args.roi else [r.strip() for r in args.roi.split(",")]
+    for info in list_rois(src):
+        if wanted is not None and info.name not in wanted and str(info.number) not in wanted:
+            continue
+        if info.n_contours == 0 and wanted is None:
+            continue
+        items.append({"kind": "rtstruct", "path": src, "roi": info.name, "label": info.name})
+    if not items:
+        raise SystemExit(f"{src}: no ROI with contours matches {args.roi!r}")
+    return items
+
+
+def load_stack(item: dict):
+    """The ContourStack of one item."""
+    kind = item["kind"]
+    if kind == "rtstruct":
+        from warp_organs import read_rtstruct
+
+        return read_rtstruct(item["path"], roi=item["roi"])
+    if kind == "label":
+        from warp_organs import read_label_contours
+
+        return read_label_contours(_canonical_image(item["path"]), label=item["roi"])
+    from warp_organs import phantoms_rt as P
+
+    name = item["name"]
+    if name == "body":
+        return P.body_outline_stack()
+    if name == "tube":
+        return P.branching_tube_stack()
+    if name.startswith("sparse:"):
+        return P.sparse_polygon_stack(name.split(":", 1)[1])
+    raise ValueError(f"unknown synthetic stack {name!r}")
+
+
+# ----------------------------------------------------------------------- independent check
+
+def _closed_samples(p, step: float):
+    """Points along the closed polyline ``p`` (N, 2), at most ``step`` [mm] apart, vertices included."""
+    import numpy as np
+
+    q = np.vstack([p, p[:1]])
+    d = np.diff(q, axis=0)
+    L = np.linalg.norm(d, axis=1)
+    n = np.maximum(1, np.ceil(L / step).astype(int))
+    t = np.concatenate([np.arange(k) / k for k in n])
+    e = np.repeat(np.arange(len(p)), n)
+    return q[e] + t[:, None] * d[e]
+
+
+def mesh_check(mesh, stack, step: float = 0.25) -> dict:
+    """(a) and (b) measured on a triangle mesh, independently of any fit report.
+
+    (a) contour polylines (sampled every ``step`` mm along the edges) -> nearest mesh point (3D);
+    (b) the mesh's section by each slice plane (trimesh, sampled every ``step`` mm) -> nearest
+    point of that slice's contour edges (in-plane). Returns max / p95 [mm] of each, the z of the
+    worst (b) sample and the number of slices whose section is empty.
+    """
+    import numpy as np
+    import trimesh
+    import warp as wp
+    from scipy.spatial import cKDTree
+
+    wp.init()
+    pts = []
+    for s in stack.slices:
+        for p in s.polygons:
+            q = _closed_samples(np.asarray(p), step)
+            pts.append(np.column_stack([q, np.full(len(q), s.z)]))
+    P3 = np.concatenate(pts)
+    m = wp.Mesh(points=wp.array(np.asarray(mesh.vertices, np.float32), dtype=wp.vec3, device="cpu"),
+                indices=wp.array(np.asarray(mesh.faces, np.int32).ravel(), dtype=int, device="cpu"))
+    qa = wp.array(P3.astype(np.float32), dtype=wp.vec3, device="cpu")
+    out = wp.zeros(len(P3), dtype=float, device="cpu")
+    wp.launch(_closest_kernel, dim=len(P3), inputs=[m.id, qa, out], device="cpu")
+    da = out.numpy().astype(np.float64)
+    # (b) sections
+    zs = stack.zs
+    db, zb, empty = [], [], 0
+    secs, to3d, _ = trimesh.intersections.mesh_multiplane(mesh, [0.0, 0.0, 0.0], [0.0, 0.0, 1.0], zs)
+    for s, seg, T in zip(stack.slices, secs, to3d):
+        if seg is None or len(seg) == 0:
+            empty += 1
+            continue
+        seg = np.asarray(seg, np.float64).reshape(-1, 2)  # in the plane's own 2D frame
+        seg = trimesh.transform_points(np.column_stack([seg, np.zeros(len(seg))]), T)
+        seg = seg[:, :2].reshape(-1, 2, 2)
+        ref = np.concatenate([_closed_samples(np.asarray(p), step * 0.2) for p in s.polygons])
+        a, b = seg[:, 0], seg[:, 1]
+        L = np.linalg.norm(b - a, axis=1)
+        n = np.maximum(1, np.ceil(L / step).astype(int))
+        t = np.concatenate([np.arange(k + 1) / k for k in n])
+        e = np.repeat(np.arange(len(a)), n + 1)
+        sp = a[e] + t[:, None] * (b[e] - a[e])
+        d, _ = cKDTree(ref).query(sp)
+        db.append(d)
+        zb.append(np.full(len(d), s.z))
+    db = np.concatenate(db) if db else np.zeros(0)
+    zb = np.concatenate(zb) if zb else np.zeros(0)
+    res = {"chk_a_max": float(da.max()), "chk_a_p95": float(np.percentile(da, 95)),
+           "chk_b_max": float(db.max()) if db.size else float("nan"),
+           "chk_b_p95": float(np.percentile(db, 95)) if db.size else float("nan"),
+           "chk_b_worst_z": float(zb[np.argmax(db)]) if db.size else float("nan"),
+           "chk_empty_sections": int(empty)}
+    return res
+
+
+def _define_kernel():
+    import warp as wp
+
+    @wp.kernel
+    def closest(mesh: wp.uint64, q: wp.array(dtype=wp.vec3), out: wp.array(dtype=float)):
+        i = wp.tid()
+        r = wp.mesh_query_point_no_sign(mesh, q[i], 1.0e7)
+        if r.result:
+            out[i] = wp.length(wp.mesh_eval_position(mesh, r.face, r.u, r.v) - q[i])
+        else:
+            out[i] = 1.0e7
+
+    return closest
+
+
+_closest_kernel = None
+
+
+# ------------------------------------------------------------------------------- worker
+
+def _rss_mb() -> float:
+    try:
+        with open("/proc/self/status") as fh:
+            for line in fh:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        pass
+    return float("nan")
+
+
+def _get(obj, *names):
+    for n in names:
+        if obj is None:
+            return None
+        obj = getattr(obj, n, None)
+    return obj
+
+
+def worker(item: dict, opts: dict) -> dict:
+    """Load, fit, tessellate and measure one ROI (runs in the child process)."""
+    import resource
+
+    if opts.get("max_gb"):
+        lim = int(float(opts["max_gb"]) * 1024 ** 3)
+        resource.setrlimit(resource.RLIMIT_AS, (lim, lim))
+    row = {"roi": item["label"], "kind": item["kind"]}
+    try:
+        import numpy as np
+
+        import warp_organs as wo
+        from warp_organs.phantoms_rt import contour_slab_volume
+
+        stack = load_stack(item)
+        row.update(slices=len(stack), contours=stack.polygon_count, points=stack.n_points)
+        row["slab_mm3"] = contour_slab_volume(stack)
+        if item.get("voxel_mm3") is not None:
+            row["voxel_mm3"] = item["voxel_mm3"]
+        row["base_mb"] = _rss_mb()
+        kw = {"method": opts.get("method") or "auto"}
+        if opts.get("tolerance") is not None:
+            kw["tolerance_mm"] = float(opts["tolerance"])
+        t0 = time.perf_counter()
+        surf = wo.fit_surface(stack, **kw)
+        t1 = time.perf_counter()
+        mesh = surf.tessellate()
+        t2 = time.perf_counter()
+        row.update(fit_s=t1 - t0, tess_s=t2 - t1, seconds=t2 - t0)
+        rep = getattr(surf, "report", None)
+        row["method"] = _get(rep, "method") or type(surf).__name__
+        row["reason"] = _get(rep, "reason") or ""
+        for key, short in zip(ERR_KEYS, "abc"):
+            st = _get(rep, "errors", key)
+            for f in ("max_mm", "p95_mm", "rms_mm", "worst_slice", "worst_z"):
+                v = _get(st, f)
+                row[f"{short}_{f}"] = None if v is None else float(v)
+        if row.get("a_max_mm") is None:  # old report: data-point distances only
+            v = _get(rep, "max_error_mm")
+            row["vertex_max_mm"] = None if v is None else float(v)
+        vol = _get(rep, "volume_mm3")
+        row["volume_mm3"] = float(vol) if vol is not None else float(mesh.volume)
+        row["mesh_volume_mm3"] = float(mesh.volume)
+        rs = _get(rep, "slab_volume_mm3")
+        row["report_slab_mm3"] = None if rs is None else float(rs)
+        row["faces"] = int(len(mesh.faces))
+        row["watertight"] = bool(mesh.is_watertight)
+        row["peak_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        if opts.get("check"):
+            global _closest_kernel
+            if _closest_kernel is None:
+                _closest_kernel = _define_kernel()
+            tc = time.perf_counter()
+            row.update(mesh_check(mesh, stack))
+            row["check_s"] = time.perf_counter() - tc
+        row["status"] = "ok"
+    except MemoryError as e:
+        row["status"] = f"MemoryError ({e})"[:200]
+    except Exception as e:  # report and go on with the next ROI
+        row["status"] = f"{type(e).__name__}: {e}"[:300]
+    import resource as _r
+
+    row.setdefault("peak_mb", _r.getrusage(_r.RUSAGE_SELF).ru_maxrss / 1024.0)
+    return row
+
+
+def run_item(item: dict, opts: dict, timeout: float) -> dict:
+    """Run :func:`worker` for one item in a fresh child process; the row it returns."""
+    env = dict(os.environ)
+    if opts.get("threads"):
+        for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS"):
+            env[k] = str(opts["threads"])
+    cmd = [sys.executable, str(_HERE), "--_worker", json.dumps({"item": item, "opts": opts})]
+    t0 = time.perf_counter()
+    try:
+        cp = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
+    except subprocess.TimeoutExpired:
+        return {"roi": item["label"], "kind": item["kind"], "status": f"timeout after {timeout:g} s",
+                "seconds": None}
+    for line in reversed(cp.stdout.splitlines()):
+        if line.startswith("@@ROW "):
+            return json.loads(line[6:])
+    tail = (cp.stderr or cp.stdout or "").strip().splitlines()[-3:]
+    return {"roi": item["label"], "kind": item["kind"],
+            "status": f"child exited {cp.returncode} ({' | '.join(tail)[:200]})",
+            "seconds": time.perf_counter() - t0}
+
+
+# ------------------------------------------------------------------------------- table
+
+def _f(v, fmt="{:.3g}"):
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return fmt.format(v)
+
+
+def _pair(row, key):
+    a, b = row.get(f"{key}_max_mm"), row.get(f"{key}_p95_mm")
+    if a is None and b is None:
+        return "-"
+    return f"{_f(a)} / {_f(b)}"
+
+
+def markdown(rows: list[dict], check: bool = False, reason_width: int = 70) -> str:
+    has_vox = any(r.get("voxel_mm3") is not None for r in rows)
+    head = ["ROI", "slices", "contours", "points", "method", "reason", "(a) max / p95 mm",
+            "(b) max / p95 mm", "(c) max / p95 mm", "volume L", "slab L", "vol / slab"]
+    if has_vox:
+        head += ["voxel L", "vol / voxel"]
+    head += ["watertight", "s", "peak MB"]
+    if check:
+        head += ["check (a) max", "check (b) max"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        ok = r.get("status") == "ok"
+        reason = (r.get("reason") or "").replace("|", "/").replace("\n", " ")
+        if not ok:
+            reason = r.get("status", "")
+        if len(reason) > reason_width:
+            reason = reason[: reason_width - 3] + "..."
+        vol, slab, vox = r.get("volume_mm3"), r.get("slab_mm3"), r.get("voxel_mm3")
+        cells = [str(r.get("roi")), _f(r.get("slices"), "{}"), _f(r.get("contours"), "{}"),
+                 _f(r.get("points"), "{}"), str(r.get("method", "-")) if ok else "failed", reason,
+                 _pair(r, "a"), _pair(r, "b"), _pair(r, "c"),
+                 _f(vol / 1e6 if vol else None, "{:.4g}"), _f(slab / 1e6 if slab else None, "{:.4g}"),
+                 _f(100 * (vol / slab - 1) if vol and slab else None, "{:+.1f} %")]
+        if has_vox:
+            cells += [_f(vox / 1e6 if vox else None, "{:.4g}"),
+                      _f(100 * (vol / vox - 1) if vol and vox else None, "{:+.1f} %")]
+        cells += ["yes" if r.get("watertight") else ("no" if ok else "-"), _f(r.get("seconds"), "{:.2f}"),
+                  _f(r.get("peak_mb"), "{:.0f}")]
+        if check:
+            cells += [_f(r.get("chk_a_max")), _f(r.get("chk_b_max"))]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def write_out(rows: list[dict], path: str) -> None:
+    p = Path(path)
+    if p.suffix.lower() == ".json":
+        p.write_text(json.dumps(rows, indent=1))
+        return
+    keys = []
+    for r in rows:
+        keys += [k for k in r if k not in keys]
+    with open(p, "w", newline="") as fh:
+        w = csv.DictWriter(fh, fieldnames=keys)
+        w.writeheader()
+        for r in rows:
+            w.writerow(r)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("source", nargs="?", help="RTSTRUCT .dcm or label volume .nii/.nii.gz")
+    ap.add_argument("--roi", help="comma-separated ROI names (or numbers) of an RTSTRUCT")
+    ap.add_argument("--label", help="comma-separated label values of a label volume")
+    ap.add_argument("--names", help="label names: '5=liver,2=kidney' or a CSV with id,label columns")
+    ap.add_argument("--synthetic", choices=("body", "tube", "sparse"), help="a synthetic stack instead")
+    ap.add_argument("--tolerance", type=float, default=None, help="fit_surface tolerance_mm [mm]")
+    ap.add_argument("--method", default="auto", choices=("auto", "spline", "branches", "implicit"))
+    ap.add_argument("--timeout", type=float, default=300.0, help="seconds per ROI (default 300)")
+    ap.add_argument("--max-gb", type=float, default=6.0, help="address-space limit per ROI [GB] (0: none)")
+    ap.add_argument("--threads", type=int, default=1, help="BLAS/OpenMP threads per child (default 1)")
+    ap.add_argument("--check", action="store_true", help="measure (a) and (b) again on the mesh here")
+    ap.add_argument("--out", help="also write every field to this .csv or .json")
+    ap.add_argument("--_worker", help=argparse.SUPPRESS)
+    args = ap.parse_args(argv)
+    if args._worker:
+        spec = json.loads(args._worker)
+        row = worker(spec["item"], spec["opts"])
+        print("@@ROW " + json.dumps(row), flush=True)
+        return 0
+    items = list_items(args)
+    opts = {"method": args.method, "tolerance": args.tolerance, "max_gb": args.max_gb or None,
+            "threads": args.threads, "check": args.check}
+    rows = []
+    for it in items:
+        row = run_item(it, opts, args.timeout)
+        rows.append(row)
+        print(f"# {row.get('roi')}: {row.get('status')} ({_f(row.get('seconds'), '{:.2f}')} s, "
+              f"{_f(row.get('peak_mb'), '{:.0f}')} MB)", file=sys.stderr, flush=True)
+    print(markdown(rows, check=args.check))
+    if args.out:
+        write_out(rows, args.out)
+    return 0 if all(r.get("status") == "ok" for r in rows) else 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
