@@ -20,7 +20,7 @@ planar section on each slice (trimesh) -> contour edges.
     python benchmarks/structure_set.py STRUCT.dcm [--roi BODY,Heart]
     python benchmarks/structure_set.py labels.nii.gz --label 5,2,3 --names 5=liver,2=kidney_r
     python benchmarks/structure_set.py --synthetic body --out body.csv
-    taskset -c 0 python benchmarks/structure_set.py --synthetic tube      # one core
+    python benchmarks/structure_set.py --synthetic tube --one-core   # children pinned to one CPU
 
 Writes a Markdown table to stdout; ``--out X.csv`` / ``X.json`` also writes every field.
 Lengths are millimetres, volumes litres in the table (mm^3 in CSV/JSON), times seconds.
@@ -271,6 +271,8 @@ def worker(item: dict, opts: dict) -> dict:
     if opts.get("max_gb"):
         lim = int(float(opts["max_gb"]) * 1024 ** 3)
         resource.setrlimit(resource.RLIMIT_AS, (lim, lim))
+    if opts.get("one_core") and hasattr(os, "sched_setaffinity"):
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     row = {"roi": item["label"], "kind": item["kind"]}
     try:
         import numpy as np
@@ -429,6 +431,8 @@ def main(argv=None) -> int:
     ap.add_argument("--timeout", type=float, default=300.0, help="seconds per ROI (default 300)")
     ap.add_argument("--max-gb", type=float, default=6.0, help="address-space limit per ROI [GB] (0: none)")
     ap.add_argument("--threads", type=int, default=1, help="BLAS/OpenMP threads per child (default 1)")
+    ap.add_argument("--one-core", action="store_true",
+                    help="pin each child to one CPU (the lowest it may use), like taskset -c N")
     ap.add_argument("--check", action="store_true", help="measure (a) and (b) again on the mesh here")
     ap.add_argument("--out", help="also write every field to this .csv or .json")
     ap.add_argument("--_worker", help=argparse.SUPPRESS)
@@ -440,7 +444,7 @@ def main(argv=None) -> int:
         return 0
     items = list_items(args)
     opts = {"method": args.method, "tolerance": args.tolerance, "max_gb": args.max_gb or None,
-            "threads": args.threads, "check": args.check}
+            "threads": args.threads, "one_core": args.one_core, "check": args.check}
     rows = []
     for it in items:
         row = run_item(it, opts, args.timeout)
