@@ -181,7 +181,10 @@ def mesh_check(mesh, stack, step: float = 0.25) -> dict:
     import warp as wp
     from scipy.spatial import cKDTree
 
+    global _closest_kernel
     wp.init()
+    if _closest_kernel is None:
+        _closest_kernel = _define_kernel()
     pts = []
     for s in stack.slices:
         for p in s.polygons:
@@ -315,9 +318,6 @@ def worker(item: dict, opts: dict) -> dict:
         row["watertight"] = bool(mesh.is_watertight)
         row["peak_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
         if opts.get("check"):
-            global _closest_kernel
-            if _closest_kernel is None:
-                _closest_kernel = _define_kernel()
             tc = time.perf_counter()
             row.update(mesh_check(mesh, stack))
             row["check_s"] = time.perf_counter() - tc
