@@ -160,8 +160,9 @@ def test_bladder_reconstruction(bladder_fit):
 
 def test_bladder_caps_do_not_fold_and_fit_the_end_slices(bladder_fit):
     stack, surf, _ = bladder_fit
-    d = surf.data_distances.reshape(len(stack.slices), -1)
-    assert d[0].max() < 0.5 and d[-1].max() < 0.5  # the end contours are data too
+    d = np.asarray(surf.report.errors.slice_max_mm)  # two-sided, along the edges, per slice
+    assert len(d) == len(stack.slices)
+    assert d[0] < 0.5 and d[-1] < 0.5  # the end contours are data too
     u = np.linspace(0, 1, 720, endpoint=False)
     v_caps = np.r_[np.linspace(1e-5, surf.slice_v[0], 6), np.linspace(surf.slice_v[-1], 1 - 1e-5, 6)]
     for v in v_caps:
@@ -276,14 +277,20 @@ def test_non_uniform_slice_spacing_is_honoured():
 # ---------------------------------------------------------------------------------------------
 
 def test_tolerance_mode_finds_small_counts_that_meet_it():
+    # 40-point polygons of the ellipse: their straight edges stand up to 0.09 mm off the smooth
+    # curve, and the edges are data, so a tolerance above that is met by a smooth surface with
+    # far fewer control points than vertices
     stack = ellipsoid_contours(A, B, C, n_slices=20, n_points=40)
-    surf = fit_surface(stack, tolerance_mm=0.05)
+    surf = fit_surface(stack, tolerance_mm=0.2)
     r = surf.report
-    assert r.max_error_mm <= 0.05
+    assert r.max_error_mm <= 0.2
     n_u, n_v = r.control_grid
     assert n_u < 40 and n_v <= 20
     if n_v > 2:  # one row fewer fails (the search bisects down to the smallest passing count)
-        assert fit_surface(stack, control_points=(n_u, n_v - 1)).report.max_error_mm > 0.05
+        assert fit_surface(stack, control_points=(n_u, n_v - 1)).report.max_error_mm > 0.2
+    # a tolerance below the polygon's own corners needs knots near every vertex
+    tight = fit_surface(stack, tolerance_mm=0.05).report
+    assert tight.max_error_mm <= 0.05 and tight.control_grid[0] > 40
 
 
 def test_unreachable_tolerance_raises():
@@ -292,16 +299,19 @@ def test_unreachable_tolerance_raises():
     noisy = ContourStack.from_arrays(stack.zs, [s.polygons[0] + rng.normal(0, 0.3, s.polygons[0].shape)
                                                 for s in stack.slices])
     with pytest.raises(SurfaceError, match="raise tolerance_mm"):
-        fit_surface(noisy, tolerance_mm=0.01)
+        fit_surface(noisy, tolerance_mm=0.01, method="spline")
+    # "auto" does not give up: it falls back to the implicit surface and says why
+    res = fit_surface(noisy, tolerance_mm=0.01)
+    assert res.report.method == "implicit"
+    assert "could not be fitted" in res.report.reason and "raise tolerance_mm" in res.report.reason
 
 
 def test_bad_requests_raise_typed_errors():
     stack = ellipsoid_contours(A, B, C, n_slices=10, n_points=20)
     with pytest.raises(SurfaceError, match="n_v"):
         fit_surface(stack, control_points=(8, 11))
-    with pytest.raises(ContourError) as e:
-        fit_surface(stack, control_points=(21, 8))
-    assert e.value.slice_index is not None
+    # more control points than vertices is fine: the polyline is resampled along its edges
+    assert fit_surface(stack, control_points=(21, 8)).report.max_error_mm < 0.5  # 20-gon sagitta 0.37
     with pytest.raises(SurfaceError, match="degree"):
         fit_surface(stack, degree=(0, 3), control_points=(8, 8))
     with pytest.raises(SurfaceError, match="n_u"):

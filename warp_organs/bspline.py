@@ -657,3 +657,55 @@ def fit_contour(points, degree: int = 3, control_points: int | None = None, *,
     return PeriodicCurve(control_points=ctrl, degree=k, parameters=t,
                          max_error=float(d.max()), rms_error=float(np.sqrt(np.mean(d ** 2))),
                          distances=d)
+
+
+def fit_periodic_weighted(points: np.ndarray, weights: np.ndarray, t: np.ndarray, n: int, k: int,
+                          what: str = "contour") -> np.ndarray:
+    """Weighted linear least-squares periodic B-spline fit at given parameters.
+
+    Minimises ``sum_i w_i |C(t_i) - p_i|^2`` over the ``n`` control points of a closed uniform
+    periodic B-spline of degree ``k``. The wrapped design matrix is sparse (``k + 1`` non-zeros
+    per row) and the normal equations are a cyclic band of width ``k``, so memory is
+    O(points + n k) and a contour of many thousand samples fits in milliseconds.
+
+    Parameters
+    ----------
+    points : ndarray, shape (N, 2)
+        Samples [mm] (e.g. :func:`warp_organs.polyline.resample_closed` of a contour).
+    weights : ndarray, shape (N,)
+        Non-negative weights (arc length per sample, so a dense stretch does not outvote a long
+        straight edge).
+    t : ndarray, shape (N,)
+        Parameters in [0, 1).
+    n, k : int
+        Control points and degree.
+
+    Returns
+    -------
+    ndarray, shape (n, 2)
+        Control points [mm].
+
+    Raises
+    ------
+    SurfaceError
+        A knot span without data (singular normal equations).
+    """
+    from scipy.sparse import csr_matrix
+    from scipy.sparse.linalg import spsolve
+
+    t = np.mod(np.asarray(t, np.float64), 1.0)
+    D = BSpline.design_matrix(t, periodic_knots(n, k), k).tocoo()
+    A = csr_matrix((D.data, (D.row, D.col % n)), shape=(len(t), n))
+    w = np.asarray(weights, np.float64)
+    AtW = A.T.multiply(w[None, :]).tocsr()
+    N = (AtW @ A).tocsc()
+    rhs = AtW @ np.asarray(points, np.float64)
+    diag = N.diagonal()
+    if np.any(diag <= 1e-14 * max(float(diag.max()), 1e-300)):
+        raise SurfaceError(f"{what}: {n} control points leave a knot span without data; use fewer "
+                           "control points or a finer resampling")
+    sol = spsolve(N, rhs)
+    sol = np.asarray(sol).reshape(n, -1)
+    if not np.all(np.isfinite(sol)):
+        raise SurfaceError(f"{what}: the least-squares system is singular for {n} control points")
+    return sol

@@ -31,10 +31,14 @@ from .bspline import (
     clamped_knots,
     polygon_point,
     find_span,
+    _eval_periodic,
+    fit_periodic_weighted,
 )
 from .errors import ContourError, SurfaceError
+from .fit_errors import FitErrors, per_slice_two_sided, section_errors, slab_volume
+from .polyline import perimeter, resample_closed
 
-__all__ = ["SplineSurface", "SurfaceFitReport", "fit_surface"]
+__all__ = ["SplineSurface", "FlatCappedSurface", "SurfaceFitReport", "fit_surface"]
 
 
 # --------------------------------------------------------------------------------------------
@@ -65,16 +69,39 @@ class SurfaceFitReport:
     """``(k, l)``: degree in u (around) and v (across slices)."""
     pole_offset_mm: tuple[float, float] = (0.0, 0.0)
     """Distance of the bottom and top pole beyond the end slices [mm]."""
+    errors: FitErrors | None = None
+    """Two-sided errors along the edges: (a) contour -> surface section, (b) section -> contour,
+    (c) between slices against the slice-to-slice interpolation (:mod:`warp_organs.fit_errors`)."""
+    slab_volume_mm3: float = float("nan")
+    """Contour slab volume of the data [mm^3] (area x slice thickness, summed)."""
+    method: str = "spline"
+    """Always ``"spline"`` (the single closed B-spline surface)."""
+    reason: str = ""
+    """Why this method was used (forced, or the automatic choice and its check)."""
+    caps: str = "dome"
+    """End treatment: ``"dome"`` (pole points half a gap beyond the end slices) or ``"flat"``
+    (the end contours extruded half a gap, then closed by planes: the slab ends)."""
+    tolerance_mm: float | None = None
+    """Tolerance the counts were chosen for [mm] (None for explicit control points)."""
 
     def __post_init__(self):
         if self.n_data_points < 0 or self.n_control_points <= 0:
             raise SurfaceError("report needs a positive control-point count")
 
     def __str__(self) -> str:
+        head = self._line()
+        if self.errors is None:
+            return head
+        return (f"method: spline ({self.reason or 'requested'}), caps {self.caps}\n{head}\n"
+                f"{self.errors}\nslab volume of the contours: {self.slab_volume_mm3:.6g} mm^3")
+
+    def _line(self) -> str:
         return (f"slices {self.n_slices}, data points {self.n_data_points}, control points "
-                f"{self.n_control_points} ({self.control_grid[0]} x {self.control_grid[1]} + 2 poles, "
+                f"{self.n_control_points} ({self.control_grid[0]} x {self.control_grid[1]}"
+                f"{' + 2 poles' if self.caps != 'flat' else ', flat ends'}, "
                 f"degree {self.degree[0]}x{self.degree[1]}), reduction {self.data_reduction:.2f}x, "
-                f"max error {self.max_error_mm:.3f} mm, RMS {self.rms_error_mm:.3f} mm, "
+                f"max error {self.max_error_mm:.3f} mm (two-sided, along the edges), "
+                f"RMS {self.rms_error_mm:.3f} mm, "
                 f"{self.seconds:.2f} s")
 
 
@@ -110,6 +137,9 @@ class SplineSurface:
         self.slice_v: np.ndarray | None = None if slice_v is None else np.asarray(slice_v, np.float64)
         """v parameter of each input slice, shape (S,), or None."""
         self.report: SurfaceFitReport | None = report
+        self.caps: str = "dome"
+        """End treatment of :meth:`tessellate`: ``"dome"``, the pole caps (``"flat"`` for a
+        :class:`FlatCappedSurface`)."""
         """Fit summary (data/control counts, errors [mm], time)."""
         n_rows = cp.shape[0]
         if len(self.knots_v) != n_rows + self.degree[1] + 1:
@@ -132,26 +162,60 @@ class SplineSurface:
         """Bottom (v=0) and top (v=1) pole points [mm], shape (2, 3)."""
         return np.stack([self.control_points[0, 0], self.control_points[-1, 0]])
 
-    def _basis(self, u, v, n_der):
-        k, l = self.degree
-        Nu, iu = _periodic_basis(self.n_u, k, u, n_der)
-        v = np.clip(v, 0.0, 1.0)
+    def _basis_u(self, u, n_der):
+        """Non-zero basis functions in u: ``(N (P, n_der + 1, k + 1), idx (P, k + 1))``."""
+        return _periodic_basis(self.n_u, self.degree[0], np.asarray(u, np.float64).ravel(), n_der)
+
+    def _basis_v(self, v, n_der):
+        """Non-zero basis functions in v (clipped to [0, 1]): ``(N (P, n_der + 1, l + 1), idx)``."""
+        l = self.degree[1]
+        v = np.clip(np.asarray(v, np.float64).ravel(), 0.0, 1.0)
         span = find_span(self.knots_v, l, self.n_rows, v)
         Nv = basis_derivatives(self.knots_v, l, v, span, n_der)
         iv = span[:, None] - l + np.arange(l + 1)[None, :]
+        return Nv, iv
+
+    def _basis(self, u, v, n_der):
+        Nu, iu = self._basis_u(u, n_der)
+        Nv, iv = self._basis_v(v, n_der)
         return Nu, iu, Nv, iv
 
+    def _basis_matrix(self, t, d, axis):
+        """Sparse (len(t), n) matrix of the ``d``-th derivative of the basis in u (``axis=0``) or
+        v (``axis=1``): ``k + 1`` (or ``l + 1``) non-zeros per row, CSR."""
+        from scipy.sparse import csr_matrix
+
+        N, idx = self._basis_u(t, d) if axis == 0 else self._basis_v(t, d)
+        m, w = idx.shape
+        n = self.n_u if axis == 0 else self.n_rows
+        return csr_matrix((N[:, d].ravel(), idx.ravel(), np.arange(0, m * w + 1, w)), shape=(m, n))
+
     def _eval_flat(self, u, v, orders=((0, 0),), n_der=None):
+        """Points / partial derivatives at ``P`` parameter pairs, each (P, 3).
+
+        Evaluated in blocks of ``_EVAL_CHUNK`` points: besides the outputs, the scratch memory
+        (the (block, l+1, k+1, 3) gather of control points) is bounded, whatever ``P`` is.
+        """
         if n_der is None:
             n_der = max(max(a, b) for a, b in orders)
-        Nu, iu, Nv, iv = self._basis(u, v, n_der)
-        R = self.control_points[iv[:, :, None], iu[:, None, :]]  # (P, l+1, k+1, 3)
-        out = []
-        P = R.shape[0]
-        Rf = R.reshape(P, -1, 3)
-        for du, dv in orders:
-            wgt = (Nv[:, dv, :, None] * Nu[:, du, None, :]).reshape(P, 1, -1)
-            out.append(np.matmul(wgt, Rf)[:, 0])
+        u = np.asarray(u, np.float64).ravel()
+        v = np.asarray(v, np.float64).ravel()
+        P = u.shape[0]
+        out = [np.empty((P, 3)) for _ in orders]
+        k, n_u = self.degree[0], self.n_u
+        # the k + 1 consecutive (wrapped) control points of every (row, cell), contiguous: one
+        # np.take of l + 1 rows per point gathers its (l+1) x (k+1) patch (4x faster than
+        # fancy indexing of single points)
+        cpw = np.concatenate([self.control_points, self.control_points[:, :k]], axis=1)
+        blocks = np.ascontiguousarray(np.lib.stride_tricks.sliding_window_view(cpw, k + 1, axis=1)
+                                      [:, :n_u].transpose(0, 1, 3, 2)).reshape(-1, 3 * (k + 1))
+        for s in range(0, P, _EVAL_CHUNK):
+            e = min(P, s + _EVAL_CHUNK)
+            Nu, iu, Nv, iv = self._basis(u[s:e], v[s:e], n_der)
+            R = np.take(blocks, iv * n_u + iu[:, :1], axis=0).reshape(e - s, -1, 3)  # (p, (l+1)(k+1), 3)
+            for o, (du, dv) in zip(out, orders):
+                w = (Nv[:, dv, :, None] * Nu[:, du, None, :]).reshape(e - s, 1, -1)
+                o[s:e] = np.matmul(w, R)[:, 0]
         return out
 
     def evaluate(self, u, v) -> np.ndarray:
@@ -168,6 +232,7 @@ class SplineSurface:
         Returns
         -------
         ndarray, shape broadcast(u, v).shape + (3,)
+            Evaluated in blocks (memory: the output plus a bounded scratch).
         """
         return self.derivative(u, v, 0, 0)
 
@@ -182,8 +247,9 @@ class SplineSurface:
     def evaluate_grid(self, u, v, du: int = 0, dv: int = 0) -> np.ndarray:
         """Surface points (or partial derivatives) on the tensor grid ``u x v`` [mm].
 
-        Much faster than :meth:`evaluate` for many points: two dense basis matrices and two
-        matrix products.
+        Separable: a sparse basis matrix per direction (``k + 1`` / ``l + 1`` non-zeros per row)
+        and two products, done in blocks of v so that the scratch memory stays bounded; the
+        only large array is the output.
 
         Parameters
         ----------
@@ -198,19 +264,22 @@ class SplineSurface:
         -------
         ndarray, shape (nv, nu, 3)
         """
-        k, l = self.degree
         u = np.asarray(u, np.float64).ravel()
-        v = np.clip(np.asarray(v, np.float64).ravel(), 0.0, 1.0)
-        Nu, iu = _periodic_basis(self.n_u, k, u, du)
-        Bu = np.zeros((len(u), self.n_u))
-        np.add.at(Bu, (np.arange(len(u))[:, None], iu), Nu[:, du])
-        span = find_span(self.knots_v, l, self.n_rows, v)
-        Nv = basis_derivatives(self.knots_v, l, v, span, dv)
-        iv = span[:, None] - l + np.arange(l + 1)[None, :]
-        Bv = np.zeros((len(v), self.n_rows))
-        np.add.at(Bv, (np.arange(len(v))[:, None], iv), Nv[:, dv])
-        rows = (Bv @ self.control_points.reshape(self.n_rows, -1)).reshape(len(v), self.n_u, 3)
-        return np.einsum("ij,vjc->vic", Bu, rows, optimize=True)
+        v = np.asarray(v, np.float64).ravel()
+        out = np.empty((len(v), len(u), 3))
+        if len(u) == 0 or len(v) == 0:
+            return out
+        Bu = self._basis_matrix(u, du, 0)
+        Bv = self._basis_matrix(v, dv, 1)
+        cp = self.control_points.reshape(self.n_rows, -1)
+        n_u = self.n_u
+        step = max(1, _EVAL_CHUNK // max(len(u), n_u))
+        for s in range(0, len(v), step):
+            rows = np.asarray(Bv[s:s + step] @ cp)  # (b, n_u * 3)
+            b = rows.shape[0]
+            rows = rows.reshape(b, n_u, 3).transpose(1, 0, 2).reshape(n_u, 3 * b)
+            out[s:s + b] = np.asarray(Bu @ rows).reshape(len(u), b, 3).transpose(1, 0, 2)
+        return out
 
     def normal(self, u, v) -> np.ndarray:
         """Unit outward normal ``S_u x S_v / |S_u x S_v|`` (undefined exactly at the poles)."""
@@ -224,11 +293,12 @@ class SplineSurface:
     def closest_points(self, points, u0=None, v0=None, *, iterations: int = 12):
         """Closest points on the surface to ``points``.
 
-        Starts from the nearest sample of a dense parameter grid (8 samples per knot span in u,
-        4 per span in v, a k-d tree) and, when given, from ``(u0, v0)``; each start is refined
-        by a damped Gauss-Newton iteration on ``|S(u, v) - p|^2`` that only accepts steps that
-        reduce the distance; the nearer result wins. The distance returned is always that of an
-        actual surface point, so it never under-reports.
+        Starts from the nearest sample of a parameter grid (8 samples per knot span in u, 4 per
+        span in v, fewer per span on large nets so that the grid has at most ~2 million samples;
+        a k-d tree) and, when given, from ``(u0, v0)``; each start is refined by a damped
+        Gauss-Newton iteration on ``|S(u, v) - p|^2`` that only accepts steps that reduce the
+        distance; the nearer result wins. The distance returned is always that of an actual
+        surface point, so it never under-reports.
 
         Parameters
         ----------
@@ -244,14 +314,20 @@ class SplineSurface:
             [mm]
         """
         pts = np.asarray(points, dtype=np.float64).reshape(-1, 3)
-        nu = self.n_u * 8
         span_v = np.unique(self.knots_v)
-        vs = np.unique(np.concatenate([np.linspace(a, b, 5) for a, b in zip(span_v[:-1], span_v[1:])]))
+        per_u, per_v = 8, 4
+        n_grid = self.n_u * per_u * ((len(span_v) - 1) * per_v + 1)
+        if n_grid > _GRID_SAMPLES:
+            scale = math.sqrt(_GRID_SAMPLES / n_grid)
+            per_u, per_v = max(2, int(per_u * scale)), max(2, int(per_v * scale))
+        nu = self.n_u * per_u
+        vs = np.unique(np.concatenate([np.linspace(a, b, per_v + 1)
+                                       for a, b in zip(span_v[:-1], span_v[1:])]))
         us = np.arange(nu) / nu
-        UU, VV = np.meshgrid(us, vs, indexing="xy")
-        grid = self.evaluate_grid(us, vs).reshape(-1, 3)
-        _, nearest = cKDTree(grid).query(pts)
-        u, v, d = self._gauss_newton(pts, UU.ravel()[nearest], VV.ravel()[nearest], iterations)
+        tree = cKDTree(self.evaluate_grid(us, vs).reshape(-1, 3))
+        _, nearest = tree.query(pts)
+        del tree
+        u, v, d = self._gauss_newton(pts, us[nearest % nu], vs[nearest // nu], iterations)
         if u0 is not None:
             u2, v2, d2 = self._gauss_newton(pts, np.asarray(u0, np.float64).ravel(),
                                             np.asarray(v0, np.float64).ravel(), iterations)
@@ -307,35 +383,54 @@ class SplineSurface:
         return u, v, d
 
     # -- tessellation ------------------------------------------------------------------------
-    def tessellate(self, resolution=None, *, chordal_tolerance_mm: float = 0.1):
+    def tessellate(self, resolution=None, *, chordal_tolerance_mm: float = 0.1,
+                   max_vertices: int = 300_000):
         """Triangulate the closed surface into a watertight, outward-oriented mesh.
 
         The mesh is built from rings of constant ``v`` joined by triangle strips, closed by a
-        triangle fan at each pole. Each ring's points are spaced evenly in arc length and its
-        point count follows its own perimeter, so rings near a pole shrink to a handful of points
-        (at least 6) instead of producing slivers; consecutive rings with different counts are
-        zipped together by merging their points in order of ``u``. Vertices lie on the surface.
+        triangle fan at each pole. Consecutive rings with different point counts are zipped
+        together by merging their points in order of ``u``. Vertices lie on the surface.
 
-        Default resolution (adaptive): on a fine grid (16 v samples per knot span, 48+ u samples)
-        the largest normal curvatures along u and along v are taken per v; a flat triangle of
-        edge ``h`` on a surface of curvature ``kappa`` deviates by about ``kappa h^2 / 6``, so the
-        local spacings are ``h = sqrt(6 tol / kappa)`` across and along the rings (clamped to
-        [0.02 mm, 5 % of the size], anisotropy bounded to 3:1 so triangle quality stays
-        above ~0.1). Rings are placed by integrating meridian speed / spacing along v. The
-        chordal error is then *measured* (surface evaluated at the parametric centroid and the
-        three edge midpoints of every triangle, distance to the triangle's plane); while it
-        exceeds ``chordal_tolerance_mm`` all spacings shrink by ``0.9 sqrt(tol / error)`` and the
-        mesh is rebuilt. The measured value is stored in ``mesh.metadata["chordal_error_mm"]``.
-        Since the vertices lie on the surface the mesh is inscribed: its volume is low by roughly
-        area x (2/3 chordal error), ~0.4 % for a 60 mm ellipsoid at 0.1 mm.
+        Default resolution (adaptive, bounded): on a plan grid (4-16 v samples per knot span,
+        3-8 u samples per control point, at most ~2 million samples, evaluated in blocks) the
+        meridian and ring speeds ``|S_v|``, ``|S_u|`` and the normal curvatures along u and v,
+        each plus the twist ``|II(t_u, t_v)|``, are taken. The diagonal of a ring quad with sides
+        ``a, b`` deviates from the surface by at most ``(a^2 kappa_u + b^2 kappa_v) / 8`` with
+        these curvatures, so the local spacings are ``h = sqrt(3.6 tol / kappa)`` across and
+        along the rings (0.9 tol at the diagonals, less at the centroids), clamped to ``[tol, 5 % of the size]`` (a chord shorter than the
+        tolerance deviates less than half of it from any smooth arc, so the spacing never
+        collapses), smoothed over a few plan cells and bounded to 3:1 anisotropy so triangle
+        quality stays above ~0.1. Rings are placed by integrating ``max_u |S_v| / h_v`` along v;
+        the points of each ring follow ``|S_u| / h_u`` *along that ring* (dense only around
+        corners, sparse on straight stretches). The chordal error is then *measured* (surface
+        evaluated at the parametric centroid and the three edge midpoints of every triangle,
+        distance to the triangle's plane); where it exceeds ``chordal_tolerance_mm`` the spacing
+        is refined locally, in the plan cells of the offending triangles, by
+        ``1.1 sqrt(error / tol)`` (from the second round on, all spacings also shrink by
+        ``0.9 sqrt(tol / error)``), and the mesh is rebuilt (at most 8 times); the mesh with the
+        smallest error is returned.
+
+        The total is bounded by ``max_vertices``: when the predicted count exceeds it, every
+        spacing grows by one common factor (the tolerance is relaxed uniformly) until it fits.
+        The result says what it achieved in ``mesh.metadata``: ``"chordal_error_mm"`` (the
+        measured maximum), ``"chordal_tolerance_mm"`` (asked), ``"chordal_tolerance_met"``,
+        ``"vertex_budget"`` and ``"budget_limited"`` (True when the budget, not the tolerance,
+        set the resolution). Neither case warns or raises. Since the vertices lie on the
+        surface the mesh is inscribed: its volume is low by roughly area x (2/3 chordal
+        error), ~0.4 % for a 60 mm ellipsoid at 0.1 mm.
+
+        Memory and time are O(mesh + control net): every evaluation runs in bounded blocks.
 
         Parameters
         ----------
         resolution : tuple of int (n_u, n_v), optional
             Override: ``n_u`` points on the longest ring (shorter rings get proportionally fewer,
-            at least 6) and ``n_v`` rings between the poles.
+            at least 6) and ``n_v`` rings between the poles, spaced evenly in arc length
+            (``max_vertices`` does not apply).
         chordal_tolerance_mm : float
             Bound on the measured chordal error [mm] for the default resolution.
+        max_vertices : int
+            Vertex budget of the default resolution (at least 64).
 
         Returns
         -------
@@ -353,88 +448,196 @@ class SplineSurface:
                 raise SurfaceError(f"resolution {resolution!r}: need n_u >= 6 and n_v >= 1")
             vf, L = self._meridian()
             v_rings = np.interp(L[-1] * np.arange(1, rv + 1) / (rv + 1), L, vf)
-            pers = np.array([self._ring(v, None, 64)[1] for v in v_rings])
+            _, pers = self._ring(v_rings, None)
             counts = np.maximum(6, np.minimum(ru, np.ceil(ru * pers / pers.max()))).astype(int)
-            V, F, UV = self._rings_mesh(v_rings, counts)
+            rings, _ = self._ring(v_rings, counts)
+            V, F, UV = self._rings_mesh(v_rings, rings)
             err = self._chordal_error(V, F, UV)
+            meta = {}
         else:
             tol = float(chordal_tolerance_mm)
-            if not tol > 0:
-                raise SurfaceError(f"chordal_tolerance_mm must be > 0, got {chordal_tolerance_mm}")
+            if not (tol > 0 and math.isfinite(tol)):
+                raise SurfaceError(f"chordal_tolerance_mm must be a positive number, got "
+                                   f"{chordal_tolerance_mm!r}")
+            if isinstance(max_vertices, bool) or not isinstance(max_vertices, (int, np.integer)) \
+                    or max_vertices < 64:
+                raise SurfaceError(f"max_vertices must be an integer >= 64, got {max_vertices!r}")
             plan = self._curvature_plan()
+            boost = np.ones(plan[2].shape, np.float32)
+            best = None
             factor = 1.0
-            for _attempt in range(6):
-                v_rings, counts = self._adaptive_rings(plan, tol, factor)
-                V, F, UV = self._rings_mesh(v_rings, counts)
-                err = self._chordal_error(V, F, UV)
-                if err <= tol:
+            for attempt in range(8):
+                v_rings, rings, limited = self._adaptive_rings(plan, tol, boost, int(max_vertices),
+                                                               factor)
+                V, F, UV = self._rings_mesh(v_rings, rings)
+                err_t = self._chordal_error(V, F, UV, per_triangle=True)
+                err = float(err_t.max())
+                if best is None or err < best[3]:
+                    best = (V, F, UV, err, limited)
+                if err <= tol or limited:
                     break
-                factor *= max(0.5, 0.9 * math.sqrt(tol / err))
-            else:
-                raise SurfaceError(f"could not reach chordal error {tol} mm (got {err:.3g} mm); "
-                                   "pass an explicit resolution")
+                # refine where the error is; after two local rounds also shrink everything
+                self._refine(plan, boost, UV, F, err_t, tol)
+                if attempt >= 1:
+                    factor *= max(0.5, 0.9 * math.sqrt(tol / err))
+            V, F, UV, err, limited = best
+            meta = {"chordal_tolerance_mm": tol, "chordal_tolerance_met": bool(err <= tol),
+                    "vertex_budget": int(max_vertices), "budget_limited": bool(limited)}
         mesh = trimesh.Trimesh(V, F, process=False)
         if mesh.volume < 0:
             mesh.invert()
         mesh.metadata["chordal_error_mm"] = float(err)
+        mesh.metadata.update(meta)
         return mesh
 
     def _size(self) -> float:
         cp = self.control_points.reshape(-1, 3)
         return float(np.linalg.norm(cp.max(0) - cp.min(0)))
 
-    def _curvature_plan(self, n_u_samples: int = 48, per_span: int = 16):
-        """Per-v maxima over u of meridian speed and normal curvatures along u and v.
+    def _curvature_plan(self):
+        """Ring / meridian speeds and normal curvatures on a plan grid (see :meth:`tessellate`).
 
-        Returns ``(vf, speed_v, kappa_u, kappa_v, perimeter)`` on a fine v grid (``per_span``
-        samples per knot span), each maximum taken over ``n_u_samples`` values of u.
+        Returns ``(vf, ug, speed_u, speed_v, kappa_u, kappa_v)``: the grid (nv,), (nu,) and four
+        float32 fields of shape (nv, nu). Rows are evaluated in blocks (bounded scratch).
         """
         span_v = np.unique(self.knots_v)
-        vf = np.unique(np.concatenate([np.linspace(a, b, per_span + 1)
+        n_spans = len(span_v) - 1
+        per_u = int(np.clip(_PLAN_SAMPLES // (self.n_u * 4 * n_spans + 1), 3, 8))
+        nu = max(48, per_u * self.n_u)
+        per_v = int(np.clip(_PLAN_SAMPLES // (nu * n_spans + 1), 4, 16))
+        vf = np.unique(np.concatenate([np.linspace(a, b, per_v + 1)
                                        for a, b in zip(span_v[:-1], span_v[1:])]))
-        nu = max(n_u_samples, 3 * self.n_u)
         ug = np.arange(nu) / nu
-        S, su, sv, suu, svv = (self.evaluate_grid(ug, vf, a, b).reshape(-1, 3)
-                               for a, b in ((0, 0), (1, 0), (0, 1), (2, 0), (0, 2)))
-        n = np.cross(su, sv)
-        nn = np.linalg.norm(n, axis=1)
-        n = n / np.maximum(nn, 1e-300)[:, None]
-        suu2 = np.maximum(np.einsum("pc,pc->p", su, su), 1e-300)
-        svv2 = np.maximum(np.einsum("pc,pc->p", sv, sv), 1e-300)
-        ku = np.abs(np.einsum("pc,pc->p", suu, n)) / suu2
-        kv = np.abs(np.einsum("pc,pc->p", svv, n)) / svv2
-        bad = nn < 1e-9 * np.sqrt(suu2 * svv2)  # at the poles S_u vanishes: no information
-        ku[bad] = 0.0
-        kv[bad] = 0.0
-        shape = (len(vf), nu)
-        ku = ku.reshape(shape).max(axis=1)
-        kv = kv.reshape(shape).max(axis=1)
-        # at the poles S_u vanishes and the ratios are meaningless: use the neighbours' values
-        ku[0], ku[-1], kv[0], kv[-1] = ku[1], ku[-2], kv[1], kv[-2]
-        P = S.reshape(shape + (3,))
-        per = np.linalg.norm(np.roll(P, -1, axis=1) - P, axis=2).sum(axis=1)
-        return vf, np.sqrt(svv2).reshape(shape).max(axis=1), ku, kv, per
+        Bu = [self._basis_matrix(ug, d, 0) for d in range(3)]
+        Bv = [self._basis_matrix(vf, d, 1) for d in range(3)]
+        cp = self.control_points.reshape(self.n_rows, -1)
+        n_u = self.n_u
+        fields = [np.empty((len(vf), nu), np.float32) for _ in range(4)]
+        step = max(1, _EVAL_CHUNK // max(nu, n_u))
+        for s in range(0, len(vf), step):
+            rows = []
+            for d in range(3):
+                r = np.asarray(Bv[d][s:s + step] @ cp)
+                b = r.shape[0]
+                rows.append(r.reshape(b, n_u, 3).transpose(1, 0, 2).reshape(n_u, 3 * b))
 
-    def _adaptive_rings(self, plan, tol, factor):
-        """Ring parameters and point counts from the local curvature (see :meth:`tessellate`)."""
-        vf, speed, ku, kv, per = plan
+            def grid(du, dv):
+                return np.asarray(Bu[du] @ rows[dv]).reshape(nu, b, 3).transpose(1, 0, 2).reshape(-1, 3)
+
+            su, sv, suu, svv, suv = grid(1, 0), grid(0, 1), grid(2, 0), grid(0, 2), grid(1, 1)
+            n = np.cross(su, sv)
+            nn = np.linalg.norm(n, axis=1)
+            n /= np.maximum(nn, 1e-300)[:, None]
+            su2 = np.maximum(np.einsum("pc,pc->p", su, su), 1e-300)
+            sv2 = np.maximum(np.einsum("pc,pc->p", sv, sv), 1e-300)
+            # normal curvatures along u and v, each plus the twist |II(t_u, t_v)|, which bounds the
+            # curvature along a triangle's diagonal: a^2 k_u + 2ab tau + b^2 k_v <=
+            # a^2 (k_u + tau) + b^2 (k_v + tau)
+            tau = np.abs(np.einsum("pc,pc->p", suv, n)) / np.sqrt(su2 * sv2)
+            ku = np.abs(np.einsum("pc,pc->p", suu, n)) / su2 + tau
+            kv = np.abs(np.einsum("pc,pc->p", svv, n)) / sv2 + tau
+            bad = nn < 1e-9 * np.sqrt(su2 * sv2)  # S_u vanishes (poles): no information
+            ku[bad] = 0.0
+            kv[bad] = 0.0
+            for f, val in zip(fields, (np.sqrt(su2), np.sqrt(sv2), ku, kv)):
+                f[s:s + b] = np.minimum(val, 1e30).reshape(b, nu)
+        speed_u, speed_v, ku, kv = fields
+        # at the poles S_u vanishes and the ratios are meaningless: use the neighbours' values
+        for f in (ku, kv):
+            f[0], f[-1] = f[1], f[-2]
+        return vf, ug, speed_u, speed_v, ku, kv
+
+    def _adaptive_rings(self, plan, tol, boost, max_vertices, factor=1.0):
+        """Ring parameters and the u of every ring point from the plan (see :meth:`tessellate`).
+
+        ``boost`` (plan shape) divides the local spacings, ``factor`` multiplies all of them.
+        Returns ``(v_rings (R,), [u (n_r,) per ring], budget_limited)``; the vertex count
+        ``2 + sum n_r`` is at most ``max_vertices``.
+        """
+        from scipy.ndimage import minimum_filter
+
+        vf, ug, speed_u, speed_v, ku, kv = plan
         h_hi = 0.05 * self._size()
-        h_lo = 0.02
-        hu = np.clip(factor * np.sqrt(6.0 * tol / np.maximum(ku, 1e-12)), h_lo, h_hi)
-        hv = np.clip(factor * np.sqrt(6.0 * tol / np.maximum(kv, 1e-12)), h_lo, h_hi)
-        # smooth the spacing along v (take the local minimum over a few neighbours) and bound
-        # the anisotropy to 3:1 so triangles stay well shaped
-        for _ in range(3):
-            hu = np.minimum(hu, np.minimum(np.r_[hu[:1], hu[:-1]], np.r_[hu[1:], hu[-1:]]))
-            hv = np.minimum(hv, np.minimum(np.r_[hv[:1], hv[:-1]], np.r_[hv[1:], hv[-1:]]))
-        hv = np.minimum(hv, 3.0 * hu)
-        hu = np.minimum(hu, 3.0 * hv)
-        g = speed / hv
-        G = np.concatenate([[0.0], np.cumsum(0.5 * (g[1:] + g[:-1]) * np.diff(vf))])
-        n_rings = max(1, int(math.ceil(G[-1])) - 1)
-        v_rings = np.interp(G[-1] * np.arange(1, n_rings + 1) / (n_rings + 1), G, vf)
-        counts = np.maximum(6, np.ceil(np.interp(v_rings, vf, per) / np.interp(v_rings, vf, hu)))
-        return v_rings, counts.astype(int)
+        h_lo = min(float(tol), h_hi)
+        base_u = np.sqrt(_SPACING_C * tol / np.maximum(ku, 1e-12)) / boost
+        base_v = np.sqrt(_SPACING_C * tol / np.maximum(kv, 1e-12)) / boost
+        win = (min(7, len(vf)), 7)
+        nu = len(ug)
+
+        def layout(f):
+            hu = minimum_filter(np.clip(f * base_u, h_lo, h_hi), size=win, mode=("nearest", "wrap"))
+            hv = minimum_filter(np.clip(f * base_v, h_lo, h_hi), size=win, mode=("nearest", "wrap"))
+            hv = np.minimum(hv, 3.0 * hu)
+            hu = np.minimum(hu, 3.0 * hv)
+            g = (speed_v / hv).max(axis=1).astype(np.float64)  # rings per unit v
+            d_ring = speed_v / np.maximum(g, 1e-300)[:, None]  # ring spacing [mm]
+            rho = speed_u / np.minimum(hu, np.maximum(3.0 * d_ring, 1e-12))  # points per unit u
+            G = np.concatenate([[0.0], np.cumsum(0.5 * (g[1:] + g[:-1]) * np.diff(vf))])
+            per_ring = np.maximum(6.0, rho.mean(axis=1, dtype=np.float64) + 1.0)
+            n_est = float(np.sum(0.5 * (g[1:] * per_ring[1:] + g[:-1] * per_ring[:-1]) * np.diff(vf)))
+            return G, rho, n_est
+
+        def place(G, rho):
+            n_rings = max(1, int(math.ceil(G[-1])) - 1)
+            v_rings = np.interp(G[-1] * np.arange(1, n_rings + 1) / (n_rings + 1), G, vf)
+            # density along each ring: linear in v between the plan rows around it
+            j = np.clip(np.searchsorted(vf, v_rings, side="right") - 1, 0, len(vf) - 2)
+            t = ((v_rings - vf[j]) / (vf[j + 1] - vf[j]))[:, None]
+            uu = np.arange(nu + 1) / nu
+            rings = []
+            for s in range(0, n_rings, 256):
+                sl = slice(s, s + 256)
+                r = (1.0 - t[sl]) * rho[j[sl]] + t[sl] * rho[j[sl] + 1]
+                r = 0.5 * (r + np.roll(r, -1, axis=1))  # trapezoid over each plan cell
+                C = np.concatenate([np.zeros((len(r), 1)), np.cumsum(r, axis=1) / nu], axis=1)
+                for c in C:
+                    n = max(6, int(math.ceil(c[-1])))
+                    rings.append(np.interp(np.arange(n) / n * c[-1], c, uu))
+            return v_rings, rings
+
+        f, limited = float(factor), False
+        G, rho, n_est = layout(f)
+        if n_est > max_vertices:  # relax all spacings by one factor until the estimate fits
+            limited = True
+            lo, hi = f, None
+            for _ in range(40):
+                f = math.sqrt(lo * hi) if hi is not None else \
+                    f * max(1.1, math.sqrt(n_est / (0.95 * max_vertices)))
+                G, rho, n_est = layout(f)
+                if n_est > max_vertices:
+                    lo = f
+                else:
+                    hi = f
+                    if n_est >= 0.85 * max_vertices or hi / lo < 1.01:
+                        break
+            if hi is not None and f != hi:
+                f = hi
+                G, rho, n_est = layout(f)
+        v_rings, rings = place(G, rho)
+        for _ in range(20):  # the estimate is approximate: enforce the budget on the real count
+            n = 2 + sum(len(r) for r in rings)
+            if n <= max_vertices or len(v_rings) == 1 and n <= 6 + 2:
+                break
+            limited = True
+            f *= 1.02 * math.sqrt(n / max_vertices)
+            G, rho, n_est = layout(f)
+            v_rings, rings = place(G, rho)
+        return v_rings, rings, limited
+
+    def _refine(self, plan, boost, UV, F, err_t, tol):
+        """Raise ``boost`` (density multiplier, in place) in the plan cells of the triangles whose
+        chordal error exceeds ``tol``."""
+        vf, ug = plan[0], plan[1]
+        bad = np.flatnonzero(err_t > tol)
+        if bad.size == 0:
+            return
+        fac = (boost.dtype.type(1.1) * np.sqrt(err_t[bad] / tol)).astype(np.float32)
+        uvf = UV[F[bad]]  # (b, 3, 2)
+        uvs = np.concatenate([uvf, uvf.mean(axis=1, keepdims=True)], axis=1).reshape(-1, 2)
+        jv = np.clip(np.searchsorted(vf, uvs[:, 1], side="right") - 1, 0, len(vf) - 1)
+        iu = np.floor(np.mod(uvs[:, 0], 1.0) * len(ug)).astype(np.int64) % len(ug)
+        old = boost.copy()
+        np.maximum.at(boost, (jv, iu), old[jv, iu] * np.repeat(fac, 4))
 
     def _meridian(self, n_samples_u=48):
         """v grid and conservative meridian arc length L(v) (max speed over u)."""
@@ -446,59 +649,53 @@ class SplineSurface:
         L = np.concatenate([[0.0], np.cumsum(seg)])
         return vf, L
 
-    def _ring(self, v, h, n_max):
-        """Points of the ring at ``v`` evenly spaced in arc length: returns (u, xyz)."""
-        m = 512
-        for _ in range(3):
-            us = np.arange(m) / m
-            P = self.evaluate(us, np.full(m, v))
-            seg = np.linalg.norm(np.roll(P, -1, axis=0) - P, axis=1)
-            per = float(seg.sum())
-            if h is not None:
-                n = int(math.ceil(per / h))
-            else:
-                n = n_max
-            n = max(n, 6) if n_max is None else min(max(n, 6), n_max)
-            if m >= 8 * n:
-                break
-            m = 8 * n
-        s = np.concatenate([[0.0], np.cumsum(seg)])
-        uu = np.concatenate([us, [1.0]])
-        target = np.arange(n) / n * per
-        u_ring = np.interp(target, s, uu)
-        return u_ring, per
+    def _ring(self, v_rings, counts):
+        """Rings at ``v_rings`` with ``counts`` points each, evenly spaced in arc length.
 
-    def _rings_mesh(self, v_rings, counts):
-        # ring points evenly spaced in arc length (all rings evaluated in one call)
-        m = int(max(512, 8 * int(np.max(counts))))
+        Returns ``([u (count,) per ring], perimeters (R,) [mm])``; with ``counts=None`` only
+        the perimeters (512 samples per ring) and an empty list. Rings are evaluated in blocks
+        of ``_EVAL_CHUNK`` samples.
+        """
+        v_rings = np.asarray(v_rings, np.float64)
+        m = 512 if counts is None else int(max(512, 8 * int(np.max(counts))))
         us = np.arange(m) / m
-        P = self.evaluate_grid(us, v_rings)  # (R, m, 3)
-        seg = np.linalg.norm(np.roll(P, -1, axis=1) - P, axis=2)
-        cum = np.concatenate([np.zeros((len(v_rings), 1)), np.cumsum(seg, axis=1)], axis=1)
         uu = np.concatenate([us, [1.0]])
-        rings = [np.interp(np.arange(c) / c * cum[i, -1], cum[i], uu) for i, c in enumerate(counts)]
-        # vertices: bottom pole, rings, top pole
-        uv = [np.array([[0.0, 0.0]])]
-        offsets = []
-        off = 1
-        for v, ur in zip(v_rings, rings):
-            uv.append(np.column_stack([ur, np.full(len(ur), v)]))
-            offsets.append(off)
-            off += len(ur)
-        uv.append(np.array([[0.0, 1.0]]))
-        UV = np.concatenate(uv)
-        Vx = self.evaluate(UV[:, 0], UV[:, 1])
+        step = max(1, _EVAL_CHUNK // m)
+        rings, pers = [], np.empty(len(v_rings))
+        for s in range(0, len(v_rings), step):
+            P = self.evaluate_grid(us, v_rings[s:s + step])  # (b, m, 3)
+            seg = np.linalg.norm(np.roll(P, -1, axis=1) - P, axis=2)
+            cum = np.concatenate([np.zeros((len(P), 1)), np.cumsum(seg, axis=1)], axis=1)
+            pers[s:s + len(P)] = cum[:, -1]
+            if counts is not None:
+                for i, c in enumerate(counts[s:s + len(P)]):
+                    rings.append(np.interp(np.arange(c) / c * cum[i, -1], cum[i], uu))
+        return rings, pers
+
+    def _rings_mesh(self, v_rings, rings):
+        """Vertices (pole, rings, pole), faces and vertex parameters of the ring mesh.
+
+        ``rings`` holds the increasing u in [0, 1) of every ring's points.
+        """
+        sizes = np.array([len(r) for r in rings], np.int64)
+        offsets = 1 + np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        top = 1 + int(sizes.sum())
+        UV = np.empty((top + 1, 2))
+        UV[0] = (0.0, 0.0)
+        UV[-1] = (0.0, 1.0)
+        UV[1:-1, 0] = np.concatenate(rings)
+        UV[1:-1, 1] = np.repeat(np.asarray(v_rings, np.float64), sizes)
+        (Vx,) = self._eval_flat(UV[:, 0], UV[:, 1])
         Vx[0] = self.control_points[0, 0]
         Vx[-1] = self.control_points[-1, 0]
-        top = off
         faces = []
         # bottom fan: (pole, B_{j+1}, B_j)
-        nb = len(rings[0])
+        nb = int(sizes[0])
         j = np.arange(nb)
         faces.append(np.column_stack([np.zeros(nb, np.int64), offsets[0] + (j + 1) % nb, offsets[0] + j]))
         for a in range(len(rings) - 1):
             faces.append(_zip_rings(rings[a], rings[a + 1], offsets[a], offsets[a + 1]))
-        na = len(rings[-1])
+        na = int(sizes[-1])
         i = np.arange(na)
         faces.append(np.column_stack([offsets[-1] + i, offsets[-1] + (i + 1) % na, np.full(na, top)]))
         F = np.concatenate(faces).astype(np.int64)
@@ -506,24 +703,40 @@ class SplineSurface:
 
     def _chordal_error(self, V, F, UV, per_triangle: bool = False):
         """Largest distance of surface points (triangle parametric centroid and edge midpoints)
-        from the triangle planes [mm]."""
-        uvf = UV[F].copy()  # (T, 3, 2)
-        pole = (UV[F][:, :, 1] <= 0.0) | (UV[F][:, :, 1] >= 1.0)
-        # pole vertices take the u of a ring neighbour; unwrap u relative to the first ring vertex
-        ref = np.where(pole[:, 0], uvf[:, 1, 0], uvf[:, 0, 0])
-        for c in range(3):
-            uc = np.where(pole[:, c], ref, uvf[:, c, 0])
-            uvf[:, c, 0] = ref + (uc - ref + 0.5) % 1.0 - 0.5
-        samples = [uvf.mean(axis=1), 0.5 * (uvf[:, 0] + uvf[:, 1]), 0.5 * (uvf[:, 1] + uvf[:, 2]),
-                   0.5 * (uvf[:, 2] + uvf[:, 0])]
-        tri = V[F]
-        nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
-        nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
-        err = np.zeros(len(F))
-        for s in samples:
-            P = self.evaluate(s[:, 0], s[:, 1])
-            err = np.maximum(err, np.abs(np.einsum("pc,pc->p", P - tri[:, 0], nrm)))
-        return err if per_triangle else float(err.max())
+        from the triangle planes [mm]; triangles in blocks (bounded scratch)."""
+        err = np.empty(len(F))
+        step = max(1, _EVAL_CHUNK // 4)
+        for s in range(0, len(F), step):
+            f = F[s:s + step]
+            uvf = UV[f]  # (t, 3, 2)
+            pole = (uvf[:, :, 1] <= 0.0) | (uvf[:, :, 1] >= 1.0)
+            # pole vertices take the u of a ring neighbour; unwrap u relative to the first ring vertex
+            ref = np.where(pole[:, 0], uvf[:, 1, 0], uvf[:, 0, 0])
+            for c in range(3):
+                uc = np.where(pole[:, c], ref, uvf[:, c, 0])
+                uvf[:, c, 0] = ref + (uc - ref + 0.5) % 1.0 - 0.5
+            smp = np.concatenate([uvf.mean(axis=1), 0.5 * (uvf[:, 0] + uvf[:, 1]),
+                                  0.5 * (uvf[:, 1] + uvf[:, 2]), 0.5 * (uvf[:, 2] + uvf[:, 0])])
+            (P,) = self._eval_flat(smp[:, 0], smp[:, 1])
+            tri = V[f]
+            nrm = np.cross(tri[:, 1] - tri[:, 0], tri[:, 2] - tri[:, 0])
+            nrm /= np.maximum(np.linalg.norm(nrm, axis=1, keepdims=True), 1e-300)
+            d = np.abs(np.einsum("spc,pc->sp", P.reshape(4, len(f), 3) - tri[None, :, 0], nrm))
+            err[s:s + len(f)] = d.max(axis=0)
+        return err if per_triangle else float(err.max(initial=0.0))
+
+
+_EVAL_CHUNK = 1 << 16
+"""Points per evaluation block: bounds the scratch of :meth:`SplineSurface._eval_flat` (a
+(block, l+1, k+1, 3) float64 gather, ~25 MB for bicubic) and of the grid evaluations."""
+_SPACING_C = 3.6
+"""Spacing rule ``h = sqrt(C tol / kappa)``: the diagonal of a ring quad with sides ``a, b`` (``a^2
+kappa_u, b^2 kappa_v <= C tol``) deviates by at most ``C tol / 4`` (0.9 tol), its triangles'
+centroids by less."""
+_GRID_SAMPLES = 1 << 21
+"""Most samples of the start grid of :meth:`SplineSurface.closest_points`."""
+_PLAN_SAMPLES = 1 << 21
+"""Most samples (about) of the tessellation plan grid (:meth:`SplineSurface._curvature_plan`)."""
 
 
 def _zip_rings(ua, ub, oa, ob):
@@ -532,14 +745,12 @@ def _zip_rings(ua, ub, oa, ob):
     Returns faces (na + nb, 3) oriented so that ``(S_u x S_v)`` points outward.
     """
     na, nb = len(ua), len(ub)
-    # start B at the point nearest to ua[0] in u (circular)
+    # start B at the point nearest to ua[0] in u (circular); B unwrapped to [b0, b0 + 1]
     j0 = int(np.argmin(np.abs((ub - ua[0] + 0.5) % 1.0 - 0.5)))
     a_keys = np.concatenate([ua[1:], [ua[0] + 1.0]])
-    b_un = ub[(j0 + np.arange(nb + 1)) % nb].copy()
-    b_un[0] = ua[0] + ((b_un[0] - ua[0] + 0.5) % 1.0 - 0.5)
-    for m in range(1, nb + 1):
-        while b_un[m] <= b_un[m - 1]:
-            b_un[m] += 1.0
+    idx = j0 + np.arange(nb + 1)
+    b_un = ub[idx % nb] + (idx >= nb)
+    b_un += (ua[0] + ((ub[j0] - ua[0] + 0.5) % 1.0 - 0.5)) - ub[j0]
     b_keys = b_un[1:]
     keys = np.concatenate([a_keys, b_keys])
     is_a = np.concatenate([np.ones(na, bool), np.zeros(nb, bool)])
@@ -644,15 +855,234 @@ def _prepare(stack) -> _Prepared:
     return _Prepared(polys, zs, [])
 
 
+
+class FlatCappedSurface(SplineSurface):
+    """A :class:`SplineSurface` whose ends are flat: the slab model of the end contours.
+
+    The fit repeats each end contour half a slice gap beyond its slice, and :meth:`tessellate`
+    cuts the surface (pole caps and all) at those two planes; manifold3d closes each cut with a
+    flat face. A box-like ROI or a BODY cut by the scan's field of view then keeps the volume the
+    contours' slabs give, instead of a dome that closes inside half a gap.
+
+    Parameters
+    ----------
+    cap_planes : (float, float)
+        Heights [mm] of the bottom and top cut planes. Other parameters: :class:`SplineSurface`.
+    """
+
+    def __init__(self, control_points, degree, knots_v, slice_v=None, report=None, *, cap_planes):
+        super().__init__(control_points, degree, knots_v, slice_v, report)
+        self.caps = "flat"
+        self.cap_planes: tuple[float, float] = (float(cap_planes[0]), float(cap_planes[1]))
+        """Heights [mm] of the bottom and top cut planes (half the end gap beyond the end slices)."""
+
+    @property
+    def poles(self) -> np.ndarray:
+        """Centroids of the two flat end faces [mm], shape (2, 3) (a flat-capped surface has no
+        pole points)."""
+        ends = self.evaluate_grid(np.arange(256) / 256.0, np.array([0.0, 1.0]))
+        return ends.mean(axis=1)
+
+    def tessellate(self, resolution=None, *, chordal_tolerance_mm: float = 0.1,
+                   max_vertices: int = 400_000):
+        """Watertight, outward mesh: a tube of rings between the cap planes, closed by the two
+        flat end faces (the end rings triangulated by manifold3d).
+
+        Every ring has the same points, evenly spaced in ``u`` at the spacing the largest
+        in-plane curvature needs for ``chordal_tolerance_mm`` (flat triangle of edge ``h`` on a
+        curve of curvature ``kappa`` deviates ``kappa h^2 / 8``); rings lie at every slice, at
+        both cap planes and between slices as the curvature across slices needs. The measured
+        chordal error is checked and the mesh refined (up to ``max_vertices``); the achieved
+        value is in ``mesh.metadata["chordal_error_mm"]``.
+
+        Parameters
+        ----------
+        resolution : (int, int), optional
+            Override: points per ring and rings between the cap planes.
+        chordal_tolerance_mm : float
+            Bound on the chordal error [mm] of the default resolution.
+        max_vertices : int
+            Vertex budget; the chordal tolerance is relaxed (and recorded) rather than exceeded.
+        """
+        import manifold3d
+        import trimesh
+
+        tol = float(chordal_tolerance_mm)
+        if not tol > 0:
+            raise SurfaceError(f"chordal_tolerance_mm must be > 0, got {chordal_tolerance_mm}")
+        zb, zt = self.cap_planes
+        if resolution is not None:
+            try:
+                nu, nv = int(resolution[0]), int(resolution[1])
+            except (TypeError, ValueError, IndexError):
+                raise SurfaceError(f"resolution must be (n_u, n_v) integers, got {resolution!r}") from None
+            if nu < 6 or nv < 2:
+                raise SurfaceError(f"resolution {resolution!r}: need n_u >= 6 and n_v >= 2")
+            V, F, vs = self._tube(nu, np.linspace(0.0, 1.0, nv))
+            err = self._tube_chordal_error(nu, vs)
+        else:
+            # in-plane spacing from the curvature of sampled rings; ring spacing across slices
+            # from the curvature of the meridians
+            knots = np.unique(self.knots_v)
+            vq = np.unique(np.concatenate([np.linspace(a, b, 5) for a, b in zip(knots[:-1], knots[1:])]))
+            m = max(8 * self.n_u, 512)
+            G = self.evaluate_grid(np.arange(m) / m, vq)[..., :2]
+            d1 = np.roll(G, -1, axis=1) - G
+            seg = np.linalg.norm(d1, axis=2)
+            d2 = np.roll(d1, -1, axis=1)
+            turn = np.abs(np.arctan2(d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0],
+                                     np.einsum("vij,vij->vi", d1, np.roll(d1, -1, axis=1))))
+            kap_u = float(np.max(turn / np.maximum(0.5 * (seg + np.roll(seg, -1, axis=1)), 1e-12)))
+            per = float(seg.sum(axis=1).max())
+            factor = 1.0
+            for _attempt in range(6):
+                h = factor * math.sqrt(8.0 * tol / max(kap_u, 1e-12))
+                nu = int(min(max(ceil_div(per, h), 3 * self.n_u, 24), 4 * m))
+                vs = self._ring_params(tol * factor ** 2)
+                if nu * len(vs) > max_vertices:
+                    scale = math.sqrt(nu * len(vs) / max_vertices)
+                    nu = max(24, int(nu / scale))
+                    vs = self._ring_params(tol * factor ** 2 * scale ** 2, limit=max(4, int(max_vertices / nu)))
+                err = self._tube_chordal_error(nu, vs)
+                if err <= tol or nu * len(vs) >= 0.9 * max_vertices:
+                    break
+                factor *= max(0.5, 0.9 * math.sqrt(tol / err))
+            V, F, vs = self._tube(nu, vs)
+        mesh = trimesh.Trimesh(V, F, process=False)
+        if mesh.volume < 0:
+            mesh.invert()
+        mesh.metadata["chordal_error_mm"] = float(err)
+        return mesh
+
+    def _ring_params(self, tol: float, limit: int | None = None) -> np.ndarray:
+        """v of the rings: every slice, both cap planes, and between them as many as the
+        meridian curvature needs for ``tol``."""
+        base = np.unique(np.concatenate([[0.0, 1.0], np.clip(self.slice_v, 0.0, 1.0)]))
+        us = np.arange(64) / 64.0
+        out = [base[:1]]
+        for a, b in zip(base[:-1], base[1:]):
+            vq = np.linspace(a, b, 9)
+            P = self.evaluate_grid(us, vq)  # (9, 64, 3)
+            chord = P[-1] - P[0]
+            L = np.linalg.norm(chord, axis=1)
+            # sagitta of the meridian over this gap: largest distance from the chord
+            rel = P - P[0][None]
+            t = np.einsum("vuc,uc->vu", rel, chord) / np.maximum(L * L, 1e-300)[None]
+            sag = float(np.max(np.linalg.norm(rel - t[..., None] * chord[None], axis=2)))
+            n = 1 if sag <= tol else int(min(64, math.ceil(math.sqrt(sag / tol))))
+            out.append(a + (b - a) * np.arange(1, n + 1) / n)
+        vs = np.concatenate(out)
+        if limit is not None and len(vs) > limit:
+            keep = np.unique(np.concatenate([np.searchsorted(vs, base), np.linspace(0, len(vs) - 1, limit).astype(int)]))
+            vs = vs[np.clip(keep, 0, len(vs) - 1)]
+        return np.unique(vs)
+
+    def _tube(self, nu: int, vs: np.ndarray):
+        """Vertices, faces and ring parameters of the closed tube mesh (rings of ``nu`` points at
+        ``vs``, flat faces at both ends)."""
+        import manifold3d
+
+        us = np.arange(nu) / nu
+        P = np.concatenate([self.evaluate_grid(us, vs[s0:s0 + 64]) for s0 in range(0, len(vs), 64)])
+        zb, zt = self.cap_planes
+        P[0, :, 2] = zb
+        P[-1, :, 2] = zt
+        R = len(vs)
+        V = P.reshape(-1, 3)
+        i = np.arange(nu)
+        j = (i + 1) % nu
+        faces = []
+        for r in range(R - 1):
+            a0, b0 = r * nu + i, r * nu + j
+            a1, b1 = (r + 1) * nu + i, (r + 1) * nu + j
+            faces.append(np.column_stack([a0, b0, b1]))
+            faces.append(np.column_stack([a0, b1, a1]))
+        bottom = np.asarray(manifold3d.triangulate([np.ascontiguousarray(P[0, :, :2])]), np.int64)
+        top = np.asarray(manifold3d.triangulate([np.ascontiguousarray(P[-1, :, :2])]), np.int64)
+        faces.append(bottom[:, ::-1])  # facing -z
+        faces.append(top + (R - 1) * nu)
+        return V, np.concatenate(faces).astype(np.int64), vs
+
+    def _tube_chordal_error(self, nu: int, vs: np.ndarray) -> float:
+        """Largest distance of the surface at quad centres and edge midpoints from the two
+        triangles of each quad [mm] (chunked over rings)."""
+        us = np.arange(nu) / nu
+        uc = (np.arange(nu) + 0.5) / nu
+        err = 0.0
+        for s0 in range(0, len(vs) - 1, 32):
+            va = vs[s0:s0 + 33]
+            if len(va) < 2:
+                break
+            vm = 0.5 * (va[:-1] + va[1:])
+            P = self.evaluate_grid(us, va)
+            C = self.evaluate_grid(uc, vm)  # quad centres
+            Mu = self.evaluate_grid(uc, va)  # midpoints along the rings
+            Mv = self.evaluate_grid(us, vm)  # midpoints across
+            p00, p01 = P[:-1], np.roll(P[:-1], -1, axis=1)
+            p10, p11 = P[1:], np.roll(P[1:], -1, axis=1)
+            lin_c = 0.5 * (p00 + p11)  # centre of the shared diagonal
+            lin_u = 0.5 * (p00 + p01)
+            lin_v = 0.5 * (p00 + p10)
+            err = max(err, float(np.max(np.linalg.norm(C - lin_c, axis=2))),
+                      float(np.max(np.linalg.norm(Mu[:-1] - lin_u, axis=2))),
+                      float(np.max(np.linalg.norm(Mv - lin_v, axis=2))))
+        return err
+
+
+def ceil_div(a: float, b: float) -> int:
+    """``ceil(a / b)`` for positive floats."""
+    return int(math.ceil(a / b))
+
+
+class _StackView:
+    """Minimal stack (slices with ``z`` and ``polygons``) over prepared contours."""
+
+    def __init__(self, prep):
+        from types import SimpleNamespace
+
+        self.slices = [SimpleNamespace(z=float(z), polygons=[p]) for p, z in zip(prep.polys, prep.zs)]
+
+
+def _v_of_z(zspl, z) -> np.ndarray:
+    """Parameters ``v`` with ``z(v) = z`` (bisection; z(v) is strictly increasing)."""
+    z = np.asarray(z, np.float64)
+    lo = np.zeros(z.shape)
+    hi = np.ones(z.shape)
+    for _ in range(60):
+        mid = 0.5 * (lo + hi)
+        below = zspl(mid) < z
+        lo = np.where(below, mid, lo)
+        hi = np.where(below, hi, mid)
+    return 0.5 * (lo + hi)
+
+
+def _grid_rows(surf, us, vs, chunk: int = 64) -> list:
+    """The curves ``S(us, v)`` (x, y only) for each ``v``, evaluated a few rows at a time."""
+    out = []
+    vs = np.asarray(vs, np.float64)
+    for s0 in range(0, len(vs), chunk):
+        G = surf.evaluate_grid(us, vs[s0:s0 + chunk])
+        out.extend(G[i, :, :2].copy() for i in range(G.shape[0]))
+    return out
+
+
+def _shift_costs(cur: np.ndarray, prev: np.ndarray) -> np.ndarray:
+    """Summed distance between ``prev`` and every cyclic shift of ``cur`` (n, 2): O(n^2) with
+    n-sized temporaries only."""
+    n = len(cur)
+    return np.array([np.linalg.norm(np.roll(cur, -s, axis=0) - prev, axis=1).sum() for s in range(n)])
+
+
 class _Fitter:
     """Caches contour fits per n_u so the tolerance search does not refit them."""
 
     def __init__(self, prep: _Prepared, k: int, l: int, pole_offset_mm, seam_angle: float,
-                 correction_iterations: int, smoothing: float = 0.0):
+                 smoothing: float = 0.0, flat: bool = False):
+        self.flat = bool(flat)
+        """Slab ends (flat caps half a gap beyond the end slices) instead of pole domes."""
         self.smoothing = float(smoothing)
         self.prep = prep
         self.k, self.l = k, l
-        self.iters = correction_iterations
         self.seam_angle = seam_angle
         self.origins = [_seam_origin(p, seam_angle) for p in prep.polys]
         self.curves: dict[int, tuple] = {}
@@ -668,53 +1098,43 @@ class _Fitter:
                 raise SurfaceError(f"pole_offset_mm must be > 0, got {pole_offset_mm!r}")
             self.delta = (a, b)
         self.min_points = min(len(p) for p in prep.polys)
+        self.sample_mm = 1.0
+        """Largest resampling step along the contour edges [mm]."""
+        self.error_spacing = 0.25
+        """Sampling step of the error measurement along contours and sections [mm]."""
+        self.slab_volume = slab_volume(_StackView(prep))
 
     def contour_fits(self, n_u: int):
+        """Periodic fits of every contour with ``n_u`` control points (cached per ``n_u``).
+
+        Each contour is resampled along its edges (every vertex kept, each edge split into
+        pieces of at most ``per / (4 n_u)`` and at most ``sample_mm``), parameterised by arc
+        length from the common seam and fitted by weighted least squares with the arc length each
+        sample stands for as its weight, so the polyline, not its vertices, is fitted.
+        """
         if n_u in self.curves:
             return self.curves[n_u]
         prep, k = self.prep, self.k
-        if n_u > self.min_points:
-            i = int(np.argmin([len(p) for p in prep.polys]))
-            raise ContourError(
-                f"slice {i} (z = {prep.zs[i]:g} mm) has {len(prep.polys[i])} points, fewer than the "
-                f"{n_u} control points per contour asked for; lower n_u or resample the contours",
-                slice_index=i, z=float(prep.zs[i]))
-        # all contours at once (batched Gauss-Newton), padded to the longest contour
-        S = len(prep.polys)
-        Nmax = max(len(p) for p in prep.polys)
-        P = np.empty((S, Nmax, 2))
-        W = np.zeros((S, Nmax))
-        T = np.empty((S, Nmax))
+        curves: list[PeriodicCurve] = []
         for i, (p, o) in enumerate(zip(prep.polys, self.origins)):
             if np.any(np.linalg.norm(np.roll(p, -1, axis=0) - p, axis=1) == 0.0):
                 raise ContourError(f"slice {i} (z = {prep.zs[i]:g} mm) has consecutive duplicate "
                                    "points; remove them", slice_index=i, z=float(prep.zs[i]))
-            m = len(p)
-            P[i, :m] = p
-            P[i, m:] = p[0]
-            t = chord_parameters(p, o)
-            T[i, :m] = t
-            T[i, m:] = t[0]
-            W[i, :m] = 1.0
-        what = [f"slice {i} (z = {z:g} mm)" for i, z in enumerate(prep.zs)]
-        anchor = np.stack([polygon_point(p, o) for p, o in zip(prep.polys, self.origins)])
-        ctrl_b, t_b, d_b = _fit_batch(P, W, T, n_u, k, self.iters, what, anchor=anchor)
-        curves: list[PeriodicCurve] = []
-        for i, p in enumerate(prep.polys):
-            m = len(p)
-            d = d_b[i, :m]
-            curves.append(PeriodicCurve(control_points=ctrl_b[i], degree=k, parameters=t_b[i, :m],
-                                        max_error=float(d.max()),
-                                        rms_error=float(np.sqrt(np.mean(d ** 2))), distances=d))
+            per = perimeter(p)
+            h = min(per / (4.0 * n_u), self.sample_mm)
+            P, w, s = resample_closed(p, h, max_points=max(20_000, 8 * n_u))
+            t = np.mod(s / per - o, 1.0)
+            ctrl = fit_periodic_weighted(P, w, t, n_u, k, what=f"slice {i} (z = {prep.zs[i]:g} mm)")
+            curves.append(PeriodicCurve(control_points=ctrl, degree=k, parameters=t,
+                                        max_error=float("nan"), rms_error=float("nan"),
+                                        distances=np.zeros(0)))
         ctrl = np.stack([c.control_points for c in curves])  # (S, n_u, 2)
         u_data = [c.parameters.copy() for c in curves]
         # align start points: cyclic shift minimising the summed distance to the previous slice
-        shifts = np.arange(n_u)
         for i in range(1, len(curves)):
             prev = ctrl[i - 1] - ctrl[i - 1].mean(axis=0)
             cur = ctrl[i] - ctrl[i].mean(axis=0)
-            cost = np.array([np.linalg.norm(np.roll(cur, -s, axis=0) - prev, axis=1).sum()
-                             for s in shifts])
+            cost = _shift_costs(cur, prev)
             s = int(np.argmin(cost))
             # hysteresis: the common seam origin normally makes s = 0 right already; a shift is
             # taken only when it lowers the mean distance by more than a quarter of the mean
@@ -726,12 +1146,26 @@ class _Fitter:
         self.curves[n_u] = (curves, ctrl, u_data)
         return self.curves[n_u]
 
-    def surface(self, n_u: int, n_v: int, t0: float) -> SplineSurface:
+    def contour_errors(self, n_u: int) -> np.ndarray:
+        """Per slice, the two-sided distance [mm] between each contour polyline and its own
+        periodic fit with ``n_u`` control points (before the fit across slices)."""
+        _, ctrl, _ = self.contour_fits(n_u)
+        m = max(8 * n_u, 512)
+        us = np.arange(m) / m
+        curves = [_eval_periodic(c, self.k, us) for c in ctrl]
+        a, b = per_slice_two_sided([[p] for p in self.prep.polys], [[c] for c in curves],
+                                   spacing_mm=self.error_spacing)
+        return np.maximum(a, b)
+
+    def surface(self, n_u: int, n_v: int, t0: float, full: bool = True) -> SplineSurface:
         k, l = self.k, self.l
         prep = self.prep
         S = len(prep.zs)
         curves, ctrl, u_data = self.contour_fits(n_u)
-        zs = prep.zs
+        if self.flat:
+            return self._surface_flat(n_u, n_v, t0, full, ctrl)
+        zs = zs_data = prep.zs
+        polys = list(prep.polys)
         db, dt = self.delta
         zb, zt = zs[0] - db, zs[-1] + dt
         v_sl = (zs - zb) / (zt - zb)
@@ -739,7 +1173,7 @@ class _Fitter:
         n_rows = n_v + 2
         knots = clamped_knots(params, n_rows, l)
         # poles: end-contour centroids extrapolated linearly by the pole offset
-        c = np.stack([_centroid(p) for p in prep.polys])
+        c = np.stack([_centroid(p) for p in polys])
         pb = c[0] + (c[0] - c[1]) * db / (zs[1] - zs[0])
         pt = c[-1] + (c[-1] - c[-2]) * dt / (zs[-1] - zs[-2])
         R = np.empty((n_rows, n_u, 3))
@@ -758,14 +1192,7 @@ class _Fitter:
         Z[-2:] = zt
         R[:, :, 2] = Z[:, None]
         zspl = BSpline(knots, Z, l)
-        lo = np.zeros(S)
-        hi = np.ones(S)
-        for _ in range(60):
-            mid = 0.5 * (lo + hi)
-            below = zspl(mid) < zs
-            lo = np.where(below, mid, lo)
-            hi = np.where(below, hi, mid)
-        v_sl = 0.5 * (lo + hi)
+        v_sl = _v_of_z(zspl, zs)
         Bv = BSpline.design_matrix(v_sl, knots, l).toarray()  # (S, n_rows)
         # x, y: all non-degenerate rows free, least squares. Two passes: the second moves each
         # pole onto the centroid of its neighbouring control row, so the rows next to the pole
@@ -794,132 +1221,196 @@ class _Fitter:
                 R[0, :, :2] = R[1, :, :2].mean(axis=0)
                 R[-1, :, :2] = R[-2, :, :2].mean(axis=0)
         surf = SplineSurface(R, (k, l), knots, v_sl)
-        # data-to-surface distances
-        pts = np.concatenate([np.column_stack([p, np.full(len(p), z)]) for p, z in zip(prep.polys, zs)])
-        u0 = np.concatenate(u_data)
-        v0 = np.concatenate([np.full(len(p), v) for p, v in zip(prep.polys, v_sl)])
-        _, _, dist = surf.closest_points(pts, u0, v0)
-        n_ctrl = n_u * n_v + 2
+        surf._zspl = zspl
+        return self._finish(surf, n_u, n_v, n_u * n_v + 2, t0, full, (db, dt))
+
+    def _finish(self, surf, n_u, n_v, n_ctrl, t0, full, pole_offset):
+        prep = self.prep
+        k, l = self.k, self.l
+        db, dt = pole_offset
+        errors = self.errors(surf, n_u, full=full)
+        n_data = int(sum(len(p) for p in prep.polys))
+        S = len(prep.zs)
         surf.report = SurfaceFitReport(
-            n_data_points=int(len(pts)), n_control_points=int(n_ctrl),
-            data_reduction=float(len(pts) / n_ctrl), max_error_mm=float(dist.max()),
-            rms_error_mm=float(np.sqrt(np.mean(dist ** 2))), n_slices=int(S),
+            n_data_points=n_data, n_control_points=int(n_ctrl),
+            data_reduction=float(n_data / n_ctrl), max_error_mm=errors.two_sided_max_mm,
+            rms_error_mm=errors.contour_to_surface.rms_mm, n_slices=int(S),
             seconds=float(time.perf_counter() - t0), control_grid=(n_u, n_v), degree=(k, l),
-            pole_offset_mm=(float(db), float(dt)))
-        surf.data_distances = dist
+            pole_offset_mm=(float(db), float(dt)), errors=errors,
+            slab_volume_mm3=self.slab_volume)
         return surf
+
+    def _surface_flat(self, n_u: int, n_v: int, t0: float, full: bool, ctrl) -> "FlatCappedSurface":
+        """Slab ends: a tube without poles between the two cap planes (half the end gaps beyond
+        the end slices), where the end contours are repeated as data, so the fit across slices
+        sees a straight continuation at the ends and cannot overshoot between the end slices."""
+        k, l = self.k, self.l
+        zs = self.prep.zs
+        g0, g1 = zs[1] - zs[0], zs[-1] - zs[-2]
+        zb, zt = float(zs[0] - 0.5 * g0), float(zs[-1] + 0.5 * g1)
+        zf = np.concatenate([[zb], zs, [zt]])
+        cf = np.concatenate([ctrl[:1], ctrl, ctrl[-1:]])
+        Sf = len(zf)
+        n_rows = max(l + 1, min(n_v + 2, Sf))
+        params = (zf - zb) / (zt - zb)
+        knots = clamped_knots(params, n_rows, l)
+        grev = np.array([knots[r + 1:r + l + 1].mean() for r in range(n_rows)])
+        Z = zb + grev * (zt - zb)
+        zspl = BSpline(knots, Z, l)
+        vf = _v_of_z(zspl, zf)
+        vf[0], vf[-1] = 0.0, 1.0
+        A = BSpline.design_matrix(vf, knots, l).toarray()
+        T = cf.reshape(Sf, -1)
+        lam = self.smoothing
+        if lam > 0 and n_rows >= 3:
+            D = np.zeros((n_rows - 2, n_rows))
+            for r in range(n_rows - 2):
+                D[r, r:r + 3] = (1.0, -2.0, 1.0)
+            A = np.vstack([A, math.sqrt(lam) * D])
+            T = np.vstack([T, np.zeros((n_rows - 2, T.shape[1]))])
+        X, _, rank, _ = np.linalg.lstsq(A, T, rcond=None)
+        if rank < n_rows:
+            raise SurfaceError(f"{n_rows} control rows cannot be determined from {Sf} slices "
+                               f"(rank {rank}); use fewer rows in v")
+        R = np.empty((n_rows, n_u, 3))
+        R[:, :, :2] = X.reshape(n_rows, n_u, 2)
+        R[:, :, 2] = Z[:, None]
+        surf = FlatCappedSurface(R, (k, l), knots, vf[1:-1], cap_planes=(zb, zt))
+        surf._zspl = zspl
+        return self._finish(surf, n_u, n_rows, n_u * n_rows, t0, full, (0.5 * g0, 0.5 * g1))
+
+    def errors(self, surf: "SplineSurface", n_u: int, *, full: bool = True) -> FitErrors:
+        """Errors (a), (b), (c) of a surface from its iso-v sections: every control row is planar,
+        so the section on the plane ``z_i`` is exactly the curve ``S(., v_i)``, and half-way
+        between two slices the curve at ``z^-1`` of the mid height."""
+        prep = self.prep
+        zs = prep.zs
+        m = max(8 * n_u, 512)
+        us = np.arange(m) / m
+        secs = _grid_rows(surf, us, surf.slice_v)
+        mids = None
+        if full:
+            v_mid = _v_of_z(surf._zspl, 0.5 * (zs[:-1] + zs[1:]))
+            mids = [[c] for c in _grid_rows(surf, us, v_mid)]
+        return section_errors([[p] for p in prep.polys], [[c] for c in secs], zs,
+                              spacing_mm=self.error_spacing, mid_sections=mids)
+
+
+DEFAULT_TOLERANCE_MM = 1.0
+"""Default two-sided fit tolerance [mm] when neither control points nor a tolerance is given."""
+
+_CAPS = ("auto", "dome", "flat")
+_FIT_METHODS = ("auto", "spline", "branches", "implicit")
 
 
 def fit_surface(stack, degree=(3, 3), control_points=None, *, tolerance_mm: float | None = None,
-                pole_offset_mm=None, seam_angle: float = 0.0,
-                correction_iterations: int = 0, smoothing: float = 0.0, method: str = "auto"):
-    """Fit a closed B-spline surface to a stack of planar contours.
+                pole_offset_mm=None, seam_angle: float = 0.0, smoothing: float = 0.0,
+                method: str = "auto", caps: str = "auto", max_departure_mm: float | None = None):
+    """Fit a closed surface to a stack of planar contours: the B-spline surface when it honours
+    the contours within the tolerance, else branch tubes, else the implicit surface.
 
     With one simple contour per slice this is the paper's single closed biparametric surface
     (a :class:`SplineSurface`, steps below). A stack with several contours on a slice, holes or
-    keyholes (``method="auto"``), or ``method="branches"`` / ``"implicit"``, is handed to
+    keyholes, or ``method="branches"`` / ``"implicit"``, is handed to
     :func:`warp_organs.branching.fit_contour_surface`, which returns a
-    :class:`~warp_organs.branching.ContourSurface` (branch tubes joined by mesh booleans, or the
-    implicit fallback); both have ``tessellate()`` and ``report``. ``method="spline"`` forces the
-    single-surface path (several contours on a slice then raise ContourError).
+    :class:`~warp_organs.branching.ContourSurface`; both have ``tessellate()`` and ``report``
+    (``report.method``, ``report.reason``, ``report.errors``).
 
     Steps
     -----
-    1. Each contour (counter-clockwise) is fitted by a closed periodic B-spline of degree ``k``
-       with ``n_u`` control points (:func:`~warp_organs.bspline.fit_contour`). Parameter 0 of
-       every slice sits where the ray from the contour's centroid in direction ``seam_angle``
-       (default +x) leaves the contour, so the fit does not depend on which vertex a contouring
-       tool happened to start at, and the seams of all slices line up.
+    1. **The polyline, not its vertices.** Each contour (counter-clockwise) is resampled along its
+       edges (every vertex kept, every edge split into pieces of at most ``perimeter / (4 n_u)``
+       and 1 mm), parameterised by arc length from a common seam (where the ray from the
+       contour's centroid in direction ``seam_angle`` leaves it) and fitted by a closed periodic
+       B-spline of degree ``k`` with ``n_u`` control points, by least squares weighted by the arc
+       length each sample stands for (:func:`~warp_organs.bspline.fit_periodic_weighted`), so a
+       dense stretch of vertices does not outvote a long straight edge.
     2. Start points are aligned across slices: the control polygon of slice ``i`` is cyclically
-       shifted by the shift that minimises the summed distance to slice ``i - 1``'s control
-       points after both centroids are removed (minimal twist).
-    3. Each column of control points ``(x_ij, y_ij, z_i)`` is approximated across slices by a
-       clamped B-spline of degree ``l`` with ``n_v`` free control rows, parameterised by the
-       actual z: the knots are de Boor averages of ``(z_i - z_bottom_pole) / (z_top_pole -
-       z_bottom_pole)`` (non-uniform spacing honoured). Every control row is planar: row ``r``
-       sits at ``z = z_bottom + g_r (z_top - z_bottom)`` (``g_r`` its Greville abscissa, which
-       makes ``z(v)`` the identity map away from the caps), and each slice's parameter ``v_i``
-       is the exact solution of ``z(v_i) = z_i``, so the iso-v section of the surface lies in
-       that slice's plane. The (x, y) of the rows are then the linear least-squares solution
-       (``numpy.linalg.lstsq``, optional fairing ``smoothing``).
-    4. Pole caps: control row 0 and row ``n_v + 1`` are collapsed to one point each (the paper's
-       degenerate sections). The pole sits **half the end slice spacing** beyond the end slice
-       (``(z_1 - z_0) / 2`` below the bottom slice, likewise above the top one) unless
-       ``pole_offset_mm`` says otherwise: a contour drawn on a CT slice stands for a slab one
-       slice thick, and the organ ended somewhere before the next, unseen slice, so half a
-       spacing is the unbiased guess (it is also where a slab-sampled ellipsoid really ends).
-       Its (x, y) starts at the end contour's centroid, extrapolated linearly from the two end
-       centroids, and after a first solve moves to the centroid of the neighbouring control
-       row (then the rows are solved again), so the rows next to the pole surround it.
-       The control rows next to each pole are held at the pole's height, so every
-       meridian leaves the pole horizontally: the cap has a continuous (horizontal) tangent plane
-       at the pole instead of a cone tip, and the rows near the pole shrink smoothly.
+       shifted by the shift that minimises the summed distance to slice ``i - 1``'s.
+    3. Each column of control points is approximated across slices by a clamped B-spline of
+       degree ``l`` with ``n_v`` free control rows, parameterised by the actual z. Every control
+       row is planar and each slice's parameter ``v_i`` solves ``z(v_i) = z_i``, so the surface's
+       section on a slice plane is exactly the curve ``S(., v_i)``.
+    4. Ends (``caps``): ``"dome"`` collapses a control row to a pole point half the end slice gap
+       beyond each end slice (the paper's degenerate sections; the cap leaves the pole
+       horizontally). ``"flat"`` cuts the surface at the end slices and extrudes the end contours
+       half a gap (the contour slab ends, as treatment-planning systems count volume: a box ROI
+       or a BODY cut by the scan's field of view ends flat). ``"auto"`` takes ``"flat"`` where an
+       end looks cut rather than tapering (end contour wider than a slice gap, and its area
+       less than a third smaller than the next slice's), else ``"dome"``.
+    5. **Errors along the edges, both ways** (:mod:`warp_organs.fit_errors`): (a) each contour
+       polyline to the surface's section on its plane, (b) that section to the polyline (what
+       catches a bulge between sparse vertices), (c) the section half-way between slices to the
+       slice-to-slice interpolation. ``report.errors`` gives max / p95 / RMS of each and the
+       slice of the worst; ``report.max_error_mm`` is ``max((a), (b))``.
 
-    The surface passes close to the end contours, which are data like any other slice (their
-    points are part of the reported error).
+    Counts: with ``tolerance_mm`` (default 1 mm when ``control_points`` is not given) ``n_u``
+    grows until every contour's own fit is within 0.7 x tolerance both ways, then ``n_v`` is the
+    smallest count (bisection from the number of slices) whose surface is within the tolerance
+    both ways; the straight edges and corners of a 4-vertex box are followed that way (a
+    periodic cubic rounds a corner by about a fifth of the knot spacing).
 
     Parameters
     ----------
     stack : ContourStack
-        Slices in increasing z [mm], exactly one closed contour each, at least ``n_u`` points
-        per contour.
+        Slices in increasing z [mm].
     degree : tuple of int
         ``(k, l)``: degree around the contours and across slices (each >= 1).
     control_points : tuple of int (n_u, n_v), optional
-        Control points per contour and number of non-degenerate control rows
-        (``k + 1 <= n_u <= min points per contour``, ``max(1, l - 1) <= n_v <= n_slices``);
-        the surface has ``n_u * n_v + 2`` distinct control points. Default (when neither this
-        nor ``tolerance_mm`` is given): ``n_u = ceil(median points / 4)``, ``n_v = n_slices``.
+        Explicit counts (``n_u >= k + 1``, ``max(1, l - 1) <= n_v <= n_slices``); the surface has
+        ``n_u * n_v + 2`` distinct control points.
     tolerance_mm : float, optional
-        Instead of ``control_points``: choose the counts so that the largest data-to-surface
-        distance is at most this [mm]. Search: ``n_u`` starts at ``max(k + 1, 6)`` and grows by
-        25 % until every contour fit is within 0.7 x tolerance; then ``n_v`` starts at
-        ``max(l + 1, n_slices / 8)`` and grows by 25 % until the surface meets the tolerance, and
-        is finally bisected down to the smallest passing value. If ``n_v`` reaches the number of
-        slices without success, ``n_u`` grows again. SurfaceError when even the largest counts
-        fail (e.g. a tolerance below the contour noise).
+        Two-sided tolerance [mm] for the counts and for ``method="auto"``; default 1 mm.
     pole_offset_mm : float or (float, float), optional
-        Distance of the bottom / top pole beyond the end slice [mm], default half the end
-        slice spacing.
+        Distance of the bottom / top pole beyond the end slice [mm], default half the end gap.
     seam_angle : float
         Direction [rad] of the common parameter origin (seam) seen from each contour's centroid.
-    correction_iterations : int
-        Orthogonal-distance refinement steps of each contour fit (default 0: the plain linear
-        least-squares fit at chord-length parameters from the common seam). The refinement lowers
-        each contour's own error but lets its control polygon slide along the curve, which
-        spoils the correspondence of control points between slices that step 3 relies on (on
-        the bladder example it folded the cap), so it is off for surfaces.
     smoothing : float
-        Optional fairing weight ``lam`` in step 3: adds ``lam * sum |R_(r+1) - 2 R_r + R_(r-1)|^2``
-        over consecutive control rows to the least-squares objective, which damps the
-        slice-to-slice jitter of hand-drawn contours (0 = plain least squares).
-
+        Fairing weight across slices: adds ``smoothing * sum |R_(r+1) - 2 R_r + R_(r-1)|^2``
+        over consecutive control rows to the least-squares objective (0 = none).
     method : {"auto", "spline", "branches", "implicit"}
-        See above; ``"auto"`` picks the single surface whenever the stack allows it.
+        ``"auto"`` takes the B-spline surface when (a) and (b) are within the tolerance and (c)
+        within ``max_departure_mm``, else branches (stacks with several contours per slice),
+        else the implicit surface; the report says which and why. ``"spline"`` forces the single
+        surface (several contours on a slice then raise ContourError).
+    caps : {"auto", "dome", "flat"}
+        End treatment, see step 4.
+    max_departure_mm : float, optional
+        ``"auto"``: largest accepted (c) [mm]; default the largest slice gap.
 
     Returns
     -------
-    SplineSurface (or ContourSurface, see ``method``)
-        With ``report`` (:class:`SurfaceFitReport`): data points, control points, data reduction,
-        max / RMS data-to-surface distance [mm]. The distance of each data point is that to its
-        closest surface point, found by Gauss-Newton projection started from the point's own
-        parameters (u from its contour fit, v of its slice) and from the nearest sample of a
-        dense parameter grid; the attribute ``data_distances`` holds them all.
+    SplineSurface or ContourSurface
+        With ``report``: counts, data reduction, errors (a), (b), (c), slab volume, method and
+        reason.
 
     Raises
     ------
     ContourError
-        Fewer than 2 slices, several contours on a slice, too few points, non-increasing z.
+        Fewer than 2 slices, several contours on a slice with ``method="spline"``, too few
+        points, non-increasing z.
     SurfaceError
-        Impossible degree / control-point requests or an unreachable tolerance.
+        Impossible degree / control-point requests; an unreachable tolerance with
+        ``method="spline"``.
     """
-    if method not in ("auto", "spline", "branches", "implicit"):
+    if method not in _FIT_METHODS:
         raise SurfaceError(f"method must be 'auto', 'spline', 'branches' or 'implicit', got {method!r}")
+    if caps not in _CAPS:
+        raise SurfaceError(f"caps must be 'auto', 'dome' or 'flat', got {caps!r}")
+    tol = None
+    if tolerance_mm is not None:
+        if control_points is not None:
+            raise SurfaceError("give either control_points or tolerance_mm, not both")
+        tol = float(tolerance_mm)
+        if not (tol > 0 and math.isfinite(tol)):
+            raise SurfaceError(f"tolerance_mm must be a positive number, got {tolerance_mm!r}")
+    elif control_points is None:
+        tol = DEFAULT_TOLERANCE_MM
     if method in ("branches", "implicit") or (method == "auto" and _needs_topology(stack)):
         from .branching import fit_contour_surface
 
         return fit_contour_surface(stack, method=method, degree=degree, control_points=control_points,
-                                   tolerance_mm=tolerance_mm)
+                                   tolerance_mm=tol, max_departure_mm=max_departure_mm)
     t0 = time.perf_counter()
     try:
         k, l = degree
@@ -931,83 +1422,128 @@ def fit_surface(stack, degree=(3, 3), control_points=None, *, tolerance_mm: floa
     S = len(prep.zs)
     if not (smoothing >= 0 and math.isfinite(smoothing)):
         raise SurfaceError(f"smoothing must be >= 0, got {smoothing!r}")
-    fitter = _Fitter(prep, k, l, pole_offset_mm, float(seam_angle), int(correction_iterations),
-                     smoothing=float(smoothing))
+    cap = _choose_caps(prep, caps)
+    fitter = _Fitter(prep, k, l, pole_offset_mm, float(seam_angle), smoothing=float(smoothing),
+                     flat=cap == "flat")
     n_v_min = max(1, l - 1)
-    if tolerance_mm is not None:
-        if control_points is not None:
-            raise SurfaceError("give either control_points or tolerance_mm, not both")
-        tol = float(tolerance_mm)
-        if not (tol > 0 and math.isfinite(tol)):
-            raise SurfaceError(f"tolerance_mm must be a positive number, got {tolerance_mm!r}")
-        return _search(fitter, tol, t0)
-    if control_points is None:
-        med = int(np.median([len(p) for p in prep.polys]))
-        n_u = min(fitter.min_points, max(k + 1, math.ceil(med / 4)))
-        n_v = max(n_v_min, S)
-    else:
+    if tol is None:
         try:
             n_u, n_v = control_points
         except (TypeError, ValueError):
             raise SurfaceError(f"control_points must be a pair (n_u, n_v), got {control_points!r}") from None
-    n_u = _check_int("n_u (control points per contour)", n_u, k + 1)
-    n_v = _check_int("n_v (control rows across slices)", n_v, n_v_min)
-    if n_v > S:
-        raise SurfaceError(f"n_v = {n_v} control rows exceed the {S} slices that determine them; "
-                           f"use n_v <= {S}")
-    if n_v + 2 < l + 1:
-        raise SurfaceError(f"degree l = {l} needs at least {l - 1} control rows, got {n_v}")
-    return fitter.surface(n_u, n_v, t0)
+        n_u = _check_int("n_u (control points per contour)", n_u, k + 1)
+        n_v = _check_int("n_v (control rows across slices)", n_v, n_v_min)
+        if n_v > S:
+            raise SurfaceError(f"n_v = {n_v} control rows exceed the {S} slices that determine them; "
+                               f"use n_v <= {S}")
+        if n_v + 2 < l + 1:
+            raise SurfaceError(f"degree l = {l} needs at least {l - 1} control rows, got {n_v}")
+    try:
+        surf = _search(fitter, tol, t0) if tol is not None else fitter.surface(n_u, n_v, t0)
+    except SurfaceError as e:
+        if method != "auto":
+            raise
+        return _fallback(stack, tol, f"the B-spline surface could not be fitted ({e})", t0,
+                         degree, max_departure_mm)
+    gaps = np.diff(prep.zs)
+    dep_limit = (max(float(np.max(gaps)), tol or 0.0) if max_departure_mm is None
+                 else float(max_departure_mm))
+    err = surf.report.errors
+    check = (f"two-sided {err.two_sided_max_mm:.3g} mm, between slices "
+             f"{err.between_slices.max_mm:.3g} mm")
+    if method == "auto" and tol is not None:
+        problems = []
+        if err.two_sided_max_mm > tol:
+            name, st = err.worst()
+            problems.append(f"{name} {st.max_mm:.3g} mm at slice {st.worst_slice} (z = {st.worst_z:g} mm) "
+                            f"exceeds the tolerance {tol:g} mm")
+        if err.between_slices.max_mm > dep_limit:
+            st = err.between_slices
+            problems.append(f"between slices {st.worst_slice} and {st.worst_slice + 1} (z = "
+                            f"{st.worst_z:g} mm) the surface departs {st.max_mm:.3g} mm from the "
+                            f"slice-to-slice interpolation, more than {dep_limit:.3g} mm "
+                            "(max_departure_mm, default the largest slice gap or the tolerance)")
+        if problems:
+            return _fallback(stack, tol, "the B-spline surface " + "; ".join(problems), t0, degree,
+                             max_departure_mm)
+        reason = f"automatic: the B-spline surface meets the tolerance {tol:g} mm ({check})"
+    elif method == "auto":
+        reason = f"automatic: explicit control points ({check})"
+    else:
+        reason = f"requested (method='spline'; {check})"
+    surf.report = SurfaceFitReport(**{**surf.report.__dict__, "reason": reason, "caps": cap,
+                                      "tolerance_mm": tol, "seconds": time.perf_counter() - t0})
+    return surf
+
+
+def _choose_caps(prep: _Prepared, caps: str) -> str:
+    """``caps="auto"``: flat (slab) ends where an end of the stack looks cut rather than
+    tapering: its end contour is larger than a slice gap (area-equivalent radius) and the area
+    changes by less than half from the next slice in (a box ROI, a BODY cut by the field of
+    view); pole domes otherwise (an organ that closes within the next gap)."""
+    if caps != "auto":
+        return caps
+    zs = prep.zs
+    ends = ((prep.polys[0], prep.polys[1], zs[1] - zs[0]), (prep.polys[-1], prep.polys[-2], zs[-1] - zs[-2]))
+    for end, inner, g in ends:
+        a0, a1 = abs(_signed_area(end)), abs(_signed_area(inner))
+        if math.sqrt(a0 / math.pi) > g and a1 <= 1.5 * a0:
+            return "flat"
+    return "dome"
+
+
+def _fallback(stack, tol, why: str, t0: float, degree, max_departure_mm):
+    """``method="auto"`` when the single spline surface fails: the implicit surface, with the
+    reason recorded."""
+    from .branching import fit_contour_surface
+
+    res = fit_contour_surface(stack, method="implicit", degree=degree, tolerance_mm=tol,
+                              max_departure_mm=max_departure_mm)
+    rep = res.report
+    reason = f"automatic fallback: {why}; {rep.reason}"
+    import dataclasses
+
+    return dataclasses.replace(res, report=dataclasses.replace(rep, reason=reason,
+                                                               seconds=time.perf_counter() - t0))
 
 
 def _search(fitter: _Fitter, tol: float, t0: float) -> SplineSurface:
+    """Smallest counts within ``tol`` both ways: ``n_u`` first (each contour's own fit within
+    0.7 tol), then ``n_v`` by bisection (errors at the slices only while searching)."""
     k, l = fitter.k, fitter.l
     S = len(fitter.prep.zs)
-    n_u = min(max(k + 1, 6), fitter.min_points)
-    best = None
+    n_u = max(k + 1, 8)
+    # knots closer than ~0.4 mm along the longest contour follow nothing a planner draws
+    n_u_max = max(n_u, min(4096, int(math.ceil(max(perimeter(p) for p in fitter.prep.polys) / 0.4))))
     while True:
-        # grow n_u until every contour is within 0.7 tol
-        while True:
-            curves, _, _ = fitter.contour_fits(n_u)
-            if max(c.max_error for c in curves) <= 0.7 * tol or n_u >= fitter.min_points:
-                break
-            n_u = min(fitter.min_points, max(n_u + 1, int(math.ceil(n_u * 1.25))))
-        n_v_min = max(1, l - 1)
-        n_v = min(S, max(l + 1, n_v_min, int(math.ceil(S / 8))))
-        lo = n_v_min - 1
-        passing = None
-        while True:
-            surf = fitter.surface(n_u, n_v, t0)
-            e = surf.report.max_error_mm
-            if best is None or e < best.report.max_error_mm:
-                best = surf
-            if e <= tol:
-                passing = surf
-                break
-            lo = n_v
-            if n_v >= S:
-                break
-            n_v = min(S, max(n_v + 1, int(math.ceil(n_v * 1.25))))
-        if passing is not None:
-            hi = passing.report.control_grid[1]
-            while hi - lo > 1:
-                mid = (lo + hi) // 2
-                s = fitter.surface(n_u, mid, t0)
-                if s.report.max_error_mm <= tol:
-                    hi, passing = mid, s
-                else:
-                    lo = mid
-            # refresh the time stamp to cover the whole search
-            r = passing.report
-            passing.report = SurfaceFitReport(**{**r.__dict__, "seconds": time.perf_counter() - t0})
-            return passing
-        if n_u >= fitter.min_points:
-            raise SurfaceError(
-                f"no control-point counts reach a data-to-surface tolerance of {tol} mm: the best "
-                f"fit ({best.report.control_grid[0]} x {best.report.control_grid[1]}) has max "
-                f"error {best.report.max_error_mm:.3g} mm; the contours are noisier or more "
-                "detailed than that, so raise tolerance_mm")
-        n_u = min(fitter.min_points, max(n_u + 1, int(math.ceil(n_u * 1.25))))
+        e = float(fitter.contour_errors(n_u).max())
+        if e <= 0.7 * tol or n_u >= n_u_max:
+            break
+        grow = min(3.0, max(1.25, math.sqrt(e / (0.7 * tol))))
+        n_u = min(n_u_max, int(math.ceil(n_u * grow)))
+    n_v_min = max(1, l - 1)
+    best = fitter.surface(n_u, S, t0, full=False)
+    if best.report.max_error_mm > tol:
+        raise SurfaceError(
+            f"no control-point counts reach a two-sided tolerance of {tol:g} mm: {n_u} x {S} control "
+            f"points leave {best.report.max_error_mm:.3g} mm; the contours are more detailed than "
+            "that (or noisier): raise tolerance_mm")
+    lo, hi = n_v_min - 1, S
+    passing = best
+    budget = 3.0  # [s] of bisection; the data reduction is a bonus, never worth a slow fit
+    t_start = time.perf_counter()
+    while hi - lo > 1 and time.perf_counter() - t_start < budget:
+        mid = (lo + hi) // 2
+        if mid + 2 < l + 1:
+            lo = mid
+            continue
+        s = fitter.surface(n_u, mid, t0, full=False)
+        if s.report.max_error_mm <= tol:
+            hi, passing = mid, s
+        else:
+            lo = mid
+    # the chosen surface with all three measures
+    return fitter.surface(n_u, passing.report.control_grid[1], t0, full=True)
 
 
 def _needs_topology(stack) -> bool:
