@@ -289,6 +289,7 @@ def worker(item: dict, opts: dict) -> dict:
         if item.get("voxel_mm3") is not None:
             row["voxel_mm3"] = item["voxel_mm3"]
         row["base_mb"] = _rss_mb()
+        print("@@PRE " + json.dumps(row), flush=True)
         kw = {"method": opts.get("method") or "auto"}
         if opts.get("tolerance") is not None:
             kw["tolerance_mm"] = float(opts["tolerance"])
@@ -332,26 +333,65 @@ def worker(item: dict, opts: dict) -> dict:
     return row
 
 
+def _hwm_mb(pid: int) -> float | None:
+    """Peak resident set (VmHWM) of a running process [MB], None when unreadable."""
+    try:
+        with open(f"/proc/{pid}/status") as fh:
+            for line in fh:
+                if line.startswith("VmHWM:"):
+                    return int(line.split()[1]) / 1024.0
+    except OSError:
+        return None
+    return None
+
+
 def run_item(item: dict, opts: dict, timeout: float) -> dict:
-    """Run :func:`worker` for one item in a fresh child process; the row it returns."""
+    """Run :func:`worker` for one item in a fresh child process; the row it returns.
+
+    A child that runs past ``timeout`` [s] is killed; its row then says so and keeps what the
+    child had printed before the fit (slices, contours, points, slab volume) and the largest
+    VmHWM seen while it ran.
+    """
+    import signal
+    import tempfile
+
     env = dict(os.environ)
     if opts.get("threads"):
         for k in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS"):
             env[k] = str(opts["threads"])
     cmd = [sys.executable, str(_HERE), "--_worker", json.dumps({"item": item, "opts": opts})]
     t0 = time.perf_counter()
-    try:
-        cp = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
-    except subprocess.TimeoutExpired:
-        return {"roi": item["label"], "kind": item["kind"], "status": f"timeout after {timeout:g} s",
-                "seconds": None}
-    for line in reversed(cp.stdout.splitlines()):
-        if line.startswith("@@ROW "):
+    peak = None
+    with tempfile.TemporaryFile("w+") as out, tempfile.TemporaryFile("w+") as err:
+        p = subprocess.Popen(cmd, stdout=out, stderr=err, text=True, env=env)
+        timed_out = False
+        while p.poll() is None:
+            h = _hwm_mb(p.pid)
+            if h is not None:
+                peak = h if peak is None else max(peak, h)
+            if time.perf_counter() - t0 > timeout:
+                p.send_signal(signal.SIGKILL)
+                p.wait()
+                timed_out = True
+                break
+            time.sleep(0.2)
+        out.seek(0)
+        err.seek(0)
+        stdout, stderr = out.read(), err.read()
+    pre = {}
+    for line in reversed(stdout.splitlines()):
+        if line.startswith("@@ROW ") and not timed_out:
             return json.loads(line[6:])
-    tail = (cp.stderr or cp.stdout or "").strip().splitlines()[-3:]
-    return {"roi": item["label"], "kind": item["kind"],
-            "status": f"child exited {cp.returncode} ({' | '.join(tail)[:200]})",
-            "seconds": time.perf_counter() - t0}
+        if line.startswith("@@PRE ") and not pre:
+            pre = json.loads(line[6:])
+    row = {"roi": item["label"], "kind": item["kind"], **pre, "peak_mb": peak}
+    if timed_out:
+        row.update(status=f"timeout after {timeout:g} s", seconds=None)
+    else:
+        tail = (stderr or stdout or "").strip().splitlines()[-3:]
+        row.update(status=f"child exited {p.returncode} ({' | '.join(tail)[:200]})",
+                   seconds=time.perf_counter() - t0)
+    return row
 
 
 # ------------------------------------------------------------------------------- table
