@@ -122,7 +122,11 @@ def test_y_tube_one_watertight_genus0_mesh(y_stack, y_reference, method):
 def test_auto_uses_branches_for_the_y_and_checks_against_implicit(y_stack, y_reference):
     cs = fit_contour_surface(y_stack, resolution=(40, 80), control_points=(16, 60), implicit_spacing_mm=0.8)
     assert cs.report.method == "branches"
-    assert "implicit surface" in cs.report.reason
+    # checked both ways along the edges and between slices against the interpolation
+    assert "two-sided" in cs.report.reason and "between slices" in cs.report.reason
+    e = cs.report.errors
+    assert e.two_sided_max_mm <= cs.report.tolerance_mm == 1.0
+    assert e.between_slices.max_mm <= max(np.max(np.diff(y_stack.zs)), 1.0)
     assert cs.report.genus == 0 and cs.report.n_components == 1
     assert cs.report.volume_mm3 == pytest.approx(y_reference, rel=0.03)
 
@@ -130,7 +134,7 @@ def test_auto_uses_branches_for_the_y_and_checks_against_implicit(y_stack, y_ref
 def test_auto_falls_back_and_says_why(y_stack, y_reference):
     cs = fit_contour_surface(y_stack, resolution=(24, 40), max_error_mm=1e-4, implicit_spacing_mm=0.8)
     assert cs.report.method == "implicit"
-    assert "fallback" in cs.report.reason and "mm from the data" in cs.report.reason
+    assert "fallback" in cs.report.reason and "exceeds the tolerance" in cs.report.reason
     assert cs.branches == ()
     assert cs.report.volume_mm3 == pytest.approx(y_reference, rel=0.03)
     with pytest.raises(SurfaceError):  # forcing the branch method does not fall back
@@ -153,7 +157,7 @@ def test_ring_stack_is_a_torus_and_keyholes_give_the_same_mesh(method):
         assert (r.n_branches, r.n_holes, r.n_components, r.genus) == (1, 1, 1, 1)
         assert r.watertight
         assert r.volume_mm3 == pytest.approx(torus, rel=0.03)
-        assert r.max_error_mm < 0.3
+        assert r.max_error_mm < 0.35  # two-sided, along the polygon edges (measured 0.33)
     assert b.report.n_keyholes == 23 and a.report.n_keyholes == 0
     assert hausdorff(a.mesh, b.mesh) < 0.5
 
@@ -181,7 +185,7 @@ def test_non_uniform_spacing_is_honoured(method):
     zs = np.r_[0.0, np.cumsum(gaps)].astype(float)
     radius = 14.0 - 0.3 * zs
     stack = ContourStack.from_arrays(zs, [circle(r, 96) for r in radius])
-    cs = fit_contour_surface(stack, method=method,
+    cs = fit_contour_surface(stack, method=method, tolerance_mm=0.1,
                              resolution=(96, 120) if method == "branches" else 0.4)
     mesh = cs.mesh
     # a slice misplaced by one gap would be 0.3 * 2..5 = 0.6..1.5 mm off the surface

@@ -39,6 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import ContourError, SurfaceError, WarpOrgansError
+from .fit_errors import FitErrors, mesh_fit_errors, slab_volume
 from .topology import KEYHOLE_TOL_MM, StackTopology, analyse_topology
 
 __all__ = ["ContourSurface", "ContourSurfaceReport", "fit_contour_surface", "mesh_genus",
@@ -267,6 +268,19 @@ class ContourSurfaceReport:
     """Every edge shared by exactly two faces, consistently wound."""
     seconds: float
     """Wall time of fitting and assembly [s]."""
+    errors: FitErrors | None = None
+    """Two-sided errors along the edges of the mesh's sections: (a) contour -> section,
+    (b) section -> contour, (c) between slices (:mod:`warp_organs.fit_errors`)."""
+    slab_volume_mm3: float = float("nan")
+    """Contour slab volume of the data [mm^3] (even-odd area x slice thickness, summed)."""
+    tolerance_mm: float | None = None
+    """Two-sided tolerance the automatic choice checked [mm]."""
+
+    @property
+    def caps(self) -> str:
+        """End treatment: the implicit and branch meshes end flat half a gap out where the data
+        end (domes only at tapering branch ends)."""
+        return "flat" if self.method == "implicit" else "mixed"
 
     @property
     def data_reduction(self) -> float:
@@ -290,6 +304,8 @@ class ContourSurfaceReport:
             f"{'watertight' if self.watertight else 'NOT watertight'}",
             f"time: {self.seconds:.2f} s",
         ]
+        if self.errors is not None:
+            lines[3:4] = [str(self.errors), f"contour slab volume {self.slab_volume_mm3:.6g} mm^3"]
         return "\n".join(lines)
 
 
@@ -430,7 +446,9 @@ def _branch_pieces(topo: StackTopology, degree, control_points, tolerance_mm,
             elif control_points is not None:
                 kw["control_points"] = (int(control_points[0]),
                                         int(min(control_points[1], len(loops))))
-            surface = fit_surface(sub, degree=degree, method="spline", **kw)
+            # caps="auto": a free end that looks cut (a BODY at the scan limit) ends flat half a
+            # gap out; the junction ends are cut and bridged by prisms below in any case
+            surface = fit_surface(sub, degree=degree, method="spline", caps="auto", **kw)
             cz = np.asarray(surface.control_points)[..., 2]
             delta = 0.25 * min(g0, g1)
             if cut:
@@ -524,8 +542,8 @@ def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_p
     control_points : (int, int), optional
         ``(n_u, n_v)`` for every branch piece; ``n_v`` is capped at the piece's slice count.
     tolerance_mm : float, optional
-        Instead of ``control_points``: data tolerance [mm] of every branch fit
-        (see :func:`warp_organs.surface.fit_surface`).
+        Two-sided tolerance [mm] of every branch fit (instead of ``control_points``) and of the
+        ``"auto"`` check; default 1 mm (:data:`warp_organs.surface.DEFAULT_TOLERANCE_MM`).
     resolution : optional
         Tessellation of the pieces, ``(n_u, n_v)`` (branch method; default: chordal error under
         0.1 mm) or XY grid spacing [mm] (implicit method; default
@@ -538,15 +556,13 @@ def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_p
     implicit_spacing_mm : float, optional
         XY grid spacing [mm] of the implicit method.
     max_error_mm : float, optional
-        ``"auto"`` falls back to implicit when the branch mesh is farther than this from any
-        data point [mm]; default the smallest slice gap.
+        ``"auto"`` falls back to implicit when the branch mesh's sections are farther than this
+        from the contours, either way, along the edges ((a) or (b), [mm]); default the tolerance.
     max_departure_mm : float, optional
-        ``"auto"`` also builds the implicit surface and falls back to it when the branch mesh
-        departs from it by more than this [mm] anywhere (two-sided Hausdorff distance): between
-        slices nothing but the spline constrains the surface, and a spline that overshoots the
-        slice-to-slice interpolation by more than a slice gap (abrupt shape changes, staircase
-        label contours) is not trusted. Default the largest slice gap; ``float("inf")`` skips the
-        check (and the cost of the implicit surface).
+        ``"auto"`` also falls back when the section half-way between two slices departs from the
+        slice-to-slice interpolation by more than this ((c), [mm]): between slices nothing but the
+        spline constrains the surface, and one that overshoots (abrupt shape changes, staircase
+        label contours) is not trusted. Default the largest slice gap (at least the tolerance).
     keyhole_tol_mm : float
         Points closer than this [mm] are one point when splitting keyholes.
     topology : StackTopology, optional
@@ -577,13 +593,17 @@ def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_p
     topo = analyse_topology(stack, tol_mm=keyhole_tol_mm) if topology is None else topology
     zs = topo.zs
     gaps = np.diff(zs)
-    limit = float(np.min(gaps)) if max_error_mm is None else float(max_error_mm)
-    dep_limit = float(np.max(gaps)) if max_departure_mm is None else float(max_departure_mm)
-    rec = None
+    from .surface import DEFAULT_TOLERANCE_MM
+
+    tol = float(tolerance_mm) if tolerance_mm is not None else DEFAULT_TOLERANCE_MM
+    limit = tol if max_error_mm is None else float(max_error_mm)
+    dep_limit = max(float(np.max(gaps)), tol) if max_departure_mm is None else float(max_departure_mm)
+    loops = [[np.asarray(lp, np.float64) for lp in st.loops] for st in topo.slices]
     data = np.concatenate([np.c_[lp, np.full(len(lp), st.z)] for st in topo.slices for lp in st.loops])
+    slab = slab_volume(stack)
 
     mesh = None
-    d = None
+    errs = None
     br_res = None if resolution is None or np.isscalar(resolution) else resolution
     surfaces, depths, pieces = [], [], []
     n_ctrl = 0
@@ -595,7 +615,8 @@ def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_p
                   "automatic: " + ("one contour per slice, a single branch" if topo.is_simple else
                                    "branch fitting succeeded"))
         try:
-            pieces, surfaces, depths = _branch_pieces(topo, degree, control_points, tolerance_mm,
+            pieces, surfaces, depths = _branch_pieces(topo, degree, control_points,
+                                                      None if control_points is not None else tol,
                                                       float(junction_overlap))
             if topo.is_simple and surfaces:
                 mesh = _tessellate_piece(surfaces[0], br_res, chordal_tolerance_mm)
@@ -603,25 +624,23 @@ def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_p
                 mesh = _assemble(pieces, br_res, chordal_tolerance_mm)
             if len(mesh.faces) == 0 or not mesh.is_watertight or mesh.volume <= 0:
                 raise SurfaceError("the joined branch mesh is empty or not closed")
-            d = data_to_mesh_distances(data, mesh)
-            if method == "auto" and d.max() > limit:
-                raise SurfaceError(f"the joined branch mesh is {d.max():.3g} mm from the data, more "
-                                   f"than {limit:.3g} mm (max_error_mm, default the smallest slice gap)")
-            if method == "auto" and np.isfinite(dep_limit):
-                from .implicit import implicit_reconstruction
-
-                rec = implicit_reconstruction(stack, spacing_mm=implicit_spacing_mm if implicit_spacing_mm
-                                              is not None else (float(resolution) if resolution is not None
-                                                                and np.isscalar(resolution) else None),
-                                              topology=topo)
-                dep = max(float(data_to_mesh_distances(mesh.vertices, rec.mesh).max()),
-                          float(data_to_mesh_distances(rec.mesh.vertices, mesh).max()))
-                if dep > dep_limit:
+            errs = mesh_fit_errors(mesh, loops, zs)
+            check = (f"two-sided {errs.two_sided_max_mm:.3g} mm, between slices "
+                     f"{errs.between_slices.max_mm:.3g} mm")
+            if method == "auto":
+                if errs.two_sided_max_mm > limit:
+                    name, st = errs.worst()
                     raise SurfaceError(
-                        f"between slices the spline surface departs up to {dep:.3g} mm from the "
-                        f"slice-to-slice interpolation (implicit surface), more than {dep_limit:.3g} mm "
-                        f"(max_departure_mm, default the largest slice gap)")
-                reason += f" (departs at most {dep:.3g} mm from the implicit surface)"
+                        f"the joined branch mesh: {name} {st.max_mm:.3g} mm at slice {st.worst_slice} "
+                        f"(z = {st.worst_z:g} mm) exceeds the tolerance {limit:g} mm")
+                if errs.between_slices.max_mm > dep_limit:
+                    st = errs.between_slices
+                    raise SurfaceError(
+                        f"between slices {st.worst_slice} and {st.worst_slice + 1} (z = {st.worst_z:g} mm) "
+                        f"the branch surface departs {st.max_mm:.3g} mm from the slice-to-slice "
+                        f"interpolation, more than {dep_limit:.3g} mm (max_departure_mm, default the "
+                        "largest slice gap or the tolerance)")
+            reason += f" ({check})"
             used = "branches"
             n_ctrl = int(sum(s.report.n_control_points for s in surfaces if s.report is not None))
         except (WarpOrgansError, ValueError, RuntimeError, np.linalg.LinAlgError) as e:
@@ -632,7 +651,7 @@ def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_p
                 raise SurfaceError(f"branch fitting failed: {e}") from e
             used = "implicit"
             reason = f"automatic fallback: branch fitting failed ({type(e).__name__}: {e})"
-            mesh, d, surfaces, depths, pieces = None, None, [], [], []
+            mesh, errs, surfaces, depths, pieces = None, None, [], [], []
     spacing = None
     if used == "implicit":
         from .implicit import implicit_reconstruction
@@ -640,23 +659,23 @@ def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_p
         spacing = implicit_spacing_mm
         if spacing is None and resolution is not None and np.isscalar(resolution):
             spacing = float(resolution)
-        if rec is None or (spacing is not None and abs(rec.spacing_mm - spacing) > 1e-12):
-            rec = implicit_reconstruction(stack, spacing_mm=spacing, topology=topo)
+        rec = implicit_reconstruction(stack, spacing_mm=spacing, topology=topo)
         mesh = rec.mesh
         spacing = rec.spacing_mm
         reason += f"; grid spacing {spacing:.3g} mm"
-        d = data_to_mesh_distances(data, mesh)
+        errs = mesh_fit_errors(mesh, loops, zs)
     n_cc, chi, genus = mesh_genus(mesh)
     report = ContourSurfaceReport(
         method=used, reason=reason, n_slices=len(topo.slices), n_branches=topo.n_branches,
         n_splits=topo.n_splits, n_merges=topo.n_merges, n_holes=topo.n_holes,
         n_hole_contours=topo.n_hole_contours, n_keyholes=topo.n_keyholes,
         n_data_points=int(len(data)), n_control_points=n_ctrl,
-        max_error_mm=float(d.max()), rms_error_mm=float(np.sqrt(np.mean(d ** 2))),
+        max_error_mm=float(errs.two_sided_max_mm),
+        rms_error_mm=float(errs.contour_to_surface.rms_mm),
         volume_mm3=float(mesh.volume), n_components=n_cc, n_cavities=mesh_cavities(mesh),
         euler_characteristic=chi, genus=genus,
         watertight=bool(mesh.is_watertight and mesh.is_winding_consistent),
-        seconds=time.perf_counter() - t0)
+        seconds=time.perf_counter() - t0, errors=errs, slab_volume_mm3=slab, tolerance_mm=tol)
     return ContourSurface(mesh=mesh, report=report, topology=topo, branches=tuple(surfaces),
                           branch_depths=tuple(depths), method=used, _pieces=tuple(pieces),
                           _implicit_spacing=spacing, _stack=stack,
