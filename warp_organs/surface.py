@@ -163,8 +163,32 @@ class SplineSurface:
         return np.stack([self.control_points[0, 0], self.control_points[-1, 0]])
 
     def _basis_u(self, u, n_der):
-        """Non-zero basis functions in u: ``(N (P, n_der + 1, k + 1), idx (P, k + 1))``."""
-        return _periodic_basis(self.n_u, self.degree[0], np.asarray(u, np.float64).ravel(), n_der)
+        """Non-zero basis functions in u: ``(N (P, n_der + 1, k + 1), idx (P, k + 1))``.
+
+        Same values as :func:`warp_organs.bspline._periodic_basis` (uniform periodic knots), by
+        Horner's rule on the polynomial pieces (about twice as fast as the Vandermonde form).
+        """
+        from .bspline import _uniform_basis_matrix
+
+        k, n = self.degree[0], self.n_u
+        t = np.mod(np.asarray(u, np.float64).ravel(), 1.0)
+        x = t * n
+        cell = np.minimum(x.astype(np.int64), n - 1)
+        s = (x - cell)[:, None]
+        coef = _uniform_basis_matrix(k)  # (basis, powers)
+        N = np.zeros((len(t), n_der + 1, k + 1))
+        fac = 1.0
+        for d in range(min(n_der, k) + 1):
+            acc = np.repeat(coef[None, :, k], len(t), axis=0)
+            for q in range(k - 1, -1, -1):
+                acc *= s
+                acc += coef[:, q]
+            N[:, d] = acc * fac if d else acc
+            coef = np.concatenate([coef[:, 1:] * np.arange(1, k + 1)[None, :], np.zeros((k + 1, 1))], axis=1)
+            fac *= n
+        idx = cell[:, None] + np.arange(k + 1)[None, :]
+        idx[idx >= n] -= n
+        return N, idx
 
     def _basis_v(self, v, n_der):
         """Non-zero basis functions in v (clipped to [0, 1]): ``(N (P, n_der + 1, l + 1), idx)``."""
@@ -203,14 +227,28 @@ class SplineSurface:
         P = u.shape[0]
         out = [np.empty((P, 3)) for _ in orders]
         k, n_u = self.degree[0], self.n_u
-        # the k + 1 consecutive (wrapped) control points of every (row, cell), contiguous: one
-        # np.take of l + 1 rows per point gathers its (l+1) x (k+1) patch (4x faster than
-        # fancy indexing of single points)
-        cpw = np.concatenate([self.control_points, self.control_points[:, :k]], axis=1)
-        blocks = np.ascontiguousarray(np.lib.stride_tricks.sliding_window_view(cpw, k + 1, axis=1)
-                                      [:, :n_u].transpose(0, 1, 3, 2)).reshape(-1, 3 * (k + 1))
+        dvs = sorted({dv for _, dv in orders})
+        cp2 = self.control_points.reshape(self.n_rows, -1)
+        blocks = None
         for s in range(0, P, _EVAL_CHUNK):
             e = min(P, s + _EVAL_CHUNK)
+            vals, inv = np.unique(np.clip(v[s:e], 0.0, 1.0), return_inverse=True)
+            if len(vals) * n_u <= 4 * (e - s):
+                # few distinct v (ring vertices, chordal samples between two rings): contract in
+                # v once per distinct value, then each point is a periodic curve evaluation
+                Nu, iu = self._basis_u(u[s:e], n_der)
+                rows = {dv: _windows(np.asarray(self._basis_matrix(vals, dv, 1) @ cp2)
+                                     .reshape(len(vals), n_u, 3), k) for dv in dvs}
+                at = inv.ravel() * n_u + iu[:, 0]
+                for o, (du, dv) in zip(out, orders):
+                    G = np.take(rows[dv], at, axis=0).reshape(e - s, k + 1, 3)
+                    o[s:e] = np.matmul(Nu[:, du, None, :], G)[:, 0]
+                continue
+            if blocks is None:
+                # the k + 1 consecutive (wrapped) control points of every (row, cell),
+                # contiguous: one np.take of l + 1 rows per point gathers its (l+1) x (k+1)
+                # patch (4x faster than fancy indexing of single points)
+                blocks = _windows(self.control_points, k)
             Nu, iu, Nv, iv = self._basis(u[s:e], v[s:e], n_der)
             R = np.take(blocks, iv * n_u + iu[:, :1], axis=0).reshape(e - s, -1, 3)  # (p, (l+1)(k+1), 3)
             for o, (du, dv) in zip(out, orders):
@@ -396,8 +434,10 @@ class SplineSurface:
         meridian and ring speeds ``|S_v|``, ``|S_u|`` and the normal curvatures along u and v,
         each plus the twist ``|II(t_u, t_v)|``, are taken. The diagonal of a ring quad with sides
         ``a, b`` deviates from the surface by at most ``(a^2 kappa_u + b^2 kappa_v) / 8`` with
-        these curvatures, so the local spacings are ``h = sqrt(3.6 tol / kappa)`` across and
-        along the rings (0.9 tol at the diagonals, less at the centroids), clamped to ``[tol, 5 % of the size]`` (a chord shorter than the
+        these curvatures, so the local spacings are ``h = sqrt(2.4 tol / kappa)`` across and
+        along the rings (0.6 tol at the diagonals, less at the centroids: the margin keeps the
+        volume of the inscribed mesh close to the surface's; a tight vertex budget uses it up
+        first), clamped to ``[tol, 5 % of the size]`` (a chord shorter than the
         tolerance deviates less than half of it from any smooth arc, so the spacing never
         collapses), smoothed over a few plan cells and bounded to 3:1 anisotropy so triangle
         quality stays above ~0.1. Rings are placed by integrating ``max_u |S_v| / h_v`` along v;
@@ -483,9 +523,11 @@ class SplineSurface:
             V, F, UV, err, limited = best
             meta = {"chordal_tolerance_mm": tol, "chordal_tolerance_met": bool(err <= tol),
                     "vertex_budget": int(max_vertices), "budget_limited": bool(limited)}
+        a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
+        if np.einsum("ij,ij->", a, np.cross(b, c)) < 0:  # signed volume (x6)
+            F = F[:, ::-1].copy()
+        del a, b, c
         mesh = trimesh.Trimesh(V, F, process=False)
-        if mesh.volume < 0:
-            mesh.invert()
         mesh.metadata["chordal_error_mm"] = float(err)
         mesh.metadata.update(meta)
         return mesh
@@ -729,14 +771,23 @@ class SplineSurface:
 _EVAL_CHUNK = 1 << 16
 """Points per evaluation block: bounds the scratch of :meth:`SplineSurface._eval_flat` (a
 (block, l+1, k+1, 3) float64 gather, ~25 MB for bicubic) and of the grid evaluations."""
-_SPACING_C = 3.6
+_SPACING_C = 2.4
 """Spacing rule ``h = sqrt(C tol / kappa)``: the diagonal of a ring quad with sides ``a, b`` (``a^2
-kappa_u, b^2 kappa_v <= C tol``) deviates by at most ``C tol / 4`` (0.9 tol), its triangles'
+kappa_u, b^2 kappa_v <= C tol``) deviates by at most ``C tol / 4`` (0.6 tol), its triangles'
 centroids by less."""
 _GRID_SAMPLES = 1 << 21
 """Most samples of the start grid of :meth:`SplineSurface.closest_points`."""
 _PLAN_SAMPLES = 1 << 21
 """Most samples (about) of the tessellation plan grid (:meth:`SplineSurface._curvature_plan`)."""
+
+
+def _windows(rows: np.ndarray, k: int) -> np.ndarray:
+    """(m, n, 3) periodic control rows -> (m * n, 3 (k + 1)): row ``i * n + j`` holds control
+    points ``j .. j + k`` (wrapped) of row ``i``, contiguous."""
+    m, n, _ = rows.shape
+    w = np.concatenate([rows, rows[:, :k]], axis=1)
+    w = np.lib.stride_tricks.sliding_window_view(w, k + 1, axis=1)[:, :n]  # (m, n, 3, k+1)
+    return np.ascontiguousarray(w.transpose(0, 1, 3, 2)).reshape(m * n, 3 * (k + 1))
 
 
 def _zip_rings(ua, ub, oa, ob):
