@@ -141,52 +141,74 @@ def mesh_cavities(mesh) -> int:
 def data_to_mesh_distances(points: np.ndarray, mesh) -> np.ndarray:
     """Distance [mm] of each point (M, 3) to the closest point of a triangle mesh.
 
-    Exact: the nearest vertex bounds the distance, every triangle whose centroid lies within
-    that bound plus the largest triangle circumradius is tested with an exact point-triangle
-    distance.
+    Exact, in memory O(points + mesh) and time about O((points + triangles) log): the nearest
+    vertex and the triangles of the few nearest centroids give an upper bound ``d`` per point;
+    triangles are then taken in classes of similar circumradius ``r`` (largest first, each class
+    tightening ``d`` for the next), and only those whose centroid lies within ``d + r`` of the
+    point (k-d tree k-nearest queries capped at that radius) are tested with an exact
+    point-triangle distance. A mesh with a few huge triangles (flat caps) next to many small
+    ones (corners) therefore costs no more than either.
     """
     from scipy.spatial import cKDTree
 
     P = np.asarray(points, np.float64).reshape(-1, 3)
     V = np.asarray(mesh.vertices, np.float64)
     F = np.asarray(mesh.faces, np.int64)
+    if len(P) == 0:
+        return np.zeros(0)
     T = V[F]
     cen = T.mean(axis=1)
-    rad = np.max(np.linalg.norm(T - cen[:, None, :], axis=2), axis=1)
-    dv, _ = cKDTree(V).query(P, k=1)
-    out = np.array(dv, dtype=np.float64)
-    # a few large triangles (flat caps of cut tubes) would make every ball query huge: test the
-    # largest 1 % against all points by brute force, the rest through the centroid tree
-    r_small = float(np.percentile(rad, 99)) if len(rad) > 200 else float(rad.max())
-    big = np.flatnonzero(rad > r_small)
-    small = np.flatnonzero(rad <= r_small)
+    rad = np.max(np.linalg.norm(T - cen[:, None, :], axis=2), axis=1) * (1 + 1e-9) + 1e-12
+    out, _ = cKDTree(V).query(P, k=1)
+    out = np.asarray(out, np.float64)
 
     def _update(o, f):
-        step = 1 << 20
-        for s0 in range(0, len(f), step):
-            oo, ff = o[s0:s0 + step], f[s0:s0 + step]
+        for s0 in range(0, len(f), _D2M_PAIRS):
+            oo, ff = o[s0:s0 + _D2M_PAIRS], f[s0:s0 + _D2M_PAIRS]
             q = _closest_on_triangles(P[oo], T[ff, 0], T[ff, 1], T[ff, 2])
             np.minimum.at(out, oo, np.linalg.norm(P[oo] - q, axis=1))
 
-    if len(small):
-        tree = cKDTree(cen[small])
-        chunk = 20000
-        for s0 in range(0, len(P), chunk):
-            cand = tree.query_ball_point(P[s0:s0 + chunk], dv[s0:s0 + chunk] + r_small * (1 + 1e-9) + 1e-12)
-            counts = np.fromiter((len(c) for c in cand), dtype=np.int64, count=len(cand))
-            if counts.sum() == 0:
-                continue
-            idx = small[np.concatenate([np.asarray(c, dtype=np.int64) for c in cand])]
-            _update(np.repeat(np.arange(s0, s0 + len(cand)), counts), idx)
-    if len(big):
-        step = max(1, (1 << 22) // len(big))
-        for s0 in range(0, len(P), step):
-            pp = P[s0:s0 + step]
-            dc = np.linalg.norm(pp[:, None, :] - cen[big][None], axis=2)
-            oi, fj = np.nonzero(dc <= (dv[s0:s0 + step, None] + rad[big][None] * (1 + 1e-9) + 1e-12))
-            if len(oi):
-                _update(s0 + oi, big[fj])
+    # triangles near the nearest centroids: a tight bound for points on or near the mesh
+    k0 = min(4, len(F))
+    _, near = cKDTree(cen).query(P, k=k0)
+    near = np.asarray(near).reshape(len(P), k0)
+    _update(np.repeat(np.arange(len(P)), k0), near.ravel())
+    # radius classes (factor 4 apart), largest first
+    lo = max(float(rad.min()), 1e-9)
+    cls = np.floor(np.log(np.maximum(rad, lo) / lo) / np.log(4.0)).astype(np.int64)
+    for c in np.unique(cls)[::-1]:
+        sel = np.flatnonzero(cls == c)
+        r_c = float(rad[sel].max())
+        tree = cKDTree(cen[sel])
+        bound = out + r_c
+        # points grouped by bound (factor 2 apart): one capped k-nearest query per group; points
+        # already on the mesh (a vertex or a tested triangle at distance 0) are done
+        grp = np.floor(np.log2(np.maximum(bound, 1e-12))).astype(np.int64)
+        order = np.argsort(grp, kind="stable")
+        order = order[out[order] > 0.0]
+        if len(order) == 0:
+            break
+        cuts = np.flatnonzero(np.diff(grp[order])) + 1
+        for g in np.split(order, cuts):
+            k = min(16, len(sel))
+            while len(g):
+                b = bound[g]
+                d, i = tree.query(P[g], k=k, distance_upper_bound=float(b.max()))
+                d = np.asarray(d).reshape(len(g), k)
+                i = np.asarray(i).reshape(len(g), k)
+                ok = d <= b[:, None]
+                rows, cols = np.nonzero(ok)
+                if len(rows):
+                    _update(g[rows], sel[i[rows, cols]])
+                if k >= len(sel):
+                    break
+                g = g[ok[:, -1]]  # the k-th neighbour is inside: there may be more
+                k = min(4 * k, len(sel))
     return out
+
+
+_D2M_PAIRS = 1 << 18
+"""Point-triangle pairs per block in :func:`data_to_mesh_distances` (bounded scratch)."""
 
 
 def _to_manifold(mesh):
@@ -472,18 +494,32 @@ def _branch_pieces(topo: StackTopology, degree, control_points, tolerance_mm,
     return pieces, surfaces, depths
 
 
-def _tessellate_piece(surface, resolution, chordal_tolerance_mm):
+def _tessellate_piece(surface, resolution, chordal_tolerance_mm, max_vertices: int = 300_000):
+    """Mesh of one spline piece: ``resolution`` when given, else adaptive at the chordal
+    tolerance [mm] within ``max_vertices`` (see :meth:`~warp_organs.surface.SplineSurface.tessellate`)."""
     if resolution is None:
-        return surface.tessellate(None, chordal_tolerance_mm=chordal_tolerance_mm)
+        return surface.tessellate(None, chordal_tolerance_mm=chordal_tolerance_mm,
+                                  max_vertices=int(max_vertices))
     return surface.tessellate(resolution)
 
 
-def _piece_manifold(piece: _Piece, resolution, chordal_tolerance_mm):
+def _net_area(surface) -> float:
+    """Area of the control net [mm^2] (quads split along a diagonal; about the surface's area):
+    how the vertex budget of a joined mesh is shared between the pieces."""
+    P = np.asarray(surface.control_points, np.float64)
+    Q = np.concatenate([P, P[:, :1]], axis=1)
+    d1 = Q[1:, 1:] - Q[:-1, :-1]
+    d2 = Q[1:, :-1] - Q[:-1, 1:]
+    return float(0.5 * np.linalg.norm(np.cross(d1, d2), axis=-1).sum())
+
+
+def _piece_manifold(piece: _Piece, resolution, chordal_tolerance_mm, max_vertices: int = 300_000):
     import manifold3d
 
     parts = []
     if piece.surface is not None:
-        m = _to_manifold(_tessellate_piece(piece.surface, resolution, chordal_tolerance_mm))
+        m = _to_manifold(_tessellate_piece(piece.surface, resolution, chordal_tolerance_mm,
+                                           max_vertices))
         for sign, z in piece.cuts:
             m = m.trim_by_plane((0.0, 0.0, sign), sign * z)
         parts.append(m)
@@ -494,12 +530,22 @@ def _piece_manifold(piece: _Piece, resolution, chordal_tolerance_mm):
     return manifold3d.Manifold.batch_boolean(parts, manifold3d.OpType.Add)
 
 
-def _assemble(pieces, resolution, chordal_tolerance_mm=0.1):
+def _assemble(pieces, resolution, chordal_tolerance_mm=0.1, max_vertices: int = 300_000):
+    """Join the pieces (tessellated, trimmed, with their prisms) by manifold3d booleans.
+
+    With the default (adaptive) resolution the vertex budget ``max_vertices`` is shared by the
+    spline pieces in proportion to their control-net areas (at least 2,000 each), so the joined
+    mesh stays bounded however many pieces a stack has.
+    """
     import manifold3d
 
+    areas = {id(p): _net_area(p.surface) for p in pieces if p.surface is not None}
+    total = sum(areas.values()) or 1.0
     by_depth: dict[int, list] = {}
     for p in pieces:
-        by_depth.setdefault(p.depth, []).append(_piece_manifold(p, resolution, chordal_tolerance_mm))
+        share = max(2000, int(max_vertices * areas.get(id(p), 0.0) / total))
+        by_depth.setdefault(p.depth, []).append(_piece_manifold(p, resolution, chordal_tolerance_mm,
+                                                                share))
     solid = None
     for d in sorted(by_depth):
         layer = manifold3d.Manifold.batch_boolean(by_depth[d], manifold3d.OpType.Add)
