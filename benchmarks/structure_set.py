@@ -23,7 +23,7 @@ planar section on each slice (trimesh) -> contour edges.
     python benchmarks/structure_set.py --synthetic tube --one-core   # children pinned to one CPU
 
 Writes a Markdown table to stdout; ``--out X.csv`` / ``X.json`` also writes every field.
-Lengths are millimetres, volumes litres in the table (mm^3 in CSV/JSON), times seconds.
+Lengths are millimetres, volumes millilitres in the table (mm^3 in CSV/JSON), times seconds.
 """
 
 from __future__ import annotations
@@ -409,12 +409,18 @@ def _pair(row, key):
     return f"{_f(a)} / {_f(b)}"
 
 
-def markdown(rows: list[dict], check: bool = False, reason_width: int = 70) -> str:
+_REASON_ABBREV = (("automatic fallback: ", "fallback: "), ("automatic: ", ""),
+                  ("branch fitting failed (SurfaceError: ", "branches failed ("),
+                  ("the B-spline surface", "spline"))
+"""Shorter wording of the report's reason in the Markdown table (CSV/JSON keep it whole)."""
+
+
+def markdown(rows: list[dict], check: bool = False, reason_width: int = 90) -> str:
     has_vox = any(r.get("voxel_mm3") is not None for r in rows)
     head = ["ROI", "slices", "contours", "points", "method", "reason", "(a) max / p95 mm",
-            "(b) max / p95 mm", "(c) max / p95 mm", "volume L", "slab L", "vol / slab"]
+            "(b) max / p95 mm", "(c) max / p95 mm", "volume mL", "slab mL", "vol / slab"]
     if has_vox:
-        head += ["voxel L", "vol / voxel"]
+        head += ["voxel mL", "vol / voxel"]
     head += ["watertight", "s", "peak MB"]
     if check:
         head += ["check (a) max", "check (b) max"]
@@ -422,6 +428,8 @@ def markdown(rows: list[dict], check: bool = False, reason_width: int = 70) -> s
     for r in rows:
         ok = r.get("status") == "ok"
         reason = (r.get("reason") or "").replace("|", "/").replace("\n", " ")
+        for long, short in _REASON_ABBREV:
+            reason = reason.replace(long, short)
         if not ok:
             reason = r.get("status", "")
         if len(reason) > reason_width:
@@ -430,10 +438,10 @@ def markdown(rows: list[dict], check: bool = False, reason_width: int = 70) -> s
         cells = [str(r.get("roi")), _f(r.get("slices"), "{}"), _f(r.get("contours"), "{}"),
                  _f(r.get("points"), "{}"), str(r.get("method", "-")) if ok else "failed", reason,
                  _pair(r, "a"), _pair(r, "b"), _pair(r, "c"),
-                 _f(vol / 1e6 if vol else None, "{:.4g}"), _f(slab / 1e6 if slab else None, "{:.4g}"),
+                 _f(vol / 1e3 if vol else None, "{:.4g}"), _f(slab / 1e3 if slab else None, "{:.4g}"),
                  _f(100 * (vol / slab - 1) if vol and slab else None, "{:+.1f} %")]
         if has_vox:
-            cells += [_f(vox / 1e6 if vox else None, "{:.4g}"),
+            cells += [_f(vox / 1e3 if vox else None, "{:.4g}"),
                       _f(100 * (vol / vox - 1) if vol and vox else None, "{:+.1f} %")]
         cells += ["yes" if r.get("watertight") else ("no" if ok else "-"), _f(r.get("seconds"), "{:.2f}"),
                   _f(r.get("peak_mb"), "{:.0f}")]
@@ -475,12 +483,18 @@ def main(argv=None) -> int:
                     help="pin each child to one CPU (the lowest it may use), like taskset -c N")
     ap.add_argument("--check", action="store_true", help="measure (a) and (b) again on the mesh here")
     ap.add_argument("--out", help="also write every field to this .csv or .json")
+    ap.add_argument("--from-json", nargs="+", metavar="JSON",
+                    help="print one table of the rows of earlier --out X.json files (runs nothing)")
     ap.add_argument("--_worker", help=argparse.SUPPRESS)
     args = ap.parse_args(argv)
     if args._worker:
         spec = json.loads(args._worker)
         row = worker(spec["item"], spec["opts"])
         print("@@ROW " + json.dumps(row), flush=True)
+        return 0
+    if args.from_json:
+        rows = [r for f in args.from_json for r in json.loads(Path(f).read_text())]
+        print(markdown(rows, check=any("chk_a_max" in r for r in rows)))
         return 0
     items = list_items(args)
     opts = {"method": args.method, "tolerance": args.tolerance, "max_gb": args.max_gb or None,
