@@ -11,9 +11,8 @@ Three numbers say whether a surface honours the contours it was built from:
     between them.
 (c) ``between_slices``
     The surface's section half-way between two slices against the slice-to-slice interpolation
-    (the zero level of the average of the two contours' signed distance fields, the shape
-    linear interpolation of the contours gives there); the departure is the first-order
-    distance ``|f| / |grad f|`` of each section point to that level.
+    (the surface that linear interpolation of the two contours' signed distance fields gives);
+    the departure is the first-order 3D distance ``|F| / |grad F|`` of each section point to it.
 
 Each is an :class:`ErrorStats`: max, 95th percentile and RMS [mm], and the slice (index, z) of
 the worst sample ((c): the lower slice of the worst gap).
@@ -150,7 +149,7 @@ def _seg_closest(pp, a, b):
     return np.linalg.norm(pp - q, axis=-1), q
 
 
-def _nearest_on_segments(P, ptag, A, B, stag, k_near: int = 8):
+def _nearest_on_segments(P, ptag, A, B, stag, k_near: int = 4):
     """Distance and closest point of each 2D point to the segments with the same tag.
 
     Exact: the ``k_near`` segments with the nearest midpoints are tested; a point whose best
@@ -224,12 +223,23 @@ def _nearest_on_segments(P, ptag, A, B, stag, k_near: int = 8):
 
 def _inside_tagged(P, ptag, loops_by_tag):
     """Even-odd inside test of each point against its own slice's loops."""
-    from .topology import even_odd_inside
+    from skimage.measure import points_in_poly
 
     inside = np.zeros(len(P), bool)
-    for tag in np.unique(ptag):
-        m = ptag == tag
-        inside[m] = even_odd_inside(P[m], loops_by_tag[int(tag)])
+    order = np.argsort(ptag, kind="stable")
+    tags, starts = np.unique(ptag[order], return_index=True)
+    ends = np.r_[starts[1:], len(order)]
+    for tag, a, b in zip(tags, starts, ends):
+        rows = order[a:b]
+        pts = P[rows]
+        acc = np.zeros(len(rows), bool)
+        for lp in loops_by_tag[int(tag)]:
+            lp = np.asarray(lp, np.float64)
+            lo, hi = lp.min(axis=0), lp.max(axis=0)
+            box = np.flatnonzero(np.all((pts >= lo) & (pts <= hi), axis=1))
+            if len(box):
+                acc[box] ^= points_in_poly(pts[box], lp)
+        inside[rows] = acc
     return inside
 
 
@@ -265,7 +275,7 @@ def _segs(loops_or_segs, closed=True):
     return np.concatenate(A), np.concatenate(B), np.concatenate(tags)
 
 
-def section_errors(contours, sections, zs, *, spacing_mm: float = 0.25, mid_sections=None,
+def section_errors(contours, sections, zs, *, spacing_mm: float = 0.5, mid_sections=None,
                    sections_closed: bool = True):
     """Errors (a), (b) and (c) from section curves of a surface.
 
@@ -308,7 +318,7 @@ def section_errors(contours, sections, zs, *, spacing_mm: float = 0.25, mid_sect
     else:
         mA, mB, mtag = _segs(mid_sections, closed=sections_closed)
         mp, mptag = _section_samples(mA, mB, mtag, h)
-        dc = _interpolation_departure(mp, mptag, contours, cA, cB, ctg)
+        dc = _interpolation_departure(mp, mptag, contours, cA, cB, ctg, zs)
         c = ErrorStats.of(dc, mptag, zs)
     return FitErrors(a, b, c, tuple(float(x) for x in per))
 
@@ -328,22 +338,29 @@ def _section_samples(A, B, tag, h):
     return A[e] + f[:, None] * (B[e] - A[e]), tag[e]
 
 
-def _interpolation_departure(P, gap, contours, cA, cB, ctg):
-    """``|f| / |grad f|`` of mid-gap points, ``f`` the mean of the two slices' signed distances."""
+def _interpolation_departure(P, gap, contours, cA, cB, ctg, zs):
+    """First-order 3D distance ``|F| / |grad F|`` of mid-gap section points to the linear
+    interpolation ``F(x, y, z) = (1 - t) d_i(x, y) + t d_(i+1)(x, y)`` of the two slices' signed
+    distances (``t = (z - z_i) / gap``): the in-plane gradient and ``dF/dz = (d_(i+1) - d_i) /
+    gap``, so a nearly horizontal part of the surface (a dome between a large and a small
+    contour) is measured across, not along, the slices."""
     if len(P) == 0:
         return np.zeros(0)
     f = np.zeros(len(P))
     g = np.zeros((len(P), 2))
+    sd = []
     for side in (0, 1):
         tag = gap + side
         d, q = _nearest_on_segments(P, tag, cA, cB, ctg)
         inside = _inside_tagged(P, tag, contours)
         sgn = np.where(inside, -1.0, 1.0)
         f += 0.5 * sgn * d
+        sd.append(sgn * d)
         with np.errstate(invalid="ignore", divide="ignore"):
             grad = (P - q) / np.where(d > 1e-12, d, 1.0)[:, None]
         g += 0.5 * sgn[:, None] * grad
-    gn = np.linalg.norm(g, axis=1)
+    dz = (sd[1] - sd[0]) / np.diff(np.asarray(zs, np.float64))[gap]
+    gn = np.sqrt(np.einsum("ij,ij->i", g, g) + dz * dz)
     return np.abs(f) / np.maximum(gn, 0.5)
 
 
@@ -387,7 +404,7 @@ def mesh_sections(vertices: np.ndarray, faces: np.ndarray, heights) -> list:
     return out
 
 
-def mesh_fit_errors(mesh, loops, zs, *, spacing_mm: float = 0.25) -> FitErrors:
+def mesh_fit_errors(mesh, loops, zs, *, spacing_mm: float = 1.0) -> FitErrors:
     """Errors (a), (b), (c) of a closed triangle mesh against per-slice contour loops.
 
     Parameters

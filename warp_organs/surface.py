@@ -35,7 +35,7 @@ from .bspline import (
     fit_periodic_weighted,
 )
 from .errors import ContourError, SurfaceError
-from .fit_errors import FitErrors, per_slice_two_sided, section_errors, slab_volume
+from .fit_errors import FitErrors, section_errors, slab_volume
 from .polyline import perimeter, resample_closed
 
 __all__ = ["SplineSurface", "FlatCappedSurface", "SurfaceFitReport", "fit_surface"]
@@ -1151,8 +1151,11 @@ class _Fitter:
         self.min_points = min(len(p) for p in prep.polys)
         self.sample_mm = 1.0
         """Largest resampling step along the contour edges [mm]."""
-        self.error_spacing = 0.25
-        """Sampling step of the error measurement along contours and sections [mm]."""
+        self.error_spacing = 1.0
+        """Sampling step of the error measurement along contours and sections while searching
+        [mm] (every vertex and every section point is a sample in any case)."""
+        self.final_spacing = 0.5
+        """Sampling step of the reported errors [mm]."""
         self.slab_volume = slab_volume(_StackView(prep))
 
     def contour_fits(self, n_u: int):
@@ -1176,9 +1179,12 @@ class _Fitter:
             P, w, s = resample_closed(p, h, max_points=max(20_000, 8 * n_u))
             t = np.mod(s / per - o, 1.0)
             ctrl = fit_periodic_weighted(P, w, t, n_u, k, what=f"slice {i} (z = {prep.zs[i]:g} mm)")
+            # residual at each sample's own parameter: an upper bound of its distance to the curve
+            res = np.linalg.norm(_eval_periodic(ctrl, k, t) - P, axis=1)
             curves.append(PeriodicCurve(control_points=ctrl, degree=k, parameters=t,
-                                        max_error=float("nan"), rms_error=float("nan"),
-                                        distances=np.zeros(0)))
+                                        max_error=float(res.max()),
+                                        rms_error=float(np.sqrt(np.average(res ** 2, weights=w))),
+                                        distances=res))
         ctrl = np.stack([c.control_points for c in curves])  # (S, n_u, 2)
         u_data = [c.parameters.copy() for c in curves]
         # align start points: cyclic shift minimising the summed distance to the previous slice
@@ -1198,15 +1204,12 @@ class _Fitter:
         return self.curves[n_u]
 
     def contour_errors(self, n_u: int) -> np.ndarray:
-        """Per slice, the two-sided distance [mm] between each contour polyline and its own
-        periodic fit with ``n_u`` control points (before the fit across slices)."""
-        _, ctrl, _ = self.contour_fits(n_u)
-        m = max(8 * n_u, 512)
-        us = np.arange(m) / m
-        curves = [_eval_periodic(c, self.k, us) for c in ctrl]
-        a, b = per_slice_two_sided([[p] for p in self.prep.polys], [[c] for c in curves],
-                                   spacing_mm=self.error_spacing)
-        return np.maximum(a, b)
+        """Per slice, the largest distance [mm] between a contour's edge samples and its own
+        periodic fit with ``n_u`` control points at the samples' parameters (an upper bound of
+        the contour -> curve distance; with samples at most a quarter knot span apart a bulge
+        between them shows in it too). The surface's own errors are measured both ways after."""
+        curves, _, _ = self.contour_fits(n_u)
+        return np.array([c.max_error for c in curves])
 
     def surface(self, n_u: int, n_v: int, t0: float, full: bool = True) -> SplineSurface:
         k, l = self.k, self.l
@@ -1344,7 +1347,8 @@ class _Fitter:
             v_mid = _v_of_z(surf._zspl, 0.5 * (zs[:-1] + zs[1:]))
             mids = [[c] for c in _grid_rows(surf, us, v_mid)]
         return section_errors([[p] for p in prep.polys], [[c] for c in secs], zs,
-                              spacing_mm=self.error_spacing, mid_sections=mids)
+                              spacing_mm=self.final_spacing if full else self.error_spacing,
+                              mid_sections=mids)
 
 
 DEFAULT_TOLERANCE_MM = 1.0
@@ -1581,7 +1585,7 @@ def _search(fitter: _Fitter, tol: float, t0: float) -> SplineSurface:
             "that (or noisier): raise tolerance_mm")
     lo, hi = n_v_min - 1, S
     passing = best
-    budget = 3.0  # [s] of bisection; the data reduction is a bonus, never worth a slow fit
+    budget = 1.5  # [s] of bisection; the data reduction is a bonus, never worth a slow fit
     t_start = time.perf_counter()
     while hi - lo > 1 and time.perf_counter() - t_start < budget:
         mid = (lo + hi) // 2

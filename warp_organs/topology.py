@@ -124,6 +124,44 @@ def _segments_cross(a0, a1, b0, b1, eps: float) -> np.ndarray:
             & (o3 * o4 < 0) & (np.abs(o3) > eps * lb) & (np.abs(o4) > eps * lb))
 
 
+def _near_edge_pairs(a0, a1, b0, b1, pad: float):
+    """Candidate pairs (i, j) of edges ``a0[i]->a1[i]`` and ``b0[j]->b1[j]`` whose bounding
+    boxes, grown by ``pad``, overlap: O((n + m) log) with a k-d tree on the midpoints of the
+    ordinary edges and a brute-force box test for the longest 1 % (long straight edges)."""
+    from scipy.spatial import cKDTree
+
+    ma, mb = 0.5 * (a0 + a1), 0.5 * (b0 + b1)
+    ha = 0.5 * np.linalg.norm(a1 - a0, axis=1)
+    hb = 0.5 * np.linalg.norm(b1 - b0, axis=1)
+    ra = float(np.percentile(ha, 99)) if len(ha) > 200 else float(ha.max())
+    rb = float(np.percentile(hb, 99)) if len(hb) > 200 else float(hb.max())
+    sa, sb = np.flatnonzero(ha <= ra), np.flatnonzero(hb <= rb)
+    ia_big, jb_big = np.flatnonzero(ha > ra), np.flatnonzero(hb > rb)
+    out_i, out_j = [], []
+    if len(sa) and len(sb):
+        ta, tb = cKDTree(ma[sa]), cKDTree(mb[sb])
+        pairs = ta.sparse_distance_matrix(tb, ra + rb + pad, output_type="ndarray")
+        if len(pairs):
+            out_i.append(sa[pairs["i"]])
+            out_j.append(sb[pairs["j"]])
+    amin, amax = np.minimum(a0, a1) - pad, np.maximum(a0, a1) + pad
+    bmin, bmax = np.minimum(b0, b1), np.maximum(b0, b1)
+    for big, other, lo, hi, olo, ohi, flip in ((ia_big, np.arange(len(b0)), amin, amax, bmin, bmax, False),
+                                               (jb_big, sa, bmin, bmax, amin, amax, True)):
+        for i in big:
+            hit = other[np.all((lo[i] <= ohi[other]) & (hi[i] >= olo[other]), axis=1)]
+            if len(hit):
+                if flip:
+                    out_i.append(hit)
+                    out_j.append(np.full(len(hit), i))
+                else:
+                    out_i.append(np.full(len(hit), i))
+                    out_j.append(hit)
+    if not out_i:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    return np.concatenate(out_i).astype(np.int64), np.concatenate(out_j).astype(np.int64)
+
+
 def _first_crossing(p: np.ndarray, q: np.ndarray | None, eps: float, chunk: int = 1 << 20):
     """Return (i, j) of the first pair of crossing edges of p with q (or of p with itself), or None."""
     a0, a1 = p, np.roll(p, -1, axis=0)
@@ -132,29 +170,41 @@ def _first_crossing(p: np.ndarray, q: np.ndarray | None, eps: float, chunk: int 
         b0, b1 = a0, a1
     else:
         b0, b1 = q, np.roll(q, -1, axis=0)
-    # bounding-box prefilter on the other set
-    bmin = np.minimum(b0, b1)
-    bmax = np.maximum(b0, b1)
-    step = max(1, chunk // max(1, len(b0)))
-    n = len(a0)
-    for s in range(0, n, step):
-        sa0, sa1 = a0[s:s + step], a1[s:s + step]
-        amin = np.minimum(sa0, sa1)
-        amax = np.maximum(sa0, sa1)
-        hit = np.all((amin.min(0) <= bmax) & (amax.max(0) >= bmin), axis=1)
-        idx = np.nonzero(hit)[0]
-        if len(idx) == 0:
-            continue
-        c = _segments_cross(sa0, sa1, b0[idx], b1[idx], eps)
-        if same:
-            ii = np.arange(s, s + len(sa0))[:, None]
-            jj = idx[None, :]
-            adjacent = (np.abs(ii - jj) <= 1) | (np.abs(ii - jj) == n - 1)
-            c &= ~adjacent
+    i, j = _near_edge_pairs(a0, a1, b0, b1, eps)
+    if same:
+        n = len(a0)
+        d = np.abs(i - j)
+        keep = (d > 1) & (d != n - 1)
+        i, j = i[keep], j[keep]
+    if len(i) == 0:
+        return None
+    order = np.lexsort((j, i))
+    i, j = i[order], j[order]
+    for s0 in range(0, len(i), chunk):
+        ii, jj = i[s0:s0 + chunk], j[s0:s0 + chunk]
+        c = _segments_cross_pairs(a0[ii], a1[ii], b0[jj], b1[jj], eps)
         if c.any():
-            i, j = np.argwhere(c)[0]
-            return int(s + i), int(idx[j])
+            k = int(np.argmax(c))
+            return int(ii[k]), int(jj[k])
     return None
+
+
+def _segments_cross_pairs(a0, a1, b0, b1, eps: float) -> np.ndarray:
+    """Proper crossings of paired segments (row k of A with row k of B), touching excluded."""
+    return np.diagonal(_segments_cross(a0, a1, b0, b1, eps)) if len(a0) <= 1 else \
+        _cross_rows(a0, a1, b0, b1, eps)
+
+
+def _cross_rows(a0, a1, b0, b1, eps):
+    def orient(p, q, r):
+        return (q[:, 0] - p[:, 0]) * (r[:, 1] - p[:, 1]) - (q[:, 1] - p[:, 1]) * (r[:, 0] - p[:, 0])
+
+    o1, o2 = orient(a0, a1, b0), orient(a0, a1, b1)
+    o3, o4 = orient(b0, b1, a0), orient(b0, b1, a1)
+    la = np.linalg.norm(a1 - a0, axis=1)
+    lb = np.linalg.norm(b1 - b0, axis=1)
+    return ((o1 * o2 < 0) & (np.abs(o1) > eps * la) & (np.abs(o2) > eps * la)
+            & (o3 * o4 < 0) & (np.abs(o3) > eps * lb) & (np.abs(o4) > eps * lb))
 
 
 def _max_dist_to_loop(pts: np.ndarray, loop: np.ndarray) -> float:
@@ -187,32 +237,32 @@ def _dedupe(p: np.ndarray, tol: float) -> np.ndarray:
 def _insert_touch_vertices(p: np.ndarray, tol: float) -> np.ndarray:
     """Split edges at vertices of the same polygon that lie on them (T-junctions of a channel)."""
     n = len(p)
-    if n < 4 or n > 20000:
+    if n < 4:
         return p
     a = p
     b = np.roll(p, -1, axis=0)
-    ab = b - a
+    # candidate (edge, vertex) pairs: vertices as zero-length edges near each edge
+    e, k = _near_edge_pairs(a, b, p, p, tol)
+    if len(e) == 0:
+        return p
+    ab = b[e] - a[e]
     L2 = np.einsum("ij,ij->i", ab, ab)
     L2 = np.where(L2 > 0, L2, 1.0)
-    inserts: dict[int, list[tuple[float, int]]] = {}
-    step = max(1, (1 << 21) // n)
-    for s in range(0, n, step):
-        v = p[s:s + step]
-        t = np.einsum("kij,ij->ki", v[:, None, :] - a[None], ab) / L2[None]
-        proj = a[None] + np.clip(t, 0, 1)[..., None] * ab[None]
-        d = np.linalg.norm(v[:, None, :] - proj, axis=2)
-        seg_len = np.sqrt(L2)[None]
-        interior = (t * seg_len > tol) & ((1 - t) * seg_len > tol)
-        hit = (d < tol) & interior
-        for k, e in np.argwhere(hit):
-            inserts.setdefault(int(e), []).append((float(t[k, e]), int(s + k)))
-    if not inserts:
+    t = np.einsum("ij,ij->i", p[k] - a[e], ab) / L2
+    proj = a[e] + np.clip(t, 0, 1)[:, None] * ab
+    d = np.linalg.norm(p[k] - proj, axis=1)
+    seg_len = np.sqrt(L2)
+    hit = (d < tol) & (t * seg_len > tol) & ((1 - t) * seg_len > tol)
+    if not hit.any():
         return p
+    inserts: dict[int, list[tuple[float, int]]] = {}
+    for ee, tt, kk in zip(e[hit], t[hit], k[hit]):
+        inserts.setdefault(int(ee), []).append((float(tt), int(kk)))
     out = []
-    for e in range(n):
-        out.append(p[e])
-        for _, k in sorted(inserts.get(e, [])):
-            out.append(p[k])
+    for ei in range(n):
+        out.append(p[ei])
+        for _, kk in sorted(inserts.get(ei, [])):
+            out.append(p[kk])
     return np.asarray(out, dtype=np.float64)
 
 
