@@ -12,7 +12,8 @@ Per ROI: slices, contours, points; the method ``fit_surface`` chose and why; the
 (a) contour -> surface, (b) the surface's section on each slice plane -> contour, (c) between
 slices, each max / p95 [mm]; the mesh volume against the contour slab volume (sum over slices of
 the even-odd contour area x slab thickness, computed here from the contours); for label volumes
-also the voxel volume; seconds of ``fit_surface`` + ``tessellate``; peak MB. With ``--check``,
+also the voxel volume; seconds of ``fit_surface`` + ``tessellate`` (wall, and the child's CPU
+time, which a busy machine inflates less); peak MB. With ``--check``,
 (a) and (b) are measured again here, independently of the report, on the tessellated mesh:
 contour polylines sampled every 0.25 mm -> mesh (Warp BVH closest point) and the mesh's own
 planar section on each slice (trimesh) -> contour edges.
@@ -293,12 +294,12 @@ def worker(item: dict, opts: dict) -> dict:
         kw = {"method": opts.get("method") or "auto"}
         if opts.get("tolerance") is not None:
             kw["tolerance_mm"] = float(opts["tolerance"])
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         surf = wo.fit_surface(stack, **kw)
         t1 = time.perf_counter()
         mesh = surf.tessellate()
         t2 = time.perf_counter()
-        row.update(fit_s=t1 - t0, tess_s=t2 - t1, seconds=t2 - t0)
+        row.update(fit_s=t1 - t0, tess_s=t2 - t1, seconds=t2 - t0, cpu_s=time.process_time() - c0)
         rep = getattr(surf, "report", None)
         row["method"] = _get(rep, "method") or type(surf).__name__
         row["reason"] = _get(rep, "reason") or ""
@@ -421,7 +422,7 @@ def markdown(rows: list[dict], check: bool = False, reason_width: int = 90) -> s
             "(b) max / p95 mm", "(c) max / p95 mm", "volume mL", "slab mL", "vol / slab"]
     if has_vox:
         head += ["voxel mL", "vol / voxel"]
-    head += ["watertight", "s", "peak MB"]
+    head += ["watertight", "s", "CPU s", "peak MB"]
     if check:
         head += ["check (a) max", "check (b) max"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -444,7 +445,7 @@ def markdown(rows: list[dict], check: bool = False, reason_width: int = 90) -> s
             cells += [_f(vox / 1e3 if vox else None, "{:.4g}"),
                       _f(100 * (vol / vox - 1) if vol and vox else None, "{:+.1f} %")]
         cells += ["yes" if r.get("watertight") else ("no" if ok else "-"), _f(r.get("seconds"), "{:.2f}"),
-                  _f(r.get("peak_mb"), "{:.0f}")]
+                  _f(r.get("cpu_s"), "{:.2f}"), _f(r.get("peak_mb"), "{:.0f}")]
         if check:
             cells += [_f(r.get("chk_a_max")), _f(r.get("chk_b_max"))]
         lines.append("| " + " | ".join(cells) + " |")
