@@ -23,7 +23,7 @@ def test_help_lists_examples(capsys):
     assert main(["reconstruct", "--help"]) == 0
     out = capsys.readouterr().out
     assert "warp-organs reconstruct scenes/data/bladder_contours.json -o bladder.stl" in out
-    for command in ("run", "sweep", "export", "info", "fill", "bench"):
+    for command in ("run", "sweep", "export", "info", "fill", "bench", "patient"):
         assert main([command, "--help"]) == 0
         out = capsys.readouterr().out
         assert "examples:" in out and f"warp-organs {command}" in out, command

@@ -70,6 +70,7 @@ from .radiotherapy import (
     section_mesh,
     write_rtstruct,
 )
+from .patient import PatientModel, PatientRoi, patient_model, patient_scene, write_patient_scene
 
 __all__ = [
     "__version__",
@@ -168,4 +169,9 @@ __all__ = [
     "write_rtstruct",
     "read_displacement_nifti",
     "export_result",
+    "PatientModel",
+    "PatientRoi",
+    "patient_model",
+    "patient_scene",
+    "write_patient_scene",
 ]

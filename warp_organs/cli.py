@@ -31,12 +31,29 @@ examples:
   warp-organs run scenes/bladder.toml --checkpoint-every 10 --resume
 """
 
+_EPILOG_PATIENT = """\
+examples:
+  warp-organs patient STRUCT.dcm -o patient.toml                 # every ROI; the external one is the body
+  warp-organs patient STRUCT.dcm --rois BODY,Lung_L,Lung_R,Heart,GTV -o patient.toml
+  warp-organs patient STRUCT.dcm -o patient.toml --amplitude 15 --period 4 --duration 8
+  warp-organs run patient.toml                                    # -> patient.usdc, patient.npz
+  warp-organs export patient.npz --dvf dvf.nii.gz --rtstruct phases.dcm --phases 10 --spacing 3
+"""
+
 _EPILOG_INFO = """\
 examples:
   warp-organs info
   warp-organs info "$(python3 -c 'import pydicom.data as d; print(d.get_testdata_file("rtstruct.dcm"))')"   # ROIs of an RTSTRUCT
   warp-organs info scenes/data/bladder_contours.json
 """
+
+
+_SURFACE_METHODS = ("auto", "spline", "branches", "implicit")
+"""``--method`` choices (``method`` of :func:`warp_organs.fit_surface`, ``surface_method`` in scenes)."""
+_METHOD_HELP = ("surface method: one spline surface, branch tubes, or implicit; auto takes the spline when it "
+                "meets the tolerance both ways, else branches, else implicit (default: auto)")
+_TOLERANCE_HELP = ("fit tolerance [mm], two-sided: contour -> surface and the surface's section -> contour "
+                   "(default 1; surface_tolerance in scenes)")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -65,15 +82,13 @@ def build_parser() -> argparse.ArgumentParser:
     r.add_argument("-o", "--output", required=True, help="mesh file to write (.stl, .obj, .ply, ...)")
     r.add_argument("--roi", default=None, help="RTSTRUCT ROI name or number")
     r.add_argument("--label", type=int, default=None, help="label value, for a label volume (.nii/.nii.gz)")
-    r.add_argument("--method", choices=("auto", "spline", "branches", "implicit"), default="auto",
-                   help="surface method: one spline surface, branch tubes, or implicit (default: auto)")
+    r.add_argument("--method", choices=_SURFACE_METHODS, default="auto", help=_METHOD_HELP)
     r.add_argument("--degree", nargs=2, type=int, metavar=("K", "L"), default=(3, 3),
                    help="B-spline degree around the contour (K) and across slices (L); default 3 3")
     g = r.add_mutually_exclusive_group()
     g.add_argument("--control-points", nargs=2, type=int, metavar=("NU", "NV"), default=None,
                    help="control points per contour (NU) and across slices (NV)")
-    g.add_argument("--tolerance", type=float, metavar="MM", default=None,
-                   help="choose control-point counts so the max data-to-surface error is <= MM")
+    g.add_argument("--tolerance", type=float, metavar="MM", default=None, help=_TOLERANCE_HELP)
     r.add_argument("--resolution", nargs=2, type=int, metavar=("NU", "NV"), default=None,
                    help="tessellation samples around (NU) and along (NV); default keeps chordal error < 0.1 mm")
 
@@ -131,11 +146,16 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="examples:\n  warp-organs fill scenes/data/bladder_contours.json -o bladder_fill.usdc\n"
         "  warp-organs reconstruct scenes/data/bladder_contours.json -o bladder.stl\n"
         "  warp-organs fill bladder.stl -o bladder_fill.npz --radius-max 8 --radius-min 1.5\n"
-        "  warp-organs fill bladder.stl -o fill.usda --strategy sequential --radius-min 4\n",
+        "  warp-organs fill bladder.stl -o fill.usda --strategy sequential --radius-min 4\n"
+        "  warp-organs fill STRUCT.dcm --roi Heart -o heart.npz --method auto --tolerance 1.0\n",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
-    f.add_argument("source", help="closed mesh (.stl .obj .ply ...) or contour file (.json .npz .dcm)")
+    f.add_argument("source", help="closed mesh (.stl .obj .ply ...) or contour file (.json .npz .dcm .nii[.gz])")
     f.add_argument("-o", "--output", required=True, help="output: .usdc / .usda (USD points) or .npz")
+    f.add_argument("--roi", default=None, help="RTSTRUCT ROI name or number (a structure set with several ROIs)")
+    f.add_argument("--label", type=int, default=None, help="label value, for a label volume (.nii/.nii.gz)")
+    f.add_argument("--method", choices=_SURFACE_METHODS, default="auto", help=_METHOD_HELP)
+    f.add_argument("--tolerance", type=float, metavar="MM", default=None, help=_TOLERANCE_HELP)
     f.add_argument("--radius-max", type=float, default=8.0, help="nucleus radius [mm] (default 8)")
     f.add_argument("--radius-min", type=float, default=2.0, help="skin radius [mm] (default 2)")
     f.add_argument("--shrink", type=float, default=0.5, help="radius ratio between layers (default 0.5)")
@@ -175,6 +195,33 @@ def build_parser() -> argparse.ArgumentParser:
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     radiotherapy.add_export_arguments(ex)
+
+    pt = sub.add_parser(
+        "patient",
+        help="patient model from a structure set: write a breathing scene (TOML) that `run` runs as it is",
+        description="Read the chosen ROIs of a DICOM RTSTRUCT and write a scene file: the external ROI as a "
+        "shell of springs with soft tissue filling it around the organs, every other ROI a layered object with "
+        "a material by kind (lungs very deformable, heart and organs soft, targets stiffer, bones rigid "
+        "obstacles), radii scaled to each ROI's size, nested ROIs excluded from their container, contact "
+        "between objects, a diaphragm breathing under the lungs, and the RTSTRUCT as the export reference. "
+        "ROIs without closed contours are listed and skipped.",
+        epilog=_EPILOG_PATIENT,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    pt.add_argument("struct", help="DICOM RTSTRUCT (.dcm)")
+    pt.add_argument("--rois", default=None, metavar="A,B,...",
+                    help="comma-separated ROI names or numbers (default: all); only these are read; the "
+                    "external ROI is added when missing")
+    pt.add_argument("-o", "--output", default="patient.toml", help="scene file to write (default patient.toml)")
+    pt.add_argument("--particles", type=int, default=600,
+                    help="target skin particles per organ (radii follow from each ROI's area; default 600)")
+    pt.add_argument("--amplitude", type=float, default=10.0, metavar="MM",
+                    help="diaphragm excursion [mm] (default 10)")
+    pt.add_argument("--period", type=float, default=4.0, metavar="S", help="breathing period [s] (default 4)")
+    pt.add_argument("--duration", type=float, default=4.0, metavar="S", help="simulated time [s] (default 4)")
+    pt.add_argument("--method", choices=_SURFACE_METHODS, default="auto", help=_METHOD_HELP)
+    pt.add_argument("--tolerance", type=float, metavar="MM", default=1.0, help=_TOLERANCE_HELP)
+    pt.add_argument("-q", "--quiet", action="store_true", help="no summary")
 
     i = sub.add_parser(
         "info",
@@ -320,6 +367,34 @@ def _cmd_info(args) -> int:
     return 0
 
 
+def _cmd_patient(args) -> int:
+    from .patient import write_patient_scene
+
+    rois = [r.strip() for r in args.rois.split(",") if r.strip()] if args.rois is not None else None
+    if rois is not None and not rois:
+        raise WarpOrgansError("--rois is empty; give ROI names or numbers separated by commas")
+    model = write_patient_scene(args.struct, args.output, rois, particles=args.particles, amplitude=args.amplitude,
+                                period=args.period, duration=args.duration, surface_method=args.method,
+                                surface_tolerance=args.tolerance)
+    if args.quiet:
+        return 0
+    print(f"structure set: {args.struct} ({len(model.rois)} ROIs modelled, {len(model.skipped)} skipped)")
+    for r in model.rois:
+        what = "rigid obstacle" if r.kind in ("bone", "support") else f"radius {r.radius:g} mm"
+        print(f"  {r.name:<16} {r.kind:<8} -> {r.object:<12} {r.volume_mm3 / 1e3:9.1f} mL, {what}"
+              + (f", inside {r.parent}" if r.parent else ""))
+    for nm, why in model.skipped:
+        print(f"  skipped {nm}: {why}")
+    for inner, outer, how, f in model.relations:
+        if outer != "tissue":
+            print(f"  nesting: {inner} {how} {outer} ({f:.0%}): {outer} excludes it")
+    print(f"wrote {model.path}" + (f" (+ {len(model.meshes)} obstacle mesh(es))" if model.meshes else ""))
+    stem = Path(model.path).stem
+    print(f"next: warp-organs run {model.path}   then   warp-organs export {stem}.npz --dvf dvf.nii.gz "
+          f"--rtstruct phases.dcm --phases 10 --spacing 3")
+    return 0
+
+
 def _cmd_export(args) -> int:
     from .radiotherapy import export_cli
 
@@ -338,7 +413,8 @@ def _cmd_fill(args) -> int:
 
     return fill_cli(args.source, args.output, radius_max=args.radius_max, radius_min=args.radius_min,
                     shrink=args.shrink, proximity=args.proximity, adaptive=args.adaptive,
-                    strategy=args.strategy, seed=args.seed, device=args.device, quiet=args.quiet)
+                    strategy=args.strategy, seed=args.seed, device=args.device, quiet=args.quiet,
+                    roi=args.roi, label=args.label, method=args.method, tolerance=args.tolerance)
 
 
 def _cmd_sweep(args) -> int:
@@ -381,7 +457,8 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
-    handlers = {"reconstruct": _cmd_reconstruct, "info": _cmd_info, "run": _cmd_run, "export": _cmd_export, "sweep": _cmd_sweep, "bench": _cmd_bench, "fill": _cmd_fill}
+    handlers = {"reconstruct": _cmd_reconstruct, "info": _cmd_info, "run": _cmd_run, "export": _cmd_export, "sweep": _cmd_sweep, "bench": _cmd_bench, "fill": _cmd_fill,
+                "patient": _cmd_patient}
     try:
         if getattr(args, "device", None) is not None:
             _check_device(args.device)

@@ -1755,8 +1755,13 @@ def _fill_sequential(boundary, config, layers, first, data, relaxer, report, sec
 _MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".glb")
 
 
-def _load_boundary(source, device):
-    """Boundary from a mesh file (STL/OBJ/PLY/OFF/GLB) or a contour file (fit, tessellate)."""
+def _load_boundary(source, device, *, roi=None, label=None, method: str = "auto",
+                   tolerance_mm: float | None = None):
+    """Boundary from a mesh file (STL/OBJ/PLY/OFF/GLB) or a contour file (fit, tessellate).
+
+    ``roi`` / ``label`` pick the structure of an RTSTRUCT / label volume; ``method`` and
+    ``tolerance_mm`` (two-sided fit tolerance [mm]) go to :func:`~warp_organs.fit_surface`.
+    """
     from pathlib import Path
 
     from .boundary import Boundary
@@ -1766,12 +1771,28 @@ def _load_boundary(source, device):
     if not p.is_file():
         raise WarpOrgansError(f"{p}: no such boundary or contour file; check the path")
     if p.suffix.lower() in _MESH_SUFFIXES:
+        given = [f for f, v in (("--roi", roi), ("--label", label), ("--tolerance", tolerance_mm)) if v is not None]
+        if method != "auto":
+            given.append("--method")
+        if given:
+            raise WarpOrgansError(f"{p}: {', '.join(given)} apply to contour files (RTSTRUCT, label volume, "
+                                  "JSON/NPZ contours), not to a mesh; drop them or give the contour file")
         return Boundary.from_mesh(p, device=device)
     from .contours import read_contours
     from .surface import fit_surface
 
-    surface = fit_surface(read_contours(p))
-    return Boundary.from_mesh(surface.tessellate(), device=device)
+    options = {"label": label} if label is not None else {}
+    kwargs = {"method": method}
+    if tolerance_mm is not None:
+        kwargs["tolerance_mm"] = float(tolerance_mm)
+    surface = fit_surface(read_contours(p, roi=roi, **options), **kwargs)
+    try:
+        mesh = surface.tessellate(chordal_tolerance_mm=0.1)
+    except TypeError as e:  # a surface meshed once (branches, implicit) takes no tolerance
+        if "chordal_tolerance_mm" not in str(e):
+            raise
+        mesh = surface.tessellate()
+    return Boundary.from_mesh(mesh, device=device)
 
 
 def _write_body(body: ParticleBody, out) -> "Any":
@@ -1804,8 +1825,10 @@ def _write_body(body: ParticleBody, out) -> "Any":
 def fill_cli(source, out, *, radius_max: float = 8.0, radius_min: float = 2.0,
              shrink: float = 0.5, proximity: float = 1.0, adaptive: bool = False,
              strategy: str = "batch", seed: int = 0, device: str | None = None,
-             quiet: bool = False) -> int:
-    """``warp-organs fill BOUNDARY_OR_CONTOURS -o OUT``: fill a boundary and write the particles.
+             quiet: bool = False, roi=None, label: int | None = None, method: str = "auto",
+             tolerance: float | None = None) -> int:
+    """``warp-organs fill BOUNDARY_OR_CONTOURS -o OUT [--roi R] [--method M] [--tolerance MM]``:
+    fill a boundary and write the particles.
 
     Parameters
     ----------
@@ -1823,6 +1846,11 @@ def fill_cli(source, out, *, radius_max: float = 8.0, radius_min: float = 2.0,
         Warp device (default CUDA when present, else CPU).
     quiet : bool
         Do not print the fill report.
+    roi, label : optional
+        The ROI (name or number) of a multi-ROI RTSTRUCT, the label value of a label volume.
+    method, tolerance :
+        Surface method (auto, spline, branches, implicit) and two-sided fit tolerance [mm] of a
+        contour source (:func:`~warp_organs.fit_surface`; default tolerance 1 mm).
 
     Returns
     -------
@@ -1841,7 +1869,8 @@ def fill_cli(source, out, *, radius_max: float = 8.0, radius_min: float = 2.0,
         if suffix not in ("usdc", "usda", "usd", "npz"):
             raise WarpOrgansError(f"output {str(out)!r}: extension must be .usdc, .usda, .usd "
                                   "or .npz")
-        boundary = _load_boundary(source, default_device(device))
+        boundary = _load_boundary(source, default_device(device), roi=roi, label=label, method=method,
+                                  tolerance_mm=tolerance)
         body = fill(boundary, config)
         path = _write_body(body, out)
     except WarpOrgansError as e:

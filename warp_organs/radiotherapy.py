@@ -272,6 +272,8 @@ class Trajectory:
     slice_z : tuple, per object the source contour plane heights (S,) [mm], or None.
     grid : VoxelGrid or None, the source CT / label grid when known.
     world : "LPS" (DICOM patient coordinates, default) or "RAS".
+    dicom_reference : str or None, the DICOM file (the source RTSTRUCT) whose patient, study and
+        frame of reference the exported RTSTRUCT copies (a scene's ``output.reference``).
     """
 
     times: np.ndarray
@@ -287,6 +289,7 @@ class Trajectory:
     slice_z: tuple = ()
     grid: VoxelGrid | None = None
     world: str = "LPS"
+    dicom_reference: str | None = None
 
     def __post_init__(self):
         pos = np.asarray(self.positions, np.float32)
@@ -382,6 +385,8 @@ class Trajectory:
         if self.grid is not None:
             d["grid_affine"] = self.grid.affine
             d["grid_shape"] = np.asarray(self.grid.shape)
+        if self.dicom_reference is not None:
+            d["dicom_reference"] = np.array(str(self.dicom_reference))
         path = Path(path)
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as fh:
@@ -408,7 +413,8 @@ class Trajectory:
         grid = VoxelGrid.from_affine(d["grid_affine"], d["grid_shape"]) if "grid_affine" in d else None
         per = float(d["period"])
         return cls(d["times"], d["positions"], d["rest_positions"], d["radii"], d["object_of"], d["layers"], names,
-                   surfs, None if not math.isfinite(per) else per, float(d["period_start"]), sz, grid, str(d["world"]))
+                   surfs, None if not math.isfinite(per) else per, float(d["period_start"]), sz, grid, str(d["world"]),
+                   dicom_reference=str(d["dicom_reference"]) if "dicom_reference" in d else None)
 
     # ------------------------------------------------------------------ phases
     def phase_frames(self, phases: int = 10) -> np.ndarray:
@@ -444,13 +450,17 @@ class TrajectoryRecorder:
         The source CT / label grid.
     world : "LPS" or "RAS"
         Frame of the world coordinates (DICOM patient LPS by default).
+    dicom_reference : path, optional
+        The source RTSTRUCT, recorded for ``warp-organs export`` (patient, study, frame of reference).
 
     Use ``sim.run(..., on_frame=rec)`` (chain it with a USD recorder if needed), then
     :meth:`trajectory`.
     """
 
-    def __init__(self, sim, *, slice_z: Mapping | None = None, grid: VoxelGrid | None = None, world: str = "LPS"):
+    def __init__(self, sim, *, slice_z: Mapping | None = None, grid: VoxelGrid | None = None, world: str = "LPS",
+                 dicom_reference=None):
         self.sim = sim
+        self.dicom_reference = None if dicom_reference is None else str(dicom_reference)
         self.times: list[float] = []
         """Recorded frame times [s]."""
         self.frames: list[np.ndarray] = []
@@ -481,7 +491,8 @@ class TrajectoryRecorder:
         sz = tuple(self.slice_z.get(n) for n in names)
         return Trajectory(np.asarray(self.times), np.stack(self.frames), np.asarray(sim.rest_positions, np.float64),
                           np.asarray(sim.radii, np.float64), np.asarray(sim.object_of, np.int32),
-                          np.asarray(sim.layers, np.int32), names, tuple(surfs), T, t0, sz, self.grid, self.world)
+                          np.asarray(sim.layers, np.int32), names, tuple(surfs), T, t0, sz, self.grid, self.world,
+                          dicom_reference=self.dicom_reference)
 
 
 def scene_slice_planes(scene) -> dict:
@@ -514,7 +525,9 @@ def record_trajectory(scene, device=None, progress=None, *, grid: VoxelGrid | No
     """
     sim = scene.build(device)
     cfg = scene.config
-    rec = TrajectoryRecorder(sim, slice_z=scene_slice_planes(scene), grid=grid)
+    ref = getattr(cfg.output, "reference", None)
+    rec = TrajectoryRecorder(sim, slice_z=scene_slice_planes(scene), grid=grid,
+                             dicom_reference=None if ref is None else scene._file(ref).resolve())
     res = sim.run(cfg.time.duration, cfg.time.fps, on_frame=rec, progress=progress,
                   min_substeps=cfg.time.substeps, settle=cfg.time.settle)
     traj = rec.trajectory()
@@ -1419,6 +1432,8 @@ def export_result(result_path, dvf=None, rtstruct=None, phases: int = 10, *, obj
     objects : names, optional (default: all objects; all with a surface for the RTSTRUCT)
     grid : VoxelGrid or NIfTI path, optional
     reference : RTSTRUCT to copy patient / study / frame of reference from, optional
+        Default: the one the run recorded (a scene's ``output.reference``, e.g. a patient scene's
+        source structure set), if any.
 
     Returns
     -------
@@ -1427,6 +1442,11 @@ def export_result(result_path, dvf=None, rtstruct=None, phases: int = 10, *, obj
     """
     traj = _as_trajectory(result_path if isinstance(result_path, Trajectory) else _find_trajectory(result_path))
     frames = phase_frames(traj, phases)
+    if reference is None and rtstruct is not None and traj.dicom_reference is not None:
+        reference = traj.dicom_reference
+        if not Path(reference).is_file():
+            raise WarpOrgansError(f"the run recorded the export reference {reference!r} (output.reference of its "
+                                  "scene), which no longer exists; give the structure set with --reference PATH")
     out = {"frames": [int(f) for f in frames], "times": [float(traj.times[f]) for f in frames], "dvf": [],
            "rtstruct": None, "volumes": {}}
     if isinstance(grid, (str, os.PathLike)):
@@ -1474,7 +1494,8 @@ def add_export_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--rtstruct", help="RTSTRUCT output (.dcm), one ROI per object and phase")
     p.add_argument("--phases", type=int, default=10, help="number of breathing phases (default 10)")
     p.add_argument("--objects", help="comma-separated object names (default: all)")
-    p.add_argument("--reference", help="RTSTRUCT to copy patient/study/frame of reference from")
+    p.add_argument("--reference", help="RTSTRUCT to copy patient/study/frame of reference from (default: the "
+                   "scene's output.reference recorded by the run, e.g. a patient scene's structure set)")
     p.add_argument("--grid", help="reference image (NIfTI) whose grid the DVF uses")
     p.add_argument("--spacing", type=float, help="DVF voxel size [mm] when no grid is given (default 2)")
     p.add_argument("--margin", type=float, help="DVF margin around each object [mm] (default one voxel)")

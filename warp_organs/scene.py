@@ -6,11 +6,15 @@ time stepping and the outputs::
 
     [scene]            name, description, seed
     [time]             duration [s], dt [s] or "auto", substeps (minimum per frame), fps, safety, settle [s]
-    [output]           usd (path, .usdc/.usda), metrics (CSV path), iso_surface, iso_layer, iso_spacing
+    [output]           usd (path, .usdc/.usda), metrics (CSV path), iso_surface, iso_layer, iso_spacing,
+                       reference (the source RTSTRUCT that `warp-organs export` copies patient / study /
+                       frame of reference from; relative to the scene file)
     [boundary]         optional wall: object = NAME (that object's surface) | mesh = PATH | [boundary.shape]
     [[objects]]        name, source = contours | mesh | shape | particles | polygon, contours/mesh/particles = PATH,
                        polygon = [[x, y], ...] | "shapes:square" | "shapes:organ_2d" | "shapes:two_cavities" (2D),
-                       filling = layered | lattice | shell, exclude = [NAMES], surface_tolerance [mm]
+                       filling = layered | lattice | shell, exclude = [NAMES],
+                       surface_method = auto | spline | branches | implicit, surface_tolerance [mm] (fit,
+                       two-sided, default 1), surface_chordal_tolerance [mm] (tessellation, default 0.5)
       [objects.polygon_args]  keyword arguments of the named 2D outline (e.g. side = 100.0 [mm])
       [objects.shape]      type = sphere | ellipsoid | box | cylinder | capsule, center, radius, radii, size, height
       [objects.fill]       FillConfig fields (filling = layered)
@@ -118,12 +122,18 @@ class OutputConfig:
     """Layer defining the smooth surface."""
     iso_spacing: float | None = None
     """Iso-surface grid spacing [mm] (default R_min / 2)."""
+    reference: str | None = None
+    """DICOM file (the source RTSTRUCT) whose patient, study and frame of reference ``warp-organs
+    export`` copies into the deformed structure set; an input, so relative to the scene file. The
+    run records it in its trajectory NPZ."""
 
     def __post_init__(self):
         if self.usd is not None and Path(self.usd).suffix.lower() not in (".usd", ".usda", ".usdc"):
             raise WarpOrgansError(f"output.usd must end in .usdc, .usda or .usd, got {self.usd!r}")
         if self.iso_spacing is not None:
             _positive("output.iso_spacing", self.iso_spacing)
+        if self.reference is not None and not self.reference:
+            raise WarpOrgansError("output.reference must be a DICOM file path (the source RTSTRUCT), got ''")
 
 
 _SHAPE_TYPES = ("sphere", "ellipsoid", "box", "cylinder", "capsule")
@@ -211,6 +221,8 @@ class ShellConfig:
 
 
 _SOURCES = ("contours", "mesh", "shape", "particles", "polygon")
+_SURFACE_METHODS = ("auto", "spline", "branches", "implicit")
+"""``objects.surface_method`` values (the ``method`` of :func:`~warp_organs.fit_surface`)."""
 _FILLINGS = ("layered", "lattice", "shell")
 
 
@@ -255,9 +267,16 @@ class ObjectConfig:
     """Mechanics."""
     exclude: tuple = ()
     """Names of objects whose inside (surface grown by this object's particle radius) this one
-    leaves empty (e.g. tissue around an organ)."""
-    surface_tolerance: float = 0.5
-    """Chordal tolerance [mm] of the tessellated contour surface."""
+    leaves empty (e.g. tissue around an organ); for a ``filling = "shell"`` object (or a particle
+    file) only its particles are kept clear of (tissue inside a body shell)."""
+    surface_method: str = "auto"
+    """Surface of a contour source: auto (spline when it meets ``surface_tolerance`` both ways,
+    else branches, else implicit), spline, branches or implicit (:func:`~warp_organs.fit_surface`)."""
+    surface_tolerance: float = 1.0
+    """Fit tolerance [mm] of the contour surface, two-sided (contour -> surface and the surface's
+    section -> contour), ``tolerance_mm`` of :func:`~warp_organs.fit_surface`."""
+    surface_chordal_tolerance: float = 0.5
+    """Chordal tolerance [mm] of the tessellated contour surface (mesh -> smooth surface)."""
 
     def __post_init__(self):
         if not isinstance(self.name, str) or not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", self.name):
@@ -271,6 +290,10 @@ class ObjectConfig:
         if getattr(self, need) is None:
             raise WarpOrgansError(f"objects.{need} is required for source = {self.source!r}")
         _positive("objects.surface_tolerance", self.surface_tolerance)
+        _positive("objects.surface_chordal_tolerance", self.surface_chordal_tolerance)
+        if self.surface_method not in _SURFACE_METHODS:
+            raise WarpOrgansError(f"objects.surface_method must be one of {list(_SURFACE_METHODS)}, got "
+                                  f"{self.surface_method!r}")
         object.__setattr__(self, "exclude", tuple(self.exclude))
         _validate_polygon(self)
 
@@ -681,6 +704,12 @@ def _parse(ctx: _Ctx, data: dict, base_dir: Path) -> SceneConfig:
             raise ctx.error(["obstacles", i, "motion"], "this obstacle moves: enable effects.prescribed_motion")
     if obstacles and "obstacles" not in names:
         raise ctx.error(["obstacles"], "obstacles are defined but effects.obstacles is not enabled")
+    if out_cfg.reference is not None:
+        full = (base_dir / out_cfg.reference) if not Path(out_cfg.reference).is_absolute() else Path(out_cfg.reference)
+        problem = _file_problem(full)
+        if problem is not None:
+            raise ctx.error(["output", "reference"], f"file {str(full)!r} not found ({problem}); the export "
+                            "reference is an input: its path is relative to the scene file")
     if "boundary" in names and boundary is None:
         raise ctx.error(["effects", "boundary"], "the boundary effect needs a [boundary] table")
     if boundary is not None:
@@ -817,6 +846,34 @@ def _signed_distance(mesh, pts, device):
     return Boundary.from_mesh(mesh, device=device).signed_distance(pts)
 
 
+def _surface_info(surface) -> dict:
+    """What the fit report says (method, reason, two-sided errors, volume), read defensively."""
+    rep = getattr(surface, "report", None)
+    out = {}
+    for k in ("method", "reason", "volume_mm3", "max_error_mm"):
+        v = getattr(rep, k, None)
+        if v is not None:
+            out[k] = v
+    err = getattr(rep, "errors", None)
+    if err is not None:
+        out["errors"] = err
+    if "method" not in out:
+        out["method"] = getattr(surface, "method", "spline")
+    return out
+
+
+def _tessellate(surface, chordal_tolerance_mm: float):
+    """The closed mesh of a fitted surface at a chordal tolerance [mm] (a surface whose
+    ``tessellate`` takes no tolerance, e.g. an already meshed branch or implicit surface, gives
+    its own mesh)."""
+    try:
+        return surface.tessellate(chordal_tolerance_mm=chordal_tolerance_mm)
+    except TypeError as e:
+        if "chordal_tolerance_mm" not in str(e):
+            raise
+        return surface.tessellate()
+
+
 class Scene:
     """A validated scene (:func:`load_scene`); :meth:`run` builds and simulates it."""
 
@@ -845,8 +902,17 @@ class Scene:
             m = trimesh.load(self._file(o.mesh), force="mesh")
             return m
         if o.source == "contours":
+            import time as _t
+
             from .surface import fit_surface
 
+            key = (o.contours, o.roi, o.surface_method, o.surface_tolerance, o.surface_chordal_tolerance)
+            cache = self.__dict__.setdefault("_contour_meshes", {})
+            if key in cache:  # two objects of one ROI (a body shell and its tissue): fitted once
+                self.info.setdefault("surfaces", {})[o.name] = cache[key][0]
+                self.info.setdefault("surface_seconds", {})[o.name] = 0.0
+                return cache[key][1].copy()
+            t0 = _t.perf_counter()
             if o.contours == "phantom:bladder":
                 from .phantoms import bladder_contours
 
@@ -855,7 +921,18 @@ class Scene:
                 from .contours import read_contours
 
                 stack = read_contours(self._file(o.contours), roi=o.roi)
-            return fit_surface(stack).tessellate(chordal_tolerance_mm=o.surface_tolerance)
+            try:
+                surface = fit_surface(stack, method=o.surface_method, tolerance_mm=o.surface_tolerance)
+            except WarpOrgansError as e:
+                raise SceneError(f"{self.path}: object {o.name!r}: surface of {o.contours}"
+                                 f"{' ROI ' + repr(o.roi) if o.roi else ''} (surface_method = "
+                                 f"{o.surface_method!r}, surface_tolerance = {o.surface_tolerance:g} mm): {e}; "
+                                 "try another surface_method or a larger surface_tolerance") from None
+            mesh = _tessellate(surface, o.surface_chordal_tolerance)
+            cache[key] = (_surface_info(surface), mesh)
+            self.info.setdefault("surfaces", {})[o.name] = cache[key][0]
+            self.info.setdefault("surface_seconds", {})[o.name] = _t.perf_counter() - t0
+            return mesh.copy()
         return None
 
     def build_objects(self, device):
@@ -865,8 +942,12 @@ class Scene:
         cfg = self.config
         surfaces = {o.name: self._surface(o, device) for o in cfg.objects}
         objs = []
+        import time as _t
+
+        fill_seconds = self.info.setdefault("fill_seconds", {})  # s per object (surfaces: info["surface_seconds"])
         for i, o in enumerate(cfg.objects):
             surf = surfaces[o.name]
+            t_fill = _t.perf_counter()
             if o.source == "particles":
                 d = np.load(self._file(o.particles), allow_pickle=False)
                 if "positions" not in d or "radii" not in d:
@@ -918,13 +999,15 @@ class Scene:
                 raise SceneError(f"{self.path}: objects[{i}] ({o.name!r}) has no particles; "
                                  "use a smaller radius")
             objs.append([o, pos, rad, lay, names, surf])
+            fill_seconds[o.name] = _t.perf_counter() - t_fill
         # exclusions: leave the inside of other objects empty
         for entry in objs:
             o, pos, rad, lay, names, surf = entry
             keep = np.ones(len(pos), bool)
             for ex in o.exclude:
                 s2 = surfaces[ex]
-                if s2 is None:
+                ex_cfg = next(e[0] for e in objs if e[0].name == ex)
+                if s2 is None or ex_cfg.filling == "shell":  # a shell occupies its one layer, not its inside
                     ee = [e for e in objs if e[0].name == ex][0]
                     from scipy.spatial import cKDTree
 
@@ -1105,7 +1188,9 @@ class Scene:
         frames = []
         from .radiotherapy import TrajectoryRecorder, save_trajectory, scene_slice_planes
 
-        traj_rec = TrajectoryRecorder(sim, slice_z=scene_slice_planes(self))
+        ref = cfg.output.reference
+        traj_rec = TrajectoryRecorder(sim, slice_z=scene_slice_planes(self),
+                                      dicom_reference=None if ref is None else self._file(ref).resolve())
 
         def on_frame(s, f, m):
             if rec is not None:
