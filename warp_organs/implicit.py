@@ -13,10 +13,20 @@ Because marching cubes interpolates linearly along every grid edge and the field
 between grid levels, the mesh vertices on vertical edges are exact for the interpolated field;
 the in-plane accuracy is set by ``spacing_mm`` (the error of the zero level set of a sampled
 distance field is O(h^2 / radius of curvature)).
+
+Cost is bounded coarse to fine: each slice's distance field is computed exactly on a grid four
+times coarser (capped far from the contours), and on the fine grid only in a narrow band where
+a zero crossing can lie (near this slice's contours, or where it and a neighbouring slice
+disagree in sign); elsewhere the nearest coarse value keeps the right sign with a margin, which
+is all marching cubes needs, so the mesh is the one exact fields would give. Fields are float32,
+the volume is built and meshed in z-blocks (~64 MB) that share a level, and the blocks' meshes
+are stitched at the shared vertices. Memory O(one block + mesh), time about O(band + mesh):
+0.7 mm on a 200 x 150 mm, 60-slice stack takes a few seconds on one core.
 """
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -63,6 +73,46 @@ def _scanline_inside(loops, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
     return inside
 
 
+def _distance_to_segments(loops, P: np.ndarray, h: float, cap: float | None = None) -> np.ndarray:
+    """Unsigned distance [mm] of points P (M, 2) to the segments of ``loops`` (within a small
+    fraction of ``h``): the nearest of samples no further apart than ``h / 2`` along every
+    segment picks the segment, which is then measured exactly together with its two
+    neighbours. With ``cap``, points farther than ``cap`` get ``cap`` (a capped, much faster
+    k-d tree query)."""
+    from scipy.spatial import cKDTree
+
+    a, b = _segments(loops)
+    L = np.hypot(*(b - a).T)
+    ns = np.maximum(1, np.ceil(L / (0.5 * h)).astype(int))
+    seg = np.repeat(np.arange(len(a)), ns)
+    t = (np.arange(ns.sum()) - np.repeat(np.cumsum(ns) - ns, ns)) / np.repeat(ns, ns)
+    samples = a[seg] + t[:, None] * (b - a)[seg]
+    sizes = [len(lp) for lp in loops]
+    starts = np.repeat(np.cumsum(sizes) - sizes, sizes)
+    n_of = np.repeat(sizes, sizes)
+    local = np.arange(len(a)) - starts
+    prev_seg = starts + (local - 1) % n_of
+    next_seg = starts + (local + 1) % n_of
+    tree = cKDTree(samples)
+    out = np.empty(len(P))
+    for s0 in range(0, len(P), 1 << 18):
+        p = P[s0:s0 + (1 << 18)]
+        if cap is None:
+            _, idx = tree.query(p, k=1)
+            near = np.ones(len(p), bool)
+        else:
+            dq, idx = tree.query(p, k=1, distance_upper_bound=float(cap))
+            near = np.isfinite(dq)
+        o = np.full(len(p), np.inf if cap is None else float(cap))
+        q, s = p[near], seg[idx[near]]
+        d = _seg_dist(q, a[s], b[s])
+        d = np.minimum(d, _seg_dist(q, a[prev_seg[s]], b[prev_seg[s]]))
+        d = np.minimum(d, _seg_dist(q, a[next_seg[s]], b[next_seg[s]]))
+        o[near] = d if cap is None else np.minimum(d, cap)
+        out[s0:s0 + len(p)] = o
+    return out
+
+
 def slice_sdf(loops, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
     """Signed distance [mm] of grid points to the even-odd region of one slice.
 
@@ -78,33 +128,11 @@ def slice_sdf(loops, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
     (nx, ny) float64 array: negative inside the region, positive outside, the magnitude the
     distance to the nearest contour segment (within a small fraction of the grid spacing).
     """
-    from scipy.spatial import cKDTree
-
     xs = np.asarray(xs, np.float64)
     ys = np.asarray(ys, np.float64)
     h = min(np.min(np.diff(xs)) if len(xs) > 1 else 1.0, np.min(np.diff(ys)) if len(ys) > 1 else 1.0)
-    a, b = _segments(loops)
-    # samples along every segment, no further apart than h/2, tagged with their segment
-    L = np.hypot(*(b - a).T)
-    ns = np.maximum(1, np.ceil(L / (0.5 * h)).astype(int))
-    seg = np.repeat(np.arange(len(a)), ns)
-    t = (np.arange(ns.sum()) - np.repeat(np.cumsum(ns) - ns, ns)) / np.repeat(ns, ns)
-    samples = a[seg] + t[:, None] * (b - a)[seg]
-    # neighbouring segments (previous / next in the same loop)
-    sizes = [len(lp) for lp in loops]
-    starts = np.repeat(np.cumsum(sizes) - sizes, sizes)
-    n_of = np.repeat(sizes, sizes)
-    local = np.arange(len(a)) - starts
-    prev_seg = starts + (local - 1) % n_of
-    next_seg = starts + (local + 1) % n_of
     X, Y = np.meshgrid(xs, ys, indexing="ij")
-    P = np.c_[X.ravel(), Y.ravel()]
-    _, idx = cKDTree(samples).query(P, k=1)
-    s0 = seg[idx]
-    d = _seg_dist(P, a[s0], b[s0])
-    d = np.minimum(d, _seg_dist(P, a[prev_seg[s0]], b[prev_seg[s0]]))
-    d = np.minimum(d, _seg_dist(P, a[next_seg[s0]], b[next_seg[s0]]))
-    d = d.reshape(X.shape)
+    d = _distance_to_segments(loops, np.c_[X.ravel(), Y.ravel()], h).reshape(X.shape)
     inside = _scanline_inside(loops, xs, ys)
     return np.where(inside, -d, d)
 
@@ -204,42 +232,142 @@ def implicit_reconstruction(stack, *, spacing_mm: float | None = None, z_step_mm
         inner.extend(zs[i] + gaps[i] * np.arange(1, n_sub[i] + 1) / n_sub[i])
     zlev = np.concatenate([below, inner, above])
     nz = len(zlev)
-    if nx * ny * nz > 60_000_000:
+    if nx * ny > 60_000_000 or nx * ny * nz > 20_000_000_000:
         raise SurfaceError(f"the implicit grid would be {nx} x {ny} x {nz} samples; give a larger "
                            f"spacing_mm (now {h:.3g} mm) or z_step_mm")
     xs = lo[0] + h * np.arange(nx)
     ys = lo[1] + h * np.arange(ny)
-    sdf = np.stack([slice_sdf(loops[i], xs, ys) for i in range(S)], axis=-1)
-    vol = np.empty((nx, ny, nz), dtype=np.float64)
     zlo = zs[0] - 0.5 * gaps[0]
     zhi = zs[-1] + 0.5 * gaps[-1]
+    # every level: field = (1 - t) sdf[ia] + t sdf[ib], beyond the ends max'ed with the cap plane
+    lv_a = np.empty(nz, np.int64)
+    lv_t = np.zeros(nz)
+    lv_cap = np.full(nz, -np.inf)  # signed distance term of the flat cap (or -inf: none)
     k = 0
     for z in below:
-        vol[:, :, k] = np.maximum(sdf[:, :, 0], zlo - z)
+        lv_a[k], lv_cap[k] = 0, zlo - z
         k += 1
-    vol[:, :, k] = sdf[:, :, 0]
+    lv_a[k] = 0
     k += 1
     for i in range(S - 1):
         for j in range(1, n_sub[i] + 1):
-            t = j / n_sub[i]
-            vol[:, :, k] = (1.0 - t) * sdf[:, :, i] + t * sdf[:, :, i + 1]
+            lv_a[k], lv_t[k] = i, j / n_sub[i]
+            if j == n_sub[i]:
+                lv_a[k], lv_t[k] = i + 1, 0.0
             k += 1
     for z in above:
-        vol[:, :, k] = np.maximum(sdf[:, :, -1], z - zhi)
+        lv_a[k], lv_cap[k] = S - 1, z - zhi
         k += 1
     assert k == nz
-    # no exact zeros at grid points: they make coincident vertices and degenerate triangles
+    fields = _BandedSlices(loops, xs, ys, h)
     tiny = 1e-7 * h
-    vol[np.abs(vol) < tiny] = tiny
-    verts, faces, _, _ = marching_cubes(vol, level=0.0, allow_degenerate=False)
-    xyz = np.empty_like(verts, dtype=np.float64)
-    xyz[:, 0] = lo[0] + h * verts[:, 0]
-    xyz[:, 1] = lo[1] + h * verts[:, 1]
-    xyz[:, 2] = np.interp(verts[:, 2], np.arange(nz), zlev)
-    mesh = trimesh.Trimesh(xyz, faces, process=True)
-    if mesh.volume < 0:
+    # marching cubes in z-chunks that share one level; vertices on the shared level coincide
+    step = max(2, _MC_CHUNK // (nx * ny))
+    verts, faces, n_verts = [], [], 0
+    for k0 in range(0, nz - 1, step - 1):
+        k1 = min(nz, k0 + step)
+        fields.release_below(int(lv_a[k0]))
+        vol = np.empty((nx, ny, k1 - k0), np.float32)
+        for kk in range(k0, k1):
+            ia, t = int(lv_a[kk]), float(lv_t[kk])
+            f = fields.get(ia)
+            if t > 0.0:
+                f = (1.0 - t) * f + t * fields.get(ia + 1)
+            if np.isfinite(lv_cap[kk]):
+                f = np.maximum(f, np.float32(lv_cap[kk]))
+            vol[:, :, kk - k0] = f
+        # no exact zeros at grid points: they make coincident vertices and degenerate triangles
+        vol[np.abs(vol) < tiny] = tiny
+        if vol.min() > 0.0 or vol.max() < 0.0:
+            continue
+        v, fc, _, _ = marching_cubes(vol, level=0.0, allow_degenerate=False)
+        del vol
+        xyz = np.empty(v.shape, dtype=np.float64)
+        xyz[:, 0] = lo[0] + h * v[:, 0].astype(np.float64)
+        xyz[:, 1] = lo[1] + h * v[:, 1].astype(np.float64)
+        xyz[:, 2] = np.interp(v[:, 2].astype(np.float64) + k0, np.arange(nz), zlev)
+        verts.append(xyz)
+        faces.append(fc.astype(np.int64) + n_verts)
+        n_verts += len(xyz)
+    if not verts:
+        raise SurfaceError("the implicit field has no zero level set: the contours enclose no area")
+    V = np.concatenate(verts)
+    F = np.concatenate(faces)
+    del verts, faces
+    mesh = trimesh.Trimesh(V, F, process=True)  # merges the vertices shared by two chunks
+    Vm, Fm = mesh.vertices, mesh.faces
+    if np.einsum("ij,ij->", Vm[Fm[:, 0]], np.cross(Vm[Fm[:, 1]], Vm[Fm[:, 2]])) < 0:
         mesh.invert()
     return ImplicitReconstruction(mesh=mesh, spacing_mm=h, z_levels=zlev, grid_shape=(int(nx), int(ny), int(nz)))
+
+
+_MC_CHUNK = 1 << 24
+"""Grid samples per marching-cubes block of :func:`implicit_reconstruction` (64 MB float32)."""
+_COARSE = 4
+"""Fine grid steps per coarse step of the banded slice fields."""
+
+
+class _BandedSlices:
+    """Slice signed distance fields on the fine XY grid, exact only where the surface can be.
+
+    Coarse pass: every slice's signed distance, capped, on every ``_COARSE``-th grid node (exact
+    there). Fine pass (on demand, float32): each fine node takes the value of its nearest coarse
+    node, which is off by at most ``eps = _COARSE h / sqrt(2)`` (distance fields are 1-Lipschitz);
+    the exact value is computed only where a zero crossing could lie within a grid cell: where
+    this slice's or a neighbouring slice's estimate is within ``delta = 1.5 h + eps`` of zero, or
+    the two have opposite signs. Elsewhere the field of every level keeps the right sign with a
+    margin of more than ``sqrt(2) h``, so no marching cube there holds a crossing and the mesh
+    is the same as from exact fields everywhere.
+    """
+
+    def __init__(self, loops, xs, ys, h):
+        self.loops = loops
+        self.xs, self.ys, self.h = xs, ys, float(h)
+        c = _COARSE
+        self.eps = c * h / math.sqrt(2.0)
+        self.delta = 1.5 * h + self.eps
+        cap = self.delta + 2.0 * self.eps + h
+        xc, yc = xs[::c], ys[::c]
+        Xc, Yc = np.meshgrid(xc, yc, indexing="ij")
+        Pc = np.c_[Xc.ravel(), Yc.ravel()]
+        self.coarse = []
+        for ls in loops:
+            d = _distance_to_segments(ls, Pc, h, cap=cap).reshape(Xc.shape)
+            self.coarse.append(np.where(_scanline_inside(ls, xc, yc), -d, d).astype(np.float32))
+        self.ic = np.minimum(np.rint(np.arange(len(xs)) / c).astype(np.int64), len(xc) - 1)
+        self.jc = np.minimum(np.rint(np.arange(len(ys)) / c).astype(np.int64), len(yc) - 1)
+        self.cache: dict[int, np.ndarray] = {}
+        self.n_exact = 0
+        """Fine nodes measured exactly so far (all slices)."""
+
+    def _estimate(self, i):
+        return self.coarse[i][self.ic[:, None], self.jc[None, :]]
+
+    def get(self, i):
+        f = self.cache.get(i)
+        if f is not None:
+            return f
+        dl = self.delta
+        est = self._estimate(i)
+        need = np.abs(est) < dl
+        for j in (i - 1, i + 1):
+            if 0 <= j < len(self.coarse):
+                other = self._estimate(j)
+                need |= ~((np.minimum(est, other) > dl) | (np.maximum(est, other) < -dl))
+        ii, jj = np.nonzero(need)
+        f = est
+        if len(ii):
+            P = np.c_[self.xs[ii], self.ys[jj]]
+            d = _distance_to_segments(self.loops[i], P, self.h)
+            inside = _scanline_inside(self.loops[i], self.xs, self.ys)[ii, jj]
+            f[ii, jj] = np.where(inside, -d, d)
+            self.n_exact += len(ii)
+        self.cache[i] = f
+        return f
+
+    def release_below(self, i):
+        for j in [j for j in self.cache if j < i]:
+            del self.cache[j]
 
 
 def implicit_mesh(stack, *, spacing_mm: float | None = None, z_step_mm: float | None = None,
