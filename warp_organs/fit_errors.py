@@ -29,8 +29,8 @@ from scipy.spatial import cKDTree
 
 from .polyline import edge_segments, polygon_area, resample_closed
 
-__all__ = ["ErrorStats", "FitErrors", "slab_volume", "section_errors", "mesh_sections",
-           "mesh_fit_errors"]
+__all__ = ["ErrorStats", "FitErrors", "ContourSet", "slab_volume", "section_errors",
+           "mesh_sections", "mesh_fit_errors"]
 
 _SEP = 1.0e7
 """Offset [mm] that stacks slices far apart in a third coordinate, so one k-d tree can answer
@@ -149,76 +149,140 @@ def _seg_closest(pp, a, b):
     return np.linalg.norm(pp - q, axis=-1), q
 
 
-def _nearest_on_segments(P, ptag, A, B, stag, k_near: int = 4):
-    """Distance and closest point of each 2D point to the segments with the same tag.
+class _SegmentIndex:
+    """Segments ``A[j] -> B[j]`` with slice tags, indexed once for many nearest-edge queries."""
 
-    Exact: the ``k_near`` segments with the nearest midpoints are tested; a point whose best
-    distance is not provably below every other segment's (midpoint distance minus the longest
-    half-length) is re-tested against all segments within that bound. The longest 1 % of the
-    segments are tested by brute force within their slice.
-    """
-    P = np.asarray(P, np.float64)
-    out = np.full(len(P), np.inf)
-    closest = np.array(P, dtype=np.float64, copy=True)
-    if len(P) == 0 or len(A) == 0:
-        return out, closest
-    P3 = _lift(P, ptag)
-    M = 0.5 * (_lift(A, stag) + _lift(B, stag))
-    half = 0.5 * np.linalg.norm(B - A, axis=1)
-    r_small = float(np.percentile(half, 99)) if len(half) > 200 else float(half.max())
-    big = np.flatnonzero(half > r_small)
-    small = np.flatnonzero(half <= r_small)
+    def __init__(self, A, B, stag):
+        self.A = np.asarray(A, np.float64).reshape(-1, 2)
+        self.B = np.asarray(B, np.float64).reshape(-1, 2)
+        self.stag = np.asarray(stag, np.int64)
+        A, B = self.A, self.B
+        self.tree = None
+        if len(A) == 0:
+            return
+        half = 0.5 * np.linalg.norm(B - A, axis=1)
+        # only truly long edges (beyond the 99th percentile and 3x the median) go brute force
+        self.r_small = (max(float(np.percentile(half, 99)), 3.0 * float(np.median(half)))
+                        if len(half) > 200 else float(half.max()))
+        self.r_small = min(self.r_small, float(half.max()))
+        self.big = np.flatnonzero(half > self.r_small)
+        self.small = np.flatnonzero(half <= self.r_small)
+        if len(self.small):
+            M = 0.5 * (_lift(A, self.stag) + _lift(B, self.stag))
+            self.tree = cKDTree(M[self.small])
+        bt = self.stag[self.big]
+        self.seg_order = np.argsort(bt, kind="stable")
+        self.big_tags, first = np.unique(bt[self.seg_order], return_index=True)
+        self.big_ranges = list(zip(first, np.r_[first[1:], len(self.seg_order)]))
 
-    def keep_better(rows, d, q):
-        better = d < out[rows]
-        out[rows[better]] = d[better]
-        closest[rows[better]] = q[better]
+    def query(self, P, ptag, k_near: int = 4):
+        """Distance and closest point of each 2D point to the segments with the same tag.
 
-    if len(small):
-        tree = cKDTree(M[small])
-        k = min(k_near, len(small))
-        chunk = 200_000
-        for s0 in range(0, len(P), chunk):
-            pp = P[s0:s0 + chunk]
-            dm, ii = tree.query(P3[s0:s0 + chunk], k=k)
-            if k == 1:
-                dm, ii = dm[:, None], ii[:, None]
-            seg = small[ii]
-            d, q = _seg_closest(pp[:, None, :], A[seg], B[seg])
-            d = np.where(stag[seg] == ptag[s0:s0 + chunk, None], d, np.inf)
-            j = np.argmin(d, axis=1)
-            r = np.arange(len(pp))
-            rows = s0 + r
-            keep_better(rows, d[r, j], q[r, j])
-            if k < len(small):
-                unsure = np.flatnonzero(out[rows] > dm[:, -1] - r_small)
-                if len(unsure):
-                    rad = np.minimum(out[s0 + unsure], 0.25 * _SEP) + r_small * (1 + 1e-9) + 1e-9
-                    cand = tree.query_ball_point(P3[s0 + unsure], rad)
-                    counts = np.fromiter((len(c) for c in cand), dtype=np.int64, count=len(cand))
-                    if counts.sum():
-                        idx = small[np.concatenate([np.asarray(c, np.int64) for c in cand if len(c)])]
-                        own = s0 + np.repeat(unsure, counts)
-                        d2, q2 = _seg_closest(P[own], A[idx], B[idx])
-                        d2 = np.where(stag[idx] == ptag[own], d2, np.inf)
-                        order = np.lexsort((d2, own))
-                        own, d2, q2 = own[order], d2[order], q2[order]
-                        first = np.ones(len(own), bool)
-                        first[1:] = own[1:] != own[:-1]
-                        keep_better(own[first], d2[first], q2[first])
-    if len(big):
-        bt = stag[big]
-        for tag in np.unique(bt):
-            segs = big[bt == tag]
-            pts = np.flatnonzero(ptag == tag)
-            step = max(1, (1 << 20) // len(segs))
-            for s0 in range(0, len(pts), step):
-                rows = pts[s0:s0 + step]
-                d, q = _seg_closest(P[rows][:, None, :], A[segs][None], B[segs][None])
+        Exact: the ``k_near`` segments with the nearest midpoints are tested; a point whose best
+        distance is not provably below every other segment's (midpoint distance minus the longest
+        half-length) is re-tested against all segments within that bound. The longest 1 % of the
+        segments are tested by brute force within their slice.
+        """
+        P = np.asarray(P, np.float64)
+        ptag = np.asarray(ptag, np.int64)
+        A, B, stag = self.A, self.B, self.stag
+        out = np.full(len(P), np.inf)
+        closest = np.array(P, dtype=np.float64, copy=True)
+        if len(P) == 0 or len(A) == 0:
+            return out, closest
+        r_small, big, small = self.r_small, self.big, self.small
+
+        def keep_better(rows, d, q):
+            better = d < out[rows]
+            out[rows[better]] = d[better]
+            closest[rows[better]] = q[better]
+
+        if self.tree is not None:
+            tree = self.tree
+            P3 = _lift(P, ptag)
+            k = min(k_near, len(small))
+            chunk = 200_000
+            for s0 in range(0, len(P), chunk):
+                pp = P[s0:s0 + chunk]
+                dm, ii = tree.query(P3[s0:s0 + chunk], k=k)
+                if k == 1:
+                    dm, ii = dm[:, None], ii[:, None]
+                seg = small[ii]
+                d, q = _seg_closest(pp[:, None, :], A[seg], B[seg])
+                d = np.where(stag[seg] == ptag[s0:s0 + chunk, None], d, np.inf)
                 j = np.argmin(d, axis=1)
-                r = np.arange(len(rows))
+                r = np.arange(len(pp))
+                rows = s0 + r
                 keep_better(rows, d[r, j], q[r, j])
-    return out, closest
+                if k < len(small):
+                    unsure = np.flatnonzero(out[rows] > dm[:, -1] - r_small)
+                    k2 = min(32, len(small))
+                    if len(unsure) and k2 > k:
+                        # a wider neighbourhood first (vectorised), the ball query for the rest
+                        dm2, ii2 = tree.query(P3[s0 + unsure], k=k2)
+                        seg2 = small[ii2]
+                        d2, q2 = _seg_closest(pp[unsure][:, None, :], A[seg2], B[seg2])
+                        d2 = np.where(stag[seg2] == ptag[s0 + unsure, None], d2, np.inf)
+                        j2 = np.argmin(d2, axis=1)
+                        r2 = np.arange(len(unsure))
+                        keep_better(s0 + unsure, d2[r2, j2], q2[r2, j2])
+                        unsure = unsure[out[s0 + unsure] > dm2[:, -1] - r_small] if k2 < len(small) else unsure[:0]
+                    if len(unsure):
+                        rad = np.minimum(out[s0 + unsure], 0.25 * _SEP) + r_small * (1 + 1e-9) + 1e-9
+                        cand = tree.query_ball_point(P3[s0 + unsure], rad)
+                        counts = np.fromiter((len(c) for c in cand), dtype=np.int64, count=len(cand))
+                        if counts.sum():
+                            idx = small[np.concatenate([np.asarray(c, np.int64) for c in cand if len(c)])]
+                            own = s0 + np.repeat(unsure, counts)
+                            d2, q2 = _seg_closest(P[own], A[idx], B[idx])
+                            d2 = np.where(stag[idx] == ptag[own], d2, np.inf)
+                            order = np.lexsort((d2, own))
+                            own, d2, q2 = own[order], d2[order], q2[order]
+                            first = np.ones(len(own), bool)
+                            first[1:] = own[1:] != own[:-1]
+                            keep_better(own[first], d2[first], q2[first])
+        if len(big):
+            order = np.argsort(ptag, kind="stable")
+            ptag_sorted = ptag[order]
+            for tag, (f0, f1) in zip(self.big_tags, self.big_ranges):
+                segs = big[self.seg_order[f0:f1]]
+                lo = np.searchsorted(ptag_sorted, tag, "left")
+                hi = np.searchsorted(ptag_sorted, tag, "right")
+                pts = order[lo:hi]
+                step = max(1, (1 << 20) // len(segs))
+                for s0 in range(0, len(pts), step):
+                    rows = pts[s0:s0 + step]
+                    d, q = _seg_closest(P[rows][:, None, :], A[segs][None], B[segs][None])
+                    j = np.argmin(d, axis=1)
+                    r = np.arange(len(rows))
+                    keep_better(rows, d[r, j], q[r, j])
+        return out, closest
+
+
+def _nearest_on_segments(P, ptag, A, B, stag, k_near: int = 4):
+    """Distance and closest point of each 2D point to the segments with the same tag (see
+    :meth:`_SegmentIndex.query`)."""
+    return _SegmentIndex(A, B, stag).query(P, ptag, k_near)
+
+
+class ContourSet:
+    """Per-slice contour loops prepared once for many error measurements: edge index and edge
+    samples per spacing (the fit search measures many candidate surfaces against the same
+    contours)."""
+
+    def __init__(self, contours):
+        self.loops = [[np.asarray(p, np.float64) for p in ls] for ls in contours]
+        A, B, tag = _segs(self.loops, closed=True)
+        self.index = _SegmentIndex(A, B, tag)
+        self._samples: dict[float, tuple] = {}
+
+    def __len__(self) -> int:
+        return len(self.loops)
+
+    def samples(self, h: float):
+        if h not in self._samples:
+            self._samples[h] = _samples(self.loops, h)
+        return self._samples[h]
 
 
 def _inside_tagged(P, ptag, loops_by_tag):
@@ -300,14 +364,14 @@ def section_errors(contours, sections, zs, *, spacing_mm: float = 0.5, mid_secti
     """
     zs = np.asarray(zs, np.float64)
     h = float(spacing_mm)
+    cs = contours if isinstance(contours, ContourSet) else ContourSet(contours)
     # (a) contour samples -> section segments of the same slice
-    cp, ctag = _samples(contours, h)
+    cp, ctag = cs.samples(h)
     sA, sB, stag = _segs(sections, closed=sections_closed)
     da, _ = _nearest_on_segments(cp, ctag, sA, sB, stag)
     # (b) section samples -> contour edges of the same slice
     sp, sptag = _section_samples(sA, sB, stag, h)
-    cA, cB, ctg = _segs(contours, closed=True)
-    db, _ = _nearest_on_segments(sp, sptag, cA, cB, ctg)
+    db, _ = cs.index.query(sp, sptag)
     a = ErrorStats.of(da, ctag, zs)
     b = ErrorStats.of(db, sptag, zs)
     per = np.zeros(len(zs))
@@ -318,7 +382,7 @@ def section_errors(contours, sections, zs, *, spacing_mm: float = 0.5, mid_secti
     else:
         mA, mB, mtag = _segs(mid_sections, closed=sections_closed)
         mp, mptag = _section_samples(mA, mB, mtag, h)
-        dc = _interpolation_departure(mp, mptag, contours, cA, cB, ctg, zs)
+        dc = _interpolation_departure(mp, mptag, cs, zs)
         c = ErrorStats.of(dc, mptag, zs)
     return FitErrors(a, b, c, tuple(float(x) for x in per))
 
@@ -338,7 +402,7 @@ def _section_samples(A, B, tag, h):
     return A[e] + f[:, None] * (B[e] - A[e]), tag[e]
 
 
-def _interpolation_departure(P, gap, contours, cA, cB, ctg, zs):
+def _interpolation_departure(P, gap, cs, zs):
     """First-order 3D distance ``|F| / |grad F|`` of mid-gap section points to the linear
     interpolation ``F(x, y, z) = (1 - t) d_i(x, y) + t d_(i+1)(x, y)`` of the two slices' signed
     distances (``t = (z - z_i) / gap``): the in-plane gradient and ``dF/dz = (d_(i+1) - d_i) /
@@ -351,8 +415,8 @@ def _interpolation_departure(P, gap, contours, cA, cB, ctg, zs):
     sd = []
     for side in (0, 1):
         tag = gap + side
-        d, q = _nearest_on_segments(P, tag, cA, cB, ctg)
-        inside = _inside_tagged(P, tag, contours)
+        d, q = cs.index.query(P, tag)
+        inside = _inside_tagged(P, tag, cs.loops)
         sgn = np.where(inside, -1.0, 1.0)
         f += 0.5 * sgn * d
         sd.append(sgn * d)
@@ -424,22 +488,3 @@ def mesh_fit_errors(mesh, loops, zs, *, spacing_mm: float = 1.0) -> FitErrors:
     return section_errors(loops, secs, zs, spacing_mm=spacing_mm, mid_sections=mids,
                           sections_closed=False)
 
-
-def per_slice_two_sided(contours, sections, *, spacing_mm: float = 0.25):
-    """Per slice, the largest (a) contour -> section and (b) section -> contour distances [mm].
-
-    Same arguments as :func:`section_errors` (closed section polylines); returns two arrays of
-    shape (S,).
-    """
-    S = len(contours)
-    cp, ctag = _samples(contours, spacing_mm)
-    sA, sB, stag = _segs(sections, closed=True)
-    da, _ = _nearest_on_segments(cp, ctag, sA, sB, stag)
-    sp, sptag = _section_samples(sA, sB, stag, spacing_mm)
-    cA, cB, ctg = _segs(contours, closed=True)
-    db, _ = _nearest_on_segments(sp, sptag, cA, cB, ctg)
-    a = np.zeros(S)
-    b = np.zeros(S)
-    np.maximum.at(a, ctag, da)
-    np.maximum.at(b, sptag, db)
-    return a, b

@@ -35,7 +35,7 @@ from .bspline import (
     fit_periodic_weighted,
 )
 from .errors import ContourError, SurfaceError
-from .fit_errors import FitErrors, section_errors, slab_volume
+from .fit_errors import ContourSet, FitErrors, section_errors, slab_volume
 from .polyline import perimeter, resample_closed
 
 __all__ = ["SplineSurface", "FlatCappedSurface", "SurfaceFitReport", "fit_surface"]
@@ -768,9 +768,10 @@ class SplineSurface:
         return err if per_triangle else float(err.max(initial=0.0))
 
 
-_EVAL_CHUNK = 1 << 16
+_EVAL_CHUNK = 1 << 15
 """Points per evaluation block: bounds the scratch of :meth:`SplineSurface._eval_flat` (a
-(block, l+1, k+1, 3) float64 gather, ~25 MB for bicubic) and of the grid evaluations."""
+(block, l+1, k+1, 3) float64 gather and the basis, ~35 MB in all for bicubic) and of the grid
+evaluations."""
 _SPACING_C = 2.4
 """Spacing rule ``h = sqrt(C tol / kappa)``: the diagonal of a ring quad with sides ``a, b`` (``a^2
 kappa_u, b^2 kappa_v <= C tol``) deviates by at most ``C tol / 4`` (0.6 tol), its triangles'
@@ -1157,6 +1158,7 @@ class _Fitter:
         self.final_spacing = 0.5
         """Sampling step of the reported errors [mm]."""
         self.slab_volume = slab_volume(_StackView(prep))
+        self._contour_set = None
 
     def contour_fits(self, n_u: int):
         """Periodic fits of every contour with ``n_u`` control points (cached per ``n_u``).
@@ -1346,7 +1348,9 @@ class _Fitter:
         if full:
             v_mid = _v_of_z(surf._zspl, 0.5 * (zs[:-1] + zs[1:]))
             mids = [[c] for c in _grid_rows(surf, us, v_mid)]
-        return section_errors([[p] for p in prep.polys], [[c] for c in secs], zs,
+        if self._contour_set is None:
+            self._contour_set = ContourSet([[p] for p in prep.polys])
+        return section_errors(self._contour_set, [[c] for c in secs], zs,
                               spacing_mm=self.final_spacing if full else self.error_spacing,
                               mid_sections=mids)
 
