@@ -403,6 +403,14 @@ def _f(v, fmt="{:.3g}"):
     return fmt.format(v)
 
 
+def _vol(v):
+    """A volume [mm^3] as mL: 4 significant digits, whole mL from 1 L up."""
+    if not v:
+        return "-"
+    ml = v / 1e3
+    return f"{ml:.0f}" if abs(ml) >= 1000 else f"{ml:.4g}"
+
+
 def _pair(row, key):
     a, b = row.get(f"{key}_max_mm"), row.get(f"{key}_p95_mm")
     if a is None and b is None:
@@ -439,10 +447,10 @@ def markdown(rows: list[dict], check: bool = False, reason_width: int = 90) -> s
         cells = [str(r.get("roi")), _f(r.get("slices"), "{}"), _f(r.get("contours"), "{}"),
                  _f(r.get("points"), "{}"), str(r.get("method", "-")) if ok else "failed", reason,
                  _pair(r, "a"), _pair(r, "b"), _pair(r, "c"),
-                 _f(vol / 1e3 if vol else None, "{:.4g}"), _f(slab / 1e3 if slab else None, "{:.4g}"),
+                 _vol(vol), _vol(slab),
                  _f(100 * (vol / slab - 1) if vol and slab else None, "{:+.1f} %")]
         if has_vox:
-            cells += [_f(vox / 1e3 if vox else None, "{:.4g}"),
+            cells += [_vol(vox),
                       _f(100 * (vol / vox - 1) if vol and vox else None, "{:+.1f} %")]
         cells += ["yes" if r.get("watertight") else ("no" if ok else "-"), _f(r.get("seconds"), "{:.2f}"),
                   _f(r.get("cpu_s"), "{:.2f}"), _f(r.get("peak_mb"), "{:.0f}")]
