@@ -59,26 +59,37 @@ def main(argv=None) -> int:
     opts = {"duration": args.duration}
     if args.particles is not None:
         opts["particles"] = args.particles
-    t = {}
-    t0 = time.perf_counter()
+    t, c = {}, {}  # wall and CPU (this process) seconds per step
+    t0, c0 = time.perf_counter(), time.process_time()
     model = write_patient_scene(struct, out / "patient.toml", args.rois, **opts)
-    t["patient"] = time.perf_counter() - t0
+    t["patient"], c["patient"] = time.perf_counter() - t0, time.process_time() - c0
     scene = load_scene(model.path)
     cwd = os.getcwd()
     os.chdir(out)
     try:
-        t0 = time.perf_counter()
+        build_cpu = {}
+        build = scene.build
+
+        def timed_build(device=None):  # CPU seconds of the build (reconstruct + fill + setup)
+            c1 = time.process_time()
+            sim = build(device)
+            build_cpu["s"] = time.process_time() - c1
+            return sim
+
+        scene.build = timed_build
+        t0, c0 = time.perf_counter(), time.process_time()
         res = scene.run(out="patient.usdc", device=args.device, metrics="patient_metrics.csv")
-        total = time.perf_counter() - t0
+        total, total_c = time.perf_counter() - t0, time.process_time() - c0
         info = res.info
         t["reconstruct"] = sum(info.get("surface_seconds", {}).values())
         t["fill"] = sum(info.get("fill_seconds", {}).values())
         t["build (other)"] = info["build_seconds"] - t["reconstruct"] - t["fill"]
-        t["run"] = total - info["build_seconds"]
-        t0 = time.perf_counter()
+        c["reconstruct + fill + build"] = build_cpu["s"]
+        t["run"], c["run"] = total - info["build_seconds"], total_c - build_cpu["s"]
+        t0, c0 = time.perf_counter(), time.process_time()
         ex = export_result("patient.npz", dvf="dvf.nii.gz", rtstruct="phases.dcm", phases=args.phases,
                            spacing=args.spacing, device=args.device)
-        t["export"] = time.perf_counter() - t0
+        t["export"], c["export"] = time.perf_counter() - t0, time.process_time() - c0
     finally:
         os.chdir(cwd)
     kinds = {r.object: (r.kind, r.name, r.radius) for r in model.rois}
@@ -99,11 +110,18 @@ def main(argv=None) -> int:
     for nm, why in model.skipped:
         print(f"\nskipped {nm}: {why}", end="")
     print("\n")
-    print("| step | seconds |")
+    print("| step | wall [s] |")
     print("|---|---:|")
     for k, v in t.items():
         print(f"| {k} | {v:.1f} |")
     print(f"| **total** | **{sum(t.values()):.1f}** |")
+    print("\n| step | CPU [s] (this process) |")
+    print("|---|---:|")
+    for k, v in c.items():
+        print(f"| {k} | {v:.1f} |")
+    print(f"| **total** | **{sum(c.values()):.1f}** |")
+    print(f"\nDVF spacing {args.spacing or 2:g} mm; machine {os.uname().nodename}, {os.cpu_count()} logical CPUs, "
+          f"load average {os.getloadavg()[0]:.1f}")
     return 0
 
 

@@ -71,15 +71,13 @@ def structure_set_stacks():
             "Isocenter": ("ISOCENTER", None)}
 
 
-def write_structure_set(path) -> Path:
-    """Write :func:`structure_set_stacks` as a DICOM RTSTRUCT (patient, study, frame of reference set;
-    RTROIInterpretedType per ROI; the isocentre ROI has no contour sequence)."""
-    from pydicom.dataset import Dataset
-    from pydicom.sequence import Sequence
-
+def write_structure_set(path, rois=None) -> Path:
+    """Write ``rois`` ({name: (RTROIInterpretedType, ContourStack or None)}, default
+    :func:`structure_set_stacks`) as a DICOM RTSTRUCT (patient, study, frame of reference set;
+    an ROI given None has no contour sequence)."""
     from warp_organs.radiotherapy import write_rtstruct
 
-    rois = structure_set_stacks()
+    rois = structure_set_stacks() if rois is None else rois
     with_c = {n: st for n, (_, st) in rois.items() if st is not None}
     path = Path(path)
     write_rtstruct(path, with_c, label="synthetic")
@@ -89,6 +87,8 @@ def write_structure_set(path) -> Path:
     for ob in ds.RTROIObservationsSequence:
         name = ds.StructureSetROISequence[int(ob.ReferencedROINumber) - 1].ROIName
         ob.RTROIInterpretedType = rois[name][0]
+    from pydicom.dataset import Dataset
+
     n = len(ds.StructureSetROISequence) + 1
     for name, (itype, st) in rois.items():
         if st is not None:
@@ -209,6 +209,30 @@ def test_only_the_chosen_rois_are_read(struct, monkeypatch):
         patient_model(struct, ["Liver"])
 
 
+def test_partial_overlap_is_filled_once(tmp_path):
+    """A PTV reaching into the heart (not inside it) and a node inside the PTV: the larger ROI of an
+    overlapping pair excludes the smaller one, a nested one is excluded by its container only."""
+    from warp_organs import patient_model
+
+    zs = np.arange(-20.0, 20.0 + 1e-9, 5.0)
+    circle = lambda r, c: _ellipse(r, r, 48, centre=c)  # noqa: E731
+    rois = {"Skin": ("", ContourStack.from_arrays(zs, [_superellipse(150.0, 100.0, 200)] * len(zs))),
+            "Heart": ("ORGAN", ContourStack.from_arrays(zs, [circle(40.0, (0.0, 0.0))] * len(zs))),
+            "PTV_60": ("PTV", ContourStack.from_arrays(zs[1:-1], [circle(15.0, (45.0, 0.0))] * (len(zs) - 2))),
+            "LN_1": ("", ContourStack.from_arrays(zs[2:-2], [circle(5.0, (50.0, 0.0))] * (len(zs) - 4)))}
+    struct = write_structure_set(tmp_path / "rs.dcm", rois)
+    model = patient_model(struct)
+    obj = _objects(model.config)
+    assert obj["skin"].filling == "shell"  # no EXTERNAL type: found by its name
+    assert obj["heart"].exclude == ("ptv_60",) and obj["ptv_60"].exclude == ("ln_1",)
+    rel = {(a, b): how for a, b, how, _ in model.relations}
+    assert rel[("ptv_60", "heart")] == "overlaps" and rel[("ln_1", "ptv_60")] == "inside"
+    assert ("ln_1", "heart") not in rel  # inside the PTV, which the heart already excludes
+    R = {r.object: r.radius for r in model.rois}
+    assert R["ln_1"] <= R["ptv_60"] < R["heart"] < R["skin"]
+    assert "heart" in obj["tissue"].exclude and "ln_1" not in obj["tissue"].exclude
+
+
 def test_surface_keys_validated(tmp_path):
     from warp_organs.errors import SceneError
     from warp_organs.scene import load_scene
@@ -287,3 +311,18 @@ def test_patient_run_export_pipeline(struct, tmp_path, monkeypatch, capsys):
     assert ds.FrameOfReferenceUID == src.FrameOfReferenceUID
     rois = {r.ROIName for r in ds.StructureSetROISequence}
     assert {f"{n}_phase{k:02d}" for n in names for k in (0, 1)} <= rois
+
+
+def test_patient_cli_user_errors_exit_2(struct, tmp_path, capsys):
+    from warp_organs.cli import main
+
+    out = tmp_path / "p.toml"
+    assert main(["patient", str(struct), "--rois", "Liver", "-o", str(out)]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "Liver" in err[0] and "Lung_L" in err[0] and not out.exists()
+    assert main(["patient", str(tmp_path / "missing.dcm"), "-o", str(out)]) == 2
+    assert "missing.dcm" in capsys.readouterr().err
+    assert main(["patient", str(struct), "-o", str(tmp_path / "p.json")]) == 2
+    assert ".toml" in capsys.readouterr().err
+    assert main(["patient", str(struct), "--particles", "0", "-o", str(out)]) == 2
+    assert "particles" in capsys.readouterr().err and not out.exists()

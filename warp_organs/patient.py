@@ -587,8 +587,8 @@ def _toml_text(*, src, contours_ref, base, scene_name, ext, organs, rigid, tissu
     L = []
     add = L.append
     add(f"# Patient model of the structure set {src.name} (warp-organs patient).")
-    add("# Run it:    warp-organs run THIS.toml            (then: warp-organs export THIS.npz --dvf dvf.nii.gz "
-        "--rtstruct phases.dcm --phases 10)")
+    add(f"# Run it:  warp-organs run {scene_name}.toml   (writes {scene_name}.usdc, {scene_name}.npz in the current folder)")
+    add(f"# then:    warp-organs export {scene_name}.npz --dvf dvf.nii.gz --rtstruct phases.dcm --phases 10 --spacing 3")
     add("# Units: mm, s, g; DICOM patient coordinates (LPS, +z cranial).")
     for inner, outer, how, f in relations:
         add(f"# nesting: {inner} {how} {outer} ({f:.0%} of its contour points): {outer} excludes it, no double filling")
@@ -608,7 +608,7 @@ def _toml_text(*, src, contours_ref, base, scene_name, ext, organs, rigid, tissu
     add(f"seed = {int(seed)}")
     add("")
     add("[time]")
-    add(f"duration = {_f(duration)}                  # s of breathing (one period: {_f(period)} s)")
+    add(f"duration = {_f(duration)}                  # s of breathing (period {_f(period)} s)")
     add('dt = "auto"')
     add(f"fps = {_f(fps)}")
     add(f"settle = {_f(settle)}")
@@ -645,7 +645,7 @@ def _toml_text(*, src, contours_ref, base, scene_name, ext, organs, rigid, tissu
         add(f"shell = {{ radius = {_f(R)} }}")
         if tops:  # where an organ reaches the skin (or a cut end of the scan) the shell gives way to it
             add("exclude = [" + ", ".join(_q(x) for x in tops) + "]   # organs reaching the skin stay whole")
-        material("external", R, 0.35)
+        material("external", R, 1.5)  # a sparse Poisson-disk sample: links to its ~6 nearest neighbours
         add("")
         add("[[objects]]")
         add('name = "tissue"                   # soft tissue filling the body around the organs')

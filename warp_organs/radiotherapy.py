@@ -858,8 +858,6 @@ def displacement_field(src, frame: int, grid: VoxelGrid | str | os.PathLike | No
     -------
     DisplacementField
     """
-    from .boundary import Boundary
-
     traj = _as_trajectory(src)
     f = traj.frame_index(frame)
     ks = _selected(traj, objects)
@@ -872,6 +870,32 @@ def displacement_field(src, frame: int, grid: VoxelGrid | str | os.PathLike | No
         raise WarpOrgansError(f"margin must be a finite number >= 0 mm, got {margin!r}")
     device = default_device(device)
     x = grid.centres().reshape(-1, 3)
+    owner = _voxel_owner(traj, ks, x, reference, support, order, margin, device)
+    vec = np.zeros((len(x), 3))
+    for j, k in enumerate(ks):
+        sel = owner == j
+        if sel.any():
+            ref, u, r = _object_displacements(traj, k, f, reference)
+            vec[sel] = interpolate_displacement(ref, u, r, x[sel], support=support, order=order)
+    own = np.where(owner >= 0, np.asarray(ks)[np.maximum(owner, 0)], -1).astype(np.int16)
+    return DisplacementField(grid, vec.reshape(grid.shape + (3,)).astype(np.float32), (owner >= 0).reshape(grid.shape),
+                             own.reshape(grid.shape), f, float(traj.times[f]), traj.world)
+
+
+def _voxel_owner(traj: Trajectory, ks, x: np.ndarray, reference, support, order, margin: float, device) -> np.ndarray:
+    """(Q,) index into ``ks`` of the object owning each voxel centre ``x`` (module docstring:
+    restriction to the organ), -1 outside every object. With ``reference="rest"`` it does not
+    depend on the frame: kept per trajectory (by grid, objects, margin), so the phases of one
+    export measure the reference surfaces once."""
+    from .boundary import Boundary
+
+    key = None
+    if isinstance(reference, str):
+        ends = tuple(map(float, np.r_[x[0], x[-1]])) if len(x) else ()
+        key = (x.shape, ends, tuple(ks), margin, support, order, str(device))
+        cache = traj.__dict__.setdefault("_owner_cache", {})
+        if key in cache:
+            return cache[key]
     Q = len(x)
     sd = np.full((len(ks), Q), np.inf)
     vol = np.full(len(ks), np.inf)
@@ -901,15 +925,9 @@ def displacement_field(src, frame: int, grid: VoxelGrid | str | os.PathLike | No
     rest = cand.any(0) & ~any_in
     if rest.any():
         owner[rest] = np.argmin(np.where(cand[:, rest], sd[:, rest], np.inf), axis=0)
-    vec = np.zeros((Q, 3))
-    for j, k in enumerate(ks):
-        sel = owner == j
-        if sel.any():
-            ref, u, r = _object_displacements(traj, k, f, reference)
-            vec[sel] = interpolate_displacement(ref, u, r, x[sel], support=support, order=order)
-    own = np.where(owner >= 0, np.asarray(ks)[np.maximum(owner, 0)], -1).astype(np.int16)
-    return DisplacementField(grid, vec.reshape(grid.shape + (3,)).astype(np.float32), (owner >= 0).reshape(grid.shape),
-                             own.reshape(grid.shape), f, float(traj.times[f]), traj.world)
+    if key is not None:
+        traj.__dict__["_owner_cache"] = {key: owner}  # the latest grid only: bounded memory
+    return owner
 
 
 # ============================================================================ contours
