@@ -262,3 +262,23 @@ def test_implicit_fallback_at_0p7_mm_is_fast_and_keeps_the_slab_volume():
     assert res["zmin"] == pytest.approx(-1.25, abs=1e-6) and res["zmax"] == pytest.approx(59 * 2.5 + 1.25, abs=1e-6)
     assert res["cpu"] < 10.0
     assert res["peak_mb"] < 1500
+
+
+def test_flat_ends_are_tessellated_adaptively_too():
+    """Slab (flat) ends: rings on the two cut planes closed by planar faces, the same adaptive,
+    budgeted rings in between (``SplineSurface.tessellate`` on a flat-capped fit)."""
+    from warp_organs.phantoms import ellipsoid_contours
+    from warp_organs.surface import fit_surface
+
+    s = fit_surface(ellipsoid_contours(30.0, 20.0, 25.0, n_slices=40, n_points=64),
+                    control_points=(16, 40), caps="flat")
+    assert s.caps == "flat"
+    zb, zt = s.cap_planes
+    for m in (SplineSurface.tessellate(s, chordal_tolerance_mm=0.05), SplineSurface.tessellate(s, (48, 30))):
+        assert m.is_watertight and m.is_winding_consistent and m.euler_number == 2 and m.volume > 0
+        assert m.bounds[0, 2] == pytest.approx(zb, abs=1e-9) and m.bounds[1, 2] == pytest.approx(zt, abs=1e-9)
+    m = SplineSurface.tessellate(s, chordal_tolerance_mm=0.05)
+    assert m.metadata["chordal_tolerance_met"] and m.metadata["chordal_error_mm"] <= 0.05
+    rng = np.random.default_rng(4)
+    p = s.evaluate(rng.random(4000), rng.random(4000))
+    assert data_to_mesh_distances(p, m).max() <= 1.1 * m.metadata["chordal_error_mm"]

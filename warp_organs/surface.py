@@ -461,6 +461,10 @@ class SplineSurface:
 
         Memory and time are O(mesh + control net): every evaluation runs in bounded blocks.
 
+        Flat ends (``caps == "flat"`` with ``cap_planes``, the slab model of a cut end): the
+        rings include ``v = 0`` and ``v = 1``, put on the two cut planes, and each end ring is
+        closed by a planar face (triangulated by manifold3d) instead of a pole fan.
+
         Parameters
         ----------
         resolution : tuple of int (n_u, n_v), optional
@@ -479,6 +483,7 @@ class SplineSurface:
         """
         import trimesh
 
+        planes = getattr(self, "cap_planes", None) if getattr(self, "caps", "dome") == "flat" else None
         if resolution is not None:
             try:
                 ru, rv = (int(resolution[0]), int(resolution[1]))
@@ -487,12 +492,16 @@ class SplineSurface:
             if ru < 6 or rv < 1:
                 raise SurfaceError(f"resolution {resolution!r}: need n_u >= 6 and n_v >= 1")
             vf, L = self._meridian()
-            v_rings = np.interp(L[-1] * np.arange(1, rv + 1) / (rv + 1), L, vf)
+            if planes is not None:  # rings at both cut planes and between them
+                rv = max(rv, 2)
+                v_rings = np.interp(L[-1] * np.arange(rv) / (rv - 1), L, vf)
+            else:
+                v_rings = np.interp(L[-1] * np.arange(1, rv + 1) / (rv + 1), L, vf)
             _, pers = self._ring(v_rings, None)
             counts = np.maximum(6, np.minimum(ru, np.ceil(ru * pers / pers.max()))).astype(int)
             rings, _ = self._ring(v_rings, counts)
-            V, F, UV = self._rings_mesh(v_rings, rings)
-            err = self._chordal_error(V, F, UV)
+            V, F, UV, n_side = self._rings_mesh(v_rings, rings, planes)
+            err = self._chordal_error(V, F[:n_side], UV)
             meta = {}
         else:
             tol = float(chordal_tolerance_mm)
@@ -502,22 +511,22 @@ class SplineSurface:
             if isinstance(max_vertices, bool) or not isinstance(max_vertices, (int, np.integer)) \
                     or max_vertices < 64:
                 raise SurfaceError(f"max_vertices must be an integer >= 64, got {max_vertices!r}")
-            plan = self._curvature_plan()
+            plan = self._curvature_plan(poles=planes is None)
             boost = np.ones(plan[2].shape, np.float32)
             best = None
             factor = 1.0
             for attempt in range(8):
                 v_rings, rings, limited = self._adaptive_rings(plan, tol, boost, int(max_vertices),
-                                                               factor)
-                V, F, UV = self._rings_mesh(v_rings, rings)
-                err_t = self._chordal_error(V, F, UV, per_triangle=True)
+                                                               factor, ends=planes is not None)
+                V, F, UV, n_side = self._rings_mesh(v_rings, rings, planes)
+                err_t = self._chordal_error(V, F[:n_side], UV, per_triangle=True)
                 err = float(err_t.max())
                 if best is None or err < best[3]:
                     best = (V, F, UV, err, limited)
                 if err <= tol or limited:
                     break
                 # refine where the error is; after two local rounds also shrink everything
-                self._refine(plan, boost, UV, F, err_t, tol)
+                self._refine(plan, boost, UV, F[:n_side], err_t, tol)
                 if attempt >= 1:
                     factor *= max(0.5, 0.9 * math.sqrt(tol / err))
             V, F, UV, err, limited = best
@@ -536,7 +545,7 @@ class SplineSurface:
         cp = self.control_points.reshape(-1, 3)
         return float(np.linalg.norm(cp.max(0) - cp.min(0)))
 
-    def _curvature_plan(self):
+    def _curvature_plan(self, poles: bool = True):
         """Ring / meridian speeds and normal curvatures on a plan grid (see :meth:`tessellate`).
 
         Returns ``(vf, ug, speed_u, speed_v, kappa_u, kappa_v)``: the grid (nv,), (nu,) and four
@@ -584,15 +593,16 @@ class SplineSurface:
             for f, val in zip(fields, (np.sqrt(su2), np.sqrt(sv2), ku, kv)):
                 f[s:s + b] = np.minimum(val, 1e30).reshape(b, nu)
         speed_u, speed_v, ku, kv = fields
-        # at the poles S_u vanishes and the ratios are meaningless: use the neighbours' values
-        for f in (ku, kv):
-            f[0], f[-1] = f[1], f[-2]
+        if poles:  # at the poles S_u vanishes and the ratios are meaningless: use the neighbours'
+            for f in (ku, kv):
+                f[0], f[-1] = f[1], f[-2]
         return vf, ug, speed_u, speed_v, ku, kv
 
-    def _adaptive_rings(self, plan, tol, boost, max_vertices, factor=1.0):
+    def _adaptive_rings(self, plan, tol, boost, max_vertices, factor=1.0, ends=False):
         """Ring parameters and the u of every ring point from the plan (see :meth:`tessellate`).
 
         ``boost`` (plan shape) divides the local spacings, ``factor`` multiplies all of them.
+        ``ends``: rings also at ``v = 0`` and ``v = 1`` (flat ends) instead of strictly inside.
         Returns ``(v_rings (R,), [u (n_r,) per ring], budget_limited)``; the vertex count
         ``2 + sum n_r`` is at most ``max_vertices``.
         """
@@ -620,8 +630,12 @@ class SplineSurface:
             return G, rho, n_est
 
         def place(G, rho):
-            n_rings = max(1, int(math.ceil(G[-1])) - 1)
-            v_rings = np.interp(G[-1] * np.arange(1, n_rings + 1) / (n_rings + 1), G, vf)
+            if ends:
+                n_rings = max(2, int(math.ceil(G[-1])) + 1)
+                v_rings = np.interp(G[-1] * np.arange(n_rings) / (n_rings - 1), G, vf)
+            else:
+                n_rings = max(1, int(math.ceil(G[-1])) - 1)
+                v_rings = np.interp(G[-1] * np.arange(1, n_rings + 1) / (n_rings + 1), G, vf)
             # density along each ring: linear in v between the plan rows around it
             j = np.clip(np.searchsorted(vf, v_rings, side="right") - 1, 0, len(vf) - 2)
             t = ((v_rings - vf[j]) / (vf[j + 1] - vf[j]))[:, None]
@@ -658,7 +672,7 @@ class SplineSurface:
         v_rings, rings = place(G, rho)
         for _ in range(20):  # the estimate is approximate: enforce the budget on the real count
             n = 2 + sum(len(r) for r in rings)
-            if n <= max_vertices or len(v_rings) == 1 and n <= 6 + 2:
+            if n <= max_vertices or len(v_rings) <= 2 and n <= 6 * len(v_rings) + 2:
                 break
             limited = True
             f *= 1.02 * math.sqrt(n / max_vertices)
@@ -714,34 +728,49 @@ class SplineSurface:
                     rings.append(np.interp(np.arange(c) / c * cum[i, -1], cum[i], uu))
         return rings, pers
 
-    def _rings_mesh(self, v_rings, rings):
-        """Vertices (pole, rings, pole), faces and vertex parameters of the ring mesh.
+    def _rings_mesh(self, v_rings, rings, planes=None):
+        """Vertices, faces and vertex parameters of the ring mesh: ``(V, F, UV, n_side)``.
 
-        ``rings`` holds the increasing u in [0, 1) of every ring's points.
+        ``rings`` holds the increasing u in [0, 1) of every ring's points. Poles (default): a
+        pole vertex and fan at each end. ``planes = (z_bottom, z_top)``: the first and last ring
+        are put on those planes and closed by flat faces. The first ``n_side`` faces lie on the
+        spline surface (the rest are the flat faces).
         """
         sizes = np.array([len(r) for r in rings], np.int64)
-        offsets = 1 + np.concatenate([[0], np.cumsum(sizes)[:-1]])
-        top = 1 + int(sizes.sum())
-        UV = np.empty((top + 1, 2))
-        UV[0] = (0.0, 0.0)
-        UV[-1] = (0.0, 1.0)
-        UV[1:-1, 0] = np.concatenate(rings)
-        UV[1:-1, 1] = np.repeat(np.asarray(v_rings, np.float64), sizes)
+        poles = planes is None
+        first = 1 if poles else 0
+        offsets = first + np.concatenate([[0], np.cumsum(sizes)[:-1]])
+        top = first + int(sizes.sum())
+        UV = np.empty((top + (1 if poles else 0), 2))
+        if poles:
+            UV[0] = (0.0, 0.0)
+            UV[-1] = (0.0, 1.0)
+        UV[first:top, 0] = np.concatenate(rings)
+        UV[first:top, 1] = np.repeat(np.asarray(v_rings, np.float64), sizes)
         (Vx,) = self._eval_flat(UV[:, 0], UV[:, 1])
-        Vx[0] = self.control_points[0, 0]
-        Vx[-1] = self.control_points[-1, 0]
         faces = []
-        # bottom fan: (pole, B_{j+1}, B_j)
-        nb = int(sizes[0])
-        j = np.arange(nb)
-        faces.append(np.column_stack([np.zeros(nb, np.int64), offsets[0] + (j + 1) % nb, offsets[0] + j]))
+        if poles:
+            Vx[0] = self.control_points[0, 0]
+            Vx[-1] = self.control_points[-1, 0]
+            # bottom fan: (pole, B_{j+1}, B_j)
+            nb = int(sizes[0])
+            j = np.arange(nb)
+            faces.append(np.column_stack([np.zeros(nb, np.int64), offsets[0] + (j + 1) % nb, offsets[0] + j]))
+        else:
+            Vx[offsets[0]:offsets[0] + sizes[0], 2] = planes[0]
+            Vx[offsets[-1]:top, 2] = planes[1]
         for a in range(len(rings) - 1):
             faces.append(_zip_rings(rings[a], rings[a + 1], offsets[a], offsets[a + 1]))
-        na = int(sizes[-1])
-        i = np.arange(na)
-        faces.append(np.column_stack([offsets[-1] + i, offsets[-1] + (i + 1) % na, np.full(na, top)]))
+        if poles:
+            na = int(sizes[-1])
+            i = np.arange(na)
+            faces.append(np.column_stack([offsets[-1] + i, offsets[-1] + (i + 1) % na, np.full(na, top)]))
+        n_side = int(sum(len(f) for f in faces))
+        if not poles:
+            faces.append(_flat_end(Vx[offsets[0]:offsets[0] + sizes[0], :2], offsets[0], bottom=True))
+            faces.append(_flat_end(Vx[offsets[-1]:top, :2], offsets[-1], bottom=False))
         F = np.concatenate(faces).astype(np.int64)
-        return Vx, F, UV
+        return Vx, F, UV, n_side
 
     def _chordal_error(self, V, F, UV, per_triangle: bool = False):
         """Largest distance of surface points (triangle parametric centroid and edge midpoints)
@@ -780,6 +809,24 @@ _GRID_SAMPLES = 1 << 21
 """Most samples of the start grid of :meth:`SplineSurface.closest_points`."""
 _PLAN_SAMPLES = 1 << 21
 """Most samples (about) of the tessellation plan grid (:meth:`SplineSurface._curvature_plan`)."""
+
+
+def _flat_end(xy: np.ndarray, offset: int, bottom: bool) -> np.ndarray:
+    """Planar faces closing an end ring (points ``xy`` (n, 2) in increasing u, vertex indices
+    from ``offset``), wound so that each ring edge runs opposite to the side strip's: the
+    bottom ring's strip edges run with u, the top ring's against it."""
+    import manifold3d
+
+    n = len(xy)
+    q = np.roll(xy, -1, axis=0)
+    ccw = float(np.sum(xy[:, 0] * q[:, 1] - q[:, 0] * xy[:, 1])) > 0.0
+    poly = xy if ccw else xy[::-1]
+    tri = np.asarray(manifold3d.triangulate([np.ascontiguousarray(poly, dtype=np.float64)]), np.int64)
+    if not ccw:
+        tri = n - 1 - tri  # back to ring order; the triangles stay counter-clockwise in xy
+    if bottom == ccw:
+        tri = tri[:, ::-1]
+    return tri + offset
 
 
 def _windows(rows: np.ndarray, k: int) -> np.ndarray:
