@@ -86,13 +86,17 @@ def list_items(args) -> list[dict]:
             items.append({"kind": "synthetic", "name": "body", "label": "body outline (150 x 800, arms)"})
         elif args.synthetic == "tube":
             items.append({"kind": "synthetic", "name": "tube", "label": "branching tube (colon-like)"})
+        elif args.synthetic == "body_max":
+            items.append({"kind": "synthetic", "name": "body_max", "label": "body outline (200 x 1000, arms)"})
+        elif args.synthetic == "tube_max":
+            items.append({"kind": "synthetic", "name": "tube_max", "label": "branching tube (165 slices, 397 contours)"})
         elif args.synthetic == "sparse":
             from warp_organs.phantoms_rt import SPARSE_SHAPES
 
             for s in SPARSE_SHAPES:
                 items.append({"kind": "synthetic", "name": "sparse:" + s, "label": f"sparse {s}"})
         else:
-            raise SystemExit(f"--synthetic must be body, tube or sparse, got {args.synthetic!r}")
+            raise SystemExit(f"--synthetic must be body, tube, sparse, body_max or tube_max, got {args.synthetic!r}")
         return items
     src = args.source
     if src is None:
@@ -149,6 +153,10 @@ def load_stack(item: dict):
         return P.body_outline_stack()
     if name == "tube":
         return P.branching_tube_stack()
+    if name == "body_max":  # issue 19's bound: 200 slices x 1,000 points per contour
+        return P.body_outline_stack(n_slices=200, n_points=1000)
+    if name == "tube_max":  # issue 19's bound: up to 400 contours
+        return P.branching_tube_stack(slice_mm=2.1)
     if name.startswith("sparse:"):
         return P.sparse_polygon_stack(name.split(":", 1)[1])
     raise ValueError(f"unknown synthetic stack {name!r}")
@@ -482,7 +490,8 @@ def main(argv=None) -> int:
     ap.add_argument("--roi", help="comma-separated ROI names (or numbers) of an RTSTRUCT")
     ap.add_argument("--label", help="comma-separated label values of a label volume")
     ap.add_argument("--names", help="label names: '5=liver,2=kidney' or a CSV with id,label columns")
-    ap.add_argument("--synthetic", choices=("body", "tube", "sparse"), help="a synthetic stack instead")
+    ap.add_argument("--synthetic", choices=("body", "tube", "sparse", "body_max", "tube_max"),
+                    help="a synthetic stack instead (body_max: 200 x 1000 points; tube_max: 397 contours)")
     ap.add_argument("--tolerance", type=float, default=None, help="fit_surface tolerance_mm [mm]")
     ap.add_argument("--method", default="auto", choices=("auto", "spline", "branches", "implicit"))
     ap.add_argument("--timeout", type=float, default=300.0, help="seconds per ROI (default 300)")
