@@ -14,9 +14,9 @@ slices, each max / p95 [mm]; the mesh volume against the contour slab volume (su
 the even-odd contour area x slab thickness, computed here from the contours); for label volumes
 also the voxel volume; seconds of ``fit_surface`` + ``tessellate`` (wall, and the child's CPU
 time, which a busy machine inflates less); peak MB. With ``--check``,
-(a) and (b) are measured again here, independently of the report, on the tessellated mesh:
-contour polylines sampled every 0.25 mm -> mesh (Warp BVH closest point) and the mesh's own
-planar section on each slice (trimesh) -> contour edges.
+(a) and (b) are measured again here, independently of the report, on the tessellated mesh: the
+mesh's own planar section on each slice (trimesh) against the contour edges, both ways, in the
+plane (samples every 0.25 mm, exact point-to-segment distances).
 
     python benchmarks/structure_set.py STRUCT.dcm [--roi BODY,Heart]
     python benchmarks/structure_set.py labels.nii.gz --label 5,2,3 --names 5=liver,2=kidney_r
@@ -177,82 +177,76 @@ def _closed_samples(p, step: float):
     return q[e] + t[:, None] * d[e]
 
 
+def _edge_samples(A, B, step: float):
+    """Points every <= ``step`` [mm] along the segments ``A[i] -> B[i]`` (both ends of each
+    segment included) and the segment each point lies on."""
+    import numpy as np
+
+    L = np.linalg.norm(B - A, axis=1)
+    n = np.maximum(1, np.ceil(L / step).astype(int))
+    t = np.concatenate([np.arange(k + 1) / k for k in n])
+    e = np.repeat(np.arange(len(A)), n + 1)
+    return A[e] + t[:, None] * (B[e] - A[e]), e
+
+
+def _dist_to_segments(q, A, B, step: float):
+    """Exact distance [mm] of each point ``q`` (m, 2) to the nearest segment ``A[i] -> B[i]``:
+    candidates are the segments of the 8 nearest of the segments' samples ``step`` mm apart."""
+    import numpy as np
+    from scipy.spatial import cKDTree
+
+    ref, ee = _edge_samples(A, B, step)
+    k = min(8, len(ref))
+    _, nn = cKDTree(ref).query(q, k=k)
+    nn = nn.reshape(len(q), k)
+    cand = ee[nn]
+    a0, ab = A[cand], (B - A)[cand]
+    w = np.clip(np.einsum("mkj,mkj->mk", q[:, None, :] - a0, ab)
+                / np.maximum(np.einsum("mkj,mkj->mk", ab, ab), 1e-300), 0.0, 1.0)
+    return np.linalg.norm(q[:, None, :] - (a0 + w[..., None] * ab), axis=2).min(axis=1)
+
+
 def mesh_check(mesh, stack, step: float = 0.25) -> dict:
     """(a) and (b) measured on a triangle mesh, independently of any fit report.
 
-    (a) contour polylines (sampled every ``step`` mm along the edges) -> nearest mesh point (3D);
-    (b) the mesh's section by each slice plane (trimesh, sampled every ``step`` mm) -> nearest
-    point of that slice's contour edges (in-plane). Returns max / p95 [mm] of each, the z of the
-    worst (b) sample and the number of slices whose section is empty.
+    On each slice plane the mesh's own section (trimesh) is compared with the slice's contour
+    polylines, both ways, in the plane: (a) contour edges sampled every ``step`` mm -> exact
+    distance to the section's segments; (b) section segments sampled every ``step`` mm -> exact
+    distance to the contour edges. A slice whose section is empty counts in
+    ``chk_empty_sections`` and gives (a) = inf. Returns max / p95 [mm] of each and the z of the
+    worst sample.
     """
     import numpy as np
     import trimesh
-    import warp as wp
-    from scipy.spatial import cKDTree
 
-    global _closest_kernel
-    wp.init()
-    if _closest_kernel is None:
-        _closest_kernel = _define_kernel()
-    pts = []
-    for s in stack.slices:
-        for p in s.polygons:
-            q = _closed_samples(np.asarray(p), step)
-            pts.append(np.column_stack([q, np.full(len(q), s.z)]))
-    P3 = np.concatenate(pts)
-    m = wp.Mesh(points=wp.array(np.asarray(mesh.vertices, np.float32), dtype=wp.vec3, device="cpu"),
-                indices=wp.array(np.asarray(mesh.faces, np.int32).ravel(), dtype=int, device="cpu"))
-    qa = wp.array(P3.astype(np.float32), dtype=wp.vec3, device="cpu")
-    out = wp.zeros(len(P3), dtype=float, device="cpu")
-    wp.launch(_closest_kernel, dim=len(P3), inputs=[m.id, qa, out], device="cpu")
-    da = out.numpy().astype(np.float64)
-    # (b) sections
     zs = stack.zs
-    db, zb, empty = [], [], 0
+    da, za, db, zb, empty = [], [], [], [], 0
     secs, to3d, _ = trimesh.intersections.mesh_multiplane(mesh, [0.0, 0.0, 0.0], [0.0, 0.0, 1.0], zs)
     for s, seg, T in zip(stack.slices, secs, to3d):
+        A = np.concatenate([np.asarray(p, np.float64) for p in s.polygons])
+        B = np.concatenate([np.roll(np.asarray(p, np.float64), -1, axis=0) for p in s.polygons])
+        cs, _ = _edge_samples(A, B, step)
         if seg is None or len(seg) == 0:
             empty += 1
+            da.append(np.full(len(cs), np.inf))
+            za.append(np.full(len(cs), s.z))
             continue
         seg = np.asarray(seg, np.float64).reshape(-1, 2)  # in the plane's own 2D frame
-        seg = trimesh.transform_points(np.column_stack([seg, np.zeros(len(seg))]), T)
-        seg = seg[:, :2].reshape(-1, 2, 2)
-        ref = np.concatenate([_closed_samples(np.asarray(p), step * 0.2) for p in s.polygons])
-        a, b = seg[:, 0], seg[:, 1]
-        L = np.linalg.norm(b - a, axis=1)
-        n = np.maximum(1, np.ceil(L / step).astype(int))
-        t = np.concatenate([np.arange(k + 1) / k for k in n])
-        e = np.repeat(np.arange(len(a)), n + 1)
-        sp = a[e] + t[:, None] * (b[e] - a[e])
-        d, _ = cKDTree(ref).query(sp)
-        db.append(d)
-        zb.append(np.full(len(d), s.z))
-    db = np.concatenate(db) if db else np.zeros(0)
-    zb = np.concatenate(zb) if zb else np.zeros(0)
-    res = {"chk_a_max": float(da.max()), "chk_a_p95": float(np.percentile(da, 95)),
-           "chk_b_max": float(db.max()) if db.size else float("nan"),
-           "chk_b_p95": float(np.percentile(db, 95)) if db.size else float("nan"),
-           "chk_b_worst_z": float(zb[np.argmax(db)]) if db.size else float("nan"),
-           "chk_empty_sections": int(empty)}
-    return res
-
-
-def _define_kernel():
-    import warp as wp
-
-    @wp.kernel
-    def closest(mesh: wp.uint64, q: wp.array(dtype=wp.vec3), out: wp.array(dtype=float)):
-        i = wp.tid()
-        r = wp.mesh_query_point_no_sign(mesh, q[i], 1.0e7)
-        if r.result:
-            out[i] = wp.length(wp.mesh_eval_position(mesh, r.face, r.u, r.v) - q[i])
-        else:
-            out[i] = 1.0e7
-
-    return closest
-
-
-_closest_kernel = None
+        seg = trimesh.transform_points(np.column_stack([seg, np.zeros(len(seg))]), T)[:, :2]
+        SA, SB = seg[0::2], seg[1::2]
+        sp, _ = _edge_samples(SA, SB, step)
+        db.append(_dist_to_segments(sp, A, B, step))
+        zb.append(np.full(len(sp), s.z))
+        da.append(_dist_to_segments(cs, SA, SB, step))
+        za.append(np.full(len(cs), s.z))
+    out = {"chk_empty_sections": int(empty)}
+    for key, d, z in (("a", da, za), ("b", db, zb)):
+        d = np.concatenate(d) if d else np.zeros(0)
+        z = np.concatenate(z) if z else np.zeros(0)
+        out[f"chk_{key}_max"] = float(d.max()) if d.size else float("nan")
+        out[f"chk_{key}_p95"] = float(np.percentile(d, 95, method="higher")) if d.size else float("nan")
+        out[f"chk_{key}_worst_z"] = float(z[np.argmax(d)]) if d.size else float("nan")
+    return out
 
 
 # ------------------------------------------------------------------------------- worker

@@ -202,3 +202,39 @@ def test_real_label_volume_watertight_and_voxel_volume(real_data, rel, label, na
     assert row["watertight"], f"{name}: mesh not watertight ({row.get('method')}: {row.get('reason')})"
     assert row["volume_mm3"] == pytest.approx(voxel_mm3, rel=0.05), (
         f"{name}: {row['volume_mm3'] / 1e3:.1f} mL vs {voxel_mm3 / 1e3:.1f} mL of voxels ({row.get('method')})")
+
+
+# ------------------------------------------------------------------ the benchmark's own yardstick
+
+def test_mesh_check_is_exact_on_a_box_and_catches_a_bulge():
+    import trimesh
+
+    stack = P.sparse_polygon_stack("square", size_mm=50.0, slice_mm=3.0, z0=1.5)  # z 1.5 .. 13.5
+    box = trimesh.creation.box(extents=(50.0, 50.0, 15.0))
+    box.apply_translation((0.0, 0.0, 7.5))
+    chk = ss.mesh_check(box, stack)
+    assert chk["chk_a_max"] < 1e-6 and chk["chk_b_max"] < 1e-6 and chk["chk_empty_sections"] == 0
+    # a contour the mesh misses on its own plane: (a) sees it even though the mesh is near in z
+    short = box.copy()
+    short.apply_translation((0.0, 0.0, 7.5 - 1e-3))  # z 7.499 .. 22.499: slices 1.5 and 4.5 missed
+    chk = ss.mesh_check(short, stack)
+    assert chk["chk_empty_sections"] == 2 and chk["chk_a_max"] == np.inf and chk["chk_a_worst_z"] == 1.5
+    # a cylinder through the square's corners: vertices on the surface, edge midpoints 10.4 mm
+    # inside it, in the plane of every slice
+    cyl = trimesh.creation.cylinder(radius=25.0 * np.sqrt(2.0), height=15.0, sections=256)
+    cyl.apply_translation((0.0, 0.0, 7.5))
+    chk = ss.mesh_check(cyl, stack)
+    bulge = 25.0 * (np.sqrt(2.0) - 1.0)
+    assert chk["chk_b_max"] == pytest.approx(bulge, abs=0.05)
+    assert chk["chk_a_max"] == pytest.approx(bulge, abs=0.05)
+
+
+def test_table_renders_failed_and_missing_fields():
+    rows = [{"roi": "A", "status": "ok", "slices": 3, "contours": 3, "points": 14, "method": "spline",
+             "reason": "automatic: fine", "a_max_mm": 0.5, "a_p95_mm": 0.1, "volume_mm3": 3.6e6,
+             "slab_mm3": 3.6e6, "watertight": True, "seconds": 1.0, "cpu_s": 0.9, "peak_mb": 100.0},
+            {"roi": "B", "status": "timeout after 5 s", "slices": 2, "peak_mb": None}]
+    md = ss.markdown(rows).splitlines()
+    assert len(md) == 4 and md[2].count("|") == md[0].count("|") == md[3].count("|")
+    assert "| 3600 | 3600 | +0.0 % |" in md[2] and "0.5 / 0.1" in md[2] and "| - |" in md[2]
+    assert "failed" in md[3] and "timeout after 5 s" in md[3]
