@@ -124,14 +124,17 @@ def list_items(args) -> list[dict]:
     from warp_organs import list_rois
 
     wanted = None if not args.roi else [r.strip() for r in args.roi.split(",")]
-    for info in list_rois(src):
+    rois = list_rois(src)
+    for info in rois:
         if wanted is not None and info.name not in wanted and str(info.number) not in wanted:
             continue
         if info.n_contours == 0 and wanted is None:
             continue
         items.append({"kind": "rtstruct", "path": src, "roi": info.name, "label": info.name})
-    if not items:
-        raise SystemExit(f"{src}: no ROI with contours matches {args.roi!r}")
+    unknown = [w for w in (wanted or []) if not any(w in (i.name, str(i.number)) for i in rois)]
+    if unknown or not items:
+        avail = ", ".join(f"{i.name} ({i.n_contours} contours)" for i in rois)
+        raise SystemExit(f"{src}: no ROI named {', '.join(unknown) or args.roi!r}; ROIs: {avail}")
     return items
 
 
