@@ -636,6 +636,10 @@ class SplineSurface:
             else:
                 n_rings = max(1, int(math.ceil(G[-1])) - 1)
                 v_rings = np.interp(G[-1] * np.arange(1, n_rings + 1) / (n_rings + 1), G, vf)
+            if self.degree[1] == 1:  # creases at the interior v knots: a ring on each
+                kv_in = np.unique(self.knots_v)[1:-1]
+                v_rings = _merge_params(v_rings, kv_in, periodic=False)
+                n_rings = len(v_rings)
             # density along each ring: linear in v between the plan rows around it
             j = np.clip(np.searchsorted(vf, v_rings, side="right") - 1, 0, len(vf) - 2)
             t = ((v_rings - vf[j]) / (vf[j + 1] - vf[j]))[:, None]
@@ -649,6 +653,9 @@ class SplineSurface:
                 for c in C:
                     n = max(6, int(math.ceil(c[-1])))
                     rings.append(np.interp(np.arange(n) / n * c[-1], c, uu))
+            if self.degree[0] == 1:  # creases at the u knots: put a point of every ring on each
+                kn = np.arange(self.n_u) / self.n_u
+                rings = [_merge_params(r, kn) for r in rings]
             return v_rings, rings
 
         f, limited = float(factor), False
@@ -809,6 +816,19 @@ _GRID_SAMPLES = 1 << 21
 """Most samples of the start grid of :meth:`SplineSurface.closest_points`."""
 _PLAN_SAMPLES = 1 << 21
 """Most samples (about) of the tessellation plan grid (:meth:`SplineSurface._curvature_plan`)."""
+
+
+def _merge_params(t: np.ndarray, extra: np.ndarray, periodic: bool = True) -> np.ndarray:
+    """Sorted union of parameters ``t`` and ``extra`` (crease knots), dropping points of ``t``
+    closer than a quarter of the local spacing to a crease (no slivers)."""
+    t = np.asarray(t, np.float64)
+    if len(t) == 0:
+        return np.asarray(extra, np.float64)
+    h = 1.0 / len(t) if periodic else float(np.min(np.diff(t))) if len(t) > 1 else 1.0
+    d = np.abs(t[:, None] - extra[None, :]).min(axis=1) if len(extra) else np.full(len(t), np.inf)
+    if periodic:
+        d = np.minimum(d, 1.0 - d)
+    return np.unique(np.concatenate([t[d > 0.25 * h], extra]))
 
 
 def _flat_end(xy: np.ndarray, offset: int, bottom: bool) -> np.ndarray:
