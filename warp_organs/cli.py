@@ -385,9 +385,10 @@ def _cmd_patient(args) -> int:
               + (f", inside {r.parent}" if r.parent else ""))
     for nm, why in model.skipped:
         print(f"  skipped {nm}: {why}")
+    ext = next((r.object for r in model.rois if r.kind == "external"), None)
     for inner, outer, how, f in model.relations:
-        if outer != "tissue":
-            print(f"  nesting: {inner} {how} {outer} ({f:.0%}): {outer} excludes it")
+        who = "the tissue and the body shell exclude it" if outer == ext else f"{outer} excludes it"
+        print(f"  nesting: {inner} {how} {outer} ({f:.0%}): {who}")
     print(f"wrote {model.path}" + (f" (+ {len(model.meshes)} obstacle mesh(es))" if model.meshes else ""))
     stem = Path(model.path).stem
     print(f"next: warp-organs run {model.path}   then   warp-organs export {stem}.npz --dvf dvf.nii.gz "

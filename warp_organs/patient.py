@@ -591,7 +591,9 @@ def _toml_text(*, src, contours_ref, base, scene_name, ext, organs, rigid, tissu
     add(f"# then:    warp-organs export {scene_name}.npz --dvf dvf.nii.gz --rtstruct phases.dcm --phases 10 --spacing 3")
     add("# Units: mm, s, g; DICOM patient coordinates (LPS, +z cranial).")
     for inner, outer, how, f in relations:
-        add(f"# nesting: {inner} {how} {outer} ({f:.0%} of its contour points): {outer} excludes it, no double filling")
+        who = "the tissue and the body shell exclude it" if ext is not None and outer == ext["object"] else \
+            f"{outer} excludes it"
+        add(f"# nesting: {inner} {how} {outer} ({f:.0%} of its contour points): {who}, no double filling")
     for nm, why in skipped:
         add(f"# skipped ROI {nm!r}: {why}")
     for n in notes:

@@ -632,17 +632,18 @@ def _mls(p, u, x, d, idx, h, order):
     w = np.where(qq < 1.0, (1.0 - qq) ** 4 * (4.0 * qq + 1.0), 0.0)
     uu = u[idx]  # (C, K, 3)
     sw = w.sum(1)
-    shep = np.einsum("ck,ckd->cd", w, uu) / sw[:, None]
+    shep = (w[:, None, :] @ uu)[:, 0, :] / sw[:, None]  # batched matmuls (BLAS), ~3x faster than einsum here
     if order == 0 or K < 4:
         return shep, np.ones(C)
     P = np.concatenate([np.ones((C, K, 1)), (p[idx] - x[:, None, :]) / h[:, None, None]], axis=2)
-    M = np.einsum("ck,cka,ckb->cab", w, P, P)
+    WPt = (P * w[:, :, None]).transpose(0, 2, 1)  # (C, 4, K)
+    M = WPt @ P
     # spread of the neighbours about their weighted centroid (normalised covariance)
     cen = M[:, 0, 1:] / sw[:, None]
     cov = M[:, 1:, 1:] / sw[:, None, None] - cen[:, :, None] * cen[:, None, :]
     spread = np.linalg.eigvalsh(cov)[:, 0]
     M[:, 1:, 1:] += _RIDGE * sw[:, None, None] * np.eye(3)[None]
-    B = np.einsum("ck,cka,ckd->cad", w, P, uu)
+    B = WPt @ uu
     try:
         val = np.linalg.solve(M, B)[:, 0, :]
     except np.linalg.LinAlgError:
