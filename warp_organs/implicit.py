@@ -359,7 +359,8 @@ class _BandedSlices:
         if len(ii):
             P = np.c_[self.xs[ii], self.ys[jj]]
             d = _distance_to_segments(self.loops[i], P, self.h)
-            inside = _scanline_inside(self.loops[i], self.xs, self.ys)[ii, jj]
+            rows, jr = np.unique(jj, return_inverse=True)  # scan only the rows that need it
+            inside = _scanline_inside(self.loops[i], self.xs, self.ys[rows])[ii, jr.ravel()]
             f[ii, jj] = np.where(inside, -d, d)
             self.n_exact += len(ii)
         self.cache[i] = f
