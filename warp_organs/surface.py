@@ -463,7 +463,9 @@ class SplineSurface:
 
         Flat ends (``caps == "flat"`` with ``cap_planes``, the slab model of a cut end): the
         rings include ``v = 0`` and ``v = 1``, put on the two cut planes, and each end ring is
-        closed by a planar face (triangulated by manifold3d) instead of a pole fan.
+        closed by a planar face (triangulated by manifold3d) instead of a pole fan. A direction of
+        degree 1 (creases at its knots) gets a ring point on every u knot, or a ring on every v
+        knot, so a polyhedral surface is followed exactly along its creases.
 
         Parameters
         ----------
