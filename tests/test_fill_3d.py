@@ -34,7 +34,7 @@ def bladder(device):
     from warp_organs.phantoms import bladder_contours
     from warp_organs.surface import fit_surface
 
-    mesh = fit_surface(bladder_contours()).tessellate((120, 80))
+    mesh = fit_surface(bladder_contours(), control_points=(19, 91)).tessellate((120, 80))
     return Boundary.from_mesh(mesh, device=device)
 
 

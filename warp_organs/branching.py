@@ -369,8 +369,11 @@ class ContourSurface:
     _stack: object = field(default=None, repr=False, compare=False)
     _chordal_tolerance_mm: float = field(default=0.1, repr=False, compare=False)
 
-    def tessellate(self, resolution=None):
+    def tessellate(self, resolution=None, *, chordal_tolerance_mm: float | None = None):
         """The mesh (``trimesh.Trimesh``), optionally rebuilt at another resolution.
+
+        Same call as :meth:`SplineSurface.tessellate`, so either result of
+        :func:`~warp_organs.surface.fit_surface` tessellates the same way.
 
         Parameters
         ----------
@@ -378,15 +381,29 @@ class ContourSurface:
             None: the mesh already built (a copy). Branch method: ``(n_u, n_v)`` passed to every
             piece's :meth:`SplineSurface.tessellate` before the booleans. Implicit method: the XY
             grid spacing [mm] (float).
+        chordal_tolerance_mm : float, optional
+            Branch method: rebuild the pieces at this chordal error [mm]. The implicit mesh is a
+            grid mesh whose vertices lie on the interpolated surface; its resolution is the grid
+            spacing, so this is ignored there.
         """
-        if resolution is None:
-            return self.mesh.copy()
         if self.method == "implicit":
+            if resolution is None:
+                return self.mesh.copy()
+            if not np.isscalar(resolution):
+                raise SurfaceError(f"the implicit surface takes a grid spacing in mm as resolution, "
+                                   f"not {resolution!r} ((n_u, n_v) is for spline pieces)")
             from .implicit import implicit_reconstruction
 
             return implicit_reconstruction(self._stack, spacing_mm=float(resolution),
                                            topology=self.topology).mesh
-        return _assemble(self._pieces, resolution, self._chordal_tolerance_mm)
+        if resolution is None and (chordal_tolerance_mm is None
+                                   or float(chordal_tolerance_mm) == self._chordal_tolerance_mm):
+            return self.mesh.copy()
+        tol = self._chordal_tolerance_mm if chordal_tolerance_mm is None else float(chordal_tolerance_mm)
+        if len(self._pieces) == 1 and not self._pieces[0].cuts and not self._pieces[0].prisms \
+                and self._pieces[0].surface is not None:
+            return _tessellate_piece(self._pieces[0].surface, resolution, tol)
+        return _assemble(self._pieces, resolution, tol)
 
 
 # --------------------------------------------------------------------------------------------
@@ -705,6 +722,13 @@ def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_p
         spacing = implicit_spacing_mm
         if spacing is None and resolution is not None and np.isscalar(resolution):
             spacing = float(resolution)
+        if spacing is None:
+            # fine enough for the tolerance (and for islands a few mm across), within a bounded
+            # grid: at most 600 cells across the structure
+            from .implicit import default_implicit_spacing
+
+            ext = float(np.max(np.ptp(data[:, :2], axis=0)))
+            spacing = max(min(default_implicit_spacing(stack), tol), ext / 600.0)
         rec = implicit_reconstruction(stack, spacing_mm=spacing, topology=topo)
         mesh = rec.mesh
         spacing = rec.spacing_mm

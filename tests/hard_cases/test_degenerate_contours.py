@@ -60,7 +60,7 @@ def _polys(bad):
 
 
 def _fit_mesh(stack):
-    return fit_surface(stack).tessellate((64, 32))
+    return fit_surface(stack).tessellate()
 
 
 def _mesh_is_good(mesh, polys, clean_volume):
