@@ -173,10 +173,11 @@ def test_patient_scene_objects_materials_nesting(struct):
     # bone -> rigid mesh obstacle; the diaphragm under the lungs, breathing with amplitude / period keys
     obs = {o.name: o for o in cfg.obstacles}
     assert obs["spine"].shape == "mesh" and Path(obs["spine"].mesh).is_file()
-    d = obs["diaphragm"]
-    assert d.motion.type == "sinusoidal" and d.motion.amplitude == 10.0 and d.motion.period == 4.0
-    lung_bottom = min(r.bounds[0][2] for r in model.rois if r.kind == "lung")
-    assert d.position[2] + d.radius <= lung_bottom
+    for r in (r for r in model.rois if r.kind == "lung"):  # a dome under each lung
+        d = obs[f"diaphragm_{r.object}"]
+        assert d.motion.type == "sinusoidal" and d.motion.amplitude == 10.0 and d.motion.period == 4.0
+        assert d.position[2] + d.radius <= r.bounds[0][2]
+        assert abs(d.position[0] - 0.5 * (r.bounds[0][0] + r.bounds[1][0])) < 1.0
     assert {"springs", "inter_object", "obstacles", "prescribed_motion", "damping"} <= set(cfg.effect_names)
     # skipped with a note: the empty ROI, the couch (a support outside the patient)
     skipped = dict(model.skipped)

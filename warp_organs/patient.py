@@ -41,11 +41,12 @@ RTSTRUCT per breathing phase. The model:
   filled once, by the inner object (a GTV inside a lung, every organ inside the body). Two ROIs that
   overlap partly (> 2 % of the smaller's points inside the larger) are not nested: the larger
   one excludes the smaller one. Both are named in :attr:`PatientModel.relations` and in the TOML.
-* **Contact and breathing**: ``inter_object`` contact (collision) between all objects; a
-  diaphragm (a rigid sphere spanning the body's cross-section, its top just below the lungs'
-  inferior extent, else a quarter up the body) moving cranially (``+z``) with Lujan's cos^2
-  model, ``amplitude`` [mm] and ``period`` [s] as the keys ``obstacles.motion.amplitude`` /
-  ``.period``.
+* **Contact and breathing**: ``inter_object`` contact (collision) between all objects; the
+  diaphragm: a rigid dome under each lung (a sphere 1.5 x the lung's larger half-width, its top
+  0.5 mm below the lung's inferior cap, half a slice below its last contour; without lungs one
+  dome spanning the body a quarter up from its inferior end) moving cranially (``+z``) with
+  Lujan's cos^2 model, ``amplitude`` [mm] and ``period`` [s] as the keys
+  ``obstacles.motion.amplitude`` / ``.period``.
 * **Export reference**: ``output.reference`` is the source RTSTRUCT, so ``warp-organs export``
   copies its patient, study and frame of reference into the deformed structure set.
 
@@ -528,22 +529,25 @@ def patient_model(path, rois=None, *, out_toml=None, mesh_dir=None, name: str | 
     allb = np.array([np.r_[e["bounds"][0], e["bounds"][1]] for e in entries if e not in rigid])
     lo = allb[:, :3].min(0) if span_src is None else np.asarray(span_src["bounds"][0])
     hi = allb[:, 3:].max(0) if span_src is None else np.asarray(span_src["bounds"][1])
+    domes = []  # (name, centre, radius, where): one dome under each lung (their two cupolas), else one
     if lungs:
-        lb = np.array([np.r_[e["bounds"][0], e["bounds"][1]] for e in lungs])
-        llo, lhi = lb[:, :3].min(0), lb[:, 3:].max(0)
-        z_top = float(llo[2]) - max(e["radius"] for e in lungs)
-        cx, cy = 0.5 * (llo[0] + lhi[0]), 0.5 * (llo[1] + lhi[1])
-        where = "just below the lungs"
+        for e in lungs:
+            llo, lhi = np.asarray(e["bounds"][0]), np.asarray(e["bounds"][1])
+            r_d = float(0.75 * max(lhi[0] - llo[0], lhi[1] - llo[1]))
+            zs = e["stack"].zs  # the fitted surface ends half a slice beyond the last contour (its cap)
+            z_top = float(llo[2]) - 0.5 * float(zs[1] - zs[0] if len(zs) > 1 else 0.0) - 0.5
+            domes.append((f"diaphragm_{e['object']}" if len(lungs) > 1 else "diaphragm",
+                          (0.5 * (llo[0] + lhi[0]), 0.5 * (llo[1] + lhi[1]), z_top - r_d), r_d,
+                          f"just below {e['object']}"))
     else:
         z_top = float(lo[2] + 0.25 * (hi[2] - lo[2]))
-        cx, cy = 0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1])
-        where = "a quarter up the body (no lung ROI)"
-    r_dome = float(0.75 * max(hi[0] - lo[0], hi[1] - lo[1]))
-    dome = (float(cx), float(cy), z_top - r_dome)
+        r_d = float(0.75 * max(hi[0] - lo[0], hi[1] - lo[1]))
+        domes.append(("diaphragm", (0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), z_top - r_d), r_d,
+                      "a quarter up the body (no lung ROI)"))
 
     text = _toml_text(src=src, contours_ref=contours_ref, base=base, scene_name=scene_name, ext=ext, organs=organs,
                       rigid=rigid, tissue_r=tissue_r, relations=relations, skipped=skipped, notes=notes,
-                      dome=dome, r_dome=r_dome, where=where, amplitude=amplitude, period=period, duration=duration,
+                      domes=domes, amplitude=amplitude, period=period, duration=duration,
                       fps=fps, settle=settle, surface_method=surface_method, surface_tolerance=surface_tolerance,
                       seed=seed, hi=hi)
     cfg = _parse_text(text, base if base is not None else src.resolve().parent,
@@ -581,14 +585,16 @@ def _parse_text(text: str, base_dir: Path, where: str):
     return _parse(_Ctx(where, text), tomllib.loads(text), Path(base_dir))
 
 
-def _toml_text(*, src, contours_ref, base, scene_name, ext, organs, rigid, tissue_r, relations, skipped, notes, dome,
-               r_dome, where, amplitude, period, duration, fps, settle, surface_method, surface_tolerance, seed,
+def _toml_text(*, src, contours_ref, base, scene_name, ext, organs, rigid, tissue_r, relations, skipped, notes, domes,
+               amplitude, period, duration, fps, settle, surface_method, surface_tolerance, seed,
                hi) -> str:
     L = []
     add = L.append
     add(f"# Patient model of the structure set {src.name} (warp-organs patient).")
-    add(f"# Run it:  warp-organs run {scene_name}.toml   (writes {scene_name}.usdc, {scene_name}.npz in the current folder)")
-    add(f"# then:    warp-organs export {scene_name}.npz --dvf dvf.nii.gz --rtstruct phases.dcm --phases 10 --spacing 3")
+    add(f"# Run it:  warp-organs run {scene_name}.toml   (writes {scene_name}.usdc, {scene_name}.npz in the "
+        "current folder)")
+    add(f"# then:    warp-organs export {scene_name}.npz --dvf dvf.nii.gz --rtstruct phases.dcm --phases 10 "
+        "--spacing 3")
     add("# Units: mm, s, g; DICOM patient coordinates (LPS, +z cranial).")
     for inner, outer, how, f in relations:
         who = "the tissue and the body shell exclude it" if ext is not None and outer == ext["object"] else \
@@ -680,17 +686,19 @@ def _toml_text(*, src, contours_ref, base, scene_name, ext, organs, rigid, tissu
         add('shape = "mesh"')
         add(f"mesh = {_q(_rel(r['mesh'], base) if base is not None else str(Path(r['mesh']).resolve()))}")
         add("position = [0.0, 0.0, 0.0]")
-    add("")
-    add("[[obstacles]]")
-    add(f'name = "diaphragm"                # a rigid dome {where}, moving cranially')
-    add('shape = "sphere"')
-    add(f"radius = {_f(round(r_dome, 2))}")
-    add(f"position = {_vec([round(x, 2) for x in dome])}")
-    add("[obstacles.motion]")
-    add('type = "sinusoidal"')
-    add("direction = [0.0, 0.0, 1.0]")
-    add(f"amplitude = {_f(amplitude)}                # mm, peak excursion (cranial)")
-    add(f"period = {_f(period)}                   # s per breathing cycle")
+    for dname, centre, r_d, where in domes:
+        add("")
+        add("[[obstacles]]")
+        add(f"name = {_q(dname)}      # a rigid dome {where}, moving cranially"
+            + (" (keep the domes' amplitude and period equal)" if len(domes) > 1 else ""))
+        add('shape = "sphere"')
+        add(f"radius = {_f(round(r_d, 2))}")
+        add(f"position = {_vec([round(float(x), 2) for x in centre])}")
+        add("[obstacles.motion]")
+        add('type = "sinusoidal"')
+        add("direction = [0.0, 0.0, 1.0]")
+        add(f"amplitude = {_f(amplitude)}                # mm, peak excursion (cranial)")
+        add(f"period = {_f(period)}                   # s per breathing cycle")
     add("")
     att = []
     if ext is not None:
