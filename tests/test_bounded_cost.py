@@ -3,7 +3,7 @@
 Issue 19, item 3: memory O(output mesh + data) and bounded time on clinical-size structures. The
 heavy cases run in a child process that imports only the surface modules (a stub
 ``warp_organs`` package, so Warp and its address-space reservations stay out) under an
-address-space limit of 3 GB, and report their time and peak resident memory.
+address-space limit of 3 GB, and report their CPU time and peak resident memory (VmHWM).
 """
 
 from __future__ import annotations
@@ -39,6 +39,10 @@ from warp_organs.contours import ContourStack
 assert "warp" not in sys.modules
 resource.setrlimit(resource.RLIMIT_AS, (3 << 30, 3 << 30))
 def peak_mb():
+    # VmHWM: this process's own peak (ru_maxrss would keep the forking parent's across exec)
+    for line in open("/proc/self/status"):
+        if line.startswith("VmHWM:"):
+            return int(line.split()[1]) / 1024.0
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
 """
 
