@@ -3,7 +3,7 @@
 Sources: an RTSTRUCT (every ROI with closed contours, or ``--roi A,B``), a label volume
 (``.nii``/``.nii.gz``: every non-zero label, or ``--label 5,2``), or a synthetic stack of
 :mod:`warp_organs.phantoms_rt` (``--synthetic body|tube|sparse``). Each ROI runs in its own child
-process (one at a time), so ``peak MB`` is that ROI's own peak resident set (``ru_maxrss`` of the
+process (one at a time), so ``peak MB`` is that ROI's own peak resident set (VmHWM of the
 child: imports + data + fit + tessellation), ``base MB`` the child's RSS just before the fit, and
 a runaway ROI is stopped by ``--timeout`` [s] and an address-space limit ``--max-gb``
 (``RLIMIT_AS``) without taking the machine down.
@@ -265,6 +265,18 @@ def _rss_mb() -> float:
     return float("nan")
 
 
+def _peak_mb() -> float:
+    """This process's peak resident set [MB]: VmHWM, which starts afresh at exec. (``ru_maxrss``
+    does not: Linux carries the peak of the forked parent's copy across exec, so a child of a
+    big process, e.g. pytest after many tests, would report the parent's size.)"""
+    h = _hwm_mb(os.getpid())
+    if h is not None:
+        return h
+    import resource
+
+    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+
+
 def _get(obj, *names):
     for n in names:
         if obj is None:
@@ -323,7 +335,7 @@ def worker(item: dict, opts: dict) -> dict:
         row["report_slab_mm3"] = None if rs is None else float(rs)
         row["faces"] = int(len(mesh.faces))
         row["watertight"] = bool(mesh.is_watertight)
-        row["peak_mb"] = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
+        row["peak_mb"] = _peak_mb()
         if opts.get("check"):
             tc = time.perf_counter()
             row.update(mesh_check(mesh, stack))
@@ -333,9 +345,7 @@ def worker(item: dict, opts: dict) -> dict:
         row["status"] = f"MemoryError ({e})"[:200]
     except Exception as e:  # report and go on with the next ROI
         row["status"] = f"{type(e).__name__}: {e}"[:300]
-    import resource as _r
-
-    row.setdefault("peak_mb", _r.getrusage(_r.RUSAGE_SELF).ru_maxrss / 1024.0)
+    row.setdefault("peak_mb", _peak_mb())
     return row
 
 
