@@ -451,6 +451,7 @@ def patient_model(path, rois=None, *, out_toml=None, mesh_dir=None, name: str | 
             continue
         entries.append({"number": num, "name": nm, "type": itype, "kind": kind, "stack": stack, "volume": vol,
                         "area": area, "bounds": bounds, "object": _ident(nm or f"roi_{num}", taken),
+                        "ref": nm if nm and sum(r[1].casefold() == nm.casefold() for r in table) == 1 else str(num),
                         "seconds": time.perf_counter() - t_r})
     t_read = time.perf_counter() - t0
     if not [e for e in entries if e["kind"] not in ("bone", "support")]:
@@ -632,7 +633,7 @@ def _toml_text(*, src, contours_ref, base, scene_name, ext, organs, rigid, tissu
         add(f"name = {_q(obj_name)}")
         add('source = "contours"')
         add(f"contours = {_q(contours_ref)}")
-        add(f"roi = {_q(e['name'] or e['number'])}")
+        add(f"roi = {_q(e['ref'])}")   # name, or the ROINumber when the name is not unique
         add(f'filling = "{filling}"')
         add(f'surface_method = "{surface_method}"')
         add(f"surface_tolerance = {_f(surface_tolerance)}")
@@ -659,7 +660,7 @@ def _toml_text(*, src, contours_ref, base, scene_name, ext, organs, rigid, tissu
         add('name = "tissue"                   # soft tissue filling the body around the organs')
         add('source = "contours"')
         add(f"contours = {_q(contours_ref)}")
-        add(f"roi = {_q(ext['name'] or ext['number'])}")
+        add(f"roi = {_q(ext['ref'])}")
         add('filling = "lattice"')
         add(f'surface_method = "{surface_method}"')
         add(f"surface_tolerance = {_f(surface_tolerance)}")
