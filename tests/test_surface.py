@@ -65,10 +65,13 @@ def test_ellipsoid_volume_and_data_distance(ellipsoid_fit):
     assert r.rms_error_mm <= r.max_error_mm
     assert mesh.is_watertight and mesh.is_winding_consistent
     assert mesh.volume > 0
-    assert abs(mesh.volume / ELLIPSOID_VOLUME - 1.0) < 0.005
+    # the contours are 64-gons: their edges are data too, and a 64-gon inscribed in an ellipse
+    # has sin(2 pi / 64) 64 / (2 pi) of its area, 0.16 % less; that is the volume of the data
+    polygon_volume = ELLIPSOID_VOLUME * math.sin(2 * math.pi / 64) * 64 / (2 * math.pi)
+    assert abs(mesh.volume / polygon_volume - 1.0) < 0.005
     # the fitted surface itself (finely tessellated) is within 0.15 %
     fine = surf.tessellate(chordal_tolerance_mm=0.02)
-    assert abs(fine.volume / ELLIPSOID_VOLUME - 1.0) < 0.0015
+    assert abs(fine.volume / polygon_volume - 1.0) < 0.0015
     # between slices and in the caps the surface follows the true ellipsoid, not just the data
     assert _ellipsoid_residual(mesh.vertices).max() < 0.01 * min(A, B, C)
 

@@ -141,12 +141,17 @@ def _lift(P2: np.ndarray, tag: np.ndarray) -> np.ndarray:
 
 
 def _seg_closest(pp, a, b):
-    ab = b - a
-    den = np.einsum("...j,...j->...", ab, ab)
-    t = np.einsum("...j,...j->...", pp - a, ab) / np.where(den > 0, den, 1.0)
-    t = np.where(den > 0, np.clip(t, 0.0, 1.0), 0.0)
-    q = a + t[..., None] * ab
-    return np.linalg.norm(pp - q, axis=-1), q
+    """Distance and closest point of points ``pp`` to segments ``a -> b`` (2D, broadcasting)."""
+    px, py = pp[..., 0], pp[..., 1]
+    ax, ay = a[..., 0], a[..., 1]
+    abx, aby = b[..., 0] - ax, b[..., 1] - ay
+    den = abx * abx + aby * aby
+    t = ((px - ax) * abx + (py - ay) * aby) / np.where(den > 0, den, 1.0)
+    np.clip(t, 0.0, 1.0, out=t)
+    qx = ax + t * abx
+    qy = ay + t * aby
+    dx, dy = px - qx, py - qy
+    return np.sqrt(dx * dx + dy * dy), np.stack([qx, qy], axis=-1)
 
 
 class _SegmentIndex:
@@ -175,7 +180,7 @@ class _SegmentIndex:
         self.big_tags, first = np.unique(bt[self.seg_order], return_index=True)
         self.big_ranges = list(zip(first, np.r_[first[1:], len(self.seg_order)]))
 
-    def query(self, P, ptag, k_near: int = 4):
+    def query(self, P, ptag, k_near: int = 8):
         """Distance and closest point of each 2D point to the segments with the same tag.
 
         Exact: the ``k_near`` segments with the nearest midpoints are tested; a point whose best
@@ -259,7 +264,7 @@ class _SegmentIndex:
         return out, closest
 
 
-def _nearest_on_segments(P, ptag, A, B, stag, k_near: int = 4):
+def _nearest_on_segments(P, ptag, A, B, stag, k_near: int = 8):
     """Distance and closest point of each 2D point to the segments with the same tag (see
     :meth:`_SegmentIndex.query`)."""
     return _SegmentIndex(A, B, stag).query(P, ptag, k_near)

@@ -137,10 +137,10 @@ class SplineSurface:
         self.slice_v: np.ndarray | None = None if slice_v is None else np.asarray(slice_v, np.float64)
         """v parameter of each input slice, shape (S,), or None."""
         self.report: SurfaceFitReport | None = report
+        """Fit summary (data/control counts, errors [mm], time)."""
         self.caps: str = "dome"
         """End treatment of :meth:`tessellate`: ``"dome"``, the pole caps (``"flat"`` for a
         :class:`FlatCappedSurface`)."""
-        """Fit summary (data/control counts, errors [mm], time)."""
         n_rows = cp.shape[0]
         if len(self.knots_v) != n_rows + self.degree[1] + 1:
             raise SurfaceError(f"knots_v has {len(self.knots_v)} entries; {n_rows} control rows of "
@@ -980,10 +980,11 @@ def _prepare(stack) -> _Prepared:
 class FlatCappedSurface(SplineSurface):
     """A :class:`SplineSurface` whose ends are flat: the slab model of the end contours.
 
-    The fit repeats each end contour half a slice gap beyond its slice, and :meth:`tessellate`
-    cuts the surface (pole caps and all) at those two planes; manifold3d closes each cut with a
-    flat face. A box-like ROI or a BODY cut by the scan's field of view then keeps the volume the
-    contours' slabs give, instead of a dome that closes inside half a gap.
+    A tube without pole points: the fit repeats each end contour half a slice gap beyond its
+    slice (rows ``v = 0`` and ``v = 1`` lie on those planes), and :meth:`tessellate` puts rings on
+    the two planes and closes them with flat triangulated faces. A box-like ROI or a BODY cut by
+    the scan's field of view then keeps the volume the contours' slabs give, instead of a dome
+    that closes inside half a gap.
 
     Parameters
     ----------
@@ -1003,156 +1004,6 @@ class FlatCappedSurface(SplineSurface):
         pole points)."""
         ends = self.evaluate_grid(np.arange(256) / 256.0, np.array([0.0, 1.0]))
         return ends.mean(axis=1)
-
-    def tessellate(self, resolution=None, *, chordal_tolerance_mm: float = 0.1,
-                   max_vertices: int = 400_000):
-        """Watertight, outward mesh: a tube of rings between the cap planes, closed by the two
-        flat end faces (the end rings triangulated by manifold3d).
-
-        Every ring has the same points, evenly spaced in ``u`` at the spacing the largest
-        in-plane curvature needs for ``chordal_tolerance_mm`` (flat triangle of edge ``h`` on a
-        curve of curvature ``kappa`` deviates ``kappa h^2 / 8``); rings lie at every slice, at
-        both cap planes and between slices as the curvature across slices needs. The measured
-        chordal error is checked and the mesh refined (up to ``max_vertices``); the achieved
-        value is in ``mesh.metadata["chordal_error_mm"]``.
-
-        Parameters
-        ----------
-        resolution : (int, int), optional
-            Override: points per ring and rings between the cap planes.
-        chordal_tolerance_mm : float
-            Bound on the chordal error [mm] of the default resolution.
-        max_vertices : int
-            Vertex budget; the chordal tolerance is relaxed (and recorded) rather than exceeded.
-        """
-        import manifold3d
-        import trimesh
-
-        tol = float(chordal_tolerance_mm)
-        if not tol > 0:
-            raise SurfaceError(f"chordal_tolerance_mm must be > 0, got {chordal_tolerance_mm}")
-        zb, zt = self.cap_planes
-        if resolution is not None:
-            try:
-                nu, nv = int(resolution[0]), int(resolution[1])
-            except (TypeError, ValueError, IndexError):
-                raise SurfaceError(f"resolution must be (n_u, n_v) integers, got {resolution!r}") from None
-            if nu < 6 or nv < 2:
-                raise SurfaceError(f"resolution {resolution!r}: need n_u >= 6 and n_v >= 2")
-            V, F, vs = self._tube(nu, np.linspace(0.0, 1.0, nv))
-            err = self._tube_chordal_error(nu, vs)
-        else:
-            # in-plane spacing from the curvature of sampled rings; ring spacing across slices
-            # from the curvature of the meridians
-            knots = np.unique(self.knots_v)
-            vq = np.unique(np.concatenate([np.linspace(a, b, 5) for a, b in zip(knots[:-1], knots[1:])]))
-            m = max(8 * self.n_u, 512)
-            G = self.evaluate_grid(np.arange(m) / m, vq)[..., :2]
-            d1 = np.roll(G, -1, axis=1) - G
-            seg = np.linalg.norm(d1, axis=2)
-            d2 = np.roll(d1, -1, axis=1)
-            turn = np.abs(np.arctan2(d1[..., 0] * d2[..., 1] - d1[..., 1] * d2[..., 0],
-                                     np.einsum("vij,vij->vi", d1, np.roll(d1, -1, axis=1))))
-            kap_u = float(np.max(turn / np.maximum(0.5 * (seg + np.roll(seg, -1, axis=1)), 1e-12)))
-            per = float(seg.sum(axis=1).max())
-            factor = 1.0
-            for _attempt in range(6):
-                h = factor * math.sqrt(8.0 * tol / max(kap_u, 1e-12))
-                nu = int(min(max(ceil_div(per, h), 3 * self.n_u, 24), 4 * m))
-                vs = self._ring_params(tol * factor ** 2)
-                if nu * len(vs) > max_vertices:
-                    scale = math.sqrt(nu * len(vs) / max_vertices)
-                    nu = max(24, int(nu / scale))
-                    vs = self._ring_params(tol * factor ** 2 * scale ** 2, limit=max(4, int(max_vertices / nu)))
-                err = self._tube_chordal_error(nu, vs)
-                if err <= tol or nu * len(vs) >= 0.9 * max_vertices:
-                    break
-                factor *= max(0.5, 0.9 * math.sqrt(tol / err))
-            V, F, vs = self._tube(nu, vs)
-        mesh = trimesh.Trimesh(V, F, process=False)
-        if mesh.volume < 0:
-            mesh.invert()
-        mesh.metadata["chordal_error_mm"] = float(err)
-        return mesh
-
-    def _ring_params(self, tol: float, limit: int | None = None) -> np.ndarray:
-        """v of the rings: every slice, both cap planes, and between them as many as the
-        meridian curvature needs for ``tol``."""
-        base = np.unique(np.concatenate([[0.0, 1.0], np.clip(self.slice_v, 0.0, 1.0)]))
-        us = np.arange(64) / 64.0
-        out = [base[:1]]
-        for a, b in zip(base[:-1], base[1:]):
-            vq = np.linspace(a, b, 9)
-            P = self.evaluate_grid(us, vq)  # (9, 64, 3)
-            chord = P[-1] - P[0]
-            L = np.linalg.norm(chord, axis=1)
-            # sagitta of the meridian over this gap: largest distance from the chord
-            rel = P - P[0][None]
-            t = np.einsum("vuc,uc->vu", rel, chord) / np.maximum(L * L, 1e-300)[None]
-            sag = float(np.max(np.linalg.norm(rel - t[..., None] * chord[None], axis=2)))
-            n = 1 if sag <= tol else int(min(64, math.ceil(math.sqrt(sag / tol))))
-            out.append(a + (b - a) * np.arange(1, n + 1) / n)
-        vs = np.concatenate(out)
-        if limit is not None and len(vs) > limit:
-            keep = np.unique(np.concatenate([np.searchsorted(vs, base), np.linspace(0, len(vs) - 1, limit).astype(int)]))
-            vs = vs[np.clip(keep, 0, len(vs) - 1)]
-        return np.unique(vs)
-
-    def _tube(self, nu: int, vs: np.ndarray):
-        """Vertices, faces and ring parameters of the closed tube mesh (rings of ``nu`` points at
-        ``vs``, flat faces at both ends)."""
-        import manifold3d
-
-        us = np.arange(nu) / nu
-        P = np.concatenate([self.evaluate_grid(us, vs[s0:s0 + 64]) for s0 in range(0, len(vs), 64)])
-        zb, zt = self.cap_planes
-        P[0, :, 2] = zb
-        P[-1, :, 2] = zt
-        R = len(vs)
-        V = P.reshape(-1, 3)
-        i = np.arange(nu)
-        j = (i + 1) % nu
-        faces = []
-        for r in range(R - 1):
-            a0, b0 = r * nu + i, r * nu + j
-            a1, b1 = (r + 1) * nu + i, (r + 1) * nu + j
-            faces.append(np.column_stack([a0, b0, b1]))
-            faces.append(np.column_stack([a0, b1, a1]))
-        bottom = np.asarray(manifold3d.triangulate([np.ascontiguousarray(P[0, :, :2])]), np.int64)
-        top = np.asarray(manifold3d.triangulate([np.ascontiguousarray(P[-1, :, :2])]), np.int64)
-        faces.append(bottom[:, ::-1])  # facing -z
-        faces.append(top + (R - 1) * nu)
-        return V, np.concatenate(faces).astype(np.int64), vs
-
-    def _tube_chordal_error(self, nu: int, vs: np.ndarray) -> float:
-        """Largest distance of the surface at quad centres and edge midpoints from the two
-        triangles of each quad [mm] (chunked over rings)."""
-        us = np.arange(nu) / nu
-        uc = (np.arange(nu) + 0.5) / nu
-        err = 0.0
-        for s0 in range(0, len(vs) - 1, 32):
-            va = vs[s0:s0 + 33]
-            if len(va) < 2:
-                break
-            vm = 0.5 * (va[:-1] + va[1:])
-            P = self.evaluate_grid(us, va)
-            C = self.evaluate_grid(uc, vm)  # quad centres
-            Mu = self.evaluate_grid(uc, va)  # midpoints along the rings
-            Mv = self.evaluate_grid(us, vm)  # midpoints across
-            p00, p01 = P[:-1], np.roll(P[:-1], -1, axis=1)
-            p10, p11 = P[1:], np.roll(P[1:], -1, axis=1)
-            lin_c = 0.5 * (p00 + p11)  # centre of the shared diagonal
-            lin_u = 0.5 * (p00 + p01)
-            lin_v = 0.5 * (p00 + p10)
-            err = max(err, float(np.max(np.linalg.norm(C - lin_c, axis=2))),
-                      float(np.max(np.linalg.norm(Mu[:-1] - lin_u, axis=2))),
-                      float(np.max(np.linalg.norm(Mv - lin_v, axis=2))))
-        return err
-
-
-def ceil_div(a: float, b: float) -> int:
-    """``ceil(a / b)`` for positive floats."""
-    return int(math.ceil(a / b))
 
 
 class _StackView:
@@ -1410,7 +1261,7 @@ class _Fitter:
         between two slices the curve at ``z^-1`` of the mid height."""
         prep = self.prep
         zs = prep.zs
-        m = max(8 * n_u, 512)
+        m = max((8 if full else 4) * n_u, 256)  # section samples: 8 (4 while searching) per knot span
         us = np.arange(m) / m
         secs = _grid_rows(surf, us, surf.slice_v)
         mids = None
@@ -1658,7 +1509,7 @@ def _search(fitter: _Fitter, tol: float, t0: float) -> SplineSurface:
             "that (or noisier): raise tolerance_mm")
     lo, hi = n_v_min - 1, S
     passing = best
-    budget = 1.5  # [s] of bisection; the data reduction is a bonus, never worth a slow fit
+    budget = 1.0  # [s] of bisection; the data reduction is a bonus, never worth a slow fit
     t_start = time.perf_counter()
     while hi - lo > 1 and time.perf_counter() - t_start < budget:
         mid = (lo + hi) // 2
