@@ -429,8 +429,12 @@ def _material_continues(topo: StackTopology, node, direction: int) -> bool:
 
 
 def _branch_pieces(topo: StackTopology, degree, control_points, tolerance_mm,
-                   overlap: float) -> tuple[list, list, list]:
-    """Fit every branch and build the tube recipes (in the order of ``topo.branches``)."""
+                   overlap: float, check=None) -> tuple[list, list, list]:
+    """Fit every branch and build the tube recipes (in the order of ``topo.branches``).
+
+    ``check(surface, first_slice)``, optional, is called on every fitted piece and may raise
+    (the automatic method gives up on branches as soon as one piece fails the checks the joined
+    mesh would fail too, before any boolean is computed)."""
     from .contours import ContourStack
     from .surface import fit_surface
 
@@ -488,6 +492,8 @@ def _branch_pieces(topo: StackTopology, degree, control_points, tolerance_mm,
             # caps="auto": a free end that looks cut (a BODY at the scan limit) ends flat half a
             # gap out; the junction ends are cut and bridged by prisms below in any case
             surface = fit_surface(sub, degree=degree, method="spline", caps="auto", **kw)
+            if check is not None:
+                check(surface, i0)
             cz = np.asarray(surface.control_points)[..., 2]
             delta = 0.25 * min(g0, g1)
             if cut:
@@ -678,9 +684,27 @@ def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_p
                   "automatic: " + ("one contour per slice, a single branch" if topo.is_simple else
                                    "branch fitting succeeded"))
         try:
+            def piece_check(surface, i0):
+                # a piece's own sections are the joined mesh's there, except near junctions
+                e = surface.report.errors
+                if e is None or method != "auto":
+                    return
+                if e.two_sided_max_mm > limit:
+                    name, st = e.worst()
+                    raise SurfaceError(
+                        f"a branch piece: {name} {st.max_mm:.3g} mm at slice {i0 + st.worst_slice} "
+                        f"(z = {st.worst_z:g} mm) exceeds the tolerance {limit:g} mm")
+                if e.between_slices.max_mm > dep_limit:
+                    st = e.between_slices
+                    raise SurfaceError(
+                        f"between slices {i0 + st.worst_slice} and {i0 + st.worst_slice + 1} (z = "
+                        f"{st.worst_z:g} mm) a branch piece departs {st.max_mm:.3g} mm from the "
+                        f"slice-to-slice interpolation, more than {dep_limit:.3g} mm (max_departure_mm, "
+                        "default the largest slice gap or the tolerance)")
+
             pieces, surfaces, depths = _branch_pieces(topo, degree, control_points,
                                                       None if control_points is not None else tol,
-                                                      float(junction_overlap))
+                                                      float(junction_overlap), check=piece_check)
             if topo.is_simple and surfaces:
                 mesh = _tessellate_piece(surfaces[0], br_res, chordal_tolerance_mm)
             else:
@@ -724,12 +748,15 @@ def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_p
             spacing = float(resolution)
         if spacing is None:
             # fine enough for the tolerance (and for islands a few mm across), within a bounded
-            # grid: at most 600 cells across the structure
+            # grid: at most 400 cells across the structure
             from .implicit import default_implicit_spacing
 
             ext = float(np.max(np.ptp(data[:, :2], axis=0)))
-            spacing = max(min(default_implicit_spacing(stack), tol), ext / 600.0)
-        rec = implicit_reconstruction(stack, spacing_mm=spacing, topology=topo)
+            spacing = max(min(default_implicit_spacing(stack), tol), ext / 400.0)
+        # the interpolated field is linear in z between slices: levels a quarter gap apart are
+        # enough for marching cubes (finer only where the XY spacing asks for it)
+        z_step = max(float(spacing), 0.25 * float(np.min(gaps)))
+        rec = implicit_reconstruction(stack, spacing_mm=spacing, z_step_mm=z_step, topology=topo)
         mesh = rec.mesh
         spacing = rec.spacing_mm
         reason += f"; grid spacing {spacing:.3g} mm"
