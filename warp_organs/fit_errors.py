@@ -473,7 +473,7 @@ def mesh_sections(vertices: np.ndarray, faces: np.ndarray, heights) -> list:
     return out
 
 
-def mesh_fit_errors(mesh, loops, zs, *, spacing_mm: float = 1.0) -> FitErrors:
+def mesh_fit_errors(mesh, loops, zs, *, spacing_mm: float = 0.5) -> FitErrors:
     """Errors (a), (b), (c) of a closed triangle mesh against per-slice contour loops.
 
     Parameters
