@@ -28,8 +28,9 @@ import numpy as np
 from scipy.spatial import cKDTree
 
 from .polyline import edge_segments, polygon_area, resample_closed
+from .topology import points_in_polygon
 
-__all__ = ["ErrorStats", "FitErrors", "ContourSet", "slab_volume", "section_errors",
+__all__ = ["ErrorStats", "FitErrors", "ContourSet", "slab_volume", "even_odd_area", "section_errors",
            "mesh_sections", "mesh_fit_errors"]
 
 _SEP = 1.0e7
@@ -110,24 +111,20 @@ def slab_volume(stack) -> float:
     g = np.diff(zs)
     # half the gap to each neighbour; an end slice reaches half its gap beyond itself too
     thick = 0.5 * (np.r_[g[:1], g] + np.r_[g, g[-1:]])
-    area = np.array([_even_odd_area(s.polygons) for s in stack.slices])
+    area = np.array([even_odd_area(s.polygons) for s in stack.slices])
     return float(np.sum(area * thick))
 
 
-def _even_odd_area(polys) -> float:
+def even_odd_area(polys) -> float:
     """Area of the even-odd region of a slice's polygons [mm^2] (nesting depth decides the sign)."""
     polys = [np.asarray(p, np.float64) for p in polys]
     if len(polys) == 1:
         return abs(polygon_area(polys[0]))
-    from .topology import points_in_polygon
-
     total = 0.0
     for i, p in enumerate(polys):
-        depth = 0
-        probe = p[:1] + 0.0
-        for j, q in enumerate(polys):
-            if j != i and bool(points_in_polygon(probe, q)[0]):
-                depth += 1
+        # two probe vertices, both inside: a vertex may touch another contour (keyhole data)
+        probe = p[[0, len(p) // 2]]
+        depth = sum(1 for j, q in enumerate(polys) if j != i and bool(np.all(points_in_polygon(probe, q))))
         total += abs(polygon_area(p)) * (1.0 if depth % 2 == 0 else -1.0)
     return total
 

@@ -13,6 +13,8 @@ import math
 import numpy as np
 
 from .contours import ContourStack
+from .fit_errors import even_odd_area, slab_volume
+from .polyline import polygon_area
 
 __all__ = [
     "SPARSE_SHAPES",
@@ -26,68 +28,10 @@ __all__ = [
 
 # ------------------------------------------------------------------------------------ helpers
 
-def polygon_area(p: np.ndarray) -> float:
-    """Signed shoelace area [mm^2] of a closed polygon ``p`` (N, 2) [mm] (first point not repeated)."""
-    p = np.asarray(p, dtype=np.float64)
-    x, y = p[:, 0], p[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
-
-
-def _inside(pt: np.ndarray, poly: np.ndarray) -> bool:
-    """Even-odd point-in-polygon test (ray to +x)."""
-    x, y = float(pt[0]), float(pt[1])
-    a = poly
-    b = np.roll(poly, -1, axis=0)
-    cond = (a[:, 1] > y) != (b[:, 1] > y)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        xc = a[:, 0] + (y - a[:, 1]) * (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
-    return bool(np.count_nonzero(cond & (xc > x)) % 2)
-
-
-def slice_area_even_odd(polygons) -> float:
-    """Area [mm^2] of one slice's polygons under the even-odd rule.
-
-    A polygon nested inside an odd number of the others is a hole and is subtracted; polygons
-    are assumed not to cross (as in a validated :class:`ContourStack`).
-    """
-    polys = [np.asarray(p, dtype=np.float64) for p in polygons]
-    total = 0.0
-    for i, p in enumerate(polys):
-        # a vertex of p may lie on another polygon's edge (keyhole-like data); use the vertex
-        # midpoint of the first edge nudged inward is overkill: test two vertices, majority wins
-        depth = 0
-        for j, q in enumerate(polys):
-            if i != j and _inside(p[0], q) and _inside(p[len(p) // 2], q):
-                depth += 1
-        total += (1.0 if depth % 2 == 0 else -1.0) * abs(polygon_area(p))
-    return total
-
-
-def contour_slab_volume(stack: ContourStack) -> float:
-    """Contour slab volume [mm^3]: sum over slices of the even-odd contour area x slab thickness.
-
-    Slab ``k`` spans half-way to its neighbours; the end slabs mirror their inner half (so for a
-    uniform spacing ``dz`` every slab is ``dz`` thick, the planning-system convention). Holes are
-    subtracted (even-odd nesting).
-
-    Parameters
-    ----------
-    stack : ContourStack
-        At least two slices.
-
-    Returns
-    -------
-    float
-        Volume [mm^3].
-    """
-    z = stack.zs
-    if len(z) < 2:
-        raise ValueError("contour_slab_volume needs at least two slices")
-    a = np.array([slice_area_even_odd(s.polygons) for s in stack.slices])
-    mid = 0.5 * (z[1:] + z[:-1])
-    lo = np.r_[z[0] - (mid[0] - z[0]), mid]
-    hi = np.r_[mid, z[-1] + (z[-1] - mid[-1])]
-    return float(np.sum(a * (hi - lo)))
+# the shoelace area and the slab volume live with the geometry and the fit errors; these names
+# stay here for the generators' users
+contour_slab_volume = slab_volume
+slice_area_even_odd = even_odd_area
 
 
 def _resample_closed(p: np.ndarray, n: int, start: float = 0.0) -> np.ndarray:
