@@ -17,7 +17,8 @@ from .contours import (
 )
 from .rtstruct import RoiInfo, list_rois, read_rtstruct
 from .bspline import PeriodicCurve, fit_contour
-from .surface import SplineSurface, SurfaceFitReport, fit_surface
+from .surface import FlatCappedSurface, SplineSurface, SurfaceFitReport, fit_surface
+from .fit_errors import ErrorStats, FitErrors, mesh_fit_errors, slab_volume
 from .phantoms import bladder_contours, ellipsoid_contours
 from .boundary import Boundary
 from .particles import FLAG_ACTIVE, FLAG_IN_CONTACT, FLAG_PINNED, ParticleState
@@ -88,6 +89,11 @@ __all__ = [
     "SplineSurface",
     "SurfaceFitReport",
     "fit_surface",
+    "FlatCappedSurface",
+    "FitErrors",
+    "ErrorStats",
+    "mesh_fit_errors",
+    "slab_volume",
     "bladder_contours",
     "ellipsoid_contours",
     "Boundary",
