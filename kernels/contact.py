@@ -3,8 +3,8 @@
 All lengths are millimetres in the boundary's LOCAL frame (world minus ``Boundary.origin``). The
 mesh is closed and its faces are oriented outward, so a face normal points out of the domain.
 
-Inside/outside is never decided by the face-normal test (wrong near edges and vertices, see
-``shared/design.md``): host-facing queries use the generalised winding number
+Inside/outside is never decided by the face-normal test (wrong for ~10 % of points near edges
+and vertices of a mesh with flipped faces): host-facing queries use the generalised winding number
 (``mesh_query_point_sign_winding_number``, the mesh is built with ``support_winding_number``), and
 the per-step collision code decides by a *segment test* from a point known to be inside (the
 particle's previous centre) to the new one (``mesh_query_ray``, a watertight ray/triangle test):

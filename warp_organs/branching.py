@@ -39,7 +39,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from .errors import ContourError, SurfaceError, WarpOrgansError
-from .fit_errors import FitErrors, mesh_fit_errors, slab_volume
+from .fit_errors import FitErrors, mesh_fit_errors, slab_volume, tolerance_problems
 from .topology import KEYHOLE_TOL_MM, StackTopology, analyse_topology
 
 __all__ = ["ContourSurface", "ContourSurfaceReport", "fit_contour_surface", "mesh_genus",
@@ -687,20 +687,10 @@ def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_p
             def piece_check(surface, i0):
                 # a piece's own sections are the joined mesh's there, except near junctions
                 e = surface.report.errors
-                if e is None or method != "auto":
-                    return
-                if e.two_sided_max_mm > limit:
-                    name, st = e.worst()
-                    raise SurfaceError(
-                        f"a branch piece: {name} {st.max_mm:.3g} mm at slice {i0 + st.worst_slice} "
-                        f"(z = {st.worst_z:g} mm) exceeds the tolerance {limit:g} mm")
-                if e.between_slices.max_mm > dep_limit:
-                    st = e.between_slices
-                    raise SurfaceError(
-                        f"between slices {i0 + st.worst_slice} and {i0 + st.worst_slice + 1} (z = "
-                        f"{st.worst_z:g} mm) a branch piece departs {st.max_mm:.3g} mm from the "
-                        f"slice-to-slice interpolation, more than {dep_limit:.3g} mm (max_departure_mm, "
-                        "default the largest slice gap or the tolerance)")
+                if e is not None and method == "auto":
+                    problems = tolerance_problems(e, limit, dep_limit, "a branch piece", i0)
+                    if problems:
+                        raise SurfaceError("; ".join(problems))
 
             pieces, surfaces, depths = _branch_pieces(topo, degree, control_points,
                                                       None if control_points is not None else tol,
@@ -715,18 +705,9 @@ def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_p
             check = (f"two-sided {errs.two_sided_max_mm:.3g} mm, between slices "
                      f"{errs.between_slices.max_mm:.3g} mm")
             if method == "auto":
-                if errs.two_sided_max_mm > limit:
-                    name, st = errs.worst()
-                    raise SurfaceError(
-                        f"the joined branch mesh: {name} {st.max_mm:.3g} mm at slice {st.worst_slice} "
-                        f"(z = {st.worst_z:g} mm) exceeds the tolerance {limit:g} mm")
-                if errs.between_slices.max_mm > dep_limit:
-                    st = errs.between_slices
-                    raise SurfaceError(
-                        f"between slices {st.worst_slice} and {st.worst_slice + 1} (z = {st.worst_z:g} mm) "
-                        f"the branch surface departs {st.max_mm:.3g} mm from the slice-to-slice "
-                        f"interpolation, more than {dep_limit:.3g} mm (max_departure_mm, default the "
-                        "largest slice gap or the tolerance)")
+                problems = tolerance_problems(errs, limit, dep_limit, "the joined branch mesh")
+                if problems:
+                    raise SurfaceError("; ".join(problems))
             reason += f" ({check})"
             used = "branches"
             n_ctrl = int(sum(s.report.n_control_points for s in surfaces if s.report is not None))

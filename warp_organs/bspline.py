@@ -8,7 +8,7 @@ with :meth:`scipy.interpolate.BSpline.design_matrix`, its last ``k`` columns are
 first ``k`` (the wrapped basis, control point ``j + n`` is control point ``j``) and the normal
 least-squares problem is solved with :func:`numpy.linalg.lstsq` in float64. The curve is therefore
 ``C^(k-1)`` everywhere, the seam included, by construction (SciPy's own periodic helpers do not
-guarantee this, see ``shared/design.md``).
+guarantee this: ``make_splprep(bc_type="periodic")`` is only C0 at the seam in SciPy <= 1.17).
 
 Data parameters start as chord lengths of the closed polygon (the closing segment included),
 optionally measured from a chosen origin on the polygon, and are then improved by a few

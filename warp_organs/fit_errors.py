@@ -30,7 +30,8 @@ from scipy.spatial import cKDTree
 from .polyline import edge_segments, polygon_area, resample_closed
 from .topology import points_in_polygon
 
-__all__ = ["ErrorStats", "FitErrors", "ContourSet", "slab_volume", "even_odd_area", "section_errors",
+__all__ = ["ErrorStats", "FitErrors", "ContourSet", "slab_volume", "even_odd_area", "tolerance_problems",
+           "section_errors",
            "mesh_sections", "mesh_fit_errors"]
 
 _SEP = 1.0e7
@@ -99,6 +100,29 @@ class FitErrors:
         return (f"(a) contour -> surface: {self.contour_to_surface}\n"
                 f"(b) section -> contour: {self.surface_to_contour}\n"
                 f"(c) between slices:     {self.between_slices}")
+
+
+def tolerance_problems(errors: "FitErrors", tol: float, departure: float, what: str,
+                       slice_offset: int = 0) -> list[str]:
+    """Why a surface fails the automatic method's checks (empty when it passes).
+
+    (a) or (b) above ``tol`` [mm], or (c) above ``departure`` [mm]; each message names ``what``
+    (e.g. "the B-spline surface"), the measure, its value and the slice (index + ``slice_offset``,
+    z).
+    """
+    out = []
+    if errors.two_sided_max_mm > tol:
+        name, st = errors.worst()
+        out.append(f"{what}: {name} {st.max_mm:.3g} mm at slice {slice_offset + st.worst_slice} "
+                   f"(z = {st.worst_z:g} mm) exceeds the tolerance {tol:g} mm")
+    if errors.between_slices.max_mm > departure:
+        st = errors.between_slices
+        i = slice_offset + st.worst_slice
+        out.append(f"between slices {i} and {i + 1} (z = {st.worst_z:g} mm) {what} departs "
+                   f"{st.max_mm:.3g} mm from the slice-to-slice interpolation, more than "
+                   f"{departure:.3g} mm (max_departure_mm, default the largest slice gap or the "
+                   "tolerance)")
+    return out
 
 
 def slab_volume(stack) -> float:

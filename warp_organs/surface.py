@@ -35,7 +35,7 @@ from .bspline import (
     fit_periodic_weighted,
 )
 from .errors import ContourError, SurfaceError
-from .fit_errors import ContourSet, FitErrors, section_errors, slab_volume
+from .fit_errors import ContourSet, FitErrors, section_errors, slab_volume, tolerance_problems
 from .polyline import perimeter, resample_closed
 
 __all__ = ["SplineSurface", "FlatCappedSurface", "SurfaceFitReport", "fit_surface"]
@@ -1431,20 +1431,9 @@ def fit_surface(stack, degree=(3, 3), control_points=None, *, tolerance_mm: floa
     check = (f"two-sided {err.two_sided_max_mm:.3g} mm, between slices "
              f"{err.between_slices.max_mm:.3g} mm")
     if method == "auto" and tol is not None:
-        problems = []
-        if err.two_sided_max_mm > tol:
-            name, st = err.worst()
-            problems.append(f"{name} {st.max_mm:.3g} mm at slice {st.worst_slice} (z = {st.worst_z:g} mm) "
-                            f"exceeds the tolerance {tol:g} mm")
-        if err.between_slices.max_mm > dep_limit:
-            st = err.between_slices
-            problems.append(f"between slices {st.worst_slice} and {st.worst_slice + 1} (z = "
-                            f"{st.worst_z:g} mm) the surface departs {st.max_mm:.3g} mm from the "
-                            f"slice-to-slice interpolation, more than {dep_limit:.3g} mm "
-                            "(max_departure_mm, default the largest slice gap or the tolerance)")
+        problems = tolerance_problems(err, tol, dep_limit, "the B-spline surface")
         if problems:
-            return _fallback(stack, tol, "the B-spline surface " + "; ".join(problems), t0, degree,
-                             max_departure_mm)
+            return _fallback(stack, tol, "; ".join(problems), t0, degree, max_departure_mm)
         reason = f"automatic: the B-spline surface meets the tolerance {tol:g} mm ({check})"
     elif method == "auto":
         reason = f"automatic: explicit control points ({check})"
