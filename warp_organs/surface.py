@@ -24,14 +24,10 @@ from scipy.spatial import cKDTree
 
 from .bspline import (
     PeriodicCurve,
-    _periodic_basis,
-    _fit_batch,
-    basis_derivatives,
-    chord_parameters,
-    clamped_knots,
-    polygon_point,
-    find_span,
     _eval_periodic,
+    basis_derivatives,
+    clamped_knots,
+    find_span,
     fit_periodic_weighted,
 )
 from .errors import ContourError, SurfaceError
@@ -1140,7 +1136,7 @@ class _Fitter:
         curves, ctrl, u_data = self.contour_fits(n_u)
         if self.flat:
             return self._surface_flat(n_u, n_v, t0, full, ctrl)
-        zs = zs_data = prep.zs
+        zs = prep.zs
         polys = list(prep.polys)
         db, dt = self.delta
         zb, zt = zs[0] - db, zs[-1] + dt
