@@ -407,7 +407,8 @@ def section_errors(contours, sections, zs, *, spacing_mm: float = 0.5, mid_secti
         c = ErrorStats.of(np.zeros(0), np.zeros(0, np.int64), zs)
     else:
         mA, mB, mtag = _segs(mid_sections, closed=sections_closed)
-        mp, mptag = _section_samples(mA, mB, mtag, h)
+        # (c) is judged against a slice gap, not the tolerance: 1 mm samples are plenty
+        mp, mptag = _section_samples(mA, mB, mtag, max(h, 1.0))
         dc = _interpolation_departure(mp, mptag, cs, zs)
         c = ErrorStats.of(dc, mptag, zs)
     return FitErrors(a, b, c, tuple(float(x) for x in per))

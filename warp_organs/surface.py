@@ -1494,7 +1494,7 @@ def _search(fitter: _Fitter, tol: float, t0: float) -> SplineSurface:
             "that (or noisier): raise tolerance_mm")
     lo, hi = n_v_min - 1, S
     passing = best
-    budget = 1.0  # [s] of bisection; the data reduction is a bonus, never worth a slow fit
+    budget = 0.6  # [s] of bisection; the data reduction is a bonus, never worth a slow fit
     t_start = time.perf_counter()
     while hi - lo > 1 and time.perf_counter() - t_start < budget:
         mid = (lo + hi) // 2
