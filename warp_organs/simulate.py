@@ -682,11 +682,24 @@ class Simulation:
             return
         i = int(np.nonzero(bad)[0][0])
         eff = self._dominant_effect(i)
-        sdt = 0.5 * self.dt
         obj = self.objects[int(self.object_of[i])].name
+        # the advice that converges: the stability estimate dt = "auto" would take (half the given
+        # dt only when that estimate is what ran already, or is no smaller than the given dt)
+        try:
+            auto = float(self.stable_dt())
+        except Exception:  # noqa: BLE001  (the advice must not hide the instability itself)
+            auto = math.nan
+        if self._dt_request != "auto" and math.isfinite(auto) and 0.0 < auto < self.dt:
+            sdt = auto
+            advice = (f'set time.dt = "auto" (the stability estimate: {sdt:.3g} s; it ran at '
+                      f"{self.dt:.3g} s) or add damping")
+        else:
+            sdt = 0.5 * self.dt
+            advice = (f"the stability estimate ({self.dt:.3g} s) was not enough here: lower "
+                      f"time.safety, or set time.dt to {sdt:.3g} s, or add damping")
         raise SimulationUnstable(
             f"particle {i} (object {obj!r}) has {why} at step {self.steps} (t = {self.time:.6g} s); "
-            f"effect {eff!r} dominated; reduce dt to {sdt:.3g} s (time.dt) or add damping",
+            f"effect {eff!r} dominated; {advice}",
             step=self.steps, particle=i, effect=eff, suggested_dt=sdt)
 
     def _dominant_effect(self, i: int) -> str | None:

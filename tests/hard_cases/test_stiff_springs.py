@@ -104,6 +104,11 @@ def test_stiff_springs_forced_large_dt_raises_and_keeps_frames(tmp_path, device)
     substeps_per_frame = int(np.ceil((1.0 / 20) / forced - 1e-9))
     assert e.step is not None and 0 < e.step <= 5 * substeps_per_frame  # within a few frames
     assert e.suggested_dt is not None and e.suggested_dt < forced
+    # the advice converges: the value dt = "auto" takes, not half the given dt (issue 20, item 5:
+    # before the fix the suggestion was forced / 2 = 5 x the stable value, and a rerun at it blew
+    # up again)
+    assert e.suggested_dt == pytest.approx(auto, rel=1e-6)
+    assert '"auto"' in str(e)
     assert e.effect == "springs"
     st = Usd.Stage.Open(str(usd))
     pts = st.GetPrimAtPath("/World/ball").GetAttribute("points")
