@@ -217,3 +217,21 @@ def test_respiration_follows_breathing():
     fit = Y @ np.linalg.lstsq(Y, zz, rcond=None)[0]
     r2 = 1 - np.sum((zz - fit) ** 2) / np.sum(zz ** 2)
     assert r2 > 0.6, r2
+
+
+def test_missing_file_message_and_sample_count(tmp_path, capsys):
+    """Issue 20 (smaller items): a missing file said "not found (not found)", and the run summary
+    said "4 frames" for 5 samples. Both failed before the fix."""
+    text = small_scene(tmp_path).read_text()
+    assert 'source = "shape"' in text
+    (tmp_path / "bad").mkdir()
+    bad = write(tmp_path / "bad", text.replace("[[objects]]", '[[objects]]\nmesh = "nowhere.stl"\n', 1)
+                .replace('source = "shape"', 'source = "mesh"', 1))
+    p = small_scene(tmp_path)
+    with pytest.raises(SceneError) as ei:
+        load_scene(bad)
+    msg = str(ei.value)
+    assert msg.count("not found") == 1 and "nowhere.stl" in msg, msg
+    assert run_scene_cli(str(p), str(tmp_path / "s.usdc"), "cpu", 0, ["time.duration=0.2"], False) == 0
+    out = capsys.readouterr().out
+    assert "4 frames after the rest state (5 samples)" in out

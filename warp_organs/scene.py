@@ -689,8 +689,8 @@ def _parse(ctx: _Ctx, data: dict, base_dir: Path) -> SceneConfig:
                 full = (base_dir / p) if not Path(p).is_absolute() else Path(p)
                 problem = _file_problem(full)
                 if problem is not None:
-                    raise ctx.error(["objects", i, key], f"file {str(full)!r} not found ({problem}); paths are "
-                                    "relative to the scene file")
+                    raise ctx.error(["objects", i, key], _file_message(full, problem, "paths are relative "
+                                                                       "to the scene file"))
         if o.source == "particles" and o.filling != "lattice" and "filling" in objs_raw[i]:
             raise ctx.error(["objects", i, "filling"], "source = particles takes no filling")
     for i, ob in enumerate(obstacles):
@@ -698,8 +698,8 @@ def _parse(ctx: _Ctx, data: dict, base_dir: Path) -> SceneConfig:
             full = (base_dir / ob.mesh) if not Path(ob.mesh).is_absolute() else Path(ob.mesh)
             problem = _file_problem(full)
             if problem is not None:
-                raise ctx.error(["obstacles", i, "mesh"], f"file {str(full)!r} not found ({problem}); paths are "
-                                "relative to the scene file")
+                raise ctx.error(["obstacles", i, "mesh"], _file_message(full, problem, "paths are relative "
+                                                                        "to the scene file"))
         if ob.motion.kind != 0 and "prescribed_motion" not in names:
             raise ctx.error(["obstacles", i, "motion"], "this obstacle moves: enable effects.prescribed_motion")
     if obstacles and "obstacles" not in names:
@@ -708,8 +708,8 @@ def _parse(ctx: _Ctx, data: dict, base_dir: Path) -> SceneConfig:
         full = (base_dir / out_cfg.reference) if not Path(out_cfg.reference).is_absolute() else Path(out_cfg.reference)
         problem = _file_problem(full)
         if problem is not None:
-            raise ctx.error(["output", "reference"], f"file {str(full)!r} not found ({problem}); the export "
-                            "reference is an input: its path is relative to the scene file")
+            raise ctx.error(["output", "reference"], _file_message(full, problem, "the export reference is an "
+                                                                   "input: its path is relative to the scene file"))
     if "boundary" in names and boundary is None:
         raise ctx.error(["effects", "boundary"], "the boundary effect needs a [boundary] table")
     if boundary is not None:
@@ -719,8 +719,8 @@ def _parse(ctx: _Ctx, data: dict, base_dir: Path) -> SceneConfig:
             full = (base_dir / boundary.mesh) if not Path(boundary.mesh).is_absolute() else Path(boundary.mesh)
             problem = _file_problem(full)
             if problem is not None:
-                raise ctx.error(["boundary", "mesh"], f"file {str(full)!r} not found ({problem}); paths are "
-                                "relative to the scene file")
+                raise ctx.error(["boundary", "mesh"], _file_message(full, problem, "paths are relative to "
+                                                                    "the scene file"))
     _check_2d(ctx, objects, boundary)
     if "fracture" in names and "springs" not in names:
         raise ctx.error(["effects", "fracture"], "fracture needs the springs effect")
@@ -800,6 +800,12 @@ def _read_toml(p: Path, kind: str = "scene") -> tuple[str, dict]:
                          f"levels); a {kind} value needs at most a few") from None
     return text, data
 
+
+
+def _file_message(path: Path, problem: str, tail: str) -> str:
+    """``file 'PATH' not found; TAIL`` or ``file 'PATH' cannot be read (REASON); TAIL``."""
+    what = "not found" if problem == "not found" else f"cannot be read ({problem})"
+    return f"file {str(path)!r} {what}; {tail}"
 
 def load_scene(path, overrides: dict | None = None) -> "Scene":
     """Read and validate a scene file.
@@ -1488,7 +1494,8 @@ def run_scene_cli(scene_path_or_None, out=None, device=None, seed=None, sets=(),
         dt = _t.perf_counter() - t0
         if not quiet:
             m = res.metrics
-            print(f"{scene.config.name}: {res.frames} frames, {res.steps} steps of {res.dt:.3g} s, "
+            print(f"{scene.config.name}: {res.frames} frames after the rest state ({res.frames + 1} samples), "
+                  f"{res.steps} steps of {res.dt:.3g} s, "
                   f"{sum(scene.info['particles'].values())} particles, "
                   f"volume change {m['volume'][-1] / m['volume'][0] - 1:+.2%}, broken springs "
                   f"{int(m['broken_springs'][-1])}, escaped {int(m['escaped'][-1])}, {dt:.1f} s"
