@@ -115,3 +115,17 @@ def test_fill_command_writes_npz(tmp_path, capsys):
     data = np.load(out)
     assert len(data["radii"]) > 20 and data["positions"].shape == (len(data["radii"]), 3)
     assert main(["fill", str(BLADDER), "-o", str(tmp_path / "x.npz"), "--radius-min", "-1"]) == 2
+
+
+def test_no_cuda_driver_warning_on_a_cpu_machine():
+    """Issue 20 (smaller items): every command on a machine without a GPU printed Warp's native
+    "Could not find or load the NVIDIA CUDA driver" warning. Fails before the fix on such a
+    machine (CI's); on a machine with a driver the line never appears."""
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "warp_organs.cli", "info"], capture_output=True, text=True,
+                       timeout=120)
+    assert r.returncode == 0, r.stderr
+    assert "warp-organs" in r.stdout and "device" in r.stdout
+    assert "CUDA driver" not in r.stderr, r.stderr

@@ -445,6 +445,38 @@ def _check_device(name: str) -> None:
             from None
 
 
+_NO_DRIVER = "Could not find or load the NVIDIA CUDA driver"
+"""Warp's native warning on every machine without a GPU (printed by C code to stderr at init)."""
+
+
+def _init_warp(wp) -> None:
+    """``wp.init()`` with its native stderr captured: the missing-CUDA-driver line of a machine
+    without a GPU is dropped (CPU is this package's default there, so it is no news); anything
+    else Warp prints at init is passed on."""
+    import os
+    import tempfile
+
+    try:
+        fd = sys.stderr.fileno()
+    except (AttributeError, OSError, ValueError):  # stderr replaced by an object without a file
+        wp.init()
+        return
+    with tempfile.TemporaryFile() as tmp:
+        sys.stderr.flush()
+        saved = os.dup(fd)
+        os.dup2(tmp.fileno(), fd)
+        try:
+            wp.init()
+        finally:
+            os.dup2(saved, fd)
+            os.close(saved)
+        tmp.seek(0)
+        text = tmp.read().decode(errors="replace")
+    rest = [line for line in text.splitlines() if _NO_DRIVER not in line]
+    if rest:
+        print("\n".join(rest), file=sys.stderr)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``warp-organs`` console script; returns the exit code."""
     import warp as wp
@@ -458,6 +490,7 @@ def main(argv: list[str] | None = None) -> int:
     if args.command is None:
         parser.print_help()
         return 0
+    _init_warp(wp)
     handlers = {"reconstruct": _cmd_reconstruct, "info": _cmd_info, "run": _cmd_run, "export": _cmd_export, "sweep": _cmd_sweep, "bench": _cmd_bench, "fill": _cmd_fill,
                 "patient": _cmd_patient}
     try:
