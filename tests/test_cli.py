@@ -129,3 +129,29 @@ def test_no_cuda_driver_warning_on_a_cpu_machine():
     assert r.returncode == 0, r.stderr
     assert "warp-organs" in r.stdout and "device" in r.stdout
     assert "CUDA driver" not in r.stderr, r.stderr
+
+
+def test_info_describes_meshes_and_names_a_truncated_stl(tmp_path, capsys):
+    """Issue 20 (smaller items and item 3): ``info`` refused mesh files although its help says it
+    describes them, and a truncated STL failed with "No module named 'charset_normalizer'".
+    Both failed before the fix."""
+    import trimesh
+
+    from warp_organs.boundary import Boundary
+    from warp_organs.errors import BoundaryError
+
+    good = tmp_path / "ball.stl"
+    trimesh.creation.icosphere(subdivisions=3, radius=10.0).export(good)
+    assert main(["info", str(good)]) == 0
+    out = capsys.readouterr().out
+    assert "STL mesh" in out and "watertight" in out and "mL" in out
+    data = good.read_bytes()
+    cut = tmp_path / "cut.stl"
+    cut.write_bytes(data[: len(data) // 3])
+    assert main(["info", str(cut)]) == 2
+    err = capsys.readouterr().err
+    assert "truncated" in err and "cut.stl" in err and "charset" not in err
+    with pytest.raises(BoundaryError, match="truncated"):
+        Boundary.from_mesh(str(cut))
+    assert main(["fill", str(cut), "-o", str(tmp_path / "x.npz")]) == 2
+    assert not (tmp_path / "x.npz").exists()

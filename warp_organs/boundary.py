@@ -81,6 +81,55 @@ def _triangulate_polygon(xy: np.ndarray) -> np.ndarray:
     return np.asarray(tris, dtype=np.int64)
 
 
+MESH_SUFFIXES = (".stl", ".obj", ".ply", ".off", ".glb")
+"""Mesh file types read by :func:`read_mesh` (trimesh's readers)."""
+
+
+def _stl_problem(path: str) -> str | None:
+    """Why a binary STL cannot be right (its size disagrees with its triangle count), or None."""
+    size = os.path.getsize(path)
+    with open(path, "rb") as f:
+        head = f.read(84)
+    if head[:5].lower() == b"solid" and b"\0" not in head[5:80]:
+        return None  # ASCII STL: trimesh parses it and says what is wrong
+    if size < 84:
+        return f"truncated binary STL: {size} bytes, shorter than the 84-byte header"
+    n = int.from_bytes(head[80:84], "little")
+    want = 84 + 50 * n
+    if size != want:
+        return (f"truncated or corrupt binary STL: the header says {n} triangles (84 + 50 x {n} = "
+                f"{want} bytes) but the file has {size} bytes")
+    return None
+
+
+def read_mesh(path) -> Any:
+    """A triangle mesh file (STL, OBJ, PLY, OFF, GLB) as a ``trimesh.Trimesh`` [mm].
+
+    Raises
+    ------
+    BoundaryError
+        The file is missing, truncated, corrupt or empty, naming the file and its format (never a
+        reader's import error).
+    """
+    import trimesh
+
+    name = os.fspath(path)
+    fmt = os.path.splitext(name)[1].lower().lstrip(".") or "mesh"
+    if not os.path.isfile(name):
+        raise BoundaryError(f"mesh file {name!r} not found")
+    problem = _stl_problem(name) if fmt == "stl" else None
+    if problem is not None:
+        raise BoundaryError(f"{name}: {problem}; export the mesh again")
+    try:
+        m = trimesh.load(name, force="mesh", process=True)
+    except Exception as exc:  # noqa: BLE001 - trimesh raises many types (and ImportError) on bad files
+        raise BoundaryError(f"{name}: cannot be parsed as a {fmt.upper()} mesh (truncated or corrupt "
+                            f"file?): {type(exc).__name__}: {exc}") from None
+    if not isinstance(m, trimesh.Trimesh) or len(m.faces) == 0:
+        raise BoundaryError(f"{name}: the {fmt.upper()} file holds no triangles")
+    return m
+
+
 class Boundary:
     """A closed, outward-oriented triangle mesh in millimetres, with device-side queries.
 
@@ -143,11 +192,7 @@ class Boundary:
         name = "mesh"
         if isinstance(mesh_or_path, (str, os.PathLike)):
             name = str(mesh_or_path)
-            try:
-                m = trimesh.load(name, force="mesh", process=True)
-            except Exception as exc:  # noqa: BLE001 - any reader failure
-                raise BoundaryError(f"cannot read boundary mesh {name!r}: {exc}; give an STL, OBJ "
-                                    "or PLY file of a closed surface") from exc
+            m = read_mesh(name)
         elif isinstance(mesh_or_path, trimesh.Trimesh):
             m = mesh_or_path.copy()
             m.merge_vertices()

@@ -347,6 +347,16 @@ def _cmd_info(args) -> int:
 
         print(f"{path}: label volume, labels {label_values(path)}")
         return 0
+    from .boundary import MESH_SUFFIXES, read_mesh
+
+    if path.suffix.lower() in MESH_SUFFIXES:
+        m = read_mesh(path)
+        lo, hi = m.bounds
+        print(f"{path}: {path.suffix.lower()[1:].upper()} mesh, {len(m.vertices)} vertices, {len(m.faces)} faces, "
+              f"{'watertight' if m.is_watertight else 'NOT watertight'}"
+              + (f", volume {m.volume / 1e3:.6g} mL" if m.is_watertight else ""))
+        print(f"bounds: x {lo[0]:.2f} .. {hi[0]:.2f}, y {lo[1]:.2f} .. {hi[1]:.2f}, z {lo[2]:.2f} .. {hi[2]:.2f} mm")
+        return 0
     if path.suffix.lower() == ".dcm":
         from . import list_rois
 

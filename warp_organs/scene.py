@@ -56,6 +56,7 @@ from typing import Any, Callable
 import numpy as np
 
 from .body import Material
+from .boundary import read_mesh
 from .effects import EFFECTS, Obstacle, Obstacles, Pin
 from .errors import SceneError, SimulationUnstable, WarpOrgansError
 
@@ -898,14 +899,12 @@ class Scene:
     # ------------------------------------------------------------------ objects
     def _surface(self, o: ObjectConfig, device):
         """Closed trimesh of an object's source (None for particle files)."""
-        import trimesh
-
         if o.source == "shape":
             return o.shape.mesh()
         if o.source == "polygon":
             return _polygon_boundary(self, o, device).trimesh
         if o.source == "mesh":
-            m = trimesh.load(self._file(o.mesh), force="mesh")
+            m = read_mesh(self._file(o.mesh))
             return m
         if o.source == "contours":
             import time as _t
@@ -1059,9 +1058,7 @@ class Scene:
                 if surf is None:
                     raise SceneError(f"{self.path}: boundary.object {bc.object!r} has no surface (particles source)")
             elif bc.mesh is not None:
-                import trimesh
-
-                surf = trimesh.load(self._file(bc.mesh), force="mesh")
+                surf = read_mesh(self._file(bc.mesh))
             else:
                 surf = bc.shape.mesh()
             boundary = _polygon_wall(self, bc, device)
@@ -1428,7 +1425,7 @@ def _obstacle_sd(ob: Obstacle, x, scene) -> np.ndarray:
         return pl[:, 2]
     import trimesh
 
-    m = trimesh.load(scene._file(ob.mesh), force="mesh")
+    m = read_mesh(scene._file(ob.mesh))
     return -trimesh.proximity.signed_distance(m, pl)
 
 
