@@ -304,8 +304,9 @@ def obstacle_mesh(ob: Obstacle, plane_size: float = 200.0):
         h = plane_size / 2
         v = np.array([[-h, -h, 0], [h, -h, 0], [h, h, 0], [-h, h, 0]], float)
         return trimesh.Trimesh(v, np.array([[0, 1, 2], [0, 2, 3]]), process=False)
-    m = trimesh.load(ob.mesh, force="mesh")
-    return m
+    from .boundary import read_mesh
+
+    return read_mesh(ob.mesh)
 
 
 # ============================================================================ effect configs
