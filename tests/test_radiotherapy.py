@@ -147,6 +147,10 @@ def test_respiration_phase_volumes(breathing):
     res, traj, _ = breathing
     frames = rt.phase_frames(traj, 10)
     assert list(frames) == list(range(10))  # the one full cycle, every 0.1 s
+    # issue 20 (smaller item): more phases than recorded frames silently repeated frames before;
+    # now it is an error that says how many phases the run supports
+    with pytest.raises(WarpOrgansError, match="distinct frames"):
+        rt.phase_frames(traj, 100)
     k = traj.object_index("organ")
     v_rest = abs(traj.surface_mesh("organ").volume)
     hull = res.object_volumes[:, k]

@@ -1252,7 +1252,16 @@ def phase_frames(src, phases: int = 10) -> np.ndarray:
         want = t0 + T * np.arange(phases) / phases
     else:
         want = np.linspace(t[0], t[-1], phases)
-    return np.array([int(np.argmin(np.abs(t - w))) for w in want])
+    frames = np.array([int(np.argmin(np.abs(t - w))) for w in want])
+    if len(np.unique(frames)) < len(frames):
+        # never export one recorded frame as two phases: the user would see motion that is not there
+        n_cycle = int(np.count_nonzero((t >= want[0] - 1e-9) & (t <= want[-1] + 1e-9)))
+        raise WarpOrgansError(
+            f"{phases} phases need {phases} distinct frames, but the run recorded only {n_cycle} "
+            f"frame(s) over the span they come from ({len(t)} in all, {t[-1] - t[0]:.3g} s); "
+            f"use at most {max(1, len(np.unique(frames)))} phases, or record more frames "
+            "(time.fps)")
+    return frames
 
 
 # ============================================================================ RTSTRUCT
