@@ -235,3 +235,40 @@ def test_missing_file_message_and_sample_count(tmp_path, capsys):
     assert run_scene_cli(str(p), str(tmp_path / "s.usdc"), "cpu", 0, ["time.duration=0.2"], False) == 0
     out = capsys.readouterr().out
     assert "4 frames after the rest state (5 samples)" in out
+
+
+def test_output_never_replaces_an_input(tmp_path, capsys):
+    """Issue 20 item 1 (refusal part): a scene whose contours are ``kidney.npz``, run with
+    ``-o kidney.usdc``, silently replaced ``kidney.npz`` with its trajectory. Now the run is
+    refused with exit 2 naming both, before any work, and the input is intact. Failed before."""
+    from warp_organs.phantoms import ellipsoid_contours
+
+    contours = tmp_path / "kidney.npz"
+    ellipsoid_contours(12.0, 10.0, 8.0, n_slices=6, n_points=32).write_npz(contours)
+    before = contours.read_bytes()
+    scene = tmp_path / "kidney.toml"
+    scene.write_text(textwrap.dedent(f"""
+        [scene]
+        name = "kidney"
+        [time]
+        duration = 0.1
+        fps = 10
+        [output]
+        usd = "{(tmp_path / 'elsewhere.usdc').as_posix()}"
+        [[objects]]
+        name = "kidney"
+        source = "contours"
+        contours = "kidney.npz"
+        filling = "lattice"
+        lattice = {{ radius = 2.0 }}
+        [effects]
+        damping = true
+        """))
+    out = tmp_path / "kidney.usdc"
+    assert run_scene_cli(str(scene), str(out), "cpu", 0, [], True) == 2
+    err = capsys.readouterr().err
+    assert "kidney.npz" in err and "would replace the input" in err
+    assert contours.read_bytes() == before and not out.exists()
+    # another name runs
+    assert run_scene_cli(str(scene), str(tmp_path / "k_run.usdc"), "cpu", 0, [], True) == 0
+    assert contours.read_bytes() == before

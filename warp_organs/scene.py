@@ -808,6 +808,18 @@ def _file_message(path: Path, problem: str, tail: str) -> str:
     what = "not found" if problem == "not found" else f"cannot be read ({problem})"
     return f"file {str(path)!r} {what}; {tail}"
 
+
+def _same_file(a: Path, b: Path) -> bool:
+    """Do two paths name one file (resolved paths; ``os.path.samefile`` where both exist)?"""
+    import os
+
+    try:
+        if a.exists() and b.exists():
+            return os.path.samefile(a, b)
+    except OSError:
+        pass
+    return Path(os.path.abspath(a)).resolve() == Path(os.path.abspath(b)).resolve()
+
 def load_scene(path, overrides: dict | None = None) -> "Scene":
     """Read and validate a scene file.
 
@@ -1092,6 +1104,42 @@ class Scene:
         cfg = dataclasses.replace(self.config, output=OutputConfig())
         return hashlib.sha256(repr(cfg).encode()).hexdigest()
 
+    def input_paths(self) -> list[Path]:
+        """Every file this scene reads: the scene file, contours, meshes, particle files (objects,
+        obstacles, boundary) and the export reference."""
+        cfg = self.config
+        out = [Path(self.path)] if self.path is not None else []
+        for o in cfg.objects:
+            for key in ("contours", "mesh", "particles"):
+                v = getattr(o, key, None)
+                if isinstance(v, str) and not v.startswith("phantom:"):
+                    out.append(self._file(v))
+        for ob in cfg.obstacles:
+            if getattr(ob, "mesh", None):
+                out.append(self._file(ob.mesh))
+        if cfg.boundary is not None and cfg.boundary.mesh is not None:
+            out.append(self._file(cfg.boundary.mesh))
+        if cfg.output.reference is not None:
+            out.append(self._file(cfg.output.reference))
+        return out
+
+    def _refuse_overwriting_inputs(self, usd_path, csv_path, ck_path) -> None:
+        """SceneError before any work when an output (USD, its trajectory NPZ, metrics CSV,
+        checkpoint) would replace one of the scene's inputs."""
+        outs = []
+        if usd_path is not None:
+            outs += [("usd", Path(usd_path)), ("trajectory", Path(usd_path).with_suffix(".npz"))]
+        if csv_path is not None:
+            outs.append(("metrics", Path(csv_path)))
+        if ck_path is not None:
+            outs.append(("checkpoint", Path(ck_path)))
+        ins = self.input_paths()
+        for what, o in outs:
+            for i in ins:
+                if _same_file(o, i):
+                    raise SceneError(f"{self.path}: the {what} output {str(o)!r} would replace the input "
+                                     f"{str(i)!r}; choose another output name (-o) so no input is lost")
+
     def checkpoint_path(self, out=None, metrics=None) -> Path:
         """Default checkpoint file of a run writing USD ``out`` / metrics CSV ``metrics`` (default
         the scene's ``[output]``): ``NAME.checkpoint.npz`` next to the USD (``bladder.usdc`` ->
@@ -1180,6 +1228,7 @@ class Scene:
                 elif resume is not True:
                     raise SceneError(f"{self.path}: resume: checkpoint {str(ck_path)!r} does not exist; check the "
                                      "path, or run without --resume to start from frame 0")
+        self._refuse_overwriting_inputs(usd_path, csv_path, ck_path)
         self.info.pop("resumed_from_frame", None)
         t0 = _t.perf_counter()
         sim = self.build(device)
