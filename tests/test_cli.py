@@ -155,3 +155,20 @@ def test_info_describes_meshes_and_names_a_truncated_stl(tmp_path, capsys):
         Boundary.from_mesh(str(cut))
     assert main(["fill", str(cut), "-o", str(tmp_path / "x.npz")]) == 2
     assert not (tmp_path / "x.npz").exists()
+
+
+def test_fill_and_reconstruct_never_overwrite_their_input(tmp_path, capsys):
+    """Issue 20 item 1: ``warp-organs fill organ.npz -o organ.npz`` overwrote its input. Now
+    fill, reconstruct, patient and export refuse an output that is an input (exit 2, both named,
+    the input intact). Failed before."""
+    from warp_organs.phantoms import ellipsoid_contours
+
+    organ = tmp_path / "organ.npz"
+    ellipsoid_contours(12.0, 10.0, 8.0, n_slices=6, n_points=32).write_npz(organ)
+    before = organ.read_bytes()
+    same = tmp_path / "." / "organ.npz"  # another spelling of the same file
+    assert main(["fill", str(organ), "-o", str(same)]) == 2
+    err = capsys.readouterr().err
+    assert "organ.npz" in err and "destroy the input" in err
+    assert main(["reconstruct", str(organ), "-o", str(organ)]) == 2
+    assert organ.read_bytes() == before

@@ -487,6 +487,26 @@ def _init_warp(wp) -> None:
         print("\n".join(rest), file=sys.stderr)
 
 
+_IO_ARGS = {"reconstruct": (("contours",), ("output",)), "fill": (("source",), ("output",)),
+            "patient": (("struct",), ("output",)), "export": (("result", "reference"), ("rtstruct",))}
+"""Per command: the arguments that name inputs, and those that name outputs (the scene inputs of
+``run`` are checked by :meth:`warp_organs.scene.Scene.run`; a DVF path gets a phase suffix)."""
+
+
+def _refuse_output_over_input(args) -> None:
+    """WarpOrgansError (exit 2) before any work when an output path names an input file."""
+    from .scene import _same_file
+
+    ins, outs = _IO_ARGS.get(args.command, ((), ()))
+    for o in outs:
+        ov = getattr(args, o, None)
+        for i in ins:
+            iv = getattr(args, i, None)
+            if ov and iv and _same_file(Path(ov), Path(iv)):
+                raise WarpOrgansError(f"the output {ov!r} (--{o}) is the input {iv!r}; writing it would "
+                                      "destroy the input: choose another output path")
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of the ``warp-organs`` console script; returns the exit code."""
     import warp as wp
@@ -504,6 +524,7 @@ def main(argv: list[str] | None = None) -> int:
     handlers = {"reconstruct": _cmd_reconstruct, "info": _cmd_info, "run": _cmd_run, "export": _cmd_export, "sweep": _cmd_sweep, "bench": _cmd_bench, "fill": _cmd_fill,
                 "patient": _cmd_patient}
     try:
+        _refuse_output_over_input(args)
         if getattr(args, "device", None) is not None:
             _check_device(args.device)
         return handlers[args.command](args)
