@@ -687,41 +687,26 @@ def _parse(ctx: _Ctx, data: dict, base_dir: Path) -> SceneConfig:
                     if p != "phantom:bladder":
                         raise ctx.error(["objects", i, key], f"unknown phantom {p!r} (known: phantom:bladder)")
                     continue
-                full = (base_dir / p) if not Path(p).is_absolute() else Path(p)
-                problem = _file_problem(full)
-                if problem is not None:
-                    raise ctx.error(["objects", i, key], _file_message(full, problem, "paths are relative "
-                                                                       "to the scene file"))
+                _require_input(ctx, ["objects", i, key], base_dir, p)
         if o.source == "particles" and o.filling != "lattice" and "filling" in objs_raw[i]:
             raise ctx.error(["objects", i, "filling"], "source = particles takes no filling")
     for i, ob in enumerate(obstacles):
         if ob.shape == "mesh":
-            full = (base_dir / ob.mesh) if not Path(ob.mesh).is_absolute() else Path(ob.mesh)
-            problem = _file_problem(full)
-            if problem is not None:
-                raise ctx.error(["obstacles", i, "mesh"], _file_message(full, problem, "paths are relative "
-                                                                        "to the scene file"))
+            _require_input(ctx, ["obstacles", i, "mesh"], base_dir, ob.mesh)
         if ob.motion.kind != 0 and "prescribed_motion" not in names:
             raise ctx.error(["obstacles", i, "motion"], "this obstacle moves: enable effects.prescribed_motion")
     if obstacles and "obstacles" not in names:
         raise ctx.error(["obstacles"], "obstacles are defined but effects.obstacles is not enabled")
     if out_cfg.reference is not None:
-        full = (base_dir / out_cfg.reference) if not Path(out_cfg.reference).is_absolute() else Path(out_cfg.reference)
-        problem = _file_problem(full)
-        if problem is not None:
-            raise ctx.error(["output", "reference"], _file_message(full, problem, "the export reference is an "
-                                                                   "input: its path is relative to the scene file"))
+        _require_input(ctx, ["output", "reference"], base_dir, out_cfg.reference,
+                       "the export reference is an input: its path is relative to the scene file")
     if "boundary" in names and boundary is None:
         raise ctx.error(["effects", "boundary"], "the boundary effect needs a [boundary] table")
     if boundary is not None:
         if boundary.object is not None and boundary.object not in obj_names:
             raise ctx.error(["boundary", "object"], f"{boundary.object!r} is not an object ({obj_names})")
         if boundary.mesh is not None:
-            full = (base_dir / boundary.mesh) if not Path(boundary.mesh).is_absolute() else Path(boundary.mesh)
-            problem = _file_problem(full)
-            if problem is not None:
-                raise ctx.error(["boundary", "mesh"], _file_message(full, problem, "paths are relative to "
-                                                                    "the scene file"))
+            _require_input(ctx, ["boundary", "mesh"], base_dir, boundary.mesh)
     _check_2d(ctx, objects, boundary)
     if "fracture" in names and "springs" not in names:
         raise ctx.error(["effects", "fracture"], "fracture needs the springs effect")
@@ -801,6 +786,15 @@ def _read_toml(p: Path, kind: str = "scene") -> tuple[str, dict]:
                          f"levels); a {kind} value needs at most a few") from None
     return text, data
 
+
+
+def _require_input(ctx, key, base_dir: Path, p, tail: str = "paths are relative to the scene file"):
+    """Raise the scene error at ``key`` when the input file ``p`` (relative to the scene) is
+    missing or unreadable."""
+    full = (Path(base_dir) / p) if not Path(p).is_absolute() else Path(p)
+    problem = _file_problem(full)
+    if problem is not None:
+        raise ctx.error(key, _file_message(full, problem, tail))
 
 
 def _file_message(path: Path, problem: str, tail: str) -> str:
