@@ -87,7 +87,7 @@ def main(argv=None) -> int:
         c["reconstruct + fill + build"] = build_cpu["s"]
         t["run"], c["run"] = total - info["build_seconds"], total_c - build_cpu["s"]
         t0, c0 = time.perf_counter(), time.process_time()
-        ex = export_result("patient.npz", dvf="dvf.nii.gz", rtstruct="phases.dcm", phases=args.phases,
+        ex = export_result("patient.trajectory.npz", dvf="dvf.nii.gz", rtstruct="phases.dcm", phases=args.phases,
                            spacing=args.spacing, device=args.device)
         t["export"], c["export"] = time.perf_counter() - t0, time.process_time() - c0
     finally:

@@ -227,7 +227,7 @@ def test_resume_in_process_is_bit_identical(tmp_path, device, kind):
     assert_same_usd(out / "ref.usda", out / "run.usda")
     assert (out / "ref.usda").read_text() == (out / "run.usda").read_text()
     assert (out / "ref.csv").read_bytes() == (out / "run.csv").read_bytes()
-    assert_same_npz(out / "ref.npz", out / "run.npz")
+    assert_same_npz(out / "ref.trajectory.npz", out / "run.trajectory.npz")
 
 
 # ---------------------------------------------------------------------------- (b) SIGKILL + --resume
@@ -243,7 +243,7 @@ def test_sigkill_and_resume_subprocess(tmp_path):
     ref = _cli([str(p), "--device", "cpu", "-q", "-o", str(out / "ref.usda")], tmp_path)
     ref_out, ref_err = ref.communicate(timeout=300)
     assert ref.returncode == 0, ref_err
-    (out / "run.csv").rename(out / "ref.csv")
+    assert not (out / "run.csv").exists()  # the metrics follow -o: ref.metrics.csv
 
     ck_path = out / "run.checkpoint.npz"
     run = _cli([str(p), "--device", "cpu", "-q", "--checkpoint-every", "4"], tmp_path)
@@ -264,10 +264,10 @@ def test_sigkill_and_resume_subprocess(tmp_path):
     assert res.returncode == 0, res_err
     assert "resumed from frame" in res_out, res_out
     assert not ck_path.exists()
-    assert_same_npz(out / "ref.npz", out / "run.npz")
+    assert_same_npz(out / "ref.trajectory.npz", out / "run.trajectory.npz")
     assert_same_usd(out / "ref.usda", out / "run.usda")
     assert (out / "ref.usda").read_bytes() == (out / "run.usda").read_bytes()
-    assert (out / "ref.csv").read_bytes() == (out / "run.csv").read_bytes()
+    assert (out / "ref.metrics.csv").read_bytes() == (out / "run.csv").read_bytes()
 
 
 # ---------------------------------------------------------------------------- refusals

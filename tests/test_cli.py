@@ -68,10 +68,10 @@ def test_run_then_export_writes_usd_dvf_and_rtstruct(tmp_path, monkeypatch, caps
     monkeypatch.chdir(tmp_path)
     scene = ROOT / "scenes" / "respiration.toml"
     assert main(["run", str(scene), "-o", "resp.usdc", "--set", "time.duration=0.5", "--quiet"]) == 0
-    assert (tmp_path / "resp.usdc").stat().st_size > 0 and (tmp_path / "resp.npz").exists()
+    assert (tmp_path / "resp.usdc").stat().st_size > 0 and (tmp_path / "resp.trajectory.npz").exists()
     # outputs are readable by others (not the 0600 of a temp file)
     assert (tmp_path / "resp.usdc").stat().st_mode & 0o044
-    assert main(["export", "resp.npz", "--dvf", "dvf.nii.gz", "--rtstruct", "phases.dcm", "--phases", "2",
+    assert main(["export", "resp.usdc", "--dvf", "dvf.nii.gz", "--rtstruct", "phases.dcm", "--phases", "2",
                  "--objects", "organ"]) == 0
     img = nib.load(tmp_path / "dvf_phase01.nii.gz")
     assert img.shape[-1] == 3 and np.isfinite(np.asarray(img.dataobj)).all()

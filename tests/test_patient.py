@@ -285,7 +285,7 @@ def test_patient_run_export_pipeline(struct, tmp_path, monkeypatch, capsys):
     # a short breathing run
     assert main(["run", str(toml), "--set", "time.duration=0.1", "--set", "time.fps=20", "-o",
                  str(tmp_path / "patient.usdc"), "--device", "cpu", "-q"]) == 0
-    traj = load_trajectory(tmp_path / "patient.npz")
+    traj = load_trajectory(tmp_path / "patient.trajectory.npz")
     names = list(traj.object_names)
     assert names == ["body", "tissue", "lung_l", "lung_r", "heart", "gtv"] and traj.n_frames == 3
     assert Path(traj.dicom_reference).resolve() == Path(struct).resolve()
@@ -303,7 +303,7 @@ def test_patient_run_export_pipeline(struct, tmp_path, monkeypatch, capsys):
         assert walls[n].signed_distance(tis).min() > 0, n
     assert walls["gtv"].signed_distance(traj.rest_positions[traj.indices("lung_l")]).min() > 0
     # export: a DVF and the deformed contours per phase, patient / study / frame of reference copied
-    assert main(["export", str(tmp_path / "patient.npz"), "--dvf", str(tmp_path / "dvf.nii.gz"), "--rtstruct",
+    assert main(["export", str(tmp_path / "patient.trajectory.npz"), "--dvf", str(tmp_path / "dvf.nii.gz"), "--rtstruct",
                  str(tmp_path / "phases.dcm"), "--phases", "2", "--spacing", "6", "--device", "cpu"]) == 0
     assert (tmp_path / "dvf_phase00.nii.gz").is_file() and (tmp_path / "dvf_phase01.nii.gz").is_file()
     src = pydicom.dcmread(str(struct))

@@ -264,11 +264,93 @@ def test_output_never_replaces_an_input(tmp_path, capsys):
         [effects]
         damping = true
         """))
-    out = tmp_path / "kidney.usdc"
-    assert run_scene_cli(str(scene), str(out), "cpu", 0, [], True) == 2
+    # the metrics CSV pointed at the contours: refused before any work, both named
+    out = tmp_path / "elsewhere.usdc"
+    assert run_scene_cli(str(scene), None, "cpu", 0, [f'output.metrics="{contours.as_posix()}"'], True) == 2
     err = capsys.readouterr().err
-    assert "kidney.npz" in err and "would replace the input" in err
+    assert "kidney.npz" in err and "would replace the input" in err and "metrics" in err
     assert contours.read_bytes() == before and not out.exists()
-    # another name runs
-    assert run_scene_cli(str(scene), str(tmp_path / "k_run.usdc"), "cpu", 0, [], True) == 0
-    assert contours.read_bytes() == before
+    # ``-o kidney.usdc``: the trajectory is kidney.trajectory.npz now, so nothing collides
+    assert run_scene_cli(str(scene), str(tmp_path / "kidney.usdc"), "cpu", 0, [], True) == 0
+    assert contours.read_bytes() == before and (tmp_path / "kidney.trajectory.npz").is_file()
+
+
+def _side_file_scene(tmp_path):
+    scene = tmp_path / "k.toml"
+    scene.write_text(SMALL.format(usd="k.usdc", csv="k_metrics.csv").replace("duration = 0.2", "duration = 0.1"))
+    return scene
+
+
+def test_side_files_are_named_from_dash_o(tmp_path, monkeypatch, capsys):
+    """Issue 20 item 1 (side files): ``run k.toml -o sub/k.usdc`` wrote ``sub/k.usdc`` and
+    ``sub/k.npz`` but the metrics CSV into the current directory, so runs under different ``-o``
+    overwrote each other's metrics, and ``NAME.npz`` could be the scene's own contours. Now every
+    side file comes from ``-o``'s directory and stem with a double suffix (``NAME.trajectory.npz``,
+    ``NAME.metrics.csv``, ``NAME.checkpoint.npz``, ``NAME_*.png``), nothing lands in the current
+    directory, and ``export`` finds the trajectory from the USD. Failed before (metrics CSV in the
+    current directory, trajectory ``sub/a.npz``)."""
+    from warp_organs.radiotherapy import load_trajectory
+
+    monkeypatch.chdir(tmp_path)
+    scene = _side_file_scene(tmp_path)
+    (tmp_path / "a").mkdir()
+    (tmp_path / "b").mkdir()
+    before = set(tmp_path.iterdir())
+    assert run_scene_cli(str(scene), "a/run.usdc", "cpu", 0, [], False, checkpoint_every=2) == 0
+    assert run_scene_cli(str(scene), "b/run.usdc", "cpu", 1, ["time.duration=0.15"], True) == 0
+    assert set(tmp_path.iterdir()) == before, "a run with -o wrote into the current directory"
+    for d, n in (("a", 4), ("b", 5)):
+        names = sorted(f.name for f in (tmp_path / d).iterdir())
+        assert names == ["run.metrics.csv", "run.trajectory.npz", "run.usdc"], names
+        rows = (tmp_path / d / "run.metrics.csv").read_text().strip().splitlines()
+        assert len(rows) == n, (d, len(rows))  # header + samples of that run, not the other's
+        assert load_trajectory(tmp_path / d / "run.trajectory.npz").positions.shape[0] == n - 1
+    out = capsys.readouterr().out
+    assert "a/run.trajectory.npz" in out and "a/run.metrics.csv" in out
+    # a scene run without -o keeps the names its [output] gives (usd -> its trajectory beside it)
+    assert run_scene_cli(str(scene), None, "cpu", 0, [], True) == 0
+    assert (tmp_path / "k_metrics.csv").is_file() and (tmp_path / "k.trajectory.npz").is_file()
+    # plots are named from -o as well
+    assert run_scene_cli(str(scene), "b/p.usdc", "cpu", 0, [], True, plot=True) == 0
+    assert any(f.name.startswith("p_") and f.suffix == ".png" for f in (tmp_path / "b").iterdir())
+
+
+def test_export_reads_the_trajectory_name_of_earlier_versions(tmp_path):
+    """``export RUN.usdc`` looks for ``RUN.trajectory.npz`` (what a run writes now) and, for runs
+    written by earlier versions, ``RUN.npz``; pointing at ``RUN.metrics.csv`` works too.
+    The first lookup failed before (only ``RUN.npz`` was written)."""
+    import shutil
+
+    from warp_organs.radiotherapy import _find_trajectory
+
+    scene = _side_file_scene(tmp_path)
+    res = load_scene(scene).run(out=str(tmp_path / "new.usdc"), device="cpu")
+    assert _find_trajectory(tmp_path / "new.usdc") == tmp_path / "new.trajectory.npz" == res.trajectory_path
+    assert _find_trajectory(tmp_path / "new.metrics.csv") == tmp_path / "new.trajectory.npz"
+    shutil.copy(tmp_path / "new.trajectory.npz", tmp_path / "old.npz")
+    assert _find_trajectory(tmp_path / "old.usdc") == tmp_path / "old.npz"
+
+
+@pytest.mark.parametrize("override, key", [
+    ("time.dt=\"abc\"", "time.dt"),
+    ("objects.0.material.ks=-1", "objects[0].material.ks"),
+    ("objects.0.material.kss=3", "objects[0].material.kss"),
+    ("material.ks=-1", "material"),
+])
+def test_override_error_blames_the_override_not_a_line(tmp_path, capsys, override, key):
+    """Issue 20 smaller item: a bad ``--set`` value was reported as ``bladder.toml, line 13:
+    time.dt: ...``, a line of the file that holds a good value. Now the message names the
+    override (``override time.dt='abc'``) and no line. Failed before (", line N" in the message)."""
+    scene = tmp_path / "s.toml"
+    scene.write_text(SMALL.format(usd="s.usdc", csv="s.csv"))
+    assert run_scene_cli(str(scene), None, "cpu", 0, [override], True) == 2
+    err = capsys.readouterr().err
+    assert f"override {override.split('=')[0]}=" in err and key in err, err
+    assert ", line" not in err, err
+    with pytest.raises(SceneError) as ei:
+        load_scene(scene, {override.split("=")[0]: -1 if "ks" in override else "abc"})
+    assert ei.value.line is None and ei.value.override == override.split("=")[0]
+    # an error in the file itself still names its line
+    scene.write_text(SMALL.format(usd="s.usdc", csv="s.csv").replace("fps = 20", "fps = -20"))
+    with pytest.raises(SceneError, match=r"line \d+: time.fps"):
+        load_scene(scene)

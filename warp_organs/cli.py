@@ -36,8 +36,8 @@ examples:
   warp-organs patient STRUCT.dcm -o patient.toml                 # every ROI; the external one is the body
   warp-organs patient STRUCT.dcm --rois BODY,Lung_L,Lung_R,Heart,GTV -o patient.toml
   warp-organs patient STRUCT.dcm -o patient.toml --amplitude 15 --period 4 --duration 8
-  warp-organs run patient.toml                                    # -> patient.usdc, patient.npz
-  warp-organs export patient.npz --dvf dvf.nii.gz --rtstruct phases.dcm --phases 10 --spacing 3
+  warp-organs run patient.toml                                    # -> patient.usdc, patient.trajectory.npz
+  warp-organs export patient.usdc --dvf dvf.nii.gz --rtstruct phases.dcm --phases 10 --spacing 3
 """
 
 _EPILOG_INFO = """\
@@ -187,11 +187,11 @@ def build_parser() -> argparse.ArgumentParser:
     ex = sub.add_parser(
         "export",
         help="deformation vector fields and RTSTRUCT contours per breathing phase from a finished run",
-        description="From a finished run's trajectory (the .npz written next to its USD): one DVF per "
+        description="From a finished run's trajectory (NAME.trajectory.npz written next to its USD): one DVF per "
         "breathing phase (NIfTI or MetaImage, ITK convention, mm) and the deformed contours on the "
         "original slice planes as a DICOM RTSTRUCT (one ROI per object and phase).",
         epilog="examples:\n  warp-organs run scenes/respiration.toml -o resp.usdc\n"
-        "  warp-organs export resp.npz --dvf dvf.nii.gz --rtstruct phases.dcm --phases 10\n",
+        "  warp-organs export resp.usdc --dvf dvf.nii.gz --rtstruct phases.dcm --phases 10\n",
         formatter_class=argparse.RawDescriptionHelpFormatter,
     )
     radiotherapy.add_export_arguments(ex)
@@ -401,7 +401,7 @@ def _cmd_patient(args) -> int:
         print(f"  nesting: {inner} {how} {outer} ({f:.0%}): {who}")
     print(f"wrote {model.path}" + (f" (+ {len(model.meshes)} obstacle mesh(es))" if model.meshes else ""))
     stem = Path(model.path).stem
-    print(f"next: warp-organs run {model.path}   then   warp-organs export {stem}.npz --dvf dvf.nii.gz "
+    print(f"next: warp-organs run {model.path}   then   warp-organs export {stem}.usdc --dvf dvf.nii.gz "
           f"--rtstruct phases.dcm --phases 10 --spacing 3")
     return 0
 

@@ -592,7 +592,7 @@ def _toml_text(*, src, contours_ref, base, scene_name, ext, organs, rigid, tissu
     L = []
     add = L.append
     add(f"# Patient model of the structure set {src.name} (warp-organs patient).")
-    add(f"# Run it:  warp-organs run {scene_name}.toml   (writes {scene_name}.usdc, {scene_name}.npz in the "
+    add(f"# Run it:  warp-organs run {scene_name}.toml   (writes {scene_name}.usdc, {scene_name}.trajectory.npz in the "
         "current folder)")
     add(f"# then:    warp-organs export {scene_name}.npz --dvf dvf.nii.gz --rtstruct phases.dcm --phases 10 "
         "--spacing 3")

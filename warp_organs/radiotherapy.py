@@ -1436,11 +1436,13 @@ def _find_trajectory(result_path) -> Path:
     p = Path(result_path)
     if p.suffix.lower() == ".npz":
         return p
-    for cand in (p.with_suffix(".npz"), p.with_name(p.stem + ".trajectory.npz")):
+    stem = p.stem[: -len(".metrics")] if p.stem.endswith(".metrics") else p.stem  # NAME.metrics.csv
+    # NAME.trajectory.npz is what a run writes; NAME.npz is the name earlier versions wrote
+    for cand in (p.with_name(stem + ".trajectory.npz"), p.with_name(stem + ".npz")):
         if cand.is_file():
             return cand
-    raise WarpOrgansError(f"{p}: no trajectory found (looked for {p.with_suffix('.npz').name} and "
-                          f"{p.stem}.trajectory.npz next to it); the run must save its trajectory NPZ")
+    raise WarpOrgansError(f"{p}: no trajectory found (looked for {stem}.trajectory.npz and {stem}.npz "
+                          "next to it); the run must save its trajectory NPZ")
 
 
 def export_result(result_path, dvf=None, rtstruct=None, phases: int = 10, *, objects=None, grid=None,
@@ -1517,7 +1519,7 @@ def export_result(result_path, dvf=None, rtstruct=None, phases: int = 10, *, obj
 
 def add_export_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the ``warp-organs export`` arguments to a (sub)parser."""
-    p.add_argument("result", help="trajectory NPZ of a finished run (or its USD, with the .npz next to it)")
+    p.add_argument("result", help="trajectory NPZ of a finished run (or its USD, with NAME.trajectory.npz next to it)")
     p.add_argument("--dvf", help="DVF output per phase (.nii.gz, .nii or .mha; _phaseKK is added)")
     p.add_argument("--rtstruct", help="RTSTRUCT output (.dcm), one ROI per object and phase")
     p.add_argument("--phases", type=int, default=10, help="number of breathing phases (default 10)")

@@ -353,6 +353,17 @@ class _Ctx:
         self.path = path
         self.text = text
         self.lines = text.splitlines()
+        self.overrides: list = []
+        """(key path, dotted key, value) of each override applied on top of the file."""
+
+    def override_of(self, keypath: list):
+        """The override (dotted key, value) that set ``keypath`` or a table above or below it, else None."""
+        kp = list(keypath)
+        for parts, key, value in reversed(self.overrides):
+            n = min(len(parts), len(kp))
+            if n and parts[:n] == kp[:n]:
+                return key, value
+        return None
 
     def line_of(self, keypath: list) -> int | None:
         """1-based line of ``keypath`` (e.g. ["objects", 0, "material", "ks"]) in the text, best effort."""
@@ -408,12 +419,17 @@ class _Ctx:
 
     def error(self, keypath: list, msg: str) -> SceneError:
         key = _fmt_key(keypath)
-        line = self.line_of(keypath)
-        where = f"{self.path}" + (f", line {line}" if line else "")
+        ov = self.override_of(keypath)
+        line = None if ov is not None else self.line_of(keypath)
+        if ov is not None:  # the value came from the command line / a sweep point, not from the file
+            where = f"{self.path}: override {ov[0]}={ov[1]!r}"
+        else:
+            where = f"{self.path}" + (f", line {line}" if line else "")
         err = SceneError(f"{where}: {key}: {msg}")
         err.key = key
         err.file = self.path
         err.line = line
+        err.override = None if ov is None else ov[0]
         return err
 
 
@@ -744,6 +760,7 @@ def _set_override(ctx, data: dict, key: str, value) -> None:
                 cur[p] = [] if isinstance(nxt, int) else {}
             cur = cur[p]
     last = parts[-1]
+    ctx.overrides.append((parts, key, value))
     if isinstance(last, int):
         if not isinstance(cur, list) or last >= len(cur):
             raise SceneError(f"override {key!r}: index {last} does not exist")
@@ -1117,12 +1134,31 @@ class Scene:
             out.append(self._file(cfg.output.reference))
         return out
 
+    def output_paths(self, out=None, metrics=None) -> dict:
+        """The files a run writes, from ``out`` (``-o``) and ``metrics`` (default the scene's
+        ``[output]``): ``usd``, ``trajectory`` (``NAME.trajectory.npz`` beside the USD, ``NAME``
+        its stem), ``metrics`` (the CSV: ``metrics`` when given, else ``NAME.metrics.csv`` beside
+        ``out`` when ``out`` is given and the scene writes metrics, else ``output.metrics``) and
+        ``checkpoint`` (:meth:`checkpoint_path`). Side files are named from the USD's directory
+        and stem with a double suffix, so they cannot collide with a scene's ``NAME.npz`` contours
+        or with the side files of a run written under another ``-o``. Values are Paths or None."""
+        cfg = self.config.output
+        usd = Path(out) if out is not None else (Path(cfg.usd) if cfg.usd is not None else None)
+        if metrics is not None:
+            csv = Path(metrics)
+        elif out is not None and cfg.metrics is not None:
+            csv = usd.with_name(usd.stem + ".metrics.csv")
+        else:
+            csv = Path(cfg.metrics) if cfg.metrics is not None else None
+        return {"usd": usd, "trajectory": None if usd is None else trajectory_path_for(usd),
+                "metrics": csv, "checkpoint": self.checkpoint_path(out, csv)}
+
     def _refuse_overwriting_inputs(self, usd_path, csv_path, ck_path) -> None:
         """SceneError before any work when an output (USD, its trajectory NPZ, metrics CSV,
         checkpoint) would replace one of the scene's inputs."""
         outs = []
         if usd_path is not None:
-            outs += [("usd", Path(usd_path)), ("trajectory", Path(usd_path).with_suffix(".npz"))]
+            outs += [("usd", Path(usd_path)), ("trajectory", trajectory_path_for(usd_path))]
         if csv_path is not None:
             outs.append(("metrics", Path(csv_path)))
         if ck_path is not None:
@@ -1142,6 +1178,8 @@ class Scene:
         usd = out if out is not None else self.config.output.usd
         csv = metrics if metrics is not None else self.config.output.metrics
         base = Path(usd) if usd is not None else (Path(csv) if csv is not None else Path(self.config.name))
+        if base.name.endswith(".metrics.csv"):
+            base = base.with_name(base.name[: -len(".metrics.csv")] + ".csv")
         return base.with_name(base.stem + ".checkpoint.npz")
 
     def _open_checkpoint(self, path: Path, device) -> dict:
@@ -1207,15 +1245,15 @@ class Scene:
         from .usd import UsdRecorder
 
         cfg = self.config
-        usd_path = out if out is not None else cfg.output.usd
-        csv_path = metrics if metrics is not None else cfg.output.metrics
+        paths = self.output_paths(out, metrics)
+        usd_path, csv_path, traj_path = paths["usd"], paths["metrics"], paths["trajectory"]
         if checkpoint_every is not None and (isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, int)
                                              or checkpoint_every < 1):
             raise SceneError(f"{self.path}: checkpoint_every must be a whole number of frames >= 1, got "
                              f"{checkpoint_every!r}")
         ck, ck_path = None, None
         if checkpoint_every is not None or (resume is not None and resume is not False):
-            ck_path = self.checkpoint_path(usd_path, csv_path) if resume in (None, False, True) else Path(resume)
+            ck_path = paths["checkpoint"] if resume in (None, False, True) else Path(resume)
             if resume is not None and resume is not False:
                 if ck_path.is_file():
                     ck = self._open_checkpoint(ck_path, device)
@@ -1252,7 +1290,7 @@ class Scene:
         except SimulationUnstable:
             if rec is not None and frames:
                 rec.save()
-                save_trajectory(traj_rec.trajectory(), Path(usd_path).with_suffix(".npz"))
+                save_trajectory(traj_rec.trajectory(), traj_path)
             raise
         except SceneError:
             raise
@@ -1271,7 +1309,7 @@ class Scene:
         if rec is not None:
             res.output = rec.save()
             # the trajectory side file: what `warp-organs export` needs (positions per frame)
-            res.trajectory_path = save_trajectory(res.trajectory, Path(usd_path).with_suffix(".npz"))
+            res.trajectory_path = save_trajectory(res.trajectory, traj_path)
         if csv_path is not None:
             res.write_csv(csv_path)
             res.metrics_path = Path(csv_path)
@@ -1279,6 +1317,13 @@ class Scene:
             ck_path.unlink(missing_ok=True)
         res.info = dict(self.info)
         return res
+
+
+def trajectory_path_for(usd_path) -> Path:
+    """The trajectory NPZ a run writes beside its USD: ``NAME.trajectory.npz`` (``-o sub/k.usdc``
+    -> ``sub/k.trajectory.npz``); never ``NAME.npz``, which may be the scene's own contours."""
+    p = Path(usd_path)
+    return p.with_name(p.stem + ".trajectory.npz")
 
 
 # ============================================================================ 2D objects (source = polygon)
@@ -1541,12 +1586,15 @@ def run_scene_cli(scene_path_or_None, out=None, device=None, seed=None, sets=(),
                   f"{int(m['broken_springs'][-1])}, escaped {int(m['escaped'][-1])}, {dt:.1f} s"
                   + (f", resumed from frame {res.info['resumed_from_frame']}" if "resumed_from_frame" in res.info
                      else "")
-                  + (f" -> {res.output}" if res.output else ""))
+                  + (f" -> {res.output}" if res.output else "")
+                  + (f" (+ {res.trajectory_path}" if res.trajectory_path else "")
+                  + (f", {res.metrics_path}" if res.trajectory_path and res.metrics_path else "")
+                  + (")" if res.trajectory_path else ""))
         if plot:
             from .plots import plot_run
 
             outdir = Path(res.output).parent if res.output else Path(".")
-            for p in plot_run(res, outdir, scene=scene):
+            for p in plot_run(res, outdir, scene=scene, name=Path(res.output).stem if res.output else None):
                 if not quiet:
                     print(f"  plot -> {p}")
         return 0
