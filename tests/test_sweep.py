@@ -1,5 +1,6 @@
 """Sweeps: resumable 6-point sweep on a 2-worker LocalCluster (killed midway and rerun), failing
-points recorded, per-GPU worker pinning (mocked device list), the SWEEP.toml format."""
+points recorded, per-GPU worker pinning (mocked device list), the SWEEP.toml format. Validation of
+the whole plan and the protection of an earlier table: test_sweep_plan.py."""
 
 from __future__ import annotations
 
@@ -241,20 +242,22 @@ def test_sweep_killed_midway_resumes_without_loss_or_duplicates(tmp_path, bar_sc
 
 
 def test_failing_point_recorded_pinned_workers_and_same_results_on_any_executor(tmp_path, bar_scene):
-    """Process-pool fallback with two workers pinned to (mocked) GPUs 1 and 3: a bad override
-    value is recorded with its error, the other points finish, each row names its GPU, and the
-    metrics equal those of the same points on a dask LocalCluster (same seeds, deterministic
-    kernels)."""
-    grid = {"objects.0.material.ks": [100.0, 400.0, "stiff"]}
+    """Process-pool fallback with two workers pinned to (mocked) GPUs 1 and 3: a point that fails
+    while running (a valid but unstable dt for a stiff bar; an invalid value is refused before the
+    sweep starts, see test_sweep_plan.py) is recorded with its error, the other points finish,
+    each row names its GPU, and the metrics equal those of the same points on a dask LocalCluster
+    (same seeds, deterministic kernels)."""
+    pts = [{"objects.0.material.ks": 100.0}, {"objects.0.material.ks": 400.0},
+           {"objects.0.material.ks": 1e6, "time.dt": 0.05}]
     fixed = {"time.duration": 0.1}
     seen = []
-    res = sweep(bar_scene, grid=grid, scheduler="processes", gpus="1,3", gpu_count=lambda: 4,
+    res = sweep(bar_scene, points=pts, scheduler="processes", gpus="1,3", gpu_count=lambda: 4,
                 out=tmp_path / "pool", fixed=fixed, progress=lambda d, n, r: seen.append((d, n)))
     assert res.ran == 3 and res.failed == 1 and len(res.rows) == 3
     assert seen[-1] == (3, 3)
     bad = [r for r in res.rows if r["status"] == "failed"]
-    assert len(bad) == 1 and bad[0]["objects.0.material.ks"] == "stiff"
-    assert "SceneError" in bad[0]["error"] and "ks" in bad[0]["error"]
+    assert len(bad) == 1 and bad[0]["objects.0.material.ks"] == 1e6
+    assert "SimulationUnstable" in bad[0]["error"] and "dt" in bad[0]["error"]
     ok = [r for r in res.rows if r["status"] == "ok"]
     assert all(r["gpu"] in (1, 3) and r["cuda_visible_devices"] == str(r["gpu"]) for r in res.rows)
     assert all(r["device"] == "cpu" and r["particles"] > 50 and r["frames"] == 2 for r in ok)
@@ -263,7 +266,7 @@ def test_failing_point_recorded_pinned_workers_and_same_results_on_any_executor(
     assert [r["point_id"] for r in table] == [r["point_id"] for r in res.rows]
     assert table[2]["status"] == "failed" and table[2]["error"] == bad[0]["error"]
     # the failed point is not retried by default, it is with retry_failed
-    again = sweep(bar_scene, grid=grid, scheduler="processes", gpus=0, out=tmp_path / "pool", fixed=fixed,
+    again = sweep(bar_scene, points=pts, scheduler="processes", gpus=0, out=tmp_path / "pool", fixed=fixed,
                   progress=False, retry_failed=True, workers=1)
     assert again.ran == 1 and again.skipped == 2 and again.failed == 1
 

@@ -32,18 +32,33 @@ retried), so a killed sweep loses at most the points that were running. After ev
 table ``OUT/results.csv`` (and ``OUT/results.parquet`` when pyarrow is installed) is rebuilt from
 the row files, in plan order: the parameters, the final-frame metrics of
 :class:`~warp_organs.simulate.SimulationResult`, the fill report numbers of each layered object,
-wall time, device, host, worker and GPU, status and error message.
+wall time, device, host, worker and GPU, status and error message; ``OUT/sweep.json`` holds the
+plan it was built from.
+
+Validation first: before anything runs or is written, every point's overrides are applied to the
+scene and validated; a misspelled key or a bad value at any point is a
+:class:`~warp_organs.errors.SceneError` naming the point, the key and close matches, and nothing
+is run. A point that fails while running (an unstable simulation) is recorded as a failed row.
+
+An earlier complete table is never replaced by an incomplete one: while a sweep runs its plan is
+in ``OUT/sweep.partial.json``; ``results.csv``, ``results.parquet`` and ``sweep.json`` are replaced
+(each written beside and renamed) once every point of the new plan has a row. A sweep that is
+interrupted or loses points while the folder holds another complete table leaves that table as it
+was and writes its rows to ``OUT/results.partial.csv`` (``.parquet``); rerunning it completes and
+publishes it.
 
 Units: those of the scene keys (mm, s, g).
 """
 
 from __future__ import annotations
 
+import difflib
 import hashlib
 import itertools
 import json
 import math
 import os
+import re
 import socket
 import sys
 import threading
@@ -420,8 +435,8 @@ def _cell(v):
     return v
 
 
-def write_table(rows: list[dict], out, *, param_keys: Sequence[str] = ()) -> dict:
-    """Write ``OUT/results.csv`` (always) and ``OUT/results.parquet`` (when pyarrow is installed)
+def write_table(rows: list[dict], out, *, param_keys: Sequence[str] = (), name: str = "results") -> dict:
+    """Write ``OUT/<name>.csv`` (always) and ``OUT/<name>.parquet`` (when pyarrow is installed)
     atomically from ``rows``; returns ``{"csv": path, "parquet": path or None}``.
 
     Columns: identity (point_id, index, repeat, seed, status, error), the parameters, then every
@@ -434,7 +449,7 @@ def write_table(rows: list[dict], out, *, param_keys: Sequence[str] = ()) -> dic
     out = Path(out)
     head = ["point_id", "index", "repeat", "seed", "status", "error", *param_keys]
     cols = _columns(rows, head)
-    paths: dict = {"csv": out / "results.csv", "parquet": None}
+    paths: dict = {"csv": out / f"{name}.csv", "parquet": None}
     with atomic_path(paths["csv"]) as tmp:
         with open(tmp, "w", newline="", encoding="utf-8") as f:
             w = csv.writer(f)
@@ -458,7 +473,7 @@ def write_table(rows: list[dict], out, *, param_keys: Sequence[str] = ()) -> dic
             arrays[c] = pa.array([None if v is None else float(v) for v in vals], type=pa.float64())
         else:
             arrays[c] = pa.array([None if v is None else str(v) for v in vals], type=pa.string())
-    paths["parquet"] = out / "results.parquet"
+    paths["parquet"] = out / f"{name}.parquet"
     with atomic_path(paths["parquet"]) as tmp:
         pq.write_table(pa.table(arrays), tmp)
     return paths
@@ -486,11 +501,15 @@ class SweepResult:
     wall_seconds: float = 0.0
     """Wall time of this call [s]."""
     csv_path: Path | None = None
-    """``OUT/results.csv``."""
+    """``OUT/results.csv`` (``OUT/results.partial.csv`` when not :attr:`published`)."""
     parquet_path: Path | None = None
-    """``OUT/results.parquet`` (None without pyarrow)."""
+    """``OUT/results.parquet`` (None without pyarrow; ``results.partial.parquet`` when not published)."""
     workers: list = field(default_factory=list)
     """The local worker plan used (empty on an external scheduler)."""
+    published: bool = True
+    """The table was written as ``results.csv`` / ``.parquet`` and the plan as ``sweep.json``. False
+    when this sweep is incomplete and an earlier complete table is in the folder: that one is kept,
+    this sweep's rows are in ``results.partial.csv`` and its plan in ``sweep.partial.json``."""
 
     @property
     def complete(self) -> bool:
@@ -627,6 +646,148 @@ def _scene_path(scene_or_path) -> str:
     return str(p.resolve())
 
 
+_PARTIAL_PLAN = "sweep.partial.json"
+"""The plan of a sweep whose table is not published yet (see the module docstring)."""
+
+_PARTIAL_TABLE = "results.partial"
+"""Stem of the table of an incomplete sweep that must not replace an earlier complete one."""
+
+
+def _write_json(path: Path, data: dict) -> None:
+    from ._util import atomic_path
+
+    with atomic_path(path) as tmp:
+        tmp.write_text(json.dumps(_jsonable(data), indent=1), encoding="utf-8")
+
+
+def _unlink(path: Path) -> None:
+    try:
+        path.unlink()
+    except FileNotFoundError:
+        pass
+
+
+def _has_complete_table(out: Path) -> bool:
+    """Does ``out`` hold the published table of a complete sweep? (``results.csv``, with a
+    ``sweep.json`` that does not say ``"complete": false``; a table without a readable plan is
+    kept as well.)"""
+    if not (out / "results.csv").is_file():
+        return False
+    try:
+        meta = json.loads((out / "sweep.json").read_text(encoding="utf-8"))
+    except (OSError, ValueError):
+        return True
+    return not (isinstance(meta, dict) and meta.get("complete") is False)
+
+
+def _task(scene: str, p: SweepPoint, fixed: dict, out: Path, usd: bool, device) -> dict:
+    """The worker task of one point: the scene, every override of the point, where it writes."""
+    over = {**fixed, "scene.seed": p.seed, **p.overrides}
+    if usd:
+        over["output.usd"] = str((out / "usd" / f"{p.point_id}.usdc").resolve())
+    else:
+        over.update({"output.usd": None, "output.iso_surface": False})
+    over["output.metrics"] = None
+    return {"scene": scene, "overrides": over, "point_id": p.point_id, "index": p.index,
+            "repeat": p.repeat, "seed": over["scene.seed"], "params": p.overrides,
+            "usd": over["output.usd"], "device": device}
+
+
+_UNKNOWN = re.compile(r"unknown (?:key|table|effect) '([^']+)' \(known: ([^)]*)\)")
+
+
+def _did_you_mean(message: str, keys: Iterable[str] = ()) -> str:
+    """``" (did you mean 'objects.0.material.ks'?)"`` for an "unknown key 'kss' (known: ...)" scene
+    error (close matches by :mod:`difflib`, shown as the full dotted override key when one of
+    ``keys`` holds the misspelled part), or ``""``."""
+    m = _UNKNOWN.search(message)
+    if not m:
+        return ""
+    bad, known = m.group(1), [k.strip() for k in m.group(2).split(",") if k.strip()]
+    close = difflib.get_close_matches(bad, known, n=3, cutoff=0.6)
+    if not close:
+        return ""
+    for key in keys:
+        parts = str(key).split(".")
+        if bad in parts:
+            j = len(parts) - 1 - parts[::-1].index(bad)
+            close = [".".join(parts[:j] + [c] + parts[j + 1:]) for c in close]
+            break
+    return " (did you mean " + " or ".join(repr(c) for c in close) + "?)"
+
+
+def _scene_error(message: str, cause: BaseException, **attrs) -> SceneError:
+    """A SceneError with ``message`` that keeps the ``key`` / ``file`` / ``line`` of ``cause``."""
+    err = SceneError(message)
+    for a in ("key", "file", "line"):
+        setattr(err, a, getattr(cause, a, None))
+    for a, v in attrs.items():
+        setattr(err, a, v)
+    return err
+
+
+def _validate_base(scene: str, fixed: dict) -> None:
+    """The base scene with the fixed overrides must load (SceneError naming the key otherwise)."""
+    from .scene import load_scene
+
+    try:
+        load_scene(scene, {**fixed, "output.usd": None, "output.metrics": None, "output.iso_surface": False})
+    except SceneError as e:
+        hint = _did_you_mean(str(e), fixed)
+        if not hint:
+            raise
+        raise _scene_error(f"{e}{hint}", e) from None
+
+
+def _validate_plan(scene: str, plan: list[SweepPoint], tasks: list[dict]) -> None:
+    """Apply every point's overrides to the scene and validate it, before anything runs.
+
+    Points that differ only in the repeat (the seed and the USD name) are checked once.
+
+    Raises
+    ------
+    SceneError
+        Naming the first invalid point (its index and overrides), the key and what is wrong with
+        it (with close matches of a misspelled key), and how many other points are invalid;
+        attributes ``point_index``, ``params``, ``key`` and ``invalid_points`` (all invalid indices).
+    """
+    from .scene import load_scene
+
+    bad: list = []
+    seen: set = set()
+    for p, t in zip(plan, tasks):
+        if p.index in seen:
+            continue
+        seen.add(p.index)
+        try:
+            load_scene(scene, t["overrides"])
+        except Exception as e:  # noqa: BLE001 - any point that cannot load would fail when run
+            bad.append((p, e))
+    if not bad:
+        return
+    p, e = bad[0]
+    n = len(seen)
+    what = ", ".join(f"{k}={v!r}" for k, v in p.params) or "no overrides"
+    msg = str(e).strip() if isinstance(e, SceneError) else f"{type(e).__name__}: {e}"
+    msg = f"sweep point index {p.index} of {n} ({what}) is not a valid scene: {msg}{_did_you_mean(msg, p.overrides)}"
+    if len(bad) == n and n > 1:
+        msg += f"; all {n} points are invalid"
+    elif len(bad) > 1:
+        idx = [q.index for q, _ in bad[1:]]
+        msg += (f"; {len(idx)} more invalid point(s): "
+                + ", ".join(map(str, idx[:10])) + (", ..." if len(idx) > 10 else ""))
+    msg += "; nothing was run"
+    key = getattr(e, "key", None)
+    if key is not None:  # "objects[0].material.ks" -> "objects.0.material.ks", as the grid names it
+        key = re.sub(r"\[(\d+)\]", r".\1", str(key))
+    else:  # an override that names no scene item: "override 'objects.3.material.ks': objects[3] ..."
+        m = re.match(r"override '([^']+)'", str(e))
+        key = m.group(1) if m else None
+    err = _scene_error(msg, e, point_index=p.index, params=p.overrides, invalid_points=[q.index for q, _ in bad])
+    err.key = key
+    raise err from None
+
+
 def sweep(scene_or_path, grid: Mapping[str, Sequence] | None = None, *, points: Iterable[Mapping] | None = None,
           repeats: int = 1, workers: int | None = None, scheduler=None, gpus=None, out="sweep_results",
           seed: int = 0, usd: bool = False, progress=None, fixed: Mapping | None = None,
@@ -679,60 +840,56 @@ def sweep(scene_or_path, grid: Mapping[str, Sequence] | None = None, *, points: 
     Raises
     ------
     SceneError
-        Bad grid/points, missing scene file, or the base scene (with ``fixed``) does not load.
+        Bad grid/points, missing scene file, the base scene (with ``fixed``) does not load, or
+        some point's overrides do not make a valid scene (raised before any point runs and before
+        anything in ``out`` is written; the error names the first invalid point, its key, and has
+        attributes ``point_index``, ``params``, ``key`` and ``invalid_points``).
     """
-    from .scene import load_scene
-
     t0 = time.perf_counter()
     if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
         raise SceneError(f"sweep repeats: must be an integer >= 1, got {repeats!r}")
     scene = _scene_path(scene_or_path)
     fixed = dict(fixed or {})
-    base_over = {**fixed, "output.usd": None, "output.metrics": None, "output.iso_surface": False}
-    load_scene(scene, base_over)  # the base scene must be valid; point errors are recorded per point
+    _validate_base(scene, fixed)
     combos = expand_grid(grid, points)
     plan = _plan(scene, combos, repeats, seed, fixed)
     param_keys = list(dict.fromkeys(k for c in combos for k in c))
     out = Path(out)
-    out.mkdir(parents=True, exist_ok=True)
-    (out / "points").mkdir(exist_ok=True)
-    from ._util import atomic_path
-
-    with atomic_path(out / "sweep.json") as tmp:
-        tmp.write_text(json.dumps(_jsonable({"scene": scene, "fixed": fixed, "repeats": repeats, "seed": seed,
-                                             "usd": usd, "points": [{"point_id": p.point_id, "index": p.index,
-                                                                     "repeat": p.repeat, "seed": p.seed,
-                                                                     "params": p.overrides} for p in plan]}),
-                                  indent=1), encoding="utf-8")
+    tasks = [_task(scene, p, fixed, out, usd, device) for p in plan]
+    _validate_plan(scene, plan, tasks)  # every point, before anything is run or written
 
     existing = read_rows(out)
     todo, skipped = [], 0
-    for p in plan:
+    for p, t in zip(plan, tasks):
         r = existing.get(p.point_id)
         if r is not None and not (retry_failed and r.get("status") == "failed"):
             skipped += 1
             continue
-        over = {**fixed, "scene.seed": p.seed, **p.overrides}
-        if usd:
-            over["output.usd"] = str((out / "usd" / f"{p.point_id}.usdc").resolve())
-        else:
-            over.update({"output.usd": None, "output.iso_surface": False})
-        over["output.metrics"] = None
-        todo.append({"scene": scene, "overrides": over, "point_id": p.point_id, "index": p.index,
-                     "repeat": p.repeat, "seed": over["scene.seed"], "params": p.overrides,
-                     "usd": over["output.usd"], "device": device})
+        todo.append(t)
 
     external = scheduler is not None and scheduler not in ("local", "dask", "processes")
     wplan: list = []
-    ran = lost = 0
     if todo:
         if not external:
             wplan = worker_plan(gpus, workers, n_points=len(todo), count=gpu_count)
-        if scheduler == "processes" or (scheduler is None and not _have_dask()):
-            runner = _PoolRunner(wplan)
-        elif not _have_dask():
+        if scheduler not in (None, "processes") and not _have_dask():
             raise WarpOrgansError(f"sweep scheduler={scheduler!r} needs dask: pip install 'dask[distributed]' "
                                   "(or use scheduler='processes')")
+
+    # An earlier complete table (results.csv + sweep.json of another, finished sweep) is replaced
+    # only once this sweep's own table is complete; until then this sweep writes beside it.
+    protected = _has_complete_table(out)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "points").mkdir(exist_ok=True)
+    meta = {"scene": scene, "fixed": fixed, "repeats": repeats, "seed": seed, "usd": usd,
+            "points": [{"point_id": p.point_id, "index": p.index, "repeat": p.repeat, "seed": p.seed,
+                        "params": p.overrides} for p in plan]}
+    _write_json(out / _PARTIAL_PLAN, {**meta, "complete": False})
+
+    ran = lost = 0
+    if todo:
+        if scheduler == "processes" or (scheduler is None and not _have_dask()):
+            runner = _PoolRunner(wplan)
         else:
             runner = _DaskRunner(scheduler, wplan)
         bar = None
@@ -766,11 +923,23 @@ def sweep(scene_or_path, grid: Mapping[str, Sequence] | None = None, *, points: 
 
     rows_by_id = read_rows(out)
     rows = [rows_by_id[p.point_id] for p in plan if p.point_id in rows_by_id]
-    paths = write_table(rows, out, param_keys=param_keys)
+    complete = len(rows) == len(plan)
+    published = complete or not protected
+    if published:
+        paths = write_table(rows, out, param_keys=param_keys)
+        if paths["parquet"] is None:  # no pyarrow now: an older Parquet table would contradict the CSV
+            _unlink(out / "results.parquet")
+        _write_json(out / "sweep.json", {**meta, "complete": complete})
+        for name in (_PARTIAL_PLAN, _PARTIAL_TABLE + ".csv", _PARTIAL_TABLE + ".parquet"):
+            _unlink(out / name)
+    else:
+        paths = write_table(rows, out, param_keys=param_keys, name=_PARTIAL_TABLE)
+        if paths["parquet"] is None:
+            _unlink(out / (_PARTIAL_TABLE + ".parquet"))
     return SweepResult(out=out, rows=rows, points=plan, ran=ran, skipped=skipped,
                        failed=sum(r.get("status") == "failed" for r in rows), lost=lost,
                        wall_seconds=time.perf_counter() - t0, csv_path=paths["csv"],
-                       parquet_path=paths["parquet"], workers=wplan)
+                       parquet_path=paths["parquet"], workers=wplan, published=published)
 
 
 # ============================================================================ SWEEP.toml
@@ -880,8 +1049,8 @@ def sweep_cli(path, out=None, workers=None, scheduler=None, gpus=None, quiet=Fal
     """``warp-organs sweep SWEEP.toml [-o RESULTS] [--workers N] [--scheduler ADDRESS] [--gpus all|N|0,2] [--quiet]``.
 
     Returns 0 when every point has a row with status ok, 1 when some points failed or were lost
-    (their errors are in the table; a rerun retries lost points), 2 on bad input (message on
-    stderr, no traceback).
+    (their errors are in the table; a rerun retries lost points), 2 on bad input, including any
+    point whose overrides do not make a valid scene (message on stderr, no traceback, nothing run).
     """
     try:
         kw = load_sweep_toml(path)
@@ -893,6 +1062,10 @@ def sweep_cli(path, out=None, workers=None, scheduler=None, gpus=None, quiet=Fal
     except WarpOrgansError as e:
         print(f"warp-organs sweep: {e}", file=sys.stderr)
         return 2
+    if not res.published:
+        print(f"sweep: incomplete ({len(res.rows)} of {len(res.points)} points have rows): the earlier "
+              f"complete table {res.out / 'results.csv'} is kept; this sweep's rows are in {res.csv_path}. "
+              "Rerun the same command to finish it", file=sys.stderr)
     if not quiet:
         where = ", ".join(sorted({str(r["device"]) for r in res.rows if r.get("device")})) or "-"
         print(f"sweep: {len(res.points)} points, {res.ran} run, {res.skipped} skipped, {res.failed} failed"
