@@ -18,6 +18,8 @@ Validation rules (see :meth:`ContourStack.from_arrays`)
 * non-degenerate area: ``|A| > 1e-9 * diag**2`` (collinear points, lobes that cancel) and
   area-equivalent width ``2 |A| / perimeter >= min_width`` (default 0.01 mm = 10 um, two orders
   of magnitude below a CT voxel, so a real sliver thinner than that is a drawing artefact);
+* no single-vertex spike (in a contour of >= 8 points, a vertex sticking out more than 10x both the
+  distance between its neighbours and the median edge, and more than 5 mm: a stray click);
 * simple polygon: no two non-adjacent edges cross or touch, and no edge folds back over its
   neighbour (tolerance 1e-10 of the bounding-box diagonal);
 * ``allow_touching=True`` relaxes the last rule and the plane rule below to "no proper crossing",
@@ -583,9 +585,39 @@ def _clean_polygon(a: np.ndarray, where, min_width: float, allow_touching: bool 
     if width < min_width:
         raise where(f"is degenerate: area-equivalent width 2*area/perimeter = {width:.3g} mm is below "
                     f"min_width = {min_width:g} mm", "remove this sliver or redraw it with real width")
+    spike = _first_spike(p)
+    if spike is not None:
+        k, h, base = spike
+        raise where(f"point {int(idx[k])} at ({p[k, 0]:.6g}, {p[k, 1]:.6g}) mm is a spike: it sticks out "
+                    f"{h:.3g} mm from the line between its neighbours, which are only {base:.3g} mm apart "
+                    "(a stray click, not an outline)", "remove that point (or pass validate=False to keep it)")
     if area_n < 0:  # clockwise: reverse, keeping the first point first
         p = np.concatenate([p[:1], p[:0:-1]])
     return p
+
+
+SPIKE_RATIO = 10.0
+"""A vertex is a spike when it sticks out more than this many times both the distance between its
+neighbours and the median edge length (and more than :data:`SPIKE_MIN_MM`)."""
+SPIKE_MIN_MM = 5.0
+
+
+def _first_spike(p: np.ndarray):
+    """First single-vertex spike of closed polygon p (n, 2) [mm] with n >= 8: ``(i, height, base)``
+    or None. A drawn outline never goes out ten edge lengths and straight back at one vertex; a
+    stray click does, and a surface fitted through it is either a needle or misses it by its length."""
+    n = len(p)
+    if n < 8:
+        return None
+    a, b = np.roll(p, 1, axis=0), np.roll(p, -1, axis=0)
+    base = np.hypot(*(b - a).T)
+    h = _pt_seg_dist(p, a, b)
+    e_med = float(np.median(np.hypot(*(b - p).T)))
+    bad = (h > SPIKE_RATIO * np.maximum(base, e_med)) & (h > SPIKE_MIN_MM)
+    if not bad.any():
+        return None
+    i = int(np.argmax(bad))
+    return i, float(h[i]), float(base[i])
 
 
 def _pt_seg_dist(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:

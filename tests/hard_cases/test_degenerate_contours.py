@@ -1,16 +1,20 @@
-"""Hard case: near-degenerate contours either fit robustly or raise ContourError, never a silent
-bad mesh.
+"""Hard case: near-degenerate contours either fit within tolerance or raise a ContourError
+naming the slice (and the point), never a silent bad mesh.
 
-A stack of 9 circular slices (r = 20 mm, 5 mm apart) with its middle slice replaced by a spike,
-an almost collinear polygon, a 3-point contour or a 1e-3 mm sliver. Accepted outcomes: a
-:class:`ContourError` naming the slice, or a fitted surface whose mesh is watertight, has no
-self-overshoot (stays within 20 % of the contours' bounding box) and keeps the volume of the
-clean stack within 25 %.
+A stack of 9 circular slices (r = 20 mm, 5 mm apart) with its middle slice replaced by a spike
+(one point 100 mm out), a small bump (one point 3 mm out: real detail), an almost collinear
+polygon, a 3-point contour or a 1e-3 mm sliver. Each case pins its outcome:
+
+* spike: ContourError naming slice 4 and point 5 (a stray click); before issue 21 the spike made
+  the contour "rank deficient", later it fell back to an implicit surface missing the tip by 6.4 mm,
+  and the test's bare ``except SurfaceError: return`` accepted both;
+* bump, three_points: fitted; watertight, within the contours' bounding box (+20 %), volume within
+  10 % of the clean stack, and the fit's own two-sided error on the middle slice <= 1 mm;
+* collinear, sliver: ContourError naming slice 4 and the area-equivalent width.
 
 Protection: contour validation in :meth:`ContourStack.from_arrays` (distinct points, zero area,
-self-intersection, area-equivalent width >= min_width) before fitting. With validation off
-(``validate=False``) the sliver and the spike reach the fit and give a mesh that fails these
-checks.
+self-intersection, area-equivalent width >= min_width, single-vertex spikes) before fitting; the
+polyline fit of issue 19 for the 3-point triangle.
 """
 
 from __future__ import annotations
@@ -19,7 +23,7 @@ import numpy as np
 import pytest
 
 from warp_organs.contours import ContourStack
-from warp_organs.errors import ContourError, SurfaceError
+from warp_organs.errors import ContourError
 from warp_organs.surface import fit_surface
 
 ZS = np.arange(9) * 5.0
@@ -34,6 +38,12 @@ def circle(r=20.0, n=48):
 def spike():
     c = circle()
     c[5] = c[5] * 6.0  # one point 100 mm out
+    return c
+
+
+def bump():
+    c = circle()
+    c[5] = c[5] * 1.15  # one point 3 mm out: a real (small) feature
     return c
 
 
@@ -52,7 +62,11 @@ def sliver():
     return np.r_[np.c_[x, np.zeros_like(x)], np.c_[x[::-1][1:-1], np.full(38, 1e-3)]]
 
 
-CASES = {"spike": spike, "collinear": collinear, "three_points": three_points, "sliver": sliver}
+CASES = {"spike": spike, "bump": bump, "collinear": collinear, "three_points": three_points, "sliver": sliver}
+ERRORS = {"spike": r"slice 4 \(z = 20 mm\), polygon 0: point 5 at .* is a spike: it sticks out 100 mm",
+          "collinear": r"slice 4 \(z = 20 mm\), polygon 0: is degenerate: area-equivalent width 2\*area/perimeter = 9\.66e-08 mm",
+          "sliver": r"slice 4 \(z = 20 mm\), polygon 0: is degenerate: area-equivalent width 2\*area/perimeter = 0\.000974 mm"}
+FITS = ("bump", "three_points")
 
 
 def _polys(bad):
@@ -71,7 +85,7 @@ def _mesh_is_good(mesh, polys, clean_volume):
     v = np.asarray(mesh.vertices)
     return (bool(mesh.is_watertight) and np.isfinite(v).all()
             and bool(np.all((v >= lo - pad) & (v <= hi + pad)))
-            and abs(mesh.volume / clean_volume - 1.0) < 0.25)
+            and abs(mesh.volume / clean_volume - 1.0) < 0.10)
 
 
 @pytest.fixture(scope="module")
@@ -79,15 +93,18 @@ def clean_volume():
     return float(_fit_mesh(ContourStack.from_arrays(ZS, [circle() for _ in ZS])).volume)
 
 
-@pytest.mark.parametrize("case", sorted(CASES))
-def test_degenerate_contour_fits_robustly_or_raises(case, clean_volume):
+@pytest.mark.parametrize("case", sorted(ERRORS))
+def test_degenerate_contour_is_named(case):
+    with pytest.raises(ContourError, match=ERRORS[case]) as ei:
+        ContourStack.from_arrays(ZS, _polys(CASES[case]))
+    assert ei.value.slice_index == MID
+
+
+@pytest.mark.parametrize("case", FITS)
+def test_degenerate_contour_fits(case, clean_volume):
     polys = _polys(CASES[case])
-    try:
-        stack = ContourStack.from_arrays(ZS, polys)
-        mesh = _fit_mesh(stack)
-    except ContourError as e:
-        assert e.slice_index == MID or str(ZS[MID]) in str(e) or f"{ZS[MID]:g}" in str(e), str(e)
-        return
-    except SurfaceError:
-        return
-    assert _mesh_is_good(mesh, polys, clean_volume), case
+    surf = fit_surface(ContourStack.from_arrays(ZS, polys))
+    mesh = surf.tessellate()
+    assert _mesh_is_good(mesh, polys, clean_volume), (case, mesh.volume / clean_volume)
+    err = surf.report.errors
+    assert err.slice_max_mm[MID] <= 1.0, (case, str(err))

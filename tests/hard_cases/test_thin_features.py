@@ -57,15 +57,28 @@ def test_thin_neck_left_empty_no_escape(device):
 
 
 def test_slab_thinner_than_a_particle_is_not_filled(device):
+    """A 1.2 mm slab cannot hold a 1.5 mm particle: a FillError that gives the depth found (half
+    the thickness) and the R + ir needed, and says what to lower. (Before issue 21 the test
+    accepted either outcome and its post-fill checks never ran.)"""
     slab = trimesh.creation.box(extents=(30.0, 30.0, 1.2))
     b = Boundary.from_mesh(slab, device=device)
-    try:
-        body = fill(b, FillConfig(**CFG), device=device)
-    except FillError as e:  # "nothing fits" is an acceptable, typed answer
-        assert "radius" in str(e).lower() or "fit" in str(e).lower(), str(e)
-        return
+    with pytest.raises(FillError, match=r"0\.600 mm from the boundary .* needs R \+ ir = 1\.500 mm; lower radius_min"):
+        fill(b, FillConfig(**CFG), device=device)
+
+
+def test_slab_just_thick_enough_is_filled_inside(device):
+    """A 4 mm slab (2 mm deep) holds one sheet of 1.5 mm particles: the fill succeeds, every sphere
+    is inside the wall, and the sheet covers the slab (the counterpart the slab case needs so
+    that its checks run)."""
+    slab = trimesh.creation.box(extents=(30.0, 30.0, 4.0))
+    b = Boundary.from_mesh(slab, device=device)
+    body = fill(b, FillConfig(**CFG), device=device)
+    p, r = body.positions, body.radii
     assert body.report.escaped == 0 and body.report.protruding == 0
-    assert np.all(b.signed_distance(body.positions) < 0)
+    assert np.all(b.signed_distance(p) <= -r + 1e-3 * r)
+    assert np.all(np.abs(p[:, 2]) <= 2.0 - r + 1e-3)
+    # one sheet of spheres of radius >= 1.5 mm across 30 x 30 mm: at least (30 / 3.5)^2 ~ 70
+    assert len(p) >= 60 and np.ptp(p[:, 0]) > 20 and np.ptp(p[:, 1]) > 20, (len(p), np.ptp(p, 0))
 
 
 @pytest.mark.parametrize("pockets_max", [0, 8])
