@@ -310,7 +310,10 @@ def overrides(draw):
                                                                   HealthCheck.function_scoped_fixture])
 @given(case=overrides())
 def test_scene_overrides_load_or_raise_scene_error(scene_dir, case):
-    """``--set KEY=VALUE`` overrides on the shipped scenes: a valid scene or a SceneError."""
+    """``--set KEY=VALUE`` overrides on the shipped scenes: a valid scene or a SceneError that
+    blames one of the overrides (the shipped file itself is valid), never a line of the file.
+    (Before issue 21 the test asserted only that a message existed; before issue 20 such an
+    error named a line of the file.)"""
     name, ov = case
     path = scene_dir / name
     if not path.exists():
@@ -318,7 +321,9 @@ def test_scene_overrides_load_or_raise_scene_error(scene_dir, case):
     try:
         scene = load_scene(path, ov)
     except SceneError as e:
-        assert str(e)
+        msg = str(e)
+        assert any(f"override {k!r}" in msg or f"override {k}=" in msg for k in ov), (ov, msg)
+        assert getattr(e, "line", None) is None and ", line " not in msg, msg
         return
     _check_loaded(scene, path)
 
