@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -53,10 +54,21 @@ def test_reconstruct_bladder_writes_watertight_mesh(tmp_path, capsys):
 
 
 def test_console_script_entry_point(tmp_path):
-    r = subprocess.run([sys.executable, "-m", "warp_organs.cli", "info"], capture_output=True, text=True,
-                       timeout=120)
+    """The installed ``warp-organs`` script itself (not ``python -m``): declared in the package
+    metadata, present next to this interpreter's scripts, exit 0 for ``info`` and 2 for bad usage.
+    (Before issue 21 the test ran ``python -m warp_organs.cli``, so a broken entry point passed.)"""
+    import sysconfig
+    from importlib.metadata import entry_points
+
+    eps = [e for e in entry_points(group="console_scripts") if e.name == "warp-organs"]
+    assert [e.value for e in eps] == ["warp_organs.cli:main"], eps
+    script = Path(sysconfig.get_path("scripts")) / ("warp-organs.exe" if os.name == "nt" else "warp-organs")
+    assert script.is_file(), f"{script} not installed: pip install -e . first"
+    r = subprocess.run([str(script), "info"], capture_output=True, text=True, timeout=120, cwd=tmp_path)
     assert r.returncode == 0, r.stderr
     assert "warp-organs" in r.stdout and "cpu" in r.stdout
+    r = subprocess.run([str(script), "reconstruct"], capture_output=True, text=True, timeout=120, cwd=tmp_path)
+    assert r.returncode == 2 and "usage" in r.stderr.lower(), (r.returncode, r.stderr)
 
 
 def test_run_then_export_writes_usd_dvf_and_rtstruct(tmp_path, monkeypatch, capsys):
