@@ -25,9 +25,11 @@ def _warp_init():
     yield
 
 
-@pytest.fixture(params=DEVICES)
+@pytest.fixture(scope="module", params=DEVICES)
 def device(request) -> str:
-    """Each available Warp device in turn ("cpu", "cuda")."""
+    """Each available Warp device in turn ("cpu", "cuda"): the one device fixture of the suite.
+    Module scope, so module-scoped fixtures (a fitted surface, a fill) can build on it once per
+    device; a test that needs one device only parametrises ``device`` itself."""
     return request.param
 
 

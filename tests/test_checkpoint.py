@@ -27,7 +27,6 @@ from warp_organs.errors import SceneError
 from warp_organs.scene import load_scene, run_scene_cli
 from warp_organs.simulate import _device_arrays, read_checkpoint
 
-devices = ["cpu"] + (["cuda"] if wp.get_cuda_device_count() > 0 else [])
 
 SCENE_3D = """
 [scene]
@@ -176,7 +175,6 @@ def assert_same_npz(a, b):
 
 
 # ---------------------------------------------------------------------------- (a) in-process
-@pytest.mark.parametrize("device", devices)
 @pytest.mark.parametrize("kind", ["3d", "2d"])
 def test_resume_in_process_is_bit_identical(tmp_path, device, kind):
     p = write_scene(tmp_path, kind)

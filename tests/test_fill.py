@@ -15,7 +15,6 @@ from warp_organs.fill import (FillConfig, FillReport, Layer, _max_overlap, _reso
 
 wp.config.quiet = True
 wp.init()
-devices = ["cpu"] + (["cuda"] if wp.get_cuda_device_count() > 0 else [])
 
 
 # ---------------------------------------------------------------- configuration
@@ -253,7 +252,6 @@ def test_fill_metrics_unfilled_two_pockets_and_report_text():
 
 
 # ---------------------------------------------------------------- conflict resolution
-@pytest.mark.parametrize("device", devices)
 def test_conflict_resolution_is_a_maximal_independent_set(device):
     rng = np.random.default_rng(0)
     n = 3000
@@ -304,7 +302,6 @@ def _device_grids(pos, rad, layer, reach, device):
     return g
 
 
-@pytest.mark.parametrize("device", devices)
 def test_device_class_grids_sort_and_max_overlap_match_the_host(device):
     rng = np.random.default_rng(3)
     n = 600
@@ -324,7 +321,6 @@ def test_device_class_grids_sort_and_max_overlap_match_the_host(device):
     assert g0.max_overlap() == 0.0
 
 
-@pytest.mark.parametrize("device", devices)
 def test_feasible_candidates_obey_rules_2_and_3(device):
     """Candidates that skip their mesh queries (parent far enough from the wall) and the
     wall-tangent ones are checked on the host: inside with dist >= R + ir, no overlap."""
@@ -376,7 +372,6 @@ def test_feasible_candidates_obey_rules_2_and_3(device):
                                atol=2e-3)
 
 
-@pytest.mark.parametrize("device", devices)
 def test_final_pass_reactivates_exactly_the_neighbours_of_motion(device):
     from scipy.spatial import cKDTree
 

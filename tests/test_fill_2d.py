@@ -4,15 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import warp as wp
 
 from warp_organs import shapes
 from warp_organs.boundary import Boundary
 from warp_organs.fill import FillConfig, fill
 
-wp.config.quiet = True
-wp.init()
-devices = ["cpu"] + (["cuda"] if wp.get_cuda_device_count() > 0 else [])
 
 FAST = dict(metric_samples=4000, interior_samples=2000)
 # The adaptive two-cavity fill is compared with the decreasing-only one (radius 12 -> 2 mm) at
@@ -30,11 +26,6 @@ def _check_valid(body):
     assert r.max_overlap <= 0.05
     assert r.protruding == 0
     assert r.n_particles == len(body.radii) == sum(r.n_per_layer.values())
-
-
-@pytest.fixture(scope="module", params=devices)
-def device(request):
-    return request.param
 
 
 @pytest.fixture(scope="module")

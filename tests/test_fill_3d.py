@@ -4,15 +4,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import warp as wp
 
 from warp_organs import shapes
 from warp_organs.boundary import Boundary
 from warp_organs.fill import FillConfig, distance_to_spheres, fill
 
-wp.config.quiet = True
-wp.init()
-devices = ["cpu"] + (["cuda"] if wp.get_cuda_device_count() > 0 else [])
 
 FAST = dict(metric_samples=5000, interior_samples=4000)
 
@@ -22,11 +18,6 @@ def _check_valid(body, boundary):
     assert np.isfinite(body.positions).all()
     assert r.escaped == 0 and r.max_overlap <= 0.05 and r.protruding == 0
     assert np.all(boundary.signed_distance(body.positions) < 0.0)
-
-
-@pytest.fixture(scope="module", params=devices)
-def device(request):
-    return request.param
 
 
 @pytest.fixture(scope="module")

@@ -20,7 +20,6 @@ import warp as wp
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
 import gpu_throughput as gt  # noqa: E402
 
-devices = ["cpu"] + (["cuda"] if wp.get_cuda_device_count() > 0 else [])
 
 LAMMPS_EPAIR_STEP0 = -6.7733681
 """in.lj thermo output, step 0, E_pair per atom [eps] (LAMMPS log of bench/in.lj)."""
@@ -50,7 +49,6 @@ def test_inlj_units_and_lattice():
     assert nb["all"] < nb["interior"]  # surface particles have fewer
 
 
-@pytest.mark.parametrize("device", devices)
 def test_inlj_melt_physics(device):
     """100 NVE steps of the harness's in.lj cluster: melt to T ~ 0.7 like LAMMPS, ~55 neighbours
     in the interior, energy conserved and equal to a float64 NumPy sum."""
@@ -74,7 +72,6 @@ def test_inlj_melt_physics(device):
     assert nb["interior"] == pytest.approx(NEIGHBOURS_INLJ, rel=0.10)
 
 
-@pytest.mark.parametrize("device", devices)
 def test_harness_rows_and_outputs(device, tmp_path):
     """main() at tiny N: every row has its parameters, rates agree with steps/seconds, bytes > 0."""
     out = tmp_path / "r.json"

@@ -10,13 +10,11 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-import warp as wp
 
 from warp_organs.boundary import Boundary
 from warp_organs.errors import SceneError
 from warp_organs.scene import SCENES_DIR, load_scene, polygon_xy
 
-devices = ["cpu"] + (["cuda"] if wp.get_cuda_device_count() > 0 else [])
 
 FIGURES = ("fig9_square", "fig6_mono_layer", "fig7_multi_layer", "fig11_two_cavities_decreasing",
            "fig12_two_cavities_adaptive")
@@ -25,15 +23,15 @@ FIGURES = ("fig9_square", "fig6_mono_layer", "fig7_multi_layer", "fig11_two_cavi
 SHORT = {"time.duration": 0.05, "time.fps": 20, "objects.0.fill.metric_samples": 1000}
 
 
-@pytest.fixture(scope="module", params=devices)
-def figure_runs(request, tmp_path_factory):
+@pytest.fixture(scope="module")
+def figure_runs(device, tmp_path_factory):
     """name -> (scene, result, usd path, boundary of the polygon) for every figure scene."""
-    out = tmp_path_factory.mktemp(f"fig2d_{request.param}")
+    out = tmp_path_factory.mktemp(f"fig2d_{device}")
     runs = {}
     for name in FIGURES:
         sc = load_scene(SCENES_DIR / f"{name}.toml", overrides=SHORT)
         usd = out / f"{name}.usda"
-        res = sc.run(out=str(usd), device=request.param)
+        res = sc.run(out=str(usd), device=device)
         o = sc.config.objects[0]
         b = Boundary.from_polygon(polygon_xy(o.polygon, o.polygon_args), device="cpu")
         runs[name] = (sc, res, usd, b)
@@ -146,7 +144,6 @@ packing = "{packing}"
 """
 
 
-@pytest.mark.parametrize("device", devices)
 @pytest.mark.parametrize("packing", ["cubic", "fcc"])
 def test_inline_polygon_lattice(tmp_path, device, packing):
     sc = load_scene(_scene(tmp_path, _SQUARE.replace("{packing}", packing)))
@@ -170,7 +167,6 @@ def test_inline_polygon_lattice(tmp_path, device, packing):
     np.testing.assert_allclose(m, sc.config.objects[0].material.density * np.pi * R * R, rtol=1e-5)
 
 
-@pytest.mark.parametrize("device", devices)
 def test_2d_gravity_with_z_component_stays_in_plane(tmp_path, device):
     body = _SQUARE.replace("{packing}", "cubic") + '[boundary]\nobject = "plate"\n'
     eff = "damping = { rate = 2.0 }\nboundary = true\ngravity = { acceleration = [0.0, -9810.0, -9810.0] }\n"
