@@ -247,8 +247,9 @@ def test_sigkill_and_resume_subprocess(tmp_path):
     run = _cli([str(p), "--device", "cpu", "-q", "--checkpoint-every", "4"], tmp_path)
     t_end = time.monotonic() + 300
     while not ck_path.exists() and run.poll() is None and time.monotonic() < t_end:
-        time.sleep(0.005)
-    time.sleep(0.1)  # kill between two checkpoints: the resumed run redoes the frames after the last one
+        time.sleep(0.005)  # polling, not a race: the kill follows the first checkpoint at once
+    # 60 frames, a checkpoint every 4: the run is between frame 4 and 60 when it is killed (no
+    # fixed sleep that a fast machine could outrun); the resumed run redoes frames after the last one
     assert run.poll() is None, f"the run ended before it could be killed: {run.communicate()}"
     os.kill(run.pid, signal.SIGKILL)
     run.communicate(timeout=60)

@@ -194,6 +194,21 @@ def _run_script(script, scene, out, duration):
                             stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True, start_new_session=True)
 
 
+def _wait_group_gone(pgid: int, timeout: float = 60.0) -> None:
+    """Until no process of group ``pgid`` is left (after SIGKILL the workers may take a moment to
+    be reaped); fails after ``timeout`` s."""
+    t_end = time.monotonic() + timeout
+    while True:
+        try:
+            os.killpg(pgid, 0)
+        except ProcessLookupError:
+            return
+        except PermissionError:  # only zombies we cannot signal: gone for our purposes
+            return
+        assert time.monotonic() < t_end, f"process group {pgid} still alive {timeout} s after SIGKILL"
+        time.sleep(0.01)
+
+
 def test_sweep_killed_midway_resumes_without_loss_or_duplicates(tmp_path, bar_scene):
     """6 points on a 2-worker LocalCluster, killed (SIGKILL to the whole process group) after two
     rows; the rerun skips the finished points, leaves their row files untouched and completes."""
@@ -211,7 +226,7 @@ def test_sweep_killed_midway_resumes_without_loss_or_duplicates(tmp_path, bar_sc
     finally:
         os.killpg(proc.pid, signal.SIGKILL)
         proc.wait()
-    time.sleep(0.5)
+    _wait_group_gone(proc.pid)  # the workers too, not a fixed sleep
     first = {p.name: (p.stat().st_mtime_ns, p.read_bytes()) for p in _row_files(out)}
     assert 2 <= len(first) < 6, f"kill did not land midway ({len(first)} rows)"
     assert len(read_rows(out)) == len(first)
