@@ -386,10 +386,70 @@ def _dimer_run(dev, steps=1000):
 
 @pytest.mark.skipif(not HAS_CUDA, reason="needs CUDA")
 def test_cpu_and_cuda_agree():
-    """The same 1,000-step run (LJ dimers in a box, gravity) on CPU and CUDA agrees to 1e-4 relative."""
+    """The same 1,000-step run (LJ dimers in a box, gravity) on CPU and CUDA: positions within
+    1e-5 mm, velocities within 1e-4 mm/s, flags equal. (Measured on an H100 before issue 21:
+    9.5e-7 mm; the old bound, 1e-4 x max|x|, was 1.3e-3 mm.)"""
     (xc, vc, fc), (xg, vg, fg) = _dimer_run("cpu"), _dimer_run("cuda")
-    assert np.abs(xc - xg).max() < 1e-4 * np.abs(xc).max()
-    assert np.abs(vc - vg).max() < 1e-4 * np.abs(vc).max()
+    assert np.abs(xc - xg).max() <= 1e-5, np.abs(xc - xg).max()
+    assert np.abs(vc - vg).max() <= 1e-4, np.abs(vc - vg).max()
+    assert np.array_equal(fc, fg)
+
+
+def _wall_springs_run(dev, body, steps=400):
+    """``body`` (a fill) linked by springs, sinking under gravity onto the floor of a box that is
+    its wall (wall contact every step), damped: positions, velocities and flags after ``steps``."""
+    from warp_organs.body import Material
+    from warp_organs.effects import BoundaryWall, Damping, Gravity, Springs
+    from warp_organs.simulate import SimObject, Simulation
+
+    box = trimesh.creation.box(extents=(40.0, 40.0, 24.0))
+    box.apply_translation((0.0, 0.0, 1.0))  # floor 2 mm below the body's lowest particles
+    b = Boundary.from_mesh(box, device=dev)
+    obj = SimObject.from_body("ball", body, Material(ks=200.0, kd=0.2, neighbor_tolerance=0.5))
+    sim = Simulation([obj], [Springs(), Gravity((0.0, 0.0, -9810.0)), Damping(5.0),
+                             BoundaryWall(restitution=0.3, friction=0.2)], boundary=b, device=dev)
+    sim.configure(100.0)
+    for _ in range(steps // max(sim.substeps, 1)):
+        sim.step_frame()
+    st = sim.state
+    return st.positions_numpy(), st.velocities_numpy(), st.flags_numpy(), sim.steps
+
+
+@pytest.mark.skipif(not HAS_CUDA, reason="needs CUDA")
+def test_cpu_and_cuda_agree_with_a_fill_springs_and_wall_contact():
+    """CPU vs CUDA on what a scene does: a layered fill of a 10 mm sphere on each device (same
+    seed), then the CPU fill linked by springs and dropped onto a wall on both devices (contact
+    every step, flags compared). Recorded on an H100 (see the issue-21 note): the fills agree in
+    count and to round-off, the run to the bounds below."""
+    from warp_organs.fill import FillConfig, fill
+
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=10.0)
+    cfg = FillConfig(radius_max=3.0, radius_min=1.5, seed=4, metric_samples=2000, interior_samples=2000)
+    bc = fill(Boundary.from_mesh(sphere, device="cpu"), cfg, device="cpu")
+    bg = fill(Boundary.from_mesh(sphere, device="cuda"), cfg, device="cuda")
+    assert len(bc.radii) == len(bg.radii) and np.array_equal(bc.layers, bg.layers)
+    assert np.abs(bc.positions - bg.positions).max() <= 1e-3, np.abs(bc.positions - bg.positions).max()
+    (xc, vc, fc, nc), (xg, vg, fg, ng) = _wall_springs_run("cpu", bc), _wall_springs_run("cuda", bc)
+    assert nc == ng
+    assert np.any(fc & FLAG_IN_CONTACT), "the run must touch the wall"
+    assert np.array_equal(fc, fg)
+    assert np.abs(xc - xg).max() <= 1e-3, np.abs(xc - xg).max()
+    assert np.abs(vc - vg).max() <= 1e-1, np.abs(vc - vg).max()
+
+
+def test_wall_springs_run_touches_the_wall_and_is_reproducible():
+    """The CPU half of the comparison above (runs everywhere): the body lands on the floor (contact
+    flags set, no particle outside), and two runs are bit-identical."""
+    from warp_organs.fill import FillConfig, fill
+
+    sphere = trimesh.creation.icosphere(subdivisions=3, radius=10.0)
+    cfg = FillConfig(radius_max=3.0, radius_min=1.5, seed=4, metric_samples=2000, interior_samples=2000)
+    body = fill(Boundary.from_mesh(sphere, device="cpu"), cfg, device="cpu")
+    a, b = _wall_springs_run("cpu", body), _wall_springs_run("cpu", body)
+    assert all(np.array_equal(p, q) for p, q in zip(a[:3], b[:3])) and a[3] == b[3]
+    x, _, f, _ = a
+    assert np.count_nonzero(f & FLAG_IN_CONTACT) >= 5
+    assert x[:, 2].min() < body.positions[:, 2].min() - 1.0  # it fell onto the floor
 
 
 def test_dimer_run_is_reproducible(device):
