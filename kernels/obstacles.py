@@ -1,4 +1,4 @@
-"""Rigid obstacles and prescribed motion: poses from time, collision with restitution and friction.
+"""Kernels of the ``obstacles`` effect: poses from time, collision with restitution and friction.
 
 Obstacles are rigid shapes in their own frame (rotation ``rot``, centre ``centre(t)``), in the
 particle state's LOCAL frame (world minus origin), millimetres:
@@ -10,9 +10,10 @@ particle state's LOCAL frame (world minus origin), millimetres:
 - 4 mesh: a closed ``wp.Mesh`` in the obstacle frame (inside by winding number).
 
 Motions (prescribed, evaluated from the simulation clock on the device, so they can run inside a
-captured graph): 0 static, 1 linear (``velocity`` between ``t0`` and ``t1``), 2 respiration
-(Lujan's model ``A (1 - cos^{2n}(pi (t - t0)/T + phase)) direction``: at rest at t0, peak
-excursion A at half period), 3 keyframes (piecewise linear offsets, clamped at the ends).
+captured graph) are :func:`~warp_organs.kernels.clock.motion_eval`'s; the clock kernel and the
+pinned particles' kernel live in :mod:`warp_organs.kernels.clock` and
+:mod:`warp_organs.kernels.pins` (``clock_kernel`` is re-exported here for old imports). This
+Warp module is loaded only by a scene that lists obstacles.
 
 Collision: a particle whose sphere overlaps an obstacle (signed distance of its centre ``d < R``)
 is put back at distance R along the outward normal; its velocity relative to the obstacle loses
@@ -24,6 +25,8 @@ from __future__ import annotations
 
 import warp as wp
 
+from .clock import clock_kernel, motion_eval  # noqa: F401  (clock_kernel: re-exported, its own module)
+
 wp.set_module_options({"enable_backward": False})
 
 _ACTIVE = wp.constant(wp.uint32(1))
@@ -34,64 +37,6 @@ CAPSULE = 1
 BOX = 2
 PLANE = 3
 MESH = 4
-
-STATIC = 0
-LINEAR = 1
-RESPIRATION = 2
-KEYFRAMES = 3
-
-
-@wp.func
-def motion_eval(kind: int, direction: wp.vec3, amplitude: float, period: float, phase: float, power: int,
-                t0: float, t1: float, kstart: int, kcount: int, key_t: wp.array(dtype=float),
-                key_p: wp.array(dtype=wp.vec3), t: float):
-    """Offset [mm] and velocity [mm/s] of a prescribed motion at time ``t`` [s]."""
-    off = wp.vec3(0.0, 0.0, 0.0)
-    vel = wp.vec3(0.0, 0.0, 0.0)
-    if kind == 1:
-        tt = wp.clamp(t, t0, t1)
-        off = direction * (tt - t0)
-        if t > t0 and t < t1:
-            vel = direction
-    elif kind == 2:
-        if t > t0:
-            w = 3.14159265358979 / period
-            th = w * (t - t0) + phase
-            c = wp.cos(th)
-            cp = float(1.0)
-            for _ in range(2 * power - 1):
-                cp = cp * c
-            off = direction * (amplitude * (1.0 - cp * c))
-            vel = direction * (amplitude * float(2 * power) * cp * wp.sin(th) * w)
-        else:
-            c = wp.cos(phase)
-            cp = float(1.0)
-            for _ in range(2 * power):
-                cp = cp * c
-            off = direction * (amplitude * (1.0 - cp))
-    elif kind == 3:
-        if kcount > 0:
-            off = key_p[kstart]
-            if t >= key_t[kstart + kcount - 1]:
-                off = key_p[kstart + kcount - 1]
-            else:
-                for s in range(kcount - 1):
-                    ta = key_t[kstart + s]
-                    tb = key_t[kstart + s + 1]
-                    if t >= ta and t < tb:
-                        a = (t - ta) / (tb - ta)
-                        pa = key_p[kstart + s]
-                        pb = key_p[kstart + s + 1]
-                        off = pa + a * (pb - pa)
-                        vel = (pb - pa) / (tb - ta)
-    return off, vel
-
-
-@wp.kernel
-def clock_kernel(clock: wp.array(dtype=wp.int32)):
-    """Advance the step counter by one (the device-side simulation clock)."""
-    clock[0] = clock[0] + 1
-
 
 @wp.kernel
 def obstacle_pose_kernel(
@@ -128,40 +73,6 @@ def obstacle_pose_kernel(
         v = vel
     centre[o] = c
     velocity[o] = v
-
-
-@wp.kernel
-def pinned_motion_kernel(
-    clock: wp.array(dtype=wp.int32),
-    t_start: float,
-    dt: float,
-    pin_index: wp.array(dtype=wp.int32),
-    pin_motion: wp.array(dtype=wp.int32),
-    pin_rest: wp.array(dtype=wp.vec3),
-    m_kind: wp.array(dtype=wp.int32),
-    m_dir: wp.array(dtype=wp.vec3),
-    m_amp: wp.array(dtype=float),
-    m_period: wp.array(dtype=float),
-    m_phase: wp.array(dtype=float),
-    m_power: wp.array(dtype=wp.int32),
-    m_t0: wp.array(dtype=float),
-    m_t1: wp.array(dtype=float),
-    m_kstart: wp.array(dtype=wp.int32),
-    m_kcount: wp.array(dtype=wp.int32),
-    key_t: wp.array(dtype=float),
-    key_p: wp.array(dtype=wp.vec3),
-    x: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
-):
-    """Move pinned particle ``pin_index[k]`` to ``rest + offset(t)`` with the motion's velocity."""
-    k = wp.tid()
-    i = pin_index[k]
-    m = pin_motion[k]
-    t = t_start + float(clock[0]) * dt
-    off, vel = motion_eval(m_kind[m], m_dir[m], m_amp[m], m_period[m], m_phase[m], m_power[m], m_t0[m],
-                           m_t1[m], m_kstart[m], m_kcount[m], key_t, key_p, t)
-    x[i] = pin_rest[k] + off
-    v[i] = vel
 
 
 @wp.func

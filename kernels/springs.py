@@ -1,4 +1,4 @@
-"""Spring kernels: per-particle gather of spring forces, fracture flags, plastic creep.
+"""Spring kernels: per-particle gather of spring forces, plastic creep, energy and strain.
 
 The paper's spring between particles 1 and 2 (``r = P1 - P2``, ``v = v1 - v2``, rest length l)::
 
@@ -15,7 +15,8 @@ bit-identical from both ends (negated components, same squares) and the fracture
 updates are the same arithmetic on the same values.
 
 Units: mm, s, g; ks [g s^-2], kd [g s^-1], forces g mm s^-2. These kernels live in their own
-Warp module: a scene without springs never compiles or launches them.
+Warp module: a scene without springs never compiles or launches them. The ``fracture`` effect's
+kernel, which flags springs of these rows, has its own module (:mod:`warp_organs.kernels.fracture`).
 """
 
 from __future__ import annotations
@@ -62,36 +63,6 @@ def spring_forces_kernel(
                 acc = acc - fm * e
         k += stride
     f[i] = f[i] + acc
-
-
-@wp.kernel
-def spring_fracture_kernel(
-    x: wp.array(dtype=wp.vec3),
-    row_start: wp.array(dtype=wp.int32),
-    row_count: wp.array(dtype=wp.int32),
-    stride: int,
-    neighbor: wp.array(dtype=wp.int32),
-    rest: wp.array(dtype=float),
-    threshold: wp.array(dtype=float),
-    broken: wp.array(dtype=wp.int32),
-    break_elongation: wp.array(dtype=float),
-):
-    """Flag springs of row ``i`` whose relative elongation ``(L - l) / l`` exceeds their threshold
-    (and record that elongation). A threshold <= 0 means the spring never breaks.
-    """
-    i = wp.tid()
-    xi = x[i]
-    k = row_start[i]
-    end = k + row_count[i] * stride
-    while k < end:
-        th = threshold[k]
-        if broken[k] == 0 and th > 0.0:
-            L = wp.length(xi - x[neighbor[k]])
-            l0 = rest[k]
-            if L - l0 > th * l0:
-                broken[k] = 1
-                break_elongation[k] = (L - l0) / l0
-        k += stride
 
 
 @wp.kernel

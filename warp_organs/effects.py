@@ -11,10 +11,14 @@ table of a scene file) whose :meth:`build` returns a runtime *term* for a
 - set options of the engine's integrator (``solver_options()``: gravity, global damping, the wall).
 
 Only the effects a scene lists are built, so only their Warp modules are ever compiled and only
-their kernels launched: the springs live in :mod:`warp_organs.kernels.springs`, obstacles and
-prescribed motion in :mod:`warp_organs.kernels.obstacles`, per-object LJ, inter-object contact
-and volume preservation in :mod:`warp_organs.kernels.effects`. Gravity, damping and the wall
-are parts of the engine's always-present integration kernel.
+their kernels launched. One module per effect: ``springs`` in :mod:`warp_organs.kernels.springs`,
+``fracture`` in :mod:`~warp_organs.kernels.fracture`, ``lennard_jones`` (per-object variant) in
+:mod:`~warp_organs.kernels.lj_tissue`, ``obstacles`` in :mod:`~warp_organs.kernels.obstacles`,
+``prescribed_motion``'s pins in :mod:`~warp_organs.kernels.pins`, ``inter_object`` in
+:mod:`~warp_organs.kernels.inter_object`, ``volume_preservation`` in
+:mod:`~warp_organs.kernels.volume`; obstacles and prescribed motion share the device clock
+(:mod:`~warp_organs.kernels.clock`). Gravity, damping and the wall are parts of the engine's
+always-present integration kernel, and an all-LJ scene's ``lennard_jones`` is the engine's LJ.
 
 Units: mm, s, g (forces g mm s^-2, pressure g mm^-1 s^-2).
 """
@@ -733,7 +737,7 @@ class FractureTerm:
         self.springs = s
 
     def post_step(self, sim, dt):
-        from .kernels.springs import spring_fracture_kernel
+        from .kernels.fracture import spring_fracture_kernel
 
         s = self.springs
         if s.count and s.has_fracture:
@@ -786,7 +790,7 @@ class ObjectLJTerm:
         return self.lj.half_list_ok
 
     def apply(self, solver, state, forces, grid):
-        from .kernels.effects import object_lj_kernel
+        from .kernels.lj_tissue import object_lj_kernel
 
         if grid.has_list:  # the engine's Verlet-list LJ, restricted to pairs inside masked objects
             self.lj.apply(solver, state, forces, grid, obj=self.sim.object_ids, obj_mask=self.mask)
@@ -813,7 +817,7 @@ class InterObjectTerm:
         self.sim = None
 
     def apply(self, solver, state, forces, grid):
-        from .kernels.effects import inter_object_kernel
+        from .kernels.inter_object import inter_object_kernel
 
         c = self.cfg
         _launch(self.sim, inter_object_kernel, state.count,
@@ -957,7 +961,7 @@ class PinsTerm:
         self.motions = motions
 
     def post_step(self, sim, dt):
-        from .kernels.obstacles import pinned_motion_kernel
+        from .kernels.pins import pinned_motion_kernel
 
         st = sim.state
         _launch(sim, pinned_motion_kernel, len(self.pinned),
@@ -1025,7 +1029,7 @@ class VolumeTerm:
         vgroup[[vpos[v] for v in F[:, 0]]] = G
         vgroup[[vpos[v] for v in F[:, 1]]] = G
         vgroup[[vpos[v] for v in F[:, 2]]] = G
-        from .kernels.effects import REDUCE_BLOCKS
+        from .kernels.volume import REDUCE_BLOCKS
 
         A = lambda a, dt, **kw: wp.array(a, dtype=dt, device=dev, **kw)  # noqa: E731
         self.faces = A(F, wp.int32)
@@ -1052,7 +1056,7 @@ class VolumeTerm:
         self._lam = float(self.stiffness * np.sum(np.sum(g * g, axis=1) / m) / max(min(v0s), 1e-12))
 
     def apply(self, solver, state, forces, grid):
-        from .kernels.effects import (REDUCE_BLOCKS, face_volume_partial_kernel, pressure_force_kernel,
+        from .kernels.volume import (REDUCE_BLOCKS, face_volume_partial_kernel, pressure_force_kernel,
                                       volume_reduce_kernel)
 
         sim = self.sim

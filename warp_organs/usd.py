@@ -71,7 +71,7 @@ def iso_surface(centres: np.ndarray, radii: np.ndarray, *, spacing: float | None
     dims = np.ceil((hi - lo) / h).astype(int) + 1
     if np.prod(dims) > 256 ** 3:
         raise WarpOrgansError(f"iso_surface: grid {tuple(dims)} too large; raise spacing (now {h} mm)")
-    from .kernels.effects import iso_field_kernel
+    from .kernels.iso import iso_field_kernel
 
     pts = wp.array((c - lo).astype(np.float32), dtype=wp.vec3, device=device)
     rad = wp.array(r.astype(np.float32), dtype=float, device=device)
