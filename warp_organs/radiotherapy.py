@@ -1308,7 +1308,6 @@ def write_rtstruct(path, stacks_by_phase: Mapping[str, ContourStack], reference=
     """
     import copy
 
-    import pydicom
     from pydicom.dataset import Dataset, FileMetaDataset
     from pydicom.sequence import Sequence as DSeq
     from pydicom.uid import PYDICOM_IMPLEMENTATION_UID, ExplicitVRLittleEndian, generate_uid
@@ -1317,7 +1316,9 @@ def write_rtstruct(path, stacks_by_phase: Mapping[str, ContourStack], reference=
         raise ContourError("write_rtstruct: no ROI to write (stacks_by_phase is empty)")
     ref = None
     if reference is not None:
-        ref = reference if isinstance(reference, Dataset) else pydicom.dcmread(str(reference), force=True)
+        from .rtstruct import read_dicom  # the whole file, lengths checked: truncated -> ContourError
+
+        ref = reference if isinstance(reference, Dataset) else read_dicom(reference, what="reference DICOM")
     now = _dt.datetime.now()
     date, time_ = now.strftime("%Y%m%d"), now.strftime("%H%M%S")
     sop_uid = generate_uid()
@@ -1477,6 +1478,10 @@ def export_result(result_path, dvf=None, rtstruct=None, phases: int = 10, *, obj
         if not Path(reference).is_file():
             raise WarpOrgansError(f"the run recorded the export reference {reference!r} (output.reference of its "
                                   "scene), which no longer exists; give the structure set with --reference PATH")
+    if rtstruct is not None and isinstance(reference, (str, os.PathLike)):  # a truncated one fails before any work
+        from .rtstruct import read_dicom
+
+        reference = read_dicom(reference, what="reference DICOM")
     out = {"frames": [int(f) for f in frames], "times": [float(traj.times[f]) for f in frames], "dvf": [],
            "rtstruct": None, "volumes": {}}
     if isinstance(grid, (str, os.PathLike)):
