@@ -61,6 +61,33 @@ def test_reader_accepts_or_raises_typed_error(targets, name, data):
     assert targets[name].run(data, mutate=True) in ("ok", "typed", "skipped")
 
 
+@settings(max_examples=60, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
+@given(frac=st.floats(0.0, 1.0, exclude_max=True))
+def test_truncated_rtstruct_is_named_or_reads_whole(targets, frac):
+    """An RTSTRUCT cut anywhere: a ContourError that says at which byte the file ends (or that it is
+    no DICOM file, for a cut inside its first element), or, cut between two top-level elements after
+    the ROI sequences, exactly the data of the whole file. Checked to fail before the fix: cuts gave
+    "not a DICOM RTSTRUCT (no Modality)" or "No tag to read at file position N" without saying
+    the file was cut short."""
+    t = targets["rtstruct"]
+    data = t.seeds[0]
+    if not hasattr(t, "whole"):
+        t.path.write_bytes(data)
+        t.whole = (list_rois(t.path), read_contours(t.path, roi="patient"))
+    cut = int(frac * len(data))
+    t.path.write_bytes(data[:cut])
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        try:
+            got = (list_rois(t.path), read_contours(t.path, roi="patient"))
+        except ContourError as e:
+            msg = str(e)
+            assert str(t.path) in msg and (f"ends at byte {cut}" in msg or "not a readable DICOM file" in msg), msg
+            return
+    assert got[0] == t.whole[0] and [(s.z, [p.tolist() for p in s.polygons]) for s in got[1]] == \
+        [(s.z, [p.tolist() for p in s.polygons]) for s in t.whole[1]], cut
+
+
 def test_mutations_reach_both_outcomes(targets):
     """The mutators are not all-destructive: seeded random inputs give results and typed errors."""
     rng = np.random.default_rng(0)

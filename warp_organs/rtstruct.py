@@ -120,8 +120,13 @@ def _open(path: Path):
     if not _is_rtstruct(ds):
         modality = str(ds.get("Modality", "") or "")
         what = f"Modality {modality!r}" if modality else "no Modality"
+        hint = ""
+        if "Modality" not in ds and "SOPClassUID" not in ds:  # perhaps cut between two top-level elements
+            lay = ds.layout
+            after = f"after {_tag_name(lay.last_tag)}" if lay.last_tag is not None else "before any data element"
+            hint = f"; the file ends at byte {lay.size} {after}: if it is a structure set, it is truncated"
         raise ContourError(f"{path}: not a DICOM RTSTRUCT ({what}); give the structure-set file of the plan, "
-                           f"not an image slice")
+                           f"not an image slice{hint}")
     return ds
 
 
@@ -654,7 +659,8 @@ def check_dicom_bytes(data: bytes, path="<bytes>") -> DicomLayout:
     n = len(b)
     w = _Walk(b, path)
     if n == 0:
-        raise ContourError(f"truncated or corrupt DICOM file: {path} (it is empty: 0 bytes); copy or export it again")
+        raise ContourError(f"truncated or corrupt DICOM file: {path} (ends at byte 0: the file is empty); copy or "
+                           f"export it again")
     p = 0
     if n >= 132 and b[128:132] == b"DICM":
         p = 132
