@@ -435,10 +435,14 @@ class _Walk:
         self.vr_cache: dict[int, str | None] = {}
         self.top_count = 0
         """Top-level data elements walked so far."""
+        self.ts: str | None = None
+        """TransferSyntaxUID (0002,0010) of the file meta information, once walked."""
 
     # -------------------------------------------------------------- errors
     def _where(self, extra: str | None = None) -> str:
         parts = self.ctx + ([extra] if extra else [])
+        if len(parts) > 12:  # a (corrupt) deep nesting: the innermost levels say enough
+            parts = [f"{len(parts) - 10} more levels"] + parts[-10:]
         return " of ".join(reversed(parts)) if parts else "the top-level data set"
 
     def truncated(self, extra: str | None = None, detail: str = "") -> ContourError:
@@ -564,6 +568,8 @@ class _Walk:
             else:
                 if q > lim:
                     self.need(q, end, p, _tag_name(tag), f", which declares {length} bytes from byte {v}")
+                if tag == 0x00020010 and stop_group == 2:  # TransferSyntaxUID of the file meta information
+                    self.ts = b[v:q].decode("latin-1").strip("\0 ")
                 p = q
             if kind == "top":
                 self.top_count += 1
@@ -678,10 +684,9 @@ def check_dicom_bytes(data: bytes, path="<bytes>") -> DicomLayout:
     meta = p + 4 <= n and struct.unpack_from("<H", b, p)[0] == 2
     if meta:
         w.ctx.append("the file meta information")
-        start = p
         p, _ = w.dataset(p, _NO_END, implicit=w.looks_implicit(p, False), le=True, kind="top", stop_group=2)
         w.ctx.pop()
-        ts = _transfer_syntax(b, start, p)
+        ts = w.ts
         if p >= n:
             raise ContourError(f"truncated or corrupt DICOM file: {path} (ends at byte {n} after the file meta "
                                f"information, before the data set); copy or export it again")
@@ -725,23 +730,3 @@ def check_dicom_bytes(data: bytes, path="<bytes>") -> DicomLayout:
                                f"bytes are no complete DICOM data element); give a DICOM file") from None
         raise
     return DicomLayout(len(data), last)
-
-
-def _transfer_syntax(b, start: int, end: int) -> str | None:
-    """The TransferSyntaxUID (0002,0010) value among the meta elements in b[start:end], if any."""
-    p = start
-    while p + 8 <= end:
-        g, el = struct.unpack_from("<HH", b, p)
-        raw_vr = bytes(b[p + 4:p + 6])
-        if raw_vr in _VR32:
-            length, v = struct.unpack_from("<L", b, p + 8)[0], p + 12
-        elif raw_vr in _VR16:
-            length, v = struct.unpack_from("<H", b, p + 6)[0], p + 8
-        else:
-            length, v = struct.unpack_from("<L", b, p + 4)[0], p + 8
-        if length == _UNDEFINED:
-            return None
-        if (g, el) == (2, 0x10):
-            return bytes(b[v:v + length]).decode("latin-1").strip("\0 ")
-        p = v + length
-    return None
