@@ -82,6 +82,58 @@ def test_usd_roundtrip(tmp_path, suffix):
     assert validate_stage(stage) == []
 
 
+
+def _good_points_stage():
+    from pxr import Gf, Usd, UsdGeom, Vt
+
+    st = Usd.Stage.CreateInMemory("neg.usda")
+    UsdGeom.SetStageMetersPerUnit(st, 0.001)
+    UsdGeom.SetStageUpAxis(st, UsdGeom.Tokens.z)
+    st.SetDefaultPrim(UsdGeom.Xform.Define(st, "/World").GetPrim())
+    pts = UsdGeom.Points.Define(st, "/World/organ")
+    P = np.arange(30, dtype=np.float32).reshape(10, 3)
+    pts.CreatePointsAttr().Set(Vt.Vec3fArray.FromNumpy(P), 0)
+    pts.CreateWidthsAttr(Vt.FloatArray.FromNumpy(np.full(10, 2.0, np.float32)))
+    pts.CreateIdsAttr(Vt.Int64Array.FromNumpy(np.arange(10, dtype=np.int64)))
+    pts.GetExtentAttr().Set(UsdGeom.Points.ComputeExtent(Vt.Vec3fArray.FromNumpy(P),
+                                                         Vt.FloatArray.FromNumpy(np.full(10, 2.0, np.float32))), 0)
+    return st, pts, P, Gf
+
+
+@pytest.mark.parametrize("breakage", ["widths", "ids", "extent", "nan", "metadata", "type"])
+def test_validate_stage_fails_a_broken_points_prim(breakage):
+    """Negative control for :func:`validate_stage` (issue 21 item 5): the good stage passes, and each
+    breakage a viewer would choke on is reported by name. Before issue 21 the USD validators alone
+    passed the widths, ids, extent and NaN breakages (only the metadata and type ones failed)."""
+    from pxr import Sdf, UsdGeom, Vt
+
+    st, pts, P, Gf = _good_points_stage()
+    assert validate_stage(st) == []
+    expect = {"widths": "WarpOrgansWidthsCount", "ids": "WarpOrgansIdsDuplicate", "extent": "WarpOrgansExtent",
+              "nan": "WarpOrgansPointsNotFinite", "metadata": "MissingUpAxisMetadata",
+              "type": "AttributeTypeMismatch"}[breakage]
+    if breakage == "widths":
+        pts.GetWidthsAttr().Set(Vt.FloatArray([2.0, 2.0, 2.0]))
+    elif breakage == "ids":
+        pts.GetIdsAttr().Set(Vt.Int64Array([0] * 10))
+    elif breakage == "extent":
+        pts.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(P + 100.0), 1)
+        pts.GetExtentAttr().Set(pts.GetExtentAttr().Get(0), 1)
+    elif breakage == "nan":
+        Q = P.copy()
+        Q[3, 1] = np.nan
+        pts.GetPointsAttr().Set(Vt.Vec3fArray.FromNumpy(Q), 0)
+    elif breakage == "metadata":
+        st.GetRootLayer().ClearUpAxis() if hasattr(st.GetRootLayer(), "ClearUpAxis") else \
+            st.GetRootLayer().pseudoRoot.ClearInfo("upAxis")
+    else:
+        st.DefinePrim("/World/bad", "Points")  # points authored as ints, straight into the layer
+        spec = Sdf.AttributeSpec(st.GetRootLayer().GetPrimAtPath("/World/bad"), "points", Sdf.ValueTypeNames.IntArray)
+        spec.default = Vt.IntArray([1, 2, 3])
+    names = [n for n, _ in validate_stage(st)]
+    assert expect in names, names
+
+
 def test_iso_surface_sphere():
     """One particle: the 0.5 level of exp(-d^2/R^2) is the sphere of radius R sqrt(ln 2)."""
     v, f = iso_surface(np.zeros((1, 3)), np.array([4.0]), spacing=0.25)

@@ -92,8 +92,15 @@ def iso_surface(centres: np.ndarray, radii: np.ndarray, *, spacing: float | None
 
 
 def validate_stage(stage) -> list:
-    """Run every validator registered in ``pxr.UsdValidation`` on ``stage``; return the errors
-    (``ValidationErrorType.Error`` only) as ``(name, message)`` pairs."""
+    """Run every validator registered in ``pxr.UsdValidation`` on ``stage``, then this package's
+    checks of every Points and Mesh prim at every time sample (what USD's validators do not
+    look at, and what makes a viewer draw garbage or nothing); return the errors
+    (``ValidationErrorType.Error`` only) as ``(name, message)`` pairs.
+
+    Own checks: ``points`` finite; ``widths`` one per point (vertex) or one (constant), finite and
+    > 0; ``ids`` one per point and distinct; ``extent`` authored at the sample and containing every
+    point (with its half width); a Mesh's face vertex counts summing to its indices, every index
+    a valid point."""
     from pxr import UsdValidation
 
     reg = UsdValidation.ValidationRegistry()
@@ -102,6 +109,81 @@ def validate_stage(stage) -> list:
     for e in ctx.Validate(stage):
         if e.GetType() == UsdValidation.ValidationErrorType.Error:
             out.append((e.GetName(), e.GetMessage()))
+    out += _point_prim_problems(stage)
+    return out
+
+
+def _samples(attr):
+    """Time codes at which ``attr`` has a value (its samples, else the default)."""
+    from pxr import Usd
+
+    ts = attr.GetTimeSamples()
+    if ts:
+        return [Usd.TimeCode(t) for t in ts]
+    return [Usd.TimeCode.Default()] if attr.HasAuthoredValue() else []
+
+
+def _point_prim_problems(stage) -> list:
+    from pxr import UsdGeom
+
+    out = []
+    for prim in stage.Traverse():
+        if not prim.IsA(UsdGeom.PointBased):
+            continue
+        where = str(prim.GetPath())
+        geom = UsdGeom.PointBased(prim)
+        pattr = geom.GetPointsAttr()
+        is_points = prim.IsA(UsdGeom.Points)
+        for t in _samples(pattr):
+            tt = "default" if t.IsDefault() else f"{t.GetValue():g}"
+            v = pattr.Get(t)
+            P = np.asarray(v, dtype=np.float64).reshape(-1, 3) if v is not None else np.zeros((0, 3))
+            n = len(P)
+            if not np.isfinite(P).all():
+                out.append(("WarpOrgansPointsNotFinite", f"{where} at time {tt}: points hold NaN/inf"))
+            half = np.zeros(n)
+            if is_points:
+                pts = UsdGeom.Points(prim)
+                w = pts.GetWidthsAttr().Get(t)
+                if w is not None:
+                    w = np.asarray(w, dtype=np.float64)
+                    if len(w) not in (1, n):
+                        out.append(("WarpOrgansWidthsCount", f"{where} at time {tt}: {len(w)} widths for {n} "
+                                    "points (one per point, or one for all)"))
+                    elif not (np.isfinite(w).all() and (w > 0).all()):
+                        out.append(("WarpOrgansWidthsValue", f"{where} at time {tt}: widths must be finite and "
+                                    "> 0"))
+                    else:
+                        half = np.broadcast_to(0.5 * w, (n,))
+                ids = pts.GetIdsAttr().Get(t)
+                if ids is not None:
+                    ids = np.asarray(ids)
+                    if len(ids) != n:
+                        out.append(("WarpOrgansIdsCount", f"{where} at time {tt}: {len(ids)} ids for {n} points"))
+                    elif len(np.unique(ids)) != n:
+                        out.append(("WarpOrgansIdsDuplicate", f"{where} at time {tt}: ids are not distinct"))
+            else:
+                mesh = UsdGeom.Mesh(prim)
+                cnt, idx = mesh.GetFaceVertexCountsAttr().Get(t), mesh.GetFaceVertexIndicesAttr().Get(t)
+                cnt = np.asarray(cnt if cnt is not None else [], dtype=np.int64)
+                idx = np.asarray(idx if idx is not None else [], dtype=np.int64)
+                if cnt.sum() != len(idx):
+                    out.append(("WarpOrgansMeshCounts", f"{where} at time {tt}: face vertex counts sum to "
+                                f"{int(cnt.sum())} but there are {len(idx)} indices"))
+                elif len(idx) and (idx.min() < 0 or idx.max() >= n):
+                    out.append(("WarpOrgansMeshIndex", f"{where} at time {tt}: a face index is outside the "
+                                f"{n} points"))
+            ext = geom.GetExtentAttr().Get(t)
+            if n and np.isfinite(P).all():
+                if ext is None:
+                    out.append(("WarpOrgansExtentMissing", f"{where} at time {tt}: no extent"))
+                else:
+                    e = np.asarray(ext, dtype=np.float64).reshape(2, 3)
+                    lo, hi = (P - half[:, None]).min(0), (P + half[:, None]).max(0)
+                    tol = 1e-5 * max(1.0, float(np.abs(e).max()))
+                    if np.any(lo < e[0] - tol) or np.any(hi > e[1] + tol):
+                        out.append(("WarpOrgansExtent", f"{where} at time {tt}: extent {e.tolist()} does not "
+                                    f"contain the points ({lo.tolist()} .. {hi.tolist()})"))
     return out
 
 
