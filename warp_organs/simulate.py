@@ -619,7 +619,7 @@ class Simulation:
         self._clock_steps += 1
 
     def _substep(self) -> None:
-        from .kernels.obstacles import clock_kernel
+        from .kernels.clock import clock_kernel
 
         st = self.state
         self.solver.step(st, st, self.dt)
