@@ -34,7 +34,9 @@ def _traj(m, rest, moved, R=3.0):
 # ---------------------------------------------------------------------------- rigid motions
 def test_rigid_translation_dvf(device):
     """A pure translation gives that translation at every voxel inside the organ (< 0.1 mm; in
-    fact to rounding), zero outside the mask, and the mask covers the whole organ."""
+    fact to rounding), fades smoothly to zero outside the mask (zero beyond the falloff; with
+    ``falloff=0, unfold=False`` zero outside the mask, a step that folds), and the mask covers
+    the whole organ."""
     m, p = _organ()
     t = np.array([3.2, -1.7, 5.5])
     traj = _traj(m, p, p + t)
@@ -45,7 +47,17 @@ def test_rigid_translation_dvf(device):
     assert np.all(d.mask[inside])
     err = np.linalg.norm(d.vectors[d.mask] - t, axis=1)
     assert err.max() < 0.1 and err.max() < 1e-4
-    assert np.all(d.vectors[~d.mask] == 0)
+    # outside the mask: the translation scaled by a factor in [0, 1], zero beyond the falloff
+    out = d.vectors[~d.mask].astype(np.float64)
+    s = np.linalg.norm(out, axis=1) / np.linalg.norm(t)
+    assert s.max() <= 1 + 1e-6 and np.abs(out - s[:, None] * t).max() < 1e-4
+    sd = trimesh.proximity.signed_distance(m, x.reshape(-1, 3)).reshape(d.grid.shape)  # > 0 inside
+    assert d.falloff == pytest.approx(2 * np.linalg.norm(t), rel=1e-6)
+    assert np.all(d.vectors[-sd > 1.0 + d.falloff + 0.01] == 0) and np.count_nonzero(-sd > 1.0 + d.falloff + 0.01)
+    assert d.repaired == 0
+    # falloff=0 (and no fold repair): the old step to zero at the mask, which folds
+    hard = rt.displacement_field(traj, 1, spacing=1.5, margin=1.0, falloff=0, unfold=False, device=device)
+    assert np.all(hard.vectors[~hard.mask] == 0) and rt.dvf_checks(hard)["min_det_j"] < 0
     # the mask is the organ + 1 mm, not more: farthest masked voxel centre within ~1 mm of the surface
     far = -trimesh.proximity.signed_distance(m, x[d.mask & ~inside])
     assert far.max() <= 1.0 + 1e-6
@@ -64,9 +76,15 @@ def test_rigid_translation_dvf(device):
         assert np.abs(pa.min(0) - pb.min(0)).max() < 1e-4 and np.abs(pa.max(0) - pb.max(0)).max() < 1e-4
 
 
-def test_rigid_rotation_linear_mls():
-    """Linear MLS reproduces a rotation (an affine motion) at surface vertices far beyond the last
-    particle; the Shepard average (order 0) does not: the first-order kernel matters."""
+def test_rigid_rotation_convex():
+    """A rotation (an affine motion) is reproduced exactly where the particles are (inside their
+    convex hull: barycentric weights); the Shepard average (order 0) is not: the first-order
+    kernel matters. Outside the hull (the surface vertices, a particle radius or more beyond the
+    last particle) each point takes the displacement of its closest hull point: nothing is
+    extrapolated, so no vertex moves farther than the farthest particle (a rotation moves them
+    farther: the error there is the rotation of that gap, < 1 mm here)."""
+    from scipy.spatial import Delaunay
+
     m, p = _organ(centre=(0.0, 0.0, 0.0))
     a = np.radians(5.0)
     rz = np.array([[np.cos(a), -np.sin(a), 0], [np.sin(a), np.cos(a), 0], [0, 0, 1]])
@@ -74,11 +92,17 @@ def test_rigid_rotation_linear_mls():
     rot = rz @ rx
     off = np.array([1.0, 2.0, 3.0])
     traj = _traj(m, p, p @ rot.T + off)
-    exact = m.vertices @ rot.T + off
-    e1 = np.abs(rt.deformed_surface(traj, 1, order=1).vertices - exact).max()
-    e0 = np.abs(rt.deformed_surface(traj, 1, order=0).vertices - exact).max()
-    assert e1 < 0.01
-    assert e0 > 0.3
+    pmax = np.linalg.norm(p @ rot.T + off - p, axis=1).max()
+    q = np.random.default_rng(3).uniform(p.min(0), p.max(0), (4000, 3))
+    q = q[Delaunay(p).find_simplex(q) >= 0]
+    exact = q @ rot.T + off - q
+    e1 = np.abs(rt.interpolate_displacement(p, p @ rot.T + off - p, 3.0, q, order=1) - exact).max()
+    e0 = np.abs(rt.interpolate_displacement(p, p @ rot.T + off - p, 3.0, q, order=0) - exact).max()
+    assert e1 < 1e-4
+    assert e0 > 0.1
+    ms = rt.deformed_surface(traj, 1, order=1)
+    assert np.linalg.norm(ms.vertices - m.vertices, axis=1).max() <= pmax + 1e-6
+    assert np.abs(ms.vertices - (m.vertices @ rot.T + off)).max() < 1.0
 
 
 def test_section_mesh_box_and_sphere():
@@ -174,7 +198,7 @@ def test_respiration_phase_volumes(breathing):
 
 def test_respiration_dvf_matches_particles(breathing):
     """At the organ particles' own rest positions the DVF is their displacement (interpolation
-    consistency, < 0.1 mm), and it is zero outside the organ + margin."""
+    consistency, < 0.1 mm), and it is zero outside the organ + margin + falloff."""
     _, traj, _ = breathing
     f = 5
     d = rt.displacement_field(traj, f, objects="organ", spacing=2.0)
@@ -183,7 +207,9 @@ def test_respiration_dvf_matches_particles(breathing):
     v = rt.interpolate_displacement(traj.rest_positions[idx], u, traj.radii[idx], traj.rest_positions[idx])
     assert np.abs(v - u).max() < 0.1
     assert np.abs(d.vectors[d.mask]).max() > 3.0
-    assert np.all(d.vectors[~d.mask] == 0)
+    # outside the organ + margin the field fades to zero over the falloff, and is zero beyond
+    sd = -trimesh.proximity.signed_distance(traj.surface_mesh("organ"), d.grid.centres().reshape(-1, 3))
+    assert np.all(d.vectors[sd.reshape(d.grid.shape) > 2.0 + d.falloff + 0.01] == 0)
     assert set(np.unique(d.owner[d.mask])) == {traj.object_index("organ")}
 
 

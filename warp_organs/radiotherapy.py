@@ -105,6 +105,10 @@ __all__ = [
     "load_trajectory",
     "interpolate_displacement",
     "displacement_field",
+    "jacobian_determinant",
+    "dvf_checks",
+    "inverse_consistency",
+    "dvf_summary",
     "deformed_surface",
     "section_mesh",
     "deformed_contours",
@@ -124,13 +128,21 @@ __all__ = [
 TRAJECTORY_FORMAT = "warp-organs-trajectory"
 """Value of the ``format`` entry of trajectory NPZ files (version 1)."""
 _K_MAX = 48
-"""Most particles taking part in one interpolated value."""
-_RIDGE = 1.0e-6
-"""Relative ridge on the gradient block of the MLS normal matrix."""
-_MIN_SPREAD = 4.0e-3
-"""Smallest accepted eigenvalue of the weighted neighbour covariance (in units of h^2); below it
-(a flat or one-sided neighbourhood) the support grows by 1.6x, at most ``_GROW_STEPS`` times."""
-_GROW_STEPS = 4
+"""Most particles taking part in one Shepard value (``order=0``)."""
+_SHEAR = 1.0e-3 * np.array([[0.0, 0.31, 0.17], [0.23, 0.0, 0.41], [0.13, 0.29, 0.0]])
+"""A fixed, generic shear of the points triangulated (a lattice has no unique Delaunay
+tetrahedralisation; that of a generic affine image of it is unique and free of flat tetrahedra)."""
+_FALLOFF_RATIO = 2.0
+"""Default falloff width outside the organ, in units of the largest particle displacement."""
+_FALLOFF_VOXELS = 2.0
+"""Smallest default falloff width, in voxels."""
+_MIN_DET = 0.02
+"""The fold repair lifts every voxel's Jacobian determinant above this."""
+_UNFOLD_STEPS = 60
+"""Most smoothing passes of the fold repair."""
+_PUSH = 2.0e-5
+"""Closest hull points are moved this far inside the hull (relative to the extent) to find their
+tetrahedron (the hull queries are float32)."""
 _LPS_RAS = np.diag([-1.0, -1.0, 1.0, 1.0])
 """LPS <-> RAS (x and y flip)."""
 _RTSS_UID = "1.2.840.10008.5.1.4.1.1.481.3"
@@ -564,99 +576,193 @@ def load_trajectory(path) -> Trajectory:
 
 
 # ============================================================================ interpolation
+class _Interpolant:
+    """Convex interpolation weights from a fixed set of reference points (module docstring: kernel).
+
+    ``order=1``: barycentric coordinates on the Delaunay tetrahedralisation of the points (SciPy /
+    Qhull) of the query point, or, outside the points' convex hull, of its closest point on the
+    hull (found on the hull mesh through :class:`~warp_organs.boundary.Boundary`); ``order=0``,
+    or points that span no volume (fewer than 4, or coplanar): normalised Wendland (Shepard)
+    weights. Either way every row of weights is non-negative and sums to one.
+    """
+
+    def __init__(self, points, radii, *, order: int = 1, support: float = 2.0, device=None):
+        from scipy.spatial import Delaunay, QhullError
+
+        p = np.asarray(points, np.float64).reshape(-1, 3)
+        if len(p) == 0:
+            raise WarpOrgansError("interpolate_displacement: no particles")
+        if order not in (0, 1):
+            raise WarpOrgansError(f"order must be 0 (Shepard) or 1 (Delaunay barycentric), got {order!r}")
+        if not support > 0:
+            raise WarpOrgansError(f"support must be > 0 particle radii, got {support!r}")
+        self.points = p
+        self.radii = np.broadcast_to(np.asarray(radii, np.float64), (len(p),))
+        self.support = float(support)
+        self.device = device
+        self.extent = max(float(np.ptp(p, axis=0).max()), 1e-9)
+        self.tri = None
+        self.shear = np.eye(3)
+        self._hull = None
+        self._tree = None
+        if order == 1 and len(p) >= 4:
+            sv = np.linalg.svd(p - p.mean(0), compute_uv=False)
+            if sv[2] > 1e-6 * sv[0]:
+                # a lattice's points are cospherical (its Delaunay tetrahedralisation is not unique
+                # and Qhull's has flat tetrahedra); triangulating a slightly sheared copy picks one
+                # consistent, sliver-free tetrahedralisation, and barycentric coordinates do not
+                # change under an affine map, so the weights are those of the points themselves
+                self.shear = np.eye(3) + _SHEAR
+                try:
+                    self.tri = Delaunay(p @ self.shear.T)
+                except QhullError:
+                    self.tri = None
+
+    @property
+    def method(self) -> str:
+        return "delaunay" if self.tri is not None else "shepard"
+
+    def weights(self, x, chunk: int = 16384) -> tuple[np.ndarray, np.ndarray]:
+        """(idx (Q, K) int64, w (Q, K) float64): ``u(x) = sum_k w[:, k] * u[idx[:, k]]``."""
+        x = np.asarray(x, np.float64).reshape(-1, 3)
+        if self.tri is None:
+            return self._shepard(x, chunk)
+        tri = self.tri
+        y = x @ self.shear.T
+        s = tri.find_simplex(y)
+        out = s < 0
+        if out.any():
+            y[out] = self._project(x[out]) @ self.shear.T
+            s[out] = tri.find_simplex(y[out])
+            left = np.nonzero(s < 0)[0]
+            if len(left):
+                s[left] = tri.find_simplex(y[left], bruteforce=True, tol=10 * _PUSH)
+        idx = np.zeros((len(x), 4), np.int64)
+        w = np.zeros((len(x), 4))
+        ok = s >= 0
+        T = tri.transform[s[ok]]
+        b = np.einsum("qij,qj->qi", T[:, :3, :], y[ok] - T[:, 3, :])
+        wo = np.clip(np.c_[b, 1.0 - b.sum(1)], 0.0, None)
+        sw = wo.sum(1, keepdims=True)
+        good = np.isfinite(sw[:, 0]) & (sw[:, 0] > 0)
+        w[np.nonzero(ok)[0][good]] = wo[good] / sw[good]
+        idx[ok] = tri.simplices[s[ok]]
+        ok[np.nonzero(ok)[0][~good]] = False
+        if not ok.all():  # (not seen) the projection missed the hull, or a flat tetrahedron
+            nn = self._kdtree().query(x[~ok], k=1)[1]
+            idx[~ok] = nn[:, None]
+            w[~ok] = 0.0
+            w[~ok, 0] = 1.0
+        return idx, w
+
+    def _kdtree(self):
+        from scipy.spatial import cKDTree
+
+        if self._tree is None:
+            self._tree = cKDTree(self.points)
+        return self._tree
+
+    def _project(self, x):
+        """Points just inside the convex hull next to the closest hull points of ``x`` (outside it)."""
+        if self._hull is None:
+            import trimesh
+
+            from .boundary import Boundary
+
+            hull = trimesh.Trimesh(self.points, self.tri.convex_hull, process=False)
+            self._hull = Boundary.from_mesh(hull, device=self.device)
+        cp, nrm = self._hull.closest_point_and_normal(x)
+        return cp - nrm * (_PUSH * self.extent)
+
+    def _shepard(self, x, chunk):
+        p, r = self.points, self.radii
+        K = min(_K_MAX, len(p))
+        k4 = min(3, K - 1)
+        idx = np.empty((len(x), K), np.int64)
+        w = np.empty((len(x), K))
+        for s in range(0, len(x), chunk):
+            d, i = self._kdtree().query(x[s:s + chunk], k=K)
+            d = d.reshape(-1, K)
+            i = i.reshape(-1, K)
+            h = np.maximum(np.maximum(self.support * r[i[:, 0]], 1.5 * d[:, k4]), 1e-9)
+            q = d / h[:, None]
+            ww = np.where(q < 1.0, (1.0 - q) ** 4 * (4.0 * q + 1.0), 0.0)
+            idx[s:s + chunk] = i
+            w[s:s + chunk] = ww / ww.sum(1, keepdims=True)
+        return idx, w
+
+
+def _apply_weights(idx, w, u) -> np.ndarray:
+    """(Q, 3) sum_k w[:, k] u[idx[:, k]]."""
+    if len(idx) == 0:
+        return np.zeros((0, 3))
+    return np.einsum("qk,qkc->qc", w, np.asarray(u, np.float64)[idx])
+
+
 def interpolate_displacement(reference_points, displacements, radii, query, *, support: float = 2.0,
-                             order: int = 1, chunk: int = 16384) -> np.ndarray:
+                             order: int = 1, chunk: int = 16384, device=None) -> np.ndarray:
     """Displacement [mm] at query points from particle displacements (module docstring: kernel).
+
+    Every value is a convex combination of the particle displacements (non-negative weights that
+    sum to one), so ``|u(x)| <= max_j |u_j|`` everywhere: nothing is extrapolated.
 
     Parameters
     ----------
     reference_points : (N, 3) reference particle positions [mm]
     displacements : (N, 3) particle displacements [mm]
-    radii : (N,) or scalar particle radii [mm]
+    radii : (N,) or scalar particle radii [mm] (support of the Shepard weights)
     query : (Q, 3) points [mm]
     support : float
-        Kernel support in particle radii (at least the 4 nearest particles are always used).
+        Shepard support in particle radii (``order=0``; at least the 4 nearest particles are used).
     order : 0 or 1
-        0: Shepard (normalised Wendland weights); 1: linear moving least squares.
+        1: barycentric on the Delaunay tetrahedralisation (exact for affine motion inside the
+        particles' convex hull; outside it, the value at the closest hull point); 0: Shepard
+        (normalised Wendland weights: exact for translations only).
     chunk : int
-        Query points per vectorised batch (bounds memory).
+        Query points per vectorised Shepard batch (bounds memory).
+    device : str, optional
+        Warp device of the closest-point queries on the hull.
 
     Returns
     -------
     (Q, 3) float64 displacements [mm]
     """
-    from scipy.spatial import cKDTree
-
-    p = np.asarray(reference_points, np.float64).reshape(-1, 3)
     u = np.asarray(displacements, np.float64).reshape(-1, 3)
-    r = np.broadcast_to(np.asarray(radii, np.float64), (len(p),))
+    it = _Interpolant(reference_points, radii, order=order, support=support, device=default_device(device))
+    if len(u) != len(it.points):
+        raise WarpOrgansError(f"interpolate_displacement: {len(u)} displacements for {len(it.points)} particles")
     q = np.asarray(query, np.float64).reshape(-1, 3)
-    if len(p) == 0:
-        raise WarpOrgansError("interpolate_displacement: no particles")
-    if order not in (0, 1):
-        raise WarpOrgansError(f"order must be 0 (Shepard) or 1 (linear MLS), got {order!r}")
-    if not support > 0:
-        raise WarpOrgansError(f"support must be > 0 particle radii, got {support!r}")
-    out = np.zeros((len(q), 3))
     if len(q) == 0:
-        return out
-    tree = cKDTree(p)
-    K = min(_K_MAX, len(p))
-    k4 = min(3, K - 1)
-    for s in range(0, len(q), chunk):
-        x = q[s:s + chunk]
-        d, idx = tree.query(x, k=K)
-        d = d.reshape(len(x), K)
-        idx = idx.reshape(len(x), K)
-        h = np.maximum(np.maximum(support * r[idx[:, 0]], 1.5 * d[:, k4]), 1e-9)
-        val = np.empty((len(x), 3))
-        todo = np.arange(len(x))
-        for it in range(_GROW_STEPS + 1):
-            v, spread = _mls(p, u, x[todo], d[todo], idx[todo], h[todo], order)
-            val[todo] = v
-            if order == 0 or it == _GROW_STEPS:
-                break
-            flat = spread < _MIN_SPREAD
-            if not flat.any():
-                break
-            todo = todo[flat]
-            h[todo] *= 1.6
-        out[s:s + chunk] = val
-    return out
+        return np.zeros((0, 3))
+    return _apply_weights(*it.weights(q, chunk), u)
 
 
-def _mls(p, u, x, d, idx, h, order):
-    """Values at x (C, 3) and the smallest weighted spread of the neighbours (C,)."""
-    C, K = d.shape
-    qq = d / h[:, None]
-    w = np.where(qq < 1.0, (1.0 - qq) ** 4 * (4.0 * qq + 1.0), 0.0)
-    uu = u[idx]  # (C, K, 3)
-    sw = w.sum(1)
-    shep = (w[:, None, :] @ uu)[:, 0, :] / sw[:, None]  # batched matmuls (BLAS), ~3x faster than einsum here
-    if order == 0 or K < 4:
-        return shep, np.ones(C)
-    P = np.concatenate([np.ones((C, K, 1)), (p[idx] - x[:, None, :]) / h[:, None, None]], axis=2)
-    WPt = (P * w[:, :, None]).transpose(0, 2, 1)  # (C, 4, K)
-    M = WPt @ P
-    # spread of the neighbours about their weighted centroid (normalised covariance)
-    cen = M[:, 0, 1:] / sw[:, None]
-    cov = M[:, 1:, 1:] / sw[:, None, None] - cen[:, :, None] * cen[:, None, :]
-    spread = np.linalg.eigvalsh(cov)[:, 0]
-    M[:, 1:, 1:] += _RIDGE * sw[:, None, None] * np.eye(3)[None]
-    B = WPt @ uu
-    try:
-        val = np.linalg.solve(M, B)[:, 0, :]
-    except np.linalg.LinAlgError:
-        return shep, spread
-    bad = ~np.all(np.isfinite(val), axis=1)
-    val[bad] = shep[bad]
-    return val, spread
+def _interpolant(traj: Trajectory, ks, reference, order: int, support: float, device) -> _Interpolant:
+    """The interpolant of the reference positions of objects ``ks`` (a number or a tuple: their
+    particles in :func:`_particles` order), kept per trajectory."""
+    ks = (int(ks),) if isinstance(ks, (int, np.integer)) else tuple(int(k) for k in ks)
+    key = (ks, reference if isinstance(reference, str) else traj.frame_index(reference), order, float(support),
+           str(device))
+    cache = traj.__dict__.setdefault("_interpolants", {})
+    if key not in cache:
+        idx = _particles(traj, ks)
+        if len(idx) == 0:
+            raise WarpOrgansError(f"objects {[traj.object_names[k] for k in ks]} have no particles")
+        cache[key] = _Interpolant(traj.reference(reference)[idx], traj.radii[idx], order=order, support=support,
+                                  device=device)
+    return cache[key]
 
 
-def _object_displacements(traj: Trajectory, k: int, frame: int, reference):
-    idx = np.nonzero(traj.object_of == k)[0]
+def _particles(traj: Trajectory, ks) -> np.ndarray:
+    """Indices of the particles of objects ``ks`` (ascending)."""
+    return np.nonzero(np.isin(traj.object_of, np.asarray(ks, np.int64)))[0]
+
+
+def _object_displacements(traj: Trajectory, k, frame: int, reference):
+    """(reference positions, displacements, radii) of the particles of object(s) k at a frame."""
+    idx = _particles(traj, [k] if isinstance(k, (int, np.integer)) else k)
     ref = traj.reference(reference)[idx]
-    cur = traj.positions[frame, idx].astype(np.float64)
+    cur = traj.rest_positions[idx] if frame is None else traj.positions[frame, idx].astype(np.float64)
     return ref, cur - ref, traj.radii[idx]
 
 
@@ -668,11 +774,17 @@ class DisplacementField:
     Attributes
     ----------
     grid : VoxelGrid (the reference grid)
-    vectors : (X, Y, Z, 3) float32 displacements [mm] in ``world`` coordinates (0 outside the mask)
+    vectors : (X, Y, Z, 3) float32 displacements [mm] in ``world`` coordinates (outside the mask
+        blended smoothly to zero, see :func:`displacement_field`)
     mask : (X, Y, Z) bool, voxels inside an object (+ margin)
     owner : (X, Y, Z) int16, object number owning each voxel (-1 outside)
-    frame : int or None, time : float or None [s]
+    frame : int or None (None: the rest positions), time : float or None [s]
     world : "LPS" or "RAS"
+    max_particle_displacement : float or None, the largest displacement [mm] of the particles the
+        field interpolates, at that frame (no voxel exceeds it)
+    falloff : float or None, width [mm] of the blend to zero outside the mask (largest of the objects)
+    repaired : int, voxels changed by the fold repair (:func:`displacement_field`, ``unfold``)
+    repair_max : float, largest change [mm] the repair made
     """
 
     grid: VoxelGrid
@@ -682,6 +794,10 @@ class DisplacementField:
     frame: int | None = None
     time: float | None = None
     world: str = "LPS"
+    max_particle_displacement: float | None = None
+    falloff: float | None = None
+    repaired: int = 0
+    repair_max: float = 0.0
 
     def write(self, path) -> Path:
         """Write by suffix: ``.nii`` / ``.nii.gz`` (NIfTI) or ``.mha`` (MetaImage)."""
@@ -823,27 +939,66 @@ def _default_grid(traj: Trajectory, ks, spacing, margin) -> VoxelGrid:
     return VoxelGrid.from_bounds(lo - m, hi + m, sp)
 
 
-def _reference_surface(traj: Trajectory, k: int, reference, support, order):
+def _dvf_grid(traj: Trajectory, ks, spacing, margin, falloff, reference="rest") -> VoxelGrid:
+    """The default DVF grid: the trajectory's source grid, else ``spacing`` mm (default 2) over
+    the selected objects + margin + falloff (so that the field is zero on its faces)."""
+    if traj.grid is not None and spacing is None:
+        return traj.grid
+    voxel = float(np.max(2.0 if spacing is None else spacing))
+    reach = float(_falloffs(traj, ks, reference, falloff, voxel).max()) if len(ks) else 0.0
+    return _default_grid(traj, ks, spacing, (0.0 if margin is None else float(margin)) + reach)
+
+
+def _largest_displacement(traj: Trajectory, k: int, reference) -> float:
+    """Largest displacement [mm] of object k's particles from the reference, over all frames."""
+    idx = np.nonzero(traj.object_of == k)[0]
+    if len(idx) == 0:
+        return 0.0
+    ref = traj.reference(reference)[idx]
+    return float(max(np.linalg.norm(traj.positions[f, idx] - ref, axis=1).max() for f in range(traj.n_frames)))
+
+
+def _falloffs(traj: Trajectory, ks, reference, falloff, voxel: float) -> np.ndarray:
+    """Falloff width [mm] per selected object (``falloff=None``: ``max(2 voxels, 2 D_k)``, with
+    ``D_k`` the largest displacement of the object's particles over the run)."""
+    if falloff is None:
+        return np.array([max(_FALLOFF_VOXELS * voxel, _FALLOFF_RATIO * _largest_displacement(traj, k, reference))
+                         for k in ks])
+    L = float(falloff)
+    if not (L >= 0 and math.isfinite(L)):
+        raise WarpOrgansError(f"falloff must be a finite number >= 0 mm (0: zero outside the mask), got {falloff!r}")
+    return np.full(len(ks), L)
+
+
+def _blend(t: np.ndarray) -> np.ndarray:
+    """1 at t <= 0, 0 at t >= 1, smoothstep (C1) between."""
+    t = np.clip(t, 0.0, 1.0)
+    return 1.0 - t * t * (3.0 - 2.0 * t)
+
+
+def _reference_surface(traj: Trajectory, k: int, reference, support, order, device=None):
     """Surface of object k at the reference (rest mesh, or rest mesh moved to a reference frame)."""
     m = traj.surface_mesh(k)
     if m is None or (isinstance(reference, str) and reference == "rest"):
         return m
-    return deformed_surface(traj, traj.frame_index(reference), k, support=support, order=order)
+    return deformed_surface(traj, traj.frame_index(reference), k, support=support, order=order, device=device)
 
 
 def displacement_field(src, frame: int, grid: VoxelGrid | str | os.PathLike | None = None, *, objects=None,
                        reference="rest", support: float = 2.0, order: int = 1, margin: float | None = None,
-                       spacing: float | Sequence[float] | None = None, device=None) -> DisplacementField:
+                       spacing: float | Sequence[float] | None = None, falloff: float | None = None,
+                       interfaces: str = "smooth", unfold: bool = True, device=None) -> DisplacementField:
     """The DVF at a frame on a reference voxel grid (module docstring: kernel and convention).
 
     Parameters
     ----------
     src : Trajectory, trajectory NPZ path, TrajectoryRecorder, or a result holding ``.trajectory``
-    frame : int
-        Frame (negative counts from the end).
+    frame : int or "rest"
+        Frame (negative counts from the end), or the rest positions ("rest" with a frame as
+        ``reference``: the backward field of that frame).
     grid : VoxelGrid or NIfTI path, optional
         Reference grid; default the trajectory's source grid, else an axis-aligned grid of
-        ``spacing`` mm (default 2) covering the selected objects plus the margin.
+        ``spacing`` mm (default 2) covering the selected objects plus the margin and the falloff.
     objects : name, number or list, optional
         Objects the field covers (default all).
     reference : "rest" or int
@@ -852,60 +1007,168 @@ def displacement_field(src, frame: int, grid: VoxelGrid | str | os.PathLike | No
         Kernel (see :func:`interpolate_displacement`).
     margin : float, optional
         Grow each object's reference surface by this [mm] (default one voxel, the largest spacing).
+    falloff : float, optional
+        Width [mm] over which the field goes smoothly (C1) to zero outside the objects + margin;
+        default per object ``max(2 voxels, 2 x`` the largest displacement of its particles over
+        the run``)``, wide enough that the blend cannot fold (``det J >= 1 - 1.5 |u| / falloff``);
+        0: zero outside the mask (a step there, which folds where the organ moves outwards).
+    interfaces : "smooth" or "sharp"
+        "smooth" (default): one tetrahedralisation of the particles of all selected objects, so
+        the field is continuous across the interfaces between objects (a sliding interface is
+        spread over one layer of tetrahedra, about one particle spacing). "sharp": each voxel
+        from its owner's particles only (a jump at each interface, which folds where neighbours
+        slide into each other).
+    unfold : bool
+        Where the interpolated particle motion itself folds (``det J <= 0.02``: tetrahedra of the
+        particles turned inside out, e.g. a loose particle left behind while its neighbours move
+        on), smooth the field locally until it does not (:func:`_unfold`; the field stays a convex
+        combination of particle displacements). ``repaired`` says how many voxels changed.
     device : str, optional
-        Warp device of the signed-distance queries.
+        Warp device of the signed-distance and closest-point queries.
 
     Returns
     -------
     DisplacementField
+        ``max_particle_displacement``: the largest particle displacement of the selected objects
+        at that frame, which no voxel exceeds.
     """
     traj = _as_trajectory(src)
-    f = traj.frame_index(frame)
+    f = None if isinstance(frame, str) and frame == "rest" else traj.frame_index(frame)
     ks = _selected(traj, objects)
     if isinstance(grid, (str, os.PathLike)):
         grid = VoxelGrid.from_image(grid, world=traj.world)
+    device = default_device(device)
     if grid is None:
-        grid = _default_grid(traj, ks, spacing, 0.0 if margin is None else margin)
+        grid = _dvf_grid(traj, ks, spacing, margin, falloff, reference)
     margin = float(max(grid.spacing)) if margin is None else float(margin)
     if not (margin >= 0 and math.isfinite(margin)):
         raise WarpOrgansError(f"margin must be a finite number >= 0 mm, got {margin!r}")
-    device = default_device(device)
-    x = grid.centres().reshape(-1, 3)
-    owner = _voxel_owner(traj, ks, x, reference, support, order, margin, device)
-    vec = np.zeros((len(x), 3))
-    for j, k in enumerate(ks):
-        sel = owner == j
-        if sel.any():
-            ref, u, r = _object_displacements(traj, k, f, reference)
-            vec[sel] = interpolate_displacement(ref, u, r, x[sel], support=support, order=order)
+    plan = _field_plan(traj, ks, grid, reference, support, order, margin, falloff, interfaces, device)
+    vec = np.zeros((grid.size, 3))
+    _, u_all, _ = _object_displacements(traj, ks, f, reference)
+    pmax = float(np.linalg.norm(u_all, axis=1).max()) if len(u_all) else 0.0
+    for g, sel, idx, w, a in plan["serve"]:
+        if len(sel):
+            _, u, _ = _object_displacements(traj, g, f, reference)
+            vec[sel] = a[:, None] * _apply_weights(idx, w, u)
+    vec = vec.reshape(grid.shape + (3,))
+    n_rep, rep_max = 0, 0.0
+    if unfold:
+        vec, n_rep, rep_max = _unfold(vec, grid)
+    owner = plan["owner"]
     own = np.where(owner >= 0, np.asarray(ks)[np.maximum(owner, 0)], -1).astype(np.int16)
-    return DisplacementField(grid, vec.reshape(grid.shape + (3,)).astype(np.float32), (owner >= 0).reshape(grid.shape),
-                             own.reshape(grid.shape), f, float(traj.times[f]), traj.world)
+    return DisplacementField(grid, vec.astype(np.float32), (owner >= 0).reshape(grid.shape), own.reshape(grid.shape),
+                             f, None if f is None else float(traj.times[f]), traj.world, pmax,
+                             float(plan["falloff"].max()) if len(ks) else 0.0, n_rep, rep_max)
 
 
-def _voxel_owner(traj: Trajectory, ks, x: np.ndarray, reference, support, order, margin: float, device) -> np.ndarray:
-    """(Q,) index into ``ks`` of the object owning each voxel centre ``x`` (module docstring:
-    restriction to the organ), -1 outside every object. With ``reference="rest"`` it does not
-    depend on the frame: kept per trajectory (by grid, objects, margin), so the phases of one
-    export measure the reference surfaces once."""
+def _unfold(vec: np.ndarray, grid: VoxelGrid) -> tuple[np.ndarray, int, float]:
+    """Lift ``det J`` above ``_MIN_DET`` where the interpolated particle motion folds.
+
+    Where it does not (``det J > _MIN_DET`` everywhere: a motion whose particle tetrahedra keep
+    their orientation) nothing changes. Elsewhere the folded voxels and their neighbours take the
+    mean of their 3 x 3 x 3 neighbourhood, repeated (at most ``_UNFOLD_STEPS`` times) until no
+    voxel folds: a mean of convex combinations of particle displacements is one, so the field
+    stays bounded by the particles. Returns (field, voxels changed, largest change [mm])."""
+    from scipy import ndimage as ndi
+
+    dj = _det_j(vec, grid)
+    bad = dj <= _MIN_DET
+    if not bad.any():
+        return vec, 0, 0.0
+    v0 = vec.copy()
+    changed = np.zeros(bad.shape, bool)
+    shape = np.asarray(bad.shape)
+    for _ in range(_UNFOLD_STEPS):
+        m = ndi.binary_dilation(bad, np.ones((3, 3, 3), bool))
+        changed |= m
+        lab, n = ndi.label(m, np.ones((3, 3, 3), bool))
+        for i, sl in enumerate(ndi.find_objects(lab), start=1):
+            lo = np.maximum([s.start - 3 for s in sl], 0)
+            hi = np.minimum([s.stop + 3 for s in sl], shape)
+            box = tuple(slice(a, b) for a, b in zip(lo, hi))
+            sub = vec[box]
+            mm = lab[box] == i
+            for c in range(3):
+                sub[..., c][mm] = ndi.uniform_filter(sub[..., c], 3, mode="nearest")[mm]
+            # det J of the box; its outer layer (one-sided differences inside the grid) is not kept
+            d = _det_j(sub, grid)
+            ilo = np.where(lo > 0, 1, 0)
+            ihi = np.array(d.shape) - np.where(hi < shape, 1, 0)
+            inner = tuple(slice(a, b) for a, b in zip(ilo, ihi))
+            dj[tuple(slice(a + b.start, a + b.stop) for a, b in zip(lo, inner))] = d[inner]
+        bad = dj <= _MIN_DET
+        if not bad.any():
+            break
+    return vec, int(changed.sum()), float(np.linalg.norm(vec - v0, axis=-1).max())
+
+
+def _field_plan(traj: Trajectory, ks, grid: VoxelGrid, reference, support, order, margin: float, falloff,
+                interfaces, device) -> dict:
+    """What does not depend on the frame: the owner of each voxel, and per interpolant (all
+    selected objects, or each object with ``interfaces="sharp"``) the voxels it serves (owned, or
+    in the falloff of its nearest object), their weights and blend factors. Kept per trajectory
+    (the two used last), so the phases of one export share it."""
+    if interfaces not in ("smooth", "sharp"):
+        raise WarpOrgansError(f"interfaces must be 'smooth' or 'sharp', got {interfaces!r}")
+    x = grid.centres().reshape(-1, 3)
+    ends = tuple(map(float, np.r_[x[0], x[-1]])) if len(x) else ()
+    ref_key = reference if isinstance(reference, str) else traj.frame_index(reference)
+    key = (x.shape, ends, tuple(ks), margin, float(support), order, str(device), ref_key,
+           None if falloff is None else float(falloff), interfaces)
+    cache = traj.__dict__.setdefault("_plan_cache", {})
+    if key in cache:
+        cache[key] = cache.pop(key)  # most recently used last
+        return cache[key]
+    L = _falloffs(traj, ks, reference, falloff, float(max(grid.spacing)))
+    owner, beyond = _voxel_owner(traj, ks, x, reference, support, order, margin, device, L)
+    # blend factor: 1 on the owned voxels, smoothstep in the nearest object's falloff, 0 beyond
+    near = np.argmin(beyond, axis=0)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        t = beyond[near, np.arange(len(x))] / L[near]
+    t[~np.isfinite(t)] = np.inf
+    alpha = np.where(owner >= 0, 1.0, _blend(t))
+    alpha[(owner < 0) & ~(t < 1.0)] = 0.0
+    which = np.where(owner >= 0, owner, near)
+    groups = [list(range(len(ks)))] if interfaces == "smooth" else [[j] for j in range(len(ks))]
+    serve = []
+    for g in groups:
+        sel = np.nonzero(np.isin(which, g) & (alpha > 0))[0]
+        kg = tuple(ks[j] for j in g)
+        if len(sel):
+            idx, w = _interpolant(traj, kg, reference, order, support, device).weights(x[sel])
+        else:
+            idx, w = np.zeros((0, 4), np.int64), np.zeros((0, 4))
+        serve.append((kg, sel, idx, w, alpha[sel]))
+    plan = {"owner": owner, "serve": serve, "falloff": L}
+    while len(cache) >= 2:  # bounded memory: the forward plan and one backward plan of an export
+        cache.pop(next(iter(cache)))
+    cache[key] = plan
+    return plan
+
+
+def _voxel_owner(traj: Trajectory, ks, x: np.ndarray, reference, support, order, margin: float, device,
+                 reach=None) -> tuple[np.ndarray, np.ndarray]:
+    """Owner and distances of the voxel centres ``x`` (module docstring: restriction to the organ).
+
+    Returns
+    -------
+    owner : (Q,) index into ``ks`` of the object owning each voxel, -1 outside every object
+    beyond : (len(ks), Q) distance [mm] of each voxel beyond each object's reference surface +
+        margin (negative inside), computed within ``reach[j]`` mm of it (inf farther)
+    """
     from .boundary import Boundary
 
-    key = None
-    if isinstance(reference, str):
-        ends = tuple(map(float, np.r_[x[0], x[-1]])) if len(x) else ()
-        key = (x.shape, ends, tuple(ks), margin, support, order, str(device))
-        cache = traj.__dict__.setdefault("_owner_cache", {})
-        if key in cache:
-            return cache[key]
     Q = len(x)
+    reach = np.zeros(len(ks)) if reach is None else np.asarray(reach, np.float64)
     sd = np.full((len(ks), Q), np.inf)
     vol = np.full(len(ks), np.inf)
     ref_all = traj.reference(reference)
     for j, k in enumerate(ks):
-        surf = _reference_surface(traj, k, reference, support, order)
+        surf = _reference_surface(traj, k, reference, support, order, device)
         if surf is not None:
             b = Boundary.from_mesh(surf, device=device)
-            lo, hi = b.bounds[0] - margin, b.bounds[1] + margin
+            lo, hi = b.bounds[0] - margin - reach[j], b.bounds[1] + margin + reach[j]
             box = np.all((x >= lo) & (x <= hi), axis=1)
             if box.any():
                 sd[j, box] = b.signed_distance(x[box])
@@ -926,18 +1189,84 @@ def _voxel_owner(traj: Trajectory, ks, x: np.ndarray, reference, support, order,
     rest = cand.any(0) & ~any_in
     if rest.any():
         owner[rest] = np.argmin(np.where(cand[:, rest], sd[:, rest], np.inf), axis=0)
-    if key is not None:
-        traj.__dict__["_owner_cache"] = {key: owner}  # the latest grid only: bounded memory
-    return owner
+    beyond = sd - margin
+    beyond[beyond > reach[:, None]] = np.inf
+    return owner, beyond
+
+
+# ============================================================================ DVF checks
+def jacobian_determinant(field: "DisplacementField") -> np.ndarray:
+    """``det J = det(I + du/dx)`` of the map ``x -> x + u(x)`` at every voxel, (X, Y, Z) float64.
+
+    Derivatives by central differences (one-sided on the grid faces, ``numpy.gradient``) along the
+    voxel axes, turned into world derivatives through the grid direction. ``det J <= 0`` where
+    the mapping folds (the standard DVF check); 1 where the field is uniform.
+    """
+    return _det_j(np.asarray(field.vectors, np.float64), field.grid)
+
+
+def _det_j(v: np.ndarray, g: VoxelGrid) -> np.ndarray:
+    D = np.asarray(g.direction, np.float64)
+    G = np.zeros(v.shape[:3] + (3, 3))  # G[..., c, a] = du_c / dt_a (t_a: mm along voxel axis a)
+    for a in range(3):
+        if v.shape[a] >= 2:
+            G[..., :, a] = np.gradient(v, g.spacing[a], axis=a)
+    J = G @ D.T + np.eye(3)
+    return (J[..., 0, 0] * (J[..., 1, 1] * J[..., 2, 2] - J[..., 1, 2] * J[..., 2, 1])
+            - J[..., 0, 1] * (J[..., 1, 0] * J[..., 2, 2] - J[..., 1, 2] * J[..., 2, 0])
+            + J[..., 0, 2] * (J[..., 1, 0] * J[..., 2, 1] - J[..., 1, 1] * J[..., 2, 0]))
+
+
+def dvf_checks(field: "DisplacementField", backward: "DisplacementField | None" = None) -> dict:
+    """The standard checks of a DVF (numbers for a report).
+
+    Returns
+    -------
+    dict
+        ``max_u`` largest ``|u|`` on the grid [mm]; ``max_particle_u`` largest particle
+        displacement it comes from [mm] (None when unknown); ``min_det_j`` smallest Jacobian
+        determinant of ``x -> x + u``; ``folded_fraction`` fraction of voxels with ``det J <= 0``;
+        ``voxels``; ``spacing`` [mm]. With ``backward`` (the phase -> reference field on the same
+        grid): ``inverse_consistency_max`` / ``_mean`` [mm], ``|u(x) + u_b(x + u(x))|`` over the
+        masked voxels (trilinear ``u_b``).
+    """
+    n = np.linalg.norm(np.asarray(field.vectors, np.float64), axis=-1)
+    dj = jacobian_determinant(field)
+    out = {"max_u": float(n.max()) if n.size else 0.0, "max_particle_u": field.max_particle_displacement,
+           "min_det_j": float(dj.min()) if dj.size else 1.0, "folded_fraction": float(np.mean(dj <= 0)),
+           "voxels": int(field.grid.size), "spacing": tuple(field.grid.spacing)}
+    if backward is not None:
+        e = inverse_consistency(field, backward)
+        out["inverse_consistency_max"] = float(e.max()) if e.size else 0.0
+        out["inverse_consistency_mean"] = float(e.mean()) if e.size else 0.0
+    return out
+
+
+def inverse_consistency(forward: "DisplacementField", backward: "DisplacementField") -> np.ndarray:
+    """``|u(x) + u_b(x + u(x))|`` [mm] at the masked voxels of ``forward`` (``u_b`` trilinear on its
+    grid, zero outside it)."""
+    from scipy.ndimage import map_coordinates
+
+    g = backward.grid
+    x = forward.grid.centres()[forward.mask]
+    u = np.asarray(forward.vectors, np.float64)[forward.mask]
+    a = np.linalg.inv(g.affine)
+    ijk = (x + u) @ a[:3, :3].T + a[:3, 3]
+    ub = np.stack([map_coordinates(np.asarray(backward.vectors[..., c], np.float64), ijk.T, order=1, mode="constant",
+                                   cval=0.0) for c in range(3)], -1)
+    return np.linalg.norm(u + ub, axis=1)
 
 
 # ============================================================================ contours
-def deformed_surface(src, frame: int, object=None, *, reference="rest", support: float = 2.0, order: int = 1):
+def deformed_surface(src, frame: int, object=None, *, reference="rest", support: float = 2.0, order: int = 1,
+                     device=None):
     """The object's rest surface mesh with each vertex moved by the interpolated displacement.
 
     The displacement is measured from the rest positions (the surface's own geometry) whatever
     the DVF reference, so the mesh is where the tissue is at ``frame``. Returns a trimesh.Trimesh
-    (same faces as the rest mesh).
+    (same faces as the rest mesh). The vertices lie outside the particles' convex hull (a particle
+    radius or more inside the surface), where each takes the displacement of its closest hull
+    point: no vertex moves farther than the farthest particle.
     """
     import trimesh
 
@@ -948,9 +1277,14 @@ def deformed_surface(src, frame: int, object=None, *, reference="rest", support:
     if m is None:
         raise WarpOrgansError(f"object {traj.object_names[k]!r} has no rest surface (it came from a particle "
                               f"file); deformed contours need the surface it was filled from")
-    ref, u, r = _object_displacements(traj, k, f, "rest")
+    device = default_device(device)
+    _, u, _ = _object_displacements(traj, k, f, "rest")
     v = np.asarray(m.vertices, np.float64)
-    v2 = v + interpolate_displacement(ref, u, r, v, support=support, order=order)
+    key = (k, order, float(support), str(device))
+    cache = traj.__dict__.setdefault("_surface_weights", {})
+    if key not in cache:
+        cache[key] = _interpolant(traj, k, "rest", order, support, device).weights(v)
+    v2 = v + _apply_weights(*cache[key], u)
     return trimesh.Trimesh(v2, np.asarray(m.faces), process=False)
 
 
@@ -1448,7 +1782,7 @@ def _find_trajectory(result_path) -> Path:
 
 def export_result(result_path, dvf=None, rtstruct=None, phases: int = 10, *, objects=None, grid=None,
                   reference=None, spacing=None, margin=None, support: float = 2.0, device=None,
-                  progress=None) -> dict:
+                  progress=None, dvf_inverse=None) -> dict:
     """Write the radiotherapy outputs of a finished run.
 
     Parameters
@@ -1456,6 +1790,10 @@ def export_result(result_path, dvf=None, rtstruct=None, phases: int = 10, *, obj
     result_path : trajectory NPZ, or the run's USD/CSV whose ``.npz`` sibling holds the trajectory
     dvf : path (.nii.gz / .nii / .mha), optional
         One DVF per phase, ``out_phase00.nii.gz`` ... (reference grid: ``grid`` or the default).
+    dvf_inverse : path, optional (with ``dvf``)
+        The backward field of each phase (phase -> reference, :func:`displacement_field` with
+        ``frame="rest", reference=frame``) on the same grid; the checks then include the
+        inverse-consistency error.
     rtstruct : path (.dcm), optional
         One ROI per object with a surface and phase, ``<object>_phaseKK``.
     phases : int
@@ -1469,7 +1807,9 @@ def export_result(result_path, dvf=None, rtstruct=None, phases: int = 10, *, obj
     Returns
     -------
     dict with ``frames``, ``times``, ``dvf`` (list of paths), ``rtstruct`` (path or None),
-    ``volumes`` ({ROI: (contour volume, surface volume) mm^3}).
+    ``volumes`` ({ROI: (contour volume, surface volume) mm^3}); with a DVF also ``dvf_inverse``
+    (list of paths), ``dvf_checks`` (per phase: :func:`dvf_checks` plus ``phase``, ``frame``,
+    ``time``, ``falloff``, ``repaired``, ``repair_max``) and ``dvf_seconds`` (wall time of the DVFs).
     """
     traj = _as_trajectory(result_path if isinstance(result_path, Trajectory) else _find_trajectory(result_path))
     frames = phase_frames(traj, phases)
@@ -1487,16 +1827,33 @@ def export_result(result_path, dvf=None, rtstruct=None, phases: int = 10, *, obj
     if isinstance(grid, (str, os.PathLike)):
         grid = VoxelGrid.from_image(grid, world=traj.world)
     ks = _selected(traj, objects)
+    if dvf_inverse is not None and dvf is None:
+        raise WarpOrgansError("a backward DVF (dvf_inverse, --dvf-inverse) is written with the forward one: give --dvf too")
     if dvf is not None:
+        import time as _time
+
+        t0 = _time.perf_counter()
         dvf = Path(dvf)
         if grid is None:
-            grid = _default_grid(traj, ks, spacing, 0.0 if margin is None else margin)
+            grid = _dvf_grid(traj, ks, spacing, margin, None)
+        out["dvf_inverse"], out["dvf_checks"] = [], []
         for p, f in enumerate(frames):
             field_ = displacement_field(traj, int(f), grid, objects=ks, support=support, margin=margin, device=device)
             target = _with_phase(dvf, p) if len(frames) > 1 else dvf
             out["dvf"].append(field_.write(target))
+            back = None
+            if dvf_inverse is not None:
+                back = displacement_field(traj, "rest", grid, objects=ks, reference=int(f), support=support,
+                                          margin=margin, falloff=field_.falloff, device=device)
+                bt = Path(dvf_inverse)
+                out["dvf_inverse"].append(back.write(_with_phase(bt, p) if len(frames) > 1 else bt))
+            c = dvf_checks(field_, back)
+            c.update(phase=p, frame=int(f), time=float(traj.times[f]), falloff=field_.falloff,
+                     repaired=field_.repaired, repair_max=field_.repair_max)
+            out["dvf_checks"].append(c)
             if progress is not None:
                 progress("dvf", p + 1, len(frames))
+        out["dvf_seconds"] = _time.perf_counter() - t0
     if rtstruct is not None:
         kk = [k for k in ks if traj.surfaces[k] is not None]
         if not kk:
@@ -1522,10 +1879,36 @@ def export_result(result_path, dvf=None, rtstruct=None, phases: int = 10, *, obj
     return out
 
 
+def dvf_summary(res: dict) -> list[str]:
+    """Lines of the DVF checks of an :func:`export_result` result (max |u| against the particles,
+    det J, fold repair, inverse consistency), one per phase after a header; [] without a DVF."""
+    checks = res.get("dvf_checks") or []
+    if not checks:
+        return []
+    c0 = checks[0]
+    sp = " x ".join(f"{s:g}" for s in c0["spacing"])
+    out = [f"DVF checks ({c0['voxels']} voxels of {sp} mm, falloff {c0['falloff']:.3g} mm outside the organs, "
+           f"{res.get('dvf_seconds', float('nan')):.1f} s): max |u| never above the particles' largest "
+           f"displacement; det J of x -> x + u"]
+    for c in checks:
+        s = (f"phase {c['phase']:02d} (frame {c['frame']}, {c['time']:.3g} s): max |u| {c['max_u']:.3f} mm "
+             f"(particles {c['max_particle_u']:.3f} mm), min det J {c['min_det_j']:.3f}, det J <= 0 at "
+             f"{c['folded_fraction']:.3%} of voxels")
+        if c.get("repaired"):
+            s += f", fold repair changed {c['repaired']} voxels (by <= {c['repair_max']:.2f} mm)"
+        if "inverse_consistency_max" in c:
+            s += (f", inverse consistency max {c['inverse_consistency_max']:.3f} mm "
+                  f"(mean {c['inverse_consistency_mean']:.3f} mm)")
+        out.append(s)
+    return out
+
+
 def add_export_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     """Add the ``warp-organs export`` arguments to a (sub)parser."""
     p.add_argument("result", help="trajectory NPZ of a finished run (or its USD, with NAME.trajectory.npz next to it)")
     p.add_argument("--dvf", help="DVF output per phase (.nii.gz, .nii or .mha; _phaseKK is added)")
+    p.add_argument("--dvf-inverse", dest="dvf_inverse", help="with --dvf: the backward DVF per phase (phase -> "
+                   "reference, same grid; _phaseKK is added); the summary then gives the inverse consistency")
     p.add_argument("--rtstruct", help="RTSTRUCT output (.dcm), one ROI per object and phase")
     p.add_argument("--phases", type=int, default=10, help="number of breathing phases (default 10)")
     p.add_argument("--objects", help="comma-separated object names (default: all)")
@@ -1555,7 +1938,7 @@ def export_cli(args=None) -> int:
         res = export_result(args.result, args.dvf, args.rtstruct, args.phases, objects=objs,
                             grid=getattr(args, "grid", None), reference=getattr(args, "reference", None),
                             spacing=getattr(args, "spacing", None), margin=getattr(args, "margin", None),
-                            device=getattr(args, "device", None))
+                            device=getattr(args, "device", None), dvf_inverse=getattr(args, "dvf_inverse", None))
     except WarpOrgansError as e:
         print(f"warp-organs export: {e}", file=sys.stderr)
         return 2
@@ -1566,4 +1949,6 @@ def export_cli(args=None) -> int:
         if res["rtstruct"] is not None:
             parts.append(f"{len(res['volumes'])} ROIs -> {res['rtstruct']}")
         print("warp-organs export: " + ", ".join(parts))
+        for line in dvf_summary(res):
+            print("  " + line)
     return 0
