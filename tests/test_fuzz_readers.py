@@ -9,7 +9,6 @@ a programming error of warp_organs (an IndexError turned into "malformed DICOM d
 
 from __future__ import annotations
 
-import importlib.util
 import subprocess
 import sys
 import warnings
@@ -23,11 +22,9 @@ from hypothesis import strategies as st
 from warp_organs import list_rois, read_contours
 from warp_organs.errors import ContourError, WarpOrgansError
 
+import warp_organs.studies.fuzz as fz  # noqa: E402  (the targets benchmarks/fuzz_readers.py drives too)
+
 ROOT = Path(__file__).resolve().parents[1]
-_spec = importlib.util.spec_from_file_location("fuzz_readers", ROOT / "benchmarks" / "fuzz_readers.py")
-fz = importlib.util.module_from_spec(_spec)
-sys.modules["fuzz_readers"] = fz
-_spec.loader.exec_module(fz)
 
 
 @pytest.fixture(scope="module")
@@ -161,6 +158,24 @@ def test_atheris_driver_smoke(tmp_path):
     for r in rows.values():
         assert int(r[1]) == 150 and int(r[3]) + int(r[4]) + int(r[5]) == 150  # inputs = ok + typed + skipped
         assert int(r[7]) > 50  # libFuzzer saw coverage features
+
+
+def test_random_driver_smoke(tmp_path):
+    """The benchmark driver with the random engine (what runs where atheris is missing): every
+    target's worker runs its inputs and reports them; a worker that dies is a failure, not
+    "findings: none" (moving the targets into the package once left a NameError in the worker
+    that the driver reported as a clean run)."""
+    out = tmp_path / "fuzz.txt"
+    proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "fuzz_readers.py"), "--engine", "random",
+                           "--runs", "12", "--crashes", str(tmp_path / "c"), "--out", str(out)],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stdout + proc.stderr[-3000:]
+    text = out.read_text()
+    assert "findings: none" in text and "WORKER FAILED" not in text
+    rows = {ln.split()[0]: ln.split() for ln in text.splitlines() if ln.split() and ln.split()[0] in fz.TARGETS}
+    assert set(rows) == set(fz.TARGETS)
+    for r in rows.values():
+        assert int(r[1]) == 12 and int(r[3]) + int(r[4]) + int(r[5]) == 12  # inputs = ok + typed + skipped
 
 
 CRASHES = ROOT / "benchmarks" / "results" / "fuzz_crashes"

@@ -1,0 +1,2 @@
+"""Studies: harnesses that drive the pipeline many times (fuzzing the readers); used by
+``benchmarks/`` and by the tests."""
