@@ -88,3 +88,42 @@ def test_byte_flips_are_named_or_harmless(sphere, fmt, tmp_path):
         v = np.asarray(b.trimesh.vertices)
         assert np.isfinite(v).all(), f"{fmt} trial {trial}: a boundary with NaN/inf vertices was accepted"
         assert b.volume > 0
+
+
+@pytest.mark.parametrize("where", ["object", "boundary"])
+def test_scene_names_a_truncated_mesh_file(sphere, tmp_path, capsys, where):
+    """A scene whose object (or wall) mesh is a truncated OBJ that still holds some triangles:
+    exit 2 naming the scene, the object (or boundary) and the file. Checked to fail before: the
+    run said "boundary mesh: mesh is not watertight (160 faces ...)" and named neither."""
+    from warp_organs.scene import run_scene_cli
+
+    text = _export(sphere, "obj").decode()
+    lines = text.splitlines()
+    nv = sum(ln.startswith("v ") for ln in lines)
+    (tmp_path / "part.obj").write_text("\n".join(lines[: nv + (len(lines) - nv) // 2]) + "\n")
+    (tmp_path / "whole.obj").write_text(text)
+    obj_mesh, wall = ("part.obj", "whole.obj") if where == "object" else ("whole.obj", "part.obj")
+    scene = tmp_path / "s.toml"
+    scene.write_text(f"""
+[scene]
+name = "s"
+[time]
+duration = 0.1
+fps = 10
+[boundary]
+mesh = "{wall}"
+[[objects]]
+name = "organ"
+source = "mesh"
+mesh = "{obj_mesh}"
+filling = "lattice"
+lattice = {{ radius = 3.0 }}
+[effects]
+damping = true
+boundary = true
+""")
+    assert run_scene_cli(str(scene), str(tmp_path / "s.usdc"), "cpu", 0, [], True) == 2
+    err = capsys.readouterr().err
+    assert "s.toml" in err and "part.obj" in err and "is not closed" in err, err
+    assert ("objects 'organ'" if where == "object" else "boundary:") in err, err
+    assert not (tmp_path / "s.usdc").exists()

@@ -919,6 +919,17 @@ class Scene:
         q = Path(p)
         return q if q.is_absolute() else self.base_dir / q
 
+    def _closed_mesh(self, rel, what: str):
+        """The mesh file ``rel`` of ``what`` (an object, the boundary), read and checked closed: a
+        truncated or open file is a SceneError naming the scene, ``what`` and the file."""
+        path = self._file(rel)
+        m = read_mesh(path)
+        if not m.is_watertight:
+            raise SceneError(f"{self.path}: {what}: mesh {str(path)!r} is not closed ({len(m.faces)} triangles, "
+                             f"Euler number {m.euler_number}): a truncated file, or a surface with holes; "
+                             "export it again or close its holes")
+        return m
+
     # ------------------------------------------------------------------ objects
     def _surface(self, o: ObjectConfig, device):
         """Closed trimesh of an object's source (None for particle files)."""
@@ -927,8 +938,7 @@ class Scene:
         if o.source == "polygon":
             return _polygon_boundary(self, o, device).trimesh
         if o.source == "mesh":
-            m = read_mesh(self._file(o.mesh))
-            return m
+            return self._closed_mesh(o.mesh, f"objects {o.name!r}")
         if o.source == "contours":
             import time as _t
 
@@ -1081,7 +1091,7 @@ class Scene:
                 if surf is None:
                     raise SceneError(f"{self.path}: boundary.object {bc.object!r} has no surface (particles source)")
             elif bc.mesh is not None:
-                surf = read_mesh(self._file(bc.mesh))
+                surf = self._closed_mesh(bc.mesh, "boundary")
             else:
                 surf = bc.shape.mesh()
             boundary = _polygon_wall(self, bc, device)
