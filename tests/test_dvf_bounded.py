@@ -84,7 +84,8 @@ def test_respiration_dvf_folds_nowhere(phase_fields):
     phase; the module's own check agrees and reports the bound. Checked to fail before the fix
     (min det J -7.9, 2.9 % of the voxels folded, at the last phase)."""
     dets = [_det_j(d.vectors, d.grid.spacing) for _, d, _ in phase_fields]
-    assert all(dj.min() > 0 for dj in dets), [(f, dj.min(), np.mean(dj <= 0)) for (f, _, _), dj in zip(phase_fields, dets)]
+    assert all(dj.min() > 0 for dj in dets), [(f, dj.min(), np.mean(dj <= 0))
+                                              for (f, _, _), dj in zip(phase_fields, dets)]
     for (f, d, pm), dj in zip(phase_fields, dets):
         c = rt.dvf_checks(d)
         assert c["min_det_j"] == pytest.approx(dj.min(), abs=1e-9) and c["folded_fraction"] == 0.0

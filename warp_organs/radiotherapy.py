@@ -18,33 +18,51 @@ Displacement interpolation (the kernel)
 ---------------------------------------
 The displacement of particle *j* at frame *f* is ``u_j = x_j(f) - p_j`` with ``p_j`` its
 reference position (``reference="rest"``: the positions the bodies were filled at, i.e. the
-geometry of the planning CT and of the source contours; or a frame number). At a query point
-``x`` (a voxel centre, a surface vertex) the displacement is a first-order **moving least
-squares** fit (linear MLS: reproduces constant and affine motions exactly, hence any rigid
-motion) over the particles of *one* object, weighted by the compactly supported Wendland C2
-kernel ::
+geometry of the planning CT and of the source contours; or a frame number). A treatment
+planning system warps dose and contours with the DVF, so it must neither invent motion nor fold.
+At a query point ``x`` (a voxel centre, a surface vertex) the displacement is therefore a
+**convex combination** of particle displacements, ``u(x) = sum_j w_j(x) u_j`` with ``w_j >= 0``
+and ``sum_j w_j = 1``, hence ``|u(x)| <= max_j |u_j|`` everywhere:
 
-    w_j = (1 - q)^4 (4 q + 1),  q = |x - p_j| / h(x),  w = 0 for q >= 1
-    h(x) = max(support * r(x), 1.5 * d_4(x))
+* inside the convex hull of the reference positions: the **barycentric coordinates** of ``x`` in
+  its tetrahedron of their Delaunay tetrahedralisation (SciPy / Qhull; the field is piecewise
+  linear, continuous, and exact for any affine motion, hence any rigid one). A lattice's points
+  are cospherical (no unique tetrahedralisation, flat tetrahedra): the points are triangulated
+  through a fixed generic shear of 1e-3, which barycentric coordinates do not see;
+* outside it (the skin between the outermost particles and the surface, the margin): the value
+  at the closest point of the hull (a :class:`~warp_organs.boundary.Boundary` query on the hull
+  mesh). Nothing is extrapolated: a rotation, which moves those points farther than any particle,
+  is followed there only up to the rotation of their distance to the hull.
 
-with ``r(x)`` the radius of the nearest particle (``support`` = 2 by default: an SPH-style support
-of two particle radii, i.e. the nearest shell of a 2R-spaced packing) and ``d_4(x)`` the distance
-to the 4th nearest particle (so that at least 4 particles take part even in the gap between the
-outermost particles and the surface mesh). At most the 48 nearest particles take part. Where the
-taking-part particles are flat or one-sided (smallest eigenvalue of their weighted covariance
-below 4e-3 h^2: one particle layer, a skin shell, a pole of the lattice) the support grows by 1.6x
-(at most 4 times) until the linear fit is well posed; a ridge of 1e-6 (relative) on the gradient
-block of the 4 x 4 normal matrix keeps the solve defined in any case. On a 6 mm lattice rotated by
-5 degrees this reproduces the rigid motion within 1e-3 mm, 17 mm beyond the last particle.
-``order=0`` gives the plain Shepard average. Everything is float64 on the host (SciPy k-d tree).
+``order=0`` gives the Shepard average instead (normalised Wendland C2 weights
+``(1 - q)^4 (4 q + 1)``, ``q = |x - p_j| / h``, ``h = max(support r, 1.5 d_4)``: exact for
+translations only); it is also the fallback for particles that span no volume (fewer than 4,
+or coplanar). Everything is float64 on the host.
 
 Restriction to the organ: a voxel belongs to object ``k`` when its centre lies inside ``k``'s
 reference surface grown by ``margin`` mm (signed distance through
 :class:`~warp_organs.boundary.Boundary`, on ``device``); inside several surfaces the innermost
 (smallest enclosed volume) object owns it; an object without a surface (particle files) claims
-the voxels within ``r_j + margin`` of one of its particles. Only the owner's particles
-interpolate there, so sliding interfaces stay sharp. Outside every object the field is zero and
-:attr:`DisplacementField.mask` is False.
+the voxels within ``r_j + margin`` of one of its particles (:attr:`DisplacementField.mask`,
+:attr:`~DisplacementField.owner`). By default (``interfaces="smooth"``) one tetrahedralisation
+of the particles of all selected objects serves every voxel, so the field is continuous across
+the interfaces between objects; ``interfaces="sharp"`` interpolates each voxel from its owner's
+particles only (a jump at each interface, which folds where neighbours slide into each other).
+Outside every object + margin the field goes to zero smoothly (C1 smoothstep) over ``falloff``
+mm from the nearest object, by default twice the largest displacement of its particles over the
+run (at least two voxels): a step to zero at the mask folds wherever the organ moves outwards,
+and a blend of width ``L`` keeps ``det J >= 1 - 1.5 |u| / L``. The default grid covers the
+falloff, so the field is zero on its faces.
+
+No fold: where the interpolated particle motion itself folds (tetrahedra of the particles turned
+inside out, e.g. a loose particle left behind while its neighbours move on), ``det J`` of
+``x -> x + u`` (central differences on the grid, :func:`jacobian_determinant`) is lifted above
+0.02 by repeated 3 x 3 x 3 averaging of the folded voxels and their neighbours (``unfold``; a
+mean of convex combinations is one, so the bound holds); :attr:`DisplacementField.repaired`
+counts the voxels changed. The backward field of a frame (phase -> reference) is the same
+construction with the roles exchanged (``frame="rest", reference=f``); :func:`dvf_checks` gives
+``max |u|`` against the particles, the smallest ``det J``, the folded fraction and, with a
+backward field, the inverse-consistency error, and ``warp-organs export`` prints them per phase.
 
 Convention (ITK): the DVF lives on the **reference** grid and ``x + u(x)`` is where the tissue at
 reference voxel ``x`` is at that frame (reference = fixed image, phase = moving image).
@@ -52,7 +70,9 @@ reference voxel ``x`` is at that frame (reference = fixed image, phase = moving 
 Deformed contours
 -----------------
 The organ surface at a frame is the object's rest surface mesh with every vertex moved by the
-interpolated displacement (same kernel): the mesh keeps its topology, so it stays closed. It is
+interpolated displacement (same kernel, from the object's own particles; the vertices lie
+outside the particles' hull, so each takes that of its closest hull point): the mesh keeps its
+topology, so it stays closed. It is
 cut by the axial planes (:func:`section_mesh`: one intersection point per mesh edge crossing the
 plane, joined face by face, so loops close exactly, no tolerance involved) and the closed loops
 become a validated :class:`~warp_organs.contours.ContourStack`. A plane where the deformed mesh
@@ -617,10 +637,6 @@ class _Interpolant:
                     self.tri = Delaunay(p @ self.shear.T)
                 except QhullError:
                     self.tri = None
-
-    @property
-    def method(self) -> str:
-        return "delaunay" if self.tri is not None else "shepard"
 
     def weights(self, x, chunk: int = 16384) -> tuple[np.ndarray, np.ndarray]:
         """(idx (Q, K) int64, w (Q, K) float64): ``u(x) = sum_k w[:, k] * u[idx[:, k]]``."""
@@ -1225,19 +1241,22 @@ def dvf_checks(field: "DisplacementField", backward: "DisplacementField | None" 
     dict
         ``max_u`` largest ``|u|`` on the grid [mm]; ``max_particle_u`` largest particle
         displacement it comes from [mm] (None when unknown); ``min_det_j`` smallest Jacobian
-        determinant of ``x -> x + u``; ``folded_fraction`` fraction of voxels with ``det J <= 0``;
+        determinant of ``x -> x + u``; ``folded_fraction`` / ``folded_voxels`` fraction / number of
+        voxels with ``det J <= 0``;
         ``voxels``; ``spacing`` [mm]. With ``backward`` (the phase -> reference field on the same
-        grid): ``inverse_consistency_max`` / ``_mean`` [mm], ``|u(x) + u_b(x + u(x))|`` over the
-        masked voxels (trilinear ``u_b``).
+        grid): ``inverse_consistency_max`` / ``_p95`` / ``_mean`` [mm] of
+        ``|u(x) + u_b(x + u(x))|`` over the masked voxels (trilinear ``u_b``).
     """
     n = np.linalg.norm(np.asarray(field.vectors, np.float64), axis=-1)
     dj = jacobian_determinant(field)
     out = {"max_u": float(n.max()) if n.size else 0.0, "max_particle_u": field.max_particle_displacement,
            "min_det_j": float(dj.min()) if dj.size else 1.0, "folded_fraction": float(np.mean(dj <= 0)),
+           "folded_voxels": int(np.count_nonzero(dj <= 0)),
            "voxels": int(field.grid.size), "spacing": tuple(field.grid.spacing)}
     if backward is not None:
         e = inverse_consistency(field, backward)
         out["inverse_consistency_max"] = float(e.max()) if e.size else 0.0
+        out["inverse_consistency_p95"] = float(np.percentile(e, 95)) if e.size else 0.0
         out["inverse_consistency_mean"] = float(e.mean()) if e.size else 0.0
     return out
 
@@ -1828,7 +1847,8 @@ def export_result(result_path, dvf=None, rtstruct=None, phases: int = 10, *, obj
         grid = VoxelGrid.from_image(grid, world=traj.world)
     ks = _selected(traj, objects)
     if dvf_inverse is not None and dvf is None:
-        raise WarpOrgansError("a backward DVF (dvf_inverse, --dvf-inverse) is written with the forward one: give --dvf too")
+        raise WarpOrgansError("a backward DVF (dvf_inverse, --dvf-inverse) is written with the forward one: "
+                              "give --dvf too")
     if dvf is not None:
         import time as _time
 
@@ -1893,12 +1913,12 @@ def dvf_summary(res: dict) -> list[str]:
     for c in checks:
         s = (f"phase {c['phase']:02d} (frame {c['frame']}, {c['time']:.3g} s): max |u| {c['max_u']:.3f} mm "
              f"(particles {c['max_particle_u']:.3f} mm), min det J {c['min_det_j']:.3f}, det J <= 0 at "
-             f"{c['folded_fraction']:.3%} of voxels")
+             f"{c['folded_voxels']} voxels ({c['folded_fraction']:.2%})")
         if c.get("repaired"):
             s += f", fold repair changed {c['repaired']} voxels (by <= {c['repair_max']:.2f} mm)"
         if "inverse_consistency_max" in c:
             s += (f", inverse consistency max {c['inverse_consistency_max']:.3f} mm "
-                  f"(mean {c['inverse_consistency_mean']:.3f} mm)")
+                  f"(95 % below {c['inverse_consistency_p95']:.3f} mm, mean {c['inverse_consistency_mean']:.3f} mm)")
         out.append(s)
     return out
 
