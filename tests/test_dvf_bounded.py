@@ -14,6 +14,7 @@ import pytest
 import trimesh
 
 from warp_organs import radiotherapy as rt
+from warp_organs.boundary import Boundary
 from warp_organs.scene import SCENES_DIR, load_scene
 
 RADII = (20.0, 15.0, 18.0)
@@ -135,7 +136,7 @@ def test_rigid_motion_reproduced_inside_the_organ(angle):
     x = d.grid.centres()
     exact = move(x) - x
     err = np.linalg.norm(d.vectors.astype(np.float64) - exact, axis=-1)
-    inside = m.contains(x.reshape(-1, 3)).reshape(d.grid.shape)
+    inside = Boundary.from_mesh(m, device="cpu").contains(x.reshape(-1, 3)).reshape(d.grid.shape)
     spanned = inside & (Delaunay(p).find_simplex(x.reshape(-1, 3)) >= 0).reshape(d.grid.shape)
     assert spanned.sum() > 2000
     assert err[spanned].max() < 0.01
@@ -193,3 +194,25 @@ def test_export_reports_the_checks(breathing, tmp_path, capsys):
     for c in res["dvf_checks"]:
         assert c["max_u"] <= c["max_particle_u"] + 1e-6 and c["min_det_j"] > 0 and c["folded_fraction"] == 0
     assert res["dvf_checks"][1]["max_particle_u"] > 2.0 and res["dvf_seconds"] > 0
+
+
+def test_export_refuses_outputs_over_inputs(breathing, tmp_path):
+    """A backward DVF that would overwrite the forward one, or a one-phase DVF written over the
+    reference grid image, is refused before any file is written. Checked to fail before the fix
+    (there was no --dvf-inverse; --dvf over --grid replaced the CT image)."""
+    import nibabel as nib
+
+    from warp_organs.errors import WarpOrgansError
+
+    path = tmp_path / "resp.trajectory.npz"
+    rt.save_trajectory(breathing, path)
+    ct = tmp_path / "ct.nii.gz"
+    nib.save(nib.Nifti1Image(np.zeros((4, 4, 4), np.float32), np.diag([-3.0, -3.0, 3.0, 1.0])), str(ct))
+    before = ct.read_bytes()
+    with pytest.raises(WarpOrgansError, match="destroy the input"):
+        rt.export_result(path, ct, phases=1, grid=ct, objects="organ", device="cpu")
+    assert ct.read_bytes() == before
+    with pytest.raises(WarpOrgansError, match="both write"):
+        rt.export_result(path, tmp_path / "d.mha", phases=2, dvf_inverse=tmp_path / "d.mha", objects="organ",
+                         spacing=3.0, device="cpu")
+    assert not list(tmp_path.glob("d*.mha"))

@@ -8,6 +8,7 @@ import pytest
 import trimesh
 
 from warp_organs import radiotherapy as rt
+from warp_organs.boundary import Boundary
 from warp_organs.errors import WarpOrgansError
 from warp_organs.rtstruct import list_rois, read_rtstruct
 from warp_organs.scene import SCENES_DIR, load_scene
@@ -42,7 +43,8 @@ def test_rigid_translation_dvf(device):
     traj = _traj(m, p, p + t)
     d = rt.displacement_field(traj, 1, spacing=1.5, margin=1.0, device=device)
     x = d.grid.centres()
-    inside = m.contains(x.reshape(-1, 3)).reshape(d.grid.shape)
+    wall = Boundary.from_mesh(m, device=device)
+    inside = wall.contains(x.reshape(-1, 3)).reshape(d.grid.shape)
     assert inside.sum() > 3000
     assert np.all(d.mask[inside])
     err = np.linalg.norm(d.vectors[d.mask] - t, axis=1)
@@ -51,9 +53,9 @@ def test_rigid_translation_dvf(device):
     out = d.vectors[~d.mask].astype(np.float64)
     s = np.linalg.norm(out, axis=1) / np.linalg.norm(t)
     assert s.max() <= 1 + 1e-6 and np.abs(out - s[:, None] * t).max() < 1e-4
-    sd = trimesh.proximity.signed_distance(m, x.reshape(-1, 3)).reshape(d.grid.shape)  # > 0 inside
+    sd = wall.signed_distance(x.reshape(-1, 3)).reshape(d.grid.shape)
     assert d.falloff == pytest.approx(2 * np.linalg.norm(t), rel=1e-6)
-    assert np.all(d.vectors[-sd > 1.0 + d.falloff + 0.01] == 0) and np.count_nonzero(-sd > 1.0 + d.falloff + 0.01)
+    assert np.all(d.vectors[sd > 1.0 + d.falloff + 0.01] == 0) and np.count_nonzero(sd > 1.0 + d.falloff + 0.01)
     assert d.repaired == 0
     # falloff=0 (and no fold repair): the old step to zero at the mask, which folds
     hard = rt.displacement_field(traj, 1, spacing=1.5, margin=1.0, falloff=0, unfold=False, device=device)
@@ -208,7 +210,7 @@ def test_respiration_dvf_matches_particles(breathing):
     assert np.abs(v - u).max() < 0.1
     assert np.abs(d.vectors[d.mask]).max() > 3.0
     # outside the organ + margin the field fades to zero over the falloff, and is zero beyond
-    sd = -trimesh.proximity.signed_distance(traj.surface_mesh("organ"), d.grid.centres().reshape(-1, 3))
+    sd = Boundary.from_mesh(traj.surface_mesh("organ"), device="cpu").signed_distance(d.grid.centres().reshape(-1, 3))
     assert np.all(d.vectors[sd.reshape(d.grid.shape) > 2.0 + d.falloff + 0.01] == 0)
     assert set(np.unique(d.owner[d.mask])) == {traj.object_index("organ")}
 

@@ -694,8 +694,7 @@ class _Interpolant:
         p, r = self.points, self.radii
         K = min(_K_MAX, len(p))
         k4 = min(3, K - 1)
-        idx = np.empty((len(x), K), np.int64)
-        w = np.empty((len(x), K))
+        parts = []
         for s in range(0, len(x), chunk):
             d, i = self._kdtree().query(x[s:s + chunk], k=K)
             d = d.reshape(-1, K)
@@ -703,8 +702,16 @@ class _Interpolant:
             h = np.maximum(np.maximum(self.support * r[i[:, 0]], 1.5 * d[:, k4]), 1e-9)
             q = d / h[:, None]
             ww = np.where(q < 1.0, (1.0 - q) ** 4 * (4.0 * q + 1.0), 0.0)
-            idx[s:s + chunk] = i
-            w[s:s + chunk] = ww / ww.sum(1, keepdims=True)
+            kc = max(1, int((ww > 0).sum(1).max()))  # neighbours by distance: the weighted ones first
+            parts.append((i[:, :kc], ww[:, :kc] / ww.sum(1, keepdims=True)))
+        kmax = max(pp[0].shape[1] for pp in parts)
+        idx = np.zeros((len(x), kmax), np.int64)
+        w = np.zeros((len(x), kmax))
+        s = 0
+        for i, ww in parts:
+            idx[s:s + len(i), :i.shape[1]] = i
+            w[s:s + len(i), :i.shape[1]] = ww
+            s += len(i)
         return idx, w
 
 
@@ -1799,6 +1806,33 @@ def _find_trajectory(result_path) -> Path:
                           "next to it); the run must save its trajectory NPZ")
 
 
+def _refuse_clobbering(frames, dvf, dvf_inverse, rtstruct, inputs: dict) -> None:
+    """WarpOrgansError before any work when an output file (a DVF of a phase, a backward DVF,
+    the RTSTRUCT) is an input (trajectory, grid image, reference) or another output."""
+    outs = []
+    for what, base in (("--dvf", dvf), ("--dvf-inverse", dvf_inverse)):
+        if base is not None:
+            b = Path(base)
+            outs += [(what, _with_phase(b, p) if len(frames) > 1 else b) for p in range(len(frames))]
+    if rtstruct is not None:
+        outs.append(("--rtstruct", Path(rtstruct)))
+
+    def same(a: Path, b: Path) -> bool:
+        try:
+            return a.resolve() == b.resolve() or (a.exists() and b.exists() and os.path.samefile(a, b))
+        except OSError:
+            return False
+
+    for j, (what, o) in enumerate(outs):
+        for name, i in inputs.items():
+            if isinstance(i, (str, os.PathLike)) and same(o, Path(i)):
+                raise WarpOrgansError(f"the output {str(o)!r} ({what}) is the {name} {str(i)!r}; writing it would "
+                                      "destroy the input: choose another output path")
+        for what2, o2 in outs[:j]:
+            if same(o, o2):
+                raise WarpOrgansError(f"{what} and {what2} would both write {str(o)!r}: choose different paths")
+
+
 def export_result(result_path, dvf=None, rtstruct=None, phases: int = 10, *, objects=None, grid=None,
                   reference=None, spacing=None, margin=None, support: float = 2.0, device=None,
                   progress=None, dvf_inverse=None) -> dict:
@@ -1830,13 +1864,16 @@ def export_result(result_path, dvf=None, rtstruct=None, phases: int = 10, *, obj
     (list of paths), ``dvf_checks`` (per phase: :func:`dvf_checks` plus ``phase``, ``frame``,
     ``time``, ``falloff``, ``repaired``, ``repair_max``) and ``dvf_seconds`` (wall time of the DVFs).
     """
-    traj = _as_trajectory(result_path if isinstance(result_path, Trajectory) else _find_trajectory(result_path))
+    traj_path = None if isinstance(result_path, Trajectory) else _find_trajectory(result_path)
+    traj = _as_trajectory(result_path if traj_path is None else traj_path)
     frames = phase_frames(traj, phases)
     if reference is None and rtstruct is not None and traj.dicom_reference is not None:
         reference = traj.dicom_reference
         if not Path(reference).is_file():
             raise WarpOrgansError(f"the run recorded the export reference {reference!r} (output.reference of its "
                                   "scene), which no longer exists; give the structure set with --reference PATH")
+    _refuse_clobbering(frames, dvf, dvf_inverse, rtstruct,
+                       {"trajectory": traj_path, "grid": grid, "reference": reference})
     if rtstruct is not None and isinstance(reference, (str, os.PathLike)):  # a truncated one fails before any work
         from .rtstruct import read_dicom
 
