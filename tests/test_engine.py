@@ -387,11 +387,11 @@ def _dimer_run(dev, steps=1000):
 @pytest.mark.skipif(not HAS_CUDA, reason="needs CUDA")
 def test_cpu_and_cuda_agree():
     """The same 1,000-step run (LJ dimers in a box, gravity) on CPU and CUDA: positions within
-    1e-5 mm, velocities within 1e-4 mm/s, flags equal. (Measured on an H100 before issue 21:
-    9.5e-7 mm; the old bound, 1e-4 x max|x|, was 1.3e-3 mm.)"""
+    1e-5 mm, velocities within 3e-6 mm/s, flags equal. Measured (H200, Warp 1.19, 2026-12-23):
+    9.5e-7 mm and 1.4e-6 mm/s, flags equal; the old bound, 1e-4 x max|x|, was 1.3e-3 mm."""
     (xc, vc, fc), (xg, vg, fg) = _dimer_run("cpu"), _dimer_run("cuda")
     assert np.abs(xc - xg).max() <= 1e-5, np.abs(xc - xg).max()
-    assert np.abs(vc - vg).max() <= 1e-4, np.abs(vc - vg).max()
+    assert np.abs(vc - vg).max() <= 3e-6, np.abs(vc - vg).max()
     assert np.array_equal(fc, fg)
 
 
@@ -419,22 +419,25 @@ def _wall_springs_run(dev, body, steps=400):
 def test_cpu_and_cuda_agree_with_a_fill_springs_and_wall_contact():
     """CPU vs CUDA on what a scene does: a layered fill of a 10 mm sphere on each device (same
     seed), then the CPU fill linked by springs and dropped onto a wall on both devices (contact
-    every step, flags compared). Recorded on an H100 (see the issue-21 note): the fills agree in
-    count and to round-off, the run to the bounds below."""
+    every step, flags compared). Measured (H200, Warp 1.19, 2026-12-23): the fills are not
+    identical (96 vs 97 particles: a birth decided by float round-off near a threshold), both
+    valid; after 400 steps (712 substeps, 95 particles in contact) positions differ by 2.9e-4 mm,
+    velocities by 0.011 mm/s, flags equal."""
     from warp_organs.fill import FillConfig, fill
 
     sphere = trimesh.creation.icosphere(subdivisions=3, radius=10.0)
     cfg = FillConfig(radius_max=3.0, radius_min=1.5, seed=4, metric_samples=2000, interior_samples=2000)
     bc = fill(Boundary.from_mesh(sphere, device="cpu"), cfg, device="cpu")
     bg = fill(Boundary.from_mesh(sphere, device="cuda"), cfg, device="cuda")
-    assert len(bc.radii) == len(bg.radii) and np.array_equal(bc.layers, bg.layers)
-    assert np.abs(bc.positions - bg.positions).max() <= 1e-3, np.abs(bc.positions - bg.positions).max()
+    for b in (bc, bg):
+        assert b.report.escaped == 0 and b.report.protruding == 0 and b.report.max_overlap <= 0.05
+    assert abs(len(bc.radii) - len(bg.radii)) <= 2, (len(bc.radii), len(bg.radii))
     (xc, vc, fc, nc), (xg, vg, fg, ng) = _wall_springs_run("cpu", bc), _wall_springs_run("cuda", bc)
     assert nc == ng
-    assert np.any(fc & FLAG_IN_CONTACT), "the run must touch the wall"
+    assert np.count_nonzero(fc & FLAG_IN_CONTACT) >= 5, "the run must touch the wall"
     assert np.array_equal(fc, fg)
-    assert np.abs(xc - xg).max() <= 1e-3, np.abs(xc - xg).max()
-    assert np.abs(vc - vg).max() <= 1e-1, np.abs(vc - vg).max()
+    assert np.abs(xc - xg).max() <= 5e-4, np.abs(xc - xg).max()
+    assert np.abs(vc - vg).max() <= 0.02, np.abs(vc - vg).max()
 
 
 def test_wall_springs_run_touches_the_wall_and_is_reproducible():
