@@ -259,12 +259,12 @@ def test_rtstruct_roundtrip(phase_stacks, tmp_path):
 
 
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
-def test_rtstruct_dicompyler(phase_stacks, tmp_path):
+def test_rtstruct_dicompyler(phase_stacks, tmp_path, monkeypatch):
     """dicompyler-core (in the test extra) lists the ROIs and their planes."""
     import pydicom.dicomio
 
-    if not hasattr(pydicom.dicomio, "read_file"):  # dicompyler-core 0.5.6 imports the pydicom<3 name
-        pydicom.dicomio.read_file = pydicom.dcmread
+    # dicompyler-core 0.5.6 imports the pydicom<3 name; the alias lives for this test only
+    monkeypatch.setattr(pydicom.dicomio, "read_file", pydicom.dcmread, raising=False)
     from dicompylercore import dicomparser
     out = rt.write_rtstruct(tmp_path / "p.dcm", phase_stacks)
     dp = dicomparser.DicomParser(str(out))
