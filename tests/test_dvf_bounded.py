@@ -216,3 +216,37 @@ def test_export_refuses_outputs_over_inputs(breathing, tmp_path):
         rt.export_result(path, tmp_path / "d.mha", phases=2, dvf_inverse=tmp_path / "d.mha", objects="organ",
                          spacing=3.0, device="cpu")
     assert not list(tmp_path.glob("d*.mha"))
+
+
+def test_jacobian_check_flags_a_folded_field():
+    """Negative control of the DVF checks (issue 21 item 5): ``u_x = -A sin(k x)`` along a voxel
+    axis maps with ``det J = 1 - A k cos(k x)``, exactly known: A k = 1.5 folds wherever
+    cos(k x) > 2/3 (a known fraction of the voxels), A k = 0.5 nowhere. The check must report the
+    fold, its voxel count and fraction, on an oblique grid too; a uniform shift has det J = 1."""
+    from warp_organs.radiotherapy import DisplacementField, VoxelGrid, dvf_checks, jacobian_determinant
+
+    c, s_ = np.cos(0.3), np.sin(0.3)
+    k = 2 * np.pi / 40.0  # one period over the 40 voxels (0.5 mm) of axis 0
+    for direction in (np.eye(3), np.array([[c, -s_, 0.0], [s_, c, 0.0], [0.0, 0.0, 1.0]])):
+        g = VoxelGrid((0.0, 0.0, 0.0), (0.5, 1.5, 2.0), (40, 6, 5), direction)
+        ex = np.asarray(direction)[:, 0]
+        x = np.tensordot(g.centres() - np.asarray(g.origin), ex, axes=([-1], [0]))
+        for ak in (1.5, 0.5):
+            u = (-(ak / k) * np.sin(k * x))[..., None] * ex
+            f = DisplacementField(g, u.astype(np.float32), np.ones(g.shape, bool))
+            dj = jacobian_determinant(f)
+            exact = 1.0 - ak * np.cos(k * x)
+            inner = slice(1, -1)  # central differences (the faces are one-sided)
+            np.testing.assert_allclose(dj[inner], exact[inner], atol=0.02 * ak)
+            chk = dvf_checks(f)
+            assert chk["min_det_j"] == pytest.approx(dj.min())
+            want = np.count_nonzero(exact[inner] <= 0)
+            got = np.count_nonzero(dj[inner] <= 0)
+            if ak > 1:
+                assert want > 0 and got == want and chk["folded_voxels"] >= want, (got, want, chk)
+                assert chk["folded_fraction"] == pytest.approx(chk["folded_voxels"] / g.size)
+            else:
+                assert chk["folded_voxels"] == 0 and chk["min_det_j"] > 0.4, chk
+        f = DisplacementField(g, np.broadcast_to(np.float32([3.0, -1.0, 2.0]), g.shape + (3,)).copy(),
+                              np.ones(g.shape, bool))
+        np.testing.assert_allclose(jacobian_determinant(f), 1.0, atol=1e-6)
