@@ -64,8 +64,22 @@ __all__ = ["TimeConfig", "OutputConfig", "ShapeConfig", "LatticeConfig", "ShellC
            "BoundaryConfig", "SceneConfig", "Scene", "load_scene", "run_scene_cli", "default_scene_path",
            "SCENES_DIR"]
 
-SCENES_DIR = Path(__file__).resolve().parent.parent / "scenes"
-"""The bundled scenes (repository checkout)."""
+def _scenes_dir() -> Path:
+    """The bundled scenes: ``warp_organs.scenes`` (inside the wheel, or the checkout's ``scenes/``
+    through the editable install's mapping), else the checkout's ``scenes/`` next to the package."""
+    try:
+        import warp_organs.scenes as pkg
+
+        d = Path(pkg.__file__).resolve().parent
+        if (d / "bladder.toml").is_file():
+            return d
+    except ImportError:
+        pass
+    return Path(__file__).resolve().parent.parent / "scenes"
+
+
+SCENES_DIR = _scenes_dir()
+"""The bundled scenes (``bladder.toml``, ``respiration.toml``, the 2D figures ...) and their data."""
 
 
 def default_scene_path() -> Path:
