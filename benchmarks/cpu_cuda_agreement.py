@@ -23,7 +23,6 @@ def main(argv=None) -> int:
     p.add_argument("--steps", type=int, default=1000)
     a = p.parse_args(argv)
     import warp as wp
-
     from test_engine import _dimer_run
 
     if not wp.is_cuda_available():

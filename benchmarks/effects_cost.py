@@ -21,8 +21,19 @@ import warp as wp
 
 from warp_organs.body import Material
 from warp_organs.boundary import Boundary
-from warp_organs.effects import (BoundaryWall, Damping, Fracture, Gravity, InterObject, Motion, Obstacle, Obstacles,
-                                 PrescribedMotion, Springs, VolumePreservation)
+from warp_organs.effects import (
+    BoundaryWall,
+    Damping,
+    Fracture,
+    Gravity,
+    InterObject,
+    Motion,
+    Obstacle,
+    Obstacles,
+    PrescribedMotion,
+    Springs,
+    VolumePreservation,
+)
 from warp_organs.simulate import SimObject, Simulation
 
 

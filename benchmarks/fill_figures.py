@@ -18,9 +18,9 @@ import numpy as np
 
 def plot_fill(ax, body, boundary, *, title="", keep=None):
     """Draw a 2D fill (disks coloured by layer) and its polygon on a matplotlib axis."""
+    import matplotlib.pyplot as plt
     from matplotlib.collections import PatchCollection
     from matplotlib.patches import Circle
-    import matplotlib.pyplot as plt
 
     p = boundary.polygon
     ax.plot(*np.vstack([p, p[:1]]).T, "k-", lw=1.0)

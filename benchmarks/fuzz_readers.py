@@ -46,7 +46,6 @@ DEFAULT_CRASHES = ROOT / "benchmarks" / "results" / "fuzz_crashes"
 
 from warp_organs.studies.fuzz import TARGETS, Stats, Target, run_random  # noqa: E402
 
-
 _INSTRUMENTED_OURS = {"warp_organs", "warp_organs.contours", "warp_organs.rtstruct", "warp_organs.scene",
                       "warp_organs.errors"}
 """warp_organs modules instrumented by the atheris engine (the readers and the scene loader)."""
@@ -84,10 +83,10 @@ def run_atheris(target_name: str, work: Path, stats_file: Path, crashes: Path, s
     with atheris.instrument_imports(include=["warp_organs", "pydicom", "zipfile", "json", "tomllib"],
                                     exclude=exclude):
         import json as _json  # noqa: F401
-        import tomllib  # noqa: F401
         import zipfile  # noqa: F401
 
         import pydicom  # noqa: F401
+        import tomllib  # noqa: F401
 
         import warp_organs  # noqa: F401
     target = Target(target_name, work)

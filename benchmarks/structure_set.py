@@ -296,7 +296,6 @@ def worker(item: dict, opts: dict) -> dict:
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     row = {"roi": item["label"], "kind": item["kind"]}
     try:
-        import numpy as np
 
         import warp_organs as wo
         from warp_organs.phantoms_rt import contour_slab_volume

@@ -7,7 +7,16 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
-from . import errors
+from . import (
+    errors,
+    labels,  # registers the .nii / .nii.gz contour reader
+    plots,
+    shapes,
+)
+from .body import Material, SpringNetwork, build_springs, connected_components
+from .boundary import Boundary
+from .branching import ContourSurface, ContourSurfaceReport, fit_contour_surface
+from .bspline import PeriodicCurve, fit_contour
 from .contours import (
     ContourSlice,
     ContourStack,
@@ -15,25 +24,6 @@ from .contours import (
     read_contours,
     register_contour_reader,
 )
-from .rtstruct import RoiInfo, list_rois, read_rtstruct
-from .bspline import PeriodicCurve, fit_contour
-from .surface import FlatCappedSurface, SplineSurface, SurfaceFitReport, fit_surface
-from .fit_errors import ErrorStats, FitErrors, mesh_fit_errors, slab_volume
-from .phantoms import bladder_contours, ellipsoid_contours
-from .boundary import Boundary
-from .particles import FLAG_ACTIVE, FLAG_IN_CONTACT, FLAG_PINNED, ParticleState
-from .solver import BoundaryContact, LennardJones, NeighborGrid, Solver, neighbor_pairs
-from . import labels  # registers the .nii / .nii.gz contour reader
-from .labels import label_values, label_volume_mesh, read_label_contours
-from .topology import StackTopology, analyse_topology, split_keyholes
-from .implicit import implicit_mesh, implicit_reconstruction
-from .branching import ContourSurface, ContourSurfaceReport, fit_contour_surface
-from .fill import FillConfig, FillReport, Layer, ParticleBody, distance_to_spheres, fill, fill_metrics
-from . import shapes
-from . import plots
-from .sweep import SweepResult, load_sweep_toml
-from .sweep import sweep  # noqa: E402  (the function; the module stays importable as warp_organs.sweep)
-from .body import Material, SpringNetwork, build_springs, connected_components
 from .effects import (
     EFFECTS,
     BoundaryWall,
@@ -50,9 +40,13 @@ from .effects import (
     Springs,
     VolumePreservation,
 )
-from .simulate import SimObject, Simulation, SimulationResult, convex_area, convex_volume
-from .scene import Scene, SceneConfig, load_scene, polygon_xy
-from .usd import UsdRecorder, UsdWriter, validate_stage
+from .fill import FillConfig, FillReport, Layer, ParticleBody, distance_to_spheres, fill, fill_metrics
+from .fit_errors import ErrorStats, FitErrors, mesh_fit_errors, slab_volume
+from .implicit import implicit_mesh, implicit_reconstruction
+from .labels import label_values, label_volume_mesh, read_label_contours
+from .particles import FLAG_ACTIVE, FLAG_IN_CONTACT, FLAG_PINNED, ParticleState
+from .patient import PatientModel, PatientRoi, patient_model, patient_scene, write_patient_scene
+from .phantoms import bladder_contours, ellipsoid_contours
 from .radiotherapy import (
     DisplacementField,
     Trajectory,
@@ -71,7 +65,18 @@ from .radiotherapy import (
     section_mesh,
     write_rtstruct,
 )
-from .patient import PatientModel, PatientRoi, patient_model, patient_scene, write_patient_scene
+from .rtstruct import RoiInfo, list_rois, read_rtstruct
+from .scene import Scene, SceneConfig, load_scene, polygon_xy
+from .simulate import SimObject, Simulation, SimulationResult, convex_area, convex_volume
+from .solver import BoundaryContact, LennardJones, NeighborGrid, Solver, neighbor_pairs
+from .surface import FlatCappedSurface, SplineSurface, SurfaceFitReport, fit_surface
+from .sweep import (
+    SweepResult,
+    load_sweep_toml,
+    sweep,  # noqa: E402  (the function; the module stays importable as warp_organs.sweep)
+)
+from .topology import StackTopology, analyse_topology, split_keyholes
+from .usd import UsdRecorder, UsdWriter, validate_stage
 
 __all__ = [
     "__version__",

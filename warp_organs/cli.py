@@ -236,7 +236,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 
 def _cmd_reconstruct(args) -> int:
-    from . import read_contours, fit_surface
+    from . import fit_surface, read_contours
     from ._util import atomic_path
 
     out = Path(args.output)

@@ -1056,8 +1056,12 @@ class VolumeTerm:
         self._lam = float(self.stiffness * np.sum(np.sum(g * g, axis=1) / m) / max(min(v0s), 1e-12))
 
     def apply(self, solver, state, forces, grid):
-        from .kernels.volume import (REDUCE_BLOCKS, face_volume_partial_kernel, pressure_force_kernel,
-                                      volume_reduce_kernel)
+        from .kernels.volume import (
+            REDUCE_BLOCKS,
+            face_volume_partial_kernel,
+            pressure_force_kernel,
+            volume_reduce_kernel,
+        )
 
         sim = self.sim
         _launch(sim, face_volume_partial_kernel, REDUCE_BLOCKS,

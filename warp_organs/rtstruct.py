@@ -724,7 +724,7 @@ def check_dicom_bytes(data: bytes, path="<bytes>") -> DicomLayout:
         implicit = w.looks_implicit(p, implicit)
     try:
         _, last = w.dataset(p, _NO_END, implicit=implicit, le=le, kind="top")
-    except ContourError as e:
+    except ContourError:
         if p == 0 and w.top_count == 0:  # no preamble, no file meta, and not one element: no DICOM at all
             raise ContourError(f"{path}: not a readable DICOM file (no 'DICM' prefix at byte 128, and its first "
                                f"bytes are no complete DICOM data element); give a DICOM file") from None

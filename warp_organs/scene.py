@@ -47,13 +47,13 @@ import dataclasses
 import math
 import re
 import sys
-import tomllib
 import typing
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
+import tomllib
 
 from .body import Material
 from .boundary import read_mesh
@@ -712,7 +712,7 @@ def _parse(ctx: _Ctx, data: dict, base_dir: Path) -> SceneConfig:
                 raise ctx.error(["objects", i, "exclude"], f"{ex!r} is not another object ({obj_names})")
         for key in ("contours", "mesh", "particles"):
             p = getattr(o, key)
-            if p is not None and getattr(o, "source") == key:
+            if p is not None and o.source == key:
                 if key == "contours" and p.startswith("phantom:"):
                     if p != "phantom:bladder":
                         raise ctx.error(["objects", i, key], f"unknown phantom {p!r} (known: phantom:bladder)")

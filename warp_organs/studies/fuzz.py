@@ -24,7 +24,6 @@ import traceback
 import warnings
 from pathlib import Path
 
-
 from ..scene import SCENES_DIR
 
 TARGETS = ("json", "json_struct", "npz", "npz_struct", "rtstruct", "rtstruct_struct", "scene")
