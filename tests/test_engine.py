@@ -42,7 +42,10 @@ def lumpy_mesh(subdiv=3):
 # --------------------------------------------------------------------------- pair physics
 @pytest.mark.parametrize("mode", ["global", "pair", "explicit"])
 def test_pair_settles_at_r0(device, mode):
-    """Released at 1.5 r0, a damped pair settles at r0 within 0.1 %."""
+    """Released at 1.5 r0, a damped pair settles at r0. Measured on the CPU (issue 21): |d - r0| /
+    r0 = 3.0e-8 (global damping), 1.8e-6 (critical pair damping, 5,000 steps), 0 (explicit Euler),
+    the same on CUDA (H200, Warp 1.19); the bounds are ~1.5x that, the damped ones rounded up to
+    2e-7 (a float32 ulp of the positions)."""
     st = _pair(device)
     r0 = 2.0
     if mode == "pair":
@@ -57,17 +60,19 @@ def test_pair_settles_at_r0(device, mode):
     dt = s.stable_dt(st)
     steps = s.relax(st, dt, max_steps=5000, speed_tol=1e-6 if mode != "pair" else None)
     d = _dist(st)
-    assert abs(d - r0) / r0 < 1e-3, (mode, d, steps)
+    bound = {"global": 2e-7, "pair": 3e-6, "explicit": 2e-7}[mode]
+    assert abs(d - r0) / r0 < bound, (mode, d, steps)
     if mode == "pair":
         v = st.velocities_numpy()
-        np.testing.assert_allclose(v[:, 1], 5.0, rtol=1e-5)  # momentum conserved, only relative motion damped
-        np.testing.assert_allclose(v[:, 0], 0.0, atol=1e-4)
+        np.testing.assert_allclose(v[:, 1], 5.0, rtol=1e-6)  # momentum conserved (CPU: exactly 5.0)
+        np.testing.assert_allclose(v[:, 0], 0.0, atol=1.2e-4)  # only relative motion damped (CPU: 8.3e-5)
     else:
-        assert s.max_speed(st) < 1e-3
+        assert s.max_speed(st) < 1e-6  # relax stopped at its speed_tol (CPU: 3.4e-7 / 8.7e-10)
 
 
 def test_energy_drift_without_damping(device):
-    """Undamped LJ pair, small dt: total energy drifts < 0.5 % over 1e4 steps.
+    """Undamped LJ pair, small dt: total energy drifts < 0.23 % over 1e4 steps (issue 21: 0.155 %
+    on the CPU, 0.144 % on CUDA (H200); the bound is 1.5x the CPU's).
 
     With the symplectic (semi-implicit) Euler the stored velocity lives half a step behind the
     positions; the energy is measured with the synchronised velocity ``v + dt/2 f/m``.
@@ -89,8 +94,8 @@ def test_energy_drift_without_damping(device):
         s.simulate(st, dt, 500)
         drift = max(drift, abs(energy() - e0) / abs(e0))
         d_min = min(d_min, _dist(st))
-    assert drift < 5e-3
-    assert d_min < 2.0  # it really oscillated through r0
+    assert drift < 2.3e-3, drift
+    assert d_min < 2.0  # it really oscillated through r0 (CPU: 1.875)
 
 
 @pytest.mark.parametrize("n,m", [(12, 6), (8, 4), (7, 3)])
@@ -119,6 +124,9 @@ def test_lj_force_and_energy_match_formula(device, n, m):
 
 @pytest.mark.parametrize("d_rel", [1e-6, 0.0])
 def test_fully_overlapped_pair_separates(device, d_rel):
+    """Overlapped to 1e-6 r0 (or coincident): a finite push (the clamp at 0.8 r0) separates them,
+    no inf/NaN, momentum kept. Measured (issue 21, CPU and CUDA (H200) alike): 425.77 mm apart
+    after 400 steps (both cases), centre of mass exactly at 0."""
     st = _pair(device, d=d_rel * 2.0)
     s = Solver([LennardJones()])
     dt = s.stable_dt(st)
@@ -127,8 +135,8 @@ def test_fully_overlapped_pair_separates(device, d_rel):
     s.simulate(st, dt, 400)
     p, v = st.positions_numpy(), st.velocities_numpy()
     assert np.all(np.isfinite(p)) and np.all(np.isfinite(v))
-    assert _dist(st) > 2.0 * 0.9
-    np.testing.assert_allclose(p.mean(axis=0), 0.0, atol=1e-4)  # momentum conserved
+    assert _dist(st) == pytest.approx(425.77, rel=0.01)  # the clamped force's push, not an inf
+    np.testing.assert_allclose(p.mean(axis=0), 0.0, atol=1e-6)  # momentum conserved
 
 
 # --------------------------------------------------------------------------- many particles
@@ -143,7 +151,9 @@ def _random_mixed(device, n=5000, ratio=20.0, box=20.0, seed=0):
 
 
 def test_neighbours_match_brute_force_mixed_radii(device):
-    """Hash-grid pairs == brute-force pairs for 5,000 particles with radii spanning 20:1."""
+    """Hash-grid pairs == brute-force pairs for 5,000 particles with radii spanning 20:1: the same
+    46,945 pairs (issue 21: CPU, and CUDA on an H200); pairs within float32 rounding of the cutoff
+    could differ, none does."""
     st = _random_mixed(device)
     lj = LennardJones()
     s = Solver([lj])
@@ -162,21 +172,23 @@ def test_neighbours_match_brute_force_mixed_radii(device):
     for i, j in diff:
         dd = np.linalg.norm(x[i] - x[j])
         assert abs(dd - lj.cutoff * (r[i] + r[j])) < 1e-5 * dd
-    assert len(diff) <= 2 and len(want) > 10000
+    assert len(want) == 46945  # fixed seed: the brute-force count
+    assert len(diff) == 0, len(diff)
     # every particle, the smallest included, has its big neighbours
     small = int(np.argmin(r))
     assert any(small in p for p in got) or not any(small in p for p in want)
 
 
 def test_forces_antisymmetric_mixed_radii(device):
-    """Sum of all internal forces < 1e-5 of the largest, 5,000 particles, radii 20:1."""
+    """Sum of all internal forces, 5,000 particles, radii 20:1, pair damping: 1.9e-7 of the largest
+    force on the CPU, 1.3e-7 on CUDA (H200; issue 21); bound 3e-7."""
     st = _random_mixed(device, seed=1)
     s = Solver([LennardJones(pair_damping=3.0)])
     st.set_velocities(np.random.default_rng(5).normal(size=(st.count, 3)))
     f = s.compute_forces(st).numpy()[: st.count].astype(np.float64)
     fmax = np.linalg.norm(f, axis=1).max()
     assert fmax > 0
-    assert np.linalg.norm(f.sum(axis=0)) < 1e-5 * fmax
+    assert np.linalg.norm(f.sum(axis=0)) < 3e-7 * fmax, np.linalg.norm(f.sum(axis=0)) / fmax
 
 
 def test_deterministic_and_capture_equivalent(device):
@@ -205,7 +217,9 @@ def _rotated_box(device, rot_seed=7, half=10.0):
 @pytest.mark.parametrize("restitution", [0.0, 0.5, 1.0])
 @pytest.mark.parametrize("speed", [100.0, 20000.0])
 def test_restitution_normal_speed_ratio(device, restitution, speed):
-    """Thrown at a (tilted) wall, a particle leaves with normal speed r * incoming (1 %).
+    """Thrown at a (tilted) wall, a particle leaves with normal speed r * incoming: measured (issue
+    21) to 4.4e-7 of the speed at worst on the CPU, 1.7e-7 on CUDA (H200), the tangential speed to
+    4.0e-6 / 2.4e-6; bounds 7e-7 and 6e-6.
 
     At 20,000 mm/s the particle moves 20 mm (two box widths' worth of R) per step: the
     tunnelling guard must catch it.
@@ -222,8 +236,8 @@ def test_restitution_normal_speed_ratio(device, restitution, speed):
     s.simulate(st, dt, 60)
     v = st.velocities_numpy()[0]
     vn = float(v @ n_out)
-    assert abs(-vn - restitution * speed) <= 0.01 * speed, (vn, restitution)
-    np.testing.assert_allclose(v @ t_dir, 0.3 * speed, rtol=1e-3)
+    assert abs(-vn - restitution * speed) <= 7e-7 * speed, (vn, restitution)
+    np.testing.assert_allclose(v @ t_dir, 0.3 * speed, rtol=6e-6)
     sd = b.signed_distance(st.positions_numpy())[0]
     assert sd <= -R * (1 - 1e-3)
 
@@ -261,6 +275,8 @@ def test_fast_particles_never_escape_lumpy_mesh(device):
     """2,000 fast particles in a lumpy mesh with dents for 1e4 steps: no centre ever outside, no NaN.
 
     ~35 s on one free CPU core (2e7 particle-steps); marked slow but part of the default run.
+    Measured on the CPU (issue 21): no centre ever outside, every centre at least 0.853 R inside
+    at every check, fastest particle 2.29x the fastest start; bounds 0.7 R and 3.4x.
     """
     b = Boundary.from_mesh(lumpy_mesh(), device=device)
     R = 0.3
@@ -287,8 +303,8 @@ def test_fast_particles_never_escape_lumpy_mesh(device):
         sd = b.signed_distance(p)
         worst = max(worst, float(sd.max()))
         assert np.all(sd < 0.0), f"{int(np.sum(sd >= 0))} centres outside"
-    assert worst < -0.5 * R  # spheres pushed back to depth ~R, not just centres inside
-    assert s.max_speed(st) <= 10.0 * v0max  # no runaway (fast overlaps do inject some energy)
+    assert worst < -0.7 * R, worst / R  # spheres pushed back to depth ~R, not just centres inside
+    assert s.max_speed(st) <= 3.4 * v0max, s.max_speed(st) / v0max  # no runaway (overlaps inject some energy)
 
 
 def test_2d_polygon_mode(device):
@@ -342,11 +358,74 @@ def test_state_growth_compact_and_memory(device):
         st.add([[0, 0, 0]], -1.0)
 
 
+_MEMORY_CHILD = r"""
+import io, json, re, sys
+import numpy as np, warp as wp
+wp.config.quiet = True
+wp.init()
+from warp_organs.particles import ParticleState
+from warp_organs.solver import LennardJones, Solver
+n, kw = int(sys.argv[1]), json.loads(sys.argv[2])
+side = int(np.ceil(n ** (1 / 3)))
+x = np.stack(np.meshgrid(*[np.arange(side)] * 3, indexing="ij"), -1).reshape(-1, 3)[:n] * 1.1
+x = x + np.random.default_rng(0).uniform(-0.05, 0.05, x.shape)  # jittered lattice, r0 = 1 mm apart
+with wp.ScopedMemoryTracker("engine", print=False) as t:
+    st = ParticleState(n, device="cpu")
+    st.add(x, 0.5)
+    s = Solver([LennardJones()], device="cpu", **kw)
+    s.compute_forces(st)  # builds the grid (and list)
+    buf = io.StringIO()
+    t.report(file=buf, max_items=0)
+m = re.search(r"Live allocations:\s*cpu\s+\d+\s+\(([\d.]+) (B|KB|MB|GB)\)", buf.getvalue())
+live = float(m.group(1)) * 1024 ** ["B", "KB", "MB", "GB"].index(m.group(2))
+g = s.grid_for(st)
+print(json.dumps({"live": live, "state": st.nbytes(), "grid": g.nbytes(), "per_particle": st.nbytes_per_particle(),
+                  "max_nb": g.max_nb}))
+"""
+
+
+def _allocated(n, **solver_kwargs):
+    """Warp's own allocation tracker (``wp.ScopedMemoryTracker``) in a fresh process: the bytes
+    still allocated after building a state of ``n`` particles and one force evaluation."""
+    import json
+    import subprocess
+    import sys
+
+    import warp as wp
+
+    if not hasattr(wp, "ScopedMemoryTracker"):
+        pytest.skip("Warp's allocation tracker needs warp-lang >= 1.20")
+    out = subprocess.run([sys.executable, "-c", _MEMORY_CHILD, str(n), json.dumps(solver_kwargs)],
+                         capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
 def test_memory_per_particle_at_1e6():
-    """State + hash grid <= 128 B per particle at 1e6 particles (counted from the allocations)."""
-    st = ParticleState(1_000_000, device="cpu")
-    st.add(np.zeros((1_000_000, 3)), 1.0)
-    assert st.nbytes_per_particle() <= 128.0
+    """State + hash grid (``neighbor_list=False``) at 1e6 particles, measured by Warp's allocation
+    tracker, not by our formula: 104.8 B per particle on the CPU (issue 21), bound 128 B (the
+    target; 1.22x); and the self-reported ``nbytes_per_particle`` (the benchmarks' column) agrees
+    with the tracker to its 0.01 MB print resolution."""
+    m = _allocated(1_000_000, neighbor_list=False)
+    per = m["live"] / 1e6
+    assert per <= 128.0, per
+    assert per == pytest.approx(104.77, abs=0.02)
+    assert (m["state"] + m["grid"]) == pytest.approx(m["live"], abs=0.01 * 2 ** 20)
+    assert m["per_particle"] == pytest.approx(per, abs=0.02)
+
+
+@pytest.mark.parametrize("kw, expect", [({}, 608.7), ({"neighbor_grid": "cells"}, 627.0)])
+def test_memory_of_the_verlet_list(kw, expect):
+    """The Verlet list's memory (1e5 particles, jittered lattice), measured by Warp's allocation
+    tracker: CPU default (half lists: 4 B per slot, 80 slots, + float64 force sums) 608.7 B per
+    particle, own cell grid 627.0 B (issue 21); ``Solver.grid_for(...).nbytes()`` + the state's
+    count exactly what was allocated (before issue 21 it missed the half list's force sums and
+    the cell grid's arrays, 24 B per particle)."""
+    m = _allocated(100_000, **kw)
+    per = m["live"] / 1e5
+    assert m["max_nb"] == 80
+    assert per == pytest.approx(expect, abs=0.2), per
+    assert (m["state"] + m["grid"]) == pytest.approx(m["live"], abs=0.01 * 2 ** 20)
 
 
 def test_origin_mismatch_rejected(device):

@@ -468,17 +468,19 @@ class NeighborGrid:
         self._gather(state)
 
     def nbytes(self) -> int:
-        """Device bytes: grid (24 B per reserved point + 8 B per cell) + list (4 B per slot + 48 B
-        per particle: reference position and radius, cell order and its inverse, cell, count, and
-        the cell-ordered (x, R) copy; 8 B per cell of the cell index; 24 B per lane and particle
-        of partial forces when ``lanes > 1``)."""
+        """Device bytes: the Warp hash grid (24 B per reserved point: ids and cells with radix-sort
+        scratch for 1.5x the reservation; 8 B per cell) plus every array this grid keeps, at
+        capacity (list: 4 B per slot, 48 B per particle of reference position and radius, cell
+        order and its inverse, cell, count and the cell-ordered (x, R) copy, 8 B per cell of the
+        cell index; the half list's float64 force sums, 24 B per particle; the own cell grid's
+        cell and rank per particle, count per cell and scan levels; partial forces when
+        ``lanes > 1``). Equal to the allocations Warp's memory tracker counts (tested)."""
+        import warp as wp
+
         dx, dy, dz = self.dims
-        b = int(24 * math.ceil(self.reserved * 1.0) + 8 * dx * dy * dz)
-        if self.verlet and self.nbr is not None:
-            b += 4 * self.nbr.shape[0] + 48 * self.x_ref.shape[0] + 8 * self.cstart.shape[0]
-            if self.part is not None:
-                b += 24 * self.part.shape[0]
-        return b
+        b = int(24 * math.ceil(self.reserved * 1.0) + 8 * dx * dy * dz) if self.grid is not None else 0
+        arrays = [v for v in vars(self).values() if isinstance(v, wp.array)] + list(self._scan)
+        return b + int(sum(a.capacity for a in arrays))
 
 
 _EMPTY: dict = {}
