@@ -360,3 +360,24 @@ def test_checkpoint_write_is_atomic(tmp_path, monkeypatch):
     assert res.info["resumed_from_frame"] == 2
     assert np.array_equal(ref.positions, res.positions)
     assert_same_usd(out / "ref.usda", out / "run.usda")
+
+
+def test_checkpoint_size_of_the_fracture_scene(tmp_path):
+    """The README's checkpoint cost, measured (issue 21): the shipped 316-particle fracture scene's
+    checkpoint holds the whole state plus the frames so far, 202,818 bytes after frame 1 and
+    237,678 after frame 10 on the CPU, i.e. 3,873 bytes per recorded frame (316 particles x 3 float32
+    positions and the frame's metrics). Within 2 % (the metadata holds paths)."""
+    from warp_organs.scene import SCENES_DIR
+
+    sizes = {}
+    for frame in (1, 10):
+        with pytest.raises(Stop):
+            load_scene(SCENES_DIR / "fracture.toml").run(out=str(tmp_path / "f.usdc"), metrics=None, device="cpu",
+                                                         checkpoint_every=frame, progress=stop_at(frame + 1))
+        ck = tmp_path / "f.checkpoint.npz"
+        assert read_checkpoint(ck)["meta"]["frame"] == frame
+        sizes[frame] = ck.stat().st_size
+        ck.unlink()
+    assert sizes[1] == pytest.approx(202_818, rel=0.02)
+    assert sizes[10] == pytest.approx(237_678, rel=0.02)
+    assert (sizes[10] - sizes[1]) / 9 == pytest.approx(3_873, rel=0.01)

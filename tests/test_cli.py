@@ -89,6 +89,35 @@ def test_run_then_export_writes_usd_dvf_and_rtstruct(tmp_path, monkeypatch, caps
     assert img.shape[-1] == 3 and np.isfinite(np.asarray(img.dataobj)).all()
     stack = read_rtstruct(tmp_path / "phases.dcm", roi="organ_phase01")
     assert len(stack) >= 2
+    _assert_dvf_follows_the_particles(tmp_path, "resp.trajectory.npz", "dvf_phase{:02d}.nii.gz", 2, "organ")
+
+
+def _assert_dvf_follows_the_particles(folder, trajectory, pattern, phases, obj):
+    """Each exported phase DVF against the particles it interpolates (issue 21, independent of how
+    the field is built): sampled (trilinear) at the particles' rest positions it gives their
+    displacements, to 2 % of the largest displacement (+ 1e-5 mm); no voxel moves farther than the
+    farthest particle (+ 1e-6 mm); the field is zero on the faces of its grid (far outside the body).
+    Measured (respiration, 0.5 s, organ, 2 mm voxels, CPU): phase 1 sampled to 0.038 mm of the
+    particles' up to 2.90 mm (1.3 %), max |u| 2.89920 mm against the particles' 2.89921 mm."""
+    from scipy.ndimage import map_coordinates
+
+    from warp_organs.radiotherapy import load_trajectory, phase_frames, read_displacement_nifti
+
+    traj = load_trajectory(folder / trajectory)
+    idx = np.nonzero(traj.object_of == traj.object_names.index(obj))[0]
+    rest = traj.rest_positions[idx]
+    for p, f in enumerate(phase_frames(traj, phases)):
+        field = read_displacement_nifti(folder / pattern.format(p), world=traj.world)
+        v = field.vectors.astype(np.float64)
+        u = traj.positions[f, idx].astype(np.float64) - rest
+        u_max = float(np.linalg.norm(u, axis=1).max())
+        ijk = (np.linalg.inv(field.grid.affine) @ np.c_[rest, np.ones(len(rest))].T)[:3]
+        at_rest = np.stack([map_coordinates(v[..., c], ijk, order=1, mode="nearest") for c in range(3)], -1)
+        err = float(np.linalg.norm(at_rest - u, axis=1).max())
+        assert err <= 0.02 * u_max + 1e-5, (p, err, u_max)
+        assert float(np.linalg.norm(v, axis=-1).max()) <= u_max + 1e-6, p
+        faces = [v[0], v[-1], v[:, 0], v[:, -1], v[:, :, 0], v[:, :, -1]]
+        assert all(np.all(a == 0.0) for a in faces), p
 
 
 def test_run_bad_set_key_exits_2(tmp_path, capsys):
@@ -121,11 +150,45 @@ def test_progress_bars_only_on_a_terminal(monkeypatch):
     bar.close()
 
 
-def test_fill_command_writes_npz(tmp_path, capsys):
+@pytest.fixture
+def full_fit_bisection(monkeypatch):
+    """The spline fit's clock frozen: up to code 7bc9ca8 its n_v bisection stopped after 0.6 s of
+    wall clock (``surface._search``), so a loaded machine fitted another bladder surface, and with
+    it another fill and run (issue 21: 475, 477 and 491 particles for bladder_lj.toml at different
+    loads). With the clock frozen the bisection runs to its end whatever its budget rule: the same
+    surface at any load (491 particles for bladder_lj.toml, as a work-bounded bisection gives)."""
+    import types
+
+    import warp_organs.surface as surface
+
+    monkeypatch.setattr(surface, "time", types.SimpleNamespace(perf_counter=lambda: 0.0))
+
+
+def test_fill_command_writes_npz(tmp_path, capsys, full_fit_bisection):
+    """``warp-organs fill`` of the bladder contours (R 8 -> 4 mm, seed 0, CPU): the same 218
+    particles, bit for bit, as the API's fill of the same surface; every sphere inside the wall
+    (signed distance + R <= 4.8e-7 mm measured, bound 1e-6 mm) and no two overlapping by more than
+    1.04e-5 of R_i + R_j (bound 1.6e-5): issue 21's measurements, checked independently of the
+    fill's own report."""
+    from scipy.spatial import cKDTree
+
+    from warp_organs.fill import FillConfig, _load_boundary, fill
+
     out = tmp_path / "fill.npz"
-    assert main(["fill", str(BLADDER), "-o", str(out), "--radius-max", "8", "--radius-min", "4", "-q"]) == 0
+    assert main(["fill", str(BLADDER), "-o", str(out), "--radius-max", "8", "--radius-min", "4", "--device", "cpu",
+                 "-q"]) == 0
     data = np.load(out)
-    assert len(data["radii"]) > 20 and data["positions"].shape == (len(data["radii"]), 3)
+    x, r = data["positions"], data["radii"]
+    assert x.shape == (len(r), 3) and len(r) == 218
+    b = _load_boundary(BLADDER, "cpu")  # what the command fills: the fitted, tessellated bladder
+    api = fill(b, FillConfig(radius_max=8.0, radius_min=4.0, seed=0), device="cpu")
+    assert np.array_equal(x, api.positions) and np.array_equal(r, api.radii)
+    assert np.array_equal(data["layers"], api.layers)
+    assert float((b.signed_distance(x) + r).max()) <= 1e-6
+    pairs = cKDTree(x).query_pairs(2.0 * r.max(), output_type="ndarray")
+    rsum = r[pairs[:, 0]] + r[pairs[:, 1]]
+    gap = (np.linalg.norm(x[pairs[:, 0]] - x[pairs[:, 1]], axis=1) - rsum) / rsum
+    assert gap.min() >= -1.6e-5, gap.min()
     assert main(["fill", str(BLADDER), "-o", str(tmp_path / "x.npz"), "--radius-min", "-1"]) == 2
 
 

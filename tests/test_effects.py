@@ -188,24 +188,30 @@ def _squeeze(device, p, material, effects, squeeze=0.2, hold=0.5, ramp=1.0, sett
 
 
 def test_lj_tissue_keeps_volume_under_squeeze(device):
-    """LJ tissue at 80 % height: the volume (hull of the particle spheres) changes < 5 %."""
+    """LJ tissue (249 particles) at 80 % height: the volume (hull of the particle spheres) changes by
+    +2.06 % (CPU, issue 21; the README's figure); bound 1.5x."""
     p = fcc_ball(7.0)
+    assert len(p) == 249
     lj = LennardJonesTissue(epsilon=1.0, cutoff=2.0)
     change, res, _ = _squeeze(device, p, Material(model="lj"), [lj, Damping(8.0)])
-    assert abs(change) < 0.05, change
+    assert 0.0 < change < 0.031, change
     assert res.metrics["escaped"].max() == 0
 
 
 def test_volume_preservation_spring_body(device):
-    """A spring body at 80 % height: with volume preservation |dV| < 3 %, without it larger."""
+    """A spring ball (160 particles) at 80 % height: volume (hull of the particle spheres) -9.05 %
+    without volume preservation, +1.59 % with it, and the term's own tracked volume within 2.8e-5
+    of its rest value (CPU, issue 21; the README's figures). Bounds 1.5x the errors (1.2x below the
+    loss without the term)."""
     p = cubic_ball(7.0)
+    assert len(p) == 160
     mat = Material(ks=50.0, kd=0.02, neighbor_tolerance=0.5)
     free, _, _ = _squeeze(device, p, mat, [Springs(), Damping(8.0)])
     kept, res, sim = _squeeze(device, p, mat, [Springs(), VolumePreservation(), Damping(8.0)])
-    assert abs(kept) < 0.03, kept
-    assert abs(free) > abs(kept) + 0.02, (free, kept)
+    assert 0.0 < kept < 0.024, kept
+    assert -0.136 < free < -0.075, free
     tracked = res.tracked_volumes[:, 0]
-    assert abs(tracked[-1] / sim.terms["volume_preservation"].rest_volume_host[0] - 1) < 0.01
+    assert abs(tracked[-1] / sim.terms["volume_preservation"].rest_volume_host[0] - 1) < 4.2e-5
 
 
 def _dent(device, material):

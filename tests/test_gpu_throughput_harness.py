@@ -72,8 +72,27 @@ def test_inlj_melt_physics(device):
     assert nb["interior"] == pytest.approx(NEIGHBOURS_INLJ, rel=0.10)
 
 
-def test_harness_rows_and_outputs(device, tmp_path):
-    """main() at tiny N: every row has its parameters, rates agree with steps/seconds, bytes > 0."""
+def test_harness_rows_and_outputs(device, tmp_path, monkeypatch):
+    """main() at tiny N: every row has its parameters, and its counts agree with counts taken
+    independently of the harness's arithmetic (issue 21; before, the test recomputed the harness's
+    own formulas): the steps with the solver's step counter, the seconds with a clock around each
+    timed loop, the springs and list lengths with a cKDTree count and the engine's own list, the
+    grid cells with the engine's grid."""
+    import time
+
+    from scipy.spatial import cKDTree
+
+    timed_loops = []
+    real_time_loop = gt.time_loop
+
+    def counting_time_loop(solver, state, dt, seconds, **kw):
+        before, t0 = solver.steps_taken, time.perf_counter()
+        res = real_time_loop(solver, state, dt, seconds, **kw)
+        timed_loops.append({"solver": solver, "state": state, "wall": time.perf_counter() - t0,
+                            "steps_taken": solver.steps_taken - before})
+        return res
+
+    monkeypatch.setattr(gt, "time_loop", counting_time_loop)
     out = tmp_path / "r.json"
     md = tmp_path / "r.md"
     rows = gt.main(["--device", device, "--sizes", "1500", "--cases", "lj,organ,springs", "--seconds", "0.05",
@@ -84,19 +103,56 @@ def test_harness_rows_and_outputs(device, tmp_path):
     assert bw > 1e8  # any machine copies > 100 MB/s
     timed = [r for r in doc["rows"] if "skipped" not in r]
     assert {r["case"] for r in timed} == {"lj", "organ", "springs"}
-    for r in timed:
-        assert r["N"] == 1500 and r["steps"] >= 2 and r["seconds"] > 0 and r["dt_s"] > 0
-        assert r["PS_per_s"] == pytest.approx(r["N"] * r["steps"] / r["seconds"])
-        assert r["achieved_Bps"] == pytest.approx(r["bytes_per_step"] * r["steps"] / r["seconds"])
-        assert r["fraction_of_copy_bw"] == pytest.approx(r["achieved_Bps"] / bw)
+    assert len(timed) == len(timed_loops)  # one timed loop per row, in order
+    for r, loop in zip(timed, timed_loops):
+        n = loop["state"].count
+        assert r["N"] == n == 1500 and r["dt_s"] > 0
+        # the time loop ran 2 plain steps, the capture run and the chunk timing, then the timed steps
+        assert loop["steps_taken"] == r["steps"] + 2 + 2 * r["capture_chunk"]
+        assert 0 < r["seconds"] <= loop["wall"]
+        assert r["PS_per_s"] >= n * r["steps"] / loop["wall"]
         assert 100 < r["bytes_per_particle_step"] < 2000
+        if r["case"] in ("lj", "organ"):
+            g = loop["solver"].grid_for(loop["state"])
+            assert r["grid_cells"] == int(np.prod(g.dims))
+        if r.get("neighbor_list"):
+            # the harness's mean list length (host count at the final positions) against the
+            # engine's own list (built at the last rebuild, at most skin / 2 away): within 5 %
+            g = loop["solver"].grid_for(loop["state"])
+            entries = int(g.nnb.numpy()[:n].sum()) * (2 if g.half else 1)
+            assert r["list_length"] == pytest.approx(entries / n, rel=0.05), (r["variant"], r["list_length"], entries / n)
     springs = [r for r in timed if r["case"] == "springs"][0]
-    assert 9.0 < springs["springs_per_particle"] <= 12.0  # 12 fcc nearest neighbours, fewer at the surface
+    # 12 fcc nearest neighbours (fewer at the surface), counted here with a cKDTree
+    x = gt.fcc_cluster(1500, 2.0 * gt.R_SPRING * math.sqrt(2.0))
+    n_pairs = len(cKDTree(x).query_pairs(1.2 * 2.0 * gt.R_SPRING))
+    assert springs["springs"] == n_pairs
+    assert springs["springs_per_particle"] == pytest.approx(2.0 * n_pairs / 1500, rel=1e-12)
     lj = [r for r in timed if r["case"] == "lj"]
     assert all(r["cutoff_sigma"] == 2.5 and r["density_sigma3"] == 0.8442 for r in lj)
     text = md.read_text()
     assert "copy bandwidth" in text and "| lj |" in text and "| springs |" in text
     assert len(rows) == len(doc["rows"])
+
+
+def test_inlj_list_width_and_visited_pairs():
+    """The README's Verlet-list figures at in.lj density (4,000 particles, CPU, 20 steps, issue 21):
+    96 slots per particle in the full list (80 in the CPU's half list), and the list holds 1.44x
+    the pairs inside the cutoff (list cutoff + skin), where a 27-cell query of the grid-every-step
+    path (cells one cutoff wide) visits 27 / (4 pi / 3) = 6.4x."""
+    widths = {}
+    for half in (False, True):
+        st, solver, dt, _ = gt.setup_lj(4000, "cpu", {"neighbor_half": half})
+        solver.simulate(st, dt, 20)
+        g = solver.grid_for(st)
+        widths[half] = int(g.max_nb)
+    assert widths == {False: 96, True: 80}
+    nb = gt.mean_neighbours(st.positions_numpy(), st.radii_numpy(), gt.LJ_CUTOFF, extra=g.skin)
+    assert nb["list_interior"] / nb["interior"] == pytest.approx(1.44, abs=0.02)
+    st2, plain, _, _ = gt.setup_lj(4000, "cpu", {"neighbor_list": False})
+    plain.compute_forces(st2)
+    cell = plain.grid_for(st2).cell
+    rc = gt.LJ_CUTOFF * 2.0 * gt.R_LJ
+    assert 27 * cell ** 3 / (4.0 / 3.0 * math.pi * rc ** 3) == pytest.approx(6.45, abs=0.01)
 
 
 def test_byte_model_and_fill_radius():

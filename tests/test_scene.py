@@ -172,27 +172,68 @@ def test_default_scene_cli(tmp_path):
 
 
 def test_fracture_scene_splits():
-    sc = load_scene(SCENES_DIR / "fracture.toml", overrides={"time.duration": 0.5, "output.usd": None,
-                                                             "output.metrics": None})
-    res = sc.run()
+    """The shipped fracture scene as it is (1 s, CPU, ~1 s): the README's "96 springs break, 2
+    pieces" (issue 21: exact counts at the scene's fixed lattice on the CPU)."""
+    sc = load_scene(SCENES_DIR / "fracture.toml", overrides={"output.usd": None, "output.metrics": None})
+    res = sc.run(device="cpu")
     s = sc.simulation.springs
     k, _ = connected_components(s.n_particles, s.pairs, ~s.broken_mask())
-    assert res.metrics["broken_springs"][-1] > 0
-    assert k >= 2
+    assert sc.simulation.state.count == 316 and s.count == 2004
+    assert res.metrics["broken_springs"][-1] == 96 == int(s.broken_mask().sum())
+    assert k == 2
+    assert res.metrics["escaped"].max() == 0
 
 
+@pytest.fixture
+def full_fit_bisection(monkeypatch):
+    """The spline fit's clock frozen: up to code 7bc9ca8 its n_v bisection stopped after 0.6 s of
+    wall clock (``surface._search``), so a loaded machine fitted another bladder surface, and with
+    it another fill and run (issue 21: 475, 477 and 491 particles for bladder_lj.toml at different
+    loads). With the clock frozen the bisection runs to its end whatever its budget rule: the same
+    surface at any load (491 particles for bladder_lj.toml, as a work-bounded bisection gives)."""
+    import types
+
+    import warp_organs.surface as surface
+
+    monkeypatch.setattr(surface, "time", types.SimpleNamespace(perf_counter=lambda: 0.0))
+
+
+def test_bladder_lj_scene_volume_change(full_fit_bisection):
+    """The shipped Lennard-Jones bladder as it is (2 s pressed by the probe after a 1 s settle, CPU,
+    ~6 s): the volume (hull of the particle spheres) changes by -0.53 % over the run and by -0.78
+    % at most (issue 21, with the fit's bisection complete; the README's figure). Bounds 1.5x."""
+    sc = load_scene(SCENES_DIR / "bladder_lj.toml", overrides={"output.usd": None, "output.metrics": None})
+    res = sc.run(device="cpu")
+    v = res.metrics["volume"]
+    assert sc.simulation.state.count == 491 and len(v) == 61
+    final, worst = v[-1] / v[0] - 1.0, v.min() / v[0] - 1.0
+    assert -0.0079 < final < 0.0, final
+    assert -0.0117 < worst <= final, worst
+    assert res.metrics["max_displacement"].max() > 9.0  # the probe really pressed it (9.58 mm)
+    assert res.metrics["escaped"].max() == 0
+
+
+@pytest.mark.slow
 def test_respiration_follows_breathing():
-    """Five breathing cycles (shortened period, coarser tissue): the diaphragm follows the prescribed
-    sinusoid, the organ moves with the breathing period, nothing escapes, nothing blows up."""
-    T = 1.0
-    sc = load_scene(SCENES_DIR / "respiration.toml",
-                    overrides={"obstacles.1.motion.period": T, "time.duration": 5 * T, "time.fps": 20,
-                               "time.settle": 0.5, "objects.2.lattice.radius": 5.0, "output.usd": None})
-    sim = sc.build()
+    """The shipped respiration scene as it is (5 breathing cycles of 2 s after a 1 s settle, CPU,
+    ~11 s): the diaphragm follows the prescribed sinusoid, the organ moves with the breathing
+    period, nothing escapes, nothing blows up. Measured on the CPU (issue 21, the README's
+    figures): obstacle phase error 1.7e-7 rad and amplitude error 6.9e-7 mm; organ displacement
+    10.79 mm peak to peak, best-fitting period 2.0033 s, 99.55 % of its variance that sinusoid.
+    Bounds ~1.5x the errors (values within 5 %)."""
+    from scipy.optimize import minimize_scalar
+
+    sc = load_scene(SCENES_DIR / "respiration.toml", overrides={"output.usd": None, "output.metrics": None})
+    cfg = sc.config
+    T = cfg.obstacles[1].motion.period
+    assert (T, cfg.time.duration, cfg.time.fps, cfg.time.settle) == (2.0, 10.0, 20, 1.0)
+    sim = sc.build("cpu")
     organ = sim.objects[1].indices
     z = []
-    res = sim.run(5 * T, 20, on_frame=lambda s, f, m: z.append(m["_positions"][organ, 2].mean()), settle=0.5)
+    res = sim.run(cfg.time.duration, cfg.time.fps, settle=cfg.time.settle,
+                  on_frame=lambda s, f, m: z.append(m["_positions"][organ, 2].mean()))
     t = res.metrics["time"]
+    assert len(t) == 201
     assert np.all(np.isfinite(res.positions))
     assert res.metrics["escaped"].max() == 0
     # obstacle: A (1 - cos^2(pi t / T)) along z; phase from a least-squares fit
@@ -201,22 +242,22 @@ def test_respiration_follows_breathing():
     X = np.c_[np.ones_like(t), np.cos(2 * np.pi * t / T), np.sin(2 * np.pi * t / T)]
     c = np.linalg.lstsq(X, dz, rcond=None)[0]
     phase = np.arctan2(-c[2], -c[1])  # dz = A/2 - A/2 cos(w t + phase)
-    assert abs(phase) < 0.01 * 2 * np.pi
-    assert np.hypot(c[1], c[2]) == pytest.approx(A / 2, rel=1e-3)
-    # organ: dominant period of its displacement (after the first cycle) is the breathing period
+    assert abs(phase) < 2.6e-7, phase
+    assert abs(np.hypot(c[1], c[2]) - A / 2) < 1.05e-6
+    # organ: after the first cycle its displacement is one sinusoid of the breathing period
+    tt = t[t >= T]
     zz = np.asarray(z)[t >= T]
     zz = zz - zz.mean()
-    spec = np.abs(np.fft.rfft(zz * np.hanning(len(zz))))
-    freqs = np.fft.rfftfreq(len(zz), d=t[1] - t[0])
-    f_peak = freqs[1 + np.argmax(spec[1:])]
-    assert f_peak == pytest.approx(1.0 / T, rel=0.15)
-    assert np.ptp(zz) > 1.0  # mm: it really moves
-    # and most of its motion is that one sinusoid (a lag is allowed: the tissue is dynamic)
-    tt = t[t >= T]
-    Y = np.c_[np.ones_like(tt), np.cos(2 * np.pi * tt / T), np.sin(2 * np.pi * tt / T)]
-    fit = Y @ np.linalg.lstsq(Y, zz, rcond=None)[0]
-    r2 = 1 - np.sum((zz - fit) ** 2) / np.sum(zz ** 2)
-    assert r2 > 0.6, r2
+    assert np.ptp(zz) == pytest.approx(10.79, rel=0.05)  # mm: it really moves
+
+    def residual(period):
+        Y = np.c_[np.ones_like(tt), np.cos(2 * np.pi * tt / period), np.sin(2 * np.pi * tt / period)]
+        return float(np.sum((zz - Y @ np.linalg.lstsq(Y, zz, rcond=None)[0]) ** 2))
+
+    best = minimize_scalar(residual, bracket=(0.95 * T, T, 1.05 * T), tol=1e-10).x
+    assert abs(best - T) < 0.005, best  # measured 2.0033 s
+    r2 = 1.0 - residual(T) / np.sum(zz ** 2)
+    assert r2 > 0.9933, r2  # measured 0.99552 (a lag is allowed: the tissue is dynamic)
 
 
 def test_missing_file_message_and_sample_count(tmp_path, capsys):

@@ -39,7 +39,8 @@ def test_build_springs_csr_and_groups():
 
 @pytest.mark.parametrize("shape", [(1, 1, 12), (3, 3, 8)])
 def test_hooke_hanging_bar(device, shape):
-    """A bar hanging from its pinned top under gravity: end displacement = m g N(N-1) / (2 ks)."""
+    """A bar hanging from its pinned top under gravity: end displacement = m g N(N-1) / (2 ks).
+    Measured on the CPU (issue 21): +1.07e-4 (1x1x12) and -1.40e-4 (3x3x8) relative; bounds 1.5x."""
     nx, ny, nz = shape
     p = lattice(nx, ny, nz)
     ks, rho, R = 200.0, 1.0e-3, 1.0
@@ -55,10 +56,11 @@ def test_hooke_hanging_bar(device, shape):
     bottom = p[:, 2] == z0
     disp = z0 - res.positions[bottom, 2].mean()
     assert predicted > 1.0  # a real, measurable stretch (mm)
-    assert abs(disp - predicted) / predicted < 0.05, (disp, predicted)
+    bound = {(1, 1, 12): 1.6e-4, (3, 3, 8): 2.1e-4}[shape]
+    assert abs(disp - predicted) / predicted < bound, (disp, predicted)
     # pinned top did not move
     assert np.allclose(res.positions[p[:, 2] == top], p[p[:, 2] == top], atol=1e-5)
-    assert res.metrics["kinetic_energy"][-1] < 1e-3 * res.metrics["kinetic_energy"].max()
+    assert res.metrics["kinetic_energy"][-1] < 1e-7 * res.metrics["kinetic_energy"].max()  # CPU: 6.8e-9, 4.3e-8
 
 
 def _oscillation(device, kd):
@@ -76,12 +78,15 @@ def _oscillation(device, kd):
 
 
 def test_spring_damping_decays(device):
+    """A released chain, 1 s: the peak kinetic energy of the last 0.3 s is 93.1 % of the overall
+    peak without damping and 1.27e-4 of it with kd = 0.5 (CPU, issue 21; the README's figures);
+    bounds 0.8 and 1.9e-4. Spring energy left: 2.2e-6 of the undamped run's."""
     ke0, pe0 = _oscillation(device, 0.0)
     ke1, pe1 = _oscillation(device, 0.5)
-    assert pe1 < 1e-3 * pe0 + 1e-12
+    assert pe1 < 3.3e-6 * pe0 + 1e-12
     # undamped: the oscillation keeps its energy; damped: it decays by orders of magnitude
-    assert ke0[-30:].max() > 0.3 * ke0.max()
-    assert ke1[-30:].max() < 0.01 * ke1.max()
+    assert ke0[-30:].max() > 0.8 * ke0.max()
+    assert ke1[-30:].max() < 1.9e-4 * ke1.max()
     assert ke1.max() > 0
 
 

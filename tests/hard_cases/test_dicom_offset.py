@@ -2,7 +2,7 @@
 
 The same organ (a capsule) centred at the origin and translated by (+600, -600, +600) mm is
 filled and simulated (springs, gravity, damping, wall) the same way: the particles must agree up
-to the offset within 1e-3 mm.
+to the offset, bit for bit (issue 21; the bound was 1e-3 mm).
 
 Protection: :class:`~warp_organs.Boundary` and :class:`~warp_organs.particles.ParticleState`
 work in a LOCAL frame (``local = world - origin``, origin at the bounding-box centre), so the
@@ -43,10 +43,12 @@ def test_patient_space_offset_gives_the_same_result(device):
     assert len(body0.positions) == len(body1.positions) > 20
     assert body0.report.escaped == 0 and body1.report.escaped == 0
     np.testing.assert_array_equal(body0.radii, body1.radii)
-    assert np.abs(body1.positions - OFFSET - body0.positions).max() < 1e-3
+    # bit-identical up to the offset, fill and run (issue 21: 0.0 mm on the CPU and on CUDA, H200)
+    tol = 0.0
+    assert np.abs(body1.positions - OFFSET - body0.positions).max() <= tol
     # the run moved things (gravity sagged the body against the wall) ...
     assert np.abs(res0.positions - body0.positions).max() > 0.05
     # ... identically up to the offset
     err = np.abs(res1.positions - OFFSET - res0.positions).max()
-    assert err < 1e-3, err
+    assert err <= tol, err
     assert res0.metrics["escaped"].max() == 0 and res1.metrics["escaped"].max() == 0

@@ -44,7 +44,7 @@ def test_fast_plate_never_tunnels(device):
     fps = 20.0
     sim.configure(fps)
     assert SPEED * sim.dt <= 0.25 * R + 1e-9  # the plate moves at most R/4 per substep ...
-    assert SPEED / fps > 50 * R                # ... but 100 radii per frame
+    assert SPEED / fps == 100 * R              # ... but 100 radii per frame
     bottoms, worst_above, worst_out = [], [], []
 
     def on_frame(s, f, m):
@@ -62,5 +62,5 @@ def test_fast_plate_never_tunnels(device):
     assert final_bottom < top - 3.0
     assert max(worst_out) == 0
     # no centre inside or above the plate at any frame (a tunnelled particle sits above it)
-    assert max(worst_above) < 0.0, max(worst_above)
+    assert max(worst_above) < -2.5, max(worst_above)  # CPU (issue 21): every centre >= 3.0 mm below it
     assert np.all(box.signed_distance(res.positions) < 0.0)

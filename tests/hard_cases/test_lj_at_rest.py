@@ -2,7 +2,8 @@
 
 A 43-particle FCC ball (nearest neighbours at r0 = Ri + Rj) with momentum-conserving pair damping,
 no gravity, no wall, centred at (+600, -600, +600) mm as a scanner would give it. Nothing pushes
-it, so its centre of mass must not move (< 1e-3 mm over 10^5 steps) and, once the surface shell
+it, so its centre of mass must not move (at all over 10^5 steps; the bound was 1e-3 mm before
+issue 21) and, once the surface shell
 has relaxed, its kinetic energy must stay at rounding level.
 
 Protections: the engine works in a LOCAL frame (``world = local + origin``, origin at the body's
@@ -47,11 +48,12 @@ def test_lj_body_at_rest_1e5_steps(device):
     assert res.metrics["escaped"].max() == 0
     com0 = p.mean(axis=0)
     drift = float(np.linalg.norm(res.positions.mean(axis=0) - com0))
-    assert drift < 1.0e-3, drift
+    # exactly 0 (issue 21: CPU, and CUDA on an H200): the float64 pair sums conserve momentum to the bit
+    assert drift == 0.0, drift
     # at rest: after the first tenth, kinetic energy stays at rounding level (bounded, not growing)
     tail = ke[frames // 10:]
-    assert tail.max() < 1.0e-8, tail.max()
+    assert tail.max() < 1.7e-10, tail.max()  # issue 21: 1.15e-10 (CPU), 9.3e-11 (CUDA, H200)
     # and the ball kept its shape (no evaporation, no collapse): radius of gyration within 5 %
     rg0 = np.sqrt(np.mean(np.sum((p - com0) ** 2, axis=1)))
     rg1 = np.sqrt(np.mean(np.sum((res.positions - res.positions.mean(0)) ** 2, axis=1)))
-    assert abs(rg1 / rg0 - 1.0) < 0.05, (rg0, rg1)
+    assert abs(rg1 / rg0 - 1.0) < 0.025, (rg0, rg1)  # CPU (issue 21): -1.63 % (the surface shell relaxes)

@@ -53,6 +53,7 @@ def test_growth_is_geometric_and_lossless(device):
     assert calls > 300  # many small add() calls ...
     # ... but only O(log N) reallocations, each at least doubling
     assert len(allocs) <= math.ceil(math.log2(target / 10)) + 1, allocs
+    assert len(allocs) == 10 and calls == 401, (allocs, calls)  # the exact count (issue 21; both targets)
     assert all(b >= 2 * a for a, b in zip(allocs, allocs[1:])), allocs
     assert target <= st.capacity < 2 * target + 10  # no over-allocation blow-up either
     # every particle survived every reallocation (float32 local frame round trip)

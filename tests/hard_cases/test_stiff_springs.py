@@ -2,9 +2,10 @@
 
 - ``dt = "auto"``: stable, and with damping the total energy (kinetic + spring) never increases
   from frame to frame and decays.
-- a forced dt 10x the auto step: :class:`SimulationUnstable` within a few frames, with a
-  suggested dt below the forced one, and the frames already written to the USD are intact
-  (finite, the first one equal to the initial state).
+- a forced dt 10x the auto step: :class:`SimulationUnstable` within the first frame (CPU, issue
+  21: at its last substep, step 47), with the suggested dt that ``dt = "auto"`` takes, and the
+  frame already written to the USD (the rest state) is intact (finite, equal to the initial
+  state).
 
 Protections: the auto-dt rule (Gershgorin bound of the spring stiffness over the smallest mass,
 :meth:`Simulation.stable_dt`), and the per-frame check (:meth:`Simulation.check`: NaN/inf or a
@@ -102,7 +103,7 @@ def test_stiff_springs_forced_large_dt_raises_and_keeps_frames(tmp_path, device)
         sc.run(device=device)
     e = ei.value
     substeps_per_frame = int(np.ceil((1.0 / 20) / forced - 1e-9))
-    assert e.step is not None and 0 < e.step <= 5 * substeps_per_frame  # within a few frames
+    assert e.step is not None and 0 < e.step <= substeps_per_frame  # within the first frame (CPU: step 47 of 47)
     assert e.suggested_dt is not None and e.suggested_dt < forced
     # the advice converges: the value dt = "auto" takes, not half the given dt (issue 20, item 5:
     # before the fix the suggestion was forced / 2 = 5 x the stable value, and a rerun at it blew
@@ -113,7 +114,7 @@ def test_stiff_springs_forced_large_dt_raises_and_keeps_frames(tmp_path, device)
     st = Usd.Stage.Open(str(usd))
     pts = st.GetPrimAtPath("/World/ball").GetAttribute("points")
     times = pts.GetTimeSamples()
-    assert 1 <= len(times) <= 5
+    assert len(times) == 1  # the rest state only: the first frame blew up
     frames = [np.asarray(pts.Get(t), np.float64) for t in times]
     assert all(np.isfinite(f).all() for f in frames)
     first = frames[0]
