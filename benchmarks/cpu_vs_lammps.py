@@ -45,9 +45,8 @@ import time
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
-sys.path.insert(0, str(HERE))
 
-import gpu_throughput as gt  # noqa: E402
+import warp_organs.studies.throughput as gt  # noqa: E402  (the harness of benchmarks/gpu_throughput.py)
 
 IN_LJ = """# 3d Lennard-Jones melt (LAMMPS bench/in.lj, stock)
 variable        x index {nx}

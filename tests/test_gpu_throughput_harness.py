@@ -1,4 +1,4 @@
-"""The issue-9 measuring harness (benchmarks/gpu_throughput.py) at tiny N: is its in.lj setup LAMMPS's?
+"""The issue-9 measuring harness (warp_organs.studies.throughput, run as benchmarks/gpu_throughput.py) at tiny N: is its in.lj setup LAMMPS's?
 
 LAMMPS in.lj (fcc 0.8442 sigma^-3, cutoff 2.5 sigma, T0 = 1.44, dt = 0.005 tau) prints at step 0
 ``E_pair = -6.7733681`` per atom and melts to ``T ~ 0.70`` within 50 steps (its stock log); the
@@ -10,15 +10,12 @@ from __future__ import annotations
 
 import json
 import math
-import sys
-from pathlib import Path
 
 import numpy as np
 import pytest
 import warp as wp
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import gpu_throughput as gt  # noqa: E402
+import warp_organs.studies.throughput as gt  # the harness of benchmarks/gpu_throughput.py
 
 
 LAMMPS_EPAIR_STEP0 = -6.7733681

@@ -277,7 +277,7 @@ _MESH_FORMATS = ("stl", "obj", "ply", "off", "glb", "3mf", "dae")
 _BENCHMARKS = {
     "surface": ("surface_fit.py", []),
     "step": ("step_throughput.py", []),
-    "gpu": ("gpu_throughput.py", []),
+    "gpu": ("gpu_throughput.py", []),  # a thin script over warp_organs.studies.throughput
     "lammps": ("cpu_vs_lammps.py", []),
     "accuracy": ("accuracy_cost.py", []),
     "effects": ("effects_cost.py", []),

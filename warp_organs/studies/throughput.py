@@ -1,0 +1,1001 @@
+"""Step throughput, latency and bandwidth of the engine on one device (issue 9); CPU-runnable.
+
+    python3 benchmarks/gpu_throughput.py                        # CUDA if present, else CPU (small sizes)
+    python3 benchmarks/gpu_throughput.py --device cuda --markdown gpu.md --out gpu.json
+    python3 benchmarks/gpu_throughput.py --device cpu --quick   # tiny CPU version (~1 min)
+    python3 benchmarks/gpu_throughput.py --cases lj --sizes 1e5 1e6 --kernels   # before/after a change
+    warp-organs bench gpu [same options]
+
+Cases (each at N = 1e4, 1e5, 1e6, 4e6, and 1.6e7 for ``lj``, if the device memory allows;
+``--sizes`` sets them for every case; CPU default 1e4, 1e5):
+
+``lj``
+    LAMMPS ``in.lj`` in our model: plain 12-6 Lennard-Jones, NVE (semi-implicit Euler, no
+    damping, no pair damping, no wall), fcc lattice at reduced density 0.8442 sigma^-3, cutoff
+    2.5 sigma, T = 1.44 at the start (velocities Maxwell-Boltzmann, zero total momentum, scaled
+    to T exactly, as ``velocity create``), dt = 0.005 tau. Units: sigma = 1 mm, eps = 1
+    g mm^2 s^-2, mass = 1 g, hence tau = 1 s. Our LJ has its minimum at ``r0 = R_i + R_j``:
+    ``sigma = r0 / 2^(1/6)``, so R = 2^(1/6) / 2 mm and ``LennardJones(cutoff = 2.5 / 2^(1/6)
+    = 2.2272)`` (in units of r0). The fcc lattice constant is ``(4 / 0.8442)^(1/3) = 1.6796``
+    sigma, nearest neighbours at 1.1877 sigma; 54 lattice neighbours lie within 2.5 sigma (55.3
+    in the melt). Our engine has **no periodic boundary**: the system is a free spherical
+    cluster cut from the lattice. 44 % of the particles lie within one cutoff of its surface at
+    1e4, 23 % at 1e5, 11 % at 1e6, 4.5 % at 1.6e7; they have fewer neighbours, so the mean over
+    all particles is ~9, 5, 2 and 1 % below the interior's 55. The melt (T ~ 0.7 after
+    melting, a liquid close to its coexistence density) keeps its density over a run; a few
+    surface atoms evaporate. Both mean neighbour counts (interior, all) are measured and
+    reported.
+``organ``
+    The organ case of ``step_throughput.py``: radii log-uniform in [R/10, R] (10:1 mix, R = 0.5
+    mm), jittered cubic lattice of spacing 2.2 R inside an icosphere wall
+    (``Boundary.from_mesh``, restitution 0.5), LJ (eps 1, cutoff 2.5 r0) with pair damping
+    half the critical value of the smallest pair, dt = ``Solver.stable_dt``.
+``springs``
+    fcc lattice of radius R = 0.5 mm spheres touching their 12 nearest neighbours, linked by the
+    project's ``springs`` effect (``Simulation`` with a ``Material(model="springs", ks=50,
+    kd=0.05)``, neighbour tolerance 0.2: exactly the 12 nearest neighbours, fewer at the
+    surface), small random velocities, dt = stable dt of the spring term. The step loop is the
+    ``Simulation``'s solver (``Solver.simulate``: forces init, CSR spring gather, integrate).
+``fill``
+    ``warp_organs.fill`` of the bladder phantom (``Boundary.from_surface(fit_surface(
+    bladder_contours()))``) with the multi-layer config of ``accuracy_cost.py``
+    (``FillConfig(radius_max=8, radius_min=1)``), and a mono-layer fill whose radius is chosen
+    for ~1e6 particles at volume fraction 0.55 (``--fill-target``). ``--quick``: radius_min 4 mm
+    and ~500 particles.
+
+Timing: kernels are compiled and the captured graph recorded (``Solver.simulate``, CUDA graph /
+Warp CPU graph of ``capture_chunk`` steps) before the clock starts; the timed loop is whole graph
+launches between two ``wp.synchronize_device`` calls, at least ``--seconds`` (default 1 s, >= 0.5
+s). PS/s = N x steps / seconds. When ``Solver`` has a ``neighbor_list=`` option (Verlet list with
+a skin), the LJ and organ cases run with ``neighbor_list=False`` and ``True`` side by side.
+
+Bandwidth estimate: *compulsory* DRAM traffic per step, i.e. every array element a kernel must
+read or write, counted once per particle (neighbour gathers are assumed to hit L1/L2, so this
+is a lower bound of the real traffic; it is what "achieved bandwidth" usually means for MD):
+
+- force init: read mass 4 B, write f 12 B;
+- LJ gather: sorted point id 4, x, v 12 + 12, R, m, flags 4 + 4 + 4, f read + write 24 (= 64 B);
+- integrate (fused wall contact): read x, v, f, 1/m, R, flags, clearance (52 B), write x, v,
+  flags, clearance (32 B);
+- hash-grid build (every step without a neighbour list): read x 12, write cell key + id 8,
+  radix sort of the (key, id) pairs: 4 passes x 16 B read + written, cell bounds: read sorted
+  keys 4, clear and write cell start/end 8 B x cells / N;
+- Verlet neighbour list (``neighbor_list=True``): the displacement check (read x, R and their
+  reference copies, 32 B), the hash-grid build (every step, as above), the cell-ordered copy
+  (read order, x, R, write (x, R): 36 B), the list count 4 B and a 4 B index per listed neighbour
+  (the mean number of neighbours within ``cutoff r0 + skin``, measured on the host with the
+  solver's ``skin``); the list builds themselves (``list_builds_per_step`` in the row) are NOT
+  counted;
+- springs: flags 4, row start and count 8 (+ 4), x, v 24, f 24, per spring entry (broken, neighbour, rest, ks,
+  kd) 20 B x springs per particle.
+
+It is compared with the device's measured copy bandwidth in the same run (``wp.copy`` of a 2 GB
+array on CUDA, 200 MB on CPU; bytes read + written / s).
+
+Output: a markdown table (stdout and ``--markdown FILE``) and every parameter of every row
+(``--out FILE``: ``.json`` or ``.csv``). "host CPU" = process CPU time / wall time of the timed
+loop: on CPU, below 100 % means the core was shared with other work (the machine's load is in
+the header); on CUDA it shows how busy the host is launching graphs / waiting.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import csv
+import gc
+import inspect
+import json
+import math
+import os
+import platform
+import subprocess
+import sys
+import time
+
+import numpy as np
+
+# ------------------------------------------------------------------------------------ in.lj
+LJ_RHO = 0.8442
+"""in.lj reduced number density [sigma^-3]."""
+LJ_RC_SIGMA = 2.5
+"""in.lj cutoff [sigma]."""
+LJ_T = 1.44
+"""in.lj initial temperature [eps / k_B]."""
+LJ_DT = 0.005
+"""in.lj time step [tau] (= s here)."""
+SIGMA = 1.0
+"""LJ length unit [mm]."""
+R0_LJ = 2.0 ** (1.0 / 6.0) * SIGMA
+"""Our stability distance r0 = R_i + R_j = 2^(1/6) sigma [mm]."""
+R_LJ = 0.5 * R0_LJ
+"""Particle radius of the in.lj case [mm]."""
+LJ_CUTOFF = LJ_RC_SIGMA * SIGMA / R0_LJ
+"""LennardJones(cutoff=...) in units of r0: 2.5 / 2^(1/6) = 2.2272."""
+LJ_A = (4.0 / LJ_RHO) ** (1.0 / 3.0) * SIGMA
+"""fcc lattice constant at in.lj density [mm] (1.6796 sigma)."""
+LJ_CLAMP = 0.7
+"""Distance clamp of our LJ in units of r0 (0.62 sigma: never reached by the melt; 0.8 r0 would
+be 0.89 sigma, which a few pairs of the T = 1.44 melt do reach)."""
+LJ_MASS = 1.0
+"""Particle mass [g]."""
+
+R_ORGAN = 0.5
+"""Largest radius of the organ case [mm]."""
+R_SPRING = 0.5
+"""Radius of the spring lattice [mm]."""
+
+CASES = ("lj", "organ", "springs", "fill")
+DEFAULT_SIZES_CUDA = (10_000, 100_000, 1_000_000, 4_000_000, 16_000_000)
+DEFAULT_MAX_N = {"lj": 16_000_000, "organ": 4_000_000, "springs": 4_000_000}
+"""Largest default N per case (an explicit ``--sizes`` overrides): the spring network is built on
+the host (cKDTree pairs, ~9 s per 1e6 particles), 1.6e7 would cost minutes of device time."""
+DEFAULT_SIZES_CPU = (10_000, 100_000)
+
+KERNEL_STEPS = 0
+"""When > 0 (``--kernels``), every step case also records a per-kernel GPU time breakdown of
+this many plain steps (:func:`kernel_breakdown`) in its row (``kernels``)."""
+
+_STATE_BYTES = 64
+"""Device bytes per particle slot of a ParticleState (positions, velocities, forces 12 B each;
+radii, masses, inv_masses, repulsion, layer, flags, clearance 4 B each)."""
+
+
+# ------------------------------------------------------------------------------------ machine
+def cpu_model() -> str:
+    """lscpu model name (or platform.processor())."""
+    try:
+        out = subprocess.run(["lscpu"], capture_output=True, text=True, timeout=10).stdout
+        for line in out.splitlines():
+            if line.startswith("Model name:"):
+                return line.split(":", 1)[1].strip()
+    except (OSError, subprocess.SubprocessError):
+        pass
+    return platform.processor() or platform.machine()
+
+
+def git_state() -> str:
+    """``<short commit>`` of the checkout, plus ``+uncommitted: files`` for modified engine files."""
+    root = os.path.dirname(os.path.dirname(os.path.dirname(os.path.abspath(__file__))))  # the checkout
+    try:
+        head = subprocess.run(["git", "-C", root, "rev-parse", "--short", "HEAD"], capture_output=True,
+                              text=True, timeout=10).stdout.strip()
+        dirty = subprocess.run(["git", "-C", root, "status", "--porcelain", "--", "warp_organs", "kernels"],
+                               capture_output=True, text=True, timeout=10).stdout.split("\n")
+    except (OSError, subprocess.SubprocessError):
+        return "unknown"
+    files = [ln[3:] for ln in dirty if ln.strip()]
+    return head + (f" +uncommitted: {' '.join(files)}" if files else "")
+
+
+def machine_info(device: str) -> dict:
+    """Device name, Warp/NumPy/Python versions, CPU model, load, solver options."""
+    import warp as wp
+
+    from warp_organs.solver import Solver
+
+    d = wp.get_device(device)
+    info = {
+        "device": str(d),
+        "device_name": d.name if d.is_cuda else f"{cpu_model()} (Warp CPU backend: 1 thread)",
+        "warp_version": wp.__version__,
+        "numpy_version": np.__version__,
+        "python_version": platform.python_version(),
+        "cpu_model": cpu_model(),
+        "cpu_cores": os.cpu_count(),
+        "load_average": " ".join(f"{x:.2f}" for x in os.getloadavg()),
+        "solver_options": ",".join(inspect.signature(Solver).parameters),
+        "git": git_state(),
+        "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime()),
+    }
+    if d.is_cuda:
+        info["device_memory_GiB"] = round(d.total_memory / 2 ** 30, 1)
+        info["cuda_arch"] = getattr(d, "arch", None)
+        try:
+            info["cuda_driver"] = ".".join(str(x) for x in wp.get_cuda_driver_version()) \
+                if isinstance(wp.get_cuda_driver_version(), tuple) else str(wp.get_cuda_driver_version())
+        except Exception:  # noqa: BLE001
+            pass
+    return info
+
+
+def free_bytes(device: str) -> int:
+    """Free device memory (CUDA) or available host memory (CPU) [bytes]."""
+    import warp as wp
+
+    d = wp.get_device(device)
+    if d.is_cuda:
+        return int(d.free_memory)
+    try:
+        with open("/proc/meminfo") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:
+        pass
+    return 8 * 2 ** 30
+
+
+def copy_bandwidth(device: str, nbytes: int | None = None, seconds: float = 0.3) -> dict:
+    """Measured ``wp.copy`` bandwidth [bytes/s] (read + written) of a large float32 array.
+
+    Parameters
+    ----------
+    device : str
+    nbytes : int, optional
+        Array size [bytes]; default 2 GB on CUDA (capped at 1/4 of the free memory), 200 MB on CPU.
+    seconds : float
+        Minimum timed duration [s].
+    """
+    import warp as wp
+
+    d = wp.get_device(device)
+    if nbytes is None:
+        nbytes = min(2 * 10 ** 9, free_bytes(device) // 4) if d.is_cuda else 200 * 10 ** 6
+    n = int(nbytes // 4)
+    a = wp.zeros(n, dtype=wp.float32, device=device)
+    b = wp.empty(n, dtype=wp.float32, device=device)
+    wp.copy(b, a)
+    wp.synchronize_device(device)
+    k = 0
+    t0 = time.perf_counter()
+    while True:
+        wp.copy(b, a)
+        k += 1
+        if k % 4 == 0:
+            wp.synchronize_device(device)
+            if time.perf_counter() - t0 >= seconds:
+                break
+    wp.synchronize_device(device)
+    el = time.perf_counter() - t0
+    del a, b
+    return {"copy_bytes": 4 * n, "copy_bandwidth_Bps": 2.0 * 4 * n * k / el, "copy_repeats": k}
+
+
+# ------------------------------------------------------------------------------------ lattices
+def _keep_closest(points: np.ndarray, centre: np.ndarray, n: int) -> np.ndarray:
+    """The ``n`` points closest to ``centre``, in their original (lattice, memory-coherent) order."""
+    if n > len(points):
+        raise ValueError(f"lattice has {len(points)} points, {n} requested")
+    d2 = np.einsum("ij,ij->i", points - centre, points - centre)
+    if n == len(points):
+        return points
+    sel = np.sort(np.argpartition(d2, n - 1)[:n])
+    return points[sel]
+
+
+_LATTICE_CACHE: dict = {}
+
+
+def fcc_cluster(n: int, a: float) -> np.ndarray:
+    """``n`` fcc lattice sites (constant ``a`` [mm]) closest to a lattice site, centred at 0.
+
+    Returns (n, 3) float64 [mm] in lattice order (read-only; the last lattice is cached, so the
+    variants of one size share it).
+    """
+    key = (int(n), float(a))
+    if key in _LATTICE_CACHE:
+        return _LATTICE_CACHE[key]
+    x = _fcc_cluster(n, a)
+    x.setflags(write=False)
+    _LATTICE_CACHE.clear()
+    _LATTICE_CACHE[key] = x
+    return x
+
+
+def _fcc_cluster(n: int, a: float) -> np.ndarray:
+    m = int(math.ceil((n / 4.0 * 6.0 / math.pi) ** (1.0 / 3.0))) + 2
+    base = np.array([[0.0, 0.0, 0.0], [0.5, 0.5, 0.0], [0.5, 0.0, 0.5], [0.0, 0.5, 0.5]])
+    idx = np.arange(m, dtype=np.float64)
+    cells = np.stack(np.meshgrid(idx, idx, idx, indexing="ij"), -1).reshape(-1, 1, 3)
+    pts = ((cells + base[None]) * a).reshape(-1, 3)
+    del cells
+    c = np.full(3, (m // 2) * a)
+    return _keep_closest(pts, c, n) - c
+
+
+def maxwell_velocities(n: int, temperature: float, mass: float, seed: int = 0) -> np.ndarray:
+    """Velocities (n, 3) [mm/s] at exactly ``temperature`` (k_B = 1), zero total momentum."""
+    rng = np.random.default_rng(seed)
+    v = rng.standard_normal((n, 3))
+    v -= v.mean(axis=0)
+    t_now = mass * float(np.sum(v * v)) / (3.0 * max(n - 1, 1))
+    return v * math.sqrt(temperature / t_now) if t_now > 0 else v
+
+
+def organ_case(n: int, seed: int = 0):
+    """Jittered cubic lattice (spacing 2.2 R) in a ball, radii log-uniform in [R/10, R].
+
+    Returns positions (n, 3) [mm] centred at 0, radii (n,) [mm], wall radius [mm].
+    """
+    rng = np.random.default_rng(seed)
+    a = 2.2 * R_ORGAN
+    side = int(math.ceil((n * 6 / math.pi) ** (1 / 3))) + 2
+    idx = np.arange(side, dtype=np.float64)
+    g = np.stack(np.meshgrid(idx, idx, idx, indexing="ij"), -1).reshape(-1, 3) * a
+    g = _keep_closest(g, np.full(3, 0.5 * (side - 1) * a), n) - 0.5 * (side - 1) * a
+    g = g + rng.uniform(-0.05, 0.05, size=g.shape) * a
+    rb = float(np.linalg.norm(g, axis=1).max()) + 2.0 * R_ORGAN
+    radii = np.exp(rng.uniform(np.log(R_ORGAN / 10), np.log(R_ORGAN), n))
+    return g, radii, rb
+
+
+# ------------------------------------------------------------------------------------ measuring
+def mean_neighbours(x: np.ndarray, radii: np.ndarray, factor: float, *, extra: float = 0.0, sample: int = 5000,
+                    seed: int = 0, max_tree: int = 1_100_000) -> dict:
+    """Mean number of neighbours ``j != i`` with ``|x_i - x_j| < factor (R_i + R_j)`` (host, cKDTree).
+
+    Returns ``{"interior": ..., "all": ..., "cluster_radius": ...}`` and, when ``extra`` [mm] >
+    0, also ``"list_interior"`` / ``"list_all"``: the same counts within ``factor (R_i + R_j) +
+    extra`` (a Verlet list with skin ``extra``). Interior = the ``sample`` particles closest to
+    the centre among those deeper than two interaction ranges inside the cluster (cluster radius
+    estimated from the 90 % quantile of the distances to the median centre, ``R = d_90 /
+    0.9^(1/3)``); all = a random sample of every particle (skipped, NaN, when N > ``max_tree``).
+    NaN where no particle qualifies.
+    """
+    from scipy.spatial import cKDTree
+
+    x = np.asarray(x, np.float64)
+    radii = np.asarray(radii, np.float64)
+    n = len(x)
+    rng = np.random.default_rng(seed)
+    rmax = float(radii.max())
+    reach = factor * 2.0 * rmax + extra
+    c = np.median(x, axis=0)
+    d = np.linalg.norm(x - c, axis=1)
+    r_cl = float(np.quantile(d, 0.9)) / 0.9 ** (1.0 / 3.0)
+    extras = (0.0, extra) if extra > 0 else (0.0,)
+
+    def count(idx, pool):
+        if len(idx) == 0:
+            return [math.nan] * len(extras)
+        tree = cKDTree(x[pool])
+        totals = [0] * len(extras)
+        lists = tree.query_ball_point(x[idx], factor * (radii[idx] + rmax) + extra)
+        for i, lst in zip(idx, lists):
+            j = pool[np.asarray(lst, dtype=np.int64)]
+            j = j[j != i]
+            dd = np.linalg.norm(x[j] - x[i], axis=1)
+            rc = factor * (radii[i] + radii[j])
+            for k, e in enumerate(extras):
+                totals[k] += int(np.count_nonzero(dd < rc + e))
+        return [t / len(idx) for t in totals]
+
+    inner = np.nonzero(d < r_cl - 2.0 * reach)[0]
+    if len(inner) > sample:
+        inner = np.sort(inner[np.argpartition(d[inner], sample - 1)[:sample]])
+    r_in = float(d[inner].max()) if len(inner) else 0.0
+    pool = np.nonzero(d < r_in + 1.01 * reach)[0] if len(inner) else inner
+    ci = count(inner, pool)
+    if n <= max_tree:
+        ca = count(np.sort(rng.choice(n, min(sample, n), replace=False)), np.arange(n))
+    else:
+        ca = [math.nan] * len(extras)
+    out = {"interior": ci[0], "all": ca[0], "cluster_radius": r_cl}
+    if extra > 0:
+        out["list_interior"], out["list_all"] = ci[1], ca[1]
+    return out
+
+
+def interior_lj_pe(x, rc: float = LJ_RC_SIGMA, depth: float | None = None) -> float:
+    """Mean unshifted LJ energy 1/2 sum 4((1/r)^12 - (1/r)^6) [eps] of particles deeper than one
+    cutoff inside the cluster (sigma = 1 mm); equals LAMMPS's step-0 ``pe`` (no shift) on the
+    same lattice."""
+    from scipy.spatial import cKDTree
+
+    x = np.asarray(x, np.float64)
+    c = np.median(x, axis=0)
+    d = np.linalg.norm(x - c, axis=1)
+    r_cl = float(np.quantile(d, 0.9)) / 0.9 ** (1.0 / 3.0)
+    depth = rc + 0.5 if depth is None else depth
+    inner = np.nonzero(d < r_cl - depth)[0]
+    tree = cKDTree(x)
+    pairs = tree.query_ball_point(x[inner], rc)
+    e = 0.0
+    for i, lst in zip(inner, pairs):
+        j = np.asarray(lst, dtype=np.int64)
+        j = j[j != i]
+        r = np.linalg.norm(x[j] - x[i], axis=1) / SIGMA
+        e += 0.5 * float(np.sum(4.0 * (r ** -12 - r ** -6)))
+    return e / max(len(inner), 1)
+
+
+def time_loop(solver, state, dt: float, seconds: float, max_chunk: int = 200) -> dict:
+    """Time whole captured-graph launches of ``solver.simulate`` for at least ``seconds``.
+
+    Compiles (one plain step), picks ``capture_chunk`` so one graph runs ~20 ms (2..max_chunk
+    steps), captures and runs the graph once (warm-up), then times an integer number of graph
+    launches between two ``wp.synchronize_device`` calls. Returns steps, seconds, ms/step,
+    capture_chunk and the host process CPU time of the timed loop (cpu_s).
+    """
+    import warp as wp
+
+    dev = state.device
+    solver.step(state, state, dt)  # compile + allocate
+    wp.synchronize_device(dev)
+    t = time.perf_counter()
+    solver.step(state, state, dt)
+    wp.synchronize_device(dev)
+    per = max(time.perf_counter() - t, 1e-7)
+    chunk = int(min(max(0.02 / per, 2), max_chunk))
+    solver.capture_chunk = chunk
+    solver.simulate(state, dt, chunk, check=False)  # capture (+ run)
+    wp.synchronize_device(dev)
+    t = time.perf_counter()
+    solver.simulate(state, dt, chunk, check=False)
+    wp.synchronize_device(dev)
+    per = max((time.perf_counter() - t) / chunk, 1e-9)
+    launches = max(1, int(math.ceil(seconds / (per * chunk))))
+    steps = launches * chunk
+    wp.synchronize_device(dev)
+    c0 = time.process_time()
+    t0 = time.perf_counter()
+    solver.simulate(state, dt, steps, check=False)
+    wp.synchronize_device(dev)
+    el = time.perf_counter() - t0
+    cpu = time.process_time() - c0
+    solver.check_finite(state)
+    return {"steps": steps, "seconds": el, "ms_per_step": 1e3 * el / steps, "capture_chunk": chunk,
+            "cpu_s": cpu}
+
+
+def kernel_breakdown(solver, state, dt: float, steps: int = 20) -> list[dict]:
+    """Per-activity GPU time of plain (uncaptured) steps, from Warp's CUDA activity timing.
+
+    ``wp.timing_begin`` records every kernel (Warp's and built-in ones such as the hash-grid
+    sort), memcpy and memset; ``steps`` plain ``Solver.step`` calls are timed after one warm-up
+    step. Returns ``[{"activity", "us_per_step", "launches_per_step"}]``, largest first; [] on
+    CPU (Warp's activity timing is CUDA only). Uncaptured steps pay launch latency between
+    kernels, which this GPU time does not include.
+    """
+    import warp as wp
+
+    if not wp.get_device(state.device).is_cuda:
+        return []
+    solver.step(state, state, dt)
+    wp.synchronize_device(state.device)
+    wp.timing_begin(cuda_filter=wp.TIMING_KERNEL | wp.TIMING_KERNEL_BUILTIN | wp.TIMING_MEMCPY | wp.TIMING_MEMSET)
+    for _ in range(steps):
+        solver.step(state, state, dt)
+    res = wp.timing_end()
+    agg: dict = {}
+    for r in res:
+        t, c = agg.get(r.name, (0.0, 0))
+        agg[r.name] = (t + float(r.elapsed), c + 1)
+    out = [{"activity": k, "us_per_step": 1e3 * t / steps, "launches_per_step": c / steps}
+           for k, (t, c) in agg.items()]
+    return sorted(out, key=lambda d: -d["us_per_step"])
+
+
+def grid_cells(solver, state) -> int:
+    """Cells of the solver's hash grid (from ``grid_for(state).dims`` when available)."""
+    try:
+        dims = solver.grid_for(state).dims
+        cells = int(np.prod(dims))
+        if cells > 0:
+            return cells
+    except Exception:  # noqa: BLE001
+        pass
+    from warp_organs.solver import grid_dims_for
+
+    return int(np.prod(grid_dims_for(state.count)))
+
+
+def bytes_pair_step(n: int, cells: int, neighbor_list: bool, list_length: float = 0.0) -> float:
+    """Compulsory DRAM bytes of one pair-force step (see the module docstring).
+
+    ``list_length``: mean entries per particle of the Verlet list (``neighbor_list=True``)."""
+    per = 16 + 64 + 84
+    grid = 12 + 8 + 4 * 16 + 4
+    if neighbor_list:
+        per += 32 + 36 + 4 + 4.0 * (list_length if math.isfinite(list_length) else 0.0)
+    return (per + grid) * n + 8.0 * cells
+
+
+def bytes_spring_step(n: int, springs_per_particle: float) -> float:
+    """Compulsory DRAM bytes of one spring step (see the module docstring)."""
+    return (16 + (12 + 24 + 24 + 20 * springs_per_particle) + 84) * n
+
+
+def solver_variants(choice: str = "auto", extra: dict | None = None) -> list[tuple[str, dict]]:
+    """``[(label, Solver kwargs)]``: both neighbour-list settings when ``Solver`` has the option."""
+    from warp_organs.solver import Solver
+
+    extra = dict(extra or {})
+    has = "neighbor_list" in inspect.signature(Solver).parameters
+    if has and choice in ("auto", "both"):
+        return [("neighbor_list=False", {**extra, "neighbor_list": False}),
+                ("neighbor_list=True", {**extra, "neighbor_list": True})]
+    if has and choice in ("on", "off"):
+        return [(f"neighbor_list={choice == 'on'}", {**extra, "neighbor_list": choice == "on"})]
+    return [("hash grid" + ("" if not extra else " " + ",".join(f"{k}={v}" for k, v in extra.items())),
+             extra)]
+
+
+def _breakdown(row: dict, solver, state, dt: float) -> None:
+    if KERNEL_STEPS > 0:
+        try:
+            row["kernels"] = kernel_breakdown(solver, state, dt, KERNEL_STEPS)
+        except Exception as e:  # noqa: BLE001 - a profiling failure must not lose the timing
+            row["kernels_error"] = f"{type(e).__name__}: {e}"
+
+
+def _finish(row: dict, n: int, timing: dict, nbytes: float, bw: float) -> dict:
+    row.update(timing)
+    row["PS_per_s"] = n * timing["steps"] / timing["seconds"]
+    row["bytes_per_step"] = nbytes
+    row["bytes_per_particle_step"] = nbytes / n
+    row["achieved_Bps"] = nbytes * timing["steps"] / timing["seconds"]
+    row["fraction_of_copy_bw"] = row["achieved_Bps"] / bw if bw > 0 else math.nan
+    row["host_cpu_fraction"] = timing.get("cpu_s", math.nan) / timing["seconds"]
+    return row
+
+
+def uses_list(solver) -> bool:
+    """Whether ``solver`` keeps a Verlet neighbour list (``Solver.neighbor_list``, False if absent)."""
+    return bool(getattr(solver, "neighbor_list", False))
+
+
+def _pair_stats(row: dict, solver, state, factor: float, seed: int) -> float:
+    """Fill the neighbour columns of ``row`` after a run; returns the cluster radius [mm]."""
+    x, r = state.positions_numpy(), state.radii_numpy()
+    row["neighbor_list"] = uses_list(solver)
+    skin = float(getattr(solver.grid_for(state), "skin", 0.0) or 0.0) if row["neighbor_list"] else 0.0
+    nb = mean_neighbours(x, r, factor, extra=skin, seed=seed)
+    row["neighbours_interior"] = nb["interior"]
+    row["neighbours_all"] = nb["all"]
+    row["skin_mm"] = skin
+    row["list_length"] = math.nan
+    if row["neighbor_list"]:
+        row["list_length"] = nb["list_all"] if math.isfinite(nb["list_all"]) else nb["list_interior"]
+        g = solver.grid_for(state)
+        row["list_width"] = int(getattr(g, "max_nb", 0) or 0)
+        counter = getattr(g, "build_count", None)
+        if counter is not None and getattr(solver, "steps_taken", 0):
+            row["list_builds"] = int(counter.numpy()[0])
+            row["list_builds_per_step"] = row["list_builds"] / max(int(solver.steps_taken), 1)
+    return nb["cluster_radius"]
+
+
+def _pair_bytes(row: dict, solver, state) -> float:
+    row["grid_cells"] = grid_cells(solver, state)
+    return bytes_pair_step(state.count, row["grid_cells"], row["neighbor_list"], row["list_length"])
+
+
+# ------------------------------------------------------------------------------------ cases
+def setup_lj(n: int, device: str, solver_kwargs: dict | None = None, seed: int = 0):
+    """The in.lj state and solver: (state, solver, dt, params)."""
+    from warp_organs.particles import ParticleState
+    from warp_organs.solver import LennardJones, Solver
+
+    x = fcc_cluster(n, LJ_A)
+    v = maxwell_velocities(n, LJ_T, LJ_MASS, seed)
+    density = LJ_MASS / (4.0 / 3.0 * math.pi * R_LJ ** 3)
+    st = ParticleState(n, device=device, density=density)
+    st.add(x, R_LJ, velocities=v)
+    lj = LennardJones(epsilon=1.0, n=12, m=6, cutoff=LJ_CUTOFF, clamp_ratio=LJ_CLAMP)
+    solver = Solver([lj], device=device, **(solver_kwargs or {}))
+    params = {"radius_mm": R_LJ, "r0_mm": R0_LJ, "sigma_mm": SIGMA, "density_sigma3": LJ_RHO,
+              "lattice": "fcc", "lattice_constant_mm": LJ_A, "cutoff_r0": LJ_CUTOFF,
+              "cutoff_sigma": LJ_RC_SIGMA, "clamp_ratio": LJ_CLAMP, "epsilon": 1.0, "mass_g": LJ_MASS,
+              "T0": LJ_T, "dt_s": LJ_DT, "pair_damping": 0.0, "boundary": "none (free cluster)",
+              "integrator": "semi_implicit"}
+    return st, solver, LJ_DT, params
+
+
+def lj_energies(solver, state) -> tuple[float, float]:
+    """(total energy per particle, temperature) [LJ units: eps, eps/k_B]."""
+    n = state.count
+    ke = solver.kinetic_energy(state)
+    pe = solver.potential_energy(state)
+    return (ke + pe) / n, 2.0 * ke / (3.0 * max(n - 1, 1))
+
+
+def bench_lj(device: str, n: int, seconds: float, bw: float, variant=("hash grid", {}), seed: int = 0,
+             energies: bool = True) -> dict:
+    """in.lj step (see module docstring); one result row."""
+    label, kw = variant
+    t_setup = time.perf_counter()
+    st, solver, dt, params = setup_lj(n, device, kw, seed)
+    setup_s = time.perf_counter() - t_setup
+    row = {"case": "lj", "variant": label, "N": n, **params, "setup_s": setup_s}
+    if energies:
+        row["E_per_particle_start"], row["T_start"] = lj_energies(solver, st)
+    timing = time_loop(solver, st, dt, seconds)
+    if energies:
+        row["E_per_particle_end"], row["T_end"] = lj_energies(solver, st)
+    row["steps_total"] = solver.steps_taken
+    _breakdown(row, solver, st, dt)
+    row["cluster_radius_mm"] = _pair_stats(row, solver, st, LJ_CUTOFF, seed)
+    return _finish(row, n, timing, _pair_bytes(row, solver, st), bw)
+
+
+def bench_organ(device: str, n: int, seconds: float, bw: float, variant=("hash grid", {}), seed: int = 0) -> dict:
+    """10:1 radius mix + icosphere wall + pair damping (see module docstring); one result row."""
+    import trimesh
+
+    from warp_organs.boundary import Boundary
+    from warp_organs.particles import ParticleState
+    from warp_organs.solver import BoundaryContact, LennardJones, Solver
+
+    label, kw = variant
+    t_setup = time.perf_counter()
+    x, radii, rb = organ_case(n, seed)
+    b = Boundary.from_mesh(trimesh.creation.icosphere(4, radius=rb), device=device)
+    st = ParticleState(n, device=device, origin=b.origin)
+    st.add(x, radii)
+    lj0 = LennardJones(epsilon=1.0, n=12, m=6, cutoff=2.5)
+    mu = 0.5 * float(st.masses_numpy().min())
+    gamma = 0.5 * lj0.critical_pair_damping(2 * R_ORGAN / 10, mu)
+    lj = LennardJones(epsilon=1.0, n=12, m=6, cutoff=2.5, pair_damping=gamma)
+    solver = Solver([lj], boundary=b, contact=BoundaryContact(restitution=0.5), device=device, **kw)
+    dt = solver.stable_dt(st)
+    setup_s = time.perf_counter() - t_setup
+    row = {"case": "organ", "variant": label, "N": n, "radius_min_mm": float(radii.min()),
+           "radius_max_mm": float(radii.max()), "radii": "log-uniform [R/10, R]", "lattice": "cubic, jittered",
+           "lattice_spacing_mm": 2.2 * R_ORGAN, "cutoff_r0": 2.5, "epsilon": 1.0, "density_g_mm3": 1e-3,
+           "pair_damping": gamma, "boundary": f"icosphere(4) r={rb:.2f} mm", "restitution": 0.5, "dt_s": dt,
+           "integrator": "semi_implicit", "setup_s": setup_s}
+    timing = time_loop(solver, st, dt, seconds)
+    _breakdown(row, solver, st, dt)
+    _pair_stats(row, solver, st, 2.5, seed)
+    return _finish(row, n, timing, _pair_bytes(row, solver, st), bw)
+
+
+def bench_springs(device: str, n: int, seconds: float, bw: float, seed: int = 0, layout: str | None = None) -> dict:
+    """~12 springs per particle on an fcc lattice, via the ``springs`` effect (rows in ``layout``:
+    "csr", "sliced", None = the device default); one result row."""
+    import warp as wp
+
+    from warp_organs.body import Material
+    from warp_organs.effects import Springs
+    from warp_organs.simulate import SimObject, Simulation
+
+    t_setup = time.perf_counter()
+    a = 2.0 * R_SPRING * math.sqrt(2.0)  # nearest neighbours touch: a / sqrt 2 = 2 R
+    x = fcc_cluster(n, a)
+    mat = Material(model="springs", ks=50.0, kd=0.05, neighbor_tolerance=0.2)
+    sim = Simulation([SimObject("lattice", x, np.full(n, R_SPRING), mat)], [Springs(layout=layout)],
+                     device=device)
+    st = sim.state
+    rng = np.random.default_rng(seed)
+    v = np.zeros((st.capacity, 3), np.float32)
+    v[:n] = rng.normal(0.0, 0.01, (n, 3))
+    st.velocities.assign(wp.array(v, dtype=wp.vec3, device=device))
+    solver = sim.solver
+    dt = solver.stable_dt(st)
+    springs = sim.springs
+    k = 2.0 * springs.count / n
+    setup_s = time.perf_counter() - t_setup
+    row = {"case": "springs", "variant": f"{springs.layout} rows", "N": n, "radius_mm": R_SPRING, "lattice": "fcc",
+           "lattice_constant_mm": a, "ks": mat.ks, "kd": mat.kd, "neighbor_tolerance": mat.neighbor_tolerance,
+           "density_g_mm3": mat.density, "springs": springs.count, "springs_per_particle": k, "layout": springs.layout,
+           "spring_slots": springs.entries, "dt_s": dt,
+           "boundary": "none", "integrator": "semi_implicit", "setup_s": setup_s}
+    timing = time_loop(solver, st, dt, seconds)
+    _breakdown(row, solver, st, dt)
+    row["neighbours_interior"] = math.nan
+    row["neighbours_all"] = k
+    return _finish(row, n, timing, bytes_spring_step(n, k), bw)
+
+
+def bladder_boundary(device: str):
+    """Boundary of the bladder phantom (contours -> B-spline surface -> mesh)."""
+    from warp_organs.boundary import Boundary
+    from warp_organs.phantoms import bladder_contours
+    from warp_organs.surface import fit_surface
+
+    return Boundary.from_surface(fit_surface(bladder_contours()), device=device)
+
+
+def mono_radius_for(volume: float, target_n: float, fraction: float = 0.55) -> float:
+    """Radius [mm] for which ``target_n`` spheres fill ``fraction`` of ``volume`` [mm^3]."""
+    return (fraction * volume / (target_n * 4.0 / 3.0 * math.pi)) ** (1.0 / 3.0)
+
+
+def bench_fill(device: str, boundary, config, label: str) -> dict:
+    """One ``fill`` run; fill_s = total - metrics (the FillReport's own timings)."""
+    import warp as wp
+
+    from warp_organs.fill import fill
+
+    wp.synchronize_device(device)
+    t = time.perf_counter()
+    body = fill(boundary, config)
+    wp.synchronize_device(device)
+    wall = time.perf_counter() - t
+    r = body.report
+    sec = dict(r.seconds)
+    fill_s = sec.get("total", wall) - sec.get("metrics", 0.0)
+    row = {"case": "fill", "variant": label, "N": int(r.n_particles), "radius_min_mm": config.radius_min,
+           "radius_max_mm": config.radius_max, "layers": len(config.resolved_layers()),
+           "strategy": config.strategy, "wall_s": wall, "fill_s": fill_s,
+           "particles_per_s": r.n_particles / fill_s if fill_s > 0 else math.nan,
+           "relaxation_steps": int(r.relaxation_steps), "insertion_rounds": int(r.insertion_rounds),
+           "volume_fraction": float(r.volume_fraction), "boundary_error_p95_mm": float(r.boundary_error_p95_mm),
+           "boundary_volume_mm3": float(boundary.volume)}
+    for k, v in sec.items():
+        row[f"seconds_{k}"] = v
+    return row
+
+
+# ------------------------------------------------------------------------------------ output
+def _fmt(v, spec=".3g"):
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "-"
+    return format(v, spec)
+
+
+def markdown(info: dict, bw: dict, rows: list[dict], command: str) -> str:
+    """The report: header (machine, copy bandwidth) + step table + fill table."""
+    lines = [f"### {info['device_name']} ({info['device']})", "",
+             f"Warp {info['warp_version']}, NumPy {info['numpy_version']}, Python {info['python_version']}; "
+             f"CPU {info['cpu_model']} ({info['cpu_cores']} cores), load {info['load_average']}; "
+             f"{info['date_utc']} UTC; code {info['git']}.", "",
+             f"Measured copy bandwidth (wp.copy of {bw['copy_bytes'] / 1e6:.0f} MB, read + write): "
+             f"**{bw['copy_bandwidth_Bps'] / 1e9:.1f} GB/s**.", "",
+             f"Command: `{command}`", ""]
+    steps = [r for r in rows if r["case"] != "fill"]
+    if steps:
+        lines += ["| case | variant | N | neighbours (interior / all) | ms/step | PS/s | est. GB/s | "
+                  "% of copy BW | B/particle-step | steps | dt | host CPU |",
+                  "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        for r in steps:
+            lines.append(
+                f"| {r['case']} | {r['variant']} | {r['N']:,} | {_fmt(r['neighbours_interior'], '.1f')} / "
+                f"{_fmt(r['neighbours_all'], '.1f')} | {_fmt(r['ms_per_step'], '.4g')} | {_fmt(r['PS_per_s'])} | "
+                f"{_fmt(r['achieved_Bps'] / 1e9, '.3g')} | {_fmt(100 * r['fraction_of_copy_bw'], '.1f')} | "
+                f"{_fmt(r['bytes_per_particle_step'], '.0f')} | {r['steps']} | {_fmt(r['dt_s'], '.3g')} | "
+                f"{_fmt(100 * r.get('host_cpu_fraction', math.nan), '.0f')} % |")
+        lines.append("")
+    lj = [r for r in rows if r["case"] == "lj" and "E_per_particle_start" in r]
+    if lj:
+        lines += ["in.lj sanity (free cluster, NVE): total energy per particle and temperature, start -> end "
+                  "of the timed run (semi-implicit Euler is first order: E/N moves by O(dt |v| |F|) ~ 0.05 eps "
+                  "while the lattice melts, T 1.44 -> ~0.7 as in LAMMPS's log, then stays within ~1e-3 eps):", ""]
+        for r in lj:
+            lines.append(f"- N = {r['N']:,} ({r['variant']}): E/N {r['E_per_particle_start']:.4f} -> "
+                         f"{r['E_per_particle_end']:.4f} eps, T {r['T_start']:.3f} -> {r['T_end']:.3f}, "
+                         f"{r['steps_total']} steps")
+        lines.append("")
+    prof = [r for r in rows if r.get("kernels")]
+    if prof:
+        lines += ["GPU time per step by activity (plain uncaptured steps, Warp CUDA activity timing; the "
+                  "top 6 of each case):", "",
+                  "| case | variant | N | activity | us/step | launches/step |", "|---|---|---:|---|---:|---:|"]
+        for r in prof:
+            for k in r["kernels"][:6]:
+                lines.append(f"| {r['case']} | {r['variant']} | {r['N']:,} | {k['activity']} | "
+                             f"{k['us_per_step']:.2f} | {k['launches_per_step']:.2g} |")
+        lines.append("")
+    for r in rows:
+        if r.get("kernels_error"):
+            lines.append(f"- kernel breakdown failed for {r['case']} N = {r['N']:,}: {r['kernels_error']}")
+    fills = [r for r in rows if r["case"] == "fill"]
+    if fills:
+        lines += ["| fill | radius_min mm | layers | particles | fill s | particles/s | relaxation steps | "
+                  "rounds | volume fraction |",
+                  "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
+        for r in fills:
+            lines.append(f"| {r['variant']} | {r['radius_min_mm']:.3g} | {r['layers']} | {r['N']:,} | "
+                         f"{r['fill_s']:.3g} | {_fmt(r['particles_per_s'])} | {r['relaxation_steps']} | "
+                         f"{r['insertion_rounds']} | {r['volume_fraction']:.3f} |")
+        lines.append("")
+    skipped = [r for r in rows if r.get("skipped")]
+    for r in skipped:
+        lines.append(f"- skipped: {r['case']} N = {r['N']:,}: {r['skipped']}")
+    return "\n".join(lines) + "\n"
+
+
+def _atomic_write(path: str, text: str) -> None:
+    from warp_organs._util import atomic_path
+
+    with atomic_path(path) as tmp:
+        with open(tmp, "w", newline="") as fh:
+            fh.write(text)
+
+
+def write_out(path: str, info: dict, bw: dict, rows: list[dict]) -> None:
+    """All rows with every parameter: JSON (``.json``) or CSV (anything else; machine columns repeated)."""
+    if path.endswith(".json"):
+        def clean(v):
+            return None if isinstance(v, float) and not math.isfinite(v) else v
+
+        doc = {"machine": info, "copy_bandwidth": bw,
+               "rows": [{k: clean(v) for k, v in r.items()} for r in rows]}
+        _atomic_write(path, json.dumps(doc, indent=1) + "\n")
+        return
+    keys: list[str] = []
+    full = [{**{f"machine_{k}": v for k, v in info.items()}, **bw,
+             **{k: (json.dumps(v) if isinstance(v, (list, dict)) else v) for k, v in r.items()}} for r in rows]
+    for r in full:
+        for k in r:
+            if k not in keys:
+                keys.append(k)
+    import io
+
+    buf = io.StringIO()
+    w = csv.DictWriter(buf, fieldnames=keys)
+    w.writeheader()
+    for r in full:
+        w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
+    _atomic_write(path, buf.getvalue())
+
+
+# ------------------------------------------------------------------------------------ main
+def estimate_bytes(case: str, n: int, neighbor_list: bool) -> float:
+    """Rough device bytes a case needs at N (state + grid + list / springs), for the memory check."""
+    per = _STATE_BYTES + 24 + 64  # state, grid, per-point temporaries
+    if case in ("lj", "organ") and neighbor_list:
+        per += 4 * 100
+    if case == "springs":
+        per += 12 * 36 + 8
+    return per * n + 64 * 2 ** 20
+
+
+def _parse_options(items) -> dict:
+    out = {}
+    for it in items or []:
+        if "=" not in it:
+            raise SystemExit(f"--solver-option wants key=value, got {it!r}")
+        k, v = it.split("=", 1)
+        try:
+            out[k] = ast.literal_eval(v)
+        except (ValueError, SyntaxError):
+            out[k] = v
+    return out
+
+
+def main(argv=None) -> list[dict]:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--device", help="cpu or cuda[:k] (default: cuda if present, else cpu)")
+    p.add_argument("--sizes", type=float, nargs="+",
+                   help="particle counts (default CUDA: 1e4 1e5 1e6 4e6 1.6e7 if memory allows; CPU: 1e4 1e5)")
+    p.add_argument("--cases", default=",".join(CASES), help=f"comma list of {', '.join(CASES)}")
+    p.add_argument("--seconds", type=float, default=1.0, help="minimum timed seconds per case (>= 0.5 advised)")
+    p.add_argument("--quick", action="store_true",
+                   help="short version: sizes 2e3 1e4 on CPU (1e4 1e5 1e6 on CUDA), 0.5 s, "
+                        "fill at radius_min 4 mm and ~500 particles")
+    p.add_argument("--variants", default="auto", choices=("auto", "both", "on", "off", "default"),
+                   help="neighbor_list variants when Solver has that option (auto/both = False and True "
+                        "side by side, on/off = one of them, default = the Solver's default)")
+    p.add_argument("--solver-option", action="append", metavar="KEY=VALUE",
+                   help="extra Solver keyword for the lj/organ cases (repeatable), e.g. --solver-option skin=0.3")
+    p.add_argument("--fill-radius-min", type=float, help="radius_min of the multi-layer bladder fill [mm] (1.0)")
+    p.add_argument("--fill-target", type=float, help="particles of the mono-layer fill (1e6)")
+    p.add_argument("--cpu-budget", type=float, default=120.0,
+                   help="CPU: skip a case whose estimated run exceeds this [s]")
+    p.add_argument("--no-energy", action="store_true", help="skip the in.lj energy/temperature check")
+    p.add_argument("--kernels", type=int, nargs="?", const=20, default=0, metavar="STEPS",
+                   help="CUDA: also record a per-kernel GPU time breakdown of STEPS plain steps (default 20)")
+    p.add_argument("--lanes", type=int, nargs="+", metavar="L",
+                   help="also run the list variant with Solver(list_lanes=L) for each L, side by side")
+    p.add_argument("--spring-layouts", default="auto", metavar="L,...",
+                   help="springs case: row layouts side by side, comma list of csr, sliced "
+                        "(auto: sliced,csr on CUDA, csr on the CPU)")
+    p.add_argument("--sweep", action="append", metavar="KEY=V1,V2",
+                   help="run the list variant once per value of this Solver keyword, side by side "
+                        "(repeatable: the product), e.g. --sweep list_unroll=1,4")
+    p.add_argument("--markdown", help="also write the markdown report to this file")
+    p.add_argument("--out", help="write every row with its parameters (.json or .csv)")
+    a = p.parse_args(argv)
+
+    import warp as wp
+
+    global KERNEL_STEPS
+    KERNEL_STEPS = int(a.kernels)
+    wp.config.quiet = True
+    wp.init()
+    dev = a.device or ("cuda" if wp.get_cuda_device_count() > 0 else "cpu")
+    dev = str(wp.get_device(dev))
+    is_cuda = wp.get_device(dev).is_cuda
+    cases = [c.strip() for c in a.cases.split(",") if c.strip()]
+    for c in cases:
+        if c not in CASES:
+            raise SystemExit(f"unknown case {c!r}; choose from {CASES}")
+    if a.sizes:
+        sizes = [int(s) for s in a.sizes]
+    elif a.quick:
+        sizes = [10_000, 100_000, 1_000_000] if is_cuda else [2000, 10_000]
+    else:
+        sizes = list(DEFAULT_SIZES_CUDA if is_cuda else DEFAULT_SIZES_CPU)
+    seconds = 0.5 if a.quick and a.seconds == 1.0 else a.seconds
+    info = machine_info(dev)
+    bw = copy_bandwidth(dev)
+    command = "python3 benchmarks/gpu_throughput.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    print(f"{info['device_name']}: copy bandwidth {bw['copy_bandwidth_Bps'] / 1e9:.1f} GB/s", flush=True)
+    variants = solver_variants("off" if a.variants == "default" else a.variants, _parse_options(a.solver_option))
+    if a.variants == "default":
+        variants = [("solver default", _parse_options(a.solver_option))]
+    if a.lanes:
+        variants = [v for v in variants if not v[1].get("neighbor_list", True)] + [
+            (label + ("" if lanes == 1 else f",list_lanes={lanes}"), {**kw, "list_lanes": lanes})
+            for label, kw in variants if kw.get("neighbor_list", True) for lanes in a.lanes]
+    for item in a.sweep or []:
+        if "=" not in item:
+            raise SystemExit(f"--sweep wants key=v1,v2,..., got {item!r}")
+        key, vals = item.split("=", 1)
+        vals = [_parse_options([f"{key}={v}"])[key] for v in vals.split(",") if v.strip()]
+        variants = [v for v in variants if not v[1].get("neighbor_list", True)] + [
+            (f"{label},{key}={val}", {**kw, key: val})
+            for label, kw in variants if kw.get("neighbor_list", True) for val in vals]
+    rows: list[dict] = []
+    rate_est: dict = {}
+
+    def log(r):
+        if r["case"] == "fill":
+            print(f"fill {r['variant']}: {r['N']} particles in {r['fill_s']:.3g} s", flush=True)
+        elif "skipped" in r:
+            print(f"{r['case']} N={r['N']}: skipped ({r['skipped']})", flush=True)
+        else:
+            print(f"{r['case']:8s} {r['variant']:20s} N={r['N']:>10,d}  {r['ms_per_step']:9.4g} ms/step  "
+                  f"{r['PS_per_s']:9.3g} PS/s  {r['achieved_Bps'] / 1e9:7.3g} GB/s  "
+                  f"nb {r['neighbours_interior']:.1f}/{r['neighbours_all']:.1f}", flush=True)
+
+    for case in [c for c in cases if c != "fill"]:
+        if case in ("lj", "organ"):
+            vlist = variants
+        else:
+            lays = [x.strip() for x in a.spring_layouts.split(",")] if a.spring_layouts != "auto" else (
+                ["sliced", "csr"] if is_cuda else ["csr"])
+            vlist = [(f"{lay} rows", {"layout": lay}) for lay in lays]
+        for n in (sizes if a.sizes else [m for m in sizes if m <= DEFAULT_MAX_N[case]]):
+            for label, kw in vlist:
+                need = estimate_bytes(case, n, bool(kw.get("neighbor_list", False)))
+                if need > 0.7 * free_bytes(dev):
+                    r = {"case": case, "variant": label, "N": n,
+                         "skipped": f"needs ~{need / 2 ** 30:.1f} GiB, {free_bytes(dev) / 2 ** 30:.1f} GiB free"}
+                    rows.append(r)
+                    log(r)
+                    continue
+                key = (case, label)
+                if not is_cuda and key in rate_est:
+                    est = 3.0 * n / rate_est[key] + 2.0 * seconds
+                    if est > a.cpu_budget:
+                        r = {"case": case, "variant": label, "N": n,
+                             "skipped": f"estimated {est:.0f} s > --cpu-budget {a.cpu_budget:.0f} s"}
+                        rows.append(r)
+                        log(r)
+                        continue
+                if case == "lj":
+                    r = bench_lj(dev, n, seconds, bw["copy_bandwidth_Bps"], (label, kw), energies=not a.no_energy)
+                elif case == "organ":
+                    r = bench_organ(dev, n, seconds, bw["copy_bandwidth_Bps"], (label, kw))
+                else:
+                    r = bench_springs(dev, n, seconds, bw["copy_bandwidth_Bps"], layout=kw["layout"])
+                rate_est[key] = r["PS_per_s"]
+                rows.append(r)
+                log(r)
+                gc.collect()
+    if "fill" in cases:
+        from warp_organs.fill import FillConfig
+
+        boundary = bladder_boundary(dev)
+        # warm-up: compile every fill kernel outside the timings
+        from warp_organs.fill import fill
+
+        fill(boundary, FillConfig(radius_max=8.0, radius_min=6.0, metric_samples=500, interior_samples=500))
+        rmin = a.fill_radius_min or (4.0 if a.quick else 1.0)
+        target = a.fill_target or (500 if a.quick else 1_000_000)
+        r = bench_fill(dev, boundary, FillConfig(radius_max=8.0, radius_min=rmin), "bladder multi-layer")
+        rows.append(r)
+        log(r)
+        rm = mono_radius_for(boundary.volume, target)
+        r = bench_fill(dev, boundary, FillConfig(radius_max=rm, radius_min=rm),
+                       f"bladder mono-layer (target {target:.3g})")
+        r["target_particles"] = target
+        rows.append(r)
+        log(r)
+    text = markdown(info, bw, rows, command)
+    print()
+    print(text)
+    if a.markdown:
+        _atomic_write(a.markdown, text)
+    if a.out:
+        write_out(a.out, info, bw, rows)
+    return rows
+
+
+if __name__ == "__main__":
+    main()
