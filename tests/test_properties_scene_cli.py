@@ -311,7 +311,9 @@ def overrides(draw):
 @given(case=overrides())
 def test_scene_overrides_load_or_raise_scene_error(scene_dir, case):
     """``--set KEY=VALUE`` overrides on the shipped scenes: a valid scene or a SceneError that
-    blames one of the overrides (the shipped file itself is valid), never a line of the file.
+    names one of the overrides (the shipped file itself is valid); a line of the file only where a
+    valid line became wrong through an override (``objects.0.name`` renamed, ``boundary.object``
+    then names no object).
     (Before issue 21 the test asserted only that a message existed; before issue 20 such an
     error named a line of the file.)"""
     name, ov = case
@@ -322,8 +324,9 @@ def test_scene_overrides_load_or_raise_scene_error(scene_dir, case):
         scene = load_scene(path, ov)
     except SceneError as e:
         msg = str(e)
-        assert any(f"override {k!r}" in msg or f"override {k}=" in msg for k in ov), (ov, msg)
-        assert getattr(e, "line", None) is None and ", line " not in msg, msg
+        assert any(f"override {k!r}" in msg or f"override {k}=" in msg or f"{k}=" in msg for k in ov), (ov, msg)
+        if getattr(e, "override", None) is not None:  # the value itself was the override's: no file line
+            assert e.line is None and ", line " not in msg, msg
         return
     _check_loaded(scene, path)
 

@@ -439,6 +439,8 @@ class _Ctx:
             where = f"{self.path}: override {ov[0]}={ov[1]!r}"
         else:
             where = f"{self.path}" + (f", line {line}" if line else "")
+            if self.overrides:  # a valid file line made wrong by an override elsewhere (a renamed object)
+                where += " (with override " + ", ".join(f"{k}={v!r}" for _, k, v in self.overrides) + ")"
         err = SceneError(f"{where}: {key}: {msg}")
         err.key = key
         err.file = self.path
