@@ -61,19 +61,19 @@ def test_ellipsoid_volume_and_data_distance(ellipsoid_fit):
     r = surf.report
     assert r.n_data_points == 40 * 64 and r.n_slices == 40
     assert r.n_control_points == 16 * 40 + 2
-    assert r.max_error_mm < 0.01 * min(A, B, C)
-    assert r.rms_error_mm <= r.max_error_mm
+    assert r.max_error_mm <= 0.05  # measured 0.042 mm
+    assert r.rms_error_mm <= 0.016  # measured 0.0129 mm
     assert mesh.is_watertight and mesh.is_winding_consistent
     assert mesh.volume > 0
     # the contours are 64-gons: their edges are data too, and a 64-gon inscribed in an ellipse
     # has sin(2 pi / 64) 64 / (2 pi) of its area, 0.16 % less; that is the volume of the data
     polygon_volume = ELLIPSOID_VOLUME * math.sin(2 * math.pi / 64) * 64 / (2 * math.pi)
-    assert abs(mesh.volume / polygon_volume - 1.0) < 0.005
-    # the fitted surface itself (finely tessellated) is within 0.15 %
+    assert abs(mesh.volume / polygon_volume - 1.0) < 0.005  # measured -0.35 %
+    # the fitted surface itself (finely tessellated) is within 0.07 % (measured -0.05 %)
     fine = surf.tessellate(chordal_tolerance_mm=0.02)
-    assert abs(fine.volume / polygon_volume - 1.0) < 0.0015
+    assert abs(fine.volume / polygon_volume - 1.0) < 0.0007
     # between slices and in the caps the surface follows the true ellipsoid, not just the data
-    assert _ellipsoid_residual(mesh.vertices).max() < 0.01 * min(A, B, C)
+    assert _ellipsoid_residual(mesh.vertices).max() < 0.05  # measured 0.039 mm
 
 
 def test_ellipsoid_normals_point_outward(ellipsoid_fit):
@@ -110,12 +110,20 @@ def test_poles_sit_half_a_spacing_beyond_the_end_slices(ellipsoid_fit):
 # ---------------------------------------------------------------------------------------------
 
 def test_bladder_phantom_shape():
+    """The README's bladder: 90 x 65 x 73 mm (72 mm of slices, half a 0.8 mm gap beyond each end
+    slice), 91 slices x 73 points = 6,643, 0.1 mm point noise and 0.15 mm per-slice wobble."""
+    import inspect
+
     stack = bladder_contours()
-    assert len(stack.slices) == 91 and stack.n_points == 91 * 73
+    assert len(stack.slices) == 91 and stack.n_points == 91 * 73 == 6643
+    assert np.allclose(np.diff(stack.zs), 0.8)
+    defaults = inspect.signature(bladder_contours).parameters
+    assert (defaults["noise_mm"].default, defaults["wobble_mm"].default) == (0.1, 0.15)
     pts = np.concatenate([s.polygons[0] for s in stack.slices])
     ext = np.ptp(pts, axis=0)
-    height = stack.zs[-1] - stack.zs[0]
-    assert 60 <= ext[0] <= 95 and 55 <= ext[1] <= 95 and 60 <= height <= 90
+    height = stack.zs[-1] - stack.zs[0] + 0.8
+    assert ext[0] == pytest.approx(90.0, abs=0.5) and ext[1] == pytest.approx(64.6, abs=0.5)
+    assert height == pytest.approx(72.8)
     # non-convex: the noise-free shape has a concave dent (reflex vertices) on mid slices
     clean = bladder_contours(noise_mm=0.0, wobble_mm=0.0)
     reflex = []
@@ -149,16 +157,34 @@ def test_bladder_reconstruction(bladder_fit):
     r = surf.report
     assert r.n_data_points == 6643
     assert r.n_control_points == 1515
-    assert r.data_reduction == pytest.approx(6643 / 1515)
-    assert r.max_error_mm < 1.0
-    assert r.rms_error_mm < 0.2
+    assert r.data_reduction == pytest.approx(6643 / 1515)  # 4.4x
+    # README: max error 0.60 mm two-sided along the edges, RMS (a) 0.09 mm (measured 0.595 /
+    # 0.0878 mm); mesh 57k vertices, chordal error 0.058 mm, 199.8 ml
+    assert r.max_error_mm <= 0.72
+    assert r.rms_error_mm <= 0.11
     assert mesh.is_watertight and mesh.is_winding_consistent and mesh.volume > 0
     assert mesh.euler_number == 2
-    assert mesh.metadata["chordal_error_mm"] <= 0.1
+    assert mesh.metadata["chordal_error_mm"] <= 0.07  # measured 0.0583 (the default target 0.1)
+    assert 56_500 <= len(mesh.vertices) <= 57_500  # measured 57,121
+    assert mesh.volume == pytest.approx(199.8e3, abs=50.0)  # measured 199,846 mm^3
+    assert mesh.bounds[1, 2] - mesh.bounds[0, 2] == pytest.approx(72.8)  # poles half a gap out
     # independent check of the reported error: distance of the data to the dense mesh
     data = np.concatenate([np.c_[s.polygons[0], np.full(len(s.polygons[0]), s.z)] for s in stack.slices])
     _, d_mesh, _ = trimesh.proximity.closest_point(mesh, data[::7])
     assert d_mesh.max() < r.max_error_mm + 0.1
+
+
+def test_bladder_tolerance_1mm_fit():
+    """The README's second bladder row: ``fit_surface(bladder_contours(), tolerance_mm=1.0)``
+    takes 12 x 8 + 2 = 98 control points (68x data reduction), max error 0.87 mm two-sided,
+    (c) 0.79 mm (measured 0.866 / 0.787 mm). The bisection spends a fixed number of fits, so the
+    counts do not depend on the machine's load."""
+    r = fit_surface(bladder_contours(), tolerance_mm=1.0).report
+    assert r.method == "spline" and r.control_grid == (12, 8) and r.n_control_points == 98
+    assert r.data_reduction == pytest.approx(6643 / 98)
+    assert r.max_error_mm <= 1.0  # the tolerance; measured 0.866 mm
+    assert r.max_error_mm == pytest.approx(0.866, abs=0.01)
+    assert r.errors.between_slices.max_mm <= 0.95  # measured 0.787 mm
 
 
 def test_bladder_caps_do_not_fold_and_fit_the_end_slices(bladder_fit):

@@ -1471,6 +1471,12 @@ def _fallback(stack, tol, why: str, t0: float, degree, max_departure_mm):
                                                                seconds=time.perf_counter() - t0))
 
 
+_BISECTION_WORK_MM = 120_000.0
+"""Contour length [mm] x fits that the n_v bisection of a tolerance search may spend (about
+0.6 s on one core: the full bisection of the 91-slice bladder phantom, 16.6 m of contour, takes
+its 7 fits; a 150-slice body outline gets one)."""
+
+
 def _search(fitter: _Fitter, tol: float, t0: float) -> SplineSurface:
     """Smallest counts within ``tol`` both ways: ``n_u`` first (each contour's own fit within
     0.7 tol), then ``n_v`` by bisection (errors at the slices only while searching)."""
@@ -1494,13 +1500,17 @@ def _search(fitter: _Fitter, tol: float, t0: float) -> SplineSurface:
             "that (or noisier): raise tolerance_mm")
     lo, hi = n_v_min - 1, S
     passing = best
-    budget = 0.6  # [s] of bisection; the data reduction is a bonus, never worth a slow fit
-    t_start = time.perf_counter()
-    while hi - lo > 1 and time.perf_counter() - t_start < budget:
+    # the data reduction is a bonus, never worth a slow fit: the bisection gets a fixed amount of
+    # work, counted in fits (not seconds, so that the counts chosen are the same on any machine
+    # under any load). A fit's cost grows with the stack's contour length (its errors are sampled
+    # every 1 mm along every contour): _BISECTION_WORK_MM of contour in all, at least one fit.
+    fits_left = max(1, int(_BISECTION_WORK_MM // max(sum(perimeter(p) for p in fitter.prep.polys), 1.0)))
+    while hi - lo > 1 and fits_left > 0:
         mid = (lo + hi) // 2
         if mid + 2 < l + 1:
             lo = mid
             continue
+        fits_left -= 1
         s = fitter.surface(n_u, mid, t0, full=False)
         if s.report.max_error_mm <= tol:
             hi, passing = mid, s
