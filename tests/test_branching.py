@@ -101,6 +101,11 @@ def as_keyhole(outer, hole):
 
 # ------------------------------------------------------------------------------------ tests
 
+# README table "Measured on the synthetic cases": volume / reference - 1, max data-to-surface [mm]
+Y_MEASURED = {"branches": (-0.0143, 0.533), "implicit": (-0.0116, 0.221)}
+RING_MEASURED = {"branches": (0.0041, 0.347), "implicit": (0.0032, 0.033)}
+
+
 @pytest.mark.parametrize("method", ["branches", "implicit"])
 def test_y_tube_one_watertight_genus0_mesh(y_stack, y_reference, method):
     kw = dict(resolution=(40, 80), control_points=(16, 60)) if method == "branches" else dict(resolution=0.6)
@@ -110,10 +115,11 @@ def test_y_tube_one_watertight_genus0_mesh(y_stack, y_reference, method):
     assert (r.n_branches, r.n_splits, r.n_merges, r.n_holes) == (3, 1, 0, 0)
     assert cs.mesh.is_watertight and cs.mesh.is_winding_consistent and r.watertight
     assert (r.n_components, r.genus, r.euler_characteristic) == (1, 0, 2)
-    assert r.volume_mm3 == pytest.approx(y_reference, rel=0.03)
+    dvol, err = Y_MEASURED[method]
+    assert abs(r.volume_mm3 / y_reference - 1.0) <= 1.2 * abs(dvol)
     gap = float(np.min(np.diff(y_stack.zs)))
-    assert r.max_error_mm < gap
-    assert r.max_error_mm < 0.5 * gap  # in fact well below a slice spacing
+    assert gap == pytest.approx(1.186, abs=1e-3)  # 60 slices over 70 mm
+    assert r.max_error_mm <= 1.2 * err  # well below a slice spacing
     if method == "branches":
         assert len(cs.branches) == 3 and cs.branch_depths == (0, 0, 0)
         assert r.n_control_points == sum(b.report.n_control_points for b in cs.branches)
@@ -125,10 +131,11 @@ def test_auto_uses_branches_for_the_y_and_checks_against_implicit(y_stack, y_ref
     # checked both ways along the edges and between slices against the interpolation
     assert "two-sided" in cs.report.reason and "between slices" in cs.report.reason
     e = cs.report.errors
-    assert e.two_sided_max_mm <= cs.report.tolerance_mm == 1.0
-    assert e.between_slices.max_mm <= max(np.max(np.diff(y_stack.zs)), 1.0)
+    assert cs.report.tolerance_mm == 1.0
+    assert e.two_sided_max_mm <= 1.2 * Y_MEASURED["branches"][1]  # measured 0.533 mm
+    assert e.between_slices.max_mm <= 0.56  # measured 0.468 mm (the limit: a slice gap)
     assert cs.report.genus == 0 and cs.report.n_components == 1
-    assert cs.report.volume_mm3 == pytest.approx(y_reference, rel=0.03)
+    assert abs(cs.report.volume_mm3 / y_reference - 1.0) <= 1.2 * abs(Y_MEASURED["branches"][0])
 
 
 def test_auto_falls_back_and_says_why(y_stack, y_reference):
@@ -136,7 +143,7 @@ def test_auto_falls_back_and_says_why(y_stack, y_reference):
     assert cs.report.method == "implicit"
     assert "fallback" in cs.report.reason and "exceeds the tolerance" in cs.report.reason
     assert cs.branches == ()
-    assert cs.report.volume_mm3 == pytest.approx(y_reference, rel=0.03)
+    assert abs(cs.report.volume_mm3 / y_reference - 1.0) <= 0.016  # measured -1.28 % (0.8 mm grid)
     with pytest.raises(SurfaceError):  # forcing the branch method does not fall back
         fit_contour_surface(y_stack, method="branches", resolution=(8, 8), max_error_mm=1e-4,
                             control_points=(3, 2))
@@ -152,14 +159,17 @@ def test_ring_stack_is_a_torus_and_keyholes_give_the_same_mesh(method):
     a = fit_contour_surface(xor, **kw)
     b = fit_contour_surface(key, **kw)
     torus = 2 * np.pi ** 2 * TORUS_R * TORUS_r ** 2
+    dvol, err = RING_MEASURED[method]
     for cs in (a, b):
         r = cs.report
         assert (r.n_branches, r.n_holes, r.n_components, r.genus) == (1, 1, 1, 1)
         assert r.watertight
-        assert r.volume_mm3 == pytest.approx(torus, rel=0.03)
-        assert r.max_error_mm < 0.35  # two-sided, along the polygon edges (measured 0.33)
+        assert abs(r.volume_mm3 / torus - 1.0) <= 1.25 * abs(dvol)
+        assert r.max_error_mm <= 1.2 * err  # two-sided, along the polygon edges
     assert b.report.n_keyholes == 23 and a.report.n_keyholes == 0
-    assert hausdorff(a.mesh, b.mesh) < 0.5
+    # the keyhole and the XOR input give the same mesh (measured 1.4e-14 mm / 0 mm apart)
+    assert hausdorff(a.mesh, b.mesh) < 1e-9
+    assert b.report.volume_mm3 == pytest.approx(a.report.volume_mm3, rel=1e-12)
 
 
 @pytest.mark.parametrize("method", ["branches", "implicit"])

@@ -477,3 +477,24 @@ def test_random_malformed_stacks_raise_only_contour_error(entries, corrupt):
                 assert s is not None and r == s
         except ContourError:
             assert s is None or corrupt != 0
+
+
+def test_validation_thresholds_sit_where_the_readme_says():
+    """Each number of the README's "Validation" paragraph, checked on both sides of it:
+    |coordinate| <= 1e9 mm, area-equivalent width >= min_width (0.01 mm), entries within z_tol
+    (1e-3 mm) are one plane, min_slices 2."""
+    far = [[0.0, 0.0], [1e9, 0.0], [0.0, 1e9]]
+    assert ContourStack.from_arrays([0, 1], [far, SQUARE]).n_points == 7
+    with pytest.raises(ContourError, match="beyond 1e9 mm"):
+        ContourStack.from_arrays([0, 1], [[[0.0, 0.0], [1.001e9, 0.0], [0.0, 1e9]], SQUARE])
+
+    def strip(w):  # 100 mm x w: area-equivalent width 2 A / P = 100 w / (100 + w)
+        return [[0, 0], [100, 0], [100, w], [0, w]]
+
+    ContourStack.from_arrays([0, 1], [strip(0.0102), SQUARE])  # 0.0102 mm wide: accepted
+    with pytest.raises(ContourError, match="min_width = 0.01 mm"):
+        ContourStack.from_arrays([0, 1], [strip(0.0099), SQUARE])
+    a, b = SQUARE, (np.array(SQUARE) + 20.0).tolist()
+    assert len(ContourStack.from_arrays([0.0, 3.0, 3.0009, 6.0], [a, a, b, b])) == 3  # one plane
+    assert len(ContourStack.from_arrays([0.0, 3.0, 3.0011, 6.0], [a, a, b, b])) == 4  # two planes
+    assert len(ContourStack.from_arrays([0.0, 1.0], [a, a])) == 2  # min_slices = 2: two suffice

@@ -1,4 +1,8 @@
-"""2D fills (disks in polygons, ``Boundary.from_polygon``): the paper's figures as assertions."""
+"""2D fills (disks in polygons, ``Boundary.from_polygon``): the paper's figures as assertions.
+
+Counts are exact at the fixed seeds on the CPU (measured at commit time, the README's figures);
+on another device they get a tolerance; errors are bounded ~1.2x above the measurement.
+"""
 
 from __future__ import annotations
 
@@ -14,8 +18,18 @@ FAST = dict(metric_samples=4000, interior_samples=2000)
 # The adaptive two-cavity fill is compared with the decreasing-only one (radius 12 -> 2 mm) at
 # matched precision: its skin is 1.6 mm and its grown particles may touch the wall like any
 # layer of their size (adaptive_clearance 0). At the same 2 mm skin the adaptive fill needs
-# 0.60x the particles but its p95 is ~4 % worse (medians 2.21 vs 2.13 mm on CPU).
+# 0.62x the particles but its p95 is ~4 % worse (seed 0: 124 vs 201 particles, 2.21 vs 2.13 mm
+# on CPU; asserted in test_adaptive_radius_halves_the_two_cavity_fill).
 ADAPTIVE_PRECISION = dict(radius_min=1.6, adaptive_clearance=0.0)
+
+
+def _counts_are(bodies, counts, device, rel=0.1):
+    """Exact particle counts on the CPU (deterministic at fixed seeds), within ``rel`` elsewhere."""
+    got = [b.report.n_particles for b in bodies]
+    if device == "cpu":
+        assert got == list(counts), got
+    else:
+        assert np.median(got) == pytest.approx(np.median(counts), rel=rel), got
 
 
 def _check_valid(body):
@@ -43,14 +57,17 @@ def cavities(device):
     return Boundary.from_polygon(shapes.two_cavities(30.0, 30.0), device=device)
 
 
-def test_square_layer_by_layer(square):
-    """Fig. 9: each layer adds more, smaller particles and brings the fill closer to the wall."""
+def test_square_layer_by_layer(square, device):
+    """Fig. 9: each layer adds more, smaller particles and brings the fill closer to the wall
+    (6, 34, 59 particles; p95 34.2, 7.38, 3.19 mm after each layer)."""
     cfg = FillConfig(radius_max=13.0, radius_min=2.5, shrink=0.3, **FAST)
     body = fill(square, cfg)
     _check_valid(body)
     counts = list(body.report.n_per_layer.values())
     assert len(counts) == 3 and counts[0] >= 4
     assert counts[0] < counts[1] < counts[2]
+    if device == "cpu":
+        assert counts == [6, 34, 59]
     # the nucleus is kept far from the wall: R + ir from every edge
     nuc = body.layers == 0
     sd = square.signed_distance(body.positions[nuc])
@@ -65,7 +82,7 @@ def test_square_layer_by_layer(square):
         errs.append(fill_metrics(square, body.positions[keep], body.radii[keep],
                                  samples=3000)["boundary_error_p95_mm"])
     assert errs[0] > errs[1] > errs[2]
-    assert errs[2] < 2.0 * 2.5
+    assert errs[2] <= 3.85  # measured 3.19 mm
 
 
 def test_first_particle_at_the_deepest_point(organ):
@@ -73,17 +90,18 @@ def test_first_particle_at_the_deepest_point(organ):
     first = body.positions[0]
     depth = -organ.signed_distance(first[None])[0]
     samples = organ.sample_interior(4000, seed=9)
-    assert depth >= 0.97 * (-organ.signed_distance(samples)).max()
+    assert depth >= 0.99 * (-organ.signed_distance(samples)).max()  # measured 0.993
 
 
 SEEDS = (0, 1, 2)
 
 
-def test_multi_layer_beats_mono_layer(organ):
+def test_multi_layer_beats_mono_layer(organ, device):
     """Figs. 6 / 7: a big nucleus inside a skin: far fewer particles at equal or better precision.
 
     Same statistic on both sides: the median over seeds 0, 1, 2 of the particle count and of
-    boundary_error_p95. Equal skin radius 1.5 mm."""
+    boundary_error_p95. Equal skin radius 1.5 mm. README: 97 vs 408 particles (0.24x), p95 1.97
+    vs 2.04 mm."""
     multi = [fill(organ, FillConfig(radius_max=8.0, radius_min=1.5, seed=s, **FAST))
              for s in SEEDS]
     mono = [fill(organ, FillConfig(radius_max=1.5, radius_min=1.5, seed=s, **FAST))
@@ -94,24 +112,30 @@ def test_multi_layer_beats_mono_layer(organ):
     n_mono = np.median([b.report.n_particles for b in mono])
     p_multi = np.median([b.report.boundary_error_p95_mm for b in multi])
     p_mono = np.median([b.report.boundary_error_p95_mm for b in mono])
-    assert n_multi <= 0.7 * n_mono
+    _counts_are(multi, (97, 94, 98), device)
+    _counts_are(mono, (408, 408, 411), device)
+    assert n_multi <= 0.29 * n_mono  # measured 0.238
     assert p_multi <= p_mono
+    assert p_mono <= 2.45  # measured 2.042 mm
 
 
-def test_adaptive_radius_halves_the_two_cavity_fill(cavities):
+def test_adaptive_radius_halves_the_two_cavity_fill(cavities, device):
     """Figs. 11 / 12: seeded in the left cavity; only small particles pass the neck; adaptive
     growth gives the right cavity big particles again.
 
     Same statistic on both sides: medians over seeds 0, 1, 2 of the particle count and of
     boundary_error_p95; the adaptive fill runs with ADAPTIVE_PRECISION (a 1.6 mm skin, see the
-    module constant), so that its precision is at least the decreasing-only one's."""
+    module constant), so that its precision is at least the decreasing-only one's. README: 114 vs
+    200 particles (0.57x), p95 1.90 vs 2.13 mm; at the same 2 mm skin (seed 0 only) 124 vs 201
+    particles (0.62x) with a p95 3.8 % worse (2.21 vs 2.13 mm)."""
     left = ((-30.0 - 12.0, 0.0, 0.0),)
     dec, ada = [], []
     for seed in SEEDS:
         cfg = FillConfig(radius_max=12.0, radius_min=2.0, seed_points=left, seed=seed, **FAST)
         dec.append(fill(cavities, cfg))
         ada.append(fill(cavities, cfg.replace(adaptive=True, **ADAPTIVE_PRECISION)))
-    for b in dec + ada:
+    same = fill(cavities, FillConfig(radius_max=12.0, radius_min=2.0, seed_points=left, adaptive=True, **FAST))
+    for b in dec + ada + [same]:
         _check_valid(b)
     d, a = dec[0], ada[0]
     right_dec = d.positions[:, 0] > 12.0
@@ -125,11 +149,18 @@ def test_adaptive_radius_halves_the_two_cavity_fill(cavities):
     n_ada = np.median([b.report.n_particles for b in ada])
     p_dec = np.median([b.report.boundary_error_p95_mm for b in dec])
     p_ada = np.median([b.report.boundary_error_p95_mm for b in ada])
-    assert n_ada <= 0.6 * n_dec
+    _counts_are(dec, (201, 195, 200), device)
+    _counts_are(ada, (107, 114, 114), device)
+    _counts_are([same], (124,), device)
+    assert n_ada <= 0.6 * n_dec  # measured 0.570
     assert p_ada <= p_dec
+    assert p_dec <= 2.56  # measured 2.133 mm
+    # the same 2 mm skin (seed 0): fewer particles again, at a slightly worse p95
+    assert same.count <= 0.7 * d.count  # measured 124 / 201 = 0.617
+    assert 1.0 < same.report.boundary_error_p95_mm / d.report.boundary_error_p95_mm <= 1.05  # 1.038
 
 
-def test_same_seed_bit_identical_different_seed_close(square):
+def test_same_seed_bit_identical_different_seed_close(square, device):
     cfg = FillConfig(radius_max=10.0, radius_min=3.0, **FAST)
     a = fill(square, cfg)
     b = fill(square, cfg)
@@ -138,7 +169,8 @@ def test_same_seed_bit_identical_different_seed_close(square):
     c = fill(square, cfg.replace(seed=11))
     assert not np.array_equal(a.positions[: min(a.count, c.count)],
                               c.positions[: min(a.count, c.count)])
-    assert abs(c.count - a.count) <= 0.1 * a.count
+    _counts_are([a, c], (81, 81), device)  # seeds 0 and 11: the same count, other positions
+    assert abs(c.count - a.count) <= 0.05 * a.count
 
 
 def test_batch_and_sequential_reach_comparable_quality(square):
@@ -147,9 +179,10 @@ def test_batch_and_sequential_reach_comparable_quality(square):
     seq = fill(square, cfg.replace(strategy="sequential"))
     _check_valid(seq)
     assert seq.report.strategy == "sequential"
-    assert abs(bat.count - seq.count) <= 0.15 * seq.count
+    # measured 81 vs 77 particles (+5.2 %), p95 4.61 vs 4.47 mm (+3.1 %)
+    assert abs(bat.count - seq.count) <= 0.065 * seq.count
     assert abs(bat.report.boundary_error_p95_mm - seq.report.boundary_error_p95_mm) <= \
-        0.2 * seq.report.boundary_error_p95_mm
+        0.04 * seq.report.boundary_error_p95_mm
 
 
 def test_overlapping_births_are_separated_by_relaxation(square):

@@ -68,22 +68,23 @@ def test_contour_route_matches_marching_cubes(nifti):
     mc = label_volume_mesh(path, 2)
     assert mc.is_watertight and mc.volume > 0
     n_vox = int((lab == 2).sum())
-    assert mc.volume == pytest.approx(n_vox * np.prod(VOX), rel=0.02)
+    assert mc.volume == pytest.approx(n_vox * np.prod(VOX), rel=0.0035)  # measured -0.26 %
     # z extent: half a voxel beyond the first and last plane holding the label
     ks = np.flatnonzero((lab == 2).any(axis=(0, 1)))
     z_planes = aff[2, 2] * ks + aff[2, 3]
     assert mc.bounds[0, 2] == pytest.approx(z_planes[0] - 0.5 * VOX[2], abs=1e-6)
     assert mc.bounds[1, 2] == pytest.approx(z_planes[-1] + 0.5 * VOX[2], abs=1e-6)
     stack = read_contours(path, label=2)
+    # README: the contour route is -0.81 % of the marching-cubes volume, Hausdorff 1.45 mm, mean
+    # 0.23 mm (measured -0.812 %, 1.453 mm, 0.227 mm; auto takes the implicit surface here)
     for method in ("implicit", "auto"):
         cs = fit_contour_surface(stack, method=method, resolution=(64, 40) if method == "auto" else None)
         assert cs.report.watertight and cs.report.genus == 0 and cs.report.n_components == 1
-        assert cs.report.volume_mm3 == pytest.approx(mc.volume, rel=0.03)
+        assert cs.report.method == "implicit"
+        assert -0.0102 <= cs.report.volume_mm3 / mc.volume - 1.0 < 0.0
         h_max, h_mean = hausdorff(cs.mesh, mc)
-        assert h_max < 1.5 * max(VOX)
-        assert h_mean < 0.5
-        if method == "implicit":
-            assert h_max < 1.5 * min(VOX)
+        assert h_max <= 1.75
+        assert h_mean <= 0.28
 
 
 def test_axis_permuted_affine_and_array_input():
@@ -95,7 +96,7 @@ def test_axis_permuted_affine_and_array_input():
     stack = read_label_contours(lab, 2, affine=perm)
     mc = label_volume_mesh(lab, 2, affine=perm)
     cs = fit_contour_surface(stack, method="implicit")
-    assert cs.report.volume_mm3 == pytest.approx(mc.volume, rel=0.03)
+    assert cs.report.volume_mm3 == pytest.approx(mc.volume, rel=0.0035)  # measured -0.26 %
     # the patient x extent comes from voxel axis 1
     assert mc.bounds[1, 0] - mc.bounds[0, 0] == pytest.approx((np.flatnonzero((lab == 2).any(axis=(0, 2)))[[0, -1]] @ [-1, 1]) + 1, abs=1e-6)
     lps = label_volume_mesh(lab, 2, affine=perm, lps=True)
@@ -134,7 +135,7 @@ def test_hole_in_label_becomes_a_hole_contour():
     cs = fit_contour_surface(stack, method="implicit")
     mc = label_volume_mesh(lab, 1, affine=aff)
     assert cs.report.n_holes == 1 and cs.report.genus == 1
-    assert cs.report.volume_mm3 == pytest.approx(mc.volume, rel=0.03)
+    assert cs.report.volume_mm3 == pytest.approx(mc.volume, rel=0.0075)  # measured +0.59 %
 
 
 def test_smoothed_mask_routes_agree():
@@ -145,11 +146,11 @@ def test_smoothed_mask_routes_agree():
     stack = read_label_contours(lab, 2, affine=aff, smooth_sigma_vox=sigma)
     cs = fit_contour_surface(stack, method="implicit")
     assert mc.is_watertight and cs.report.watertight
-    assert cs.report.volume_mm3 == pytest.approx(mc.volume, rel=0.03)
-    assert hausdorff(cs.mesh, mc)[0] < 1.5 * max(VOX)
+    assert cs.report.volume_mm3 == pytest.approx(mc.volume, rel=0.001)  # measured +0.034 %
+    assert hausdorff(cs.mesh, mc)[0] <= 1.25  # measured 1.02 mm
     raw = label_volume_mesh(lab, 2, affine=aff)
-    assert mc.volume == pytest.approx(raw.volume, rel=0.08)  # smoothing at 0.5 roughly keeps volume
-    assert len(mc.vertices) > 0 and mc.area < raw.area  # and removes the staircase
+    assert mc.volume == pytest.approx(raw.volume, rel=0.011)  # smoothing keeps volume (-0.86 %)
+    assert len(mc.vertices) > 0 and mc.area < 0.92 * raw.area  # and removes the staircase (0.89x)
 
 
 def test_boundary_from_label_volume_anisotropic_voxels():

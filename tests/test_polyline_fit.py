@@ -59,37 +59,50 @@ def test_rectangles_are_followed_within_the_tolerance_both_ways(rtstruct_like):
     surf = fit_surface(rtstruct_like)  # default: 1 mm, method auto
     r = surf.report
     assert r.method == "spline" and r.caps == "flat" and r.tolerance_mm == 1.0
+    # ~360 control points per row: a periodic cubic rounds a corner by about a fifth of its
+    # knot spacing (1,400 mm / 357 = 3.9 mm here)
+    assert r.control_grid == (357, 5)
     e = r.errors
-    assert e.contour_to_surface.max_mm <= 1.0 and e.surface_to_contour.max_mm <= 1.0
-    assert max(e.slice_max_mm) <= 1.0 and len(e.slice_max_mm) == 3
-    assert e.between_slices.max_mm <= 1.0
+    # measured (a) 0.542 mm, (b) 0.384 mm, (c) 0.384 mm (README table: 0.38 mm ((a) 0.54 mm))
+    assert e.contour_to_surface.max_mm <= 0.65 and e.surface_to_contour.max_mm <= 0.46
+    assert max(e.slice_max_mm) <= 0.65 and len(e.slice_max_mm) == 3
+    assert e.between_slices.max_mm <= 0.46
     mesh = surf.tessellate()
     assert mesh.is_watertight and mesh.is_winding_consistent
-    # the slab volume of the contours: 400 x 300 mm x 30 mm = 3.60 L
+    # the slab volume of the contours: 400 x 300 mm x 30 mm = 3.60 L; the mesh 3,600,010 mm^3
     assert slab_volume(rtstruct_like) == pytest.approx(3.6e6)
-    assert mesh.volume == pytest.approx(3.6e6, rel=0.01)
-    # the mesh itself (not only the spline's iso-curves): every slice's section within 1 mm
+    assert mesh.volume == pytest.approx(3.6e6, rel=1e-5)
+    # the mesh itself (not only the spline's iso-curves): every slice's section, measured 0.563 mm
     loops = [[np.asarray(p) for p in s.polygons] for s in rtstruct_like.slices]
     me = mesh_fit_errors(mesh, loops, rtstruct_like.zs)
-    assert me.two_sided_max_mm <= 1.0
+    assert me.two_sided_max_mm <= 0.68
     assert mesh.bounds[0, 2] == pytest.approx(-205.0) and mesh.bounds[1, 2] == pytest.approx(-175.0)
 
 
 def test_vertex_fitting_bulges_and_the_report_flags_it(rtstruct_like):
     """The old behaviour: a periodic cubic through the 4-5 vertices of each rectangle. It passes
-    every vertex (vertex error ~0), but its section bulges far outside the edges: (b) says so."""
+    every vertex (vertex error ~1e-13 mm), but its section bulges far outside the edges: (b) says
+    so (measured 90.8 mm, 237x the polyline fit's), and the slab volume of its sections is 5.66 L
+    where the rectangles hold 3.60 L."""
     zs = rtstruct_like.zs
-    sections, vertex_err = [], []
+    sections, vertex_err, areas = [], [], []
     for s in rtstruct_like.slices:
         p = np.asarray(s.polygons[0])
         curve = fit_contour(p, 3, len(p), correction_iterations=0)
         vertex_err.append(curve.max_error)
-        sections.append([_eval_periodic(curve.control_points, 3, np.arange(4000) / 4000)])
-    assert max(vertex_err) < 1e-6  # "max error 0" at the vertices
+        q = _eval_periodic(curve.control_points, 3, np.arange(4000) / 4000)
+        sections.append([q])
+        areas.append(0.5 * abs(np.dot(q[:, 0], np.roll(q[:, 1], -1)) - np.dot(q[:, 1], np.roll(q[:, 0], -1))))
+    assert max(vertex_err) < 1e-12  # "max error 0" at the vertices (measured 1.3e-13 mm)
     loops = [[np.asarray(s.polygons[0])] for s in rtstruct_like.slices]
     e = section_errors(loops, sections, zs)
-    assert e.surface_to_contour.max_mm > 50.0  # the bulge between sparse vertices
-    assert e.surface_to_contour.max_mm > 50 * fit_surface(rtstruct_like).report.errors.surface_to_contour.max_mm
+    assert e.surface_to_contour.max_mm == pytest.approx(90.8, abs=0.1)  # the bulge between vertices
+    assert e.surface_to_contour.max_mm > 200 * fit_surface(rtstruct_like).report.errors.surface_to_contour.max_mm
+    assert 10.0 * sum(areas) == pytest.approx(5.661e6, rel=1e-3)  # 10 mm slabs of the bulging sections
+
+
+# measured two-sided max error [mm] and volume / slab volume - 1 of each shape
+SPARSE_MEASURED = {"square": (0.535, 8.0e-5), "l_shape": (0.569, 5.1e-5), "octagon": (0.486, 3.2e-4)}
 
 
 @pytest.mark.parametrize("shape", ["square", "l_shape", "octagon"])
@@ -105,12 +118,13 @@ def test_sparse_vertex_polygons(shape):
     stack = ContourStack.from_arrays(zs, [poly.copy() for _ in zs])
     surf = fit_surface(stack, tolerance_mm=1.0)
     r = surf.report
+    err, dvol = SPARSE_MEASURED[shape]
     assert r.method == "spline"
-    assert r.errors.two_sided_max_mm <= 1.0
+    assert r.errors.two_sided_max_mm <= 1.2 * err
     mesh = surf.tessellate()
     assert mesh.is_watertight
     # prisms: slab ends, volume of the slabs within the corner rounding
-    assert mesh.volume == pytest.approx(slab_volume(stack), rel=0.015)
+    assert mesh.volume == pytest.approx(slab_volume(stack), rel=1.3 * dvol)
 
 
 def test_dense_stretch_does_not_outvote_a_long_edge():
@@ -121,12 +135,12 @@ def test_dense_stretch_does_not_outvote_a_long_edge():
     stack = ContourStack.from_arrays(zs, [poly.copy() for _ in zs])
     surf = fit_surface(stack, tolerance_mm=0.5)
     e = surf.report.errors
-    assert e.two_sided_max_mm <= 0.5
-    # the straight edge x = 0 is followed: the section's points near it stay within 0.5 mm
+    assert e.two_sided_max_mm <= 0.41  # measured 0.340 mm (tolerance 0.5 mm)
+    # the straight edge x = 0 is followed: the section's points near it, measured 0.011 mm off
     v = surf.slice_v[2]
     ring = surf.evaluate_grid(np.arange(4000) / 4000, [v])[0]
     near = np.abs(ring[:, 1]) < 40
-    assert np.abs(ring[near & (ring[:, 0] < 10), 0]).max() <= 0.5
+    assert np.abs(ring[near & (ring[:, 0] < 10), 0]).max() <= 0.014
 
 
 def test_worst_slice_is_named():
