@@ -1,0 +1,381 @@
+"""Particle state as structure-of-arrays Warp arrays, with amortised capacity growth.
+
+The paper's particle: position P, velocity v, force f, radius R, mass m (density x volume) and the
+repulsion-field intensity ir. Arrays live on one device in the LOCAL frame of the boundary
+(``world = local + origin``, see :class:`warp_organs.Boundary`), float32. Only the first
+:attr:`ParticleState.count` slots are valid; the arrays have length :attr:`ParticleState.capacity`,
+which doubles when :meth:`ParticleState.add` needs room, so inserting particles one round at a
+time never reallocates every step.
+
+Flags (``uint32`` per particle): bit 0 ``ACTIVE`` (a live particle; inactive ones exert and feel
+no force and do not move), bit 1 ``PINNED`` (does not move, velocity kept 0), bit 2
+``IN_CONTACT`` (the solver found it touching the wall on its last step).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from .._util import default_device
+from ..errors import WarpOrgansError
+
+__all__ = ["ParticleState", "FLAG_ACTIVE", "FLAG_PINNED", "FLAG_IN_CONTACT"]
+
+FLAG_ACTIVE = 1
+"""Flag bit 0: the slot holds a live particle."""
+FLAG_PINNED = 2
+"""Flag bit 1: the particle is fixed in place."""
+FLAG_IN_CONTACT = 4
+"""Flag bit 2: the particle touched the wall on the last step (set by the solver)."""
+
+_FIELDS = ("positions", "velocities", "forces", "radii", "masses", "inv_masses", "repulsion",
+           "layer", "flags", "clearance")
+
+
+class ParticleState:
+    """Structure-of-arrays particle state on one Warp device (local frame, float32).
+
+    Parameters
+    ----------
+    capacity : int
+        Initial number of slots (grows by doubling as needed).
+    device : str, optional
+        Warp device; default CUDA when present, else CPU.
+    origin : array_like (3,)
+        World position of the local origin [mm]; use ``boundary.origin`` when particles live in
+        a :class:`~warp_organs.Boundary`.
+    density : float
+        Mass density [g/mm^3] (water: 1e-3). Mass = density x (4/3) pi R^3 (spheres), or
+        density x pi R^2 when ``dim == 2`` (disks, density then read as g/mm^2).
+    dim : int
+        3, or 2 for the paper's 2D figures (disk masses; z motion is zeroed by the solver).
+    """
+
+    def __init__(self, capacity: int = 1024, *, device: str | None = None, origin=(0.0, 0.0, 0.0),
+                 density: float = 1.0e-3, dim: int = 3):
+        import warp as wp
+
+        wp.init()
+        if density <= 0 or not math.isfinite(density):
+            raise WarpOrgansError(f"ParticleState: density must be > 0 [g/mm^3], got {density}")
+        if dim not in (2, 3):
+            raise WarpOrgansError(f"ParticleState: dim must be 2 or 3, got {dim}")
+        self.device: str = default_device(device)
+        """Warp device of every array."""
+        self.origin: np.ndarray = np.asarray(origin, dtype=np.float64).reshape(3).copy()
+        """World position of the local origin [mm], float64 (3,)."""
+        self.density: float = float(density)
+        """Mass density [g/mm^3] (2D: [g/mm^2])."""
+        self.dim: int = int(dim)
+        """3, or 2 (disks in the plane z = 0)."""
+        self.count: int = 0
+        """Number of valid particles (the first ``count`` slots)."""
+        self.capacity: int = 0
+        """Allocated slots (>= count)."""
+        self.positions = None
+        """Centres [mm], LOCAL frame, ``wp.array(dtype=wp.vec3)`` of length capacity."""
+        self.velocities = None
+        """Velocities [mm/s], ``wp.array(dtype=wp.vec3)``."""
+        self.forces = None
+        """Forces of the last step [g mm s^-2], ``wp.array(dtype=wp.vec3)``."""
+        self.radii = None
+        """Radii R [mm], ``wp.array(dtype=wp.float32)``."""
+        self.masses = None
+        """Masses [g] = density x volume, ``wp.array(dtype=wp.float32)``."""
+        self.inv_masses = None
+        """1 / mass [1/g] (0 for massless slots), ``wp.array(dtype=wp.float32)``."""
+        self.repulsion = None
+        """Repulsion-field intensity ir [mm] (the fill keeps ``dist(wall, P) >= R + ir``)."""
+        self.layer = None
+        """Layer index (e.g. 0 nucleus, 1 derm, 2 skin), ``wp.array(dtype=wp.int32)``."""
+        self.flags = None
+        """Bit flags ACTIVE=1, PINNED=2, IN_CONTACT=4, ``wp.array(dtype=wp.uint32)``."""
+        self.clearance = None
+        """Solver cache: lower bound of ``dist(centre, wall) - R`` [mm]; < 0 means unknown."""
+        self._radii_host = np.zeros(0, np.float32)
+        self._alloc(max(int(capacity), 1))
+
+    # ------------------------------------------------------------------ storage
+    def _alloc(self, capacity: int) -> None:
+        import warp as wp
+
+        dev = self.device
+        specs = {"positions": wp.vec3, "velocities": wp.vec3, "forces": wp.vec3, "radii": wp.float32,
+                 "masses": wp.float32, "inv_masses": wp.float32, "repulsion": wp.float32,
+                 "layer": wp.int32, "flags": wp.uint32, "clearance": wp.float32}
+        for name, dt in specs.items():
+            new = wp.zeros(capacity, dtype=dt, device=dev)
+            old = getattr(self, name)
+            if old is not None and self.count > 0:
+                wp.copy(new, old, count=self.count)
+            setattr(self, name, new)
+        self.capacity = capacity
+
+    def reserve(self, capacity: int) -> None:
+        """Make room for at least ``capacity`` particles (doubling, copying the valid ones)."""
+        if capacity > self.capacity:
+            new = self.capacity
+            while new < capacity:
+                new *= 2
+            self._alloc(new)
+
+    def _mass(self, r: np.ndarray) -> np.ndarray:
+        r = np.asarray(r, dtype=np.float64)
+        if self.dim == 2:
+            return self.density * math.pi * r * r
+        return self.density * (4.0 / 3.0) * math.pi * r ** 3
+
+    def add(self, positions, radii, *, repulsion=None, layer=0, velocities=None, flags=FLAG_ACTIVE) -> np.ndarray:
+        """Append K particles; returns their indices (K,) int64.
+
+        Parameters
+        ----------
+        positions : array_like, (K, 3) or (K, 2)
+            World centres [mm] ((K, 2) means z = 0).
+        radii : array_like, (K,) or scalar
+            Radii [mm], > 0.
+        repulsion : array_like (K,) or scalar, optional
+            Repulsion-field intensity ir [mm]; default 0.
+        layer : int or array_like (K,)
+            Layer index.
+        velocities : array_like (K, 3), optional
+            Initial velocities [mm/s]; default 0.
+        flags : int or array_like (K,)
+            Initial flags (default ACTIVE).
+        """
+        import warp as wp
+
+        p = np.asarray(positions, dtype=np.float64)
+        if p.ndim == 1:
+            p = p[None, :]
+        if p.shape[1] == 2:
+            p = np.c_[p, np.zeros(len(p))]
+        k = len(p)
+        if k == 0:
+            return np.zeros(0, np.int64)
+        r = np.broadcast_to(np.asarray(radii, dtype=np.float64), (k,)).copy()
+        if not np.all(np.isfinite(p)):
+            bad = int(np.where(~np.isfinite(p).all(axis=1))[0][0])
+            raise WarpOrgansError(f"ParticleState.add: position {bad} is NaN/inf")
+        if not np.all(r > 0):
+            bad = int(np.where(~(r > 0))[0][0])
+            raise WarpOrgansError(f"ParticleState.add: radius {bad} is {r[bad]}; radii must be > 0 mm")
+        ir = np.broadcast_to(np.asarray(0.0 if repulsion is None else repulsion, dtype=np.float64), (k,))
+        lay = np.broadcast_to(np.asarray(layer, dtype=np.int64), (k,))
+        fl = np.broadcast_to(np.asarray(flags, dtype=np.int64), (k,))
+        v = np.zeros((k, 3)) if velocities is None else np.asarray(velocities, dtype=np.float64).reshape(k, -1)
+        if v.shape[1] == 2:
+            v = np.c_[v, np.zeros(k)]
+        if self.dim == 2:
+            v[:, 2] = 0.0
+        m = self._mass(r)
+        start = self.count
+        self.reserve(start + k)
+        dev = self.device
+        data = {
+            "positions": (p - self.origin).astype(np.float32),
+            "velocities": v.astype(np.float32),
+            "forces": np.zeros((k, 3), np.float32),
+            "radii": r.astype(np.float32),
+            "masses": m.astype(np.float32),
+            "inv_masses": (1.0 / m).astype(np.float32),
+            "repulsion": ir.astype(np.float32),
+            "layer": lay.astype(np.int32),
+            "flags": fl.astype(np.uint32),
+            "clearance": np.full(k, -1.0, np.float32),
+        }
+        for name, arr in data.items():
+            dst = getattr(self, name)
+            src = wp.array(arr, dtype=dst.dtype, device=dev)
+            wp.copy(dst, src, dest_offset=start, count=k)
+        self.count = start + k
+        self._radii_host = np.concatenate([self._radii_host[:start], data["radii"]])
+        return np.arange(start, start + k, dtype=np.int64)
+
+    def set_radii(self, indices, radii) -> None:
+        """Set radii [mm] of particles ``indices`` and update their masses."""
+        import warp as wp
+
+        from ..kernels.particle import set_radii_kernel
+
+        idx = np.atleast_1d(np.asarray(indices, dtype=np.int64))
+        r = np.broadcast_to(np.asarray(radii, dtype=np.float64), idx.shape).astype(np.float32)
+        if len(idx) == 0:
+            return
+        if idx.min() < 0 or idx.max() >= self.count:
+            raise WarpOrgansError(f"set_radii: index out of range [0, {self.count})")
+        if not np.all(r > 0):
+            raise WarpOrgansError("set_radii: radii must be > 0 mm")
+        wp.launch(set_radii_kernel, dim=len(idx),
+                  inputs=[wp.array(idx.astype(np.int32), dtype=wp.int32, device=self.device),
+                          wp.array(r, dtype=wp.float32, device=self.device), self.density, self.dim],
+                  outputs=[self.radii, self.masses, self.inv_masses, self.clearance], device=self.device)
+        self._radii_host[idx] = r
+
+    def compact(self, keep_mask) -> np.ndarray:
+        """Keep only particles where ``keep_mask`` (count,) is True, preserving order.
+
+        Returns the old indices of the kept particles (new index k was old ``result[k]``).
+        """
+        import warp as wp
+
+        keep = np.asarray(keep_mask, dtype=bool).reshape(-1)
+        if keep.shape[0] != self.count:
+            raise WarpOrgansError(f"compact: keep_mask has {keep.shape[0]} entries, state has {self.count}")
+        old = np.nonzero(keep)[0]
+        n = len(old)
+        if n == self.count:
+            return old
+        for name in _FIELDS:
+            a = getattr(self, name)
+            host = a.numpy()[: self.count][old]
+            if n:
+                wp.copy(a, wp.array(host, dtype=a.dtype, device=self.device), count=n)
+        self.count = n
+        self._radii_host = self._radii_host[old]
+        return old
+
+    remove = compact
+
+    def clone(self) -> "ParticleState":
+        """Deep copy (same device, same capacity)."""
+        import warp as wp
+
+        other = ParticleState.__new__(ParticleState)
+        other.device, other.origin, other.density, other.dim = self.device, self.origin.copy(), self.density, self.dim
+        other.count, other.capacity = self.count, self.capacity
+        for name in _FIELDS:
+            setattr(other, name, wp.clone(getattr(self, name)))
+        other._radii_host = self._radii_host.copy()
+        return other
+
+    copy = clone
+
+    def assign(self, other: "ParticleState") -> None:
+        """Copy ``other``'s valid particles into this state (same device), growing if needed."""
+        import warp as wp
+
+        self.reserve(other.count)
+        self.count = other.count
+        for name in _FIELDS:
+            if other.count:
+                wp.copy(getattr(self, name), getattr(other, name), count=other.count)
+        self._radii_host = other._radii_host.copy()
+        self.origin = other.origin.copy()
+        self.density, self.dim = other.density, other.dim
+
+    def invalidate_clearance(self) -> None:
+        """Forget cached wall distances (call after moving the boundary or teleporting particles)."""
+        if self.count:
+            self.clearance.fill_(-1.0)
+
+    # ------------------------------------------------------------------ host access
+    @property
+    def radius_max(self) -> float:
+        """Largest radius [mm] (0 when empty)."""
+        return float(self._radii_host.max()) if self.count else 0.0
+
+    @property
+    def radius_min(self) -> float:
+        """Smallest radius [mm] (0 when empty)."""
+        return float(self._radii_host.min()) if self.count else 0.0
+
+    def _np(self, name):
+        """Host view of the first ``count`` entries of array ``name``. On the CPU a view of the
+        device array itself; on CUDA a view of a page-locked (pinned) host buffer kept per array
+        and refilled by one DMA copy (no pageable staging, no allocation per frame). Valid until
+        the next call for the same array: callers copy what they keep."""
+        import warp as wp
+
+        arr = getattr(self, name)
+        if not wp.get_device(arr.device).is_cuda:
+            return arr.numpy()[: self.count]
+        bufs = self.__dict__.setdefault("_pinned", {})
+        buf = bufs.get(name)
+        if buf is None or buf.shape[0] < arr.shape[0] or buf.dtype != arr.dtype:
+            buf = wp.empty(arr.shape[0], dtype=arr.dtype, device="cpu", pinned=True)
+            bufs[name] = buf
+        if self.count:
+            wp.copy(buf, arr, count=self.count)
+            wp.synchronize_device(arr.device)  # the copy is asynchronous to the host
+        return buf.numpy()[: self.count]
+
+    def positions_numpy(self) -> np.ndarray:
+        """World centres (count, 3) float64 [mm]."""
+        return self._np("positions").astype(np.float64) + self.origin
+
+    def velocities_numpy(self) -> np.ndarray:
+        """Velocities (count, 3) float64 [mm/s]."""
+        return self._np("velocities").astype(np.float64)
+
+    def forces_numpy(self) -> np.ndarray:
+        """Forces of the last step (count, 3) float64 [g mm s^-2]."""
+        return self._np("forces").astype(np.float64)
+
+    def radii_numpy(self) -> np.ndarray:
+        """Radii (count,) float64 [mm]."""
+        return self._np("radii").astype(np.float64)
+
+    def masses_numpy(self) -> np.ndarray:
+        """Masses (count,) float64 [g]."""
+        return self._np("masses").astype(np.float64)
+
+    def repulsion_numpy(self) -> np.ndarray:
+        """Repulsion-field intensities ir (count,) float64 [mm]."""
+        return self._np("repulsion").astype(np.float64)
+
+    def layer_numpy(self) -> np.ndarray:
+        """Layer indices (count,) int32."""
+        return self._np("layer").copy()
+
+    def flags_numpy(self) -> np.ndarray:
+        """Flags (count,) uint32 (ACTIVE=1, PINNED=2, IN_CONTACT=4)."""
+        return self._np("flags").copy()
+
+    def set_positions(self, positions_world) -> None:
+        """Overwrite all ``count`` centres from world coordinates (count, 3) [mm]."""
+        import warp as wp
+
+        p = np.asarray(positions_world, dtype=np.float64).reshape(self.count, -1)
+        if p.shape[1] == 2:
+            p = np.c_[p, np.zeros(self.count)]
+        wp.copy(self.positions, wp.array((p - self.origin).astype(np.float32), dtype=wp.vec3, device=self.device),
+                count=self.count)
+        self.invalidate_clearance()
+
+    def set_velocities(self, velocities) -> None:
+        """Overwrite all ``count`` velocities (count, 3) [mm/s]."""
+        import warp as wp
+
+        v = np.asarray(velocities, dtype=np.float64).reshape(self.count, -1)
+        if v.shape[1] == 2:
+            v = np.c_[v, np.zeros(self.count)]
+        wp.copy(self.velocities, wp.array(v.astype(np.float32), dtype=wp.vec3, device=self.device), count=self.count)
+
+    # ------------------------------------------------------------------ memory
+    def nbytes(self) -> int:
+        """Bytes of all state arrays on the device (at the current capacity)."""
+        return int(sum(getattr(self, n).capacity for n in _FIELDS))
+
+    def nbytes_per_particle(self, grid_dims: tuple[int, int, int] | None = None) -> float:
+        """Device bytes per valid particle: state arrays (at capacity) plus the neighbour grid.
+
+        The Warp hash grid holds ``point_ids`` and ``point_cells`` with radix-sort scratch
+        (2 x 4 B x 2 x 1.5 N, i.e. 24 B per reserved point) and two int tables of ``dim^3``
+        cells. ``grid_dims`` defaults to what :class:`warp_organs.Solver` picks for ``count``.
+        """
+        from .solver import grid_dims_for
+
+        n = max(self.count, 1)
+        dims = grid_dims if grid_dims is not None else grid_dims_for(n, self.dim)
+        grid = 24.0 * n + 8.0 * dims[0] * dims[1] * dims[2]
+        return (self.nbytes() + grid) / n
+
+    def __len__(self) -> int:
+        return self.count
+
+    def __repr__(self) -> str:
+        return (f"ParticleState(count={self.count}, capacity={self.capacity}, dim={self.dim}, "
+                f"device={self.device!r})")
