@@ -11,16 +11,57 @@ left lung, a spine, a couch block and an empty ROI; 25 slices 5 mm apart).
     python benchmarks/patient_model.py STRUCT.dcm --rois BODY,Lung_L,Lung_R,Heart,GTV --duration 1
     python benchmarks/patient_model.py --particles 300 --duration 0.2   # the CI-sized model
 
-Prints a Markdown table of particles per object and the seconds of each step. Lengths mm, times s.
+Prints a Markdown table of particles per object and the seconds of each step (wall and this
+process's CPU), the export's DVF checks per phase, the body shell's springs (links per particle,
+longest link in diameters, particles against the nominal 4N), the peak RSS of the process, the
+commit and the machine; the run and export times against the issue's limits (run <= 300 s,
+export <= 120 s wall; exit 1 if over). Lengths mm, times s.
 """
 
 from __future__ import annotations
 
 import argparse
 import os
+import resource
+import subprocess
 import sys
 import time
 from pathlib import Path
+
+import numpy as np
+
+LIMITS = {"run": 300.0, "export": 120.0}
+"""Wall-time limits [s] of the issue 19 item 5 acceptance (1 s of breathing, 2 phases, one core)."""
+
+
+def _commit() -> str:
+    """The repository's commit (+ "-dirty" when tracked files differ), or "unknown" outside git."""
+    root = Path(__file__).resolve().parents[1]
+    try:
+        rev = subprocess.run(["git", "-C", str(root), "rev-parse", "--short", "HEAD"], capture_output=True,
+                             text=True, check=True).stdout.strip()
+        dirty = subprocess.run(["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+                               capture_output=True, text=True, check=True).stdout.strip()
+        return rev + ("-dirty" if dirty else "")
+    except (OSError, subprocess.CalledProcessError):
+        return "unknown"
+
+
+def _shell_links(traj, name: str, tolerance: float) -> tuple[int, float, float, int]:
+    """(particles, mean links per particle, longest link / (r_i + r_j), particles with < 3 links)
+    of the springs a shell object gets: pairs closer than (1 + tolerance) (r_i + r_j) at rest,
+    counted here with a k-d tree (the rule of warp_organs.body.build_springs)."""
+    from scipy.spatial import cKDTree
+
+    idx = traj.indices(name)
+    x, r = traj.rest_positions[idx].astype(np.float64), traj.radii[idx].astype(np.float64)
+    pairs = cKDTree(x).query_pairs((1.0 + tolerance) * 2.0 * float(r.max()), output_type="ndarray")
+    d = np.linalg.norm(x[pairs[:, 0]] - x[pairs[:, 1]], axis=1)
+    keep = d < (1.0 + tolerance) * (r[pairs[:, 0]] + r[pairs[:, 1]])
+    pairs, d = pairs[keep], d[keep]
+    deg = np.bincount(pairs.ravel(), minlength=len(idx))
+    longest = float((d / (r[pairs[:, 0]] + r[pairs[:, 1]])).max()) if len(d) else 0.0
+    return len(idx), float(deg.mean()), longest, int(np.count_nonzero(deg < 3))
 
 
 def main(argv=None) -> int:
@@ -43,7 +84,9 @@ def main(argv=None) -> int:
     import warp as wp
 
     wp.config.quiet = True
-    from warp_organs.patient import write_patient_scene
+    import inspect
+
+    from warp_organs.patient import patient_model, write_patient_scene
     from warp_organs.radiotherapy import export_result
     from warp_organs.scene import load_scene
 
@@ -57,6 +100,7 @@ def main(argv=None) -> int:
     else:
         struct = Path(args.struct)
     opts = {"duration": args.duration}
+    n_skin = args.particles or inspect.signature(patient_model).parameters["particles"].default
     if args.particles is not None:
         opts["particles"] = args.particles
     t, c = {}, {}  # wall and CPU (this process) seconds per step
@@ -109,7 +153,31 @@ def main(argv=None) -> int:
     print(f"| **total** | | | **{sum(info['particles'].values())}** | | | |")
     for nm, why in model.skipped:
         print(f"\nskipped {nm}: {why}", end="")
-    print("\n")
+    print(f"\n\nROIs modelled {len(model.rois)} ({', '.join(r.name for r in model.rois)}), "
+          f"skipped {len(model.skipped)}")
+    from warp_organs.radiotherapy import load_trajectory
+
+    traj = load_trajectory(out / "patient.trajectory.npz")
+    shells = [o for o in scene.config.objects if o.filling == "shell"]
+    for o in shells:
+        n, links, longest, loose = _shell_links(traj, o.name, o.material.neighbor_tolerance)
+        nominal = 4 * n_skin  # the body's shell is sized for 4N skin particles (warp_organs.patient)
+        print(f"shell {o.name}: {n} particles (radius {o.shell.radius:g} mm"
+              + f", {n / nominal:.2f} of the nominal {nominal}"
+              + f"), springs to {links:.1f} neighbours on average (neighbor_tolerance "
+              f"{o.material.neighbor_tolerance:g}: links up to {1 + o.material.neighbor_tolerance:g} diameters; "
+              f"longest {longest:.2f} diameters), "
+              f"{loose} particles with fewer than 3 links")
+    print()
+    ck = ex.get("dvf_checks") or []
+    if ck:
+        print(f"DVF {ck[0]['voxels']} voxels of {' x '.join(f'{v:g}' for v in ck[0]['spacing'])} mm, "
+              f"{ex['dvf_seconds']:.1f} s of the export; RTSTRUCT ROIs {len(ex['volumes'])}")
+        for q in ck:
+            print(f"  phase {q['phase']} (frame {q['frame']}): max |u| {q['max_u']:.3f} mm (particles "
+                  f"{q['max_particle_u']:.3f} mm), min det J {q['min_det_j']:.3f}, det J <= 0 at {q['folded_voxels']} "
+                  f"voxels, fold repair {q['repaired']} voxels")
+        print()
     print("| step | wall [s] |")
     print("|---|---:|")
     for k, v in t.items():
@@ -120,9 +188,14 @@ def main(argv=None) -> int:
     for k, v in c.items():
         print(f"| {k} | {v:.1f} |")
     print(f"| **total** | **{sum(c.values()):.1f}** |")
-    print(f"\nDVF spacing {args.spacing or 2:g} mm; machine {os.uname().nodename}, {os.cpu_count()} logical CPUs, "
-          f"load average {os.getloadavg()[0]:.1f}")
-    return 0
+    rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6  # kB on Linux -> GB
+    print(f"\npeak RSS {rss:.2f} GB; DVF spacing {args.spacing or 2:g} mm; commit {_commit()}; machine "
+          f"{os.uname().nodename}, {os.cpu_count()} logical CPUs"
+          + (", pinned to one core" if args.one_core else "") + f", load average {os.getloadavg()[0]:.1f}")
+    over = {k: t[k] for k, lim in LIMITS.items() if t[k] > lim}
+    print("limits: " + ", ".join(f"{k} {t[k]:.1f} s <= {lim:g} s" for k, lim in LIMITS.items())
+          + (f"; OVER: {', '.join(over)}" if over else "; all within"))
+    return 1 if over else 0
 
 
 if __name__ == "__main__":

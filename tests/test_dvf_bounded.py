@@ -57,10 +57,11 @@ def phase_fields(breathing):
 def test_respiration_dvf_never_exceeds_the_particles(phase_fields):
     """On the respiration scene no voxel of the DVF moves farther than the farthest particle
     (+1e-6 mm; float32 storage), at every phase; the organ alone on a 2 mm grid too (the issue's
-    case: overshoot worst in the margin just outside the organ). Checked to fail before the fix
-    (moving least squares extrapolated, from the first phase on: max |u| 42.6 mm for particles
-    that move at most 17.6 mm at the last phase, on the 3 mm grid)."""
-    assert max(pm for _, _, pm in phase_fields) > 5.0  # the diaphragm really moves the particles
+    case: overshoot worst in the margin just outside the organ). Measured: 17.563 mm against
+    17.571 mm at the last phase. Checked to fail before the fix (code 782220d: moving least
+    squares extrapolated, from the first phase on: 1.4e-5 mm against 5.4e-6 mm at frame 0, 14.6 mm
+    against 5.4 mm at frame 2, 42.6 mm against 17.6 mm at the last phase, on the 3 mm grid)."""
+    assert max(pm for _, _, pm in phase_fields) > 12.0  # the diaphragm moves the particles 17.57 mm
     for f, d, pm in phase_fields:
         umax = float(np.linalg.norm(d.vectors.astype(np.float64), axis=-1).max())
         assert umax <= pm + 1e-6, (f, umax, pm)
@@ -68,26 +69,28 @@ def test_respiration_dvf_never_exceeds_the_particles(phase_fields):
 
 def test_respiration_organ_dvf_bounded_2mm(breathing):
     """The organ alone (``--objects organ``) on the 2 mm grid: bounded by the organ particles'
-    largest displacement and no fold. Checked to fail before the fix (max |u| 9.91 mm against
-    8.62 mm at the last frame, min det J -2.7)."""
+    largest displacement (8.620 mm at the last frame) and no fold (min det J 0.528, bound 0.4).
+    Checked to fail before the fix (max |u| 9.91 mm against 8.62 mm at the last frame, min det J
+    -2.7)."""
     traj = breathing
     idx = traj.indices("organ")
     f = traj.n_frames - 1
     d = rt.displacement_field(traj, f, objects="organ", spacing=2.0, device="cpu")
     pm = float(np.linalg.norm(traj.positions[f, idx] - traj.rest_positions[idx], axis=1).max())
-    assert pm > 2.0
+    assert pm > 6.0  # measured 8.62 mm
     assert np.linalg.norm(d.vectors.astype(np.float64), axis=-1).max() <= pm + 1e-6
-    assert _det_j(d.vectors, d.grid.spacing).min() > 0
+    assert _det_j(d.vectors, d.grid.spacing).min() > 0.4  # measured 0.528
 
 
 def test_respiration_dvf_folds_nowhere(phase_fields):
     """det J of x -> x + u is > 0 at every voxel of the grid (not only inside the mask), at every
-    phase; the module's own check agrees and reports the bound. Checked to fail before the fix
+    phase: above the fold repair's target 0.02 (measured 1.000, 0.476, 0.062, 0.024 at the 4
+    phases); the module's own check agrees and reports the bound. Checked to fail before the fix
     (min det J -7.9, 2.9 % of the voxels folded, at the last phase)."""
     dets = [_det_j(d.vectors, d.grid.spacing) for _, d, _ in phase_fields]
-    assert all(dj.min() > 0 for dj in dets), [(f, dj.min(), np.mean(dj <= 0))
+    assert all(dj.min() > 0.02 for dj in dets), [(f, dj.min(), np.mean(dj <= 0))
                                               for (f, _, _), dj in zip(phase_fields, dets)]
-    for (f, d, pm), dj in zip(phase_fields, dets):
+    for (_, d, pm), dj in zip(phase_fields, dets):
         c = rt.dvf_checks(d)
         assert c["min_det_j"] == pytest.approx(dj.min(), abs=1e-9) and c["folded_fraction"] == 0.0
         assert c["max_particle_u"] == pytest.approx(pm, abs=1e-5) and c["max_u"] <= pm + 1e-6
@@ -125,7 +128,12 @@ def test_rigid_motion_reproduced_inside_the_organ(angle):
     masked voxel; everywhere the field stays within the largest particle displacement, and it
     folds nowhere. Checked to fail before the fix (the rotation: moving least squares reproduced
     it, but by extrapolating: max |u| 4.93 mm against 4.41 mm for the particles, and min det J
-    -1.4 at the mask; the translation: min det J -1.0 where the field stepped to zero there)."""
+    -1.4 at the mask; the translation: min det J -1.0 where the field stepped to zero there).
+    Measured (CPU): 2,384 spanned voxels; the rotation reproduced to 4.6e-7 mm there (float32
+    rounding, bound 7e-7), 0.585 mm at most over the masked voxels (the rotation of the gap
+    beyond the last particle, bound 0.7), max |u| 4.4076 mm = the particles', min det J 0.362
+    (bound 0.3); the translation exact (0 mm) at every masked voxel, min det J 0.271 (bound 0.22,
+    in the falloff)."""
     from scipy.spatial import Delaunay
 
     m, p = _organ()
@@ -138,20 +146,23 @@ def test_rigid_motion_reproduced_inside_the_organ(angle):
     err = np.linalg.norm(d.vectors.astype(np.float64) - exact, axis=-1)
     inside = Boundary.from_mesh(m, device="cpu").contains(x.reshape(-1, 3)).reshape(d.grid.shape)
     spanned = inside & (Delaunay(p).find_simplex(x.reshape(-1, 3)) >= 0).reshape(d.grid.shape)
-    assert spanned.sum() > 2000
-    assert err[spanned].max() < 0.01
+    assert spanned.sum() == 2384
+    assert err[spanned].max() < 7e-7
     if angle == 0.0:
-        assert err[d.mask].max() < 1e-4
+        assert err[d.mask].max() == 0.0
+    else:
+        assert err[d.mask].max() < 0.7
     pm = float(np.linalg.norm(moved - p, axis=1).max())
     assert np.linalg.norm(d.vectors.astype(np.float64), axis=-1).max() <= pm + 1e-6
-    assert _det_j(d.vectors, d.grid.spacing).min() > 0
+    assert _det_j(d.vectors, d.grid.spacing).min() > (0.3 if angle else 0.22)
 
 
 def test_backward_field_inverse_consistent():
     """The backward field (phase -> reference, ``frame="rest", reference=1``) of a rigid motion is
-    its inverse: ``|u(x) + u_b(x + u(x))| < 0.01 mm`` where the particles span the organ, and
-    :func:`dvf_checks` reports that error. Checked to fail before the fix (there was no backward
-    field: no ``frame="rest"``, no ``falloff``; AttributeError)."""
+    its inverse: ``|u(x) + u_b(x + u(x))|`` = 2.3e-7 mm (float32 rounding; bound 3.5e-7) at the
+    1,151 masked voxels where both fields are inside the particles' hulls, mean 0.016 mm over the
+    whole mask (bound 0.025), and :func:`dvf_checks` reports that error. Checked to fail before
+    the fix (there was no backward field: no ``frame="rest"``, no ``falloff``; AttributeError)."""
     from scipy.spatial import Delaunay
 
     m, p = _organ()
@@ -170,9 +181,9 @@ def test_backward_field_inverse_consistent():
     for corner in np.array(np.meshgrid([-1.5, 1.5], [-1.5, 1.5], [-1.5, 1.5])).reshape(3, -1).T:
         ok &= tri.find_simplex(y + corner) >= 0
     e = rt.inverse_consistency(fw, bw)
-    assert ok.sum() > 1000 and e[ok].max() < 0.01
+    assert ok.sum() == 1151 and e[ok].max() < 3.5e-7
     c = rt.dvf_checks(fw, bw)
-    assert c["inverse_consistency_max"] == pytest.approx(e.max()) and c["inverse_consistency_mean"] < 0.5
+    assert c["inverse_consistency_max"] == pytest.approx(e.max()) and c["inverse_consistency_mean"] < 0.025
 
 
 def test_export_reports_the_checks(breathing, tmp_path, capsys):
@@ -193,7 +204,7 @@ def test_export_reports_the_checks(breathing, tmp_path, capsys):
     res = rt.export_result(path, tmp_path / "e.nii.gz", phases=2, objects="organ", spacing=3.0, device="cpu")
     for c in res["dvf_checks"]:
         assert c["max_u"] <= c["max_particle_u"] + 1e-6 and c["min_det_j"] > 0 and c["folded_fraction"] == 0
-    assert res["dvf_checks"][1]["max_particle_u"] > 2.0 and res["dvf_seconds"] > 0
+    assert res["dvf_checks"][1]["max_particle_u"] > 6.0 and res["dvf_seconds"] > 0  # measured 8.62 mm
 
 
 def test_export_refuses_outputs_over_inputs(breathing, tmp_path):
@@ -222,7 +233,10 @@ def test_jacobian_check_flags_a_folded_field():
     """Negative control of the DVF checks (issue 21 item 5): ``u_x = -A sin(k x)`` along a voxel
     axis maps with ``det J = 1 - A k cos(k x)``, exactly known: A k = 1.5 folds wherever
     cos(k x) > 2/3 (a known fraction of the voxels), A k = 0.5 nowhere. The check must report the
-    fold, its voxel count and fraction, on an oblique grid too; a uniform shift has det J = 1."""
+    fold, its voxel count and fraction, on an oblique grid too; a uniform shift has det J = 1.
+    Measured: central differences within 1.02e-3 A k of the exact det J (bound 1.5e-3 A k); 300
+    folded inner voxels of 300 expected, 330 of the 1,200 with the one-sided faces (exact); A k =
+    0.5: min det J 0.50051 (exact 0.5, bound 8e-4)."""
     from warp_organs.radiotherapy import DisplacementField, VoxelGrid, dvf_checks, jacobian_determinant
 
     c, s_ = np.cos(0.3), np.sin(0.3)
@@ -237,16 +251,16 @@ def test_jacobian_check_flags_a_folded_field():
             dj = jacobian_determinant(f)
             exact = 1.0 - ak * np.cos(k * x)
             inner = slice(1, -1)  # central differences (the faces are one-sided)
-            np.testing.assert_allclose(dj[inner], exact[inner], atol=0.02 * ak)
+            np.testing.assert_allclose(dj[inner], exact[inner], atol=1.5e-3 * ak, rtol=0)
             chk = dvf_checks(f)
             assert chk["min_det_j"] == pytest.approx(dj.min())
             want = np.count_nonzero(exact[inner] <= 0)
             got = np.count_nonzero(dj[inner] <= 0)
             if ak > 1:
-                assert want > 0 and got == want and chk["folded_voxels"] >= want, (got, want, chk)
+                assert want == 300 and got == want and chk["folded_voxels"] == 330, (got, want, chk)
                 assert chk["folded_fraction"] == pytest.approx(chk["folded_voxels"] / g.size)
             else:
-                assert chk["folded_voxels"] == 0 and chk["min_det_j"] > 0.4, chk
+                assert chk["folded_voxels"] == 0 and abs(chk["min_det_j"] - 0.5) < 8e-4, chk
         f = DisplacementField(g, np.broadcast_to(np.float32([3.0, -1.0, 2.0]), g.shape + (3,)).copy(),
                               np.ones(g.shape, bool))
         np.testing.assert_allclose(jacobian_determinant(f), 1.0, atol=1e-6)

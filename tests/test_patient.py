@@ -161,7 +161,7 @@ def test_patient_scene_objects_materials_nesting(struct):
     assert set(obj["body"].exclude) == {"lung_l", "lung_r", "heart"}  # the shell gives way where organs reach it
     assert obj["lung_l"].exclude == ("gtv",) and obj["lung_r"].exclude == () and obj["gtv"].exclude == ()
     assert ("gtv", "lung_l", "inside", 1.0) in model.relations
-    # radii by size: a 8 mL target, a 0.35 L heart, 1.1 L lungs, a 7.9 L body
+    # radii by size: a 8 mL target, a 0.34 L heart, 1.1 L lungs, a 7.9 L body
     R = {r.object: r.radius for r in model.rois}
     vol = {r.object: r.volume_mm3 for r in model.rois}
     assert vol["gtv"] < vol["heart"] < vol["lung_l"] < vol["body"]
@@ -184,6 +184,45 @@ def test_patient_scene_objects_materials_nesting(struct):
     assert set(skipped) == {"Isocenter", "CouchBlock"} and "no closed" in skipped["Isocenter"]
     assert "Isocenter" in cfg.description and "skipped ROI 'Isocenter'" in model.toml
     assert Path(cfg.output.reference).resolve() == Path(struct).resolve()
+
+
+def test_patient_defaults_readme_figures(struct):
+    """The README's figures of the synthetic thorax at the default ``particles=600`` (exact:
+    contour geometry, no fit and no randomness): ROI volumes 8.31 mL (GTV), 0.344 L (heart),
+    1.082 L (each lung), 7.902 L (body); radii ``R = sqrt(A / (2 sqrt(3) N))`` (N = 600, 4N for the
+    body shell), rounded to 0.01 mm and clamped to 1.5 .. 12 mm: 1.5 mm (the floor: 0.97 mm
+    unclamped), 3.31, 4.74, 5.4 mm; the tissue lattice at the shell's radius; layered organs from
+    4R to R; ks = 150 R (lung), 500 R (heart), 1500 R (target); the diaphragm domes' tops 0.5 mm
+    below each lung's cap (half a slice below its last contour); 10 mm, 4 s, one period run."""
+    from warp_organs import patient_model
+
+    model = patient_model(struct)
+    obj = _objects(model.config)
+    rois = {r.object: r for r in model.rois}
+    vol = {n: rois[n].volume_mm3 for n in ("gtv", "heart", "lung_l", "lung_r", "body")}
+    assert vol == pytest.approx({"gtv": 8310.58, "heart": 344351.2, "lung_l": 1082008.8, "lung_r": 1082008.8,
+                                 "body": 7902379.5}, rel=1e-6)
+    for r in model.rois:
+        if r.kind in ("bone", "support"):
+            assert r.radius == 0.0
+            continue
+        n = 4 * 600 if r.kind == "external" else 600
+        assert r.radius == round(min(max(math.sqrt(r.area_mm2 / (2 * math.sqrt(3) * n)), 1.5), 12.0), 2), r
+    assert {n: rois[n].radius for n in ("gtv", "heart", "lung_l", "lung_r", "body")} == \
+        {"gtv": 1.5, "heart": 3.31, "lung_l": 4.74, "lung_r": 4.74, "body": 5.4}
+    assert math.sqrt(rois["gtv"].area_mm2 / (2 * math.sqrt(3) * 600)) == pytest.approx(0.965, abs=5e-4)
+    assert obj["body"].shell.radius == 5.4 and obj["tissue"].lattice.radius == 5.4
+    modulus = {"lung_l": 150.0, "lung_r": 150.0, "heart": 500.0, "gtv": 1500.0}
+    for name, mod in modulus.items():
+        R = rois[name].radius
+        assert obj[name].fill.radius_min == R and obj[name].fill.radius_max == pytest.approx(4 * R)
+        assert obj[name].material.ks == pytest.approx(mod * R)
+    obs = {o.name: o for o in model.config.obstacles}
+    for name in ("lung_l", "lung_r"):
+        d = obs[f"diaphragm_{name}"]
+        assert d.position[2] + d.radius == pytest.approx(rois[name].bounds[0][2] - 0.5 * SPACING - 0.5, abs=0.01)
+        assert (d.motion.amplitude, d.motion.period) == (10.0, 4.0)
+    assert model.config.time.duration == 4.0
 
 
 def test_only_the_chosen_rois_are_read(struct, monkeypatch):
@@ -303,8 +342,8 @@ def test_patient_run_export_pipeline(struct, tmp_path, monkeypatch, capsys):
         assert walls[n].signed_distance(tis).min() > 0, n
     assert walls["gtv"].signed_distance(traj.rest_positions[traj.indices("lung_l")]).min() > 0
     # export: a DVF and the deformed contours per phase, patient / study / frame of reference copied
-    assert main(["export", str(tmp_path / "patient.trajectory.npz"), "--dvf", str(tmp_path / "dvf.nii.gz"), "--rtstruct",
-                 str(tmp_path / "phases.dcm"), "--phases", "2", "--spacing", "6", "--device", "cpu"]) == 0
+    assert main(["export", str(tmp_path / "patient.trajectory.npz"), "--dvf", str(tmp_path / "dvf.nii.gz"),
+                 "--rtstruct", str(tmp_path / "phases.dcm"), "--phases", "2", "--spacing", "6", "--device", "cpu"]) == 0
     assert (tmp_path / "dvf_phase00.nii.gz").is_file() and (tmp_path / "dvf_phase01.nii.gz").is_file()
     src = pydicom.dcmread(str(struct))
     ds = pydicom.dcmread(str(tmp_path / "phases.dcm"))

@@ -34,10 +34,11 @@ def _traj(m, rest, moved, R=3.0):
 
 # ---------------------------------------------------------------------------- rigid motions
 def test_rigid_translation_dvf(device):
-    """A pure translation gives that translation at every voxel inside the organ (< 0.1 mm; in
-    fact to rounding), fades smoothly to zero outside the mask (zero beyond the falloff; with
+    """A pure translation gives that translation at every voxel inside the organ (to float32
+    rounding: 7.9e-7 mm at most over the 7,852 masked voxels of the 1.5 mm grid, bound 1.2e-6;
+    the README's figure), fades smoothly to zero outside the mask (zero beyond the falloff; with
     ``falloff=0, unfold=False`` zero outside the mask, a step that folds), and the mask covers
-    the whole organ."""
+    the whole organ. Counts exact on CPU (the grid and the organ are fixed; CUDA not measured)."""
     m, p = _organ()
     t = np.array([3.2, -1.7, 5.5])
     traj = _traj(m, p, p + t)
@@ -45,14 +46,16 @@ def test_rigid_translation_dvf(device):
     x = d.grid.centres()
     wall = Boundary.from_mesh(m, device=device)
     inside = wall.contains(x.reshape(-1, 3)).reshape(d.grid.shape)
-    assert inside.sum() > 3000
+    if device == "cpu":  # exact on CPU; CUDA's inside test (not measured) may decide a borderline voxel otherwise
+        assert inside.sum() == 6676 and d.mask.sum() == 7852
+    assert inside.sum() > 6000
     assert np.all(d.mask[inside])
     err = np.linalg.norm(d.vectors[d.mask] - t, axis=1)
-    assert err.max() < 0.1 and err.max() < 1e-4
+    assert err.max() < 1.2e-6  # measured 7.86e-7 mm
     # outside the mask: the translation scaled by a factor in [0, 1], zero beyond the falloff
     out = d.vectors[~d.mask].astype(np.float64)
     s = np.linalg.norm(out, axis=1) / np.linalg.norm(t)
-    assert s.max() <= 1 + 1e-6 and np.abs(out - s[:, None] * t).max() < 1e-4
+    assert s.max() <= 1 + 1e-6 and np.abs(out - s[:, None] * t).max() < 1.1e-6  # measured 7.4e-7 mm
     sd = wall.signed_distance(x.reshape(-1, 3)).reshape(d.grid.shape)
     assert d.falloff == pytest.approx(2 * np.linalg.norm(t), rel=1e-6)
     assert np.all(d.vectors[sd > 1.0 + d.falloff + 0.01] == 0) and np.count_nonzero(sd > 1.0 + d.falloff + 0.01)
@@ -65,7 +68,7 @@ def test_rigid_translation_dvf(device):
     assert far.max() <= 1.0 + 1e-6
     # the deformed surface is the translated surface, its contours the translated contours
     ms = rt.deformed_surface(traj, 1)
-    assert np.abs(ms.vertices - (m.vertices + t)).max() < 1e-4
+    assert np.abs(ms.vertices - (m.vertices + t)).max() < 1.2e-6  # measured 7.6e-7 mm
     z = np.arange(-16.0, 16.0, 2.0)
     c0 = rt.section_mesh(m, z)
     c1 = rt.deformed_contours(traj, 1, z + t[2])
@@ -73,9 +76,9 @@ def test_rigid_translation_dvf(device):
     for a, b in zip(c0, c1):
         assert abs(b.z - a.z - t[2]) < 1e-9
         # (vertex counts may differ where a vertex lies on a plane: compare the geometry)
-        assert abs(rt.slice_area(b) - rt.slice_area(a)) < 1e-4 * rt.slice_area(a)
-        pa, pb = a.polygons[0] + t[:2], b.polygons[0]
-        assert np.abs(pa.min(0) - pb.min(0)).max() < 1e-4 and np.abs(pa.max(0) - pb.max(0)).max() < 1e-4
+        assert abs(rt.slice_area(b) - rt.slice_area(a)) < 4e-8 * rt.slice_area(a)  # measured 2.8e-8
+        pa, pb = a.polygons[0] + t[:2], b.polygons[0]  # bounding boxes: measured 7.6e-7 mm
+        assert np.abs(pa.min(0) - pb.min(0)).max() < 1.2e-6 and np.abs(pa.max(0) - pb.max(0)).max() < 1.2e-6
 
 
 def test_rigid_rotation_convex():
@@ -84,7 +87,8 @@ def test_rigid_rotation_convex():
     kernel matters. Outside the hull (the surface vertices, a particle radius or more beyond the
     last particle) each point takes the displacement of its closest hull point: nothing is
     extrapolated, so no vertex moves farther than the farthest particle (a rotation moves them
-    farther: the error there is the rotation of that gap, < 1 mm here)."""
+    farther: the error there is the rotation of that gap, 0.95 mm at most here, bound 1.15 mm;
+    the README's figure). Inside: 3.2e-15 mm (bound 5e-15); Shepard 0.20 mm (bound > 0.15)."""
     from scipy.spatial import Delaunay
 
     m, p = _organ(centre=(0.0, 0.0, 0.0))
@@ -100,11 +104,11 @@ def test_rigid_rotation_convex():
     exact = q @ rot.T + off - q
     e1 = np.abs(rt.interpolate_displacement(p, p @ rot.T + off - p, 3.0, q, order=1) - exact).max()
     e0 = np.abs(rt.interpolate_displacement(p, p @ rot.T + off - p, 3.0, q, order=0) - exact).max()
-    assert e1 < 1e-4
-    assert e0 > 0.1
+    assert e1 < 5e-15  # measured 3.2e-15 mm: exact to rounding
+    assert e0 > 0.15  # measured 0.199 mm
     ms = rt.deformed_surface(traj, 1, order=1)
     assert np.linalg.norm(ms.vertices - m.vertices, axis=1).max() <= pmax + 1e-6
-    assert np.abs(ms.vertices - (m.vertices @ rot.T + off)).max() < 1.0
+    assert np.abs(ms.vertices - (m.vertices @ rot.T + off)).max() < 1.15  # measured 0.946 mm
 
 
 def test_section_mesh_box_and_sphere():
@@ -120,7 +124,7 @@ def test_section_mesh_box_and_sphere():
     st = rt.section_mesh(sp, [-5.0, 0.0, 7.0])
     for s in st:
         r = np.linalg.norm(s.polygons[0], axis=1)
-        assert np.all(np.abs(r - np.sqrt(100.0 - s.z ** 2)) < 0.05)
+        assert np.all(np.abs(r - np.sqrt(100.0 - s.z ** 2)) < 0.015)  # measured 0.011 mm (chords of the icosphere)
     # two disjoint blobs: two loops on one plane
     two = trimesh.util.concatenate([trimesh.creation.icosphere(2, 3.0),
                                     trimesh.creation.icosphere(2, 3.0).apply_translation([10, 0, 0])])
@@ -137,7 +141,7 @@ def test_section_of_a_folded_surface():
     assert len(st[0].polygons) == 1 and any("z = 0 mm" in n for n in st.notes)
     r, d = 10.0, 10.0
     union = 2 * np.pi * r * r - (2 * r * r * np.arccos(d / (2 * r)) - 0.5 * d * np.sqrt(4 * r * r - d * d))
-    assert abs(rt.slice_area(st[0]) / union - 1) < 0.01
+    assert abs(rt.slice_area(st[0]) / union - 1) < 0.005  # measured -0.36 %
     assert len(st[1].polygons) == 2  # z = 9: the discs no longer overlap, exact loops kept
 
 
@@ -168,8 +172,10 @@ def test_trajectory_roundtrip(breathing):
 
 def test_respiration_phase_volumes(breathing):
     """Per phase, the volume of the deformed contours (sum of slice areas x 2 mm) matches the
-    volume of the deformed organ surface within 3%, and the relative volume change follows the
-    particle-model hull volume of the metrics within 3%; the contours follow the breathing."""
+    volume of the deformed organ surface (measured -0.27 % ... +0.16 % over the 10 phases, bound
+    0.35 %: the README's figure), and the relative volume change follows the particle-model hull
+    volume of the metrics (measured 0.98 % at most, bound 1.3 %); the contour centroid follows the
+    organ particles (0.083 mm, bound 0.12 mm) and the breathing moves it 10.1 mm (bound > 8)."""
     res, traj, _ = breathing
     frames = rt.phase_frames(traj, 10)
     assert list(frames) == list(range(10))  # the one full cycle, every 0.1 s
@@ -188,27 +194,28 @@ def test_respiration_phase_volumes(breathing):
         dz = np.diff(st.zs)
         assert np.allclose(dz, 2.0)
         vc = rt.contour_volume(st, 2.0)
-        assert abs(vc / ms.volume - 1) < 0.03
-        assert abs((vc / v_rest) - hull[f] / hull[0]) < 0.03
+        assert abs(vc / ms.volume - 1) < 0.0035
+        assert abs((vc / v_rest) - hull[f] / hull[0]) < 0.013
         cz.append(np.average(st.zs, weights=[rt.slice_area(s) for s in st]))
         # the contour centroid moves with the organ particles
         mean_dz = (traj.positions[f, traj.indices("organ"), 2] - traj.rest_positions[traj.indices("organ"), 2]).mean()
         assert abs((cz[-1] - cz[0]) - (mean_dz - (traj.positions[0, traj.indices("organ"), 2]
-                                                   - traj.rest_positions[traj.indices("organ"), 2]).mean())) < 1.5
-    assert max(cz) - min(cz) > 4.0  # the diaphragm pushes the organ cranially by several mm
+                                                   - traj.rest_positions[traj.indices("organ"), 2]).mean())) < 0.12
+    assert max(cz) - min(cz) > 8.0  # the diaphragm pushes the organ cranially (measured 10.1 mm)
 
 
 def test_respiration_dvf_matches_particles(breathing):
     """At the organ particles' own rest positions the DVF is their displacement (interpolation
-    consistency, < 0.1 mm), and it is zero outside the organ + margin + falloff."""
+    consistency: 8.9e-16 mm, one rounding; bound 1.3e-15), and it is zero outside the organ +
+    margin + falloff."""
     _, traj, _ = breathing
     f = 5
     d = rt.displacement_field(traj, f, objects="organ", spacing=2.0)
     idx = traj.indices("organ")
     u = traj.positions[f, idx] - traj.rest_positions[idx]
     v = rt.interpolate_displacement(traj.rest_positions[idx], u, traj.radii[idx], traj.rest_positions[idx])
-    assert np.abs(v - u).max() < 0.1
-    assert np.abs(d.vectors[d.mask]).max() > 3.0
+    assert np.abs(v - u).max() < 1.3e-15
+    assert np.abs(d.vectors[d.mask]).max() > 5.0  # measured 7.22 mm
     # outside the organ + margin the field fades to zero over the falloff, and is zero beyond
     sd = Boundary.from_mesh(traj.surface_mesh("organ"), device="cpu").signed_distance(d.grid.centres().reshape(-1, 3))
     assert np.all(d.vectors[sd.reshape(d.grid.shape) > 2.0 + d.falloff + 0.01] == 0)
@@ -224,7 +231,8 @@ def phase_stacks(breathing):
 
 
 def test_rtstruct_roundtrip(phase_stacks, tmp_path):
-    """Written and read back with read_rtstruct: same contours within 0.01 mm; valid UIDs, SOP
+    """Written and read back with read_rtstruct (4 phase ROIs of 17-18 planes): same contours to
+    the DS strings' rounding (5.0e-7 mm, bound 7.5e-7: the README's figure); valid UIDs, SOP
     class, DS strings within 16 characters; patient/study/frame of reference from the reference."""
     import pydicom
     from pydicom.uid import UID
@@ -255,7 +263,7 @@ def test_rtstruct_roundtrip(phase_stacks, tmp_path):
             for pa, pb in zip(a.polygons, b.polygons):
                 assert pa.shape == pb.shape
                 worst = max(worst, float(np.abs(pa - pb).max()))
-    assert worst < 0.01
+    assert len(phase_stacks) == 4 and worst < 7.5e-7  # measured 4.9992e-7 mm
 
 
 @pytest.mark.filterwarnings("ignore::DeprecationWarning")
