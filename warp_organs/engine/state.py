@@ -1,4 +1,4 @@
-"""Particle state as structure-of-arrays Warp arrays, with amortised capacity growth.
+"""Particle state of the engine: structure-of-arrays Warp arrays, with amortised capacity growth.
 
 The paper's particle: position P, velocity v, force f, radius R, mass m (density x volume) and the
 repulsion-field intensity ir. Arrays live on one device in the LOCAL frame of the boundary
@@ -9,7 +9,9 @@ time never reallocates every step.
 
 Flags (``uint32`` per particle): bit 0 ``ACTIVE`` (a live particle; inactive ones exert and feel
 no force and do not move), bit 1 ``PINNED`` (does not move, velocity kept 0), bit 2
-``IN_CONTACT`` (the solver found it touching the wall on its last step).
+``IN_CONTACT`` (the solver found it touching the wall on its last step). These constants are the
+one definition of the bits in Python; the Warp kernels carry ``wp.constant`` copies
+(:mod:`warp_organs.kernels.contact` and others).
 """
 
 from __future__ import annotations
@@ -17,9 +19,12 @@ from __future__ import annotations
 import math
 
 import numpy as np
+import warp as wp
 
 from .._util import default_device
 from ..errors import WarpOrgansError
+from ..kernels.particle import set_radii_kernel
+from .grid import grid_dims_for
 
 __all__ = ["ParticleState", "FLAG_ACTIVE", "FLAG_PINNED", "FLAG_IN_CONTACT"]
 
@@ -55,8 +60,6 @@ class ParticleState:
 
     def __init__(self, capacity: int = 1024, *, device: str | None = None, origin=(0.0, 0.0, 0.0),
                  density: float = 1.0e-3, dim: int = 3):
-        import warp as wp
-
         wp.init()
         if density <= 0 or not math.isfinite(density):
             raise WarpOrgansError(f"ParticleState: density must be > 0 [g/mm^3], got {density}")
@@ -99,8 +102,6 @@ class ParticleState:
 
     # ------------------------------------------------------------------ storage
     def _alloc(self, capacity: int) -> None:
-        import warp as wp
-
         dev = self.device
         specs = {"positions": wp.vec3, "velocities": wp.vec3, "forces": wp.vec3, "radii": wp.float32,
                  "masses": wp.float32, "inv_masses": wp.float32, "repulsion": wp.float32,
@@ -145,8 +146,6 @@ class ParticleState:
         flags : int or array_like (K,)
             Initial flags (default ACTIVE).
         """
-        import warp as wp
-
         p = np.asarray(positions, dtype=np.float64)
         if p.ndim == 1:
             p = p[None, :]
@@ -196,10 +195,6 @@ class ParticleState:
 
     def set_radii(self, indices, radii) -> None:
         """Set radii [mm] of particles ``indices`` and update their masses."""
-        import warp as wp
-
-        from ..kernels.particle import set_radii_kernel
-
         idx = np.atleast_1d(np.asarray(indices, dtype=np.int64))
         r = np.broadcast_to(np.asarray(radii, dtype=np.float64), idx.shape).astype(np.float32)
         if len(idx) == 0:
@@ -219,8 +214,6 @@ class ParticleState:
 
         Returns the old indices of the kept particles (new index k was old ``result[k]``).
         """
-        import warp as wp
-
         keep = np.asarray(keep_mask, dtype=bool).reshape(-1)
         if keep.shape[0] != self.count:
             raise WarpOrgansError(f"compact: keep_mask has {keep.shape[0]} entries, state has {self.count}")
@@ -241,8 +234,6 @@ class ParticleState:
 
     def clone(self) -> "ParticleState":
         """Deep copy (same device, same capacity)."""
-        import warp as wp
-
         other = ParticleState.__new__(ParticleState)
         other.device, other.origin, other.density, other.dim = self.device, self.origin.copy(), self.density, self.dim
         other.count, other.capacity = self.count, self.capacity
@@ -255,8 +246,6 @@ class ParticleState:
 
     def assign(self, other: "ParticleState") -> None:
         """Copy ``other``'s valid particles into this state (same device), growing if needed."""
-        import warp as wp
-
         self.reserve(other.count)
         self.count = other.count
         for name in _FIELDS:
@@ -287,8 +276,6 @@ class ParticleState:
         device array itself; on CUDA a view of a page-locked (pinned) host buffer kept per array
         and refilled by one DMA copy (no pageable staging, no allocation per frame). Valid until
         the next call for the same array: callers copy what they keep."""
-        import warp as wp
-
         arr = getattr(self, name)
         if not wp.get_device(arr.device).is_cuda:
             return arr.numpy()[: self.count]
@@ -336,8 +323,6 @@ class ParticleState:
 
     def set_positions(self, positions_world) -> None:
         """Overwrite all ``count`` centres from world coordinates (count, 3) [mm]."""
-        import warp as wp
-
         p = np.asarray(positions_world, dtype=np.float64).reshape(self.count, -1)
         if p.shape[1] == 2:
             p = np.c_[p, np.zeros(self.count)]
@@ -347,8 +332,6 @@ class ParticleState:
 
     def set_velocities(self, velocities) -> None:
         """Overwrite all ``count`` velocities (count, 3) [mm/s]."""
-        import warp as wp
-
         v = np.asarray(velocities, dtype=np.float64).reshape(self.count, -1)
         if v.shape[1] == 2:
             v = np.c_[v, np.zeros(self.count)]
@@ -366,8 +349,6 @@ class ParticleState:
         (2 x 4 B x 2 x 1.5 N, i.e. 24 B per reserved point) and two int tables of ``dim^3``
         cells. ``grid_dims`` defaults to what :class:`warp_organs.Solver` picks for ``count``.
         """
-        from .solver import grid_dims_for
-
         n = max(self.count, 1)
         dims = grid_dims if grid_dims is not None else grid_dims_for(n, self.dim)
         grid = 24.0 * n + 8.0 * dims[0] * dims[1] * dims[2]
