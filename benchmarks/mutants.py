@@ -61,7 +61,7 @@ MUTANTS = [
      "rule 3 inside test dropped (segment may cross the wall)", FILL_TESTS),
     ("F6", "kernels/fill.py", "    if level_a != level_b:\n        return level_a < level_b",
      "    if level_a != level_b:\n        return level_a > level_b", "adaptive: smaller particles first", FILL_TESTS),
-    ("F7", "warp_organs/fill.py", "                if pgrids.max_overlap() <= cfg.overlap_tol:",
+    ("F7", "warp_organs/filling/batch.py", "                if pgrids.max_overlap() <= cfg.overlap_tol:",
      "                if True:", "relaxation stops before the overlaps are resolved", FILL_TESTS),
 ]
 

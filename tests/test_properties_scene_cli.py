@@ -550,6 +550,8 @@ def _no_long_work(monkeypatch):
     scene_mod, fill_mod, sweep_mod = (importlib.import_module(f"warp_organs.{m}") for m in ("scene", "fill", "sweep"))
     monkeypatch.setattr(scene_mod.Scene, "run", refuse)
     monkeypatch.setattr(fill_mod, "fill", refuse)
+    # the `fill` subcommand calls the fill through warp_organs.filling.cli's own name
+    monkeypatch.setattr(importlib.import_module("warp_organs.filling.cli"), "fill", refuse)
     monkeypatch.setattr(sweep_mod, "sweep", refuse)
 
 
