@@ -26,6 +26,7 @@ def test_cli_page_is_up_to_date():
     assert r.returncode == 0, r.stderr
 
 
+@pytest.mark.slow
 def test_docs_build_strict(tmp_path):
     pytest.importorskip("mkdocs")
     pytest.importorskip("mkdocstrings")

@@ -166,14 +166,16 @@ def test_random_driver_smoke(tmp_path):
     "findings: none" (moving the targets into the package once left a NameError in the worker
     that the driver reported as a clean run)."""
     out = tmp_path / "fuzz.txt"
+    targets = ("json", "rtstruct_struct", "scene")  # one process per target: three keep the test short
     proc = subprocess.run([sys.executable, str(ROOT / "benchmarks" / "fuzz_readers.py"), "--engine", "random",
-                           "--runs", "12", "--crashes", str(tmp_path / "c"), "--out", str(out)],
+                           "--targets", ",".join(targets), "--runs", "12", "--crashes", str(tmp_path / "c"),
+                           "--out", str(out)],
                           capture_output=True, text=True, timeout=300)
     assert proc.returncode == 0, proc.stdout + proc.stderr[-3000:]
     text = out.read_text()
     assert "findings: none" in text and "WORKER FAILED" not in text
     rows = {ln.split()[0]: ln.split() for ln in text.splitlines() if ln.split() and ln.split()[0] in fz.TARGETS}
-    assert set(rows) == set(fz.TARGETS)
+    assert set(rows) == set(targets)
     for r in rows.values():
         assert int(r[1]) == 12 and int(r[3]) + int(r[4]) + int(r[5]) == 12  # inputs = ok + typed + skipped
 

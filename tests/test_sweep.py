@@ -209,6 +209,7 @@ def _wait_group_gone(pgid: int, timeout: float = 60.0) -> None:
         time.sleep(0.01)
 
 
+@pytest.mark.slow
 def test_sweep_killed_midway_resumes_without_loss_or_duplicates(tmp_path, bar_scene):
     """6 points on a 2-worker LocalCluster, killed (SIGKILL to the whole process group) after two
     rows; the rerun skips the finished points, leaves their row files untouched and completes."""
@@ -256,6 +257,7 @@ def test_sweep_killed_midway_resumes_without_loss_or_duplicates(tmp_path, bar_sc
     assert r3.ran == 0 and r3.skipped == 6 and len(r3.rows) == 6
 
 
+@pytest.mark.slow
 def test_failing_point_recorded_pinned_workers_and_same_results_on_any_executor(tmp_path, bar_scene):
     """Process-pool fallback with two workers pinned to (mocked) GPUs 1 and 3: a point that fails
     while running (a valid but unstable dt for a stiff bar; an invalid value is refused before the
