@@ -34,6 +34,9 @@ def test_wheel_holds_the_kernels_and_the_scenes(wheel):
                if p.is_file() and "__pycache__" not in p.parts}
     assert shipped <= scenes, shipped - scenes
     assert "bladder.toml" in scenes and "data/bladder_contours.json" in scenes
+    # every module of every subpackage (a subpackage missing from pyproject's list is left out)
+    ours = {str(p.relative_to(ROOT)) for p in (ROOT / "warp_organs").rglob("*.py") if "__pycache__" not in p.parts}
+    assert ours <= names, sorted(ours - names)
     assert any(n.endswith("entry_points.txt") for n in names)
 
 
