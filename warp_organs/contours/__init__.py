@@ -80,6 +80,7 @@ from .io import (
     read_contours_npz,
     register_contour_reader,
 )
+from .labels import _read_nifti  # the label volume reader registers itself (.nii, .nii.gz)
 from .model import ContourSlice, ContourStack, _as_polygon_list, _build_stack, _is_single
 from .rtstruct import _has_dicom_signature, _read_dcm
 from .validate import (
