@@ -1,51 +1,59 @@
-"""Compatibility shim: parameter sweeps live in :mod:`warp_organs.studies.sweep`. The names below
-stay importable from ``warp_organs.sweep`` for the modules and tests that still import them from
-here; replacing ``_PoolRunner``, ``_DaskRunner`` or ``sweep`` on this module (``monkeypatch``)
-still reaches the sweep (see :func:`warp_organs.studies.sweep._shim_name`)."""
+"""Compatibility shim: parameter sweeps live in :mod:`warp_organs.studies.sweep` (``sweep``,
+``SweepResult``, ``load_sweep_toml``, ``sweep_cli``) with the plan in ``studies.sweep_plan``,
+the workers and executors in ``studies.sweep_exec`` and the row files and tables in
+``studies.sweep_table``. Every name the old module defined stays importable from
+``warp_organs.sweep``; replacing ``_PoolRunner``, ``_DaskRunner`` or ``sweep`` on this module
+(``monkeypatch``) still reaches the sweep (see :func:`warp_organs.studies.sweep._shim_name`)."""
 
 from .studies.sweep import (  # noqa: F401
-    _GPU_ENV,
-    _PARTIAL_PLAN,
-    _PARTIAL_TABLE,
-    _PROCESS_LOCK,
-    _UNKNOWN,
-    _WORKER_ENV,
-    SweepPoint,
     SweepResult,
     __all__,
-    _canon,
-    _cell,
-    _columns,
-    _DaskRunner,
-    _did_you_mean,
-    _flat_fill_report,
     _flatten,
-    _has_complete_table,
+    load_sweep_toml,
+    sweep,
+    sweep_cli,
+)
+from .studies.sweep_exec import (  # noqa: F401
+    _GPU_ENV,
+    _PROCESS_LOCK,
+    _WORKER_ENV,
+    _DaskRunner,
+    _flat_fill_report,
     _have_dask,
-    _jsonable,
-    _plan,
     _pool_init,
     _PoolRunner,
     _quiet_warp,
-    _row_path,
     _run_point,
+    _worker_name,
+    detect_gpus,
+    parse_gpus,
+    run_point,
+    worker_plan,
+)
+from .studies.sweep_plan import (  # noqa: F401
+    _UNKNOWN,
+    SweepPoint,
+    _canon,
+    _did_you_mean,
+    _plan,
     _scene_error,
     _scene_path,
     _task,
-    _unlink,
     _validate_base,
     _validate_plan,
-    _worker_name,
+    expand_grid,
+)
+from .studies.sweep_table import (  # noqa: F401
+    _PARTIAL_PLAN,
+    _PARTIAL_TABLE,
+    _cell,
+    _columns,
+    _has_complete_table,
+    _jsonable,
+    _row_path,
+    _unlink,
     _write_json,
     _write_row,
-    detect_gpus,
-    expand_grid,
-    load_sweep_toml,
-    parse_gpus,
     read_rows,
-    run_point,
-    sweep,
-    sweep_cli,
-    worker_plan,
     write_table,
 )
