@@ -47,8 +47,12 @@ DEFAULT_CRASHES = ROOT / "benchmarks" / "results" / "fuzz_crashes"
 from warp_organs.studies.fuzz import TARGETS, Stats, Target, run_random  # noqa: E402
 
 _INSTRUMENTED_OURS = {"warp_organs", "warp_organs.contours", "warp_organs.rtstruct", "warp_organs.scene",
-                      "warp_organs.errors"}
-"""warp_organs modules instrumented by the atheris engine (the readers and the scene loader)."""
+                      "warp_organs.errors", "warp_organs.contours.base", "warp_organs.contours.validate",
+                      "warp_organs.contours.model", "warp_organs.contours.io", "warp_organs.contours.rtstruct",
+                      "warp_organs.contours.dicom_check", "warp_organs.scene.config", "warp_organs.scene.loader",
+                      "warp_organs.scene.polygon"}
+"""warp_organs modules instrumented by the atheris engine (the readers and the scene loader; since the
+redesign the contour and scene stages are packages, so their reader / loader modules are named)."""
 _INSTRUMENTED_PYDICOM = {"pydicom", "pydicom.filereader", "pydicom.dataset", "pydicom.dataelem", "pydicom.values",
                          "pydicom.valuerep", "pydicom.sequence", "pydicom.charset", "pydicom.fileutil",
                          "pydicom.filebase", "pydicom.tag", "pydicom.datadict", "pydicom.multival",
