@@ -57,6 +57,8 @@ def _imports(m: str, tree: ast.AST, is_pkg: bool, mods) -> tuple[set, list]:
             elif isinstance(ch, ast.ImportFrom):
                 target = _resolve(m, ch, is_pkg)
                 names = [n for n in [target] + [f"{target}.{a.name}" for a in ch.names] if n in mods] or [target]
+            elif isinstance(ch, ast.If) and "TYPE_CHECKING" in ast.unparse(ch.test):
+                continue  # never executed: annotations only
             else:
                 visit(ch, in_func or isinstance(ch, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)))
                 continue
