@@ -103,9 +103,11 @@ NPZ side file, :func:`phase_frames`), ``interpolation`` (the convex kernel,
 :func:`displacement_field`), ``dvf_checks`` (:func:`jacobian_determinant`, :func:`dvf_checks`,
 :func:`inverse_consistency`, :func:`dvf_summary`, fold repair), ``sections`` (deformed surfaces
 and contours, :func:`section_mesh`, :func:`contour_volume`), ``rtstruct_writer``
-(:func:`write_rtstruct`), ``export`` (:func:`export_result`, ``warp-organs export``). The USD
-writer and the plots are still the top-level modules :mod:`warp_organs.usd` and
-:mod:`warp_organs.plots`; :mod:`warp_organs.radiotherapy` re-exports everything here.
+(:func:`write_rtstruct`), ``export`` (:func:`export_result`, ``warp-organs export``), ``usd``
+(:class:`~warp_organs.output.usd.UsdWriter`, :class:`~warp_organs.output.usd.UsdRecorder`) and
+``plots`` (matplotlib figures); the last two are not imported here (import them by their module
+path; :mod:`warp_organs.usd` and :mod:`warp_organs.plots` re-export them).
+:mod:`warp_organs.radiotherapy` re-exports everything else here.
 
 Units: mm, s.
 """
