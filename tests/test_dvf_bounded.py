@@ -96,6 +96,25 @@ def test_respiration_dvf_folds_nowhere(phase_fields):
         assert c["max_particle_u"] == pytest.approx(pm, abs=1e-5) and c["max_u"] <= pm + 1e-6
 
 
+def test_sharp_interfaces_fold(breathing):
+    """The one tetrahedralisation of all objects is what keeps the field continuous across organ
+    interfaces: with ``interfaces="sharp"`` (each organ's own particles) the jump at the
+    interfaces folds. At the third of the 4 phases (frame 5), before the fold repair
+    (``unfold=False``), the shared field folds nowhere (min det J 0.062) and the sharp one at 406
+    voxels (min det J -0.99), exact on CPU; the repair then changes 4,205 voxels of the sharp field,
+    none of the shared one."""
+    traj = breathing
+    f = int(rt.phase_frames(traj, 4)[2])
+    assert f == 5
+    shared = rt.displacement_field(traj, f, spacing=3.0, device="cpu")
+    assert shared.repaired == 0  # so the field is the one before the repair
+    c = rt.dvf_checks(shared)
+    assert c["folded_voxels"] == 0 and c["min_det_j"] > 0.05  # measured 0.062
+    sharp = rt.dvf_checks(rt.displacement_field(traj, f, spacing=3.0, interfaces="sharp", unfold=False, device="cpu"))
+    assert sharp["folded_voxels"] == 406 and sharp["min_det_j"] < -0.75  # measured -0.991
+    assert rt.displacement_field(traj, f, spacing=3.0, interfaces="sharp", device="cpu").repaired == 4205
+
+
 def _organ(R=3.0, centre=(0.0, 8.0, 0.0)):
     """An ellipsoid surface and a cubic lattice of radius-R particles whose spheres lie inside it."""
     m = trimesh.creation.icosphere(subdivisions=3)

@@ -41,7 +41,7 @@ def structure_set_stacks():
     """{ROI name: (interpreted type, ContourStack or None)}: a thorax-like patient (LPS, mm).
 
     BODY 340 x 220 mm (300 points per contour), two lungs 110 x 160 mm (150 points) x ~100 mm,
-    a heart 80 x 100 mm between them, a 25 mm GTV inside the left lung (+x), a spine (bone,
+    a heart 76 x 100 mm between them, a 25 mm GTV inside the left lung (+x), a spine (bone,
     30 mm), a 4-vertex couch block under the body and an isocentre ROI without contours.
     """
     body, lung_l, lung_r, heart, gtv, spine, couch = [], [], [], [], [], [], []
