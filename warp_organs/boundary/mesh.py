@@ -20,9 +20,12 @@ import os
 from typing import Any
 
 import numpy as np
+import warp as wp
 
-from ._util import default_device
-from .errors import BoundaryError
+from .._util import default_device
+from ..contours.labels import label_volume_mesh
+from ..errors import BoundaryError
+from ..kernels.contact import boundary_query_kernel
 
 __all__ = ["Boundary"]
 
@@ -138,8 +141,6 @@ class Boundary:
 
     def __init__(self, trimesh_mesh, *, device: str | None = None, dim: int = 3,
                  polygon: np.ndarray | None = None, repairs: list[str] | None = None):
-        import warp as wp
-
         wp.init()
         self.device: str = default_device(device)
         """Warp device of :attr:`mesh` (``"cpu"``, ``"cuda"``, ``"cuda:0"``)."""
@@ -241,8 +242,6 @@ class Boundary:
         ``path_or_array``: a NIfTI file or an integer array with ``affine`` (voxel -> mm);
         anisotropic voxels are respected. See :func:`warp_organs.labels.label_volume_mesh`.
         """
-        from .labels import label_volume_mesh
-
         mesh = label_volume_mesh(path_or_array, label, affine, smooth_sigma_vox=smooth_sigma_vox, lps=lps)
         return cls.from_mesh(mesh, device=device)
 
@@ -334,10 +333,6 @@ class Boundary:
         return p
 
     def _query(self, points):
-        import warp as wp
-
-        from .kernels.contact import boundary_query_kernel
-
         p = self._as_points(points)
         n = len(p)
         if n == 0:
