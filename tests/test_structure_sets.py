@@ -22,18 +22,14 @@ an absent file skips and says so. Lengths in mm, volumes in mm^3.
 
 from __future__ import annotations
 
-import sys
 import time
-from pathlib import Path
 
 import numpy as np
 import pytest
 
 import warp_organs as wo
+import warp_organs.studies.structure_sets as ss  # the harness of benchmarks/structure_set.py
 from warp_organs import phantoms_rt as P
-
-sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "benchmarks"))
-import structure_set as ss  # noqa: E402
 
 TOL = 1.0
 """fit_surface's default tolerance [mm] (issue 19: two-sided, along the edges)."""
@@ -188,7 +184,8 @@ def test_big_synthetic_within_15s_and_1_5GB(name):
     assert row["cpu_s"] <= SECONDS_MAX, f"{name}: {row['cpu_s']:.1f} CPU s ({row.get('method')})"
     assert row["seconds"] <= 3 * SECONDS_MAX, f"{name}: {row['seconds']:.1f} s wall"
     assert row["peak_mb"] <= min(PEAK_MB_MAX, 1.3 * peak), f"{name}: peak RSS {row['peak_mb']:.0f} MB"
-    assert row["method"] == "branches" and row["watertight"], f"{name}: {row.get('method')}, watertight {row['watertight']}"
+    assert row["method"] == "branches" and row["watertight"], \
+        f"{name}: {row.get('method')}, watertight {row['watertight']}"
     assert row["a_max_mm"] <= 1.2 * a_max and row["b_max_mm"] <= 1.2 * b_max, row
     assert abs(row["volume_mm3"] / row["slab_mm3"] - 1.0) <= 1.3 * abs(dvol), row
 
