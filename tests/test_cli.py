@@ -150,21 +150,7 @@ def test_progress_bars_only_on_a_terminal(monkeypatch):
     bar.close()
 
 
-@pytest.fixture
-def full_fit_bisection(monkeypatch):
-    """The spline fit's clock frozen: up to code 7bc9ca8 its n_v bisection stopped after 0.6 s of
-    wall clock (``surface._search``), so a loaded machine fitted another bladder surface, and with
-    it another fill and run (issue 21: 475, 477 and 491 particles for bladder_lj.toml at different
-    loads). With the clock frozen the bisection runs to its end whatever its budget rule: the same
-    surface at any load (491 particles for bladder_lj.toml, as a work-bounded bisection gives)."""
-    import types
-
-    import warp_organs.surface as surface
-
-    monkeypatch.setattr(surface, "time", types.SimpleNamespace(perf_counter=lambda: 0.0))
-
-
-def test_fill_command_writes_npz(tmp_path, capsys, full_fit_bisection):
+def test_fill_command_writes_npz(tmp_path, capsys):
     """``warp-organs fill`` of the bladder contours (R 8 -> 4 mm, seed 0, CPU): the same 218
     particles, bit for bit, as the API's fill of the same surface; every sphere inside the wall
     (signed distance + R <= 4.8e-7 mm measured, bound 1e-6 mm) and no two overlapping by more than

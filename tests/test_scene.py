@@ -184,21 +184,7 @@ def test_fracture_scene_splits():
     assert res.metrics["escaped"].max() == 0
 
 
-@pytest.fixture
-def full_fit_bisection(monkeypatch):
-    """The spline fit's clock frozen: up to code 7bc9ca8 its n_v bisection stopped after 0.6 s of
-    wall clock (``surface._search``), so a loaded machine fitted another bladder surface, and with
-    it another fill and run (issue 21: 475, 477 and 491 particles for bladder_lj.toml at different
-    loads). With the clock frozen the bisection runs to its end whatever its budget rule: the same
-    surface at any load (491 particles for bladder_lj.toml, as a work-bounded bisection gives)."""
-    import types
-
-    import warp_organs.surface as surface
-
-    monkeypatch.setattr(surface, "time", types.SimpleNamespace(perf_counter=lambda: 0.0))
-
-
-def test_bladder_lj_scene_volume_change(full_fit_bisection):
+def test_bladder_lj_scene_volume_change():
     """The shipped Lennard-Jones bladder as it is (2 s pressed by the probe after a 1 s settle, CPU,
     ~6 s): the volume (hull of the particle spheres) changes by -0.53 % over the run and by -0.78
     % at most (issue 21, with the fit's bisection complete; the README's figure). Bounds 1.5x."""
