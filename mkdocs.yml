@@ -5,6 +5,17 @@ strict: true
 nav:
   - Home: index.md
   - Architecture: architecture.md
+  - User guide:
+      - Contour input: guide/contours.md
+      - Surfaces: guide/surface.md
+      - Filling: guide/filling.md
+      - Engine: guide/engine.md
+      - Scenes: guide/scenes.md
+      - Sweeps: guide/sweeps.md
+      - Radiotherapy: guide/radiotherapy.md
+      - Stability and fuzzing: guide/robustness.md
+      - Performance: guide/performance.md
+      - Status: guide/status.md
   - Reference:
       - Python API: reference/api.md
       - Command line: reference/cli.md
