@@ -2,6 +2,11 @@
 :mod:`warp_organs.scene.patient_toml`). Every name this module defined stays importable from
 ``warp_organs.patient``."""
 
+from ._util import atomic_path  # noqa: F401  (imported here before the move)
+from .errors import (
+    ContourError,  # noqa: F401  (imported here before the move)
+    WarpOrgansError,  # noqa: F401  (imported here before the move)
+)
 from .scene.patient import (  # noqa: F401
     _BODY_FACTOR,
     _BONE_NAME,

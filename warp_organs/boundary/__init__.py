@@ -11,6 +11,8 @@ Every name of the former ``warp_organs/boundary.py`` module is importable from h
 
 from __future__ import annotations
 
+from .._util import default_device  # noqa: F401  (imported here before the move)
+from ..errors import BoundaryError  # noqa: F401  (imported here before the move)
 from . import shapes  # noqa: F401
 from .mesh import (  # noqa: F401
     MESH_SUFFIXES,
