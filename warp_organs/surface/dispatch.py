@@ -1,0 +1,141 @@
+"""``fit_surface``: the B-spline surface when it honours the contours, else branch tubes, else
+the implicit surface.
+
+The dispatch imports both the spline fit (:mod:`warp_organs.surface.fit`) and the branch
+assembly (:mod:`warp_organs.surface.branching`); neither imports it, so there is no cycle.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+
+from ..contours.topology import needs_topology
+from ..errors import SurfaceError
+from .branching import fit_contour_surface
+from .fit import _FIT_METHODS, _check_request, _fit_spline
+
+__all__ = ["fit_surface"]
+
+
+def fit_surface(stack, degree=(3, 3), control_points=None, *, tolerance_mm: float | None = None,
+                pole_offset_mm=None, seam_angle: float = 0.0, smoothing: float = 0.0,
+                method: str = "auto", caps: str = "auto", max_departure_mm: float | None = None):
+    """Fit a closed surface to a stack of planar contours: the B-spline surface when it honours
+    the contours within the tolerance, else branch tubes, else the implicit surface.
+
+    With one simple contour per slice this is the paper's single closed biparametric surface
+    (a :class:`SplineSurface`, steps below). A stack with several contours on a slice, holes or
+    keyholes, or ``method="branches"`` / ``"implicit"``, is handed to
+    :func:`warp_organs.branching.fit_contour_surface`, which returns a
+    :class:`~warp_organs.branching.ContourSurface`; both have ``tessellate()`` and ``report``
+    (``report.method``, ``report.reason``, ``report.errors``).
+
+    Steps
+    -----
+    1. **The polyline, not its vertices.** Each contour (counter-clockwise) is resampled along its
+       edges (every vertex kept, every edge split into pieces of at most ``perimeter / (4 n_u)``
+       and 1 mm), parameterised by arc length from a common seam (where the ray from the
+       contour's centroid in direction ``seam_angle`` leaves it) and fitted by a closed periodic
+       B-spline of degree ``k`` with ``n_u`` control points, by least squares weighted by the arc
+       length each sample stands for (:func:`~warp_organs.bspline.fit_periodic_weighted`), so a
+       dense stretch of vertices does not outvote a long straight edge.
+    2. Start points are aligned across slices: the control polygon of slice ``i`` is cyclically
+       shifted by the shift that minimises the summed distance to slice ``i - 1``'s.
+    3. Each column of control points is approximated across slices by a clamped B-spline of
+       degree ``l`` with ``n_v`` free control rows, parameterised by the actual z. Every control
+       row is planar and each slice's parameter ``v_i`` solves ``z(v_i) = z_i``, so the surface's
+       section on a slice plane is exactly the curve ``S(., v_i)``.
+    4. Ends (``caps``): ``"dome"`` collapses a control row to a pole point half the end slice gap
+       beyond each end slice (the paper's degenerate sections; the cap leaves the pole
+       horizontally). ``"flat"`` cuts the surface at the end slices and extrudes the end contours
+       half a gap (the contour slab ends, as treatment-planning systems count volume: a box ROI
+       or a BODY cut by the scan's field of view ends flat). ``"auto"`` takes ``"flat"`` where an
+       end looks cut rather than tapering (end contour wider than a slice gap, and its area
+       less than a third smaller than the next slice's), else ``"dome"``.
+    5. **Errors along the edges, both ways** (:mod:`warp_organs.fit_errors`): (a) each contour
+       polyline to the surface's section on its plane, (b) that section to the polyline (what
+       catches a bulge between sparse vertices), (c) the section half-way between slices to the
+       slice-to-slice interpolation. ``report.errors`` gives max / p95 / RMS of each and the
+       slice of the worst; ``report.max_error_mm`` is ``max((a), (b))``.
+
+    Counts: with ``tolerance_mm`` (default 1 mm when ``control_points`` is not given) ``n_u``
+    grows until every contour's own fit is within 0.7 x tolerance both ways, then ``n_v`` is the
+    smallest count (bisection from the number of slices) whose surface is within the tolerance
+    both ways; the straight edges and corners of a 4-vertex box are followed that way (a
+    periodic cubic rounds a corner by about a fifth of the knot spacing).
+
+    Parameters
+    ----------
+    stack : ContourStack
+        Slices in increasing z [mm].
+    degree : tuple of int
+        ``(k, l)``: degree around the contours and across slices (each >= 1).
+    control_points : tuple of int (n_u, n_v), optional
+        Explicit counts (``n_u >= k + 1``, ``max(1, l - 1) <= n_v <= n_slices``); the surface has
+        ``n_u * n_v + 2`` distinct control points.
+    tolerance_mm : float, optional
+        Two-sided tolerance [mm] for the counts and for ``method="auto"``; default 1 mm.
+    pole_offset_mm : float or (float, float), optional
+        Distance of the bottom / top pole beyond the end slice [mm], default half the end gap.
+    seam_angle : float
+        Direction [rad] of the common parameter origin (seam) seen from each contour's centroid.
+    smoothing : float
+        Fairing weight across slices: adds ``smoothing * sum |R_(r+1) - 2 R_r + R_(r-1)|^2``
+        over consecutive control rows to the least-squares objective (0 = none).
+    method : {"auto", "spline", "branches", "implicit"}
+        ``"auto"`` takes the B-spline surface when (a) and (b) are within the tolerance and (c)
+        within ``max_departure_mm``, else branches (stacks with several contours per slice),
+        else the implicit surface; the report says which and why. ``"spline"`` forces the single
+        surface (several contours on a slice then raise ContourError).
+    caps : {"auto", "dome", "flat"}
+        End treatment, see step 4.
+    max_departure_mm : float, optional
+        ``"auto"``: largest accepted (c) [mm]; default the largest slice gap.
+
+    Returns
+    -------
+    SplineSurface or ContourSurface
+        With ``report``: counts, data reduction, errors (a), (b), (c), slab volume, method and
+        reason.
+
+    Raises
+    ------
+    ContourError
+        Fewer than 2 slices, several contours on a slice with ``method="spline"``, too few
+        points, non-increasing z.
+    SurfaceError
+        Impossible degree / control-point requests; an unreachable tolerance with
+        ``method="spline"``.
+    """
+    if method not in _FIT_METHODS:
+        raise SurfaceError(f"method must be 'auto', 'spline', 'branches' or 'implicit', got {method!r}")
+    tol = _check_request(caps, tolerance_mm, control_points)
+    if method in ("branches", "implicit") or (method == "auto" and _needs_topology(stack)):
+        return fit_contour_surface(stack, method=method, degree=degree, control_points=control_points,
+                                   tolerance_mm=tol, max_departure_mm=max_departure_mm)
+    t0 = time.perf_counter()
+    surf, why = _fit_spline(stack, degree, control_points, tol, t0, pole_offset_mm=pole_offset_mm,
+                            seam_angle=seam_angle, smoothing=smoothing, method=method, caps=caps,
+                            max_departure_mm=max_departure_mm)
+    if surf is None:
+        return _fallback(stack, tol, why, t0, degree, max_departure_mm)
+    return surf
+
+
+def _fallback(stack, tol, why: str, t0: float, degree, max_departure_mm):
+    """``method="auto"`` when the single spline surface fails: the implicit surface, with the
+    reason recorded."""
+    res = fit_contour_surface(stack, method="implicit", degree=degree, tolerance_mm=tol,
+                              max_departure_mm=max_departure_mm)
+    rep = res.report
+    reason = f"automatic fallback: {why}; {rep.reason}"
+    return dataclasses.replace(res, report=dataclasses.replace(rep, reason=reason,
+                                                               seconds=time.perf_counter() - t0))
+
+
+def _needs_topology(stack) -> bool:
+    """True when the stack needs the multi-contour path (several contours on a slice, keyholes)."""
+    if not hasattr(stack, "slices"):
+        return False  # not a ContourStack: _prepare raises the typed error
+    return needs_topology(stack)
