@@ -30,8 +30,10 @@ def main(argv=None) -> int:
     (xc, vc, _), (xg, vg, _) = _dimer_run("cpu", a.steps), _dimer_run("cuda", a.steps)
     dx, dv = np.abs(xc - xg).max(), np.abs(vc - vg).max()
     print(f"{a.steps} steps, {xc.shape[0]} particles, device {wp.get_device('cuda').name}, warp {wp.__version__}")
-    print(f"max |x_cpu - x_cuda| = {dx:.3e} mm   (relative to max |x| {np.abs(xc).max():.3g}: {dx / np.abs(xc).max():.3e})")
-    print(f"max |v_cpu - v_cuda| = {dv:.3e} mm/s (relative to max |v| {np.abs(vc).max():.3g}: {dv / np.abs(vc).max():.3e})")
+    print(f"max |x_cpu - x_cuda| = {dx:.3e} mm   "
+          f"(relative to max |x| {np.abs(xc).max():.3g}: {dx / np.abs(xc).max():.3e})")
+    print(f"max |v_cpu - v_cuda| = {dv:.3e} mm/s "
+          f"(relative to max |v| {np.abs(vc).max():.3g}: {dv / np.abs(vc).max():.3e})")
     ok = dx < 1e-4 * np.abs(xc).max() and dv < 1e-4 * np.abs(vc).max()
     print("within the test's 1e-4 relative tolerance:", ok)
     return 0 if ok else 1

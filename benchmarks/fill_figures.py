@@ -37,7 +37,6 @@ def plot_fill(ax, body, boundary, *, title="", keep=None):
 
 
 def _caption(body, keep=None):
-    r = body.report
     names = body.layer_names
     keep = np.ones(body.count, bool) if keep is None else keep
     per = ", ".join(f"{n} {int(np.sum(body.layers[keep] == i))}" for i, n in enumerate(names)

@@ -206,8 +206,9 @@ def main(argv=None) -> int:
                 tail = [ln for ln in proc.stderr.splitlines() if "ERROR" in ln or "==" in ln][-3:]
                 st["libfuzzer"] = " | ".join(tail)
             rows.append(st)
+            n_findings = sum(f['count'] for f in st['findings'].values())
             print(f"{t:16s} {st['inputs']:8d} inputs in {st['seconds']:6.1f} s  ok {st['ok']:6d}  typed "
-                  f"{st['typed']:7d}  skipped {st['skipped']:5d}  findings {sum(f['count'] for f in st['findings'].values())}"
+                  f"{st['typed']:7d}  skipped {st['skipped']:5d}  findings {n_findings}"
                   + (f"  cov {cov}" if cov else ""), flush=True)
     total = sum(r.get("inputs", 0) for r in rows)
     lines = [f"# fuzz_readers: {time.strftime('%Y-%m-%d %H:%M UTC', time.gmtime())}, engine {args.engine}, "

@@ -75,7 +75,8 @@ def main():
                 best = largest_stable_dt(model, k, R, a.device, auto)
                 rows.append((model, k, R, auto, best, best / auto))
                 if best > 0.05:  # more than a quarter of the 0.2 s window: too few steps to judge
-                    print(f"| {model} | {k:g} | {R:g} | {auto:.3g} | > 0.05 (window) | > {0.05 / auto:.0f} |", flush=True)
+                    print(f"| {model} | {k:g} | {R:g} | {auto:.3g} | > 0.05 (window) | > {0.05 / auto:.0f} |",
+                          flush=True)
                 else:
                     print(f"| {model} | {k:g} | {R:g} | {auto:.3g} | {best:.3g} | {best / auto:.1f} |", flush=True)
     return rows

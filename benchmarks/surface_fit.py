@@ -88,11 +88,14 @@ def main(argv=None) -> int:
     r = surf.report
     total = [a + b for a, b in zip(fit_t, tess_t)]
     cores = "1 core (pinned)" if not args.all_cores else f"{os.cpu_count()} cores"
-    print(f"contours        : {args.contours.relative_to(REPO) if args.contours.is_relative_to(REPO) else args.contours}")
+    contours = args.contours.relative_to(REPO) if args.contours.is_relative_to(REPO) else args.contours
+    print(f"contours        : {contours}")
     print(f"slices          : {r.n_slices}")
     print(f"data points     : {r.n_data_points}")
-    print(f"control points  : {r.n_control_points} ({r.control_grid[0]} x {r.control_grid[1]} + 2 poles, degree {r.degree[0]}x{r.degree[1]})")
-    print(f"data reduction  : {r.data_reduction:.2f}x (control points = {100 * r.n_control_points / r.n_data_points:.1f} % of the data points)")
+    print(f"control points  : {r.n_control_points} ({r.control_grid[0]} x {r.control_grid[1]} + 2 poles, "
+          f"degree {r.degree[0]}x{r.degree[1]})")
+    print(f"data reduction  : {r.data_reduction:.2f}x "
+          f"(control points = {100 * r.n_control_points / r.n_data_points:.1f} % of the data points)")
     print(f"max error       : {r.max_error_mm:.3f} mm")
     print(f"RMS error       : {r.rms_error_mm:.3f} mm")
     print(f"mesh            : {len(mesh.vertices)} vertices, {len(mesh.faces)} faces, watertight={mesh.is_watertight}, "

@@ -85,7 +85,7 @@ def body_surface(n_rows=200, n_u=500, dz=2.5, seed=0, corner=(2.0, 6.0), jitter=
     control rows of ``n_u`` points on a 340 x 220 mm rounded rectangle whose corner radius and
     position change from row to row (hand-drawn jitter), domed ends with poles."""
     rng = np.random.default_rng(seed)
-    l = 3
+    lv = 3
     R = np.empty((n_rows + 2, n_u, 3))
     z = dz * np.arange(n_rows)
     for r in range(n_rows):
@@ -98,8 +98,8 @@ def body_surface(n_rows=200, n_u=500, dz=2.5, seed=0, corner=(2.0, 6.0), jitter=
     R[0, :, :2], R[-1, :, :2] = R[1, :, :2].mean(0), R[-2, :, :2].mean(0)
     R[:2, :, 2], R[-2:, :, 2] = z[0] - dz, z[-1] + dz
     n = n_rows + 2
-    knots = np.r_[np.zeros(l), np.linspace(0, 1, n - l + 1), np.ones(l)]
-    return SplineSurface(R, (3, l), knots)
+    knots = np.r_[np.zeros(lv), np.linspace(0, 1, n - lv + 1), np.ones(lv)]
+    return SplineSurface(R, (3, lv), knots)
 
 
 _BODY_SRC = "\n".join(__import__("inspect").getsource(f) for f in (rounded_rect, body_surface))

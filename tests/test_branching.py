@@ -23,7 +23,6 @@ from warp_organs.contours import ContourStack
 from warp_organs.errors import ContourError, SurfaceError
 from warp_organs.implicit import implicit_reconstruction, slice_sdf
 
-
 # ------------------------------------------------------------------------------------ shapes
 
 def circle(r, n=48, c=(0.0, 0.0), ccw=True):

@@ -27,7 +27,6 @@ from warp_organs.errors import SceneError
 from warp_organs.scene import load_scene, run_scene_cli
 from warp_organs.simulate import _device_arrays, read_checkpoint
 
-
 SCENE_3D = """
 [scene]
 name = "ckpt3d"

@@ -165,8 +165,8 @@ def test_export_refuses_a_truncated_reference(seeds, tmp_path, capsys):
     """``export --reference truncated.dcm`` (and write_rtstruct / export_result given it) raises the
     ContourError before any work and writes nothing; the whole file is accepted. Checked to fail
     before the fix: the truncated reference was copied from without complaint."""
-    from warp_organs.radiotherapy import export_result, write_rtstruct
     from warp_organs.phantoms import ellipsoid_contours
+    from warp_organs.radiotherapy import export_result, write_rtstruct
 
     cut = _truncated_seed(tmp_path, seeds["own"])
     whole = tmp_path / "whole.dcm"
@@ -239,7 +239,7 @@ def test_inconsistent_vr_or_length_is_a_contour_error(seeds, tmp_path):
     b = bytearray(data)
     struct.pack_into("<L", b, item + 4, struct.unpack_from("<L", b, item + 4)[0] + 1_000_000)
     cases["item"] = (bytes(b), r"item 2 declares \d+ bytes, to byte \d+, past the end of the sequence")
-    for key, (content, pattern) in cases.items():
+    for _key, (content, pattern) in cases.items():
         path.write_bytes(content)
         with pytest.raises(ContourError, match=rf"^{TRUNC}: {re.escape(str(path))} \(at byte \d+ inside .*{pattern}"):
             list_rois(path)

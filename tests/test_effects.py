@@ -12,9 +12,20 @@ import pytest
 import trimesh
 
 from warp_organs.body import Material
-from warp_organs.effects import (BoundaryWall, Damping, Gravity, LennardJonesTissue, Motion, Obstacle, Obstacles,
-                                 Pin, PrescribedMotion, Springs, VolumePreservation)
-from warp_organs.simulate import SimObject, Simulation, convex_volume
+from warp_organs.effects import (
+    BoundaryWall,
+    Damping,
+    Gravity,
+    LennardJonesTissue,
+    Motion,
+    Obstacle,
+    Obstacles,
+    Pin,
+    PrescribedMotion,
+    Springs,
+    VolumePreservation,
+)
+from warp_organs.simulate import SimObject, Simulation
 
 
 def cubic_ball(radius, spacing=2.0):

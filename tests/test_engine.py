@@ -10,9 +10,9 @@ import math
 import numpy as np
 import pytest
 import trimesh
+from conftest import HAS_CUDA
 from scipy.spatial import cKDTree
 
-from conftest import HAS_CUDA
 from warp_organs.boundary import Boundary
 from warp_organs.errors import WarpOrgansError
 from warp_organs.particles import FLAG_IN_CONTACT, ParticleState
@@ -440,9 +440,9 @@ def _dimer_run(dev, steps=1000):
     """27 LJ dimers, well apart, drifting and sinking inside a box: a run that is not chaotic.
 
     Each dimer settles at r0 (critical pair damping: no long phase-sensitive oscillation) while
-    drifting and sinking; the boundary is queried every step; no dimer meets another or the wall. Round-off differences between devices then stay round-off sized,
-    whereas a granular pile or a wall contact decided one step apart (a threshold event) would
-    let them grow.
+    drifting and sinking; the boundary is queried every step; no dimer meets another or the wall.
+    Round-off differences between devices then stay round-off sized, whereas a granular pile or a
+    wall contact decided one step apart (a threshold event) would let them grow.
     """
     b = Boundary.from_mesh(trimesh.creation.box(extents=(40.0, 40.0, 40.0)), device=dev)
     rng = np.random.default_rng(0)

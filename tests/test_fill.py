@@ -10,8 +10,15 @@ import trimesh
 import warp as wp
 
 from warp_organs.errors import FillError
-from warp_organs.fill import (FillConfig, FillReport, Layer, _max_overlap, _resolve_conflicts,
-                              distance_to_spheres, fill_metrics)
+from warp_organs.fill import (
+    FillConfig,
+    FillReport,
+    Layer,
+    _max_overlap,
+    _resolve_conflicts,
+    distance_to_spheres,
+    fill_metrics,
+)
 
 wp.config.quiet = True
 wp.init()
@@ -326,7 +333,7 @@ def test_feasible_candidates_obey_rules_2_and_3(device):
     wall-tangent ones are checked on the host: inside with dist >= R + ir, no overlap."""
     from scipy.spatial import cKDTree
 
-    from warp_organs.fill import _Buffers, _DeviceClassGrids, _wall_distance
+    from warp_organs.fill import _wall_distance
     from warp_organs.kernels import fill as K
 
     b = _sphere_boundary(device)

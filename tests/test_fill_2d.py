@@ -13,7 +13,6 @@ from warp_organs import shapes
 from warp_organs.boundary import Boundary
 from warp_organs.fill import FillConfig, fill
 
-
 FAST = dict(metric_samples=4000, interior_samples=2000)
 # The adaptive two-cavity fill is compared with the decreasing-only one (radius 12 -> 2 mm) at
 # matched precision: its skin is 1.6 mm and its grown particles may touch the wall like any

@@ -15,7 +15,6 @@ from warp_organs import shapes
 from warp_organs.boundary import Boundary
 from warp_organs.fill import FillConfig, distance_to_spheres, fill
 
-
 FAST = dict(metric_samples=5000, interior_samples=4000)
 
 # README "Filling" / benchmarks/accuracy_cost.py, CPU, seed 0: radius_max, radius_min ->

@@ -19,10 +19,9 @@ import pytest
 from hypothesis import HealthCheck, given, settings
 from hypothesis import strategies as st
 
+import warp_organs.studies.fuzz as fz  # noqa: E402  (the targets benchmarks/fuzz_readers.py drives too)
 from warp_organs import list_rois, read_contours
 from warp_organs.errors import ContourError, WarpOrgansError
-
-import warp_organs.studies.fuzz as fz  # noqa: E402  (the targets benchmarks/fuzz_readers.py drives too)
 
 ROOT = Path(__file__).resolve().parents[1]
 

@@ -1,4 +1,5 @@
-"""The issue-9 measuring harness (warp_organs.studies.throughput, run as benchmarks/gpu_throughput.py) at tiny N: is its in.lj setup LAMMPS's?
+"""The issue-9 measuring harness (warp_organs.studies.throughput, run as benchmarks/gpu_throughput.py)
+at tiny N: is its in.lj setup LAMMPS's?
 
 LAMMPS in.lj (fcc 0.8442 sigma^-3, cutoff 2.5 sigma, T0 = 1.44, dt = 0.005 tau) prints at step 0
 ``E_pair = -6.7733681`` per atom and melts to ``T ~ 0.70`` within 50 steps (its stock log); the
@@ -16,7 +17,6 @@ import pytest
 import warp as wp
 
 import warp_organs.studies.throughput as gt  # the harness of benchmarks/gpu_throughput.py
-
 
 LAMMPS_EPAIR_STEP0 = -6.7733681
 """in.lj thermo output, step 0, E_pair per atom [eps] (LAMMPS log of bench/in.lj)."""
@@ -117,7 +117,8 @@ def test_harness_rows_and_outputs(device, tmp_path, monkeypatch):
             # engine's own list (built at the last rebuild, at most skin / 2 away): within 5 %
             g = loop["solver"].grid_for(loop["state"])
             entries = int(g.nnb.numpy()[:n].sum()) * (2 if g.half else 1)
-            assert r["list_length"] == pytest.approx(entries / n, rel=0.05), (r["variant"], r["list_length"], entries / n)
+            assert r["list_length"] == pytest.approx(entries / n, rel=0.05), (
+                r["variant"], r["list_length"], entries / n)
     springs = [r for r in timed if r["case"] == "springs"][0]
     # 12 fcc nearest neighbours (fewer at the surface), counted here with a cKDTree
     x = gt.fcc_cluster(1500, 2.0 * gt.R_SPRING * math.sqrt(2.0))

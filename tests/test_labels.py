@@ -24,8 +24,8 @@ def phantom(shape=(90, 70, 30), origin=(-45.0, -35.0, -45.0)):
     box as label 1; voxels 1 x 1 x 3 mm."""
     aff = np.diag([*VOX, 1.0])
     aff[:3, 3] = origin
-    I, J, K = np.indices(shape)
-    P = np.stack([I, J, K, np.ones_like(I)], -1) @ aff.T
+    Iv, J, K = np.indices(shape)
+    P = np.stack([Iv, J, K, np.ones_like(Iv)], -1) @ aff.T
     x, y, z = P[..., 0], P[..., 1], P[..., 2]
     ell = (x / 25) ** 2 + (y / 18) ** 2 + (z / 30) ** 2 < 1
     cyl = ((y - 5) ** 2 + (z - 10) ** 2 < 7 ** 2) & (np.abs(x) < 40)
@@ -98,7 +98,8 @@ def test_axis_permuted_affine_and_array_input():
     cs = fit_contour_surface(stack, method="implicit")
     assert cs.report.volume_mm3 == pytest.approx(mc.volume, rel=0.0035)  # measured -0.26 %
     # the patient x extent comes from voxel axis 1
-    assert mc.bounds[1, 0] - mc.bounds[0, 0] == pytest.approx((np.flatnonzero((lab == 2).any(axis=(0, 2)))[[0, -1]] @ [-1, 1]) + 1, abs=1e-6)
+    span = np.flatnonzero((lab == 2).any(axis=(0, 2)))[[0, -1]] @ [-1, 1]
+    assert mc.bounds[1, 0] - mc.bounds[0, 0] == pytest.approx(span + 1, abs=1e-6)
     lps = label_volume_mesh(lab, 2, affine=perm, lps=True)
     np.testing.assert_allclose(lps.bounds[:, :2], -mc.bounds[::-1, :2], atol=1e-9)
     assert lps.volume == pytest.approx(mc.volume, rel=1e-9)
@@ -126,8 +127,8 @@ def test_label_errors(nifti, tmp_path):
 
 def test_hole_in_label_becomes_a_hole_contour():
     """A label shaped like a thick ring (a pipe) gives outer + hole contours and a genus-1 surface."""
-    I, J, K = np.indices((40, 40, 12))
-    r = np.hypot(I - 19.5, J - 19.5)
+    Iv, J, K = np.indices((40, 40, 12))
+    r = np.hypot(Iv - 19.5, J - 19.5)
     lab = ((r < 15) & (r > 7) & (K >= 2) & (K <= 9)).astype(np.uint8)
     aff = np.diag([1.0, 1.0, 3.0, 1.0])
     stack = read_label_contours(lab, 1, affine=aff)

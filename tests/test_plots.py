@@ -11,8 +11,15 @@ import pytest
 pytest.importorskip("matplotlib")
 
 from warp_organs.errors import WarpOrgansError
-from warp_organs.plots import (LAYER_COLORS, plot_fill, plot_fill_2d, plot_fill_slices, plot_heatmap,
-                               plot_metrics, plot_run)
+from warp_organs.plots import (
+    LAYER_COLORS,
+    plot_fill,
+    plot_fill_2d,
+    plot_fill_slices,
+    plot_heatmap,
+    plot_metrics,
+    plot_run,
+)
 
 
 def _png_size(path: Path) -> tuple[int, int]:

@@ -147,7 +147,7 @@ def test_worst_slice_is_named():
     th = np.linspace(0, 2 * np.pi, 120, endpoint=False)
     zs = np.arange(8) * 2.5
     polys = []
-    for i, z in enumerate(zs):
+    for i, _z in enumerate(zs):
         r = 30 + (6.0 * (np.abs(th - np.pi) < 0.1) if i == 5 else 0.0)  # a sharp bump on slice 5
         polys.append(np.c_[r * np.cos(th), r * np.sin(th)])
     stack = ContourStack.from_arrays(zs, polys)

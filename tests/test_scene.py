@@ -163,8 +163,8 @@ def test_default_scene_cli(tmp_path):
     from warp_organs.usd import validate_stage
 
     out = tmp_path / "bladder.usdc"
-    assert run_scene_cli(None, str(out), "cpu", None, ["time.duration=0.2", "output.iso_surface=false", f"output.metrics=\"{tmp_path / 'm.csv'}\""],
-                         True) == 0
+    overrides = ["time.duration=0.2", "output.iso_surface=false", f"output.metrics=\"{tmp_path / 'm.csv'}\""]
+    assert run_scene_cli(None, str(out), "cpu", None, overrides, True) == 0
     st = Usd.Stage.Open(str(out))
     pts = st.GetPrimAtPath("/World/bladder")
     assert pts and len(pts.GetAttribute("points").GetTimeSamples()) == 7

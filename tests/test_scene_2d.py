@@ -15,7 +15,6 @@ from warp_organs.boundary import Boundary
 from warp_organs.errors import SceneError
 from warp_organs.scene import SCENES_DIR, load_scene, polygon_xy
 
-
 FIGURES = ("fig9_square", "fig6_mono_layer", "fig7_multi_layer", "fig11_two_cavities_decreasing",
            "fig12_two_cavities_adaptive")
 
@@ -219,7 +218,8 @@ def test_zero_duration_writes_frame0(tmp_path):
 
 @pytest.mark.parametrize("bad, key, words", [
     ('polygon = "shapes:circle"', "objects[0].polygon", "known: shapes:square"),
-    ('polygon = "shapes:square"\n[objects.polygon_args]\nwidth = 3.0', "objects[0].polygon_args", "unknown key 'width'"),
+    ('polygon = "shapes:square"\n[objects.polygon_args]\nwidth = 3.0', "objects[0].polygon_args",
+     "unknown key 'width'"),
     ('polygon = "shapes:two_cavities"\n[objects.polygon_args]\nneck_width = 90.0', "objects[0].polygon_args",
      "smaller than both"),
     ('polygon = [[0, 0], [1, 0]]', "objects[0].polygon", "at least 3"),

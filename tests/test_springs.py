@@ -66,7 +66,6 @@ def test_hooke_hanging_bar(device, shape):
 def _oscillation(device, kd):
     p = lattice(1, 1, 6)
     mat = Material(ks=100.0, kd=kd)
-    v = np.zeros((len(p), 3))
     obj = SimObject("chain", p, np.ones(len(p)), mat)
     sim = Simulation([obj], [Springs(), PrescribedMotion(pins=(Pin("chain", max=(1, 1, 0.5)),))], device=device)
     # stretch the free end and release

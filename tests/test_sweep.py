@@ -16,8 +16,7 @@ from pathlib import Path
 import pytest
 
 from warp_organs.errors import SceneError
-from warp_organs.sweep import (expand_grid, load_sweep_toml, parse_gpus, read_rows, sweep, sweep_cli,
-                               worker_plan)
+from warp_organs.sweep import expand_grid, load_sweep_toml, parse_gpus, read_rows, sweep, sweep_cli, worker_plan
 
 REPO = Path(__file__).resolve().parent.parent
 

@@ -14,12 +14,11 @@ import textwrap
 from pathlib import Path
 
 import pytest
+from test_sweep import BAR  # the tiny spring bar scene
 
 from warp_organs.cli import main
 from warp_organs.errors import SceneError
 from warp_organs.sweep import sweep
-
-from test_sweep import BAR  # the tiny spring bar scene
 
 sweep_mod = importlib.import_module("warp_organs.sweep")  # the module (the package exports the function)
 KS = "objects.0.material.ks"

@@ -105,7 +105,7 @@ def test_validate_stage_fails_a_broken_points_prim(breakage):
     """Negative control for :func:`validate_stage` (issue 21 item 5): the good stage passes, and each
     breakage a viewer would choke on is reported by name. Before issue 21 the USD validators alone
     passed the widths, ids, extent and NaN breakages (only the metadata and type ones failed)."""
-    from pxr import Sdf, UsdGeom, Vt
+    from pxr import Sdf, Vt
 
     st, pts, P, Gf = _good_points_stage()
     assert validate_stage(st) == []

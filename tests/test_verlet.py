@@ -362,9 +362,10 @@ def test_unrolled_list_loop_is_bit_for_bit(device):
 def test_fused_step_is_bit_for_bit(device):
     """``Solver(fused_step=)``: with one 12-6 LJ term on full cell-grid lists and no wall, the
     force and the integration run in one kernel. Positions, velocities and forces equal the
-    two-kernel step bit for bit on the CPU (to float rounding on CUDA) - 3D and 2D, both integrators with damping and gravity, inactive
-    and pinned particles, one and four entries per iteration, overflowing rows, captured and
-    plain steps, into a second state - and the automatic choice takes it only where it applies."""
+    two-kernel step bit for bit on the CPU (to float rounding on CUDA) - 3D and 2D, both
+    integrators with damping and gravity, inactive and pinned particles, one and four entries per
+    iteration, overflowing rows, captured and plain steps, into a second state - and the automatic
+    choice takes it only where it applies."""
     import pytest
 
     from warp_organs.errors import WarpOrgansError

@@ -64,8 +64,10 @@ def sliver():
 
 CASES = {"spike": spike, "bump": bump, "collinear": collinear, "three_points": three_points, "sliver": sliver}
 ERRORS = {"spike": r"slice 4 \(z = 20 mm\), polygon 0: point 5 at .* is a spike: it sticks out 100 mm",
-          "collinear": r"slice 4 \(z = 20 mm\), polygon 0: is degenerate: area-equivalent width 2\*area/perimeter = 9\.66e-08 mm",
-          "sliver": r"slice 4 \(z = 20 mm\), polygon 0: is degenerate: area-equivalent width 2\*area/perimeter = 0\.000974 mm"}
+          "collinear": r"slice 4 \(z = 20 mm\), polygon 0: is degenerate: "
+                       r"area-equivalent width 2\*area/perimeter = 9\.66e-08 mm",
+          "sliver": r"slice 4 \(z = 20 mm\), polygon 0: is degenerate: "
+                    r"area-equivalent width 2\*area/perimeter = 0\.000974 mm"}
 FITS = ("bump", "three_points")
 
 

@@ -3,9 +3,9 @@
 - Fill (2D, disks in a circle of radius 13 mm): a nucleus of R = 10 mm and a skin of R = 0.2 mm
   (ratio 50): finite, nothing escaped, pair overlap <= 5 % of the smaller radius.
 - Dynamics (3D): one R = 5 mm sphere resting on the floor of a 12 mm box and 50 grains of
-  R = 0.1 mm settling onto it under gravity (viscous medium, 300 1/s), repulsive Lennard-Jones (cutoff r0), dt "auto": no NaN, nothing
-  escapes, and no grain sinks into the big sphere or into another grain by more than 30 % of its
-  radius at any frame.
+  R = 0.1 mm settling onto it under gravity (viscous medium, 300 1/s), repulsive Lennard-Jones
+  (cutoff r0), dt "auto": no NaN, nothing escapes, and no grain sinks into the big sphere or into
+  another grain by more than 30 % of its radius at any frame.
 
 - Free fall (same scene, soft LJ epsilon 1e-4, damping 2 1/s): the grains reach ~240 mm/s within
   the first frame; dt "auto" raises the substeps per frame (kinematic bound, at most R/4 per
