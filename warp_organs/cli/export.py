@@ -1,0 +1,28 @@
+"""``warp-organs export``: DVFs and RTSTRUCT contours per breathing phase from a finished run."""
+
+from __future__ import annotations
+
+import argparse
+
+from ..output.export import add_export_arguments, export_cli
+
+
+def add_parser(sub) -> argparse.ArgumentParser:
+    """Add the ``export`` subcommand to ``sub`` (its arguments:
+    :func:`warp_organs.output.export.add_export_arguments`)."""
+    ex = sub.add_parser(
+        "export",
+        help="deformation vector fields and RTSTRUCT contours per breathing phase from a finished run",
+        description="From a finished run's trajectory (NAME.trajectory.npz written next to its USD): one DVF per "
+        "breathing phase (NIfTI or MetaImage, ITK convention, mm) and the deformed contours on the "
+        "original slice planes as a DICOM RTSTRUCT (one ROI per object and phase).",
+        epilog="examples:\n  warp-organs run scenes/respiration.toml -o resp.usdc\n"
+        "  warp-organs export resp.usdc --dvf dvf.nii.gz --rtstruct phases.dcm --phases 10\n",
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
+    add_export_arguments(ex)
+    return ex
+
+
+def _cmd_export(args) -> int:
+    return export_cli(args)
