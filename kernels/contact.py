@@ -17,12 +17,7 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-FLAG_ACTIVE = wp.constant(wp.uint32(1))
-"""Particle flag bit 0: the slot holds a live particle."""
-FLAG_PINNED = wp.constant(wp.uint32(2))
-"""Particle flag bit 1: the particle does not move (velocity kept at zero)."""
-FLAG_IN_CONTACT = wp.constant(wp.uint32(4))
-"""Particle flag bit 2: the particle touched the wall (centre closer than R + margin) last step."""
+from .flags import FLAG_ACTIVE, FLAG_IN_CONTACT, FLAG_PINNED  # noqa: E402, F401  (the one definition)
 
 
 @wp.func

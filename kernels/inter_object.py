@@ -16,7 +16,7 @@ from .particle import lj_force_mag, pair_direction
 
 wp.set_module_options({"enable_backward": False})
 
-_ACTIVE = wp.constant(wp.uint32(1))
+from .flags import FLAG_ACTIVE as _ACTIVE  # noqa: E402
 
 
 @wp.kernel

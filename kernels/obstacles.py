@@ -29,8 +29,8 @@ from .clock import clock_kernel, motion_eval  # noqa: F401  (clock_kernel: re-ex
 
 wp.set_module_options({"enable_backward": False})
 
-_ACTIVE = wp.constant(wp.uint32(1))
-_PINNED = wp.constant(wp.uint32(2))
+from .flags import FLAG_ACTIVE as _ACTIVE  # noqa: E402
+from .flags import FLAG_PINNED as _PINNED  # noqa: E402
 
 SPHERE = 0
 CAPSULE = 1

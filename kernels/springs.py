@@ -10,7 +10,8 @@ the springs of its own row and writes only ``f[i]``: no atomics, run-to-run dete
 (:class:`~warp_organs.body.SpringNetwork`): ``stride`` 1 is compressed sparse rows (the CPU
 layout: a thread reads its row sequentially), ``stride`` 32 is a sliced layout (CUDA: chunks of
 32 rows, entry ``s`` of the 32 rows side by side, so a warp's loads of entry ``s`` are one
-128-byte line per array instead of 32 lines 48 bytes apart). The kernels are the same for both. The two copies of a spring always agree: the length ``|x_i - x_j|`` is
+128-byte line per array instead of 32 lines 48 bytes apart). The kernels are the same for both.
+The two copies of a spring always agree: the length ``|x_i - x_j|`` is
 bit-identical from both ends (negated components, same squares) and the fracture / creep
 updates are the same arithmetic on the same values.
 
@@ -25,7 +26,7 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-_ACTIVE = wp.constant(wp.uint32(1))
+from .flags import FLAG_ACTIVE as _ACTIVE  # noqa: E402
 
 
 @wp.kernel

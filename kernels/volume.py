@@ -19,7 +19,7 @@ import warp as wp
 
 wp.set_module_options({"enable_backward": False})
 
-_ACTIVE = wp.constant(wp.uint32(1))
+from .flags import FLAG_ACTIVE as _ACTIVE  # noqa: E402
 
 REDUCE_BLOCKS = 256
 """Blocks of the two-pass volume sum (a fixed count: the sum's order never changes)."""

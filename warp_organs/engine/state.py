@@ -23,16 +23,17 @@ import warp as wp
 
 from .._util import default_device
 from ..errors import WarpOrgansError
+from ..kernels import flags as _flags
 from ..kernels.particle import set_radii_kernel
 from .grid import grid_dims_for
 
 __all__ = ["ParticleState", "FLAG_ACTIVE", "FLAG_PINNED", "FLAG_IN_CONTACT"]
 
-FLAG_ACTIVE = 1
+FLAG_ACTIVE = _flags.ACTIVE
 """Flag bit 0: the slot holds a live particle."""
-FLAG_PINNED = 2
+FLAG_PINNED = _flags.PINNED
 """Flag bit 1: the particle is fixed in place."""
-FLAG_IN_CONTACT = 4
+FLAG_IN_CONTACT = _flags.IN_CONTACT
 """Flag bit 2: the particle touched the wall on the last step (set by the solver)."""
 
 _FIELDS = ("positions", "velocities", "forces", "radii", "masses", "inv_masses", "repulsion",

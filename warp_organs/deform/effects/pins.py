@@ -12,6 +12,7 @@ from typing import ClassVar
 import numpy as np
 import warp as wp
 
+from ...engine.state import FLAG_PINNED
 from ...errors import WarpOrgansError
 from ...kernels.pins import pinned_motion_kernel
 from .base import _Effect, _launch, _vec3
@@ -90,7 +91,7 @@ class PinsTerm:
             mot_all.append(np.full(len(ids), len(motions)))
             motions.append(p.motion)
         idx = np.concatenate(idx_all)
-        flags[idx] |= 2
+        flags[idx] |= FLAG_PINNED
         st.flags.assign(wp.array(np.r_[flags, st.flags.numpy()[st.count:]].astype(np.uint32), dtype=wp.uint32,
                                  device=st.device))
         self.index = wp.array(idx.astype(np.int32), dtype=wp.int32, device=st.device)
