@@ -103,9 +103,9 @@ def wall_tangent_position(mesh: wp.uint64, p: wp.vec3, u: wp.vec3, dist: float, 
     """A point on the sphere (2D: circle) of radius ``dist`` around ``p``, in the half-plane
     of the random direction ``u`` and the wall normal, at distance ~``need`` from the boundary
     (the plane of the wall next to ``p`` first, then up to six projections onto the true wall
-    and back onto the sphere, stopping once a correction is below 1e-5 ``need``). ``h`` and ``w`` are the parent's wall distance and closest wall point
-    (:func:`parent_wall`). Returns ``p + u dist`` when the wall is out of reach
-    (``h > 2 dist + need``)."""
+    and back onto the sphere, stopping once a correction is below 1e-5 ``need``). ``h`` and ``w``
+    are the parent's wall distance and closest wall point (:func:`parent_wall`). Returns
+    ``p + u dist`` when the wall is out of reach (``h > 2 dist + need``)."""
     fallback = p + u * dist
     if h > dist + need + dist:
         return fallback

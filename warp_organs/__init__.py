@@ -9,7 +9,7 @@ __version__ = "0.1.0"
 
 from . import (
     errors,
-    labels,  # registers the .nii / .nii.gz contour reader
+    labels,  # noqa: F401  (registers the .nii / .nii.gz contour reader)
     plots,
     shapes,
 )

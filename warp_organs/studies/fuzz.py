@@ -446,7 +446,7 @@ class Target:
                     raise AssertionError(f"{type(e).__name__} without a message") from None
                 masked = _masked_bug(e)
                 if masked is not None:
-                    raise masked
+                    raise masked from e  # the programming error the typed error wrapped
                 return "typed"
         return "ok"
 
