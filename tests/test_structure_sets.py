@@ -29,7 +29,7 @@ import pytest
 
 import warp_organs as wo
 import warp_organs.studies.structure_sets as ss  # the harness of benchmarks/structure_set.py
-from warp_organs import phantoms_rt as P
+from warp_organs.contours import phantoms_rt as P
 
 TOL = 1.0
 """fit_surface's default tolerance [mm] (issue 19: two-sided, along the edges)."""

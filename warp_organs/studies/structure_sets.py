@@ -2,7 +2,7 @@
 
 Sources: an RTSTRUCT (every ROI with closed contours, or ``--roi A,B``), a label volume
 (``.nii``/``.nii.gz``: every non-zero label, or ``--label 5,2``), or a synthetic stack of
-:mod:`warp_organs.phantoms_rt` (``--synthetic body|tube|sparse``). Each ROI runs in its own child
+:mod:`warp_organs.contours.phantoms_rt` (``--synthetic body|tube|sparse``). Each ROI runs in its own child
 process (one at a time), so ``peak MB`` is that ROI's own peak resident set (VmHWM of the
 child: imports + data + fit + tessellation), ``base MB`` the child's RSS just before the fit, and
 a runaway ROI is stopped by ``--timeout`` [s] and an address-space limit ``--max-gb``
@@ -90,7 +90,7 @@ def list_items(args) -> list[dict]:
             items.append({"kind": "synthetic", "name": "tube_max",
                           "label": "branching tube (165 slices, 397 contours)"})
         elif args.synthetic == "sparse":
-            from warp_organs.phantoms_rt import SPARSE_SHAPES
+            from warp_organs.contours.phantoms_rt import SPARSE_SHAPES
 
             for s in SPARSE_SHAPES:
                 items.append({"kind": "synthetic", "name": "sparse:" + s, "label": f"sparse {s}"})
@@ -148,7 +148,7 @@ def load_stack(item: dict):
         from warp_organs import read_label_contours
 
         return read_label_contours(_canonical_image(item["path"]), label=item["roi"])
-    from warp_organs import phantoms_rt as P
+    from warp_organs.contours import phantoms_rt as P
 
     name = item["name"]
     if name == "body":
@@ -297,7 +297,7 @@ def worker(item: dict, opts: dict) -> dict:
     try:
 
         import warp_organs as wo
-        from warp_organs.phantoms_rt import contour_slab_volume
+        from warp_organs.contours.phantoms_rt import contour_slab_volume
 
         stack = load_stack(item)
         row.update(slices=len(stack), contours=stack.polygon_count, points=stack.n_points)
