@@ -271,7 +271,7 @@ def test_implicit_fallback_at_0p7_mm_is_fast_and_keeps_the_slab_volume():
 def test_flat_ends_are_tessellated_adaptively_too():
     """Slab (flat) ends: rings on the two cut planes closed by planar faces, the same adaptive,
     budgeted rings in between (``SplineSurface.tessellate`` on a flat-capped fit)."""
-    from warp_organs.phantoms import ellipsoid_contours
+    from warp_organs.contours.phantoms import ellipsoid_contours
     from warp_organs.surface import fit_surface
 
     s = fit_surface(ellipsoid_contours(30.0, 20.0, 25.0, n_slices=40, n_points=64),

@@ -222,7 +222,7 @@ def test_fill_and_reconstruct_never_overwrite_their_input(tmp_path, capsys):
     """Issue 20 item 1: ``warp-organs fill organ.npz -o organ.npz`` overwrote its input. Now
     fill, reconstruct, patient and export refuse an output that is an input (exit 2, both named,
     the input intact). Failed before."""
-    from warp_organs.phantoms import ellipsoid_contours
+    from warp_organs.contours.phantoms import ellipsoid_contours
 
     organ = tmp_path / "organ.npz"
     ellipsoid_contours(12.0, 10.0, 8.0, n_slices=6, n_points=32).write_npz(organ)

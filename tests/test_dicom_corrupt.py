@@ -35,7 +35,7 @@ def seeds(tmp_path_factory):
     """{name: file bytes}: pydicom's rtstruct.dcm and a two-ROI file of warp-organs' own writer."""
     from pydicom.data import get_testdata_file
 
-    from warp_organs.phantoms import ellipsoid_contours
+    from warp_organs.contours.phantoms import ellipsoid_contours
     from warp_organs.radiotherapy import write_rtstruct
 
     d = tmp_path_factory.mktemp("seeds")
@@ -165,7 +165,7 @@ def test_export_refuses_a_truncated_reference(seeds, tmp_path, capsys):
     """``export --reference truncated.dcm`` (and write_rtstruct / export_result given it) raises the
     ContourError before any work and writes nothing; the whole file is accepted. Checked to fail
     before the fix: the truncated reference was copied from without complaint."""
-    from warp_organs.phantoms import ellipsoid_contours
+    from warp_organs.contours.phantoms import ellipsoid_contours
     from warp_organs.radiotherapy import export_result, write_rtstruct
 
     cut = _truncated_seed(tmp_path, seeds["own"])

@@ -40,7 +40,7 @@ def _check_valid(body, boundary):
 
 @pytest.fixture(scope="module")
 def bladder(device):
-    from warp_organs.phantoms import bladder_contours
+    from warp_organs.contours.phantoms import bladder_contours
     from warp_organs.surface import fit_surface
 
     # the counts fit_surface(bladder_contours()) chooses at its 1 mm tolerance (test_surface.py::

@@ -268,7 +268,7 @@ def test_output_never_replaces_an_input(tmp_path, capsys):
     """Issue 20 item 1 (refusal part): a scene whose contours are ``kidney.npz``, run with
     ``-o kidney.usdc``, silently replaced ``kidney.npz`` with its trajectory. Now the run is
     refused with exit 2 naming both, before any work, and the input is intact. Failed before."""
-    from warp_organs.phantoms import ellipsoid_contours
+    from warp_organs.contours.phantoms import ellipsoid_contours
 
     contours = tmp_path / "kidney.npz"
     ellipsoid_contours(12.0, 10.0, 8.0, n_slices=6, n_points=32).write_npz(contours)

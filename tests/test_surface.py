@@ -1,4 +1,4 @@
-"""Closed B-spline surface fit and tessellation (warp_organs.surface, warp_organs.phantoms).
+"""Closed B-spline surface fit and tessellation (warp_organs.surface, warp_organs.contours.phantoms).
 
 Pure NumPy/SciPy/trimesh geometry (no Warp kernels), so there is no device parameter here.
 """
@@ -14,8 +14,8 @@ import pytest
 import trimesh
 
 from warp_organs.contours import ContourStack
+from warp_organs.contours.phantoms import bladder_contours, ellipsoid_contours, rounded
 from warp_organs.errors import ContourError, SurfaceError
-from warp_organs.phantoms import bladder_contours, ellipsoid_contours, rounded
 from warp_organs.surface import SplineSurface, fit_surface
 
 REPO = Path(__file__).resolve().parents[1]

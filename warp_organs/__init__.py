@@ -24,6 +24,7 @@ from .contours import (
     read_contours,
     register_contour_reader,
 )
+from .contours.phantoms import bladder_contours, ellipsoid_contours
 from .effects import (
     EFFECTS,
     BoundaryWall,
@@ -46,7 +47,6 @@ from .implicit import implicit_mesh, implicit_reconstruction
 from .labels import label_values, label_volume_mesh, read_label_contours
 from .particles import FLAG_ACTIVE, FLAG_IN_CONTACT, FLAG_PINNED, ParticleState
 from .patient import PatientModel, PatientRoi, patient_model, patient_scene, write_patient_scene
-from .phantoms import bladder_contours, ellipsoid_contours
 from .radiotherapy import (
     DisplacementField,
     Trajectory,

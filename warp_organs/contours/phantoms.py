@@ -106,7 +106,7 @@ def bladder_contours(n_slices: int = 91, n_points: int = 73, seed: int = 0, *,
         if noise_mm > 0:
             q = q + rng.normal(0.0, noise_mm, size=q.shape)
         polys.append(q)
-    return ContourStack.from_arrays(zs, polys, source="warp_organs.phantoms.bladder_contours")
+    return ContourStack.from_arrays(zs, polys, source="warp_organs.contours.phantoms.bladder_contours")
 
 
 def ellipsoid_contours(a: float, b: float, c: float, n_slices: int = 40, n_points: int = 64, *,

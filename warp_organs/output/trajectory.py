@@ -18,8 +18,8 @@ import numpy as np
 
 from .._util import atomic_path
 from ..contours import read_contours
+from ..contours.phantoms import bladder_contours
 from ..errors import WarpOrgansError
-from ..phantoms import bladder_contours
 from .grid import VoxelGrid, _world
 
 TRAJECTORY_FORMAT = "warp-organs-trajectory"

@@ -17,9 +17,9 @@ from scipy.spatial import cKDTree
 from .._util import default_device
 from ..boundary import Boundary, read_mesh
 from ..contours import read_contours
+from ..contours.phantoms import bladder_contours
 from ..effects import Obstacles
 from ..errors import SceneError, SimulationUnstable, WarpOrgansError
-from ..phantoms import bladder_contours
 from ..radiotherapy import TrajectoryRecorder, save_trajectory, scene_slice_planes
 from ..simulate import SimObject, Simulation, read_checkpoint
 from ..surface import fit_surface

@@ -267,7 +267,7 @@ def bench_springs(device: str, n: int, seconds: float, bw: float, seed: int = 0,
 def bladder_boundary(device: str):
     """Boundary of the bladder phantom (contours -> B-spline surface -> mesh)."""
     from warp_organs.boundary import Boundary
-    from warp_organs.phantoms import bladder_contours
+    from warp_organs.contours.phantoms import bladder_contours
     from warp_organs.surface import fit_surface
 
     return Boundary.from_surface(fit_surface(bladder_contours()), device=device)
