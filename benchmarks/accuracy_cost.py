@@ -64,8 +64,7 @@ def machine_of(device: str) -> str:
 
 
 def scenes(device):
-    from warp_organs import shapes
-    from warp_organs.boundary import Boundary
+    from warp_organs.boundary import Boundary, shapes
     from warp_organs.contours.phantoms import bladder_contours
     from warp_organs.surface import fit_surface
 

@@ -51,9 +51,8 @@ def main(argv=None):
     import matplotlib.pyplot as plt
     import warp as wp
 
-    from warp_organs import shapes
     from warp_organs._util import atomic_path
-    from warp_organs.boundary import Boundary
+    from warp_organs.boundary import Boundary, shapes
     from warp_organs.fill import FillConfig, Layer, fill, fill_metrics
 
     ap = argparse.ArgumentParser(description=__doc__)

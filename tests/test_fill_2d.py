@@ -9,8 +9,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from warp_organs import shapes
-from warp_organs.boundary import Boundary
+from warp_organs.boundary import Boundary, shapes
 from warp_organs.fill import FillConfig, fill
 
 FAST = dict(metric_samples=4000, interior_samples=2000)

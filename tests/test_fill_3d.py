@@ -11,8 +11,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from warp_organs import shapes
-from warp_organs.boundary import Boundary
+from warp_organs.boundary import Boundary, shapes
 from warp_organs.fill import FillConfig, distance_to_spheres, fill
 
 FAST = dict(metric_samples=5000, interior_samples=4000)

@@ -11,10 +11,9 @@ from . import (
     errors,
     labels,  # noqa: F401  (registers the .nii / .nii.gz contour reader)
     plots,
-    shapes,
 )
 from .body import Material, SpringNetwork, build_springs, connected_components
-from .boundary import Boundary
+from .boundary import Boundary, shapes
 from .branching import ContourSurface, ContourSurfaceReport, fit_contour_surface
 from .bspline import PeriodicCurve, fit_contour
 from .contours import (

@@ -5,7 +5,7 @@ Modules
 ``mesh`` (:class:`Boundary`: a watertight, outward ``wp.Mesh`` in millimetres with signed
 distance, closest points, normals and samples; :func:`read_mesh`, :data:`MESH_SUFFIXES`) and
 ``shapes`` (the paper's 2D test outlines and small 3D meshes: :func:`~warp_organs.boundary.shapes.square`,
-``organ_2d``, ``two_cavities``, ``torus``, ``y_branch``; :mod:`warp_organs.shapes` re-exports them).
+``organ_2d``, ``two_cavities``, ``torus``, ``y_branch``; ``warp_organs.shapes`` is the same module).
 Every name of the former ``warp_organs/boundary.py`` module is importable from here.
 """
 

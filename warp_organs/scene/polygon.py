@@ -10,12 +10,11 @@ from dataclasses import replace
 import numpy as np
 from scipy.spatial import cKDTree
 
-from .. import shapes
-from ..boundary import Boundary
+from ..boundary import Boundary, shapes
 from ..errors import SceneError, WarpOrgansError
 
 _POLYGON_SHAPES = ("square", "organ_2d", "two_cavities")
-"""Named outlines of ``polygon = "shapes:NAME"`` (generators of :mod:`warp_organs.shapes`)."""
+"""Named outlines of ``polygon = "shapes:NAME"`` (generators of :mod:`warp_organs.boundary.shapes`)."""
 
 
 def polygon_xy(spec, args=None) -> np.ndarray:
@@ -25,7 +24,7 @@ def polygon_xy(spec, args=None) -> np.ndarray:
     ----------
     spec : sequence of [x, y] [mm], or str
         Inline vertices, or ``"shapes:square"`` / ``"shapes:organ_2d"`` / ``"shapes:two_cavities"``
-        (the :mod:`warp_organs.shapes` generator of that name).
+        (the :mod:`warp_organs.boundary.shapes` generator of that name).
     args : dict or sequence of (key, value), optional
         Keyword arguments of the named generator (``[objects.polygon_args]``; lengths in mm).
 
