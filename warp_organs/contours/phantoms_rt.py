@@ -13,8 +13,8 @@ import math
 import numpy as np
 from scipy.interpolate import CubicSpline
 
-from ..fit_errors import even_odd_area, slab_volume
 from ..polyline import polygon_area
+from ..surface.fit_errors import even_odd_area, slab_volume
 from .model import ContourStack
 
 __all__ = [

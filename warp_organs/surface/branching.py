@@ -101,7 +101,7 @@ class ContourSurfaceReport:
     """Wall time of fitting and assembly [s]."""
     errors: FitErrors | None = None
     """Two-sided errors along the edges of the mesh's sections: (a) contour -> section,
-    (b) section -> contour, (c) between slices (:mod:`warp_organs.fit_errors`)."""
+    (b) section -> contour, (c) between slices (:mod:`warp_organs.surface.fit_errors`)."""
     slab_volume_mm3: float = float("nan")
     """Contour slab volume of the data [mm^3] (even-odd area x slice thickness, summed)."""
     tolerance_mm: float | None = None

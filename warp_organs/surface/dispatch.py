@@ -53,7 +53,7 @@ def fit_surface(stack, degree=(3, 3), control_points=None, *, tolerance_mm: floa
        or a BODY cut by the scan's field of view ends flat). ``"auto"`` takes ``"flat"`` where an
        end looks cut rather than tapering (end contour wider than a slice gap, and its area
        less than a third smaller than the next slice's), else ``"dome"``.
-    5. **Errors along the edges, both ways** (:mod:`warp_organs.fit_errors`): (a) each contour
+    5. **Errors along the edges, both ways** (:mod:`warp_organs.surface.fit_errors`): (a) each contour
        polyline to the surface's section on its plane, (b) that section to the polyline (what
        catches a bulge between sparse vertices), (c) the section half-way between slices to the
        slice-to-slice interpolation. ``report.errors`` gives max / p95 / RMS of each and the

@@ -39,7 +39,7 @@ class SurfaceFitReport:
     """Distance of the bottom and top pole beyond the end slices [mm]."""
     errors: FitErrors | None = None
     """Two-sided errors along the edges: (a) contour -> surface section, (b) section -> contour,
-    (c) between slices against the slice-to-slice interpolation (:mod:`warp_organs.fit_errors`)."""
+    (c) between slices against the slice-to-slice interpolation (:mod:`warp_organs.surface.fit_errors`)."""
     slab_volume_mm3: float = float("nan")
     """Contour slab volume of the data [mm^3] (area x slice thickness, summed)."""
     method: str = "spline"
