@@ -34,7 +34,7 @@ sys.modules["warp_organs"] = pkg  # the surface modules without the package __in
 import numpy as np, trimesh, scipy.sparse, scipy.ndimage, scipy.spatial, skimage.measure
 from warp_organs.surface import SplineSurface
 from warp_organs.branching import data_to_mesh_distances
-from warp_organs.implicit import implicit_reconstruction
+from warp_organs.surface.implicit import implicit_reconstruction
 from warp_organs.contours import ContourStack
 assert "warp" not in sys.modules
 resource.setrlimit(resource.RLIMIT_AS, (3 << 30, 3 << 30))

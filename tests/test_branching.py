@@ -21,7 +21,7 @@ from warp_organs.branching import (
 )
 from warp_organs.contours import ContourStack
 from warp_organs.errors import ContourError, SurfaceError
-from warp_organs.implicit import implicit_reconstruction, slice_sdf
+from warp_organs.surface.implicit import implicit_reconstruction, slice_sdf
 
 # ------------------------------------------------------------------------------------ shapes
 

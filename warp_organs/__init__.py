@@ -41,7 +41,6 @@ from .effects import (
     VolumePreservation,
 )
 from .fill import FillConfig, FillReport, Layer, ParticleBody, distance_to_spheres, fill, fill_metrics
-from .implicit import implicit_mesh, implicit_reconstruction
 from .labels import label_values, label_volume_mesh, read_label_contours
 from .particles import FLAG_ACTIVE, FLAG_IN_CONTACT, FLAG_PINNED, ParticleState
 from .patient import PatientModel, PatientRoi, patient_model, patient_scene, write_patient_scene
@@ -69,6 +68,7 @@ from .simulate import SimObject, Simulation, SimulationResult, convex_area, conv
 from .solver import BoundaryContact, LennardJones, NeighborGrid, Solver, neighbor_pairs
 from .surface import FlatCappedSurface, SplineSurface, SurfaceFitReport, fit_surface
 from .surface.fit_errors import ErrorStats, FitErrors, mesh_fit_errors, slab_volume
+from .surface.implicit import implicit_mesh, implicit_reconstruction
 from .sweep import (
     SweepResult,
     load_sweep_toml,

@@ -16,7 +16,7 @@ planar contours, using the topology of :mod:`warp_organs.topology`:
     ends flat half a gap beyond its last slice), islands inside holes are added back, and so on
     by even-odd depth. The spline pieces stay available in :attr:`ContourSurface.branches`.
 ``method="implicit"``
-    :func:`warp_organs.implicit.implicit_reconstruction`: per-slice signed distance fields,
+    :func:`warp_organs.surface.implicit.implicit_reconstruction`: per-slice signed distance fields,
     linear in z, marching cubes. Handles anything; the surface is a grid-resolution mesh rather
     than a smooth spline.
 ``method="auto"`` (default)
@@ -231,7 +231,7 @@ def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_p
     resolution : optional
         Tessellation of the pieces, ``(n_u, n_v)`` (branch method; default: chordal error under
         0.1 mm) or XY grid spacing [mm] (implicit method; default
-        :func:`warp_organs.implicit.default_implicit_spacing`; ``implicit_spacing_mm`` also sets it).
+        :func:`warp_organs.surface.implicit.default_implicit_spacing`; ``implicit_spacing_mm`` also sets it).
     chordal_tolerance_mm : float
         Branch method, default resolution: chordal error bound [mm] of each piece's tessellation.
     junction_overlap : float
