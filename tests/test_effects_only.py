@@ -42,7 +42,7 @@ import pytest
 
 from warp_organs.effects import EFFECTS
 
-CORE = {"particle", "neighbors", "integrate", "contact", "fill"}
+CORE = {"particle", "neighbors", "list_forces", "list_half_overflow", "integrate", "contact", "fill"}
 """Kernel modules any scene may load (see the module docstring)."""
 
 KERNELS = {

@@ -19,9 +19,7 @@ import numpy as np
 import warp as wp
 
 from ..errors import WarpOrgansError
-from ..kernels.neighbors import (
-    lj126_half_finish_kernel,
-    lj126_half_forces_kernel,
+from ..kernels.list_forces import (
     lj126_list_forces_kernel,
     lj126_list_forces_masked_kernel,
     lj126_list_forces_unroll4_kernel,
@@ -29,9 +27,13 @@ from ..kernels.neighbors import (
     lj126_list_reduce_kernel,
     lj126_list_step_kernel,
     lj126_list_step_unroll4_kernel,
+    lj_list_forces_kernel,
+)
+from ..kernels.list_half_overflow import (
+    lj126_half_finish_kernel,
+    lj126_half_forces_kernel,
     lj126_overflow_cells_kernel,
     lj126_overflow_kernel,
-    lj_list_forces_kernel,
 )
 from ..kernels.particle import lj_energy_kernel, lj_forces_kernel
 from .grid import NeighborGrid
