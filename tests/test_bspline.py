@@ -1,4 +1,4 @@
-"""Periodic B-spline contour fitting (warp_organs.bspline): exactness, seam continuity, errors.
+"""Periodic B-spline contour fitting (warp_organs.surface.bspline): exactness, seam continuity, errors.
 
 Pure NumPy/SciPy geometry (no Warp kernels), so there is no device parameter here.
 """
@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 from scipy.interpolate import BSpline
 
-from warp_organs.bspline import (
+from warp_organs.errors import ContourError, SurfaceError
+from warp_organs.surface.bspline import (
     PeriodicCurve,
     basis_derivatives,
     chord_parameters,
@@ -18,7 +19,6 @@ from warp_organs.bspline import (
     fit_contour,
     periodic_design_matrix,
 )
-from warp_organs.errors import ContourError, SurfaceError
 
 
 def _known_curve(n=12, k=3, seed=1):

@@ -5,8 +5,8 @@ import numpy as np
 import pytest
 
 from warp_organs import ContourStack, fit_surface
-from warp_organs.bspline import _eval_periodic, fit_contour
 from warp_organs.polyline import points_to_segments, resample_closed
+from warp_organs.surface.bspline import _eval_periodic, fit_contour
 from warp_organs.surface.fit_errors import mesh_fit_errors, section_errors, slab_volume
 
 

@@ -15,7 +15,6 @@ from . import (
 from .body import Material, SpringNetwork, build_springs, connected_components
 from .boundary import Boundary, shapes
 from .branching import ContourSurface, ContourSurfaceReport, fit_contour_surface
-from .bspline import PeriodicCurve, fit_contour
 from .contours import (
     ContourSlice,
     ContourStack,
@@ -67,6 +66,7 @@ from .scene import Scene, SceneConfig, load_scene, polygon_xy
 from .simulate import SimObject, Simulation, SimulationResult, convex_area, convex_volume
 from .solver import BoundaryContact, LennardJones, NeighborGrid, Solver, neighbor_pairs
 from .surface import FlatCappedSurface, SplineSurface, SurfaceFitReport, fit_surface
+from .surface.bspline import PeriodicCurve, fit_contour
 from .surface.fit_errors import ErrorStats, FitErrors, mesh_fit_errors, slab_volume
 from .surface.implicit import implicit_mesh, implicit_reconstruction
 from .sweep import (

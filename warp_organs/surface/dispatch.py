@@ -38,7 +38,7 @@ def fit_surface(stack, degree=(3, 3), control_points=None, *, tolerance_mm: floa
        and 1 mm), parameterised by arc length from a common seam (where the ray from the
        contour's centroid in direction ``seam_angle`` leaves it) and fitted by a closed periodic
        B-spline of degree ``k`` with ``n_u`` control points, by least squares weighted by the arc
-       length each sample stands for (:func:`~warp_organs.bspline.fit_periodic_weighted`), so a
+       length each sample stands for (:func:`~warp_organs.surface.bspline.fit_periodic_weighted`), so a
        dense stretch of vertices does not outvote a long straight edge.
     2. Start points are aligned across slices: the control polygon of slice ``i`` is cyclically
        shifted by the shift that minimises the summed distance to slice ``i - 1``'s.

@@ -1,7 +1,7 @@
 """Closed biparametric B-spline surface through a stack of planar contours, and its tessellation.
 
 The construction follows the paper: every contour is fitted by a closed periodic B-spline curve of
-degree ``k`` with the same number ``n_u`` of control points (:func:`warp_organs.bspline.fit_contour`),
+degree ``k`` with the same number ``n_u`` of control points (:func:`warp_organs.surface.bspline.fit_contour`),
 the control polygons are aligned across slices, and each column of control points is then
 approximated across the slices by an open (clamped) B-spline of degree ``l`` in ``v``, with a pole
 point (a control row collapsed to one point, the paper's degenerate section) below the bottom
@@ -87,7 +87,7 @@ class SplineSurface(_Tessellation):
     def _basis_u(self, u, n_der):
         """Non-zero basis functions in u: ``(N (P, n_der + 1, k + 1), idx (P, k + 1))``.
 
-        Same values as :func:`warp_organs.bspline._periodic_basis` (uniform periodic knots), by
+        Same values as :func:`warp_organs.surface.bspline._periodic_basis` (uniform periodic knots), by
         Horner's rule on the polynomial pieces (about twice as fast as the Vandermonde form).
         """
         k, n = self.degree[0], self.n_u
