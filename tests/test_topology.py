@@ -1,4 +1,4 @@
-"""Contour topology (warp_organs.topology): outer contours and holes, keyholes, branches.
+"""Contour topology (warp_organs.contours.topology): outer contours and holes, keyholes, branches.
 
 Pure NumPy/manifold3d geometry (no Warp kernels), so there is no device parameter here.
 """
@@ -11,14 +11,14 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from warp_organs.contours import ContourStack
-from warp_organs.errors import ContourError
-from warp_organs.topology import (
+from warp_organs.contours.topology import (
     analyse_topology,
     classify_slice,
     even_odd_inside,
     signed_area,
     split_keyholes,
 )
+from warp_organs.errors import ContourError
 
 
 def circle(r, n=48, c=(0.0, 0.0), ccw=True, phase=0.0):
@@ -178,7 +178,7 @@ def test_classification_invariant_under_start_point_and_orientation(shift, rever
 
 
 def test_needs_topology_detects_several_contours_and_keyholes():
-    from warp_organs.topology import needs_topology
+    from warp_organs.contours.topology import needs_topology
 
     zs = [0.0, 2.0]
     assert not needs_topology(ContourStack.from_arrays(zs, [circle(5.0), circle(4.0)]))

@@ -23,6 +23,7 @@ from .contours import (
     register_contour_reader,
 )
 from .contours.phantoms import bladder_contours, ellipsoid_contours
+from .contours.topology import StackTopology, analyse_topology, split_keyholes
 from .effects import (
     EFFECTS,
     BoundaryWall,
@@ -74,7 +75,6 @@ from .sweep import (
     load_sweep_toml,
     sweep,  # noqa: E402  (the function; the module stays importable as warp_organs.sweep)
 )
-from .topology import StackTopology, analyse_topology, split_keyholes
 from .usd import UsdRecorder, UsdWriter, validate_stage
 
 __all__ = [

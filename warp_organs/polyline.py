@@ -153,7 +153,7 @@ def signed_distance_2d(points: np.ndarray, polys) -> np.ndarray:
     Inside is even-odd over all polygons (holes are polygons inside polygons); the magnitude is
     the exact distance to the nearest edge.
     """
-    from .topology import even_odd_inside
+    from .contours.topology import even_odd_inside
 
     P = np.asarray(points, np.float64).reshape(-1, 2)
     A, B = edge_segments(polys)

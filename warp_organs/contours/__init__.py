@@ -23,7 +23,7 @@ Validation rules (see :meth:`ContourStack.from_arrays`)
 * simple polygon: no two non-adjacent edges cross or touch, and no edge folds back over its
   neighbour (tolerance 1e-10 of the bounding-box diagonal);
 * ``allow_touching=True`` relaxes the last rule and the plane rule below to "no proper crossing",
-  so RTSTRUCT keyhole contours and touching XOR holes pass (for :mod:`warp_organs.topology`);
+  so RTSTRUCT keyhole contours and touching XOR holes pass (for :mod:`warp_organs.contours.topology`);
 * clockwise contours are reoriented to counter-clockwise silently (the first point stays first);
 * entries whose z agree within ``z_tol`` (default 1e-3 mm) are one plane: their polygons are kept
   side by side (several contours on one plane, as RTSTRUCT gives them), unless two of them are the

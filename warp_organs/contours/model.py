@@ -105,7 +105,7 @@ class ContourStack:
         allow_touching : bool
             Accept contours that touch themselves or each other without crossing: RTSTRUCT
             *keyhole* contours (a hole joined to its outer contour by a zero-width channel) and
-            XOR holes that touch their outer contour, for :mod:`warp_organs.topology` to split.
+            XOR holes that touch their outer contour, for :mod:`warp_organs.contours.topology` to split.
             Proper crossings still raise. Default False: every contour must be simple.
 
         Returns

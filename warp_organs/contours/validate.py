@@ -131,7 +131,7 @@ def _clean_polygon(a: np.ndarray, where, min_width: float, allow_touching: bool 
         remedy = "a contour must be a simple closed polygon: fix the point order"
         if kind != "crosses":
             remedy += (" (a keyhole contour, a hole joined to its outer contour by a zero-width channel, "
-                       "is accepted with allow_touching=True and split by warp_organs.topology)")
+                       "is accepted with allow_touching=True and split by warp_organs.contours.topology)")
         raise where(what, remedy)
     width = 2.0 * abs(area_n) / perim_n * diag
     if width < min_width:

@@ -1,7 +1,7 @@
 """Surfaces of real contour stacks: branches, splits, merges, holes, several bodies.
 
 :func:`fit_contour_surface` reconstructs one watertight, outward triangle mesh from any stack of
-planar contours, using the topology of :mod:`warp_organs.topology`:
+planar contours, using the topology of :mod:`warp_organs.contours.topology`:
 
 ``method="branches"``
     Every branch (a chain of one-to-one matched contours on consecutive slices) is fitted like
@@ -250,7 +250,7 @@ def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_p
     keyhole_tol_mm : float
         Points closer than this [mm] are one point when splitting keyholes.
     topology : StackTopology, optional
-        Precomputed :func:`~warp_organs.topology.analyse_topology` of ``stack``.
+        Precomputed :func:`~warp_organs.contours.topology.analyse_topology` of ``stack``.
 
     Returns
     -------

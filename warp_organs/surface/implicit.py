@@ -184,7 +184,7 @@ def implicit_reconstruction(stack, *, spacing_mm: float | None = None, z_step_mm
         Largest spacing [mm] of grid levels between two slices (each gap is subdivided evenly);
         default ``spacing_mm``.
     topology : StackTopology, optional
-        A precomputed :func:`warp_organs.topology.analyse_topology` of ``stack`` (its loops are
+        A precomputed :func:`warp_organs.contours.topology.analyse_topology` of ``stack`` (its loops are
         used: keyholes split, crossings rejected).
 
     Returns
@@ -194,7 +194,7 @@ def implicit_reconstruction(stack, *, spacing_mm: float | None = None, z_step_mm
     Raises
     ------
     ContourError
-        Malformed slices (see :func:`warp_organs.topology.classify_slice`), fewer than 2 slices.
+        Malformed slices (see :func:`warp_organs.contours.topology.classify_slice`), fewer than 2 slices.
     SurfaceError
         Bad spacing, or a grid that would be too large.
     """
