@@ -27,6 +27,8 @@ import warp as wp
 from .._util import default_device
 from ..errors import SimulationUnstable, WarpOrgansError
 from ..kernels import integrate as _ki
+from ..kernels import list_forces as _klf
+from ..kernels import list_half_overflow as _klh
 from ..kernels import neighbors as _kn
 from ..kernels import particle as _kp
 from ..kernels.integrate import integrate_free_kernel, integrate_kernel
@@ -430,6 +432,8 @@ class Solver:
             wp.load_module(_kp, device=state.device)
             wp.load_module(_ki, device=state.device)
             wp.load_module(_kn, device=state.device)
+            wp.load_module(_klf, device=state.device)  # the list kernels (split out of neighbors)
+            wp.load_module(_klh, device=state.device)
             before = self.steps_taken
             try:
                 with wp.ScopedCapture(device=state.device, force_module_load=False) as cap:
