@@ -1,4 +1,4 @@
-"""Label volumes (warp_organs.labels): NIfTI -> contours per axial slice, and marching cubes.
+"""Label volumes (warp_organs.contours.labels): NIfTI -> contours per axial slice, and marching cubes.
 
 Pure NumPy/scikit-image geometry (no Warp kernels), so there is no device parameter here.
 """
@@ -9,11 +9,11 @@ import nibabel as nib
 import numpy as np
 import pytest
 
-import warp_organs.labels  # noqa: F401  (registers the .nii / .nii.gz contour reader)
+import warp_organs.contours.labels  # noqa: F401  (registers the .nii / .nii.gz contour reader)
 from warp_organs.branching import data_to_mesh_distances, fit_contour_surface
 from warp_organs.contours import read_contours
+from warp_organs.contours.labels import label_values, label_volume_mesh, read_label_contours
 from warp_organs.errors import ContourError
-from warp_organs.labels import label_values, label_volume_mesh, read_label_contours
 
 VOX = (1.0, 1.0, 3.0)
 """Anisotropic voxel size [mm]."""

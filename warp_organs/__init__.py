@@ -7,11 +7,7 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
-from . import (
-    errors,
-    labels,  # noqa: F401  (registers the .nii / .nii.gz contour reader)
-    plots,
-)
+from . import errors, plots
 from .body import Material, SpringNetwork, build_springs, connected_components
 from .boundary import Boundary, shapes
 from .branching import ContourSurface, ContourSurfaceReport, fit_contour_surface
@@ -22,6 +18,7 @@ from .contours import (
     read_contours,
     register_contour_reader,
 )
+from .contours.labels import label_values, label_volume_mesh, read_label_contours
 from .contours.phantoms import bladder_contours, ellipsoid_contours
 from .contours.topology import StackTopology, analyse_topology, split_keyholes
 from .effects import (
@@ -41,7 +38,6 @@ from .effects import (
     VolumePreservation,
 )
 from .fill import FillConfig, FillReport, Layer, ParticleBody, distance_to_spheres, fill, fill_metrics
-from .labels import label_values, label_volume_mesh, read_label_contours
 from .particles import FLAG_ACTIVE, FLAG_IN_CONTACT, FLAG_PINNED, ParticleState
 from .patient import PatientModel, PatientRoi, patient_model, patient_scene, write_patient_scene
 from .radiotherapy import (

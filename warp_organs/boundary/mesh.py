@@ -240,7 +240,7 @@ class Boundary:
         """Boundary meshed directly from a label volume (marching cubes in patient mm).
 
         ``path_or_array``: a NIfTI file or an integer array with ``affine`` (voxel -> mm);
-        anisotropic voxels are respected. See :func:`warp_organs.labels.label_volume_mesh`.
+        anisotropic voxels are respected. See :func:`warp_organs.contours.labels.label_volume_mesh`.
         """
         mesh = label_volume_mesh(path_or_array, label, affine, smooth_sigma_vox=smooth_sigma_vox, lps=lps)
         return cls.from_mesh(mesh, device=device)

@@ -109,7 +109,7 @@ def list_items(args) -> list[dict]:
         if args.label:
             labels = [int(v) for v in str(args.label).split(",")]
         else:
-            from warp_organs.labels import label_values
+            from warp_organs.contours.labels import label_values
 
             labels = label_values(_canonical_image(src))
         img = _canonical_image(src)
