@@ -69,7 +69,7 @@ def small_scene(tmp_path, **subs):
 def test_small_scene_runs_and_writes(tmp_path):
     from pxr import Usd
 
-    from warp_organs.usd import validate_stage
+    from warp_organs.output.usd import validate_stage
 
     sc = load_scene(small_scene(tmp_path))
     assert sc.config.effect_names == ("springs", "damping", "obstacles", "prescribed_motion")
@@ -160,7 +160,7 @@ def test_default_scene_cli(tmp_path):
     """`warp-organs run` (no scene): the bladder scene, shortened, writes a valid USD file."""
     from pxr import Usd
 
-    from warp_organs.usd import validate_stage
+    from warp_organs.output.usd import validate_stage
 
     out = tmp_path / "bladder.usdc"
     overrides = ["time.duration=0.2", "output.iso_surface=false", f"output.metrics=\"{tmp_path / 'm.csv'}\""]

@@ -8,8 +8,8 @@ from pxr import Usd, UsdGeom
 
 from warp_organs.body import Material
 from warp_organs.effects import Damping, Motion, Obstacle, Obstacles, PrescribedMotion, Springs
+from warp_organs.output.usd import UsdRecorder, UsdWriter, iso_surface, validate_stage
 from warp_organs.simulate import SimObject, Simulation
-from warp_organs.usd import UsdRecorder, UsdWriter, iso_surface, validate_stage
 
 
 def ball(radius=6.0, spacing=2.0):

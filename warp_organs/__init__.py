@@ -38,6 +38,7 @@ from .effects import (
     VolumePreservation,
 )
 from .fill import FillConfig, FillReport, Layer, ParticleBody, distance_to_spheres, fill, fill_metrics
+from .output.usd import UsdRecorder, UsdWriter, validate_stage
 from .particles import FLAG_ACTIVE, FLAG_IN_CONTACT, FLAG_PINNED, ParticleState
 from .patient import PatientModel, PatientRoi, patient_model, patient_scene, write_patient_scene
 from .radiotherapy import (
@@ -71,7 +72,6 @@ from .sweep import (
     load_sweep_toml,
     sweep,  # noqa: E402  (the function; the module stays importable as warp_organs.sweep)
 )
-from .usd import UsdRecorder, UsdWriter, validate_stage
 
 __all__ = [
     "__version__",

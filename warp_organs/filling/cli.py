@@ -66,7 +66,7 @@ def _write_body(body: ParticleBody, out) -> "Any":
                          repulsion=body.repulsion, masses=body.masses)
         return out
     if suffix in (".usdc", ".usda", ".usd"):
-        from ..usd import UsdWriter  # the output stage, after the fill: imported when used
+        from ..output.usd import UsdWriter  # the output stage, after the fill: imported when used
 
         w = UsdWriter(out, fps=30.0)
         w.add_points("particles", np.arange(body.count), body.radii, body.layers)

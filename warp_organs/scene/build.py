@@ -20,10 +20,10 @@ from ..contours import read_contours
 from ..contours.phantoms import bladder_contours
 from ..effects import Obstacles
 from ..errors import SceneError, SimulationUnstable, WarpOrgansError
+from ..output.usd import UsdRecorder
 from ..radiotherapy import TrajectoryRecorder, save_trajectory, scene_slice_planes
 from ..simulate import SimObject, Simulation, read_checkpoint
 from ..surface import fit_surface
-from ..usd import UsdRecorder
 from .config import ObjectConfig, OutputConfig, SceneConfig
 from .objects import _FILLERS, _obstacle_sd, _signed_distance, _surface_info, _tessellate
 from .polygon import _polygon_boundary, _polygon_wall, _scene_dim
