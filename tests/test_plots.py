@@ -11,7 +11,7 @@ import pytest
 pytest.importorskip("matplotlib")
 
 from warp_organs.errors import WarpOrgansError
-from warp_organs.plots import (
+from warp_organs.output.plots import (
     LAYER_COLORS,
     plot_fill,
     plot_fill_2d,

@@ -7,7 +7,7 @@ from __future__ import annotations
 
 __version__ = "0.1.0"
 
-from . import errors, plots
+from . import errors
 from .body import Material, SpringNetwork, build_springs, connected_components
 from .boundary import Boundary, shapes
 from .branching import ContourSurface, ContourSurfaceReport, fit_contour_surface
@@ -38,6 +38,7 @@ from .effects import (
     VolumePreservation,
 )
 from .fill import FillConfig, FillReport, Layer, ParticleBody, distance_to_spheres, fill, fill_metrics
+from .output import plots
 from .output.usd import UsdRecorder, UsdWriter, validate_stage
 from .particles import FLAG_ACTIVE, FLAG_IN_CONTACT, FLAG_PINNED, ParticleState
 from .patient import PatientModel, PatientRoi, patient_model, patient_scene, write_patient_scene

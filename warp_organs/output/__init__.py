@@ -106,7 +106,7 @@ and contours, :func:`section_mesh`, :func:`contour_volume`), ``rtstruct_writer``
 (:func:`write_rtstruct`), ``export`` (:func:`export_result`, ``warp-organs export``), ``usd``
 (:class:`~warp_organs.output.usd.UsdWriter`, :class:`~warp_organs.output.usd.UsdRecorder`) and
 ``plots`` (matplotlib figures); the last two are not imported here (import them by their module
-path; :mod:`warp_organs.plots` re-exports the plots).
+path; ``warp_organs.plots`` is the same module as ``warp_organs.output.plots``).
 :mod:`warp_organs.radiotherapy` re-exports everything else here.
 
 Units: mm, s.

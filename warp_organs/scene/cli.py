@@ -11,7 +11,7 @@ import tomllib
 
 from .._progress import fill_bar, frame_bar
 from ..errors import SceneError, SimulationUnstable, WarpOrgansError
-from ..plots import plot_run
+from ..output.plots import plot_run
 from .loader import load_scene
 
 
