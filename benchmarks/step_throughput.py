@@ -31,7 +31,7 @@ import warp as wp
 from scipy.spatial import cKDTree
 
 from warp_organs.boundary import Boundary
-from warp_organs.particles import ParticleState
+from warp_organs.engine.state import ParticleState
 from warp_organs.solver import BoundaryContact, LennardJones, Solver
 
 R = 0.5  # largest radius [mm]

@@ -14,8 +14,8 @@ from conftest import HAS_CUDA
 from scipy.spatial import cKDTree
 
 from warp_organs.boundary import Boundary
+from warp_organs.engine.state import FLAG_IN_CONTACT, ParticleState
 from warp_organs.errors import WarpOrgansError
-from warp_organs.particles import FLAG_IN_CONTACT, ParticleState
 from warp_organs.solver import BoundaryContact, LennardJones, Solver
 
 
@@ -363,7 +363,7 @@ import io, json, re, sys
 import numpy as np, warp as wp
 wp.config.quiet = True
 wp.init()
-from warp_organs.particles import ParticleState
+from warp_organs.engine.state import ParticleState
 from warp_organs.solver import LennardJones, Solver
 n, kw = int(sys.argv[1]), json.loads(sys.argv[2])
 side = int(np.ceil(n ** (1 / 3)))

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 import warp as wp
 
-from warp_organs.particles import ParticleState
+from warp_organs.engine.state import ParticleState
 from warp_organs.solver import LennardJones, Solver
 
 

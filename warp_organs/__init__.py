@@ -37,10 +37,10 @@ from .effects import (
     Springs,
     VolumePreservation,
 )
+from .engine.state import FLAG_ACTIVE, FLAG_IN_CONTACT, FLAG_PINNED, ParticleState
 from .fill import FillConfig, FillReport, Layer, ParticleBody, distance_to_spheres, fill, fill_metrics
 from .output import plots
 from .output.usd import UsdRecorder, UsdWriter, validate_stage
-from .particles import FLAG_ACTIVE, FLAG_IN_CONTACT, FLAG_PINNED, ParticleState
 from .patient import PatientModel, PatientRoi, patient_model, patient_scene, write_patient_scene
 from .radiotherapy import (
     DisplacementField,

@@ -4,7 +4,7 @@ The same organ (a capsule) centred at the origin and translated by (+600, -600, 
 filled and simulated (springs, gravity, damping, wall) the same way: the particles must agree up
 to the offset, bit for bit (issue 21; the bound was 1e-3 mm).
 
-Protection: :class:`~warp_organs.Boundary` and :class:`~warp_organs.particles.ParticleState`
+Protection: :class:`~warp_organs.Boundary` and :class:`~warp_organs.engine.state.ParticleState`
 work in a LOCAL frame (``local = world - origin``, origin at the bounding-box centre), so the
 float32 device coordinates are the same numbers for both placements. With the origin forced to 0
 the float32 spacing at 600 mm (6e-5 mm) perturbs the fill and the run diverges by millimetres.

@@ -11,7 +11,7 @@ import math
 
 import numpy as np
 
-from warp_organs.particles import FLAG_ACTIVE, ParticleState
+from warp_organs.engine.state import FLAG_ACTIVE, ParticleState
 
 
 def _grow(device, target):

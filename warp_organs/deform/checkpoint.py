@@ -48,7 +48,7 @@ buffers)."""
 def _device_arrays(sim) -> dict:
     """name -> ``wp.array``: every Warp array of the simulation's mutable parts.
 
-    Walks ``sim.clock``, ``sim.object_ids``, the :class:`~warp_organs.particles.ParticleState`
+    Walks ``sim.clock``, ``sim.object_ids``, the :class:`~warp_organs.engine.state.ParticleState`
     and every effect term (their attributes, lists, dicts and nested warp_organs objects such
     as the spring network and motion tables), in a deterministic order; an array reachable twice
     is listed once, under its first name. ``uint64`` arrays are left out: they hold mesh ids

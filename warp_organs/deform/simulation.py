@@ -1,7 +1,7 @@
 """The step loop: compose the effects a scene lists, choose dt, step frames, check stability.
 
 A :class:`Simulation` puts every object's particles in one
-:class:`~warp_organs.particles.ParticleState` (object number per particle in
+:class:`~warp_organs.engine.state.ParticleState` (object number per particle in
 :attr:`Simulation.object_ids`), builds only the listed effects (:mod:`warp_organs.deform.effects`) and
 drives the engine's :class:`~warp_organs.solver.Solver`. One substep:
 
@@ -44,9 +44,9 @@ import numpy as np
 import warp as wp
 
 from .._util import default_device
+from ..engine.state import ParticleState
 from ..errors import SimulationUnstable, WarpOrgansError
 from ..kernels.clock import clock_kernel
-from ..particles import ParticleState
 from ..solver import Solver
 from .checkpoint import read_checkpoint, replay_frames, restore_checkpoint, simulation_hash, write_checkpoint
 from .effects.base import ForceTerm, PostStepTerm, SimulationBound, SolverOptionsTerm, StableDtTerm
@@ -66,7 +66,7 @@ that a particle is running away, which :meth:`Simulation.check` reports)."""
 
 def _particle_masses(density: float, radii: np.ndarray, dim: int) -> np.ndarray:
     """Masses [g]: density x (4/3) pi R^3 (spheres), or density x pi R^2 for dim == 2 (disks,
-    density read as g/mm^2, as in :class:`~warp_organs.particles.ParticleState`)."""
+    density read as g/mm^2, as in :class:`~warp_organs.engine.state.ParticleState`)."""
     r = np.asarray(radii, np.float64)
     return density * math.pi * r * r if dim == 2 else density * 4.0 / 3.0 * math.pi * r ** 3
 

@@ -27,7 +27,7 @@ class _Relaxer:
         self.solver = None
         self.mode = "none"
         try:
-            from ..particles import ParticleState
+            from ..engine.state import ParticleState
             from ..solver import BoundaryContact, LennardJones, Solver
         except ImportError:  # engine not available
             return

@@ -11,8 +11,8 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from ..engine.state import ParticleState
 from ..errors import FillError
-from ..particles import ParticleState
 
 # --------------------------------------------------------------------------------------------
 # results
@@ -180,7 +180,7 @@ class ParticleBody:
         return int(len(self.radii))
 
     def to_state(self, *, device=None, origin=None, density: float | None = None, capacity=None):
-        """A :class:`warp_organs.particles.ParticleState` holding these particles (at rest)."""
+        """A :class:`warp_organs.engine.state.ParticleState` holding these particles (at rest)."""
         origin = np.zeros(3) if origin is None else np.asarray(origin, dtype=float)
         if density is None:
             vol = np.pi * self.radii ** 2 if self.dim == 2 else 4.0 / 3.0 * np.pi * self.radii ** 3

@@ -150,7 +150,7 @@ def _breakdown(row: dict, solver, state, dt: float) -> None:
 # ------------------------------------------------------------------------------------ cases
 def setup_lj(n: int, device: str, solver_kwargs: dict | None = None, seed: int = 0):
     """The in.lj state and solver: (state, solver, dt, params)."""
-    from warp_organs.particles import ParticleState
+    from warp_organs.engine.state import ParticleState
     from warp_organs.solver import LennardJones, Solver
 
     x = fcc_cluster(n, LJ_A)
@@ -200,7 +200,7 @@ def bench_organ(device: str, n: int, seconds: float, bw: float, variant=("hash g
     import trimesh
 
     from warp_organs.boundary import Boundary
-    from warp_organs.particles import ParticleState
+    from warp_organs.engine.state import ParticleState
     from warp_organs.solver import BoundaryContact, LennardJones, Solver
 
     label, kw = variant
