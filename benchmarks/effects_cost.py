@@ -19,8 +19,8 @@ import numpy as np
 import trimesh
 import warp as wp
 
-from warp_organs.body import Material
 from warp_organs.boundary import Boundary
+from warp_organs.deform.materials import Material
 from warp_organs.effects import (
     BoundaryWall,
     Damping,

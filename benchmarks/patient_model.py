@@ -50,7 +50,7 @@ def _commit() -> str:
 def _shell_links(traj, name: str, tolerance: float) -> tuple[int, float, float, int]:
     """(particles, mean links per particle, longest link / (r_i + r_j), particles with < 3 links)
     of the springs a shell object gets: pairs closer than (1 + tolerance) (r_i + r_j) at rest,
-    counted here with a k-d tree (the rule of warp_organs.body.build_springs)."""
+    counted here with a k-d tree (the rule of warp_organs.deform.materials.build_springs)."""
     from scipy.spatial import cKDTree
 
     idx = traj.indices(name)

@@ -16,7 +16,7 @@ import math
 
 import numpy as np
 
-from warp_organs.body import Material
+from warp_organs.deform.materials import Material
 from warp_organs.effects import Damping, LennardJonesTissue, Springs
 from warp_organs.errors import SimulationUnstable
 from warp_organs.simulate import SimObject, Simulation

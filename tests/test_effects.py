@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from warp_organs.body import Material
+from warp_organs.deform.materials import Material
 from warp_organs.effects import (
     BoundaryWall,
     Damping,
@@ -278,7 +278,7 @@ _CHILD = r"""
 import json, sys, numpy as np, trimesh, warp as wp
 wp.config.quiet = True
 from warp_organs.boundary import Boundary
-from warp_organs.body import Material
+from warp_organs.deform.materials import Material
 from warp_organs.effects import BoundaryWall, Gravity, Springs
 from warp_organs.simulate import SimObject, Simulation
 box = Boundary.from_mesh(trimesh.creation.box(extents=(20, 20, 20)), device="cpu")

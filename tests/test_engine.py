@@ -477,7 +477,7 @@ def test_cpu_and_cuda_agree():
 def _wall_springs_run(dev, body, steps=400):
     """``body`` (a fill) linked by springs, sinking under gravity onto the floor of a box that is
     its wall (wall contact every step), damped: positions, velocities and flags after ``steps``."""
-    from warp_organs.body import Material
+    from warp_organs.deform.materials import Material
     from warp_organs.effects import BoundaryWall, Damping, Gravity, Springs
     from warp_organs.simulate import SimObject, Simulation
 

@@ -8,7 +8,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from warp_organs.body import connected_components
+from warp_organs.deform.materials import connected_components
 from warp_organs.errors import SceneError, SimulationUnstable
 from warp_organs.scene import SCENES_DIR, load_scene, run_scene_cli
 

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from pxr import Usd, UsdGeom
 
-from warp_organs.body import Material
+from warp_organs.deform.materials import Material
 from warp_organs.effects import Damping, Motion, Obstacle, Obstacles, PrescribedMotion, Springs
 from warp_organs.output.usd import UsdRecorder, UsdWriter, iso_surface, validate_stage
 from warp_organs.simulate import SimObject, Simulation

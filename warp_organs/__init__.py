@@ -8,7 +8,6 @@ from __future__ import annotations
 __version__ = "0.1.0"
 
 from . import errors
-from .body import Material, SpringNetwork, build_springs, connected_components
 from .boundary import Boundary, shapes
 from .branching import ContourSurface, ContourSurfaceReport, fit_contour_surface
 from .contours import (
@@ -21,6 +20,7 @@ from .contours import (
 from .contours.labels import label_values, label_volume_mesh, read_label_contours
 from .contours.phantoms import bladder_contours, ellipsoid_contours
 from .contours.topology import StackTopology, analyse_topology, split_keyholes
+from .deform.materials import Material, SpringNetwork, build_springs, connected_components
 from .effects import (
     EFFECTS,
     BoundaryWall,

@@ -15,8 +15,8 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
-from warp_organs.body import Material
 from warp_organs.boundary import Boundary
+from warp_organs.deform.materials import Material
 from warp_organs.effects import BoundaryWall, Damping, Gravity, Springs
 from warp_organs.fill import FillConfig, fill
 from warp_organs.simulate import SimObject, Simulation

@@ -18,8 +18,8 @@ from __future__ import annotations
 import numpy as np
 import trimesh
 
-from warp_organs.body import Material
 from warp_organs.boundary import Boundary
+from warp_organs.deform.materials import Material
 from warp_organs.effects import BoundaryWall, Damping, Motion, Obstacle, Obstacles, PrescribedMotion, Springs
 from warp_organs.simulate import SimObject, Simulation
 

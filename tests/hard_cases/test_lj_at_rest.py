@@ -18,7 +18,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from warp_organs.body import Material
+from warp_organs.deform.materials import Material
 from warp_organs.effects import LennardJonesTissue
 from warp_organs.simulate import SimObject, Simulation
 

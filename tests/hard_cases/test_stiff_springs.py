@@ -21,7 +21,7 @@ import textwrap
 import numpy as np
 import pytest
 
-from warp_organs.body import Material
+from warp_organs.deform.materials import Material
 from warp_organs.effects import Damping, Springs
 from warp_organs.errors import SimulationUnstable
 from warp_organs.scene import load_scene

@@ -12,7 +12,7 @@ from typing import Any
 
 import numpy as np
 
-from ..body import Material
+from ..deform.materials import Material
 from ..errors import WarpOrgansError
 from ..fill import FillConfig
 from .polygon import _validate_polygon

@@ -232,7 +232,7 @@ def bench_springs(device: str, n: int, seconds: float, bw: float, seed: int = 0,
     "csr", "sliced", None = the device default); one result row."""
     import warp as wp
 
-    from warp_organs.body import Material
+    from warp_organs.deform.materials import Material
     from warp_organs.effects import Springs
     from warp_organs.simulate import SimObject, Simulation
 
