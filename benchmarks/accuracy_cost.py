@@ -15,7 +15,7 @@ mm on the bladder, >= 2 mm in 2D). Each row records:
   the union of spheres, see :class:`warp_organs.FillReport`), ``volume_fraction``, ``coverage``;
 - ``fill_s``: wall time of ``fill`` without the metrics (kernels compiled by a warm-up);
 - ``step_ms``: the simulation cost of the filled body: median wall time of one step (repulsive
-  Lennard-Jones + boundary contact, :class:`warp_organs.solver.Solver`, dt = its stable
+  Lennard-Jones + boundary contact, :class:`warp_organs.engine.Solver`, dt = its stable
   estimate) over 200 steps, synchronised per step;
 - ``device`` (Warp's name) and ``machine`` (lscpu model name / GPU name).
 
@@ -77,7 +77,7 @@ def step_cost_ms(boundary, body, device, steps: int = 200) -> float:
     """Median wall time [ms] of one LJ + boundary-contact step of the filled body."""
     import warp as wp
 
-    from warp_organs.solver import BoundaryContact, LennardJones, Solver
+    from warp_organs.engine import BoundaryContact, LennardJones, Solver
 
     state = body.to_state(origin=boundary.origin, device=device)
     solver = Solver([LennardJones(repulsive_only=True)], boundary=boundary,

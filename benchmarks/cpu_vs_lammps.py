@@ -151,7 +151,7 @@ def run_ours(n: int, variant, seconds: float) -> dict:
 
 
 def gt_solver():
-    from warp_organs.solver import Solver
+    from warp_organs.engine import Solver
 
     return Solver
 

@@ -31,8 +31,8 @@ import warp as wp
 from scipy.spatial import cKDTree
 
 from warp_organs.boundary import Boundary
+from warp_organs.engine import BoundaryContact, LennardJones, Solver
 from warp_organs.engine.state import ParticleState
-from warp_organs.solver import BoundaryContact, LennardJones, Solver
 
 R = 0.5  # largest radius [mm]
 LJ = dict(epsilon=1.0, n=12, m=6, cutoff=2.5)

@@ -14,9 +14,9 @@ from conftest import HAS_CUDA
 from scipy.spatial import cKDTree
 
 from warp_organs.boundary import Boundary
+from warp_organs.engine import BoundaryContact, LennardJones, Solver
 from warp_organs.engine.state import FLAG_IN_CONTACT, ParticleState
 from warp_organs.errors import WarpOrgansError
-from warp_organs.solver import BoundaryContact, LennardJones, Solver
 
 
 def _pair(device, d=3.0, R=1.0, **kw):
@@ -364,7 +364,7 @@ import numpy as np, warp as wp
 wp.config.quiet = True
 wp.init()
 from warp_organs.engine.state import ParticleState
-from warp_organs.solver import LennardJones, Solver
+from warp_organs.engine import LennardJones, Solver
 n, kw = int(sys.argv[1]), json.loads(sys.argv[2])
 side = int(np.ceil(n ** (1 / 3)))
 x = np.stack(np.meshgrid(*[np.arange(side)] * 3, indexing="ij"), -1).reshape(-1, 3)[:n] * 1.1

@@ -1,7 +1,7 @@
 """The engine's Verlet list: rebuilt on the device exactly when it could miss a pair.
 
 Each step a check kernel flags a particle that moved more than skin / 2 since the last list
-build; the grid is rebuilt and the gated list build runs only then (warp_organs.solver.NeighborGrid).
+build; the grid is rebuilt and the gated list build runs only then (warp_organs.engine.NeighborGrid).
 These tests move particles by hand between force evaluations and compare the list's forces with the
 exact hash-grid path (``neighbor_list=False``) at the same positions.
 """
@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 import warp as wp
 
+from warp_organs.engine import LennardJones, Solver
 from warp_organs.engine.state import ParticleState
-from warp_organs.solver import LennardJones, Solver
 
 
 def _gas(device, n=1500, seed=0):

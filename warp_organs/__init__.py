@@ -37,6 +37,7 @@ from .effects import (
     Springs,
     VolumePreservation,
 )
+from .engine import BoundaryContact, LennardJones, NeighborGrid, Solver, neighbor_pairs
 from .engine.state import FLAG_ACTIVE, FLAG_IN_CONTACT, FLAG_PINNED, ParticleState
 from .fill import FillConfig, FillReport, Layer, ParticleBody, distance_to_spheres, fill, fill_metrics
 from .output import plots
@@ -63,7 +64,6 @@ from .radiotherapy import (
 from .rtstruct import RoiInfo, list_rois, read_rtstruct
 from .scene import Scene, SceneConfig, load_scene, polygon_xy
 from .simulate import SimObject, Simulation, SimulationResult, convex_area, convex_volume
-from .solver import BoundaryContact, LennardJones, NeighborGrid, Solver, neighbor_pairs
 from .surface import FlatCappedSurface, SplineSurface, SurfaceFitReport, fit_surface
 from .surface.bspline import PeriodicCurve, fit_contour
 from .surface.fit_errors import ErrorStats, FitErrors, mesh_fit_errors, slab_volume

@@ -3,7 +3,7 @@
 A :class:`Simulation` puts every object's particles in one
 :class:`~warp_organs.engine.state.ParticleState` (object number per particle in
 :attr:`Simulation.object_ids`), builds only the listed effects (:mod:`warp_organs.deform.effects`) and
-drives the engine's :class:`~warp_organs.solver.Solver`. One substep:
+drives the engine's :class:`~warp_organs.engine.Solver`. One substep:
 
 1. ``solver.step(state, state, dt)``: ``f = m g``, the force terms (springs, Lennard-Jones,
    inter-object contact, volume preservation) gather their forces, semi-implicit integration with
@@ -44,10 +44,10 @@ import numpy as np
 import warp as wp
 
 from .._util import default_device
+from ..engine import Solver
 from ..engine.state import ParticleState
 from ..errors import SimulationUnstable, WarpOrgansError
 from ..kernels.clock import clock_kernel
-from ..solver import Solver
 from .checkpoint import read_checkpoint, replay_frames, restore_checkpoint, simulation_hash, write_checkpoint
 from .effects.base import ForceTerm, PostStepTerm, SimulationBound, SolverOptionsTerm, StableDtTerm
 from .hulls import convex_area, convex_volume

@@ -15,7 +15,7 @@ boundary and refine the shape. The generation rules, in the paper's words:
    :attr:`Layer.repulsion_intensity`, mm).
 
 After each insertion round the system relaxes to equilibrium (the engine's
-:class:`~warp_organs.solver.Solver`: repulsive Lennard-Jones + boundary contact + damping); when a
+:class:`~warp_organs.engine.Solver`: repulsive Lennard-Jones + boundary contact + damping); when a
 round creates nothing, the next (smaller) layer starts, down to the minimal radius.
 
 *Adaptive generation* (``adaptive=True``): a candidate first tries the biggest radius of the

@@ -50,7 +50,7 @@ class _BatchGrowth:
 
         state = relaxer.state
         if state is None:
-            raise FillError("strategy='batch' needs the particle engine (warp_organs.solver); "
+            raise FillError("strategy='batch' needs the particle engine (warp_organs.engine); "
                             "use strategy='sequential'")
         self.config, self.layers, self.data, self.relaxer = config, layers, data, relaxer
         self.report, self.seconds, self.progress = report, seconds, progress

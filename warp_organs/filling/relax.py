@@ -27,8 +27,8 @@ class _Relaxer:
         self.solver = None
         self.mode = "none"
         try:
+            from ..engine import BoundaryContact, LennardJones, Solver
             from ..engine.state import ParticleState
-            from ..solver import BoundaryContact, LennardJones, Solver
         except ImportError:  # engine not available
             return
         self.state = ParticleState(capacity=capacity, device=device,

@@ -150,8 +150,8 @@ def _breakdown(row: dict, solver, state, dt: float) -> None:
 # ------------------------------------------------------------------------------------ cases
 def setup_lj(n: int, device: str, solver_kwargs: dict | None = None, seed: int = 0):
     """The in.lj state and solver: (state, solver, dt, params)."""
+    from warp_organs.engine import LennardJones, Solver
     from warp_organs.engine.state import ParticleState
-    from warp_organs.solver import LennardJones, Solver
 
     x = fcc_cluster(n, LJ_A)
     v = maxwell_velocities(n, LJ_T, LJ_MASS, seed)
@@ -200,8 +200,8 @@ def bench_organ(device: str, n: int, seconds: float, bw: float, variant=("hash g
     import trimesh
 
     from warp_organs.boundary import Boundary
+    from warp_organs.engine import BoundaryContact, LennardJones, Solver
     from warp_organs.engine.state import ParticleState
-    from warp_organs.solver import BoundaryContact, LennardJones, Solver
 
     label, kw = variant
     t_setup = time.perf_counter()

@@ -90,7 +90,7 @@ def machine_info(device: str) -> dict:
     """Device name, Warp/NumPy/Python versions, CPU model, load, solver options."""
     import warp as wp
 
-    from warp_organs.solver import Solver
+    from warp_organs.engine import Solver
 
     d = wp.get_device(device)
     info = {
@@ -394,7 +394,7 @@ def grid_cells(solver, state) -> int:
             return cells
     except Exception:  # noqa: BLE001
         pass
-    from warp_organs.solver import grid_dims_for
+    from warp_organs.engine import grid_dims_for
 
     return int(np.prod(grid_dims_for(state.count)))
 
@@ -417,7 +417,7 @@ def bytes_spring_step(n: int, springs_per_particle: float) -> float:
 
 def solver_variants(choice: str = "auto", extra: dict | None = None) -> list[tuple[str, dict]]:
     """``[(label, Solver kwargs)]``: both neighbour-list settings when ``Solver`` has the option."""
-    from warp_organs.solver import Solver
+    from warp_organs.engine import Solver
 
     extra = dict(extra or {})
     has = "neighbor_list" in inspect.signature(Solver).parameters

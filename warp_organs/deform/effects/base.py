@@ -63,7 +63,7 @@ class PostStepTerm(Protocol):
 
 @runtime_checkable
 class SolverOptionsTerm(Protocol):
-    """A term carried by the engine's integrator: options of the :class:`~warp_organs.solver.Solver`."""
+    """A term carried by the engine's integrator: options of the :class:`~warp_organs.engine.Solver`."""
 
     def solver_options(self) -> dict:
         """Keyword options for the solver (``gravity``, ``damping``, ``contact``)."""

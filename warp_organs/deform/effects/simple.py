@@ -1,6 +1,6 @@
 """Effects carried by the engine's always-present integration kernel: gravity, global damping and
 the boundary wall. Their term is an :class:`OptionTerm` (options of the
-:class:`~warp_organs.solver.Solver`, no kernel of its own).
+:class:`~warp_organs.engine.Solver`, no kernel of its own).
 
 Units: mm, s, g.
 """
@@ -10,8 +10,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import ClassVar
 
+from ...engine import BoundaryContact
 from ...errors import WarpOrgansError
-from ...solver import BoundaryContact
 from .base import _Effect, _num, _vec3
 
 __all__ = ["BoundaryWall", "Damping", "Gravity", "OptionTerm"]

@@ -1,7 +1,7 @@
 """Lennard-Jones tissue (the paper's very deformable organ) and contact between objects.
 
 ``lennard_jones``: LJ inside each object of material model ``"lj"``; when every particle of the
-scene belongs to such objects it is the engine's :class:`~warp_organs.solver.LennardJones`
+scene belongs to such objects it is the engine's :class:`~warp_organs.engine.LennardJones`
 itself (:class:`EngineLJTerm`), otherwise a per-object variant of the same kernel
 (:class:`ObjectLJTerm`: the engine's Verlet-list LJ with an object mask, or
 :mod:`warp_organs.kernels.lj_tissue` on the plain grid). ``inter_object``: repulsive contact
@@ -19,10 +19,10 @@ from typing import ClassVar
 import numpy as np
 import warp as wp
 
+from ...engine import LennardJones
 from ...errors import WarpOrgansError
 from ...kernels.inter_object import inter_object_kernel
 from ...kernels.lj_tissue import object_lj_kernel
-from ...solver import LennardJones
 from .base import _Effect, _launch, _names, _num, _object_indices
 
 __all__ = ["EngineLJTerm", "InterObject", "InterObjectTerm", "LennardJonesTissue", "ObjectLJTerm"]
@@ -34,7 +34,7 @@ class LennardJonesTissue(_Effect):
     short-range repulsion, long-range attraction, particles slip, volume nearly kept.
 
     When every particle of the scene belongs to such objects this is the engine's
-    :class:`~warp_organs.solver.LennardJones` term itself; otherwise a per-object variant of the
+    :class:`~warp_organs.engine.LennardJones` term itself; otherwise a per-object variant of the
     same kernel (pairs of one LJ object only).
     """
 
