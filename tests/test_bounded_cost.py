@@ -20,9 +20,11 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from warp_organs.branching import _assemble, _closest_on_triangles, data_to_mesh_distances, fit_contour_surface
 from warp_organs.contours import ContourStack
 from warp_organs.surface import SplineSurface
+from warp_organs.surface.branch_pieces import _assemble
+from warp_organs.surface.branching import fit_contour_surface
+from warp_organs.surface.meshes import _closest_on_triangles, data_to_mesh_distances
 
 PKG = Path(__file__).resolve().parents[1] / "warp_organs"
 
@@ -33,7 +35,7 @@ pkg.__path__ = [{str(PKG)!r}]
 sys.modules["warp_organs"] = pkg  # the surface modules without the package __init__ (no Warp)
 import numpy as np, trimesh, scipy.sparse, scipy.ndimage, scipy.spatial, skimage.measure
 from warp_organs.surface import SplineSurface
-from warp_organs.branching import data_to_mesh_distances
+from warp_organs.surface.meshes import data_to_mesh_distances
 from warp_organs.surface.implicit import implicit_reconstruction
 from warp_organs.contours import ContourStack
 assert "warp" not in sys.modules

@@ -1,4 +1,4 @@
-"""Surfaces of branching / holed / multi-body contour stacks (warp_organs.branching, .implicit).
+"""Surfaces of branching / holed / multi-body contour stacks (warp_organs.surface.branching, .implicit).
 
 Pure NumPy/SciPy/manifold3d geometry (no Warp kernels), so there is no device parameter here.
 The synthetic shapes are built from analytic signed distance functions, sliced with marching
@@ -13,15 +13,11 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from skimage.measure import find_contours
 
-from warp_organs.branching import (
-    ContourSurface,
-    data_to_mesh_distances,
-    fit_contour_surface,
-    mesh_genus,
-)
 from warp_organs.contours import ContourStack
 from warp_organs.errors import ContourError, SurfaceError
+from warp_organs.surface.branching import ContourSurface, fit_contour_surface
 from warp_organs.surface.implicit import implicit_reconstruction, slice_sdf
+from warp_organs.surface.meshes import data_to_mesh_distances, mesh_genus
 
 # ------------------------------------------------------------------------------------ shapes
 

@@ -10,10 +10,11 @@ import numpy as np
 import pytest
 
 import warp_organs.contours.labels  # noqa: F401  (registers the .nii / .nii.gz contour reader)
-from warp_organs.branching import data_to_mesh_distances, fit_contour_surface
 from warp_organs.contours import read_contours
 from warp_organs.contours.labels import label_values, label_volume_mesh, read_label_contours
 from warp_organs.errors import ContourError
+from warp_organs.surface.branching import fit_contour_surface
+from warp_organs.surface.meshes import data_to_mesh_distances
 
 VOX = (1.0, 1.0, 3.0)
 """Anisotropic voxel size [mm]."""

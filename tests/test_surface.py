@@ -364,7 +364,7 @@ def test_bad_requests_raise_typed_errors():
 
 def test_several_contours_per_slice_dispatch_to_branch_reconstruction():
     """method="auto" hands a multi-contour stack to fit_contour_surface: one closed mesh."""
-    from warp_organs.branching import ContourSurface
+    from warp_organs.surface.branching import ContourSurface
 
     stack = ellipsoid_contours(A, B, C, n_slices=12, n_points=24)
     shifted = ContourStack.from_arrays(stack.zs, [[s.polygons[0], s.polygons[0] + 100.0] for s in stack.slices])

@@ -9,7 +9,6 @@ __version__ = "0.1.0"
 
 from . import errors
 from .boundary import Boundary, shapes
-from .branching import ContourSurface, ContourSurfaceReport, fit_contour_surface
 from .contours import (
     ContourSlice,
     ContourStack,
@@ -65,6 +64,7 @@ from .rtstruct import RoiInfo, list_rois, read_rtstruct
 from .scene import Scene, SceneConfig, load_scene, polygon_xy
 from .simulate import SimObject, Simulation, SimulationResult, convex_area, convex_volume
 from .surface import FlatCappedSurface, SplineSurface, SurfaceFitReport, fit_surface
+from .surface.branching import ContourSurface, ContourSurfaceReport, fit_contour_surface
 from .surface.bspline import PeriodicCurve, fit_contour
 from .surface.fit_errors import ErrorStats, FitErrors, mesh_fit_errors, slab_volume
 from .surface.implicit import implicit_mesh, implicit_reconstruction

@@ -353,7 +353,7 @@ def needs_topology(stack, *, tol_mm: float = KEYHOLE_TOL_MM) -> bool:
     """True when a stack is not one simple contour per slice (several contours, or a keyhole).
 
     A cheap test for dispatching: ``fit_surface`` handles the False case itself and hands the
-    True case to :func:`warp_organs.branching.fit_contour_surface`.
+    True case to :func:`warp_organs.surface.branching.fit_contour_surface`.
     """
     from scipy.spatial import cKDTree
 

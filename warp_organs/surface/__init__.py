@@ -15,8 +15,8 @@ its tessellation, the fit and its dispatch, branch tubes, the implicit fallback.
 ``fit_errors``     two-sided errors along the edges, slab volume
 
 Every name of the former module ``warp_organs.surface`` stays importable from here, private ones
-included, and the former module ``warp_organs.branching`` is a shim (the former
-``warp_organs.bspline``, ``.implicit`` and ``.fit_errors`` are gone: import the submodules). Setting
+included (the former modules ``warp_organs.bspline``, ``.branching``, ``.implicit`` and
+``.fit_errors`` are gone: import the submodules). Setting
 one of this package's names (``monkeypatch.setattr(surface, "time", ...)``, ``surface._search =
 ...``) sets it in the submodules the former module was split into as well, so patching works as
 it did on the single module. No Warp is imported here.

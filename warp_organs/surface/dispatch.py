@@ -27,8 +27,8 @@ def fit_surface(stack, degree=(3, 3), control_points=None, *, tolerance_mm: floa
     With one simple contour per slice this is the paper's single closed biparametric surface
     (a :class:`SplineSurface`, steps below). A stack with several contours on a slice, holes or
     keyholes, or ``method="branches"`` / ``"implicit"``, is handed to
-    :func:`warp_organs.branching.fit_contour_surface`, which returns a
-    :class:`~warp_organs.branching.ContourSurface`; both have ``tessellate()`` and ``report``
+    :func:`warp_organs.surface.branching.fit_contour_surface`, which returns a
+    :class:`~warp_organs.surface.branching.ContourSurface`; both have ``tessellate()`` and ``report``
     (``report.method``, ``report.reason``, ``report.errors``).
 
     Steps

@@ -120,7 +120,7 @@ def fit_spline_surface(stack, degree=(3, 3), control_points=None, *, tolerance_m
     B-spline surface (:class:`~warp_organs.surface.SplineSurface`, or
     :class:`~warp_organs.surface.FlatCappedSurface` for flat caps), raising where the automatic
     method would fall back. Parameters, result and errors as :func:`~warp_organs.surface.fit_surface`;
-    the branch pieces of :func:`~warp_organs.branching.fit_contour_surface` are fitted by it."""
+    the branch pieces of :func:`~warp_organs.surface.branching.fit_contour_surface` are fitted by it."""
     tol = _check_request(caps, tolerance_mm, control_points)
     t0 = time.perf_counter()
     surf, _ = _fit_spline(stack, degree, control_points, tol, t0, pole_offset_mm=pole_offset_mm,
