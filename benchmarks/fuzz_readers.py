@@ -46,7 +46,7 @@ DEFAULT_CRASHES = ROOT / "benchmarks" / "results" / "fuzz_crashes"
 
 from warp_organs.studies.fuzz import TARGETS, Stats, Target, run_random  # noqa: E402
 
-_INSTRUMENTED_OURS = {"warp_organs", "warp_organs.contours", "warp_organs.rtstruct", "warp_organs.scene",
+_INSTRUMENTED_OURS = {"warp_organs", "warp_organs.contours", "warp_organs.scene",
                       "warp_organs.errors", "warp_organs.contours.base", "warp_organs.contours.validate",
                       "warp_organs.contours.model", "warp_organs.contours.io", "warp_organs.contours.rtstruct",
                       "warp_organs.contours.dicom_check", "warp_organs.scene.config", "warp_organs.scene.loader",

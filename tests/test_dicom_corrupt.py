@@ -2,7 +2,7 @@
 
 pydicom reads a file that ends inside an element or a sequence without complaint: a truncated
 RTSTRUCT listed its cut ROIs with "0 contours", and was accepted as the export ``--reference``.
-:func:`warp_organs.rtstruct.read_dicom` walks the bytes first (every length checked against the
+:func:`warp_organs.contours.rtstruct.read_dicom` walks the bytes first (every length checked against the
 file and the item that holds it, every undefined-length item and sequence to its delimiter) and
 raises ``ContourError("truncated or corrupt DICOM file: PATH (ends at byte N inside ContourData
 (3006,0050) of item 2 of ContourSequence (3006,0040) of item 1 of ROIContourSequence (3006,0039)
@@ -24,8 +24,8 @@ import pytest
 pydicom = pytest.importorskip("pydicom")
 
 from warp_organs.cli import main  # noqa: E402
+from warp_organs.contours.rtstruct import list_rois, read_rtstruct  # noqa: E402
 from warp_organs.errors import ContourError  # noqa: E402
-from warp_organs.rtstruct import list_rois, read_rtstruct  # noqa: E402
 
 TRUNC = "truncated or corrupt DICOM file"
 
@@ -306,7 +306,8 @@ def test_pydicom_test_files_read_whole_and_its_truncated_ones_are_named():
     without complaint)."""
     from pydicom.data import get_testdata_file
 
-    from warp_organs.rtstruct import check_dicom_bytes, read_dicom
+    from warp_organs.contours.dicom_check import check_dicom_bytes
+    from warp_organs.contours.rtstruct import read_dicom
 
     folder = Path(get_testdata_file("rtstruct.dcm")).parent
     damaged = {"MR_truncated.dcm", "rtplan_truncated.dcm", "DICOMDIR-nooffset", "no_meta.dcm"}

@@ -23,7 +23,7 @@ LAZY_INTERNAL_OK = {
     "warp_organs.scene.cli": "the bundled scenes package, found at call time",
     "warp_organs.scene.objects": "fill looked up at call time: tests patch warp_organs.fill.fill",
     "warp_organs.scene.polygon": "same",
-    "warp_organs.scene.patient": "read_rtstruct looked up at call time: tests patch warp_organs.rtstruct",
+    "warp_organs.scene.patient": "read_rtstruct looked up at call time: tests patch warp_organs.contours.rtstruct",
     "warp_organs.studies.fuzz": "the readers under fuzz are imported by the targets that drive them",
     "warp_organs.studies.structure_sets": "benchmark children import only the stage they measure",
     "warp_organs.studies.throughput": "each benchmark case imports only the stages it times",

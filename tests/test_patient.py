@@ -226,7 +226,8 @@ def test_patient_defaults_readme_figures(struct):
 
 
 def test_only_the_chosen_rois_are_read(struct, monkeypatch):
-    from warp_organs import patient_model, rtstruct
+    from warp_organs import patient_model
+    from warp_organs.contours import rtstruct
 
     read = []
     real = rtstruct.read_rtstruct

@@ -9,8 +9,8 @@ import trimesh
 
 from warp_organs import radiotherapy as rt
 from warp_organs.boundary import Boundary
+from warp_organs.contours.rtstruct import list_rois, read_rtstruct
 from warp_organs.errors import WarpOrgansError
-from warp_organs.rtstruct import list_rois, read_rtstruct
 from warp_organs.scene import SCENES_DIR, load_scene
 
 RADII = (20.0, 15.0, 18.0)

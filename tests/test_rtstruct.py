@@ -16,8 +16,8 @@ from pydicom.uid import ExplicitVRLittleEndian, generate_uid  # noqa: E402
 from pydicom.valuerep import format_number_as_ds  # noqa: E402
 
 from warp_organs.contours import ContourStack, read_contours  # noqa: E402
+from warp_organs.contours.rtstruct import RoiInfo, list_rois, read_rtstruct  # noqa: E402
 from warp_organs.errors import ContourError  # noqa: E402
-from warp_organs.rtstruct import RoiInfo, list_rois, read_rtstruct  # noqa: E402
 
 RTSS = "1.2.840.10008.5.1.4.1.1.481.3"
 

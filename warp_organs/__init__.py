@@ -18,6 +18,7 @@ from .contours import (
 )
 from .contours.labels import label_values, label_volume_mesh, read_label_contours
 from .contours.phantoms import bladder_contours, ellipsoid_contours
+from .contours.rtstruct import RoiInfo, list_rois, read_rtstruct
 from .contours.topology import StackTopology, analyse_topology, split_keyholes
 from .deform.materials import Material, SpringNetwork, build_springs, connected_components
 from .effects import (
@@ -60,7 +61,6 @@ from .radiotherapy import (
     section_mesh,
     write_rtstruct,
 )
-from .rtstruct import RoiInfo, list_rois, read_rtstruct
 from .scene import Scene, SceneConfig, load_scene, polygon_xy
 from .simulate import SimObject, Simulation, SimulationResult, convex_area, convex_volume
 from .surface import FlatCappedSurface, SplineSurface, SurfaceFitReport, fit_surface

@@ -15,8 +15,8 @@ from pathlib import Path
 
 import numpy as np
 
+from ..contours.rtstruct import read_dicom
 from ..errors import WarpOrgansError
-from ..rtstruct import read_dicom
 from .dvf import displacement_field
 from .dvf_checks import dvf_checks, dvf_summary
 from .grid import VoxelGrid, _dvf_grid

@@ -16,8 +16,8 @@ import numpy as np
 
 from .._util import atomic_path
 from ..contours import ContourStack
+from ..contours.rtstruct import read_dicom
 from ..errors import ContourError
-from ..rtstruct import read_dicom
 
 _RTSS_UID = "1.2.840.10008.5.1.4.1.1.481.3"
 """SOP Class UID of RT Structure Set Storage."""

@@ -358,7 +358,7 @@ def patient_model(path, rois=None, *, out_toml=None, mesh_dir=None, name: str | 
     WarpOrgansError
         Unreadable file, unknown ROI, bad option, or no ROI left to model.
     """
-    from ..rtstruct import read_rtstruct  # looked up when called: tests patch warp_organs.rtstruct.read_rtstruct
+    from ..contours.rtstruct import read_rtstruct  # looked up when called: tests patch contours.rtstruct.read_rtstruct
 
     t_all = time.perf_counter()
     src = Path(path)
