@@ -86,9 +86,9 @@ def main(argv=None) -> int:
     wp.config.quiet = True
     import inspect
 
-    from warp_organs.patient import patient_model, write_patient_scene
     from warp_organs.radiotherapy import export_result
     from warp_organs.scene import load_scene
+    from warp_organs.scene.patient import patient_model, write_patient_scene
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -161,7 +161,7 @@ def main(argv=None) -> int:
     shells = [o for o in scene.config.objects if o.filling == "shell"]
     for o in shells:
         n, links, longest, loose = _shell_links(traj, o.name, o.material.neighbor_tolerance)
-        nominal = 4 * n_skin  # the body's shell is sized for 4N skin particles (warp_organs.patient)
+        nominal = 4 * n_skin  # the body's shell is sized for 4N skin particles (warp_organs.scene.patient)
         print(f"shell {o.name}: {n} particles (radius {o.shell.radius:g} mm"
               + f", {n / nominal:.2f} of the nominal {nominal}"
               + f"), springs to {links:.1f} neighbours on average (neighbor_tolerance "

@@ -136,7 +136,7 @@ def _objects(cfg):
     ("Liver", "ORGAN", "organ"), ("Esophagus", "AVOIDANCE", "organ"),
 ])
 def test_roi_kind(name, itype, kind):
-    from warp_organs.patient import roi_kind
+    from warp_organs.scene.patient import roi_kind
 
     assert roi_kind(name, itype) == kind
 

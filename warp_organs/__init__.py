@@ -42,7 +42,6 @@ from .engine.state import FLAG_ACTIVE, FLAG_IN_CONTACT, FLAG_PINNED, ParticleSta
 from .fill import FillConfig, FillReport, Layer, ParticleBody, distance_to_spheres, fill, fill_metrics
 from .output import plots
 from .output.usd import UsdRecorder, UsdWriter, validate_stage
-from .patient import PatientModel, PatientRoi, patient_model, patient_scene, write_patient_scene
 from .radiotherapy import (
     DisplacementField,
     Trajectory,
@@ -62,6 +61,7 @@ from .radiotherapy import (
     write_rtstruct,
 )
 from .scene import Scene, SceneConfig, load_scene, polygon_xy
+from .scene.patient import PatientModel, PatientRoi, patient_model, patient_scene, write_patient_scene
 from .simulate import SimObject, Simulation, SimulationResult, convex_area, convex_volume
 from .surface import FlatCappedSurface, SplineSurface, SurfaceFitReport, fit_surface
 from .surface.branching import ContourSurface, ContourSurfaceReport, fit_contour_surface
