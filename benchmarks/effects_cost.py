@@ -20,6 +20,7 @@ import trimesh
 import warp as wp
 
 from warp_organs.boundary import Boundary
+from warp_organs.deform import SimObject, Simulation
 from warp_organs.deform.materials import Material
 from warp_organs.effects import (
     BoundaryWall,
@@ -34,7 +35,6 @@ from warp_organs.effects import (
     Springs,
     VolumePreservation,
 )
-from warp_organs.simulate import SimObject, Simulation
 
 
 def build(effects, n_side, device):

@@ -16,10 +16,10 @@ import math
 
 import numpy as np
 
+from warp_organs.deform import SimObject, Simulation
 from warp_organs.deform.materials import Material
 from warp_organs.effects import Damping, LennardJonesTissue, Springs
 from warp_organs.errors import SimulationUnstable
-from warp_organs.simulate import SimObject, Simulation
 
 
 def ball(radius_mm, spacing):

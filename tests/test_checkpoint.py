@@ -23,9 +23,9 @@ import numpy as np
 import pytest
 import warp as wp
 
+from warp_organs.deform.checkpoint import _device_arrays, read_checkpoint
 from warp_organs.errors import SceneError
 from warp_organs.scene import load_scene, run_scene_cli
-from warp_organs.simulate import _device_arrays, read_checkpoint
 
 SCENE_3D = """
 [scene]

@@ -11,6 +11,7 @@ import numpy as np
 import pytest
 import trimesh
 
+from warp_organs.deform import SimObject, Simulation
 from warp_organs.deform.materials import Material
 from warp_organs.effects import (
     BoundaryWall,
@@ -25,7 +26,6 @@ from warp_organs.effects import (
     Springs,
     VolumePreservation,
 )
-from warp_organs.simulate import SimObject, Simulation
 
 
 def cubic_ball(radius, spacing=2.0):
@@ -280,7 +280,7 @@ wp.config.quiet = True
 from warp_organs.boundary import Boundary
 from warp_organs.deform.materials import Material
 from warp_organs.effects import BoundaryWall, Gravity, Springs
-from warp_organs.simulate import SimObject, Simulation
+from warp_organs.deform import SimObject, Simulation
 box = Boundary.from_mesh(trimesh.creation.box(extents=(20, 20, 20)), device="cpu")
 g = np.arange(-4, 5, 2.0)
 p = np.stack(np.meshgrid(g, g, g, indexing="ij"), -1).reshape(-1, 3)

@@ -477,9 +477,9 @@ def test_cpu_and_cuda_agree():
 def _wall_springs_run(dev, body, steps=400):
     """``body`` (a fill) linked by springs, sinking under gravity onto the floor of a box that is
     its wall (wall contact every step), damped: positions, velocities and flags after ``steps``."""
+    from warp_organs.deform import SimObject, Simulation
     from warp_organs.deform.materials import Material
     from warp_organs.effects import BoundaryWall, Damping, Gravity, Springs
-    from warp_organs.simulate import SimObject, Simulation
 
     box = trimesh.creation.box(extents=(40.0, 40.0, 24.0))
     box.apply_translation((0.0, 0.0, 1.0))  # floor 2 mm below the body's lowest particles

@@ -5,9 +5,9 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from warp_organs.deform import SimObject, Simulation
 from warp_organs.deform.materials import Material, build_springs, connected_components
 from warp_organs.effects import Damping, Fracture, Gravity, Motion, Pin, PrescribedMotion, Springs
-from warp_organs.simulate import SimObject, Simulation
 
 
 def lattice(nx, ny, nz, spacing=2.0):

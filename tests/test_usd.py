@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 from pxr import Usd, UsdGeom
 
+from warp_organs.deform import SimObject, Simulation
 from warp_organs.deform.materials import Material
 from warp_organs.effects import Damping, Motion, Obstacle, Obstacles, PrescribedMotion, Springs
 from warp_organs.output.usd import UsdRecorder, UsdWriter, iso_surface, validate_stage
-from warp_organs.simulate import SimObject, Simulation
 
 
 def ball(radius=6.0, spacing=2.0):

@@ -20,6 +20,7 @@ from .contours.labels import label_values, label_volume_mesh, read_label_contour
 from .contours.phantoms import bladder_contours, ellipsoid_contours
 from .contours.rtstruct import RoiInfo, list_rois, read_rtstruct
 from .contours.topology import StackTopology, analyse_topology, split_keyholes
+from .deform import SimObject, Simulation, SimulationResult, convex_area, convex_volume
 from .deform.materials import Material, SpringNetwork, build_springs, connected_components
 from .effects import (
     EFFECTS,
@@ -62,7 +63,6 @@ from .radiotherapy import (
 )
 from .scene import Scene, SceneConfig, load_scene, polygon_xy
 from .scene.patient import PatientModel, PatientRoi, patient_model, patient_scene, write_patient_scene
-from .simulate import SimObject, Simulation, SimulationResult, convex_area, convex_volume
 from .surface import FlatCappedSurface, SplineSurface, SurfaceFitReport, fit_surface
 from .surface.branching import ContourSurface, ContourSurfaceReport, fit_contour_surface
 from .surface.bspline import PeriodicCurve, fit_contour

@@ -16,10 +16,10 @@ import numpy as np
 import trimesh
 
 from warp_organs.boundary import Boundary
+from warp_organs.deform import SimObject, Simulation
 from warp_organs.deform.materials import Material
 from warp_organs.effects import BoundaryWall, Damping, Gravity, Springs
 from warp_organs.fill import FillConfig, fill
-from warp_organs.simulate import SimObject, Simulation
 
 OFFSET = np.array([600.0, -600.0, 600.0])
 

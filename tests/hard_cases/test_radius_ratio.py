@@ -25,10 +25,10 @@ import trimesh
 from scipy.spatial import cKDTree
 
 from warp_organs.boundary import Boundary
+from warp_organs.deform import SimObject, Simulation
 from warp_organs.deform.materials import Material
 from warp_organs.effects import BoundaryWall, Damping, Gravity, LennardJonesTissue
 from warp_organs.fill import FillConfig, Layer, fill
-from warp_organs.simulate import SimObject, Simulation
 
 
 def _max_rel_overlap(p, r):

@@ -6,12 +6,12 @@ organ on the CT planes. This module turns a recorded run into both.
 
 What a run must keep
 --------------------
-:class:`~warp_organs.simulate.SimulationResult` holds metrics and the final state only, so the
+:class:`~warp_organs.deform.SimulationResult` holds metrics and the final state only, so the
 per-frame particle positions are kept in a :class:`Trajectory` (world mm, per frame, plus the rest
 positions, radii, layers, object of each particle, each object's rest surface mesh, the breathing
 period and, when known, the source slice planes and reference voxel grid). Record one with
 :class:`TrajectoryRecorder` (an ``on_frame`` callback of
-:meth:`~warp_organs.simulate.Simulation.run`) or :func:`record_trajectory` (a whole scene), and
+:meth:`~warp_organs.deform.Simulation.run`) or :func:`record_trajectory` (a whole scene), and
 keep it next to the USD as an NPZ side file (:func:`save_trajectory` / :func:`load_trajectory`).
 
 Displacement interpolation (the kernel)

@@ -6,7 +6,7 @@
   section when a surface is given;
 - :func:`plot_fill`: either of the two, by the body's dimension;
 - :func:`plot_metrics`: kinetic energy, volume, maximal displacement and broken springs over time
-  of a :class:`~warp_organs.simulate.SimulationResult`;
+  of a :class:`~warp_organs.deform.SimulationResult`;
 - :func:`plot_heatmap`: one metric over two swept parameters, from a sweep's results table
   (mean over repeats and over any other swept parameter; failed points left out);
 - :func:`plot_run`: every picture of a run into a folder (what ``warp-organs run --plot`` writes).

@@ -339,7 +339,7 @@ class UsdWriter:
 
 
 class UsdRecorder:
-    """Frame callback for :meth:`warp_organs.simulate.Simulation.run` that writes a USD stage.
+    """Frame callback for :meth:`warp_organs.deform.Simulation.run` that writes a USD stage.
 
     Parameters
     ----------

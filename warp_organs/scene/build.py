@@ -1,5 +1,5 @@
 """The :class:`Scene`: a validated configuration that builds its objects (:meth:`Scene.build_objects`),
-its :class:`~warp_organs.simulate.Simulation` (:meth:`Scene.build`), names its outputs and
+its :class:`~warp_organs.deform.Simulation` (:meth:`Scene.build`), names its outputs and
 checkpoint, and runs (:meth:`Scene.run`), resumably."""
 
 from __future__ import annotations
@@ -18,11 +18,11 @@ from .._util import default_device
 from ..boundary import Boundary, read_mesh
 from ..contours import read_contours
 from ..contours.phantoms import bladder_contours
+from ..deform import SimObject, Simulation, read_checkpoint
 from ..effects import Obstacles
 from ..errors import SceneError, SimulationUnstable, WarpOrgansError
 from ..output.usd import UsdRecorder
 from ..radiotherapy import TrajectoryRecorder, save_trajectory, scene_slice_planes
-from ..simulate import SimObject, Simulation, read_checkpoint
 from ..surface import fit_surface
 from .config import ObjectConfig, OutputConfig, SceneConfig
 from .objects import _FILLERS, _obstacle_sd, _signed_distance, _surface_info, _tessellate
@@ -150,7 +150,7 @@ class Scene:
         return out, surfaces
 
     def build(self, device=None):
-        """The :class:`~warp_organs.simulate.Simulation` of this scene."""
+        """The :class:`~warp_organs.deform.Simulation` of this scene."""
         device = default_device(device)
         cfg = self.config
         objs, surfaces = self.build_objects(device)
@@ -286,7 +286,7 @@ class Scene:
             checkpoint_every: int | None = None, resume=None):
         """Build and simulate the scene; write the USD (``out`` or ``output.usd``) and the metrics CSV.
 
-        Returns a :class:`~warp_organs.simulate.SimulationResult`. On
+        Returns a :class:`~warp_organs.deform.SimulationResult`. On
         :class:`~warp_organs.errors.SimulationUnstable` the frames simulated so far are still
         written, then the error propagates.
 

@@ -31,7 +31,7 @@ row file (failed points too, unless ``retry_failed=True``; points whose worker d
 retried), so a killed sweep loses at most the points that were running. After every run the
 table ``OUT/results.csv`` (and ``OUT/results.parquet`` when pyarrow is installed) is rebuilt from
 the row files, in plan order: the parameters, the final-frame metrics of
-:class:`~warp_organs.simulate.SimulationResult`, the fill report numbers of each layered object,
+:class:`~warp_organs.deform.SimulationResult`, the fill report numbers of each layered object,
 wall time, device, host, worker and GPU, status and error message; ``OUT/sweep.json`` holds the
 plan it was built from.
 

@@ -20,9 +20,9 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Callable
 
 from .._util import default_device
+from ..deform import METRIC_NAMES
 from ..errors import SceneError
 from ..scene import load_scene
-from ..simulate import METRIC_NAMES
 
 __all__ = ["parse_gpus", "detect_gpus", "worker_plan", "run_point"]
 

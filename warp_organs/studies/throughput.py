@@ -232,9 +232,9 @@ def bench_springs(device: str, n: int, seconds: float, bw: float, seed: int = 0,
     "csr", "sliced", None = the device default); one result row."""
     import warp as wp
 
+    from warp_organs.deform import SimObject, Simulation
     from warp_organs.deform.materials import Material
     from warp_organs.effects import Springs
-    from warp_organs.simulate import SimObject, Simulation
 
     t_setup = time.perf_counter()
     a = 2.0 * R_SPRING * math.sqrt(2.0)  # nearest neighbours touch: a / sqrt 2 = 2 R
