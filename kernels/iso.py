@@ -1,7 +1,7 @@
 """Kernel of the output stage's iso-surface (``[output] iso_surface``): the smooth-surface field.
 
 :func:`iso_field_kernel` samples ``sum_p exp(-|x - p|^2 / R_p^2)`` on a regular grid (gather over
-a hash grid of the particles); :func:`warp_organs.usd.iso_surface` then runs marching cubes on
+a hash grid of the particles); :func:`warp_organs.output.usd.iso_surface` then runs marching cubes on
 it. Its own Warp module: a run without an iso-surface never compiles it. Units: mm.
 """
 

@@ -7,7 +7,7 @@ moved more than ``skin / 2`` since then, every pair within ``factor (R_i + R_j)`
 list (both ends moved at most ``skin / 2``), so the force loop visits only those ~1.3x-too-many
 entries. Each step a check kernel flags a particle that moved more than ``skin / 2`` since the
 build, and the build kernel, launched every step after the grid is rebuilt, returns at once
-unless the flag is set (``warp_organs.solver.NeighborGrid``): the list is rebuilt exactly when
+unless the flag is set (``warp_organs.engine.grid.NeighborGrid``): the list is rebuilt exactly when
 needed, inside captured graphs, with no host sync and no conditional graph node. The own cell
 grid (``neighbor_grid="cells"``) instead runs its whole rebuild in a conditional node and merges
 the check into the per-step gather (:func:`nlist_gather_check_kernel`); with one 12-6 term and no
@@ -479,7 +479,7 @@ def cells_index_kernel(order: wp.array(dtype=int), pcell: wp.array(dtype=int), i
 @wp.kernel
 def cells_overflow_flag_kernel(stats: wp.array(dtype=int), over: wp.array(dtype=int)):
     """Right after a build (one thread): ``over[0]`` = the rows that overflowed in it (``stats[1]``,
-    which the host's :meth:`~warp_organs.solver.NeighborGrid.adapt` zeroes later; ``over`` stays
+    which the host's :meth:`~warp_organs.engine.grid.NeighborGrid.adapt` zeroes later; ``over`` stays
     until the next build), the condition of the overflow gather's conditional node."""
     over[0] = stats[1]
 

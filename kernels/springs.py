@@ -7,7 +7,7 @@ The paper's spring between particles 1 and 2 (``r = P1 - P2``, ``v = v1 - v2``, 
 Every spring is stored twice, once in the row of each end, so the thread of particle ``i`` sums
 the springs of its own row and writes only ``f[i]``: no atomics, run-to-run deterministic. Row
 ``i`` is the entries ``row_start[i] + s * stride`` for ``s < row_count[i]``
-(:class:`~warp_organs.body.SpringNetwork`): ``stride`` 1 is compressed sparse rows (the CPU
+(:class:`~warp_organs.deform.materials.SpringNetwork`): ``stride`` 1 is compressed sparse rows (the CPU
 layout: a thread reads its row sequentially), ``stride`` 32 is a sliced layout (CUDA: chunks of
 32 rows, entry ``s`` of the 32 rows side by side, so a warp's loads of entry ``s`` are one
 128-byte line per array instead of 32 lines 48 bytes apart). The kernels are the same for both.
