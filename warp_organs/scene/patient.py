@@ -75,9 +75,9 @@ from .._util import atomic_path
 from ..contours import read_contours  # noqa: F401  (registers readers)
 from ..contours.rtstruct import list_rois
 from ..errors import ContourError, WarpOrgansError
-from ..output.sections import contour_volume, slice_area
 from ..surface import fit_surface
 from .objects import _tessellate
+from .patient_geometry import _measure, _nest_in_body, _nest_organs, _z_tolerance
 from .patient_toml import _ident, _parse_text, _rel, _toml_text
 
 __all__ = ["PatientModel", "PatientRoi", "patient_model", "patient_scene", "write_patient_scene", "roi_kind",
@@ -256,63 +256,16 @@ def _external_row(table):
     return None
 
 
-def _slab_bounds(z: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    if len(z) == 1:
-        return z - 0.5, z + 0.5
-    mid = 0.5 * (z[1:] + z[:-1])
-    return np.r_[z[0] - (mid[0] - z[0]), mid], np.r_[mid, z[-1] + (z[-1] - mid[-1])]
-
-
-def _measure(stack) -> tuple[float, float, tuple]:
-    """(volume mm^3, area mm^2, bounds) of a contour stack."""
-    z = stack.zs
-    lo, hi = _slab_bounds(z)
-    areas = np.array([slice_area(s) for s in stack.slices])
-    per = np.array([sum(float(np.linalg.norm(np.diff(np.vstack([p, p[:1]]), axis=0), axis=1).sum())
-                        for p in s.polygons) for s in stack.slices])
-    vol = contour_volume(stack)
-    area = float(np.sum(per * (hi - lo)) + areas[0] + areas[-1])
-    b = stack.bounds
-    b = np.asarray(b, float).reshape(2, 3) if np.size(b) == 6 else np.array([stack.points3d.min(0),
-                                                                             stack.points3d.max(0)])
-    return float(vol), area, (tuple(float(x) for x in b[0]), tuple(float(x) for x in b[1]))
-
-
-# ============================================================================ geometry relations
-def _inside(pts: np.ndarray, poly: np.ndarray) -> np.ndarray:
-    """Even-odd point-in-polygon of pts (P, 2) in poly (V, 2)."""
-    x, y = pts[:, 0:1], pts[:, 1:2]
-    a, b = poly, np.roll(poly, -1, axis=0)
-    ya, yb = a[None, :, 1], b[None, :, 1]
-    cross = (ya > y) != (yb > y)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        xi = a[None, :, 0] + (y - ya) * (b[None, :, 0] - a[None, :, 0]) / (yb - ya)
-    return np.count_nonzero(cross & (x < xi), axis=1) % 2 == 1
-
-
-def _fraction_inside(a, b, z_tol: float) -> float:
-    """Fraction of stack a's contour points inside stack b (on b's slice within z_tol of theirs)."""
-    zb = b.zs
-    n_in = n_all = 0
-    for sl in a.slices:
-        pts = np.vstack(sl.polygons)
-        n_all += len(pts)
-        j = int(np.argmin(np.abs(zb - sl.z)))
-        if abs(zb[j] - sl.z) > z_tol:
-            continue
-        inside = np.zeros(len(pts), bool)
-        for poly in b.slices[j].polygons:
-            inside ^= _inside(pts, np.asarray(poly, float))
-        n_in += int(inside.sum())
-    return n_in / max(n_all, 1)
-
-
 def _radius(area: float, n: int, floor: float, cap: float) -> float:
     r = math.sqrt(max(area, 1e-9) / (2.0 * math.sqrt(3.0) * max(n, 1)))
     return float(round(min(max(r, floor), cap), 2))
 
 
 # ============================================================================ the model
+_RIGID = ("bone", "support")
+"""ROI kinds modelled as rigid obstacles (closed meshes)."""
+
+
 def patient_model(path, rois=None, *, out_toml=None, mesh_dir=None, name: str | None = None,
                   particles: int = 600, radius_floor: float = 1.5, radius_cap: float = 12.0,
                   amplitude: float = 10.0, period: float = 4.0, duration: float = 4.0, fps: float = 20.0,
@@ -358,34 +311,79 @@ def patient_model(path, rois=None, *, out_toml=None, mesh_dir=None, name: str | 
     WarpOrgansError
         Unreadable file, unknown ROI, bad option, or no ROI left to model.
     """
-    from ..contours.rtstruct import read_rtstruct  # looked up when called: tests patch contours.rtstruct.read_rtstruct
-
     t_all = time.perf_counter()
     src = Path(path)
-    for k, v, lo in (("particles", particles, 1), ("radius_floor", radius_floor, 0), ("radius_cap", radius_cap, 0),
-                     ("amplitude", amplitude, None), ("period", period, 0), ("duration", duration, None),
-                     ("fps", fps, 0), ("settle", settle, None), ("surface_tolerance", surface_tolerance, 0)):
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or \
-                (lo is not None and v <= lo) or v < 0:
-            raise WarpOrgansError(f"patient: {k} must be a {'positive' if lo is not None else 'non-negative'} "
-                                  f"finite number, got {v!r}")
-    if radius_floor > radius_cap:
-        raise WarpOrgansError(f"patient: radius_floor {radius_floor} mm > radius_cap {radius_cap} mm")
-    if surface_method not in ("auto", "spline", "branches", "implicit"):
-        raise WarpOrgansError(f"patient: surface_method must be auto, spline, branches or implicit, got "
-                              f"{surface_method!r}")
+    _check_options(particles=particles, radius_floor=radius_floor, radius_cap=radius_cap, amplitude=amplitude,
+                   period=period, duration=duration, fps=fps, settle=settle, surface_tolerance=surface_tolerance,
+                   surface_method=surface_method)
     table = _roi_table(src)
     if not table:
         raise WarpOrgansError(f"{src}: the structure set defines no ROIs")
     chosen, ext_row, notes = _choose(src, table, rois, with_external)
     base = Path(out_toml).resolve().parent if out_toml is not None else None
     contours_ref = _rel(src, base) if base is not None else str(src.resolve())
+    scene_name = _scene_name(name, out_toml)
+
+    t0 = time.perf_counter()
+    entries, skipped = _read_rois(src, table, chosen, ext_row, supports=rois is not None)
+    t_read = time.perf_counter() - t0
+    _require_body(src, table, entries, skipped)
+    ext, organs, rigid = _by_role(entries)
+    z_tol = _z_tolerance(entries)
+    relations = _nest_organs(organs, z_tol) + (_nest_in_body(organs, ext, z_tol, notes) if ext is not None else [])
+
+    tissue_r = _radii(entries, ext, organs, particles, radius_floor, radius_cap)
+    t0 = time.perf_counter()
+    meshes = _obstacle_meshes(rigid, mesh_dir, base, scene_name, surface_method, surface_tolerance, notes)
+    t_mesh = time.perf_counter() - t0
+    domes, hi = _diaphragm(entries, ext, organs)
+
+    text = _toml_text(src=src, contours_ref=contours_ref, base=base, scene_name=scene_name, ext=ext, organs=organs,
+                      rigid=rigid, tissue_r=tissue_r, relations=relations, skipped=skipped, notes=notes,
+                      domes=domes, amplitude=amplitude, period=period, duration=duration,
+                      fps=fps, settle=settle, surface_method=surface_method, surface_tolerance=surface_tolerance,
+                      seed=seed, hi=hi)
+    cfg = _parse_text(text, base if base is not None else src.resolve().parent,
+                      str(out_toml) if out_toml is not None else f"<patient scene of {src}>")
+    return PatientModel(cfg, text, _patient_rois(entries), tuple(skipped), tuple(relations), tuple(notes), str(src),
+                        None, tuple(meshes), {"read": t_read, "meshes": t_mesh, "total": time.perf_counter() - t_all})
+
+
+def _check_options(*, surface_method: str, **values) -> None:
+    """Raise WarpOrgansError naming the first option of :func:`patient_model` out of range."""
+    lower = {"particles": 1, "radius_floor": 0, "radius_cap": 0, "period": 0, "fps": 0, "surface_tolerance": 0}
+    for k, v in values.items():
+        lo = lower.get(k)
+        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or \
+                (lo is not None and v <= lo) or v < 0:
+            raise WarpOrgansError(f"patient: {k} must be a {'positive' if lo is not None else 'non-negative'} "
+                                  f"finite number, got {v!r}")
+    if values["radius_floor"] > values["radius_cap"]:
+        raise WarpOrgansError(f"patient: radius_floor {values['radius_floor']} mm > radius_cap "
+                              f"{values['radius_cap']} mm")
+    if surface_method not in ("auto", "spline", "branches", "implicit"):
+        raise WarpOrgansError(f"patient: surface_method must be auto, spline, branches or implicit, got "
+                              f"{surface_method!r}")
+
+
+def _scene_name(name: str | None, out_toml) -> str:
+    """The scene name: ``name``, else the TOML's stem, else "patient" (made an identifier when it is not one)."""
     scene_name = name or (Path(out_toml).stem if out_toml is not None else "patient")
     if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_\-]*", scene_name):
         scene_name = _ident(scene_name, set())
+    return scene_name
 
-    # ---- read and measure the chosen ROIs (only those)
-    t0 = time.perf_counter()
+
+# ============================================================================ the model: reading the ROIs
+def _read_rois(src: Path, table, chosen, ext_row, *, supports: bool) -> tuple[list[dict], list[tuple[str, str]]]:
+    """Read and measure the chosen ROIs (only those): (entries, skipped).
+
+    Each entry is a dict (number, name, type, kind, stack, volume [mm^3], area [mm^2], bounds [mm],
+    object, ref, seconds); ``skipped`` holds ``(ROI label, reason)``. Support ROIs are read only
+    when ``supports`` (the user named the ROIs).
+    """
+    from ..contours.rtstruct import read_rtstruct  # looked up when called: tests patch contours.rtstruct.read_rtstruct
+
     taken = {"tissue", "diaphragm"}
     entries, skipped = [], []
     for num, nm, itype, n_closed in chosen:
@@ -396,7 +394,7 @@ def patient_model(path, rois=None, *, out_toml=None, mesh_dir=None, name: str | 
         kind = "external" if ext_row is not None and num == ext_row[0] else roi_kind(nm, itype)
         if kind == "external":
             kind = "organ" if ext_row is None or num != ext_row[0] else kind
-        if kind == "support" and rois is None:
+        if kind == "support" and not supports:
             skipped.append((label, "a support structure (couch, fixation), not part of the patient; name it in rois "
                             "(--rois) to make it a rigid obstacle"))
             continue
@@ -413,114 +411,93 @@ def patient_model(path, rois=None, *, out_toml=None, mesh_dir=None, name: str | 
                         "area": area, "bounds": bounds, "object": _ident(nm or f"roi_{num}", taken),
                         "ref": nm if nm and sum(r[1].casefold() == nm.casefold() for r in table) == 1 else str(num),
                         "seconds": time.perf_counter() - t_r})
-    t_read = time.perf_counter() - t0
-    if not [e for e in entries if e["kind"] not in ("bone", "support")]:
+    return entries, skipped
+
+
+def _by_role(entries) -> tuple[dict | None, list[dict], list[dict]]:
+    """(the external entry or None, the deformable organs, the rigid entries)."""
+    ext = next((e for e in entries if e["kind"] == "external"), None)
+    organs = [e for e in entries if e["kind"] not in ("external",) + _RIGID]
+    return ext, organs, [e for e in entries if e["kind"] in _RIGID]
+
+
+def _require_body(src: Path, table, entries, skipped) -> None:
+    """Raise WarpOrgansError when no deformable ROI is left (every one skipped or rigid)."""
+    if not [e for e in entries if e["kind"] not in _RIGID]:
         why = "; ".join(f"{n}: {r}" for n, r in skipped) or "only rigid (bone / support) ROIs were chosen"
         raise WarpOrgansError(f"{src}: no ROI left to model as a body ({why}); choose ROIs with closed contours "
                               f"(available: {', '.join(r[1] for r in table)})")
 
-    # ---- nesting / overlaps between the deformable objects and the body
-    ext = next((e for e in entries if e["kind"] == "external"), None)
-    organs = [e for e in entries if e["kind"] not in ("external", "bone", "support")]
-    rigid = [e for e in entries if e["kind"] in ("bone", "support")]
-    spacing = [float(np.median(np.diff(e["stack"].zs))) for e in entries if len(e["stack"].zs) > 1]
-    z_tol = 0.5 * min(spacing) if spacing else 0.5
-    relations = []
-    for e in organs:
-        e["parent"], e["exclude"], e["overlaps"] = None, [], []
-    for a in organs:
-        best = None
-        for b in organs:
-            if a is b:
-                continue
-            f = _fraction_inside(a["stack"], b["stack"], z_tol)
-            if f >= 0.95 and b["volume"] > a["volume"]:
-                if best is None or b["volume"] < best[0]["volume"]:
-                    best = (b, f)
-            elif f > 0.02 and b["volume"] >= a["volume"]:
-                a["overlaps"].append((b, f))
-        if best is not None:
-            a["parent"] = best[0]["object"]
-            best[0]["exclude"].append(a["object"])
-            relations.append((a["object"], best[0]["object"], "inside", round(best[1], 3)))
-    for a in organs:
-        for b, f in a["overlaps"]:
-            if a["parent"] == b["object"] or b["parent"] == a["object"]:
-                continue
-            if a["object"] not in b["exclude"]:
-                b["exclude"].append(a["object"])
-                relations.append((a["object"], b["object"], "overlaps", round(f, 3)))
-    if ext is not None:
-        for a in organs:
-            if a["parent"] is None:
-                f = _fraction_inside(a["stack"], ext["stack"], z_tol)
-                a["parent"] = "tissue" if f >= 0.5 else None
-                if f >= 0.5:
-                    relations.append((a["object"], ext["object"], "inside" if f >= 0.95 else "overlaps",
-                                      round(f, 3)))
-                else:
-                    notes.append(f"ROI {a['name']!r} lies mostly outside the external ROI {ext['name']!r} "
-                                 f"({f:.0%} of its points inside); it is modelled on its own")
 
-    # ---- radii, meshes
+# ============================================================================ the model: radii, meshes, diaphragm
+def _radii(entries, ext, organs, particles: int, floor: float, cap: float) -> float | None:
+    """Set each entry's particle radius [mm] (0 for a rigid one); return the tissue lattice radius
+    [mm] (None without an external ROI)."""
     for e in entries:
         n = _BODY_FACTOR * particles if e["kind"] == "external" else particles
-        e["radius"] = 0.0 if e in rigid else _radius(e["area"], n, radius_floor, radius_cap)
-    tissue_r = None
-    if ext is not None:  # a cubic lattice: one particle per (2R)^3, at most the shell's radius (thin gaps)
-        v_t = max(ext["volume"] - sum(a["volume"] for a in organs if a["parent"] == "tissue"), 0.1 * ext["volume"])
-        r_t = 0.5 * (v_t / (_BODY_FACTOR * particles)) ** (1.0 / 3.0)
-        tissue_r = float(round(min(max(r_t, radius_floor), radius_cap, ext["radius"]), 2))
-    meshes = []
-    t0 = time.perf_counter()
-    if rigid:
-        mdir = Path(mesh_dir) if mesh_dir is not None else (base if base is not None else
-                                                           Path(tempfile.mkdtemp(prefix="warp_organs_patient_")))
-        for e in rigid:
-            mp = mdir / f"{scene_name}_{e['object']}.stl"
-            e["mesh"] = mp
-            _write_obstacle_mesh(e, mp, surface_method, surface_tolerance)
-            meshes.append(mp)
-            notes.append(f"ROI {e['name']!r} ({e['kind']}) is a rigid obstacle: mesh {mp.name}")
-    t_mesh = time.perf_counter() - t0
+        e["radius"] = 0.0 if e["kind"] in _RIGID else _radius(e["area"], n, floor, cap)
+    if ext is None:
+        return None
+    # a cubic lattice: one particle per (2R)^3, at most the shell's radius (thin gaps)
+    v_t = max(ext["volume"] - sum(a["volume"] for a in organs if a["parent"] == "tissue"), 0.1 * ext["volume"])
+    r_t = 0.5 * (v_t / (_BODY_FACTOR * particles)) ** (1.0 / 3.0)
+    return float(round(min(max(r_t, floor), cap, ext["radius"]), 2))
 
-    # ---- breathing: the diaphragm under the lungs (else a quarter up the body)
+
+def _obstacle_meshes(rigid, mesh_dir, base, scene_name: str, method: str, tol: float, notes: list) -> list[Path]:
+    """Write the mesh of every rigid entry (sets its "mesh"): in ``mesh_dir``, else ``base`` (the
+    TOML's folder), else a new temporary folder. Returns the files."""
+    meshes = []
+    if not rigid:
+        return meshes
+    mdir = Path(mesh_dir) if mesh_dir is not None else (base if base is not None else
+                                                       Path(tempfile.mkdtemp(prefix="warp_organs_patient_")))
+    for e in rigid:
+        mp = mdir / f"{scene_name}_{e['object']}.stl"
+        e["mesh"] = mp
+        _write_obstacle_mesh(e, mp, method, tol)
+        meshes.append(mp)
+        notes.append(f"ROI {e['name']!r} ({e['kind']}) is a rigid obstacle: mesh {mp.name}")
+    return meshes
+
+
+def _diaphragm(entries, ext, organs) -> tuple[list[tuple], np.ndarray]:
+    """The breathing domes and the model's upper bound ``hi`` (x, y, z) [mm].
+
+    One dome under each lung (their two cupolas), else one a quarter up the body; each is
+    ``(name, centre, radius, where)``. The bounds are the external ROI's, else those of every
+    deformable entry.
+    """
+    allb = np.array([np.r_[e["bounds"][0], e["bounds"][1]] for e in entries if e["kind"] not in _RIGID])
+    lo = allb[:, :3].min(0) if ext is None else np.asarray(ext["bounds"][0])
+    hi = allb[:, 3:].max(0) if ext is None else np.asarray(ext["bounds"][1])
     lungs = [e for e in organs if e["kind"] == "lung"]
-    span_src = ext if ext is not None else None
-    allb = np.array([np.r_[e["bounds"][0], e["bounds"][1]] for e in entries if e not in rigid])
-    lo = allb[:, :3].min(0) if span_src is None else np.asarray(span_src["bounds"][0])
-    hi = allb[:, 3:].max(0) if span_src is None else np.asarray(span_src["bounds"][1])
-    domes = []  # (name, centre, radius, where): one dome under each lung (their two cupolas), else one
-    if lungs:
-        for e in lungs:
-            llo, lhi = np.asarray(e["bounds"][0]), np.asarray(e["bounds"][1])
-            r_d = float(0.75 * max(lhi[0] - llo[0], lhi[1] - llo[1]))
-            zs = e["stack"].zs  # the fitted surface ends half a slice beyond the last contour (its cap)
-            z_top = float(llo[2]) - 0.5 * float(zs[1] - zs[0] if len(zs) > 1 else 0.0) - 0.5
-            domes.append((f"diaphragm_{e['object']}" if len(lungs) > 1 else "diaphragm",
-                          (0.5 * (llo[0] + lhi[0]), 0.5 * (llo[1] + lhi[1]), z_top - r_d), r_d,
-                          f"just below {e['object']}"))
-    else:
+    domes = []
+    for e in lungs:
+        llo, lhi = np.asarray(e["bounds"][0]), np.asarray(e["bounds"][1])
+        r_d = float(0.75 * max(lhi[0] - llo[0], lhi[1] - llo[1]))
+        zs = e["stack"].zs  # the fitted surface ends half a slice beyond the last contour (its cap)
+        z_top = float(llo[2]) - 0.5 * float(zs[1] - zs[0] if len(zs) > 1 else 0.0) - 0.5
+        domes.append((f"diaphragm_{e['object']}" if len(lungs) > 1 else "diaphragm",
+                      (0.5 * (llo[0] + lhi[0]), 0.5 * (llo[1] + lhi[1]), z_top - r_d), r_d,
+                      f"just below {e['object']}"))
+    if not lungs:
         z_top = float(lo[2] + 0.25 * (hi[2] - lo[2]))
         r_d = float(0.75 * max(hi[0] - lo[0], hi[1] - lo[1]))
         domes.append(("diaphragm", (0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), z_top - r_d), r_d,
                       "a quarter up the body (no lung ROI)"))
+    return domes, hi
 
-    text = _toml_text(src=src, contours_ref=contours_ref, base=base, scene_name=scene_name, ext=ext, organs=organs,
-                      rigid=rigid, tissue_r=tissue_r, relations=relations, skipped=skipped, notes=notes,
-                      domes=domes, amplitude=amplitude, period=period, duration=duration,
-                      fps=fps, settle=settle, surface_method=surface_method, surface_tolerance=surface_tolerance,
-                      seed=seed, hi=hi)
-    cfg = _parse_text(text, base if base is not None else src.resolve().parent,
-                      str(out_toml) if out_toml is not None else f"<patient scene of {src}>")
+
+def _patient_rois(entries) -> tuple[PatientRoi, ...]:
+    """The PatientRoi of every entry."""
     prois = []
     for e in entries:
         st = e["stack"]
         prois.append(PatientRoi(e["number"], e["name"], e["type"], e["kind"], e["object"], len(st.zs),
                                 st.polygon_count, st.n_points, e["volume"], e["area"], e["bounds"], e["radius"],
                                 e.get("parent"), e["seconds"]))
-    return PatientModel(cfg, text, tuple(prois), tuple(skipped), tuple(relations), tuple(notes), str(src), None,
-                        tuple(meshes), {"read": t_read, "meshes": t_mesh, "total": time.perf_counter() - t_all})
+    return tuple(prois)
 
 
 def _write_obstacle_mesh(e, mp: Path, method: str, tol: float) -> None:
