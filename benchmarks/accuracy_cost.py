@@ -114,7 +114,7 @@ def plan(quick: bool):
 
 
 def run_device(device: str, quick: bool, log=print):
-    from warp_organs.fill import FillConfig, fill
+    from warp_organs.filling import FillConfig, fill
 
     boundaries = scenes(device)
     machine = machine_of(device)

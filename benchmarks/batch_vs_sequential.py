@@ -24,7 +24,7 @@ def main(argv=None) -> int:
     from accuracy_cost import machine_of, scenes
 
     from warp_organs._util import default_device
-    from warp_organs.fill import FillConfig, fill, fill_metrics
+    from warp_organs.filling import FillConfig, fill, fill_metrics
 
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--device", default=None)

@@ -21,8 +21,7 @@ import warp as wp
 
 from warp_organs.boundary import Boundary
 from warp_organs.deform import SimObject, Simulation
-from warp_organs.deform.materials import Material
-from warp_organs.effects import (
+from warp_organs.deform.effects import (
     BoundaryWall,
     Damping,
     Fracture,
@@ -35,6 +34,7 @@ from warp_organs.effects import (
     Springs,
     VolumePreservation,
 )
+from warp_organs.deform.materials import Material
 
 
 def build(effects, n_side, device):

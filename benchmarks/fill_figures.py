@@ -53,7 +53,7 @@ def main(argv=None):
 
     from warp_organs._util import atomic_path
     from warp_organs.boundary import Boundary, shapes
-    from warp_organs.fill import FillConfig, Layer, fill, fill_metrics
+    from warp_organs.filling import FillConfig, Layer, fill, fill_metrics
 
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--out", default=str(Path(__file__).resolve().parents[1] / "docs" / "figures"))

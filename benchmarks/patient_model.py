@@ -86,7 +86,7 @@ def main(argv=None) -> int:
     wp.config.quiet = True
     import inspect
 
-    from warp_organs.radiotherapy import export_result
+    from warp_organs.output import export_result
     from warp_organs.scene import load_scene
     from warp_organs.scene.patient import patient_model, write_patient_scene
 
@@ -155,7 +155,7 @@ def main(argv=None) -> int:
         print(f"\nskipped {nm}: {why}", end="")
     print(f"\n\nROIs modelled {len(model.rois)} ({', '.join(r.name for r in model.rois)}), "
           f"skipped {len(model.skipped)}")
-    from warp_organs.radiotherapy import load_trajectory
+    from warp_organs.output import load_trajectory
 
     traj = load_trajectory(out / "patient.trajectory.npz")
     shells = [o for o in scene.config.objects if o.filling == "shell"]

@@ -17,8 +17,8 @@ import math
 import numpy as np
 
 from warp_organs.deform import SimObject, Simulation
+from warp_organs.deform.effects import Damping, LennardJonesTissue, Springs
 from warp_organs.deform.materials import Material
-from warp_organs.effects import Damping, LennardJonesTissue, Springs
 from warp_organs.errors import SimulationUnstable
 
 

@@ -101,7 +101,7 @@ def _assert_dvf_follows_the_particles(folder, trajectory, pattern, phases, obj):
     particles' up to 2.90 mm (1.3 %), max |u| 2.89920 mm against the particles' 2.89921 mm."""
     from scipy.ndimage import map_coordinates
 
-    from warp_organs.radiotherapy import load_trajectory, phase_frames, read_displacement_nifti
+    from warp_organs.output import load_trajectory, phase_frames, read_displacement_nifti
 
     traj = load_trajectory(folder / trajectory)
     idx = np.nonzero(traj.object_of == traj.object_names.index(obj))[0]
@@ -158,7 +158,8 @@ def test_fill_command_writes_npz(tmp_path, capsys):
     fill's own report."""
     from scipy.spatial import cKDTree
 
-    from warp_organs.fill import FillConfig, _load_boundary, fill
+    from warp_organs.filling import FillConfig, fill
+    from warp_organs.filling.cli import _load_boundary
 
     out = tmp_path / "fill.npz"
     assert main(["fill", str(BLADDER), "-o", str(out), "--radius-max", "8", "--radius-min", "4", "--device", "cpu",

@@ -7,7 +7,7 @@ file and the item that holds it, every undefined-length item and sequence to its
 raises ``ContourError("truncated or corrupt DICOM file: PATH (ends at byte N inside ContourData
 (3006,0050) of item 2 of ContourSequence (3006,0040) of item 1 of ROIContourSequence (3006,0039)
 ...)")``. Files: pydicom's ``rtstruct.dcm`` (implicit VR, no preamble, undefined-length sequences)
-and one written by :func:`warp_organs.radiotherapy.write_rtstruct` (preamble, explicit VR,
+and one written by :func:`warp_organs.output.rtstruct_writer.write_rtstruct` (preamble, explicit VR,
 defined-length sequences).
 """
 
@@ -36,7 +36,7 @@ def seeds(tmp_path_factory):
     from pydicom.data import get_testdata_file
 
     from warp_organs.contours.phantoms import ellipsoid_contours
-    from warp_organs.radiotherapy import write_rtstruct
+    from warp_organs.output import write_rtstruct
 
     d = tmp_path_factory.mktemp("seeds")
     write_rtstruct(d / "own.dcm", {"Bladder": ellipsoid_contours(12.0, 10.0, 8.0, n_slices=4, n_points=12),
@@ -148,7 +148,7 @@ def _tiny_trajectory():
     """A two-frame run of one spherical object (radius 10 mm) that export can cut into contours."""
     import trimesh
 
-    from warp_organs.radiotherapy import Trajectory
+    from warp_organs.output import Trajectory
 
     sphere = trimesh.creation.icosphere(subdivisions=2, radius=10.0)
     g = np.arange(-7.5, 7.6, 2.5)
@@ -166,7 +166,7 @@ def test_export_refuses_a_truncated_reference(seeds, tmp_path, capsys):
     ContourError before any work and writes nothing; the whole file is accepted. Checked to fail
     before the fix: the truncated reference was copied from without complaint."""
     from warp_organs.contours.phantoms import ellipsoid_contours
-    from warp_organs.radiotherapy import export_result, write_rtstruct
+    from warp_organs.output import export_result, write_rtstruct
 
     cut = _truncated_seed(tmp_path, seeds["own"])
     whole = tmp_path / "whole.dcm"

@@ -3,7 +3,7 @@
 The exported DVF must not invent motion (no voxel moves farther than the farthest particle) and
 must not fold (``det J > 0`` for the map ``x -> x + u`` at every voxel, the standard DVF check);
 a rigid motion is still reproduced where the particles are. The Jacobian is computed here
-independently of :func:`warp_organs.radiotherapy.jacobian_determinant` (plain ``numpy.gradient``
+independently of :func:`warp_organs.output.dvf_checks.jacobian_determinant` (plain ``numpy.gradient``
 on an axis-aligned grid), so the checks also run against the code before the fix.
 """
 
@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from warp_organs import radiotherapy as rt
+from warp_organs import output as rt
 from warp_organs.boundary import Boundary
 from warp_organs.scene import SCENES_DIR, load_scene
 
@@ -256,7 +256,7 @@ def test_jacobian_check_flags_a_folded_field():
     Measured: central differences within 1.02e-3 A k of the exact det J (bound 1.5e-3 A k); 300
     folded inner voxels of 300 expected, 330 of the 1,200 with the one-sided faces (exact); A k =
     0.5: min det J 0.50051 (exact 0.5, bound 8e-4)."""
-    from warp_organs.radiotherapy import DisplacementField, VoxelGrid, dvf_checks, jacobian_determinant
+    from warp_organs.output import DisplacementField, VoxelGrid, dvf_checks, jacobian_determinant
 
     c, s_ = np.cos(0.3), np.sin(0.3)
     k = 2 * np.pi / 40.0  # one period over the 40 voxels (0.5 mm) of axis 0

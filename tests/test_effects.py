@@ -12,8 +12,7 @@ import pytest
 import trimesh
 
 from warp_organs.deform import SimObject, Simulation
-from warp_organs.deform.materials import Material
-from warp_organs.effects import (
+from warp_organs.deform.effects import (
     BoundaryWall,
     Damping,
     Gravity,
@@ -26,6 +25,7 @@ from warp_organs.effects import (
     Springs,
     VolumePreservation,
 )
+from warp_organs.deform.materials import Material
 
 
 def cubic_ball(radius, spacing=2.0):
@@ -279,7 +279,7 @@ import json, sys, numpy as np, trimesh, warp as wp
 wp.config.quiet = True
 from warp_organs.boundary import Boundary
 from warp_organs.deform.materials import Material
-from warp_organs.effects import BoundaryWall, Gravity, Springs
+from warp_organs.deform.effects import BoundaryWall, Gravity, Springs
 from warp_organs.deform import SimObject, Simulation
 box = Boundary.from_mesh(trimesh.creation.box(extents=(20, 20, 20)), device="cpu")
 g = np.arange(-4, 5, 2.0)

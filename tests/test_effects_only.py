@@ -1,5 +1,5 @@
 """A scene simulates only the effects it asks for: for every effect of
-:data:`warp_organs.effects.EFFECTS`, a tiny TOML scene listing that effect alone runs in a fresh
+:data:`warp_organs.deform.effects.EFFECTS`, a tiny TOML scene listing that effect alone runs in a fresh
 Python process, and no other effect's Warp kernel module is loaded (compiled or read from the
 kernel cache) or has a kernel launched.
 
@@ -40,7 +40,7 @@ import textwrap
 
 import pytest
 
-from warp_organs.effects import EFFECTS
+from warp_organs.deform.effects import EFFECTS
 
 CORE = {"particle", "neighbors", "list_forces", "list_half_overflow", "integrate", "contact", "fill"}
 """Kernel modules any scene may load (see the module docstring)."""

@@ -478,8 +478,8 @@ def _wall_springs_run(dev, body, steps=400):
     """``body`` (a fill) linked by springs, sinking under gravity onto the floor of a box that is
     its wall (wall contact every step), damped: positions, velocities and flags after ``steps``."""
     from warp_organs.deform import SimObject, Simulation
+    from warp_organs.deform.effects import BoundaryWall, Damping, Gravity, Springs
     from warp_organs.deform.materials import Material
-    from warp_organs.effects import BoundaryWall, Damping, Gravity, Springs
 
     box = trimesh.creation.box(extents=(40.0, 40.0, 24.0))
     box.apply_translation((0.0, 0.0, 1.0))  # floor 2 mm below the body's lowest particles
@@ -502,7 +502,7 @@ def test_cpu_and_cuda_agree_with_a_fill_springs_and_wall_contact():
     identical (96 vs 97 particles: a birth decided by float round-off near a threshold), both
     valid; after 400 steps (712 substeps, 95 particles in contact) positions differ by 2.9e-4 mm,
     velocities by 0.011 mm/s, flags equal."""
-    from warp_organs.fill import FillConfig, fill
+    from warp_organs.filling import FillConfig, fill
 
     sphere = trimesh.creation.icosphere(subdivisions=3, radius=10.0)
     cfg = FillConfig(radius_max=3.0, radius_min=1.5, seed=4, metric_samples=2000, interior_samples=2000)
@@ -522,7 +522,7 @@ def test_cpu_and_cuda_agree_with_a_fill_springs_and_wall_contact():
 def test_wall_springs_run_touches_the_wall_and_is_reproducible():
     """The CPU half of the comparison above (runs everywhere): the body lands on the floor (contact
     flags set, no particle outside), and two runs are bit-identical."""
-    from warp_organs.fill import FillConfig, fill
+    from warp_organs.filling import FillConfig, fill
 
     sphere = trimesh.creation.icosphere(subdivisions=3, radius=10.0)
     cfg = FillConfig(radius_max=3.0, radius_min=1.5, seed=4, metric_samples=2000, interior_samples=2000)

@@ -10,15 +10,9 @@ import trimesh
 import warp as wp
 
 from warp_organs.errors import FillError
-from warp_organs.fill import (
-    FillConfig,
-    FillReport,
-    Layer,
-    _max_overlap,
-    _resolve_conflicts,
-    distance_to_spheres,
-    fill_metrics,
-)
+from warp_organs.filling import FillConfig, FillReport, Layer, distance_to_spheres, fill_metrics
+from warp_organs.filling.grids import _resolve_conflicts
+from warp_organs.filling.report import _max_overlap
 
 wp.config.quiet = True
 wp.init()
@@ -298,7 +292,7 @@ def _sphere_boundary(device, radius=20.0):
 
 
 def _device_grids(pos, rad, layer, reach, device):
-    from warp_organs.fill import _Buffers, _DeviceClassGrids
+    from warp_organs.filling.grids import _Buffers, _DeviceClassGrids
 
     g = _DeviceClassGrids(np.asarray(reach, np.float32), np.array([60.0, 60.0, 60.0]), device,
                           _Buffers(device), "t_")
@@ -333,7 +327,7 @@ def test_feasible_candidates_obey_rules_2_and_3(device):
     wall-tangent ones are checked on the host: inside with dist >= R + ir, no overlap."""
     from scipy.spatial import cKDTree
 
-    from warp_organs.fill import _wall_distance
+    from warp_organs.filling.driver import _wall_distance
     from warp_organs.kernels import fill as K
 
     b = _sphere_boundary(device)
@@ -420,7 +414,7 @@ def test_final_pass_reactivates_exactly_the_neighbours_of_motion(device):
 
 # ---------------------------------------------------------------- command line
 def test_fill_cli_writes_npz_and_usd_and_rejects_bad_input(tmp_path, capsys):
-    from warp_organs.fill import fill_cli
+    from warp_organs.filling import fill_cli
 
     src = tmp_path / "ball.stl"
     trimesh.creation.icosphere(subdivisions=3, radius=20.0).export(src)

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from warp_organs.boundary import Boundary, shapes
-from warp_organs.fill import FillConfig, fill
+from warp_organs.filling import FillConfig, fill
 
 FAST = dict(metric_samples=4000, interior_samples=2000)
 # The adaptive two-cavity fill is compared with the decreasing-only one (radius 12 -> 2 mm) at
@@ -76,7 +76,7 @@ def test_square_layer_by_layer(square, device):
     errs = []
     for k in range(1, 4):
         keep = body.layers < k
-        from warp_organs.fill import fill_metrics
+        from warp_organs.filling import fill_metrics
         errs.append(fill_metrics(square, body.positions[keep], body.radii[keep],
                                  samples=3000)["boundary_error_p95_mm"])
     assert errs[0] > errs[1] > errs[2]

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 from warp_organs.boundary import Boundary, shapes
-from warp_organs.fill import FillConfig, distance_to_spheres, fill
+from warp_organs.filling import FillConfig, distance_to_spheres, fill
 
 FAST = dict(metric_samples=5000, interior_samples=4000)
 

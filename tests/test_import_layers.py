@@ -21,7 +21,7 @@ LAZY_INTERNAL_OK = {
     "warp_organs.filling.cli": "USD output (downstream) only when -o is a .usd file",
     "warp_organs.polyline": "topology's point-in-polygon, only for the signed distance",
     "warp_organs.scene.cli": "the bundled scenes package, found at call time",
-    "warp_organs.scene.objects": "fill looked up at call time: tests patch warp_organs.fill.fill",
+    "warp_organs.scene.objects": "fill looked up at call time: tests and sweeps patch warp_organs.filling.driver.fill",
     "warp_organs.scene.polygon": "same",
     "warp_organs.scene.patient": "read_rtstruct looked up at call time: tests patch warp_organs.contours.rtstruct",
     "warp_organs.studies.fuzz": "the readers under fuzz are imported by the targets that drive them",

@@ -75,7 +75,7 @@ def write_structure_set(path, rois=None) -> Path:
     """Write ``rois`` ({name: (RTROIInterpretedType, ContourStack or None)}, default
     :func:`structure_set_stacks`) as a DICOM RTSTRUCT (patient, study, frame of reference set;
     an ROI given None has no contour sequence)."""
-    from warp_organs.radiotherapy import write_rtstruct
+    from warp_organs.output import write_rtstruct
 
     rois = structure_set_stacks() if rois is None else rois
     with_c = {n: st for n, (_, st) in rois.items() if st is not None}
@@ -310,7 +310,7 @@ def test_fill_accepts_roi_method_tolerance(struct, tmp_path, capsys):
 def test_patient_run_export_pipeline(struct, tmp_path, monkeypatch, capsys):
     from warp_organs.boundary import Boundary
     from warp_organs.cli import main
-    from warp_organs.radiotherapy import load_trajectory
+    from warp_organs.output import load_trajectory
     from warp_organs.scene import load_scene
 
     monkeypatch.chdir(tmp_path)

@@ -31,7 +31,7 @@ from hypothesis import HealthCheck, assume, given, settings
 from hypothesis import strategies as st
 
 from warp_organs.cli import main
-from warp_organs.effects import EFFECTS
+from warp_organs.deform.effects import EFFECTS
 from warp_organs.errors import SceneError
 from warp_organs.scene import SceneConfig, load_scene
 
@@ -546,8 +546,10 @@ def _no_long_work(monkeypatch):
     def refuse(*a, **k):
         raise LongWorkStarted("this command line started a simulation / fill / sweep")
 
-    # the modules (the package re-exports functions of the same names: warp_organs.fill is the function)
-    scene_mod, fill_mod, sweep_mod = (importlib.import_module(f"warp_organs.{m}") for m in ("scene", "fill", "sweep"))
+    # the modules whose names are looked up at call time: the scene builders call
+    # warp_organs.filling.driver.fill, `warp-organs sweep` calls warp_organs.studies.sweep.sweep
+    scene_mod, fill_mod, sweep_mod = (importlib.import_module(f"warp_organs.{m}")
+                                      for m in ("scene", "filling.driver", "studies.sweep"))
     monkeypatch.setattr(scene_mod.Scene, "run", refuse)
     monkeypatch.setattr(fill_mod, "fill", refuse)
     # the `fill` subcommand calls the fill through warp_organs.filling.cli's own name

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 import trimesh
 
-from warp_organs import radiotherapy as rt
+from warp_organs import output as rt
 from warp_organs.boundary import Boundary
 from warp_organs.contours.rtstruct import list_rois, read_rtstruct
 from warp_organs.errors import WarpOrgansError

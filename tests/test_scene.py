@@ -316,7 +316,7 @@ def test_side_files_are_named_from_dash_o(tmp_path, monkeypatch, capsys):
     ``NAME.metrics.csv``, ``NAME.checkpoint.npz``, ``NAME_*.png``), nothing lands in the current
     directory, and ``export`` finds the trajectory from the USD. Failed before (metrics CSV in the
     current directory, trajectory ``sub/a.npz``)."""
-    from warp_organs.radiotherapy import load_trajectory
+    from warp_organs.output import load_trajectory
 
     monkeypatch.chdir(tmp_path)
     scene = _side_file_scene(tmp_path)
@@ -348,7 +348,7 @@ def test_export_reads_the_trajectory_name_of_earlier_versions(tmp_path):
     The first lookup failed before (only ``RUN.npz`` was written)."""
     import shutil
 
-    from warp_organs.radiotherapy import _find_trajectory
+    from warp_organs.output.export import _find_trajectory
 
     scene = _side_file_scene(tmp_path)
     res = load_scene(scene).run(out=str(tmp_path / "new.usdc"), device="cpu")

@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from warp_organs.deform import SimObject, Simulation
+from warp_organs.deform.effects import Damping, Fracture, Gravity, Motion, Pin, PrescribedMotion, Springs
 from warp_organs.deform.materials import Material, build_springs, connected_components
-from warp_organs.effects import Damping, Fracture, Gravity, Motion, Pin, PrescribedMotion, Springs
 
 
 def lattice(nx, ny, nz, spacing=2.0):

@@ -114,7 +114,7 @@ def test_slab_volume_even_odd():
     assert P.contour_slab_volume(s) == pytest.approx(84 * 2 + 84 * 2.5 + 100 * 3)
     sq = P.sparse_polygon_stack("square")
     assert P.contour_slab_volume(sq) == pytest.approx(50.0 ** 2 * 3.0 * 5)
-    from warp_organs.radiotherapy import contour_volume
+    from warp_organs.output import contour_volume
 
     b = P.body_outline_stack(n_slices=20, n_points=200, arm_slices=5)
     assert P.contour_slab_volume(b) == pytest.approx(contour_volume(b), rel=1e-9)

@@ -16,7 +16,7 @@ from pathlib import Path
 import pytest
 
 from warp_organs.errors import SceneError
-from warp_organs.sweep import expand_grid, load_sweep_toml, parse_gpus, read_rows, sweep, sweep_cli, worker_plan
+from warp_organs.studies.sweep import expand_grid, load_sweep_toml, parse_gpus, read_rows, sweep, sweep_cli, worker_plan
 
 REPO = Path(__file__).resolve().parent.parent
 
@@ -77,7 +77,7 @@ def test_grid_expansion_and_stable_ids(bar_scene, tmp_path):
         expand_grid(GRID, [{}])
     with pytest.raises(SceneError, match="list of values"):
         expand_grid({"time.dt": 0.001})
-    from warp_organs.sweep import _plan
+    from warp_organs.studies.sweep_plan import _plan
 
     a = _plan(str(bar_scene), combos, 2, 0, {})
     b = _plan(str(bar_scene), list(reversed(combos)) + [{"objects.0.material.ks": 1.0}], 2, 0, {})
@@ -173,7 +173,7 @@ def test_example_sweep_file_loads():
 # ---------------------------------------------------------------------------- real sweeps
 _SCRIPT = """
 import sys
-from warp_organs.sweep import sweep
+from warp_organs import sweep
 if __name__ == "__main__":
     grid = {"objects.0.material.ks": [100.0, 200.0, 400.0], "objects.0.material.kd": [0.05, 0.2]}
     r = sweep(sys.argv[1], grid=grid, workers=2, scheduler="local", out=sys.argv[2], progress=False,

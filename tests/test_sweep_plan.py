@@ -8,7 +8,6 @@ worker processes and no simulation; the real runners are covered in ``test_sweep
 from __future__ import annotations
 
 import csv
-import importlib
 import json
 import textwrap
 from pathlib import Path
@@ -18,9 +17,9 @@ from test_sweep import BAR  # the tiny spring bar scene
 
 from warp_organs.cli import main
 from warp_organs.errors import SceneError
-from warp_organs.sweep import sweep
+from warp_organs.studies import sweep as sweep_mod  # the module (patched: its _PoolRunner, _DaskRunner)
+from warp_organs.studies.sweep import sweep
 
-sweep_mod = importlib.import_module("warp_organs.sweep")  # the module (the package exports the function)
 KS = "objects.0.material.ks"
 
 

@@ -7,8 +7,8 @@ import pytest
 from pxr import Usd, UsdGeom
 
 from warp_organs.deform import SimObject, Simulation
+from warp_organs.deform.effects import Damping, Motion, Obstacle, Obstacles, PrescribedMotion, Springs
 from warp_organs.deform.materials import Material
-from warp_organs.effects import Damping, Motion, Obstacle, Obstacles, PrescribedMotion, Springs
 from warp_organs.output.usd import UsdRecorder, UsdWriter, iso_surface, validate_stage
 
 

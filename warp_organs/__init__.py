@@ -21,8 +21,7 @@ from .contours.phantoms import bladder_contours, ellipsoid_contours
 from .contours.rtstruct import RoiInfo, list_rois, read_rtstruct
 from .contours.topology import StackTopology, analyse_topology, split_keyholes
 from .deform import SimObject, Simulation, SimulationResult, convex_area, convex_volume
-from .deform.materials import Material, SpringNetwork, build_springs, connected_components
-from .effects import (
+from .deform.effects import (
     EFFECTS,
     BoundaryWall,
     Damping,
@@ -38,12 +37,11 @@ from .effects import (
     Springs,
     VolumePreservation,
 )
+from .deform.materials import Material, SpringNetwork, build_springs, connected_components
 from .engine import BoundaryContact, LennardJones, NeighborGrid, Solver, neighbor_pairs
 from .engine.state import FLAG_ACTIVE, FLAG_IN_CONTACT, FLAG_PINNED, ParticleState
-from .fill import FillConfig, FillReport, Layer, ParticleBody, distance_to_spheres, fill, fill_metrics
-from .output import plots
-from .output.usd import UsdRecorder, UsdWriter, validate_stage
-from .radiotherapy import (
+from .filling import FillConfig, FillReport, Layer, ParticleBody, distance_to_spheres, fill, fill_metrics
+from .output import (
     DisplacementField,
     Trajectory,
     TrajectoryRecorder,
@@ -55,24 +53,22 @@ from .radiotherapy import (
     export_result,
     load_trajectory,
     phase_frames,
+    plots,
     read_displacement_nifti,
     record_trajectory,
     save_trajectory,
     section_mesh,
     write_rtstruct,
 )
+from .output.usd import UsdRecorder, UsdWriter, validate_stage
 from .scene import Scene, SceneConfig, load_scene, polygon_xy
 from .scene.patient import PatientModel, PatientRoi, patient_model, patient_scene, write_patient_scene
+from .studies.sweep import SweepResult, load_sweep_toml, sweep
 from .surface import FlatCappedSurface, SplineSurface, SurfaceFitReport, fit_surface
 from .surface.branching import ContourSurface, ContourSurfaceReport, fit_contour_surface
 from .surface.bspline import PeriodicCurve, fit_contour
 from .surface.fit_errors import ErrorStats, FitErrors, mesh_fit_errors, slab_volume
 from .surface.implicit import implicit_mesh, implicit_reconstruction
-from .sweep import (
-    SweepResult,
-    load_sweep_toml,
-    sweep,  # noqa: E402  (the function; the module stays importable as warp_organs.sweep)
-)
 
 __all__ = [
     "__version__",

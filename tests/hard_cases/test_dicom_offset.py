@@ -17,9 +17,9 @@ import trimesh
 
 from warp_organs.boundary import Boundary
 from warp_organs.deform import SimObject, Simulation
+from warp_organs.deform.effects import BoundaryWall, Damping, Gravity, Springs
 from warp_organs.deform.materials import Material
-from warp_organs.effects import BoundaryWall, Damping, Gravity, Springs
-from warp_organs.fill import FillConfig, fill
+from warp_organs.filling import FillConfig, fill
 
 OFFSET = np.array([600.0, -600.0, 600.0])
 

@@ -20,8 +20,8 @@ import trimesh
 
 from warp_organs.boundary import Boundary
 from warp_organs.deform import SimObject, Simulation
+from warp_organs.deform.effects import BoundaryWall, Damping, Motion, Obstacle, Obstacles, PrescribedMotion, Springs
 from warp_organs.deform.materials import Material
-from warp_organs.effects import BoundaryWall, Damping, Motion, Obstacle, Obstacles, PrescribedMotion, Springs
 
 R = 1.0
 SPEED = 2000.0  # mm/s

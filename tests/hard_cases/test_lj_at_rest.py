@@ -19,8 +19,8 @@ from __future__ import annotations
 import numpy as np
 
 from warp_organs.deform import SimObject, Simulation
+from warp_organs.deform.effects import LennardJonesTissue
 from warp_organs.deform.materials import Material
-from warp_organs.effects import LennardJonesTissue
 
 OFFSET = np.array([600.0, -600.0, 600.0])
 

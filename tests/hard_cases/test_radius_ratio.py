@@ -26,9 +26,9 @@ from scipy.spatial import cKDTree
 
 from warp_organs.boundary import Boundary
 from warp_organs.deform import SimObject, Simulation
+from warp_organs.deform.effects import BoundaryWall, Damping, Gravity, LennardJonesTissue
 from warp_organs.deform.materials import Material
-from warp_organs.effects import BoundaryWall, Damping, Gravity, LennardJonesTissue
-from warp_organs.fill import FillConfig, Layer, fill
+from warp_organs.filling import FillConfig, Layer, fill
 
 
 def _max_rel_overlap(p, r):

@@ -22,8 +22,8 @@ import numpy as np
 import pytest
 
 from warp_organs.deform import SimObject, Simulation
+from warp_organs.deform.effects import Damping, Springs
 from warp_organs.deform.materials import Material
-from warp_organs.effects import Damping, Springs
 from warp_organs.errors import SimulationUnstable
 from warp_organs.scene import load_scene
 

@@ -23,7 +23,7 @@ import trimesh
 
 from warp_organs.boundary import Boundary
 from warp_organs.errors import FillError
-from warp_organs.fill import FillConfig, fill
+from warp_organs.filling import FillConfig, fill
 
 CFG = dict(radius_max=3.0, radius_min=1.5, seed=2, metric_samples=3000, interior_samples=3000)
 

@@ -53,7 +53,7 @@ class SimulationResult:
     metrics_path: object = None
     info: dict = field(default_factory=dict)
     trajectory: object = None
-    """:class:`~warp_organs.radiotherapy.Trajectory` (positions of every frame) when recorded."""
+    """:class:`~warp_organs.output.trajectory.Trajectory` (positions of every frame) when recorded."""
     trajectory_path: object = None
     """Path of the trajectory NPZ side file written next to the USD (or None)."""
     frame_substeps: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
@@ -61,15 +61,15 @@ class SimulationResult:
 
     def displacement_field(self, frame, grid=None, **kw):
         """Deformation vector field of ``frame`` on a voxel grid (see
-        :func:`warp_organs.radiotherapy.displacement_field`)."""
-        from ..radiotherapy import displacement_field  # lazy: the output stage, against the pipeline (issue 22)
+        :func:`warp_organs.output.dvf.displacement_field`)."""
+        from ..output.dvf import displacement_field  # lazy: the output stage is downstream of deform
 
         return displacement_field(self, frame, grid, **kw)
 
     def contours(self, frame, z_planes=None, **kw):
         """Deformed organ contours of ``frame`` cut by ``z_planes`` [mm] (see
-        :func:`warp_organs.radiotherapy.deformed_contours`)."""
-        from ..radiotherapy import deformed_contours  # lazy: the output stage, against the pipeline (issue 22)
+        :func:`warp_organs.output.sections.deformed_contours`)."""
+        from ..output.sections import deformed_contours  # lazy: the output stage is downstream of deform
 
         return deformed_contours(self, frame, z_planes, **kw)
 

@@ -112,7 +112,7 @@ class SimObject:
 
     @classmethod
     def from_body(cls, name, body, material=None, surface=None) -> "SimObject":
-        """From a :class:`~warp_organs.fill.ParticleBody`."""
+        """From a :class:`~warp_organs.filling.report.ParticleBody`."""
         return cls(name, np.asarray(body.positions, float), np.asarray(body.radii, float),
                    material or Material(), np.asarray(body.layers, np.int32), tuple(body.layer_names), surface)
 

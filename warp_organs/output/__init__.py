@@ -107,7 +107,6 @@ and contours, :func:`section_mesh`, :func:`contour_volume`), ``rtstruct_writer``
 (:class:`~warp_organs.output.usd.UsdWriter`, :class:`~warp_organs.output.usd.UsdRecorder`) and
 ``plots`` (matplotlib figures); the last two are not imported here (import them by their module
 path; ``warp_organs.plots`` is the same module as ``warp_organs.output.plots``).
-:mod:`warp_organs.radiotherapy` re-exports everything else here.
 
 Units: mm, s.
 """

@@ -19,10 +19,10 @@ from ..boundary import Boundary, read_mesh
 from ..contours import read_contours
 from ..contours.phantoms import bladder_contours
 from ..deform import SimObject, Simulation, read_checkpoint
-from ..effects import Obstacles
+from ..deform.effects import Obstacles
 from ..errors import SceneError, SimulationUnstable, WarpOrgansError
+from ..output.trajectory import TrajectoryRecorder, save_trajectory, scene_slice_planes
 from ..output.usd import UsdRecorder
-from ..radiotherapy import TrajectoryRecorder, save_trajectory, scene_slice_planes
 from ..surface import fit_surface
 from .config import ObjectConfig, OutputConfig, SceneConfig
 from .objects import _FILLERS, _obstacle_sd, _signed_distance, _surface_info, _tessellate

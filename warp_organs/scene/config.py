@@ -14,7 +14,7 @@ import numpy as np
 
 from ..deform.materials import Material
 from ..errors import WarpOrgansError
-from ..fill import FillConfig
+from ..filling.config import FillConfig
 from .polygon import _validate_polygon
 
 

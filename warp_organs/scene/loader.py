@@ -17,9 +17,9 @@ import numpy as np
 import tomllib
 
 from ..contours import _file_problem as _contours_file_problem
-from ..effects import EFFECTS, Obstacle, Obstacles, Pin
+from ..deform.effects import EFFECTS, Obstacle, Obstacles, Pin
 from ..errors import SceneError, WarpOrgansError
-from ..fill import FillConfig, Layer
+from ..filling.config import FillConfig, Layer
 from .build import Scene
 from .config import BoundaryConfig, ObjectConfig, OutputConfig, SceneConfig, TimeConfig
 from .polygon import _check_2d

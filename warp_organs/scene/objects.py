@@ -11,7 +11,7 @@ from dataclasses import replace
 import numpy as np
 
 from ..boundary import Boundary, read_mesh
-from ..effects import Obstacle
+from ..deform.effects import Obstacle
 from ..errors import SceneError
 from .polygon import _fill_polygon
 
@@ -104,7 +104,7 @@ def _polygon_particles(scene, i, o, surf, device):
 def _layered_particles(scene, i, o, surf, device):
     """``filling = "layered"``: the paper's fill of the closed surface (seed: the scene's unless the
     fill sets one)."""
-    from ..fill import fill  # looked up at each call: a patched warp_organs.fill.fill is the one called
+    from ..filling.driver import fill  # looked up at each call: a patched warp_organs.filling.driver.fill is called
 
     cfg = scene.config
     b = Boundary.from_mesh(surf, device=device)

@@ -126,7 +126,7 @@ def _fill_polygon(scene, i, o, device):
     triangular (fcc) lattice of spacing 2R; shell: one ring of disks just inside the outline)."""
     b = _polygon_boundary(scene, o, device)
     if o.filling == "layered":
-        from ..fill import fill  # looked up at each call: a patched warp_organs.fill.fill is the one called
+        from ..filling.driver import fill  # looked up at each call: a patched warp_organs.filling.driver.fill is called
 
         fcfg = replace(o.fill, seed=scene.config.seed) if o.fill.seed == 0 else o.fill
         body = fill(b, fcfg, device=device, progress=getattr(scene, "fill_progress", None))

@@ -4,7 +4,7 @@ A sweep runs one scene file many times with different overrides (the same dotted
 ``warp-organs run --set``, e.g. ``"objects.0.fill.radius_min"``, ``"objects.0.material.ks"``,
 ``"time.dt"``), each combination ``repeats`` times with its own deterministic seed::
 
-    from warp_organs.sweep import sweep
+    from warp_organs import sweep
     res = sweep("scenes/bladder.toml",
                 grid={"objects.0.fill.radius_min": [1.5, 2.0], "objects.0.material.ks": [100.0, 300.0]},
                 fixed={"time.duration": 0.5}, out="bladder_sweep")
@@ -124,21 +124,6 @@ class SweepResult:
 
 
 # ============================================================================ sweep()
-_SHIM = __name__.rpartition(".")[0].rpartition(".")[0] + ".sweep"
-"""The compatibility module ``warp_organs.sweep`` that re-exports this one's names."""
-
-
-def _shim_name(name: str, current):
-    """``name`` as the caller should use it: ``current`` (this module's value), unless the
-    compatibility module :data:`_SHIM` holds another object under that name than the one this
-    module defined (code and tests that replace ``warp_organs.sweep._PoolRunner``,
-    ``._DaskRunner`` or ``.sweep`` with ``monkeypatch`` keep reaching the sweep). Looked up at
-    each call, through ``sys.modules``, so this module does not import the shim."""
-    shim = sys.modules.get(_SHIM)
-    there = getattr(shim, name, current) if shim is not None else current
-    return current if there is _ORIGINAL.get(name) else there
-
-
 def _pending(plan: list[SweepPoint], tasks: list[dict], existing: dict, retry_failed: bool) -> tuple[list, int]:
     """The tasks still to run (no row file in ``existing``, or a failed one with ``retry_failed``)
     and the number of points skipped."""
@@ -185,9 +170,9 @@ def _run_pending(todo: list, total: int, skipped: int, out: Path, scheduler, wpl
     comes; returns ``(ran, lost)`` (lost: points whose worker died, retried on the next run)."""
     ran = lost = 0
     if scheduler == "processes" or (scheduler is None and not _have_dask()):
-        runner = _shim_name("_PoolRunner", _PoolRunner)(wplan)
+        runner = _PoolRunner(wplan)
     else:
-        runner = _shim_name("_DaskRunner", _DaskRunner)(scheduler, wplan)
+        runner = _DaskRunner(scheduler, wplan)
     bar = _progress_bar(progress, total, skipped)
     done = skipped
     try:
@@ -415,7 +400,7 @@ def sweep_cli(path, out=None, workers=None, scheduler=None, gpus=None, quiet=Fal
             kw["out"] = out
         if quiet:
             kw["progress"] = False
-        res = _shim_name("sweep", sweep)(workers=workers, scheduler=scheduler, gpus=gpus, **kw)
+        res = sweep(workers=workers, scheduler=scheduler, gpus=gpus, **kw)
     except WarpOrgansError as e:
         print(f"warp-organs sweep: {e}", file=sys.stderr)
         return 2
@@ -435,7 +420,3 @@ def sweep_cli(path, out=None, workers=None, scheduler=None, gpus=None, quiet=Fal
                 print(f"  failed {r['point_id']} ({what}, repeat {r.get('repeat')}): {r.get('error')}",
                       file=sys.stderr)
     return 0 if (res.failed == 0 and res.lost == 0 and res.complete) else 1
-
-
-_ORIGINAL = {"_PoolRunner": _PoolRunner, "_DaskRunner": _DaskRunner, "sweep": sweep}
-"""The objects this module defined under the names :func:`_shim_name` resolves."""

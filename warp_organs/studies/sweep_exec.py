@@ -3,8 +3,8 @@ GPU, ``CUDA_VISIBLE_DEVICES`` pinned), the per-point runner of the worker proces
 executors (a Dask ``LocalCluster`` / ``SpecCluster`` or an external scheduler; a spawned
 ``ProcessPoolExecutor`` per worker).
 
-Part of :mod:`warp_organs.studies.sweep` (see its docstring); the names stay importable from
-``warp_organs.sweep``. Dask (``distributed``) is imported only when used.
+Part of :mod:`warp_organs.studies.sweep` (see its docstring). Dask (``distributed``) is imported only
+when used.
 """
 
 from __future__ import annotations
@@ -187,7 +187,8 @@ def _run_point(task: dict) -> dict:
         import warp as wp
 
         _quiet_warp(wp)
-        _fill_mod = importlib.import_module("..fill", __package__)  # the module (the package re-exports the function)
+        # the module whose ``fill`` the scene builders look up at each call (scene.objects, scene.polygon)
+        _fill_mod = importlib.import_module("..filling.driver", __package__)
 
         reports: list = []
         orig = _fill_mod.fill

@@ -1,8 +1,7 @@
 """The plan of a sweep: grid / point expansion, point ids and seeds, the worker task of each point,
 and the up-front validation of every point (before anything runs or is written).
 
-Part of :mod:`warp_organs.studies.sweep` (see its docstring); the names stay importable from
-``warp_organs.sweep``.
+Part of :mod:`warp_organs.studies.sweep` (see its docstring).
 """
 
 from __future__ import annotations

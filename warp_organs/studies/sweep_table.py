@@ -3,8 +3,7 @@
 with pyarrow), the plan (``sweep.json``), and the partial files that keep an earlier complete table
 until the new one is complete (``sweep.partial.json``, ``results.partial.csv``).
 
-Part of :mod:`warp_organs.studies.sweep` (see its docstring); the names stay importable from
-``warp_organs.sweep``. pyarrow is imported only when writing.
+Part of :mod:`warp_organs.studies.sweep` (see its docstring). pyarrow is imported only when writing.
 """
 
 from __future__ import annotations

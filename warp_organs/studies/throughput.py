@@ -37,7 +37,7 @@ Cases (each at N = 1e4, 1e5, 1e6, 4e6, and 1.6e7 for ``lj``, if the device memor
     surface), small random velocities, dt = stable dt of the spring term. The step loop is the
     ``Simulation``'s solver (``Solver.simulate``: forces init, CSR spring gather, integrate).
 ``fill``
-    ``warp_organs.fill`` of the bladder phantom (``Boundary.from_surface(fit_surface(
+    ``warp_organs.fill`` (the function) of the bladder phantom (``Boundary.from_surface(fit_surface(
     bladder_contours()))``) with the multi-layer config of ``accuracy_cost.py``
     (``FillConfig(radius_max=8, radius_min=1)``), and a mono-layer fill whose radius is chosen
     for ~1e6 particles at volume fraction 0.55 (``--fill-target``). ``--quick``: radius_min 4 mm
@@ -233,8 +233,8 @@ def bench_springs(device: str, n: int, seconds: float, bw: float, seed: int = 0,
     import warp as wp
 
     from warp_organs.deform import SimObject, Simulation
+    from warp_organs.deform.effects import Springs
     from warp_organs.deform.materials import Material
-    from warp_organs.effects import Springs
 
     t_setup = time.perf_counter()
     a = 2.0 * R_SPRING * math.sqrt(2.0)  # nearest neighbours touch: a / sqrt 2 = 2 R
@@ -282,7 +282,7 @@ def bench_fill(device: str, boundary, config, label: str) -> dict:
     """One ``fill`` run; fill_s = total - metrics (the FillReport's own timings)."""
     import warp as wp
 
-    from warp_organs.fill import fill
+    from warp_organs.filling import fill
 
     wp.synchronize_device(device)
     t = time.perf_counter()
@@ -554,11 +554,11 @@ def main(argv=None) -> list[dict]:
                 log(r)
                 gc.collect()
     if "fill" in cases:
-        from warp_organs.fill import FillConfig
+        from warp_organs.filling import FillConfig
 
         boundary = bladder_boundary(dev)
         # warm-up: compile every fill kernel outside the timings
-        from warp_organs.fill import fill
+        from warp_organs.filling import fill
 
         fill(boundary, FillConfig(radius_max=8.0, radius_min=6.0, metric_samples=500, interior_samples=500))
         rmin = a.fill_radius_min or (4.0 if a.quick else 1.0)
