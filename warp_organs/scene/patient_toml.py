@@ -9,6 +9,7 @@ from __future__ import annotations
 import json
 import os
 import re
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import tomllib
@@ -58,59 +59,130 @@ def _parse_text(text: str, base_dir: Path, where: str):
     return _parse(_Ctx(where, text), tomllib.loads(text), Path(base_dir))
 
 
-def _toml_text(*, src, contours_ref, base, scene_name, ext, organs, rigid, tissue_r, relations, skipped, notes, domes,
-               amplitude, period, duration, fps, settle, surface_method, surface_tolerance, seed,
-               hi) -> str:
-    L = []
-    add = L.append
-    add(f"# Patient model of the structure set {src.name} (warp-organs patient).")
-    add(f"# Run it:  warp-organs run {scene_name}.toml   (writes {scene_name}.usdc, {scene_name}.trajectory.npz in the "
-        "current folder)")
-    add(f"# then:    warp-organs export {scene_name}.npz --dvf dvf.nii.gz --rtstruct phases.dcm --phases 10 "
-        "--spacing 3")
-    add("# Units: mm, s, g; DICOM patient coordinates (LPS, +z cranial).")
-    for inner, outer, how, f in relations:
-        who = "the tissue and the body shell exclude it" if ext is not None and outer == ext["object"] else \
-            f"{outer} excludes it"
-        add(f"# nesting: {inner} {how} {outer} ({f:.0%} of its contour points): {who}, no double filling")
-    for nm, why in skipped:
-        add(f"# skipped ROI {nm!r}: {why}")
-    for n in notes:
-        add(f"# note: {n}")
-    desc = f"Patient model from {src.name}: " + ", ".join(
-        ([f"{ext['name']} (body shell + tissue)"] if ext else []) + [f"{o['name']} ({o['kind']})" for o in organs]
-        + [f"{r['name']} (rigid)" for r in rigid])
-    if skipped:
-        desc += "; skipped: " + ", ".join(f"{n} ({w.split(' (')[0]})" for n, w in skipped)
-    add("")
-    add("[scene]")
-    add(f"name = {_q(scene_name)}")
-    add(f"description = {_q(desc)}")
-    add(f"seed = {int(seed)}")
-    add("")
-    add("[time]")
-    add(f"duration = {_f(duration)}                  # s of breathing (period {_f(period)} s)")
-    add('dt = "auto"')
-    add(f"fps = {_f(fps)}")
-    add(f"settle = {_f(settle)}")
-    add("")
-    add("[output]")
-    add(f"usd = {_q(scene_name + '.usdc')}")
-    add(f"metrics = {_q(scene_name + '_metrics.csv')}")
-    add(f"reference = {_q(contours_ref)}   # export copies its patient, study and frame of reference")
+def _toml_text(**parts) -> str:
+    """The TOML text of a patient scene; ``parts`` are the fields of :class:`_SceneText`."""
+    return _SceneText(**parts).text()
 
-    def contour_obj(e, obj_name, filling):
+
+@dataclass
+class _SceneText:
+    """The TOML text of a patient scene, written one section per method (``text`` calls them in order).
+
+    ``ext`` / ``organs`` / ``rigid`` are :func:`~warp_organs.scene.patient.patient_model`'s ROI entries
+    (dicts: name, object, kind, ref, radius [mm], volume [mm^3], parent, exclude, mesh).
+    """
+
+    src: Path
+    """The RTSTRUCT."""
+    contours_ref: str
+    """How the TOML names the RTSTRUCT (relative to ``base`` where possible)."""
+    base: Path | None
+    """The TOML's folder (None: paths absolute)."""
+    scene_name: str
+    ext: dict | None
+    """The external ROI (body shell and tissue), or None."""
+    organs: list
+    rigid: list
+    tissue_r: float | None
+    """Tissue lattice radius [mm]."""
+    relations: list
+    skipped: list
+    notes: list
+    domes: list
+    """``(name, centre [mm], radius [mm], where)`` of each diaphragm dome."""
+    amplitude: float
+    period: float
+    duration: float
+    fps: float
+    settle: float
+    surface_method: str
+    surface_tolerance: float
+    seed: int
+    hi: object
+    """Upper bound (x, y, z) of the model [mm] (the cranial pin's plane)."""
+    lines: list = field(default_factory=list)
+
+    def add(self, line: str) -> None:
+        """Append one line."""
+        self.lines.append(line)
+
+    def text(self) -> str:
+        """The whole file."""
+        self.header()
+        self.scene()
+        if self.ext is not None:
+            self.body()
+        for o in self.organs:
+            self.organ(o)
+        self.obstacles()
+        self.add("")
+        self.effects()
+        return "\n".join(self.lines) + "\n"
+
+    def header(self) -> None:
+        """Comments: how to run it, nesting, skipped ROIs, notes."""
+        add, ext, scene_name = self.add, self.ext, self.scene_name
+        add(f"# Patient model of the structure set {self.src.name} (warp-organs patient).")
+        add(f"# Run it:  warp-organs run {scene_name}.toml   (writes {scene_name}.usdc, {scene_name}.trajectory.npz in "
+            "the current folder)")
+        add(f"# then:    warp-organs export {scene_name}.npz --dvf dvf.nii.gz --rtstruct phases.dcm --phases 10 "
+            "--spacing 3")
+        add("# Units: mm, s, g; DICOM patient coordinates (LPS, +z cranial).")
+        for inner, outer, how, f in self.relations:
+            who = "the tissue and the body shell exclude it" if ext is not None and outer == ext["object"] else \
+                f"{outer} excludes it"
+            add(f"# nesting: {inner} {how} {outer} ({f:.0%} of its contour points): {who}, no double filling")
+        for nm, why in self.skipped:
+            add(f"# skipped ROI {nm!r}: {why}")
+        for n in self.notes:
+            add(f"# note: {n}")
+
+    def description(self) -> str:
+        """The scene's description: the objects and obstacles, the skipped ROIs."""
+        ext = self.ext
+        desc = f"Patient model from {self.src.name}: " + ", ".join(
+            ([f"{ext['name']} (body shell + tissue)"] if ext else [])
+            + [f"{o['name']} ({o['kind']})" for o in self.organs] + [f"{r['name']} (rigid)" for r in self.rigid])
+        if self.skipped:
+            desc += "; skipped: " + ", ".join(f"{n} ({w.split(' (')[0]})" for n, w in self.skipped)
+        return desc
+
+    def scene(self) -> None:
+        """[scene], [time], [output]."""
+        add, scene_name = self.add, self.scene_name
+        add("")
+        add("[scene]")
+        add(f"name = {_q(scene_name)}")
+        add(f"description = {_q(self.description())}")
+        add(f"seed = {int(self.seed)}")
+        add("")
+        add("[time]")
+        add(f"duration = {_f(self.duration)}                  # s of breathing (period {_f(self.period)} s)")
+        add('dt = "auto"')
+        add(f"fps = {_f(self.fps)}")
+        add(f"settle = {_f(self.settle)}")
+        add("")
+        add("[output]")
+        add(f"usd = {_q(scene_name + '.usdc')}")
+        add(f"metrics = {_q(scene_name + '_metrics.csv')}")
+        add(f"reference = {_q(self.contours_ref)}   # export copies its patient, study and frame of reference")
+
+    def contour_object(self, e, obj_name: str, filling: str, comment: str = "") -> None:
+        """An [[objects]] table reading ROI ``e`` from the structure set."""
+        add = self.add
         add("")
         add("[[objects]]")
-        add(f"name = {_q(obj_name)}")
+        add(f"name = {_q(obj_name)}{comment}")
         add('source = "contours"')
-        add(f"contours = {_q(contours_ref)}")
+        add(f"contours = {_q(self.contours_ref)}")
         add(f"roi = {_q(e['ref'])}")   # name, or the ROINumber when the name is not unique
         add(f'filling = "{filling}"')
-        add(f'surface_method = "{surface_method}"')
-        add(f"surface_tolerance = {_f(surface_tolerance)}")
+        add(f'surface_method = "{self.surface_method}"')
+        add(f"surface_tolerance = {_f(self.surface_tolerance)}")
 
-    def material(kind, R, tol=0.5):
+    def material(self, kind: str, R: float, tol: float = 0.5) -> None:
+        """[objects.material]: springs, ``ks = modulus(kind) * R``."""
+        add = self.add
         add("[objects.material]")
         add('model = "springs"')
         add(f"ks = {_f(round(_MODULUS[kind] * R, 1))}                  # {_f(_MODULUS[kind])} x R: "
@@ -118,30 +190,32 @@ def _toml_text(*, src, contours_ref, base, scene_name, ext, organs, rigid, tissu
         add("kd = 0.3")
         add(f"neighbor_tolerance = {_f(tol)}")
 
-    if ext is not None:
+    def tops(self) -> list:
+        """Organs directly inside the body (parent: the tissue)."""
+        return [o["object"] for o in self.organs if o["parent"] == "tissue"]
+
+    def body(self) -> None:
+        """The body shell and the tissue lattice filling it."""
+        add, ext = self.add, self.ext
         R = ext["radius"]
-        tops = [o["object"] for o in organs if o["parent"] == "tissue"]
-        contour_obj(ext, ext["object"], "shell")
+        tops = self.tops()
+        self.contour_object(ext, ext["object"], "shell")
         add(f"# {ext['name']}: {ext['volume'] / 1e3:.0f} mL, shell radius {_f(R)} mm")
         add(f"shell = {{ radius = {_f(R)} }}")
         if tops:  # where an organ reaches the skin (or a cut end of the scan) the shell gives way to it
             add("exclude = [" + ", ".join(_q(x) for x in tops) + "]   # organs reaching the skin stay whole")
-        material("external", R, 1.5)  # a sparse Poisson-disk sample: links to its ~6 nearest neighbours
-        add("")
-        add("[[objects]]")
-        add('name = "tissue"                   # soft tissue filling the body around the organs')
-        add('source = "contours"')
-        add(f"contours = {_q(contours_ref)}")
-        add(f"roi = {_q(ext['ref'])}")
-        add('filling = "lattice"')
-        add(f'surface_method = "{surface_method}"')
-        add(f"surface_tolerance = {_f(surface_tolerance)}")
-        add(f"lattice = {{ radius = {_f(tissue_r)}, packing = \"cubic\" }}")
+        self.material("external", R, 1.5)  # a sparse Poisson-disk sample: links to its ~6 nearest neighbours
+        self.contour_object(ext, "tissue", "lattice",
+                            "                   # soft tissue filling the body around the organs")
+        add(f"lattice = {{ radius = {_f(self.tissue_r)}, packing = \"cubic\" }}")
         add("exclude = [" + ", ".join(_q(x) for x in [ext["object"]] + tops) + "]")
-        material("tissue", tissue_r, 0.5)
-    for o in organs:
+        self.material("tissue", self.tissue_r, 0.5)
+
+    def organ(self, o) -> None:
+        """A layered organ: nucleus 4 R down to the skin R."""
+        add = self.add
         R = o["radius"]
-        contour_obj(o, o["object"], "layered")
+        self.contour_object(o, o["object"], "layered")
         add(f"# {o['name']}: {o['kind']}, {o['volume'] / 1e3:.3g} mL"
             + (f", inside {o['parent']}" if o["parent"] else ""))
         if o["exclude"]:
@@ -150,52 +224,60 @@ def _toml_text(*, src, contours_ref, base, scene_name, ext, organs, rigid, tissu
         add(f"radius_max = {_f(round(4.0 * R, 2))}")
         add(f"radius_min = {_f(R)}")
         add("shrink = 0.5")
-        material(o["kind"], R, 0.5)
+        self.material(o["kind"], R, 0.5)
 
-    for r in rigid:
-        add("")
-        add("[[obstacles]]")
-        add(f"name = {_q(r['object'])}                  # {r['name']}: {r['kind']}, rigid")
-        add('shape = "mesh"')
-        add(f"mesh = {_q(_rel(r['mesh'], base) if base is not None else str(Path(r['mesh']).resolve()))}")
-        add("position = [0.0, 0.0, 0.0]")
-    for dname, centre, r_d, where in domes:
-        add("")
-        add("[[obstacles]]")
-        add(f"name = {_q(dname)}      # a rigid dome {where}, moving cranially"
-            + (" (keep the domes' amplitude and period equal)" if len(domes) > 1 else ""))
-        add('shape = "sphere"')
-        add(f"radius = {_f(round(r_d, 2))}")
-        add(f"position = {_vec([round(float(x), 2) for x in centre])}")
-        add("[obstacles.motion]")
-        add('type = "sinusoidal"')
-        add("direction = [0.0, 0.0, 1.0]")
-        add(f"amplitude = {_f(amplitude)}                # mm, peak excursion (cranial)")
-        add(f"period = {_f(period)}                   # s per breathing cycle")
-    add("")
-    att = []
-    if ext is not None:
-        att.append(("tissue", ext["object"]))
-        for o in organs:
-            if o["parent"] == "tissue" and o["kind"] not in ("lung",):
-                att.append(("tissue", o["object"]))
-    for o in organs:
-        if o["kind"] == "target" and o["parent"] not in (None, "tissue"):
-            att.append((o["object"], o["parent"]))
-    add("[effects.springs]")
-    add("attach = [" + ", ".join(f"[{_q(a)}, {_q(b)}]" for a, b in att) + "]   # tissue holds the skin and the "
-        "soft organs, a target its organ; lungs slide")
-    add("[effects.inter_object]")
-    add('mode = "collision"')
-    add("stiffness = 2000.0")
-    add("damping = 20.0")
-    add("[effects.obstacles]")
-    add("[effects.damping]")
-    add("rate = 4.0")
-    add("[effects.prescribed_motion]")
-    if ext is not None:
-        add("[[effects.prescribed_motion.pins]]   # the cranial end of the body held")
-        add(f"object = {_q(ext['object'])}")
-        add(f"min = [-1e9, -1e9, {_f(round(float(hi[2]) - 2.0 * ext['radius'], 2))}]")
-    return "\n".join(L) + "\n"
+    def obstacles(self) -> None:
+        """Rigid meshes (bone, support) and the moving diaphragm domes."""
+        add, base, domes = self.add, self.base, self.domes
+        for r in self.rigid:
+            add("")
+            add("[[obstacles]]")
+            add(f"name = {_q(r['object'])}                  # {r['name']}: {r['kind']}, rigid")
+            add('shape = "mesh"')
+            add(f"mesh = {_q(_rel(r['mesh'], base) if base is not None else str(Path(r['mesh']).resolve()))}")
+            add("position = [0.0, 0.0, 0.0]")
+        for dname, centre, r_d, where in domes:
+            add("")
+            add("[[obstacles]]")
+            add(f"name = {_q(dname)}      # a rigid dome {where}, moving cranially"
+                + (" (keep the domes' amplitude and period equal)" if len(domes) > 1 else ""))
+            add('shape = "sphere"')
+            add(f"radius = {_f(round(r_d, 2))}")
+            add(f"position = {_vec([round(float(x), 2) for x in centre])}")
+            add("[obstacles.motion]")
+            add('type = "sinusoidal"')
+            add("direction = [0.0, 0.0, 1.0]")
+            add(f"amplitude = {_f(self.amplitude)}                # mm, peak excursion (cranial)")
+            add(f"period = {_f(self.period)}                   # s per breathing cycle")
 
+    def attachments(self) -> list[tuple[str, str]]:
+        """Spring attachments: the tissue to the skin and the soft organs (not the lungs), a target to its organ."""
+        att = []
+        if self.ext is not None:
+            att.append(("tissue", self.ext["object"]))
+            for o in self.organs:
+                if o["parent"] == "tissue" and o["kind"] not in ("lung",):
+                    att.append(("tissue", o["object"]))
+        for o in self.organs:
+            if o["kind"] == "target" and o["parent"] not in (None, "tissue"):
+                att.append((o["object"], o["parent"]))
+        return att
+
+    def effects(self) -> None:
+        """[effects.*]: springs with attachments, contact, obstacles, damping, the cranial pin."""
+        add, ext = self.add, self.ext
+        add("[effects.springs]")
+        add("attach = [" + ", ".join(f"[{_q(a)}, {_q(b)}]" for a, b in self.attachments())
+            + "]   # tissue holds the skin and the soft organs, a target its organ; lungs slide")
+        add("[effects.inter_object]")
+        add('mode = "collision"')
+        add("stiffness = 2000.0")
+        add("damping = 20.0")
+        add("[effects.obstacles]")
+        add("[effects.damping]")
+        add("rate = 4.0")
+        add("[effects.prescribed_motion]")
+        if ext is not None:
+            add("[[effects.prescribed_motion.pins]]   # the cranial end of the body held")
+            add(f"object = {_q(ext['object'])}")
+            add(f"min = [-1e9, -1e9, {_f(round(float(self.hi[2]) - 2.0 * ext['radius'], 2))}]")
