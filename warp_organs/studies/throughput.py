@@ -1,4 +1,4 @@
-"""Step throughput, latency and bandwidth of the engine on one device (issue 9); CPU-runnable.
+"""Step throughput, latency and bandwidth of the engine on one device; CPU-runnable.
 
     python3 benchmarks/gpu_throughput.py                        # CUDA if present, else CPU (small sizes)
     python3 benchmarks/gpu_throughput.py --device cuda --markdown gpu.md --out gpu.json
@@ -82,9 +82,7 @@ from __future__ import annotations
 
 import argparse
 import ast
-import csv
 import gc
-import json
 import math
 import sys
 import time
@@ -133,6 +131,7 @@ from .throughput_measure import (  # noqa: F401  (every name stays reachable fro
     time_loop,
     uses_list,
 )
+from .throughput_report import _atomic_write, _fmt, markdown, write_out  # noqa: F401  (reachable from here)
 
 KERNEL_STEPS = 0
 """When > 0 (``--kernels``), every step case also records a per-kernel GPU time breakdown of
@@ -304,109 +303,6 @@ def bench_fill(device: str, boundary, config, label: str) -> dict:
     return row
 
 
-# ------------------------------------------------------------------------------------ output
-def _fmt(v, spec=".3g"):
-    if v is None or (isinstance(v, float) and not math.isfinite(v)):
-        return "-"
-    return format(v, spec)
-
-
-def markdown(info: dict, bw: dict, rows: list[dict], command: str) -> str:
-    """The report: header (machine, copy bandwidth) + step table + fill table."""
-    lines = [f"### {info['device_name']} ({info['device']})", "",
-             f"Warp {info['warp_version']}, NumPy {info['numpy_version']}, Python {info['python_version']}; "
-             f"CPU {info['cpu_model']} ({info['cpu_cores']} cores), load {info['load_average']}; "
-             f"{info['date_utc']} UTC; code {info['git']}.", "",
-             f"Measured copy bandwidth (wp.copy of {bw['copy_bytes'] / 1e6:.0f} MB, read + write): "
-             f"**{bw['copy_bandwidth_Bps'] / 1e9:.1f} GB/s**.", "",
-             f"Command: `{command}`", ""]
-    steps = [r for r in rows if r["case"] != "fill"]
-    if steps:
-        lines += ["| case | variant | N | neighbours (interior / all) | ms/step | PS/s | est. GB/s | "
-                  "% of copy BW | B/particle-step | steps | dt | host CPU |",
-                  "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
-        for r in steps:
-            lines.append(
-                f"| {r['case']} | {r['variant']} | {r['N']:,} | {_fmt(r['neighbours_interior'], '.1f')} / "
-                f"{_fmt(r['neighbours_all'], '.1f')} | {_fmt(r['ms_per_step'], '.4g')} | {_fmt(r['PS_per_s'])} | "
-                f"{_fmt(r['achieved_Bps'] / 1e9, '.3g')} | {_fmt(100 * r['fraction_of_copy_bw'], '.1f')} | "
-                f"{_fmt(r['bytes_per_particle_step'], '.0f')} | {r['steps']} | {_fmt(r['dt_s'], '.3g')} | "
-                f"{_fmt(100 * r.get('host_cpu_fraction', math.nan), '.0f')} % |")
-        lines.append("")
-    lj = [r for r in rows if r["case"] == "lj" and "E_per_particle_start" in r]
-    if lj:
-        lines += ["in.lj sanity (free cluster, NVE): total energy per particle and temperature, start -> end "
-                  "of the timed run (semi-implicit Euler is first order: E/N moves by O(dt |v| |F|) ~ 0.05 eps "
-                  "while the lattice melts, T 1.44 -> ~0.7 as in LAMMPS's log, then stays within ~1e-3 eps):", ""]
-        for r in lj:
-            lines.append(f"- N = {r['N']:,} ({r['variant']}): E/N {r['E_per_particle_start']:.4f} -> "
-                         f"{r['E_per_particle_end']:.4f} eps, T {r['T_start']:.3f} -> {r['T_end']:.3f}, "
-                         f"{r['steps_total']} steps")
-        lines.append("")
-    prof = [r for r in rows if r.get("kernels")]
-    if prof:
-        lines += ["GPU time per step by activity (plain uncaptured steps, Warp CUDA activity timing; the "
-                  "top 6 of each case):", "",
-                  "| case | variant | N | activity | us/step | launches/step |", "|---|---|---:|---|---:|---:|"]
-        for r in prof:
-            for k in r["kernels"][:6]:
-                lines.append(f"| {r['case']} | {r['variant']} | {r['N']:,} | {k['activity']} | "
-                             f"{k['us_per_step']:.2f} | {k['launches_per_step']:.2g} |")
-        lines.append("")
-    for r in rows:
-        if r.get("kernels_error"):
-            lines.append(f"- kernel breakdown failed for {r['case']} N = {r['N']:,}: {r['kernels_error']}")
-    fills = [r for r in rows if r["case"] == "fill"]
-    if fills:
-        lines += ["| fill | radius_min mm | layers | particles | fill s | particles/s | relaxation steps | "
-                  "rounds | volume fraction |",
-                  "|---|---:|---:|---:|---:|---:|---:|---:|---:|"]
-        for r in fills:
-            lines.append(f"| {r['variant']} | {r['radius_min_mm']:.3g} | {r['layers']} | {r['N']:,} | "
-                         f"{r['fill_s']:.3g} | {_fmt(r['particles_per_s'])} | {r['relaxation_steps']} | "
-                         f"{r['insertion_rounds']} | {r['volume_fraction']:.3f} |")
-        lines.append("")
-    skipped = [r for r in rows if r.get("skipped")]
-    for r in skipped:
-        lines.append(f"- skipped: {r['case']} N = {r['N']:,}: {r['skipped']}")
-    return "\n".join(lines) + "\n"
-
-
-def _atomic_write(path: str, text: str) -> None:
-    from warp_organs._util import atomic_path
-
-    with atomic_path(path) as tmp:
-        with open(tmp, "w", newline="") as fh:
-            fh.write(text)
-
-
-def write_out(path: str, info: dict, bw: dict, rows: list[dict]) -> None:
-    """All rows with every parameter: JSON (``.json``) or CSV (anything else; machine columns repeated)."""
-    if path.endswith(".json"):
-        def clean(v):
-            return None if isinstance(v, float) and not math.isfinite(v) else v
-
-        doc = {"machine": info, "copy_bandwidth": bw,
-               "rows": [{k: clean(v) for k, v in r.items()} for r in rows]}
-        _atomic_write(path, json.dumps(doc, indent=1) + "\n")
-        return
-    keys: list[str] = []
-    full = [{**{f"machine_{k}": v for k, v in info.items()}, **bw,
-             **{k: (json.dumps(v) if isinstance(v, (list, dict)) else v) for k, v in r.items()}} for r in rows]
-    for r in full:
-        for k in r:
-            if k not in keys:
-                keys.append(k)
-    import io
-
-    buf = io.StringIO()
-    w = csv.DictWriter(buf, fieldnames=keys)
-    w.writeheader()
-    for r in full:
-        w.writerow({k: (f"{v:.6g}" if isinstance(v, float) else v) for k, v in r.items()})
-    _atomic_write(path, buf.getvalue())
-
-
 # ------------------------------------------------------------------------------------ main
 def estimate_bytes(case: str, n: int, neighbor_list: bool) -> float:
     """Rough device bytes a case needs at N (state + grid + list / springs), for the memory check."""
@@ -431,7 +327,8 @@ def _parse_options(items) -> dict:
     return out
 
 
-def main(argv=None) -> list[dict]:
+def _parser() -> argparse.ArgumentParser:
+    """The command line of :func:`main` (module docstring: the cases)."""
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--device", help="cpu or cuda[:k] (default: cuda if present, else cpu)")
@@ -464,32 +361,21 @@ def main(argv=None) -> list[dict]:
                         "(repeatable: the product), e.g. --sweep list_unroll=1,4")
     p.add_argument("--markdown", help="also write the markdown report to this file")
     p.add_argument("--out", help="write every row with its parameters (.json or .csv)")
-    a = p.parse_args(argv)
+    return p
 
-    import warp as wp
 
-    global KERNEL_STEPS
-    KERNEL_STEPS = int(a.kernels)
-    wp.config.quiet = True
-    wp.init()
-    dev = a.device or ("cuda" if wp.get_cuda_device_count() > 0 else "cpu")
-    dev = str(wp.get_device(dev))
-    is_cuda = wp.get_device(dev).is_cuda
-    cases = [c.strip() for c in a.cases.split(",") if c.strip()]
-    for c in cases:
-        if c not in CASES:
-            raise SystemExit(f"unknown case {c!r}; choose from {CASES}")
+def _sizes(a, is_cuda: bool) -> list[int]:
+    """Particle counts: ``--sizes``, else the ``--quick`` ones, else the device's defaults."""
     if a.sizes:
-        sizes = [int(s) for s in a.sizes]
-    elif a.quick:
-        sizes = [10_000, 100_000, 1_000_000] if is_cuda else [2000, 10_000]
-    else:
-        sizes = list(DEFAULT_SIZES_CUDA if is_cuda else DEFAULT_SIZES_CPU)
-    seconds = 0.5 if a.quick and a.seconds == 1.0 else a.seconds
-    info = machine_info(dev)
-    bw = copy_bandwidth(dev)
-    command = "python3 benchmarks/gpu_throughput.py " + " ".join(sys.argv[1:] if argv is None else argv)
-    print(f"{info['device_name']}: copy bandwidth {bw['copy_bandwidth_Bps'] / 1e9:.1f} GB/s", flush=True)
+        return [int(s) for s in a.sizes]
+    if a.quick:
+        return [10_000, 100_000, 1_000_000] if is_cuda else [2000, 10_000]
+    return list(DEFAULT_SIZES_CUDA if is_cuda else DEFAULT_SIZES_CPU)
+
+
+def _variants(a) -> list[tuple[str, dict]]:
+    """(label, Solver keywords) of the lj / organ runs: ``--variants``, then ``--lanes`` and ``--sweep``
+    multiply the neighbour-list variants."""
     variants = solver_variants("off" if a.variants == "default" else a.variants, _parse_options(a.solver_option))
     if a.variants == "default":
         variants = [("solver default", _parse_options(a.solver_option))]
@@ -505,20 +391,40 @@ def main(argv=None) -> list[dict]:
         variants = [v for v in variants if not v[1].get("neighbor_list", True)] + [
             (f"{label},{key}={val}", {**kw, key: val})
             for label, kw in variants if kw.get("neighbor_list", True) for val in vals]
+    return variants
+
+
+def _log(r: dict) -> None:
+    """One progress line per row."""
+    if r["case"] == "fill":
+        print(f"fill {r['variant']}: {r['N']} particles in {r['fill_s']:.3g} s", flush=True)
+    elif "skipped" in r:
+        print(f"{r['case']} N={r['N']}: skipped ({r['skipped']})", flush=True)
+    else:
+        print(f"{r['case']:8s} {r['variant']:20s} N={r['N']:>10,d}  {r['ms_per_step']:9.4g} ms/step  "
+              f"{r['PS_per_s']:9.3g} PS/s  {r['achieved_Bps'] / 1e9:7.3g} GB/s  "
+              f"nb {r['neighbours_interior']:.1f}/{r['neighbours_all']:.1f}", flush=True)
+
+
+def _skip_reason(case: str, n: int, kw: dict, dev: str, rate: float | None, seconds: float,
+                 cpu_budget: float) -> str | None:
+    """Why a step run is skipped: not enough device memory, or (``rate``: the PS/s of the same variant
+    at a smaller N, CPU only) an estimated run past ``--cpu-budget``; None: run it."""
+    need = estimate_bytes(case, n, bool(kw.get("neighbor_list", False)))
+    if need > 0.7 * free_bytes(dev):
+        return f"needs ~{need / 2 ** 30:.1f} GiB, {free_bytes(dev) / 2 ** 30:.1f} GiB free"
+    if rate is not None:
+        est = 3.0 * n / rate + 2.0 * seconds
+        if est > cpu_budget:
+            return f"estimated {est:.0f} s > --cpu-budget {cpu_budget:.0f} s"
+    return None
+
+
+def _step_rows(a, cases, sizes, variants, dev: str, is_cuda: bool, seconds: float, bw: dict) -> list[dict]:
+    """The rows of the step cases (lj, organ, springs): every size and variant, skipped ones included."""
     rows: list[dict] = []
     rate_est: dict = {}
-
-    def log(r):
-        if r["case"] == "fill":
-            print(f"fill {r['variant']}: {r['N']} particles in {r['fill_s']:.3g} s", flush=True)
-        elif "skipped" in r:
-            print(f"{r['case']} N={r['N']}: skipped ({r['skipped']})", flush=True)
-        else:
-            print(f"{r['case']:8s} {r['variant']:20s} N={r['N']:>10,d}  {r['ms_per_step']:9.4g} ms/step  "
-                  f"{r['PS_per_s']:9.3g} PS/s  {r['achieved_Bps'] / 1e9:7.3g} GB/s  "
-                  f"nb {r['neighbours_interior']:.1f}/{r['neighbours_all']:.1f}", flush=True)
-
-    for case in [c for c in cases if c != "fill"]:
+    for case in cases:
         if case in ("lj", "organ"):
             vlist = variants
         else:
@@ -527,22 +433,13 @@ def main(argv=None) -> list[dict]:
             vlist = [(f"{lay} rows", {"layout": lay}) for lay in lays]
         for n in (sizes if a.sizes else [m for m in sizes if m <= DEFAULT_MAX_N[case]]):
             for label, kw in vlist:
-                need = estimate_bytes(case, n, bool(kw.get("neighbor_list", False)))
-                if need > 0.7 * free_bytes(dev):
-                    r = {"case": case, "variant": label, "N": n,
-                         "skipped": f"needs ~{need / 2 ** 30:.1f} GiB, {free_bytes(dev) / 2 ** 30:.1f} GiB free"}
-                    rows.append(r)
-                    log(r)
-                    continue
                 key = (case, label)
-                if not is_cuda and key in rate_est:
-                    est = 3.0 * n / rate_est[key] + 2.0 * seconds
-                    if est > a.cpu_budget:
-                        r = {"case": case, "variant": label, "N": n,
-                             "skipped": f"estimated {est:.0f} s > --cpu-budget {a.cpu_budget:.0f} s"}
-                        rows.append(r)
-                        log(r)
-                        continue
+                why = _skip_reason(case, n, kw, dev, None if is_cuda else rate_est.get(key), seconds, a.cpu_budget)
+                if why is not None:
+                    r = {"case": case, "variant": label, "N": n, "skipped": why}
+                    rows.append(r)
+                    _log(r)
+                    continue
                 if case == "lj":
                     r = bench_lj(dev, n, seconds, bw["copy_bandwidth_Bps"], (label, kw), energies=not a.no_energy)
                 elif case == "organ":
@@ -551,27 +448,59 @@ def main(argv=None) -> list[dict]:
                     r = bench_springs(dev, n, seconds, bw["copy_bandwidth_Bps"], layout=kw["layout"])
                 rate_est[key] = r["PS_per_s"]
                 rows.append(r)
-                log(r)
+                _log(r)
                 gc.collect()
+    return rows
+
+
+def _fill_rows(a, dev: str) -> list[dict]:
+    """The fill case: the multi-layer and the mono-layer bladder fill (after a warm-up fill)."""
+    from warp_organs.filling import FillConfig
+
+    boundary = bladder_boundary(dev)
+    # warm-up: compile every fill kernel outside the timings
+    from warp_organs.filling import fill
+
+    fill(boundary, FillConfig(radius_max=8.0, radius_min=6.0, metric_samples=500, interior_samples=500))
+    rmin = a.fill_radius_min or (4.0 if a.quick else 1.0)
+    target = a.fill_target or (500 if a.quick else 1_000_000)
+    r = bench_fill(dev, boundary, FillConfig(radius_max=8.0, radius_min=rmin), "bladder multi-layer")
+    _log(r)
+    rm = mono_radius_for(boundary.volume, target)
+    r2 = bench_fill(dev, boundary, FillConfig(radius_max=rm, radius_min=rm),
+                    f"bladder mono-layer (target {target:.3g})")
+    r2["target_particles"] = target
+    _log(r2)
+    return [r, r2]
+
+
+def main(argv=None) -> list[dict]:
+    """Run the benchmark cases (module docstring); print and write the report; return the rows."""
+    a = _parser().parse_args(argv)
+
+    import warp as wp
+
+    global KERNEL_STEPS
+    KERNEL_STEPS = int(a.kernels)
+    wp.config.quiet = True
+    wp.init()
+    dev = a.device or ("cuda" if wp.get_cuda_device_count() > 0 else "cpu")
+    dev = str(wp.get_device(dev))
+    is_cuda = wp.get_device(dev).is_cuda
+    cases = [c.strip() for c in a.cases.split(",") if c.strip()]
+    for c in cases:
+        if c not in CASES:
+            raise SystemExit(f"unknown case {c!r}; choose from {CASES}")
+    sizes = _sizes(a, is_cuda)
+    seconds = 0.5 if a.quick and a.seconds == 1.0 else a.seconds
+    info = machine_info(dev)
+    bw = copy_bandwidth(dev)
+    command = "python3 benchmarks/gpu_throughput.py " + " ".join(sys.argv[1:] if argv is None else argv)
+    print(f"{info['device_name']}: copy bandwidth {bw['copy_bandwidth_Bps'] / 1e9:.1f} GB/s", flush=True)
+    variants = _variants(a)
+    rows = _step_rows(a, [c for c in cases if c != "fill"], sizes, variants, dev, is_cuda, seconds, bw)
     if "fill" in cases:
-        from warp_organs.filling import FillConfig
-
-        boundary = bladder_boundary(dev)
-        # warm-up: compile every fill kernel outside the timings
-        from warp_organs.filling import fill
-
-        fill(boundary, FillConfig(radius_max=8.0, radius_min=6.0, metric_samples=500, interior_samples=500))
-        rmin = a.fill_radius_min or (4.0 if a.quick else 1.0)
-        target = a.fill_target or (500 if a.quick else 1_000_000)
-        r = bench_fill(dev, boundary, FillConfig(radius_max=8.0, radius_min=rmin), "bladder multi-layer")
-        rows.append(r)
-        log(r)
-        rm = mono_radius_for(boundary.volume, target)
-        r = bench_fill(dev, boundary, FillConfig(radius_max=rm, radius_min=rm),
-                       f"bladder mono-layer (target {target:.3g})")
-        r["target_particles"] = target
-        rows.append(r)
-        log(r)
+        rows += _fill_rows(a, dev)
     text = markdown(info, bw, rows, command)
     print()
     print(text)
@@ -580,7 +509,6 @@ def main(argv=None) -> list[dict]:
     if a.out:
         write_out(a.out, info, bw, rows)
     return rows
-
 
 if __name__ == "__main__":
     main()
