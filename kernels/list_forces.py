@@ -199,8 +199,8 @@ def lj126_row_sum(at: int, end: int, step: int, nbr: wp.array(dtype=int), xr: wp
     """``acc`` + the float64 sum of the 12-6 forces of list entries ``nbr[at], nbr[at + step],
     ...`` (before ``end``) on particle ``i`` at ``xi`` with radius ``Ri``; with ``masked`` only
     entries of object ``oi``. Three float64 scalars: cheaper than a vec3d sum on the CPU; a while
-    loop: Warp's CPU code for ``range()`` costs ~25 %. Called with a literal ``masked``, the
-    compiler drops the object test."""
+    loop: Warp's CPU code for ``range()`` is slower (BENCHMARKS.md). Called with a literal
+    ``masked``, the compiler drops the object test."""
     fx = acc[0]
     fy = acc[1]
     fz = acc[2]

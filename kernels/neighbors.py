@@ -17,10 +17,10 @@ Layout: slot ``k`` of the particle handled by thread ``t`` (``order[t]``, the ha
 order at build time) is ``nbr[k * slot_k + t * slot_t]``. On CUDA ``slot_k`` is the capacity and
 ``slot_t = 1`` (neighbouring threads read neighbouring words: coalesced); on the CPU, where one
 core walks the threads in turn, ``slot_k = 1`` and ``slot_t`` is the list width (one particle's
-slots are contiguous: 1.5x faster there than the strided layout, which touches a new page per
-slot). A particle with more than ``max_nb`` neighbours keeps a count above ``max_nb`` and its
-force is gathered from the hash grid instead (rebuilt from the current positions every step:
-exact): slower for those particles, never wrong. Every kernel here writes only its own slots
+slots are contiguous: faster there than the strided layout, which touches a new page per slot;
+BENCHMARKS.md). A particle with more than ``max_nb`` neighbours keeps a count above ``max_nb``
+and its force is gathered from the hash grid instead (rebuilt from the current positions every
+step: exact): slower for those particles, never wrong. Every kernel here writes only its own slots
 (gather style; the integer atomics only compute maxima and counts, which do not depend on
 order), so runs are bit-for-bit repeatable on one device.
 
@@ -255,11 +255,11 @@ def nlist_build_kernel(
     the candidates are never read.
 
     ``store_all = 1`` (the CPU) writes every candidate into the next free slot and advances the
-    count only if it is kept: no branch on the distance test, which a serial core mispredicts
-    (51 vs 71 ms per build at N = 32k). On CUDA (``store_all = 0``) only kept candidates are
-    stored: the threads of a warp sit at different slot counts, so each store is a scattered
-    sector write: storing all ~430 candidates instead of the ~72 kept took ~4 ms per build at
-    N = 1e6 on an H100 (the earlier grid-query build, kept-only stores: ~0.5 ms on an H200).
+    count only if it is kept: no branch on the distance test, which a serial core mispredicts.
+    On CUDA (``store_all = 0``) only kept candidates are stored: the threads of a warp sit at
+    different slot counts, so each store is a scattered sector write, and storing every
+    candidate (several times the kept ones) made a build several times slower (both figures in
+    BENCHMARKS.md).
 
     Before overwriting ``x_ref`` it records in ``stats[2]`` the largest distance moved since the
     previous build (units of ``pad_unit``). ``stats[0]`` = largest neighbour count among the
@@ -376,7 +376,7 @@ def nlist_build_kernel(
 SCAN_CHUNK = wp.constant(16)
 """Entries per thread of one scan level. A literal-bound ``range`` loop, which Warp unrolls: the
 16 loads of a thread are independent and in flight together (a 64-entry ``while`` loop paid
-one memory latency per entry: ~40 us per level for the 804k cells of N = 1e5 on an H100)."""
+one memory latency per entry: latency-bound; BENCHMARKS.md)."""
 SCAN_TOP = 64
 """The top level of the scan (one thread, :func:`serial_scan_kernel`) has at most this many entries."""
 

@@ -328,7 +328,7 @@ def check_dicom_bytes(data: bytes, path="<bytes>") -> DicomLayout:
     implicit, le = True, True
     if p >= n:
         pass
-    elif ts is None:  # pydicom's guess (issue 258): explicit when the first VR is one; big endian by the group
+    elif ts is None:  # pydicom's guess: explicit when the first VR is one; big endian by the group
         if p + 6 <= n and bytes(b[p + 4:p + 6]) in (_VR32 | _VR16):
             implicit = False
             le = struct.unpack_from("<H", b, p)[0] < 1024

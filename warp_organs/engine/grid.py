@@ -59,9 +59,9 @@ class NeighborGrid:
     R_max)``; each particle queries radius ``factor (R_i + R_max)``. Correctness does not depend
     on the cell size (Warp never visits a cell twice and every candidate's distance is tested),
     only speed does. Auto (None): 2.0 for contact-range terms (``factor <= 1``: at most 2 cells
-    per axis, few candidates anyway; 1.5x faster on CPU than 1.0) and 1.0 for longer ranges (LJ
-    cutoff 2.5: fewer candidates; 1.5-3x faster on CPU than 2.0). Mixed radii are exact for any
-    ratio (tested at 20:1).
+    per axis, few candidates anyway; measured faster on the CPU than 1.0) and 1.0 for longer
+    ranges (LJ cutoff 2.5: fewer candidates; faster than 2.0; the figures are in BENCHMARKS.md).
+    Mixed radii are exact for any ratio (tested at 20:1).
 
     Verlet mode (``verlet=True``, the solver's default): a per-particle list of every active
     ``j`` within ``factor (R_i + R_j) + skin``, rebuilt exactly when it may miss a pair, with no
@@ -75,9 +75,9 @@ class NeighborGrid:
     ``neigh_modify check yes``, and the grid is always current, so direct grid queries by other
     terms need no padding (``pad_base`` = 0). Why not a conditional graph node around the grid
     build: ``wp.capture_if`` around ``HashGrid.build`` fails at CUDA graph instantiation (its
-    sort's scratch and memset nodes; measured on an H200), while a kernel that returns early is
-    an ordinary node. ``skin = skin_factor x 2 R_min`` [mm]. List width ``max_nb`` is sized from
-    the measured neighbour counts (about 1.15x the 99th percentile, at most :attr:`max_width`);
+    sort's scratch and memset nodes), while a kernel that returns early is an ordinary node.
+    ``skin = skin_factor x 2 R_min`` [mm]. List width ``max_nb`` is sized from the measured
+    neighbour counts (about 1.15x the 99th percentile, at most :attr:`max_width`);
     particles with more neighbours gather from the (current) grid instead (exact, slower), and
     :meth:`adapt` widens the list when more than 1 % overflow.
 

@@ -90,8 +90,8 @@ class Solver:
         1 or 4: entries per iteration of the full-list 12-6 loop (one lane, no object mask). 4
         issues four independent index loads, then four position loads, per iteration: more
         memory requests in flight per GPU thread. The same sums in the same order (bit-for-bit
-        equal forces); speed only. None (default): 4 on CUDA (measured faster on an H100 at
-        1e5 and 1e6 particles), 1 on the CPU.
+        equal forces); speed only. None (default): 4 on CUDA (measured faster there at 1e5 and
+        1e6 particles; BENCHMARKS.md), 1 on the CPU.
     neighbor_grid : {"hash", "cells"}, optional
         What the Verlet list is built from. "hash": Warp's hash grid, rebuilt from the
         current positions every step (other terms may query it). "cells": a counting sort into
@@ -109,9 +109,9 @@ class Solver:
         term on full lists of the own cell grid (``neighbor_grid="cells"``, one lane, no wall):
         one launch and one pass over the particles fewer; the same operations as the two-kernel
         step (bit-for-bit equal on the CPU; on CUDA equal to float rounding, as the compiler
-        contracts multiply-adds per kernel). H100, in.lj: 0.0936 vs 0.0967 ms/step at 1e5, 0.70
-        vs 0.72 at 1e6, 3.69 vs 3.78 at 4e6. None (default) = where possible; False = never;
-        True = required (refused otherwise).
+        contracts multiply-adds per kernel); measured faster on CUDA from 1e5 to 4e6 particles
+        (BENCHMARKS.md). None (default) = where possible; False = never; True =
+        required (refused otherwise).
     neighbor_half : bool, optional
         Half Verlet lists (each pair once; its force added to both ends, Newton's third law):
         half the pair evaluations and list candidates. None (default) = on for the CPU when

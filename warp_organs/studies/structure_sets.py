@@ -1,4 +1,4 @@
-"""Reconstruct every ROI of a structure set and tabulate cost and accuracy (issue 19, item 4).
+"""Reconstruct every ROI of a structure set and tabulate cost and accuracy.
 
 Sources: an RTSTRUCT (every ROI with closed contours, or ``--roi A,B``), a label volume
 (``.nii``/``.nii.gz``: every non-zero label, or ``--label 5,2``), or a synthetic stack of
@@ -155,9 +155,9 @@ def load_stack(item: dict):
         return P.body_outline_stack()
     if name == "tube":
         return P.branching_tube_stack()
-    if name == "body_max":  # issue 19's bound: 200 slices x 1,000 points per contour
+    if name == "body_max":  # the largest stack the study covers: 200 slices x 1,000 points per contour
         return P.body_outline_stack(n_slices=200, n_points=1000)
-    if name == "tube_max":  # issue 19's bound: up to 400 contours
+    if name == "tube_max":  # the most contours the study covers: up to 400
         return P.branching_tube_stack(slice_mm=2.1)
     if name.startswith("sparse:"):
         return P.sparse_polygon_stack(name.split(":", 1)[1])

@@ -51,7 +51,8 @@ CASES = ("lj", "organ", "springs", "fill")
 DEFAULT_SIZES_CUDA = (10_000, 100_000, 1_000_000, 4_000_000, 16_000_000)
 DEFAULT_MAX_N = {"lj": 16_000_000, "organ": 4_000_000, "springs": 4_000_000}
 """Largest default N per case (an explicit ``--sizes`` overrides): the spring network is built on
-the host (cKDTree pairs, ~9 s per 1e6 particles), 1.6e7 would cost minutes of device time."""
+the host (cKDTree pairs, seconds per 1e6 particles: BENCHMARKS.md), so 1.6e7 would hold the device
+mostly idle for minutes."""
 DEFAULT_SIZES_CPU = (10_000, 100_000)
 
 _STATE_BYTES = 64

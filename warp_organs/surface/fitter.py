@@ -383,9 +383,10 @@ class _Fitter:
 
 
 _BISECTION_WORK_MM = 120_000.0
-"""Contour length [mm] x fits that the n_v bisection of a tolerance search may spend (about
-0.6 s on one core: the full bisection of the 91-slice bladder phantom, 16.6 m of contour, takes
-its 7 fits; a 150-slice body outline gets one)."""
+"""Contour length [mm] x fits that the n_v bisection of a tolerance search may spend: a bound in
+work, not in wall-clock time, so the counts a search picks do not depend on the machine's load
+(the full bisection of the 91-slice bladder phantom, 16.6 m of contour, takes its 7 fits; a
+150-slice body outline gets one; its time is in BENCHMARKS.md)."""
 
 
 def _search(fitter: _Fitter, tol: float, t0: float) -> SplineSurface:

@@ -88,7 +88,8 @@ class SplineSurface(_Tessellation):
         """Non-zero basis functions in u: ``(N (P, n_der + 1, k + 1), idx (P, k + 1))``.
 
         Same values as :func:`warp_organs.surface.bspline._periodic_basis` (uniform periodic knots), by
-        Horner's rule on the polynomial pieces (about twice as fast as the Vandermonde form).
+        Horner's rule on the polynomial pieces (fewer operations than the Vandermonde form;
+        BENCHMARKS.md).
         """
         k, n = self.degree[0], self.n_u
         t = np.mod(np.asarray(u, np.float64).ravel(), 1.0)
@@ -167,7 +168,7 @@ class SplineSurface(_Tessellation):
             if blocks is None:
                 # the k + 1 consecutive (wrapped) control points of every (row, cell),
                 # contiguous: one np.take of l + 1 rows per point gathers its (l+1) x (k+1)
-                # patch (4x faster than fancy indexing of single points)
+                # patch (contiguous rows: faster than fancy indexing of single points, BENCHMARKS.md)
                 blocks = _windows(self.control_points, k)
             Nu, iu, Nv, iv = self._basis(u[s:e], v[s:e], n_der)
             R = np.take(blocks, iv * n_u + iu[:, :1], axis=0).reshape(e - s, -1, 3)  # (p, (l+1)(k+1), 3)
