@@ -73,6 +73,17 @@ class SimulationResult:
 
         return deformed_contours(self, frame, z_planes, **kw)
 
+    def write_vtk(self, directory, **kw) -> dict:
+        """Write the run as a ParaView time series: ``DIR/NAME.pvd`` and one ``.vtp`` per object,
+        iso-surface, obstacle and frame, the particles with point data ``radius``, ``layer``,
+        ``object``, ``id``, ``velocity``, ``displacement`` [mm] (see
+        :func:`warp_organs.output.vtk.write_vtk`, whose keywords it takes). Needs the recorded
+        :attr:`trajectory` (a scene run keeps it); obstacles, wall and iso-surfaces come from the
+        USD the run wrote (:attr:`output`). Needs the ``vtk`` extra."""
+        from ..output.vtk import write_vtk  # lazy: the output stage, against the pipeline (issue 22)
+
+        return write_vtk(self, directory, **kw)
+
     @property
     def frames(self) -> int:
         """Number of simulated frames (rows - 1)."""

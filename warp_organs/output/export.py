@@ -1,7 +1,8 @@
-"""``warp-organs export``: the radiotherapy outputs of a finished run (:func:`export_result`: one
-DVF per breathing phase, optionally the backward fields, and an RTSTRUCT of the deformed
-contours), the trajectory side file next to a run's USD / CSV (``_find_trajectory``) and the
-command line (:func:`add_export_arguments`, :func:`export_cli`).
+"""``warp-organs export``: the outputs of a finished run (:func:`export_result`: one DVF per
+breathing phase, optionally the backward fields, an RTSTRUCT of the deformed contours, a ParaView
+time series (:func:`~warp_organs.output.vtk.write_vtk`) and 3D Slicer models per phase
+(:func:`~warp_organs.output.slicer.write_slicer_models`)) and the command line
+(:func:`add_export_arguments`, :func:`export_cli`).
 
 Units: mm, s.
 """
@@ -22,7 +23,9 @@ from .dvf_checks import dvf_checks, dvf_summary
 from .grid import VoxelGrid, _dvf_grid
 from .rtstruct_writer import phase_colors, write_rtstruct
 from .sections import contour_volume, default_z_planes, deformed_surface, section_mesh
-from .trajectory import Trajectory, _as_trajectory, _selected, phase_frames
+from .slicer import write_slicer_models
+from .trajectory import Trajectory, _as_trajectory, _find_trajectory, _selected, phase_frames
+from .vtk import _default_name, _usd_of, write_vtk
 
 
 # ============================================================================ export
@@ -32,19 +35,6 @@ def _with_phase(path: Path, k: int) -> Path:
         if name.lower().endswith(suf):
             return path.with_name(f"{name[: -len(suf)]}_phase{k:02d}{name[-len(suf):]}")
     raise WarpOrgansError(f"{path}: unknown DVF format; use .nii.gz, .nii or .mha")
-
-
-def _find_trajectory(result_path) -> Path:
-    p = Path(result_path)
-    if p.suffix.lower() == ".npz":
-        return p
-    stem = p.stem[: -len(".metrics")] if p.stem.endswith(".metrics") else p.stem  # NAME.metrics.csv
-    # NAME.trajectory.npz is what a run writes; NAME.npz is the name earlier versions wrote
-    for cand in (p.with_name(stem + ".trajectory.npz"), p.with_name(stem + ".npz")):
-        if cand.is_file():
-            return cand
-    raise WarpOrgansError(f"{p}: no trajectory found (looked for {stem}.trajectory.npz and {stem}.npz "
-                          "next to it); the run must save its trajectory NPZ")
 
 
 def _refuse_clobbering(frames, dvf, dvf_inverse, rtstruct, inputs: dict) -> None:
@@ -76,7 +66,8 @@ def _refuse_clobbering(frames, dvf, dvf_inverse, rtstruct, inputs: dict) -> None
 
 def export_result(result_path, dvf=None, rtstruct=None, phases: int = 10, *, objects=None, grid=None,
                   reference=None, spacing=None, margin=None, support: float = 2.0, device=None,
-                  progress=None, dvf_inverse=None) -> dict:
+                  progress=None, dvf_inverse=None, vtk=None, slicer=None, vtk_every: int = 1,
+                  vtk_iso: bool | None = None) -> dict:
     """Write the radiotherapy outputs of a finished run.
 
     Parameters
@@ -97,13 +88,22 @@ def export_result(result_path, dvf=None, rtstruct=None, phases: int = 10, *, obj
     reference : RTSTRUCT to copy patient / study / frame of reference from, optional
         Default: the one the run recorded (a scene's ``output.reference``, e.g. a patient scene's
         source structure set), if any.
+    vtk : folder, optional
+        A ParaView time series of the whole run (:func:`~warp_organs.output.vtk.write_vtk`: every
+        ``vtk_every``-th frame; obstacles, wall and iso-surfaces from the run's USD beside the
+        trajectory; ``vtk_iso=True`` computes iso-surfaces when the USD holds none).
+    slicer : folder, optional
+        3D Slicer models, the reconstructed surface and the deformed surface of each phase
+        (:func:`~warp_organs.output.slicer.write_slicer_models`).
 
     Returns
     -------
     dict with ``frames``, ``times``, ``dvf`` (list of paths), ``rtstruct`` (path or None),
     ``volumes`` ({ROI: (contour volume, surface volume) mm^3}); with a DVF also ``dvf_inverse``
     (list of paths), ``dvf_checks`` (per phase: :func:`dvf_checks` plus ``phase``, ``frame``,
-    ``time``, ``falloff``, ``repaired``, ``repair_max``) and ``dvf_seconds`` (wall time of the DVFs).
+    ``time``, ``falloff``, ``repaired``, ``repair_max``) and ``dvf_seconds`` (wall time of the DVFs);
+    with ``vtk`` also ``vtk`` (what :func:`~warp_organs.output.vtk.write_vtk` returns), with
+    ``slicer`` also ``slicer`` (:func:`~warp_organs.output.slicer.write_slicer_models`).
     """
     traj_path = None if isinstance(result_path, Trajectory) else _find_trajectory(result_path)
     traj = _as_trajectory(result_path if traj_path is None else traj_path)
@@ -115,6 +115,9 @@ def export_result(result_path, dvf=None, rtstruct=None, phases: int = 10, *, obj
                                   "scene), which no longer exists; give the structure set with --reference PATH")
     _refuse_clobbering(frames, dvf, dvf_inverse, rtstruct,
                        {"trajectory": traj_path, "grid": grid, "reference": reference})
+    for what, d in (("--vtk", vtk), ("--slicer", slicer)):
+        if d is not None and Path(d).exists() and not Path(d).is_dir():
+            raise WarpOrgansError(f"{what} {str(d)!r} is a file; give a folder (created if missing)")
     if rtstruct is not None and isinstance(reference, (str, os.PathLike)):  # a truncated one fails before any work
         reference = read_dicom(reference, what="reference DICOM")
     out = {"frames": [int(f) for f in frames], "times": [float(traj.times[f]) for f in frames], "dvf": [],
@@ -172,6 +175,12 @@ def export_result(result_path, dvf=None, rtstruct=None, phases: int = 10, *, obj
                 progress("rtstruct", kk.index(k) + 1, len(kk))
         cols = phase_colors(list(stacks), traj.object_names, len(frames))
         out["rtstruct"] = write_rtstruct(rtstruct, stacks, reference, colors=cols)
+    if slicer is not None:
+        out["slicer"] = write_slicer_models(traj, slicer, phases, objects=objects, support=support, progress=progress)
+    if vtk is not None:
+        src = result_path if traj_path is None else traj_path
+        out["vtk"] = write_vtk(traj, vtk, usd=None if traj_path is None else _usd_of(result_path, None),
+                               name=_default_name(src), objects=objects, iso=vtk_iso, every=vtk_every, device=device)
     return out
 
 
@@ -190,6 +199,16 @@ def add_export_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
     p.add_argument("--grid", help="reference image (NIfTI) whose grid the DVF uses")
     p.add_argument("--spacing", type=float, help="DVF voxel size [mm] when no grid is given (default 2)")
     p.add_argument("--margin", type=float, help="DVF margin around each object [mm] (default one voxel)")
+    p.add_argument("--vtk", metavar="DIR", help="ParaView time series of the whole run: DIR/NAME.pvd and one .vtp "
+                   "per object, iso-surface, obstacle and frame (particles with radius, layer, object, id, velocity, "
+                   "displacement; mm); needs the vtk package (pip install 'warp-organs[vtk]')")
+    p.add_argument("--vtk-every", dest="vtk_every", type=int, default=1, metavar="N",
+                   help="with --vtk: every N-th frame (default 1; the last frame always)")
+    p.add_argument("--vtk-iso", dest="vtk_iso", action="store_true", default=None,
+                   help="with --vtk: compute the skin iso-surfaces when the run's USD holds none")
+    p.add_argument("--slicer", metavar="DIR", help="3D Slicer models: the reconstructed surface and the deformed "
+                   "surface of each phase per object (DIR/<object>_phaseKK.vtk; the header names the run's frame, "
+                   "SPACE=LPS by default, as Slicer reads it)")
     p.add_argument("--device", help="Warp device (cpu, cuda)")
     p.add_argument("--quiet", action="store_true", help="no summary line")
     return p
@@ -203,15 +222,18 @@ def export_cli(args=None) -> int:
     """
     if args is None or isinstance(args, (list, tuple)):
         args = add_export_arguments(argparse.ArgumentParser(prog="warp-organs export")).parse_args(args)
-    if args.dvf is None and args.rtstruct is None:
-        print("warp-organs export: nothing to write; give --dvf and/or --rtstruct", file=sys.stderr)
+    vtk_dir, slicer_dir = getattr(args, "vtk", None), getattr(args, "slicer", None)
+    if args.dvf is None and args.rtstruct is None and vtk_dir is None and slicer_dir is None:
+        print("warp-organs export: nothing to write; give --dvf, --rtstruct, --vtk and/or --slicer", file=sys.stderr)
         return 2
     try:
         objs = [s.strip() for s in args.objects.split(",") if s.strip()] if getattr(args, "objects", None) else None
         res = export_result(args.result, args.dvf, args.rtstruct, args.phases, objects=objs,
                             grid=getattr(args, "grid", None), reference=getattr(args, "reference", None),
                             spacing=getattr(args, "spacing", None), margin=getattr(args, "margin", None),
-                            device=getattr(args, "device", None), dvf_inverse=getattr(args, "dvf_inverse", None))
+                            device=getattr(args, "device", None), dvf_inverse=getattr(args, "dvf_inverse", None),
+                            vtk=vtk_dir, slicer=slicer_dir, vtk_every=getattr(args, "vtk_every", 1),
+                            vtk_iso=getattr(args, "vtk_iso", None))
     except WarpOrgansError as e:
         print(f"warp-organs export: {e}", file=sys.stderr)
         return 2
@@ -221,6 +243,11 @@ def export_cli(args=None) -> int:
             parts.append(f"{len(res['dvf'])} DVF files -> {res['dvf'][0]} ...")
         if res["rtstruct"] is not None:
             parts.append(f"{len(res['volumes'])} ROIs -> {res['rtstruct']}")
+        if "slicer" in res:
+            parts.append(f"{len(res['slicer']['models'])} Slicer models ({res['slicer']['space']}) -> {slicer_dir}")
+        if "vtk" in res:
+            v = res["vtk"]
+            parts.append(f"{len(v['frames'])} VTK frames of {len(v['parts'])} parts -> {v['pvd']}")
         print("warp-organs export: " + ", ".join(parts))
         for line in dvf_summary(res):
             print("  " + line)

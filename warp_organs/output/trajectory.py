@@ -326,6 +326,21 @@ def _as_trajectory(src) -> Trajectory:
                           f"trajectory NPZ")
 
 
+def _find_trajectory(result_path) -> Path:
+    """The trajectory NPZ of a run: ``result_path`` itself when it is an NPZ, else the
+    ``NAME.trajectory.npz`` (or the older ``NAME.npz``) beside the run's USD / metrics CSV."""
+    p = Path(result_path)
+    if p.suffix.lower() == ".npz":
+        return p
+    stem = p.stem[: -len(".metrics")] if p.stem.endswith(".metrics") else p.stem  # NAME.metrics.csv
+    # NAME.trajectory.npz is what a run writes; NAME.npz is the name earlier versions wrote
+    for cand in (p.with_name(stem + ".trajectory.npz"), p.with_name(stem + ".npz")):
+        if cand.is_file():
+            return cand
+    raise WarpOrgansError(f"{p}: no trajectory found (looked for {stem}.trajectory.npz and {stem}.npz "
+                          "next to it); the run must save its trajectory NPZ")
+
+
 def save_trajectory(src, path) -> Path:
     """Write the trajectory of a Trajectory / TrajectoryRecorder / result holding one as NPZ."""
     return _as_trajectory(src).save(path)
