@@ -20,8 +20,8 @@ a zero crossing can lie (near this slice's contours, or where it and a neighbour
 disagree in sign); elsewhere the nearest coarse value keeps the right sign with a margin, which
 is all marching cubes needs, so the mesh is the one exact fields would give. Fields are float32,
 the volume is built and meshed in z-blocks (~64 MB) that share a level, and the blocks' meshes
-are stitched at the shared vertices. Memory O(one block + mesh), time about O(band + mesh)
-(BENCHMARKS.md has a measured case).
+are stitched at the shared vertices. Memory O(one block + mesh), time about O(band + mesh):
+0.7 mm on a 200 x 150 mm, 60-slice stack takes a few seconds on one core.
 """
 
 from __future__ import annotations
@@ -169,6 +169,129 @@ def _loops_of(stack, topology):
     return topology, [list(st.loops) for st in topology.slices]
 
 
+def _grid_spacings(stack, spacing_mm, z_step_mm) -> tuple[float, float]:
+    """XY spacing ``h`` and largest level spacing ``hz`` [mm], validated (:class:`SurfaceError`)."""
+    h = default_implicit_spacing(stack) if spacing_mm is None else float(spacing_mm)
+    if not (np.isfinite(h) and h > 0):
+        raise SurfaceError(f"spacing_mm = {spacing_mm!r} must be a positive number of mm")
+    hz = h if z_step_mm is None else float(z_step_mm)
+    if not (np.isfinite(hz) and hz > 0):
+        raise SurfaceError(f"z_step_mm = {z_step_mm!r} must be a positive number of mm")
+    return h, hz
+
+
+def _end_offsets(gap: float, hz: float) -> np.ndarray:
+    """Offsets [mm] of the levels beyond an end slice: the flat cap (half a gap out) lies midway
+    between the last two of them."""
+    m = max(1, int(round(0.5 * gap / hz)))
+    s = 0.5 * gap / (m + 0.5)
+    return s * np.arange(1, m + 2)
+
+
+def _level_plan(zs: np.ndarray, hz: float):
+    """Grid levels of the implicit volume and how each one's field is made.
+
+    Every level's field is ``(1 - t) sdf[ia] + t sdf[ia + 1]``, beyond the end slices max'ed
+    with the signed distance of the flat cap plane.
+
+    Returns
+    -------
+    zlev : (nz,) heights of the levels [mm] (every slice z is one of them)
+    lv_a : (nz,) int64 index of the lower slice
+    lv_t : (nz,) interpolation weight of the upper slice
+    lv_cap : (nz,) signed distance term of the flat cap [mm], or -inf where there is none
+    """
+    S = len(zs)
+    gaps = np.diff(zs)
+    n_sub = np.maximum(1, np.ceil(gaps / hz).astype(int))
+    below = zs[0] - _end_offsets(gaps[0], hz)[::-1]
+    above = zs[-1] + _end_offsets(gaps[-1], hz)
+    inner = [zs[0]]
+    for i in range(S - 1):
+        inner.extend(zs[i] + gaps[i] * np.arange(1, n_sub[i] + 1) / n_sub[i])
+    zlev = np.concatenate([below, inner, above])
+    nz = len(zlev)
+    zlo = zs[0] - 0.5 * gaps[0]
+    zhi = zs[-1] + 0.5 * gaps[-1]
+    lv_a = np.empty(nz, np.int64)
+    lv_t = np.zeros(nz)
+    lv_cap = np.full(nz, -np.inf)
+    k = 0
+    for z in below:
+        lv_a[k], lv_cap[k] = 0, zlo - z
+        k += 1
+    lv_a[k] = 0
+    k += 1
+    for i in range(S - 1):
+        for j in range(1, n_sub[i] + 1):
+            lv_a[k], lv_t[k] = i, j / n_sub[i]
+            if j == n_sub[i]:
+                lv_a[k], lv_t[k] = i + 1, 0.0
+            k += 1
+    for z in above:
+        lv_a[k], lv_cap[k] = S - 1, z - zhi
+        k += 1
+    assert k == nz
+    return zlev, lv_a, lv_t, lv_cap
+
+
+def _block_volume(fields, lv_a, lv_t, lv_cap, k0: int, k1: int, shape: tuple[int, int], tiny: float) -> np.ndarray:
+    """The float32 field of levels ``k0 .. k1 - 1``, shape (nx, ny, k1 - k0), without exact zeros."""
+    vol = np.empty((shape[0], shape[1], k1 - k0), np.float32)
+    for kk in range(k0, k1):
+        ia, t = int(lv_a[kk]), float(lv_t[kk])
+        f = fields.get(ia)
+        if t > 0.0:
+            f = (1.0 - t) * f + t * fields.get(ia + 1)
+        if np.isfinite(lv_cap[kk]):
+            f = np.maximum(f, np.float32(lv_cap[kk]))
+        vol[:, :, kk - k0] = f
+    # no exact zeros at grid points: they make coincident vertices and degenerate triangles
+    vol[np.abs(vol) < tiny] = tiny
+    return vol
+
+
+def _march_blocks(fields, plan, lo: np.ndarray, h: float, nx: int, ny: int):
+    """Marching cubes of the level ``plan`` in z-blocks that share one level (vertices on the
+    shared level coincide). Returns vertices (V, 3) [mm] and faces (F, 3), not yet merged."""
+    from skimage.measure import marching_cubes
+
+    zlev, lv_a, lv_t, lv_cap = plan
+    nz = len(zlev)
+    tiny = 1e-7 * h
+    step = max(2, _MC_CHUNK // (nx * ny))
+    verts, faces, n_verts = [], [], 0
+    for k0 in range(0, nz - 1, step - 1):
+        k1 = min(nz, k0 + step)
+        fields.release_below(int(lv_a[k0]))
+        vol = _block_volume(fields, lv_a, lv_t, lv_cap, k0, k1, (nx, ny), tiny)
+        if vol.min() > 0.0 or vol.max() < 0.0:
+            continue
+        v, fc, _, _ = marching_cubes(vol, level=0.0, allow_degenerate=False)
+        del vol
+        xyz = np.empty(v.shape, dtype=np.float64)
+        xyz[:, 0] = lo[0] + h * v[:, 0].astype(np.float64)
+        xyz[:, 1] = lo[1] + h * v[:, 1].astype(np.float64)
+        xyz[:, 2] = np.interp(v[:, 2].astype(np.float64) + k0, np.arange(nz), zlev)
+        verts.append(xyz)
+        faces.append(fc.astype(np.int64) + n_verts)
+        n_verts += len(xyz)
+    if not verts:
+        raise SurfaceError("the implicit field has no zero level set: the contours enclose no area")
+    return np.concatenate(verts), np.concatenate(faces)
+
+
+def _outward_mesh(V: np.ndarray, F: np.ndarray):
+    """``trimesh.Trimesh`` of the blocks' triangles, shared vertices merged, oriented outward."""
+    import trimesh
+
+    mesh = trimesh.Trimesh(V, F, process=True)  # merges the vertices shared by two blocks
+    Vm, Fm = mesh.vertices, mesh.faces
+    if np.einsum("ij,ij->", Vm[Fm[:, 0]], np.cross(Vm[Fm[:, 1]], Vm[Fm[:, 2]])) < 0:
+        mesh.invert()
+    return mesh
+
+
 def implicit_reconstruction(stack, *, spacing_mm: float | None = None, z_step_mm: float | None = None,
                             topology=None) -> ImplicitReconstruction:
     """Reconstruct a closed surface from any contour stack by interpolating signed distance fields.
@@ -198,105 +321,28 @@ def implicit_reconstruction(stack, *, spacing_mm: float | None = None, z_step_mm
     SurfaceError
         Bad spacing, or a grid that would be too large.
     """
-    import trimesh
-    from skimage.measure import marching_cubes
-
     topology, loops = _loops_of(stack, topology)
     zs = topology.zs
-    S = len(zs)
-    if S < 2:
+    if len(zs) < 2:
         raise ContourError(f"slice 0 (z = {zs[0]:.6g} mm): only one slice; a single slice has no "
                            f"volume, give at least 2 slices", slice_index=0, z=float(zs[0]))
-    h = default_implicit_spacing(stack) if spacing_mm is None else float(spacing_mm)
-    if not (np.isfinite(h) and h > 0):
-        raise SurfaceError(f"spacing_mm = {spacing_mm!r} must be a positive number of mm")
-    hz = h if z_step_mm is None else float(z_step_mm)
-    if not (np.isfinite(hz) and hz > 0):
-        raise SurfaceError(f"z_step_mm = {z_step_mm!r} must be a positive number of mm")
+    h, hz = _grid_spacings(stack, spacing_mm, z_step_mm)
     pts = np.concatenate([lp for ls in loops for lp in ls])
     lo = pts.min(0) - 3 * h
     hi = pts.max(0) + 3 * h
     nx, ny = (np.ceil((hi - lo) / h).astype(int) + 1)
-    gaps = np.diff(zs)
-    n_sub = np.maximum(1, np.ceil(gaps / hz).astype(int))
-    # levels beyond the ends: the flat cap (half a gap out) lies midway between two levels
-    def ends(g):
-        m = max(1, int(round(0.5 * g / hz)))
-        s = 0.5 * g / (m + 0.5)
-        return s * np.arange(1, m + 2)
-    below = zs[0] - ends(gaps[0])[::-1]
-    above = zs[-1] + ends(gaps[-1])
-    inner = [zs[0]]
-    for i in range(S - 1):
-        inner.extend(zs[i] + gaps[i] * np.arange(1, n_sub[i] + 1) / n_sub[i])
-    zlev = np.concatenate([below, inner, above])
+    plan = _level_plan(zs, hz)
+    zlev = plan[0]
     nz = len(zlev)
     if nx * ny > 60_000_000 or nx * ny * nz > 20_000_000_000:
         raise SurfaceError(f"the implicit grid would be {nx} x {ny} x {nz} samples; give a larger "
                            f"spacing_mm (now {h:.3g} mm) or z_step_mm")
     xs = lo[0] + h * np.arange(nx)
     ys = lo[1] + h * np.arange(ny)
-    zlo = zs[0] - 0.5 * gaps[0]
-    zhi = zs[-1] + 0.5 * gaps[-1]
-    # every level: field = (1 - t) sdf[ia] + t sdf[ib], beyond the ends max'ed with the cap plane
-    lv_a = np.empty(nz, np.int64)
-    lv_t = np.zeros(nz)
-    lv_cap = np.full(nz, -np.inf)  # signed distance term of the flat cap (or -inf: none)
-    k = 0
-    for z in below:
-        lv_a[k], lv_cap[k] = 0, zlo - z
-        k += 1
-    lv_a[k] = 0
-    k += 1
-    for i in range(S - 1):
-        for j in range(1, n_sub[i] + 1):
-            lv_a[k], lv_t[k] = i, j / n_sub[i]
-            if j == n_sub[i]:
-                lv_a[k], lv_t[k] = i + 1, 0.0
-            k += 1
-    for z in above:
-        lv_a[k], lv_cap[k] = S - 1, z - zhi
-        k += 1
-    assert k == nz
     fields = _BandedSlices(loops, xs, ys, h)
-    tiny = 1e-7 * h
-    # marching cubes in z-chunks that share one level; vertices on the shared level coincide
-    step = max(2, _MC_CHUNK // (nx * ny))
-    verts, faces, n_verts = [], [], 0
-    for k0 in range(0, nz - 1, step - 1):
-        k1 = min(nz, k0 + step)
-        fields.release_below(int(lv_a[k0]))
-        vol = np.empty((nx, ny, k1 - k0), np.float32)
-        for kk in range(k0, k1):
-            ia, t = int(lv_a[kk]), float(lv_t[kk])
-            f = fields.get(ia)
-            if t > 0.0:
-                f = (1.0 - t) * f + t * fields.get(ia + 1)
-            if np.isfinite(lv_cap[kk]):
-                f = np.maximum(f, np.float32(lv_cap[kk]))
-            vol[:, :, kk - k0] = f
-        # no exact zeros at grid points: they make coincident vertices and degenerate triangles
-        vol[np.abs(vol) < tiny] = tiny
-        if vol.min() > 0.0 or vol.max() < 0.0:
-            continue
-        v, fc, _, _ = marching_cubes(vol, level=0.0, allow_degenerate=False)
-        del vol
-        xyz = np.empty(v.shape, dtype=np.float64)
-        xyz[:, 0] = lo[0] + h * v[:, 0].astype(np.float64)
-        xyz[:, 1] = lo[1] + h * v[:, 1].astype(np.float64)
-        xyz[:, 2] = np.interp(v[:, 2].astype(np.float64) + k0, np.arange(nz), zlev)
-        verts.append(xyz)
-        faces.append(fc.astype(np.int64) + n_verts)
-        n_verts += len(xyz)
-    if not verts:
-        raise SurfaceError("the implicit field has no zero level set: the contours enclose no area")
-    V = np.concatenate(verts)
-    F = np.concatenate(faces)
-    del verts, faces
-    mesh = trimesh.Trimesh(V, F, process=True)  # merges the vertices shared by two chunks
-    Vm, Fm = mesh.vertices, mesh.faces
-    if np.einsum("ij,ij->", Vm[Fm[:, 0]], np.cross(Vm[Fm[:, 1]], Vm[Fm[:, 2]])) < 0:
-        mesh.invert()
+    V, F = _march_blocks(fields, plan, lo, h, nx, ny)
+    mesh = _outward_mesh(V, F)
+    del V, F
     return ImplicitReconstruction(mesh=mesh, spacing_mm=h, z_levels=zlev, grid_shape=(int(nx), int(ny), int(nz)))
 
 
