@@ -89,53 +89,9 @@ class _Tessellation:
 
         planes = getattr(self, "cap_planes", None) if getattr(self, "caps", "dome") == "flat" else None
         if resolution is not None:
-            try:
-                ru, rv = (int(resolution[0]), int(resolution[1]))
-            except (TypeError, ValueError, IndexError):
-                raise SurfaceError(f"resolution must be (n_u, n_v) integers, got {resolution!r}") from None
-            if ru < 6 or rv < 1:
-                raise SurfaceError(f"resolution {resolution!r}: need n_u >= 6 and n_v >= 1")
-            vf, L = self._meridian()
-            if planes is not None:  # rings at both cut planes and between them
-                rv = max(rv, 2)
-                v_rings = np.interp(L[-1] * np.arange(rv) / (rv - 1), L, vf)
-            else:
-                v_rings = np.interp(L[-1] * np.arange(1, rv + 1) / (rv + 1), L, vf)
-            _, pers = self._ring(v_rings, None)
-            counts = np.maximum(6, np.minimum(ru, np.ceil(ru * pers / pers.max()))).astype(int)
-            rings, _ = self._ring(v_rings, counts)
-            V, F, UV, n_side = self._rings_mesh(v_rings, rings, planes)
-            err = self._chordal_error(V, F[:n_side], UV)
-            meta = {}
+            V, F, err, meta = self._fixed_mesh(resolution, planes)
         else:
-            tol = float(chordal_tolerance_mm)
-            if not (tol > 0 and math.isfinite(tol)):
-                raise SurfaceError(f"chordal_tolerance_mm must be a positive number, got "
-                                   f"{chordal_tolerance_mm!r}")
-            if isinstance(max_vertices, bool) or not isinstance(max_vertices, (int, np.integer)) \
-                    or max_vertices < 64:
-                raise SurfaceError(f"max_vertices must be an integer >= 64, got {max_vertices!r}")
-            plan = self._curvature_plan(poles=planes is None)
-            boost = np.ones(plan[2].shape, np.float32)
-            best = None
-            factor = 1.0
-            for attempt in range(8):
-                v_rings, rings, limited = self._adaptive_rings(plan, tol, boost, int(max_vertices),
-                                                               factor, ends=planes is not None)
-                V, F, UV, n_side = self._rings_mesh(v_rings, rings, planes)
-                err_t = self._chordal_error(V, F[:n_side], UV, per_triangle=True)
-                err = float(err_t.max())
-                if best is None or err < best[3]:
-                    best = (V, F, UV, err, limited)
-                if err <= tol or limited:
-                    break
-                # refine where the error is; after two local rounds also shrink everything
-                self._refine(plan, boost, UV, F[:n_side], err_t, tol)
-                if attempt >= 1:
-                    factor *= max(0.5, 0.9 * math.sqrt(tol / err))
-            V, F, UV, err, limited = best
-            meta = {"chordal_tolerance_mm": tol, "chordal_tolerance_met": bool(err <= tol),
-                    "vertex_budget": int(max_vertices), "budget_limited": bool(limited)}
+            V, F, err, meta = self._adaptive_mesh(chordal_tolerance_mm, max_vertices, planes)
         a, b, c = V[F[:, 0]], V[F[:, 1]], V[F[:, 2]]
         if np.einsum("ij,ij->", a, np.cross(b, c)) < 0:  # signed volume (x6)
             F = F[:, ::-1].copy()
@@ -144,6 +100,60 @@ class _Tessellation:
         mesh.metadata["chordal_error_mm"] = float(err)
         mesh.metadata.update(meta)
         return mesh
+
+    def _fixed_mesh(self, resolution, planes):
+        """Ring mesh of an explicit ``resolution = (n_u, n_v)`` (see :meth:`tessellate`):
+        ``(V, F, chordal error [mm], metadata {})``."""
+        try:
+            ru, rv = (int(resolution[0]), int(resolution[1]))
+        except (TypeError, ValueError, IndexError):
+            raise SurfaceError(f"resolution must be (n_u, n_v) integers, got {resolution!r}") from None
+        if ru < 6 or rv < 1:
+            raise SurfaceError(f"resolution {resolution!r}: need n_u >= 6 and n_v >= 1")
+        vf, L = self._meridian()
+        if planes is not None:  # rings at both cut planes and between them
+            rv = max(rv, 2)
+            v_rings = np.interp(L[-1] * np.arange(rv) / (rv - 1), L, vf)
+        else:
+            v_rings = np.interp(L[-1] * np.arange(1, rv + 1) / (rv + 1), L, vf)
+        _, pers = self._ring(v_rings, None)
+        counts = np.maximum(6, np.minimum(ru, np.ceil(ru * pers / pers.max()))).astype(int)
+        rings, _ = self._ring(v_rings, counts)
+        V, F, UV, n_side = self._rings_mesh(v_rings, rings, planes)
+        return V, F, self._chordal_error(V, F[:n_side], UV), {}
+
+    def _adaptive_mesh(self, chordal_tolerance_mm, max_vertices, planes):
+        """Adaptive ring mesh within the tolerance and the vertex budget (see :meth:`tessellate`):
+        ``(V, F, measured chordal error [mm], metadata)``, the best of at most 8 rounds."""
+        tol = float(chordal_tolerance_mm)
+        if not (tol > 0 and math.isfinite(tol)):
+            raise SurfaceError(f"chordal_tolerance_mm must be a positive number, got "
+                               f"{chordal_tolerance_mm!r}")
+        if isinstance(max_vertices, bool) or not isinstance(max_vertices, (int, np.integer)) \
+                or max_vertices < 64:
+            raise SurfaceError(f"max_vertices must be an integer >= 64, got {max_vertices!r}")
+        plan = self._curvature_plan(poles=planes is None)
+        boost = np.ones(plan[2].shape, np.float32)
+        best = None
+        factor = 1.0
+        for attempt in range(8):
+            v_rings, rings, limited = self._adaptive_rings(plan, tol, boost, int(max_vertices),
+                                                           factor, ends=planes is not None)
+            V, F, UV, n_side = self._rings_mesh(v_rings, rings, planes)
+            err_t = self._chordal_error(V, F[:n_side], UV, per_triangle=True)
+            err = float(err_t.max())
+            if best is None or err < best[3]:
+                best = (V, F, UV, err, limited)
+            if err <= tol or limited:
+                break
+            # refine where the error is; after two local rounds also shrink everything
+            self._refine(plan, boost, UV, F[:n_side], err_t, tol)
+            if attempt >= 1:
+                factor *= max(0.5, 0.9 * math.sqrt(tol / err))
+        V, F, UV, err, limited = best
+        meta = {"chordal_tolerance_mm": tol, "chordal_tolerance_met": bool(err <= tol),
+                "vertex_budget": int(max_vertices), "budget_limited": bool(limited)}
+        return V, F, err, meta
 
     def _size(self) -> float:
         cp = self.control_points.reshape(-1, 3)
@@ -210,77 +220,21 @@ class _Tessellation:
         Returns ``(v_rings (R,), [u (n_r,) per ring], budget_limited)``; the vertex count
         ``2 + sum n_r`` is at most ``max_vertices``.
         """
-        from scipy.ndimage import minimum_filter
-
-        vf, ug, speed_u, speed_v, ku, kv = plan
+        ku, kv = plan[4], plan[5]
         h_hi = 0.05 * self._size()
         h_lo = min(float(tol), h_hi)
         base_u = np.sqrt(_SPACING_C * tol / np.maximum(ku, 1e-12)) / boost
         base_v = np.sqrt(_SPACING_C * tol / np.maximum(kv, 1e-12)) / boost
-        win = (min(7, len(vf)), 7)
-        nu = len(ug)
 
         def layout(f):
-            hu = minimum_filter(np.clip(f * base_u, h_lo, h_hi), size=win, mode=("nearest", "wrap"))
-            hv = minimum_filter(np.clip(f * base_v, h_lo, h_hi), size=win, mode=("nearest", "wrap"))
-            hv = np.minimum(hv, 3.0 * hu)
-            hu = np.minimum(hu, 3.0 * hv)
-            g = (speed_v / hv).max(axis=1).astype(np.float64)  # rings per unit v
-            d_ring = speed_v / np.maximum(g, 1e-300)[:, None]  # ring spacing [mm]
-            rho = speed_u / np.minimum(hu, np.maximum(3.0 * d_ring, 1e-12))  # points per unit u
-            G = np.concatenate([[0.0], np.cumsum(0.5 * (g[1:] + g[:-1]) * np.diff(vf))])
-            per_ring = np.maximum(6.0, rho.mean(axis=1, dtype=np.float64) + 1.0)
-            n_est = float(np.sum(0.5 * (g[1:] * per_ring[1:] + g[:-1] * per_ring[:-1]) * np.diff(vf)))
-            return G, rho, n_est
-
-        def place(G, rho):
-            if ends:
-                n_rings = max(2, int(math.ceil(G[-1])) + 1)
-                v_rings = np.interp(G[-1] * np.arange(n_rings) / (n_rings - 1), G, vf)
-            else:
-                n_rings = max(1, int(math.ceil(G[-1])) - 1)
-                v_rings = np.interp(G[-1] * np.arange(1, n_rings + 1) / (n_rings + 1), G, vf)
-            if self.degree[1] == 1:  # creases at the interior v knots: a ring on each
-                kv_in = np.unique(self.knots_v)[1:-1]
-                v_rings = _merge_params(v_rings, kv_in, periodic=False)
-                n_rings = len(v_rings)
-            # density along each ring: linear in v between the plan rows around it
-            j = np.clip(np.searchsorted(vf, v_rings, side="right") - 1, 0, len(vf) - 2)
-            t = ((v_rings - vf[j]) / (vf[j + 1] - vf[j]))[:, None]
-            uu = np.arange(nu + 1) / nu
-            rings = []
-            for s in range(0, n_rings, 256):
-                sl = slice(s, s + 256)
-                r = (1.0 - t[sl]) * rho[j[sl]] + t[sl] * rho[j[sl] + 1]
-                r = 0.5 * (r + np.roll(r, -1, axis=1))  # trapezoid over each plan cell
-                C = np.concatenate([np.zeros((len(r), 1)), np.cumsum(r, axis=1) / nu], axis=1)
-                for c in C:
-                    n = max(6, int(math.ceil(c[-1])))
-                    rings.append(np.interp(np.arange(n) / n * c[-1], c, uu))
-            if self.degree[0] == 1:  # creases at the u knots: put a point of every ring on each
-                kn = np.arange(self.n_u) / self.n_u
-                rings = [_merge_params(r, kn) for r in rings]
-            return v_rings, rings
+            return _ring_layout(plan, base_u, base_v, h_lo, h_hi, f)
 
         f, limited = float(factor), False
         G, rho, n_est = layout(f)
         if n_est > max_vertices:  # relax all spacings by one factor until the estimate fits
             limited = True
-            lo, hi = f, None
-            for _ in range(40):
-                f = math.sqrt(lo * hi) if hi is not None else \
-                    f * max(1.1, math.sqrt(n_est / (0.95 * max_vertices)))
-                G, rho, n_est = layout(f)
-                if n_est > max_vertices:
-                    lo = f
-                else:
-                    hi = f
-                    if n_est >= 0.85 * max_vertices or hi / lo < 1.01:
-                        break
-            if hi is not None and f != hi:
-                f = hi
-                G, rho, n_est = layout(f)
-        v_rings, rings = place(G, rho)
+            f, G, rho = _relax_to_budget(layout, f, n_est, max_vertices)
+        v_rings, rings = self._place_rings(plan, G, rho, ends)
         for _ in range(20):  # the estimate is approximate: enforce the budget on the real count
             n = 2 + sum(len(r) for r in rings)
             if n <= max_vertices or len(v_rings) <= 2 and n <= 6 * len(v_rings) + 2:
@@ -288,8 +242,41 @@ class _Tessellation:
             limited = True
             f *= 1.02 * math.sqrt(n / max_vertices)
             G, rho, n_est = layout(f)
-            v_rings, rings = place(G, rho)
+            v_rings, rings = self._place_rings(plan, G, rho, ends)
         return v_rings, rings, limited
+
+    def _place_rings(self, plan, G, rho, ends):
+        """Rings where the cumulative ring density ``G`` (over the plan's v) crosses integers, and
+        the u of each ring's points where its cumulative point density ``rho`` does (crease knots
+        of a degree-1 direction merged in). Returns ``(v_rings (R,), [u (n_r,) per ring])``."""
+        vf, nu = plan[0], len(plan[1])
+        if ends:
+            n_rings = max(2, int(math.ceil(G[-1])) + 1)
+            v_rings = np.interp(G[-1] * np.arange(n_rings) / (n_rings - 1), G, vf)
+        else:
+            n_rings = max(1, int(math.ceil(G[-1])) - 1)
+            v_rings = np.interp(G[-1] * np.arange(1, n_rings + 1) / (n_rings + 1), G, vf)
+        if self.degree[1] == 1:  # creases at the interior v knots: a ring on each
+            kv_in = np.unique(self.knots_v)[1:-1]
+            v_rings = _merge_params(v_rings, kv_in, periodic=False)
+            n_rings = len(v_rings)
+        # density along each ring: linear in v between the plan rows around it
+        j = np.clip(np.searchsorted(vf, v_rings, side="right") - 1, 0, len(vf) - 2)
+        t = ((v_rings - vf[j]) / (vf[j + 1] - vf[j]))[:, None]
+        uu = np.arange(nu + 1) / nu
+        rings = []
+        for s in range(0, n_rings, 256):
+            sl = slice(s, s + 256)
+            r = (1.0 - t[sl]) * rho[j[sl]] + t[sl] * rho[j[sl] + 1]
+            r = 0.5 * (r + np.roll(r, -1, axis=1))  # trapezoid over each plan cell
+            C = np.concatenate([np.zeros((len(r), 1)), np.cumsum(r, axis=1) / nu], axis=1)
+            for c in C:
+                n = max(6, int(math.ceil(c[-1])))
+                rings.append(np.interp(np.arange(n) / n * c[-1], c, uu))
+        if self.degree[0] == 1:  # creases at the u knots: put a point of every ring on each
+            kn = np.arange(self.n_u) / self.n_u
+            rings = [_merge_params(r, kn) for r in rings]
+        return v_rings, rings
 
     def _refine(self, plan, boost, UV, F, err_t, tol):
         """Raise ``boost`` (density multiplier, in place) in the plan cells of the triangles whose
@@ -406,6 +393,51 @@ class _Tessellation:
             d = np.abs(np.einsum("spc,pc->sp", P.reshape(4, len(f), 3) - tri[None, :, 0], nrm))
             err[s:s + len(f)] = d.max(axis=0)
         return err if per_triangle else float(err.max(initial=0.0))
+
+
+def _ring_layout(plan, base_u, base_v, h_lo, h_hi, f):
+    """Ring and point densities of the spacings ``f * base`` (see ``_Tessellation.tessellate``).
+
+    The spacings [mm] are clamped to ``[h_lo, h_hi]``, smoothed by a minimum over a few plan
+    cells and bounded to 3:1 anisotropy. Returns ``(G (nv,), rho (nv, nu), n_est)``: the
+    cumulative number of rings over the plan's v, the points per unit u, and the predicted
+    vertex count.
+    """
+    from scipy.ndimage import minimum_filter
+
+    vf, speed_u, speed_v = plan[0], plan[2], plan[3]
+    win = (min(7, len(vf)), 7)
+    hu = minimum_filter(np.clip(f * base_u, h_lo, h_hi), size=win, mode=("nearest", "wrap"))
+    hv = minimum_filter(np.clip(f * base_v, h_lo, h_hi), size=win, mode=("nearest", "wrap"))
+    hv = np.minimum(hv, 3.0 * hu)
+    hu = np.minimum(hu, 3.0 * hv)
+    g = (speed_v / hv).max(axis=1).astype(np.float64)  # rings per unit v
+    d_ring = speed_v / np.maximum(g, 1e-300)[:, None]  # ring spacing [mm]
+    rho = speed_u / np.minimum(hu, np.maximum(3.0 * d_ring, 1e-12))  # points per unit u
+    G = np.concatenate([[0.0], np.cumsum(0.5 * (g[1:] + g[:-1]) * np.diff(vf))])
+    per_ring = np.maximum(6.0, rho.mean(axis=1, dtype=np.float64) + 1.0)
+    n_est = float(np.sum(0.5 * (g[1:] * per_ring[1:] + g[:-1] * per_ring[:-1]) * np.diff(vf)))
+    return G, rho, n_est
+
+
+def _relax_to_budget(layout, f, n_est, max_vertices):
+    """Grow the spacing factor ``f`` (then bisect it) until ``layout(f)``'s vertex estimate fits
+    ``max_vertices`` (aiming at 85-100 % of it). Returns ``(f, G, rho)`` of the chosen factor."""
+    lo, hi = f, None
+    for _ in range(40):
+        f = math.sqrt(lo * hi) if hi is not None else \
+            f * max(1.1, math.sqrt(n_est / (0.95 * max_vertices)))
+        G, rho, n_est = layout(f)
+        if n_est > max_vertices:
+            lo = f
+        else:
+            hi = f
+            if n_est >= 0.85 * max_vertices or hi / lo < 1.01:
+                break
+    if hi is not None and f != hi:
+        f = hi
+        G, rho, n_est = layout(f)
+    return f, G, rho
 
 
 def _merge_params(t: np.ndarray, extra: np.ndarray, periodic: bool = True) -> np.ndarray:
