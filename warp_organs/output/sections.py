@@ -97,57 +97,12 @@ def section_mesh(mesh, z_planes, *, source: str | None = None, min_width: float 
     fe = np.asarray(mesh.faces_unique_edges)
     zs, polys, notes = [], [], []
     for z in np.asarray(z_planes, np.float64).reshape(-1):
-        d = v[:, 2] - z
-        above = d >= 0
-        cross = above[edges[:, 0]] != above[edges[:, 1]]
-        if not cross.any():
+        crossing = _plane_crossings(v, edges, fe, z, source)
+        if crossing is None:
             continue
-        a, b = edges[cross, 0], edges[cross, 1]
-        t = d[a] / (d[a] - d[b])
-        pts = v[a] + (v[b] - v[a]) * t[:, None]
-        eid = np.full(len(edges), -1)
-        eid[cross] = np.arange(int(cross.sum()))
-        fc = eid[fe]  # (T, 3)
-        hit = (fc >= 0).sum(1)
-        if np.any(hit == 1) or np.any(hit == 3):
-            raise ContourError(f"{source or 'mesh'}: plane z = {z:.6g} mm crosses a face an odd number of times; "
-                               f"the mesh is not a closed manifold")
-        two = fc[hit == 2]
-        segs = np.array([row[row >= 0] for row in two]) if len(two) else np.zeros((0, 2), int)
-        n = len(pts)
-        nb = np.full((n, 2), -1)
-        cnt = np.zeros(n, int)
-        for e1, e2 in segs:
-            if cnt[e1] >= 2 or cnt[e2] >= 2:
-                raise ContourError(f"{source or 'mesh'}: plane z = {z:.6g} mm: an edge is shared by more than two "
-                                   f"faces; the mesh is not manifold")
-            nb[e1, cnt[e1]] = e2
-            cnt[e1] += 1
-            nb[e2, cnt[e2]] = e1
-            cnt[e2] += 1
-        if np.any(cnt != 2):
-            raise ContourError(f"{source or 'mesh'}: plane z = {z:.6g} mm: the section is open; the mesh is not closed")
-        seen = np.zeros(n, bool)
-        loops = []
-        for s0 in range(n):
-            if seen[s0]:
-                continue
-            loop = [s0]
-            seen[s0] = True
-            prev, cur = s0, nb[s0, 0]
-            while cur != s0:
-                loop.append(cur)
-                seen[cur] = True
-                nxt = nb[cur, 0] if nb[cur, 0] != prev else nb[cur, 1]
-                prev, cur = cur, nxt
-            xy = _merge_close(pts[loop, :2], merge_tol)
-            if len(xy) < 3:
-                continue
-            area = _shoelace(xy)
-            per = float(np.sum(np.linalg.norm(np.diff(np.vstack([xy, xy[:1]]), axis=0), axis=1)))
-            if per <= 0 or 2 * abs(area) / per < min_width:
-                continue
-            loops.append(xy)
+        pts, segs, hit = crossing
+        nb = _segment_neighbours(segs, len(pts), z, source)
+        loops = _walk_loops(pts, nb, merge_tol, min_width)
         if loops and validate:
             try:
                 ContourStack.from_arrays([z], [loops], validate=True, min_slices=1, allow_touching=True)
@@ -165,6 +120,76 @@ def section_mesh(mesh, z_planes, *, source: str | None = None, min_width: float 
                            f"(z range {v[:, 2].min():.6g} .. {v[:, 2].max():.6g} mm)")
     st = ContourStack.from_arrays(zs, polys, source=source, validate=validate, min_slices=1, allow_touching=True)
     return ContourStack(st.slices, source=source, notes=tuple(notes)) if notes else st
+
+
+def _plane_crossings(v, edges, fe, z, source):
+    """Where the plane at ``z`` [mm] crosses the mesh (vertices ``v``, unique ``edges``, face edge
+    ids ``fe``): ``(pts (n, 3) one per crossed edge, segs (m, 2) crossed-edge pairs of the crossed
+    faces, hit (T,) crossed edges per face)``, or None where no edge crosses."""
+    d = v[:, 2] - z
+    above = d >= 0
+    cross = above[edges[:, 0]] != above[edges[:, 1]]
+    if not cross.any():
+        return None
+    a, b = edges[cross, 0], edges[cross, 1]
+    t = d[a] / (d[a] - d[b])
+    pts = v[a] + (v[b] - v[a]) * t[:, None]
+    eid = np.full(len(edges), -1)
+    eid[cross] = np.arange(int(cross.sum()))
+    fc = eid[fe]  # (T, 3)
+    hit = (fc >= 0).sum(1)
+    if np.any(hit == 1) or np.any(hit == 3):
+        raise ContourError(f"{source or 'mesh'}: plane z = {z:.6g} mm crosses a face an odd number of times; "
+                           f"the mesh is not a closed manifold")
+    two = fc[hit == 2]
+    segs = np.array([row[row >= 0] for row in two]) if len(two) else np.zeros((0, 2), int)
+    return pts, segs, hit
+
+
+def _segment_neighbours(segs, n: int, z, source):
+    """The two section points joined to each of the ``n`` points by ``segs``: (n, 2) indices
+    (:class:`ContourError` where the section is not a set of closed loops)."""
+    nb = np.full((n, 2), -1)
+    cnt = np.zeros(n, int)
+    for e1, e2 in segs:
+        if cnt[e1] >= 2 or cnt[e2] >= 2:
+            raise ContourError(f"{source or 'mesh'}: plane z = {z:.6g} mm: an edge is shared by more than two "
+                               f"faces; the mesh is not manifold")
+        nb[e1, cnt[e1]] = e2
+        cnt[e1] += 1
+        nb[e2, cnt[e2]] = e1
+        cnt[e2] += 1
+    if np.any(cnt != 2):
+        raise ContourError(f"{source or 'mesh'}: plane z = {z:.6g} mm: the section is open; the mesh is not closed")
+    return nb
+
+
+def _walk_loops(pts, nb, merge_tol: float, min_width: float) -> list:
+    """The closed loops (x, y) [mm] of the section points ``pts`` joined as ``nb`` says, close
+    points merged within ``merge_tol``, loops narrower than ``min_width`` (2 |A| / perimeter) dropped."""
+    n = len(pts)
+    seen = np.zeros(n, bool)
+    loops = []
+    for s0 in range(n):
+        if seen[s0]:
+            continue
+        loop = [s0]
+        seen[s0] = True
+        prev, cur = s0, nb[s0, 0]
+        while cur != s0:
+            loop.append(cur)
+            seen[cur] = True
+            nxt = nb[cur, 0] if nb[cur, 0] != prev else nb[cur, 1]
+            prev, cur = cur, nxt
+        xy = _merge_close(pts[loop, :2], merge_tol)
+        if len(xy) < 3:
+            continue
+        area = _shoelace(xy)
+        per = float(np.sum(np.linalg.norm(np.diff(np.vstack([xy, xy[:1]]), axis=0), axis=1)))
+        if per <= 0 or 2 * abs(area) / per < min_width:
+            continue
+        loops.append(xy)
+    return loops
 
 
 def _reason(e: Exception) -> str:
