@@ -31,39 +31,17 @@ def fit_surface(stack, degree=(3, 3), control_points=None, *, tolerance_mm: floa
     :class:`~warp_organs.surface.branching.ContourSurface`; both have ``tessellate()`` and ``report``
     (``report.method``, ``report.reason``, ``report.errors``).
 
-    Steps
-    -----
-    1. **The polyline, not its vertices.** Each contour (counter-clockwise) is resampled along its
-       edges (every vertex kept, every edge split into pieces of at most ``perimeter / (4 n_u)``
-       and 1 mm), parameterised by arc length from a common seam (where the ray from the
-       contour's centroid in direction ``seam_angle`` leaves it) and fitted by a closed periodic
-       B-spline of degree ``k`` with ``n_u`` control points, by least squares weighted by the arc
-       length each sample stands for (:func:`~warp_organs.surface.bspline.fit_periodic_weighted`), so a
-       dense stretch of vertices does not outvote a long straight edge.
-    2. Start points are aligned across slices: the control polygon of slice ``i`` is cyclically
-       shifted by the shift that minimises the summed distance to slice ``i - 1``'s.
-    3. Each column of control points is approximated across slices by a clamped B-spline of
-       degree ``l`` with ``n_v`` free control rows, parameterised by the actual z. Every control
-       row is planar and each slice's parameter ``v_i`` solves ``z(v_i) = z_i``, so the surface's
-       section on a slice plane is exactly the curve ``S(., v_i)``.
-    4. Ends (``caps``): ``"dome"`` collapses a control row to a pole point half the end slice gap
-       beyond each end slice (the paper's degenerate sections; the cap leaves the pole
-       horizontally). ``"flat"`` cuts the surface at the end slices and extrudes the end contours
-       half a gap (the contour slab ends, as treatment-planning systems count volume: a box ROI
-       or a BODY cut by the scan's field of view ends flat). ``"auto"`` takes ``"flat"`` where an
-       end looks cut rather than tapering (end contour wider than a slice gap, and its area
-       less than a third smaller than the next slice's), else ``"dome"``.
-    5. **Errors along the edges, both ways** (:mod:`warp_organs.surface.fit_errors`): (a) each contour
-       polyline to the surface's section on its plane, (b) that section to the polyline (what
-       catches a bulge between sparse vertices), (c) the section half-way between slices to the
-       slice-to-slice interpolation. ``report.errors`` gives max / p95 / RMS of each and the
-       slice of the worst; ``report.max_error_mm`` is ``max((a), (b))``.
-
-    Counts: with ``tolerance_mm`` (default 1 mm when ``control_points`` is not given) ``n_u``
-    grows until every contour's own fit is within 0.7 x tolerance both ways, then ``n_v`` is the
-    smallest count (bisection from the number of slices) whose surface is within the tolerance
-    both ways; the straight edges and corners of a 4-vertex box are followed that way (a
-    periodic cubic rounds a corner by about a fifth of the knot spacing).
+    Steps (``docs/guide/surface.md`` tells each with its numbers): (1) each contour, resampled
+    along its edges and parameterised by arc length from a common seam (``seam_angle``), is fitted
+    by a closed periodic B-spline with ``n_u`` control points, weighted by the arc length each
+    sample stands for; (2) start points are aligned across slices by a cyclic shift; (3) each
+    control column is fitted across slices by a clamped B-spline with ``n_v`` planar control rows
+    at the actual z, so the section on a slice plane is exactly ``S(., v_i)``; (4) ends: ``caps``;
+    (5) errors along the edges both ways (:mod:`warp_organs.surface.fit_errors`): (a) contour ->
+    section, (b) section -> contour, (c) mid-slice section -> slice-to-slice interpolation;
+    ``report.max_error_mm = max((a), (b))``. With ``tolerance_mm`` (default 1 mm without
+    ``control_points``) ``n_u`` grows until every contour's own fit is within 0.7 x tolerance,
+    then ``n_v`` is the smallest count within the tolerance both ways.
 
     Parameters
     ----------
@@ -89,7 +67,9 @@ def fit_surface(stack, degree=(3, 3), control_points=None, *, tolerance_mm: floa
         else the implicit surface; the report says which and why. ``"spline"`` forces the single
         surface (several contours on a slice then raise ContourError).
     caps : {"auto", "dome", "flat"}
-        End treatment, see step 4.
+        ``"dome"``: a pole half the end slice gap beyond each end slice; ``"flat"``: the contour
+        slab, cut at the end slices and extruded half a gap; ``"auto"``: flat where an end looks
+        cut (end contour wider than a slice gap, area within a third of the next slice's).
     max_departure_mm : float, optional
         ``"auto"``: largest accepted (c) [mm]; default the largest slice gap.
 
