@@ -244,9 +244,8 @@ def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_p
         from the contours, either way, along the edges ((a) or (b), [mm]); default the tolerance.
     max_departure_mm : float, optional
         ``"auto"`` also falls back when the section half-way between two slices departs from the
-        slice-to-slice interpolation by more than this ((c), [mm]): between slices nothing but the
-        spline constrains the surface, and one that overshoots (abrupt shape changes, staircase
-        label contours) is not trusted. Default the largest slice gap (at least the tolerance).
+        slice-to-slice interpolation by more than this ((c), [mm]: a spline overshooting abrupt
+        shape changes); default the largest slice gap (at least the tolerance).
     keyhole_tol_mm : float
         Points closer than this [mm] are one point when splitting keyholes.
     topology : StackTopology, optional
@@ -267,33 +266,34 @@ def fit_contour_surface(stack, *, method: str = "auto", degree=(3, 3), control_p
     t0 = time.perf_counter()
     _check_request(stack, method, junction_overlap)
     topo = analyse_topology(stack, tol_mm=keyhole_tol_mm) if topology is None else topology
-    zs = topo.zs
-    gaps = np.diff(zs)
-    tol = float(tolerance_mm) if tolerance_mm is not None else DEFAULT_TOLERANCE_MM
-    limit = tol if max_error_mm is None else float(max_error_mm)
-    dep_limit = max(float(np.max(gaps)), tol) if max_departure_mm is None else float(max_departure_mm)
+    tol, limit, dep_limit = _limits(topo.zs, tolerance_mm, max_error_mm, max_departure_mm)
     loops = [[np.asarray(lp, np.float64) for lp in st.loops] for st in topo.slices]
     data = np.concatenate([np.c_[lp, np.full(len(lp), st.z)] for st in topo.slices for lp in st.loops])
     slab = slab_volume(stack)
 
     br_res = None if resolution is None or np.isscalar(resolution) else resolution
-    if method == "implicit":
-        used, reason, mesh, errs, surfaces, depths, pieces, n_ctrl = (
-            "implicit", "requested (method='implicit')", None, None, [], [], [], 0)
-    else:
-        used, reason, mesh, errs, surfaces, depths, pieces, n_ctrl = _try_branches(
-            topo, method, degree, control_points, tol, limit, dep_limit, junction_overlap, br_res,
-            chordal_tolerance_mm, loops)
+    used, reason, mesh, errs, surfaces, depths, pieces, n_ctrl = _try_branches(
+        topo, method, degree, control_points, tol, limit, dep_limit, junction_overlap, br_res,
+        chordal_tolerance_mm, loops)
     spacing = None
     if used == "implicit":
-        mesh, spacing = _implicit_mesh(stack, topo, tol, resolution, implicit_spacing_mm, data, gaps)
+        mesh, spacing = _implicit_mesh(stack, topo, tol, resolution, implicit_spacing_mm, data, np.diff(topo.zs))
         reason += f"; grid spacing {spacing:.3g} mm"
-        errs = mesh_fit_errors(mesh, loops, zs)
+        errs = mesh_fit_errors(mesh, loops, topo.zs)
     report = _report(topo, used, reason, data, n_ctrl, errs, mesh, t0, slab, tol)
     return ContourSurface(mesh=mesh, report=report, topology=topo, branches=tuple(surfaces),
                           branch_depths=tuple(depths), method=used, _pieces=tuple(pieces),
                           _implicit_spacing=spacing, _stack=stack,
                           _chordal_tolerance_mm=float(chordal_tolerance_mm))
+
+
+def _limits(zs, tolerance_mm, max_error_mm, max_departure_mm) -> tuple[float, float, float]:
+    """``(tol, limit, dep_limit)`` [mm]: the fit tolerance, the largest accepted two-sided error
+    (a)/(b) and the largest accepted departure between slices (c), defaults filled in."""
+    tol = float(tolerance_mm) if tolerance_mm is not None else DEFAULT_TOLERANCE_MM
+    limit = tol if max_error_mm is None else float(max_error_mm)
+    dep_limit = max(float(np.max(np.diff(zs))), tol) if max_departure_mm is None else float(max_departure_mm)
+    return tol, limit, dep_limit
 
 
 def _check_request(stack, method: str, junction_overlap) -> None:
@@ -344,8 +344,10 @@ def _branch_mesh(topo, method, degree, control_points, tol, limit, dep_limit, ju
 def _try_branches(topo, method, degree, control_points, tol, limit, dep_limit, junction_overlap,
                   br_res, chordal_tolerance_mm, loops):
     """The branch method (``method`` "auto" or "branches"): ``(used, reason, mesh, errs,
-    surfaces, depths, pieces, n_ctrl)``. When the automatic method fails, ``used`` is
-    ``"implicit"``, the reason says why and nothing is built."""
+    surfaces, depths, pieces, n_ctrl)``. When the automatic method fails, or with
+    ``method="implicit"``, ``used`` is ``"implicit"``, the reason says why and nothing is built."""
+    if method == "implicit":
+        return "implicit", "requested (method='implicit')", None, None, [], [], [], 0
     reason = ("requested (method='branches')" if method == "branches" else
               "automatic: " + ("one contour per slice, a single branch" if topo.is_simple else
                                "branch fitting succeeded"))
