@@ -609,15 +609,41 @@ def fit_contour(points, degree: int = 3, control_points: int | None = None, *,
     SurfaceError
         Bad degree or control-point count, or a rank-deficient system.
     """
+    pts = _contour_points(points, _what)
+    N = pts.shape[0]
+    k, n = _degree_and_count(degree, control_points, N, _what)
+    t = _initial_parameters(pts, parameters, parameterization, origin)
+    if np.any(np.linalg.norm(np.roll(pts, -1, axis=0) - pts, axis=1) == 0.0) and parameters is None:
+        raise ContourError(f"{_what}: consecutive duplicate points; remove them first")
+
+    anchor = None if parameters is not None else polygon_point(pts, origin)[None]
+    if not (tangential_weight >= 0 and math.isfinite(tangential_weight)):
+        raise SurfaceError(f"tangential_weight must be >= 0, got {tangential_weight!r}")
+    ctrl, t, d = _fit_batch(pts[None], np.ones((1, N)), t[None], n, k,
+                            int(correction_iterations), _what, anchor=anchor,
+                            w_tan=float(tangential_weight))
+    ctrl, t, d = ctrl[0], t[0], d[0]
+    return PeriodicCurve(control_points=ctrl, degree=k, parameters=t,
+                         max_error=float(d.max()), rms_error=float(np.sqrt(np.mean(d ** 2))),
+                         distances=d)
+
+
+def _contour_points(points, what: str) -> np.ndarray:
+    """The contour vertices as a finite float64 (N, 2) array [mm] (:class:`ContourError` otherwise)."""
     pts = np.asarray(points, dtype=np.float64)
     if pts.ndim != 2 or pts.shape[1] != 2:
-        raise ContourError(f"{_what}: points must have shape (N, 2), got {pts.shape}")
+        raise ContourError(f"{what}: points must have shape (N, 2), got {pts.shape}")
     if not np.all(np.isfinite(pts)):
-        raise ContourError(f"{_what}: points contain NaN or inf; clean the contour first")
+        raise ContourError(f"{what}: points contain NaN or inf; clean the contour first")
+    return pts
+
+
+def _degree_and_count(degree, control_points, N: int, what: str) -> tuple[int, int]:
+    """Validated degree ``k`` and control-point count ``n`` of :func:`fit_contour` for ``N`` points
+    (default ``n = max(k + 1, ceil(N / 4))``)."""
     if isinstance(degree, bool) or int(degree) != degree or degree < 1:
         raise SurfaceError(f"degree must be an integer >= 1, got {degree!r}")
     k = int(degree)
-    N = pts.shape[0]
     if control_points is None:
         control_points = max(k + 1, math.ceil(N / 4))
     if isinstance(control_points, bool) or int(control_points) != control_points:
@@ -627,8 +653,15 @@ def fit_contour(points, degree: int = 3, control_points: int | None = None, *,
         raise SurfaceError(f"a periodic B-spline of degree {k} needs at least {k + 1} control "
                            f"points, got {n}; raise control_points or lower the degree")
     if N < n:
-        raise ContourError(f"{_what}: {N} points cannot determine {n} control points; give at "
+        raise ContourError(f"{what}: {N} points cannot determine {n} control points; give at "
                            f"least {n} contour points or use fewer control points")
+    return k, n
+
+
+def _initial_parameters(pts: np.ndarray, parameters, parameterization: str, origin: float) -> np.ndarray:
+    """Data parameters in [0, 1) of :func:`fit_contour`: the explicit ``parameters`` (checked), or
+    chord-length, centripetal or uniform ones with parameter 0 at ``origin``."""
+    N = pts.shape[0]
     if parameters is not None:
         t = np.mod(np.asarray(parameters, dtype=np.float64).ravel(), 1.0)
         if t.shape[0] != N or not np.all(np.isfinite(t)):
@@ -644,19 +677,7 @@ def fit_contour(points, degree: int = 3, control_points: int | None = None, *,
     else:
         raise SurfaceError(f"parameterization must be 'chord', 'uniform' or 'centripetal', "
                            f"got {parameterization!r}")
-    if np.any(np.linalg.norm(np.roll(pts, -1, axis=0) - pts, axis=1) == 0.0) and parameters is None:
-        raise ContourError(f"{_what}: consecutive duplicate points; remove them first")
-
-    anchor = None if parameters is not None else polygon_point(pts, origin)[None]
-    if not (tangential_weight >= 0 and math.isfinite(tangential_weight)):
-        raise SurfaceError(f"tangential_weight must be >= 0, got {tangential_weight!r}")
-    ctrl, t, d = _fit_batch(pts[None], np.ones((1, N)), t[None], n, k,
-                            int(correction_iterations), _what, anchor=anchor,
-                            w_tan=float(tangential_weight))
-    ctrl, t, d = ctrl[0], t[0], d[0]
-    return PeriodicCurve(control_points=ctrl, degree=k, parameters=t,
-                         max_error=float(d.max()), rms_error=float(np.sqrt(np.mean(d ** 2))),
-                         distances=d)
+    return t
 
 
 def fit_periodic_weighted(points: np.ndarray, weights: np.ndarray, t: np.ndarray, n: int, k: int,
