@@ -296,13 +296,23 @@ def split_keyholes(polygon: np.ndarray, *, tol_mm: float = KEYHOLE_TOL_MM,
         the same polygon traversed the main way, i.e. a hole outside its outer contour (this is
         also what a figure-eight, a polygon crossing itself at a vertex, looks like).
     """
-    from scipy.spatial import cKDTree
-
     p = _dedupe(np.asarray(polygon, dtype=np.float64), tol_mm)
     if len(p) < 4:
         return [p]
     p = _insert_touch_vertices(p, tol_mm)
     p = _dedupe(p, tol_mm)
+    kept = _drop_channels(_cut_at_touches(p, tol_mm), tol_mm)
+    if len(kept) <= 1:
+        return kept if kept else [p]
+    _check_keyhole_holes(kept, slice_index, z)
+    return kept
+
+
+def _cut_at_touches(p: np.ndarray, tol_mm: float) -> list[np.ndarray]:
+    """Cut the polygon ``p`` (N, 2) [mm] at its pairs of coincident points (within ``tol_mm``),
+    the shortest span first, until none is left: the loops, the remainder last."""
+    from scipy.spatial import cKDTree
+
     loops: list[np.ndarray] = []
     work = p
     while True:
@@ -318,7 +328,12 @@ def split_keyholes(polygon: np.ndarray, *, tol_mm: float = KEYHOLE_TOL_MM,
         work = np.concatenate([work[:i], work[j:]], axis=0)
         work = _dedupe(work, tol_mm)
     loops.append(work)
-    # drop the channel (zero-area loops)
+    return loops
+
+
+def _drop_channels(loops: list[np.ndarray], tol_mm: float) -> list[np.ndarray]:
+    """The loops that enclose area: a keyhole's channel (|area| <= tol_mm x perimeter) and loops
+    of fewer than 3 distinct points are dropped."""
     kept = []
     for lp in loops:
         lp = _dedupe(lp, tol_mm)
@@ -328,8 +343,12 @@ def split_keyholes(polygon: np.ndarray, *, tol_mm: float = KEYHOLE_TOL_MM,
         if abs(signed_area(lp)) <= tol_mm * per:
             continue
         kept.append(lp)
-    if len(kept) <= 1:
-        return kept if kept else [p]
+    return kept
+
+
+def _check_keyhole_holes(kept: list[np.ndarray], slice_index, z) -> None:
+    """:class:`ContourError` when a loop traversed opposite to the largest one (a keyhole hole)
+    lies inside no loop traversed the main way."""
     areas = np.array([signed_area(lp) for lp in kept])
     main_sign = np.sign(areas[int(np.argmax(np.abs(areas)))])
     for k, lp in enumerate(kept):
@@ -346,7 +365,6 @@ def split_keyholes(polygon: np.ndarray, *, tol_mm: float = KEYHOLE_TOL_MM,
                 f"(traversed opposite to the outer loop, i.e. a hole) lies outside its outer contour "
                 f"(a hole outside its outer contour, or a figure-eight crossing itself at a point); "
                 f"redraw the contour on that slice", slice_index=slice_index, z=z)
-    return kept
 
 
 def needs_topology(stack, *, tol_mm: float = KEYHOLE_TOL_MM) -> bool:
@@ -439,6 +457,29 @@ def classify_slice(polygons: Sequence[np.ndarray], *, index: int = 0, z: float =
         contour, or two identical contours; the message names the slice.
     """
     where = _where(index, z)
+    loops, source, n_keyholes = _slice_loops(polygons, where, index, z, tol_mm)
+    scale = max(1.0, float(max(np.abs(lp).max() for lp in loops)))
+    eps = 1e-9 * scale
+    bb = [(lp.min(0), lp.max(0)) for lp in loops]
+    _check_crossings(loops, source, bb, eps, where, index, z)
+    areas = np.array([signed_area(lp) for lp in loops])
+    contains = _containment(loops, areas, bb, eps)
+    _check_duplicates(loops, source, areas, bb, contains, tol_mm, where, index, z)
+    depth = contains.sum(axis=0)
+    n = len(loops)
+    parent = []
+    for j in range(n):
+        cands = [i for i in range(n) if contains[i, j] and depth[i] == depth[j] - 1]
+        parent.append(min(cands, key=lambda i: areas[i]) if cands else -1)
+    return SliceTopology(index=int(index), z=float(z), loops=tuple(loops),
+                         depth=tuple(int(d) for d in depth), parent=tuple(parent),
+                         area=tuple(float(a) for a in areas), source=tuple(source),
+                         n_keyholes=n_keyholes)
+
+
+def _slice_loops(polygons, where: str, index, z, tol_mm: float):
+    """The counter-clockwise loops of a plane's polygons, keyholes split: ``(loops, source,
+    n_keyholes)``, ``source[i]`` the polygon loop ``i`` came from."""
     loops: list[np.ndarray] = []
     source: list[int] = []
     n_keyholes = 0
@@ -456,16 +497,17 @@ def classify_slice(polygons: Sequence[np.ndarray], *, index: int = 0, z: float =
                                    slice_index=index, z=z)
             loops.append(lp if a > 0 else lp[::-1].copy())
             source.append(k)
-    scale = max(1.0, float(max(np.abs(lp).max() for lp in loops)))
-    eps = 1e-9 * scale
-    # crossings: within each loop and between loops
+    return loops, source, n_keyholes
+
+
+def _check_crossings(loops, source, bb, eps: float, where: str, index, z) -> None:
+    """:class:`ContourError` where a loop crosses itself or another loop (bounding boxes ``bb``)."""
     for i, lp in enumerate(loops):
         hit = _first_crossing(lp, None, eps)
         if hit is not None:
             raise ContourError(
                 f"{where}: contour {source[i]} crosses itself (edges {hit[0]} and {hit[1]}); "
                 f"fix the contour drawing on that slice", slice_index=index, z=z)
-    bb = [(lp.min(0), lp.max(0)) for lp in loops]
     n = len(loops)
     for i in range(n):
         for j in range(i + 1, n):
@@ -478,8 +520,12 @@ def classify_slice(polygons: Sequence[np.ndarray], *, index: int = 0, z: float =
                 raise ContourError(
                     f"{where}: {what}; contours on one plane must be nested or disjoint "
                     f"(outer contours and holes); fix or merge them", slice_index=index, z=z)
-    # containment matrix: contains[i, j] = loop j lies inside loop i
-    areas = np.array([signed_area(lp) for lp in loops])
+
+
+def _containment(loops, areas: np.ndarray, bb, eps: float) -> np.ndarray:
+    """Containment matrix (n, n) bool: ``contains[i, j]`` when loop j lies inside loop i (most
+    of up to 64 of its points inside)."""
+    n = len(loops)
     contains = np.zeros((n, n), dtype=bool)
     for i in range(n):
         for j in range(n):
@@ -489,6 +535,13 @@ def classify_slice(polygons: Sequence[np.ndarray], *, index: int = 0, z: float =
             probe = loops[j] if len(loops[j]) <= 64 else loops[j][:: max(1, len(loops[j]) // 64)]
             frac = float(np.mean(points_in_polygon(probe, loops[i])))
             contains[i, j] = frac > 0.5
+    return contains
+
+
+def _check_duplicates(loops, source, areas, bb, contains, tol_mm: float, where: str, index, z) -> None:
+    """:class:`ContourError` when two loops are the same curve (each inside the other, or equal
+    areas and bounding boxes and every point within ``tol_mm`` of the other)."""
+    n = len(loops)
     for i in range(n):
         for j in range(i + 1, n):
             if contains[i, j] and contains[j, i] or (
@@ -499,15 +552,6 @@ def classify_slice(polygons: Sequence[np.ndarray], *, index: int = 0, z: float =
                 raise ContourError(
                     f"{where}: contours {source[i]} and {source[j]} are the same curve; "
                     f"remove the duplicate", slice_index=index, z=z)
-    depth = contains.sum(axis=0)
-    parent = []
-    for j in range(n):
-        cands = [i for i in range(n) if contains[i, j] and depth[i] == depth[j] - 1]
-        parent.append(min(cands, key=lambda i: areas[i]) if cands else -1)
-    return SliceTopology(index=int(index), z=float(z), loops=tuple(loops),
-                         depth=tuple(int(d) for d in depth), parent=tuple(parent),
-                         area=tuple(float(a) for a in areas), source=tuple(source),
-                         n_keyholes=n_keyholes)
 
 
 # --------------------------------------------------------------------------------------------
