@@ -19,7 +19,6 @@ LAZY_INTERNAL_OK = {
     "warp_organs.filling.grids": "same",
     "warp_organs.filling.relax": "the relaxation uses the engine (downstream of filling)",
     "warp_organs.filling.cli": "USD output (downstream) only when -o is a .usd file",
-    "warp_organs.polyline": "topology's point-in-polygon, only for the signed distance",
     "warp_organs.scene.cli": "the bundled scenes package, found at call time",
     "warp_organs.scene.objects": "fill looked up at call time: tests and sweeps patch warp_organs.filling.driver.fill",
     "warp_organs.scene.polygon": "same",

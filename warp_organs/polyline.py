@@ -1,5 +1,5 @@
 """Closed planar polylines as data: arc-length resampling, exact point-to-edge distances, signed
-distance, area.
+distance, area, point-in-polygon.
 
 A contour drawn by a planner (or exported by a treatment-planning system) is a closed polyline:
 its straight edges are data as much as its vertices. A rectangle exported with 4 vertices says
@@ -8,18 +8,27 @@ outside the edges. These helpers turn a polygon into points spaced along its edg
 vertex kept, every edge split into as many pieces as its length needs) with arc-length weights,
 and measure distances to the edges themselves rather than to the vertices.
 
+The package's one copy of the 2D polygon geometry: the shoelace area (:func:`signed_area`; the
+centroid :func:`polygon_centroid`), the even-odd point-in-polygon test (:func:`points_in_polygon`,
+:func:`even_odd_inside`, and on the points of a grid :func:`even_odd_inside_grid`) and the area of
+an even-odd region (:func:`even_odd_area`) live here and nowhere else (``tests/test_validate.py``
+checks it).
+
 All lengths are millimetres.
 """
 
 from __future__ import annotations
 
-import math
+from typing import Sequence
 
 import numpy as np
 from scipy.spatial import cKDTree
 
+from ._validate import finite_number
+
 __all__ = ["resample_closed", "edge_segments", "points_to_segments", "signed_distance_2d",
-           "polygon_area", "perimeter"]
+           "signed_area", "polygon_area", "polygon_centroid", "even_odd_area", "points_in_polygon", "even_odd_inside",
+           "even_odd_inside_grid", "perimeter"]
 
 
 def perimeter(poly: np.ndarray) -> float:
@@ -28,11 +37,140 @@ def perimeter(poly: np.ndarray) -> float:
     return float(np.linalg.norm(np.roll(p, -1, axis=0) - p, axis=1).sum())
 
 
-def polygon_area(poly: np.ndarray) -> float:
-    """Signed area (shoelace, counter-clockwise positive) of a closed polygon (N, 2) [mm^2]."""
+def _edge_cross(p: np.ndarray) -> np.ndarray:
+    """Cross product ``p[i] x p[i + 1]`` of each edge of the closed polygon p (N, 2) [mm^2]."""
+    q = np.roll(p, -1, axis=0)
+    return p[:, 0] * q[:, 1] - q[:, 0] * p[:, 1]
+
+
+def signed_area(poly: np.ndarray) -> float:
+    """Signed area [mm^2] of a closed polygon (N, 2) [mm], first point not repeated: positive when
+    counter-clockwise (the shoelace formula, one cross product per edge summed in float64)."""
+    return 0.5 * float(np.sum(_edge_cross(np.asarray(poly, np.float64))))
+
+
+def polygon_centroid(poly: np.ndarray) -> np.ndarray:
+    """Area centroid (2,) [mm] of a closed polygon (N, 2) [mm]; the vertex mean when the area is
+    (numerically) zero."""
     p = np.asarray(poly, np.float64)
     q = np.roll(p, -1, axis=0)
-    return 0.5 * float(np.sum(p[:, 0] * q[:, 1] - q[:, 0] * p[:, 1]))
+    cr = _edge_cross(p)
+    a = cr.sum() / 2.0
+    if abs(a) < 1e-300:
+        return p.mean(axis=0)
+    return np.array([((p[:, 0] + q[:, 0]) * cr).sum(), ((p[:, 1] + q[:, 1]) * cr).sum()]) / (6.0 * a)
+
+
+polygon_area = signed_area
+"""The name :func:`signed_area` had here before (signed: take ``abs`` for the enclosed area)."""
+
+
+def points_in_polygon(points: np.ndarray, poly: np.ndarray, chunk: int = 1 << 21) -> np.ndarray:
+    """Even-odd point-in-polygon test.
+
+    Parameters
+    ----------
+    points : (M, 2) array [mm]
+    poly : (N, 2) array [mm], closed (first point not repeated)
+    chunk : int
+        Points x edges handled at once (memory bound).
+
+    Returns
+    -------
+    (M,) bool array, True strictly inside (points on the boundary may go either way).
+    """
+    return even_odd_inside(points, [poly], chunk=chunk)
+
+
+def even_odd_inside(points: np.ndarray, polys: Sequence[np.ndarray], chunk: int = 1 << 21) -> np.ndarray:
+    """Even-odd fill of several polygons at once: inside when an odd number of them contain a point.
+
+    A point is inside a polygon when a ray from it towards +x crosses an odd number of its edges
+    (vectorised over points and edges, ``chunk`` pairs at a time).
+
+    Parameters
+    ----------
+    points : (M, 2) array [mm]
+    polys : sequence of (N_k, 2) arrays [mm]
+    chunk : int
+        Points x edges handled at once (memory bound).
+
+    Returns
+    -------
+    (M,) bool array.
+    """
+    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
+    a = np.concatenate([np.asarray(p, np.float64) for p in polys], axis=0)
+    b = np.concatenate([np.roll(np.asarray(p, np.float64), -1, axis=0) for p in polys], axis=0)
+    # keep only edges that are not horizontal
+    keep = a[:, 1] != b[:, 1]
+    a, b = a[keep], b[keep]
+    inside = np.zeros(len(pts), dtype=bool)
+    if len(a) == 0:
+        return inside
+    step = max(1, chunk // len(a))
+    slope = (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
+    for s in range(0, len(pts), step):
+        px = pts[s:s + step, 0:1]
+        py = pts[s:s + step, 1:2]
+        cond = (a[None, :, 1] > py) != (b[None, :, 1] > py)
+        xint = a[None, :, 0] + (py - a[None, :, 1]) * slope[None, :]
+        inside[s:s + step] = (np.count_nonzero(cond & (px < xint), axis=1) % 2) == 1
+    return inside
+
+
+def even_odd_inside_grid(polys: Sequence[np.ndarray], xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """Even-odd fill of several polygons at the points of a grid, one scanline per row.
+
+    The same test as :func:`even_odd_inside` (a point is inside when the polygons' edges cross the
+    line y = ys[j] an odd number of times to its left), in O(rows x (edges + nx log edges)): the
+    crossings of each row are computed once and sorted, the grid points of the row found among them.
+
+    Parameters
+    ----------
+    polys : sequence of (N_k, 2) arrays [mm]
+    xs : (nx,) array [mm]
+    ys : (ny,) array [mm]
+
+    Returns
+    -------
+    (nx, ny) bool array: ``inside[i, j]`` for the point (xs[i], ys[j]).
+    """
+    a, b = edge_segments(polys)
+    keep = a[:, 1] != b[:, 1]
+    a, b = a[keep], b[keep]
+    inside = np.zeros((len(xs), len(ys)), dtype=bool)
+    if len(a) == 0:
+        return inside
+    slope = (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
+    ylo = np.minimum(a[:, 1], b[:, 1])
+    yhi = np.maximum(a[:, 1], b[:, 1])
+    for j, y in enumerate(ys):
+        m = (ylo <= y) & (yhi > y) & ((a[:, 1] > y) != (b[:, 1] > y))
+        if not m.any():
+            continue
+        c = np.sort(a[m, 0] + (y - a[m, 1]) * slope[m])
+        inside[:, j] = (np.searchsorted(c, xs, side="right") % 2) == 1
+    return inside
+
+
+def even_odd_area(polys) -> float:
+    """Area of the even-odd region of a slice's polygons [mm^2] (nesting depth decides the sign).
+
+    Each polygon adds its enclosed area when it lies inside an even number of the others (an
+    outer contour, an island in a hole) and subtracts it when odd (a hole). A polygon is inside
+    another when two of its vertices (0 and N/2) both are: a vertex may touch another contour
+    (keyhole data).
+    """
+    polys = [np.asarray(p, np.float64) for p in polys]
+    if len(polys) == 1:
+        return abs(signed_area(polys[0]))
+    total = 0.0
+    for i, p in enumerate(polys):
+        probe = p[[0, len(p) // 2]]
+        depth = sum(1 for j, q in enumerate(polys) if j != i and bool(np.all(points_in_polygon(probe, q))))
+        total += abs(signed_area(p)) * (1.0 if depth % 2 == 0 else -1.0)
+    return total
 
 
 def resample_closed(poly: np.ndarray, spacing: float, *, max_points: int = 50_000):
@@ -64,9 +202,7 @@ def resample_closed(poly: np.ndarray, spacing: float, *, max_points: int = 50_00
     p = np.asarray(poly, np.float64)
     q = np.roll(p, -1, axis=0)
     L = np.linalg.norm(q - p, axis=1)
-    h = float(spacing)
-    if not (h > 0 and math.isfinite(h)):
-        raise ValueError(f"spacing must be a positive number of mm, got {spacing!r}")
+    h = finite_number(spacing, "spacing", lo=0.0, lo_open=True, unit="mm", error=ValueError)
     total = float(L.sum())
     n = np.maximum(1, np.ceil(L / h).astype(np.int64))
     if n.sum() > max_points:
@@ -153,8 +289,6 @@ def signed_distance_2d(points: np.ndarray, polys) -> np.ndarray:
     Inside is even-odd over all polygons (holes are polygons inside polygons); the magnitude is
     the exact distance to the nearest edge.
     """
-    from .contours.topology import even_odd_inside
-
     P = np.asarray(points, np.float64).reshape(-1, 2)
     A, B = edge_segments(polys)
     d = points_to_segments(P, A, B)

@@ -26,6 +26,7 @@ from .._util import default_device
 from ..contours.labels import label_volume_mesh
 from ..errors import BoundaryError
 from ..kernels.contact import boundary_query_kernel
+from ..polyline import signed_area
 
 __all__ = ["Boundary"]
 
@@ -269,7 +270,7 @@ class Boundary:
         p = p[keep]
         if len(p) < 3:
             raise BoundaryError(f"polygon has {len(p)} distinct points; give at least 3")
-        area2 = float(np.sum(p[:, 0] * np.roll(p[:, 1], -1) - np.roll(p[:, 0], -1) * p[:, 1]))
+        area2 = 2.0 * signed_area(p)
         if abs(area2) <= 1e-12 * max(1.0, float(np.ptp(p, axis=0).max())) ** 2:
             raise BoundaryError("polygon has zero area")
         if area2 < 0:
@@ -302,8 +303,7 @@ class Boundary:
     def volume(self) -> float:
         """Enclosed volume [mm^3]; for a 2D boundary the polygon area [mm^2]."""
         if self.dim == 2:
-            p = self.polygon
-            return 0.5 * abs(float(np.sum(p[:, 0] * np.roll(p[:, 1], -1) - np.roll(p[:, 0], -1) * p[:, 1])))
+            return abs(signed_area(self.polygon))
         return float(self.trimesh.volume)
 
     @property

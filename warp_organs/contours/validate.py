@@ -15,6 +15,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import ContourError
+from ..polyline import signed_area
 from .base import _AREA_REL, _DUP_REL, _MAX_ABS, _PAIR_CHUNK, _TOUCH_REL, _where
 
 
@@ -110,7 +111,7 @@ def _clean_polygon(a: np.ndarray, where, min_width: float, allow_touching: bool 
     # normalised copy for the geometric predicates: centred, bounding-box diagonal 1
     q = (p - 0.5 * (lo + hi)) / diag
     qn = np.roll(q, -1, axis=0)
-    area_n = 0.5 * float(np.sum(q[:, 0] * qn[:, 1] - qn[:, 0] * q[:, 1]))
+    area_n = signed_area(q)
     perim_n = float(np.sum(np.hypot(*(qn - q).T)))
     hit = _first_self_intersection(q, _TOUCH_REL, touching=not allow_touching)
     if abs(area_n) <= _AREA_REL and not (hit and hit[0] == "crosses"):

@@ -10,6 +10,7 @@ from __future__ import annotations
 import numpy as np
 
 from ..output.sections import contour_volume, slice_area
+from ..polyline import even_odd_inside
 
 
 # ============================================================================ measures
@@ -36,17 +37,6 @@ def _measure(stack) -> tuple[float, float, tuple]:
 
 
 # ============================================================================ geometry relations
-def _inside(pts: np.ndarray, poly: np.ndarray) -> np.ndarray:
-    """Even-odd point-in-polygon of pts (P, 2) in poly (V, 2)."""
-    x, y = pts[:, 0:1], pts[:, 1:2]
-    a, b = poly, np.roll(poly, -1, axis=0)
-    ya, yb = a[None, :, 1], b[None, :, 1]
-    cross = (ya > y) != (yb > y)
-    with np.errstate(divide="ignore", invalid="ignore"):
-        xi = a[None, :, 0] + (y - ya) * (b[None, :, 0] - a[None, :, 0]) / (yb - ya)
-    return np.count_nonzero(cross & (x < xi), axis=1) % 2 == 1
-
-
 def _fraction_inside(a, b, z_tol: float) -> float:
     """Fraction of stack a's contour points inside stack b (on b's slice within z_tol of theirs)."""
     zb = b.zs
@@ -57,10 +47,7 @@ def _fraction_inside(a, b, z_tol: float) -> float:
         j = int(np.argmin(np.abs(zb - sl.z)))
         if abs(zb[j] - sl.z) > z_tol:
             continue
-        inside = np.zeros(len(pts), bool)
-        for poly in b.slices[j].polygons:
-            inside ^= _inside(pts, np.asarray(poly, float))
-        n_in += int(inside.sum())
+        n_in += int(even_odd_inside(pts, b.slices[j].polygons).sum())
     return n_in / max(n_all, 1)
 
 

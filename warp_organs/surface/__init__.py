@@ -71,8 +71,6 @@ from .fit_errors import (  # noqa: F401
 )
 from .fitter import (  # noqa: F401
     _BISECTION_WORK_MM,
-    _centroid,
-    _check_int,
     _Fitter,
     _grid_rows,
     _prepare,
@@ -80,7 +78,6 @@ from .fitter import (  # noqa: F401
     _seam_origin,
     _search,
     _shift_costs,
-    _signed_area,
     _StackView,
     _v_of_z,
 )

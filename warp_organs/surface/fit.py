@@ -15,9 +15,11 @@ import time
 
 import numpy as np
 
+from .._validate import finite_number, integer
 from ..errors import SurfaceError
+from ..polyline import signed_area
 from .fit_errors import tolerance_problems
-from .fitter import _check_int, _Fitter, _prepare, _Prepared, _search, _signed_area
+from .fitter import _Fitter, _prepare, _Prepared, _search
 from .report import SurfaceFitReport
 from .spline import SplineSurface
 
@@ -38,9 +40,7 @@ def _check_request(caps: str, tolerance_mm, control_points) -> float | None:
     if tolerance_mm is not None:
         if control_points is not None:
             raise SurfaceError("give either control_points or tolerance_mm, not both")
-        tol = float(tolerance_mm)
-        if not (tol > 0 and math.isfinite(tol)):
-            raise SurfaceError(f"tolerance_mm must be a positive number, got {tolerance_mm!r}")
+        tol = finite_number(tolerance_mm, "tolerance_mm", lo=0.0, lo_open=True, unit="mm", error=SurfaceError)
     elif control_points is None:
         tol = DEFAULT_TOLERANCE_MM
     return tol
@@ -53,12 +53,11 @@ def _spline_fitter(stack, degree, control_points, tol, pole_offset_mm, seam_angl
         k, l = degree  # noqa: E741
     except (TypeError, ValueError):
         raise SurfaceError(f"degree must be a pair (k, l), got {degree!r}") from None
-    k = _check_int("degree k (around the contours)", k, 1)
-    l = _check_int("degree l (across slices)", l, 1)  # noqa: E741
+    k = integer(k, "degree k (around the contours)", lo=1, error=SurfaceError)
+    l = integer(l, "degree l (across slices)", lo=1, error=SurfaceError)  # noqa: E741
     prep = _prepare(stack)
     S = len(prep.zs)
-    if not (smoothing >= 0 and math.isfinite(smoothing)):
-        raise SurfaceError(f"smoothing must be >= 0, got {smoothing!r}")
+    finite_number(smoothing, "smoothing", lo=0.0, error=SurfaceError)
     cap = _choose_caps(prep, caps)
     fitter = _Fitter(prep, k, l, pole_offset_mm, float(seam_angle), smoothing=float(smoothing),
                      flat=cap == "flat")
@@ -69,8 +68,8 @@ def _spline_fitter(stack, degree, control_points, tol, pole_offset_mm, seam_angl
             n_u, n_v = control_points
         except (TypeError, ValueError):
             raise SurfaceError(f"control_points must be a pair (n_u, n_v), got {control_points!r}") from None
-        n_u = _check_int("n_u (control points per contour)", n_u, k + 1)
-        n_v = _check_int("n_v (control rows across slices)", n_v, n_v_min)
+        n_u = integer(n_u, "n_u (control points per contour)", lo=k + 1, error=SurfaceError)
+        n_v = integer(n_v, "n_v (control rows across slices)", lo=n_v_min, error=SurfaceError)
         if n_v > S:
             raise SurfaceError(f"n_v = {n_v} control rows exceed the {S} slices that determine them; "
                                f"use n_v <= {S}")
@@ -139,7 +138,7 @@ def _choose_caps(prep: _Prepared, caps: str) -> str:
     zs = prep.zs
     ends = ((prep.polys[0], prep.polys[1], zs[1] - zs[0]), (prep.polys[-1], prep.polys[-2], zs[-1] - zs[-2]))
     for end, inner, g in ends:
-        a0, a1 = abs(_signed_area(end)), abs(_signed_area(inner))
+        a0, a1 = abs(signed_area(end)), abs(signed_area(inner))
         if math.sqrt(a0 / math.pi) > g and a1 <= 1.5 * a0:
             return "flat"
     return "dome"

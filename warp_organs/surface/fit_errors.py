@@ -27,8 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..contours.topology import points_in_polygon
-from ..polyline import edge_segments, polygon_area, resample_closed
+from ..polyline import edge_segments, even_odd_area, resample_closed
 
 __all__ = ["ErrorStats", "FitErrors", "ContourSet", "slab_volume", "even_odd_area", "tolerance_problems",
            "section_errors",
@@ -137,20 +136,6 @@ def slab_volume(stack) -> float:
     thick = 0.5 * (np.r_[g[:1], g] + np.r_[g, g[-1:]])
     area = np.array([even_odd_area(s.polygons) for s in stack.slices])
     return float(np.sum(area * thick))
-
-
-def even_odd_area(polys) -> float:
-    """Area of the even-odd region of a slice's polygons [mm^2] (nesting depth decides the sign)."""
-    polys = [np.asarray(p, np.float64) for p in polys]
-    if len(polys) == 1:
-        return abs(polygon_area(polys[0]))
-    total = 0.0
-    for i, p in enumerate(polys):
-        # two probe vertices, both inside: a vertex may touch another contour (keyhole data)
-        probe = p[[0, len(p) // 2]]
-        depth = sum(1 for j, q in enumerate(polys) if j != i and bool(np.all(points_in_polygon(probe, q))))
-        total += abs(polygon_area(p)) * (1.0 if depth % 2 == 0 else -1.0)
-    return total
 
 
 # --------------------------------------------------------------------------------------------

@@ -18,8 +18,9 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.interpolate import BSpline
 
+from .._validate import finite_number
 from ..errors import ContourError, SurfaceError
-from ..polyline import perimeter, resample_closed
+from ..polyline import perimeter, polygon_centroid, resample_closed, signed_area
 from .bspline import PeriodicCurve, _eval_periodic, clamped_knots, fit_periodic_weighted
 from .fit_errors import ContourSet, FitErrors, section_errors, slab_volume
 from .report import SurfaceFitReport
@@ -28,24 +29,10 @@ from .spline import FlatCappedSurface, SplineSurface
 # Fitting
 # --------------------------------------------------------------------------------------------
 
-def _signed_area(p: np.ndarray) -> float:
-    q = np.roll(p, -1, axis=0)
-    return 0.5 * float(np.sum(p[:, 0] * q[:, 1] - q[:, 0] * p[:, 1]))
-
-
-def _centroid(p: np.ndarray) -> np.ndarray:
-    q = np.roll(p, -1, axis=0)
-    cr = p[:, 0] * q[:, 1] - q[:, 0] * p[:, 1]
-    a = cr.sum() / 2.0
-    if abs(a) < 1e-300:
-        return p.mean(axis=0)
-    return np.array([((p[:, 0] + q[:, 0]) * cr).sum(), ((p[:, 1] + q[:, 1]) * cr).sum()]) / (6.0 * a)
-
-
 def _seam_origin(p: np.ndarray, angle: float) -> float:
     """Perimeter fraction (from vertex 0) where the ray from the centroid at ``angle`` leaves the
     polygon (the farthest crossing), the common parameter origin of every slice."""
-    c = _centroid(p)
+    c = polygon_centroid(p)
     d = np.array([math.cos(angle), math.sin(angle)])
     q = np.roll(p, -1, axis=0)
     e = q - p
@@ -64,12 +51,6 @@ def _seam_origin(p: np.ndarray, angle: float) -> float:
         return float(cum[i] / per)
     i = int(np.argmax(np.where(ok, s, -np.inf)))
     return float((cum[i] + f[i] * seg[i]) / per)
-
-
-def _check_int(name, value, lo):
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < lo:
-        raise SurfaceError(f"{name} must be an integer >= {lo}, got {value!r}")
-    return int(value)
 
 
 @dataclass
@@ -100,7 +81,7 @@ def _prepare(stack) -> _Prepared:
         if p.ndim != 2 or p.shape[1] != 2 or not np.all(np.isfinite(p)):
             raise ContourError(f"slice {i} (z = {s.z:g} mm): contour must be a finite (N, 2) array",
                                slice_index=i, z=s.z)
-        if _signed_area(p) < 0:  # the stack normally reorients already; be safe
+        if signed_area(p) < 0:  # the stack normally reorients already; be safe
             p = p[::-1].copy()
         polys.append(p)
         zs.append(float(s.z))
@@ -170,11 +151,11 @@ class _Fitter:
             self.delta = (0.5 * (zs[1] - zs[0]), 0.5 * (zs[-1] - zs[-2]))
         else:
             try:
-                a, b = (float(pole_offset_mm[0]), float(pole_offset_mm[1]))
+                pair = (pole_offset_mm[0], pole_offset_mm[1])
             except TypeError:
-                a = b = float(pole_offset_mm)
-            if not (a > 0 and b > 0 and math.isfinite(a) and math.isfinite(b)):
-                raise SurfaceError(f"pole_offset_mm must be > 0, got {pole_offset_mm!r}")
+                pair = (pole_offset_mm, pole_offset_mm)
+            a, b = (finite_number(x, "pole_offset_mm", lo=0.0, lo_open=True, unit="mm", error=SurfaceError)
+                    for x in pair)
             self.delta = (a, b)
         self.min_points = min(len(p) for p in prep.polys)
         self.sample_mm = 1.0
@@ -256,7 +237,7 @@ class _Fitter:
         n_rows = n_v + 2
         knots = clamped_knots(params, n_rows, l)
         # poles: end-contour centroids extrapolated linearly by the pole offset
-        c = np.stack([_centroid(p) for p in polys])
+        c = np.stack([polygon_centroid(p) for p in polys])
         pb = c[0] + (c[0] - c[1]) * db / (zs[1] - zs[0])
         pt = c[-1] + (c[-1] - c[-2]) * dt / (zs[-1] - zs[-2])
         R = np.empty((n_rows, n_u, 3))
