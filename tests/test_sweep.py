@@ -89,6 +89,25 @@ def test_grid_expansion_and_stable_ids(bar_scene, tmp_path):
     assert not set(p.point_id for p in _plan(str(bar_scene), combos, 1, 1, {})) & set(ids_a)  # base seed matters
 
 
+
+def test_point_row_carries_the_fill_report_of_each_layered_object():
+    """A worker runs a point in-process and adds each layered object's fill report to the row: it
+    wraps ``warp_organs.filling.driver.fill`` (the name the scene builders look up at each call)
+    for the run and puts the original back afterwards. fig9_square: a 100 mm square, 3 layers."""
+    from warp_organs.filling import driver
+    from warp_organs.scene import SCENES_DIR
+    from warp_organs.studies.sweep_exec import run_point
+
+    before = driver.fill
+    over = {"time.duration": 0.0, "output.usd": None, "output.metrics": None, "output.iso_surface": False}
+    row = run_point({"scene": str(SCENES_DIR / "fig9_square.toml"), "overrides": over, "point_id": "p0",
+                     "index": 0, "repeat": 0, "seed": 0, "params": {}, "usd": None, "device": "cpu"})
+    assert row["status"] == "ok", row["error"]
+    assert driver.fill is before
+    layers = [row[f"fill.square.n_per_layer_{k}"] for k in ("nucleus", "derm", "skin")]
+    assert min(layers) > 0 and sum(layers) == row["fill.square.n_particles"] == row["particles"]
+    assert row["fill.square.escaped"] == 0 and row["fill.square.strategy"] == "batch"
+
 def test_gpu_spec_parsing():
     assert parse_gpus(None, 4) == [0, 1, 2, 3]
     assert parse_gpus("all", 4) == [0, 1, 2, 3]
