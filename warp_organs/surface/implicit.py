@@ -20,8 +20,8 @@ a zero crossing can lie (near this slice's contours, or where it and a neighbour
 disagree in sign); elsewhere the nearest coarse value keeps the right sign with a margin, which
 is all marching cubes needs, so the mesh is the one exact fields would give. Fields are float32,
 the volume is built and meshed in z-blocks (~64 MB) that share a level, and the blocks' meshes
-are stitched at the shared vertices. Memory O(one block + mesh), time about O(band + mesh):
-0.7 mm on a 200 x 150 mm, 60-slice stack takes a few seconds on one core.
+are stitched at the shared vertices. Memory O(one block + mesh), time about O(band + mesh)
+(BENCHMARKS.md has a measured case).
 """
 
 from __future__ import annotations
