@@ -110,114 +110,161 @@ def fill(boundary, config: FillConfig | None = None, device=None,
         No layer fits in the boundary (its deepest point is shallower than ``R + ir`` of every
         layer), or the device does not match the boundary.
     """
-    import warp as wp
-
     config = FillConfig() if config is None else config
     if not isinstance(config, FillConfig):
         raise FillError(f"config must be a FillConfig, got {type(config).__name__}")
+    return _Fill(boundary, config, _fill_device(boundary, device), progress).run()
+
+
+def _fill_device(boundary, device) -> str:
+    """The Warp device of a fill: ``device``, default the boundary's; FillError when they differ."""
+    import warp as wp
+
     bdev = str(getattr(boundary, "device", "cpu"))
     device = bdev if device is None else str(wp.get_device(default_device(device)))
     if str(wp.get_device(device)) != str(wp.get_device(bdev)):
         raise FillError(f"fill on device {device!r} but the boundary's mesh lives on {bdev!r}; "
                         f"build the boundary with device={device!r}")
-    device = str(wp.get_device(device))
-    dim = int(getattr(boundary, "dim", 3))
-    layers = config.resolved_layers()
-    t_start = time.perf_counter()
-    seconds = {"seeding": 0.0, "candidates": 0.0, "conflicts": 0.0, "relaxation": 0.0,
-               "metrics": 0.0}
-    report = FillReport(strategy=config.strategy, device=device, dim=dim)
+    return str(wp.get_device(device))
 
-    # ---- seeding: deepest points, first layer that fits ---------------------------------------
-    t0 = time.perf_counter()
-    data = _FillData()
-    origin = np.asarray(boundary.origin, dtype=float)
-    first = None
-    interior = _Interior(boundary, config)
-    for li, lay in enumerate(layers):
-        pts = _deepest_points(boundary, config, lay, dim, interior)
-        if len(pts):
-            first = li
-            break
-    if first is None:
-        sd_max = float(np.max(interior.get()[1]))
-        raise FillError(f"no layer fits: the deepest interior point found is {sd_max:.3f} mm "
-                        f"from the boundary but the smallest layer {layers[-1].name!r} needs "
-                        f"R + ir = {layers[-1].radius + layers[-1].repulsion_intensity:.3f} mm; "
-                        "lower radius_min / repulsion_ratio")
-    lay = layers[first]
-    sd_seed = np.asarray(boundary.signed_distance(pts), dtype=float)
-    if config.seed_points is not None and np.any(sd_seed > -(lay.radius + lay.repulsion_intensity)):
-        bad = int(np.argmax(sd_seed))
-        raise FillError(f"seed_points[{bad}] is {-sd_seed[bad]:.3f} mm inside the boundary, "
-                        f"less than R + ir = {lay.radius + lay.repulsion_intensity:.3f} mm of "
-                        f"layer {lay.name!r}; move it deeper")
-    seeds_local = (pts - origin).astype(np.float32)
-    if dim == 2:
-        seeds_local[:, 2] = 0.0
-    data.append(seeds_local, np.full(len(pts), lay.radius), np.full(len(pts), first),
-                np.full(len(pts), lay.repulsion_intensity), np.full(len(pts), first))
-    relaxer = _Relaxer(boundary, config, device)
-    report.relaxation = relaxer.mode
-    relaxer.add(data.pos, data.rad, data.ir, data.layer)
-    seconds["seeding"] += time.perf_counter() - t0
 
-    grow = _fill_batch if config.strategy == "batch" else _fill_sequential
-    grow(boundary, config, layers, first, data, relaxer, report, seconds, device, dim, progress)
+class _Fill:
+    """One :func:`fill`, a method per stage: seed the first layer that fits (:meth:`seed`), grow the
+    layers (batch or sequential, :meth:`grow`), seed and grow the unreached pockets
+    (:meth:`pockets`), measure and return the body (:meth:`body`)."""
 
-    # ---- unreached pockets: seed a nucleus in each and grow again -----------------------------
-    for _pocket in range(0 if config.seed_points is not None else config.pockets_max):
+    def __init__(self, boundary, config: FillConfig, device: str, progress):
+        self.boundary = boundary
+        self.config = config
+        self.device = device
+        self.progress = progress
+        self.dim = int(getattr(boundary, "dim", 3))
+        self.layers = config.resolved_layers()
+        self.t_start = time.perf_counter()
+        self.seconds = {"seeding": 0.0, "candidates": 0.0, "conflicts": 0.0, "relaxation": 0.0, "metrics": 0.0}
+        """Wall time by stage [s]."""
+        self.report = FillReport(strategy=config.strategy, device=device, dim=self.dim)
+        self.data = _FillData()
+        """The particles so far, in boundary-local coordinates [mm]."""
+        self.origin = np.asarray(boundary.origin, dtype=float)
+        """World position of the local origin [mm], shape (3,)."""
+        self.interior = _Interior(boundary, self.config)
+        self.relaxer: _Relaxer | None = None
+        self.growth = _fill_batch if config.strategy == "batch" else _fill_sequential
+
+    def run(self) -> ParticleBody:
+        """All stages in order."""
+        first = self.seed()
+        self.grow(first)
+        self.pockets(first)
+        return self.body()
+
+    def first_layer(self) -> tuple[int, np.ndarray]:
+        """(index, world seed positions [mm] (n, 3)) of the first layer whose deepest points fit;
+        FillError when none fits or a given seed point is too shallow."""
+        layers, config = self.layers, self.config
+        first = pts = None
+        for li, lay in enumerate(layers):
+            pts = _deepest_points(self.boundary, config, lay, self.dim, self.interior)
+            if len(pts):
+                first = li
+                break
+        if first is None:
+            sd_max = float(np.max(self.interior.get()[1]))
+            raise FillError(f"no layer fits: the deepest interior point found is {sd_max:.3f} mm "
+                            f"from the boundary but the smallest layer {layers[-1].name!r} needs "
+                            f"R + ir = {layers[-1].radius + layers[-1].repulsion_intensity:.3f} mm; "
+                            "lower radius_min / repulsion_ratio")
+        lay = layers[first]
+        sd_seed = np.asarray(self.boundary.signed_distance(pts), dtype=float)
+        if config.seed_points is not None and np.any(sd_seed > -(lay.radius + lay.repulsion_intensity)):
+            bad = int(np.argmax(sd_seed))
+            raise FillError(f"seed_points[{bad}] is {-sd_seed[bad]:.3f} mm inside the boundary, "
+                            f"less than R + ir = {lay.radius + lay.repulsion_intensity:.3f} mm of "
+                            f"layer {lay.name!r}; move it deeper")
+        return first, pts
+
+    def seed(self) -> int:
+        """Seed the first layer's nuclei at the deepest points, start the relaxer; returns the layer index."""
         t0 = time.perf_counter()
-        found = _unreached_pocket(boundary, config, layers, first, data, origin, interior)
-        seconds["seeding"] += time.perf_counter() - t0
-        if found is None:
-            break
-        li, p = found
-        p_local = (p - origin).astype(np.float32)[None, :]
-        if dim == 2:
-            p_local[:, 2] = 0.0
-        lay = layers[li]
-        data.append(p_local, [lay.radius], [li], [lay.repulsion_intensity], [li])
-        relaxer.add(p_local, np.array([lay.radius], dtype=np.float32),
-                    np.array([lay.repulsion_intensity], dtype=np.float32),
-                    np.array([li], dtype=np.int32))
-        report.pockets_seeded += 1
-        before_rounds, before_total = dict(report.rounds_per_layer), report.insertion_rounds
-        grow(boundary, config, layers, li, data, relaxer, report, seconds, device, dim, progress)
-        for k, v in before_rounds.items():
-            report.rounds_per_layer[k] = report.rounds_per_layer.get(k, 0) + v
-        report.insertion_rounds += before_total
+        first, pts = self.first_layer()
+        lay = self.layers[first]
+        seeds_local = (pts - self.origin).astype(np.float32)
+        if self.dim == 2:
+            seeds_local[:, 2] = 0.0
+        data = self.data
+        data.append(seeds_local, np.full(len(pts), lay.radius), np.full(len(pts), first),
+                    np.full(len(pts), lay.repulsion_intensity), np.full(len(pts), first))
+        self.relaxer = _Relaxer(self.boundary, self.config, self.device)
+        self.report.relaxation = self.relaxer.mode
+        self.relaxer.add(data.pos, data.rad, data.ir, data.layer)
+        self.seconds["seeding"] += time.perf_counter() - t0
+        return first
 
-    # ---- body and metrics ---------------------------------------------------------------------
-    positions = data.pos.astype(np.float64) + origin
-    if dim == 2:
-        positions[:, 2] = 0.0
-    radii = data.rad.astype(np.float64)
-    t0 = time.perf_counter()
-    metrics = fill_metrics(boundary, positions, radii, samples=config.metric_samples,
-                           seed=config.seed, reach=layers[-1].radius,
-                           max_overlap=_device_max_overlap(data, layers, boundary, device))
-    seconds["metrics"] = time.perf_counter() - t0
-    for k, v in metrics.items():
-        setattr(report, k, v)
-    report.n_particles = data.n
-    report.n_per_layer = {lay.name: int(np.sum(data.layer == i)) for i, lay in enumerate(layers)}
-    grown = data.layer < data.born_layer
-    report.adaptive_grown = int(grown.sum())
-    if grown.any():
-        born_r = np.array([layers[b].radius for b in data.born_layer[grown]])
-        report.adaptive_saved = float(np.sum((radii[grown] / born_r) ** dim - 1.0))
-    report.relaxation_steps = relaxer.steps
-    seconds["total"] = time.perf_counter() - t_start
-    report.seconds = seconds
-    if dim == 2:  # disks, as ParticleState(dim=2): density read as g/mm^2
-        masses = config.density * np.pi * radii ** 2
-    else:
-        masses = config.density * 4.0 / 3.0 * np.pi * radii ** 3
-    return ParticleBody(positions=positions, radii=radii, layers=data.layer.copy(),
-                        layer_names=tuple(lay.name for lay in layers),
-                        repulsion=data.ir.astype(np.float64), masses=masses, report=report,
-                        dim=dim)
+    def grow(self, first: int) -> None:
+        """Grow the layers from ``first`` to the last (the configured strategy)."""
+        self.growth(self.boundary, self.config, self.layers, first, self.data, self.relaxer, self.report,
+                    self.seconds, self.device, self.dim, self.progress)
+
+    def pockets(self, first: int) -> None:
+        """Unreached pockets: seed a nucleus in each (up to ``pockets_max``) and grow again; the
+        insertion rounds of every growth add up in the report."""
+        config, report = self.config, self.report
+        for _pocket in range(0 if config.seed_points is not None else config.pockets_max):
+            t0 = time.perf_counter()
+            found = _unreached_pocket(self.boundary, config, self.layers, first, self.data, self.origin,
+                                      self.interior)
+            self.seconds["seeding"] += time.perf_counter() - t0
+            if found is None:
+                break
+            li, p = found
+            p_local = (p - self.origin).astype(np.float32)[None, :]
+            if self.dim == 2:
+                p_local[:, 2] = 0.0
+            lay = self.layers[li]
+            self.data.append(p_local, [lay.radius], [li], [lay.repulsion_intensity], [li])
+            self.relaxer.add(p_local, np.array([lay.radius], dtype=np.float32),
+                             np.array([lay.repulsion_intensity], dtype=np.float32),
+                             np.array([li], dtype=np.int32))
+            report.pockets_seeded += 1
+            before_rounds, before_total = dict(report.rounds_per_layer), report.insertion_rounds
+            self.grow(li)
+            for k, v in before_rounds.items():
+                report.rounds_per_layer[k] = report.rounds_per_layer.get(k, 0) + v
+            report.insertion_rounds += before_total
+
+    def body(self) -> ParticleBody:
+        """The particles in world mm, their masses, and the report with its metrics."""
+        data, layers, report, dim, config = self.data, self.layers, self.report, self.dim, self.config
+        positions = data.pos.astype(np.float64) + self.origin
+        if dim == 2:
+            positions[:, 2] = 0.0
+        radii = data.rad.astype(np.float64)
+        t0 = time.perf_counter()
+        metrics = fill_metrics(self.boundary, positions, radii, samples=config.metric_samples,
+                               seed=config.seed, reach=layers[-1].radius,
+                               max_overlap=_device_max_overlap(data, layers, self.boundary, self.device))
+        self.seconds["metrics"] = time.perf_counter() - t0
+        for k, v in metrics.items():
+            setattr(report, k, v)
+        report.n_particles = data.n
+        report.n_per_layer = {lay.name: int(np.sum(data.layer == i)) for i, lay in enumerate(layers)}
+        grown = data.layer < data.born_layer
+        report.adaptive_grown = int(grown.sum())
+        if grown.any():
+            born_r = np.array([layers[b].radius for b in data.born_layer[grown]])
+            report.adaptive_saved = float(np.sum((radii[grown] / born_r) ** dim - 1.0))
+        report.relaxation_steps = self.relaxer.steps
+        self.seconds["total"] = time.perf_counter() - self.t_start
+        report.seconds = self.seconds
+        if dim == 2:  # disks, as ParticleState(dim=2): density read as g/mm^2
+            masses = config.density * np.pi * radii ** 2
+        else:
+            masses = config.density * 4.0 / 3.0 * np.pi * radii ** 3
+        return ParticleBody(positions=positions, radii=radii, layers=data.layer.copy(),
+                            layer_names=tuple(lay.name for lay in layers),
+                            repulsion=data.ir.astype(np.float64), masses=masses, report=report,
+                            dim=dim)
 
 
 def _device_max_overlap(data: "_FillData", layers, boundary, device: str) -> float:
