@@ -107,7 +107,8 @@ def export_result(result_path, dvf=None, rtstruct=None, phases: int = 10, *, obj
     """
     traj_path = None if isinstance(result_path, Trajectory) else _find_trajectory(result_path)
     traj = _as_trajectory(result_path if traj_path is None else traj_path)
-    frames = phase_frames(traj, phases)
+    # the phases of the DVFs, the RTSTRUCT and the Slicer models (a VTK series alone has every frame)
+    frames = phase_frames(traj, phases) if (dvf, rtstruct, slicer) != (None, None, None) else np.zeros(0, int)
     if reference is None and rtstruct is not None and traj.dicom_reference is not None:
         reference = traj.dicom_reference
         if not Path(reference).is_file():
@@ -238,7 +239,7 @@ def export_cli(args=None) -> int:
         print(f"warp-organs export: {e}", file=sys.stderr)
         return 2
     if not getattr(args, "quiet", False):
-        parts = [f"{len(res['frames'])} phases (frames {res['frames']})"]
+        parts = [f"{len(res['frames'])} phases (frames {res['frames']})"] if res["frames"] else []
         if res["dvf"]:
             parts.append(f"{len(res['dvf'])} DVF files -> {res['dvf'][0]} ...")
         if res["rtstruct"] is not None:
