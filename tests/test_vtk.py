@@ -60,7 +60,8 @@ def run(tmp_path_factory):
     layers = (np.linalg.norm(p, axis=1) > 4.5).astype(np.int32)
     surf = trimesh.creation.icosphere(subdivisions=2, radius=7.5)
     obj = SimObject("organ", p, np.ones(len(p)), Material(ks=100.0, kd=0.05), layers, ("nucleus", "skin"), surf)
-    ob = Obstacle("pusher", "sphere", position=(0, 0, 12.5), radius=5.0, motion=Motion("linear", velocity=(0, 0, -20.0)))
+    ob = Obstacle("pusher", "sphere", position=(0, 0, 12.5), radius=5.0,
+                  motion=Motion("linear", velocity=(0, 0, -20.0)))
     wall = Boundary.from_mesh(trimesh.creation.icosphere(subdivisions=2, radius=30.0), device="cpu")
     sim = Simulation([obj], [Springs(), Damping(5.0), Obstacles((ob,)), PrescribedMotion()], boundary=wall,
                      device="cpu")
