@@ -29,6 +29,7 @@ from typing import Sequence
 import numpy as np
 
 from ..errors import ContourError
+from ..polyline import even_odd_inside, points_in_polygon, signed_area
 
 __all__ = [
     "SliceTopology",
@@ -48,62 +49,9 @@ KEYHOLE_TOL_MM = 1e-3
 
 
 # --------------------------------------------------------------------------------------------
-# small polygon helpers (float64, vectorised)
+# small polygon helpers (float64, vectorised); the area and the point-in-polygon test are
+# warp_organs.polyline's, re-exported here
 # --------------------------------------------------------------------------------------------
-
-def signed_area(poly: np.ndarray) -> float:
-    """Signed area [mm^2] of a closed polygon (N, 2): positive when counter-clockwise."""
-    p = np.asarray(poly, dtype=np.float64)
-    x, y = p[:, 0], p[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(np.roll(x, -1), y))
-
-
-def points_in_polygon(points: np.ndarray, poly: np.ndarray, chunk: int = 1 << 21) -> np.ndarray:
-    """Even-odd point-in-polygon test.
-
-    Parameters
-    ----------
-    points : (M, 2) array [mm]
-    poly : (N, 2) array [mm], closed (first point not repeated)
-
-    Returns
-    -------
-    (M,) bool array, True strictly inside (points on the boundary may go either way).
-    """
-    return even_odd_inside(points, [poly], chunk=chunk)
-
-
-def even_odd_inside(points: np.ndarray, polys: Sequence[np.ndarray], chunk: int = 1 << 21) -> np.ndarray:
-    """Even-odd fill of several polygons at once: inside when an odd number of them contain a point.
-
-    Parameters
-    ----------
-    points : (M, 2) array [mm]
-    polys : sequence of (N_k, 2) arrays [mm]
-
-    Returns
-    -------
-    (M,) bool array.
-    """
-    pts = np.asarray(points, dtype=np.float64).reshape(-1, 2)
-    a = np.concatenate([np.asarray(p, np.float64) for p in polys], axis=0)
-    b = np.concatenate([np.roll(np.asarray(p, np.float64), -1, axis=0) for p in polys], axis=0)
-    # keep only edges that are not horizontal
-    keep = a[:, 1] != b[:, 1]
-    a, b = a[keep], b[keep]
-    inside = np.zeros(len(pts), dtype=bool)
-    if len(a) == 0:
-        return inside
-    step = max(1, chunk // len(a))
-    slope = (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
-    for s in range(0, len(pts), step):
-        px = pts[s:s + step, 0:1]
-        py = pts[s:s + step, 1:2]
-        cond = (a[None, :, 1] > py) != (b[None, :, 1] > py)
-        xint = a[None, :, 0] + (py - a[None, :, 1]) * slope[None, :]
-        inside[s:s + step] = (np.count_nonzero(cond & (px < xint), axis=1) % 2) == 1
-    return inside
-
 
 def _segments_cross(a0, a1, b0, b1, eps: float) -> np.ndarray:
     """Proper crossings between segment sets A (n) and B (m) -> (n, m) bool (touching excluded)."""

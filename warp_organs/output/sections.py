@@ -15,6 +15,7 @@ import numpy as np
 from .._util import default_device
 from ..contours import ContourStack
 from ..errors import ContourError, WarpOrgansError
+from ..polyline import even_odd_area, signed_area
 from .interpolation import _apply_weights, _interpolant, _object_displacements
 from .trajectory import Trajectory, _as_trajectory
 
@@ -184,7 +185,7 @@ def _walk_loops(pts, nb, merge_tol: float, min_width: float) -> list:
         xy = _merge_close(pts[loop, :2], merge_tol)
         if len(xy) < 3:
             continue
-        area = _shoelace(xy)
+        area = signed_area(xy)
         per = float(np.sum(np.linalg.norm(np.diff(np.vstack([xy, xy[:1]]), axis=0), axis=1)))
         if per <= 0 or 2 * abs(area) / per < min_width:
             continue
@@ -234,7 +235,7 @@ def _raster_section(pts, segs, normals, h, min_width):
         xy = _merge_close(xy, 1e-3 + 0.0 * h)
         if len(xy) < 3:
             continue
-        area = _shoelace(xy)
+        area = signed_area(xy)
         per = float(np.sum(np.linalg.norm(np.diff(np.vstack([xy, xy[:1]]), axis=0), axis=1)))
         if per > 0 and 2 * abs(area) / per >= max(min_width, h):
             out.append(xy)
@@ -251,11 +252,6 @@ def _merge_close(xy: np.ndarray, tol: float) -> np.ndarray:
     while len(out) > 1 and np.hypot(*(out[-1] - out[0])) <= tol:
         out = out[:-1]
     return out
-
-
-def _shoelace(xy: np.ndarray) -> float:
-    x, y = xy[:, 0], xy[:, 1]
-    return 0.5 * float(np.dot(x, np.roll(y, -1)) - np.dot(y, np.roll(x, -1)))
 
 
 def _planes_covering(zs: np.ndarray, lo: float, hi: float) -> np.ndarray:
@@ -313,22 +309,10 @@ contours = deformed_contours
 :mod:`warp_organs.contours` module)."""
 
 
-def _inside_polygon(pt: np.ndarray, poly: np.ndarray) -> bool:
-    x, y = pt
-    px, py = poly[:, 0], poly[:, 1]
-    qx, qy = np.roll(px, -1), np.roll(py, -1)
-    c = ((py > y) != (qy > y)) & (x < (qx - px) * (y - py) / np.where(qy == py, 1e-300, qy - py) + px)
-    return bool(np.count_nonzero(c) % 2)
-
-
 def slice_area(sl) -> float:
-    """Area [mm^2] enclosed on one slice: polygons nested an odd number of times are holes."""
-    polys = list(sl.polygons)
-    tot = 0.0
-    for i, p in enumerate(polys):
-        depth = sum(_inside_polygon(p[0], q) for j, q in enumerate(polys) if j != i)
-        tot += abs(_shoelace(p)) * (-1.0 if depth % 2 else 1.0)
-    return tot
+    """Area [mm^2] enclosed on one slice: polygons nested an odd number of times are holes
+    (:func:`~warp_organs.polyline.even_odd_area`)."""
+    return even_odd_area(sl.polygons)
 
 
 def contour_volume(stack: ContourStack, spacing: float | None = None) -> float:

@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 import numpy as np
 from scipy.interpolate import BSpline
 
+from .._validate import finite_number
 from ..errors import ContourError, SurfaceError
 
 __all__ = [
@@ -617,8 +618,7 @@ def fit_contour(points, degree: int = 3, control_points: int | None = None, *,
         raise ContourError(f"{_what}: consecutive duplicate points; remove them first")
 
     anchor = None if parameters is not None else polygon_point(pts, origin)[None]
-    if not (tangential_weight >= 0 and math.isfinite(tangential_weight)):
-        raise SurfaceError(f"tangential_weight must be >= 0, got {tangential_weight!r}")
+    finite_number(tangential_weight, "tangential_weight", lo=0.0, error=SurfaceError)
     ctrl, t, d = _fit_batch(pts[None], np.ones((1, N)), t[None], n, k,
                             int(correction_iterations), _what, anchor=anchor,
                             w_tan=float(tangential_weight))

@@ -31,8 +31,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from .._validate import finite_number
 from ..contours.topology import analyse_topology
 from ..errors import ContourError, SurfaceError
+from ..polyline import even_odd_inside_grid
 
 __all__ = ["ImplicitReconstruction", "slice_sdf", "implicit_reconstruction", "implicit_mesh",
            "default_implicit_spacing"]
@@ -52,26 +54,6 @@ def _seg_dist(p: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
     t = np.clip(t, 0.0, 1.0)
     q = a + t[:, None] * ab
     return np.hypot(p[:, 0] - q[:, 0], p[:, 1] - q[:, 1])
-
-
-def _scanline_inside(loops, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
-    """Even-odd inside test of the grid points (xs[i], ys[j]) -> (nx, ny) bool."""
-    a, b = _segments(loops)
-    keep = a[:, 1] != b[:, 1]
-    a, b = a[keep], b[keep]
-    inside = np.zeros((len(xs), len(ys)), dtype=bool)
-    if len(a) == 0:
-        return inside
-    slope = (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
-    ylo = np.minimum(a[:, 1], b[:, 1])
-    yhi = np.maximum(a[:, 1], b[:, 1])
-    for j, y in enumerate(ys):
-        m = (ylo <= y) & (yhi > y) & ((a[:, 1] > y) != (b[:, 1] > y))
-        if not m.any():
-            continue
-        c = np.sort(a[m, 0] + (y - a[m, 1]) * slope[m])
-        inside[:, j] = (np.searchsorted(c, xs, side="right") % 2) == 1
-    return inside
 
 
 def _distance_to_segments(loops, P: np.ndarray, h: float, cap: float | None = None) -> np.ndarray:
@@ -134,7 +116,7 @@ def slice_sdf(loops, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
     h = min(np.min(np.diff(xs)) if len(xs) > 1 else 1.0, np.min(np.diff(ys)) if len(ys) > 1 else 1.0)
     X, Y = np.meshgrid(xs, ys, indexing="ij")
     d = _distance_to_segments(loops, np.c_[X.ravel(), Y.ravel()], h).reshape(X.shape)
-    inside = _scanline_inside(loops, xs, ys)
+    inside = even_odd_inside_grid(loops, xs, ys)
     return np.where(inside, -d, d)
 
 
@@ -171,12 +153,10 @@ def _loops_of(stack, topology):
 
 def _grid_spacings(stack, spacing_mm, z_step_mm) -> tuple[float, float]:
     """XY spacing ``h`` and largest level spacing ``hz`` [mm], validated (:class:`SurfaceError`)."""
-    h = default_implicit_spacing(stack) if spacing_mm is None else float(spacing_mm)
-    if not (np.isfinite(h) and h > 0):
-        raise SurfaceError(f"spacing_mm = {spacing_mm!r} must be a positive number of mm")
-    hz = h if z_step_mm is None else float(z_step_mm)
-    if not (np.isfinite(hz) and hz > 0):
-        raise SurfaceError(f"z_step_mm = {z_step_mm!r} must be a positive number of mm")
+    h = finite_number(default_implicit_spacing(stack) if spacing_mm is None else spacing_mm, "spacing_mm",
+                      lo=0.0, lo_open=True, unit="mm", error=SurfaceError)
+    hz = h if z_step_mm is None else finite_number(z_step_mm, "z_step_mm", lo=0.0, lo_open=True, unit="mm",
+                                                   error=SurfaceError)
     return h, hz
 
 
@@ -378,7 +358,7 @@ class _BandedSlices:
         self.coarse = []
         for ls in loops:
             d = _distance_to_segments(ls, Pc, h, cap=cap).reshape(Xc.shape)
-            self.coarse.append(np.where(_scanline_inside(ls, xc, yc), -d, d).astype(np.float32))
+            self.coarse.append(np.where(even_odd_inside_grid(ls, xc, yc), -d, d).astype(np.float32))
         self.ic = np.minimum(np.rint(np.arange(len(xs)) / c).astype(np.int64), len(xc) - 1)
         self.jc = np.minimum(np.rint(np.arange(len(ys)) / c).astype(np.int64), len(yc) - 1)
         self.cache: dict[int, np.ndarray] = {}
@@ -405,7 +385,7 @@ class _BandedSlices:
             P = np.c_[self.xs[ii], self.ys[jj]]
             d = _distance_to_segments(self.loops[i], P, self.h)
             rows, jr = np.unique(jj, return_inverse=True)  # scan only the rows that need it
-            inside = _scanline_inside(self.loops[i], self.xs, self.ys[rows])[ii, jr.ravel()]
+            inside = even_odd_inside_grid(self.loops[i], self.xs, self.ys[rows])[ii, jr.ravel()]
             f[ii, jj] = np.where(inside, -d, d)
             self.n_exact += len(ii)
         self.cache[i] = f

@@ -14,7 +14,9 @@ import math
 
 import numpy as np
 
+from .._validate import finite_number, integer
 from ..errors import SurfaceError
+from ..polyline import signed_area
 from ._limits import _EVAL_CHUNK, _PLAN_SAMPLES, _SPACING_C
 
 
@@ -125,13 +127,9 @@ class _Tessellation:
     def _adaptive_mesh(self, chordal_tolerance_mm, max_vertices, planes):
         """Adaptive ring mesh within the tolerance and the vertex budget (see :meth:`tessellate`):
         ``(V, F, measured chordal error [mm], metadata)``, the best of at most 8 rounds."""
-        tol = float(chordal_tolerance_mm)
-        if not (tol > 0 and math.isfinite(tol)):
-            raise SurfaceError(f"chordal_tolerance_mm must be a positive number, got "
-                               f"{chordal_tolerance_mm!r}")
-        if isinstance(max_vertices, bool) or not isinstance(max_vertices, (int, np.integer)) \
-                or max_vertices < 64:
-            raise SurfaceError(f"max_vertices must be an integer >= 64, got {max_vertices!r}")
+        tol = finite_number(chordal_tolerance_mm, "chordal_tolerance_mm", lo=0.0, lo_open=True, unit="mm",
+                            error=SurfaceError)
+        integer(max_vertices, "max_vertices", lo=64, error=SurfaceError)
         plan = self._curvature_plan(poles=planes is None)
         boost = np.ones(plan[2].shape, np.float32)
         best = None
@@ -460,8 +458,7 @@ def _flat_end(xy: np.ndarray, offset: int, bottom: bool) -> np.ndarray:
     import manifold3d
 
     n = len(xy)
-    q = np.roll(xy, -1, axis=0)
-    ccw = float(np.sum(xy[:, 0] * q[:, 1] - q[:, 0] * xy[:, 1])) > 0.0
+    ccw = signed_area(xy) > 0.0
     poly = xy if ccw else xy[::-1]
     tri = np.asarray(manifold3d.triangulate([np.ascontiguousarray(poly, dtype=np.float64)]), np.int64)
     if not ccw:
