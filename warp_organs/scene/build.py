@@ -316,35 +316,65 @@ class Scene:
             Bad ``checkpoint_every``; a checkpoint that is unreadable, missing (explicit path), of
             another scene (configuration hash), another device, or another simulation content.
         """
-        cfg = self.config
         paths = self.output_paths(out, metrics)
         usd_path, csv_path, traj_path = paths["usd"], paths["metrics"], paths["trajectory"]
+        ck, ck_path = self._checkpoint_plan(paths["checkpoint"], checkpoint_every, resume, device)
+        self._refuse_overwriting_inputs(usd_path, csv_path, ck_path)
+        self.info.pop("resumed_from_frame", None)
+        t0 = _t.perf_counter()
+        sim = self.build(device)
+        self.info["build_seconds"] = _t.perf_counter() - t0
+        rec, traj_rec = self._recorders(sim, usd_path)
+        res = self._simulate(sim, rec, traj_rec, traj_path, progress, checkpoint_every, ck, ck_path)
+        res.trajectory = traj_rec.trajectory()
+        if rec is not None:
+            res.output = rec.save()
+            # the trajectory side file: what `warp-organs export` needs (positions per frame)
+            res.trajectory_path = save_trajectory(res.trajectory, traj_path)
+        if csv_path is not None:
+            res.write_csv(csv_path)
+            res.metrics_path = Path(csv_path)
+        if ck_path is not None:  # the outputs are complete: the checkpoint has done its job
+            ck_path.unlink(missing_ok=True)
+        res.info = dict(self.info)
+        return res
+
+    def _checkpoint_plan(self, default_path: Path, checkpoint_every, resume, device) -> tuple[dict | None, Path | None]:
+        """(the checkpoint to resume from or None, the checkpoint file of this run or None) of
+        :meth:`run`'s ``checkpoint_every`` / ``resume``; SceneError for a bad value or a missing
+        explicit checkpoint."""
         if checkpoint_every is not None and (isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, int)
                                              or checkpoint_every < 1):
             raise SceneError(f"{self.path}: checkpoint_every must be a whole number of frames >= 1, got "
                              f"{checkpoint_every!r}")
         ck, ck_path = None, None
         if checkpoint_every is not None or (resume is not None and resume is not False):
-            ck_path = paths["checkpoint"] if resume in (None, False, True) else Path(resume)
+            ck_path = default_path if resume in (None, False, True) else Path(resume)
             if resume is not None and resume is not False:
                 if ck_path.is_file():
                     ck = self._open_checkpoint(ck_path, device)
                 elif resume is not True:
                     raise SceneError(f"{self.path}: resume: checkpoint {str(ck_path)!r} does not exist; check the "
                                      "path, or run without --resume to start from frame 0")
-        self._refuse_overwriting_inputs(usd_path, csv_path, ck_path)
-        self.info.pop("resumed_from_frame", None)
-        t0 = _t.perf_counter()
-        sim = self.build(device)
-        self.info["build_seconds"] = _t.perf_counter() - t0
+        return ck, ck_path
+
+    def _recorders(self, sim, usd_path) -> tuple[UsdRecorder | None, TrajectoryRecorder]:
+        """The USD recorder (None without a USD output) and the trajectory recorder of a run."""
+        cfg = self.config
         rec = None
         if usd_path is not None:
             rec = UsdRecorder(sim, usd_path, cfg.time.fps, iso=cfg.output.iso_surface, iso_layer=cfg.output.iso_layer,
                               iso_spacing=cfg.output.iso_spacing)
-        frames = []
         ref = cfg.output.reference
         traj_rec = TrajectoryRecorder(sim, slice_z=scene_slice_planes(self),
                                       dicom_reference=None if ref is None else self._file(ref).resolve())
+        return rec, traj_rec
+
+    def _simulate(self, sim, rec, traj_rec, traj_path, progress, checkpoint_every, ck, ck_path):
+        """Run the simulation, recording every frame. On SimulationUnstable the frames so far are
+        written, then it propagates; with checkpoints a WarpOrgansError becomes a SceneError."""
+        cfg = self.config
+        frames = []
 
         def on_frame(s, f, m):
             if rec is not None:
@@ -354,9 +384,9 @@ class Scene:
 
         ck_meta = {"scene": cfg.name, "scene_file": str(self.path), "scene_hash": self.scene_hash()}
         try:
-            res = sim.run(cfg.time.duration, cfg.time.fps, on_frame=on_frame, progress=progress,
-                          min_substeps=cfg.time.substeps, settle=cfg.time.settle, checkpoint_every=checkpoint_every,
-                          checkpoint=ck_path, checkpoint_meta=ck_meta, resume=ck)
+            return sim.run(cfg.time.duration, cfg.time.fps, on_frame=on_frame, progress=progress,
+                           min_substeps=cfg.time.substeps, settle=cfg.time.settle, checkpoint_every=checkpoint_every,
+                           checkpoint=ck_path, checkpoint_meta=ck_meta, resume=ck)
         except SimulationUnstable:
             if rec is not None and frames:
                 rec.save()
@@ -375,18 +405,6 @@ class Scene:
                 self.info["checkpoints_written"] = getattr(sim, "checkpoints_written", 0)
             if ck is not None:
                 self.info["resumed_from_frame"] = int(ck["meta"]["frame"])
-        res.trajectory = traj_rec.trajectory()
-        if rec is not None:
-            res.output = rec.save()
-            # the trajectory side file: what `warp-organs export` needs (positions per frame)
-            res.trajectory_path = save_trajectory(res.trajectory, traj_path)
-        if csv_path is not None:
-            res.write_csv(csv_path)
-            res.metrics_path = Path(csv_path)
-        if ck_path is not None:  # the outputs are complete: the checkpoint has done its job
-            ck_path.unlink(missing_ok=True)
-        res.info = dict(self.info)
-        return res
 
 
 def trajectory_path_for(usd_path) -> Path:
