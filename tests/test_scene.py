@@ -348,7 +348,7 @@ def test_export_reads_the_trajectory_name_of_earlier_versions(tmp_path):
     The first lookup failed before (only ``RUN.npz`` was written)."""
     import shutil
 
-    from warp_organs.output.export import _find_trajectory
+    from warp_organs.output.trajectory import _find_trajectory
 
     scene = _side_file_scene(tmp_path)
     res = load_scene(scene).run(out=str(tmp_path / "new.usdc"), device="cpu")
