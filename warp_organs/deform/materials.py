@@ -14,7 +14,6 @@ Units: mm, s, g. ``ks`` [g s^-2] (= mN/m... i.e. g mm s^-2 per mm), ``kd`` [g s^
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Sequence
 
@@ -22,6 +21,7 @@ import numpy as np
 import warp as wp
 
 from .._util import default_device
+from .._validate import finite_number
 from ..errors import WarpOrgansError
 
 __all__ = ["Material", "SpringNetwork", "build_springs", "connected_components"]
@@ -77,9 +77,7 @@ class Material:
         if self.model not in _MODELS:
             raise WarpOrgansError(f"Material: model must be one of {list(_MODELS)}, got {self.model!r}")
         for name in ("density", "ks", "kd", "neighbor_tolerance", "creep_rate"):
-            val = getattr(self, name)
-            if not isinstance(val, (int, float)) or isinstance(val, bool) or not math.isfinite(val) or val < 0:
-                raise WarpOrgansError(f"Material: {name} must be a finite number >= 0, got {val!r}")
+            finite_number(getattr(self, name), f"Material: {name}", lo=0.0)
         if self.density <= 0:
             raise WarpOrgansError(f"Material: density must be > 0 g/mm^3, got {self.density!r}")
         for name in ("fracture_elongation", "yield_elongation"):

@@ -22,11 +22,9 @@ Units: mm, s, g.
 from __future__ import annotations
 
 import abc
-import math
 from typing import ClassVar, Protocol, runtime_checkable
 
-import numpy as np
-
+from ..._validate import finite_number, finite_vector
 from ...errors import WarpOrgansError
 
 __all__ = ["ForceTerm", "PostStepTerm", "SimulationBound", "SolverOptionsTerm", "StableDtTerm", "Term"]
@@ -92,22 +90,14 @@ def _launch(sim, kernel, dim, inputs, outputs=()):
 
 
 def _num(name, val, lo=None, strict=False, allow_none=False):
-    if val is None and allow_none:
-        return
-    if isinstance(val, bool) or not isinstance(val, (int, float)) or not math.isfinite(val):
-        raise WarpOrgansError(f"{name} must be a finite number, got {val!r}")
-    if lo is not None and (val < lo or (strict and val == lo)):
-        raise WarpOrgansError(f"{name} must be {'>' if strict else '>='} {lo}, got {val!r}")
+    """An effect parameter: a finite number, ``>= lo`` (``> lo`` when ``strict``); None when allowed
+    (:func:`warp_organs._validate.finite_number`, :class:`WarpOrgansError`)."""
+    finite_number(val, name, lo=lo, lo_open=strict, allow_none=allow_none)
 
 
-def _vec3(name, val):
-    try:
-        a = np.asarray(val, dtype=np.float64).reshape(3)
-    except (TypeError, ValueError):
-        raise WarpOrgansError(f"{name} must be 3 numbers [x, y, z], got {val!r}") from None
-    if not np.all(np.isfinite(a)):
-        raise WarpOrgansError(f"{name} must be finite, got {val!r}")
-    return tuple(float(x) for x in a)
+def _vec3(name, val) -> tuple[float, float, float]:
+    """An effect vector [x, y, z] as 3 finite floats (:func:`warp_organs._validate.finite_vector`)."""
+    return finite_vector(val, name, 3)
 
 
 # ============================================================================ effect configs

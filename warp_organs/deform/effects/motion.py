@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import warp as wp
 
+from ..._validate import integer
 from ...errors import WarpOrgansError
 from .base import _num, _vec3
 
@@ -77,8 +78,7 @@ class Motion:
         _num("motion phase", self.phase)
         _num("motion start", self.start)
         _num("motion end", self.end)
-        if not isinstance(self.power, int) or isinstance(self.power, bool) or self.power < 1:
-            raise WarpOrgansError(f"motion power must be an integer >= 1, got {self.power!r}")
+        integer(self.power, "motion power", lo=1)
         if self.type == "keyframes":
             t = np.asarray(self.times, dtype=np.float64)
             o = np.asarray(self.offsets, dtype=np.float64)

@@ -17,6 +17,7 @@ from typing import ClassVar
 import numpy as np
 import warp as wp
 
+from ..._validate import finite_vector
 from ...boundary import read_mesh
 from ...errors import WarpOrgansError
 from ...kernels.obstacles import obstacle_collide_kernel, obstacle_pose_kernel
@@ -77,11 +78,8 @@ class Obstacle:
         if self.restitution > 1:
             raise WarpOrgansError(f"obstacle {self.name!r}: restitution must be in [0, 1], got {self.restitution}")
         _num(f"obstacle {self.name!r} friction", self.friction, 0.0)
-        r = np.asarray(self.rotation, dtype=np.float64).reshape(-1)
-        if r.shape != (4,) or not np.all(np.isfinite(r)):
-            raise WarpOrgansError(f"obstacle {self.name!r}: rotation must be [ax, ay, az, degrees], "
-                                  f"got {self.rotation!r}")
-        object.__setattr__(self, "rotation", tuple(float(x) for x in r))
+        object.__setattr__(self, "rotation", finite_vector(self.rotation, f"obstacle {self.name!r}: rotation "
+                                                           "[ax, ay, az, degrees]", 4))
         if self.shape == "box" and min(self.half_extents) <= 0:
             raise WarpOrgansError(f"obstacle {self.name!r}: half_extents must be > 0")
         if self.shape == "mesh" and not self.mesh:
