@@ -25,6 +25,7 @@ import numpy as np
 import warp as wp
 
 from .._util import default_device
+from .._validate import finite_number, first_nonfinite
 from ..errors import SimulationUnstable, WarpOrgansError
 from ..kernels import integrate as _ki
 from ..kernels import list_forces as _klf
@@ -139,8 +140,7 @@ class Solver:
                 forces.append(t)
         if integrator not in _INTEGRATORS:
             raise WarpOrgansError(f"Solver: integrator must be one of {sorted(_INTEGRATORS)}, got {integrator!r}")
-        if not (damping >= 0 and math.isfinite(damping)):
-            raise WarpOrgansError(f"Solver: damping must be >= 0 [1/s], got {damping}")
+        finite_number(damping, "Solver: damping", lo=0.0, unit="1/s")
         self.terms: list = forces
         """Force terms applied each step, in order."""
         self.boundary = boundary
@@ -155,8 +155,7 @@ class Solver:
         """Gravity [mm/s^2]."""
         self.device: str | None = device if device is None else default_device(device)
         self.capture_chunk: int = int(capture_chunk)
-        if not (neighbor_skin > 0 and math.isfinite(neighbor_skin)):
-            raise WarpOrgansError(f"Solver: neighbor_skin must be > 0 (x 2 R_min), got {neighbor_skin}")
+        finite_number(neighbor_skin, "Solver: neighbor_skin", lo=0.0, lo_open=True, hint="it is in units of 2 R_min")
         self.neighbor_list: bool = bool(neighbor_list)
         """Whether the step keeps a Verlet list (see the class docstring)."""
         self.neighbor_skin: float = float(neighbor_skin)
@@ -466,9 +465,8 @@ class Solver:
         """Raise :class:`SimulationUnstable` if any position or velocity is NaN/inf."""
         x = state.positions.numpy()[: state.count]
         v = state.velocities.numpy()[: state.count]
-        bad = ~(np.isfinite(x).all(axis=1) & np.isfinite(v).all(axis=1))
-        if bad.any():
-            i = int(np.nonzero(bad)[0][0])
+        i = first_nonfinite(x, v)
+        if i is not None:
             try:
                 sdt = 0.5 * self.stable_dt(state)
             except Exception:  # noqa: BLE001

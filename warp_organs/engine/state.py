@@ -22,6 +22,7 @@ import numpy as np
 import warp as wp
 
 from .._util import default_device
+from .._validate import finite_number, first_nonfinite
 from ..errors import WarpOrgansError
 from ..kernels import flags as _flags
 from ..kernels.particle import set_radii_kernel
@@ -62,8 +63,7 @@ class ParticleState:
     def __init__(self, capacity: int = 1024, *, device: str | None = None, origin=(0.0, 0.0, 0.0),
                  density: float = 1.0e-3, dim: int = 3):
         wp.init()
-        if density <= 0 or not math.isfinite(density):
-            raise WarpOrgansError(f"ParticleState: density must be > 0 [g/mm^3], got {density}")
+        finite_number(density, "ParticleState: density", lo=0.0, lo_open=True, unit="g/mm^3")
         if dim not in (2, 3):
             raise WarpOrgansError(f"ParticleState: dim must be 2 or 3, got {dim}")
         self.device: str = default_device(device)
@@ -156,8 +156,8 @@ class ParticleState:
         if k == 0:
             return np.zeros(0, np.int64)
         r = np.broadcast_to(np.asarray(radii, dtype=np.float64), (k,)).copy()
-        if not np.all(np.isfinite(p)):
-            bad = int(np.where(~np.isfinite(p).all(axis=1))[0][0])
+        bad = first_nonfinite(p)
+        if bad is not None:
             raise WarpOrgansError(f"ParticleState.add: position {bad} is NaN/inf")
         if not np.all(r > 0):
             bad = int(np.where(~(r > 0))[0][0])

@@ -18,6 +18,7 @@ from typing import Protocol, runtime_checkable
 import numpy as np
 import warp as wp
 
+from .._validate import finite_number
 from ..errors import WarpOrgansError
 from ..kernels.list_forces import (
     lj126_list_forces_kernel,
@@ -148,8 +149,7 @@ class LennardJones:
             raise WarpOrgansError(f"LennardJones: exponents must be integers, got n={self.n!r}, m={self.m!r}")
         if not (self.n > self.m > 0):
             raise WarpOrgansError(f"LennardJones: need n > m > 0, got n={self.n}, m={self.m}")
-        if not (self.epsilon > 0 and math.isfinite(self.epsilon)):
-            raise WarpOrgansError(f"LennardJones: epsilon must be > 0, got {self.epsilon}")
+        finite_number(self.epsilon, "LennardJones: epsilon", lo=0.0, lo_open=True, unit="g mm^2 s^-2")
         if not (self.cutoff >= 1.0):
             raise WarpOrgansError(f"LennardJones: cutoff (x r0) must be >= 1, got {self.cutoff}")
         if not (0.0 < self.clamp_ratio < 1.0):
