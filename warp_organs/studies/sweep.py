@@ -58,6 +58,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Callable, Iterable, Mapping, Sequence
 
+from .._validate import integer
 from ..errors import SceneError, WarpOrgansError
 from ..scene import _read_toml
 from .sweep_exec import _DaskRunner, _have_dask, _PoolRunner, detect_gpus, parse_gpus, worker_plan
@@ -196,6 +197,22 @@ def _run_pending(todo: list, total: int, skipped: int, out: Path, scheduler, wpl
     return ran, lost
 
 
+def _prepare(scene_or_path, grid, points, repeats, seed: int, fixed, out, usd: bool, device):
+    """Validate and plan a sweep, before anything is run or written: ``(scene file, fixed
+    overrides, results folder, plan, tasks, parameter keys)``; SceneError naming the first invalid point."""
+    integer(repeats, "sweep repeats", lo=1, error=SceneError)
+    scene = _scene_path(scene_or_path)
+    fixed = dict(fixed or {})
+    _validate_base(scene, fixed)
+    combos = expand_grid(grid, points)
+    plan = _plan(scene, combos, repeats, seed, fixed)
+    param_keys = list(dict.fromkeys(k for c in combos for k in c))
+    out = Path(out)
+    tasks = [_task(scene, p, fixed, out, usd, device) for p in plan]
+    _validate_plan(scene, plan, tasks)  # every point, before anything is run or written
+    return scene, fixed, out, plan, tasks, param_keys
+
+
 def sweep(scene_or_path, grid: Mapping[str, Sequence] | None = None, *, points: Iterable[Mapping] | None = None,
           repeats: int = 1, workers: int | None = None, scheduler=None, gpus=None, out="sweep_results",
           seed: int = 0, usd: bool = False, progress=None, fixed: Mapping | None = None,
@@ -254,18 +271,8 @@ def sweep(scene_or_path, grid: Mapping[str, Sequence] | None = None, *, points: 
         attributes ``point_index``, ``params``, ``key`` and ``invalid_points``).
     """
     t0 = time.perf_counter()
-    if isinstance(repeats, bool) or not isinstance(repeats, int) or repeats < 1:
-        raise SceneError(f"sweep repeats: must be an integer >= 1, got {repeats!r}")
-    scene = _scene_path(scene_or_path)
-    fixed = dict(fixed or {})
-    _validate_base(scene, fixed)
-    combos = expand_grid(grid, points)
-    plan = _plan(scene, combos, repeats, seed, fixed)
-    param_keys = list(dict.fromkeys(k for c in combos for k in c))
-    out = Path(out)
-    tasks = [_task(scene, p, fixed, out, usd, device) for p in plan]
-    _validate_plan(scene, plan, tasks)  # every point, before anything is run or written
-
+    scene, fixed, out, plan, tasks, param_keys = _prepare(scene_or_path, grid, points, repeats, seed, fixed, out,
+                                                          usd, device)
     todo, skipped = _pending(plan, tasks, read_rows(out), retry_failed)
     wplan = _local_workers(todo, scheduler, gpus, workers, gpu_count)
 
@@ -335,7 +342,18 @@ def load_sweep_toml(path) -> dict:
     for k in data:
         if k not in known:
             raise SceneError(f"{p}: unknown table [{k}] (known: {', '.join(known)})")
-    sw = data.get("sweep", {})
+    kw: dict = _sweep_table(p, data.get("sweep", {}))
+    kw.update(_points_tables(p, data))
+    st = data.get("set", {})
+    if not isinstance(st, dict):
+        raise SceneError(f"{p}: [set] must be a table of KEY = value")
+    kw["fixed"] = _flatten(st)
+    kw.update(_output_table(p, data.get("output", {})))
+    return kw
+
+
+def _sweep_table(p: Path, sw) -> dict:
+    """``scene_or_path``, ``repeats``, ``seed`` from the [sweep] table of sweep file ``p``."""
     if not isinstance(sw, dict):
         raise SceneError(f"{p}: [sweep] must be a table")
     for k in sw:
@@ -350,11 +368,14 @@ def load_sweep_toml(path) -> dict:
     repeats = sw.get("repeats", 1)
     seed = sw.get("seed", 0)
     for k, v in (("repeats", repeats), ("seed", seed)):
-        if isinstance(v, bool) or not isinstance(v, int) or v < (1 if k == "repeats" else 0):
-            raise SceneError(f"{p}: sweep.{k}: must be an integer >= {1 if k == 'repeats' else 0}, got {v!r}")
+        integer(v, f"{p}: sweep.{k}", lo=1 if k == "repeats" else 0, error=SceneError)
+    return {"scene_or_path": str(scene), "repeats": repeats, "seed": seed}
+
+
+def _points_tables(p: Path, data: dict) -> dict:
+    """``grid`` (from [grid]) or ``points`` (from [[points]]), exactly one, of sweep file ``p``."""
     if ("grid" in data) == ("points" in data):
         raise SceneError(f"{p}: give exactly one of [grid] or [[points]]")
-    kw: dict = {"scene_or_path": str(scene), "repeats": repeats, "seed": seed}
     if "grid" in data:
         if not isinstance(data["grid"], dict):
             raise SceneError(f"{p}: [grid] must be a table of KEY = [values]")
@@ -362,17 +383,15 @@ def load_sweep_toml(path) -> dict:
         for k, v in grid.items():
             if not isinstance(v, list) or not v:
                 raise SceneError(f"{p}: grid.{k}: must be a non-empty list of values, got {v!r}")
-        kw["grid"] = grid
-    else:
-        pts = data["points"]
-        if not isinstance(pts, list) or not all(isinstance(t, dict) for t in pts) or not pts:
-            raise SceneError(f"{p}: points: must be an array of tables [[points]]")
-        kw["points"] = [_flatten(t) for t in pts]
-    st = data.get("set", {})
-    if not isinstance(st, dict):
-        raise SceneError(f"{p}: [set] must be a table of KEY = value")
-    kw["fixed"] = _flatten(st)
-    o = data.get("output", {})
+        return {"grid": grid}
+    pts = data["points"]
+    if not isinstance(pts, list) or not all(isinstance(t, dict) for t in pts) or not pts:
+        raise SceneError(f"{p}: points: must be an array of tables [[points]]")
+    return {"points": [_flatten(t) for t in pts]}
+
+
+def _output_table(p: Path, o) -> dict:
+    """``out`` (default ``<stem>_results``) and ``usd`` from the [output] table of sweep file ``p``."""
     if not isinstance(o, dict):
         raise SceneError(f"{p}: [output] must be a table")
     for k in o:
@@ -382,9 +401,7 @@ def load_sweep_toml(path) -> dict:
         raise SceneError(f"{p}: output.dir: must be a string")
     if "usd" in o and not isinstance(o["usd"], bool):
         raise SceneError(f"{p}: output.usd: must be true or false")
-    kw["out"] = o.get("dir", p.stem + "_results")
-    kw["usd"] = o.get("usd", False)
-    return kw
+    return {"out": o.get("dir", p.stem + "_results"), "usd": o.get("usd", False)}
 
 
 def sweep_cli(path, out=None, workers=None, scheduler=None, gpus=None, quiet=False) -> int:
