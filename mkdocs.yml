@@ -13,6 +13,7 @@ nav:
       - Scenes: guide/scenes.md
       - Sweeps: guide/sweeps.md
       - Radiotherapy: guide/radiotherapy.md
+      - "Viewers: ParaView, Slicer, Blender": guide/viewers.md
       - Stability and fuzzing: guide/robustness.md
       - Performance: guide/performance.md
       - Status: guide/status.md

@@ -286,3 +286,30 @@ def test_dvf_headers_load_as_itk_transform(tmp_path):
     nib.save(nib.Nifti1Image(np.asarray(img.dataobj), img.affine, img.header), tmp_path / "bad.nii.gz")
     with pytest.raises(WarpOrgansError, match="intent_code 1006"):
         check_itk_displacement_field(tmp_path / "bad.nii.gz")
+
+
+def test_docs_vtk_snippet_colours_by_layer(run, tmp_path):
+    """The VTK snippet of docs/guide/viewers.md (the code behind its picture) runs offscreen on a
+    frame of the series and draws both layers in their colours: nucleus red, skin orange (pixel
+    counts of each hue > 200 of 256,000)."""
+    import re
+    from pathlib import Path
+
+    import matplotlib.image as mpimg
+
+    _, _, usd, d = run
+    write_vtk(usd, tmp_path / "v")
+    text = (Path(__file__).resolve().parents[1] / "docs" / "guide" / "viewers.md").read_text()
+    code = [c for c in re.findall(r"```python\n(.*?)```", text, re.S) if "VTP = " in c]
+    assert len(code) == 1
+    frame = tmp_path / "v" / "ball"
+    src = re.sub(r'(?m)^VTP = .*$', f'VTP = {str(frame / "organ_00005.vtp")!r}', code[0])
+    src = re.sub(r'(?m)^OBSTACLE = .*$', f'OBSTACLE = {str(frame / "obstacle_pusher_00005.vtp")!r}', src)
+    src = re.sub(r'(?m)^PNG = .*$', f'PNG = {str(tmp_path / "snippet.png")!r}', src)
+    exec(compile(src, "viewers.md", "exec"), {})
+    img = mpimg.imread(tmp_path / "snippet.png")[..., :3]
+    assert img.shape == (400, 640, 3)
+    r, g, b = img[..., 0], img[..., 1], img[..., 2]
+    red = (r > 0.35) & (g < 0.5 * r) & (b < 0.5 * r)
+    orange = (r > 0.45) & (g > 0.55 * r) & (g < 0.85 * r) & (b < 0.55 * r)
+    assert red.sum() > 200 and orange.sum() > 200, (red.sum(), orange.sum())
