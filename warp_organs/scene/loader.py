@@ -319,19 +319,14 @@ _SPECIAL[("PrescribedMotion", "pins")] = _pins_special
 
 
 def _parse(ctx: _Ctx, data: dict, base_dir: Path) -> SceneConfig:
+    """Build the :class:`SceneConfig` of a scene file's TOML ``data`` (paths relative to ``base_dir``):
+    every table into its dataclass, then the cross checks (names, input files, effects each other
+    needs); SceneError naming the key and line of the first mistake."""
     top_known = ("scene", "time", "output", "boundary", "objects", "obstacles", "effects")
     for k in data:
         if k not in top_known:
             raise ctx.error([k], f"unknown table {k!r} (known: {', '.join(top_known)})")
-    scene = data.get("scene", {})
-    if not isinstance(scene, dict):
-        raise ctx.error(["scene"], "must be a table")
-    for k in scene:
-        if k not in ("name", "description", "seed"):
-            raise ctx.error(["scene", k], f"unknown key {k!r} (known: name, description, seed)")
-    name = _check_type(ctx, ["scene", "name"], scene.get("name", Path(ctx.path).stem), str)
-    desc = _check_type(ctx, ["scene", "description"], scene.get("description", ""), str)
-    seed = _check_type(ctx, ["scene", "seed"], scene.get("seed", 0), int)
+    name, desc, seed = _parse_scene_table(ctx, data)
     time_cfg = _check_type(ctx, ["time"], data.get("time", {}), TimeConfig)
     out_cfg = _check_type(ctx, ["output"], data.get("output", {}), OutputConfig)
     objs_raw = data.get("objects", [])
@@ -344,7 +339,43 @@ def _parse(ctx: _Ctx, data: dict, base_dir: Path) -> SceneConfig:
     obstacles = tuple(_check_type(ctx, ["obstacles", i], t, Obstacle) for i, t in enumerate(obs_raw))
     bnd = data.get("boundary")
     boundary = _check_type(ctx, ["boundary"], bnd, BoundaryConfig) if bnd is not None else None
+    effects = _parse_effects(ctx, data, obstacles)
+    names = [e.name for e in effects]
 
+    # cross checks (keys named)
+    obj_names = [o.name for o in objects]
+    _check_objects(ctx, objects, objs_raw, base_dir)
+    _check_obstacles(ctx, obstacles, names, base_dir)
+    if out_cfg.reference is not None:
+        _require_input(ctx, ["output", "reference"], base_dir, out_cfg.reference,
+                       "the export reference is an input: its path is relative to the scene file")
+    _check_boundary(ctx, boundary, names, obj_names, base_dir)
+    _check_2d(ctx, objects, boundary)
+    _check_effect_refs(ctx, effects, names, obj_names)
+    try:
+        return SceneConfig(name=name, description=desc, seed=seed, objects=objects, obstacles=obstacles,
+                           effects=tuple(effects), time=time_cfg, output=out_cfg, boundary=boundary)
+    except WarpOrgansError as e:
+        raise ctx.error(["objects"], str(e)) from None
+
+
+def _parse_scene_table(ctx: _Ctx, data: dict) -> tuple[str, str, int]:
+    """(name, description, seed) of the [scene] table (name default: the file's stem)."""
+    scene = data.get("scene", {})
+    if not isinstance(scene, dict):
+        raise ctx.error(["scene"], "must be a table")
+    for k in scene:
+        if k not in ("name", "description", "seed"):
+            raise ctx.error(["scene", k], f"unknown key {k!r} (known: name, description, seed)")
+    name = _check_type(ctx, ["scene", "name"], scene.get("name", Path(ctx.path).stem), str)
+    desc = _check_type(ctx, ["scene", "description"], scene.get("description", ""), str)
+    seed = _check_type(ctx, ["scene", "seed"], scene.get("seed", 0), int)
+    return name, desc, seed
+
+
+def _parse_effects(ctx: _Ctx, data: dict, obstacles: tuple) -> list:
+    """The [effects] table: ``NAME = true | false | { params }``, each built into its effect
+    (``obstacles`` takes the [[obstacles]] tables, no parameters)."""
     eff_raw = data.get("effects", {})
     if not isinstance(eff_raw, dict):
         raise ctx.error(["effects"], "must be a table of NAME = true | { params }")
@@ -365,9 +396,12 @@ def _parse(ctx: _Ctx, data: dict, base_dir: Path) -> SceneConfig:
             effects.append(Obstacles(obstacles))
             continue
         effects.append(_build(ctx, EFFECTS[k], v, ["effects", k]))
-    names = [e.name for e in effects]
+    return effects
 
-    # cross checks (keys named)
+
+def _check_objects(ctx: _Ctx, objects: tuple, objs_raw: list, base_dir: Path) -> None:
+    """Each object's ``exclude`` names another object, its input file exists (or is a known
+    phantom), and ``source = particles`` has no ``filling``."""
     obj_names = [o.name for o in objects]
     for i, o in enumerate(objects):
         for _j, ex in enumerate(o.exclude):
@@ -383,6 +417,11 @@ def _parse(ctx: _Ctx, data: dict, base_dir: Path) -> SceneConfig:
                 _require_input(ctx, ["objects", i, key], base_dir, p)
         if o.source == "particles" and o.filling != "lattice" and "filling" in objs_raw[i]:
             raise ctx.error(["objects", i, "filling"], "source = particles takes no filling")
+
+
+def _check_obstacles(ctx: _Ctx, obstacles: tuple, names: list, base_dir: Path) -> None:
+    """Mesh obstacles' files exist; moving obstacles need prescribed_motion, any obstacle the
+    obstacles effect (``names``: the enabled effects)."""
     for i, ob in enumerate(obstacles):
         if ob.shape == "mesh":
             _require_input(ctx, ["obstacles", i, "mesh"], base_dir, ob.mesh)
@@ -390,9 +429,10 @@ def _parse(ctx: _Ctx, data: dict, base_dir: Path) -> SceneConfig:
             raise ctx.error(["obstacles", i, "motion"], "this obstacle moves: enable effects.prescribed_motion")
     if obstacles and "obstacles" not in names:
         raise ctx.error(["obstacles"], "obstacles are defined but effects.obstacles is not enabled")
-    if out_cfg.reference is not None:
-        _require_input(ctx, ["output", "reference"], base_dir, out_cfg.reference,
-                       "the export reference is an input: its path is relative to the scene file")
+
+
+def _check_boundary(ctx: _Ctx, boundary, names: list, obj_names: list, base_dir: Path) -> None:
+    """The boundary effect needs a [boundary] table, whose object exists and mesh file is there."""
     if "boundary" in names and boundary is None:
         raise ctx.error(["effects", "boundary"], "the boundary effect needs a [boundary] table")
     if boundary is not None:
@@ -400,7 +440,10 @@ def _parse(ctx: _Ctx, data: dict, base_dir: Path) -> SceneConfig:
             raise ctx.error(["boundary", "object"], f"{boundary.object!r} is not an object ({obj_names})")
         if boundary.mesh is not None:
             _require_input(ctx, ["boundary", "mesh"], base_dir, boundary.mesh)
-    _check_2d(ctx, objects, boundary)
+
+
+def _check_effect_refs(ctx: _Ctx, effects: list, names: list, obj_names: list) -> None:
+    """fracture needs springs; every object an effect names (``objects``, pins) exists."""
     if "fracture" in names and "springs" not in names:
         raise ctx.error(["effects", "fracture"], "fracture needs the springs effect")
     for e in effects:
@@ -412,11 +455,6 @@ def _parse(ctx: _Ctx, data: dict, base_dir: Path) -> SceneConfig:
         for j, p in enumerate(getattr(e, "pins", ())):
             if p.object not in obj_names:
                 raise ctx.error(["effects", e.name, "pins", j, "object"], f"{p.object!r} is not an object")
-    try:
-        return SceneConfig(name=name, description=desc, seed=seed, objects=objects, obstacles=obstacles,
-                           effects=tuple(effects), time=time_cfg, output=out_cfg, boundary=boundary)
-    except WarpOrgansError as e:
-        raise ctx.error(["objects"], str(e)) from None
 
 
 def _set_override(ctx, data: dict, key: str, value) -> None:
