@@ -182,3 +182,20 @@ def test_harness_sweep_side_by_side():
     assert [r["variant"] for r in timed] == ["neighbor_list=True,list_unroll=1,neighbor_half=False",
                                              "neighbor_list=True,list_unroll=4,neighbor_half=False"]
     assert all(r["N"] == 1000 and r["PS_per_s"] > 0 for r in timed)
+
+
+def test_report_lists_skipped_rows_outside_the_step_table():
+    """A skipped row (too little memory, past --cpu-budget) has no timings: the markdown report
+    names it below the tables instead of failing on its missing columns."""
+    info = {"device_name": "CPU", "device": "cpu", "warp_version": wp.__version__, "numpy_version": np.__version__,
+            "python_version": "3", "cpu_model": "x", "cpu_cores": 1, "load_average": "0", "date_utc": "now",
+            "git": "abc"}
+    bw = {"copy_bytes": 2e8, "copy_bandwidth_Bps": 1e10}
+    timed = {"case": "lj", "variant": "hash grid", "N": 1000, "neighbours_interior": 54.0, "neighbours_all": 40.0,
+             "ms_per_step": 1.5, "PS_per_s": 6.7e5, "achieved_Bps": 1e9, "fraction_of_copy_bw": 0.1,
+             "bytes_per_particle_step": 200.0, "steps": 10, "dt_s": 0.005, "host_cpu_fraction": 1.0}
+    skipped = {"case": "lj", "variant": "hash grid", "N": 100_000, "skipped": "estimated 300 s > --cpu-budget 120 s"}
+    text = gt.markdown(info, bw, [timed, skipped], "cmd")
+    table = [ln for ln in text.splitlines() if ln.startswith("| lj |")]
+    assert table == [table[0]] and "| 1,000 |" in table[0]
+    assert "- skipped: lj N = 100,000: estimated 300 s > --cpu-budget 120 s" in text

@@ -30,7 +30,7 @@ def markdown(info: dict, bw: dict, rows: list[dict], command: str) -> str:
              f"Measured copy bandwidth (wp.copy of {bw['copy_bytes'] / 1e6:.0f} MB, read + write): "
              f"**{bw['copy_bandwidth_Bps'] / 1e9:.1f} GB/s**.", "",
              f"Command: `{command}`", ""]
-    steps = [r for r in rows if r["case"] != "fill"]
+    steps = [r for r in rows if r["case"] != "fill" and "skipped" not in r]  # skipped rows: listed at the end
     if steps:
         lines += ["| case | variant | N | neighbours (interior / all) | ms/step | PS/s | est. GB/s | "
                   "% of copy BW | B/particle-step | steps | dt | host CPU |",
