@@ -56,7 +56,7 @@ def test_blender_imports_the_run(bladder, tmp_path):
     stage = Usd.Stage.Open(str(usd))
     surf = UsdGeom.Mesh(stage.GetPrimAtPath("/World/bladder_surface")).GetPointsAttr()
     probe_obj = [n for n, t in meta["objects"].items() if t == "MESH" and n != "bladder_surface"]
-    assert len(probe_obj) == 1
+    assert probe_obj == ["probe_mesh"]  # the obstacle's Xform and mesh merged, named after it
     for f in (0, last):
         p = z[f"bladder@{f}"]
         assert p.shape == (1437, 3) and p.dtype == np.float32

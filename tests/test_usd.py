@@ -71,7 +71,7 @@ def test_usd_roundtrip(tmp_path, suffix):
     assert tr.GetNumTimeSamples() == n_frames + 1
     for k in range(1, n_frames + 1):
         assert tr.Get(k)[2] == pytest.approx(12.5 - 20.0 * k / fps, abs=1e-3)
-    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/World/obstacles/pusher/geom"))
+    mesh = UsdGeom.Mesh(stage.GetPrimAtPath("/World/obstacles/pusher/pusher_mesh"))
     assert mesh and mesh.GetExtentAttr().Get() is not None
 
     # smooth surface mesh per frame

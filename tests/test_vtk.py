@@ -147,7 +147,7 @@ def test_surfaces_obstacles_wall(run, tmp_path):
     m = UsdGeom.Mesh(stage.GetPrimAtPath("/World/organ_surface"))
     assert np.array_equal(vtk_to_numpy(pd.GetPoints().GetData()), np.asarray(m.GetPointsAttr().Get(5), np.float32))
     assert pd.GetNumberOfPolys() == len(m.GetFaceVertexIndicesAttr().Get(5)) // 3 > 100
-    local = np.asarray(UsdGeom.Mesh(stage.GetPrimAtPath("/World/obstacles/pusher/geom")).GetPointsAttr().Get())
+    local = np.asarray(UsdGeom.Mesh(stage.GetPrimAtPath("/World/obstacles/pusher/pusher_mesh")).GetPointsAttr().Get())
     for f, e in enumerate(e for e in ents if e["name"] == "obstacle_pusher"):
         pd = _read_vtp(e["file"])[1]
         c = vtk_to_numpy(pd.GetPoints().GetData()).astype(np.float64).mean(0) - local.mean(0)

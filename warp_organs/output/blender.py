@@ -185,10 +185,10 @@ def render(usd_path, png, *, frame: int | None = None, size=(640, 400), samples:
     sc.camera = cam
     d = mathutils.Vector([float(x) for x in view]).normalized()
     cam.location = mathutils.Vector(centre.tolist()) + d * (2.1 * ext)
-    cam.rotation_euler = (-d).to_track_quat("-Z", "Z").to_euler()
+    cam.rotation_euler = (-d).to_track_quat("-Z", "Y").to_euler()  # camera looks along -Z, its Y up
     cam.data.lens = 45.0
     sun = bpy.data.objects.new("sun", bpy.data.lights.new("sun", "SUN"))
-    sun.data.energy = 3.5
+    sun.data.energy = 2.2
     sun.rotation_euler = (math.radians(40), math.radians(-30), math.radians(-60))
     sc.collection.objects.link(sun)
     world = bpy.data.worlds.new("world")
@@ -197,7 +197,8 @@ def render(usd_path, png, *, frame: int | None = None, size=(640, 400), samples:
         world.use_nodes = True
     bg = world.node_tree.nodes["Background"]
     bg.inputs["Color"].default_value = (0.93, 0.93, 0.95, 1.0)
-    bg.inputs["Strength"].default_value = 0.7
+    bg.inputs["Strength"].default_value = 0.8
+    sc.view_settings.view_transform = "Standard"  # displayColor as it is (linear, USD's convention)
     r = sc.render
     r.engine = "CYCLES"
     sc.cycles.device = "CPU"

@@ -7,6 +7,7 @@ Layout of a written stage (``defaultPrim`` = ``/World``)::
                                ids, primvars:displayColor by layer (vertex), extent per frame
     /World/<object>_surface    UsdGeomMesh (optional): iso-surface of the skin particles per frame
     /World/obstacles/<name>    Xform with a time-sampled translate (static orient) + Mesh child
+                               <name>_mesh
     /World/boundary            UsdGeomMesh of the wall, static, translucent
 
 Stage metadata: ``metersPerUnit = 0.001`` (millimetres), ``upAxis = Z`` (patient axis),
@@ -278,7 +279,9 @@ class UsdWriter:
                 x, y, z, w = (float(v) for v in orientation)
                 xf.AddOrientOp().Set(Gf.Quatf(w, x, y, z))
             self._xforms[path_name] = top
-            mesh_path = path + "/geom"
+            # the mesh child named after its Xform: Blender's USD import merges the two into one
+            # object named after the child (a child "geom" made every obstacle "geom", "geom.001")
+            mesh_path = f"{path}/{parts[-1]}_mesh"
         m = UsdGeom.Mesh.Define(self.stage, Sdf.Path(mesh_path))
         v = np.asarray(vertices, dtype=np.float32).reshape(-1, 3)
         f = np.asarray(faces, dtype=np.int32).reshape(-1, 3)
