@@ -13,6 +13,7 @@ This module sits below every stage: it imports nothing from the package but the 
 
 from __future__ import annotations
 
+import math
 import numbers
 
 import numpy as np
@@ -81,7 +82,7 @@ def finite_number(value, what: str, *, lo: float | None = None, hi: float | None
         return None
     ok = is_real(value)
     x = float(value) if ok else float("nan")
-    ok = ok and np.isfinite(x)
+    ok = ok and math.isfinite(x)
     if ok and lo is not None:
         ok = x > lo if lo_open else x >= lo
     if ok and hi is not None:

@@ -17,6 +17,7 @@ from typing import Iterator, Sequence
 import numpy as np
 
 from .._util import atomic_path
+from .._validate import finite_number
 from ..errors import ContourError
 from .base import (
     CONTOUR_FORMAT,
@@ -317,11 +318,8 @@ def _build_stack(planes: list[_Plane], *, source, validate, min_slices, z_tol, m
                  allow_touching=False) -> ContourStack:
     """Validate raw plane entries and build the stack (shared by from_arrays and the readers)."""
     pre = _prefix(source)
-    for name, value in (("z_tol", z_tol), ("min_width", min_width)):
-        v = _as_float(value)
-        if v is None or not (v >= 0 and math.isfinite(v)):
-            raise ContourError(f"{pre}{name} = {value!r} must be a finite number >= 0 (mm)")
-    z_tol, min_width = float(z_tol), float(min_width)
+    z_tol, min_width = (finite_number(v, f"{pre}{name}", lo=0.0, unit="mm", error=ContourError)
+                        for name, v in (("z_tol", z_tol), ("min_width", min_width)))
     zraw = []
     for pl in planes:
         z = _as_float(pl.z)

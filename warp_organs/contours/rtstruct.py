@@ -40,6 +40,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from .._validate import finite_number, first_nonfinite
 from ..errors import ContourError
 from .base import MIN_WIDTH, Z_TOL
 from .dicom_check import DicomLayout, _tag_name, check_dicom_bytes
@@ -288,8 +289,7 @@ def _read_roi(path: Path, num: int, name: str, items, *, z_tol, plane_tol, min_s
     label = name or f"ROI {num}"
     source = f"{path}:{label}"
     plane_tol = z_tol if plane_tol is None else plane_tol
-    if not (isinstance(plane_tol, (int, float)) and math.isfinite(plane_tol) and plane_tol >= 0):
-        raise ContourError(f"{source}: plane_tol = {plane_tol!r} must be a finite number >= 0 (mm)")
+    plane_tol = finite_number(plane_tol, f"{source}: plane_tol", lo=0.0, unit="mm", error=ContourError)
 
     notes: list[str] = []
     ignored: dict[str, int] = {}
@@ -342,8 +342,8 @@ def _read_roi(path: Path, num: int, name: str, items, *, z_tol, plane_tol, min_s
         z = pts[:, 2]
         k, kz = plane_of.get(i, (None, None))
         where = f"slice {k} (z = {kz:.10g} mm), " if k is not None else ""
-        if not np.isfinite(z).all():
-            j = int(np.argmax(~np.isfinite(z)))
+        j = first_nonfinite(z)
+        if j is not None:
             raise ContourError(f"{source}: {where}{what}: point {j} has z = {float(z[j])!r}, not a finite number; "
                                f"fix the structure set",
                                slice_index=int(k) if k is not None else None, z=kz)

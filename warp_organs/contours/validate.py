@@ -14,6 +14,7 @@ from typing import Callable
 
 import numpy as np
 
+from .._validate import first_nonfinite
 from ..errors import ContourError
 from ..polyline import signed_area
 from .base import _AREA_REL, _DUP_REL, _MAX_ABS, _PAIR_CHUNK, _TOUCH_REL, _where
@@ -86,9 +87,8 @@ def _clean_polygon(a: np.ndarray, where, min_width: float, allow_touching: bool 
     n0 = len(a)
     if n0 == 0:
         raise where("has no points", "remove the empty contour")
-    bad = ~np.isfinite(a).all(axis=1)
-    if bad.any():
-        i = int(np.argmax(bad))
+    i = first_nonfinite(a)
+    if i is not None:
         raise where(f"point {i} is ({float(a[i, 0])!r}, {float(a[i, 1])!r}), not finite (NaN or inf)",
                     "fix or remove that point")
     big = (np.abs(a) > _MAX_ABS).any(axis=1)

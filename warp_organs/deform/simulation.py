@@ -44,6 +44,7 @@ import numpy as np
 import warp as wp
 
 from .._util import default_device
+from .._validate import finite_number, integer
 from ..engine import Solver
 from ..engine.state import ParticleState
 from ..errors import SimulationUnstable, WarpOrgansError
@@ -624,14 +625,10 @@ class Simulation:
 def _frame_count(duration: float, fps: float, checkpoint_every, checkpoint) -> int:
     """Check :meth:`Simulation.run`'s time and checkpoint arguments; the number of frames to step
     (0: record frame 0 only)."""
-    if not (duration >= 0 and math.isfinite(duration)):
-        raise WarpOrgansError(f"duration must be >= 0 s, got {duration}")
-    if not fps > 0:
-        raise WarpOrgansError(f"fps must be > 0, got {fps}")
+    finite_number(duration, "duration", lo=0.0, unit="s")
+    finite_number(fps, "fps", lo=0.0, lo_open=True, unit="1/s")
     if checkpoint_every is not None:
-        if isinstance(checkpoint_every, bool) or not isinstance(checkpoint_every, (int, np.integer)) \
-                or checkpoint_every < 1:
-            raise WarpOrgansError(f"checkpoint_every must be a whole number of frames >= 1, got {checkpoint_every!r}")
+        integer(checkpoint_every, "checkpoint_every (frames)", lo=1)
         if checkpoint is None:
             raise WarpOrgansError("checkpoint_every needs checkpoint= (the .npz path to write)")
     return 0 if duration == 0 else max(1, int(round(duration * fps)))  # 0: frame 0 only

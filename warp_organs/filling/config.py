@@ -9,6 +9,7 @@ from typing import Sequence
 
 import numpy as np
 
+from .._validate import finite_number, integer
 from ..errors import FillError
 
 _STRATEGIES = ("batch", "sequential")
@@ -38,18 +39,10 @@ class Layer:
     def __post_init__(self):
         if not isinstance(self.name, str) or not self.name:
             raise FillError(f"Layer name must be a non-empty string, got {self.name!r}")
-        try:
-            r = float(self.radius)
-            ir = float(self.repulsion_intensity)
-        except (TypeError, ValueError):
-            raise FillError(f"layer {self.name!r}: radius and repulsion_intensity must be numbers "
-                            f"of mm, got {self.radius!r}, {self.repulsion_intensity!r}") from None
-        if not math.isfinite(r) or r <= 0.0:
-            raise FillError(f"layer {self.name!r}: radius must be a positive number of mm, "
-                            f"got {self.radius!r}")
-        if not math.isfinite(ir) or ir < 0.0:
-            raise FillError(f"layer {self.name!r}: repulsion_intensity must be >= 0 mm, "
-                            f"got {self.repulsion_intensity!r}")
+        r = finite_number(self.radius, f"layer {self.name!r}: radius", lo=0.0, lo_open=True, unit="mm",
+                          error=FillError)
+        ir = finite_number(self.repulsion_intensity, f"layer {self.name!r}: repulsion_intensity", lo=0.0,
+                           unit="mm", error=FillError)
         object.__setattr__(self, "radius", r)
         object.__setattr__(self, "repulsion_intensity", ir)
 
@@ -214,24 +207,11 @@ class FillConfig:
             raise FillError(f"FillConfig.{key}: {msg}")
 
         def num(key, lo=None, hi=None, lo_open=False, hi_open=False, allow_none=False):
-            v = getattr(self, key)
-            if v is None and allow_none:
-                return
-            try:
-                x = float(v)
-            except (TypeError, ValueError):
-                bad(key, f"must be a number, got {v!r}")
-            if not math.isfinite(x):
-                bad(key, f"must be finite, got {v!r}")
-            if lo is not None and (x < lo or (lo_open and x == lo)):
-                bad(key, f"must be {'>' if lo_open else '>='} {lo}, got {v!r}")
-            if hi is not None and (x > hi or (hi_open and x == hi)):
-                bad(key, f"must be {'<' if hi_open else '<='} {hi}, got {v!r}")
+            finite_number(getattr(self, key), f"FillConfig.{key}", lo=lo, hi=hi, lo_open=lo_open, hi_open=hi_open,
+                          allow_none=allow_none, error=FillError)
 
-        def integer(key, lo):
-            v = getattr(self, key)
-            if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < lo:
-                bad(key, f"must be an integer >= {lo}, got {v!r}")
+        def whole(key, lo):
+            integer(getattr(self, key), f"FillConfig.{key}", lo=lo, error=FillError)
 
         if self.layers is not None:
             layers = tuple(self.layers)
@@ -259,32 +239,32 @@ class FillConfig:
         num("skin_repulsion_ratio", 0.0, allow_none=True)
         num("nucleus_repulsion_ratio", 0.0, allow_none=True)
         num("proximity", 0.0, 1.0, lo_open=True)
-        integer("candidates", 1)
+        whole("candidates", 1)
         num("adaptive_radius_max", 0.0, lo_open=True, allow_none=True)
         num("adaptive_clearance", 0.0)
         num("lj_epsilon", 0.0)
-        integer("lj_n", 1)
-        integer("lj_m", 1)
+        whole("lj_n", 1)
+        whole("lj_m", 1)
         if self.lj_n <= self.lj_m:
             bad("lj_n", f"repulsive exponent n={self.lj_n} must exceed attractive m={self.lj_m}")
         num("lj_cutoff", 1.0)
         num("restitution", 0.0, 1.0)
         num("damping", 0.0)
         num("equilibrium_speed", 0.0, lo_open=True, allow_none=True)
-        integer("relax_steps_max", 0)
-        integer("relax_check_every", 1)
+        whole("relax_steps_max", 0)
+        whole("relax_check_every", 1)
         num("overlap_tol", 0.0)
         num("relax_dt", 0.0, lo_open=True, allow_none=True)
-        integer("rounds_max", 1)
-        integer("final_passes", 0)
-        integer("seed", 0)
+        whole("rounds_max", 1)
+        whole("final_passes", 0)
+        whole("seed", 0)
         if self.strategy not in _STRATEGIES:
             bad("strategy", f"{self.strategy!r} is not one of {_STRATEGIES}")
         num("density", 0.0, lo_open=True)
-        integer("nucleus_seeds", 1)
-        integer("interior_samples", 16)
-        integer("metric_samples", 16)
-        integer("pockets_max", 0)
+        whole("nucleus_seeds", 1)
+        whole("interior_samples", 16)
+        whole("metric_samples", 16)
+        whole("pockets_max", 0)
         if self.seed_points is not None:
             pts = np.asarray(self.seed_points, dtype=float)
             if pts.ndim != 2 or pts.shape[1] not in (2, 3) or len(pts) == 0 \

@@ -11,6 +11,7 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components
 from scipy.spatial import cKDTree
 
+from .._validate import first_nonfinite
 from ..engine.state import ParticleState
 from ..errors import FillError
 
@@ -312,8 +313,8 @@ def fill_metrics(boundary, positions, radii, *, samples: int = 20000, seed: int 
                     escaped=0, protruding=0, max_overlap=0.0,
                     **_unfilled_metrics(boundary, inner, np.ones(len(inner), dtype=bool), dim,
                                         max_unfilled_points))
-    if not (np.isfinite(positions).all() and np.isfinite(radii).all()):
-        bad = int(np.nonzero(~np.isfinite(positions).all(axis=1) | ~np.isfinite(radii))[0][0])
+    bad = first_nonfinite(positions, radii)
+    if bad is not None:
         raise FillError(f"particle {bad} has a non-finite position or radius; the relaxation "
                         "diverged: lower relax_dt or raise damping")
     tree = cKDTree(positions)

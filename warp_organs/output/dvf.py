@@ -7,7 +7,6 @@ Units: mm, s.
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,6 +15,7 @@ from typing import Sequence
 import numpy as np
 
 from .._util import atomic_path, default_device
+from .._validate import finite_number
 from ..boundary import Boundary
 from ..errors import WarpOrgansError
 from .dvf_checks import _unfold
@@ -243,9 +243,7 @@ def displacement_field(src, frame: int, grid: VoxelGrid | str | os.PathLike | No
     device = default_device(device)
     if grid is None:
         grid = _dvf_grid(traj, ks, spacing, margin, falloff, reference)
-    margin = float(max(grid.spacing)) if margin is None else float(margin)
-    if not (margin >= 0 and math.isfinite(margin)):
-        raise WarpOrgansError(f"margin must be a finite number >= 0 mm, got {margin!r}")
+    margin = float(max(grid.spacing)) if margin is None else finite_number(margin, "margin", lo=0.0, unit="mm")
     plan = _field_plan(traj, ks, grid, reference, support, order, margin, falloff, interfaces, device)
     vec = np.zeros((grid.size, 3))
     _, u_all, _ = _object_displacements(traj, ks, f, reference)

@@ -7,13 +7,13 @@ Units: mm.
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING
 
 import numpy as np
 
+from .._validate import finite_number, finite_vector
 from ..errors import WarpOrgansError
 
 if TYPE_CHECKING:
@@ -51,20 +51,18 @@ class VoxelGrid:
     direction: tuple = ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
 
     def __post_init__(self):
-        o = np.asarray(self.origin, np.float64).reshape(-1)
-        s = np.asarray(self.spacing, np.float64).reshape(-1)
+        o = finite_vector(self.origin, "VoxelGrid.origin", 3, unit="mm")
+        s = finite_vector(self.spacing, "VoxelGrid.spacing", 3, unit="mm")
         n = np.asarray(self.shape).reshape(-1)
         d = np.asarray(self.direction, np.float64)
-        if o.shape != (3,) or not np.all(np.isfinite(o)):
-            raise WarpOrgansError(f"VoxelGrid.origin must be 3 finite numbers [mm], got {self.origin!r}")
-        if s.shape != (3,) or not np.all(np.isfinite(s)) or np.any(s <= 0):
+        if min(s) <= 0:
             raise WarpOrgansError(f"VoxelGrid.spacing must be 3 positive numbers [mm], got {self.spacing!r}")
         if n.shape != (3,) or np.any(n < 1) or not np.all(n == np.round(n)):
             raise WarpOrgansError(f"VoxelGrid.shape must be 3 integers >= 1, got {self.shape!r}")
         if d.shape != (3, 3) or not np.allclose(d.T @ d, np.eye(3), atol=1e-6):
             raise WarpOrgansError(f"VoxelGrid.direction must be a 3 x 3 orthonormal matrix, got {self.direction!r}")
-        object.__setattr__(self, "origin", tuple(float(x) for x in o))
-        object.__setattr__(self, "spacing", tuple(float(x) for x in s))
+        object.__setattr__(self, "origin", o)
+        object.__setattr__(self, "spacing", s)
         object.__setattr__(self, "shape", tuple(int(x) for x in n))
         object.__setattr__(self, "direction", tuple(tuple(float(x) for x in row) for row in d))
 
@@ -183,7 +181,5 @@ def _falloffs(traj: Trajectory, ks, reference, falloff, voxel: float) -> np.ndar
     if falloff is None:
         return np.array([max(_FALLOFF_VOXELS * voxel, _FALLOFF_RATIO * _largest_displacement(traj, k, reference))
                          for k in ks])
-    L = float(falloff)
-    if not (L >= 0 and math.isfinite(L)):
-        raise WarpOrgansError(f"falloff must be a finite number >= 0 mm (0: zero outside the mask), got {falloff!r}")
+    L = finite_number(falloff, "falloff", lo=0.0, unit="mm", hint="0: zero outside the mask")
     return np.full(len(ks), L)

@@ -25,6 +25,7 @@ from typing import Mapping
 import numpy as np
 
 from .._util import atomic_path
+from .._validate import integer
 from ..errors import WarpOrgansError
 
 __all__ = ["plot_fill", "plot_fill_2d", "plot_fill_slices", "plot_metrics", "plot_heatmap", "plot_run",
@@ -153,8 +154,7 @@ def plot_fill_slices(body, path, *, axis: str = "z", n_slices: int = 3, position
         raise WarpOrgansError(f"plot_fill_slices axis must be 'x', 'y' or 'z', got {axis!r}")
     others = [k for k in range(3) if k != ax_i]
     if positions is None:
-        if isinstance(n_slices, bool) or not isinstance(n_slices, int) or n_slices < 1:
-            raise WarpOrgansError(f"plot_fill_slices n_slices must be an integer >= 1, got {n_slices!r}")
+        integer(n_slices, "plot_fill_slices n_slices", lo=1)
         lo, hi = (pos[:, ax_i] - rad).min(), (pos[:, ax_i] + rad).max()
         positions = lo + (hi - lo) * (np.arange(n_slices) + 1) / (n_slices + 1)
     positions = [float(c) for c in np.atleast_1d(positions)]

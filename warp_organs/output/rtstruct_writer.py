@@ -8,13 +8,13 @@ Units: mm.
 from __future__ import annotations
 
 import datetime as _dt
-import math
 from pathlib import Path
 from typing import Mapping, Sequence
 
 import numpy as np
 
 from .._util import atomic_path
+from .._validate import finite_number
 from ..contours import ContourStack
 from ..contours.rtstruct import read_dicom
 from ..errors import ContourError
@@ -30,9 +30,7 @@ _PALETTE = ((255, 0, 0), (0, 160, 255), (0, 200, 0), (255, 170, 0), (200, 0, 255
 # ============================================================================ RTSTRUCT
 def _ds(v: float) -> str:
     """A DICOM DS string (at most 16 characters) for a coordinate [mm]."""
-    v = float(v)
-    if not math.isfinite(v):
-        raise ContourError(f"cannot write a non-finite coordinate {v!r} to an RTSTRUCT")
+    v = finite_number(v, "a coordinate written to an RTSTRUCT", unit="mm", error=ContourError)
     for dec in range(6, -1, -1):
         s = f"{v:.{dec}f}"
         if "." in s:

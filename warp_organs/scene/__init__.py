@@ -68,7 +68,6 @@ from .config import (
     ShellConfig,
     TimeConfig,
     _fill_config_default,
-    _positive,
 )
 from .loader import (
     _SPECIAL,

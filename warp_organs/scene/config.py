@@ -4,7 +4,6 @@ scene), each validating its fields. The file format is described in :mod:`warp_o
 
 from __future__ import annotations
 
-import math
 import re
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -12,16 +11,11 @@ from typing import Any
 
 import numpy as np
 
+from .._validate import finite_number, finite_vector, integer
 from ..deform.materials import Material
 from ..errors import WarpOrgansError
 from ..filling.config import FillConfig
 from .polygon import _validate_polygon
-
-
-def _positive(key, v, allow_zero=False):
-    if (isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or v < 0
-            or (v == 0 and not allow_zero)):
-        raise WarpOrgansError(f"{key} must be a {'non-negative' if allow_zero else 'positive'} number, got {v!r}")
 
 
 @dataclass(frozen=True)
@@ -42,16 +36,15 @@ class TimeConfig:
     """Unrecorded time [s] before frame 0 in which the bodies come to rest, motions held."""
 
     def __post_init__(self):
-        _positive("time.duration", self.duration, allow_zero=True)  # 0: write the filled frame 0 only
-        _positive("time.settle", self.settle, allow_zero=True)
-        _positive("time.fps", self.fps)
-        _positive("time.safety", self.safety)
+        finite_number(self.duration, "time.duration", lo=0.0, unit="s")  # 0: write the filled frame 0 only
+        finite_number(self.settle, "time.settle", lo=0.0, unit="s")
+        finite_number(self.fps, "time.fps", lo=0.0, lo_open=True, unit="1/s")
+        finite_number(self.safety, "time.safety", lo=0.0, lo_open=True)
         if not (self.dt == "auto" or (isinstance(self.dt, (int, float)) and not isinstance(self.dt, bool))):
             raise WarpOrgansError(f"time.dt must be a number of seconds or \"auto\", got {self.dt!r}")
         if self.dt != "auto":
-            _positive("time.dt", self.dt)
-        if not isinstance(self.substeps, int) or isinstance(self.substeps, bool) or self.substeps < 1:
-            raise WarpOrgansError(f"time.substeps must be an integer >= 1, got {self.substeps!r}")
+            finite_number(self.dt, "time.dt", lo=0.0, lo_open=True, unit="s")
+        integer(self.substeps, "time.substeps", lo=1)
 
 
 @dataclass(frozen=True)
@@ -77,7 +70,7 @@ class OutputConfig:
         if self.usd is not None and Path(self.usd).suffix.lower() not in (".usd", ".usda", ".usdc"):
             raise WarpOrgansError(f"output.usd must end in .usdc, .usda or .usd, got {self.usd!r}")
         if self.iso_spacing is not None:
-            _positive("output.iso_spacing", self.iso_spacing)
+            finite_number(self.iso_spacing, "output.iso_spacing", lo=0.0, lo_open=True, unit="mm")
         if self.reference is not None and not self.reference:
             raise WarpOrgansError("output.reference must be a DICOM file path (the source RTSTRUCT), got ''")
 
@@ -109,13 +102,9 @@ class ShapeConfig:
         if self.type not in _SHAPE_TYPES:
             raise WarpOrgansError(f"shape.type must be one of {list(_SHAPE_TYPES)}, got {self.type!r}")
         for k in ("radius", "height"):
-            _positive(f"shape.{k}", getattr(self, k))
+            finite_number(getattr(self, k), f"shape.{k}", lo=0.0, lo_open=True, unit="mm")
         for k in ("radii", "size", "center"):
-            v = getattr(self, k)
-            if len(v) != 3 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v):
-                raise WarpOrgansError(f"shape.{k} must be 3 numbers, got {v!r}")
-            if not all(math.isfinite(x) for x in v):
-                raise WarpOrgansError(f"shape.{k} must be 3 finite numbers [mm], got {v!r}")
+            v = finite_vector(getattr(self, k), f"shape.{k}", 3, unit="mm")
             if k != "center" and min(v) <= 0:
                 raise WarpOrgansError(f"shape.{k} must be > 0, got {v!r}")
 
@@ -149,7 +138,7 @@ class LatticeConfig:
     """cubic (6 neighbours) or fcc (12, densest)."""
 
     def __post_init__(self):
-        _positive("lattice.radius", self.radius)
+        finite_number(self.radius, "lattice.radius", lo=0.0, lo_open=True, unit="mm")
         if self.packing not in ("cubic", "fcc"):
             raise WarpOrgansError(f"lattice.packing must be 'cubic' or 'fcc', got {self.packing!r}")
 
@@ -163,7 +152,7 @@ class ShellConfig:
     """Particle radius [mm]."""
 
     def __post_init__(self):
-        _positive("shell.radius", self.radius)
+        finite_number(self.radius, "shell.radius", lo=0.0, lo_open=True, unit="mm")
 
 
 _SOURCES = ("contours", "mesh", "shape", "particles", "polygon")
@@ -233,8 +222,9 @@ class ObjectConfig:
                 "polygon": "polygon"}[self.source]
         if getattr(self, need) is None:
             raise WarpOrgansError(f"objects.{need} is required for source = {self.source!r}")
-        _positive("objects.surface_tolerance", self.surface_tolerance)
-        _positive("objects.surface_chordal_tolerance", self.surface_chordal_tolerance)
+        finite_number(self.surface_tolerance, "objects.surface_tolerance", lo=0.0, lo_open=True, unit="mm")
+        finite_number(self.surface_chordal_tolerance, "objects.surface_chordal_tolerance", lo=0.0, lo_open=True,
+                      unit="mm")
         if self.surface_method not in _SURFACE_METHODS:
             raise WarpOrgansError(f"objects.surface_method must be one of {list(_SURFACE_METHODS)}, got "
                                   f"{self.surface_method!r}")

@@ -72,6 +72,7 @@ from pathlib import Path
 import numpy as np
 
 from .._util import atomic_path
+from .._validate import finite_number
 from ..contours import read_contours  # noqa: F401  (registers readers)
 from ..contours.rtstruct import list_rois
 from ..errors import ContourError, WarpOrgansError
@@ -353,11 +354,7 @@ def _check_options(*, surface_method: str, **values) -> None:
     """Raise WarpOrgansError naming the first option of :func:`patient_model` out of range."""
     lower = {"particles": 1, "radius_floor": 0, "radius_cap": 0, "period": 0, "fps": 0, "surface_tolerance": 0}
     for k, v in values.items():
-        lo = lower.get(k)
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v) or \
-                (lo is not None and v <= lo) or v < 0:
-            raise WarpOrgansError(f"patient: {k} must be a {'positive' if lo is not None else 'non-negative'} "
-                                  f"finite number, got {v!r}")
+        finite_number(v, f"patient: {k}", lo=lower.get(k, 0.0), lo_open=k in lower)
     if values["radius_floor"] > values["radius_cap"]:
         raise WarpOrgansError(f"patient: radius_floor {values['radius_floor']} mm > radius_cap "
                               f"{values['radius_cap']} mm")

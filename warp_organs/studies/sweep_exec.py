@@ -20,6 +20,7 @@ from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
 from typing import Callable
 
 from .._util import default_device
+from .._validate import integer
 from ..deform import METRIC_NAMES
 from ..errors import SceneError
 from ..scene import load_scene
@@ -122,8 +123,8 @@ def worker_plan(gpus=None, workers: int | None = None, *, available: int | None 
     if available is None:
         available = detect_gpus(count)
     ids = parse_gpus(gpus, available)
-    if workers is not None and (isinstance(workers, bool) or not isinstance(workers, int) or workers < 1):
-        raise SceneError(f"--workers {workers!r}: must be an integer >= 1")
+    if workers is not None:
+        integer(workers, "--workers", lo=1, error=SceneError)
     if ids:
         n = workers if workers is not None else len(ids)
         plan = []
