@@ -313,3 +313,25 @@ def test_docs_vtk_snippet_colours_by_layer(run, tmp_path):
     red = (r > 0.35) & (g < 0.5 * r) & (b < 0.5 * r)
     orange = (r > 0.45) & (g > 0.55 * r) & (g < 0.85 * r) & (b < 0.55 * r)
     assert red.sum() > 200 and orange.sum() > 200, (red.sum(), orange.sum())
+
+
+def test_dvf_loads_as_itk_displacement_transform(tmp_path):
+    """ITK itself, the library Slicer loads transforms with (through SimpleITK): both DVF files
+    read as 3D images of 3-vectors on the grid's LPS origin, and as a DisplacementFieldTransform
+    they move every voxel centre of the organ (536 at 3 mm) to x + u(x), the phase's 2 t
+    (measured error 0 with the float32 data; bound 1e-5 mm)."""
+    sitk = pytest.importorskip("SimpleITK", reason="the ITK check needs SimpleITK (in the test extra)")
+    traj, m, t = _translated(tmp_path)
+    d = rt.displacement_field(traj, 2, spacing=3.0, device="cpu")
+    x = d.grid.centres()
+    vox = np.argwhere(d.mask)
+    assert len(vox) == 536
+    for path in (d.write(tmp_path / "d.nii.gz"), d.write(tmp_path / "d.mha")):
+        img = sitk.ReadImage(str(path))
+        assert img.GetDimension() == 3 and img.GetNumberOfComponentsPerPixel() == 3
+        assert img.GetOrigin() == pytest.approx(tuple(x[0, 0, 0]), abs=1e-4)
+        tx = sitk.DisplacementFieldTransform(sitk.Cast(img, sitk.sitkVectorFloat64))
+        moved = np.array([tx.TransformPoint(tuple(float(c) for c in x[tuple(i)])) for i in vox])
+        want = np.array([x[tuple(i)] + d.vectors[tuple(i)] for i in vox])
+        assert np.abs(moved - want).max() < 1e-5
+        assert np.abs(moved - np.array([x[tuple(i)] for i in vox]) - 2 * t).max() < 1e-5  # the organ moved 2 t
