@@ -10,9 +10,9 @@ and measure distances to the edges themselves rather than to the vertices.
 
 The package's one copy of the 2D polygon geometry: the shoelace area (:func:`signed_area`; the
 centroid :func:`polygon_centroid`), the even-odd point-in-polygon test (:func:`points_in_polygon`,
-:func:`even_odd_inside`, and on the points of a grid :func:`even_odd_inside_grid`) and the area of
-an even-odd region (:func:`even_odd_area`) live here and nowhere else (``tests/test_validate.py``
-checks it).
+:func:`even_odd_inside`, and on the points of a grid :func:`even_odd_inside_grid`), the winding
+number of oriented segments on a grid (:func:`winding_number_grid`) and the area of an even-odd
+region (:func:`even_odd_area`) live here and nowhere else (``tests/test_validate.py`` checks it).
 
 All lengths are millimetres.
 """
@@ -28,7 +28,7 @@ from ._validate import finite_number
 
 __all__ = ["resample_closed", "edge_segments", "points_to_segments", "signed_distance_2d",
            "signed_area", "polygon_area", "polygon_centroid", "even_odd_area", "points_in_polygon", "even_odd_inside",
-           "even_odd_inside_grid", "perimeter"]
+           "even_odd_inside_grid", "winding_number_grid", "perimeter"]
 
 
 def perimeter(poly: np.ndarray) -> float:
@@ -152,6 +152,41 @@ def even_odd_inside_grid(polys: Sequence[np.ndarray], xs: np.ndarray, ys: np.nda
         c = np.sort(a[m, 0] + (y - a[m, 1]) * slope[m])
         inside[:, j] = (np.searchsorted(c, xs, side="right") % 2) == 1
     return inside
+
+
+def winding_number_grid(a: np.ndarray, b: np.ndarray, xs: np.ndarray, ys: np.ndarray) -> np.ndarray:
+    """Winding number of oriented segments ``a[k] -> b[k]`` around the points of a grid.
+
+    The winding number of a point is the signed count of the segments that cross the ray from it
+    towards +x (+1 for a segment going up in y, -1 going down), so a counter-clockwise loop has
+    +1 inside; the segments need not form closed polygons one by one (e.g. a mesh section with
+    folds), only together. One scanline per row, as :func:`even_odd_inside_grid`.
+
+    Parameters
+    ----------
+    a, b : (K, 2) arrays [mm]
+        Segment start and end points.
+    xs : (nx,) array [mm]
+    ys : (ny,) array [mm]
+
+    Returns
+    -------
+    (ny, nx) int64 array: the winding number at the point (xs[i], ys[j]) in ``[j, i]``.
+    """
+    a = np.asarray(a, np.float64)
+    b = np.asarray(b, np.float64)
+    w = np.zeros((len(ys), len(xs)), np.int64)
+    for j, y in enumerate(ys):
+        c = (a[:, 1] <= y) != (b[:, 1] <= y)
+        if not c.any():
+            continue
+        a1, b1 = a[c], b[c]
+        xc = a1[:, 0] + (y - a1[:, 1]) * (b1[:, 0] - a1[:, 0]) / (b1[:, 1] - a1[:, 1])
+        sg = np.where(b1[:, 1] > a1[:, 1], 1, -1)
+        o = np.argsort(xc)
+        xo, suf = xc[o], np.r_[np.cumsum(sg[o][::-1])[::-1], 0]
+        w[j] = suf[np.searchsorted(xo, xs, side="right")]
+    return w
 
 
 def even_odd_area(polys) -> float:

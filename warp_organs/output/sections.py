@@ -15,7 +15,7 @@ import numpy as np
 from .._util import default_device
 from ..contours import ContourStack
 from ..errors import ContourError, WarpOrgansError
-from ..polyline import even_odd_area, signed_area
+from ..polyline import even_odd_area, signed_area, winding_number_grid
 from .interpolation import _apply_weights, _interpolant, _object_displacements
 from .trajectory import Trajectory, _as_trajectory
 
@@ -217,17 +217,7 @@ def _raster_section(pts, segs, normals, h, min_width):
     h = max(h, float(np.max(hi - lo)) / 4000.0)
     gx = lo[0] + h * np.arange(int(np.ceil((hi[0] - lo[0]) / h)) + 1)
     gy = lo[1] + h * np.arange(int(np.ceil((hi[1] - lo[1]) / h)) + 1)
-    mask = np.zeros((len(gy), len(gx)), bool)
-    for j, y in enumerate(gy):
-        c = (a[:, 1] <= y) != (b[:, 1] <= y)
-        if not c.any():
-            continue
-        a1, b1 = a[c], b[c]
-        xc = a1[:, 0] + (y - a1[:, 1]) * (b1[:, 0] - a1[:, 0]) / (b1[:, 1] - a1[:, 1])
-        sg = np.where(b1[:, 1] > a1[:, 1], 1, -1)
-        o = np.argsort(xc)
-        xs, suf = xc[o], np.r_[np.cumsum(sg[o][::-1])[::-1], 0]
-        mask[j] = suf[np.searchsorted(xs, gx, side="right")] > 0
+    mask = winding_number_grid(a, b, gx, gy) > 0
     out = []
     for c in find_contours(np.pad(mask, 1).astype(np.float64), 0.5):
         c = approximate_polygon(c, tolerance=0.25)
