@@ -290,8 +290,8 @@ def test_dvf_headers_load_as_itk_transform(tmp_path):
 
 def test_docs_vtk_snippet_colours_by_layer(run, tmp_path):
     """The VTK snippet of docs/guide/viewers.md (the code behind its picture) runs offscreen on a
-    frame of the series and draws both layers in their colours: nucleus red, skin orange (pixel
-    counts of each hue > 200 of 256,000)."""
+    frame of the series and draws both layers in their colours: nucleus red, skin orange (pixels
+    of each hue, of 256,000: measured 507 and 314, bound 200)."""
     import re
     from pathlib import Path
 
