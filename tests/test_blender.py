@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import os
 import subprocess
 import sys
 
@@ -16,14 +17,27 @@ from pxr import Usd, UsdGeom
 
 from warp_organs.scene import SCENES_DIR, load_scene
 
-pytestmark = pytest.mark.skipif(importlib.util.find_spec("bpy") is None,
+
+def _blender_python() -> str | None:
+    """The Python that has bpy: $WARP_ORGANS_BLENDER_PYTHON (an environment of its own, as CI makes
+    it: bpy 5.0.1 pins NumPy < 2), else this interpreter when bpy imports here."""
+    exe = os.environ.get("WARP_ORGANS_BLENDER_PYTHON")
+    if exe:
+        return exe
+    return sys.executable if importlib.util.find_spec("bpy") is not None else None
+
+
+BLENDER_PY = _blender_python()
+pytestmark = pytest.mark.skipif(BLENDER_PY is None,
                                 reason="the Blender tests need bpy 5.0 (Python 3.11): pip install "
-                                       "'warp-organs[blender]'")
+                                       "'warp-organs[blender]' here, or set WARP_ORGANS_BLENDER_PYTHON to the "
+                                       "Python of an environment that has it")
 
 
 def _blender(*args, timeout=300):
-    r = subprocess.run([sys.executable, "-m", "warp_organs.output.blender", *map(str, args)], capture_output=True,
-                       text=True, timeout=timeout)
+    # run blender.py as a script: the Blender environment need not have warp_organs (or NumPy >= 2)
+    script = importlib.util.find_spec("warp_organs.output.blender").origin
+    r = subprocess.run([BLENDER_PY, script, *map(str, args)], capture_output=True, text=True, timeout=timeout)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-2000:]
     return r
 

@@ -15,6 +15,11 @@ Command line (what the tests and the docs' picture run, each in a fresh process)
     python -m warp_organs.output.blender probe RUN.usdc OUT.npz [--frames 0 5]
     python -m warp_organs.output.blender render RUN.usdc OUT.png [--frame F] [--size W H] [--samples N]
 
+bpy 5.0.1 pins NumPy below 2, so it usually lives in an environment of its own; this file then runs
+as a plain script by that environment's Python (it needs only bpy and NumPy, not warp_organs)::
+
+    BLENDER_ENV/bin/python path/to/warp_organs/output/blender.py probe RUN.usdc OUT.npz
+
 Units: the USD's mm; Blender's m (x 0.001).
 """
 
@@ -28,7 +33,12 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import WarpOrgansError
+try:  # inside the package
+    from ..errors import WarpOrgansError
+except ImportError:  # run as a script by a Blender environment's Python, where warp_organs is not installed
+
+    class WarpOrgansError(RuntimeError):
+        """Stands in for :class:`warp_organs.errors.WarpOrgansError` outside the package."""
 
 __all__ = ["probe", "render", "main"]
 
