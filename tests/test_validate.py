@@ -158,7 +158,7 @@ def _strings(tree):
 
 
 def _finite_messages(tree):
-    return [ln for ln, s in _strings(tree) if _FINITE_PHRASE.search(s)]
+    return sorted({ln for ln, s in _strings(tree) if _FINITE_PHRASE.search(s)})
 
 
 def _is_call(node, attr, owners=("np", "numpy", "math")):
