@@ -217,10 +217,15 @@ def _shoelaces(tree):
 
 
 def _crossing_tests(tree):
-    """``(a_y > y) != (b_y > y)``: an edge straddles a scanline (even-odd / winding tests)."""
+    """``(a_y > y) != (b_y > y)``: an edge straddles a scanline (even-odd / winding tests): two
+    order comparisons with the same right-hand side, compared by ``!=``."""
+    def order(c):
+        return (isinstance(c, ast.Compare) and len(c.ops) == 1
+                and isinstance(c.ops[0], (ast.Gt, ast.Lt, ast.GtE, ast.LtE)))
+
     return [n.lineno for n in ast.walk(tree) if isinstance(n, ast.Compare) and len(n.ops) == 1
-            and isinstance(n.ops[0], ast.NotEq) and isinstance(n.left, ast.Compare)
-            and isinstance(n.comparators[0], ast.Compare)]
+            and isinstance(n.ops[0], ast.NotEq) and order(n.left) and order(n.comparators[0])
+            and ast.dump(n.left.comparators[0]) == ast.dump(n.comparators[0].comparators[0])]
 
 
 REPLACED = {  # the copies this change removed, verbatim: each detector must flag its own
@@ -250,6 +255,7 @@ LEGIT = [  # look alike but are not copies: crosses of edge vectors, a 2D normal
     "flip = d[:, 1] * normals[:, 0] - d[:, 0] * normals[:, 1] < 0",
     "raise ctx.error(keypath, 'must be a number, got nan; give a finite value')",
     "if not math.isfinite(v):\n    v = 0.0",
+    "if (filling == 'shell') != (model == 'oriented'):\n    raise WarpOrgansError('both or neither')",
 ]
 
 
