@@ -55,13 +55,15 @@ KERNELS = {
     "inter_object": {"inter_object_kernel"},
     "volume_preservation": {"face_volume_partial_kernel", "volume_reduce_kernel", "pressure_force_kernel"},
     "iso_surface": {"iso_field_kernel"},  # the output stage, not an effect
+    "oriented_particles": {"oriented_forces_kernel", "oriented_energy_kernel", "orientation_step_kernel",
+                           "normals_kernel", "surface_normals_kernel"},
 }
 """The kernels that belong to one effect only (what its terms launch)."""
 
 MODULES = {"springs": {"springs"}, "fracture": {"fracture"}, "lennard_jones": {"lj_tissue"}, "gravity": set(),
            "damping": set(), "boundary": set(), "obstacles": {"obstacles", "clock"},
            "prescribed_motion": {"pins", "clock"}, "inter_object": {"inter_object"},
-           "volume_preservation": {"volume"}, "iso_surface": {"iso"}}
+           "volume_preservation": {"volume"}, "iso_surface": {"iso"}, "oriented_particles": {"oriented"}}
 """Kernel modules of each effect beyond CORE (``clock`` is shared by the two time-dependent ones)."""
 
 NOT_IN_SCENES = {"lj_tissue"}
@@ -110,7 +112,23 @@ _EFFECTS = {
                           "velocity = [0.0, 0.0, 5.0]"),
     "inter_object": "inter_object = true",
     "volume_preservation": "volume_preservation = true",
+    "oriented_particles": "oriented_particles = true",
 }
+
+_SKIN = """
+[[objects]]
+name = "skin"
+source = "shape"
+filling = "oriented_shell"
+shape = { type = "sphere", radius = 8.0 }
+oriented_shell = { radius = 1.5 }
+[objects.material]
+model = "oriented"
+epsilon = 10.0
+coplanarity = 200.0
+cocircularity = 200.0
+"""
+"""An oriented skin around the ball (the ``oriented_particles`` effect: pair terms and the disc contact)."""
 
 
 def scene_text(effect: str | None, iso: str | None = None) -> str:
@@ -122,6 +140,8 @@ def scene_text(effect: str | None, iso: str | None = None) -> str:
     text += _BALL.format(model=model)
     if effect in ("lennard_jones", "inter_object"):
         text += _OTHER
+    if effect == "oriented_particles":
+        text += _SKIN
     if effect == "boundary":
         text += "\n[boundary.shape]\ntype = \"sphere\"\nradius = 10.0\n"
     if effect == "obstacles":

@@ -27,6 +27,7 @@ from .effects import (
     Motion,
     Obstacle,
     Obstacles,
+    OrientedParticles,
     Pin,
     PrescribedMotion,
     Springs,
@@ -41,7 +42,8 @@ from .simulation import SimObject, Simulation
 __all__ = [
     "Material", "SpringNetwork", "build_springs", "connected_components",
     "EFFECTS", "BoundaryWall", "Damping", "Fracture", "Gravity", "InterObject", "LennardJonesTissue", "Motion",
-    "Obstacle", "Obstacles", "Pin", "PrescribedMotion", "Springs", "VolumePreservation", "obstacle_mesh",
+    "Obstacle", "Obstacles", "OrientedParticles", "Pin", "PrescribedMotion", "Springs", "VolumePreservation",
+    "obstacle_mesh",
     "SimObject", "Simulation", "SimulationResult", "METRIC_NAMES", "convex_area", "convex_volume",
     "CHECKPOINT_FORMAT", "read_checkpoint",
 ]

@@ -26,7 +26,7 @@ from ..errors import WarpOrgansError
 
 __all__ = ["Material", "SpringNetwork", "build_springs", "connected_components"]
 
-_MODELS = ("springs", "lj", "free")
+_MODELS = ("springs", "lj", "free", "oriented")
 
 
 @dataclass(frozen=True)
@@ -35,10 +35,12 @@ class Material:
 
     Parameters
     ----------
-    model : {"springs", "lj", "free"}
+    model : {"springs", "lj", "free", "oriented"}
         ``"springs"``: a not very deformable organ (springs between neighbours, the ``springs``
         effect); ``"lj"``: a very deformable tissue (Lennard-Jones between its particles, the
-        ``lennard_jones`` effect); ``"free"``: no internal cohesion.
+        ``lennard_jones`` effect); ``"free"``: no internal cohesion; ``"oriented"``: a sheet of
+        oriented surface particles, the body's skin (the ``oriented_particles`` effect, with the
+        potentials below; see docs/guide/oriented.md).
     density : float
         [g/mm^3] (water 1e-3); particle mass = density (4/3) pi R^3.
     ks : float
@@ -54,6 +56,19 @@ class Material:
         Relative elongation past which the rest length creeps (plasticity); None = elastic.
     creep_rate : float
         [1/s] how fast the rest length follows past the yield (``l += c dt (L/(1+y) - l)``).
+    epsilon, coplanarity, conormality, cocircularity : float
+        Model ``"oriented"``: the pair energies [g mm^2 s^-2] (= nJ) of the in-plane Lennard-Jones
+        well (its depth), co-planarity, co-normality and co-circularity
+        (:mod:`warp_organs.kernels.oriented`).
+    sigma, cutoff : float
+        Model ``"oriented"``: width of the Gaussian pair weight and range of every pair term, in
+        units of ``r0 = R_i + R_j``.
+    disc_radius : float
+        Model ``"oriented"``: radius of each particle's contact disc in units of its radius R.
+    contact_stiffness : float
+        Model ``"oriented"``: penalty stiffness [g s^-2] of the disc contact with volume particles.
+    angular_damping : float
+        Model ``"oriented"``: damping rate [1/s] of the particles' angular velocity.
     """
 
     model: str = "springs"
@@ -72,11 +87,31 @@ class Material:
     """Yield relative elongation (None: elastic)."""
     creep_rate: float = 0.0
     """Plastic creep rate [1/s]."""
+    epsilon: float = 1.0
+    """Oriented: in-plane Lennard-Jones well depth [g mm^2 s^-2] (rest spacing r0 = Ri + Rj)."""
+    coplanarity: float = 0.0
+    """Oriented: co-planarity energy a_P [g mm^2 s^-2] (neighbours in each other's tangent plane)."""
+    conormality: float = 0.0
+    """Oriented: co-normality energy a_N [g mm^2 s^-2] (neighbours' normals alike)."""
+    cocircularity: float = 2.0
+    """Oriented: co-circularity energy a_C [g mm^2 s^-2] (neighbours on a common sphere)."""
+    sigma: float = 1.0
+    """Oriented: width of the Gaussian pair weight, in units of r0."""
+    cutoff: float = 2.0
+    """Oriented: range of the pair terms, in units of r0 (weights and forces reach 0 smoothly there)."""
+    disc_radius: float = 2.0
+    """Oriented: contact disc radius, in units of the particle radius R."""
+    contact_stiffness: float = 1000.0
+    """Oriented: disc contact penalty stiffness [g s^-2] against volume particles of other objects."""
+    angular_damping: float = 20.0
+    """Oriented: angular velocity damping rate [1/s]."""
 
     def __post_init__(self):
         if self.model not in _MODELS:
             raise WarpOrgansError(f"Material: model must be one of {list(_MODELS)}, got {self.model!r}")
-        for name in ("density", "ks", "kd", "neighbor_tolerance", "creep_rate"):
+        for name in ("density", "ks", "kd", "neighbor_tolerance", "creep_rate", "epsilon", "coplanarity",
+                     "conormality", "cocircularity", "sigma", "cutoff", "disc_radius", "contact_stiffness",
+                     "angular_damping"):
             finite_number(getattr(self, name), f"Material: {name}", lo=0.0)
         if self.density <= 0:
             raise WarpOrgansError(f"Material: density must be > 0 g/mm^3, got {self.density!r}")
@@ -86,6 +121,21 @@ class Material:
                 raise WarpOrgansError(f"Material: {name} must be > 0 or None, got {val!r}")
         if self.yield_elongation is not None and self.creep_rate <= 0:
             raise WarpOrgansError("Material: yield_elongation needs creep_rate > 0 [1/s] (else nothing creeps)")
+        if self.sigma <= 0:
+            raise WarpOrgansError(f"Material: sigma (the pair weight width, x r0) must be > 0, got {self.sigma!r}")
+        if not self.cutoff >= 2.0:
+            raise WarpOrgansError(f"Material: cutoff (x r0) must be >= 2 (the reach of the in-plane Lennard-Jones), "
+                                  f"got {self.cutoff!r}")
+        if self.disc_radius <= 0:
+            raise WarpOrgansError(f"Material: disc_radius (x R) must be > 0, got {self.disc_radius!r}")
+        if self.model == "oriented" and self.epsilon <= 0:
+            raise WarpOrgansError("Material: model 'oriented' needs epsilon > 0 [g mm^2 s^-2] (the in-plane "
+                                  "Lennard-Jones well that holds the sheet together)")
+
+    @property
+    def oriented(self) -> bool:
+        """True for a sheet of oriented surface particles (model ``"oriented"``)."""
+        return self.model == "oriented"
 
     @property
     def plastic(self) -> bool:

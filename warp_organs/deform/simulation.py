@@ -46,18 +46,19 @@ import warp as wp
 from .._util import default_device
 from .._validate import finite_number, integer
 from ..engine import Solver
-from ..engine.state import ParticleState
+from ..engine.state import ParticleState, quaternions_from_normals
 from ..errors import SimulationUnstable, WarpOrgansError
 from ..kernels.clock import clock_kernel
 from .checkpoint import read_checkpoint, replay_frames, restore_checkpoint, simulation_hash, write_checkpoint
 from .effects.base import ForceTerm, PostStepTerm, SimulationBound, SolverOptionsTerm, StableDtTerm
+from .effects.oriented import surface_normals
 from .hulls import convex_area, convex_volume
 from .materials import Material
 from .result import FrameHistory, SimulationResult
 
 __all__ = ["SimObject", "Simulation"]
 
-_POST_ORDER = ("prescribed_motion", "obstacles", "springs", "fracture")
+_POST_ORDER = ("oriented_particles", "prescribed_motion", "obstacles", "springs", "fracture")
 
 _MAX_ADAPT_FACTOR = 64
 _MAX_ADAPT_EXTRA = 4096
@@ -98,7 +99,11 @@ class SimObject:
     material : Material
     layers : (N,) int, optional, layer index into ``layer_names``
     layer_names : tuple of str
-    surface : trimesh.Trimesh or None, the surface it was filled from (display only)
+    surface : trimesh.Trimesh or None, the surface it was filled from (display; the default
+        normals of an oriented object)
+    normals : (N, 3) float64, optional, outward unit normals of an oriented object's particles
+        (material model "oriented"); default: the smooth normals of ``surface`` at the particles
+        (:func:`~warp_organs.deform.effects.oriented.surface_normals`)
     """
 
     name: str
@@ -110,6 +115,9 @@ class SimObject:
     surface: object = None
     indices: np.ndarray | None = None
     """Particle indices in the simulation state (set by :class:`Simulation`)."""
+    normals: np.ndarray | None = None
+    """Outward unit normals (N, 3) of oriented particles (material model "oriented"); None: from
+    ``surface``."""
 
     @classmethod
     def from_body(cls, name, body, material=None, surface=None) -> "SimObject":
@@ -179,6 +187,7 @@ class Simulation:
             state.add(np.asarray(o.positions, np.float64), rad[start:start + n], layer=lay)
             o.indices = np.arange(start, start + n)
             start += n
+        self._init_orientations(state)
         # per-object densities
         m = np.concatenate([_particle_masses(o.material.density, rad[o.indices], self.dim) for o in self.objects])
         state.masses.assign(np.r_[m, np.zeros(state.capacity - len(m))].astype(np.float32))
@@ -260,6 +269,36 @@ class Simulation:
         lo, hi = pos.min(0), pos.max(0)
         pad = self.escape_margin * float(np.linalg.norm(hi - lo)) + 2 * float(rad.max())
         self._box = (lo - pad, hi + pad)
+
+    def _init_orientations(self, state) -> None:
+        """Oriented objects (material model "oriented"): enable the state's orientations and set each
+        particle's quaternion from its outward normal (``SimObject.normals``, else the smooth normal
+        of ``SimObject.surface``). A simulation without oriented objects allocates nothing."""
+        oriented = [o for o in self.objects if o.material.model == "oriented"]
+        if not oriented:
+            return
+        if self.dim != 3:
+            raise WarpOrgansError(f"object {oriented[0].name!r}: oriented particles (material model 'oriented') "
+                                  "need a 3D simulation")
+        state.enable_orientations()
+        q = np.tile([0.0, 0.0, 0.0, 1.0], (state.count, 1))
+        for o in oriented:
+            pos = np.asarray(o.positions, np.float64).reshape(-1, 3)
+            if o.normals is not None:
+                nrm = np.asarray(o.normals, np.float64)
+                if nrm.shape != pos.shape:
+                    raise WarpOrgansError(f"object {o.name!r}: normals have shape {nrm.shape}, positions {pos.shape}")
+            elif o.surface is not None:
+                nrm = surface_normals(o.surface, pos, device=self.device)[1]
+            else:
+                raise WarpOrgansError(f"object {o.name!r}: material model 'oriented' needs normals (SimObject.normals) "
+                                      "or the surface its particles lie on (SimObject.surface; scene filling "
+                                      "'oriented_shell')")
+            try:
+                q[o.indices] = quaternions_from_normals(nrm)
+            except WarpOrgansError as e:
+                raise WarpOrgansError(f"object {o.name!r}: {e}") from None
+        state.set_orientations(q)
 
     # ------------------------------------------------------------------ bookkeeping
     def launch(self, kernel, dim, inputs, outputs=()) -> None:

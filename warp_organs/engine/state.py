@@ -7,6 +7,13 @@ repulsion-field intensity ir. Arrays live on one device in the LOCAL frame of th
 which doubles when :meth:`ParticleState.add` needs room, so inserting particles one round at a
 time never reallocates every step.
 
+Oriented particles (the body's skin, :mod:`warp_organs.deform.effects.oriented`) also carry an
+orientation quaternion and an angular velocity: :meth:`ParticleState.enable_orientations`
+allocates :attr:`~ParticleState.orientations` and :attr:`~ParticleState.angular_velocities` (grown,
+copied, compacted and cloned with the other arrays from then on); a state without oriented
+particles never allocates them (both stay None). The normal of particle ``i`` is its local z
+axis rotated by its quaternion (:func:`normals_from_quaternions`).
+
 Flags (``uint32`` per particle): bit 0 ``ACTIVE`` (a live particle; inactive ones exert and feel
 no force and do not move), bit 1 ``PINNED`` (does not move, velocity kept 0), bit 2
 ``IN_CONTACT`` (the solver found it touching the wall on its last step). These constants are the
@@ -28,7 +35,8 @@ from ..kernels import flags as _flags
 from ..kernels.particle import set_radii_kernel
 from .grid import grid_dims_for
 
-__all__ = ["ParticleState", "FLAG_ACTIVE", "FLAG_PINNED", "FLAG_IN_CONTACT"]
+__all__ = ["ParticleState", "FLAG_ACTIVE", "FLAG_PINNED", "FLAG_IN_CONTACT", "quaternions_from_normals",
+           "normals_from_quaternions"]
 
 FLAG_ACTIVE = _flags.ACTIVE
 """Flag bit 0: the slot holds a live particle."""
@@ -39,6 +47,36 @@ FLAG_IN_CONTACT = _flags.IN_CONTACT
 
 _FIELDS = ("positions", "velocities", "forces", "radii", "masses", "inv_masses", "repulsion",
            "layer", "flags", "clearance")
+_ORIENTED_FIELDS = ("orientations", "angular_velocities")
+"""Arrays of oriented particles, present once :meth:`ParticleState.enable_orientations` ran."""
+_SPECS = {"positions": wp.vec3, "velocities": wp.vec3, "forces": wp.vec3, "radii": wp.float32,
+          "masses": wp.float32, "inv_masses": wp.float32, "repulsion": wp.float32, "layer": wp.int32,
+          "flags": wp.uint32, "clearance": wp.float32, "orientations": wp.quat, "angular_velocities": wp.vec3}
+
+
+def quaternions_from_normals(normals) -> np.ndarray:
+    """Unit quaternions (x, y, z, w) (N, 4) float64 that rotate the z axis onto ``normals`` (N, 3).
+
+    The shortest rotation (axis ``z x n``); a normal along -z gets the half turn about x. Normals
+    need not be unit length but must be non-zero and finite.
+    """
+    n = np.asarray(normals, dtype=np.float64).reshape(-1, 3)
+    ln = np.linalg.norm(n, axis=1)
+    if not np.all(np.isfinite(ln) & (ln > 0)):
+        bad = int(np.nonzero(~(np.isfinite(ln) & (ln > 0)))[0][0])
+        raise WarpOrgansError(f"quaternions_from_normals: normal {bad} is zero or not finite: {n[bad]}")
+    n = n / ln[:, None]
+    q = np.c_[-n[:, 1], n[:, 0], np.zeros(len(n)), 1.0 + n[:, 2]]  # (z x n, 1 + z.n), then normalised
+    flip = q[:, 3] < 1e-9
+    q[flip] = (1.0, 0.0, 0.0, 0.0)
+    return q / np.linalg.norm(q, axis=1)[:, None]
+
+
+def normals_from_quaternions(quaternions) -> np.ndarray:
+    """Normals (N, 3) float64: the z axis rotated by each unit quaternion (x, y, z, w) (N, 4)."""
+    q = np.asarray(quaternions, dtype=np.float64).reshape(-1, 4)
+    x, y, z, w = q.T
+    return np.c_[2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)]
 
 
 class ParticleState:
@@ -98,22 +136,45 @@ class ParticleState:
         """Bit flags ACTIVE=1, PINNED=2, IN_CONTACT=4, ``wp.array(dtype=wp.uint32)``."""
         self.clearance = None
         """Solver cache: lower bound of ``dist(centre, wall) - R`` [mm]; < 0 means unknown."""
+        self.orientations = None
+        """Orientation quaternions (x, y, z, w) of oriented particles, ``wp.array(dtype=wp.quat)``;
+        None until :meth:`enable_orientations` (identity for particles that are not oriented)."""
+        self.angular_velocities = None
+        """Angular velocities [rad/s] (world frame), ``wp.array(dtype=wp.vec3)``; None until
+        :meth:`enable_orientations`."""
         self._radii_host = np.zeros(0, np.float32)
         self._alloc(max(int(capacity), 1))
 
     # ------------------------------------------------------------------ storage
+    @property
+    def has_orientations(self) -> bool:
+        """True once :meth:`enable_orientations` allocated the orientation arrays."""
+        return self.orientations is not None
+
+    def _fields(self) -> tuple:
+        """Names of the per-particle arrays this state holds."""
+        return _FIELDS + _ORIENTED_FIELDS if self.has_orientations else _FIELDS
+
     def _alloc(self, capacity: int) -> None:
         dev = self.device
-        specs = {"positions": wp.vec3, "velocities": wp.vec3, "forces": wp.vec3, "radii": wp.float32,
-                 "masses": wp.float32, "inv_masses": wp.float32, "repulsion": wp.float32,
-                 "layer": wp.int32, "flags": wp.uint32, "clearance": wp.float32}
-        for name, dt in specs.items():
-            new = wp.zeros(capacity, dtype=dt, device=dev)
+        for name in self._fields():
+            new = wp.zeros(capacity, dtype=_SPECS[name], device=dev)
             old = getattr(self, name)
             if old is not None and self.count > 0:
                 wp.copy(new, old, count=self.count)
             setattr(self, name, new)
         self.capacity = capacity
+
+    def enable_orientations(self) -> None:
+        """Allocate :attr:`orientations` (identity) and :attr:`angular_velocities` (zero) at the
+        current capacity; from then on they grow, compact and clone with the other arrays. A no-op
+        when already enabled."""
+        if self.has_orientations:
+            return
+        ident = np.zeros((self.capacity, 4), np.float32)
+        ident[:, 3] = 1.0
+        self.orientations = wp.array(ident, dtype=wp.quat, device=self.device)
+        self.angular_velocities = wp.zeros(self.capacity, dtype=wp.vec3, device=self.device)
 
     def reserve(self, capacity: int) -> None:
         """Make room for at least ``capacity`` particles (doubling, copying the valid ones)."""
@@ -129,7 +190,8 @@ class ParticleState:
             return self.density * math.pi * r * r
         return self.density * (4.0 / 3.0) * math.pi * r ** 3
 
-    def add(self, positions, radii, *, repulsion=None, layer=0, velocities=None, flags=FLAG_ACTIVE) -> np.ndarray:
+    def add(self, positions, radii, *, repulsion=None, layer=0, velocities=None, flags=FLAG_ACTIVE,
+            orientations=None) -> np.ndarray:
         """Append K particles; returns their indices (K,) int64.
 
         Parameters
@@ -146,6 +208,9 @@ class ParticleState:
             Initial velocities [mm/s]; default 0.
         flags : int or array_like (K,)
             Initial flags (default ACTIVE).
+        orientations : array_like (K, 4), optional
+            Unit quaternions (x, y, z, w) of oriented particles (needs :meth:`enable_orientations`
+            first); default identity when the state holds orientations.
         """
         p = np.asarray(positions, dtype=np.float64)
         if p.ndim == 1:
@@ -165,6 +230,9 @@ class ParticleState:
         ir = np.broadcast_to(np.asarray(0.0 if repulsion is None else repulsion, dtype=np.float64), (k,))
         lay = np.broadcast_to(np.asarray(layer, dtype=np.int64), (k,))
         fl = np.broadcast_to(np.asarray(flags, dtype=np.int64), (k,))
+        if orientations is not None and not self.has_orientations:
+            raise WarpOrgansError("ParticleState.add: orientations given but the state has none; call "
+                                  "enable_orientations() first")
         v = np.zeros((k, 3)) if velocities is None else np.asarray(velocities, dtype=np.float64).reshape(k, -1)
         if v.shape[1] == 2:
             v = np.c_[v, np.zeros(k)]
@@ -186,6 +254,10 @@ class ParticleState:
             "flags": fl.astype(np.uint32),
             "clearance": np.full(k, -1.0, np.float32),
         }
+        if self.has_orientations:
+            qv = np.tile([0.0, 0.0, 0.0, 1.0], (k, 1)) if orientations is None else self._unit_quats(orientations, k)
+            data["orientations"] = qv.astype(np.float32)
+            data["angular_velocities"] = np.zeros((k, 3), np.float32)
         for name, arr in data.items():
             dst = getattr(self, name)
             src = wp.array(arr, dtype=dst.dtype, device=dev)
@@ -193,6 +265,19 @@ class ParticleState:
         self.count = start + k
         self._radii_host = np.concatenate([self._radii_host[:start], data["radii"]])
         return np.arange(start, start + k, dtype=np.int64)
+
+    @staticmethod
+    def _unit_quats(q, k: int) -> np.ndarray:
+        """``q`` as (k, 4) float64 unit quaternions (x, y, z, w); WarpOrgansError naming a bad row."""
+        a = np.asarray(q, dtype=np.float64)
+        if a.shape != (k, 4):
+            raise WarpOrgansError(f"orientations must have shape ({k}, 4) (x, y, z, w), got {a.shape}")
+        ln = np.linalg.norm(a, axis=1)
+        bad = ~(np.isfinite(ln) & (np.abs(ln - 1.0) < 1e-3))
+        if bad.any():
+            i = int(np.nonzero(bad)[0][0])
+            raise WarpOrgansError(f"orientation {i} is not a unit quaternion (x, y, z, w): {a[i]}")
+        return a / ln[:, None]
 
     def set_radii(self, indices, radii) -> None:
         """Set radii [mm] of particles ``indices`` and update their masses."""
@@ -222,7 +307,7 @@ class ParticleState:
         n = len(old)
         if n == self.count:
             return old
-        for name in _FIELDS:
+        for name in self._fields():
             a = getattr(self, name)
             host = a.numpy()[: self.count][old]
             if n:
@@ -238,7 +323,8 @@ class ParticleState:
         other = ParticleState.__new__(ParticleState)
         other.device, other.origin, other.density, other.dim = self.device, self.origin.copy(), self.density, self.dim
         other.count, other.capacity = self.count, self.capacity
-        for name in _FIELDS:
+        other.orientations = other.angular_velocities = None
+        for name in self._fields():
             setattr(other, name, wp.clone(getattr(self, name)))
         other._radii_host = self._radii_host.copy()
         return other
@@ -247,9 +333,11 @@ class ParticleState:
 
     def assign(self, other: "ParticleState") -> None:
         """Copy ``other``'s valid particles into this state (same device), growing if needed."""
+        if other.has_orientations:
+            self.enable_orientations()
         self.reserve(other.count)
         self.count = other.count
-        for name in _FIELDS:
+        for name in other._fields():
             if other.count:
                 wp.copy(getattr(self, name), getattr(other, name), count=other.count)
         self._radii_host = other._radii_host.copy()
@@ -322,6 +410,39 @@ class ParticleState:
         """Flags (count,) uint32 (ACTIVE=1, PINNED=2, IN_CONTACT=4)."""
         return self._np("flags").copy()
 
+    def orientations_numpy(self) -> np.ndarray:
+        """Orientation quaternions (count, 4) float64 (x, y, z, w); WarpOrgansError without orientations."""
+        self._need_orientations("orientations_numpy")
+        return self._np("orientations").astype(np.float64)
+
+    def normals_numpy(self) -> np.ndarray:
+        """Normals (count, 3) float64: each particle's z axis rotated by its orientation."""
+        return normals_from_quaternions(self.orientations_numpy())
+
+    def angular_velocities_numpy(self) -> np.ndarray:
+        """Angular velocities (count, 3) float64 [rad/s]."""
+        self._need_orientations("angular_velocities_numpy")
+        return self._np("angular_velocities").astype(np.float64)
+
+    def set_orientations(self, quaternions) -> None:
+        """Overwrite all ``count`` orientations with unit quaternions (count, 4) (x, y, z, w)."""
+        self._need_orientations("set_orientations")
+        q = self._unit_quats(quaternions, self.count)
+        wp.copy(self.orientations, wp.array(q.astype(np.float32), dtype=wp.quat, device=self.device),
+                count=self.count)
+
+    def set_angular_velocities(self, omega) -> None:
+        """Overwrite all ``count`` angular velocities (count, 3) [rad/s]."""
+        self._need_orientations("set_angular_velocities")
+        w = np.asarray(omega, dtype=np.float64).reshape(self.count, 3)
+        wp.copy(self.angular_velocities, wp.array(w.astype(np.float32), dtype=wp.vec3, device=self.device),
+                count=self.count)
+
+    def _need_orientations(self, what: str) -> None:
+        if not self.has_orientations:
+            raise WarpOrgansError(f"ParticleState.{what}: this state has no orientations (no oriented particles); "
+                                  "call enable_orientations() first")
+
     def set_positions(self, positions_world) -> None:
         """Overwrite all ``count`` centres from world coordinates (count, 3) [mm]."""
         p = np.asarray(positions_world, dtype=np.float64).reshape(self.count, -1)
@@ -341,7 +462,7 @@ class ParticleState:
     # ------------------------------------------------------------------ memory
     def nbytes(self) -> int:
         """Bytes of all state arrays on the device (at the current capacity)."""
-        return int(sum(getattr(self, n).capacity for n in _FIELDS))
+        return int(sum(getattr(self, n).capacity for n in self._fields()))
 
     def nbytes_per_particle(self, grid_dims: tuple[int, int, int] | None = None) -> float:
         """Device bytes per valid particle: state arrays (at capacity) plus the neighbour grid.

@@ -12,19 +12,26 @@ time stepping and the outputs::
     [boundary]         optional wall: object = NAME (that object's surface) | mesh = PATH | [boundary.shape]
     [[objects]]        name, source = contours | mesh | shape | particles | polygon, contours/mesh/particles = PATH,
                        polygon = [[x, y], ...] | "shapes:square" | "shapes:organ_2d" | "shapes:two_cavities" (2D),
-                       filling = layered | lattice | shell, exclude = [NAMES],
+                       filling = layered | lattice | shell | oriented_shell, exclude = [NAMES],
                        surface_method = auto | spline | branches | implicit, surface_tolerance [mm] (fit,
                        two-sided, default 1), surface_chordal_tolerance [mm] (tessellation, default 0.5)
       [objects.polygon_args]  keyword arguments of the named 2D outline (e.g. side = 100.0 [mm])
       [objects.shape]      type = sphere | ellipsoid | box | cylinder | capsule, center, radius, radii, size, height
       [objects.fill]       FillConfig fields (filling = layered)
       [objects.lattice]    radius, packing = cubic | fcc (filling = lattice)
-      [objects.shell]      radius (filling = shell: one layer of particles on the surface)
-      [objects.material]   Material fields (model, density, ks, kd, neighbor_tolerance, fracture_elongation, ...)
+      [objects.shell]      radius (filling = shell: one layer of particles just inside the surface)
+      [objects.oriented_shell]  radius (filling = oriented_shell: one layer of oriented particles ON the
+                           surface, normals from it; needs material model = oriented and the
+                           oriented_particles effect)
+      [objects.material]   Material fields (model = springs | lj | free | oriented, density, ks, kd,
+                           neighbor_tolerance, fracture_elongation, ...; model oriented: epsilon,
+                           coplanarity, conormality, cocircularity [g mm^2 s^-2], sigma, cutoff [x r0],
+                           disc_radius [x R], contact_stiffness [g s^-2], angular_damping [1/s])
     [[obstacles]]      Obstacle fields; [obstacles.motion] Motion fields
     [effects]          NAME = true | { params } | [effects.NAME] table, for NAME in springs, fracture,
                        lennard_jones, gravity, damping, boundary, obstacles, prescribed_motion,
-                       inter_object, volume_preservation; order = force order.
+                       inter_object, volume_preservation, oriented_particles (objects, contact_objects);
+                       order = force order.
       [[effects.prescribed_motion.pins]]  Pin fields (object, min, max, layer, [..motion])
 
 Relative input paths (contours, mesh, particles) are relative to the scene file; output paths are
@@ -62,6 +69,7 @@ from .config import (
     BoundaryConfig,
     LatticeConfig,
     ObjectConfig,
+    OrientedShellConfig,
     OutputConfig,
     SceneConfig,
     ShapeConfig,
@@ -99,6 +107,7 @@ from .objects import (
     _signed_distance,
     _surface_info,
     _tessellate,
+    oriented_shell_points,
 )
 from .polygon import (
     _POLYGON_SHAPES,
@@ -111,6 +120,7 @@ from .polygon import (
     polygon_xy,
 )
 
-__all__ = ["TimeConfig", "OutputConfig", "ShapeConfig", "LatticeConfig", "ShellConfig", "ObjectConfig",
+__all__ = ["TimeConfig", "OutputConfig", "ShapeConfig", "LatticeConfig", "ShellConfig", "OrientedShellConfig",
+           "ObjectConfig", "oriented_shell_points",
            "BoundaryConfig", "SceneConfig", "Scene", "load_scene", "run_scene_cli", "default_scene_path",
            "SCENES_DIR"]

@@ -128,6 +128,8 @@ class Scene:
                     ee = [e for e in objs if e[0].name == ex][0]
                     d, _ = cKDTree(ee[1]).query(pos)
                     keep &= d > rad + ee[2].max()
+                elif ex_cfg.filling == "oriented_shell":  # a sheet ON the surface: keep one radius clear of it
+                    keep &= np.abs(_signed_distance(s2, pos, device)) > rad
                 else:
                     keep &= _signed_distance(s2, pos, device) > rad
             entry[1:4] = [pos[keep], rad[keep], lay[keep]]

@@ -1,5 +1,5 @@
 """Scene configuration: the frozen dataclasses a scene file maps onto one to one (``[time]``,
-``[output]``, ``[[objects]]`` with their shape / lattice / shell tables, ``[boundary]``, the whole
+``[output]``, ``[[objects]]`` with their shape / lattice / shell / oriented_shell tables, ``[boundary]``, the whole
 scene), each validating its fields. The file format is described in :mod:`warp_organs.scene`."""
 
 from __future__ import annotations
@@ -155,10 +155,25 @@ class ShellConfig:
         finite_number(self.radius, "shell.radius", lo=0.0, lo_open=True, unit="mm")
 
 
+@dataclass(frozen=True)
+class OrientedShellConfig:
+    """``filling = "oriented_shell"``: one layer of oriented particles ON the surface (the body's
+    skin), spaced about 2R apart, normals from the surface
+    (:func:`~warp_organs.scene.objects.oriented_shell_points`); needs material model
+    ``"oriented"`` and the ``oriented_particles`` effect."""
+
+    radius: float = 2.0
+    """Particle radius [mm] (spacing 2R; the sheet's rest radius comes out a few per cent below on
+    a curved surface, see :func:`~warp_organs.deform.effects.oriented.rest_radius`)."""
+
+    def __post_init__(self):
+        finite_number(self.radius, "oriented_shell.radius", lo=0.0, lo_open=True, unit="mm")
+
+
 _SOURCES = ("contours", "mesh", "shape", "particles", "polygon")
 _SURFACE_METHODS = ("auto", "spline", "branches", "implicit")
 """``objects.surface_method`` values (the ``method`` of :func:`~warp_organs.fit_surface`)."""
-_FILLINGS = ("layered", "lattice", "shell")
+_FILLINGS = ("layered", "lattice", "shell", "oriented_shell")
 
 
 def _fill_config_default():
@@ -189,19 +204,22 @@ class ObjectConfig:
     polygon_args: Any = None
     """Keyword arguments of the named outline (``[objects.polygon_args]``, lengths in mm)."""
     filling: str = "lattice"
-    """layered (the paper's fill), lattice or shell."""
+    """layered (the paper's fill), lattice, shell or oriented_shell (oriented surface particles)."""
     fill: Any = field(default_factory=_fill_config_default)
     """FillConfig of the layered filling."""
     lattice: LatticeConfig = field(default_factory=LatticeConfig)
     """Lattice filling."""
     shell: ShellConfig = field(default_factory=ShellConfig)
     """Shell filling."""
+    oriented_shell: OrientedShellConfig = field(default_factory=OrientedShellConfig)
+    """Oriented shell filling (the skin of oriented particles)."""
     material: Material = field(default_factory=Material)
     """Mechanics."""
     exclude: tuple = ()
     """Names of objects whose inside (surface grown by this object's particle radius) this one
     leaves empty (e.g. tissue around an organ); for a ``filling = "shell"`` object (or a particle
-    file) only its particles are kept clear of (tissue inside a body shell)."""
+    file) only its particles are kept clear of (tissue inside a body shell), for a ``filling =
+    "oriented_shell"`` object its surface (particles at least their radius from it, on either side)."""
     surface_method: str = "auto"
     """Surface of a contour source: auto (spline when it meets ``surface_tolerance`` both ways,
     else branches, else implicit), spline, branches or implicit (:func:`~warp_organs.fit_surface`)."""
@@ -230,6 +248,14 @@ class ObjectConfig:
                                   f"{self.surface_method!r}")
         object.__setattr__(self, "exclude", tuple(self.exclude))
         _validate_polygon(self)
+        if (self.filling == "oriented_shell") != (self.material.model == "oriented") and self.source not in (
+                "particles", "polygon"):
+            raise WarpOrgansError(f"objects.filling = {self.filling!r} with material model {self.material.model!r}: "
+                                  "a skin of oriented particles is filling = 'oriented_shell' with material "
+                                  "model 'oriented', both or neither")
+        if self.material.model == "oriented" and self.source in ("particles", "polygon"):
+            raise WarpOrgansError(f"objects.material model 'oriented' needs a 3D surface for its normals (filling = "
+                                  f"'oriented_shell'), not source = {self.source!r}")
 
 
 @dataclass(frozen=True)

@@ -352,6 +352,7 @@ def _parse(ctx: _Ctx, data: dict, base_dir: Path) -> SceneConfig:
     _check_boundary(ctx, boundary, names, obj_names, base_dir)
     _check_2d(ctx, objects, boundary)
     _check_effect_refs(ctx, effects, names, obj_names)
+    _check_oriented(ctx, objects, names)
     try:
         return SceneConfig(name=name, description=desc, seed=seed, objects=objects, obstacles=obstacles,
                            effects=tuple(effects), time=time_cfg, output=out_cfg, boundary=boundary)
@@ -455,6 +456,19 @@ def _check_effect_refs(ctx: _Ctx, effects: list, names: list, obj_names: list) -
         for j, p in enumerate(getattr(e, "pins", ())):
             if p.object not in obj_names:
                 raise ctx.error(["effects", e.name, "pins", j, "object"], f"{p.object!r} is not an object")
+
+
+def _check_oriented(ctx: _Ctx, objects: tuple, names: list) -> None:
+    """Objects of material model "oriented" (filling = "oriented_shell") and the
+    ``oriented_particles`` effect come together."""
+    oriented = [i for i, o in enumerate(objects) if o.material.model == "oriented"]
+    if oriented and "oriented_particles" not in names:
+        raise ctx.error(["objects", oriented[0], "material", "model"],
+                        f"object {objects[oriented[0]].name!r} is a skin of oriented particles: add the "
+                        "oriented_particles effect ([effects] oriented_particles = true), which holds it together")
+    if "oriented_particles" in names and not oriented:
+        raise ctx.error(["effects", "oriented_particles"], "needs an object of material model 'oriented' "
+                        "(filling = 'oriented_shell')")
 
 
 def _set_override(ctx, data: dict, key: str, value) -> None:

@@ -1,5 +1,6 @@
 """Building one object of a scene: the surface helpers (fit report, tessellation), the particles
-of each ``source`` / ``filling`` through the :data:`_FILLERS` dispatch table, and the clearance of
+of each ``source`` / ``filling`` through the :data:`_FILLERS` dispatch table (with
+:func:`oriented_shell_points`, the sheet of oriented surface particles), and the clearance of
 obstacles."""
 
 from __future__ import annotations
@@ -9,10 +10,15 @@ import math
 from dataclasses import replace
 
 import numpy as np
+from scipy.spatial import cKDTree
 
+from .._validate import finite_number
 from ..boundary import Boundary, read_mesh
 from ..deform.effects import Obstacle
+from ..deform.effects.oriented import in_plane_lj, rest_radius, surface_normals
+from ..deform.materials import Material
 from ..errors import SceneError
+from ..kernels.oriented import LJ_OFF
 from .polygon import _fill_polygon
 
 
@@ -147,12 +153,148 @@ def _shell_particles(scene, i, o, surf, device):
     return pos, rad, lay, names
 
 
+def _in_plane_forces(p, r0):
+    """Forces (N, 3) of the in-plane Lennard-Jones (unit well depth, rest spacing ``r0`` [mm]) between
+    the points ``p`` (N, 3) [mm]."""
+    pr = cKDTree(p).query_pairs(LJ_OFF * r0, output_type="ndarray")
+    f = np.zeros_like(p)
+    if len(pr) == 0:
+        return f
+    dv = p[pr[:, 1]] - p[pr[:, 0]]
+    d = np.linalg.norm(dv, axis=1)
+    fp = (in_plane_lj(d, r0)[1] / np.maximum(d, 1e-12))[:, None] * dv
+    np.add.at(f, pr[:, 0], fp)
+    np.add.at(f, pr[:, 1], -fp)
+    return f
+
+
+def _relax_on_surface(mesh, p, r0, iterations, device):
+    """FIRE minimisation of the in-plane Lennard-Jones energy of the points ``p`` kept on ``mesh``
+    (tangential forces, closest-point projection after each move of at most 0.05 ``r0``)."""
+    p, n = surface_normals(mesh, p, device=device)
+    v = np.zeros_like(p)
+    dt, alpha, n_pos = 0.05, 0.1, 0
+    for _ in range(iterations):
+        f = _in_plane_forces(p, r0)
+        f -= np.sum(f * n, axis=1)[:, None] * n
+        if np.sum(f * v) > 0:
+            fn = float(np.linalg.norm(f))
+            v = (1.0 - alpha) * v + alpha * float(np.linalg.norm(v)) * f / max(fn, 1e-30)
+            n_pos += 1
+            if n_pos > 5:
+                dt, alpha = min(1.1 * dt, 0.3), 0.99 * alpha
+        else:
+            v[:] = 0.0
+            dt, alpha, n_pos = 0.5 * dt, 0.1, 0
+        v += dt * f
+        step = dt * v
+        big = float(np.linalg.norm(step, axis=1).max())
+        if big > 0.05 * r0:
+            step *= 0.05 * r0 / big
+        p, n = surface_normals(mesh, p + step, device=device)
+    return p
+
+
+def _fill_holes(p, samples, r0, threshold=0.7, count=0):
+    """``p`` plus a point at every hole of the sheet: greedily, the surface sample farthest from every
+    point while that distance exceeds ``threshold r0`` (a hexagonal sheet leaves at most
+    ``r0 / sqrt(3)`` uncovered) or there are fewer than ``count`` points (farthest-point sampling).
+    Returns (points, number added)."""
+    dist, _ = cKDTree(p).query(samples) if len(p) else (np.full(len(samples), np.inf), None)
+    tree = cKDTree(samples)
+    added = []
+    while True:
+        k = int(np.argmax(dist))
+        if dist[k] < threshold * r0 and len(p) + len(added) >= count:
+            break
+        q = samples[k]
+        added.append(q)
+        near = tree.query_ball_point(q, 1.5 * r0)
+        dist[near] = np.minimum(dist[near], np.linalg.norm(samples[near] - q, axis=1))
+    if not added:
+        return p, 0
+    return np.concatenate([p, np.asarray(added)]), len(added)
+
+
+def oriented_shell_points(mesh, radius: float, *, material: Material | None = None, seed: int = 0,
+                          rounds: int = 3, iterations: int = 150, device: str | None = None):
+    """One layer of oriented particles on a closed surface: positions, outward normals, radius.
+
+    ``n = area / (2 sqrt(3) R^2)`` points (a hexagonal sheet of spacing ``2R``): a Poisson-disk
+    sample of the surface completed to ``n`` by farthest-point sampling; then up to ``rounds``
+    rounds of: relax the in-plane Lennard-Jones energy on the surface (FIRE, ``iterations`` steps;
+    the points stay on the surface), fill the holes left (uncovered spots wider than 0.7 of the
+    spacing; none: done). Normals are the smooth (interpolated
+    vertex) outward normals there (:func:`~warp_organs.deform.effects.oriented.surface_normals`).
+    With an oriented ``material`` the returned radius is the one at which the sheet is at rest
+    in size (:func:`~warp_organs.deform.effects.oriented.rest_radius`: a few per cent below
+    ``radius`` on a curved surface), else ``radius``.
+
+    Parameters
+    ----------
+    mesh : trimesh.Trimesh
+        Closed, outward-oriented surface [mm].
+    radius : float
+        Particle radius R [mm] (spacing 2R).
+    material : Material, optional
+        The sheet's material (model "oriented") for the rest radius.
+    seed : int
+        Seed of the surface samples.
+    rounds, iterations : int
+        Hole-filling rounds and relaxation steps per round.
+    device : str, optional
+        Warp device of the surface queries (default CPU).
+
+    Returns
+    -------
+    positions (N, 3) [mm], normals (N, 3), radius [mm]
+    """
+    import trimesh
+
+    R = finite_number(radius, "oriented_shell_points: radius", lo=0.0, lo_open=True, unit="mm", error=SceneError)
+    r0 = 2.0 * R
+    n = max(4, int(round(mesh.area / (2.0 * math.sqrt(3.0) * R * R))))
+    lg = logging.getLogger("trimesh")
+    level = lg.level
+    lg.setLevel(logging.ERROR)
+    try:  # Poisson-disk: no two points closer than 1.4 R
+        pts, _ = trimesh.sample.sample_surface_even(mesh, n, radius=1.4 * R, seed=seed)
+        samples, _ = trimesh.sample.sample_surface(mesh, 40 * n, seed=seed + 1)
+    finally:
+        lg.setLevel(level)
+    p = np.asarray(pts, np.float64).reshape(-1, 3)[:n]
+    samples = np.asarray(samples, np.float64)
+    p, _ = _fill_holes(p, samples, r0, count=n)  # up to n points (farthest-point sampling)
+    for _ in range(max(int(rounds), 1)):
+        p = _relax_on_surface(mesh, p, r0, int(iterations), device)
+        p, added = _fill_holes(p, samples, r0)
+        if added == 0:
+            break
+    else:
+        p = _relax_on_surface(mesh, p, r0, int(iterations), device)
+    p, normals = surface_normals(mesh, p, device=device)
+    if material is not None and material.model == "oriented":
+        R = rest_radius(p, normals, material, R)
+    return p, normals, R
+
+
+def _oriented_shell_particles(scene, i, o, surf, device):
+    """``filling = "oriented_shell"``: one layer of oriented particles ON the surface
+    (:func:`oriented_shell_points`); their normals are the surface's, set by the simulation from
+    ``SimObject.surface``."""
+    pos, _, R = oriented_shell_points(surf, o.oriented_shell.radius, material=o.material, seed=scene.config.seed,
+                                      device=device)
+    scene.info.setdefault("oriented_radius", {})[o.name] = R
+    return pos, np.full(len(pos), R), np.zeros(len(pos), np.int32), ("skin",)
+
+
 _FILLERS = {
     "particles": _particles_file,
     "polygon": _polygon_particles,
     "layered": _layered_particles,
     "lattice": _lattice_particles,
     "shell": _shell_particles,
+    "oriented_shell": _oriented_shell_particles,
 }
 """The particles of an object: ``filler(scene, i, object_config, surface, device) -> (positions (N, 3)
 [mm], radii (N,) [mm], layers (N,), layer names)``, keyed by ``source`` for particle files and

@@ -17,13 +17,15 @@ their kernels launched. One module per effect: ``springs`` in :mod:`warp_organs.
 :mod:`~warp_organs.kernels.lj_tissue`, ``obstacles`` in :mod:`~warp_organs.kernels.obstacles`,
 ``prescribed_motion``'s pins in :mod:`~warp_organs.kernels.pins`, ``inter_object`` in
 :mod:`~warp_organs.kernels.inter_object`, ``volume_preservation`` in
-:mod:`~warp_organs.kernels.volume`; obstacles and prescribed motion share the device clock
+:mod:`~warp_organs.kernels.volume`, ``oriented_particles`` (the oriented skin) in
+:mod:`~warp_organs.kernels.oriented`; obstacles and prescribed motion share the device clock
 (:mod:`~warp_organs.kernels.clock`). Gravity, damping and the wall are parts of the engine's
 always-present integration kernel, and an all-LJ scene's ``lennard_jones`` is the engine's LJ.
 
 Python modules by concern: :mod:`.base` (the :class:`_Effect` base, the term protocols, shared
 validation), :mod:`.motion`, :mod:`.obstacles`, :mod:`.springs` (springs and fracture),
-:mod:`.tissue` (Lennard-Jones tissue, inter-object contact), :mod:`.volume`, :mod:`.pins`
+:mod:`.tissue` (Lennard-Jones tissue, inter-object contact), :mod:`.volume`, :mod:`.oriented`
+(oriented surface particles), :mod:`.pins`
 (prescribed motion), :mod:`.simple` (gravity, damping, the wall) and :mod:`.registry`
 (:data:`EFFECTS`).
 
@@ -35,6 +37,7 @@ from __future__ import annotations
 from .base import ForceTerm, PostStepTerm, SimulationBound, SolverOptionsTerm, StableDtTerm, Term
 from .motion import Motion
 from .obstacles import Obstacle, Obstacles, ObstaclesTerm, obstacle_mesh
+from .oriented import OrientedParticles, OrientedTerm, surface_normals
 from .pins import Pin, PinsTerm, PrescribedMotion
 from .registry import EFFECTS
 from .simple import BoundaryWall, Damping, Gravity, OptionTerm
@@ -47,6 +50,6 @@ __all__ = [
     "Springs", "Fracture", "LennardJonesTissue", "Gravity", "Damping", "BoundaryWall", "Obstacles",
     "PrescribedMotion", "InterObject", "VolumePreservation", "EFFECTS", "obstacle_mesh",
     "OptionTerm", "SpringsTerm", "FractureTerm", "EngineLJTerm", "ObjectLJTerm", "InterObjectTerm", "ObstaclesTerm",
-    "PinsTerm", "VolumeTerm",
+    "PinsTerm", "VolumeTerm", "OrientedParticles", "OrientedTerm", "surface_normals",
     "Term", "ForceTerm", "PostStepTerm", "SolverOptionsTerm", "StableDtTerm", "SimulationBound",
 ]

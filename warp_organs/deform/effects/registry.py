@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from .obstacles import Obstacles
+from .oriented import OrientedParticles
 from .pins import PrescribedMotion
 from .simple import BoundaryWall, Damping, Gravity
 from .springs import Fracture, Springs
@@ -13,5 +14,5 @@ __all__ = ["EFFECTS"]
 
 EFFECTS: dict[str, type] = {c.name: c for c in (Springs, Fracture, LennardJonesTissue, Gravity, Damping,
                                                 BoundaryWall, Obstacles, PrescribedMotion, InterObject,
-                                                VolumePreservation)}
+                                                VolumePreservation, OrientedParticles)}
 """Effect name (scene key) -> configuration class."""
