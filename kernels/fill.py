@@ -41,6 +41,67 @@ REMOVED = wp.constant(2)
 OVERLAP_TOL = wp.constant(1.0e-4)
 
 
+@wp.struct
+class ClassGrids:
+    """Class-sorted particles with one hash grid per radius class (module docstring): class ``l``
+    holds the entries ``offset[l] : offset[l + 1]``; a body of radius ``R`` asks grid ``l`` for
+    radius ``R + reach[l]``."""
+
+    pos: wp.array(dtype=wp.vec3)
+    """Centres [mm] (local frame), class-sorted, shape (n,)."""
+    rad: wp.array(dtype=float)
+    """Radii [mm], shape (n,)."""
+    id: wp.array(dtype=int)
+    """Particle (or candidate) id of each sorted entry, shape (n,)."""
+    offset: wp.array(dtype=int)
+    """First sorted entry of each class, shape (n_cls,)."""
+    grid: wp.array(dtype=wp.uint64)
+    """``wp.HashGrid`` id of each class (cell width ``2 reach``), shape (n_cls,)."""
+    reach: wp.array(dtype=float)
+    """Largest radius [mm] of each class, shape (n_cls,)."""
+    n_cls: int
+    """Non-empty classes."""
+
+
+@wp.struct
+class Parents:
+    """The parents of a round, one slot each, and the particles they index."""
+
+    ids: wp.array(dtype=int)
+    """Particle of each parent slot, shape (n_par,)."""
+    positions: wp.array(dtype=wp.vec3)
+    """Centres [mm] of all particles (local frame), shape (n,)."""
+    radii: wp.array(dtype=float)
+    """Radii [mm] of all particles, shape (n,)."""
+    h: wp.array(dtype=float)
+    """Wall distance [mm] of each slot (:func:`parent_wall`), shape (n_par,)."""
+    w: wp.array(dtype=wp.vec3)
+    """Closest wall point [mm] of each slot, shape (n_par,)."""
+
+
+@wp.struct
+class CandidateRule:
+    """How a round's candidates are born (:func:`generate_candidates`)."""
+
+    per_parent: int
+    """Candidates per parent slot."""
+    seed: int
+    """Random stream of the round."""
+    dim: int
+    """2 (the plane z = 0) or 3."""
+    alpha: float
+    """Proximity: birth distance ``alpha (R + Rc)``."""
+    opt_radius: wp.array(dtype=float)
+    """Radius options [mm], largest first, shape (n_opt,)."""
+    opt_ir: wp.array(dtype=float)
+    """Repulsion-field intensity [mm] of each option (rule 3: wall distance >= ``Rc + ir``)."""
+    n_opt: int
+    clear_cap: float
+    """The spare clearance is capped at ``clear_cap Rc``."""
+    wall_tangent: int
+    """Every ``wall_tangent``-th candidate is a wall-tangent one (0: none)."""
+
+
 @wp.func
 def random_direction(state: wp.uint32, dim: int):
     """Uniform random unit vector: on the sphere (dim 3) or on the circle z = 0 (dim 2)."""
@@ -53,28 +114,17 @@ def random_direction(state: wp.uint32, dim: int):
 
 
 @wp.func
-def overlaps_existing(
-    c: wp.vec3,
-    r: float,
-    skip: int,
-    cls_pos: wp.array(dtype=wp.vec3),
-    cls_rad: wp.array(dtype=float),
-    cls_id: wp.array(dtype=int),
-    cls_offset: wp.array(dtype=int),
-    cls_grid: wp.array(dtype=wp.uint64),
-    cls_reach: wp.array(dtype=float),
-    n_cls: int,
-):
+def overlaps_existing(c: wp.vec3, r: float, skip: int, grids: ClassGrids):
     """True when a particle other than ``skip`` overlaps the ball ``(c, r)`` (rule 2)."""
-    for l in range(n_cls):
-        off = cls_offset[l]
-        query = wp.hash_grid_query(cls_grid[l], c, r + cls_reach[l])
+    for l in range(grids.n_cls):
+        off = grids.offset[l]
+        query = wp.hash_grid_query(grids.grid[l], c, r + grids.reach[l])
         j = int(0)
         while wp.hash_grid_query_next(query, j):
             s = off + j
-            if cls_id[s] != skip:
-                dmin = (r + cls_rad[s]) * (1.0 - OVERLAP_TOL)
-                if wp.length_sq(cls_pos[s] - c) < dmin * dmin:
+            if grids.id[s] != skip:
+                dmin = (r + grids.rad[s]) * (1.0 - OVERLAP_TOL)
+                if wp.length_sq(grids.pos[s] - c) < dmin * dmin:
                     return True
     return False
 
@@ -178,30 +228,39 @@ def parent_wall(
         out_w[tid] = w
 
 
+@wp.func
+def candidate_centre(mesh: wp.uint64, p: wp.vec3, u: wp.vec3, rp: float, r: float, need: float, hug: bool,
+                     h: float, w: wp.vec3, rule: CandidateRule):
+    """Centre of the candidate of radius ``r`` born from the parent at ``p`` (radius ``rp``) in the
+    random direction ``u``: at ``alpha (rp + r)`` from it, turned toward the wall for a
+    wall-tangent one (``hug``, :func:`wall_tangent_position`); in the plane z = 0 in 2D."""
+    c = p + u * (rule.alpha * (rp + r))
+    if hug:
+        c = wall_tangent_position(mesh, p, u, rule.alpha * (rp + r), r, need, rule.dim, h, w)
+    if rule.dim == 2:
+        c = wp.vec3(c[0], c[1], 0.0)
+    return c
+
+
+@wp.func
+def spare_clearance(mesh: wp.uint64, c: wp.vec3, need: float, cap: float, lower: float):
+    """``dist(wall, c) - need`` capped at ``cap`` [mm]; no mesh query when the lower bound
+    ``lower`` of the wall distance already proves the cap."""
+    spare = cap
+    if lower < need + cap:
+        q = wp.mesh_query_point_no_sign(mesh, c, need + cap)
+        if q.result:
+            d = wp.length(wp.mesh_eval_position(mesh, q.face, q.u, q.v) - c)
+            spare = wp.min(wp.max(d - need, 0.0), cap)
+    return spare
+
+
 @wp.kernel
 def generate_candidates(
-    parent_ids: wp.array(dtype=int),
-    positions: wp.array(dtype=wp.vec3),
-    radii: wp.array(dtype=float),
-    parent_h: wp.array(dtype=float),
-    parent_w: wp.array(dtype=wp.vec3),
-    per_parent: int,
-    seed: int,
-    dim: int,
-    alpha: float,
-    opt_radius: wp.array(dtype=float),
-    opt_ir: wp.array(dtype=float),
-    n_opt: int,
+    par: Parents,
+    rule: CandidateRule,
     mesh: wp.uint64,
-    cls_pos: wp.array(dtype=wp.vec3),
-    cls_rad: wp.array(dtype=float),
-    cls_id: wp.array(dtype=int),
-    cls_offset: wp.array(dtype=int),
-    cls_grid: wp.array(dtype=wp.uint64),
-    cls_reach: wp.array(dtype=float),
-    n_cls: int,
-    clear_cap: float,
-    wall_tangent: int,
+    grids: ClassGrids,
     out_pos: wp.array(dtype=wp.vec3),
     out_opt: wp.array(dtype=int),
     out_clear: wp.array(dtype=float),
@@ -223,28 +282,23 @@ def generate_candidates(
     ``dist(wall, Pc) - (Rc + ir_c)`` capped at ``clear_cap * Rc`` to ``out_clear[tid]`` [mm].
     """
     tid = wp.tid()
-    slot = tid // per_parent
-    parent = parent_ids[slot]
-    p = positions[parent]
-    rp = radii[parent]
-    h = parent_h[slot]
-    w = parent_w[slot]
-    state = wp.rand_init(seed, tid)
-    u = random_direction(state, dim)
+    slot = tid // rule.per_parent
+    parent = par.ids[slot]
+    p = par.positions[parent]
+    rp = par.radii[parent]
+    h = par.h[slot]
+    w = par.w[slot]
+    state = wp.rand_init(rule.seed, tid)
+    u = random_direction(state, rule.dim)
     out_opt[tid] = -1
     out_pos[tid] = p
     out_clear[tid] = 0.0
-    hug = (wall_tangent > 0) and (tid % wall_tangent == wall_tangent - 1)
-    for o in range(n_opt):
-        r = opt_radius[o]
-        need = r + opt_ir[o]
-        c = p + u * (alpha * (rp + r))
-        if hug:
-            c = wall_tangent_position(mesh, p, u, alpha * (rp + r), r, need, dim, h, w)
-        if dim == 2:
-            c = wp.vec3(c[0], c[1], 0.0)
-        if overlaps_existing(c, r, parent, cls_pos, cls_rad, cls_id, cls_offset, cls_grid,
-                             cls_reach, n_cls):
+    hug = (rule.wall_tangent > 0) and (tid % rule.wall_tangent == rule.wall_tangent - 1)
+    for o in range(rule.n_opt):
+        r = rule.opt_radius[o]
+        need = r + rule.opt_ir[o]
+        c = candidate_centre(mesh, p, u, rp, r, need, hug, h, w, rule)
+        if overlaps_existing(c, r, parent, grids):
             continue
         # lower bound of the candidate's wall distance from the parent's (float32 slack)
         lower = h - wp.length(c - p) - 1.0e-5 * (h + need)
@@ -253,14 +307,7 @@ def generate_candidates(
                 continue
         out_pos[tid] = c
         out_opt[tid] = o
-        cap = clear_cap * r
-        spare = cap
-        if lower < need + cap:
-            q = wp.mesh_query_point_no_sign(mesh, c, need + cap)
-            if q.result:
-                d = wp.length(wp.mesh_eval_position(mesh, q.face, q.u, q.v) - c)
-                spare = wp.min(wp.max(d - need, 0.0), cap)
-        out_clear[tid] = spare
+        out_clear[tid] = spare_clearance(mesh, c, need, rule.clear_cap * r, lower)
         return
 
 
@@ -289,12 +336,7 @@ def random_priorities(seed: int, out: wp.array(dtype=int)):
 
 @wp.kernel
 def resolve_conflicts_step(
-    cls_pos: wp.array(dtype=wp.vec3),
-    cls_rad: wp.array(dtype=float),
-    cls_offset: wp.array(dtype=int),
-    cls_grid: wp.array(dtype=wp.uint64),
-    cls_reach: wp.array(dtype=float),
-    n_cls: int,
+    grids: ClassGrids,
     level: wp.array(dtype=int),
     clear: wp.array(dtype=float),
     prio: wp.array(dtype=int),
@@ -313,22 +355,22 @@ def resolve_conflicts_step(
     if s_self != UNDECIDED:
         state_out[tid] = s_self
         return
-    c = cls_pos[tid]
-    r = cls_rad[tid]
+    c = grids.pos[tid]
+    r = grids.rad[tid]
     lv = level[tid]
     cl = clear[tid]
     pr = prio[tid]
     me = ident[tid]
     blocked = int(0)
-    for l in range(n_cls):
-        off = cls_offset[l]
-        query = wp.hash_grid_query(cls_grid[l], c, r + cls_reach[l])
+    for l in range(grids.n_cls):
+        off = grids.offset[l]
+        query = wp.hash_grid_query(grids.grid[l], c, r + grids.reach[l])
         j = int(0)
         while wp.hash_grid_query_next(query, j):
             s = off + j
             if s != tid:
-                dmin = (r + cls_rad[s]) * (1.0 - OVERLAP_TOL)
-                if wp.length_sq(cls_pos[s] - c) < dmin * dmin:
+                dmin = (r + grids.rad[s]) * (1.0 - OVERLAP_TOL)
+                if wp.length_sq(grids.pos[s] - c) < dmin * dmin:
                     st = state_in[s]
                     if st == ACCEPTED:
                         state_out[tid] = REMOVED
@@ -427,13 +469,7 @@ def stamp_moved(positions: wp.array(dtype=wp.vec3), ref_pos: wp.array(dtype=wp.v
 
 @wp.kernel
 def reactivate_changed(
-    cls_pos: wp.array(dtype=wp.vec3),
-    cls_rad: wp.array(dtype=float),
-    cls_id: wp.array(dtype=int),
-    cls_offset: wp.array(dtype=int),
-    cls_grid: wp.array(dtype=wp.uint64),
-    cls_reach: wp.array(dtype=float),
-    n_cls: int,
+    grids: ClassGrids,
     sat_round: wp.array(dtype=int),
     changed: wp.array(dtype=int),
     extra: float,
@@ -452,24 +488,24 @@ def reactivate_changed(
     needing ``need`` from the wall: the wall is where the precision is made) is a parent again
     in any case (``need < 0``: never). ``counter[0]`` counts the parents."""
     s = wp.tid()
-    i = cls_id[s]
+    i = grids.id[s]
     since = sat_round[i]
-    c = cls_pos[s]
-    r = cls_rad[s]
+    c = grids.pos[s]
+    r = grids.rad[s]
     hit = int(0)
     if changed[i] > since:
         hit = 1
     if need >= 0.0 and wall_h[i] < 2.0 * alpha * (r + rc) + need:
         hit = 1
     l = int(0)
-    while l < n_cls and hit == 0:
-        off = cls_offset[l]
-        query = wp.hash_grid_query(cls_grid[l], c, r + extra + cls_reach[l])
+    while l < grids.n_cls and hit == 0:
+        off = grids.offset[l]
+        query = wp.hash_grid_query(grids.grid[l], c, r + extra + grids.reach[l])
         j = int(0)
         while wp.hash_grid_query_next(query, j):
             t = off + j
-            if changed[cls_id[t]] > since:
-                if wp.length(cls_pos[t] - c) < r + extra + cls_rad[t]:
+            if changed[grids.id[t]] > since:
+                if wp.length(grids.pos[t] - c) < r + extra + grids.rad[t]:
                     hit = 1
         l += 1
     if hit == 1:
@@ -566,30 +602,22 @@ def flagged_total(flags: wp.array(dtype=int), prefix: wp.array(dtype=int), n: in
 
 
 @wp.kernel
-def max_overlap_sorted(
-    cls_pos: wp.array(dtype=wp.vec3),
-    cls_rad: wp.array(dtype=float),
-    cls_offset: wp.array(dtype=int),
-    cls_grid: wp.array(dtype=wp.uint64),
-    cls_reach: wp.array(dtype=float),
-    n_cls: int,
-    out: wp.array(dtype=float),
-):
+def max_overlap_sorted(grids: ClassGrids, out: wp.array(dtype=float)):
     """``out[0] = max(out[0], (Ri + Rj - d) / min(Ri, Rj))`` over the overlapping pairs of the
     class-sorted particles (``atomic_max`` is exact and order-independent)."""
     tid = wp.tid()
-    c = cls_pos[tid]
-    r = cls_rad[tid]
+    c = grids.pos[tid]
+    r = grids.rad[tid]
     worst = float(0.0)
-    for l in range(n_cls):
-        off = cls_offset[l]
-        query = wp.hash_grid_query(cls_grid[l], c, r + cls_reach[l])
+    for l in range(grids.n_cls):
+        off = grids.offset[l]
+        query = wp.hash_grid_query(grids.grid[l], c, r + grids.reach[l])
         j = int(0)
         while wp.hash_grid_query_next(query, j):
             s = off + j
             if s != tid:
-                rs = cls_rad[s]
-                d = wp.length(cls_pos[s] - c)
+                rs = grids.rad[s]
+                d = wp.length(grids.pos[s] - c)
                 ov = (r + rs - d) / wp.min(r, rs)
                 worst = wp.max(worst, ov)
     if worst > 0.0:

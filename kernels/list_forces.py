@@ -20,6 +20,34 @@ from .particle import lj_force_mag, pair_direction
 wp.set_module_options({"enable_backward": False})
 
 
+@wp.struct
+class LJ126:
+    """Coefficients of the 12-6 fast path (:func:`lj126_pair`), from the term's epsilon and clamp
+    ratio ``c``."""
+
+    cutoff: float
+    """Range in units of ``r0 = R_i + R_j``."""
+    e12: float
+    """``12 eps`` [g mm^2 s^-2]."""
+    fclamp: float
+    """``12 eps (c^-12 - c^-6) / c``: ``fclamp / r0`` is the force inside the clamp radius."""
+    l2: float
+    """``c^2``."""
+
+
+@wp.struct
+class ObjectMask:
+    """Pairs restricted to one object (the scene's per-object LJ tissue): with ``use_mask``, only
+    particles of the same object ``obj`` whose ``obj_mask`` entry is set interact."""
+
+    obj: wp.array(dtype=wp.int32)
+    """Object id per particle, shape (N,)."""
+    obj_mask: wp.array(dtype=wp.int32)
+    """1 per object that interacts, shape (objects,)."""
+    use_mask: int
+    """0: every pair interacts (``obj`` and ``obj_mask`` are not read)."""
+
+
 @wp.func
 def lj_pair_force(
     i: int,

@@ -12,10 +12,42 @@ from __future__ import annotations
 import warp as wp
 
 from .contact import FLAG_ACTIVE
-from .list_forces import list_force_start, lj126_pair, to_d
-from .neighbors import cell_coord, cell_index, query_end
+from .list_forces import LJ126, ObjectMask, list_force_start, lj126_pair, to_d
+from .neighbors import CellIndex, ListParticles, VerletList, cell_index, cell_run, query_cells
 
 wp.set_module_options({"enable_backward": False})
+
+
+@wp.func
+def overflow_row(tid: int, lst: VerletList, p: ListParticles, mask: ObjectMask):
+    """``(i, oi)`` for a row that overflowed: the particle ``i`` of slot ``tid`` and its object
+    ``oi`` if it interacts (active, its object not masked out), else ``i = -1``. (The kernels test
+    the count themselves, before this call: a call per thread costs a rows-that-fit launch ~30 %
+    on the CPU.)"""
+    oi = int(0)
+    i = lst.order[tid]
+    if i >= 0:
+        if (p.flags[i] & FLAG_ACTIVE) == wp.uint32(0):
+            i = -1
+        elif mask.use_mask != 0:
+            oi = mask.obj[i]
+            if mask.obj_mask[oi] == 0:
+                i = -1
+    return i, oi
+
+
+@wp.func
+def overflow_store(tid: int, i: int, s: wp.vec3d, half: int, init: int, gravity: wp.vec3, p: ListParticles,
+                   facc: wp.array(dtype=wp.vec3d), f: wp.array(dtype=wp.vec3)):
+    """The end of an overflowing row with float64 pair sum ``s``: added to the slot sum ``facc[tid]``
+    (``half``), else ``f[i] = base + s`` with ``base`` the force so far, or ``m g`` (``init``)."""
+    if half != 0:
+        wp.atomic_add(facc, tid, s)
+    else:
+        base = f[i]
+        if init != 0:
+            base = p.mass[i] * gravity
+        f[i] = base + wp.vec3(float(s[0]), float(s[1]), float(s[2]))
 
 
 @wp.kernel
@@ -31,10 +63,7 @@ def lj126_overflow_kernel(
     obj_mask: wp.array(dtype=wp.int32),
     use_mask: int,
     r_max: float,
-    cutoff: float,
-    e12: float,
-    fclamp: float,
-    l2: float,
+    lj: LJ126,
     half: int,
     inv: wp.array(dtype=int),
     facc: wp.array(dtype=wp.vec3d),
@@ -48,7 +77,13 @@ def lj126_overflow_kernel(
 
     With ``half`` (half lists, before :func:`lj126_half_finish_kernel`): only the pairs with
     neighbours in later slots (``inv[j] > t``), as the row would have held, each added to the
-    slot sums ``facc`` of both ends."""
+    slot sums ``facc`` of both ends.
+
+    Launched every step, and almost every thread returns at once, so its arrays are arguments of
+    their own, not members of the list structs (:class:`~warp_organs.kernels.neighbors.VerletList`,
+    :class:`~warp_organs.kernels.neighbors.ListParticles`): Warp's CPU code copies a struct
+    argument, arrays included, in every thread before the first line runs (~1 ns per array
+    member and thread: this launch took 1.35x as long with them)."""
     tid = wp.tid()
     if nnb[tid] <= max_nb:
         return
@@ -64,16 +99,16 @@ def lj126_overflow_kernel(
             return
     xi = x[i]
     Ri = radius[i]
-    c2 = cutoff * cutoff
+    c2 = lj.cutoff * lj.cutoff
     fx = wp.float64(0.0)
     fy = wp.float64(0.0)
     fz = wp.float64(0.0)
-    query = wp.hash_grid_query(grid, xi, cutoff * (Ri + r_max))
+    query = wp.hash_grid_query(grid, xi, lj.cutoff * (Ri + r_max))
     j = int(0)
     while wp.hash_grid_query_next(query, j):
         if j != i and (flags[j] & FLAG_ACTIVE) != wp.uint32(0):
             if (use_mask == 0 or obj[j] == oi) and (half == 0 or inv[j] > tid):
-                p = lj126_pair(xi - x[j], Ri + radius[j], c2, l2, e12, fclamp, i, j, order, 0)
+                p = lj126_pair(xi - x[j], Ri + radius[j], c2, lj.l2, lj.e12, lj.fclamp, i, j, order, 0)
                 fx += wp.float64(p[0])
                 fy += wp.float64(p[1])
                 fz += wp.float64(p[2])
@@ -176,35 +211,32 @@ def lj126_half_finish_kernel(
     f[i] = base + wp.vec3(float(s[0]), float(s[1]), float(s[2]))
 
 
+@wp.func
+def overflow_run(u: int, e: int, tid: int, i: int, xi: wp.vec3, Ri: float, oi: int, c2: float, lst: VerletList,
+                 xr: wp.array(dtype=wp.vec4), mask: ObjectMask, lj: LJ126, facc: wp.array(dtype=wp.vec3d),
+                 s: wp.vec3d):
+    """``s`` + the float64 sum of the 12-6 forces on particle ``i`` (slot ``tid``) of the slots
+    ``[u, e)`` of one cell run (each also subtracted from ``facc`` of its slot with half lists)."""
+    fx = s[0]
+    fy = s[1]
+    fz = s[2]
+    while u < e:
+        q = xr[u]
+        if u != tid and q[3] >= 0.0 and (mask.use_mask == 0 or mask.obj[lst.order[u]] == oi):
+            pr = lj126_pair(xi - wp.vec3(q[0], q[1], q[2]), Ri + q[3], c2, lj.l2, lj.e12, lj.fclamp, i, u, lst.order, 1)
+            fx += wp.float64(pr[0])
+            fy += wp.float64(pr[1])
+            fz += wp.float64(pr[2])
+            if lst.half != 0:
+                wp.atomic_sub(facc, u, to_d(pr))
+        u += 1
+    return wp.vec3d(fx, fy, fz)
+
+
 @wp.kernel
-def lj126_overflow_cells_kernel(
-    order: wp.array(dtype=int),
-    nnb: wp.array(dtype=int),
-    max_nb: int,
-    xr: wp.array(dtype=wp.vec4),
-    ckey: wp.array(dtype=int),
-    cstart: wp.array(dtype=int),
-    cend: wp.array(dtype=int),
-    cell_w: float,
-    dims: wp.vec3i,
-    n: int,
-    flags: wp.array(dtype=wp.uint32),
-    obj: wp.array(dtype=wp.int32),
-    obj_mask: wp.array(dtype=wp.int32),
-    use_mask: int,
-    r_max: float,
-    skin: float,
-    cutoff: float,
-    e12: float,
-    fclamp: float,
-    l2: float,
-    half: int,
-    init: int,
-    gravity: wp.vec3,
-    mass: wp.array(dtype=float),
-    facc: wp.array(dtype=wp.vec3d),
-    f: wp.array(dtype=wp.vec3),
-):
+def lj126_overflow_cells_kernel(lst: VerletList, xr: wp.array(dtype=wp.vec4), cells: CellIndex, p: ListParticles,
+                                mask: ObjectMask, lj: LJ126, init: int, gravity: wp.vec3,
+                                facc: wp.array(dtype=wp.vec3d), f: wp.array(dtype=wp.vec3)):
     """:func:`lj126_overflow_kernel` for the own cell grid (no hash grid between rebuilds): an
     overflowing row gathers its pairs from the cell index of the last build, walked with the
     query radius + ``skin`` (every particle moved less than ``skin / 2`` since, so none within
@@ -212,56 +244,23 @@ def lj126_overflow_cells_kernel(
     step kernel :func:`lj126_list_step_kernel`, which then integrates these rows' forces) it
     writes ``f = m g + F`` instead of adding ``F`` to the base force the list kernel stored."""
     tid = wp.tid()
-    if nnb[tid] <= max_nb:
+    if lst.nnb[tid] <= lst.max_nb:
         return
-    i = order[tid]
-    if (flags[i] & FLAG_ACTIVE) == wp.uint32(0):
+    i, oi = overflow_row(tid, lst, p, mask)
+    if i < 0:
         return
-    oi = int(0)
-    if use_mask != 0:
-        oi = obj[i]
-        if obj_mask[oi] == 0:
-            return
     xri = xr[tid]
     xi = wp.vec3(xri[0], xri[1], xri[2])
     Ri = xri[3]
-    c2 = cutoff * cutoff
-    rq = cutoff * (Ri + r_max) + skin
-    fx = wp.float64(0.0)
-    fy = wp.float64(0.0)
-    fz = wp.float64(0.0)
-    inv_w = 1.0 / cell_w
-    x0 = cell_coord((xi[0] - rq) * inv_w)
-    y0 = cell_coord((xi[1] - rq) * inv_w)
-    z0 = cell_coord((xi[2] - rq) * inv_w)
-    x1 = query_end(x0, cell_coord((xi[0] + rq) * inv_w), dims[0])
-    y1 = query_end(y0, cell_coord((xi[1] + rq) * inv_w), dims[1])
-    z1 = query_end(z0, cell_coord((xi[2] + rq) * inv_w), dims[2])
-    for cz in range(z0, z1 + 1):
-        for cy in range(y0, y1 + 1):
-            for cx in range(x0, x1 + 1):
-                c = cell_index(cx, cy, cz, dims)
-                u = cstart[c]
-                if u >= 0 and u < n:
-                    if ckey[u] == c and (u == 0 or ckey[wp.max(u - 1, 0)] != c):
-                        e = cend[c]
-                        if half != 0:
-                            u = wp.max(u, tid + 1)
-                        while u < e:
-                            q = xr[u]
-                            if u != tid and q[3] >= 0.0 and (use_mask == 0 or obj[order[u]] == oi):
-                                p = lj126_pair(xi - wp.vec3(q[0], q[1], q[2]), Ri + q[3], c2, l2, e12, fclamp, i,
-                                               u, order, 1)
-                                fx += wp.float64(p[0])
-                                fy += wp.float64(p[1])
-                                fz += wp.float64(p[2])
-                                if half != 0:
-                                    wp.atomic_sub(facc, u, to_d(p))
-                            u += 1
-    if half != 0:
-        wp.atomic_add(facc, tid, wp.vec3d(fx, fy, fz))
-    else:
-        base = f[i]
-        if init != 0:
-            base = mass[i] * gravity
-        f[i] = base + wp.vec3(float(fx), float(fy), float(fz))
+    c2 = lj.cutoff * lj.cutoff
+    rq = lj.cutoff * (Ri + lst.r_max) + lst.skin
+    lo, hi = query_cells(xi, rq, 1.0 / cells.cell_w, cells.dims)
+    s = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+    for cz in range(lo[2], hi[2] + 1):
+        for cy in range(lo[1], hi[1] + 1):
+            for cx in range(lo[0], hi[0] + 1):
+                u, e = cell_run(cells, cell_index(cx, cy, cz, cells.dims))
+                if lst.half != 0:
+                    u = wp.max(u, tid + 1)
+                s = overflow_run(u, e, tid, i, xi, Ri, oi, c2, lst, xr, mask, lj, facc, s)
+    overflow_store(tid, i, s, lst.half, init, gravity, p, facc, f)

@@ -41,6 +41,89 @@ from .contact import FLAG_ACTIVE
 wp.set_module_options({"enable_backward": False})
 
 
+@wp.struct
+class ListParticles:
+    """The state's per-particle arrays the list kernels read (indexed by particle id)."""
+
+    x: wp.array(dtype=wp.vec3)
+    """Centres [mm], shape (N,)."""
+    radius: wp.array(dtype=float)
+    """Radii [mm], shape (N,)."""
+    flags: wp.array(dtype=wp.uint32)
+    """Flag bits (:mod:`warp_organs.kernels.flags`), shape (N,)."""
+    mass: wp.array(dtype=float)
+    """Masses [g], shape (N,) (the overflow gathers' ``m g``; the build does not read it)."""
+
+
+@wp.struct
+class VerletList:
+    """A Verlet list in the layout of the module docstring: every active ``j`` within
+    ``factor (R_i + R_j) + skin`` of particle ``i = order[t]``, as cell-order slots. The arrays
+    read or written once per candidate or entry, the cell-ordered copy ``xr`` and the entries
+    ``nbr``, are not members: the kernels take them as arguments of their own (Warp's CPU code
+    knows the stride of a top-level 1D array at compile time, not of a struct member's: the
+    build is ~8 % slower on the CPU with them inside)."""
+
+    order: wp.array(dtype=int)
+    """``order[t]``: the particle at cell-order slot ``t`` (-1: none), shape (N,)."""
+    inv: wp.array(dtype=int)
+    """``inv[order[t]] = t``, shape (N,)."""
+    nnb: wp.array(dtype=int)
+    """Neighbours of slot ``t`` (above ``max_nb``: the row overflowed), shape (N,)."""
+    slot_k: int
+    """Slot ``k`` of thread ``t`` is ``nbr[k * slot_k + t * slot_t]``."""
+    slot_t: int
+    max_nb: int
+    """Slots per row."""
+    half: int
+    """1: half lists (a row keeps only neighbours in later slots, ``u > t``)."""
+    factor: float
+    """Range in units of ``R_i + R_j`` (the term's range factor)."""
+    skin: float
+    """Skin [mm]."""
+    r_max: float
+    """Largest radius [mm] of the particle set."""
+
+
+@wp.struct
+class CellIndex:
+    """The cell index of the last build (:func:`nlist_order_kernel`): the grid's cells, each with
+    its run of cell-order slots."""
+
+    ckey: wp.array(dtype=int)
+    """Cell of slot ``t``, shape (N,)."""
+    cstart: wp.array(dtype=int)
+    """First slot of each cell's run (stale entries are rejected, :func:`cell_run`), shape (cells,)."""
+    cend: wp.array(dtype=int)
+    """One past the last slot of each cell's run, shape (cells,)."""
+    cell_w: float
+    """Cell width [mm]."""
+    dims: wp.vec3i
+    """Cells per axis (the grid wraps coordinates into them)."""
+    n: int
+    """Slots in use (particles)."""
+
+
+@wp.struct
+class ListBuild:
+    """What a list build keeps between builds: its gate, reference state and statistics."""
+
+    flag: wp.array(dtype=int)
+    """``flag[0]``: nonzero when this step's build runs (1: the displacement check, 2: host)."""
+    cell_bad: wp.array(dtype=int)
+    """``cell_bad[0] = 1``: the cell index is unusable, query the hash grid."""
+    x_ref: wp.array(dtype=wp.vec3)
+    """Positions [mm] at the last build, shape (N,)."""
+    r_ref: wp.array(dtype=float)
+    """:func:`ref_radius` at the last build, shape (N,)."""
+    stats: wp.array(dtype=int)
+    """Overflow and displacement statistics (:func:`nlist_build_kernel`), shape (4,)."""
+    builds: wp.array(dtype=int)
+    """``builds[0]``: all builds so far."""
+    pad_unit: float
+    """Unit [mm] of the displacement statistic ``stats[2]``."""
+    store_all: int
+    """1: store every candidate, advance the count if kept (the CPU); 0: store the kept only."""
 
 
 @wp.func
@@ -205,50 +288,159 @@ def nlist_gather_check_kernel(order: wp.array(dtype=int), x: wp.array(dtype=wp.v
         flag[0] = 1
 
 
+@wp.func
+def query_cells(xi: wp.vec3, rq: float, inv_w: float, dims: wp.vec3i):
+    """First and last virtual cell ``(lo, hi)`` of the box ``xi +- rq`` (the hash grid's cell
+    range, at most ``dim`` cells per axis: :func:`query_end`)."""
+    lo = wp.vec3i(cell_coord((xi[0] - rq) * inv_w), cell_coord((xi[1] - rq) * inv_w), cell_coord((xi[2] - rq) * inv_w))
+    hi = wp.vec3i(query_end(lo[0], cell_coord((xi[0] + rq) * inv_w), dims[0]),
+                  query_end(lo[1], cell_coord((xi[1] + rq) * inv_w), dims[1]),
+                  query_end(lo[2], cell_coord((xi[2] + rq) * inv_w), dims[2]))
+    return lo, hi
+
+
+@wp.func
+def cell_run(cells: CellIndex, c: int):
+    """Run of slots ``[u, e)`` of physical cell ``c`` in this build's index; ``(0, 0)`` when the
+    cell holds none now (``cstart`` is never cleared: an entry counts only if it starts a run of
+    cell ``c`` in ``ckey``)."""
+    u = cells.cstart[c]
+    e = int(0)
+    if u >= 0 and u < cells.n:
+        if cells.ckey[u] == c and (u == 0 or cells.ckey[wp.max(u - 1, 0)] != c):  # a start of this build
+            e = cells.cend[c]
+    if e == 0:
+        u = 0
+    return u, e
+
+
+@wp.func
+def wrap_next(w: int, dim: int):
+    """The wrapped coordinate after ``w``: ``w + 1``, or 0 past ``dim - 1`` (no division)."""
+    w += 1
+    if w == dim:
+        w = 0
+    return w
+
+
+@wp.func
+def build_start(tid: int, i: int, p: ListParticles, b: ListBuild):
+    """Start of a row of the build: thread 0 counts the build (``builds[0]``; ``stats[3]`` when the
+    displacement check asked for it); particle ``i``'s displacement since the previous build goes
+    into ``stats[2]`` [pad_unit] and its reference position and radius are renewed. Returns 1 when
+    ``i`` is active (its row is listed), else 0."""
+    if tid == 0:
+        b.builds[0] = b.builds[0] + 1
+        if b.flag[0] == 1:
+            b.stats[3] = b.stats[3] + 1
+    if i < 0:
+        return 0
+    xi = p.x[i]
+    moved = int(wp.ceil(wp.min(wp.length(xi - b.x_ref[i]) / b.pad_unit, 1.0e9)))
+    if moved > b.stats[2]:
+        wp.atomic_max(b.stats, 2, moved)
+    b.x_ref[i] = xi
+    b.r_ref[i] = ref_radius(p.radius[i], p.flags[i])
+    if (p.flags[i] & FLAG_ACTIVE) == wp.uint32(0):  # an inactive particle's row is never read
+        return 0
+    return 1
+
+
+@wp.func
+def list_run(u: int, e: int, tid: int, xi: wp.vec3, Ri: float, k: int, lst: VerletList, xr: wp.array(dtype=wp.vec4),
+             nbr: wp.array(dtype=int), store_all: int):
+    """Candidates ``xr[u:e]`` of one cell run into row ``tid`` of ``nbr`` (``k`` entries so far);
+    returns the new count. ``store_all`` (the CPU) stores every candidate into the next free slot and advances
+    the count only if it is kept: no branch on the distance test."""
+    base = tid * lst.slot_t
+    while u < e:  # branch-free: the store is unconditional, the count advances if kept
+        q = xr[u]
+        d = xi - wp.vec3(q[0], q[1], q[2])
+        rc = lst.factor * (Ri + q[3]) + lst.skin  # q[3] < 0: inactive (never kept)
+        keep = wp.where(wp.dot(d, d) < rc * rc, 1, 0) * wp.where(u != tid, 1, 0) * wp.where(q[3] >= 0.0, 1, 0)
+        if store_all != 0:  # CPU: store first, branch-free (a rejected one is overwritten)
+            if k < lst.max_nb:
+                nbr[base + k * lst.slot_k] = u
+            k += keep
+        elif keep != 0:  # CUDA: store only the kept (threads' slots differ: scattered stores)
+            if k < lst.max_nb:
+                nbr[base + k * lst.slot_k] = u
+            k += 1
+        u += 1
+    return k
+
+
+@wp.func
+def list_from_cells(tid: int, xi: wp.vec3, Ri: float, rq: float, lst: VerletList, xr: wp.array(dtype=wp.vec4),
+                    nbr: wp.array(dtype=int), cells: CellIndex, store_all: int):
+    """Row ``tid`` from the cell index: the runs of every cell the query box ``xi +- rq`` touches,
+    in the grid's cell order (wrapped coordinates advance by one with a compare). Returns the
+    neighbour count."""
+    dims = cells.dims
+    lo, hi = query_cells(xi, rq, 1.0 / cells.cell_w, dims)
+    wz = wrap_coord(lo[2], dims[2])
+    wy0 = wrap_coord(lo[1], dims[1])
+    wx0 = wrap_coord(lo[0], dims[0])
+    k = int(0)
+    cz = lo[2]
+    while cz <= hi[2]:
+        wy = wy0
+        cy = lo[1]
+        while cy <= hi[1]:
+            row = (wz * dims[1] + wy) * dims[0]
+            wx = wx0
+            cx = lo[0]
+            while cx <= hi[0]:
+                u, e = cell_run(cells, row + wx)
+                if lst.half != 0:
+                    u = wp.max(u, tid + 1)
+                k = list_run(u, e, tid, xi, Ri, k, lst, xr, nbr, store_all)
+                cx += 1
+                wx = wrap_next(wx, dims[0])
+            cy += 1
+            wy = wrap_next(wy, dims[1])
+        cz += 1
+        wz = wrap_next(wz, dims[2])
+    return k
+
+
+@wp.func
+def list_from_grid(grid: wp.uint64, tid: int, i: int, xi: wp.vec3, Ri: float, rq: float, p: ListParticles,
+                   lst: VerletList, nbr: wp.array(dtype=int)):
+    """Row ``tid`` from a hash-grid query (the cell index flagged bad): the same neighbours in
+    another order. Returns the neighbour count."""
+    rq2 = rq * rq
+    base = tid * lst.slot_t
+    k = int(0)
+    query = wp.hash_grid_query(grid, xi, rq)
+    j = int(0)
+    while wp.hash_grid_query_next(query, j):
+        d = xi - p.x[j]
+        r2 = wp.dot(d, d)
+        if r2 < rq2 and j != i and (lst.half == 0 or lst.inv[j] > tid):  # most fail here, before radius and flags
+            if (p.flags[j] & FLAG_ACTIVE) != wp.uint32(0):
+                rc = lst.factor * (Ri + p.radius[j]) + lst.skin
+                if r2 < rc * rc:
+                    if k < lst.max_nb:
+                        nbr[base + k * lst.slot_k] = lst.inv[j]
+                    k += 1
+    return k
+
+
 @wp.kernel
-def nlist_build_kernel(
-    grid: wp.uint64,
-    x: wp.array(dtype=wp.vec3),
-    radius: wp.array(dtype=float),
-    flags: wp.array(dtype=wp.uint32),
-    r_max: float,
-    factor: float,
-    skin: float,
-    pad_unit: float,
-    max_nb: int,
-    slot_k: int,
-    slot_t: int,
-    flag: wp.array(dtype=int),
-    order: wp.array(dtype=int),
-    inv: wp.array(dtype=int),
-    xr: wp.array(dtype=wp.vec4),
-    ckey: wp.array(dtype=int),
-    cstart: wp.array(dtype=int),
-    cend: wp.array(dtype=int),
-    cell_bad: wp.array(dtype=int),
-    cell_w: float,
-    dims: wp.vec3i,
-    n: int,
-    store_all: int,
-    half: int,
-    x_ref: wp.array(dtype=wp.vec3),
-    r_ref: wp.array(dtype=float),
-    nnb: wp.array(dtype=int),
-    nbr: wp.array(dtype=int),
-    stats: wp.array(dtype=int),
-    builds: wp.array(dtype=int),
-):
+def nlist_build_kernel(grid: wp.uint64, p: ListParticles, lst: VerletList, xr: wp.array(dtype=wp.vec4),
+                       nbr: wp.array(dtype=int), cells: CellIndex, b: ListBuild):
     """If ``flag[0]`` is set: list every active ``j != i`` within ``factor (R_i + R_j) + skin``
     (grid just built from the current positions; ``order``, ``inv`` and the cell index just set
     by :func:`nlist_order_kernel`, ``xr`` by :func:`nlist_gather_kernel`), storing each
     neighbour's cell-order slot; otherwise return at once (a gated build: an ordinary node of a
     captured graph).
 
-    Candidates come from the cell index: for each cell the query box touches (the grid's cell
-    range, at most ``dim`` cells per axis), the contiguous run of slots ``[cstart, cend)`` of the
-    copy ``xr``, so a candidate costs one sequential 16-byte load and its slot is known without
-    a lookup. If the index is flagged bad (``cell_bad[0]``), the grid is queried instead (same
-    set of neighbours, found in another order).
+    Candidates come from the cell index (:func:`list_from_cells`): for each cell the query box
+    touches, the contiguous run of slots ``[cstart, cend)`` of the copy ``xr``, so a candidate
+    costs one sequential 16-byte load and its slot is known without a lookup. If the index is
+    flagged bad (``cell_bad[0]``), the grid is queried instead (:func:`list_from_grid`: same set
+    of neighbours, found in another order).
 
     ``half = 1`` (the CPU's half lists, :func:`lj126_half_forces_kernel`) keeps only neighbours
     in later slots (``u > t``): each pair once, and a cell's run is entered at ``t + 1``, so half
@@ -268,103 +460,22 @@ def nlist_build_kernel(
     the displacement check triggered (``flag[0] == 1``) and ``builds[0]`` all builds (thread 0).
     """
     tid = wp.tid()
-    fl = flag[0]
-    if fl == 0:
+    if b.flag[0] == 0:
         return
-    if tid == 0:
-        builds[0] = builds[0] + 1
-        if fl == 1:
-            stats[3] = stats[3] + 1
-    i = order[tid]
-    if i < 0:
-        nnb[tid] = 0
-        return
-    xi = x[i]
-    Ri = radius[i]
-    moved = int(wp.ceil(wp.min(wp.length(xi - x_ref[i]) / pad_unit, 1.0e9)))
-    if moved > stats[2]:
-        wp.atomic_max(stats, 2, moved)
-    x_ref[i] = xi
-    r_ref[i] = ref_radius(Ri, flags[i])
-    if (flags[i] & FLAG_ACTIVE) == wp.uint32(0):  # an inactive particle's row is never read
-        nnb[tid] = 0
-        return
-    rq = factor * (Ri + r_max) + skin
-    rq2 = rq * rq
-    base = tid * slot_t
+    i = lst.order[tid]
     k = int(0)
-    if cell_bad[0] == 0:
-        inv_w = 1.0 / cell_w
-        x0 = cell_coord((xi[0] - rq) * inv_w)
-        y0 = cell_coord((xi[1] - rq) * inv_w)
-        z0 = cell_coord((xi[2] - rq) * inv_w)
-        x1 = query_end(x0, cell_coord((xi[0] + rq) * inv_w), dims[0])
-        y1 = query_end(y0, cell_coord((xi[1] + rq) * inv_w), dims[1])
-        z1 = query_end(z0, cell_coord((xi[2] + rq) * inv_w), dims[2])
-        # wrapped coordinates advance by one with a compare, no integer division per cell
-        wz = wrap_coord(z0, dims[2])
-        wy0 = wrap_coord(y0, dims[1])
-        wx0 = wrap_coord(x0, dims[0])
-        cz = z0
-        while cz <= z1:
-            wy = wy0
-            cy = y0
-            while cy <= y1:
-                row = (wz * dims[1] + wy) * dims[0]
-                wx = wx0
-                cx = x0
-                while cx <= x1:
-                    c = row + wx
-                    u = cstart[c]
-                    if u >= 0 and u < n:
-                        if ckey[u] == c and (u == 0 or ckey[wp.max(u - 1, 0)] != c):  # a start of this build
-                            e = cend[c]
-                            if half != 0:
-                                u = wp.max(u, tid + 1)
-                            while u < e:  # branch-free: the store is unconditional, the count advances if kept
-                                q = xr[u]
-                                d = xi - wp.vec3(q[0], q[1], q[2])
-                                rc = factor * (Ri + q[3]) + skin  # q[3] < 0: inactive (never kept)
-                                keep = wp.where(wp.dot(d, d) < rc * rc, 1, 0) * wp.where(u != tid, 1, 0) * wp.where(
-                                    q[3] >= 0.0, 1, 0)
-                                if store_all != 0:  # CPU: store first, branch-free (a rejected one is overwritten)
-                                    if k < max_nb:
-                                        nbr[base + k * slot_k] = u
-                                    k += keep
-                                elif keep != 0:  # CUDA: store only the kept (threads' slots differ: scattered stores)
-                                    if k < max_nb:
-                                        nbr[base + k * slot_k] = u
-                                    k += 1
-                                u += 1
-                    cx += 1
-                    wx += 1
-                    if wx == dims[0]:
-                        wx = 0
-                cy += 1
-                wy += 1
-                if wy == dims[1]:
-                    wy = 0
-            cz += 1
-            wz += 1
-            if wz == dims[2]:
-                wz = 0
-    else:
-        query = wp.hash_grid_query(grid, xi, rq)
-        j = int(0)
-        while wp.hash_grid_query_next(query, j):
-            d = xi - x[j]
-            r2 = wp.dot(d, d)
-            if r2 < rq2 and j != i and (half == 0 or inv[j] > tid):  # most fail here, before radius and flags
-                if (flags[j] & FLAG_ACTIVE) != wp.uint32(0):
-                    rc = factor * (Ri + radius[j]) + skin
-                    if r2 < rc * rc:
-                        if k < max_nb:
-                            nbr[base + k * slot_k] = inv[j]
-                        k += 1
-    nnb[tid] = k
-    if k > max_nb:
-        wp.atomic_max(stats, 0, k)
-        wp.atomic_add(stats, 1, 1)
+    if build_start(tid, i, p, b) != 0:
+        xi = p.x[i]
+        Ri = p.radius[i]
+        rq = lst.factor * (Ri + lst.r_max) + lst.skin
+        if b.cell_bad[0] == 0:
+            k = list_from_cells(tid, xi, Ri, rq, lst, xr, nbr, cells, b.store_all)
+        else:
+            k = list_from_grid(grid, tid, i, xi, Ri, rq, p, lst, nbr)
+    lst.nnb[tid] = k
+    if k > lst.max_nb:
+        wp.atomic_max(b.stats, 0, k)
+        wp.atomic_add(b.stats, 1, 1)
 
 
 # ---------------------------------------------------------------- own cell grid (neighbor_grid="cells")

@@ -574,7 +574,13 @@ def test_wall_free_step_kernel_equals_the_wall_kernel(device):
     integrators and with damping."""
     import warp as wp
 
-    from warp_organs.kernels.integrate import integrate_free_kernel, integrate_kernel
+    from warp_organs.kernels.integrate import StepParams, WallContact, integrate_free_kernel, integrate_kernel
+
+    def struct(cls, **kw):
+        s = cls()
+        for k, v in kw.items():
+            setattr(s, k, v)
+        return s
 
     rng = np.random.default_rng(4)
     n = 500
@@ -588,9 +594,11 @@ def test_wall_free_step_kernel_equals_the_wall_kernel(device):
             vo = wp.zeros(n, dtype=wp.vec3, device=device)
             fo = wp.zeros(n, dtype=wp.uint32, device=device)
             co = wp.zeros(n, dtype=float, device=device)
+            prm = struct(StepParams, dt=1e-3, damping=0.5, integrator=integrator, dim=3)
+            wall = struct(WallContact, mesh=wp.uint64(0), use_boundary=0, restitution=0.5, friction=0.0,
+                          margin_abs=-1.0, margin_rel=0.1, skin_rel=0.5)
             wp.launch(k, dim=n, inputs=[st.positions, st.velocities, f, st.inv_masses, st.radii, st.flags,
-                                        st.clearance, 1e-3, 0.5, integrator, 3, 0, wp.uint64(0), 0.5, 0.0,
-                                        -1.0, 0.1, 0.5], outputs=[xo, vo, fo, co], device=device)
+                                        st.clearance, prm, wall], outputs=[xo, vo, fo, co], device=device)
             outs.append([a.numpy() for a in (xo, vo, fo, co)])
         assert all(np.array_equal(a, b) for a, b in zip(*outs))
         assert not np.array_equal(outs[0][0], st.positions.numpy()[:n])  # it moved

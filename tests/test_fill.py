@@ -356,9 +356,12 @@ def test_feasible_candidates_obey_rules_2_and_3(device):
     out_pos = wp.empty(n * per, dtype=wp.vec3, device=device)
     out_opt = wp.empty(n * per, dtype=int, device=device)
     out_clear = wp.empty(n * per, dtype=float, device=device)
-    wp.launch(K.generate_candidates, dim=n * per, device=device,
-              inputs=[parents, p_d, r_d, h, w, per, 11, 3, 1.0, arr([r], float), arr([ir], float),
-                      1, b.mesh.id, *g.args(), 2.0, 2],
+    par = K.Parents()
+    par.ids, par.positions, par.radii, par.h, par.w = parents, p_d, r_d, h, w
+    rule = K.CandidateRule()
+    rule.per_parent, rule.seed, rule.dim, rule.alpha, rule.clear_cap, rule.wall_tangent = per, 11, 3, 1.0, 2.0, 2
+    rule.opt_radius, rule.opt_ir, rule.n_opt = arr([r], float), arr([ir], float), 1
+    wp.launch(K.generate_candidates, dim=n * per, device=device, inputs=[par, rule, b.mesh.id, g.struct()],
               outputs=[out_pos, out_opt, out_clear])
     ok = out_opt.numpy() >= 0
     c = out_pos.numpy()[ok].astype(np.float64)
@@ -402,7 +405,7 @@ def test_final_pass_reactivates_exactly_the_neighbours_of_motion(device):
         active = wp.zeros(n, dtype=int, device=device)
         counter = wp.zeros(1, dtype=int, device=device)
         wp.launch(K.reactivate_changed, dim=n, device=device,
-                  inputs=[*g.args(), wp.array(sat.astype(np.int32), dtype=int, device=device),
+                  inputs=[g.struct(), wp.array(sat.astype(np.int32), dtype=int, device=device),
                           wp.array(changed.astype(np.int32), dtype=int, device=device), extra,
                           wp.array(wall_h.astype(np.float32), dtype=float, device=device),
                           alpha, rc, need if use_wall else -1.0, active, counter])

@@ -13,6 +13,7 @@ import pytest
 import warp as wp
 
 from warp_organs.engine import LennardJones, Solver
+from warp_organs.engine.grid import list_particles
 from warp_organs.engine.state import ParticleState
 
 
@@ -185,11 +186,10 @@ def test_cell_index_build_equals_grid_query_build(device):
                                      (1, 1, 1)):  # the other store mode; the fallback; half lists
             g.cell_bad.fill_(bad)
             g.flag.fill_(2)
+            lst, b = g.list_struct(st), g.build_struct()
+            lst.half, b.store_all = half, store_all
             wp.launch(nk.nlist_build_kernel, dim=n,
-                      inputs=[g.grid.id, st.positions, st.radii, st.flags, float(st.radius_max), float(g._factor),
-                              float(g.skin), float(g.pad_unit), int(g.max_nb), *g.slots, g.flag, g.order, g.inv,
-                              g.xr, g.ckey, g.cstart, g.cend, g.cell_bad, float(g.cell), dims, n, store_all, half],
-                      outputs=[g.x_ref, g.r_ref, g.nnb, g.nbr, g.stats, g.build_count], device=device)
+                      inputs=[g.grid.id, list_particles(st), lst, g.xr, g.nbr, g.cell_struct(n), b], device=device)
             assert _list_sets(g, st.count) == (a_half if half else a), f"cell_bad={bad} store_all={store_all} {half=}"
         assert sum(len(v) for v in a_half.values()) * 2 == sum(len(v) for v in a.values())  # each pair once
         assert sum(len(v) for v in a.values()) > 4 * st.count  # a dense list, not an empty one

@@ -19,6 +19,10 @@ from ..errors import WarpOrgansError
 from ..kernels.neighbors import (
     SCAN_CHUNK,
     SCAN_TOP,
+    CellIndex,
+    ListBuild,
+    ListParticles,
+    VerletList,
     cells_count_kernel,
     cells_index_kernel,
     cells_order_kernel,
@@ -38,7 +42,7 @@ from ..kernels.neighbors import (
 )
 from ..kernels.particle import neighbor_count_kernel, neighbor_fill_kernel
 
-__all__ = ["NeighborGrid", "neighbor_pairs", "grid_dims_for"]
+__all__ = ["NeighborGrid", "neighbor_pairs", "grid_dims_for", "list_particles"]
 
 
 def grid_dims_for(n: int, dim: int = 3) -> tuple[int, int, int]:
@@ -49,6 +53,15 @@ def grid_dims_for(n: int, dim: int = 3) -> tuple[int, int, int]:
         return d, d, 1
     d = int(min(max(math.ceil((8.0 * n) ** (1.0 / 3.0)), 4), 128))
     return d, d, d
+
+
+def list_particles(state) -> ListParticles:
+    """The arrays of ``state`` the list kernels read, as their
+    :class:`~warp_organs.kernels.neighbors.ListParticles` argument (centres and radii [mm],
+    flags, masses [g])."""
+    p = ListParticles()
+    p.x, p.radius, p.flags, p.mass = state.positions, state.radii, state.flags, state.masses
+    return p
 
 
 class NeighborGrid:
@@ -313,16 +326,39 @@ class NeighborGrid:
         wp.launch(nlist_gather_kernel, dim=state.count, inputs=[self.order, state.positions, state.radii, state.flags],
                   outputs=[self.xr], device=self.device)
 
+    def list_struct(self, state) -> VerletList:
+        """The list as the kernels take it (:class:`~warp_organs.kernels.neighbors.VerletList`: cell
+        order, counts, layout, range factor, skin [mm] and ``state``'s largest radius [mm]; the
+        kernels take ``xr`` and ``nbr`` as arguments of their own)."""
+        s = VerletList()
+        s.order, s.inv, s.nnb = self.order, self.inv, self.nnb
+        s.slot_k, s.slot_t = self.slots
+        s.max_nb, s.half = int(self.max_nb), int(self.half)
+        s.factor, s.skin, s.r_max = float(self._factor), float(self.skin), float(state.radius_max)
+        return s
+
+    def cell_struct(self, n: int) -> CellIndex:
+        """The cell index of the last build over ``n`` particles
+        (:class:`~warp_organs.kernels.neighbors.CellIndex`; cell width [mm])."""
+        s = CellIndex()
+        s.ckey, s.cstart, s.cend = self.ckey, self.cstart, self.cend
+        s.cell_w, s.dims, s.n = float(self.cell), wp.vec3i(*self.dims), int(n)
+        return s
+
+    def build_struct(self) -> ListBuild:
+        """The build's gate, reference state and statistics
+        (:class:`~warp_organs.kernels.neighbors.ListBuild`)."""
+        s = ListBuild()
+        s.flag, s.cell_bad, s.x_ref, s.r_ref = self.flag, self.cell_bad, self.x_ref, self.r_ref
+        s.stats, s.builds = self.stats, self.build_count
+        s.pad_unit, s.store_all = float(self.pad_unit), int(self.store_all)
+        return s
+
     def _build_list(self, state) -> None:
         """The (flag-gated) list build from the current cell order and index."""
         wp.launch(nlist_build_kernel, dim=state.count,
-                  inputs=[self.grid.id, state.positions, state.radii, state.flags, float(state.radius_max),
-                          float(self._factor), float(self.skin), float(self.pad_unit), int(self.max_nb),
-                          *self.slots, self.flag, self.order, self.inv, self.xr, self.ckey, self.cstart,
-                          self.cend, self.cell_bad, float(self.cell), wp.vec3i(*self.dims), state.count,
-                          self.store_all, int(self.half)],
-                  outputs=[self.x_ref, self.r_ref, self.nnb, self.nbr, self.stats, self.build_count],
-                  device=self.device)
+                  inputs=[self.grid.id, list_particles(state), self.list_struct(state), self.xr, self.nbr,
+                          self.cell_struct(state.count), self.build_struct()], device=self.device)
 
     def _rebuild_cells(self, state) -> None:
         """The list rebuild on the own cell grid, kernels only (the body of a conditional graph

@@ -32,7 +32,7 @@ from ..kernels import list_forces as _klf
 from ..kernels import list_half_overflow as _klh
 from ..kernels import neighbors as _kn
 from ..kernels import particle as _kp
-from ..kernels.integrate import integrate_free_kernel, integrate_kernel
+from ..kernels.integrate import StepParams, WallContact, integrate_free_kernel, integrate_kernel
 from ..kernels.particle import init_forces_kernel, speed_kernel
 from .grid import NeighborGrid, neighbor_pairs
 from .state import FLAG_ACTIVE
@@ -329,18 +329,29 @@ class Solver:
             self.steps_taken += 1
             return
         forces = self.compute_forces(state_in, state_out.forces)
-        c = self.contact
         b = self.boundary
-        margin_abs = -1.0 if c.margin is None else float(c.margin)
         wp.launch(integrate_kernel if b is not None else integrate_free_kernel, dim=n,
                   inputs=[state_in.positions, state_in.velocities, forces, state_in.inv_masses, state_in.radii,
-                          state_in.flags, state_in.clearance, float(dt), float(self.damping),
-                          _INTEGRATORS[self.integrator], dim, int(b is not None),
-                          wp.uint64(b.mesh.id if b is not None else 0), float(c.restitution),
-                          float(c.friction), margin_abs, 0.1, float(c.skin)],
+                          state_in.flags, state_in.clearance, self._step_params(dt, dim), self._wall_contact()],
                   outputs=[state_out.positions, state_out.velocities, state_out.flags, state_out.clearance],
                   device=dev)
         self.steps_taken += 1
+
+    def _step_params(self, dt: float, dim: int) -> StepParams:
+        """The integration parameters of a step of ``dt`` [s] (:class:`~warp_organs.kernels.integrate.StepParams`)."""
+        p = StepParams()
+        p.dt, p.damping, p.integrator, p.dim = float(dt), float(self.damping), _INTEGRATORS[self.integrator], int(dim)
+        return p
+
+    def _wall_contact(self) -> WallContact:
+        """The wall and the contact rule (:class:`~warp_organs.kernels.integrate.WallContact`; no
+        wall: ``use_boundary = 0``)."""
+        c, b = self.contact, self.boundary
+        w = WallContact()
+        w.mesh, w.use_boundary = wp.uint64(b.mesh.id if b is not None else 0), int(b is not None)
+        w.restitution, w.friction, w.skin_rel = float(c.restitution), float(c.friction), float(c.skin)
+        w.margin_abs, w.margin_rel = (-1.0 if c.margin is None else float(c.margin)), 0.1
+        return w
 
     def compute_forces(self, state, forces=None):
         """``f = m g + sum of the terms' forces`` on every particle (no contact rule, no motion).

@@ -21,6 +21,8 @@ import warp as wp
 from .._validate import finite_number
 from ..errors import WarpOrgansError
 from ..kernels.list_forces import (
+    LJ126,
+    ObjectMask,
     lj126_list_forces_kernel,
     lj126_list_forces_masked_kernel,
     lj126_list_forces_unroll4_kernel,
@@ -37,7 +39,7 @@ from ..kernels.list_half_overflow import (
     lj126_overflow_kernel,
 )
 from ..kernels.particle import lj_energy_kernel, lj_forces_kernel
-from .grid import NeighborGrid
+from .grid import NeighborGrid, list_particles
 
 __all__ = ["ForceTerm", "EnergyTerm", "StableDtTerm", "LennardJones", "BoundaryContact", "lists_fast_path",
            "allows_half_lists"]
@@ -53,6 +55,20 @@ def _empty_int32(device, dtype=None):
     if key not in _EMPTY:
         _EMPTY[key] = wp.zeros(1, dtype=dtype, device=device)
     return _EMPTY[key]
+
+
+def _object_mask(obj, obj_mask, use_mask: int) -> ObjectMask:
+    """The object mask argument of the list kernels (:class:`~warp_organs.kernels.list_forces.ObjectMask`)."""
+    m = ObjectMask()
+    m.obj, m.obj_mask, m.use_mask = obj, obj_mask, int(use_mask)
+    return m
+
+
+def _lj126(coef) -> LJ126:
+    """The 12-6 coefficients ``[cutoff, e12, fclamp, l2]`` as the overflow kernels take them."""
+    c = LJ126()
+    c.cutoff, c.e12, c.fclamp, c.l2 = (float(v) for v in coef)
+    return c
 
 
 # ---------------------------------------------------------------------------- term protocol
@@ -230,16 +246,15 @@ class LennardJones:
                 n, L = state.count, grid.lanes
                 coef = self._coef126()
                 facc = grid.facc if grid.half else _empty_int32(state.device, wp.vec3d)
+                lj = _lj126(coef)
                 if grid.cells:  # no hash grid between rebuilds: the last build's cell index
                     overflow = lj126_overflow_cells_kernel
-                    over = [grid.order, grid.nnb, int(grid.max_nb), grid.xr, grid.ckey, grid.cstart, grid.cend,
-                            float(grid.cell), wp.vec3i(*grid.dims), n, state.flags, obj, obj_mask, use_mask,
-                            float(state.radius_max), float(grid.skin), *coef, int(grid.half), 0, g, state.masses,
-                            facc]
+                    over = [grid.list_struct(state), grid.xr, grid.cell_struct(n), list_particles(state),
+                            _object_mask(obj, obj_mask, use_mask), lj, 0, g, facc]
                 else:
                     overflow = lj126_overflow_kernel
                     over = [grid.order, grid.nnb, int(grid.max_nb), grid.grid.id, state.positions, state.radii,
-                            state.flags, obj, obj_mask, use_mask, float(state.radius_max), *coef, int(grid.half),
+                            state.flags, obj, obj_mask, use_mask, float(state.radius_max), lj, int(grid.half),
                             grid.inv, facc]
                 if grid.half:  # CPU: each pair once, scattered to both ends (serial launch: fixed order)
                     wp.launch(lj126_half_forces_kernel, dim=n,
@@ -312,9 +327,10 @@ class LennardJones:
         g = wp.vec3(*(float(x) for x in gravity))
         none = _empty_int32(dev)
         forces = state_out.forces
-        over = [grid.order, grid.nnb, int(grid.max_nb), grid.xr, grid.ckey, grid.cstart, grid.cend, float(grid.cell),
-                wp.vec3i(*grid.dims), n, state_in.flags, none, none, 0, float(state_in.radius_max), float(grid.skin),
-                *coef, 0, 1, g, state_in.masses, _empty_int32(dev, wp.vec3d)]
+        lst = grid.list_struct(state_in)
+        lst.half = 0
+        over = [lst, grid.xr, grid.cell_struct(n), list_particles(state_in), _object_mask(none, none, 0), _lj126(coef),
+                1, g, _empty_int32(dev, wp.vec3d)]
         self._overflow(grid, lj126_overflow_cells_kernel, n, over, forces, dev)
         kern = lj126_list_step_unroll4_kernel if solver._unroll(dev) == 4 else lj126_list_step_kernel
         wp.launch(kern, dim=n,

@@ -239,7 +239,7 @@ class _BatchGrowth:
                           2.0 * self.alpha * (float(self.data.rad.max()) + rc) + abs(need)],
                   outputs=[wall_h, wall_w])
         wp.launch(K.reactivate_changed, dim=n, device=device,
-                  inputs=[*self.pgrids.args(), view("sat", n), view("changed", n),
+                  inputs=[self.pgrids.struct(), view("sat", n), view("changed", n),
                           2.0 * rc, wall_h, self.alpha, rc, need, view("active", n),
                           counter])
         n_par = int(counter.numpy()[0])
@@ -303,13 +303,14 @@ class _BatchGrowth:
         out_pos = buf.get("c_pos", n_c, wp.vec3)
         out_opt = buf.get("c_opt", n_c, int)
         out_clear = buf.get("c_clear", n_c, float)
+        par = K.Parents()
+        par.ids, par.positions, par.radii, par.h, par.w = parents, state.positions, state.radii, par_h, par_w
+        rule = K.CandidateRule()
+        rule.per_parent, rule.seed, rule.dim = self.per, _round_seed(self.config.seed, li, rounds, 1), self.dim
+        rule.alpha, rule.opt_radius, rule.opt_ir, rule.n_opt = alpha, self.opt_r, self.opt_ir, len(self.opts)
+        rule.clear_cap, rule.wall_tangent = clear_cap, (self.hug_every if self.config.wall_tangent else 0)
         wp.launch(K.generate_candidates, dim=n_c, device=device,
-                  inputs=[parents, state.positions, state.radii, par_h, par_w, self.per,
-                          _round_seed(self.config.seed, li, rounds, 1), self.dim, alpha,
-                          self.opt_r, self.opt_ir, len(self.opts), self.mesh_id,
-                          *self.pgrids.args(), clear_cap,
-                          self.hug_every if self.config.wall_tangent else 0],
-                  outputs=[out_pos, out_opt, out_clear])
+                  inputs=[par, rule, self.mesh_id, self.pgrids.struct()], outputs=[out_pos, out_opt, out_clear])
         return out_pos, out_opt, out_clear
 
     def _levels(self, out_opt, parents, n, n_par, n_c):

@@ -120,8 +120,14 @@ class _DeviceClassGrids:
             self._meta_key = key
         self.n_cls = len(grid_ids)
 
-    def args(self):
-        return [self.pos, self.rad, self.id, self.offset, self.grid, self.reach, self.n_cls]
+    def struct(self):
+        """The class grids as the kernels take them (:class:`~warp_organs.kernels.fill.ClassGrids`)."""
+        from ..kernels import fill as K
+
+        s = K.ClassGrids()
+        s.pos, s.rad, s.id, s.offset = self.pos, self.rad, self.id, self.offset
+        s.grid, s.reach, s.n_cls = self.grid, self.reach, int(self.n_cls)
+        return s
 
     def max_overlap(self) -> float:
         """max over pairs of ``(Ri + Rj - d) / min(Ri, Rj)`` (0 when none overlap); one read."""
@@ -133,9 +139,7 @@ class _DeviceClassGrids:
             return 0.0
         out = self.buf.get(self.name + "ovl", 1, float)
         out.zero_()
-        wp.launch(K.max_overlap_sorted, dim=self.n,
-                  inputs=[self.pos, self.rad, self.offset, self.grid, self.reach, self.n_cls],
-                  outputs=[out], device=self.device)
+        wp.launch(K.max_overlap_sorted, dim=self.n, inputs=[self.struct()], outputs=[out], device=self.device)
         return float(out.numpy()[0])
 
 
@@ -157,10 +161,10 @@ def _mis_device(grids: _DeviceClassGrids, level, clear, prio, ident, n: int, buf
     s_b = buf.get("mis_b", n, int)
     s_a.zero_()
     counter = buf.get("mis_count", 1, int)
-    args = [grids.pos, grids.rad, grids.offset, grids.grid, grids.reach, grids.n_cls]
+    cg = grids.struct()
     for it in range(max_iters):
         wp.launch(K.resolve_conflicts_step, dim=n, device=device,
-                  inputs=[*args, level, clear, prio, ident, s_a], outputs=[s_b])
+                  inputs=[cg, level, clear, prio, ident, s_a], outputs=[s_b])
         s_a, s_b = s_b, s_a
         if it % 4 == 3:
             counter.zero_()
