@@ -2,20 +2,28 @@
 
 An oriented particle ``i`` has a centre ``x_i`` and a unit normal ``n_i = rotate(q_i, z)`` (its
 orientation quaternion ``q_i``). Two oriented particles of one object, ``r = x_j - x_i``,
-``d = |r|``, ``r0 = R_i + R_j``, interact through the pair energy (:func:`oriented_pair`)::
+``d = |r|``, ``u = r / d``, ``r0 = R_i + R_j``, interact through the pair energy
+(:func:`oriented_pair`)::
 
-    E_ij = eps L(d) + psi(d) [a_P ((n_i.r)^2 + (n_j.r)^2) / r0^2 + a_N |n_i - n_j|^2
-                              + a_C ((n_i + n_j).r)^2 / r0^2]
+    E_ij = S(d) [eps L(d) + a_P ((n_i.u)^2 + (n_j.u)^2) + a_N |n_i - n_j|^2 + a_C ((n_i + n_j).u)^2]
 
 - ``L``: the project's 12-6 Lennard-Jones ``(r0/d)^12 - 2 (r0/d)^6`` (minimum -1 at ``d = r0``,
-  force held constant below ``0.8 r0``), switched off smoothly between ``1.6 r0`` and ``2 r0``
-  (:func:`lj_switched`): the in-plane spacing, repulsive and attractive, holds the sheet together;
-- co-planarity ``a_P``: neighbours lie in each other's tangent plane (flattens);
-- co-normality ``a_N``: neighbours' normals agree (resists twist of the normal field);
+  force held constant below ``0.8 r0``): the in-plane spacing, repulsive and attractive, holds
+  the sheet together;
+- co-planarity ``a_P``: neighbours lie in each other's tangent plane (bending stiffness; flattens);
+- co-normality ``a_N``: neighbours' normals agree (smooths the normal field);
 - co-circularity ``a_C``: neighbours lie on a common sphere whose normals they are (zero on any
-  sphere and plane: lets a curved sheet rest, resists kinks and folds);
-- ``psi(d) = exp(-d^2 / (2 sigma^2)) (1 - d^2/d_c^2)^2`` with ``sigma = sigma_factor r0``: the
-  Gaussian weight of the paper, tapered so that energy and force go to zero smoothly at ``d_c``.
+  sphere, cylinder and plane: lets a curved sheet rest, resists kinks);
+- ``S(d)``: 1 up to ``0.8 cutoff r0``, switched to 0 at ``cutoff r0`` (:func:`switch`; default
+  cutoff 2: the first and second neighbours of a hexagonal sheet).
+
+These are Szeliski and Tonnesen's potentials in a scale-free form: the bending terms depend on the
+direction ``u`` of the neighbour, not on ``r`` itself, and their weight is flat over the first
+neighbours instead of their Gaussian ``psi(|r|)``. With ``(n_i.r)^2 psi(|r|)`` a strongly curved
+sheet (a fold under a press, a small sphere) is pushed apart by its own bending energy, which
+falls as neighbours separate, and tears; in this form bending adds no push apart (on a curved
+sheet it pulls neighbours together) and a sphere feels no bending pressure at any radius
+(docs/guide/oriented.md).
 
 Forces are ``F_i = -dE/dx_i``; with ``g_i = dE/dn_i`` the torque is ``tau_i = g_i x n_i``
 (an infinitesimal rotation ``dtheta`` changes ``n_i`` by ``dtheta x n_i``).
@@ -48,12 +56,9 @@ VOLUME = 0
 """Object kind: volume particles that touch the discs of oriented objects."""
 
 _CLAMP = wp.constant(0.8)
-LJ_ON = 1.6
-"""The in-plane Lennard-Jones is switched off smoothly from ``LJ_ON r0`` ..."""
-LJ_OFF = 2.0
-"""... to ``LJ_OFF r0`` (first and, partly, second neighbours of a hexagonal sheet: ``sqrt(3) r0``)."""
-_LJ_ON = wp.constant(LJ_ON)
-_LJ_OFF = wp.constant(LJ_OFF)
+SWITCH_ON = 0.8
+"""Every pair term is switched off smoothly from ``SWITCH_ON cutoff r0`` to ``cutoff r0`` (:func:`switch`)."""
+_SWITCH_ON = wp.constant(SWITCH_ON)
 
 
 @wp.func
@@ -72,58 +77,45 @@ def lj_u_du(d: float, r0: float):
 
 
 @wp.func
-def lj_switched(d: float, r0: float):
-    """``(L, dL/dd)``: :func:`lj_u_du` times the switch ``S = (1 - t)^2 (1 + 2 t)``,
-    ``t = (d - 1.6 r0) / (0.4 r0)`` clamped to [0, 1] (``S`` = 1 up to ``1.6 r0``, 0 from ``2 r0``,
-    with zero slope at both ends: force and energy continuous)."""
-    if d >= _LJ_OFF * r0:
-        return 0.0, 0.0
-    u, du = lj_u_du(d, r0)
-    if d <= _LJ_ON * r0:
-        return u, du
-    w = (_LJ_OFF - _LJ_ON) * r0
-    t = (d - _LJ_ON * r0) / w
-    sw = (1.0 - t) * (1.0 - t) * (1.0 + 2.0 * t)
-    dsw = -6.0 * t * (1.0 - t) / w
-    return u * sw, du * sw + u * dsw
-
-
-@wp.func
-def weight(d: float, sig: float, dc: float):
-    """``(psi, dpsi/dd)`` of ``psi = exp(-d^2 / (2 sig^2)) (1 - d^2/dc^2)^2`` (0 beyond ``dc``)."""
+def switch(d: float, r0: float, cut: float):
+    """``(S, dS/dd)``: the pair range switch ``S = (1 - t)^2 (1 + 2 t)``, ``t = (d - 0.8 c r0) /
+    (0.2 c r0)`` clamped to [0, 1], ``c`` = ``cut``: 1 up to ``0.8 c r0``, 0 from ``c r0``, zero slope
+    at both ends (forces and energies continuous)."""
+    d1 = _SWITCH_ON * cut * r0
+    if d <= d1:
+        return 1.0, 0.0
+    dc = cut * r0
     if d >= dc:
         return 0.0, 0.0
-    t = 1.0 - d * d / (dc * dc)
-    g = wp.exp(-d * d / (2.0 * sig * sig))
-    psi = g * t * t
-    dpsi = g * t * (-(d / (sig * sig)) * t - 4.0 * d / (dc * dc))
-    return psi, dpsi
+    w = dc - d1
+    t = (d - d1) / w
+    return (1.0 - t) * (1.0 - t) * (1.0 + 2.0 * t), -6.0 * t * (1.0 - t) / w
 
 
 @wp.func
 def oriented_pair(xi: wp.vec3, xj: wp.vec3, ni: wp.vec3, nj: wp.vec3, r0: float, eps: float, ap: float,
-                  an: float, ac: float, sig: float, cut: float):
+                  an: float, ac: float, cut: float):
     """Pair energy of two oriented particles (module docstring), the force on ``i`` and ``dE/dn_i``:
     ``(E, F_i, g_i)``."""
     r = xj - xi
     d = wp.length(r)
-    dc = cut * r0
     zero = wp.vec3(0.0, 0.0, 0.0)
-    if d >= dc or d < 1.0e-6 * r0:
+    if d >= cut * r0 or d < 1.0e-6 * r0:
         return 0.0, zero, zero
     u = r / d
-    L, dL = lj_switched(d, r0)
-    psi, dpsi = weight(d, sig * r0, dc)
-    inv = 1.0 / (r0 * r0)
-    nir = wp.dot(ni, r)
-    njr = wp.dot(nj, r)
+    lu, ldu = lj_u_du(d, r0)
+    sw, dsw = switch(d, r0, cut)
+    pi_ = wp.dot(ni, u)
+    pj = wp.dot(nj, u)
     s = ni + nj
-    sr = wp.dot(s, r)
+    ps = wp.dot(s, u)
     dn = ni - nj
-    W = ap * (nir * nir + njr * njr) * inv + an * wp.dot(dn, dn) + ac * sr * sr * inv
-    e = eps * L + W * psi
-    grad = (eps * dL + W * dpsi) * u + (2.0 * psi * inv) * (ap * (nir * ni + njr * nj) + ac * sr * s)
-    g = psi * ((2.0 * inv) * (ap * nir + ac * sr) * r + (2.0 * an) * dn)
+    W = ap * (pi_ * pi_ + pj * pj) + an * wp.dot(dn, dn) + ac * ps * ps
+    e = (eps * lu + W) * sw
+    # d(n.u)/dr = (n - (n.u) u) / d
+    ga = ap * (pi_ * (ni - pi_ * u) + pj * (nj - pj * u)) + ac * ps * (s - ps * u)
+    grad = ((eps * lu + W) * dsw + eps * ldu * sw) * u + (2.0 * sw / d) * ga
+    g = (2.0 * sw) * ((ap * pi_ + ac * ps) * u + an * dn)
     return e, grad, g
 
 
@@ -182,7 +174,6 @@ def oriented_forces_kernel(
     ap: wp.array(dtype=float),
     an: wp.array(dtype=float),
     ac: wp.array(dtype=float),
-    sigma: wp.array(dtype=float),
     cutoff: wp.array(dtype=float),
     disc: wp.array(dtype=float),
     kc: wp.array(dtype=float),
@@ -217,7 +208,7 @@ def oriented_forces_kernel(
             kj = kind[oj]
             if ki == 1 and kj == 1 and oj == oi:
                 e, fp, gp = oriented_pair(xi, x[j], ni, normal_of(q[j]), Ri + radius[j], eps[oi], ap[oi], an[oi],
-                                          ac[oi], sigma[oi], cutoff[oi])
+                                          ac[oi], cutoff[oi])
                 fi = fi + fp
                 gi = gi + gp
             elif ki == 1 and kj == 0:
@@ -245,7 +236,6 @@ def oriented_energy_kernel(
     ap: wp.array(dtype=float),
     an: wp.array(dtype=float),
     ac: wp.array(dtype=float),
-    sigma: wp.array(dtype=float),
     cutoff: wp.array(dtype=float),
     disc: wp.array(dtype=float),
     kc: wp.array(dtype=float),
@@ -279,7 +269,7 @@ def oriented_energy_kernel(
             kj = kind[oj]
             if ki == 1 and kj == 1 and oj == oi:
                 e, fp, gp = oriented_pair(xi, x[j], ni, normal_of(q[j]), Ri + radius[j], eps[oi], ap[oi], an[oi],
-                                          ac[oi], sigma[oi], cutoff[oi])
+                                          ac[oi], cutoff[oi])
                 acc = acc + 0.5 * e
             elif ki == 1 and kj == 0:
                 e, gx, gn = disc_contact(xi, ni, disc[oi] * Ri, x[j], radius[j], kc[oi])

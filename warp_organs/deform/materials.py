@@ -60,9 +60,9 @@ class Material:
         Model ``"oriented"``: the pair energies [g mm^2 s^-2] (= nJ) of the in-plane Lennard-Jones
         well (its depth), co-planarity, co-normality and co-circularity
         (:mod:`warp_organs.kernels.oriented`).
-    sigma, cutoff : float
-        Model ``"oriented"``: width of the Gaussian pair weight and range of every pair term, in
-        units of ``r0 = R_i + R_j``.
+    cutoff : float
+        Model ``"oriented"``: range of every pair term in units of ``r0 = R_i + R_j`` (switched off
+        smoothly from 0.8 of it).
     disc_radius : float
         Model ``"oriented"``: radius of each particle's contact disc in units of its radius R.
     contact_stiffness : float
@@ -89,19 +89,18 @@ class Material:
     """Plastic creep rate [1/s]."""
     epsilon: float = 1.0
     """Oriented: in-plane Lennard-Jones well depth [g mm^2 s^-2] (rest spacing r0 = Ri + Rj)."""
-    coplanarity: float = 0.0
+    coplanarity: float = 2.0
     """Oriented: co-planarity energy a_P [g mm^2 s^-2] (neighbours in each other's tangent plane)."""
     conormality: float = 0.0
     """Oriented: co-normality energy a_N [g mm^2 s^-2] (neighbours' normals alike)."""
     cocircularity: float = 2.0
     """Oriented: co-circularity energy a_C [g mm^2 s^-2] (neighbours on a common sphere)."""
-    sigma: float = 1.0
-    """Oriented: width of the Gaussian pair weight, in units of r0."""
-    cutoff: float = 2.0
-    """Oriented: range of the pair terms, in units of r0 (weights and forces reach 0 smoothly there)."""
+    cutoff: float = 1.5
+    """Oriented: range of the pair terms, in units of r0 (switched off smoothly from 0.8 of it; 1.5:
+    the first neighbours of a hexagonal sheet)."""
     disc_radius: float = 2.0
     """Oriented: contact disc radius, in units of the particle radius R."""
-    contact_stiffness: float = 1000.0
+    contact_stiffness: float = 100.0
     """Oriented: disc contact penalty stiffness [g s^-2] against volume particles of other objects."""
     angular_damping: float = 20.0
     """Oriented: angular velocity damping rate [1/s]."""
@@ -110,7 +109,7 @@ class Material:
         if self.model not in _MODELS:
             raise WarpOrgansError(f"Material: model must be one of {list(_MODELS)}, got {self.model!r}")
         for name in ("density", "ks", "kd", "neighbor_tolerance", "creep_rate", "epsilon", "coplanarity",
-                     "conormality", "cocircularity", "sigma", "cutoff", "disc_radius", "contact_stiffness",
+                     "conormality", "cocircularity", "cutoff", "disc_radius", "contact_stiffness",
                      "angular_damping"):
             finite_number(getattr(self, name), f"Material: {name}", lo=0.0)
         if self.density <= 0:
@@ -121,11 +120,9 @@ class Material:
                 raise WarpOrgansError(f"Material: {name} must be > 0 or None, got {val!r}")
         if self.yield_elongation is not None and self.creep_rate <= 0:
             raise WarpOrgansError("Material: yield_elongation needs creep_rate > 0 [1/s] (else nothing creeps)")
-        if self.sigma <= 0:
-            raise WarpOrgansError(f"Material: sigma (the pair weight width, x r0) must be > 0, got {self.sigma!r}")
-        if not self.cutoff >= 2.0:
-            raise WarpOrgansError(f"Material: cutoff (x r0) must be >= 2 (the reach of the in-plane Lennard-Jones), "
-                                  f"got {self.cutoff!r}")
+        if not self.cutoff >= 1.5:
+            raise WarpOrgansError(f"Material: cutoff (x r0) must be >= 1.5 (the pair terms reach the first neighbours "
+                                  f"at r0 with full weight), got {self.cutoff!r}")
         if self.disc_radius <= 0:
             raise WarpOrgansError(f"Material: disc_radius (x R) must be > 0, got {self.disc_radius!r}")
         if self.model == "oriented" and self.epsilon <= 0:

@@ -25,7 +25,7 @@ time stepping and the outputs::
                            oriented_particles effect)
       [objects.material]   Material fields (model = springs | lj | free | oriented, density, ks, kd,
                            neighbor_tolerance, fracture_elongation, ...; model oriented: epsilon,
-                           coplanarity, conormality, cocircularity [g mm^2 s^-2], sigma, cutoff [x r0],
+                           coplanarity, conormality, cocircularity [g mm^2 s^-2], cutoff [x r0],
                            disc_radius [x R], contact_stiffness [g s^-2], angular_damping [1/s])
     [[obstacles]]      Obstacle fields; [obstacles.motion] Motion fields
     [effects]          NAME = true | { params } | [effects.NAME] table, for NAME in springs, fracture,
@@ -107,6 +107,7 @@ from .objects import (
     _signed_distance,
     _surface_info,
     _tessellate,
+    geodesic_sphere,
     oriented_shell_points,
 )
 from .polygon import (
@@ -121,6 +122,6 @@ from .polygon import (
 )
 
 __all__ = ["TimeConfig", "OutputConfig", "ShapeConfig", "LatticeConfig", "ShellConfig", "OrientedShellConfig",
-           "ObjectConfig", "oriented_shell_points",
+           "ObjectConfig", "oriented_shell_points", "geodesic_sphere",
            "BoundaryConfig", "SceneConfig", "Scene", "load_scene", "run_scene_cli", "default_scene_path",
            "SCENES_DIR"]

@@ -18,7 +18,6 @@ from ..deform.effects import Obstacle
 from ..deform.effects.oriented import in_plane_lj, rest_radius, surface_normals
 from ..deform.materials import Material
 from ..errors import SceneError
-from ..kernels.oriented import LJ_OFF
 from .polygon import _fill_polygon
 
 
@@ -153,29 +152,29 @@ def _shell_particles(scene, i, o, surf, device):
     return pos, rad, lay, names
 
 
-def _in_plane_forces(p, r0):
-    """Forces (N, 3) of the in-plane Lennard-Jones (unit well depth, rest spacing ``r0`` [mm]) between
-    the points ``p`` (N, 3) [mm]."""
-    pr = cKDTree(p).query_pairs(LJ_OFF * r0, output_type="ndarray")
+def _in_plane_forces(p, r0, cutoff=2.0):
+    """Forces (N, 3) of the in-plane Lennard-Jones (unit well depth, rest spacing ``r0`` [mm], range
+    ``cutoff r0``) between the points ``p`` (N, 3) [mm]."""
+    pr = cKDTree(p).query_pairs(cutoff * r0, output_type="ndarray")
     f = np.zeros_like(p)
     if len(pr) == 0:
         return f
     dv = p[pr[:, 1]] - p[pr[:, 0]]
     d = np.linalg.norm(dv, axis=1)
-    fp = (in_plane_lj(d, r0)[1] / np.maximum(d, 1e-12))[:, None] * dv
+    fp = (in_plane_lj(d, r0, cutoff)[1] / np.maximum(d, 1e-12))[:, None] * dv
     np.add.at(f, pr[:, 0], fp)
     np.add.at(f, pr[:, 1], -fp)
     return f
 
 
-def _relax_on_surface(mesh, p, r0, iterations, device):
+def _relax_on_surface(mesh, p, r0, iterations, device, cutoff=1.5):
     """FIRE minimisation of the in-plane Lennard-Jones energy of the points ``p`` kept on ``mesh``
     (tangential forces, closest-point projection after each move of at most 0.05 ``r0``)."""
     p, n = surface_normals(mesh, p, device=device)
     v = np.zeros_like(p)
     dt, alpha, n_pos = 0.05, 0.1, 0
     for _ in range(iterations):
-        f = _in_plane_forces(p, r0)
+        f = _in_plane_forces(p, r0, cutoff)
         f -= np.sum(f * n, axis=1)[:, None] * n
         if np.sum(f * v) > 0:
             fn = float(np.linalg.norm(f))
@@ -217,7 +216,7 @@ def _fill_holes(p, samples, r0, threshold=0.7, count=0):
 
 
 def oriented_shell_points(mesh, radius: float, *, material: Material | None = None, seed: int = 0,
-                          rounds: int = 3, iterations: int = 150, device: str | None = None):
+                          rounds: int = 3, iterations: int = 150, start=None, device: str | None = None):
     """One layer of oriented particles on a closed surface: positions, outward normals, radius.
 
     ``n = area / (2 sqrt(3) R^2)`` points (a hexagonal sheet of spacing ``2R``): a Poisson-disk
@@ -242,6 +241,9 @@ def oriented_shell_points(mesh, radius: float, *, material: Material | None = No
         Seed of the surface samples.
     rounds, iterations : int
         Hole-filling rounds and relaxation steps per round.
+    start : array_like (N, 3), optional
+        Starting points [mm] instead of the sample (e.g. a geodesic sphere): projected onto the
+        surface, relaxed, holes filled.
     device : str, optional
         Warp device of the surface queries (default CPU).
 
@@ -253,6 +255,7 @@ def oriented_shell_points(mesh, radius: float, *, material: Material | None = No
 
     R = finite_number(radius, "oriented_shell_points: radius", lo=0.0, lo_open=True, unit="mm", error=SceneError)
     r0 = 2.0 * R
+    cut = material.cutoff if material is not None and material.model == "oriented" else 1.5
     n = max(4, int(round(mesh.area / (2.0 * math.sqrt(3.0) * R * R))))
     lg = logging.getLogger("trimesh")
     level = lg.level
@@ -262,20 +265,59 @@ def oriented_shell_points(mesh, radius: float, *, material: Material | None = No
         samples, _ = trimesh.sample.sample_surface(mesh, 40 * n, seed=seed + 1)
     finally:
         lg.setLevel(level)
-    p = np.asarray(pts, np.float64).reshape(-1, 3)[:n]
     samples = np.asarray(samples, np.float64)
-    p, _ = _fill_holes(p, samples, r0, count=n)  # up to n points (farthest-point sampling)
+    if start is None:
+        p = np.asarray(pts, np.float64).reshape(-1, 3)[:n]
+        p, _ = _fill_holes(p, samples, r0, count=n)  # up to n points (farthest-point sampling)
+    else:
+        p = np.asarray(start, np.float64).reshape(-1, 3)
     for _ in range(max(int(rounds), 1)):
-        p = _relax_on_surface(mesh, p, r0, int(iterations), device)
+        p = _relax_on_surface(mesh, p, r0, int(iterations), device, cut)
         p, added = _fill_holes(p, samples, r0)
         if added == 0:
             break
     else:
-        p = _relax_on_surface(mesh, p, r0, int(iterations), device)
+        p = _relax_on_surface(mesh, p, r0, int(iterations), device, cut)
     p, normals = surface_normals(mesh, p, device=device)
     if material is not None and material.model == "oriented":
         R = rest_radius(p, normals, material, R)
     return p, normals, R
+
+
+def geodesic_sphere(frequency: int, radius: float, center=(0.0, 0.0, 0.0)):
+    """Points of a geodesic sphere: the icosahedron's faces cut into ``frequency^2`` triangles,
+    projected onto the sphere (``10 f^2 + 2`` points, a hexagonal sheet but for the 12 five-fold
+    vertices), and their outward normals.
+
+    Parameters
+    ----------
+    frequency : int
+        Subdivisions of each icosahedron edge (>= 1).
+    radius : float
+        Sphere radius [mm].
+    center : array_like (3,)
+        Sphere centre [mm].
+
+    Returns
+    -------
+    positions (10 f^2 + 2, 3) [mm], normals (10 f^2 + 2, 3)
+    """
+    import trimesh
+
+    f = int(frequency)
+    if f < 1:
+        raise SceneError(f"geodesic_sphere: frequency must be >= 1, got {frequency!r}")
+    ico = trimesh.creation.icosahedron()
+    v = np.asarray(ico.vertices, np.float64)
+    i, j = np.meshgrid(np.arange(f + 1), np.arange(f + 1), indexing="ij")
+    keep = i + j <= f
+    a, b = i[keep], j[keep]
+    w = np.stack([a, b, f - a - b], 1) / f
+    pts = np.concatenate([w @ v[face] for face in np.asarray(ico.faces)])
+    pts /= np.linalg.norm(pts, axis=1)[:, None]
+    _, first = np.unique(np.round(pts * 1e9).astype(np.int64), axis=0, return_index=True)
+    n = pts[np.sort(first)]
+    return n * float(radius) + np.asarray(center, np.float64), n
 
 
 def _oriented_shell_particles(scene, i, o, surf, device):

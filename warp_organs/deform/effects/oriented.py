@@ -26,9 +26,8 @@ import warp as wp
 
 from ...errors import WarpOrgansError
 from ...kernels.oriented import (
-    LJ_OFF,
-    LJ_ON,
     ORIENTED,
+    SWITCH_ON,
     VOLUME,
     orientation_step_kernel,
     oriented_energy_kernel,
@@ -37,23 +36,25 @@ from ...kernels.oriented import (
 )
 from .base import _Effect, _launch, _names, _object_indices
 
-__all__ = ["OrientedParticles", "OrientedTerm", "surface_normals", "pair_weight", "in_plane_lj", "rest_radius"]
+__all__ = ["OrientedParticles", "OrientedTerm", "surface_normals", "pair_switch", "in_plane_lj", "rest_radius"]
 
 
-def pair_weight(d, r0, sigma: float, cutoff: float):
-    """The pair weight ``psi(d) = exp(-d^2 / (2 (sigma r0)^2)) (1 - d^2 / (cutoff r0)^2)^2`` (0 beyond
-    ``cutoff r0``) of the oriented potentials, NumPy float64 (``d``, ``r0`` [mm], arrays or scalars)."""
+def pair_switch(d, r0, cutoff: float):
+    """The range switch of every oriented pair term and its derivative, ``(S, dS/dd)`` (NumPy
+    float64; :func:`~warp_organs.kernels.oriented.switch`): 1 up to ``0.8 cutoff r0``, 0 from
+    ``cutoff r0``, ``S = (1 - t)^2 (1 + 2 t)`` in between (``d``, ``r0`` [mm])."""
     d = np.asarray(d, dtype=np.float64)
     r0 = np.asarray(r0, dtype=np.float64)
-    dc = cutoff * r0
-    t = np.clip(1.0 - d * d / (dc * dc), 0.0, None)
-    return np.where(d < dc, np.exp(-d * d / (2.0 * (sigma * r0) ** 2)) * t * t, 0.0)
+    d1 = SWITCH_ON * cutoff * r0
+    w = cutoff * r0 - d1
+    t = np.clip((d - d1) / w, 0.0, 1.0)
+    return (1.0 - t) ** 2 * (1.0 + 2.0 * t), -6.0 * t * (1.0 - t) / w
 
 
-def in_plane_lj(d, r0):
-    """The in-plane Lennard-Jones of the oriented particles per unit well depth and its derivative,
-    ``(L, dL/dd)`` (NumPy float64; :func:`~warp_organs.kernels.oriented.lj_switched`): ``(r0/d)^12 -
-    2 (r0/d)^6``, linear below ``0.8 r0``, switched off smoothly between ``1.6 r0`` and ``2 r0``."""
+def in_plane_lj(d, r0, cutoff: float = 2.0):
+    """The in-plane Lennard-Jones of the oriented particles per unit well depth, with the range
+    switch, and its derivative: ``(S L, d(S L)/dd)`` (NumPy float64; ``L = (r0/d)^12 - 2 (r0/d)^6``,
+    linear below ``0.8 r0``; :func:`~warp_organs.kernels.oriented.lj_u_du`)."""
     d = np.asarray(d, dtype=np.float64)
     r0 = np.asarray(r0, dtype=np.float64)
     rc = 0.8 * r0
@@ -62,10 +63,7 @@ def in_plane_lj(d, r0):
     u = s6 * s6 - 2.0 * s6
     du = -12.0 / rr * (s6 * s6 - s6)
     u = np.where(d < rc, u + du * (d - rc), u)
-    w = (LJ_OFF - LJ_ON) * r0
-    t = np.clip((d - LJ_ON * r0) / w, 0.0, 1.0)
-    sw = (1.0 - t) ** 2 * (1.0 + 2.0 * t)
-    dsw = -6.0 * t * (1.0 - t) / w
+    sw, dsw = pair_switch(d, r0, cutoff)
     return u * sw, du * sw + u * dsw
 
 
@@ -73,24 +71,24 @@ def rest_radius(positions, normals, material, radius: float) -> float:
     """The particle radius [mm] at which a sheet of oriented particles is at rest in size: the
     derivative of its energy under a uniform scaling of the positions (normals kept) is zero.
 
-    Bending terms push a curved sheet outward (co-planarity and co-normality grow where neighbours
-    come closer; co-circularity is zero on any sphere), so on a closed surface the in-plane
-    Lennard-Jones must pull: its rest spacing ``r0 = 2 R`` comes out a few per cent below the
-    sampled spacing. Without this a closed sheet grows until the in-plane tension balances.
+    The bending terms depend on directions only, so they scale out except through the range
+    switch; the answer is mostly the in-plane Lennard-Jones balance of a sheet with defects (its
+    neighbours are not all at ``r0``), a few per cent off the sampling radius.
 
     Parameters
     ----------
     positions, normals : array_like (N, 3)
         Particle centres [mm] and unit normals of one sheet.
     material : Material
-        Model ``"oriented"`` parameters (epsilon, coplanarity, conormality, cocircularity, sigma, cutoff).
+        Model ``"oriented"`` parameters (epsilon, coplanarity, conormality, cocircularity, cutoff).
     radius : float
-        Starting guess [mm] (the sampling radius); the answer is searched within 0.7-1.3 of it.
+        Starting guess [mm] (the sampling radius); the answer is the stable root (the sheet pulls
+        when larger, pushes when smaller) within 0.7-1.3 of it nearest to it.
 
     Raises
     ------
     WarpOrgansError
-        When no radius in that range balances (e.g. bending energies far above ``epsilon``).
+        When no radius in that range balances, or the particles have no neighbours.
     """
     from scipy.optimize import brentq
     from scipy.spatial import cKDTree
@@ -106,28 +104,23 @@ def rest_radius(positions, normals, material, radius: float) -> float:
     i, j = pr[:, 0], pr[:, 1]
     r = p[j] - p[i]
     d = np.linalg.norm(r, axis=1)
-    A = np.sum(n[i] * r, 1) ** 2 + np.sum(n[j] * r, 1) ** 2
-    B = np.sum((n[i] - n[j]) ** 2, 1)
-    C = np.sum((n[i] + n[j]) * r, 1) ** 2
+    u = r / d[:, None]
+    W = (m.coplanarity * (np.sum(n[i] * u, 1) ** 2 + np.sum(n[j] * u, 1) ** 2)
+         + m.conormality * np.sum((n[i] - n[j]) ** 2, 1) + m.cocircularity * np.sum((n[i] + n[j]) * u, 1) ** 2)
 
     def virial(r0):
-        dL = in_plane_lj(d, r0)[1]
-        dc, sg = m.cutoff * r0, m.sigma * r0
-        t = np.clip(1.0 - d * d / (dc * dc), 0.0, None)
-        g = np.exp(-d * d / (2.0 * sg * sg))
-        inside = d < dc
-        psi = np.where(inside, g * t * t, 0.0)
-        dpsi = np.where(inside, g * t * (-(d / (sg * sg)) * t - 4.0 * d / (dc * dc)), 0.0)
-        W = m.coplanarity * A / r0 ** 2 + m.conormality * B + m.cocircularity * C / r0 ** 2
-        return float(np.sum(m.epsilon * d * dL + W * d * dpsi
-                            + 2.0 * psi * (m.coplanarity * A + m.cocircularity * C) / r0 ** 2))
+        _, dL = in_plane_lj(d, r0, m.cutoff)
+        _, dsw = pair_switch(d, r0, m.cutoff)
+        return float(np.sum(d * (m.epsilon * dL + W * dsw)))
 
-    lo, hi = 0.7 * 2.0 * R, 1.3 * 2.0 * R
-    if virial(lo) * virial(hi) > 0:
-        raise WarpOrgansError(f"rest_radius: no radius within {lo / 2:g}-{hi / 2:g} mm puts the sheet at rest; the "
-                              "bending energies (coplanarity, conormality, cocircularity) are too large for "
-                              "epsilon: lower them or raise epsilon")
-    return 0.5 * brentq(virial, lo, hi, xtol=1e-6 * R)
+    grid = 2.0 * R * np.linspace(0.7, 1.3, 61)
+    v = np.array([virial(r0) for r0 in grid])
+    change = np.nonzero((v[:-1] > 0) & (v[1:] <= 0))[0]  # pulls when smaller, pushes when larger: at rest
+    if len(change) == 0:
+        raise WarpOrgansError(f"rest_radius: no radius within {grid[0] / 2:g}-{grid[-1] / 2:g} mm puts the sheet at "
+                              "rest; check the spacing of the particles against their radius")
+    k = int(change[np.argmin(np.abs(grid[change] - 2.0 * R))])
+    return 0.5 * brentq(virial, grid[k], grid[k + 1], xtol=1e-6 * R)
 
 
 def surface_normals(mesh, points, *, device: str | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -241,7 +234,7 @@ class OrientedTerm:
         kind[self.contact_objects] = VOLUME
         kind[self.objects] = ORIENTED
         par = {k: np.zeros(n_obj, np.float32) for k in ("epsilon", "coplanarity", "conormality", "cocircularity",
-                                                         "sigma", "cutoff", "disc_radius", "contact_stiffness",
+                                                         "cutoff", "disc_radius", "contact_stiffness",
                                                          "angular_damping")}
         for k in self.objects:
             m = sim.objects[k].material
@@ -255,7 +248,7 @@ class OrientedTerm:
         """Per object: 1 oriented, 0 volume (touches the discs), -1 not part of the term."""
         self.eps, self.ap, self.an, self.ac = (A(par[k], float) for k in ("epsilon", "coplanarity", "conormality",
                                                                             "cocircularity"))
-        self.sigma, self.cutoff, self.disc = (A(par[k], float) for k in ("sigma", "cutoff", "disc_radius"))
+        self.cutoff, self.disc = A(par["cutoff"], float), A(par["disc_radius"], float)
         self.kc, self.angular_damping = A(par["contact_stiffness"], float), A(par["angular_damping"], float)
         self._kind_host = kind
         self.oriented_indices: np.ndarray = np.concatenate([np.asarray(sim.objects[k].indices) for k in self.objects])
@@ -278,7 +271,7 @@ class OrientedTerm:
 
     def _inputs(self, state, grid) -> list:
         return [grid.grid.id, state.positions, state.orientations, state.radii, state.flags, self.sim.object_ids,
-                self.kind, self.eps, self.ap, self.an, self.ac, self.sigma, self.cutoff, self.disc, self.kc,
+                self.kind, self.eps, self.ap, self.an, self.ac, self.cutoff, self.disc, self.kc,
                 self.r_max_oriented, float(state.radius_max), self.disc_reach]
 
     def apply(self, solver, state, forces, grid) -> None:
@@ -321,10 +314,11 @@ class OrientedTerm:
     def stiffness_per_particle(self, state=None) -> tuple[np.ndarray, np.ndarray]:
         """Translational [g s^-2] and rotational [g mm^2 s^-2 per rad^2] stiffness bounds of every
         particle (count,): the sums over its pairs (within the cutoff at the current positions) of
-        ``72 eps / r0^2`` (the Lennard-Jones curvature at r0, first shell ``d < 1.5 r0``) +
-        ``psi (4 a_P + 8 a_C) / r0^2``, and of ``psi (2 a_N + 2 (a_P + a_C) d^2 / r0^2)``; plus, for
-        the contact (when the term has contact objects), ``2 k_c`` and ``2 k_c a^2`` on a disc and
-        ``2 k_c`` on a volume particle (about two discs' weight touch one point)."""
+        ``72 eps / r0^2`` (the Lennard-Jones curvature at r0, pairs ``d < 1.5 r0``) +
+        ``S (4 a_P + 8 a_C) / d^2`` (a neighbour moved out of the plane), and of ``S (2 a_P + 2 a_N +
+        2 a_C)`` (the normal tilted); plus, for the contact (when the term has contact objects),
+        ``2 k_c`` and ``2 k_c a^2`` on a disc and ``2 k_c`` on a volume particle (about two discs'
+        weight touch one point)."""
         from scipy.spatial import cKDTree
 
         st = self.sim.state if state is None else state
@@ -341,18 +335,17 @@ class OrientedTerm:
                 continue
             cut = float(P["cutoff"][k])
             pairs = cKDTree(pos[idx]).query_pairs(cut * 2.0 * float(rad[idx].max()), output_type="ndarray")
-            if len(pairs) == 0:
-                continue
-            i, j = idx[pairs[:, 0]], idx[pairs[:, 1]]
-            d = np.linalg.norm(pos[i] - pos[j], axis=1)
-            r0 = rad[i] + rad[j]
-            psi = pair_weight(d, r0, float(P["sigma"][k]), cut)
-            ap, an, ac, eps = (float(P[x][k]) for x in ("coplanarity", "conormality", "cocircularity", "epsilon"))
-            t = np.where(d < 1.5 * r0, 72.0 * eps / r0 ** 2, 0.0) + psi * (4.0 * ap + 8.0 * ac) / r0 ** 2
-            r = psi * (2.0 * an + 2.0 * (ap + ac) * (d / r0) ** 2)
-            for a in (i, j):
-                np.add.at(kt, a, t)
-                np.add.at(kr, a, r)
+            if len(pairs):
+                i, j = idx[pairs[:, 0]], idx[pairs[:, 1]]
+                d = np.maximum(np.linalg.norm(pos[i] - pos[j], axis=1), 1e-9)
+                r0 = rad[i] + rad[j]
+                sw = pair_switch(d, r0, cut)[0]
+                ap, an, ac, eps = (float(P[x][k]) for x in ("coplanarity", "conormality", "cocircularity", "epsilon"))
+                t = np.where(d < 1.5 * r0, 72.0 * eps / r0 ** 2, 0.0) + sw * (4.0 * ap + 8.0 * ac) / d ** 2
+                r = sw * (2.0 * ap + 2.0 * an + 2.0 * ac)
+                for a in (i, j):
+                    np.add.at(kt, a, t)
+                    np.add.at(kr, a, r)
             if self.contact_objects:
                 disc = P["disc_radius"][k] * rad[idx]
                 kt[idx] += 2.0 * P["contact_stiffness"][k]
