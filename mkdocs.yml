@@ -10,6 +10,7 @@ nav:
       - Surfaces: guide/surface.md
       - Filling: guide/filling.md
       - Engine: guide/engine.md
+      - Oriented skin: guide/oriented.md
       - Scenes: guide/scenes.md
       - Sweeps: guide/sweeps.md
       - Radiotherapy: guide/radiotherapy.md
