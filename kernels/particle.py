@@ -23,6 +23,8 @@ for the first neighbour shell (``r < 1.5 r0``, within the cutoff).
 
 from __future__ import annotations
 
+from typing import Any
+
 import warp as wp
 
 from .contact import FLAG_ACTIVE
@@ -278,3 +280,44 @@ def speed_kernel(v: wp.array(dtype=wp.vec3), flags: wp.array(dtype=wp.uint32), o
     if (flags[i] & FLAG_ACTIVE) != wp.uint32(0):
         s = wp.length(v[i])
     out[i] = s
+
+
+# ---------------------------------------------------------------------------- permutations
+# The cell-ordered state (``ParticleState.reorder``, ``Solver(sort_every=)``): every per-particle
+# array is gathered into a scratch copy in the new order and copied back (arrays keep their
+# addresses, so captured graphs stay valid), and index data of the terms is relabelled. Each
+# thread writes only its own element: deterministic.
+@wp.kernel
+def gather_kernel(src: wp.array(dtype=Any), perm: wp.array(dtype=int), dst: wp.array(dtype=Any)):
+    """``dst[k] = src[perm[k]]``: the element of new slot ``k`` from old slot ``perm[k]``."""
+    k = wp.tid()
+    dst[k] = src[perm[k]]
+
+
+for _dt in (wp.vec3, wp.float32, wp.int32, wp.uint32, wp.quat):
+    wp.overload(gather_kernel, {"src": wp.array(dtype=_dt), "dst": wp.array(dtype=_dt)})
+del _dt
+
+
+@wp.kernel
+def relabel_kernel(a: wp.array(dtype=int), inverse: wp.array(dtype=int)):
+    """``a[k] = inverse[a[k]]`` in place for every particle index ``a[k] >= 0`` (negative entries,
+    placeholders, stay): index data follows a permutation whose inverse maps old slot -> new slot."""
+    k = wp.tid()
+    i = a[k]
+    if i >= 0:
+        a[k] = inverse[i]
+
+
+@wp.kernel
+def invert_kernel(perm: wp.array(dtype=int), inverse: wp.array(dtype=int)):
+    """``inverse[perm[k]] = k`` (a permutation: each entry written once)."""
+    k = wp.tid()
+    inverse[perm[k]] = k
+
+
+@wp.kernel
+def iota_kernel(a: wp.array(dtype=int)):
+    """``a[k] = k`` (the identity permutation)."""
+    k = wp.tid()
+    a[k] = k

@@ -10,7 +10,9 @@ objects, so a new effect's arrays are included without a list to maintain), the 
 recorded so far (local float32 positions, metric rows, volumes, obstacle centres).
 ``run(resume=PATH)`` restores it, replays the recorded frames through ``on_frame`` (so USD and
 trajectory recorders rebuild what they had) and continues: the result is bit-identical to an
-uninterrupted run on the same device. The stepping uses no random numbers; the fill's seed is
+uninterrupted run on the same device. Device arrays are stored in the state's slot order, with
+the slot -> user map (``host.ids``) of a simulation sorted by cell (version 3; version 2 files,
+which have no map, hold the user order and still resume). The stepping uses no random numbers; the fill's seed is
 covered by :meth:`Simulation.content_hash` (:func:`simulation_hash`: initial arrays + run
 arguments), which a checkpoint must match.
 
@@ -36,13 +38,20 @@ __all__ = ["CHECKPOINT_FORMAT", "read_checkpoint", "replay_frames", "restore_che
 
 CHECKPOINT_FORMAT = "warp-organs-checkpoint"
 """``format`` field of a checkpoint's metadata (with ``version`` :data:`_CHECKPOINT_VERSION`)."""
-_CHECKPOINT_VERSION = 2
-"""2: Verlet list entries are cell-order slots and the rebuild is gated on the device (version 1
-stored particle indices and a rebuild schedule: refused, not misread)."""
-_WALK_SKIP = frozenset({"sim", "solver", "boundary", "surface", "_pinned"})
+_CHECKPOINT_VERSION = 3
+"""3: the state's slot -> user map ``host.ids`` when the particles were sorted by cell (device
+arrays in slot order). 2: Verlet list entries are cell-order slots and the rebuild is gated on
+the device (read as version 3 without a map). Version 1 stored particle indices and a rebuild
+schedule: refused, not misread."""
+_READS = (2, 3)
+"""Checkpoint versions this code resumes."""
+_HASH_SCHEME = 2
+"""Version tag inside :func:`simulation_hash` (unchanged by version 3, so version 2 checkpoints
+still match their simulation)."""
+_WALK_SKIP = frozenset({"sim", "solver", "boundary", "surface", "_pinned", "_perm", "_scratch"})
 """Attributes not followed when collecting a simulation's device arrays (back references,
-static geometry whose handles are rebuilt identically, and the state's pinned host staging
-buffers)."""
+static geometry whose handles are rebuilt identically, the state's pinned host staging
+buffers and permutation scratch, and its slot -> user map, which is stored as ``host.ids``)."""
 
 
 def _device_arrays(sim) -> dict:
@@ -114,9 +123,9 @@ def read_checkpoint(path) -> dict:
     if not isinstance(meta, dict) or meta.get("format") != CHECKPOINT_FORMAT:
         raise WarpOrgansError(f"checkpoint {str(p)!r} is not a warp-organs checkpoint (no format "
                               f"{CHECKPOINT_FORMAT!r}); delete it and run again without resume")
-    if meta.get("version") != _CHECKPOINT_VERSION:
+    if meta.get("version") not in _READS:
         raise WarpOrgansError(f"checkpoint {str(p)!r} has format version {meta.get('version')!r}, this warp-organs "
-                              f"reads version {_CHECKPOINT_VERSION}; run again without resume")
+                              f"reads versions {', '.join(map(str, _READS))}; run again without resume")
     need = ("frame", "n_frames", "steps", "clock_steps", "t_start", "dt", "substeps", "base_substeps",
             "device", "sim_hash", "count")
     missing = [k for k in need if k not in meta]
@@ -139,7 +148,7 @@ def simulation_hash(sim, **run_args) -> str:
     def put(x):
         h.update(repr(x).encode())
 
-    put((CHECKPOINT_FORMAT, _CHECKPOINT_VERSION, sim.device, sim.dim, [o.name for o in sim.objects],
+    put((CHECKPOINT_FORMAT, _HASH_SCHEME, sim.device, sim.dim, [o.name for o in sim.objects],
          sim.effect_names, repr(sim._dt_request), sim._safety, sim.escape_margin, sim.wall_active,
          float(sim.solver.damping), sim.solver.gravity.tolist(), sorted(run_args.items())))
     for a in (sim.rest_positions, sim.radii, sim.layers, sim.object_of, sim.state.origin):
@@ -169,6 +178,8 @@ def restore_checkpoint(sim, ck: dict, sim_hash: str, n_frames: int) -> int:
     if int(meta["base_substeps"]) != sim.base_substeps:
         raise WarpOrgansError(f"{where}: stiffness substeps {meta['base_substeps']} differ from this run's "
                               f"{sim.base_substeps}; run again without resume")
+    # the slot order first: the device arrays below are stored in it
+    sim.state._set_ids(ck["host.ids"] if "host.ids" in ck else np.arange(sim.state.count))
     arrays = _device_arrays(sim)
     for name, arr in arrays.items():
         key = "dev." + name
@@ -218,6 +229,8 @@ def write_checkpoint(sim, path, frame: int, n_frames: int, sim_hash: str, hist: 
             data["nbr." + k] = np.asarray(v)
     data["host.reference_positions"] = np.asarray(sim.reference_positions, np.float64)
     data["host.radii_host"] = np.asarray(sim.state._radii_host)
+    if sim.state.is_reordered:
+        data["host.ids"] = sim.state.ids
     data["hist.positions"] = np.stack(hist.positions)
     for k in METRIC_NAMES:
         data["hist.metric." + k] = np.asarray(hist.rows[k], np.float64)

@@ -25,6 +25,14 @@ the count is raised so that each particle moves at most a quarter of its own rad
 (never below the stiffness count; lowered again, with hysteresis, once the motion slows down; the
 choice depends only on the state, so runs stay bit-identical). A numeric ``dt`` is used as given.
 
+Cell order (``Simulation(sort_every=)``): with a Verlet list (a pair-range effect:
+``lennard_jones``, ``inter_object``, ...) and every term able to follow a permutation
+(:class:`~warp_organs.engine.terms.PermutableTerm`: all the bundled effects but
+``oriented_particles``), the particles are sorted by cell after a frame in which ``sort_every``
+list rebuilds have happened (:meth:`~warp_organs.engine.Solver.sort`; by default on CUDA only).
+Everything the user sees stays in user order: :meth:`Simulation.positions`, the metrics and the
+``_positions`` of every frame, the result, recorders and checkpoints (which store the order).
+
 Checkpoints (``Simulation.run(checkpoint_every=k, checkpoint=PATH)``, ``run(resume=PATH)``,
 bit-identical to an uninterrupted run on the same device) are written, read and restored by
 :mod:`warp_organs.deform.checkpoint`; the returned metrics are a
@@ -59,6 +67,11 @@ from .result import FrameHistory, SimulationResult
 __all__ = ["SimObject", "Simulation"]
 
 _POST_ORDER = ("oriented_particles", "prescribed_motion", "obstacles", "springs", "fracture")
+
+SORT_EVERY_CUDA = 8
+"""``Simulation(sort_every=None)`` on CUDA: sort by cell after a frame with this many list rebuilds
+since the last sort (on the CPU the default is 0, never: the CPU is the reference path and its
+caches hold a scene either way)."""
 
 _MAX_ADAPT_FACTOR = 64
 _MAX_ADAPT_EXTRA = 4096
@@ -155,11 +168,17 @@ class Simulation:
         2 for disks in the plane z = 0 (the paper's 2D figures: disk masses density x pi R^2, z
         motion zeroed by the solver, "volume" metric = hull area [mm^2]); default the
         boundary's dimension, else 3.
+    sort_every : int, optional
+        Sort the particles by cell after a frame with this many Verlet-list rebuilds since the
+        last sort (0: never; None: :data:`SORT_EVERY_CUDA` on CUDA, 0 on the CPU). Needs a
+        pair-range effect and every effect able to follow the permutation (see the module
+        docstring); otherwise nothing is sorted (:attr:`sorting` says which). Speed only: results
+        agree with an unsorted run to float rounding of the summation order.
     """
 
     def __init__(self, objects: Sequence[SimObject], effects: Sequence, *, boundary=None, device=None,
                  dt="auto", safety: float = 0.1, capture: bool | None = None, escape_margin: float = 0.5,
-                 dim: int | None = None):
+                 dim: int | None = None, sort_every: int | None = None):
         wp.init()
         self.device: str = default_device(device)
         if not objects:
@@ -269,6 +288,22 @@ class Simulation:
         lo, hi = pos.min(0), pos.max(0)
         pad = self.escape_margin * float(np.linalg.norm(hi - lo)) + 2 * float(rad.max())
         self._box = (lo - pad, hi + pad)
+        if sort_every is None:
+            sort_every = SORT_EVERY_CUDA if wp.get_device(self.device).is_cuda else 0
+        integer(sort_every, "Simulation: sort_every (list rebuilds; 0: never)", lo=0)
+        self.sort_every: int = int(sort_every)
+        """List rebuilds between two sorts by cell (0: never)."""
+        self._permute_others = [t for t in self.terms.values() if t not in self.force_terms] + [_ObjectIds(self)]
+        self.sorting: bool = self.sort_every > 0 and self.solver.can_sort(self._permute_others)
+        """Whether this simulation sorts its particles by cell (``sort_every`` > 0, a Verlet list and
+        every term with a ``permute`` member)."""
+
+    def _maybe_sort(self, builds: int | None = None) -> bool:
+        """After a frame: sort by cell when due (:attr:`sort_every` list rebuilds since the last
+        sort). Returns True if it sorted."""
+        if not self.sorting:
+            return False
+        return self.solver.maybe_sort(self.state, self._permute_others, builds=builds, every=self.sort_every)
 
     def _init_orientations(self, state) -> None:
         """Oriented objects (material model "oriented"): enable the state's orientations and set each
@@ -369,7 +404,7 @@ class Simulation:
         if n == 0 or self.frame_dt <= 0:
             return 1
         T = self.frame_dt
-        v = st.velocities.numpy()[:n].astype(np.float64)
+        v = st._np("velocities").astype(np.float64)
         speed = np.sqrt(np.sum(v * v, axis=1))
         g = np.array(self.solver.gravity, np.float64)
         if self.dim == 2:
@@ -378,7 +413,7 @@ class Simulation:
         c = float(self.solver.damping)
         gain = gm * T if c * T < 1e-6 else gm * (-math.expm1(-c * T)) / c
         if gain > 0:
-            free = st.inv_masses.numpy()[:n] > 0
+            free = st._np("inv_masses") > 0
             speed = speed + gain * free
         ratio = speed / self.radii
         ratio = ratio[np.isfinite(ratio)]
@@ -454,8 +489,8 @@ class Simulation:
     def check(self) -> None:
         """Raise :class:`SimulationUnstable` on NaN/inf or a runaway particle."""
         st = self.state
-        x = st.positions.numpy()[: st.count]
-        v = st.velocities.numpy()[: st.count]
+        x = st._np("positions").copy()
+        v = st._np("velocities")
         bad = ~(np.isfinite(x).all(1) & np.isfinite(v).all(1))
         why = "a non-finite position/velocity"
         if not bad.any():
@@ -500,7 +535,7 @@ class Simulation:
             for t in self.force_terms:
                 f = wp.zeros(st.capacity, dtype=wp.vec3, device=self.device)
                 t.apply(self.solver, st, f, grid)
-                fi = f.numpy()[i]
+                fi = f.numpy()[int(st.slot_of[i]) if st.is_reordered else i]
                 mag = float(np.linalg.norm(fi)) if np.all(np.isfinite(fi)) else math.inf
                 if mag > best_f:
                     best, best_f = t.name, mag
@@ -631,6 +666,7 @@ class Simulation:
             hist.per_frame.append(self.substeps)
             if check:
                 self.check()
+            self._maybe_sort()
             record(f)
             if progress is not None:
                 progress(f, n_frames)
@@ -653,12 +689,24 @@ class Simulation:
             self.step_frame()
             if check:
                 self.check()
+            self._maybe_sort()
         self.t_start = 0.0
         self.clock.zero_()
         self.steps = 0
         self._clock_steps = 0
         self._graph = None if self.needs_clock else self._graph
         self.reference_positions = self.positions()
+
+
+class _ObjectIds:
+    """The simulation's object number per particle (``Simulation.object_ids``) as an object that
+    follows a permutation of the particles (:class:`~warp_organs.engine.terms.PermutableTerm`)."""
+
+    def __init__(self, sim):
+        self.sim = sim
+
+    def permute(self, perm, inverse) -> None:
+        self.sim.state.permute_array(self.sim.object_ids, perm)
 
 
 def _frame_count(duration: float, fps: float, checkpoint_every, checkpoint) -> int:

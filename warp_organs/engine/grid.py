@@ -40,7 +40,7 @@ from ..kernels.neighbors import (
     nlist_order_kernel,
     serial_scan_kernel,
 )
-from ..kernels.particle import neighbor_count_kernel, neighbor_fill_kernel
+from ..kernels.particle import iota_kernel, neighbor_count_kernel, neighbor_fill_kernel
 
 __all__ = ["NeighborGrid", "neighbor_pairs", "grid_dims_for", "list_particles"]
 
@@ -190,6 +190,9 @@ class NeighborGrid:
         """Device counter of list builds: ``build_count.numpy()[0]``."""
         self.last_stats = np.zeros(4, dtype=np.int64)
         """``stats`` as read by the last :meth:`adapt`."""
+        self.sorted_at: int = -1
+        """:attr:`build_count` when the particles were last sorted by this list's cell order
+        (``Solver.sort``; -1: never)."""
         self._row_major = not wp.get_device(device).is_cuda
         self.store_all: int = int(self._row_major)
         """List build: 1 = store every candidate, count the kept (CPU: branch-free), 0 = store the
@@ -441,7 +444,20 @@ class NeighborGrid:
             self._want = int(min(math.ceil(1.15 * int(s[0]) / 8.0) * 8, self.max_width))
             self._key = None
 
-    _STATE_KEYS = ("x_ref", "r_ref", "order", "nnb", "nbr", "flag", "stats")
+    def permute(self, state, perm) -> None:
+        """Follow ``state.reorder(perm)`` with ``perm`` = this list's cell order (``order[:n]``):
+        the list's entries, counts, cell index and cell-ordered copy are per slot and stay; the
+        particle of slot ``t`` is now particle ``t`` (``order`` and ``inv`` become the identity)
+        and the reference positions and radii of the last build are gathered with the state."""
+        n = state.count
+        if not self.has_list or n == 0:
+            return
+        state.permute_array(self.x_ref, perm)
+        state.permute_array(self.r_ref, perm)
+        wp.launch(iota_kernel, dim=n, outputs=[self.order], device=self.device)
+        wp.launch(iota_kernel, dim=n, outputs=[self.inv], device=self.device)
+
+    _STATE_KEYS = ("x_ref", "r_ref", "order", "nnb", "nbr", "flag", "stats", "build_count")
 
     def _state_keys(self) -> tuple:
         # the own cell grid's overflow gather reads the last build's cell index between builds
@@ -454,7 +470,8 @@ class NeighborGrid:
             return {}
         d = {name: getattr(self, name).numpy().copy() for name in self._state_keys()}
         d.update({"max_nb": np.int64(self.max_nb), "stride": np.int64(self.stride), "skin": np.float64(self.skin),
-                  "factor": np.float64(self._factor), "pad_unit": np.float64(self.pad_unit)})
+                  "factor": np.float64(self._factor), "pad_unit": np.float64(self.pad_unit),
+                  "sorted_at": np.int64(self.sorted_at)})
         return d
 
     def load_state_dict(self, state, d: dict) -> None:
@@ -471,6 +488,7 @@ class NeighborGrid:
                 wp.copy(arr, wp.array(np.asarray(d[name]), dtype=arr.dtype, device=self.device))
         self.skin = float(d["skin"])
         self.pad_unit = float(d["pad_unit"])
+        self.sorted_at = int(d.get("sorted_at", -1))
         n = state.count
         if self.cells and not all(k in d for k in ("ckey", "cstart", "cend", "over")):
             self.flag.fill_(2)  # written on the hash grid: no cell index to resume from, rebuild first

@@ -42,6 +42,7 @@ from .terms import (
     EnergyTerm,
     ForceTerm,
     LennardJones,
+    PermutableTerm,
     StableDtTerm,
     allows_half_lists,
     lists_fast_path,
@@ -119,6 +120,20 @@ class Solver:
         every term that reads the list is the 12-6 fast path and ``list_lanes`` is 1, off on
         CUDA (there the scatter would depend on atomic order: full lists and a gather keep runs
         repeatable). Speed only: results differ from full lists by float64 summation order.
+    sort_every : int
+        Keep the particles sorted by cell (0, the default: never). After a block of steps
+        (:meth:`simulate`'s ``capture_chunk``) in which this many list rebuilds have happened
+        since the last sort (the first block counts as due), the state is put into the cell
+        order of the last list build (:meth:`sort`): neighbours in space become neighbours in
+        memory, so the per-particle reads and writes of every step are coalesced on a GPU. Needs
+        a Verlet list and every term with a ``permute`` member
+        (:class:`~warp_organs.engine.terms.PermutableTerm`); otherwise nothing is sorted. The
+        state keeps the user's order in :attr:`~warp_organs.engine.state.ParticleState.ids` and
+        every host accessor returns user order, but its raw device arrays are in slot order: off
+        by default for a bare solver, whose caller may index them by particle (the fill does).
+        Results: the sort itself moves no particle and changes no sum (the list's order is kept);
+        later rebuilds break ties between particles of one cell by the new slot order, so runs
+        with and without sorting agree to float rounding of the summation order.
     """
 
     def __init__(self, terms: Sequence = (), *, boundary=None, integrator: str = "semi_implicit",
@@ -126,7 +141,7 @@ class Solver:
                  device: str | None = None, capture_chunk: int = 50, neighbor_list: bool = True,
                  neighbor_skin: float = 0.3, list_lanes: int = 1, neighbor_half: bool | None = None,
                  list_unroll: int | None = None, neighbor_grid: str | None = None,
-                 fused_step: bool | None = None):
+                 fused_step: bool | None = None, sort_every: int = 0):
         wp.init()
         forces = []
         for t in terms:
@@ -190,6 +205,14 @@ class Solver:
         self._graphs: dict = {}
         self.steps_taken: int = 0
         """Total steps run by this solver."""
+        if isinstance(sort_every, bool) or int(sort_every) != sort_every or sort_every < 0:
+            raise WarpOrgansError(f"Solver: sort_every must be a whole number of list rebuilds >= 0 (0: never), "
+                                  f"got {sort_every!r}")
+        self.sort_every: int = int(sort_every)
+        """List rebuilds between two sorts by cell (0: never; see the class docstring)."""
+        self.sorts: int = 0
+        """Sorts by cell done so far (:meth:`sort`)."""
+        self._perm_bufs: dict = {}
 
     # ------------------------------------------------------------------ helpers
     def _dim(self, state) -> int:
@@ -405,17 +428,20 @@ class Solver:
                 self.steps_taken += chunk
                 if verlet:
                     self.grid_for(state).adapt(state.count)
+                    self.maybe_sort(state)
             rest = n_steps % chunk
             if rest:
                 for _ in range(rest):
                     self.step(state, state, dt)
                 if verlet:
                     self.grid_for(state).adapt(state.count)
+                    self.maybe_sort(state)
         else:
             for k in range(n_steps):
                 self.step(state, state, dt)
                 if verlet and ((k + 1) % chunk == 0 or k + 1 == n_steps):
                     self.grid_for(state).adapt(state.count)
+                    self.maybe_sort(state)
         if check:
             self.check_finite(state)
 
@@ -472,10 +498,69 @@ class Solver:
             self._graphs[key] = g
         return g
 
+    # ------------------------------------------------------------------ cell order
+    def can_sort(self, others=()) -> bool:
+        """Whether :meth:`sort` may run: a Verlet list, and a ``permute`` member on every term
+        (and on each of ``others``, objects that hold per-particle data of their own)."""
+        return (self.neighbor_list and bool(self.terms) and self._range_factor() > 0
+                and all(isinstance(t, PermutableTerm) for t in list(self.terms) + list(others)))
+
+    def maybe_sort(self, state, others=(), builds: int | None = None, every: int | None = None) -> bool:
+        """Sort ``state`` by cell (:meth:`sort`) when ``every`` (default :attr:`sort_every`) list
+        rebuilds have happened since the last sort (never sorted: at once); ``builds``: the grid's
+        device build counter when the caller has it already (else one small readback). Returns
+        True if it sorted."""
+        every = self.sort_every if every is None else int(every)
+        if every <= 0 or state.count == 0 or not self.can_sort(others):
+            return False
+        grid = self.grid_for(state)
+        if not grid.has_list:
+            return False
+        b = int(grid.build_count.numpy()[0]) if builds is None else int(builds)
+        if grid.sorted_at >= 0 and b - grid.sorted_at < every:
+            return False
+        self.sort(state, others)
+        grid.sorted_at = b
+        return True
+
+    def sort(self, state, others=()) -> None:
+        """Put ``state``'s particles into the cell order of the last Verlet list build, now.
+
+        :meth:`~warp_organs.engine.state.ParticleState.reorder` with ``perm`` = the list's cell
+        order, then the list follows (its entries are cell-order slots, which do not change: only
+        the slot -> particle map becomes the identity) and every term and object of ``others``
+        gets ``permute(perm, inverse)`` (each once). Launches and copies only, no host sync; the
+        arrays keep their addresses, so captured graphs stay valid. Outside a graph capture."""
+        if not self.can_sort(others):
+            raise WarpOrgansError("Solver.sort: needs a Verlet list and a permute(perm, inverse) member on every term "
+                                  "(engine.terms.PermutableTerm)")
+        n = state.count
+        if n == 0:
+            return
+        self.prepare(state)
+        grid = self.grid_for(state)
+        bufs = self._perm_bufs.get(state.device)
+        if bufs is None or bufs[0].shape[0] < state.capacity:
+            bufs = tuple(wp.empty(state.capacity, dtype=wp.int32, device=state.device) for _ in range(2))
+            self._perm_bufs[state.device] = bufs
+        perm, inverse = bufs
+        wp.copy(perm, grid.order, count=n)
+        wp.copy(inverse, grid.inv, count=n)
+        perm, inverse = perm[:n], inverse[:n]
+        state.reorder(perm, inverse)
+        grid.permute(state, perm)
+        done: set = set()
+        for t in list(self.terms) + list(others):
+            if id(t) not in done:
+                done.add(id(t))
+                t.permute(perm, inverse)
+        self.sorts += 1
+
     def check_finite(self, state) -> None:
-        """Raise :class:`SimulationUnstable` if any position or velocity is NaN/inf."""
-        x = state.positions.numpy()[: state.count]
-        v = state.velocities.numpy()[: state.count]
+        """Raise :class:`SimulationUnstable` if any position or velocity is NaN/inf (the particle
+        named by its user index)."""
+        x = state._np("positions")
+        v = state._np("velocities")
         i = first_nonfinite(x, v)
         if i is not None:
             try:
@@ -529,13 +614,14 @@ class Solver:
         return dt
 
     def speeds(self, state) -> np.ndarray:
-        """|v| per particle (count,) float64 [mm/s]."""
+        """|v| per particle (count,) float64 [mm/s], user order."""
         if state.count == 0:
             return np.zeros(0)
         out = wp.empty(state.count, dtype=float, device=state.device)
         wp.launch(speed_kernel, dim=state.count, inputs=[state.velocities, state.flags], outputs=[out],
                   device=state.device)
-        return out.numpy().astype(np.float64)
+        s = out.numpy().astype(np.float64)
+        return s if not state.is_reordered else s[state.slot_of]
 
     def max_speed(self, state) -> float:
         """Largest particle speed [mm/s]."""

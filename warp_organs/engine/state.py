@@ -14,6 +14,14 @@ copied, compacted and cloned with the other arrays from then on); a state withou
 particles never allocates them (both stay None). The normal of particle ``i`` is its local z
 axis rotated by its quaternion (:func:`normals_from_quaternions`).
 
+Cell order (:meth:`ParticleState.reorder`, driven by ``Solver(sort_every=)``): the slots of the
+arrays may hold the particles in another order than the user's (the order of :meth:`add`), so
+that neighbours in space are neighbours in memory. Every per-particle array is permuted together,
+:attr:`~ParticleState.ids` maps slot -> user index and :attr:`~ParticleState.slot_of` back; every
+host accessor (``positions_numpy`` and the others) returns, and every setter takes, user order,
+so the order of the slots is visible only to kernels and to code reading the raw device arrays.
+A state that was never reordered has the identity order and allocates nothing for it.
+
 Flags (``uint32`` per particle): bit 0 ``ACTIVE`` (a live particle; inactive ones exert and feel
 no force and do not move), bit 1 ``PINNED`` (does not move, velocity kept 0), bit 2
 ``IN_CONTACT`` (the solver found it touching the wall on its last step). These constants are the
@@ -32,7 +40,7 @@ from .._util import default_device
 from .._validate import finite_number, first_nonfinite
 from ..errors import WarpOrgansError
 from ..kernels import flags as _flags
-from ..kernels.particle import set_radii_kernel
+from ..kernels.particle import gather_kernel, invert_kernel, set_radii_kernel
 from .grid import grid_dims_for
 
 __all__ = ["ParticleState", "FLAG_ACTIVE", "FLAG_PINNED", "FLAG_IN_CONTACT", "quaternions_from_normals",
@@ -143,6 +151,14 @@ class ParticleState:
         """Angular velocities [rad/s] (world frame), ``wp.array(dtype=wp.vec3)``; None until
         :meth:`enable_orientations`."""
         self._radii_host = np.zeros(0, np.float32)
+        """Radii [mm] on the host, in USER order (extremes and :meth:`set_radii`)."""
+        self._perm: dict | None = None
+        """Cell order: ``{"ids": slot -> user, "slot_of": user -> slot}`` int32 device arrays of
+        length capacity (None: slot order = user order; see :meth:`reorder`)."""
+        self._perm_host: dict = {}
+        """Host copies of ``_perm`` (filled on first use after a reorder)."""
+        self._scratch: dict = {}
+        """Device scratch per dtype for the permutation gathers (allocated on first use)."""
         self._alloc(max(int(capacity), 1))
 
     # ------------------------------------------------------------------ storage
@@ -163,6 +179,13 @@ class ParticleState:
             if old is not None and self.count > 0:
                 wp.copy(new, old, count=self.count)
             setattr(self, name, new)
+        if self._perm is not None:
+            for key, old in self._perm.items():
+                new = wp.array(np.arange(capacity, dtype=np.int32), dtype=wp.int32, device=dev)
+                if self.count:
+                    wp.copy(new, old, count=self.count)
+                self._perm[key] = new
+        self._scratch = {}
         self.capacity = capacity
 
     def enable_orientations(self) -> None:
@@ -262,6 +285,11 @@ class ParticleState:
             dst = getattr(self, name)
             src = wp.array(arr, dtype=dst.dtype, device=dev)
             wp.copy(dst, src, dest_offset=start, count=k)
+        if self._perm is not None:  # new particles: user index = slot (appended at the end of both orders)
+            new = wp.array(np.arange(start, start + k, dtype=np.int32), dtype=wp.int32, device=dev)
+            for arr in self._perm.values():
+                wp.copy(arr, new, dest_offset=start, count=k)
+            self._perm_host = {}
         self.count = start + k
         self._radii_host = np.concatenate([self._radii_host[:start], data["radii"]])
         return np.arange(start, start + k, dtype=np.int64)
@@ -280,7 +308,7 @@ class ParticleState:
         return a / ln[:, None]
 
     def set_radii(self, indices, radii) -> None:
-        """Set radii [mm] of particles ``indices`` and update their masses."""
+        """Set radii [mm] of particles ``indices`` (user indices) and update their masses."""
         idx = np.atleast_1d(np.asarray(indices, dtype=np.int64))
         r = np.broadcast_to(np.asarray(radii, dtype=np.float64), idx.shape).astype(np.float32)
         if len(idx) == 0:
@@ -289,30 +317,33 @@ class ParticleState:
             raise WarpOrgansError(f"set_radii: index out of range [0, {self.count})")
         if not np.all(r > 0):
             raise WarpOrgansError("set_radii: radii must be > 0 mm")
+        slots = idx if self._perm is None else self.slot_of[idx].astype(np.int64)
         wp.launch(set_radii_kernel, dim=len(idx),
-                  inputs=[wp.array(idx.astype(np.int32), dtype=wp.int32, device=self.device),
+                  inputs=[wp.array(slots.astype(np.int32), dtype=wp.int32, device=self.device),
                           wp.array(r, dtype=wp.float32, device=self.device), self.density, self.dim],
                   outputs=[self.radii, self.masses, self.inv_masses, self.clearance], device=self.device)
         self._radii_host[idx] = r
 
     def compact(self, keep_mask) -> np.ndarray:
-        """Keep only particles where ``keep_mask`` (count,) is True, preserving order.
+        """Keep only particles where ``keep_mask`` (count,) is True, preserving (user) order.
 
-        Returns the old indices of the kept particles (new index k was old ``result[k]``).
+        Returns the old indices of the kept particles (new index k was old ``result[k]``). The
+        slots of the kept particles are in user order afterwards (:meth:`reorder` undone).
         """
         keep = np.asarray(keep_mask, dtype=bool).reshape(-1)
         if keep.shape[0] != self.count:
             raise WarpOrgansError(f"compact: keep_mask has {keep.shape[0]} entries, state has {self.count}")
         old = np.nonzero(keep)[0]
         n = len(old)
-        if n == self.count:
+        if n == self.count and self._perm is None:
             return old
         for name in self._fields():
             a = getattr(self, name)
-            host = a.numpy()[: self.count][old]
+            host = self._np(name)[old]  # user order
             if n:
                 wp.copy(a, wp.array(host, dtype=a.dtype, device=self.device), count=n)
         self.count = n
+        self._perm, self._perm_host = None, {}
         self._radii_host = self._radii_host[old]
         return old
 
@@ -327,6 +358,9 @@ class ParticleState:
         for name in self._fields():
             setattr(other, name, wp.clone(getattr(self, name)))
         other._radii_host = self._radii_host.copy()
+        other._perm = None if self._perm is None else {k: wp.clone(v) for k, v in self._perm.items()}
+        other._perm_host = {k: v.copy() for k, v in self._perm_host.items()}
+        other._scratch = {}
         return other
 
     copy = clone
@@ -341,6 +375,14 @@ class ParticleState:
             if other.count:
                 wp.copy(getattr(self, name), getattr(other, name), count=other.count)
         self._radii_host = other._radii_host.copy()
+        if other._perm is None:
+            self._perm = None
+        else:
+            self._ensure_perm()
+            for key, arr in other._perm.items():
+                if other.count:
+                    wp.copy(self._perm[key], arr, count=other.count)
+        self._perm_host = {k: v.copy() for k, v in other._perm_host.items()}
         self.origin = other.origin.copy()
         self.density, self.dim = other.density, other.dim
 
@@ -348,6 +390,135 @@ class ParticleState:
         """Forget cached wall distances (call after moving the boundary or teleporting particles)."""
         if self.count:
             self.clearance.fill_(-1.0)
+
+    # ------------------------------------------------------------------ cell order
+    @property
+    def is_reordered(self) -> bool:
+        """True once :meth:`reorder` has run (the slots may hold the particles out of user order)."""
+        return self._perm is not None
+
+    def _perm_np(self, key: str) -> np.ndarray:
+        """Host copy (count,) int32 of ``_perm[key]`` (cached until the next reorder)."""
+        if self._perm is None:
+            return np.arange(self.count, dtype=np.int32)
+        h = self._perm_host.get(key)
+        if h is None or len(h) != self.count:
+            h = self._perm[key].numpy()[: self.count].copy()
+            self._perm_host[key] = h
+        return h
+
+    @property
+    def ids(self) -> np.ndarray:
+        """User index of the particle in each slot, (count,) int32 (``arange`` when never reordered).
+        ``state.positions.numpy()[k]`` is user particle ``ids[k]``."""
+        return self._perm_np("ids").copy()
+
+    @property
+    def slot_of(self) -> np.ndarray:
+        """Slot of each user particle, (count,) int32: the inverse of :attr:`ids`."""
+        return self._perm_np("slot_of").copy()
+
+    def ids_device(self):
+        """:attr:`ids` on the device (``wp.array(dtype=wp.int32)`` of length capacity), None when the
+        state was never reordered (slot = user index)."""
+        return None if self._perm is None else self._perm["ids"]
+
+    def _ensure_perm(self) -> None:
+        if self._perm is None:
+            ident = np.arange(self.capacity, dtype=np.int32)
+            self._perm = {k: wp.array(ident, dtype=wp.int32, device=self.device) for k in ("ids", "slot_of")}
+            self._perm_host = {}
+
+    def _scratch_for(self, dtype):
+        """A device scratch array of ``dtype`` and length capacity (kept for reuse)."""
+        a = self._scratch.get(dtype)
+        if a is None or a.shape[0] < self.capacity:
+            a = wp.empty(self.capacity, dtype=dtype, device=self.device)
+            self._scratch[dtype] = a
+        return a
+
+    def _gather_into(self, src, perm, dst) -> None:
+        wp.launch(gather_kernel, dim=self.count, inputs=[src, perm], outputs=[dst], device=self.device)
+
+    def permute_array(self, arr, perm) -> None:
+        """Permute the first ``count`` entries of a per-particle device array in place:
+        ``arr[k] = old arr[perm[k]]`` (through a scratch copy, so the array keeps its address).
+        dtype vec3, float32, int32, uint32 or quat; ``perm`` an int32 device array."""
+        if self.count == 0:
+            return
+        tmp = self._scratch_for(arr.dtype)
+        self._gather_into(arr, perm, tmp)
+        wp.copy(arr, tmp, count=self.count)
+
+    def reorder(self, perm, inverse=None) -> None:
+        """Put the particles into another slot order: new slot ``k`` takes the particle of old slot
+        ``perm[k]``. Every per-particle array (positions, velocities, forces, radii, masses,
+        inv_masses, repulsion, layer, flags, clearance, and the orientations when present) is
+        permuted on the device in place (the arrays keep their addresses: captured graphs stay
+        valid); :attr:`ids` follows. User indices, and what every accessor returns, do not change.
+
+        Index data held elsewhere (a Verlet list, spring rows, pins, ...) must be permuted with it:
+        :meth:`~warp_organs.engine.Solver.sort` does all of it, for terms with a ``permute`` member.
+
+        Parameters
+        ----------
+        perm : array_like (count,) int, or ``wp.array(dtype=wp.int32)``
+            The permutation (host input is checked to be one).
+        inverse : wp.array(dtype=wp.int32), optional
+            ``inverse[perm[k]] = k`` when the caller has it (device; computed otherwise).
+        """
+        n = self.count
+        if n == 0:
+            return
+        if not isinstance(perm, wp.array):
+            p = np.asarray(perm, dtype=np.int64).reshape(-1)
+            if len(p) != n or not np.array_equal(np.sort(p), np.arange(n)):
+                raise WarpOrgansError(f"ParticleState.reorder: perm must be a permutation of 0..{n - 1} "
+                                      f"({n} entries), got {len(p)} entries")
+            perm = wp.array(p.astype(np.int32), dtype=wp.int32, device=self.device)
+        for name in self._fields():
+            self.permute_array(getattr(self, name), perm)
+        self._ensure_perm()
+        self.permute_array(self._perm["ids"], perm)
+        wp.launch(invert_kernel, dim=n, inputs=[self._perm["ids"]], outputs=[self._perm["slot_of"]],
+                  device=self.device)
+        self._perm_host = {}
+
+    def restore_order(self) -> None:
+        """Undo every :meth:`reorder`: slot = user index again (only for a state whose index data
+        lives nowhere else, e.g. after a run, before handing the raw arrays on)."""
+        if self._perm is None:
+            return
+        self.reorder(wp.clone(self._perm["slot_of"]))
+        self._perm, self._perm_host = None, {}
+
+    def _set_ids(self, ids) -> None:
+        """Set the slot -> user map directly (checkpoint restore; the arrays are loaded after)."""
+        ids = np.asarray(ids, dtype=np.int64).reshape(-1)
+        if len(ids) != self.count or not np.array_equal(np.sort(ids), np.arange(self.count)):
+            raise WarpOrgansError(f"ParticleState: ids must be a permutation of 0..{self.count - 1}")
+        if np.array_equal(ids, np.arange(self.count)):
+            self._perm, self._perm_host = None, {}
+            return
+        self._ensure_perm()
+        wp.copy(self._perm["ids"], wp.array(ids.astype(np.int32), dtype=wp.int32, device=self.device), count=self.count)
+        wp.launch(invert_kernel, dim=self.count, inputs=[self._perm["ids"]], outputs=[self._perm["slot_of"]],
+                  device=self.device)
+        self._perm_host = {}
+
+    def user_order(self, name: str):
+        """Device array (scratch, valid until the next gather of its dtype) with the first ``count``
+        entries of per-particle array ``name`` in user order; the array itself when never reordered."""
+        arr = getattr(self, name)
+        if self._perm is None:
+            return arr
+        tmp = self._scratch_for(arr.dtype)
+        self._gather_into(arr, self._perm["slot_of"], tmp)
+        return tmp
+
+    def to_slots(self, values: np.ndarray) -> np.ndarray:
+        """Rows of a user-order host array (count, ...) in slot order (for writing to the device)."""
+        return values if self._perm is None else values[self._perm_np("ids")]
 
     # ------------------------------------------------------------------ host access
     @property
@@ -361,13 +532,18 @@ class ParticleState:
         return float(self._radii_host.min()) if self.count else 0.0
 
     def _np(self, name):
-        """Host view of the first ``count`` entries of array ``name``. On the CPU a view of the
-        device array itself; on CUDA a view of a page-locked (pinned) host buffer kept per array
-        and refilled by one DMA copy (no pageable staging, no allocation per frame). Valid until
-        the next call for the same array: callers copy what they keep."""
+        """Host view of the first ``count`` entries of array ``name``, in user order. On the CPU
+        a view of the device array itself (a copy in user order when reordered); on CUDA a view of
+        a page-locked (pinned) host buffer kept per array and refilled by one DMA copy (no
+        pageable staging, no allocation per frame; when reordered, gathered into user order on
+        the device first). Valid until the next call for the same array: callers copy what they
+        keep."""
         arr = getattr(self, name)
         if not wp.get_device(arr.device).is_cuda:
-            return arr.numpy()[: self.count]
+            if self._perm is None:
+                return arr.numpy()[: self.count]
+            return arr.numpy()[: self.count][self._perm_np("slot_of")]
+        arr = self.user_order(name)
         bufs = self.__dict__.setdefault("_pinned", {})
         buf = bufs.get(name)
         if buf is None or buf.shape[0] < arr.shape[0] or buf.dtype != arr.dtype:
@@ -427,14 +603,14 @@ class ParticleState:
     def set_orientations(self, quaternions) -> None:
         """Overwrite all ``count`` orientations with unit quaternions (count, 4) (x, y, z, w)."""
         self._need_orientations("set_orientations")
-        q = self._unit_quats(quaternions, self.count)
+        q = self.to_slots(self._unit_quats(quaternions, self.count))
         wp.copy(self.orientations, wp.array(q.astype(np.float32), dtype=wp.quat, device=self.device),
                 count=self.count)
 
     def set_angular_velocities(self, omega) -> None:
         """Overwrite all ``count`` angular velocities (count, 3) [rad/s]."""
         self._need_orientations("set_angular_velocities")
-        w = np.asarray(omega, dtype=np.float64).reshape(self.count, 3)
+        w = self.to_slots(np.asarray(omega, dtype=np.float64).reshape(self.count, 3))
         wp.copy(self.angular_velocities, wp.array(w.astype(np.float32), dtype=wp.vec3, device=self.device),
                 count=self.count)
 
@@ -448,6 +624,7 @@ class ParticleState:
         p = np.asarray(positions_world, dtype=np.float64).reshape(self.count, -1)
         if p.shape[1] == 2:
             p = np.c_[p, np.zeros(self.count)]
+        p = self.to_slots(p)
         wp.copy(self.positions, wp.array((p - self.origin).astype(np.float32), dtype=wp.vec3, device=self.device),
                 count=self.count)
         self.invalidate_clearance()
@@ -457,12 +634,15 @@ class ParticleState:
         v = np.asarray(velocities, dtype=np.float64).reshape(self.count, -1)
         if v.shape[1] == 2:
             v = np.c_[v, np.zeros(self.count)]
+        v = self.to_slots(v)
         wp.copy(self.velocities, wp.array(v.astype(np.float32), dtype=wp.vec3, device=self.device), count=self.count)
 
     # ------------------------------------------------------------------ memory
     def nbytes(self) -> int:
-        """Bytes of all state arrays on the device (at the current capacity)."""
-        return int(sum(getattr(self, n).capacity for n in self._fields()))
+        """Bytes of all state arrays on the device (at the current capacity), the cell order's
+        maps and scratch included once allocated."""
+        extra = list((self._perm or {}).values()) + list(self._scratch.values())
+        return int(sum(getattr(self, n).capacity for n in self._fields()) + sum(a.capacity for a in extra))
 
     def nbytes_per_particle(self, grid_dims: tuple[int, int, int] | None = None) -> float:
         """Device bytes per valid particle: state arrays (at capacity) plus the neighbour grid.

@@ -4,7 +4,7 @@
 and :class:`BoundaryContact` (the wall rule: restitution on impact, sliding at rest). Any object
 with an ``apply(solver, state, forces, grid)`` method is a force term (:class:`ForceTerm`); the
 optional members the :class:`~warp_organs.engine.solver.Solver` reads are described there and by
-:class:`EnergyTerm` and :class:`StableDtTerm`.
+:class:`EnergyTerm`, :class:`StableDtTerm` and :class:`PermutableTerm`.
 
 Units: mm, s, g. Forces g mm s^-2, energies g mm^2 s^-2 (= nJ), damping 1/s.
 """
@@ -41,8 +41,8 @@ from ..kernels.list_half_overflow import (
 from ..kernels.particle import lj_energy_kernel, lj_forces_kernel
 from .grid import NeighborGrid, list_particles
 
-__all__ = ["ForceTerm", "EnergyTerm", "StableDtTerm", "LennardJones", "BoundaryContact", "lists_fast_path",
-           "allows_half_lists"]
+__all__ = ["ForceTerm", "EnergyTerm", "StableDtTerm", "PermutableTerm", "LennardJones", "BoundaryContact",
+           "lists_fast_path", "allows_half_lists"]
 
 
 _EMPTY: dict = {}
@@ -87,7 +87,9 @@ class ForceTerm(Protocol):
       keeps the solver off the own cell grid) and :func:`allows_half_lists` (default True: a term
       without it does not read the list, so half lists are allowed).
     - ``energy(solver, state, grid)`` (:class:`EnergyTerm`) and ``stable_dt_bound(state,
-      safety)`` (:class:`StableDtTerm`).
+      safety)`` (:class:`StableDtTerm`);
+    - ``permute(perm, inverse)`` (:class:`PermutableTerm`): the solver sorts the particles by
+      cell (``Solver(sort_every=)``) only when every term has it.
     """
 
     def apply(self, solver, state, forces, grid: NeighborGrid) -> None:
@@ -112,6 +114,25 @@ class StableDtTerm(Protocol):
 
     def stable_dt_bound(self, state, safety: float) -> float:
         """Largest stable step [s] for this term at ``safety`` (``inf`` when unbounded)."""
+        ...
+
+
+@runtime_checkable
+class PermutableTerm(Protocol):
+    """A term that follows a new slot order of the particles (:meth:`~warp_organs.engine.Solver.sort`).
+
+    Called right after :meth:`~warp_organs.engine.state.ParticleState.reorder`: every
+    per-particle array the term keeps must be gathered (``new[k] = old[perm[k]]``, e.g. with
+    :meth:`~warp_organs.engine.state.ParticleState.permute_array`) and every particle index it
+    holds relabelled (``index = inverse[index]``, :func:`~warp_organs.kernels.particle.relabel_kernel`),
+    in place (the arrays keep their addresses: captured graphs stay valid). A term without
+    per-particle data has an empty ``permute``; a term without the member keeps the solver from
+    sorting.
+    """
+
+    def permute(self, perm, inverse) -> None:
+        """Follow the permutation: ``perm[k]`` = old slot of new slot ``k``, ``inverse[old] = new``
+        (both ``wp.array(dtype=wp.int32)`` of the state's count, on its device)."""
         ...
 
 
@@ -180,6 +201,9 @@ class LennardJones:
     def range_factor(self) -> float:
         """Interaction range in units of ``R_i + R_j``."""
         return 1.0 if self.repulsive_only else float(self.cutoff)
+
+    def permute(self, perm, inverse) -> None:
+        """No per-particle data: nothing to permute (:class:`PermutableTerm`)."""
 
     def stiffness(self, r0: float) -> float:
         """``k = eps n m / r0^2`` [g s^-2], the curvature of U at its minimum."""

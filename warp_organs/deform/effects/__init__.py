@@ -34,7 +34,7 @@ Units: mm, s, g (forces g mm s^-2, pressure g mm^-1 s^-2).
 
 from __future__ import annotations
 
-from .base import ForceTerm, PostStepTerm, SimulationBound, SolverOptionsTerm, StableDtTerm, Term
+from .base import ForceTerm, PermutableTerm, PostStepTerm, SimulationBound, SolverOptionsTerm, StableDtTerm, Term
 from .motion import Motion
 from .obstacles import Obstacle, Obstacles, ObstaclesTerm, obstacle_mesh
 from .oriented import OrientedParticles, OrientedTerm, surface_normals
@@ -51,5 +51,5 @@ __all__ = [
     "PrescribedMotion", "InterObject", "VolumePreservation", "EFFECTS", "obstacle_mesh",
     "OptionTerm", "SpringsTerm", "FractureTerm", "EngineLJTerm", "ObjectLJTerm", "InterObjectTerm", "ObstaclesTerm",
     "PinsTerm", "VolumeTerm", "OrientedParticles", "OrientedTerm", "surface_normals",
-    "Term", "ForceTerm", "PostStepTerm", "SolverOptionsTerm", "StableDtTerm", "SimulationBound",
+    "Term", "ForceTerm", "PostStepTerm", "SolverOptionsTerm", "StableDtTerm", "SimulationBound", "PermutableTerm",
 ]

@@ -14,7 +14,10 @@ said by the protocols below, which the simulation checks with ``isinstance`` (th
 - :class:`SolverOptionsTerm`: sets options of the engine's integrator (``solver_options()``:
   gravity, global damping, the wall);
 - :class:`StableDtTerm`: bounds the stable time step (``stable_dt_bound(state, safety)``);
-- :class:`SimulationBound`: has a ``sim`` attribute, which the simulation sets to itself.
+- :class:`SimulationBound`: has a ``sim`` attribute, which the simulation sets to itself;
+- :class:`PermutableTerm` (the engine's protocol): follows a new slot order of the particles
+  (``permute(perm, inverse)``); the simulation sorts its particles by cell only when every term
+  of it has this member.
 
 Units: mm, s, g.
 """
@@ -24,10 +27,15 @@ from __future__ import annotations
 import abc
 from typing import ClassVar, Protocol, runtime_checkable
 
-from ..._validate import finite_number, finite_vector
-from ...errors import WarpOrgansError
+import warp as wp
 
-__all__ = ["ForceTerm", "PostStepTerm", "SimulationBound", "SolverOptionsTerm", "StableDtTerm", "Term"]
+from ..._validate import finite_number, finite_vector
+from ...engine.terms import PermutableTerm
+from ...errors import WarpOrgansError
+from ...kernels.particle import relabel_kernel
+
+__all__ = ["ForceTerm", "PermutableTerm", "PostStepTerm", "SimulationBound", "SolverOptionsTerm", "StableDtTerm",
+           "Term"]
 
 
 # ============================================================================ term protocols
@@ -87,6 +95,13 @@ class SimulationBound(Protocol):
 def _launch(sim, kernel, dim, inputs, outputs=()):
     """Launch through the simulation (it counts launches per kernel)."""
     sim.launch(kernel, dim, inputs, outputs)
+
+
+def _relabel(arr, inverse) -> None:
+    """Particle indices held in ``arr`` (int32 device array; negative entries stay) follow a
+    permutation of the particles: ``arr[k] = inverse[arr[k]]``, in place."""
+    if arr is not None and arr.shape[0]:
+        wp.launch(relabel_kernel, dim=arr.shape[0], inputs=[arr, inverse], device=arr.device)
 
 
 def _num(name, val, lo=None, strict=False, allow_none=False):

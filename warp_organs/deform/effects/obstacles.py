@@ -203,6 +203,10 @@ class ObstaclesTerm:
         self.contact = wp.zeros(max(sim.state.count, 1), dtype=wp.int32, device=dev)
         """1 for particles touching an obstacle in the last substep."""
 
+    def permute(self, perm, inverse) -> None:
+        """Follow a new slot order: the per-particle contact flags move with their particles."""
+        self.sim.state.permute_array(self.contact, perm)
+
     def post_step(self, sim, dt):
         if not self.obstacles:
             return

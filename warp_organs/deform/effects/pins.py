@@ -15,7 +15,7 @@ import warp as wp
 from ...engine.state import FLAG_PINNED
 from ...errors import WarpOrgansError
 from ...kernels.pins import pinned_motion_kernel
-from .base import _Effect, _launch, _vec3
+from .base import _Effect, _launch, _relabel, _vec3
 from .motion import Motion, _MotionTable
 
 __all__ = ["Pin", "PinsTerm", "PrescribedMotion"]
@@ -101,6 +101,11 @@ class PinsTerm:
         self.rest = wp.array((pos[idx] - st.origin).astype(np.float32), dtype=wp.vec3, device=st.device)
         self.table = _MotionTable(motions, st.device)
         self.motions = motions
+
+    def permute(self, perm, inverse) -> None:
+        """Follow a new slot order: the pinned particles' slots are relabelled (:attr:`pinned` stays
+        in user indices)."""
+        _relabel(self.index, inverse)
 
     def post_step(self, sim, dt):
         st = sim.state

@@ -79,3 +79,6 @@ class OptionTerm:
 
     def solver_options(self) -> dict:
         return dict(self.options)
+
+    def permute(self, perm, inverse) -> None:
+        """No per-particle data (:class:`~warp_organs.engine.terms.PermutableTerm`)."""

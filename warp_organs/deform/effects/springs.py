@@ -22,7 +22,7 @@ from ...errors import WarpOrgansError
 from ...kernels.fracture import spring_fracture_kernel
 from ...kernels.springs import spring_energy_kernel, spring_forces_kernel, spring_plasticity_kernel
 from ..materials import build_springs
-from .base import _Effect, _launch, _names, _num, _object_indices
+from .base import _Effect, _launch, _names, _num, _object_indices, _relabel
 
 __all__ = ["Fracture", "FractureTerm", "Springs", "SpringsTerm"]
 
@@ -102,6 +102,20 @@ class SpringsTerm:
                 [state.positions, state.velocities, state.flags, *s.row_args(), s.neighbor, s.rest, s.ks, s.kd,
                  s.broken], [forces])
 
+    def permute(self, perm, inverse) -> None:
+        """Follow a new slot order (:class:`~warp_organs.engine.terms.PermutableTerm`): the rows move
+        with their particles (``row_start``, ``row_count`` gathered) and every entry's other end is
+        relabelled; the entries themselves (rest lengths, broken flags, ...) stay where they are, so
+        every row sums its springs in the same order as before. The host description of the network
+        (``pairs``, ``row_of_entry``, ...) stays in user indices. (The sliced layout keeps its
+        entries where the user order put them: correct, but a warp's rows are no longer side by
+        side once sorted.)"""
+        s = self.springs
+        st = self.sim.state
+        st.permute_array(s.row_start, perm)
+        st.permute_array(s.row_count, perm)
+        _relabel(s.neighbor, inverse)
+
     def post_step(self, sim, dt):
         s = self.springs
         if s.count and s.has_plasticity:
@@ -161,6 +175,9 @@ class FractureTerm:
             s.fracture = wp.full(s.entries, float(elongation), dtype=float, device=sim.device)
             s.has_fracture = True
         self.springs = s
+
+    def permute(self, perm, inverse) -> None:
+        """Nothing of its own: the spring network it flags is permuted by the ``springs`` term."""
 
     def post_step(self, sim, dt):
         s = self.springs

@@ -89,6 +89,9 @@ class EngineLJTerm:
     def apply(self, solver, state, forces, grid):
         self.lj.apply(solver, state, forces, grid)
 
+    def permute(self, perm, inverse) -> None:
+        """No per-particle data (:class:`~warp_organs.engine.terms.PermutableTerm`)."""
+
     def energy(self, solver, state, grid):
         return self.lj.energy(solver, state, grid)
 
@@ -113,6 +116,9 @@ class ObjectLJTerm:
     @property
     def half_list_ok(self) -> bool:
         return self.lj.half_list_ok
+
+    def permute(self, perm, inverse) -> None:
+        """Nothing of its own (the object numbers per particle are the simulation's, which permutes them)."""
 
     def apply(self, solver, state, forces, grid):
         if grid.has_list:  # the engine's Verlet-list LJ, restricted to pairs inside masked objects
@@ -174,6 +180,9 @@ class InterObjectTerm:
     def __init__(self, cfg: InterObject):
         self.cfg = cfg
         self.sim = None
+
+    def permute(self, perm, inverse) -> None:
+        """Nothing of its own (the object numbers per particle are the simulation's)."""
 
     def apply(self, solver, state, forces, grid):
         c = self.cfg

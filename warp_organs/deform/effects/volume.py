@@ -17,7 +17,7 @@ import numpy as np
 import warp as wp
 
 from ...kernels.volume import REDUCE_BLOCKS, face_volume_partial_kernel, pressure_force_kernel, volume_reduce_kernel
-from .base import _Effect, _launch, _names, _num, _object_indices
+from .base import _Effect, _launch, _names, _num, _object_indices, _relabel
 
 __all__ = ["VolumePreservation", "VolumeTerm"]
 
@@ -145,6 +145,13 @@ class VolumeTerm:
         _launch(sim, pressure_force_kernel, int(self.vert_particle.shape[0]),
                 [state.positions, state.flags, self.vert_particle, self.vert_group, self.vf_offsets,
                  self.vf_other, self.centre, self.pressure], [forces])
+
+    def permute(self, perm, inverse) -> None:
+        """Follow a new slot order: the hull's face corners, vertex particles and the vertex -> face
+        lists are relabelled (faces and vertices keep their order, so the volume sums the same
+        terms in the same order)."""
+        for a in (self.faces, self.vert_particle, self.vf_other):
+            _relabel(a.flatten() if a.ndim > 1 else a, inverse)
 
     def stable_dt_bound(self, state, safety):
         dt = 5.0 * safety * 2.0 / math.sqrt(self._lam) if self._lam > 0 else math.inf
