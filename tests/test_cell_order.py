@@ -289,3 +289,31 @@ def test_simulation_without_a_list_or_with_an_opaque_term_does_not_sort():
     assert not sim.state.is_reordered
     assert Simulation([SimObject("a", a, np.full(len(a), 1.0), Material(model="lj"))], [],
                       device="cpu").sort_every == 0  # the CPU default: never
+
+
+def test_oriented_particles_follow_the_sort():
+    """A noisy sheet of oriented particles (scrambled user order) with a Lennard-Jones block under
+    it, 6 frames sorted after every frame: normals, positions and rotational energy in user order
+    agree with the unsorted run's to float rounding (the oriented kernel gathers its pairs from
+    the hash grid, whose in-cell order follows the slots, and sums in float32: measured
+    9.5e-7 mm in position, 2.3e-7 in the normals after 6 frames)."""
+    from warp_organs.deform.effects import LennardJonesTissue, OrientedParticles
+
+    g = np.stack(np.meshgrid(np.arange(9) * 2.0, np.arange(9) * 2.0, indexing="ij"), -1).reshape(-1, 2)
+    rng = np.random.default_rng(0)
+    p = np.c_[g - 8.0, rng.normal(0.0, 0.25, len(g))][rng.permutation(len(g))]
+    nrm = np.c_[rng.normal(0.0, 0.15, (len(p), 2)), np.ones(len(p))]
+    nrm /= np.linalg.norm(nrm, axis=1)[:, None]
+    block = _lattice(4, 2.0, jitter=0.0) - 3.0 - np.array([0.0, 0.0, 5.0])
+    out = {}
+    for se in (0, 1):
+        sheet = SimObject("sheet", p, np.full(len(p), 1.0), Material(model="oriented"), normals=nrm)
+        tissue = SimObject("tissue", block, np.full(len(block), 1.0), Material(model="lj"))
+        sim = Simulation([sheet, tissue], [OrientedParticles(), LennardJonesTissue(epsilon=0.5), Damping(2.0)],
+                         device="cpu", sort_every=se)
+        sim.run(0.15, fps=40)
+        out[se] = (sim.positions(), sim.state.normals_numpy(), sim.terms["oriented_particles"].rotational_energy(), sim)
+    (x0, n0, e0, _), (x1, n1, e1, s1) = out[0], out[1]
+    assert s1.sorting and s1.solver.sorts >= 3 and np.mean(s1.state.ids != np.arange(s1.state.count)) > 0.5
+    assert np.abs(x1 - x0).max() < 1e-5 and np.abs(n1 - n0).max() < 1e-5 and e1 == pytest.approx(e0, rel=1e-5)
+    assert not np.array_equal(x1, x0)  # measured: the summation order shows here

@@ -27,8 +27,7 @@ choice depends only on the state, so runs stay bit-identical). A numeric ``dt`` 
 
 Cell order (``Simulation(sort_every=)``): with a Verlet list (a pair-range effect:
 ``lennard_jones``, ``inter_object``, ...) and every term able to follow a permutation
-(:class:`~warp_organs.engine.terms.PermutableTerm`: all the bundled effects but
-``oriented_particles``), the particles are sorted by cell after a frame in which ``sort_every``
+(:class:`~warp_organs.engine.terms.PermutableTerm`: every bundled effect), the particles are sorted by cell after a frame in which ``sort_every``
 list rebuilds have happened (:meth:`~warp_organs.engine.Solver.sort`; by default on CUDA only).
 Everything the user sees stays in user order: :meth:`Simulation.positions`, the metrics and the
 ``_positions`` of every frame, the result, recorders and checkpoints (which store the order).

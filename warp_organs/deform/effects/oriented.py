@@ -280,6 +280,12 @@ class OrientedTerm:
             self.torques = wp.zeros(state.capacity, dtype=wp.vec3, device=state.device)
         _launch(self.sim, oriented_forces_kernel, state.count, self._inputs(state, grid), [forces, self.torques])
 
+    def permute(self, perm, inverse) -> None:
+        """Follow a new slot order of the particles (:class:`~warp_organs.engine.terms.PermutableTerm`):
+        the torques move with their particles (orientations and angular velocities are state arrays,
+        permuted with it; :attr:`oriented_indices` are user indices)."""
+        self.sim.state.permute_array(self.torques, perm)
+
     def post_step(self, sim, dt: float) -> None:
         """Integrate the orientations with the torques of the substep just taken (semi-implicit, the
         angular damping implicit; :func:`~warp_organs.kernels.oriented.orientation_step_kernel`)."""
