@@ -20,10 +20,9 @@ wp.set_module_options({"enable_backward": False})
 
 @wp.func
 def overflow_row(tid: int, lst: VerletList, p: ListParticles, mask: ObjectMask):
-    """``(i, oi)`` for a row that overflowed: the particle ``i`` of slot ``tid`` and its object
-    ``oi`` if it interacts (active, its object not masked out), else ``i = -1``. (The kernels test
-    the count themselves, before this call: a call per thread costs a rows-that-fit launch ~30 %
-    on the CPU.)"""
+    """``(i, oi)`` for a row that overflowed (the caller tested the count): the particle ``i`` of
+    slot ``tid`` and its object ``oi`` if it interacts (active, its object not masked out), else
+    ``i = -1``."""
     oi = int(0)
     i = lst.order[tid]
     if i >= 0:
@@ -81,9 +80,9 @@ def lj126_overflow_kernel(
 
     Launched every step, and almost every thread returns at once, so its arrays are arguments of
     their own, not members of the list structs (:class:`~warp_organs.kernels.neighbors.VerletList`,
-    :class:`~warp_organs.kernels.neighbors.ListParticles`): Warp's CPU code copies a struct
-    argument, arrays included, in every thread before the first line runs (~1 ns per array
-    member and thread: this launch took 1.35x as long with them)."""
+    :class:`~warp_organs.kernels.neighbors.ListParticles`): Warp's CPU code copies every struct
+    argument, arrays included, in each thread before the first line runs, which made this
+    launch measurably slower on the CPU (BENCHMARKS.md)."""
     tid = wp.tid()
     if nnb[tid] <= max_nb:
         return

@@ -61,8 +61,8 @@ class VerletList:
     ``factor (R_i + R_j) + skin`` of particle ``i = order[t]``, as cell-order slots. The arrays
     read or written once per candidate or entry, the cell-ordered copy ``xr`` and the entries
     ``nbr``, are not members: the kernels take them as arguments of their own (Warp's CPU code
-    knows the stride of a top-level 1D array at compile time, not of a struct member's: the
-    build is ~8 % slower on the CPU with them inside)."""
+    knows the stride of a top-level 1D array at compile time, not of a struct member's, and the
+    build was measurably slower on the CPU with them inside: BENCHMARKS.md)."""
 
     order: wp.array(dtype=int)
     """``order[t]``: the particle at cell-order slot ``t`` (-1: none), shape (N,)."""

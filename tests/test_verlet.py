@@ -186,7 +186,7 @@ def test_cell_index_build_equals_grid_query_build(device):
                                      (1, 1, 1)):  # the other store mode; the fallback; half lists
             g.cell_bad.fill_(bad)
             g.flag.fill_(2)
-            lst, b = g.list_struct(st), g.build_struct()
+            lst, b = g._make_list_struct(st), g._make_build_struct()  # fresh: the grid's own are shared
             lst.half, b.store_all = half, store_all
             wp.launch(nk.nlist_build_kernel, dim=n,
                       inputs=[g.grid.id, list_particles(st), lst, g.xr, g.nbr, g.cell_struct(n), b], device=device)

@@ -194,6 +194,8 @@ class NeighborGrid:
         """:attr:`build_count` when the particles were last sorted by this list's cell order
         (``Solver.sort``; -1: never)."""
         self._row_major = not wp.get_device(device).is_cuda
+        self._structs: dict = {}
+        """Struct arguments of the list kernels by name: ``(key, instance)`` (:meth:`_struct`)."""
         self.store_all: int = int(self._row_major)
         """List build: 1 = store every candidate, count the kept (CPU: branch-free), 0 = store the
         kept only (CUDA: scattered stores cost more than the branch)."""
@@ -329,10 +331,30 @@ class NeighborGrid:
         wp.launch(nlist_gather_kernel, dim=state.count, inputs=[self.order, state.positions, state.radii, state.flags],
                   outputs=[self.xr], device=self.device)
 
+    def _struct(self, name: str, key: tuple, make):
+        """The struct argument ``name``, built again by ``make()`` only when ``key`` changed (a struct
+        costs more host time to build than a launch takes to pack it; captured graphs hold their
+        own copy). The instances are shared: do not modify them."""
+        hit = self._structs.get(name)
+        if hit is None or hit[0] != key:
+            hit = (key, make())
+            self._structs[name] = hit
+        return hit[1]
+
+    def particles_struct(self, state) -> ListParticles:
+        """:func:`list_particles` of ``state``, cached while its arrays stay the same objects."""
+        key = (id(state.positions), id(state.radii), id(state.flags), id(state.masses))
+        return self._struct("particles", key, lambda: list_particles(state))
+
     def list_struct(self, state) -> VerletList:
         """The list as the kernels take it (:class:`~warp_organs.kernels.neighbors.VerletList`: cell
         order, counts, layout, range factor, skin [mm] and ``state``'s largest radius [mm]; the
-        kernels take ``xr`` and ``nbr`` as arguments of their own)."""
+        kernels take ``xr`` and ``nbr`` as arguments of their own). Cached (:meth:`_struct`)."""
+        key = (id(self.order), id(self.inv), id(self.nnb), self.slots, int(self.max_nb), self.half,
+               float(self._factor), float(self.skin), float(state.radius_max))
+        return self._struct("list", key, lambda: self._make_list_struct(state))
+
+    def _make_list_struct(self, state) -> VerletList:
         s = VerletList()
         s.order, s.inv, s.nnb = self.order, self.inv, self.nnb
         s.slot_k, s.slot_t = self.slots
@@ -342,7 +364,11 @@ class NeighborGrid:
 
     def cell_struct(self, n: int) -> CellIndex:
         """The cell index of the last build over ``n`` particles
-        (:class:`~warp_organs.kernels.neighbors.CellIndex`; cell width [mm])."""
+        (:class:`~warp_organs.kernels.neighbors.CellIndex`; cell width [mm]). Cached."""
+        key = (id(self.ckey), id(self.cstart), id(self.cend), float(self.cell), tuple(self.dims), int(n))
+        return self._struct("cells", key, lambda: self._make_cell_struct(n))
+
+    def _make_cell_struct(self, n: int) -> CellIndex:
         s = CellIndex()
         s.ckey, s.cstart, s.cend = self.ckey, self.cstart, self.cend
         s.cell_w, s.dims, s.n = float(self.cell), wp.vec3i(*self.dims), int(n)
@@ -350,7 +376,12 @@ class NeighborGrid:
 
     def build_struct(self) -> ListBuild:
         """The build's gate, reference state and statistics
-        (:class:`~warp_organs.kernels.neighbors.ListBuild`)."""
+        (:class:`~warp_organs.kernels.neighbors.ListBuild`). Cached."""
+        key = (id(self.flag), id(self.cell_bad), id(self.x_ref), id(self.r_ref), id(self.stats), id(self.build_count),
+               float(self.pad_unit), int(self.store_all))
+        return self._struct("build", key, self._make_build_struct)
+
+    def _make_build_struct(self) -> ListBuild:
         s = ListBuild()
         s.flag, s.cell_bad, s.x_ref, s.r_ref = self.flag, self.cell_bad, self.x_ref, self.r_ref
         s.stats, s.builds = self.stats, self.build_count
@@ -360,7 +391,7 @@ class NeighborGrid:
     def _build_list(self, state) -> None:
         """The (flag-gated) list build from the current cell order and index."""
         wp.launch(nlist_build_kernel, dim=state.count,
-                  inputs=[self.grid.id, list_particles(state), self.list_struct(state), self.xr, self.nbr,
+                  inputs=[self.grid.id, self.particles_struct(state), self.list_struct(state), self.xr, self.nbr,
                           self.cell_struct(state.count), self.build_struct()], device=self.device)
 
     def _rebuild_cells(self, state) -> None:

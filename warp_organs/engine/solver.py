@@ -170,6 +170,7 @@ class Solver:
         """Gravity [mm/s^2]."""
         self.device: str | None = device if device is None else default_device(device)
         self.capture_chunk: int = int(capture_chunk)
+        self._step_args: dict = {}  # the integration's struct arguments: name -> (key, instance)
         finite_number(neighbor_skin, "Solver: neighbor_skin", lo=0.0, lo_open=True, hint="it is in units of 2 R_min")
         self.neighbor_list: bool = bool(neighbor_list)
         """Whether the step keeps a Verlet list (see the class docstring)."""
@@ -361,20 +362,28 @@ class Solver:
         self.steps_taken += 1
 
     def _step_params(self, dt: float, dim: int) -> StepParams:
-        """The integration parameters of a step of ``dt`` [s] (:class:`~warp_organs.kernels.integrate.StepParams`)."""
-        p = StepParams()
-        p.dt, p.damping, p.integrator, p.dim = float(dt), float(self.damping), _INTEGRATORS[self.integrator], int(dim)
-        return p
+        """The integration parameters of a step of ``dt`` [s] (:class:`~warp_organs.kernels.integrate.StepParams`);
+        the last one is reused while they stay the same (building a struct costs more host time than a
+        launch). Shared: do not modify."""
+        key = (float(dt), float(self.damping), self.integrator, int(dim))
+        if self._step_args.get("params", (None,))[0] != key:
+            p = StepParams()
+            p.dt, p.damping, p.integrator, p.dim = key[0], key[1], _INTEGRATORS[self.integrator], key[3]
+            self._step_args["params"] = (key, p)
+        return self._step_args["params"][1]
 
     def _wall_contact(self) -> WallContact:
         """The wall and the contact rule (:class:`~warp_organs.kernels.integrate.WallContact`; no
-        wall: ``use_boundary = 0``)."""
+        wall: ``use_boundary = 0``), reused while they stay the same. Shared: do not modify."""
         c, b = self.contact, self.boundary
-        w = WallContact()
-        w.mesh, w.use_boundary = wp.uint64(b.mesh.id if b is not None else 0), int(b is not None)
-        w.restitution, w.friction, w.skin_rel = float(c.restitution), float(c.friction), float(c.skin)
-        w.margin_abs, w.margin_rel = (-1.0 if c.margin is None else float(c.margin)), 0.1
-        return w
+        key = (b.mesh.id if b is not None else 0, c)
+        if self._step_args.get("wall", (None,))[0] != key:
+            w = WallContact()
+            w.mesh, w.use_boundary = wp.uint64(key[0]), int(b is not None)
+            w.restitution, w.friction, w.skin_rel = float(c.restitution), float(c.friction), float(c.skin)
+            w.margin_abs, w.margin_rel = (-1.0 if c.margin is None else float(c.margin)), 0.1
+            self._step_args["wall"] = (key, w)
+        return self._step_args["wall"][1]
 
     def compute_forces(self, state, forces=None):
         """``f = m g + sum of the terms' forces`` on every particle (no contact rule, no motion).

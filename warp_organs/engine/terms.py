@@ -39,7 +39,7 @@ from ..kernels.list_half_overflow import (
     lj126_overflow_kernel,
 )
 from ..kernels.particle import lj_energy_kernel, lj_forces_kernel
-from .grid import NeighborGrid, list_particles
+from .grid import NeighborGrid
 
 __all__ = ["ForceTerm", "EnergyTerm", "StableDtTerm", "PermutableTerm", "LennardJones", "BoundaryContact",
            "lists_fast_path", "allows_half_lists"]
@@ -57,18 +57,25 @@ def _empty_int32(device, dtype=None):
     return _EMPTY[key]
 
 
-def _object_mask(obj, obj_mask, use_mask: int) -> ObjectMask:
-    """The object mask argument of the list kernels (:class:`~warp_organs.kernels.list_forces.ObjectMask`)."""
-    m = ObjectMask()
-    m.obj, m.obj_mask, m.use_mask = obj, obj_mask, int(use_mask)
-    return m
+def _object_mask(grid: NeighborGrid, obj, obj_mask, use_mask: int) -> ObjectMask:
+    """The object mask argument of the list kernels (:class:`~warp_organs.kernels.list_forces.ObjectMask`),
+    cached on ``grid``."""
+    def make():
+        m = ObjectMask()
+        m.obj, m.obj_mask, m.use_mask = obj, obj_mask, int(use_mask)
+        return m
+
+    return grid._struct("mask", (id(obj), id(obj_mask), int(use_mask)), make)
 
 
-def _lj126(coef) -> LJ126:
-    """The 12-6 coefficients ``[cutoff, e12, fclamp, l2]`` as the overflow kernels take them."""
-    c = LJ126()
-    c.cutoff, c.e12, c.fclamp, c.l2 = (float(v) for v in coef)
-    return c
+def _lj126(grid: NeighborGrid, coef) -> LJ126:
+    """The 12-6 coefficients ``[cutoff, e12, fclamp, l2]`` as the overflow kernels take them, cached on ``grid``."""
+    def make():
+        c = LJ126()
+        c.cutoff, c.e12, c.fclamp, c.l2 = (float(v) for v in coef)
+        return c
+
+    return grid._struct("lj126", tuple(float(v) for v in coef), make)
 
 
 # ---------------------------------------------------------------------------- term protocol
@@ -270,11 +277,11 @@ class LennardJones:
                 n, L = state.count, grid.lanes
                 coef = self._coef126()
                 facc = grid.facc if grid.half else _empty_int32(state.device, wp.vec3d)
-                lj = _lj126(coef)
+                lj = _lj126(grid, coef)
                 if grid.cells:  # no hash grid between rebuilds: the last build's cell index
                     overflow = lj126_overflow_cells_kernel
-                    over = [grid.list_struct(state), grid.xr, grid.cell_struct(n), list_particles(state),
-                            _object_mask(obj, obj_mask, use_mask), lj, 0, g, facc]
+                    over = [grid.list_struct(state), grid.xr, grid.cell_struct(n), grid.particles_struct(state),
+                            _object_mask(grid, obj, obj_mask, use_mask), lj, 0, g, facc]
                 else:
                     overflow = lj126_overflow_kernel
                     over = [grid.order, grid.nnb, int(grid.max_nb), grid.grid.id, state.positions, state.radii,
@@ -351,10 +358,8 @@ class LennardJones:
         g = wp.vec3(*(float(x) for x in gravity))
         none = _empty_int32(dev)
         forces = state_out.forces
-        lst = grid.list_struct(state_in)
-        lst.half = 0
-        over = [lst, grid.xr, grid.cell_struct(n), list_particles(state_in), _object_mask(none, none, 0), _lj126(coef),
-                1, g, _empty_int32(dev, wp.vec3d)]
+        over = [grid.list_struct(state_in), grid.xr, grid.cell_struct(n), grid.particles_struct(state_in),
+                _object_mask(grid, none, none, 0), _lj126(grid, coef), 1, g, _empty_int32(dev, wp.vec3d)]  # full lists
         self._overflow(grid, lj126_overflow_cells_kernel, n, over, forces, dev)
         kern = lj126_list_step_unroll4_kernel if solver._unroll(dev) == 4 else lj126_list_step_kernel
         wp.launch(kern, dim=n,
