@@ -14,7 +14,9 @@ mixed-object form runs in the ``neighbors`` list kernels with an object mask; it
 modules only. ``clock`` (the device clock; the motion ``wp.func``) is shared by the two
 time-dependent effects, obstacles and prescribed_motion, and loaded by no other. ``iso`` (the
 iso-surface field of the USD output) belongs to the output stage and is loaded only when a
-scene asks for ``iso_surface``.
+scene asks for ``iso_surface``. ``oriented`` (the oriented skin: pair potentials, disc contact,
+orientation step, the surface normals of the filling) is loaded only by a scene with an
+``oriented_shell`` object and the ``oriented_particles`` effect.
 
 Observed in the child process: each module's ``Module.execs`` (non-empty once loaded on a
 device) after the run, and ``wp.launch`` wrapped to record every kernel launched and its module.

@@ -7,7 +7,11 @@ the volume PI integrator, obstacle poses and velocities, pin targets, ...; found
 objects, so a new effect's arrays are included without a list to maintain), the host counters
 (steps, clock, ``t_start``, dt, the adaptive substep count), the solver's Verlet neighbour list
 (its summation order depends on when it was built), the displacement reference and the frames
-recorded so far (local float32 positions, metric rows, volumes, obstacle centres).
+recorded so far (local float32 positions, metric rows, volumes, obstacle centres). The
+orientations and angular velocities of oriented particles
+(:meth:`~warp_organs.engine.state.ParticleState.enable_orientations`) are state arrays like the
+others, so they are saved and restored when a scene has them; a state without them (every
+checkpoint written before they existed) has nothing more to restore.
 ``run(resume=PATH)`` restores it, replays the recorded frames through ``on_frame`` (so USD and
 trajectory recorders rebuild what they had) and continues: the result is bit-identical to an
 uninterrupted run on the same device. Device arrays are stored in the state's slot order, with
