@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import os
 import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -130,52 +131,13 @@ def export_result(result_path, dvf=None, rtstruct=None, phases: int = 10, *, obj
         raise WarpOrgansError("a backward DVF (dvf_inverse, --dvf-inverse) is written with the forward one: "
                               "give --dvf too")
     if dvf is not None:
-        import time as _time
-
-        t0 = _time.perf_counter()
-        dvf = Path(dvf)
         if grid is None:
             grid = _dvf_grid(traj, ks, spacing, margin, None)
-        out["dvf_inverse"], out["dvf_checks"] = [], []
-        for p, f in enumerate(frames):
-            field_ = displacement_field(traj, int(f), grid, objects=ks, support=support, margin=margin, device=device)
-            target = _with_phase(dvf, p) if len(frames) > 1 else dvf
-            out["dvf"].append(field_.write(target))
-            back = None
-            if dvf_inverse is not None:
-                back = displacement_field(traj, "rest", grid, objects=ks, reference=int(f), support=support,
-                                          margin=margin, falloff=field_.falloff, device=device)
-                bt = Path(dvf_inverse)
-                out["dvf_inverse"].append(back.write(_with_phase(bt, p) if len(frames) > 1 else bt))
-            c = dvf_checks(field_, back)
-            c.update(phase=p, frame=int(f), time=float(traj.times[f]), falloff=field_.falloff,
-                     repaired=field_.repaired, repair_max=field_.repair_max)
-            out["dvf_checks"].append(c)
-            if progress is not None:
-                progress("dvf", p + 1, len(frames))
-        out["dvf_seconds"] = _time.perf_counter() - t0
+        out.update(_export_dvfs(traj, frames, grid, ks, Path(dvf), dvf_inverse, support=support, margin=margin,
+                                device=device, progress=progress))
     if rtstruct is not None:
-        kk = [k for k in ks if traj.surfaces[k] is not None]
-        if not kk:
-            raise WarpOrgansError(f"none of the objects {[traj.object_names[k] for k in ks]} has a surface; "
-                                  f"no contours can be cut")
-        stacks = {}
-        for k in kk:
-            for p, f in enumerate(frames):
-                name = f"{traj.object_names[k]}_phase{p:02d}"
-                m = deformed_surface(traj, int(f), k, support=support)
-                lo, hi = float(m.vertices[:, 2].min()), float(m.vertices[:, 2].max())
-                z = default_z_planes(traj, k, lo, hi)
-                st = section_mesh(m, z, source=name)
-                stacks[name] = st
-                dz = np.diff(z)
-                uniform = len(dz) and np.allclose(dz, dz[0], rtol=1e-6)
-                cv = contour_volume(st, float(dz[0]) if uniform else None) if len(st) > 1 or uniform else float("nan")
-                out["volumes"][name] = (cv, abs(float(m.volume)))
-            if progress is not None:
-                progress("rtstruct", kk.index(k) + 1, len(kk))
-        cols = phase_colors(list(stacks), traj.object_names, len(frames))
-        out["rtstruct"] = write_rtstruct(rtstruct, stacks, reference, colors=cols)
+        out["rtstruct"] = _export_rtstruct(traj, frames, ks, rtstruct, reference, out["volumes"], support=support,
+                                           progress=progress)
     if slicer is not None:
         out["slicer"] = write_slicer_models(traj, slicer, phases, objects=objects, support=support, progress=progress)
     if vtk is not None:
@@ -184,6 +146,57 @@ def export_result(result_path, dvf=None, rtstruct=None, phases: int = 10, *, obj
                                name=_default_name(src), objects=objects, iso=vtk_iso, every=vtk_every, device=device)
     return out
 
+
+def _export_dvfs(traj, frames, grid, ks, dvf: Path, dvf_inverse, *, support, margin, device, progress) -> dict:
+    """The forward (and backward) DVF of each phase frame on ``grid`` and their checks: the ``dvf``,
+    ``dvf_inverse``, ``dvf_checks`` and ``dvf_seconds`` entries of :func:`export_result`."""
+    t0 = time.perf_counter()
+    out = {"dvf": [], "dvf_inverse": [], "dvf_checks": []}
+    for p, f in enumerate(frames):
+        field_ = displacement_field(traj, int(f), grid, objects=ks, support=support, margin=margin, device=device)
+        target = _with_phase(dvf, p) if len(frames) > 1 else dvf
+        out["dvf"].append(field_.write(target))
+        back = None
+        if dvf_inverse is not None:
+            back = displacement_field(traj, "rest", grid, objects=ks, reference=int(f), support=support,
+                                      margin=margin, falloff=field_.falloff, device=device)
+            bt = Path(dvf_inverse)
+            out["dvf_inverse"].append(back.write(_with_phase(bt, p) if len(frames) > 1 else bt))
+        c = dvf_checks(field_, back)
+        c.update(phase=p, frame=int(f), time=float(traj.times[f]), falloff=field_.falloff,
+                 repaired=field_.repaired, repair_max=field_.repair_max)
+        out["dvf_checks"].append(c)
+        if progress is not None:
+            progress("dvf", p + 1, len(frames))
+    out["dvf_seconds"] = time.perf_counter() - t0
+    return out
+
+
+def _export_rtstruct(traj, frames, ks, rtstruct, reference, volumes: dict, *, support, progress):
+    """One ROI ``<object>_phaseKK`` per object with a surface and phase frame, cut from the deformed
+    surface on the object's planes; fills ``volumes`` ({ROI: (contour volume, surface volume) mm^3});
+    returns the path written."""
+    kk = [k for k in ks if traj.surfaces[k] is not None]
+    if not kk:
+        raise WarpOrgansError(f"none of the objects {[traj.object_names[k] for k in ks]} has a surface; "
+                              f"no contours can be cut")
+    stacks = {}
+    for k in kk:
+        for p, f in enumerate(frames):
+            name = f"{traj.object_names[k]}_phase{p:02d}"
+            m = deformed_surface(traj, int(f), k, support=support)
+            lo, hi = float(m.vertices[:, 2].min()), float(m.vertices[:, 2].max())
+            z = default_z_planes(traj, k, lo, hi)
+            st = section_mesh(m, z, source=name)
+            stacks[name] = st
+            dz = np.diff(z)
+            uniform = len(dz) and np.allclose(dz, dz[0], rtol=1e-6)
+            cv = contour_volume(st, float(dz[0]) if uniform else None) if len(st) > 1 or uniform else float("nan")
+            volumes[name] = (cv, abs(float(m.volume)))
+        if progress is not None:
+            progress("rtstruct", kk.index(k) + 1, len(kk))
+    cols = phase_colors(list(stacks), traj.object_names, len(frames))
+    return write_rtstruct(rtstruct, stacks, reference, colors=cols)
 
 
 def add_export_arguments(p: argparse.ArgumentParser) -> argparse.ArgumentParser:
