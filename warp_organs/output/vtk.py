@@ -289,84 +289,107 @@ def write_vtk(src, directory, *, usd=None, name: str | None = None, objects=None
     traj = _as_trajectory(_find_trajectory(src) if isinstance(src, (str, Path)) else src)
     usd_path = _usd_of(src, usd)
     stage = _read_stage_parts(usd_path, traj) if usd_path is not None else None
-    ks = _selected(traj, objects)
     name = _safe(name if name is not None else _default_name(src))
     directory = Path(directory)
     if directory.exists() and not directory.is_dir():
         raise WarpOrgansError(f"{directory}: exists and is not a folder; give a folder for the VTK series")
-    sub = directory / name
-    sub.mkdir(parents=True, exist_ok=True)
     frames = list(range(0, traj.n_frames, every))
     if frames[-1] != traj.n_frames - 1:
         frames.append(traj.n_frames - 1)
-    space, common = traj.world, {"units": "mm", "SPACE": traj.world}
-    idx = {k: traj.indices(k) for k in ks}
-    iso_sel = {}
-    for k in ks:
-        if iso is False or (stage is not None and k in stage["surfaces"]):
-            continue
-        if iso:
-            lay = traj.layers[idx[k]]
-            iso_sel[k] = idx[k][lay == lay.max()] if len(lay) else idx[k]
-    parts: list[str] = []
-    entries: list[tuple[float, int, str, Path]] = []
-    files = 0
-
-    def part(pname: str) -> int:
-        if pname not in parts:
-            parts.append(pname)
-        return parts.index(pname)
-
-    boundary_file = None
-    if stage is not None and stage["boundary"] is not None:
-        v, fc = stage["boundary"]
-        boundary_file = write_vtp(polydata(v, faces=fc, field_data={**common, "name": "boundary"}),
-                                  sub / "boundary.vtp")
-        files += 1
+    w = _SeriesWriter(traj, stage, directory / name, _selected(traj, objects), iso, iso_spacing, device)
+    w.boundary()
     for f in frames:
-        t = float(traj.times[f])
-        fd = {"TimeValue": t, "frame": np.int32(f), **common}
-        P = traj.positions[f]
+        w.frame(f)
+    pvd = _write_pvd(directory / f"{name}.pvd", w.entries, traj.world)
+    return {"pvd": pvd, "directory": directory, "frames": frames, "times": [float(traj.times[f]) for f in frames],
+            "parts": w.parts, "files": w.files, "usd": usd_path}
+
+
+class _SeriesWriter:
+    """The ``.vtp`` files of :func:`write_vtk`, one method per kind of part; collects the ``.pvd``
+    entries (time, part index, name, file)."""
+
+    def __init__(self, traj, stage, sub: Path, ks, iso, iso_spacing, device):
+        self.traj, self.stage, self.sub, self.ks = traj, stage, sub, ks
+        self.iso_spacing, self.device = iso_spacing, device
+        sub.mkdir(parents=True, exist_ok=True)
+        self.common = {"units": "mm", "SPACE": traj.world}
+        self.idx = {k: traj.indices(k) for k in ks}
+        self.iso_sel = {}  # objects whose iso-surface is computed: the particles of their outermost layer
         for k in ks:
-            i = idx[k]
-            oname = traj.object_names[k]
-            pdat = {"radius": traj.radii[i].astype(np.float32), "layer": traj.layers[i].astype(np.int32),
-                    "object": np.full(len(i), k, np.int32), "id": i.astype(np.int64),
-                    "velocity": _velocity(traj, f, i),
-                    "displacement": (P[i].astype(np.float64) - traj.rest_positions[i]).astype(np.float32)}
-            fn = sub / f"{_safe(oname)}_{f:05d}.vtp"
-            write_vtp(polydata(P[i], vertices=True, point_data=pdat, field_data={**fd, "name": oname}), fn)
-            entries.append((t, part(oname), oname, fn))
-            files += 1
-            surf = None
-            if stage is not None and k in stage["surfaces"]:
-                m = stage["surfaces"][k]
-                surf = (np.asarray(m.GetPointsAttr().Get(f), np.float32),
-                        np.asarray(m.GetFaceVertexIndicesAttr().Get(f), np.int64).reshape(-1, 3))
-            elif k in iso_sel:
-                s = iso_sel[k]
-                v, fc = iso_surface(P[s], traj.radii[s], spacing=iso_spacing, device=device or "cpu")
-                surf = (v.astype(np.float32), fc)
-            if surf is not None:
-                sn = f"{oname}_surface"
-                fn = sub / f"{_safe(sn)}_{f:05d}.vtp"
-                write_vtp(polydata(surf[0], faces=surf[1], field_data={**fd, "name": sn}), fn)
-                entries.append((t, part(sn), sn, fn))
-                files += 1
-        for oname, xf, v, fc in (stage["obstacles"] if stage is not None else ()):
+            if iso is False or (stage is not None and k in stage["surfaces"]):
+                continue
+            if iso:
+                lay = traj.layers[self.idx[k]]
+                self.iso_sel[k] = self.idx[k][lay == lay.max()] if len(lay) else self.idx[k]
+        self.parts: list[str] = []
+        self.entries: list[tuple[float, int, str, Path]] = []
+        self.files = 0
+        self.boundary_file = None
+
+    def _add(self, t: float, pname: str, fn: Path) -> None:
+        if pname not in self.parts:
+            self.parts.append(pname)
+        self.entries.append((t, self.parts.index(pname), pname, fn))
+
+    def _write(self, poly, fn: Path) -> Path:
+        self.files += 1
+        return write_vtp(poly, fn)
+
+    def boundary(self) -> None:
+        """The wall, one static file (from the USD)."""
+        if self.stage is not None and self.stage["boundary"] is not None:
+            v, fc = self.stage["boundary"]
+            self.boundary_file = self._write(polydata(v, faces=fc, field_data={**self.common, "name": "boundary"}),
+                                             self.sub / "boundary.vtp")
+
+    def frame(self, f: int) -> None:
+        """Every part at frame ``f``."""
+        t = float(self.traj.times[f])
+        fd = {"TimeValue": t, "frame": np.int32(f), **self.common}
+        for k in self.ks:
+            self._particles(f, k, t, fd)
+            self._surface(f, k, t, fd)
+        for oname, xf, v, fc in (self.stage["obstacles"] if self.stage is not None else ()):
             M, pos, q = _pose(xf, f)
             w = v @ M[:3, :3] + M[3, :3]
             sn = f"obstacle_{oname}"
-            fn = sub / f"{_safe(sn)}_{f:05d}.vtp"
-            write_vtp(polydata(w.astype(np.float32), faces=fc,
-                               field_data={**fd, "name": oname, "position": pos, "orientation": q}), fn)
-            entries.append((t, part(sn), sn, fn))
-            files += 1
-        if boundary_file is not None:
-            entries.append((t, part("boundary"), "boundary", boundary_file))
-    pvd = _write_pvd(directory / f"{name}.pvd", entries, space)
-    return {"pvd": pvd, "directory": directory, "frames": frames, "times": [float(traj.times[f]) for f in frames],
-            "parts": parts, "files": files, "usd": usd_path}
+            fn = self._write(polydata(w.astype(np.float32), faces=fc,
+                                      field_data={**fd, "name": oname, "position": pos, "orientation": q}),
+                             self.sub / f"{_safe(sn)}_{f:05d}.vtp")
+            self._add(t, sn, fn)
+        if self.boundary_file is not None:
+            self._add(t, "boundary", self.boundary_file)
+
+    def _particles(self, f: int, k: int, t: float, fd: dict) -> None:
+        traj, i = self.traj, self.idx[k]
+        P = traj.positions[f]
+        oname = traj.object_names[k]
+        pdat = {"radius": traj.radii[i].astype(np.float32), "layer": traj.layers[i].astype(np.int32),
+                "object": np.full(len(i), k, np.int32), "id": i.astype(np.int64),
+                "velocity": _velocity(traj, f, i),
+                "displacement": (P[i].astype(np.float64) - traj.rest_positions[i]).astype(np.float32)}
+        fn = self._write(polydata(P[i], vertices=True, point_data=pdat, field_data={**fd, "name": oname}),
+                         self.sub / f"{_safe(oname)}_{f:05d}.vtp")
+        self._add(t, oname, fn)
+
+    def _surface(self, f: int, k: int, t: float, fd: dict) -> None:
+        """The object's iso-surface at frame ``f``: the USD's, else computed (``iso=True``), else none."""
+        surf = None
+        if self.stage is not None and k in self.stage["surfaces"]:
+            m = self.stage["surfaces"][k]
+            surf = (np.asarray(m.GetPointsAttr().Get(f), np.float32),
+                    np.asarray(m.GetFaceVertexIndicesAttr().Get(f), np.int64).reshape(-1, 3))
+        elif k in self.iso_sel:
+            s = self.iso_sel[k]
+            P = self.traj.positions[f]
+            v, fc = iso_surface(P[s], self.traj.radii[s], spacing=self.iso_spacing, device=self.device or "cpu")
+            surf = (v.astype(np.float32), fc)
+        if surf is not None:
+            sn = f"{self.traj.object_names[k]}_surface"
+            fn = self._write(polydata(surf[0], faces=surf[1], field_data={**fd, "name": sn}),
+                             self.sub / f"{_safe(sn)}_{f:05d}.vtp")
+            self._add(t, sn, fn)
 
 
 def _write_pvd(path: Path, entries, space: str) -> Path:
