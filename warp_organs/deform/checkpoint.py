@@ -7,7 +7,10 @@ the volume PI integrator, obstacle poses and velocities, pin targets, ...; found
 objects, so a new effect's arrays are included without a list to maintain), the host counters
 (steps, clock, ``t_start``, dt, the adaptive substep count), the solver's Verlet neighbour list
 (its summation order depends on when it was built), the displacement reference and the frames
-recorded so far (local float32 positions, metric rows, volumes, obstacle centres). The
+recorded so far (local float32 positions, metric rows, volumes, obstacle centres, and the
+orientations of every frame when the simulation has oriented particles: ``hist.orientations``,
+(F, N, 4) float32 in user order, replayed as ``metrics["_orientations"]``; a checkpoint without
+it replays its frames without orientations). The
 orientations and angular velocities of oriented particles
 (:meth:`~warp_organs.engine.state.ParticleState.enable_orientations`) are state arrays like the
 others, so they are saved and restored when a scene has them; a state without them (every
@@ -236,6 +239,8 @@ def write_checkpoint(sim, path, frame: int, n_frames: int, sim_hash: str, hist: 
     if sim.state.is_reordered:
         data["host.ids"] = sim.state.ids
     data["hist.positions"] = np.stack(hist.positions)
+    if hist.orientations and len(hist.orientations) == len(hist.positions):
+        data["hist.orientations"] = np.stack(hist.orientations)
     for k in METRIC_NAMES:
         data["hist.metric." + k] = np.asarray(hist.rows[k], np.float64)
     n_rec, n_obj = len(hist.positions), len(sim.objects)
@@ -253,8 +258,10 @@ def write_checkpoint(sim, path, frame: int, n_frames: int, sim_hash: str, hist: 
 def replay_frames(sim, ck: dict, start: int, hist: FrameHistory, on_frame: Callable | None) -> None:
     """Replay the frames 0..``start`` recorded in checkpoint ``ck`` into ``hist`` and through
     ``on_frame(sim, frame, metrics)`` (from the stored positions and metrics; ``metrics["_positions"]``
-    equal to the original ones bit for bit), then the substeps of the frames stepped so far."""
+    equal to the original ones bit for bit, and ``metrics["_orientations"]`` where the checkpoint
+    stored the orientations), then the substeps of the frames stepped so far."""
     pos_h = ck["hist.positions"]
+    ori_h = ck.get("hist.orientations")
     n_obj = len(sim.objects)
     if len(pos_h) != start + 1 or len(ck["hist.frame_substeps"]) != start:
         raise WarpOrgansError(f"checkpoint {ck.get('path', '')!r}: {len(pos_h)} recorded frames for frame "
@@ -265,6 +272,8 @@ def replay_frames(sim, ck: dict, start: int, hist: FrameHistory, on_frame: Calla
                   _tracked=ck["hist.tracked"][f].reshape(n_obj).copy(),
                   _centres=ck["hist.centres"][f].copy(), _local=pos_h[f].copy())
         mt["_positions"] = mt["_local"].astype(np.float64) + sim.state.origin
+        if ori_h is not None and len(ori_h) == len(pos_h):
+            mt["_orientations"] = ori_h[f].copy()
         hist.add(mt)
         if on_frame is not None:
             on_frame(sim, f, mt)

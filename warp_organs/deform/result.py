@@ -111,7 +111,8 @@ class FrameHistory:
     """The rows a :meth:`~warp_organs.deform.simulation.Simulation.run` records, one per frame
     (frame 0 included), and what a checkpoint stores of them.
 
-    ``keep_positions``: also keep each frame's LOCAL float32 positions (for checkpoints).
+    ``keep_positions``: also keep each frame's LOCAL float32 positions, and the orientations of a
+    simulation with oriented particles (for checkpoints).
     """
 
     def __init__(self, keep_positions: bool):
@@ -128,6 +129,9 @@ class FrameHistory:
         """Substeps of each simulated frame (one fewer than the frames recorded)."""
         self.positions: list = []
         """(N, 3) float32 LOCAL positions per frame (only with ``keep_positions``)."""
+        self.orientations: list = []
+        """(N, 4) float32 orientation quaternions (x, y, z, w) per frame, user order (only with
+        ``keep_positions`` and when the frames carry them: a simulation with oriented particles)."""
 
     def add(self, mt: dict) -> None:
         """Append the metrics ``mt`` of one frame (:meth:`Simulation.measure` or a replayed row)."""
@@ -138,6 +142,8 @@ class FrameHistory:
         self.cents.append(mt["_centres"])
         if self.keep_positions:
             self.positions.append(mt["_local"])
+            if mt.get("_orientations") is not None:
+                self.orientations.append(mt["_orientations"])
 
     def result(self, sim, wall_start: float) -> SimulationResult:
         """The :class:`SimulationResult` of ``sim`` after the frames recorded here
