@@ -27,10 +27,22 @@ choice depends only on the state, so runs stay bit-identical). A numeric ``dt`` 
 
 Cell order (``Simulation(sort_every=)``): with a Verlet list (a pair-range effect:
 ``lennard_jones``, ``inter_object``, ...) and every term able to follow a permutation
-(:class:`~warp_organs.engine.terms.PermutableTerm`: every bundled effect), the particles are sorted by cell after a frame in which ``sort_every``
-list rebuilds have happened (:meth:`~warp_organs.engine.Solver.sort`; by default on CUDA only).
+(:class:`~warp_organs.engine.terms.PermutableTerm`: every bundled effect), the particles are
+sorted by cell after a frame in which ``sort_every`` list rebuilds have happened
+(:meth:`~warp_organs.engine.Solver.sort`; by default on CUDA only).
 Everything the user sees stays in user order: :meth:`Simulation.positions`, the metrics and the
 ``_positions`` of every frame, the result, recorders and checkpoints (which store the order).
+
+Frames leave the device through :class:`FrameCopy`: after a frame's graph, its positions and
+velocities (gathered into user order on the device) and the few small arrays the metrics read
+(list build counter, tracked volumes, obstacle centres, broken springs) are copied into
+page-locked host buffers and one event is recorded; the host waits on that event once per frame
+and reads only those buffers (the check, the adaptive substeps, the sort decision, the metrics).
+With ``run(overlap=True)`` (the default on CUDA when the frame callback declares
+``reads_metrics_only``, as the USD and trajectory recorders do) the next frame's graph is
+launched before the frame is measured and recorded, so the host's work of frame ``f`` (hulls,
+USD, iso-surfaces) runs while the device steps frame ``f + 1``; the buffers alternate, and the
+results are those of the plain loop bit for bit.
 
 Checkpoints (``Simulation.run(checkpoint_every=k, checkpoint=PATH)``, ``run(resume=PATH)``,
 bit-identical to an uninterrupted run on the same device) are written, read and restored by
@@ -63,7 +75,7 @@ from .hulls import convex_area, convex_volume
 from .materials import Material
 from .result import FrameHistory, SimulationResult
 
-__all__ = ["SimObject", "Simulation"]
+__all__ = ["FrameCopy", "SimObject", "Simulation"]
 
 _POST_ORDER = ("oriented_particles", "prescribed_motion", "obstacles", "springs", "fracture")
 
@@ -393,17 +405,18 @@ class Simulation:
         self.substeps = int(n)
         self.dt = new_dt
 
-    def kinematic_substeps(self) -> int:
+    def kinematic_substeps(self, frame: dict | None = None) -> int:
         """Substeps needed for the next frame so that no particle moves more than a quarter of its
         radius per substep: ``n >= 4 T max_i(v_i / R_i)`` with the predicted speed ``v_i = |v_i| +
         |g| T`` (``|g| (1 - exp(-c T)) / c`` with global damping c; pinned particles: ``|v_i|``),
-        T the frame time [s]. Non-finite velocities are skipped (the check reports them)."""
+        T the frame time [s]. Non-finite velocities are skipped (the check reports them).
+        ``frame``: a :class:`FrameCopy` of the current state (else read from the device)."""
         st = self.state
         n = st.count
         if n == 0 or self.frame_dt <= 0:
             return 1
         T = self.frame_dt
-        v = st._np("velocities").astype(np.float64)
+        v = (frame["velocities"] if frame is not None else st._np("velocities")).astype(np.float64)
         speed = np.sqrt(np.sum(v * v, axis=1))
         g = np.array(self.solver.gravity, np.float64)
         if self.dim == 2:
@@ -412,7 +425,7 @@ class Simulation:
         c = float(self.solver.damping)
         gain = gm * T if c * T < 1e-6 else gm * (-math.expm1(-c * T)) / c
         if gain > 0:
-            free = st._np("inv_masses") > 0
+            free = self._host_constants()["inv_masses"] > 0
             speed = speed + gain * free
         ratio = speed / self.radii
         ratio = ratio[np.isfinite(ratio)]
@@ -421,11 +434,11 @@ class Simulation:
         need = 4.0 * T * float(ratio.max())
         return max(1, int(math.ceil(need - 1e-9))) if math.isfinite(need) else 1
 
-    def _adapt_substeps(self) -> None:
+    def _adapt_substeps(self, frame: dict | None = None) -> None:
         """dt "auto": choose this frame's substep count from the state (deterministic)."""
         base = self.base_substeps
         cur = self.substeps
-        target = max(base, min(self.kinematic_substeps(), _MAX_ADAPT_FACTOR * base + _MAX_ADAPT_EXTRA))
+        target = max(base, min(self.kinematic_substeps(frame), _MAX_ADAPT_FACTOR * base + _MAX_ADAPT_EXTRA))
         if target > cur:
             new = max(target, min(int(math.ceil(1.2 * cur)), _MAX_ADAPT_FACTOR * base + _MAX_ADAPT_EXTRA))
         elif 2 * target <= cur:  # hysteresis: lower only once clearly oversampled
@@ -450,12 +463,14 @@ class Simulation:
         for t in self.post_terms:
             t.post_step(self, self.dt)
 
-    def step_frame(self) -> None:
-        """Advance one frame (``substeps`` substeps), as a captured graph when enabled."""
+    def step_frame(self, frame: dict | None = None) -> None:
+        """Advance one frame (``substeps`` substeps), as a captured graph when enabled.
+        ``frame``: a :class:`FrameCopy` of the current state, read by dt "auto" instead of the
+        device (no host sync)."""
         if self.dt <= 0:
             raise WarpOrgansError("call configure(fps) (or run) before stepping")
         if self._dt_request == "auto":
-            self._adapt_substeps()
+            self._adapt_substeps(frame)
         n = self.substeps
         # captured or not, the same launches run (the Verlet list rebuilds itself on the device
         # when the displacement check asks), so both paths give bit-identical results
@@ -485,11 +500,11 @@ class Simulation:
             self._clock_steps += n
 
     # ------------------------------------------------------------------ checks and metrics
-    def check(self) -> None:
-        """Raise :class:`SimulationUnstable` on NaN/inf or a runaway particle."""
-        st = self.state
-        x = st._np("positions").copy()
-        v = st._np("velocities")
+    def check(self, frame: dict | None = None) -> None:
+        """Raise :class:`SimulationUnstable` on NaN/inf or a runaway particle (``frame``: a
+        :class:`FrameCopy` of the current state, else read from the device)."""
+        frame = self.copy_frame() if frame is None else frame
+        x, v = frame["positions"], frame["velocities"]
         bad = ~(np.isfinite(x).all(1) & np.isfinite(v).all(1))
         why = "a non-finite position/velocity"
         if not bad.any():
@@ -561,32 +576,56 @@ class Simulation:
         lo, hi = self._box
         return ~np.all((pos >= lo) & (pos <= hi), axis=1)
 
-    def measure(self) -> dict:
-        """Metrics of the current state (host, float64)."""
-        local = self.state._np("positions").copy()
+    def copy_frame(self) -> dict:
+        """A :class:`FrameCopy` of the current state, waited for (one host sync)."""
+        fc = self.__dict__.get("_frame_copy")
+        if fc is None:
+            fc = self._frame_copy = FrameCopy(self)
+        fc.start()
+        return fc.wait()
+
+    def _host_constants(self) -> dict:
+        """Per-particle values a run does not change, on the host in user order (masses [g],
+        1/mass), read once per :meth:`run`."""
+        c = self.__dict__.get("_constants")
+        if c is None:
+            c = self._constants = {"masses": self.state.masses_numpy().astype(np.float64),
+                                   "inv_masses": self.state._np("inv_masses").copy()}
+        return c
+
+    def measure(self, frame: dict | None = None) -> dict:
+        """Metrics of the current state (host, float64); ``frame``: a :class:`FrameCopy` of it
+        (else one is taken now)."""
+        frame = self.copy_frame() if frame is None else frame
+        local = frame["positions"].copy()
         pos = local.astype(np.float64) + self.state.origin  # = positions(), keeping the exact float32 local copy
-        v = self.state.velocities_numpy()
-        m = self.state.masses_numpy().astype(np.float64)
+        v = frame["velocities"].astype(np.float64)
+        m = self._host_constants()["masses"]
         hull = convex_area if self.dim == 2 else convex_volume  # 2D: "volume" is the hull area [mm^2]
         vols = np.array([hull(pos[o.indices], self.radii[o.indices]) for o in self.objects])
         vt = np.full(len(self.objects), np.nan)
         vp = self.terms.get("volume_preservation")
         if vp is not None:
-            cur = vp.volumes()
+            cur = frame["volume"].astype(np.float64)
             for g, k in enumerate(vp.objects):
                 vt[k] = cur[g]
         ob = self.terms.get("obstacles")
-        cen = ob.centres_world() if ob is not None else np.zeros((0, 3))
-        return {
-            "time": self.time,
+        cen = (frame["centre"].astype(np.float64) + self.state.origin) if ob is not None and "centre" in frame \
+            else np.zeros((0, 3))
+        out = {
+            "time": frame["time"],
             "kinetic_energy": float(0.5 * np.sum(m * np.sum(v * v, axis=1))),
             "volume": float(vols.sum()),
             "max_displacement": float(np.max(np.linalg.norm(pos - self.reference_positions, axis=1))),
-            "broken_springs": float(self.springs.broken_count()) if self.springs is not None else 0.0,
+            "broken_springs": float(_broken_count(self.springs, frame.get("broken"))) if self.springs is not None
+            else 0.0,
             "escaped": float(np.count_nonzero(self.escaped(pos))),
             "max_speed": float(np.sqrt(np.max(np.sum(v * v, axis=1)))),
             "_volumes": vols, "_tracked": vt, "_centres": cen, "_positions": pos, "_local": local,
         }
+        if "orientations" in frame:  # oriented particles: (N, 4) float32 quaternions (x, y, z, w), user order
+            out["_orientations"] = frame["orientations"].copy()
+        return out
 
     # ------------------------------------------------------------------ checkpoints
     def content_hash(self, **run_args) -> str:
@@ -601,7 +640,7 @@ class Simulation:
     def run(self, duration: float, fps: float = 30.0, *, on_frame: Callable | None = None,
             progress: Callable | None = None, check: bool = True, min_substeps: int = 1,
             settle: float = 0.0, checkpoint_every: int | None = None, checkpoint=None,
-            checkpoint_meta: dict | None = None, resume=None) -> SimulationResult:
+            checkpoint_meta: dict | None = None, resume=None, overlap: bool | None = None) -> SimulationResult:
         """Simulate ``duration`` [s] as frames of ``1/fps`` s (0: record frame 0 only).
 
         ``settle`` [s]: first let the bodies come to rest for that long with every prescribed
@@ -621,6 +660,12 @@ class Simulation:
         goes on; the result equals the uninterrupted run's bit for bit (on the same device). The
         settling of ``settle`` is not repeated (its end state is in the checkpoint).
 
+        ``overlap``: launch frame ``f + 1`` before frame ``f`` is measured and recorded (module
+        docstring), so the host's recording runs while the device steps. Only for callbacks that
+        read nothing but their ``metrics`` (the device state is a frame ahead while they run).
+        None (default): on CUDA when ``on_frame`` is None or has ``reads_metrics_only = True``.
+        The same results either way.
+
         Raises
         ------
         WarpOrgansError
@@ -636,6 +681,11 @@ class Simulation:
         if resume is not None:
             ck = resume if isinstance(resume, dict) else read_checkpoint(resume)
         self.configure(fps, min_substeps)
+        self._constants = None
+        if overlap is None:
+            overlap = wp.get_device(self.device).is_cuda and (on_frame is None
+                                                               or bool(getattr(on_frame, "reads_metrics_only", False)))
+        copier = FrameCopy(self)
         t0 = _time.perf_counter()
         hist = FrameHistory(keep_positions=keep)
         self.checkpoints_written = 0
@@ -643,8 +693,8 @@ class Simulation:
         self.resumed_frame = None
         """Frame the last :meth:`run` resumed from (None: started at frame 0)."""
 
-        def record(frame):
-            mt = self.measure()
+        def record(frame, copy):
+            mt = self.measure(copy)
             hist.add(mt)
             if on_frame is not None:
                 on_frame(self, frame, mt)
@@ -658,20 +708,34 @@ class Simulation:
         else:
             if settle > 0:
                 self._settle(settle, fps, check)
-            record(0)
+            copier.start()
+            record(0, copier.wait())
             start = 0
-        for f in range(start + 1, n_frames + 1):
+        if start < n_frames:
             self.step_frame()
             hist.per_frame.append(self.substeps)
+            copier.start()
+        for f in range(start + 1, n_frames + 1):
+            copy = copier.wait()  # the frame's one host sync
             if check:
-                self.check()
-            self._maybe_sort()
-            record(f)
+                self.check(copy)
+            self._maybe_sort(copy.get("builds"))
+            due = checkpoint_every is not None and f % checkpoint_every == 0 and f < n_frames
+            ahead = overlap and f < n_frames and not due  # the next frame runs while this one is recorded
+            if ahead:
+                self.step_frame(copy)
+                hist.per_frame.append(self.substeps)
+                copier.start()
+            record(f, copy)
             if progress is not None:
                 progress(f, n_frames)
-            if checkpoint_every is not None and f % checkpoint_every == 0 and f < n_frames:
+            if due:
                 write_checkpoint(self, checkpoint, f, n_frames, sim_hash, hist, dict(checkpoint_meta or {}))
                 self.checkpoints_written += 1
+            if f < n_frames and not ahead:
+                self.step_frame(copy)
+                hist.per_frame.append(self.substeps)
+                copier.start()
         return hist.result(self, t0)
 
     def _settle(self, settle: float, fps: float, check: bool) -> None:
@@ -695,6 +759,106 @@ class Simulation:
         self._clock_steps = 0
         self._graph = None if self.needs_clock else self._graph
         self.reference_positions = self.positions()
+
+
+def _broken_count(springs, broken) -> int:
+    """Broken springs from a host copy of the per-entry flags (``SpringNetwork.broken_count``
+    without the device read); from the device when ``broken`` is None."""
+    if broken is None or springs.count == 0:
+        return springs.broken_count()
+    out = np.zeros(springs.count, bool)
+    np.logical_or.at(out, springs.spring_of_entry, broken[springs.entry_slot] != 0)
+    return int(out.sum())
+
+
+class FrameCopy:
+    """Device -> host copies of what a frame's check, metrics and recorders read, one host sync.
+
+    :meth:`start` (after a frame's launch) gathers positions and velocities into user order on
+    the device and copies them, with the list build counter (when the simulation sorts), the
+    tracked volumes, the obstacle centres and the broken-spring flags (with fracture), into one
+    of two sets of page-locked host buffers, and records an event; :meth:`wait` waits for that
+    event and returns the host arrays (views of the buffers, valid until the next-but-one
+    :meth:`start`: callers copy what they keep) with the frame's time [s]. On the CPU the copies
+    are plain host copies made by :meth:`start`.
+
+    Keys: ``positions`` (count, 3) float32 LOCAL [mm], ``velocities`` (count, 3) float32 [mm/s],
+    ``time``; and where present ``builds`` (int), ``volume`` (n_groups,) [mm^3], ``centre``
+    (n_obstacles, 3) LOCAL [mm], ``broken`` (entries,) int32, ``orientations`` (count, 4) float32
+    quaternions (x, y, z, w) in user order (a state with oriented particles).
+    """
+
+    def __init__(self, sim):
+        self.sim = sim
+        self.cuda: bool = wp.get_device(sim.device).is_cuda
+        self._sets: list = [{}, {}]
+        self._k = 0
+        self._event = None
+        self._pending: dict | None = None
+
+    def _sources(self) -> list:
+        """(key, device array, entries, per particle) of everything a frame copies."""
+        sim, st = self.sim, self.sim.state
+        out = [("positions", st.positions, st.count, True), ("velocities", st.velocities, st.count, True)]
+        if st.has_orientations:
+            out.append(("orientations", st.orientations, st.count, True))
+        if sim.sorting:
+            grid = sim.solver.grid_for(st)
+            if grid.has_list:
+                out.append(("builds", grid.build_count, 1, False))
+        vp = sim.terms.get("volume_preservation")
+        if vp is not None:
+            out.append(("volume", vp.volume, int(vp.volume.shape[0]), False))
+        ob = sim.terms.get("obstacles")
+        if ob is not None and ob.obstacles:
+            out.append(("centre", ob.centre, len(ob.obstacles), False))
+        s = sim.springs
+        if s is not None and s.count and s.has_fracture:
+            out.append(("broken", s.broken, int(s.entries), False))
+        return out
+
+    def start(self) -> None:
+        """Enqueue the copies of the current state (no host sync on CUDA)."""
+        sim, st = self.sim, self.sim.state
+        meta = {"time": sim.time}
+        if not self.cuda:
+            for key, arr, n, per in self._sources():
+                meta[key] = st._np(key).copy() if per else arr.numpy()[:n].copy()
+            if "builds" in meta:
+                meta["builds"] = int(meta["builds"][0])
+            self._pending = meta
+            return
+        bufs = self._sets[self._k]
+        self._k ^= 1
+        for key, arr, n, per in self._sources():
+            src = st.user_order(key) if per else arr
+            buf = bufs.get(key)
+            if buf is None or buf.shape[0] < max(n, 1) or buf.dtype != arr.dtype:
+                buf = wp.empty(max(arr.shape[0], 1), dtype=arr.dtype, device="cpu", pinned=True)
+                bufs[key] = buf
+            if n:
+                wp.copy(buf, src, count=n)
+            meta[key] = (buf, n)
+        if self._event is None:
+            self._event = wp.Event(sim.device)
+        wp.record_event(self._event)
+        self._pending = meta
+
+    def wait(self) -> dict:
+        """The copies of the last :meth:`start` (waits for them on CUDA: the one host sync)."""
+        meta = self._pending
+        if meta is None:
+            raise WarpOrgansError("FrameCopy.wait without start")
+        self._pending = None
+        if not self.cuda:
+            return meta
+        wp.synchronize_event(self._event)
+        out = {"time": meta.pop("time")}
+        for key, (buf, n) in meta.items():
+            out[key] = buf.numpy()[:n]
+        if "builds" in out:
+            out["builds"] = int(out["builds"][0])
+        return out
 
 
 class _ObjectIds:

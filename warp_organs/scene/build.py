@@ -151,11 +151,15 @@ class Scene:
         self.info["particles"] = {o.name: len(o.positions) for o in out}
         return out, surfaces
 
-    def build(self, device=None):
-        """The :class:`~warp_organs.deform.Simulation` of this scene."""
+    def build(self, device=None, *, objects=None, sort_every: int | None = None):
+        """The :class:`~warp_organs.deform.Simulation` of this scene.
+
+        ``objects``: the ``(SimObjects, surfaces)`` of :meth:`build_objects` made before (e.g. on
+        another device: the same fill on CPU and CUDA); default: filled now on ``device``.
+        ``sort_every``: :class:`~warp_organs.deform.Simulation`'s (None: its default)."""
         device = default_device(device)
         cfg = self.config
-        objs, surfaces = self.build_objects(device)
+        objs, surfaces = self.build_objects(device) if objects is None else objects
         boundary = None
         if cfg.boundary is not None:
             bc = cfg.boundary
@@ -179,7 +183,7 @@ class Scene:
             effects.append(e)
         try:
             sim = Simulation(objs, effects, boundary=boundary, device=device, dt=cfg.time.dt, safety=cfg.time.safety,
-                             dim=_scene_dim(cfg))
+                             dim=_scene_dim(cfg), sort_every=sort_every)
         except SceneError:
             raise
         except WarpOrgansError as e:
@@ -285,7 +289,8 @@ class Scene:
         return ck
 
     def run(self, out=None, device=None, progress: Callable | None = None, *, metrics=None,
-            checkpoint_every: int | None = None, resume=None):
+            checkpoint_every: int | None = None, resume=None, sort_every: int | None = None,
+            overlap: bool | None = None):
         """Build and simulate the scene; write the USD (``out`` or ``output.usd``) and the metrics CSV.
 
         Returns a :class:`~warp_organs.deform.SimulationResult`. On
@@ -308,6 +313,11 @@ class Scene:
             does not exist the run starts from frame 0). The USD, trajectory NPZ and metrics CSV
             then equal those of an uninterrupted run bit for bit, on the same device. The fill is
             redone (deterministic, checked by the simulation's content hash).
+        sort_every : int, optional
+            :class:`~warp_organs.deform.Simulation`'s cell-order setting (None: its default, on CUDA
+            only).
+        overlap : bool, optional
+            ``Simulation.run``'s: record a frame while the device steps the next (None: on CUDA).
 
         The checkpoint is deleted once the run has finished and its outputs are written; it is
         kept when the run stops early (killed, interrupted, :class:`SimulationUnstable`).
@@ -324,10 +334,10 @@ class Scene:
         self._refuse_overwriting_inputs(usd_path, csv_path, ck_path)
         self.info.pop("resumed_from_frame", None)
         t0 = _t.perf_counter()
-        sim = self.build(device)
+        sim = self.build(device, sort_every=sort_every)
         self.info["build_seconds"] = _t.perf_counter() - t0
         rec, traj_rec = self._recorders(sim, usd_path)
-        res = self._simulate(sim, rec, traj_rec, traj_path, progress, checkpoint_every, ck, ck_path)
+        res = self._simulate(sim, rec, traj_rec, traj_path, progress, checkpoint_every, ck, ck_path, overlap)
         res.trajectory = traj_rec.trajectory()
         if rec is not None:
             res.output = rec.save()
@@ -372,7 +382,7 @@ class Scene:
                                       dicom_reference=None if ref is None else self._file(ref).resolve())
         return rec, traj_rec
 
-    def _simulate(self, sim, rec, traj_rec, traj_path, progress, checkpoint_every, ck, ck_path):
+    def _simulate(self, sim, rec, traj_rec, traj_path, progress, checkpoint_every, ck, ck_path, overlap=None):
         """Run the simulation, recording every frame. On SimulationUnstable the frames so far are
         written, then it propagates; with checkpoints a WarpOrgansError becomes a SceneError."""
         cfg = self.config
@@ -384,11 +394,13 @@ class Scene:
             traj_rec(s, f, m)
             frames.append(f)
 
+        on_frame.reads_metrics_only = True  # both recorders read the metrics only: overlap allowed
+
         ck_meta = {"scene": cfg.name, "scene_file": str(self.path), "scene_hash": self.scene_hash()}
         try:
             return sim.run(cfg.time.duration, cfg.time.fps, on_frame=on_frame, progress=progress,
                            min_substeps=cfg.time.substeps, settle=cfg.time.settle, checkpoint_every=checkpoint_every,
-                           checkpoint=ck_path, checkpoint_meta=ck_meta, resume=ck)
+                           checkpoint=ck_path, checkpoint_meta=ck_meta, resume=ck, overlap=overlap)
         except SimulationUnstable:
             if rec is not None and frames:
                 rec.save()

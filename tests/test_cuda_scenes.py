@@ -1,0 +1,145 @@
+"""Scenes on CUDA (issue 25), marked ``cuda`` (``pytest -m cuda``; skipped without a CUDA device).
+
+Every bundled scene and a patient scene (a structure set written with pydicom, as
+tests/test_patient.py does) run for their first frames on the CPU and on CUDA from the SAME fill
+(filled once on the CPU, :meth:`Scene.build_objects`), so the two runs start from identical
+float32 positions. What differs is rounding: CUDA contracts multiply-adds per kernel, lists are
+full (the CPU's are half lists, summed in another order), springs sit in sliced rows, and the
+CUDA run is sorted by cell (``Simulation`` default there). Each frame is compared in user order.
+
+Tolerance, per scene, ``1e-3 x`` its extent (~0.1 mm for these 60-140 mm scenes): calibrated on
+the CPU by running every scene twice, once with every position perturbed by 1e-6 of its
+magnitude (a few float32 ulps, more than a step's rounding differences): over the first three
+frames the perturbation stays at its own size (2e-5 - 9e-5 mm) in the spring, obstacle and 2D
+fill scenes and grows to 1.4e-2 mm (1.7e-4 x the extent) in bladder_lj, whose Lennard-Jones
+grains settle under gravity and collide (chaotic: e-fold every few substeps); 1e-3 x extent is 6x
+that worst case and still 1,000x below a particle radius's worth of error.
+
+The same device runs with and without ``overlap`` (the next frame stepped while the host records
+this one), and with and without sorting on CUDA, are compared bit for bit / to rounding.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import warp as wp
+
+pytestmark = [pytest.mark.cuda, pytest.mark.skipif(not wp.get_cuda_device_count(), reason="needs CUDA")]
+
+FRAMES = 3
+"""Frames compared per scene (frame 0 included: 4 rows)."""
+TOL = 1e-3
+"""Largest position difference per frame, in units of the scene's extent (module docstring)."""
+
+BUNDLED = ("bladder", "bladder_lj", "fracture", "respiration", "fig6_mono_layer", "fig7_multi_layer",
+           "fig9_square", "fig11_two_cavities_decreasing", "fig12_two_cavities_adaptive")
+
+
+def _short(scene_cls_or_path, fps_frames=FRAMES):
+    from warp_organs.scene import load_scene
+
+    sc = load_scene(scene_cls_or_path)
+    fps = sc.config.time.fps
+    return load_scene(scene_cls_or_path, {"time.duration": fps_frames / fps, "output.usd": None,
+                                          "output.metrics": None, "output.iso_surface": False})
+
+
+def _frames(scene, device, objects, **run_kw):
+    sim = scene.build(device, objects=objects, sort_every=run_kw.pop("sort_every", None))
+    cfg = scene.config
+    out: list = []
+
+    def rec(s, f, m):
+        out.append(m["_positions"].copy())
+
+    rec.reads_metrics_only = True
+    res = sim.run(cfg.time.duration, cfg.time.fps, on_frame=rec, min_substeps=cfg.time.substeps,
+                  settle=cfg.time.settle, **run_kw)
+    return np.stack(out), res, sim
+
+
+def _compare(scene, label):
+    objects = scene.build_objects("cpu")
+    x_cpu, r_cpu, s_cpu = _frames(scene, "cpu", objects)
+    x_gpu, r_gpu, s_gpu = _frames(scene, "cuda:0", objects)
+    assert x_cpu.shape == x_gpu.shape == (FRAMES + 1, s_cpu.state.count, 3), label
+    extent = float(np.ptp(x_cpu[0], axis=0).max())
+    diff = np.abs(x_gpu - x_cpu).max(axis=(1, 2))
+    assert np.all(diff <= TOL * extent), (label, diff, extent)
+    assert np.isfinite(x_gpu).all()
+    for k in ("escaped", "broken_springs"):
+        assert np.array_equal(r_cpu.metrics[k], r_gpu.metrics[k]), (label, k)
+    return s_gpu
+
+
+@pytest.mark.parametrize("name", BUNDLED)
+def test_bundled_scene_cuda_equals_cpu(name):
+    from warp_organs.scene import SCENES_DIR
+
+    _compare(_short(SCENES_DIR / f"{name}.toml"), name)
+
+
+def test_patient_scene_cuda_equals_cpu(tmp_path):
+    pytest.importorskip("pydicom")
+    from test_patient import write_structure_set
+
+    from warp_organs import patient_model
+    from warp_organs.scene import Scene
+
+    struct = write_structure_set(tmp_path / "struct.dcm")
+    model = patient_model(struct, particles=150, duration=FRAMES / 20.0, fps=20.0, mesh_dir=tmp_path)
+    scene = Scene(model.config, tmp_path, "<patient>")
+    s_gpu = _compare(scene, "patient")
+    assert len(s_gpu.objects) >= 4
+
+
+def test_cuda_overlap_and_sort_change_nothing_but_rounding():
+    """On CUDA: ``overlap`` on vs off is bit-identical (same launches, same order); sorted vs
+    unsorted agrees to the tolerance above; the sorted state is really out of user order."""
+    from warp_organs.scene import SCENES_DIR
+
+    scene = _short(SCENES_DIR / "respiration.toml", 6)
+    objects = scene.build_objects("cpu")
+    a, ra, sa = _frames(scene, "cuda:0", objects, overlap=False, sort_every=1)
+    b, rb, sb = _frames(scene, "cuda:0", objects, overlap=True, sort_every=1)
+    c, rc, sc = _frames(scene, "cuda:0", objects, overlap=True, sort_every=0)
+    assert sa.sorting and sa.solver.sorts > 0 and sa.state.is_reordered
+    assert np.array_equal(a, b)
+    for k in ra.metrics:
+        assert np.array_equal(ra.metrics[k], rb.metrics[k], equal_nan=True), k
+    assert np.abs(a - c).max() <= TOL * float(np.ptp(c[0], axis=0).max())
+
+
+def test_cuda_state_accessors_in_user_order():
+    """A CUDA state reordered on the device: pinned-buffer accessors return user order."""
+    from warp_organs.engine import ParticleState
+
+    rng = np.random.default_rng(0)
+    x = rng.uniform(-5, 5, (500, 3))
+    st = ParticleState(16, device="cuda:0")
+    st.add(x, 0.5, velocities=rng.normal(size=(500, 3)))
+    v = st.velocities_numpy()
+    st.reorder(rng.permutation(500))
+    assert st.is_reordered
+    assert np.allclose(st.positions_numpy(), x, atol=1e-5) and np.array_equal(st.velocities_numpy(), v)
+    assert np.array_equal(st.user_order("velocities").numpy()[:500], v.astype(np.float32))
+    from warp_organs.engine import LennardJones, Solver
+
+    assert np.allclose(Solver([LennardJones()]).speeds(st), np.linalg.norm(v, axis=1), rtol=1e-6)
+
+
+def test_cuda_iso_surface_matches_cpu():
+    """The iso-surface on the GPU (on a side stream, as the USD recorder runs it) and on the CPU:
+    the same surface (vertex counts within 1 %, every GPU vertex within 0.1 spacing of a CPU one)."""
+    from scipy.spatial import cKDTree
+
+    from warp_organs.output.usd import iso_surface
+
+    g = np.stack(np.meshgrid(*[np.arange(6) * 2.0] * 3, indexing="ij"), -1).reshape(-1, 3)
+    g = g + np.random.default_rng(1).uniform(-0.2, 0.2, g.shape)
+    v0, f0 = iso_surface(g, np.full(len(g), 1.1), spacing=0.5)
+    v1, f1 = iso_surface(g, np.full(len(g), 1.1), spacing=0.5, device="cuda:0", stream=wp.Stream("cuda:0"))
+    assert abs(len(v1) - len(v0)) <= 0.01 * len(v0) and abs(len(f1) - len(f0)) <= 0.01 * len(f0)
+    d, _ = cKDTree(v0).query(v1)
+    assert d.max() < 0.05
