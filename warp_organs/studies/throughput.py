@@ -48,6 +48,9 @@ Warp CPU graph of ``capture_chunk`` steps) before the clock starts; the timed lo
 launches between two ``wp.synchronize_device`` calls, at least ``--seconds`` (default 1 s, >= 0.5
 s). PS/s = N x steps / seconds. When ``Solver`` has a ``neighbor_list=`` option (Verlet list with
 a skin), the LJ and organ cases run with ``neighbor_list=False`` and ``True`` side by side.
+``--sweep sort_every=0,4`` runs the list variants unsorted and sorted by cell (``Solver(sort_every=)``,
+the sorts inside the timed loop) side by side; the rows record ``sorts`` and the fraction of
+slots out of user order.
 
 Bandwidth estimate: *compulsory* DRAM traffic per step, i.e. every array element a kernel must
 read or write, counted once per particle (neighbour gathers are assumed to hit L1/L2, so this
@@ -138,6 +141,15 @@ KERNEL_STEPS = 0
 this many plain steps (:func:`kernel_breakdown`) in its row (``kernels``)."""
 
 
+def _sort_columns(row: dict, solver, state) -> None:
+    """The cell-order columns of a row: ``sort_every`` (0: never), sorts done in the whole run
+    (warm-up included) and the fraction of slots holding another particle than the user's."""
+    row["sort_every"] = int(getattr(solver, "sort_every", 0))
+    row["sorts"] = int(getattr(solver, "sorts", 0))
+    ids = state.ids if hasattr(state, "ids") else np.arange(state.count)
+    row["slots_out_of_user_order"] = float(np.mean(ids != np.arange(state.count))) if state.count else 0.0
+
+
 def _breakdown(row: dict, solver, state, dt: float) -> None:
     if KERNEL_STEPS > 0:
         try:
@@ -189,6 +201,7 @@ def bench_lj(device: str, n: int, seconds: float, bw: float, variant=("hash grid
     if energies:
         row["E_per_particle_end"], row["T_end"] = lj_energies(solver, st)
     row["steps_total"] = solver.steps_taken
+    _sort_columns(row, solver, st)
     _breakdown(row, solver, st, dt)
     row["cluster_radius_mm"] = _pair_stats(row, solver, st, LJ_CUTOFF, seed)
     return _finish(row, n, timing, _pair_bytes(row, solver, st), bw)
@@ -221,6 +234,7 @@ def bench_organ(device: str, n: int, seconds: float, bw: float, variant=("hash g
            "pair_damping": gamma, "boundary": f"icosphere(4) r={rb:.2f} mm", "restitution": 0.5, "dt_s": dt,
            "integrator": "semi_implicit", "setup_s": setup_s}
     timing = time_loop(solver, st, dt, seconds)
+    _sort_columns(row, solver, st)
     _breakdown(row, solver, st, dt)
     _pair_stats(row, solver, st, 2.5, seed)
     return _finish(row, n, timing, _pair_bytes(row, solver, st), bw)
