@@ -122,14 +122,15 @@ RADII_CUDA = {"bladder": (3.0, 2.5, 2.0, 1.5, 1.0, 0.75, 0.5), "organ_2d": (3.0,
 
 
 def plan(quick: bool, cuda: bool = False, scene_names=None):
-    """(scene, layers, adaptive, strategy, radius_min) of every run, coarse to fine."""
+    """(scene, layers, adaptive, strategy, radius_min) of every run: the batch fills coarse to fine,
+    then the sequential ones (the paper's slow loop: the first a ``--budget`` leaves out)."""
     radii = dict(RADII_CUDA if cuda else RADII)
     if quick:
         radii = {k: tuple(v[::2]) for k, v in radii.items()}
     if scene_names:
         radii = {k: v for k, v in radii.items() if k in scene_names}
     seq_min = {"bladder": 2.5, "organ_2d": 2.0, "liver": 99.0}
-    runs = []
+    runs, seq = [], []
     for rmin in sorted({r for rs in radii.values() for r in rs}, reverse=True):  # coarse first (--budget)
         for scene, rs in radii.items():
             if rmin not in rs:
@@ -138,14 +139,16 @@ def plan(quick: bool, cuda: bool = False, scene_names=None):
             runs.append((scene, "multi", True, "batch", rmin))
             runs.append((scene, "mono", False, "batch", rmin))
             if not quick and rmin >= seq_min[scene]:
-                runs.append((scene, "multi", False, "sequential", rmin))
-                runs.append((scene, "mono", False, "sequential", rmin))
-    return runs
+                seq.append((scene, "multi", False, "sequential", rmin))
+                seq.append((scene, "mono", False, "sequential", rmin))
+    return runs + seq
 
 
-def run_device(device: str, quick: bool, log=print, *, budget: float | None = None, scene_names=None):
+def run_device(device: str, quick: bool, log=print, *, budget: float | None = None, scene_names=None,
+               partial: Path | None = None):
     """The rows of every run of :func:`plan` on ``device``; with ``budget`` [s], no fill starts
-    after that much time (the skipped runs are logged)."""
+    after that much time (the skipped runs are logged). ``partial``: a CSV rewritten after every
+    row (a run killed from outside keeps the rows it finished)."""
     from warp_organs.filling import FillConfig, fill
 
     t_start = time.perf_counter()
@@ -177,6 +180,8 @@ def run_device(device: str, quick: bool, log=print, *, budget: float | None = No
                    step_ms=step_cost_ms(boundaries[scene], body, device))
         rows.append(row)
         log(markdown_row(row), flush=True)
+        if partial is not None:
+            write_csv(rows, partial)
     return rows
 
 
@@ -355,7 +360,8 @@ def main(argv=None) -> int:
     print(markdown_header(), flush=True)
     rows = []
     for d in devices:
-        rows += run_device(d, args.quick, budget=args.budget, scene_names=names)
+        part = args.out if args.out is not None and len(devices) == 1 else None
+        rows += run_device(d, args.quick, budget=args.budget, scene_names=names, partial=part)
     written = []
     if args.out is not None:
         write_csv(rows, args.out)

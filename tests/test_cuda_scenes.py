@@ -11,7 +11,8 @@ Tolerance, per scene, ``1e-3 x`` its extent (~0.1 mm for these 60-140 mm scenes)
 the CPU by running every scene twice, once with every position perturbed by 1e-6 of its
 magnitude (a few float32 ulps, more than a step's rounding differences): over the first three
 frames the perturbation stays at its own size (2e-5 - 9e-5 mm) in the spring, obstacle and 2D
-fill scenes and grows to 1.4e-2 mm (1.7e-4 x the extent) in bladder_lj, whose Lennard-Jones
+fill scenes, grows to 3.5e-4 mm in oriented_body and to 1.4e-2 mm (1.7e-4 x the extent) in
+bladder_lj, whose Lennard-Jones
 grains settle under gravity and collide (chaotic: e-fold every few substeps); 1e-3 x extent is 6x
 that worst case and still 1,000x below a particle radius's worth of error.
 
@@ -32,8 +33,14 @@ FRAMES = 3
 TOL = 1e-3
 """Largest position difference per frame, in units of the scene's extent (module docstring)."""
 
-BUNDLED = ("bladder", "bladder_lj", "fracture", "respiration", "fig6_mono_layer", "fig7_multi_layer",
-           "fig9_square", "fig11_two_cavities_decreasing", "fig12_two_cavities_adaptive")
+def _bundled() -> list[str]:
+    from warp_organs.scene import SCENES_DIR
+
+    return sorted(p.stem for p in SCENES_DIR.glob("*.toml") if "sweep" not in p.stem)
+
+
+BUNDLED = _bundled()
+"""Every bundled scene (the sweep example is a sweep file, not a scene)."""
 
 
 def _short(scene_cls_or_path, fps_frames=FRAMES):

@@ -1,0 +1,121 @@
+#!/usr/bin/env bash
+# The issue-25 GPU session: one call, one H100, no internet, at most ~9 minutes; everything under $OUT.
+#
+#   OUT=/path/to/out bash benchmarks/gpu_session.sh              # the GPU run (device cuda)
+#   GPU_SESSION_DEVICE=cpu GPU_SESSION_TINY=1 OUT=/tmp/gs bash benchmarks/gpu_session.sh   # CPU check, ~4 min
+#
+# The package must be importable (pip install of this checkout); the script finds the checkout
+# from its own path (tests, benchmarks, stored CPU results) and may be started from any folder.
+# Parts, in order of importance, each under `timeout` and a shared deadline (DEADLINE_S, default
+# 530 s: a part gets at most what is left, minus a reserve for the summary):
+#
+#   0. env              nvidia-smi, Warp and its devices                                   (~5 s)
+#   b. scenes_cpu       BACKGROUND from the start: every bundled scene + the patient scene on
+#                       the GPU host's CPU, 0.1 s simulated each (scenes_table.py)         (~60-120 s)
+#   1. lj               in.lj at 1e5 and 1e6, sorted by cell vs not (sort_every 4 / 0), PS/s,
+#                       ms/step and the copy bandwidth of the same run (studies.throughput) (~90 s)
+#   2. organ            the organ case (10:1 radii, wall) at 1e6, sorted vs not           (~50 s)
+#   3. fill             the bladder fill at radius_min 0.5 mm (multi-layer, radius_max 8), timed
+#                       after a warm-up fill                                              (~40 s)
+#   4. tests            tests/test_cuda_scenes.py (all marked cuda) and the CPU/CUDA agreement
+#                       tests of test_engine / test_verlet (the 1,000-step dimer run)       (~150 s)
+#   5. scenes_cuda      every bundled scene + the patient scene on CUDA, 1 s simulated     (~60 s)
+#   6. accuracy         benchmarks/accuracy_cost.py --device cuda, --budget-bounded; the figure
+#                       draws the stored CPU rows beside the new CUDA ones                (~120 s)
+#   s. summary          summary.md: the numbers of every part                             (~5 s)
+set -u
+ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
+OUT="${OUT:-$PWD/gpu_session_out}"
+DEV="${GPU_SESSION_DEVICE:-cuda}"
+TINY="${GPU_SESSION_TINY:-0}"
+PY="${PYTHON:-python3}"
+DEADLINE_S="${DEADLINE_S:-530}"
+mkdir -p "$OUT"
+START=$(date +%s)
+STATUS="$OUT/status.txt"
+: > "$STATUS"
+
+if [ "$TINY" = "1" ]; then
+  LJ_SIZES="2000 10000"; ORGAN_SIZES="10000"; SECONDS_PER_CASE=0.5; FILL_RMIN=3.0
+  SCENE_DUR_GPU=0.05; SCENE_DUR_CPU=0.05; SCENES="fig9_square,fracture,respiration"; PATIENT="--no-patient"
+  ACC_ARGS="--quick --scenes organ_2d --budget 15"; TEST_K="-k 'fig9_square or accessors or iso'"
+else
+  LJ_SIZES="1e5 1e6"; ORGAN_SIZES="1e6"; SECONDS_PER_CASE=1.0; FILL_RMIN=0.5
+  SCENE_DUR_GPU=1.0; SCENE_DUR_CPU=0.1; SCENES=""; PATIENT=""
+  ACC_ARGS="--budget 90"; TEST_K=""
+fi
+
+left() { echo $(( DEADLINE_S - ($(date +%s) - START) )); }
+
+# run_part NAME LIMIT_S CMD...: run CMD under timeout min(LIMIT, time left - 20 s); log and status line.
+run_part() {
+  local name="$1" limit="$2"; shift 2
+  local l; l=$(left); local t=$(( l - 20 < limit ? l - 20 : limit ))
+  if [ "$t" -lt 10 ]; then
+    echo "$name: skipped (deadline: ${l} s left)" | tee -a "$STATUS"; return
+  fi
+  local t0; t0=$(date +%s)
+  echo "== $name (limit ${t} s, $(( $(date +%s) - START )) s into the session)"
+  timeout --signal=TERM --kill-after=5 "$t" bash -c "$*" > "$OUT/$name.log" 2>&1
+  local rc=$?
+  echo "$name: rc=$rc in $(( $(date +%s) - t0 )) s (limit $t s)" | tee -a "$STATUS"
+  tail -n 4 "$OUT/$name.log"
+}
+
+# 0. environment
+run_part env 30 "nvidia-smi || true; $PY -c 'import warp as wp, numpy, sys; wp.init(); print(\"warp\", wp.__version__, \"numpy\", numpy.__version__, \"python\", sys.version.split()[0]); print([str(d) + \" \" + d.name for d in wp.get_devices()])'; lscpu | grep -m1 'Model name' || true; nproc"
+
+# b. the CPU scenes, in the background (CPU only: it does not share the GPU with the timings)
+BG_LIMIT=$(( DEADLINE_S - 60 ))
+( timeout --kill-after=5 "$BG_LIMIT" $PY "$ROOT/benchmarks/scenes_table.py" --device cpu --duration "$SCENE_DUR_CPU" \
+    ${SCENES:+--scenes $SCENES} $PATIENT --budget $(( BG_LIMIT - 60 )) --out "$OUT/scenes_cpu.json" \
+    > "$OUT/scenes_cpu.log" 2>&1; echo "scenes_cpu: rc=$? (background, limit ${BG_LIMIT} s)" >> "$STATUS" ) &
+BG=$!
+
+THR="from warp_organs.studies.throughput import main; import sys; main(sys.argv[1:])"
+# 1. in.lj, sorted vs unsorted
+run_part lj 120 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --variants on --sweep sort_every=0,4 \
+  --seconds $SECONDS_PER_CASE --no-energy --out $OUT/lj.json --markdown $OUT/lj.md"
+# 2. the organ case at 1e6, sorted vs unsorted
+run_part organ 80 "$PY -c '$THR' --device $DEV --cases organ --sizes $ORGAN_SIZES --variants on \
+  --sweep sort_every=0,4 --seconds $SECONDS_PER_CASE --out $OUT/organ.json --markdown $OUT/organ.md"
+# 3. the bladder fill at radius_min 0.5 mm
+run_part fill 80 "$PY - <<'PYEOF'
+import json, time, warp as wp
+wp.config.quiet = True
+from warp_organs.filling import FillConfig, fill
+from warp_organs.studies.throughput import bladder_boundary
+dev = '$DEV'
+b = bladder_boundary(dev)
+t = time.perf_counter(); fill(b, FillConfig(radius_max=8.0, radius_min=4.0)); warm = time.perf_counter() - t
+rows = []
+for rmin in sorted({4.0, 2.0, $FILL_RMIN}, reverse=True):
+    wp.synchronize_device(dev); t = time.perf_counter()
+    body = fill(b, FillConfig(radius_max=8.0, radius_min=rmin))
+    wp.synchronize_device(dev); wall = time.perf_counter() - t
+    r = body.report
+    row = dict(device=str(wp.get_device(dev)), machine=wp.get_device(dev).name, radius_max=8.0, radius_min=rmin,
+               particles=int(r.n_particles), wall_s=wall, fill_s=r.seconds['total'] - r.seconds.get('metrics', 0.0),
+               boundary_error_p95_mm=float(r.boundary_error_p95_mm), escaped=int(r.escaped),
+               relaxation_steps=int(r.relaxation_steps), seconds={k: float(v) for k, v in r.seconds.items()})
+    rows.append(row); print(json.dumps(row), flush=True)
+json.dump({'warm_up_s': warm, 'rows': rows}, open('$OUT/fill.json', 'w'), indent=1)
+PYEOF"
+# 4. the CUDA-marked tests and the CPU/CUDA agreement tests
+run_part tests 160 "cd $ROOT && $PY -m pytest -q -rs -p no:cacheprovider $TEST_K --junitxml=$OUT/tests.xml \
+  tests/test_cuda_scenes.py tests/test_engine.py::test_cpu_and_cuda_agree \
+  tests/test_engine.py::test_cpu_and_cuda_agree_with_a_fill_springs_and_wall_contact \
+  tests/test_verlet.py::test_fused_cuda_step_agrees_with_cpu"
+# 5. the scenes on CUDA
+run_part scenes_cuda 90 "$PY $ROOT/benchmarks/scenes_table.py --device $DEV --duration $SCENE_DUR_GPU \
+  ${SCENES:+--scenes $SCENES} $PATIENT --budget 60 --out $OUT/scenes_cuda.json"
+# 6. accuracy costs time, on the GPU
+run_part accuracy 140 "$PY $ROOT/benchmarks/accuracy_cost.py --device $DEV $ACC_ARGS --out $OUT/accuracy_cost_$DEV.csv \
+  --figure $OUT/accuracy_cost.png --compare $ROOT/benchmarks/results/accuracy_cost.csv"
+
+# the background CPU scenes: wait for what is left
+wait "$BG" 2>/dev/null
+# s. summary
+$PY "$ROOT/benchmarks/gpu_session_summary.py" "$OUT" > "$OUT/summary.md" 2> "$OUT/summary.log"
+cat "$OUT/summary.md"
+echo "session: $(( $(date +%s) - START )) s; files in $OUT"
