@@ -12,7 +12,7 @@
 #   0. env              nvidia-smi, Warp and its devices                                   (~5 s)
 #   b. scenes_cpu       BACKGROUND from the start: every bundled scene + the patient scene on
 #                       the GPU host's CPU, 0.1 s simulated each (scenes_table.py)         (~60-120 s)
-#   1. lj               in.lj at 1e5 and 1e6, sorted by cell vs not (sort_every 4 / 0), PS/s,
+#   1. lj               in.lj at 1e5 and 1e6, sorted by cell vs not (sort_every 4, 64 / 0), PS/s,
 #                       ms/step and the copy bandwidth of the same run (studies.throughput) (~90 s)
 #   2. organ            the organ case (10:1 radii, wall) at 1e6, sorted vs not           (~50 s)
 #   3. fill             the bladder fill at radius_min 0.5 mm (multi-layer, radius_max 8), timed
@@ -74,11 +74,11 @@ BG=$!
 
 THR="from warp_organs.studies.throughput import main; import sys; main(sys.argv[1:])"
 # 1. in.lj, sorted vs unsorted
-run_part lj 120 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --variants on --sweep sort_every=0,4 \
+run_part lj 120 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --variants on --sweep sort_every=0,4,64 \
   --seconds $SECONDS_PER_CASE --no-energy --out $OUT/lj.json --markdown $OUT/lj.md"
 # 2. the organ case at 1e6, sorted vs unsorted
 run_part organ 80 "$PY -c '$THR' --device $DEV --cases organ --sizes $ORGAN_SIZES --variants on \
-  --sweep sort_every=0,4 --seconds $SECONDS_PER_CASE --out $OUT/organ.json --markdown $OUT/organ.md"
+  --sweep sort_every=0,4,64 --seconds $SECONDS_PER_CASE --out $OUT/organ.json --markdown $OUT/organ.md"
 # 3. the bladder fill at radius_min 0.5 mm
 run_part fill 80 "$PY - <<'PYEOF'
 import json, time, warp as wp

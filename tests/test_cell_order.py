@@ -317,3 +317,16 @@ def test_oriented_particles_follow_the_sort():
     assert s1.sorting and s1.solver.sorts >= 3 and np.mean(s1.state.ids != np.arange(s1.state.count)) > 0.5
     assert np.abs(x1 - x0).max() < 1e-5 and np.abs(n1 - n0).max() < 1e-5 and e1 == pytest.approx(e0, rel=1e-5)
     assert not np.array_equal(x1, x0)  # measured: the summation order shows here
+
+
+def test_neighbor_pairs_in_user_indices():
+    """``Solver.neighbor_pairs`` of a sorted state names user indices: the pairs of an unsorted
+    copy at the same positions."""
+    st = _gas(n=5)
+    s = Solver([LennardJones(epsilon=0.05)], capture_chunk=5, sort_every=1)
+    s.simulate(st, 1e-3, 10)
+    assert st.is_reordered and s.sorts > 0
+    plain = ParticleState(16, device="cpu")
+    plain.add(st.positions_numpy(), st.radii_numpy())
+    got, want = s.neighbor_pairs(st), Solver([LennardJones(epsilon=0.05)]).neighbor_pairs(plain)
+    assert len(want) > 1000 and np.array_equal(got, want)

@@ -543,7 +543,9 @@ class NeighborGrid:
 
 
 def neighbor_pairs(state, factor: float, *, grid: NeighborGrid | None = None) -> np.ndarray:
-    """Pairs (P, 2) int64, ``i < j``, with ``|x_i - x_j| < factor (R_i + R_j)``, by hash grid."""
+    """Pairs (P, 2) int64 of user indices, ``i < j``, with ``|x_i - x_j| < factor (R_i + R_j)``, by
+    hash grid (a state sorted by cell, :meth:`~warp_organs.engine.state.ParticleState.reorder`,
+    gives the same pairs)."""
     n = state.count
     if n == 0:
         return np.zeros((0, 2), np.int64)
@@ -565,6 +567,9 @@ def neighbor_pairs(state, factor: float, *, grid: NeighborGrid | None = None) ->
               outputs=[out], device=dev)
     j = out.numpy()[:total].astype(np.int64)
     i = np.repeat(np.arange(n, dtype=np.int64), c)
+    if state.is_reordered:  # slots -> user indices
+        ids = state.ids.astype(np.int64)
+        i, j = ids[i], ids[j]
     keep = i < j
     pairs = np.stack([i[keep], j[keep]], axis=1)
     order = np.lexsort((pairs[:, 1], pairs[:, 0]))
