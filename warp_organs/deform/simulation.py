@@ -841,7 +841,7 @@ class FrameCopy:
             meta[key] = (buf, n)
         if self._event is None:
             self._event = wp.Event(sim.device)
-        wp.record_event(self._event)
+        wp.get_stream(sim.device).record_event(self._event)
         self._pending = meta
 
     def wait(self) -> dict:
