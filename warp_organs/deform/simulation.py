@@ -71,7 +71,7 @@ from ..kernels.clock import clock_kernel
 from .checkpoint import read_checkpoint, replay_frames, restore_checkpoint, simulation_hash, write_checkpoint
 from .effects.base import ForceTerm, PostStepTerm, SimulationBound, SolverOptionsTerm, StableDtTerm
 from .effects.oriented import surface_normals
-from .hulls import convex_area, convex_volume
+from .frames import FrameCopy, host_constants, measure_frame
 from .materials import Material
 from .result import FrameHistory, SimulationResult
 
@@ -204,9 +204,35 @@ class Simulation:
         pos = np.concatenate([np.asarray(o.positions, np.float64).reshape(-1, 3) for o in self.objects])
         rad = np.concatenate([np.broadcast_to(np.asarray(o.radii, np.float64), (len(o.positions),))
                               for o in self.objects])
-        origin = boundary.origin if boundary is not None else 0.5 * (pos.min(0) + pos.max(0))
         self.dim: int = _simulation_dim(dim, boundary, pos)
         """3, or 2: disks in the plane z = 0 (z motion zeroed by the solver)."""
+        self._build_state(pos, rad)
+        self._init_counters(dt, safety, capture, escape_margin)
+        self._build_effects(effects)
+        if self.wall_active:
+            inside = boundary.signed_distance(pos) < 0
+            if not inside.all():
+                bad = int(np.nonzero(~inside)[0][0])
+                raise WarpOrgansError(f"particle {bad} (object {names[self.object_of[bad]]!r}) starts outside the "
+                                      "boundary; particles must start strictly inside")
+        lo, hi = pos.min(0), pos.max(0)
+        pad = self.escape_margin * float(np.linalg.norm(hi - lo)) + 2 * float(rad.max())
+        self._box = (lo - pad, hi + pad)
+        if sort_every is None:
+            sort_every = SORT_EVERY_CUDA if wp.get_device(self.device).is_cuda else 0
+        integer(sort_every, "Simulation: sort_every (list rebuilds; 0: never)", lo=0)
+        self.sort_every: int = int(sort_every)
+        """List rebuilds between two sorts by cell (0: never)."""
+        self._permute_others = [t for t in self.terms.values() if t not in self.force_terms] + [_ObjectIds(self)]
+        self.sorting: bool = self.sort_every > 0 and self.solver.can_sort(self._permute_others)
+        """Whether this simulation sorts its particles by cell (``sort_every`` > 0, a Verlet list and
+        every term with a ``permute`` member)."""
+
+    def _build_state(self, pos: np.ndarray, rad: np.ndarray) -> None:
+        """The one ParticleState of every object's particles (masses from the densities), the
+        per-particle host arrays and the object number per particle on the device."""
+        boundary = self.boundary
+        origin = boundary.origin if boundary is not None else 0.5 * (pos.min(0) + pos.max(0))
         state = ParticleState(capacity=max(len(pos), 16), device=self.device, origin=origin, dim=self.dim)
         start = 0
         layers = []
@@ -238,6 +264,9 @@ class Simulation:
         self.object_ids = wp.array(np.r_[obj, np.zeros(state.capacity - len(obj), np.int32)], dtype=wp.int32,
                                    device=self.device)
         """Object number per particle on the device."""
+
+    def _init_counters(self, dt, safety: float, capture, escape_margin: float) -> None:
+        """The clock, step counters and dt settings of a new simulation."""
         self.clock = wp.zeros(1, dtype=wp.int32, device=self.device)
         """Device step counter; kernels read ``t = t_start + clock dt``."""
         self.t_start: float = 0.0
@@ -260,7 +289,10 @@ class Simulation:
         self._dt_request = dt
         self.escape_margin = float(escape_margin)
 
-        # ---- effects
+    def _build_effects(self, effects) -> None:
+        """Build every listed effect's runtime term (springs first: fracture needs them), sort them
+        into force and post-step terms, and make the solver."""
+        boundary = self.boundary
         effects = list(effects)
         self.effect_names: list[str] = [e.name for e in effects]
         """Names of the effects in this simulation."""
@@ -290,24 +322,6 @@ class Simulation:
         self.solver = Solver(self.force_terms, boundary=boundary if self.wall_active else None,
                              damping=opts.get("damping", 0.0), gravity=opts.get("gravity", (0.0, 0.0, 0.0)),
                              contact=opts.get("contact"), device=self.device)
-        if self.wall_active:
-            inside = boundary.signed_distance(pos) < 0
-            if not inside.all():
-                bad = int(np.nonzero(~inside)[0][0])
-                raise WarpOrgansError(f"particle {bad} (object {names[obj[bad]]!r}) starts outside the boundary; "
-                                      "particles must start strictly inside")
-        lo, hi = pos.min(0), pos.max(0)
-        pad = self.escape_margin * float(np.linalg.norm(hi - lo)) + 2 * float(rad.max())
-        self._box = (lo - pad, hi + pad)
-        if sort_every is None:
-            sort_every = SORT_EVERY_CUDA if wp.get_device(self.device).is_cuda else 0
-        integer(sort_every, "Simulation: sort_every (list rebuilds; 0: never)", lo=0)
-        self.sort_every: int = int(sort_every)
-        """List rebuilds between two sorts by cell (0: never)."""
-        self._permute_others = [t for t in self.terms.values() if t not in self.force_terms] + [_ObjectIds(self)]
-        self.sorting: bool = self.sort_every > 0 and self.solver.can_sort(self._permute_others)
-        """Whether this simulation sorts its particles by cell (``sort_every`` > 0, a Verlet list and
-        every term with a ``permute`` member)."""
 
     def _maybe_sort(self, builds: int | None = None) -> bool:
         """After a frame: sort by cell when due (:attr:`sort_every` list rebuilds since the last
@@ -425,7 +439,7 @@ class Simulation:
         c = float(self.solver.damping)
         gain = gm * T if c * T < 1e-6 else gm * (-math.expm1(-c * T)) / c
         if gain > 0:
-            free = self._host_constants()["inv_masses"] > 0
+            free = host_constants(self)["inv_masses"] > 0
             speed = speed + gain * free
         ratio = speed / self.radii
         ratio = ratio[np.isfinite(ratio)]
@@ -584,48 +598,10 @@ class Simulation:
         fc.start()
         return fc.wait()
 
-    def _host_constants(self) -> dict:
-        """Per-particle values a run does not change, on the host in user order (masses [g],
-        1/mass), read once per :meth:`run`."""
-        c = self.__dict__.get("_constants")
-        if c is None:
-            c = self._constants = {"masses": self.state.masses_numpy().astype(np.float64),
-                                   "inv_masses": self.state._np("inv_masses").copy()}
-        return c
-
     def measure(self, frame: dict | None = None) -> dict:
         """Metrics of the current state (host, float64); ``frame``: a :class:`FrameCopy` of it
-        (else one is taken now)."""
-        frame = self.copy_frame() if frame is None else frame
-        local = frame["positions"].copy()
-        pos = local.astype(np.float64) + self.state.origin  # = positions(), keeping the exact float32 local copy
-        v = frame["velocities"].astype(np.float64)
-        m = self._host_constants()["masses"]
-        hull = convex_area if self.dim == 2 else convex_volume  # 2D: "volume" is the hull area [mm^2]
-        vols = np.array([hull(pos[o.indices], self.radii[o.indices]) for o in self.objects])
-        vt = np.full(len(self.objects), np.nan)
-        vp = self.terms.get("volume_preservation")
-        if vp is not None:
-            cur = frame["volume"].astype(np.float64)
-            for g, k in enumerate(vp.objects):
-                vt[k] = cur[g]
-        ob = self.terms.get("obstacles")
-        cen = (frame["centre"].astype(np.float64) + self.state.origin) if ob is not None and "centre" in frame \
-            else np.zeros((0, 3))
-        out = {
-            "time": frame["time"],
-            "kinetic_energy": float(0.5 * np.sum(m * np.sum(v * v, axis=1))),
-            "volume": float(vols.sum()),
-            "max_displacement": float(np.max(np.linalg.norm(pos - self.reference_positions, axis=1))),
-            "broken_springs": float(_broken_count(self.springs, frame.get("broken"))) if self.springs is not None
-            else 0.0,
-            "escaped": float(np.count_nonzero(self.escaped(pos))),
-            "max_speed": float(np.sqrt(np.max(np.sum(v * v, axis=1)))),
-            "_volumes": vols, "_tracked": vt, "_centres": cen, "_positions": pos, "_local": local,
-        }
-        if "orientations" in frame:  # oriented particles: (N, 4) float32 quaternions (x, y, z, w), user order
-            out["_orientations"] = frame["orientations"].copy()
-        return out
+        (else one is taken now). Keys: :func:`~warp_organs.deform.frames.measure_frame`."""
+        return measure_frame(self, self.copy_frame() if frame is None else frame)
 
     # ------------------------------------------------------------------ checkpoints
     def content_hash(self, **run_args) -> str:
@@ -759,106 +735,6 @@ class Simulation:
         self._clock_steps = 0
         self._graph = None if self.needs_clock else self._graph
         self.reference_positions = self.positions()
-
-
-def _broken_count(springs, broken) -> int:
-    """Broken springs from a host copy of the per-entry flags (``SpringNetwork.broken_count``
-    without the device read); from the device when ``broken`` is None."""
-    if broken is None or springs.count == 0:
-        return springs.broken_count()
-    out = np.zeros(springs.count, bool)
-    np.logical_or.at(out, springs.spring_of_entry, broken[springs.entry_slot] != 0)
-    return int(out.sum())
-
-
-class FrameCopy:
-    """Device -> host copies of what a frame's check, metrics and recorders read, one host sync.
-
-    :meth:`start` (after a frame's launch) gathers positions and velocities into user order on
-    the device and copies them, with the list build counter (when the simulation sorts), the
-    tracked volumes, the obstacle centres and the broken-spring flags (with fracture), into one
-    of two sets of page-locked host buffers, and records an event; :meth:`wait` waits for that
-    event and returns the host arrays (views of the buffers, valid until the next-but-one
-    :meth:`start`: callers copy what they keep) with the frame's time [s]. On the CPU the copies
-    are plain host copies made by :meth:`start`.
-
-    Keys: ``positions`` (count, 3) float32 LOCAL [mm], ``velocities`` (count, 3) float32 [mm/s],
-    ``time``; and where present ``builds`` (int), ``volume`` (n_groups,) [mm^3], ``centre``
-    (n_obstacles, 3) LOCAL [mm], ``broken`` (entries,) int32, ``orientations`` (count, 4) float32
-    quaternions (x, y, z, w) in user order (a state with oriented particles).
-    """
-
-    def __init__(self, sim):
-        self.sim = sim
-        self.cuda: bool = wp.get_device(sim.device).is_cuda
-        self._sets: list = [{}, {}]
-        self._k = 0
-        self._event = None
-        self._pending: dict | None = None
-
-    def _sources(self) -> list:
-        """(key, device array, entries, per particle) of everything a frame copies."""
-        sim, st = self.sim, self.sim.state
-        out = [("positions", st.positions, st.count, True), ("velocities", st.velocities, st.count, True)]
-        if st.has_orientations:
-            out.append(("orientations", st.orientations, st.count, True))
-        if sim.sorting:
-            grid = sim.solver.grid_for(st)
-            if grid.has_list:
-                out.append(("builds", grid.build_count, 1, False))
-        vp = sim.terms.get("volume_preservation")
-        if vp is not None:
-            out.append(("volume", vp.volume, int(vp.volume.shape[0]), False))
-        ob = sim.terms.get("obstacles")
-        if ob is not None and ob.obstacles:
-            out.append(("centre", ob.centre, len(ob.obstacles), False))
-        s = sim.springs
-        if s is not None and s.count and s.has_fracture:
-            out.append(("broken", s.broken, int(s.entries), False))
-        return out
-
-    def start(self) -> None:
-        """Enqueue the copies of the current state (no host sync on CUDA)."""
-        sim, st = self.sim, self.sim.state
-        meta = {"time": sim.time}
-        if not self.cuda:
-            for key, arr, n, per in self._sources():
-                meta[key] = st._np(key).copy() if per else arr.numpy()[:n].copy()
-            if "builds" in meta:
-                meta["builds"] = int(meta["builds"][0])
-            self._pending = meta
-            return
-        bufs = self._sets[self._k]
-        self._k ^= 1
-        for key, arr, n, per in self._sources():
-            src = st.user_order(key) if per else arr
-            buf = bufs.get(key)
-            if buf is None or buf.shape[0] < max(n, 1) or buf.dtype != arr.dtype:
-                buf = wp.empty(max(arr.shape[0], 1), dtype=arr.dtype, device="cpu", pinned=True)
-                bufs[key] = buf
-            if n:
-                wp.copy(buf, src, count=n)
-            meta[key] = (buf, n)
-        if self._event is None:
-            self._event = wp.Event(sim.device)
-        wp.get_stream(sim.device).record_event(self._event)
-        self._pending = meta
-
-    def wait(self) -> dict:
-        """The copies of the last :meth:`start` (waits for them on CUDA: the one host sync)."""
-        meta = self._pending
-        if meta is None:
-            raise WarpOrgansError("FrameCopy.wait without start")
-        self._pending = None
-        if not self.cuda:
-            return meta
-        wp.synchronize_event(self._event)
-        out = {"time": meta.pop("time")}
-        for key, (buf, n) in meta.items():
-            out[key] = buf.numpy()[:n]
-        if "builds" in out:
-            out["builds"] = int(out["builds"][0])
-        return out
 
 
 class _ObjectIds:
