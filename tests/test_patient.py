@@ -125,6 +125,10 @@ def _objects(cfg):
     return {o.name: o for o in cfg.objects}
 
 
+def _springs(cfg):
+    return next(e for e in cfg.effects if e.name == "springs")
+
+
 # ============================================================================ kinds and the model
 @pytest.mark.parametrize("name, itype, kind", [
     ("BODY", "EXTERNAL", "external"), ("Outline", "", "organ"), ("Lung_L", "ORGAN", "lung"),
@@ -367,3 +371,47 @@ def test_patient_cli_user_errors_exit_2(struct, tmp_path, capsys):
     assert ".toml" in capsys.readouterr().err
     assert main(["patient", str(struct), "--particles", "0", "-o", str(out)]) == 2
     assert "particles" in capsys.readouterr().err and not out.exists()
+
+
+def test_patient_oriented_skin(struct, tmp_path, monkeypatch):
+    """``skin = "oriented"``: the body is a sheet of oriented particles (material model "oriented",
+    epsilon 500/64 R^3, bending 2 epsilon), held by contact (no tissue-body springs), the
+    oriented_particles effect listed; a short run keeps the tissue inside the sheet's surface and
+    records unit orientations whose normals face outward. The default (springs) is unchanged."""
+    from warp_organs import patient_model
+    from warp_organs.boundary import Boundary
+    from warp_organs.cli import main
+    from warp_organs.errors import WarpOrgansError
+    from warp_organs.output import load_trajectory
+
+    with pytest.raises(WarpOrgansError, match="skin must be"):
+        patient_model(struct, particles=150, skin="membrane")
+    springs = patient_model(struct, particles=150)
+    assert _objects(springs.config)["body"].filling == "shell"
+    assert ("tissue", "body") in {tuple(a) for a in _springs(springs.config).attach}
+    model = patient_model(struct, particles=150, skin="oriented")
+    body = _objects(model.config)["body"]
+    R = {r.object: r.radius for r in model.rois}["body"]
+    assert body.filling == "oriented_shell" and body.material.model == "oriented"
+    assert body.material.epsilon == pytest.approx(500.0 / 64.0 * R ** 3, rel=1e-3)
+    assert body.material.coplanarity == pytest.approx(2 * body.material.epsilon, rel=1e-3)
+    assert "oriented_particles" in model.config.effect_names
+    assert ("tissue", "body") not in {tuple(a) for a in _springs(model.config).attach}
+    monkeypatch.chdir(tmp_path)
+    toml = tmp_path / "p.toml"
+    toml.write_text(model.toml)
+    assert main(["run", str(toml), "--set", "time.duration=0.2", "--set", "time.fps=20", "-o",
+                 str(tmp_path / "p.usdc"), "--device", "cpu", "-q"]) == 0
+    traj = load_trajectory(tmp_path / "p.trajectory.npz")
+    assert traj.oriented == (True,) + (False,) * (len(traj.object_names) - 1)
+    q = traj.orientations[:, traj.indices("body")]
+    assert np.allclose(np.linalg.norm(q, axis=-1), 1.0, atol=1e-5)
+    mesh = traj.surface_mesh("body")
+    wall = Boundary.from_mesh(mesh, device="cpu")
+    tis = traj.positions[-1][traj.indices("tissue")].astype(np.float64)
+    assert wall.signed_distance(tis).max() < 0.0  # the tissue stays inside the sheet
+    ib = traj.indices("body")
+    x = traj.positions[-1][ib].astype(np.float64)
+    _, _, tri = mesh.nearest.on_surface(x)
+    out = np.sum(traj.normals(-1)[ib] * mesh.face_normals[tri], axis=1)
+    assert np.median(out) > 0.95 and np.mean(out > 0.5) > 0.95  # normals face outward

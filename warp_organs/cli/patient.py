@@ -14,6 +14,7 @@ examples:
   warp-organs patient STRUCT.dcm -o patient.toml                 # every ROI; the external one is the body
   warp-organs patient STRUCT.dcm --rois BODY,Lung_L,Lung_R,Heart,GTV -o patient.toml
   warp-organs patient STRUCT.dcm -o patient.toml --amplitude 15 --period 4 --duration 8
+  warp-organs patient STRUCT.dcm -o patient.toml --skin oriented  # the body surface as an oriented sheet
   warp-organs run patient.toml                                    # -> patient.usdc, patient.trajectory.npz
   warp-organs export patient.usdc --dvf dvf.nii.gz --rtstruct phases.dcm --phases 10 --spacing 3
 """
@@ -46,6 +47,9 @@ def add_parser(sub) -> argparse.ArgumentParser:
     pt.add_argument("--duration", type=float, default=4.0, metavar="S", help="simulated time [s] (default 4)")
     pt.add_argument("--method", choices=_SURFACE_METHODS, default="auto", help=_METHOD_HELP)
     pt.add_argument("--tolerance", type=float, metavar="MM", default=1.0, help=_TOLERANCE_HELP)
+    pt.add_argument("--skin", choices=("springs", "oriented"), default="springs",
+                    help="the external contour as a shell of springs (default) or a sheet of oriented particles "
+                    "that bends smoothly and holds the tissue in by contact (docs/guide/oriented.md)")
     pt.add_argument("-q", "--quiet", action="store_true", help="no summary")
     return pt
 
@@ -56,7 +60,7 @@ def _cmd_patient(args) -> int:
         raise WarpOrgansError("--rois is empty; give ROI names or numbers separated by commas")
     model = write_patient_scene(args.struct, args.output, rois, particles=args.particles, amplitude=args.amplitude,
                                 period=args.period, duration=args.duration, surface_method=args.method,
-                                surface_tolerance=args.tolerance)
+                                surface_tolerance=args.tolerance, skin=args.skin)
     if args.quiet:
         return 0
     print(f"structure set: {args.struct} ({len(model.rois)} ROIs modelled, {len(model.skipped)} skipped)")

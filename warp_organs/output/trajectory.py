@@ -19,11 +19,13 @@ import numpy as np
 from .._util import atomic_path
 from ..contours import read_contours
 from ..contours.phantoms import bladder_contours
+from ..engine.state import normals_from_quaternions
 from ..errors import WarpOrgansError
 from .grid import VoxelGrid, _world
 
 TRAJECTORY_FORMAT = "warp-organs-trajectory"
-"""Value of the ``format`` entry of trajectory NPZ files (version 1)."""
+"""Value of the ``format`` entry of trajectory NPZ files (version 1; a run with oriented particles
+adds the optional entries ``orientations`` and ``oriented``, which older readers ignore)."""
 
 
 
@@ -50,6 +52,11 @@ class Trajectory:
     world : "LPS" (DICOM patient coordinates, default) or "RAS".
     dicom_reference : str or None, the DICOM file (the source RTSTRUCT) whose patient, study and
         frame of reference the exported RTSTRUCT copies (a scene's ``output.reference``).
+    orientations : (F, N, 4) float32 or None, unit quaternions (x, y, z, w) per frame of a run with
+        oriented particles (user order, every particle: identity where a particle carries no
+        normal; its normal is the z axis rotated by it, :meth:`normals`); None for runs without.
+    oriented : (n_objects,) bool, which objects carry orientations (material model "oriented");
+        default: every object when ``orientations`` is given, none otherwise.
     """
 
     times: np.ndarray
@@ -66,6 +73,8 @@ class Trajectory:
     grid: VoxelGrid | None = None
     world: str = "LPS"
     dicom_reference: str | None = None
+    orientations: np.ndarray | None = None
+    oriented: tuple = ()
 
     def __post_init__(self):
         pos = np.asarray(self.positions, np.float32)
@@ -98,6 +107,18 @@ class Trajectory:
         object.__setattr__(self, "world", _world(self.world))
         if self.period is not None:
             object.__setattr__(self, "period", float(self.period))
+        q = None
+        if self.orientations is not None:
+            q = np.asarray(self.orientations, np.float32)
+            if q.shape != (F, N, 4):
+                raise WarpOrgansError(f"Trajectory.orientations must be (F, N, 4) = ({F}, {N}, 4) quaternions "
+                                      f"(x, y, z, w), got shape {q.shape}")
+        object.__setattr__(self, "orientations", q)
+        flags = tuple(bool(x) for x in self.oriented) if len(self.oriented) else (q is not None,) * len(names)
+        if len(flags) != len(names) or (q is None and any(flags)):
+            raise WarpOrgansError(f"Trajectory.oriented: {len(flags)} flags for {len(names)} objects"
+                                  + ("" if q is not None else " (and no orientations to go with them)"))
+        object.__setattr__(self, "oriented", flags)
 
     @property
     def n_frames(self) -> int:
@@ -126,6 +147,13 @@ class Trajectory:
             raise WarpOrgansError(f"frame {frame} out of range: the trajectory has {self.n_frames} frames "
                                   f"(0..{self.n_frames - 1})")
         return f
+
+    def normals(self, frame) -> np.ndarray:
+        """(N, 3) float64 unit normals of ``frame`` (the z axis rotated by each orientation; those of
+        particles that carry none are +z); WarpOrgansError for a run without orientations."""
+        if self.orientations is None:
+            raise WarpOrgansError("this trajectory has no orientations (no oriented particles in the run)")
+        return normals_from_quaternions(self.orientations[self.frame_index(frame)])
 
     def surface_mesh(self, obj):
         """The rest surface of an object as a trimesh (None when unknown)."""
@@ -164,6 +192,9 @@ class Trajectory:
             d["grid_shape"] = np.asarray(self.grid.shape)
         if self.dicom_reference is not None:
             d["dicom_reference"] = np.array(str(self.dicom_reference))
+        if self.orientations is not None:
+            d["orientations"] = self.orientations
+            d["oriented"] = np.asarray(self.oriented, bool)
         path = Path(path)
         with atomic_path(path) as tmp:
             with open(tmp, "wb") as fh:
@@ -191,7 +222,9 @@ class Trajectory:
         per = float(d["period"])
         return cls(d["times"], d["positions"], d["rest_positions"], d["radii"], d["object_of"], d["layers"], names,
                    surfs, None if not math.isfinite(per) else per, float(d["period_start"]), sz, grid, str(d["world"]),
-                   dicom_reference=str(d["dicom_reference"]) if "dicom_reference" in d else None)
+                   dicom_reference=str(d["dicom_reference"]) if "dicom_reference" in d else None,
+                   orientations=d["orientations"] if "orientations" in d else None,
+                   oriented=tuple(bool(x) for x in d["oriented"]) if "oriented" in d else ())
 
     # ------------------------------------------------------------------ phases
     def phase_frames(self, phases: int = 10) -> np.ndarray:
@@ -232,7 +265,9 @@ class TrajectoryRecorder:
 
     Use ``sim.run(..., on_frame=rec)`` (chain it with a USD recorder if needed), then
     :meth:`trajectory`. Reads only the frame's metrics (``reads_metrics_only``; the positions
-    come in user order, whatever the slot order of the simulation's state).
+    come in user order, whatever the slot order of the simulation's state). A simulation with
+    oriented particles also gives each frame's orientations (``metrics["_orientations"]``),
+    kept as :attr:`Trajectory.orientations` when every recorded frame has them.
     """
 
     reads_metrics_only = True
@@ -246,6 +281,8 @@ class TrajectoryRecorder:
         """Recorded frame times [s]."""
         self.frames: list[np.ndarray] = []
         """Recorded (N, 3) float32 positions [mm]."""
+        self.orientations: list = []
+        """Recorded (N, 4) float32 orientations (x, y, z, w) (None for a frame without them)."""
         self.slice_z = dict(slice_z or {})
         self.grid = grid
         self.world = _world(world)
@@ -255,8 +292,11 @@ class TrajectoryRecorder:
         if frame == 0:
             self.times.clear()
             self.frames.clear()
+            self.orientations.clear()
         self.times.append(float(metrics["time"]) if "time" in metrics else float(sim.time))
         self.frames.append(np.asarray(pos, np.float32).copy())
+        q = metrics.get("_orientations")
+        self.orientations.append(None if q is None else np.asarray(q, np.float32).copy())
 
     def trajectory(self) -> Trajectory:
         """The recorded :class:`Trajectory`."""
@@ -270,10 +310,15 @@ class TrajectoryRecorder:
         T, t0 = _breathing_period(sim)
         names = tuple(o.name for o in sim.objects)
         sz = tuple(self.slice_z.get(n) for n in names)
+        # orientations only when every frame has them (frames replayed from an older checkpoint do not)
+        ori = np.stack(self.orientations) if self.orientations and all(
+            q is not None for q in self.orientations) else None
+        oriented = tuple(getattr(getattr(o, "material", None), "model", None) == "oriented" for o in sim.objects) \
+            if ori is not None else ()
         return Trajectory(np.asarray(self.times), np.stack(self.frames), np.asarray(sim.rest_positions, np.float64),
                           np.asarray(sim.radii, np.float64), np.asarray(sim.object_of, np.int32),
                           np.asarray(sim.layers, np.int32), names, tuple(surfs), T, t0, sz, self.grid, self.world,
-                          dicom_reference=self.dicom_reference)
+                          dicom_reference=self.dicom_reference, orientations=ori, oriented=oriented)
 
 
 def scene_slice_planes(scene) -> dict:

@@ -6,9 +6,22 @@ Layout of a written stage (``defaultPrim`` = ``/World``)::
     /World/<object>            UsdGeomPoints: points (one time sample per frame), widths (2R),
                                ids, primvars:displayColor by layer (vertex), extent per frame
     /World/<object>_surface    UsdGeomMesh (optional): iso-surface of the skin particles per frame
+    /World/<object>_discs      UsdGeomPointInstancer (oriented objects): one disc per particle,
+                               positions and orientations (quath) per frame, protoIndices, ids;
+                               prototype <object>_discs/disc, a flat disc of the particle radius R
+                               (the spheres' size: neighbouring discs touch, as the spheres do;
+                               the contact discs are twice as wide)
+    /World/<object>_sheet      UsdGeomMesh (oriented objects): the smooth surface whose vertices are
+                               the particles (rest triangulation, :func:`~warp_organs.output.sheet.sheet_faces`),
+                               points and vertex normals (the particles' normals) per frame
     /World/obstacles/<name>    Xform with a time-sampled translate (static orient) + Mesh child
                                <name>_mesh
     /World/boundary            UsdGeomMesh of the wall, static, translucent
+
+Every object keeps its UsdGeomPoints, oriented ones too (Blender's importer, ParaView through
+``warp-organs export`` and the viewers without point instancing read them); for an oriented
+object they also carry ``primvars:normals`` (vertex, per frame: Hydra then draws each point as a
+disc facing its normal).
 
 Stage metadata: ``metersPerUnit = 0.001`` (millimetres), ``upAxis = Z`` (patient axis),
 ``timeCodesPerSecond = framesPerSecond = fps``, start/end time codes = first/last frame.
@@ -30,10 +43,12 @@ from warp.geometry import IsoSurfaceMarchingCubes
 
 from .._util import atomic_path
 from ..deform.effects.obstacles import obstacle_mesh
+from ..engine.state import normals_from_quaternions
 from ..errors import WarpOrgansError
 from ..kernels.iso import iso_field_kernel
+from .sheet import sheet_faces
 
-__all__ = ["UsdWriter", "UsdRecorder", "LAYER_COLORS", "iso_surface", "validate_stage"]
+__all__ = ["UsdWriter", "UsdRecorder", "LAYER_COLORS", "iso_surface", "validate_stage", "disc_mesh"]
 
 LAYER_COLORS = np.array([
     [0.85, 0.33, 0.25],   # nucleus
@@ -44,6 +59,15 @@ LAYER_COLORS = np.array([
     [0.75, 0.60, 0.90],
 ], dtype=np.float32)
 """Display colour per layer index (cycled)."""
+
+
+def disc_mesh(radius: float, segments: int = 24) -> tuple[np.ndarray, np.ndarray]:
+    """A flat disc in the plane z = 0 facing +z (the particle's normal before its orientation
+    turns it): ``(vertices (segments + 1, 3) [mm], faces (segments, 3))``, a fan around the centre."""
+    a = 2.0 * np.pi * np.arange(int(segments)) / int(segments)
+    v = np.r_[[[0.0, 0.0, 0.0]], np.c_[np.cos(a), np.sin(a), np.zeros_like(a)] * float(radius)]
+    k = np.arange(int(segments))
+    return v, np.c_[np.zeros_like(k), 1 + k, 1 + (k + 1) % int(segments)]
 
 
 def _prim_name(name: str) -> str:
@@ -109,7 +133,8 @@ def validate_stage(stage) -> list:
     Own checks: ``points`` finite; ``widths`` one per point (vertex) or one (constant), finite and
     > 0; ``ids`` one per point and distinct; ``extent`` authored at the sample and containing every
     point (with its half width); a Mesh's face vertex counts summing to its indices, every index
-    a valid point."""
+    a valid point; a PointInstancer's positions finite, as many orientations (finite, unit to
+    half precision), protoIndices (each naming a prototype) and ids as positions."""
     from pxr import UsdValidation
 
     reg = UsdValidation.ValidationRegistry()
@@ -137,6 +162,9 @@ def _point_prim_problems(stage) -> list:
 
     out = []
     for prim in stage.Traverse():
+        if prim.IsA(UsdGeom.PointInstancer):
+            out += _instancer_problems(UsdGeom.PointInstancer(prim))
+            continue
         if not prim.IsA(UsdGeom.PointBased):
             continue
         where = str(prim.GetPath())
@@ -196,6 +224,35 @@ def _point_prim_problems(stage) -> list:
     return out
 
 
+def _instancer_problems(inst) -> list:
+    """:func:`validate_stage`'s checks of one PointInstancer, at every sample of its positions."""
+    out = []
+    where = str(inst.GetPath())
+    n_proto = len(inst.GetPrototypesRel().GetTargets())
+    for t in _samples(inst.GetPositionsAttr()):
+        tt = "default" if t.IsDefault() else f"{t.GetValue():g}"
+        P = np.asarray(inst.GetPositionsAttr().Get(t), np.float64).reshape(-1, 3)
+        n = len(P)
+        if not np.isfinite(P).all():
+            out.append(("WarpOrgansPointsNotFinite", f"{where} at time {tt}: positions hold NaN/inf"))
+        for key, attr in (("orientations", inst.GetOrientationsAttr()), ("protoIndices", inst.GetProtoIndicesAttr()),
+                          ("ids", inst.GetIdsAttr())):
+            v = attr.Get(t)
+            if v is None:
+                continue
+            a = np.asarray(v, np.float64)
+            if len(a) != n:
+                out.append(("WarpOrgansInstanceCount", f"{where} at time {tt}: {len(a)} {key} for {n} positions"))
+            elif key == "orientations" and len(a) and not (np.isfinite(a).all() and np.allclose(
+                    np.linalg.norm(a.reshape(-1, 4), axis=1), 1.0, atol=3e-3)):
+                out.append(("WarpOrgansOrientations", f"{where} at time {tt}: orientations must be finite unit "
+                            "quaternions"))
+            elif key == "protoIndices" and len(a) and (a.min() < 0 or a.max() >= n_proto):
+                out.append(("WarpOrgansProtoIndex", f"{where} at time {tt}: a protoIndex is outside the "
+                            f"{n_proto} prototypes"))
+    return out
+
+
 class UsdWriter:
     """Collects frames in an in-memory stage and writes it atomically on :meth:`save`.
 
@@ -225,6 +282,8 @@ class UsdWriter:
         self._points: dict = {}
         self._xforms: dict = {}
         self._meshes: dict = {}
+        self._discs: dict = {}
+        self._sheets: dict = {}
         self.first: int | None = None
         self.last: int | None = None
         self.saved = False
@@ -251,9 +310,10 @@ class UsdWriter:
         self._points[name] = (pts, r)
         return path
 
-    def write_points(self, name: str, frame: int, positions) -> None:
-        """Time sample ``frame``: positions (N, 3) world [mm] and the extent."""
-        from pxr import UsdGeom, Vt
+    def write_points(self, name: str, frame: int, positions, normals=None) -> None:
+        """Time sample ``frame``: positions (N, 3) world [mm] and the extent; with ``normals`` (N, 3)
+        (oriented particles) also ``primvars:normals`` (vertex)."""
+        from pxr import Sdf, UsdGeom, Vt
 
         pts, r = self._points[name]
         p = np.asarray(positions, dtype=np.float32).reshape(-1, 3)
@@ -263,6 +323,98 @@ class UsdWriter:
         pts.GetPointsAttr().Set(arr, frame)
         ext = UsdGeom.Points.ComputeExtent(arr, Vt.FloatArray.FromNumpy(2.0 * r))
         pts.GetExtentAttr().Set(ext, frame)
+        if normals is not None:
+            n = np.asarray(normals, dtype=np.float32).reshape(-1, 3)
+            if len(n) != len(r):
+                raise WarpOrgansError(f"USD {name!r}: {len(n)} normals for {len(r)} particles")
+            pv = UsdGeom.PrimvarsAPI(pts).CreatePrimvar("normals", Sdf.ValueTypeNames.Normal3fArray,
+                                                        UsdGeom.Tokens.vertex)
+            pv.Set(Vt.Vec3fArray.FromNumpy(n), frame)
+        self._frame(frame)
+
+    # ------------------------------------------------------------------ oriented particles
+    def add_discs(self, name: str, ids, radii, *, color=(0.98, 0.85, 0.55), segments: int = 24) -> str:
+        """Declare a PointInstancer ``/World/<name>_discs`` of one disc per oriented particle: a
+        flat disc prototype (:func:`disc_mesh`) of the median radius, scaled per particle when
+        the radii differ; ``protoIndices``, ``ids`` (and ``scales``) written once. Returns the path."""
+        from pxr import Gf, Sdf, UsdGeom, Vt
+
+        path = f"/World/{_prim_name(name)}_discs"
+        inst = UsdGeom.PointInstancer.Define(self.stage, Sdf.Path(path))
+        r = np.asarray(radii, dtype=np.float64).reshape(-1)
+        r0 = float(np.median(r)) if len(r) else 1.0
+        v, f = disc_mesh(r0, segments)
+        proto = UsdGeom.Mesh.Define(self.stage, Sdf.Path(f"{path}/disc"))
+        va = Vt.Vec3fArray.FromNumpy(v.astype(np.float32))
+        proto.CreatePointsAttr(va)
+        proto.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(f), 3, np.int32)))
+        proto.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(f.reshape(-1).astype(np.int32)))
+        proto.CreateExtentAttr(UsdGeom.PointBased.ComputeExtent(va))
+        proto.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)
+        proto.CreateDoubleSidedAttr(True)
+        proto.CreateDisplayColorPrimvar(UsdGeom.Tokens.constant).Set(Vt.Vec3fArray([Gf.Vec3f(*color)]))
+        inst.CreatePrototypesRel().SetTargets([proto.GetPath()])
+        inst.CreateProtoIndicesAttr(Vt.IntArray.FromNumpy(np.zeros(len(r), np.int32)))
+        inst.CreateIdsAttr(Vt.Int64Array.FromNumpy(np.asarray(ids, dtype=np.int64)))
+        if len(r) and not np.allclose(r, r0, rtol=1e-6):
+            sc = np.repeat((r / r0).astype(np.float32)[:, None], 3, axis=1)
+            inst.CreateScalesAttr(Vt.Vec3fArray.FromNumpy(sc))
+        self._discs[name] = (inst, r)
+        return path
+
+    def write_discs(self, name: str, frame: int, positions, orientations) -> None:
+        """Time sample ``frame`` of a PointInstancer of :meth:`add_discs`: positions (N, 3) world
+        [mm], orientations (N, 4) unit quaternions (x, y, z, w) (written as ``quath``: half
+        precision, about 1e-3 per component), and the extent (centres grown by the disc radius)."""
+        from pxr import Gf, Vt
+
+        inst, r = self._discs[name]
+        p = np.asarray(positions, dtype=np.float32).reshape(-1, 3)
+        q = np.asarray(orientations, dtype=np.float32).reshape(-1, 4)
+        if len(p) != len(r) or len(q) != len(r):
+            raise WarpOrgansError(f"USD {name!r} discs: {len(p)} positions and {len(q)} orientations for "
+                                  f"{len(r)} particles")
+        inst.GetPositionsAttr().Set(Vt.Vec3fArray.FromNumpy(p), frame)
+        inst.GetOrientationsAttr().Set(Vt.QuathArray.FromNumpy(q.astype(np.float16)), frame)
+        if len(p):
+            lo, hi = (p - r.max()).min(0), (p + r.max()).max(0)
+            inst.GetExtentAttr().Set(Vt.Vec3fArray([Gf.Vec3f(*lo.tolist()), Gf.Vec3f(*hi.tolist())]), frame)
+        self._frame(frame)
+
+    def add_sheet(self, name: str, faces, *, color=(0.93, 0.72, 0.62)) -> str:
+        """Declare the smooth surface ``/World/<name>_sheet`` of an oriented object: a Mesh whose
+        vertices are its particles, topology ``faces`` (T, 3) written once (the rest
+        triangulation, :func:`~warp_organs.output.sheet.sheet_faces`), vertex normals."""
+        from pxr import Gf, Sdf, UsdGeom, Vt
+
+        path = f"/World/{_prim_name(name)}_sheet"
+        m = UsdGeom.Mesh.Define(self.stage, Sdf.Path(path))
+        f = np.asarray(faces, dtype=np.int32).reshape(-1, 3)
+        m.CreateFaceVertexCountsAttr(Vt.IntArray.FromNumpy(np.full(len(f), 3, np.int32)))
+        m.CreateFaceVertexIndicesAttr(Vt.IntArray.FromNumpy(f.reshape(-1)))
+        m.CreateSubdivisionSchemeAttr(UsdGeom.Tokens.none)  # the normals are used as written
+        m.CreateOrientationAttr(UsdGeom.Tokens.rightHanded)
+        m.CreateNormalsAttr()
+        m.SetNormalsInterpolation(UsdGeom.Tokens.vertex)
+        m.CreateDisplayColorPrimvar(UsdGeom.Tokens.constant).Set(Vt.Vec3fArray([Gf.Vec3f(*color)]))
+        self._sheets[name] = (m, int(f.max()) + 1 if len(f) else 0)
+        return path
+
+    def write_sheet(self, name: str, frame: int, points, normals=None) -> None:
+        """Time sample ``frame`` of a sheet of :meth:`add_sheet`: its vertices (the particle
+        positions (N, 3) [mm]), their normals (N, 3) and the extent."""
+        from pxr import UsdGeom, Vt
+
+        m, n_used = self._sheets[name]
+        v = np.asarray(points, dtype=np.float32).reshape(-1, 3)
+        if len(v) < n_used:
+            raise WarpOrgansError(f"USD {name!r} sheet: {len(v)} points for faces that use {n_used}")
+        va = Vt.Vec3fArray.FromNumpy(v)
+        m.GetPointsAttr().Set(va, frame)
+        m.GetExtentAttr().Set(UsdGeom.PointBased.ComputeExtent(va), frame)
+        if normals is not None:
+            m.GetNormalsAttr().Set(Vt.Vec3fArray.FromNumpy(np.asarray(normals, dtype=np.float32).reshape(-1, 3)),
+                                   frame)
         self._frame(frame)
 
     # ------------------------------------------------------------------ meshes
@@ -371,6 +523,11 @@ class UsdRecorder:
 
     Reads only the frame's metrics (``reads_metrics_only``): a run may step the next frame
     while this one is written (``Simulation.run(overlap=)``).
+
+    Objects of material model ``"oriented"`` also get their discs (a PointInstancer), their
+    smooth sheet (a Mesh on the particles, triangulated once at rest from the object's surface,
+    :func:`~warp_organs.output.sheet.sheet_faces`) and normals on their Points, from each frame's
+    ``metrics["_orientations"]`` (module docstring: the layout).
     """
 
     reads_metrics_only = True
@@ -387,8 +544,12 @@ class UsdRecorder:
         if self.iso and wp.get_device(self.iso_device).is_cuda:
             self._iso_stream = wp.Stream(self.iso_device)
         self._iso_sel = {}
+        self.oriented: list[str] = []
+        """Names of the oriented objects (discs, sheet and normals written for them)."""
         for o in sim.objects:
             self.writer.add_points(o.name, o.indices, sim.radii[o.indices], sim.layers[o.indices])
+            if o.material.model == "oriented" and sim.state.has_orientations:
+                self._add_oriented(sim, o)
             if self.iso:
                 self.writer.add_animated_mesh(f"{o.name}_surface")
                 sel = o.indices
@@ -407,10 +568,28 @@ class UsdRecorder:
             tm = sim.boundary.trimesh
             self.writer.add_mesh("boundary", tm.vertices, tm.faces, color=(0.8, 0.8, 0.85), opacity=0.25)
 
+    def _add_oriented(self, sim, o) -> None:
+        """The discs and the sheet of oriented object ``o`` (its rest triangulation made here)."""
+        idx = o.indices
+        self.writer.add_discs(o.name, idx, sim.radii[idx])
+        rest_normals = sim.state.normals_numpy()[idx]
+        faces = sheet_faces(sim.rest_positions[idx], rest_normals, getattr(o, "surface", None))
+        self.writer.add_sheet(o.name, faces)
+        self.oriented.append(o.name)
+
     def __call__(self, sim, frame: int, metrics: dict) -> None:
         pos = metrics["_positions"]
+        quat = metrics.get("_orientations")
         for o in sim.objects:
-            self.writer.write_points(o.name, frame, pos[o.indices])
+            if o.name in self.oriented:
+                q = None if quat is None else quat[o.indices]
+                n = None if q is None else normals_from_quaternions(q)
+                self.writer.write_points(o.name, frame, pos[o.indices], normals=n)
+                if q is not None:  # frames replayed from a checkpoint without orientations have none
+                    self.writer.write_discs(o.name, frame, pos[o.indices], q)
+                self.writer.write_sheet(o.name, frame, pos[o.indices], n)
+            else:
+                self.writer.write_points(o.name, frame, pos[o.indices])
             if self.iso:
                 sel = self._iso_sel[o.name]
                 v, f = iso_surface(pos[sel], sim.radii[sel], spacing=self.iso_spacing, device=self.iso_device,

@@ -9,8 +9,12 @@ iso-surfaces). Layout of ``DIR`` (``NAME``: the run's name)::
                                           (timestep = frame time [s], part, name, file)
     DIR/NAME/<object>_FFFFF.vtp           particles of an object at frame F: points + one vertex
                                           cell each; point data radius [mm], layer, object, id,
-                                          velocity [mm/s], displacement [mm] (from rest)
+                                          velocity [mm/s], displacement [mm] (from rest);
+                                          oriented objects also normal (from the trajectory's
+                                          orientations)
     DIR/NAME/<object>_surface_FFFFF.vtp   iso-surface of its skin particles (triangles)
+    DIR/NAME/<object>_sheet_FFFFF.vtp     oriented objects: the smooth sheet on the particles
+                                          (the USD's ``<object>_sheet``), point data normal
     DIR/NAME/obstacle_<name>_FFFFF.vtp    obstacle mesh at its pose of frame F (world mm), field
                                           data position [mm] and orientation (x, y, z, w)
     DIR/NAME/boundary.vtp                 the wall (static: the same file at every time step)
@@ -179,7 +183,7 @@ def _read_stage_parts(path: Path, traj: Trajectory) -> dict:
     if stage.HasAuthoredTimeCodeRange() and int(round(end)) != traj.n_frames - 1:
         raise WarpOrgansError(f"{path}: the stage ends at time code {end:g} but the trajectory has {traj.n_frames} "
                               "frames (0 .. F-1): they come from different runs; give the run's own USD (usd=)")
-    out = {"boundary": None, "obstacles": [], "surfaces": {}}
+    out = {"boundary": None, "obstacles": [], "surfaces": {}, "sheets": {}}
     b = stage.GetPrimAtPath("/World/boundary")
     if b and b.IsA(UsdGeom.Mesh):
         m = UsdGeom.Mesh(b)
@@ -198,6 +202,9 @@ def _read_stage_parts(path: Path, traj: Trajectory) -> dict:
         s = stage.GetPrimAtPath(f"/World/{_prim_name(name)}_surface")
         if s and s.IsA(UsdGeom.Mesh) and UsdGeom.Mesh(s).GetPointsAttr().GetNumTimeSamples():
             out["surfaces"][k] = UsdGeom.Mesh(s)
+        s = stage.GetPrimAtPath(f"/World/{_prim_name(name)}_sheet")
+        if s and s.IsA(UsdGeom.Mesh) and UsdGeom.Mesh(s).GetPointsAttr().GetNumTimeSamples():
+            out["sheets"][k] = UsdGeom.Mesh(s)
     out["stage"] = stage
     return out
 
@@ -350,6 +357,7 @@ class _SeriesWriter:
         for k in self.ks:
             self._particles(f, k, t, fd)
             self._surface(f, k, t, fd)
+            self._sheet(f, k, t, fd)
         for oname, xf, v, fc in (self.stage["obstacles"] if self.stage is not None else ()):
             M, pos, q = _pose(xf, f)
             w = v @ M[:3, :3] + M[3, :3]
@@ -369,6 +377,8 @@ class _SeriesWriter:
                 "object": np.full(len(i), k, np.int32), "id": i.astype(np.int64),
                 "velocity": _velocity(traj, f, i),
                 "displacement": (P[i].astype(np.float64) - traj.rest_positions[i]).astype(np.float32)}
+        if traj.orientations is not None and traj.oriented[k]:
+            pdat["normal"] = traj.normals(f)[i].astype(np.float32)
         fn = self._write(polydata(P[i], vertices=True, point_data=pdat, field_data={**fd, "name": oname}),
                          self.sub / f"{_safe(oname)}_{f:05d}.vtp")
         self._add(t, oname, fn)
@@ -390,6 +400,20 @@ class _SeriesWriter:
             fn = self._write(polydata(surf[0], faces=surf[1], field_data={**fd, "name": sn}),
                              self.sub / f"{_safe(sn)}_{f:05d}.vtp")
             self._add(t, sn, fn)
+
+    def _sheet(self, f: int, k: int, t: float, fd: dict) -> None:
+        """An oriented object's sheet at frame ``f`` (the USD's, with its vertex normals), if any."""
+        if self.stage is None or k not in self.stage["sheets"]:
+            return
+        m = self.stage["sheets"][k]
+        v = np.asarray(m.GetPointsAttr().Get(f), np.float32)
+        nrm = m.GetNormalsAttr().Get(f)
+        sn = f"{self.traj.object_names[k]}_sheet"
+        pdat = {"normal": np.asarray(nrm, np.float32)} if nrm is not None and len(nrm) == len(v) else None
+        fn = self._write(polydata(v, faces=np.asarray(m.GetFaceVertexIndicesAttr().Get(), np.int64).reshape(-1, 3),
+                                  point_data=pdat, field_data={**fd, "name": sn}),
+                         self.sub / f"{_safe(sn)}_{f:05d}.vtp")
+        self._add(t, sn, fn)
 
 
 def _write_pvd(path: Path, entries, space: str) -> Path:

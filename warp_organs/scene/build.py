@@ -128,8 +128,10 @@ class Scene:
                     ee = [e for e in objs if e[0].name == ex][0]
                     d, _ = cKDTree(ee[1]).query(pos)
                     keep &= d > rad + ee[2].max()
-                elif ex_cfg.filling == "oriented_shell":  # a sheet ON the surface: keep one radius clear of it
-                    keep &= np.abs(_signed_distance(s2, pos, device)) > rad
+                elif ex_cfg.filling == "oriented_shell":
+                    # a sheet ON the surface: clear of its particles' spheres, so no contact starts overlapped
+                    ee = [e for e in objs if e[0].name == ex][0]
+                    keep &= np.abs(_signed_distance(s2, pos, device)) > rad + ee[2].max()
                 else:
                     keep &= _signed_distance(s2, pos, device) > rad
             entry[1:4] = [pos[keep], rad[keep], lay[keep]]

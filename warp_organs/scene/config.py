@@ -219,7 +219,9 @@ class ObjectConfig:
     """Names of objects whose inside (surface grown by this object's particle radius) this one
     leaves empty (e.g. tissue around an organ); for a ``filling = "shell"`` object (or a particle
     file) only its particles are kept clear of (tissue inside a body shell), for a ``filling =
-    "oriented_shell"`` object its surface (particles at least their radius from it, on either side)."""
+    "oriented_shell"`` object its surface (particles at least their radius plus the sheet's
+    particle radius from it, on either side: clear of the sheet's spheres, so neither its disc
+    contact nor an ``inter_object`` contact starts overlapped)."""
     surface_method: str = "auto"
     """Surface of a contour source: auto (spline when it meets ``surface_tolerance`` both ways,
     else branches, else implicit), spline, branches or implicit (:func:`~warp_organs.fit_surface`)."""

@@ -11,7 +11,12 @@ RTSTRUCT per breathing phase. The model:
   External, Skin, Outline, Patient; case-insensitive) is a shell of particles with springs
   (``filling = "shell"``), its top (cranial) end held in place, and ``tissue``: soft springs on a
   lattice filling the body around the organs (``exclude`` lists the body shell and every organ
-  directly inside the body), attached to the shell and to the soft organs.
+  directly inside the body), attached to the shell and to the soft organs. With ``skin =
+  "oriented"`` (``warp-organs patient --skin oriented``) the external contour is a sheet of
+  oriented particles instead (``filling = "oriented_shell"``, material model ``"oriented"``,
+  ``epsilon = 7.8 R^3`` [g mm^2 s^-2], bending ``2 epsilon``, docs/guide/oriented.md): it bends
+  smoothly and keeps the tissue in by disc contact, so the tissue is attached to the organs only
+  (oriented objects take no springs).
 * **Organs**: every other chosen ROI is its own layered object (``filling = "layered"``), material
   by kind, read from the ROI name and interpreted type (:func:`roi_kind`):
 
@@ -271,7 +276,7 @@ def patient_model(path, rois=None, *, out_toml=None, mesh_dir=None, name: str | 
                   particles: int = 600, radius_floor: float = 1.5, radius_cap: float = 12.0,
                   amplitude: float = 10.0, period: float = 4.0, duration: float = 4.0, fps: float = 20.0,
                   settle: float = 0.0, surface_method: str = "auto", surface_tolerance: float = 1.0,
-                  with_external: bool = True, seed: int = 0) -> PatientModel:
+                  with_external: bool = True, seed: int = 0, skin: str = "springs") -> PatientModel:
     """Build the patient scene of an RTSTRUCT (module docstring: the model).
 
     Parameters
@@ -302,6 +307,9 @@ def patient_model(path, rois=None, *, out_toml=None, mesh_dir=None, name: str | 
     with_external : bool
         Add the external ROI when ``rois`` does not name it.
     seed : int
+    skin : "springs" or "oriented"
+        The external contour as a shell of springs (default) or a sheet of oriented particles
+        (module docstring); the default's TOML is what it was before the option existed.
 
     Returns
     -------
@@ -316,7 +324,7 @@ def patient_model(path, rois=None, *, out_toml=None, mesh_dir=None, name: str | 
     src = Path(path)
     _check_options(particles=particles, radius_floor=radius_floor, radius_cap=radius_cap, amplitude=amplitude,
                    period=period, duration=duration, fps=fps, settle=settle, surface_tolerance=surface_tolerance,
-                   surface_method=surface_method)
+                   surface_method=surface_method, skin=skin)
     table = _roi_table(src)
     if not table:
         raise WarpOrgansError(f"{src}: the structure set defines no ROIs")
@@ -338,20 +346,25 @@ def patient_model(path, rois=None, *, out_toml=None, mesh_dir=None, name: str | 
     meshes = _obstacle_meshes(rigid, mesh_dir, base, scene_name, surface_method, surface_tolerance, notes)
     t_mesh = time.perf_counter() - t0
     domes, hi = _diaphragm(entries, ext, organs)
+    if skin == "oriented" and ext is not None:
+        domes = _domes_inside(domes, ext, notes)
 
     text = _toml_text(src=src, contours_ref=contours_ref, base=base, scene_name=scene_name, ext=ext, organs=organs,
                       rigid=rigid, tissue_r=tissue_r, relations=relations, skipped=skipped, notes=notes,
                       domes=domes, amplitude=amplitude, period=period, duration=duration,
                       fps=fps, settle=settle, surface_method=surface_method, surface_tolerance=surface_tolerance,
-                      seed=seed, hi=hi)
+                      seed=seed, hi=hi, skin=skin)
     cfg = _parse_text(text, base if base is not None else src.resolve().parent,
                       str(out_toml) if out_toml is not None else f"<patient scene of {src}>")
     return PatientModel(cfg, text, _patient_rois(entries), tuple(skipped), tuple(relations), tuple(notes), str(src),
                         None, tuple(meshes), {"read": t_read, "meshes": t_mesh, "total": time.perf_counter() - t_all})
 
 
-def _check_options(*, surface_method: str, **values) -> None:
+def _check_options(*, surface_method: str, skin: str = "springs", **values) -> None:
     """Raise WarpOrgansError naming the first option of :func:`patient_model` out of range."""
+    if skin not in ("springs", "oriented"):
+        raise WarpOrgansError(f"patient: skin must be 'springs' (a shell of springs) or 'oriented' (a sheet of "
+                              f"oriented particles), got {skin!r}")
     lower = {"particles": 1, "radius_floor": 0, "radius_cap": 0, "period": 0, "fps": 0, "surface_tolerance": 0}
     for k, v in values.items():
         finite_number(v, f"patient: {k}", lo=lower.get(k, 0.0), lo_open=k in lower)
@@ -484,6 +497,46 @@ def _diaphragm(entries, ext, organs) -> tuple[list[tuple], np.ndarray]:
         domes.append(("diaphragm", (0.5 * (lo[0] + hi[0]), 0.5 * (lo[1] + hi[1]), z_top - r_d), r_d,
                       "a quarter up the body (no lung ROI)"))
     return domes, hi
+
+
+def _domes_inside(domes, ext, notes: list) -> list[tuple]:
+    """``skin = "oriented"``: shrink each dome (its top kept) until it is ``1.5 R`` (R: the skin's
+    particle radius) inside the external contour: its points and the inferior end of the scan,
+    half a slice below the last contour. A dome reaching out of the body would remove the
+    sheet's particles there at the start (no particle may start inside an obstacle) and leave the
+    skin open. Spheres that share their top point nest, so the clearance grows as the radius
+    falls and a bisection finds the largest one. Where only a dome below a quarter of the
+    original radius would fit (the scan ends just below the lung), the original is kept and a
+    note says that the sheet is open where the dome cuts it."""
+    pts = np.asarray(ext["stack"].points3d, np.float64)
+    zs = ext["stack"].zs
+    z_bottom = float(zs[0]) - 0.5 * float(zs[1] - zs[0] if len(zs) > 1 else 0.0)
+    gap = 1.5 * float(ext["radius"])
+
+    def clear(top, r) -> bool:
+        c = np.array([top[0], top[1], top[2] - r])
+        return float(np.min(np.linalg.norm(pts - c, axis=1))) - r >= gap and c[2] - r - z_bottom >= gap
+
+    out = []
+    for dname, centre, r_d, where in domes:
+        top = (float(centre[0]), float(centre[1]), float(centre[2]) + float(r_d))
+        if clear(top, r_d):
+            out.append((dname, centre, r_d, where))
+            continue
+        lo, hi = 0.0, float(r_d)
+        for _ in range(40):
+            mid = 0.5 * (lo + hi)
+            lo, hi = (mid, hi) if clear(top, mid) else (lo, mid)
+        if lo < 0.25 * float(r_d):
+            notes.append(f"{dname} reaches out of the body and no dome of a quarter of its radius fits inside "
+                         f"(the scan ends {top[2] - z_bottom:.1f} mm below its top): the oriented skin is open "
+                         "where the dome cuts it")
+            out.append((dname, centre, r_d, where))
+            continue
+        notes.append(f"{dname}: radius {r_d:.1f} -> {lo:.1f} mm (its top kept) so that it stays {gap:g} mm inside "
+                     "the oriented skin")
+        out.append((dname, (top[0], top[1], top[2] - lo), lo, where))
+    return out
 
 
 def _patient_rois(entries) -> tuple[PatientRoi, ...]:

@@ -19,6 +19,15 @@ from .loader import _Ctx, _parse
 _MODULUS = {"external": 500.0, "tissue": 250.0, "lung": 150.0, "heart": 500.0, "organ": 500.0, "target": 1500.0}
 """Spring modulus [g s^-2 mm^-1] by kind: ``ks = modulus * R`` (the respiration scene's values at R = 3-4 mm)."""
 
+_SKIN_EPSILON = 500.0 / 4.0 ** 3
+"""``skin = "oriented"``: the sheet's well depth ``epsilon = _SKIN_EPSILON R^3`` [g mm^2 s^-2] (the
+oriented_body scene's 500 at R = 4 mm). Its in-plane stiffness ``72 eps / (2R)^2`` then grows like
+``R``, as the spring shell's ``ks = modulus R`` does, and its stable step does not change with R
+(the mass grows like ``R^3`` too); co-planarity and co-circularity are ``2 epsilon`` (at most about
+``2 epsilon`` keeps a curved sheet closed, docs/guide/oriented.md)."""
+_SKIN_CONTACT = 2000.0
+"""``skin = "oriented"``: the disc contact stiffness [g s^-2] (the ``inter_object`` stiffness)."""
+
 
 # ============================================================================ TOML text
 def _q(s) -> str:
@@ -100,6 +109,9 @@ class _SceneText:
     seed: int
     hi: object
     """Upper bound (x, y, z) of the model [mm] (the cranial pin's plane)."""
+    skin: str = "springs"
+    """The external contour: ``"springs"`` (a shell of springs) or ``"oriented"`` (a sheet of
+    oriented particles, docs/guide/oriented.md)."""
     lines: list = field(default_factory=list)
 
     def add(self, line: str) -> None:
@@ -129,8 +141,8 @@ class _SceneText:
             "--spacing 3")
         add("# Units: mm, s, g; DICOM patient coordinates (LPS, +z cranial).")
         for inner, outer, how, f in self.relations:
-            who = "the tissue and the body shell exclude it" if ext is not None and outer == ext["object"] else \
-                f"{outer} excludes it"
+            who = (f"the tissue and the body {self._shell_word()} exclude it" if ext is not None
+                   and outer == ext["object"] else f"{outer} excludes it")
             add(f"# nesting: {inner} {how} {outer} ({f:.0%} of its contour points): {who}, no double filling")
         for nm, why in self.skipped:
             add(f"# skipped ROI {nm!r}: {why}")
@@ -141,7 +153,7 @@ class _SceneText:
         """The scene's description: the objects and obstacles, the skipped ROIs."""
         ext = self.ext
         desc = f"Patient model from {self.src.name}: " + ", ".join(
-            ([f"{ext['name']} (body shell + tissue)"] if ext else [])
+            ([f"{ext['name']} (body {self._shell_word()} + tissue)"] if ext else [])
             + [f"{o['name']} ({o['kind']})" for o in self.organs] + [f"{r['name']} (rigid)" for r in self.rigid])
         if self.skipped:
             desc += "; skipped: " + ", ".join(f"{n} ({w.split(' (')[0]})" for n, w in self.skipped)
@@ -190,6 +202,10 @@ class _SceneText:
         add("kd = 0.3")
         add(f"neighbor_tolerance = {_f(tol)}")
 
+    def _shell_word(self) -> str:
+        """How the text names the body's skin: "shell" (springs) or "oriented skin"."""
+        return "oriented skin" if self.skin == "oriented" else "shell"
+
     def tops(self) -> list:
         """Organs directly inside the body (parent: the tissue)."""
         return [o["object"] for o in self.organs if o["parent"] == "tissue"]
@@ -199,17 +215,36 @@ class _SceneText:
         add, ext = self.add, self.ext
         R = ext["radius"]
         tops = self.tops()
-        self.contour_object(ext, ext["object"], "shell")
-        add(f"# {ext['name']}: {ext['volume'] / 1e3:.0f} mL, shell radius {_f(R)} mm")
-        add(f"shell = {{ radius = {_f(R)} }}")
+        oriented = self.skin == "oriented"
+        self.contour_object(ext, ext["object"], "oriented_shell" if oriented else "shell")
+        if oriented:
+            add(f"# {ext['name']}: {ext['volume'] / 1e3:.0f} mL, a sheet of oriented particles, radius {_f(R)} mm")
+            add(f"oriented_shell = {{ radius = {_f(R)} }}")
+        else:
+            add(f"# {ext['name']}: {ext['volume'] / 1e3:.0f} mL, shell radius {_f(R)} mm")
+            add(f"shell = {{ radius = {_f(R)} }}")
         if tops:  # where an organ reaches the skin (or a cut end of the scan) the shell gives way to it
             add("exclude = [" + ", ".join(_q(x) for x in tops) + "]   # organs reaching the skin stay whole")
-        self.material("external", R, 1.5)  # a sparse Poisson-disk sample: links to its ~6 nearest neighbours
+        if oriented:
+            self.skin_material(R)
+        else:
+            self.material("external", R, 1.5)  # a sparse Poisson-disk sample: links to its ~6 nearest neighbours
         self.contour_object(ext, "tissue", "lattice",
                             "                   # soft tissue filling the body around the organs")
         add(f"lattice = {{ radius = {_f(self.tissue_r)}, packing = \"cubic\" }}")
         add("exclude = [" + ", ".join(_q(x) for x in [ext["object"]] + tops) + "]")
         self.material("tissue", self.tissue_r, 0.5)
+
+    def skin_material(self, R: float) -> None:
+        """[objects.material] of an oriented skin: ``epsilon = _SKIN_EPSILON R^3``, bending 2 epsilon."""
+        add = self.add
+        eps = round(_SKIN_EPSILON * R ** 3, 1)
+        add("[objects.material]")
+        add('model = "oriented"')
+        add(f"epsilon = {_f(eps)}                  # in-plane well depth [g mm^2 s^-2]: {_f(_SKIN_EPSILON)} x R^3")
+        add(f"coplanarity = {_f(2.0 * eps)}              # bending stiffness: 2 epsilon")
+        add(f"cocircularity = {_f(2.0 * eps)}            # smoothness: 2 epsilon")
+        add(f"contact_stiffness = {_f(_SKIN_CONTACT)}       # disc contact with the tissue and the organs [g s^-2]")
 
     def organ(self, o) -> None:
         """A layered organ: nucleus 4 R down to the skin R."""
@@ -254,7 +289,8 @@ class _SceneText:
         """Spring attachments: the tissue to the skin and the soft organs (not the lungs), a target to its organ."""
         att = []
         if self.ext is not None:
-            att.append(("tissue", self.ext["object"]))
+            if self.skin != "oriented":  # an oriented skin holds the tissue in by contact (no springs)
+                att.append(("tissue", self.ext["object"]))
             for o in self.organs:
                 if o["parent"] == "tissue" and o["kind"] not in ("lung",):
                     att.append(("tissue", o["object"]))
@@ -268,7 +304,10 @@ class _SceneText:
         add, ext = self.add, self.ext
         add("[effects.springs]")
         add("attach = [" + ", ".join(f"[{_q(a)}, {_q(b)}]" for a, b in self.attachments())
-            + "]   # tissue holds the skin and the soft organs, a target its organ; lungs slide")
+            + ("]   # tissue holds the soft organs, a target its organ; lungs slide" if self.skin == "oriented"
+               else "]   # tissue holds the skin and the soft organs, a target its organ; lungs slide"))
+        if self.skin == "oriented":
+            add("[effects.oriented_particles]   # the skin's sheet: bending, and disc contact with everything inside")
         add("[effects.inter_object]")
         add('mode = "collision"')
         add("stiffness = 2000.0")
