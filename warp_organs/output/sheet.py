@@ -10,7 +10,7 @@ the refined surface whose three vertices carry three different labels gives the 
 three particles (once). On a closed surface sampled as the ``oriented_shell`` filling samples it
 (a hexagonal sheet of spacing 2R) the result is a closed 2-manifold (every edge in two
 triangles, Euler characteristic 2 for a sphere-like surface: checked on a sphere, an ellipsoid
-and a non-convex bumpy sphere, ``tests/test_usd.py``). Without the surface the convex hull of the
+and a non-convex bumpy sphere, ``tests/test_oriented_output.py``). Without the surface the convex hull of the
 particles is used (right for a convex shell only). Triangles are ordered counter-clockwise seen
 from outside: along the particles' outward normals when given, else along the surface's own
 outward orientation.
