@@ -102,7 +102,7 @@ for rmin in sorted({4.0, 2.0, $FILL_RMIN}, reverse=True):
 json.dump({'warm_up_s': warm, 'rows': rows}, open('$OUT/fill.json', 'w'), indent=1)
 PYEOF"
 # 4. the CUDA-marked tests and the CPU/CUDA agreement tests
-run_part tests 160 "cd $ROOT && $PY -m pytest -q -rs -p no:cacheprovider $TEST_K --junitxml=$OUT/tests.xml \
+run_part tests 160 "cd $ROOT && $PY -P -m pytest -q -rs -p no:cacheprovider $TEST_K --junitxml=$OUT/tests.xml \
   tests/test_cuda_scenes.py tests/test_engine.py::test_cpu_and_cuda_agree \
   tests/test_engine.py::test_cpu_and_cuda_agree_with_a_fill_springs_and_wall_contact \
   tests/test_verlet.py::test_fused_cuda_step_agrees_with_cpu"
