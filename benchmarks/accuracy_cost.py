@@ -114,8 +114,8 @@ def step_cost_ms(boundary, body, device, steps: int = 200) -> float:
     return float(np.median(times) * 1e3)
 
 
-RADII = {"bladder": (3.0, 2.5, 2.0, 1.75, 1.5), "organ_2d": (3.0, 2.5, 2.0, 1.75, 1.5)}
-"""radius_min [mm] per scene on the CPU."""
+RADII = {"bladder": (3.0, 2.5, 2.0, 1.75, 1.5), "organ_2d": (3.0, 2.5, 2.0, 1.75, 1.5), "liver": (3.0, 2.0, 1.5)}
+"""radius_min [mm] per scene on the CPU (the liver only with ``--scenes liver``)."""
 RADII_CUDA = {"bladder": (3.0, 2.5, 2.0, 1.5, 1.0, 0.75, 0.5), "organ_2d": (3.0, 2.5, 2.0, 1.75, 1.5),
               "liver": (3.0, 2.0, 1.5, 1.0)}
 """radius_min [mm] per scene on CUDA (down to 0.5 mm on the bladder)."""
@@ -305,15 +305,16 @@ def plot(rows, path: Path) -> None:
         row_ax[0].legend(fontsize=7)
         ax = row_ax[-1]
         for kind, colour in (("cpu", "C0"), ("cuda", "C3")):
-            sel = sorted((r for r in rows if r["scene"] == scene and device_kind(r["device"]) == kind
-                          and r["strategy"] == "batch" and not r["adaptive"]), key=lambda r: float(r["particles"]))
-            if sel:
-                ax.plot([float(r["particles"]) for r in sel], [float(r["step_ms"]) for r in sel], "o-", color=colour,
-                        ms=4, label=f"{kind.upper()} ({sel[0]['machine'][:30]})")
+            for layers, style in (("multi", "o-"), ("mono", "s--")):  # one curve each: their radii differ
+                sel = sorted((r for r in rows if r["scene"] == scene and device_kind(r["device"]) == kind
+                              and r["strategy"] == "batch" and not r["adaptive"] and r["layers"] == layers),
+                             key=lambda r: float(r["particles"]))
+                if sel:
+                    ax.plot([float(r["particles"]) for r in sel], [float(r["step_ms"]) for r in sel], style,
+                            color=colour, ms=4, label=f"{kind.upper()} {layers}-layer ({sel[0]['machine'][:30]})")
         ax.set_xscale("log")
         ax.set_yscale("log")
         ax.xaxis.set_minor_formatter(NullFormatter())
-        ax.yaxis.set_minor_formatter(NullFormatter())
         ax.set_xlabel("particles")
         ax.set_ylabel("simulation step [ms]")
         ax.set_title(f"{scene}: step cost (LJ + wall contact)", fontsize=9)

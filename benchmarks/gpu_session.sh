@@ -23,6 +23,10 @@
 #   6. accuracy         benchmarks/accuracy_cost.py --device cuda, --budget-bounded; the figure
 #                       draws the stored CPU rows beside the new CUDA ones                (~120 s)
 #   s. summary          summary.md: the numbers of every part                             (~5 s)
+#
+# GPU_SESSION_PARTS=tests,lj runs only those parts (names as above: env, scenes_cpu, lj, organ,
+# fill, tests, scene_diff, scenes_cuda, accuracy). $OUT ends with summary.md, status.txt and session.tar.gz
+# (every part's log and files).
 set -u
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 OUT="${OUT:-$PWD/gpu_session_out}"
@@ -30,6 +34,9 @@ DEV="${GPU_SESSION_DEVICE:-cuda}"
 TINY="${GPU_SESSION_TINY:-0}"
 PY="${PYTHON:-python3}"
 DEADLINE_S="${DEADLINE_S:-530}"
+PARTS="${GPU_SESSION_PARTS:-}"   # comma list of parts to run (default: all)
+FINAL="$OUT"
+OUT="$FINAL/raw"                 # every part's files; packed into $FINAL/session.tar.gz at the end
 mkdir -p "$OUT"
 START=$(date +%s)
 STATUS="$OUT/status.txt"
@@ -45,11 +52,14 @@ else
   ACC_ARGS="--budget 90"; TEST_K=""
 fi
 
+want() { [ -z "$PARTS" ] || [[ ",$PARTS," == *",$1,"* ]]; }
+
 left() { echo $(( DEADLINE_S - ($(date +%s) - START) )); }
 
 # run_part NAME LIMIT_S CMD...: run CMD under timeout min(LIMIT, time left - 20 s); log and status line.
 run_part() {
   local name="$1" limit="$2"; shift 2
+  want "$name" || return 0
   local l; l=$(left); local t=$(( l - 20 < limit ? l - 20 : limit ))
   if [ "$t" -lt 10 ]; then
     echo "$name: skipped (deadline: ${l} s left)" | tee -a "$STATUS"; return
@@ -67,10 +77,11 @@ run_part env 30 "nvidia-smi || true; $PY -c 'import warp as wp, numpy, sys; wp.i
 
 # b. the CPU scenes, in the background (CPU only: it does not share the GPU with the timings)
 BG_LIMIT=$(( DEADLINE_S - 60 ))
-( timeout --kill-after=5 "$BG_LIMIT" $PY "$ROOT/benchmarks/scenes_table.py" --device cpu --duration "$SCENE_DUR_CPU" \
+want scenes_cpu && ( timeout --kill-after=5 "$BG_LIMIT" $PY "$ROOT/benchmarks/scenes_table.py" --device cpu --duration "$SCENE_DUR_CPU" \
     ${SCENES:+--scenes $SCENES} $PATIENT --budget $(( BG_LIMIT - 60 )) --out "$OUT/scenes_cpu.json" \
     > "$OUT/scenes_cpu.log" 2>&1; echo "scenes_cpu: rc=$? (background, limit ${BG_LIMIT} s)" >> "$STATUS" ) &
 BG=$!
+want scenes_cpu || BG=""
 
 THR="from warp_organs.studies.throughput import main; import sys; main(sys.argv[1:])"
 # 1. in.lj, sorted vs unsorted
@@ -106,6 +117,8 @@ run_part tests 160 "cd $ROOT && $PY -P -m pytest -q -rs -p no:cacheprovider $TES
   tests/test_cuda_scenes.py tests/test_engine.py::test_cpu_and_cuda_agree \
   tests/test_engine.py::test_cpu_and_cuda_agree_with_a_fill_springs_and_wall_contact \
   tests/test_verlet.py::test_fused_cuda_step_agrees_with_cpu"
+# 4b. how far the scenes' CUDA runs drift from the CPU's, beside the CPU's own sensitivity
+run_part scene_diff 90 "$PY $ROOT/benchmarks/cpu_cuda_scene_diff.py --scenes bladder_lj,respiration"
 # 5. the scenes on CUDA
 run_part scenes_cuda 90 "$PY $ROOT/benchmarks/scenes_table.py --device $DEV --duration $SCENE_DUR_GPU \
   ${SCENES:+--scenes $SCENES} $PATIENT --budget 60 --out $OUT/scenes_cuda.json"
@@ -114,8 +127,10 @@ run_part accuracy 140 "$PY $ROOT/benchmarks/accuracy_cost.py --device $DEV $ACC_
   --figure $OUT/accuracy_cost.png --compare $ROOT/benchmarks/results/accuracy_cost.csv"
 
 # the background CPU scenes: wait for what is left
-wait "$BG" 2>/dev/null
+[ -n "$BG" ] && wait "$BG" 2>/dev/null
 # s. summary
 $PY "$ROOT/benchmarks/gpu_session_summary.py" "$OUT" > "$OUT/summary.md" 2> "$OUT/summary.log"
 cat "$OUT/summary.md"
-echo "session: $(( $(date +%s) - START )) s; files in $OUT"
+cp "$OUT/summary.md" "$OUT/status.txt" "$FINAL/"
+tar czf "$FINAL/session.tar.gz" -C "$OUT" . && rm -rf "$OUT"   # few files: the device returns only a handful
+echo "session: $(( $(date +%s) - START )) s; files in $FINAL (summary.md, session.tar.gz)"

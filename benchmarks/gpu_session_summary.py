@@ -125,6 +125,14 @@ def _accuracy(out: Path) -> list[str]:
     return lines + [""]
 
 
+def _scene_diff(out: Path) -> list[str]:
+    p = out / "scene_diff.log"
+    if not p.is_file():
+        return []
+    keep = [ln for ln in p.read_text().splitlines() if ln.startswith(("  cpu", "  cuda")) or ", settle " in ln]
+    return ["### CPU vs CUDA drift (benchmarks/cpu_cuda_scene_diff.py)", "", "```", *keep, "```", ""]
+
+
 def main(argv=None) -> int:
     args = sys.argv[1:] if argv is None else argv
     out = Path(args[0] if args else ".")
@@ -132,7 +140,7 @@ def main(argv=None) -> int:
     st = out / "status.txt"
     if st.is_file():
         lines += ["```", st.read_text().strip(), "```", ""]
-    for part in (_throughput, _fill, _tests, _scenes, _accuracy):
+    for part in (_throughput, _fill, _tests, _scene_diff, _scenes, _accuracy):
         try:
             lines += part(out)
         except Exception as e:  # noqa: BLE001 - a summary must show what it can

@@ -11,10 +11,17 @@ Tolerance, per scene, ``1e-3 x`` its extent (~0.1 mm for these 60-140 mm scenes)
 the CPU by running every scene twice, once with every position perturbed by 1e-6 of its
 magnitude (a few float32 ulps, more than a step's rounding differences): over the first three
 frames the perturbation stays at its own size (2e-5 - 9e-5 mm) in the spring, obstacle and 2D
-fill scenes, grows to 3.5e-4 mm in oriented_body and to 1.4e-2 mm (1.7e-4 x the extent) in
-bladder_lj, whose Lennard-Jones
-grains settle under gravity and collide (chaotic: e-fold every few substeps); 1e-3 x extent is 6x
-that worst case and still 1,000x below a particle radius's worth of error.
+fill scenes and grows to 3.5e-4 mm in oriented_body; 1e-3 x extent is 200x that and still
+1,000x below a particle radius's worth of error.
+
+bladder_lj (:data:`CHAOTIC`) is different: its Lennard-Jones grains settle for 1 s before frame 0
+and collide (chaotic: e-fold every few substeps). The same 1e-6 perturbation, CPU against CPU,
+moves single particles by 0.14 mm at frame 0 and 0.21 mm at frame 3 (2.8e-3 x its 73 mm extent),
+and the first H100 run differed from the CPU by 0.25 - 0.44 mm: rounding, amplified. Particle by
+particle it is therefore compared from the same start without the settling; the settled run is
+compared by what a user reads from it, with the perturbation's spread (centroid 2.7e-3 mm,
+volume 1.0e-4, kinetic energy 1.1 %, largest displacement 3e-3 mm over the four frames) times
+about 10 as the tolerance.
 
 The same device runs with and without ``overlap`` (the next frame stepped while the host records
 this one), and with and without sorting on CUDA, are compared bit for bit / to rounding.
@@ -43,13 +50,17 @@ BUNDLED = _bundled()
 """Every bundled scene (the sweep example is a sweep file, not a scene)."""
 
 
-def _short(scene_cls_or_path, fps_frames=FRAMES):
+def _short(scene_cls_or_path, fps_frames=FRAMES, settle=None):
+    """The scene for its first ``fps_frames`` frames, no files; ``settle`` [s] replaces its own."""
     from warp_organs.scene import load_scene
 
     sc = load_scene(scene_cls_or_path)
     fps = sc.config.time.fps
-    return load_scene(scene_cls_or_path, {"time.duration": fps_frames / fps, "output.usd": None,
-                                          "output.metrics": None, "output.iso_surface": False})
+    over = {"time.duration": fps_frames / fps, "output.usd": None, "output.metrics": None,
+            "output.iso_surface": False}
+    if settle is not None:
+        over["time.settle"] = settle
+    return load_scene(scene_cls_or_path, over)
 
 
 def _frames(scene, device, objects, **run_kw):
@@ -80,11 +91,29 @@ def _compare(scene, label):
     return s_gpu
 
 
+CHAOTIC = {"bladder_lj"}
+"""Scenes whose settling amplifies rounding beyond :data:`TOL` (module docstring)."""
+
+
 @pytest.mark.parametrize("name", BUNDLED)
 def test_bundled_scene_cuda_equals_cpu(name):
     from warp_organs.scene import SCENES_DIR
 
-    _compare(_short(SCENES_DIR / f"{name}.toml"), name)
+    path = SCENES_DIR / f"{name}.toml"
+    if name not in CHAOTIC:
+        _compare(_short(path), name)
+        return
+    _compare(_short(path, settle=0.0), name)  # particle by particle from the same start
+    scene = _short(path)  # settled: what a user reads from the run
+    objects = scene.build_objects("cpu")
+    x_cpu, r_cpu, _ = _frames(scene, "cpu", objects)
+    x_gpu, r_gpu, _ = _frames(scene, "cuda:0", objects)
+    assert np.abs(x_gpu.mean(1) - x_cpu.mean(1)).max() <= 0.03, name  # centroid [mm]
+    m_cpu, m_gpu = r_cpu.metrics, r_gpu.metrics
+    assert np.allclose(m_gpu["volume"], m_cpu["volume"], rtol=1e-3), name
+    assert np.allclose(m_gpu["kinetic_energy"], m_cpu["kinetic_energy"], rtol=0.1), name
+    assert np.allclose(m_gpu["max_displacement"], m_cpu["max_displacement"], atol=0.05), name
+    assert np.array_equal(m_cpu["escaped"], m_gpu["escaped"]), name
 
 
 def test_patient_scene_cuda_equals_cpu(tmp_path):
