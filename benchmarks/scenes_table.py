@@ -25,6 +25,7 @@ import subprocess
 import sys
 import tempfile
 import time
+import traceback
 from pathlib import Path
 
 HERE = Path(__file__).resolve().parent
@@ -167,6 +168,7 @@ def main(argv=None) -> int:
             except Exception as e:  # noqa: BLE001 - one failing scene must not lose the others
                 r = {"scene": name, "device": dev, "error": f"{type(e).__name__}: {e}"}
                 print(f"{name}: FAILED {r['error']}", flush=True)
+                traceback.print_exc()
                 skipped.append(name)
                 continue
             rows.append(r)
