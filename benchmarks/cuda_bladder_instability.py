@@ -1,0 +1,66 @@
+"""Why the bladder scene goes unstable on CUDA (owed: not yet run; issue 25's open item).
+
+    python3 benchmarks/cuda_bladder_instability.py
+
+On the first H100 sessions (2026-12-23) ``scenes_table.py --device cuda`` (the scene filled on
+CUDA, sorted by cell, frames overlapped) stopped the bladder at t = 0.5 s: "particle 102
+(object 'bladder') has runaway speed ... effect 'springs' dominated", while the CPU runs it to
+the end and the first three frames of a CPU fill agree on both devices
+(tests/test_cuda_scenes.py). The probe meets the bladder at about 0.15 s, so something of the
+contact phase differs. This script separates the suspects, 1 s each: the CPU fill and the CUDA
+fill (their sizes and closest pairs), each run on CUDA sorted (default), on CUDA unsorted and on
+the CPU, and the CPU fill on CUDA with and without frame overlap. A CPU run of the CPU fill
+sorted every frame is bit-identical to the unsorted one (also with the sliced spring layout).
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
+
+
+def main() -> int:
+    import warp as wp
+    from scipy.spatial import cKDTree
+    from test_cuda_scenes import _frames
+
+    from warp_organs.scene import SCENES_DIR, load_scene
+
+    wp.config.quiet = True
+    over = {"time.duration": 1.0, "output.usd": None, "output.metrics": None, "output.iso_surface": False}
+    sc = load_scene(SCENES_DIR / "bladder.toml", over)
+    devices = ["cpu"] + (["cuda:0"] if wp.get_cuda_device_count() else [])
+    fills = {f"{d} fill": sc.build_objects(d) for d in devices}
+    for k, (objs, _) in fills.items():
+        x, r = np.asarray(objs[0].positions), np.asarray(objs[0].radii)
+        d, j = cKDTree(x).query(x, k=2)
+        print(f"{k}: {len(x)} particles; closest centres {d[:, 1].min():.3f} mm, smallest gap "
+              f"{(d[:, 1] - r - r[j[:, 1]]).min():.3f} mm", flush=True)
+    runs = [(dev, se) for dev in devices[::-1] for se in ((None, 0) if dev != "cpu" else (None,))]
+    for k, objs in fills.items():
+        for dev, se in runs:
+            t = time.perf_counter()
+            try:
+                _, res, sim = _frames(sc, dev, objs, sort_every=se)
+                print(f"{k} -> {dev} sort_every={se}: OK, substeps {res.substeps}, sorts {sim.solver.sorts}, "
+                      f"max speed {np.max(res.metrics['max_speed']):.1f} mm/s, {time.perf_counter() - t:.1f} s",
+                      flush=True)
+            except Exception as e:  # noqa: BLE001 - report every variant
+                print(f"{k} -> {dev} sort_every={se}: FAILED {type(e).__name__}: {str(e)[:300]}", flush=True)
+    if "cuda:0" in devices:
+        for ov in (False, True):
+            try:
+                _, res, _ = _frames(sc, "cuda:0", fills["cpu fill"], overlap=ov)
+                print(f"cpu fill -> cuda overlap={ov}: OK, max speed {np.max(res.metrics['max_speed']):.1f}")
+            except Exception as e:  # noqa: BLE001
+                print(f"cpu fill -> cuda overlap={ov}: FAILED {type(e).__name__}: {str(e)[:200]}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
