@@ -9,7 +9,10 @@ the end and the first three frames of a CPU fill agree on both devices
 (tests/test_cuda_scenes.py). The probe meets the bladder at about 0.15 s, so something of the
 contact phase differs. This script separates the suspects, 1 s each: the CPU fill and the CUDA
 fill (their sizes and closest pairs), each run on CUDA sorted (default), on CUDA unsorted and on
-the CPU, and the CPU fill on CUDA with and without frame overlap. A CPU run of the CPU fill
+the CPU; the CPU fill on CUDA with and without frame overlap; and the whole ``Scene.run`` path
+(USD recorder, iso-surfaces on the device's side stream on or off, sorted + overlapped or
+neither). A stream-ordered allocation race between the iso-surface stream and the step stream
+is one suspect (the only scene with ``iso_surface = true`` is the one that fails). A CPU run of the CPU fill
 sorted every frame is bit-identical to the unsorted one (also with the sliced spring layout).
 """
 
@@ -52,7 +55,22 @@ def main() -> int:
                       flush=True)
             except Exception as e:  # noqa: BLE001 - report every variant
                 print(f"{k} -> {dev} sort_every={se}: FAILED {type(e).__name__}: {str(e)[:300]}", flush=True)
-    if "cuda:0" in devices:
+    if "cuda:0" in devices:  # the full path of scenes_table.py: Scene.run with the USD, iso-surfaces on or off
+        import tempfile
+
+        with tempfile.TemporaryDirectory() as tmp:
+            for iso in (True, False):
+                for se, ov in ((None, None), (0, False)):
+                    scene = load_scene(SCENES_DIR / "bladder.toml", {"time.duration": 1.0,
+                                                                     "output.iso_surface": iso})
+                    try:
+                        res = scene.run(out=f"{tmp}/b.usdc", metrics=f"{tmp}/b.csv", device="cuda:0",
+                                        sort_every=se, overlap=ov)
+                        print(f"Scene.run cuda iso={iso} sort_every={se} overlap={ov}: OK, max speed "
+                              f"{np.max(res.metrics['max_speed']):.1f}", flush=True)
+                    except Exception as e:  # noqa: BLE001
+                        print(f"Scene.run cuda iso={iso} sort_every={se} overlap={ov}: FAILED {type(e).__name__}: "
+                              f"{str(e)[:160]}", flush=True)
         for ov in (False, True):
             try:
                 _, res, _ = _frames(sc, "cuda:0", fills["cpu fill"], overlap=ov)
