@@ -129,3 +129,60 @@ def test_iso_surface_device_argument():
     v0, f0 = iso_surface(c, np.full(len(c), 1.0), spacing=0.5)
     v1, f1 = iso_surface(c, np.full(len(c), 1.0), spacing=0.5, device="cpu")
     assert len(f0) > 100 and np.array_equal(v0, v1) and np.array_equal(f0, f1)
+
+
+def test_bladder_with_cudas_layouts_on_the_cpu(monkeypatch):
+    """The bladder scene (the one that ran away on CUDA at t = 0.5 s, README "On a GPU") through
+    its contact phase, on the CPU, with what CUDA does differently: the strided Verlet list with
+    kept-only stores, the sliced spring layout and frames overlapped give the CPU defaults' frames
+    bit for bit; sorted by cell after every list build as well, the sums run in another order
+    (a pair's terms are added in slot order), so the frames part at rounding level (first at
+    t = 0.53 s, 5.7e-6 mm at 0.6 s, measured) and stay there, with no runaway. What is left to
+    suspect on CUDA is the device itself (its fill, its streams)."""
+    from warp_organs.deform import materials
+    from warp_organs.engine import grid as grid_mod
+    from warp_organs.scene import SCENES_DIR, load_scene
+
+    sc = load_scene(SCENES_DIR / "bladder.toml", {"time.duration": 0.6, "output.usd": None, "output.metrics": None,
+                                                  "output.iso_surface": False})
+    objects = sc.build_objects("cpu")
+
+    def frames(**kw):
+        sim = sc.build("cpu", objects=objects, sort_every=kw.pop("sort_every", None))
+        out = []
+
+        def rec(s, f, m):
+            out.append(m["_local"].copy())
+
+        rec.reads_metrics_only = True
+        cfg = sc.config
+        res = sim.run(cfg.time.duration, cfg.time.fps, on_frame=rec, min_substeps=cfg.time.substeps,
+                      settle=cfg.time.settle, **kw)
+        return np.stack(out), res, sim
+
+    x0, r0, s0 = frames()
+    grid_init, net_init = grid_mod.NeighborGrid.__init__, materials.SpringNetwork.__init__
+
+    def cuda_grid(self, *a, **k):
+        grid_init(self, *a, **k)
+        self._row_major, self.store_all = False, 0  # CUDA's: slot k of particle t at nbr[k * stride + t]
+
+    def cuda_springs(self, *a, **k):
+        a = list(a)
+        if len(a) >= 10:
+            a[9] = "sliced"
+        else:
+            k["layout"] = "sliced"
+        net_init(self, *a, **k)
+
+    monkeypatch.setattr(grid_mod.NeighborGrid, "__init__", cuda_grid)
+    monkeypatch.setattr(materials.SpringNetwork, "__init__", cuda_springs)
+    x1, r1, s1 = frames(sort_every=0, overlap=True)
+    assert s1.springs.layout == "sliced" and not s1.solver.grid_for(s1.state)._row_major
+    assert x0.shape == x1.shape == (19, s0.state.count, 3)
+    assert np.array_equal(x0, x1) and np.array_equal(r0.metrics["max_speed"], r1.metrics["max_speed"])
+    x2, r2, s2 = frames(sort_every=1, overlap=True)
+    assert s2.solver.sorts >= 10 and s2.state.is_reordered
+    d = np.abs(x2.astype(np.float64) - x0).max(axis=(1, 2))
+    assert np.all(d[:10] == 0) and d.max() <= 5e-5, d  # mm
+    assert np.max(r2.metrics["max_speed"]) < 200.0  # mm/s; the probe moves at 22.5 mm/s
