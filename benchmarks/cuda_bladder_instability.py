@@ -12,8 +12,14 @@ fill (their sizes and closest pairs), each run on CUDA sorted (default), on CUDA
 the CPU; the CPU fill on CUDA with and without frame overlap; and the whole ``Scene.run`` path
 (USD recorder, iso-surfaces on the device's side stream on or off, sorted + overlapped or
 neither). A stream-ordered allocation race between the iso-surface stream and the step stream
-is one suspect (the only scene with ``iso_surface = true`` is the one that fails). A CPU run of the CPU fill
-sorted every frame is bit-identical to the unsorted one (also with the sliced spring layout).
+is one suspect (the only scene with ``iso_surface = true`` is the one that fails).
+
+Ruled out on the CPU (2026-12-23): the fill itself (the whole 2 s scene runs, max speed 42-188
+mm/s, for fill seeds 0-40) and CUDA's code paths other than the device: the strided Verlet list
+with kept-only stores, the sliced spring layout and overlapped frames give the CPU defaults'
+frames bit for bit, and sorted by cell after every list build the run parts only at rounding
+level (5.7e-6 mm at 0.6 s; seeds 0-11 run the 2 s to the end):
+``tests/test_frames.py::test_bladder_with_cudas_layouts_on_the_cpu``.
 """
 
 from __future__ import annotations
