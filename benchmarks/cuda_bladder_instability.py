@@ -1,6 +1,7 @@
 """Why the bladder scene goes unstable on CUDA (owed: not yet run; issue 25's open item).
 
-    python3 benchmarks/cuda_bladder_instability.py
+    python3 benchmarks/cuda_bladder_instability.py               # on a GPU: the suspects below
+    python3 benchmarks/cuda_bladder_instability.py --cpu-seeds 41  # the 2 s scene on the CPU, fill seeds 0-40
 
 On the first H100 sessions (2026-12-23) ``scenes_table.py --device cuda`` (the scene filled on
 CUDA, sorted by cell, frames overlapped) stopped the bladder at t = 0.5 s: "particle 102
@@ -14,7 +15,7 @@ the CPU; the CPU fill on CUDA with and without frame overlap; and the whole ``Sc
 neither). A stream-ordered allocation race between the iso-surface stream and the step stream
 is one suspect (the only scene with ``iso_surface = true`` is the one that fails).
 
-Ruled out on the CPU (2026-12-23): the fill itself (the whole 2 s scene runs, max speed 42-188
+Ruled out on the CPU (2026-12-23): the fill itself (``--cpu-seeds 41``: the whole 2 s scene runs, max speed 42-188
 mm/s, for fill seeds 0-40) and CUDA's code paths other than the device: the strided Verlet list
 with kept-only stores, the sliced spring layout and overlapped frames give the CPU defaults'
 frames bit for bit, and sorted by cell after every list build the run parts only at rounding
@@ -33,7 +34,31 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parents[1] / "tests"))
 
 
+def cpu_seeds(n: int) -> int:
+    """The whole scene on the CPU for fill seeds 0 .. n-1 (~6 s each on 2 cores); 1 if any fails."""
+    import warp as wp
+
+    from warp_organs.scene import SCENES_DIR, load_scene
+
+    wp.config.quiet = True
+    bad = 0
+    for seed in range(n):
+        sc = load_scene(SCENES_DIR / "bladder.toml", {"scene.seed": seed, "output.usd": None,
+                                                       "output.metrics": None, "output.iso_surface": False})
+        t = time.perf_counter()
+        try:
+            res = sc.run(device="cpu")
+            print(f"seed {seed}: OK, {sc.simulation.state.count} particles, max speed "
+                  f"{np.max(res.metrics['max_speed']):.1f} mm/s, {time.perf_counter() - t:.1f} s", flush=True)
+        except Exception as e:  # noqa: BLE001 - report every seed
+            bad += 1
+            print(f"seed {seed}: FAILED {type(e).__name__}: {str(e)[:300]}", flush=True)
+    return int(bad > 0)
+
+
 def main() -> int:
+    if "--cpu-seeds" in sys.argv:
+        return cpu_seeds(int(sys.argv[sys.argv.index("--cpu-seeds") + 1]))
     import warp as wp
     from scipy.spatial import cKDTree
     from test_cuda_scenes import _frames
