@@ -1,4 +1,4 @@
-"""Why the bladder scene goes unstable on CUDA (owed: not yet run; issue 25's open item).
+"""Why the bladder scene went unstable on CUDA (owed: not yet run on a GPU; issue 25's open item).
 
     python3 benchmarks/cuda_bladder_instability.py               # on a GPU: the suspects below
     python3 benchmarks/cuda_bladder_instability.py --cpu-seeds 41  # the 2 s scene on the CPU, fill seeds 0-40
@@ -12,8 +12,16 @@ contact phase differs. This script separates the suspects, 1 s each: the CPU fil
 fill (their sizes and closest pairs), each run on CUDA sorted (default), on CUDA unsorted and on
 the CPU; the CPU fill on CUDA with and without frame overlap; and the whole ``Scene.run`` path
 (USD recorder, iso-surfaces on the device's side stream on or off, sorted + overlapped or
-neither). A stream-ordered allocation race between the iso-surface stream and the step stream
-is one suspect (the only scene with ``iso_surface = true`` is the one that fails).
+neither). The only scene with ``iso_surface = true`` is the one that fails.
+
+Likely cause, found by reading Warp's source (docs/architecture.md, "Hash grids and CUDA graphs"):
+the iso-surface then built a ``wp.HashGrid`` every frame, and Warp's device ``HashGrid.build``
+updates a grid's descriptor from one static host variable that a captured graph reads again at
+every launch, so the simulation's graph gave its hash grid the iso grid's descriptor; the cell
+order read from it is then no permutation, and the first sort by cell (after 8 list rebuilds,
+during the press) duplicates particles. Fixed since (iso-surface without a hash grid,
+``NeighborGrid.rebind`` before each launch); this script, ``warp_hashgrid_graph_repro.py`` and
+``pytest -m cuda`` confirm it on a GPU (owed).
 
 Ruled out on the CPU (2026-12-23): the fill itself (``--cpu-seeds 41``: the whole 2 s scene runs, max speed 42-188
 mm/s, for fill seeds 0-40) and CUDA's code paths other than the device: the strided Verlet list

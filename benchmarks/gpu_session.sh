@@ -10,6 +10,8 @@
 # 530 s: a part gets at most what is left, minus a reserve for the summary):
 #
 #   0. env              nvidia-smi, Warp and its devices                                   (~5 s)
+#   0b. hashgrid        benchmarks/warp_hashgrid_graph_repro.py: Warp's shared hash-grid
+#                       descriptor and CUDA graphs (docs/architecture.md)                 (~10 s)
 #   b. scenes_cpu       BACKGROUND from the start: every bundled scene + the patient scene on
 #                       the GPU host's CPU, 0.1 s simulated each (scenes_table.py)         (~60-120 s)
 #   1. lj               in.lj at 1e5 and 1e6, sorted by cell vs not (sort_every 4, 64 / 0), PS/s,
@@ -20,12 +22,13 @@
 #   4. tests            tests/test_cuda_scenes.py (all marked cuda) and the CPU/CUDA agreement
 #                       tests of test_engine / test_verlet (the 1,000-step dimer run)       (~150 s)
 #   5. scenes_cuda      every bundled scene + the patient scene on CUDA, 1 s simulated     (~60 s)
+#   5b. bladder_diag    benchmarks/cuda_bladder_instability.py (the bladder's runaway)    (~150 s)
 #   6. accuracy         benchmarks/accuracy_cost.py --device cuda, --budget-bounded; the figure
 #                       draws the stored CPU rows beside the new CUDA ones                (~120 s)
 #   s. summary          summary.md: the numbers of every part                             (~5 s)
 #
-# GPU_SESSION_PARTS=tests,lj runs only those parts (names as above: env, scenes_cpu, lj, organ,
-# fill, tests, scene_diff, scenes_cuda, accuracy). $OUT ends with summary.md, status.txt and session.tar.gz
+# GPU_SESSION_PARTS=tests,lj runs only those parts (names as above: env, hashgrid, scenes_cpu, lj, organ,
+# fill, tests, scene_diff, scenes_cuda, bladder_diag, accuracy). $OUT ends with summary.md, status.txt and session.tar.gz
 # (every part's log and files).
 set -u
 ROOT="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
@@ -75,6 +78,9 @@ run_part() {
 # 0. environment
 run_part env 30 "nvidia-smi || true; $PY -c 'import warp as wp, numpy, sys; wp.init(); print(\"warp\", wp.__version__, \"numpy\", numpy.__version__, \"python\", sys.version.split()[0]); print([str(d) + \" \" + d.name for d in wp.get_devices()])'; lscpu | grep -m1 'Model name' || true; nproc"
 
+# 0b. Warp alone: a hash grid built between launches of a graph that builds another (architecture.md)
+run_part hashgrid 30 "$PY $ROOT/benchmarks/warp_hashgrid_graph_repro.py $DEV"
+
 # b. the CPU scenes, in the background (CPU only: it does not share the GPU with the timings)
 BG_LIMIT=$(( DEADLINE_S - 60 ))
 want scenes_cpu && ( timeout --kill-after=5 "$BG_LIMIT" $PY "$ROOT/benchmarks/scenes_table.py" --device cpu --duration "$SCENE_DUR_CPU" \
@@ -122,6 +128,8 @@ run_part scene_diff 90 "$PY $ROOT/benchmarks/cpu_cuda_scene_diff.py --scenes bla
 # 5. the scenes on CUDA
 run_part scenes_cuda 90 "$PY $ROOT/benchmarks/scenes_table.py --device $DEV --duration $SCENE_DUR_GPU \
   ${SCENES:+--scenes $SCENES} $PATIENT --budget 60 --out $OUT/scenes_cuda.json"
+# 5b. the bladder's runaway on CUDA: every suspect of benchmarks/cuda_bladder_instability.py
+run_part bladder_diag 150 "$PY $ROOT/benchmarks/cuda_bladder_instability.py"
 # 6. accuracy costs time, on the GPU
 run_part accuracy 140 "$PY $ROOT/benchmarks/accuracy_cost.py --device $DEV $ACC_ARGS --out $OUT/accuracy_cost_$DEV.csv \
   --figure $OUT/accuracy_cost.png --compare $ROOT/benchmarks/results/accuracy_cost.csv"

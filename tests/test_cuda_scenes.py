@@ -179,3 +179,54 @@ def test_cuda_iso_surface_matches_cpu():
     assert abs(len(v1) - len(v0)) <= 0.01 * len(v0) and abs(len(f1) - len(f0)) <= 0.01 * len(f0)
     d, _ = cKDTree(v0).query(v1)
     assert d.max() < 0.05
+
+
+def test_cuda_foreign_hash_grid_between_frames_changes_nothing():
+    """Warp's device ``HashGrid.build`` copies its descriptor from one static host variable, which
+    a captured graph reads again at every launch (``NeighborGrid.rebind``): a hash grid built by
+    someone else between two frames must not reach the simulation's. The respiration scene
+    (springs, inter-object contact on the hash grid, an obstacle), sorted after every list build,
+    with a foreign grid (other points, other dimensions) built before every frame: the same frames
+    bit for bit as without it."""
+    from warp_organs.scene import SCENES_DIR
+
+    scene = _short(SCENES_DIR / "respiration.toml", 12)
+    objects = scene.build_objects("cpu")
+    a, ra, sa = _frames(scene, "cuda:0", objects, sort_every=1)
+    rng = np.random.default_rng(0)
+    foreign = []
+
+    def rec(s, f, m):
+        g = wp.HashGrid(8, 8, 8, device="cuda:0")
+        pts = wp.array(rng.uniform(-500.0, 500.0, (97, 3)).astype(np.float32), dtype=wp.vec3, device="cuda:0")
+        g.build(pts, 3.0)
+        foreign.append((g, pts))  # alive to the end: its arrays stay valid, only the descriptor moves
+        out.append(m["_positions"].copy())
+
+    rec.reads_metrics_only = True
+    out: list = []
+    sim = scene.build("cuda:0", objects=objects, sort_every=1)
+    cfg = scene.config
+    res = sim.run(cfg.time.duration, cfg.time.fps, on_frame=rec, min_substeps=cfg.time.substeps,
+                  settle=cfg.time.settle)
+    assert sim.solver.sorts > 0 and len(foreign) == 13
+    assert np.array_equal(np.stack(out), a)
+    assert np.array_equal(res.metrics["max_speed"], ra.metrics["max_speed"])
+
+
+def test_cuda_bladder_with_iso_surfaces_runs_as_without(tmp_path):
+    """The default bladder scene, 1 s on CUDA as ``warp-organs run`` runs it (USD recorder,
+    iso-surfaces extracted on the device's side stream every frame, sorted, overlapped): no
+    runaway (it ran away at 0.5 s while the iso-surface used a wp.HashGrid), and the same
+    trajectory bit for bit as with the iso-surfaces off (they read the frames, never the state)."""
+    from warp_organs.scene import SCENES_DIR, load_scene
+
+    runs = []
+    for iso in (True, False):
+        sc = load_scene(SCENES_DIR / "bladder.toml", {"time.duration": 1.0, "output.iso_surface": iso})
+        o = tmp_path / f"iso{int(iso)}"
+        res = sc.run(out=str(o / "b.usdc"), metrics=str(o / "b.csv"), device="cuda:0")
+        assert np.max(res.metrics["max_speed"]) < 500.0  # mm/s; the probe moves at 22.5 mm/s
+        with np.load(o / "b.trajectory.npz") as t:
+            runs.append(t["positions"].copy())
+    assert np.array_equal(runs[0], runs[1])

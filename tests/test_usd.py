@@ -142,6 +142,44 @@ def test_iso_surface_sphere():
     assert np.allclose(r, 4.0 * np.sqrt(np.log(2.0)), atol=0.05)
 
 
+@pytest.mark.parametrize(("spacing", "far"), [(0.6, 0.0), (9.0, 400.0)])
+def test_iso_field_equals_the_direct_sum(spacing, far):
+    """The iso-surface field (particles binned by cell on the host, the kernel gathering over the
+    cells within reach) equals the direct float64 sum over every particle, node by node, for mixed
+    radii (1-4 mm); with particles spread over 400 mm the cells of side 2 R_max would outnumber 64
+    per particle, so they are widened, and still nothing within reach is missed."""
+    from warp_organs.output import usd
+
+    rng = np.random.default_rng(5)
+    c = rng.uniform(0.0, 30.0, (150, 3))
+    if far:
+        c[:40] = rng.uniform(0.0, far, (40, 3))
+    r = rng.uniform(1.0, 4.0, len(c))
+    dims = tuple(int(x) for x in np.ceil(c.max(0) / spacing).astype(int) + 2)
+    launched = []
+    launch = usd.wp.launch
+
+    def spy(kernel, dim, inputs, **kw):
+        launched.append(float(inputs[5]))  # the cell side
+        return launch(kernel, dim=dim, inputs=inputs, **kw)
+
+    usd.wp.launch = spy
+    try:
+        got = usd.iso_field(c, r, spacing, dims).numpy().astype(np.float64)
+    finally:
+        usd.wp.launch = launch
+    assert (launched[0] > 2.0 * r.max()) == bool(far)
+    nodes = np.stack(np.meshgrid(*[np.arange(n) * spacing for n in dims], indexing="ij"), -1).reshape(-1, 3)
+    c32 = c.astype(np.float32).astype(np.float64)
+    want = np.zeros(len(nodes))
+    for p, rp in zip(c32, r.astype(np.float32).astype(np.float64), strict=True):
+        d2 = np.sum((nodes - p) ** 2, axis=1)
+        m = d2 < 4.0 * rp * rp
+        want[m] += np.exp(-d2[m] / (rp * rp))
+    assert np.count_nonzero(want) > (50 if far else 1000)  # nodes within reach of a particle
+    assert np.allclose(got.reshape(-1), want, rtol=1e-5, atol=1e-6)
+
+
 def test_usd_writer_bad_extension(tmp_path):
     from warp_organs.errors import WarpOrgansError
 

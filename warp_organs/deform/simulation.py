@@ -504,6 +504,7 @@ class Simulation:
                 self.steps += n - 1
                 self._clock_steps += n - 1
                 return
+            self.solver.rebind_grid(self.state)  # CUDA hash grid: NeighborGrid.rebind says why
             wp.capture_launch(self._graph)
             self.steps += n
             self._clock_steps += n

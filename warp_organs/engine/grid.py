@@ -274,6 +274,19 @@ class NeighborGrid:
                   outputs=[self.flag], device=self.device)
         self._rebuild(state)
 
+    def rebind(self, state) -> None:
+        """Build the hash grid once now, before a captured graph that builds it is launched
+        (CUDA only; the own cell grid has no hash grid). Warp's device ``HashGrid.build`` copies
+        the grid's descriptor to the device from one static host variable that every hash grid
+        shares, and a CUDA graph that captured a build copies from that variable again at each
+        launch: a hash grid built since (another simulation's, a user's) would hand this one its
+        descriptor, cell arrays and point ids (``docs/architecture.md``, "Hash grids and CUDA
+        graphs"). The grid is a function of the positions, and the graph's first step rebuilds it
+        from the same ones, so results do not change."""
+        if self.grid is None or self.cells or state.count == 0 or not wp.get_device(self.device).is_cuda:
+            return
+        self.grid.build(state.positions[: state.count], self.cell)
+
     def _alloc(self, cap: int, max_nb: int) -> None:
         dev = self.device
         if self.x_ref is None or self.x_ref.shape[0] < cap:

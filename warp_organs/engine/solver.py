@@ -236,6 +236,13 @@ class Solver:
             self._grids[key] = g
         return g
 
+    def rebind_grid(self, state) -> None:
+        """Call before launching a captured graph of steps of ``state``: the hash grid's
+        :meth:`~warp_organs.engine.grid.NeighborGrid.rebind` (CUDA; nothing where no grid exists)."""
+        g = self._grids.get((state.device, self._dim(state)))
+        if g is not None:
+            g.rebind(state)
+
     def _cells(self, device) -> bool:
         """Whether the list on ``device`` is built on the own cell grid (``neighbor_grid``)."""
         if self.neighbor_grid == "hash" or not self.neighbor_list:
@@ -433,7 +440,9 @@ class Solver:
         chunk = max(1, min(self.capture_chunk, n_steps)) if n_steps >= 2 else 1
         if capture and n_steps >= 2:
             for _ in range(n_steps // chunk):
-                wp.capture_launch(self._graph(state, dt, chunk))
+                graph = self._graph(state, dt, chunk)
+                self.rebind_grid(state)
+                wp.capture_launch(graph)
                 self.steps_taken += chunk
                 if verlet:
                     self.grid_for(state).adapt(state.count)

@@ -48,7 +48,7 @@ from ..errors import WarpOrgansError
 from ..kernels.iso import iso_field_kernel
 from .sheet import sheet_faces
 
-__all__ = ["UsdWriter", "UsdRecorder", "LAYER_COLORS", "iso_surface", "validate_stage", "disc_mesh"]
+__all__ = ["UsdWriter", "UsdRecorder", "LAYER_COLORS", "iso_surface", "iso_field", "validate_stage", "disc_mesh"]
 
 LAYER_COLORS = np.array([
     [0.85, 0.33, 0.25],   # nucleus
@@ -76,12 +76,49 @@ def _prim_name(name: str) -> str:
     return Tf.MakeValidIdentifier(str(name))
 
 
+def iso_field(centres: np.ndarray, radii: np.ndarray, spacing: float, dims: tuple, *, device: str = "cpu"):
+    """The field :func:`iso_surface` extracts, ``sum_p exp(-|x - p|^2 / R_p^2)`` over the particles
+    within ``2 R_p`` of each node, on nodes ``x = spacing (i, j, k)`` for ``(i, j, k) < dims``
+    (``centres`` [mm] in that frame, float32 on the device). A ``wp.array`` (dims) of float on
+    ``device``. The particles are binned by cell on the host (they come from the host) and the
+    kernel gathers over the cells within reach, in index order (the same sum on every device);
+    no ``wp.HashGrid`` (:mod:`warp_organs.kernels.iso` says why)."""
+    c = np.asarray(centres, dtype=np.float64).reshape(-1, 3)
+    r = np.broadcast_to(np.asarray(radii, dtype=np.float64), (len(c),))
+    field_d = wp.zeros(tuple(int(x) for x in dims), dtype=float, device=device)
+    if len(c) == 0:
+        return field_d
+    reach = 2.0 * float(r.max())
+    p32 = c.astype(np.float32)
+    p64 = p32.astype(np.float64)
+    w = reach  # cell side: 2 R_max, wider where that would make more cells than 64 per particle
+    while True:
+        cells = np.maximum(np.floor(p64.max(0) / w).astype(np.int64) + 1, 1)
+        if np.prod(cells) <= max(64 * len(c), 4096):
+            break
+        w *= 2.0
+    cell = np.clip(np.floor(p64 / w).astype(np.int64), 0, cells - 1)
+    key = (cell[:, 0] * cells[1] + cell[:, 1]) * cells[2] + cell[:, 2]
+    order = np.argsort(key, kind="stable")
+    ks = key[order]
+    q = np.arange(int(np.prod(cells)))
+    pts = wp.array(p32[order], dtype=wp.vec3, device=device)
+    rad = wp.array(r[order].astype(np.float32), dtype=float, device=device)
+    cstart = wp.array(np.searchsorted(ks, q, "left").astype(np.int32), dtype=int, device=device)
+    cend = wp.array(np.searchsorted(ks, q, "right").astype(np.int32), dtype=int, device=device)
+    wp.launch(iso_field_kernel, dim=tuple(int(x) for x in dims),
+              inputs=[pts, rad, cstart, cend, wp.vec3i(*(int(x) for x in cells)), float(w), float(reach),
+                      float(spacing)], outputs=[field_d], device=device)
+    return field_d
+
+
 def iso_surface(centres: np.ndarray, radii: np.ndarray, *, spacing: float | None = None, threshold: float = 0.5,
                 device: str = "cpu", stream=None) -> tuple[np.ndarray, np.ndarray]:
     """Smooth surface of a particle set: iso-surface of a field summed over the particles.
 
     Each particle contributes ``exp(-|x - p|^2 / R^2)`` (its radius as the width; summed on a
-    grid of ``spacing`` mm, default R_min / 2, out to 2 R, by a hash-grid kernel), and the surface is the
+    grid of ``spacing`` mm, default R_min / 2, out to 2 R, gathered over the particles binned by
+    cell), and the surface is the
     ``threshold`` level set (0.5: through the sphere surfaces of isolated particles at about
     0.83 R, filling the gaps between touching ones), extracted with
     ``warp.geometry.IsoSurfaceMarchingCubes``. Returns ``(vertices (V, 3) [mm], faces (F, 3))``.
@@ -106,15 +143,7 @@ def iso_surface(centres: np.ndarray, radii: np.ndarray, *, spacing: float | None
     dims = np.ceil((hi - lo) / h).astype(int) + 1
     if np.prod(dims) > 256 ** 3:
         raise WarpOrgansError(f"iso_surface: grid {tuple(dims)} too large; raise spacing (now {h} mm)")
-    pts = wp.array((c - lo).astype(np.float32), dtype=wp.vec3, device=device)
-    rad = wp.array(r.astype(np.float32), dtype=float, device=device)
-    g = int(min(max(np.ceil(len(c) ** (1 / 3) * 2), 4), 128))
-    hg = wp.HashGrid(g, g, g, device=device)
-    hg.build(pts, 2.0 * rmax)
-    field_d = wp.zeros(tuple(int(x) for x in dims), dtype=float, device=device)
-    wp.launch(iso_field_kernel, dim=tuple(int(x) for x in dims),
-              inputs=[hg.id, pts, rad, wp.vec3(0.0, 0.0, 0.0), float(h), 2.0 * rmax], outputs=[field_d],
-              device=device)
+    field_d = iso_field(c - lo, r, h, tuple(int(x) for x in dims), device=device)
     nx, ny, nz = (int(x) for x in dims)
     top = lo + (dims - 1) * h
     mc = IsoSurfaceMarchingCubes(nx, ny, nz, lower=tuple(lo.tolist()), upper=tuple(top.tolist()))
