@@ -137,8 +137,9 @@ def test_bladder_with_cudas_layouts_on_the_cpu(monkeypatch):
     kept-only stores, the sliced spring layout and frames overlapped give the CPU defaults' frames
     bit for bit; sorted by cell after every list build as well, the sums run in another order
     (a pair's terms are added in slot order), so the frames part at rounding level (first at
-    t = 0.53 s, 5.7e-6 mm at 0.6 s, measured) and stay there, with no runaway. What is left to
-    suspect on CUDA is the device itself (its fill, its streams)."""
+    t = 0.53 s, 5.7e-6 mm at 0.6 s, measured) and stay there, with no runaway. What was left on
+    CUDA is the device itself: there, Warp's hash grids share one descriptor variable that a
+    captured graph reads at every launch (docs/architecture.md, "Hash grids and CUDA graphs")."""
     from warp_organs.deform import materials
     from warp_organs.engine import grid as grid_mod
     from warp_organs.scene import SCENES_DIR, load_scene
