@@ -439,9 +439,10 @@ class Solver:
         verlet = self.neighbor_list and bool(self.terms) and self._range_factor() > 0
         chunk = max(1, min(self.capture_chunk, n_steps)) if n_steps >= 2 else 1
         if capture and n_steps >= 2:
-            for _ in range(n_steps // chunk):
+            for k in range(n_steps // chunk):
                 graph = self._graph(state, dt, chunk)
-                self.rebind_grid(state)
+                if k == 0:  # before the first launch of this call; between blocks only this grid is built
+                    self.rebind_grid(state)
                 wp.capture_launch(graph)
                 self.steps_taken += chunk
                 if verlet:
