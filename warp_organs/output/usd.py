@@ -117,9 +117,8 @@ def iso_surface(centres: np.ndarray, radii: np.ndarray, *, spacing: float | None
     """Smooth surface of a particle set: iso-surface of a field summed over the particles.
 
     Each particle contributes ``exp(-|x - p|^2 / R^2)`` (its radius as the width; summed on a
-    grid of ``spacing`` mm, default R_min / 2, out to 2 R, gathered over the particles binned by
-    cell), and the surface is the
-    ``threshold`` level set (0.5: through the sphere surfaces of isolated particles at about
+    grid of ``spacing`` mm, default R_min / 2, out to 2 R, by :func:`iso_field`), and the surface
+    is the ``threshold`` level set (0.5: through the sphere surfaces of isolated particles at about
     0.83 R, filling the gaps between touching ones), extracted with
     ``warp.geometry.IsoSurfaceMarchingCubes``. Returns ``(vertices (V, 3) [mm], faces (F, 3))``.
 
