@@ -14,9 +14,12 @@
 #                       descriptor and CUDA graphs (docs/architecture.md)                 (~10 s)
 #   b. scenes_cpu       BACKGROUND from the start: every bundled scene + the patient scene on
 #                       the GPU host's CPU, 0.1 s simulated each (scenes_table.py)         (~60-120 s)
-#   1. lj               in.lj at 1e5 and 1e6, sorted by cell vs not (sort_every 4, 64 / 0), PS/s,
-#                       ms/step and the copy bandwidth of the same run (studies.throughput) (~90 s)
-#   2. organ            the organ case (10:1 radii, wall) at 1e6, sorted vs not           (~50 s)
+#   1. lj               in.lj at 1e5 and 1e6: cell order (rows, Morton) x cell width (1, 0.5 query
+#                       radii) x sorted by cell or not (sort_every 64 / 0), PS/s, ms/step, a kernel
+#                       breakdown and the copy bandwidth of the same run (studies.throughput) (~120 s)
+#   1b. lj_skin         in.lj with skins 0.2 and 0.45 (rows, Morton)                       (~50 s)
+#   2. organ            the organ case (10:1 radii, wall) at 1e6: hash grid or own cells
+#                       (rows, Morton), sorted vs not                                     (~60 s)
 #   3. fill             the bladder fill at radius_min 0.5 mm (multi-layer, radius_max 8), timed
 #                       after a warm-up fill                                              (~40 s)
 #   4. tests            tests/test_cuda_scenes.py (all marked cuda) and the CPU/CUDA agreement
@@ -27,7 +30,7 @@
 #                       draws the stored CPU rows beside the new CUDA ones                (~120 s)
 #   s. summary          summary.md: the numbers of every part                             (~5 s)
 #
-# GPU_SESSION_PARTS=tests,lj runs only those parts (names as above: env, hashgrid, scenes_cpu, lj, organ,
+# GPU_SESSION_PARTS=tests,lj runs only those parts (names as above: env, hashgrid, scenes_cpu, lj, lj_skin, organ,
 # fill, tests, scene_diff, scenes_cuda, bladder_diag, accuracy). $OUT ends with summary.md, status.txt and session.tar.gz
 # (every part's log and files).
 set -u
@@ -91,11 +94,18 @@ want scenes_cpu || BG=""
 
 THR="from warp_organs.studies.throughput import main; import sys; main(sys.argv[1:])"
 # 1. in.lj, sorted vs unsorted
-run_part lj 120 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --variants on --sweep sort_every=0,4,64 \
+# (own cell grid: cells numbered in rows or along a Morton curve, full or half query-radius cells;
+#  with a 10-step kernel breakdown per row)
+run_part lj 150 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --variants on --sweep cell_order=rows,morton \
+  --sweep cell_scale=1.0,0.5 --sweep sort_every=0,64 --kernels 10 \
   --seconds $SECONDS_PER_CASE --no-energy --out $OUT/lj.json --markdown $OUT/lj.md"
-# 2. the organ case at 1e6, sorted vs unsorted
-run_part organ 80 "$PY -c '$THR' --device $DEV --cases organ --sizes $ORGAN_SIZES --variants on \
-  --sweep sort_every=0,4,64 --seconds $SECONDS_PER_CASE --out $OUT/organ.json --markdown $OUT/organ.md"
+# 1b. in.lj: the skin against the list rebuilds (0.3 is in part lj)
+run_part lj_skin 80 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --variants on --sweep cell_order=rows,morton \
+  --sweep neighbor_skin=0.2,0.45 --seconds $SECONDS_PER_CASE --no-energy --out $OUT/lj_skin.json --markdown $OUT/lj_skin.md"
+# 2. the organ case at 1e6: hash grid vs the own cell grid (rows, Morton), sorted vs unsorted
+run_part organ 100 "$PY -c '$THR' --device $DEV --cases organ --sizes $ORGAN_SIZES --variants on \
+  --sweep neighbor_grid=hash,cells --sweep cell_order=rows,morton --sweep sort_every=0,64 --kernels 10 \
+  --seconds $SECONDS_PER_CASE --out $OUT/organ.json --markdown $OUT/organ.md"
 # 3. the bladder fill at radius_min 0.5 mm
 run_part fill 80 "$PY - <<'PYEOF'
 import json, time, warp as wp
@@ -122,7 +132,8 @@ PYEOF"
 run_part tests 160 "cd $ROOT && $PY -P -m pytest -q -rs -p no:cacheprovider $TEST_K --junitxml=$OUT/tests.xml \
   tests/test_cuda_scenes.py tests/test_engine.py::test_cpu_and_cuda_agree \
   tests/test_engine.py::test_cpu_and_cuda_agree_with_a_fill_springs_and_wall_contact \
-  tests/test_verlet.py::test_fused_cuda_step_agrees_with_cpu"
+  tests/test_verlet.py::test_fused_cuda_step_agrees_with_cpu \
+  tests/test_verlet.py::test_own_cell_grid_equals_hash_grid tests/test_verlet.py::test_morton_cells_and_narrow_cells_list_the_same_pairs"
 # 4b. how far the scenes' CUDA runs drift from the CPU's, beside the CPU's own sensitivity
 run_part scene_diff 90 "$PY $ROOT/benchmarks/cpu_cuda_scene_diff.py --scenes bladder_lj,respiration"
 # 5. the scenes on CUDA

@@ -33,7 +33,7 @@ def _load(p: Path):
 
 def _throughput(out: Path) -> list[str]:
     lines = []
-    for name in ("lj", "organ"):
+    for name in ("lj", "lj_skin", "organ"):
         doc = _load(out / f"{name}.json")
         if doc is None:
             continue
@@ -41,20 +41,22 @@ def _throughput(out: Path) -> list[str]:
         m = doc.get("machine", {})
         lines += [f"### {name} ({m.get('device_name', '?')}, warp {m.get('warp_version', '?')}, "
                   f"code {m.get('git', '?')}; copy bandwidth of this run {bw / 1e9:.0f} GB/s)", "",
-                  "| case | N | sort_every | sorts | slots out of user order | ms/step | PS/s | est. GB/s "
-                  "| % of copy BW | target |", "|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
+                  "| case | variant | N | sorts | list builds/step | ms/step | PS/s | est. GB/s "
+                  "| % of copy BW | target |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---|"]
         for r in doc.get("rows", []):
             if "skipped" in r:
-                lines.append(f"| {r['case']} | {r['N']:,} | - | - | - | skipped: {r['skipped']} | | | | |")
+                lines.append(f"| {r['case']} | {r.get('variant', '')} | {r['N']:,} | - | - | skipped: {r['skipped']} "
+                             "| | | | |")
                 continue
             tgt = TARGETS.get((r["case"], r["N"]))
             verdict = ""
-            if tgt is not None and r.get("sort_every", 0):
+            if tgt is not None:
                 col, rel, val = tgt
                 ok = r[col] >= val if rel == ">=" else r[col] <= val
                 verdict = f"{col} {rel} {val:g}: {'met' if ok else 'NOT met'}"
-            lines.append(f"| {r['case']} | {r['N']:,} | {r.get('sort_every', 0)} | {r.get('sorts', 0)} | "
-                         f"{r.get('slots_out_of_user_order', 0):.2f} | {r['ms_per_step']:.4g} | {r['PS_per_s']:.3g} | "
+            variant = r.get("variant", "").replace("neighbor_list=True,", "").replace("neighbor_list=True", "list")
+            lines.append(f"| {r['case']} | {variant} | {r['N']:,} | {r.get('sorts', 0)} | "
+                         f"{r.get('list_builds_per_step', float('nan')):.3f} | {r['ms_per_step']:.4g} | {r['PS_per_s']:.3g} | "
                          f"{r['achieved_Bps'] / 1e9:.0f} | {100 * r['fraction_of_copy_bw']:.0f} | {verdict} |")
         lines.append("")
     return lines

@@ -15,6 +15,7 @@ import warp as wp
 
 from .contact import FLAG_ACTIVE
 from .integrate import euler_advance, held, held_velocity, planar
+from .neighbors import CellIndex, cell_code, cell_run, query_cells, wrap_coord
 from .particle import lj_force_mag, pair_direction
 
 wp.set_module_options({"enable_backward": False})
@@ -124,6 +125,33 @@ def list_force_start(i: int, mi: float, init: int, gravity: wp.vec3, flags: wp.a
     return base, oi, live
 
 
+@wp.func
+def lj_cells_row(i: int, oi: int, use_mask: int, xi: wp.vec3, vi: wp.vec3, Ri: float, mi: float, rq: float,
+                 cells: CellIndex, order: wp.array(dtype=int), xr: wp.array(dtype=wp.vec4), x: wp.array(dtype=wp.vec3),
+                 v: wp.array(dtype=wp.vec3), radius: wp.array(dtype=float), mass: wp.array(dtype=float),
+                 obj: wp.array(dtype=wp.int32), eps: float, n: int, m: int, even: int, cutoff: float,
+                 clamp_ratio: float, force_cap: float, gamma: float):
+    """The float64 sum of :func:`lj_pair_force` on ``i`` over every active particle of the cells
+    within ``rq`` of ``xi`` in the cell index of the last build (an overflowing row on the own
+    cell grid, which has no hash grid between rebuilds; ``rq`` includes the skin, so no particle
+    within the cutoff now is missed). Candidates in the index's cell order; inactive ones carry
+    a negative radius in ``xr``."""
+    lo, hi = query_cells(xi, rq, 1.0 / cells.cell_w, cells.dims)
+    fi = wp.vec3d(wp.float64(0.0), wp.float64(0.0), wp.float64(0.0))
+    for cz in range(lo[2], hi[2] + 1):
+        for cy in range(lo[1], hi[1] + 1):
+            for cx in range(lo[0], hi[0] + 1):
+                u, e = cell_run(cells, cell_code(wrap_coord(cx, cells.dims[0]), wrap_coord(cy, cells.dims[1]),
+                                                 wrap_coord(cz, cells.dims[2]), cells.dims, cells.morton))
+                while u < e:
+                    j = order[u]
+                    if j != i and xr[u][3] >= 0.0 and (use_mask == 0 or obj[j] == oi):
+                        fi = fi + to_d(lj_pair_force(i, j, xi, vi, Ri, mi, x, v, radius, mass, eps, n, m, even,
+                                                     cutoff, clamp_ratio, force_cap, gamma))
+                    u += 1
+    return fi
+
+
 @wp.kernel
 def lj_list_forces_kernel(
     order: wp.array(dtype=int),
@@ -152,6 +180,10 @@ def lj_list_forces_kernel(
     gamma: float,
     init: int,
     gravity: wp.vec3,
+    use_cells: int,
+    cells: CellIndex,
+    xr: wp.array(dtype=wp.vec4),
+    skin: float,
     f: wp.array(dtype=wp.vec3),
 ):
     """Add the LJ (+ pair damping) force on each particle to ``f`` from its Verlet list.
@@ -162,6 +194,11 @@ def lj_list_forces_kernel(
     the antisymmetric pair forces cancel to float32 rounding of the totals (a body at rest keeps
     its centre of mass: tests/hard_cases/test_lj_at_rest.py). The common 12-6 case without pair
     damping or force cap runs in :func:`lj126_list_forces_kernel` instead.
+
+    A row that overflowed gathers from the hash grid (``grid``, built from this step's
+    positions) or, with ``use_cells`` (the own cell grid, no hash grid between rebuilds), from
+    the last build's cell index ``cells`` walked with the query radius + ``skin``
+    (:func:`lj_cells_row`; ``xr`` gives the candidates' activity).
     """
     tid = wp.tid()
     i = order[tid]
@@ -184,6 +221,9 @@ def lj_list_forces_kernel(
             if use_mask == 0 or obj[j] == oi:
                 fi = fi + to_d(lj_pair_force(i, j, xi, vi, Ri, mi, x, v, radius, mass, eps, n, m, even, cutoff,
                                              clamp_ratio, force_cap, gamma))
+    elif use_cells != 0:  # list overflow on the own cell grid: the last build's cell index
+        fi = lj_cells_row(i, oi, use_mask, xi, vi, Ri, mi, cutoff * (Ri + r_max) + skin, cells, order, xr, x, v,
+                          radius, mass, obj, eps, n, m, even, cutoff, clamp_ratio, force_cap, gamma)
     else:
         # list overflow: exact gather from the grid (built from this step's positions)
         query = wp.hash_grid_query(grid, xi, cutoff * (Ri + r_max))

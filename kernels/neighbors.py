@@ -102,6 +102,13 @@ class CellIndex:
     """Cells per axis (the grid wraps coordinates into them)."""
     n: int
     """Slots in use (particles)."""
+    dense: int
+    """1: ``cstart`` / ``cend`` hold this build's run of every cell, empty ones included (the
+    own cell grid's scan), so a run needs no ``ckey`` check and adjacent cells' runs join; 0: only
+    the occupied cells' entries are current (:func:`nlist_order_kernel`, the hash grid)."""
+    morton: int
+    """1: cells are numbered along a Morton (Z-order) curve of their wrapped coordinates
+    (:func:`cell_code`; the own cell grid, 3D, power-of-two dimensions), 0: x fastest."""
 
 
 @wp.struct
@@ -178,6 +185,36 @@ def cell_index(cx: int, cy: int, cz: int, dims: wp.vec3i):
 def point_cell(p: wp.vec3, inv_w: float, dims: wp.vec3i):
     """Physical cell of point ``p`` in a grid of cell width ``1 / inv_w``."""
     return cell_index(cell_coord(p[0] * inv_w), cell_coord(p[1] * inv_w), cell_coord(p[2] * inv_w), dims)
+
+
+@wp.func
+def spread3(v: int):
+    """The low 10 bits of ``v`` spread to every third bit (bit ``b`` to bit ``3 b``)."""
+    x = v & 0x3FF
+    x = (x | (x << 16)) & 0x030000FF
+    x = (x | (x << 8)) & 0x0300F00F
+    x = (x | (x << 4)) & 0x030C30C3
+    x = (x | (x << 2)) & 0x09249249
+    return x
+
+
+@wp.func
+def cell_code(wx: int, wy: int, wz: int, dims: wp.vec3i, morton: int):
+    """Number of the physical cell with wrapped coordinates ``(wx, wy, wz)``: x fastest
+    (:func:`cell_index`), or, with ``morton``, the Morton code (x in bit 0, y in bit 1, z in
+    bit 2 of every triple; the dimensions are powers of two, so the codes are ``0 .. cells - 1``).
+    Morton order keeps the particles of a run of slots (a warp, a thread block) in a compact
+    blob rather than a strip along x, so their neighbours share cache lines."""
+    if morton != 0:
+        return spread3(wx) | (spread3(wy) << 1) | (spread3(wz) << 2)
+    return (wz * dims[1] + wy) * dims[0] + wx
+
+
+@wp.func
+def point_code(p: wp.vec3, inv_w: float, dims: wp.vec3i, morton: int):
+    """Physical cell number (:func:`cell_code`) of point ``p`` in a grid of cell width ``1 / inv_w``."""
+    return cell_code(wrap_coord(cell_coord(p[0] * inv_w), dims[0]), wrap_coord(cell_coord(p[1] * inv_w), dims[1]),
+                     wrap_coord(cell_coord(p[2] * inv_w), dims[2]), dims, morton)
 
 
 @wp.func
@@ -371,11 +408,82 @@ def list_run(u: int, e: int, tid: int, xi: wp.vec3, Ri: float, k: int, lst: Verl
 
 
 @wp.func
+def dense_run(cells: CellIndex, a: int, b: int, tid: int, half: int):
+    """Slots ``[u, e)`` of the cells ``a .. b`` of a dense index, whose runs are adjacent
+    (consecutive cell numbers); with ``half`` entered at ``tid + 1``."""
+    u = cells.cstart[a]
+    e = cells.cend[b]
+    if half != 0:
+        u = wp.max(u, tid + 1)
+    return u, e
+
+
+@wp.func
+def list_from_dense_cells(tid: int, xi: wp.vec3, Ri: float, rq: float, lst: VerletList, xr: wp.array(dtype=wp.vec4),
+                          nbr: wp.array(dtype=int), cells: CellIndex, store_all: int):
+    """:func:`list_from_cells` on a dense index (``cells.dense``, the own cell grid): the same
+    candidates in the same order with fewer lookups. x fastest: each row of the query box is one
+    run of slots (two where it wraps), two independent loads per row instead of up to four
+    dependent ones per cell. Morton order: the runs of cells whose slots are adjacent (pairs
+    along x at least) are joined."""
+    dims = cells.dims
+    lo, hi = query_cells(xi, rq, 1.0 / cells.cell_w, dims)
+    nx = hi[0] - lo[0] + 1
+    wx0 = wrap_coord(lo[0], dims[0])
+    wx1 = wx0 + nx - 1
+    wz = wrap_coord(lo[2], dims[2])
+    wy0 = wrap_coord(lo[1], dims[1])
+    k = int(0)
+    cz = lo[2]
+    while cz <= hi[2]:
+        wy = wy0
+        cy = lo[1]
+        while cy <= hi[1]:
+            if cells.morton == 0:
+                row = (wz * dims[1] + wy) * dims[0]
+                if wx1 < dims[0]:
+                    u, e = dense_run(cells, row + wx0, row + wx1, tid, lst.half)
+                    k = list_run(u, e, tid, xi, Ri, k, lst, xr, nbr, store_all)
+                else:  # the row wraps: its end, then its start (the virtual cells' order)
+                    u, e = dense_run(cells, row + wx0, row + dims[0] - 1, tid, lst.half)
+                    k = list_run(u, e, tid, xi, Ri, k, lst, xr, nbr, store_all)
+                    u, e = dense_run(cells, row, row + wx1 - dims[0], tid, lst.half)
+                    k = list_run(u, e, tid, xi, Ri, k, lst, xr, nbr, store_all)
+            else:
+                ru = int(0)
+                re = int(0)
+                wx = wx0
+                cx = lo[0]
+                while cx <= hi[0]:
+                    c = cell_code(wx, wy, wz, dims, 1)
+                    u = cells.cstart[c]
+                    e = cells.cend[c]
+                    if u != re:  # not adjacent to the run so far: list that one, start anew
+                        if lst.half != 0:
+                            ru = wp.max(ru, tid + 1)
+                        k = list_run(ru, re, tid, xi, Ri, k, lst, xr, nbr, store_all)
+                        ru = u
+                    re = e
+                    cx += 1
+                    wx = wrap_next(wx, dims[0])
+                if lst.half != 0:
+                    ru = wp.max(ru, tid + 1)
+                k = list_run(ru, re, tid, xi, Ri, k, lst, xr, nbr, store_all)
+            cy += 1
+            wy = wrap_next(wy, dims[1])
+        cz += 1
+        wz = wrap_next(wz, dims[2])
+    return k
+
+
+@wp.func
 def list_from_cells(tid: int, xi: wp.vec3, Ri: float, rq: float, lst: VerletList, xr: wp.array(dtype=wp.vec4),
                     nbr: wp.array(dtype=int), cells: CellIndex, store_all: int):
     """Row ``tid`` from the cell index: the runs of every cell the query box ``xi +- rq`` touches,
     in the grid's cell order (wrapped coordinates advance by one with a compare). Returns the
-    neighbour count."""
+    neighbour count. A dense index (the own cell grid) goes to :func:`list_from_dense_cells`."""
+    if cells.dense != 0:
+        return list_from_dense_cells(tid, xi, Ri, rq, lst, xr, nbr, cells, store_all)
     dims = cells.dims
     lo, hi = query_cells(xi, rq, 1.0 / cells.cell_w, dims)
     wz = wrap_coord(lo[2], dims[2])
@@ -493,11 +601,12 @@ SCAN_TOP = 64
 
 
 @wp.kernel
-def cells_count_kernel(x: wp.array(dtype=wp.vec3), cell_w: float, dims: wp.vec3i, pcell: wp.array(dtype=int),
-                       rank: wp.array(dtype=int), ccount: wp.array(dtype=int)):
-    """Cell of every particle and its (arrival-order) rank among the particles of that cell."""
+def cells_count_kernel(x: wp.array(dtype=wp.vec3), cell_w: float, dims: wp.vec3i, morton: int,
+                       pcell: wp.array(dtype=int), rank: wp.array(dtype=int), ccount: wp.array(dtype=int)):
+    """Cell of every particle (:func:`point_code`) and its (arrival-order) rank among the
+    particles of that cell."""
     i = wp.tid()
-    c = point_cell(x[i], 1.0 / cell_w, dims)
+    c = point_code(x[i], 1.0 / cell_w, dims, morton)
     pcell[i] = c
     rank[i] = wp.atomic_add(ccount, c, 1)
 

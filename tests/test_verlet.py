@@ -573,9 +573,35 @@ def test_own_cell_grid_equals_hash_grid(device):
     assert np.array_equal(st_a.positions.numpy()[: st_a.count], st_c.positions.numpy()[: st_c.count])
     with pytest.raises(WarpOrgansError, match="neighbor_grid"):
         Solver([lj], device=device, neighbor_grid="octree")
+    # the general kernel (pair damping) runs on the own cell grid too: its lists are the same,
+    # so are its forces and runs; its overflowing rows gather from the cell index, to rounding
+    damped = LennardJones(epsilon=0.05, pair_damping=0.1)
+    res = []
+    for mode in ("hash", "cells"):
+        st = gas()
+        wp.copy(st.velocities, wp.array(np.random.default_rng(4).normal(scale=2.0, size=(st.count, 3))
+                                         .astype(np.float32), dtype=wp.vec3, device=device), count=st.count)
+        s = Solver([damped], device=device, neighbor_grid=mode, capture_chunk=10)
+        f = _forces(s, st)
+        assert s.grid_for(st).cells == (mode == "cells")
+        s.simulate(st, 2e-3, 40)
+        g = s.grid_for(st)
+        g._alloc(st.capacity, 8)
+        g._build_now(st)
+        assert int((g.nnb.numpy()[: st.count] > 8).sum()) > 0.5 * st.count
+        res.append((f, st.positions.numpy()[: st.count].copy(), _forces(s, st)))
+    (fa, xa, oa), (fb, xb, ob) = res
+    assert np.array_equal(fa, fb) and np.array_equal(xa, xb)
+    assert np.abs(ob - oa).max() <= 1e-6 * np.abs(oa).max()
+
+    class GridQuery:  # a term that queries the hash grid itself
+        range_factor = 1.0
+
+        def apply(self, solver, state, forces, grid):
+            pass
+
     with pytest.raises(WarpOrgansError, match="cells"):
-        Solver([LennardJones(epsilon=0.05, pair_damping=0.1)], device=device,
-               neighbor_grid="cells").compute_forces(gas())
+        Solver([lj, GridQuery()], device=device, neighbor_grid="cells").compute_forces(gas())
 
 
 def test_own_cell_grid_capture_failure_is_explained(device, monkeypatch):
@@ -620,3 +646,67 @@ def test_own_cell_grid_capture_failure_is_explained(device, monkeypatch):
         with pytest.raises(RuntimeError, match="conditional node"):
             a.simulate(st, 1e-3, 8)
     assert not a.grid_for(st).cells and a.steps_taken == 0
+
+
+def _list_sets(solver, st) -> list:
+    """Each particle's Verlet list as a set of particle ids (user order), from the device list."""
+    g = solver.grid_for(st)
+    n = st.count
+    order, nnb, nbr = g.order.numpy()[:n], g.nnb.numpy()[:n], g.nbr.numpy()
+    sk, stt = g.slots
+    out = [None] * n
+    for t in range(n):
+        assert nnb[t] <= g.max_nb
+        out[order[t]] = frozenset(int(order[nbr[k * sk + t * stt]]) for k in range(nnb[t]))
+    return out
+
+
+def test_morton_cells_and_narrow_cells_list_the_same_pairs(device):
+    """``Solver(cell_order="morton")`` numbers the own cell grid's cells along a Morton curve
+    and ``cell_scale=0.5`` halves the cell width: the same neighbour set for every particle as
+    the default rows of full-width cells (also on a grid that wraps), slots sorted by Morton
+    code, forces equal to float rounding of the summation order, and a 40-step run that stays
+    within float noise of the default one."""
+    lj = LennardJones(epsilon=0.05)
+    spread_shift = np.array([7.0, 3.0, 5.0])
+
+    def gas():
+        return _gas(device, n=1100, seed=12)
+
+    def spread():  # copies whole grid periods apart: cells shared by unrelated regions
+        st = gas()
+        x = st.positions.numpy()[: st.count].astype(np.float64)
+        g = Solver([lj], device=device, neighbor_grid="cells", cell_order="morton").grid_for(st)
+        g.ensure(st.count)
+        period = np.array(g.dims, dtype=np.float64) * 5.3
+        out = ParticleState(16, device=device)
+        out.add(x + np.random.default_rng(1).integers(0, 5, size=(len(x), 1)) * period * spread_shift,
+                st.radii_numpy())
+        return out
+
+    variants = ({}, {"cell_order": "morton"}, {"cell_scale": 0.5}, {"cell_order": "morton", "cell_scale": 0.5})
+    for make in (gas, spread):
+        res = []
+        for kw in variants:
+            st = make()
+            wp.copy(st.velocities, wp.array(np.random.default_rng(4).normal(scale=2.0, size=(st.count, 3))
+                                             .astype(np.float32), dtype=wp.vec3, device=device), count=st.count)
+            s = Solver([lj], device=device, neighbor_grid="cells", neighbor_half=False, capture_chunk=10, **kw)
+            f = _forces(s, st)
+            g = s.grid_for(st)
+            assert g.morton == (kw.get("cell_order") == "morton")
+            if g.morton:
+                assert all(d & (d - 1) == 0 for d in g.dims)  # powers of two
+                key = g.ckey.numpy()[: st.count]
+                assert np.all(np.diff(key) >= 0) and key.max() < np.prod(g.dims)
+                assert np.array_equal(np.sort(g.order.numpy()[: st.count]), np.arange(st.count))
+            sets = _list_sets(s, st)
+            s.simulate(st, 2e-3, 40)
+            assert int(g.build_count.numpy()[0]) > 2
+            res.append((f, sets, st.positions.numpy()[: st.count].astype(np.float64)))
+        f0, sets0, x0 = res[0]
+        assert sum(len(a) for a in sets0) > 4 * len(sets0)
+        for kw, (f, sets, x) in zip(variants[1:], res[1:]):
+            assert sets == sets0, (make.__name__, kw)
+            assert np.abs(f - f0).max() <= 1e-5 * np.abs(f0).max(), (make.__name__, kw)
+            assert np.abs(x - x0).max() < 1e-3, (make.__name__, kw)

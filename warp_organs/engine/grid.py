@@ -113,8 +113,13 @@ class NeighborGrid:
     """Largest list width (slots per particle): 4 bytes per slot per particle of device memory."""
 
     def __init__(self, device: str, dim: int = 3, *, verlet: bool = False, skin_factor: float = 0.3,
-                 lanes: int = 1, half: bool = False, cells: bool = False):
+                 lanes: int = 1, half: bool = False, cells: bool = False, cell_order: str = "rows",
+                 cell_scale: float | None = None):
+        if cell_order not in ("rows", "morton"):
+            raise WarpOrgansError(f"NeighborGrid: cell_order must be 'rows' or 'morton', got {cell_order!r}")
         self.device = device
+        if cell_scale is not None:
+            self.cell_scale = float(cell_scale)  # else the class default (auto)
         self.dim = dim
         self.grid = None
         """The ``wp.HashGrid`` (None until the first build)."""
@@ -142,6 +147,10 @@ class NeighborGrid:
         """Own cell grid (``Solver(neighbor_grid="cells")``): the list rebuild, cell sort
         included, runs inside ``wp.capture_if`` on the rebuild flag, and no hash grid is built
         (see :meth:`_rebuild_cells`)."""
+        self.morton: bool = self.cells and cell_order == "morton" and dim == 3
+        """Own cell grid in 3D with ``cell_order="morton"``: cells numbered along a Morton curve
+        (:func:`~warp_organs.kernels.neighbors.cell_code`; power-of-two dimensions), so that a
+        run of slots is a compact blob of space; else x fastest, as the hash grid."""
         self.pcell = self.rank = self.ccount = None
         """Own cell grid: cell and in-cell arrival rank of each particle, particles per cell."""
         self.over = wp.zeros(1, dtype=int, device=device) if self.cells else None
@@ -216,6 +225,8 @@ class NeighborGrid:
     def ensure(self, n: int) -> None:
         """Create/resize the grid for ``n`` points (call before graph capture)."""
         dims = grid_dims_for(n, self.dim)
+        if self.morton:  # Morton codes of power-of-two dimensions fill 0 .. cells - 1
+            dims = tuple(1 << max(int(d) - 1, 0).bit_length() for d in dims)
         if self.grid is None or dims != self.dims:
             self.grid = wp.HashGrid(*dims, device=self.device)
             self.dims = dims
@@ -385,6 +396,7 @@ class NeighborGrid:
         s = CellIndex()
         s.ckey, s.cstart, s.cend = self.ckey, self.cstart, self.cend
         s.cell_w, s.dims, s.n = float(self.cell), wp.vec3i(*self.dims), int(n)
+        s.dense, s.morton = int(self.cells), int(self.morton)
         return s
 
     def build_struct(self) -> ListBuild:
@@ -418,7 +430,7 @@ class NeighborGrid:
         dev = self.device
         dims = wp.vec3i(*self.dims)
         D = self.ccount.shape[0]
-        wp.launch(cells_count_kernel, dim=n, inputs=[state.positions, float(self.cell), dims],
+        wp.launch(cells_count_kernel, dim=n, inputs=[state.positions, float(self.cell), dims, int(self.morton)],
                   outputs=[self.pcell, self.rank, self.ccount], device=dev)
         levels = [(self.ccount, D)] + [(a, a.shape[0]) for a in self._scan]
         for (a, m), (b, _) in zip(levels[:-1], levels[1:]):

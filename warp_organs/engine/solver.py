@@ -45,7 +45,7 @@ from .terms import (
     PermutableTerm,
     StableDtTerm,
     allows_half_lists,
-    lists_fast_path,
+    runs_on_cells,
 )
 
 __all__ = ["Solver"]
@@ -100,12 +100,23 @@ class Solver:
         the same cells made of this package's kernels, run only with the list rebuild inside a
         conditional graph node (``wp.capture_if`` on the device's rebuild flag), so a step
         without a rebuild launches no sort, no grid and no build at all; needs every force term
-        to be a 12-6 fast-path Lennard-Jones term (nothing else queries the grid). The same cell
+        to be a Lennard-Jones term (the 12-6 fast path, or the general kernel, whose overflowing
+        rows gather from the last build's cell index there; other terms query the hash grid). The same cell
         order, lists and forces as "hash". Speed only. Meant for captured loops
         (:meth:`simulate`): on CUDA an uncaptured :meth:`step` reads each conditional's flag on
         the host (a sync per step); on the CPU that read is free. None (default): "cells" on
         CUDA when every term allows it (falling back to "hash" should the device refuse the
         conditional node at capture), else "hash".
+    cell_order : {"rows", "morton"}, optional
+        Numbering of the own cell grid's cells (``neighbor_grid="cells"``, 3D): "rows" (x
+        fastest, the hash grid's order) or "morton" (a Z-order curve: the particles of a run of
+        slots, a warp or a thread block, form a compact blob instead of a strip along x, so the
+        list build's and the force's neighbour reads share cache lines). The same neighbour
+        sets; the list order, hence the float summation order, differs. None (default): "rows".
+    cell_scale : float, optional
+        Cell width of the neighbour grid in units of its largest query radius (``factor
+        (R_max + R_max) + skin``); None: the grid's auto choice (:class:`NeighborGrid`). Speed
+        only: narrower cells mean fewer list candidates and more cells per query.
     fused_step : bool, optional
         One kernel for force and integration when the only force term is a 12-6 fast-path LJ
         term on full lists of the own cell grid (``neighbor_grid="cells"``, one lane, no wall):
@@ -141,7 +152,8 @@ class Solver:
                  device: str | None = None, capture_chunk: int = 50, neighbor_list: bool = True,
                  neighbor_skin: float = 0.3, list_lanes: int = 1, neighbor_half: bool | None = None,
                  list_unroll: int | None = None, neighbor_grid: str | None = None,
-                 fused_step: bool | None = None, sort_every: int = 0):
+                 fused_step: bool | None = None, sort_every: int = 0, cell_order: str | None = None,
+                 cell_scale: float | None = None):
         wp.init()
         forces = []
         for t in terms:
@@ -195,6 +207,15 @@ class Solver:
             raise WarpOrgansError(f"Solver: fused_step must be None (auto), True or False, got {fused_step!r}")
         self.fused_step: bool | None = fused_step
         """One-kernel force + integration: None = where possible, True = required, False = never."""
+        if cell_order not in (None, "rows", "morton"):
+            raise WarpOrgansError(f"Solver: cell_order must be None (auto), 'rows' or 'morton', got {cell_order!r}")
+        self.cell_order: str | None = cell_order
+        """Numbering of the own cell grid's cells: "rows" (x fastest), "morton", None (auto)."""
+        if cell_scale is not None:
+            finite_number(cell_scale, "Solver: cell_scale", lo=0.0, lo_open=True,
+                          hint="it is the cell width in units of the list's query radius")
+        self.cell_scale: float | None = None if cell_scale is None else float(cell_scale)
+        """Cell width of the neighbour grid in units of its largest query radius (None: auto)."""
         self._cells_refused: bool = False
         """Set when the device refused the conditional node of an automatic "cells" choice."""
         if neighbor_half not in (None, True, False):
@@ -232,7 +253,8 @@ class Solver:
         if g is None:
             g = NeighborGrid(state.device, self._dim(state), verlet=self.neighbor_list,
                              skin_factor=self.neighbor_skin, lanes=self.list_lanes, half=self._half(state.device),
-                             cells=self._cells(state.device))
+                             cells=self._cells(state.device), cell_order=self._cell_order(state.device),
+                             cell_scale=self.cell_scale)
             self._grids[key] = g
         return g
 
@@ -247,14 +269,17 @@ class Solver:
         """Whether the list on ``device`` is built on the own cell grid (``neighbor_grid``)."""
         if self.neighbor_grid == "hash" or not self.neighbor_list:
             return False
-        ok = bool(self.terms) and all(lists_fast_path(t) for t in self.terms)
+        ok = bool(self.terms) and all(runs_on_cells(t) for t in self.terms)
         if self.neighbor_grid is None:
             return ok and self._cells_by_default(device) and not self._cells_refused
         if not ok:
-            raise WarpOrgansError("Solver: neighbor_grid='cells' needs every force term to be a 12-6 Lennard-Jones "
-                                  "term without pair damping or force cap (other terms query the hash grid); "
-                                  "use neighbor_grid='hash'")
+            raise WarpOrgansError("Solver: neighbor_grid='cells' needs every force term to be a Lennard-Jones "
+                                  "term (other terms query the hash grid); use neighbor_grid='hash'")
         return True
+
+    def _cell_order(self, device) -> str:
+        """The own cell grid's cell numbering on ``device`` (``cell_order``; auto: "rows")."""
+        return self.cell_order if self.cell_order is not None else "rows"
 
     @staticmethod
     def _cells_by_default(device) -> bool:

@@ -42,7 +42,7 @@ from ..kernels.particle import lj_energy_kernel, lj_forces_kernel
 from .grid import NeighborGrid
 
 __all__ = ["ForceTerm", "EnergyTerm", "StableDtTerm", "PermutableTerm", "LennardJones", "BoundaryContact",
-           "lists_fast_path", "allows_half_lists"]
+           "lists_fast_path", "runs_on_cells", "allows_half_lists"]
 
 
 _EMPTY: dict = {}
@@ -93,6 +93,8 @@ class ForceTerm(Protocol):
       in two senses with two defaults: :func:`lists_fast_path` (default False: a term without it
       keeps the solver off the own cell grid) and :func:`allows_half_lists` (default True: a term
       without it does not read the list, so half lists are allowed).
+    - ``cells_ok`` (bool, default :func:`lists_fast_path`): True when the term reads only the
+      Verlet list and the cell index, so it runs on the own cell grid (:func:`runs_on_cells`).
     - ``energy(solver, state, grid)`` (:class:`EnergyTerm`) and ``stable_dt_bound(state,
       safety)`` (:class:`StableDtTerm`);
     - ``permute(perm, inverse)`` (:class:`PermutableTerm`): the solver sorts the particles by
@@ -147,6 +149,13 @@ def lists_fast_path(term) -> bool:
     """True when ``term`` declares its list force the 12-6 fast path (``half_list_ok``; False
     when absent): every term must, for the own cell grid (``Solver(neighbor_grid="cells")``)."""
     return getattr(term, "half_list_ok", False)
+
+
+def runs_on_cells(term) -> bool:
+    """True when ``term`` reads nothing of the neighbour grid but the Verlet list and the last
+    build's cell index (``cells_ok``; when absent, :func:`lists_fast_path`): every term must, for
+    the own cell grid (``Solver(neighbor_grid="cells")``), which builds no hash grid."""
+    return getattr(term, "cells_ok", lists_fast_path(term))
 
 
 def allows_half_lists(term) -> bool:
@@ -247,6 +256,10 @@ class LennardJones:
         return [float(self.range_factor), 12.0 * float(self.epsilon),
                 12.0 * float(self.epsilon) * (c ** -12 - c ** -6) / c, c * c]
 
+    cells_ok = True
+    """Runs on the own cell grid: the 12-6 fast path, and the general kernel, whose overflowing
+    rows gather from the cell index there (:func:`~warp_organs.kernels.list_forces.lj_cells_row`)."""
+
     @property
     def half_list_ok(self) -> bool:
         """True when the list force is the 12-6 fast path (12-6, no pair damping, no force cap,
@@ -270,7 +283,7 @@ class LennardJones:
                 obj = obj_mask = _empty_int32(state.device)  # unused when use_mask == 0
             g = (0.0, 0.0, 0.0) if gravity is None else tuple(float(c) for c in gravity)
             g = wp.vec3(*g)
-            if (grid.half or grid.cells) and not self.half_list_ok:
+            if grid.half and not self.half_list_ok:
                 raise WarpOrgansError("LennardJones: this term needs full neighbour lists (not the 12-6 fast "
                                       "path); build the solver with neighbor_half=False")
             if self.half_list_ok:
@@ -323,7 +336,8 @@ class LennardJones:
                               state.positions, state.velocities, state.radii, state.masses,
                               state.flags, obj, obj_mask, use_mask, float(state.radius_max), float(self.epsilon),
                               int(self.n), int(self.m), even, float(self.range_factor), float(self.clamp_ratio), cap,
-                              float(self.pair_damping), int(gravity is not None), g],
+                              float(self.pair_damping), int(gravity is not None), g, int(grid.cells),
+                              grid.cell_struct(state.count), grid.xr, float(grid.skin)],
                       outputs=[forces], device=state.device)
             return
         if gravity is not None or obj is not None:

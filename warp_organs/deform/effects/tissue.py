@@ -86,6 +86,10 @@ class EngineLJTerm:
     def half_list_ok(self) -> bool:
         return self.lj.half_list_ok
 
+    @property
+    def cells_ok(self) -> bool:
+        return self.lj.cells_ok
+
     def apply(self, solver, state, forces, grid):
         self.lj.apply(solver, state, forces, grid)
 
@@ -116,6 +120,10 @@ class ObjectLJTerm:
     @property
     def half_list_ok(self) -> bool:
         return self.lj.half_list_ok
+
+    @property
+    def cells_ok(self) -> bool:
+        return self.lj.cells_ok
 
     def permute(self, perm, inverse) -> None:
         """Nothing of its own (the object numbers per particle are the simulation's, which permutes them)."""
