@@ -33,7 +33,7 @@ def _load(p: Path):
 
 def _throughput(out: Path) -> list[str]:
     lines = []
-    for name in ("lj", "lj_skin", "organ"):
+    for name in ("lj", "lj_skin", "lj_block", "organ"):
         doc = _load(out / f"{name}.json")
         if doc is None:
             continue
@@ -56,7 +56,8 @@ def _throughput(out: Path) -> list[str]:
                 verdict = f"{col} {rel} {val:g}: {'met' if ok else 'NOT met'}"
             variant = r.get("variant", "").replace("neighbor_list=True,", "").replace("neighbor_list=True", "list")
             lines.append(f"| {r['case']} | {variant} | {r['N']:,} | {r.get('sorts', 0)} | "
-                         f"{r.get('list_builds_per_step', float('nan')):.3f} | {r['ms_per_step']:.4g} | {r['PS_per_s']:.3g} | "
+                         f"{r.get('list_builds_per_step', float('nan')):.3f} | {r['ms_per_step']:.4g} | "
+                         f"{r['PS_per_s']:.3g} | "
                          f"{r['achieved_Bps'] / 1e9:.0f} | {100 * r['fraction_of_copy_bw']:.0f} | {verdict} |")
         lines.append("")
     return lines

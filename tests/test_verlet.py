@@ -648,19 +648,6 @@ def test_own_cell_grid_capture_failure_is_explained(device, monkeypatch):
     assert not a.grid_for(st).cells and a.steps_taken == 0
 
 
-def _list_sets(solver, st) -> list:
-    """Each particle's Verlet list as a set of particle ids (user order), from the device list."""
-    g = solver.grid_for(st)
-    n = st.count
-    order, nnb, nbr = g.order.numpy()[:n], g.nnb.numpy()[:n], g.nbr.numpy()
-    sk, stt = g.slots
-    out = [None] * n
-    for t in range(n):
-        assert nnb[t] <= g.max_nb
-        out[order[t]] = frozenset(int(order[nbr[k * sk + t * stt]]) for k in range(nnb[t]))
-    return out
-
-
 def test_morton_cells_and_narrow_cells_list_the_same_pairs(device):
     """``Solver(cell_order="morton")`` numbers the own cell grid's cells along a Morton curve
     and ``cell_scale=0.5`` halves the cell width: the same neighbour set for every particle as
@@ -700,12 +687,12 @@ def test_morton_cells_and_narrow_cells_list_the_same_pairs(device):
                 key = g.ckey.numpy()[: st.count]
                 assert np.all(np.diff(key) >= 0) and key.max() < np.prod(g.dims)
                 assert np.array_equal(np.sort(g.order.numpy()[: st.count]), np.arange(st.count))
-            sets = _list_sets(s, st)
+            sets = _list_sets(g, st.count)
             s.simulate(st, 2e-3, 40)
             assert int(g.build_count.numpy()[0]) > 2
             res.append((f, sets, st.positions.numpy()[: st.count].astype(np.float64)))
         f0, sets0, x0 = res[0]
-        assert sum(len(a) for a in sets0) > 4 * len(sets0)
+        assert sum(len(a) for a in sets0.values()) > 4 * len(sets0)
         for kw, (f, sets, x) in zip(variants[1:], res[1:]):
             assert sets == sets0, (make.__name__, kw)
             assert np.abs(f - f0).max() <= 1e-5 * np.abs(f0).max(), (make.__name__, kw)

@@ -114,7 +114,7 @@ class NeighborGrid:
 
     def __init__(self, device: str, dim: int = 3, *, verlet: bool = False, skin_factor: float = 0.3,
                  lanes: int = 1, half: bool = False, cells: bool = False, cell_order: str = "rows",
-                 cell_scale: float | None = None):
+                 cell_scale: float | None = None, block_dim: int = 256):
         if cell_order not in ("rows", "morton"):
             raise WarpOrgansError(f"NeighborGrid: cell_order must be 'rows' or 'morton', got {cell_order!r}")
         self.device = device
@@ -147,6 +147,9 @@ class NeighborGrid:
         """Own cell grid (``Solver(neighbor_grid="cells")``): the list rebuild, cell sort
         included, runs inside ``wp.capture_if`` on the rebuild flag, and no hash grid is built
         (see :meth:`_rebuild_cells`)."""
+        self.block_dim: int = int(block_dim)
+        """Threads per block of the list build and the list force kernels on CUDA
+        (``Solver(list_block_dim=)``; Warp's default 256)."""
         self.morton: bool = self.cells and cell_order == "morton" and dim == 3
         """Own cell grid in 3D with ``cell_order="morton"``: cells numbered along a Morton curve
         (:func:`~warp_organs.kernels.neighbors.cell_code`; power-of-two dimensions), so that a
@@ -417,7 +420,8 @@ class NeighborGrid:
         """The (flag-gated) list build from the current cell order and index."""
         wp.launch(nlist_build_kernel, dim=state.count,
                   inputs=[self.grid.id, self.particles_struct(state), self.list_struct(state), self.xr, self.nbr,
-                          self.cell_struct(state.count), self.build_struct()], device=self.device)
+                          self.cell_struct(state.count), self.build_struct()], device=self.device,
+                  block_dim=self.block_dim)
 
     def _rebuild_cells(self, state) -> None:
         """The list rebuild on the own cell grid, kernels only (the body of a conditional graph

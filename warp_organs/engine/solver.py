@@ -117,6 +117,11 @@ class Solver:
         Cell width of the neighbour grid in units of its largest query radius (``factor
         (R_max + R_max) + skin``); None: the grid's auto choice (:class:`NeighborGrid`). Speed
         only: narrower cells mean fewer list candidates and more cells per query.
+    list_block_dim : int
+        Threads per CUDA block of the Verlet list build and the list force kernels (32 to 1024,
+        a power of two; default 256, Warp's). The blocks resident on one multiprocessor share its
+        L1 cache: with cells in Morton order a larger block is a larger compact blob whose
+        neighbours overlap more. Speed only (the CPU ignores it).
     fused_step : bool, optional
         One kernel for force and integration when the only force term is a 12-6 fast-path LJ
         term on full lists of the own cell grid (``neighbor_grid="cells"``, one lane, no wall):
@@ -153,7 +158,7 @@ class Solver:
                  neighbor_skin: float = 0.3, list_lanes: int = 1, neighbor_half: bool | None = None,
                  list_unroll: int | None = None, neighbor_grid: str | None = None,
                  fused_step: bool | None = None, sort_every: int = 0, cell_order: str | None = None,
-                 cell_scale: float | None = None):
+                 cell_scale: float | None = None, list_block_dim: int = 256):
         wp.init()
         forces = []
         for t in terms:
@@ -216,6 +221,11 @@ class Solver:
                           hint="it is the cell width in units of the list's query radius")
         self.cell_scale: float | None = None if cell_scale is None else float(cell_scale)
         """Cell width of the neighbour grid in units of its largest query radius (None: auto)."""
+        if isinstance(list_block_dim, bool) or list_block_dim not in (32, 64, 128, 256, 512, 1024):
+            raise WarpOrgansError(f"Solver: list_block_dim must be a power of two from 32 to 1024, "
+                                  f"got {list_block_dim!r}")
+        self.list_block_dim: int = int(list_block_dim)
+        """Threads per CUDA block of the list build and list force kernels."""
         self._cells_refused: bool = False
         """Set when the device refused the conditional node of an automatic "cells" choice."""
         if neighbor_half not in (None, True, False):
@@ -254,7 +264,7 @@ class Solver:
             g = NeighborGrid(state.device, self._dim(state), verlet=self.neighbor_list,
                              skin_factor=self.neighbor_skin, lanes=self.list_lanes, half=self._half(state.device),
                              cells=self._cells(state.device), cell_order=self._cell_order(state.device),
-                             cell_scale=self.cell_scale)
+                             cell_scale=self.cell_scale, block_dim=self.list_block_dim)
             self._grids[key] = g
         return g
 

@@ -328,7 +328,7 @@ class LennardJones:
                               inputs=[grid.order, grid.nnb, grid.nbr, *grid.slots, int(grid.max_nb), grid.xr,
                                       state.masses, state.flags, obj, obj_mask, use_mask, *coef,
                                       int(gravity is not None), g],
-                              outputs=[forces], device=state.device)
+                              outputs=[forces], device=state.device, block_dim=grid.block_dim)
                 self._overflow(grid, overflow, n, over, forces, state.device)
                 return
             wp.launch(lj_list_forces_kernel, dim=state.count,
@@ -338,7 +338,7 @@ class LennardJones:
                               int(self.n), int(self.m), even, float(self.range_factor), float(self.clamp_ratio), cap,
                               float(self.pair_damping), int(gravity is not None), g, int(grid.cells),
                               grid.cell_struct(state.count), grid.xr, float(grid.skin)],
-                      outputs=[forces], device=state.device)
+                      outputs=[forces], device=state.device, block_dim=grid.block_dim)
             return
         if gravity is not None or obj is not None:
             raise WarpOrgansError("LennardJones.apply: gravity/obj need a Verlet-list grid")
@@ -382,7 +382,7 @@ class LennardJones:
                           state_in.clearance, float(dt), float(solver.damping), _INTEGRATORS[solver.integrator],
                           int(dim)],
                   outputs=[forces, state_out.positions, state_out.velocities, state_out.flags, state_out.clearance],
-                  device=dev)
+                  device=dev, block_dim=grid.block_dim)
 
     def energy(self, solver, state, grid: NeighborGrid) -> float:
         """Total shifted pair energy [g mm^2 s^-2] (float64 host sum of per-particle halves)."""

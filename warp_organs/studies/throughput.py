@@ -454,12 +454,18 @@ def _step_rows(a, cases, sizes, variants, dev: str, is_cuda: bool, seconds: floa
                     rows.append(r)
                     _log(r)
                     continue
-                if case == "lj":
-                    r = bench_lj(dev, n, seconds, bw["copy_bandwidth_Bps"], (label, kw), energies=not a.no_energy)
-                elif case == "organ":
-                    r = bench_organ(dev, n, seconds, bw["copy_bandwidth_Bps"], (label, kw))
-                else:
-                    r = bench_springs(dev, n, seconds, bw["copy_bandwidth_Bps"], layout=kw["layout"])
+                try:  # a variant the device refuses (e.g. too many threads per block) is a row, not the end
+                    if case == "lj":
+                        r = bench_lj(dev, n, seconds, bw["copy_bandwidth_Bps"], (label, kw), energies=not a.no_energy)
+                    elif case == "organ":
+                        r = bench_organ(dev, n, seconds, bw["copy_bandwidth_Bps"], (label, kw))
+                    else:
+                        r = bench_springs(dev, n, seconds, bw["copy_bandwidth_Bps"], layout=kw["layout"])
+                except Exception as e:  # noqa: BLE001 (reported in the row)
+                    r = {"case": case, "variant": label, "N": n, "skipped": f"failed: {type(e).__name__}: {e}"}
+                    rows.append(r)
+                    _log(r)
+                    continue
                 rate_est[key] = r["PS_per_s"]
                 rows.append(r)
                 _log(r)
