@@ -697,3 +697,27 @@ def test_morton_cells_and_narrow_cells_list_the_same_pairs(device):
             assert sets == sets0, (make.__name__, kw)
             assert np.abs(f - f0).max() <= 1e-5 * np.abs(f0).max(), (make.__name__, kw)
             assert np.abs(x - x0).max() < 1e-3, (make.__name__, kw)
+
+
+def test_list_block_dim_changes_no_result(device):
+    """``Solver(list_block_dim=)`` sets the CUDA block size of the list build and list force
+    kernels: the same lists and forces bit for bit (a gather, each thread writes its own row);
+    anything but a power of two from 32 to 1024 is refused."""
+    import pytest
+
+    from warp_organs.errors import WarpOrgansError
+
+    lj = LennardJones(epsilon=0.05)
+    out = []
+    for bd in (64, 256, 1024):
+        st = _gas(device, n=900, seed=5)
+        s = Solver([lj], device=device, neighbor_grid="cells", neighbor_half=False, list_block_dim=bd)
+        f = _forces(s, st)
+        assert s.grid_for(st).block_dim == bd
+        s.simulate(st, 2e-3, 20)
+        out.append((f, st.positions.numpy()[: st.count].copy()))
+    for f, x in out[1:]:
+        assert np.array_equal(f, out[0][0]) and np.array_equal(x, out[0][1])
+    for bad in (0, 100, 2048, True):
+        with pytest.raises(WarpOrgansError, match="list_block_dim"):
+            Solver([lj], device=device, list_block_dim=bad)
