@@ -139,7 +139,7 @@ run_part tests 160 "cd $ROOT && $PY -P -m pytest -q -rs -p no:cacheprovider $TES
   tests/test_engine.py::test_cpu_and_cuda_agree_with_a_fill_springs_and_wall_contact \
   tests/test_verlet.py::test_fused_cuda_step_agrees_with_cpu \
   tests/test_verlet.py::test_own_cell_grid_equals_hash_grid tests/test_verlet.py::test_morton_cells_and_narrow_cells_list_the_same_pairs \
-  tests/test_verlet.py::test_list_block_dim_changes_no_result"
+  tests/test_verlet.py::test_list_block_dim_changes_no_result tests/test_verlet.py::test_chained_fused_steps_equal_single_steps"
 # 4b. how far the scenes' CUDA runs drift from the CPU's, beside the CPU's own sensitivity
 run_part scene_diff 90 "$PY $ROOT/benchmarks/cpu_cuda_scene_diff.py --scenes bladder_lj,respiration"
 # 5. the scenes on CUDA

@@ -430,11 +430,17 @@ def _make_lj126_list_step(unroll: int):
         damping: float,
         integrator: int,
         dim: int,
+        gather_next: int,
+        half_skin: float,
+        x_ref: wp.array(dtype=wp.vec3),
+        r_ref: wp.array(dtype=float),
         f: wp.array(dtype=wp.vec3),
         x_out: wp.array(dtype=wp.vec3),
         v_out: wp.array(dtype=wp.vec3),
         flags_out: wp.array(dtype=wp.uint32),
         clearance_out: wp.array(dtype=float),
+        xr_next: wp.array(dtype=wp.vec4),
+        flag: wp.array(dtype=int),
     ):
         """A whole step of a solver whose only force is one 12-6 fast-path LJ term and which has
         no wall, in one kernel: ``f = m g + F_LJ`` from the full list (as
@@ -444,7 +450,14 @@ def _make_lj126_list_step(unroll: int):
         every thread reads other particles only from the cell-ordered copy ``xr``, gathered
         before this launch, and writes its own particle only. A row that overflowed reads the
         force :func:`lj126_overflow_cells_kernel` (``init = 1``) stored before this launch.
-        Needs ``order`` to cover every particle (the own cell grid's order)."""
+        Needs ``order`` to cover every particle (the own cell grid's order).
+
+        With ``gather_next`` (the next launch is this solver's next step of the same particles:
+        ``Solver.simulate`` inside a block) it also does the next step's
+        :func:`~warp_organs.kernels.neighbors.nlist_gather_check_kernel`: the new position and
+        the listed radius into ``xr_next`` (the other buffer of the copy: ``xr`` is read by every
+        thread of this launch) and ``flag[0] = 1`` if it lies more than ``half_skin`` from
+        ``x_ref`` or the radius changed: the same values that kernel would write, one pass fewer."""
         tid = wp.tid()
         i = order[tid]
         fl = flags_in[i]
@@ -452,12 +465,12 @@ def _make_lj126_list_step(unroll: int):
         v = v_in[i]
         c = clearance_in[i]
         F = mass[i] * gravity
+        xri = xr[tid]
         if (fl & FLAG_ACTIVE) != wp.uint32(0):
             cnt = nnb[tid]
             if cnt > max_nb:
                 F = f[i]
             else:
-                xri = xr[tid]
                 xi = wp.vec3(xri[0], xri[1], xri[2])
                 at = tid * slot_t
                 fs = wp.vec3d()
@@ -469,6 +482,7 @@ def _make_lj126_list_step(unroll: int):
                                        cutoff * cutoff, l2, e12, fclamp, i, wp.vec3d())
                 F = F + wp.vec3(float(fs[0]), float(fs[1]), float(fs[2]))
         f[i] = F
+        xn = x0
         if held(fl):
             x_out[i] = x0
             v_out[i] = held_velocity(v, fl)
@@ -479,8 +493,13 @@ def _make_lj126_list_step(unroll: int):
             x1, v1 = euler_advance(x0, v, F * inv_mass[i], dt, damping, integrator, dim)
             x_out[i] = x1
             v_out[i] = v1
+            xn = x1
         flags_out[i] = fl
         clearance_out[i] = c
+        if gather_next != 0:
+            xr_next[tid] = wp.vec4(xn[0], xn[1], xn[2], xri[3])
+            if wp.length(xn - x_ref[i]) > half_skin or xri[3] != r_ref[i]:
+                flag[0] = 1
 
     return wp.kernel(_lj126_list_step, name="lj126_list_step_unroll4_kernel" if UNROLL4 else "lj126_list_step_kernel")
 

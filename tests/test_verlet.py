@@ -721,3 +721,48 @@ def test_list_block_dim_changes_no_result(device):
     for bad in (0, 100, 2048, True):
         with pytest.raises(WarpOrgansError, match="list_block_dim"):
             Solver([lj], device=device, list_block_dim=bad)
+
+
+def test_chained_fused_steps_equal_single_steps(device):
+    """Inside a block of ``Solver.simulate`` the fused step also writes the next step's
+    cell-ordered copy and rebuild flag (into the copy's second buffer), and that step skips its
+    gather: the same positions, velocities and list rebuilds bit for bit as steps taken one
+    ``step()`` at a time, each gathering for itself (captured blocks of 10 and the plain loop,
+    with rebuilds inside the blocks and a remainder block)."""
+    lj = LennardJones(epsilon=0.05)
+
+    def hot():
+        st = _gas(device, n=900, seed=7)
+        wp.copy(st.velocities, wp.array(np.random.default_rng(3).normal(scale=3.0, size=(st.count, 3))
+                                         .astype(np.float32), dtype=wp.vec3, device=device), count=st.count)
+        return st
+
+    def solver():
+        return Solver([lj], device=device, neighbor_grid="cells", neighbor_half=False, capture_chunk=10)
+
+    runs = []
+    for how in ("step", "simulate", "plain"):
+        st, s = hot(), solver()
+        if how == "step":
+            for _ in range(65):
+                s.step(st, st, 2e-3)
+        else:
+            s.simulate(st, 2e-3, 65, capture=(how == "simulate"))
+        g = s.grid_for(st)
+        assert s._fused(g) and g.xr_alt is not None
+        runs.append((st.positions.numpy()[: st.count].copy(), st.velocities.numpy()[: st.count].copy(),
+                     int(g.build_count.numpy()[0])))
+    assert runs[0][2] > 4  # rebuilds happened inside the blocks
+    for x, v, b in runs[1:]:
+        assert np.array_equal(x, runs[0][0]) and np.array_equal(v, runs[0][1]) and b == runs[0][2]
+    # a chained step hands the next one its copy: the buffers swap and the gather is skipped once
+    st, s = hot(), solver()
+    s.step(st, st, 2e-3)
+    g = s.grid_for(st)
+    a, b = g.xr, g.xr_alt
+    s._step(st, st, 2e-3, chain=True)
+    assert g.xr is b and g.xr_alt is a and g.xr_fresh
+    expect = np.c_[st.positions.numpy()[g.order.numpy()[: st.count]], st.radii_numpy()[g.order.numpy()[: st.count]]]
+    assert np.array_equal(g.xr.numpy()[: st.count], expect.astype(np.float32))
+    s.step(st, st, 2e-3)
+    assert not g.xr_fresh

@@ -186,6 +186,12 @@ class NeighborGrid:
         entries are such slots)."""
         self.xr = None
         """``(x, R)`` of every particle in cell order, refreshed every step (vec4)."""
+        self.xr_alt = None
+        """Own cell grid: the copy's second buffer, which a chained fused step writes for the next
+        (``Solver.simulate``; the two swap after each such step)."""
+        self.xr_fresh: bool = False
+        """True when the last launch (a chained fused step) left ``xr`` and the rebuild flag as
+        the next step's gather would: :meth:`update` skips that gather once."""
         self.ckey = self.cstart = self.cend = None
         """Cell index of the list build (:func:`~warp_organs.kernels.neighbors.nlist_order_kernel`):
         cell of each slot, and each cell's run of slots (one entry per grid cell)."""
@@ -272,10 +278,14 @@ class NeighborGrid:
         Plain mode: rebuild the grid. Verlet mode: displacement check, grid rebuild, list build
         gated on the check (launches only: capturable, no host sync; see the class docstring).
         """
+        fresh, self.xr_fresh = self.xr_fresh, False
         if not self.verlet:
             self.build(state, factor)
             return
         if self.ready(state, factor):
+            return
+        if self.cells and fresh:  # the previous (chained) step wrote this step's copy and flag
+            self._rebuild(state)
             return
         if self.cells:  # gather + check in one pass; a rebuild re-gathers in its new order
             wp.launch(nlist_gather_check_kernel, dim=state.count,
@@ -309,6 +319,8 @@ class NeighborGrid:
             self.order = wp.zeros(cap, dtype=int, device=dev)
             self.inv = wp.zeros(cap, dtype=int, device=dev)
             self.xr = wp.zeros(cap, dtype=wp.vec4, device=dev)
+            self.xr_alt = wp.zeros(cap, dtype=wp.vec4, device=dev) if self.cells else None
+            self.xr_fresh = False
             self.ckey = wp.zeros(cap, dtype=int, device=dev)
             self.part = wp.zeros(self.lanes * cap, dtype=wp.vec3d, device=dev) if self.lanes > 1 else None
             self.facc = wp.zeros(cap, dtype=wp.vec3d, device=dev) if self.half else None
@@ -512,6 +524,7 @@ class NeighborGrid:
         n = state.count
         if not self.has_list or n == 0:
             return
+        self.xr_fresh = False
         state.permute_array(self.x_ref, perm)
         state.permute_array(self.r_ref, perm)
         wp.launch(iota_kernel, dim=n, outputs=[self.order], device=self.device)
@@ -547,6 +560,7 @@ class NeighborGrid:
                 arr = getattr(self, name)
                 wp.copy(arr, wp.array(np.asarray(d[name]), dtype=arr.dtype, device=self.device))
         self.skin = float(d["skin"])
+        self.xr_fresh = False
         self.pad_unit = float(d["pad_unit"])
         self.sorted_at = int(d.get("sorted_at", -1))
         n = state.count
@@ -561,7 +575,8 @@ class NeighborGrid:
         """Device bytes: the Warp hash grid (24 B per reserved point: ids and cells with radix-sort
         scratch for 1.5x the reservation; 8 B per cell) plus every array this grid keeps, at
         capacity (list: 4 B per slot, 48 B per particle of reference position and radius, cell
-        order and its inverse, cell, count and the cell-ordered (x, R) copy, 8 B per cell of the
+        order and its inverse, cell, count and the cell-ordered (x, R) copy (two buffers on the own
+        cell grid), 8 B per cell of the
         cell index; the half list's float64 force sums, 24 B per particle; the own cell grid's
         cell and rank per particle, count per cell and scan levels; partial forces when
         ``lanes > 1``). Equal to the allocations Warp's memory tracker counts (tested)."""

@@ -377,6 +377,12 @@ class Solver:
         writing it, and forces are computed from the positions before any is moved). A distinct
         ``state_out`` first receives a copy of ``state_in`` (radii, masses, flags, ...).
         """
+        self._step(state_in, state_out, dt)
+
+    def _step(self, state_in, state_out, dt: float, chain: bool = False) -> None:
+        """:meth:`step`; ``chain``: the next launch is this solver's next in-place step of the
+        same state with nothing between (inside a block of :meth:`simulate`), so a fused step
+        may write that step's gather (:meth:`LennardJones.step_fused`). Results do not change."""
         if state_out is not state_in:
             self._check(state_in, state_out)
             state_out.assign(state_in)
@@ -391,7 +397,7 @@ class Solver:
             g = self.gravity.copy()
             if dim == 2:
                 g[2] = 0.0
-            self.terms[0].step_fused(self, state_in, state_out, grid, g, dt, dim)
+            self.terms[0].step_fused(self, state_in, state_out, grid, g, dt, dim, chain=chain and state_out is state_in)
             self.steps_taken += 1
             return
         forces = self.compute_forces(state_in, state_out.forces)
@@ -485,15 +491,16 @@ class Solver:
                     self.maybe_sort(state)
             rest = n_steps % chunk
             if rest:
-                for _ in range(rest):
-                    self.step(state, state, dt)
+                for i in range(rest):
+                    self._step(state, state, dt, chain=i < rest - 1)
                 if verlet:
                     self.grid_for(state).adapt(state.count)
                     self.maybe_sort(state)
         else:
             for k in range(n_steps):
-                self.step(state, state, dt)
-                if verlet and ((k + 1) % chunk == 0 or k + 1 == n_steps):
+                end = (k + 1) % chunk == 0 or k + 1 == n_steps  # a block ends: the host may look
+                self._step(state, state, dt, chain=not end)
+                if verlet and end:
                     self.grid_for(state).adapt(state.count)
                     self.maybe_sort(state)
         if check:
@@ -527,8 +534,8 @@ class Solver:
             before = self.steps_taken
             try:
                 with wp.ScopedCapture(device=state.device, force_module_load=False) as cap:
-                    for _ in range(chunk):
-                        self.step(state, state, dt)
+                    for i in range(chunk):
+                        self._step(state, state, dt, chain=i < chunk - 1)
             except Exception as e:  # noqa: BLE001 - re-raised typed, naming the way out
                 if not grid.cells:
                     raise

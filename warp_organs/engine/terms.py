@@ -362,11 +362,13 @@ class LennardJones:
             launch()
 
     def step_fused(self, solver, state_in, state_out, grid: NeighborGrid, gravity, dt: float,
-                   dim: int) -> None:
+                   dim: int, chain: bool = False) -> None:
         """The whole step of a solver whose only term this is (``Solver.fused_step``): the
         overflow gather (own cell grid, conditional) stores ``m g + F`` of overflowing rows,
         then :func:`~warp_organs.kernels.neighbors.lj126_list_step_kernel` computes every other
-        row's force and integrates all particles (no wall) into ``state_out``."""
+        row's force and integrates all particles (no wall) into ``state_out``. With ``chain``
+        (the next launch is the next step of ``state_out``, nothing between) it also writes the
+        next step's cell-ordered copy and rebuild flag, and that step skips its gather."""
         n, dev = state_in.count, state_in.device
         coef = self._coef126()
         g = wp.vec3(*(float(x) for x in gravity))
@@ -376,13 +378,18 @@ class LennardJones:
                 _object_mask(grid, none, none, 0), _lj126(grid, coef), 1, g, _empty_int32(dev, wp.vec3d)]  # full lists
         self._overflow(grid, lj126_overflow_cells_kernel, n, over, forces, dev)
         kern = lj126_list_step_unroll4_kernel if solver._unroll(dev) == 4 else lj126_list_step_kernel
+        chain = bool(chain) and grid.xr_alt is not None
         wp.launch(kern, dim=n,
                   inputs=[grid.order, grid.nnb, grid.nbr, *grid.slots, int(grid.max_nb), grid.xr, state_in.masses,
                           *coef, g, state_in.positions, state_in.velocities, state_in.inv_masses, state_in.flags,
                           state_in.clearance, float(dt), float(solver.damping), _INTEGRATORS[solver.integrator],
-                          int(dim)],
-                  outputs=[forces, state_out.positions, state_out.velocities, state_out.flags, state_out.clearance],
+                          int(dim), int(chain), float(0.5 * grid.skin), grid.x_ref, grid.r_ref],
+                  outputs=[forces, state_out.positions, state_out.velocities, state_out.flags, state_out.clearance,
+                           grid.xr_alt if chain else grid.xr, grid.flag],
                   device=dev, block_dim=grid.block_dim)
+        if chain:  # the next step reads the copy this one wrote, and skips its gather (NeighborGrid.update)
+            grid.xr, grid.xr_alt = grid.xr_alt, grid.xr
+            grid.xr_fresh = True
 
     def energy(self, solver, state, grid: NeighborGrid) -> float:
         """Total shifted pair energy [g mm^2 s^-2] (float64 host sum of per-particle halves)."""
