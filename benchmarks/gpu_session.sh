@@ -18,6 +18,7 @@
 #                       radii) x sorted by cell or not (sort_every 64 / 0), PS/s, ms/step, a kernel
 #                       breakdown and the copy bandwidth of the same run (studies.throughput) (~120 s)
 #   1b. lj_skin         in.lj with skins 0.2 and 0.45 (rows, Morton)                       (~50 s)
+#   1d. lj_gather       in.lj, the fused step writing the next gather or not (rows, Morton) (~50 s)
 #   1c. lj_block        in.lj with 128, 512, 1024 threads per block (rows, Morton)        (~60 s)
 #   2. organ            the organ case (10:1 radii, wall) at 1e6: hash grid or own cells
 #                       (rows, Morton), sorted vs not                                     (~60 s)
@@ -31,7 +32,7 @@
 #                       draws the stored CPU rows beside the new CUDA ones                (~120 s)
 #   s. summary          summary.md: the numbers of every part                             (~5 s)
 #
-# GPU_SESSION_PARTS=tests,lj runs only those parts (names as above: env, hashgrid, scenes_cpu, lj, lj_skin, lj_block, organ,
+# GPU_SESSION_PARTS=tests,lj runs only those parts (names as above: env, hashgrid, scenes_cpu, lj, lj_skin, lj_block, lj_gather, organ,
 # fill, tests, scene_diff, scenes_cuda, bladder_diag, accuracy). $OUT ends with summary.md, status.txt and session.tar.gz
 # (every part's log and files).
 set -u
@@ -103,6 +104,10 @@ run_part lj 150 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --vari
 # 1b. in.lj: the skin against the list rebuilds (0.3 is in part lj)
 run_part lj_skin 80 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --variants on --sweep cell_order=rows,morton \
   --sweep neighbor_skin=0.2,0.45 --seconds $SECONDS_PER_CASE --no-energy --out $OUT/lj_skin.json --markdown $OUT/lj_skin.md"
+# 1d. in.lj: the fused step writing the next step's gather, or each step gathering for itself
+run_part lj_gather 70 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --variants on --sweep cell_order=rows,morton \
+  --sweep fused_gather=True,False --seconds $SECONDS_PER_CASE --no-energy --out $OUT/lj_gather.json \
+  --markdown $OUT/lj_gather.md"
 # 1c. in.lj: threads per block of the list build and force (256 is in part lj)
 run_part lj_block 90 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --variants on --sweep cell_order=rows,morton \
   --sweep list_block_dim=128,512,1024 --seconds $SECONDS_PER_CASE --no-energy --out $OUT/lj_block.json \

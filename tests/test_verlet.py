@@ -741,8 +741,9 @@ def test_chained_fused_steps_equal_single_steps(device):
         return Solver([lj], device=device, neighbor_grid="cells", neighbor_half=False, capture_chunk=10)
 
     runs = []
-    for how in ("step", "simulate", "plain"):
+    for how in ("step", "simulate", "plain", "unchained"):
         st, s = hot(), solver()
+        s.fused_gather = how != "unchained"
         if how == "step":
             for _ in range(65):
                 s.step(st, st, 2e-3)

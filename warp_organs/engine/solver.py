@@ -130,6 +130,11 @@ class Solver:
         contracts multiply-adds per kernel); measured faster on CUDA from 1e5 to 4e6 particles
         (BENCHMARKS.md). None (default) = where possible; False = never; True =
         required (refused otherwise).
+    fused_gather : bool
+        Inside a block of :meth:`simulate` the fused step also writes the next step's
+        cell-ordered copy and rebuild flag (a second buffer of the copy), and the next step skips
+        its gather: one pass over the particles per step fewer, the same values (default True;
+        False: every step gathers for itself, for side-by-side timings). Speed only.
     neighbor_half : bool, optional
         Half Verlet lists (each pair once; its force added to both ends, Newton's third law):
         half the pair evaluations and list candidates. None (default) = on for the CPU when
@@ -158,7 +163,7 @@ class Solver:
                  neighbor_skin: float = 0.3, list_lanes: int = 1, neighbor_half: bool | None = None,
                  list_unroll: int | None = None, neighbor_grid: str | None = None,
                  fused_step: bool | None = None, sort_every: int = 0, cell_order: str | None = None,
-                 cell_scale: float | None = None, list_block_dim: int = 256):
+                 cell_scale: float | None = None, list_block_dim: int = 256, fused_gather: bool = True):
         wp.init()
         forces = []
         for t in terms:
@@ -226,6 +231,8 @@ class Solver:
                                   f"got {list_block_dim!r}")
         self.list_block_dim: int = int(list_block_dim)
         """Threads per CUDA block of the list build and list force kernels."""
+        self.fused_gather: bool = bool(fused_gather)
+        """Chained fused steps inside a :meth:`simulate` block write the next step's gather."""
         self._cells_refused: bool = False
         """Set when the device refused the conditional node of an automatic "cells" choice."""
         if neighbor_half not in (None, True, False):
@@ -397,7 +404,8 @@ class Solver:
             g = self.gravity.copy()
             if dim == 2:
                 g[2] = 0.0
-            self.terms[0].step_fused(self, state_in, state_out, grid, g, dt, dim, chain=chain and state_out is state_in)
+            chain = chain and state_out is state_in and self.fused_gather
+            self.terms[0].step_fused(self, state_in, state_out, grid, g, dt, dim, chain=chain)
             self.steps_taken += 1
             return
         forces = self.compute_forces(state_in, state_out.forces)
