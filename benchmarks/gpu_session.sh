@@ -24,8 +24,9 @@
 #                       (rows, Morton), sorted vs not                                     (~60 s)
 #   3. fill             the bladder fill at radius_min 0.5 mm (multi-layer, radius_max 8), timed
 #                       after a warm-up fill                                              (~40 s)
-#   4. tests            tests/test_cuda_scenes.py (all marked cuda) and the CPU/CUDA agreement
-#                       tests of test_engine / test_verlet (the 1,000-step dimer run)       (~150 s)
+#   4. tests            (run third, after hashgrid) tests/test_cuda_scenes.py (all marked cuda),
+#                       the CPU/CUDA agreement tests of test_engine / test_verlet (the 1,000-step
+#                       dimer run) and the CUDA cases of the cell-grid tests               (~150 s)
 #   5. scenes_cuda      every bundled scene + the patient scene on CUDA, 1 s simulated     (~60 s)
 #   5b. bladder_diag    benchmarks/cuda_bladder_instability.py (the bladder's runaway)    (~150 s)
 #   6. accuracy         benchmarks/accuracy_cost.py --device cuda, --budget-bounded; the figure
@@ -57,7 +58,7 @@ if [ "$TINY" = "1" ]; then
 else
   LJ_SIZES="1e5 1e6"; ORGAN_SIZES="1e6"; SECONDS_PER_CASE=1.0; FILL_RMIN=0.5
   SCENE_DUR_GPU=1.0; SCENE_DUR_CPU=0.1; SCENES=""; PATIENT=""
-  ACC_ARGS="--budget 90"; TEST_K=""
+  ACC_ARGS="--budget 90"; TEST_K="-k cuda"   # the CUDA cases (the CPU ones run in CI)
 fi
 
 want() { [ -z "$PARTS" ] || [[ ",$PARTS," == *",$1,"* ]]; }
@@ -94,6 +95,13 @@ want scenes_cpu && ( timeout --kill-after=5 "$BG_LIMIT" $PY "$ROOT/benchmarks/sc
 BG=$!
 want scenes_cpu || BG=""
 
+# 0c. (first: the owed checks) the CUDA-marked tests and the CPU/CUDA agreement tests
+run_part tests 160 "cd $ROOT && $PY -P -m pytest -q -rs -p no:cacheprovider $TEST_K --junitxml=$OUT/tests.xml \
+  tests/test_cuda_scenes.py tests/test_engine.py::test_cpu_and_cuda_agree \
+  tests/test_engine.py::test_cpu_and_cuda_agree_with_a_fill_springs_and_wall_contact \
+  tests/test_verlet.py::test_fused_cuda_step_agrees_with_cpu \
+  tests/test_verlet.py::test_own_cell_grid_equals_hash_grid tests/test_verlet.py::test_morton_cells_and_narrow_cells_list_the_same_pairs \
+  tests/test_verlet.py::test_list_block_dim_changes_no_result tests/test_verlet.py::test_chained_fused_steps_equal_single_steps"
 THR="from warp_organs.studies.throughput import main; import sys; main(sys.argv[1:])"
 # 1. in.lj, sorted vs unsorted
 # (own cell grid: cells numbered in rows or along a Morton curve, full or half query-radius cells;
@@ -138,13 +146,6 @@ for rmin in sorted({4.0, 2.0, $FILL_RMIN}, reverse=True):
     rows.append(row); print(json.dumps(row), flush=True)
 json.dump({'warm_up_s': warm, 'rows': rows}, open('$OUT/fill.json', 'w'), indent=1)
 PYEOF"
-# 4. the CUDA-marked tests and the CPU/CUDA agreement tests
-run_part tests 160 "cd $ROOT && $PY -P -m pytest -q -rs -p no:cacheprovider $TEST_K --junitxml=$OUT/tests.xml \
-  tests/test_cuda_scenes.py tests/test_engine.py::test_cpu_and_cuda_agree \
-  tests/test_engine.py::test_cpu_and_cuda_agree_with_a_fill_springs_and_wall_contact \
-  tests/test_verlet.py::test_fused_cuda_step_agrees_with_cpu \
-  tests/test_verlet.py::test_own_cell_grid_equals_hash_grid tests/test_verlet.py::test_morton_cells_and_narrow_cells_list_the_same_pairs \
-  tests/test_verlet.py::test_list_block_dim_changes_no_result tests/test_verlet.py::test_chained_fused_steps_equal_single_steps"
 # 4b. how far the scenes' CUDA runs drift from the CPU's, beside the CPU's own sensitivity
 run_part scene_diff 90 "$PY $ROOT/benchmarks/cpu_cuda_scene_diff.py --scenes bladder_lj,respiration"
 # 5. the scenes on CUDA
