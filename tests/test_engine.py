@@ -414,12 +414,13 @@ def test_memory_per_particle_at_1e6():
     assert m["per_particle"] == pytest.approx(per, abs=0.02)
 
 
-@pytest.mark.parametrize("kw, expect", [({}, 608.7), ({"neighbor_grid": "cells"}, 643.0)])
+@pytest.mark.parametrize("kw, expect", [({}, 608.7), ({"neighbor_grid": "cells"}, 482.0)])
 def test_memory_of_the_verlet_list(kw, expect):
     """The Verlet list's memory (1e5 particles, jittered lattice), measured by Warp's allocation
     tracker: CPU default (half lists: 4 B per slot, 80 slots, + float64 force sums) 608.7 B per
-    particle, own cell grid 643.0 B (627.0 in issue 21, + 16 B since issue 25: the second buffer
-    of the cell-ordered copy, which chained fused steps write); ``Solver.grid_for(...).nbytes()`` + the state's
+    particle, own cell grid 482.0 B (627.0 in issue 21; issue 25 added 16 B, the second buffer of
+    the cell-ordered copy that chained fused steps write, and sized the grid to the particles'
+    bounding box: 30^3 instead of 93^3 cells, 161 B less); ``Solver.grid_for(...).nbytes()`` + the state's
     count exactly what was allocated (before issue 21 it missed the half list's force sums and
     the cell grid's arrays, 24 B per particle)."""
     m = _allocated(100_000, **kw)

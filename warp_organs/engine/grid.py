@@ -231,9 +231,13 @@ class NeighborGrid:
         """True when a valid Verlet list is attached (terms may use it)."""
         return self.verlet and self._key is not None
 
-    def ensure(self, n: int) -> None:
-        """Create/resize the grid for ``n`` points (call before graph capture)."""
+    def ensure(self, n: int, span=None) -> None:
+        """Create/resize the grid for ``n`` points (call before graph capture). ``span``: cells
+        per axis the particles occupy now (the own cell grid, :meth:`_prepare`): no more cells
+        than that plus a margin, at most :func:`grid_dims_for` ``(n)`` per axis (a wrapping grid)."""
         dims = grid_dims_for(n, self.dim)
+        if span is not None:  # the scan of a rebuild visits every cell: none for empty space
+            dims = tuple(int(min(d, max(1, int(k) + 3))) if d > 1 else 1 for d, k in zip(dims, span))
         if self.morton:  # Morton codes of power-of-two dimensions fill 0 .. cells - 1
             dims = tuple(1 << max(int(d) - 1, 0).bit_length() for d in dims)
         if self.grid is None or dims != self.dims:
@@ -483,11 +487,11 @@ class NeighborGrid:
         if wp.get_device(self.device).is_capturing:
             raise WarpOrgansError("NeighborGrid: the particle set changed during graph capture; "
                                   "call Solver.prepare(state) before capturing")
-        self.ensure(state.count)
         self._factor = float(factor)
         self.skin = self.skin_factor * 2.0 * state.radius_min
         self.pad_unit = max(self.skin / 64.0, 1e-9)
         self.cell = self._cell(state, factor)
+        self.ensure(state.count, self._span(state) if self.cells else None)
         cap = state.capacity
         width = max(self.max_nb, self._want, 32)
         self._want = 0
@@ -503,6 +507,16 @@ class NeighborGrid:
         self.stats.zero_()
         self.builds += 1
         self._key = key
+
+    def _span(self, state):
+        """Cells per axis of the particles' bounding box now (one host readback of the positions,
+        at host builds only); None when there are none."""
+        n = state.count
+        if n == 0:
+            return None
+        x = state.positions.numpy()[:n]
+        ext = np.nan_to_num(x.max(axis=0).astype(np.float64) - x.min(axis=0), nan=0.0, posinf=1e30)
+        return np.ceil(np.minimum(ext / self.cell, 1e9)).astype(np.int64)
 
     def adapt(self, count: int) -> None:
         """Host check after a block (one small readback): widen an overflowing list (more than
