@@ -15,7 +15,7 @@ import warp as wp
 
 from .contact import FLAG_ACTIVE
 from .integrate import euler_advance, held, held_velocity, planar
-from .neighbors import CellIndex, cell_code, cell_run, query_cells, wrap_coord
+from .neighbors import CellIndex, query_cells, virtual_cell_run
 from .particle import lj_force_mag, pair_direction
 
 wp.set_module_options({"enable_backward": False})
@@ -141,8 +141,7 @@ def lj_cells_row(i: int, oi: int, use_mask: int, xi: wp.vec3, vi: wp.vec3, Ri: f
     for cz in range(lo[2], hi[2] + 1):
         for cy in range(lo[1], hi[1] + 1):
             for cx in range(lo[0], hi[0] + 1):
-                u, e = cell_run(cells, cell_code(wrap_coord(cx, cells.dims[0]), wrap_coord(cy, cells.dims[1]),
-                                                 wrap_coord(cz, cells.dims[2]), cells.dims, cells.morton))
+                u, e = virtual_cell_run(cells, cx, cy, cz)
                 while u < e:
                     j = order[u]
                     if j != i and xr[u][3] >= 0.0 and (use_mask == 0 or obj[j] == oi):

@@ -13,7 +13,7 @@ import warp as wp
 
 from .contact import FLAG_ACTIVE
 from .list_forces import LJ126, ObjectMask, list_force_start, lj126_pair, to_d
-from .neighbors import CellIndex, ListParticles, VerletList, cell_code, cell_run, query_cells, wrap_coord
+from .neighbors import CellIndex, ListParticles, VerletList, query_cells, virtual_cell_run
 
 wp.set_module_options({"enable_backward": False})
 
@@ -258,8 +258,7 @@ def lj126_overflow_cells_kernel(lst: VerletList, xr: wp.array(dtype=wp.vec4), ce
     for cz in range(lo[2], hi[2] + 1):
         for cy in range(lo[1], hi[1] + 1):
             for cx in range(lo[0], hi[0] + 1):
-                u, e = cell_run(cells, cell_code(wrap_coord(cx, cells.dims[0]), wrap_coord(cy, cells.dims[1]),
-                                                 wrap_coord(cz, cells.dims[2]), cells.dims, cells.morton))
+                u, e = virtual_cell_run(cells, cx, cy, cz)
                 if lst.half != 0:
                     u = wp.max(u, tid + 1)
                 s = overflow_run(u, e, tid, i, xi, Ri, oi, c2, lst, xr, mask, lj, facc, s)

@@ -337,6 +337,15 @@ def query_cells(xi: wp.vec3, rq: float, inv_w: float, dims: wp.vec3i):
 
 
 @wp.func
+def query_box(xi: wp.vec3, rq: float, cells: CellIndex):
+    """:func:`query_cells` of ``xi +- rq`` in the index's grid, and the wrapped coordinates of
+    its first cell: ``(lo, hi, w0)``."""
+    dims = cells.dims
+    lo, hi = query_cells(xi, rq, 1.0 / cells.cell_w, dims)
+    return lo, hi, wp.vec3i(wrap_coord(lo[0], dims[0]), wrap_coord(lo[1], dims[1]), wrap_coord(lo[2], dims[2]))
+
+
+@wp.func
 def cell_run(cells: CellIndex, c: int):
     """Run of slots ``[u, e)`` of physical cell ``c`` in this build's index; ``(0, 0)`` when the
     cell holds none now (``cstart`` is never cleared: an entry counts only if it starts a run of
@@ -349,6 +358,15 @@ def cell_run(cells: CellIndex, c: int):
     if e == 0:
         u = 0
     return u, e
+
+
+@wp.func
+def virtual_cell_run(cells: CellIndex, cx: int, cy: int, cz: int):
+    """:func:`cell_run` of virtual cell ``(cx, cy, cz)`` (wrapped, numbered as the index numbers
+    its cells: :func:`cell_code`)."""
+    dims = cells.dims
+    return cell_run(cells, cell_code(wrap_coord(cx, dims[0]), wrap_coord(cy, dims[1]), wrap_coord(cz, dims[2]), dims,
+                                     cells.morton))
 
 
 @wp.func
@@ -427,12 +445,11 @@ def list_from_dense_cells(tid: int, xi: wp.vec3, Ri: float, rq: float, lst: Verl
     dependent ones per cell. Morton order: the runs of cells whose slots are adjacent (pairs
     along x at least) are joined."""
     dims = cells.dims
-    lo, hi = query_cells(xi, rq, 1.0 / cells.cell_w, dims)
-    nx = hi[0] - lo[0] + 1
-    wx0 = wrap_coord(lo[0], dims[0])
-    wx1 = wx0 + nx - 1
-    wz = wrap_coord(lo[2], dims[2])
-    wy0 = wrap_coord(lo[1], dims[1])
+    lo, hi, w0 = query_box(xi, rq, cells)
+    wx0 = w0[0]
+    wx1 = wx0 + hi[0] - lo[0]
+    wy0 = w0[1]
+    wz = w0[2]
     k = int(0)
     cz = lo[2]
     while cz <= hi[2]:
@@ -485,10 +502,10 @@ def list_from_cells(tid: int, xi: wp.vec3, Ri: float, rq: float, lst: VerletList
     if cells.dense != 0:
         return list_from_dense_cells(tid, xi, Ri, rq, lst, xr, nbr, cells, store_all)
     dims = cells.dims
-    lo, hi = query_cells(xi, rq, 1.0 / cells.cell_w, dims)
-    wz = wrap_coord(lo[2], dims[2])
-    wy0 = wrap_coord(lo[1], dims[1])
-    wx0 = wrap_coord(lo[0], dims[0])
+    lo, hi, w0 = query_box(xi, rq, cells)
+    wx0 = w0[0]
+    wy0 = w0[1]
+    wz = w0[2]
     k = int(0)
     cz = lo[2]
     while cz <= hi[2]:
