@@ -14,6 +14,7 @@
 #                       descriptor and CUDA graphs (docs/architecture.md)                 (~10 s)
 #   b. scenes_cpu       BACKGROUND from the start: every bundled scene + the patient scene on
 #                       the GPU host's CPU, 0.1 s simulated each (scenes_table.py)         (~60-120 s)
+#   0d. build           benchmarks/list_build_cost.py at 1e5 and 1e6: one list build per cell-grid option (~20 s)
 #   1. lj               in.lj at 1e5 and 1e6: cell order (rows, Morton) x cell width (1, 0.5 query
 #                       radii) x sorted by cell or not (sort_every 64 / 0), PS/s, ms/step, a kernel
 #                       breakdown and the copy bandwidth of the same run (studies.throughput) (~120 s)
@@ -33,7 +34,7 @@
 #                       draws the stored CPU rows beside the new CUDA ones                (~120 s)
 #   s. summary          summary.md: the numbers of every part                             (~5 s)
 #
-# GPU_SESSION_PARTS=tests,lj runs only those parts (names as above: env, hashgrid, scenes_cpu, lj, lj_skin, lj_block, lj_gather, organ,
+# GPU_SESSION_PARTS=tests,lj runs only those parts (names as above: env, hashgrid, tests, build, scenes_cpu, lj, lj_skin, lj_block, lj_gather, organ,
 # fill, tests, scene_diff, scenes_cuda, bladder_diag, accuracy). $OUT ends with summary.md, status.txt and session.tar.gz
 # (every part's log and files).
 set -u
@@ -102,6 +103,8 @@ run_part tests 160 "cd $ROOT && $PY -P -m pytest -q -rs -p no:cacheprovider $TES
   tests/test_verlet.py::test_fused_cuda_step_agrees_with_cpu \
   tests/test_verlet.py::test_own_cell_grid_equals_hash_grid tests/test_verlet.py::test_morton_cells_and_narrow_cells_list_the_same_pairs \
   tests/test_verlet.py::test_list_block_dim_changes_no_result tests/test_verlet.py::test_chained_fused_steps_equal_single_steps"
+# 0d. one list build of in.lj per cell-grid option (per-cell walk, row runs, Morton, half-width cells)
+run_part build 60 "$PY $ROOT/benchmarks/list_build_cost.py --device $DEV --n 1e5 && $PY $ROOT/benchmarks/list_build_cost.py --device $DEV --n 1e6"
 THR="from warp_organs.studies.throughput import main; import sys; main(sys.argv[1:])"
 # 1. in.lj, sorted vs unsorted
 # (own cell grid: cells numbered in rows or along a Morton curve, full or half query-radius cells;
