@@ -112,21 +112,21 @@ THR="from warp_organs.studies.throughput import main; import sys; main(sys.argv[
 run_part lj 150 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --variants on --sweep cell_order=rows,morton \
   --sweep cell_scale=1.0,0.5 --sweep sort_every=0,64 --kernels 10 \
   --seconds $SECONDS_PER_CASE --no-energy --out $OUT/lj.json --markdown $OUT/lj.md"
-# 1b. in.lj: the skin against the list rebuilds (0.3 is in part lj)
-run_part lj_skin 80 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --variants on --sweep cell_order=rows,morton \
-  --sweep neighbor_skin=0.2,0.45 --seconds $SECONDS_PER_CASE --no-energy --out $OUT/lj_skin.json --markdown $OUT/lj_skin.md"
-# 1d. in.lj: the fused step writing the next step's gather, or each step gathering for itself
-run_part lj_gather 70 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --variants on --sweep cell_order=rows,morton \
-  --sweep fused_gather=True,False --seconds $SECONDS_PER_CASE --no-energy --out $OUT/lj_gather.json \
-  --markdown $OUT/lj_gather.md"
-# 1c. in.lj: threads per block of the list build and force (256 is in part lj)
-run_part lj_block 90 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --variants on --sweep cell_order=rows,morton \
-  --sweep list_block_dim=128,512,1024 --seconds $SECONDS_PER_CASE --no-energy --out $OUT/lj_block.json \
-  --markdown $OUT/lj_block.md"
 # 2. the organ case at 1e6: hash grid vs the own cell grid (rows, Morton), sorted vs unsorted
 run_part organ 100 "$PY -c '$THR' --device $DEV --cases organ --sizes $ORGAN_SIZES --variants on \
   --sweep neighbor_grid=hash,cells --sweep cell_order=rows,morton --sweep sort_every=0,64 --kernels 10 \
   --seconds $SECONDS_PER_CASE --out $OUT/organ.json --markdown $OUT/organ.md"
+# 1d. in.lj: the fused step writing the next step's gather, or each step gathering for itself
+run_part lj_gather 70 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --variants on --sweep cell_order=rows,morton \
+  --sweep fused_gather=True,False --seconds $SECONDS_PER_CASE --no-energy --out $OUT/lj_gather.json \
+  --markdown $OUT/lj_gather.md"
+# 1b. in.lj: the skin against the list rebuilds (0.3 is in part lj)
+run_part lj_skin 80 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --variants on --sweep cell_order=rows,morton \
+  --sweep neighbor_skin=0.2,0.45 --seconds $SECONDS_PER_CASE --no-energy --out $OUT/lj_skin.json --markdown $OUT/lj_skin.md"
+# 1c. in.lj: threads per block of the list build and force (256 is in part lj)
+run_part lj_block 90 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --variants on --sweep cell_order=rows,morton \
+  --sweep list_block_dim=128,512,1024 --seconds $SECONDS_PER_CASE --no-energy --out $OUT/lj_block.json \
+  --markdown $OUT/lj_block.md"
 # 3. the bladder fill at radius_min 0.5 mm
 run_part fill 80 "$PY - <<'PYEOF'
 import json, time, warp as wp
