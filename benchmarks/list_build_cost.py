@@ -3,9 +3,9 @@
     python3 benchmarks/list_build_cost.py                 # CPU (or CUDA if present), N = 1e5
     python3 benchmarks/list_build_cost.py --device cuda --n 1e6
 
-Rows: the old per-cell walk of the cell index (``CellIndex.dense = 0``, which the own grid's
-dense index also answers), the row runs (the default), Morton cell order, half-width cells and
-both. Each row is the best of ``--repeat`` flag-forced builds (``NeighborGrid._build_list``,
+Rows: the per-cell walk of the cell index (``CellIndex.dense = 0``; the CPU's default, and the
+build before issue 25), the x-row runs (CUDA's default), Morton cell order, half-width cells
+(row runs) and both. Each row is the best of ``--repeat`` flag-forced builds (``NeighborGrid._build_list``,
 synchronised), after one untimed build; the mean list length shows the lists are the same.
 """
 
@@ -17,7 +17,7 @@ import time
 import numpy as np
 import warp as wp
 
-VARIANTS = [("per cell (CellIndex.dense=0)", {}, 0), ("row runs (default)", {}, 1),
+VARIANTS = [("per cell (the CPU's walk)", {}, 0), ("row runs (CUDA's walk)", {}, 1),
             ("morton", {"cell_order": "morton"}, 1), ("cell_scale 0.5", {"cell_scale": 0.5}, 1),
             ("morton, cell_scale 0.5", {"cell_order": "morton", "cell_scale": 0.5}, 1)]
 

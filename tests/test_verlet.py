@@ -653,7 +653,8 @@ def test_morton_cells_and_narrow_cells_list_the_same_pairs(device):
     and ``cell_scale=0.5`` halves the cell width: the same neighbour set for every particle as
     the default rows of full-width cells (also on a grid that wraps), slots sorted by Morton
     code, forces equal to float rounding of the summation order, and a 40-step run that stays
-    within float noise of the default one."""
+    within float noise of the default one. The list build's x-row runs (CUDA's default) and
+    its per-cell walk (the CPU's) give the same forces and runs bit for bit."""
     lj = LennardJones(epsilon=0.05)
     spread_shift = np.array([7.0, 3.0, 5.0])
 
@@ -671,16 +672,21 @@ def test_morton_cells_and_narrow_cells_list_the_same_pairs(device):
                 st.radii_numpy())
         return out
 
-    variants = ({}, {"cell_order": "morton"}, {"cell_scale": 0.5}, {"cell_order": "morton", "cell_scale": 0.5})
+    variants = ({}, {"cell_order": "morton"}, {"cell_scale": 0.5}, {"cell_order": "morton", "cell_scale": 0.5},
+                {"row_runs": True}, {"row_runs": False})
     for make in (gas, spread):
         res = []
         for kw in variants:
             st = make()
             wp.copy(st.velocities, wp.array(np.random.default_rng(4).normal(scale=2.0, size=(st.count, 3))
                                              .astype(np.float32), dtype=wp.vec3, device=device), count=st.count)
+            kw = dict(kw)
+            runs = kw.pop("row_runs", None)
             s = Solver([lj], device=device, neighbor_grid="cells", neighbor_half=False, capture_chunk=10, **kw)
-            f = _forces(s, st)
             g = s.grid_for(st)
+            if runs is not None:  # the x-row runs of the list build (CUDA's default) or the per-cell walk
+                g.row_runs = runs
+            f = _forces(s, st)
             assert g.morton == (kw.get("cell_order") == "morton")
             if g.morton:
                 assert all(d & (d - 1) == 0 for d in g.dims)  # powers of two
@@ -693,6 +699,8 @@ def test_morton_cells_and_narrow_cells_list_the_same_pairs(device):
             res.append((f, sets, st.positions.numpy()[: st.count].astype(np.float64)))
         f0, sets0, x0 = res[0]
         assert sum(len(a) for a in sets0.values()) > 4 * len(sets0)
+        (f4, _, x4), (f5, _, x5) = res[4], res[5]  # row runs and cells: the same lists in the same order
+        assert np.array_equal(f4, f5) and np.array_equal(x4, x5), make.__name__
         for kw, (f, sets, x) in zip(variants[1:], res[1:]):
             assert sets == sets0, (make.__name__, kw)
             assert np.abs(f - f0).max() <= 1e-5 * np.abs(f0).max(), (make.__name__, kw)

@@ -212,6 +212,12 @@ class NeighborGrid:
         """:attr:`build_count` when the particles were last sorted by this list's cell order
         (``Solver.sort``; -1: never)."""
         self._row_major = not wp.get_device(device).is_cuda
+        self.row_runs: bool = not self._row_major
+        """Own cell grid, x-fastest cells: the list build reads each row of its query box as one
+        run (:func:`~warp_organs.kernels.neighbors.list_from_dense_cells`; the same lists). On
+        by default on CUDA; the CPU's store-all build measured 14 % slower that way than cell by
+        cell (``benchmarks/list_build_cost.py``), so it keeps the per-cell walk. Morton order
+        always takes the dense walk."""
         self._structs: dict = {}
         """Struct arguments of the list kernels by name: ``(key, instance)`` (:meth:`_struct`)."""
         self.store_all: int = int(self._row_major)
@@ -408,14 +414,15 @@ class NeighborGrid:
     def cell_struct(self, n: int) -> CellIndex:
         """The cell index of the last build over ``n`` particles
         (:class:`~warp_organs.kernels.neighbors.CellIndex`; cell width [mm]). Cached."""
-        key = (id(self.ckey), id(self.cstart), id(self.cend), float(self.cell), tuple(self.dims), int(n))
+        key = (id(self.ckey), id(self.cstart), id(self.cend), float(self.cell), tuple(self.dims), int(n),
+               self.row_runs, self.morton)
         return self._struct("cells", key, lambda: self._make_cell_struct(n))
 
     def _make_cell_struct(self, n: int) -> CellIndex:
         s = CellIndex()
         s.ckey, s.cstart, s.cend = self.ckey, self.cstart, self.cend
         s.cell_w, s.dims, s.n = float(self.cell), wp.vec3i(*self.dims), int(n)
-        s.dense, s.morton = int(self.cells), int(self.morton)
+        s.dense, s.morton = int(self.cells and (self.row_runs or self.morton)), int(self.morton)
         return s
 
     def build_struct(self) -> ListBuild:
