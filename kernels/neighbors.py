@@ -437,59 +437,61 @@ def dense_run(cells: CellIndex, a: int, b: int, tid: int, half: int):
 
 
 @wp.func
-def list_from_dense_cells(tid: int, xi: wp.vec3, Ri: float, rq: float, lst: VerletList, xr: wp.array(dtype=wp.vec4),
-                          nbr: wp.array(dtype=int), cells: CellIndex, store_all: int):
-    """:func:`list_from_cells` on a dense index (``cells.dense``, the own cell grid): the same
-    candidates in the same order with fewer lookups. x fastest: each row of the query box is one
-    run of slots (two where it wraps), two independent loads per row instead of up to four
-    dependent ones per cell. Morton order: the runs of cells whose slots are adjacent (pairs
-    along x at least) are joined."""
+def list_row(tid: int, xi: wp.vec3, Ri: float, lo_x: int, hi_x: int, wx0: int, wy: int, wz: int, lst: VerletList,
+             xr: wp.array(dtype=wp.vec4), nbr: wp.array(dtype=int), cells: CellIndex, store_all: int, k: int):
+    """One x-row ``lo_x .. hi_x`` (first wrapped coordinate ``wx0``) of a query box at wrapped
+    ``(wy, wz)`` into row ``tid`` of ``nbr`` (``k`` entries so far); returns the new count. The
+    same candidates in the same order whichever walk:
+
+    - a dense index (``cells.dense``, the own cell grid: every cell's run current, empty ones
+      included), x fastest: the row is one run of slots (two where it wraps), two independent
+      loads instead of up to four dependent ones per cell (CUDA);
+    - a dense index in Morton order: cell by cell, runs whose slots are adjacent joined;
+    - otherwise (the hash grid's index; the CPU's own cell grid) cell by cell with
+      :func:`cell_run`'s check of the run."""
     dims = cells.dims
-    lo, hi, w0 = query_box(xi, rq, cells)
-    wx0 = w0[0]
-    wx1 = wx0 + hi[0] - lo[0]
-    wy0 = w0[1]
-    wz = w0[2]
-    k = int(0)
-    cz = lo[2]
-    while cz <= hi[2]:
-        wy = wy0
-        cy = lo[1]
-        while cy <= hi[1]:
-            if cells.morton == 0:
-                row = (wz * dims[1] + wy) * dims[0]
-                if wx1 < dims[0]:
-                    u, e = dense_run(cells, row + wx0, row + wx1, tid, lst.half)
-                    k = list_run(u, e, tid, xi, Ri, k, lst, xr, nbr, store_all)
-                else:  # the row wraps: its end, then its start (the virtual cells' order)
-                    u, e = dense_run(cells, row + wx0, row + dims[0] - 1, tid, lst.half)
-                    k = list_run(u, e, tid, xi, Ri, k, lst, xr, nbr, store_all)
-                    u, e = dense_run(cells, row, row + wx1 - dims[0], tid, lst.half)
-                    k = list_run(u, e, tid, xi, Ri, k, lst, xr, nbr, store_all)
-            else:
-                ru = int(0)
-                re = int(0)
-                wx = wx0
-                cx = lo[0]
-                while cx <= hi[0]:
-                    c = cell_code(wx, wy, wz, dims, 1)
-                    u = cells.cstart[c]
-                    e = cells.cend[c]
-                    if u != re:  # not adjacent to the run so far: list that one, start anew
-                        if lst.half != 0:
-                            ru = wp.max(ru, tid + 1)
-                        k = list_run(ru, re, tid, xi, Ri, k, lst, xr, nbr, store_all)
-                        ru = u
-                    re = e
-                    cx += 1
-                    wx = wrap_next(wx, dims[0])
+    if cells.dense != 0 and cells.morton == 0:
+        row = (wz * dims[1] + wy) * dims[0]
+        wx1 = wx0 + hi_x - lo_x
+        if wx1 < dims[0]:
+            u, e = dense_run(cells, row + wx0, row + wx1, tid, lst.half)
+            k = list_run(u, e, tid, xi, Ri, k, lst, xr, nbr, store_all)
+        else:  # the row wraps: its end, then its start (the virtual cells' order)
+            u, e = dense_run(cells, row + wx0, row + dims[0] - 1, tid, lst.half)
+            k = list_run(u, e, tid, xi, Ri, k, lst, xr, nbr, store_all)
+            u, e = dense_run(cells, row, row + wx1 - dims[0], tid, lst.half)
+            k = list_run(u, e, tid, xi, Ri, k, lst, xr, nbr, store_all)
+    elif cells.dense != 0:
+        ru = int(0)
+        re = int(0)
+        wx = wx0
+        cx = lo_x
+        while cx <= hi_x:
+            c = cell_code(wx, wy, wz, dims, 1)
+            u = cells.cstart[c]
+            e = cells.cend[c]
+            if u != re:  # not adjacent to the run so far: list that one, start anew
                 if lst.half != 0:
                     ru = wp.max(ru, tid + 1)
                 k = list_run(ru, re, tid, xi, Ri, k, lst, xr, nbr, store_all)
-            cy += 1
-            wy = wrap_next(wy, dims[1])
-        cz += 1
-        wz = wrap_next(wz, dims[2])
+                ru = u
+            re = e
+            cx += 1
+            wx = wrap_next(wx, dims[0])
+        if lst.half != 0:
+            ru = wp.max(ru, tid + 1)
+        k = list_run(ru, re, tid, xi, Ri, k, lst, xr, nbr, store_all)
+    else:
+        row = (wz * dims[1] + wy) * dims[0]
+        wx = wx0
+        cx = lo_x
+        while cx <= hi_x:
+            u, e = cell_run(cells, row + wx)
+            if lst.half != 0:
+                u = wp.max(u, tid + 1)
+            k = list_run(u, e, tid, xi, Ri, k, lst, xr, nbr, store_all)
+            cx += 1
+            wx = wrap_next(wx, dims[0])
     return k
 
 
@@ -497,13 +499,10 @@ def list_from_dense_cells(tid: int, xi: wp.vec3, Ri: float, rq: float, lst: Verl
 def list_from_cells(tid: int, xi: wp.vec3, Ri: float, rq: float, lst: VerletList, xr: wp.array(dtype=wp.vec4),
                     nbr: wp.array(dtype=int), cells: CellIndex, store_all: int):
     """Row ``tid`` from the cell index: the runs of every cell the query box ``xi +- rq`` touches,
-    in the grid's cell order (wrapped coordinates advance by one with a compare). Returns the
-    neighbour count. A dense index (the own cell grid) goes to :func:`list_from_dense_cells`."""
-    if cells.dense != 0:
-        return list_from_dense_cells(tid, xi, Ri, rq, lst, xr, nbr, cells, store_all)
+    in the grid's cell order (wrapped coordinates advance by one with a compare), row by row
+    (:func:`list_row`). Returns the neighbour count."""
     dims = cells.dims
     lo, hi, w0 = query_box(xi, rq, cells)
-    wx0 = w0[0]
     wy0 = w0[1]
     wz = w0[2]
     k = int(0)
@@ -512,16 +511,7 @@ def list_from_cells(tid: int, xi: wp.vec3, Ri: float, rq: float, lst: VerletList
         wy = wy0
         cy = lo[1]
         while cy <= hi[1]:
-            row = (wz * dims[1] + wy) * dims[0]
-            wx = wx0
-            cx = lo[0]
-            while cx <= hi[0]:
-                u, e = cell_run(cells, row + wx)
-                if lst.half != 0:
-                    u = wp.max(u, tid + 1)
-                k = list_run(u, e, tid, xi, Ri, k, lst, xr, nbr, store_all)
-                cx += 1
-                wx = wrap_next(wx, dims[0])
+            k = list_row(tid, xi, Ri, lo[0], hi[0], w0[0], wy, wz, lst, xr, nbr, cells, store_all, k)
             cy += 1
             wy = wrap_next(wy, dims[1])
         cz += 1

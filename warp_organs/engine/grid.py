@@ -214,7 +214,7 @@ class NeighborGrid:
         self._row_major = not wp.get_device(device).is_cuda
         self.row_runs: bool = not self._row_major
         """Own cell grid, x-fastest cells: the list build reads each row of its query box as one
-        run (:func:`~warp_organs.kernels.neighbors.list_from_dense_cells`; the same lists). On
+        run (:func:`~warp_organs.kernels.neighbors.list_row`; the same lists). On
         by default on CUDA; the CPU's store-all build measured 14 % slower that way than cell by
         cell (``benchmarks/list_build_cost.py``), so it keeps the per-cell walk. Morton order
         always takes the dense walk."""
