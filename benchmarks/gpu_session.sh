@@ -45,6 +45,9 @@ TINY="${GPU_SESSION_TINY:-0}"
 PY="${PYTHON:-python3}"
 DEADLINE_S="${DEADLINE_S:-530}"
 PARTS="${GPU_SESSION_PARTS:-}"   # comma list of parts to run (default: all)
+# GPU_SESSION_SORTS: the sort_every values of parts lj and organ (default "0,64"; "64" halves
+# both parts, for a short device budget)
+SORTS="${GPU_SESSION_SORTS:-0,64}"
 FINAL="$OUT"
 OUT="$FINAL/raw"                 # every part's files; packed into $FINAL/session.tar.gz at the end
 mkdir -p "$OUT"
@@ -110,11 +113,11 @@ THR="from warp_organs.studies.throughput import main; import sys; main(sys.argv[
 # (own cell grid: cells numbered in rows or along a Morton curve, full or half query-radius cells;
 #  with a 10-step kernel breakdown per row)
 run_part lj 150 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --variants on --sweep cell_order=rows,morton \
-  --sweep cell_scale=1.0,0.5 --sweep sort_every=0,64 --kernels 10 \
+  --sweep cell_scale=1.0,0.5 --sweep sort_every=$SORTS --kernels 10 \
   --seconds $SECONDS_PER_CASE --no-energy --out $OUT/lj.json --markdown $OUT/lj.md"
 # 2. the organ case at 1e6: hash grid vs the own cell grid (rows, Morton), sorted vs unsorted
 run_part organ 100 "$PY -c '$THR' --device $DEV --cases organ --sizes $ORGAN_SIZES --variants on \
-  --sweep neighbor_grid=hash,cells --sweep cell_order=rows,morton --sweep sort_every=0,64 --kernels 10 \
+  --sweep neighbor_grid=hash,cells --sweep cell_order=rows,morton --sweep sort_every=$SORTS --kernels 10 \
   --seconds $SECONDS_PER_CASE --out $OUT/organ.json --markdown $OUT/organ.md"
 # 1d. in.lj: the fused step writing the next step's gather, or each step gathering for itself
 run_part lj_gather 70 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --variants on --sweep cell_order=rows,morton \
