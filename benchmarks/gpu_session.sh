@@ -20,7 +20,7 @@
 #                       breakdown and the copy bandwidth of the same run (studies.throughput) (~120 s)
 #   1b. lj_skin         in.lj with skins 0.2 and 0.45 (rows, Morton)                       (~50 s)
 #   1d. lj_gather       in.lj, the fused step writing the next gather or not (rows, Morton) (~50 s)
-#   1c. lj_block        in.lj with 128, 512, 1024 threads per block (rows, Morton)        (~60 s)
+#   1c. lj_block        in.lj with 64, 128, 512 threads per block (rows, Morton)          (~60 s)
 #   2. organ            the organ case (10:1 radii, wall) at 1e6: hash grid or own cells
 #                       (rows, Morton), sorted vs not                                     (~60 s)
 #   3. fill             the bladder fill at radius_min 0.5 mm (multi-layer, radius_max 8), timed
@@ -128,7 +128,7 @@ run_part lj_skin 80 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --
   --sweep neighbor_skin=0.2,0.45 --seconds $SECONDS_PER_CASE --no-energy --out $OUT/lj_skin.json --markdown $OUT/lj_skin.md"
 # 1c. in.lj: threads per block of the list build and force (256 is in part lj)
 run_part lj_block 90 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --variants on --sweep cell_order=rows,morton \
-  --sweep list_block_dim=128,512,1024 --seconds $SECONDS_PER_CASE --no-energy --out $OUT/lj_block.json \
+  --sweep list_block_dim=64,128,512 --seconds $SECONDS_PER_CASE --no-energy --out $OUT/lj_block.json \
   --markdown $OUT/lj_block.md"
 # 3. the bladder fill at radius_min 0.5 mm
 run_part fill 80 "$PY - <<'PYEOF'

@@ -180,9 +180,6 @@ def lj_list_forces_kernel(
     init: int,
     gravity: wp.vec3,
     use_cells: int,
-    cells: CellIndex,
-    xr: wp.array(dtype=wp.vec4),
-    skin: float,
     f: wp.array(dtype=wp.vec3),
 ):
     """Add the LJ (+ pair damping) force on each particle to ``f`` from its Verlet list.
@@ -195,9 +192,10 @@ def lj_list_forces_kernel(
     damping or force cap runs in :func:`lj126_list_forces_kernel` instead.
 
     A row that overflowed gathers from the hash grid (``grid``, built from this step's
-    positions) or, with ``use_cells`` (the own cell grid, no hash grid between rebuilds), from
-    the last build's cell index ``cells`` walked with the query radius + ``skin``
-    (:func:`lj_cells_row`; ``xr`` gives the candidates' activity).
+    positions); with ``use_cells`` (the own cell grid, no hash grid between rebuilds) it is left
+    untouched for :func:`lj_list_overflow_cells_kernel`. That walk lives in a kernel of its own
+    so that its code does not weigh on this one's registers: with it inlined here the organ case
+    took 367 us per step at 1e6 on an H200 against 271 us before (BENCHMARKS.md).
     """
     tid = wp.tid()
     i = order[tid]
@@ -220,9 +218,8 @@ def lj_list_forces_kernel(
             if use_mask == 0 or obj[j] == oi:
                 fi = fi + to_d(lj_pair_force(i, j, xi, vi, Ri, mi, x, v, radius, mass, eps, n, m, even, cutoff,
                                              clamp_ratio, force_cap, gamma))
-    elif use_cells != 0:  # list overflow on the own cell grid: the last build's cell index
-        fi = lj_cells_row(i, oi, use_mask, xi, vi, Ri, mi, cutoff * (Ri + r_max) + skin, cells, order, xr, x, v,
-                          radius, mass, obj, eps, n, m, even, cutoff, clamp_ratio, force_cap, gamma)
+    elif use_cells != 0:  # list overflow on the own cell grid: lj_list_overflow_cells_kernel's row
+        return
     else:
         # list overflow: exact gather from the grid (built from this step's positions)
         query = wp.hash_grid_query(grid, xi, cutoff * (Ri + r_max))
@@ -232,6 +229,57 @@ def lj_list_forces_kernel(
                 if use_mask == 0 or obj[j] == oi:
                     fi = fi + to_d(lj_pair_force(i, j, xi, vi, Ri, mi, x, v, radius, mass, eps, n, m, even,
                                                  cutoff, clamp_ratio, force_cap, gamma))
+    f[i] = base + wp.vec3(float(fi[0]), float(fi[1]), float(fi[2]))
+
+
+@wp.kernel
+def lj_list_overflow_cells_kernel(
+    order: wp.array(dtype=int),
+    nnb: wp.array(dtype=int),
+    max_nb: int,
+    x: wp.array(dtype=wp.vec3),
+    v: wp.array(dtype=wp.vec3),
+    radius: wp.array(dtype=float),
+    mass: wp.array(dtype=float),
+    flags: wp.array(dtype=wp.uint32),
+    obj: wp.array(dtype=wp.int32),
+    obj_mask: wp.array(dtype=wp.int32),
+    use_mask: int,
+    r_max: float,
+    eps: float,
+    n: int,
+    m: int,
+    even: int,
+    cutoff: float,
+    clamp_ratio: float,
+    force_cap: float,
+    gamma: float,
+    init: int,
+    gravity: wp.vec3,
+    cells: CellIndex,
+    xr: wp.array(dtype=wp.vec4),
+    skin: float,
+    f: wp.array(dtype=wp.vec3),
+):
+    """The rows of :func:`lj_list_forces_kernel` that overflowed on the own cell grid (it
+    returns at once for every other row): ``f = base + F`` with ``F`` gathered from the last
+    build's cell index ``cells``, walked with the query radius + ``skin`` (:func:`lj_cells_row`;
+    ``xr`` gives the candidates' activity). Launched after it, only when the last build
+    overflowed (a conditional node); the same sums as when the walk was inlined there."""
+    tid = wp.tid()
+    if nnb[tid] <= max_nb:
+        return
+    i = order[tid]
+    if i < 0:
+        return
+    mi = mass[i]
+    base, oi, live = list_force_start(i, mi, init, gravity, flags, obj, obj_mask, use_mask, f)
+    if live == 0:
+        f[i] = base
+        return
+    Ri = radius[i]
+    fi = lj_cells_row(i, oi, use_mask, x[i], v[i], Ri, mi, cutoff * (Ri + r_max) + skin, cells, order, xr, x, v,
+                      radius, mass, obj, eps, n, m, even, cutoff, clamp_ratio, force_cap, gamma)
     f[i] = base + wp.vec3(float(fi[0]), float(fi[1]), float(fi[2]))
 
 

@@ -710,14 +710,15 @@ def test_morton_cells_and_narrow_cells_list_the_same_pairs(device):
 def test_list_block_dim_changes_no_result(device):
     """``Solver(list_block_dim=)`` sets the CUDA block size of the list build and list force
     kernels: the same lists and forces bit for bit (a gather, each thread writes its own row);
-    anything but a power of two from 32 to 1024 is refused."""
+    anything but a power of two from 32 to 512 is refused (1024: the CUDA list build needs
+    more registers per block than a multiprocessor has)."""
     import pytest
 
     from warp_organs.errors import WarpOrgansError
 
     lj = LennardJones(epsilon=0.05)
     out = []
-    for bd in (64, 256, 1024):
+    for bd in (64, 256, 512):
         st = _gas(device, n=900, seed=5)
         s = Solver([lj], device=device, neighbor_grid="cells", neighbor_half=False, list_block_dim=bd)
         f = _forces(s, st)
@@ -726,7 +727,7 @@ def test_list_block_dim_changes_no_result(device):
         out.append((f, st.positions.numpy()[: st.count].copy()))
     for f, x in out[1:]:
         assert np.array_equal(f, out[0][0]) and np.array_equal(x, out[0][1])
-    for bad in (0, 100, 2048, True):
+    for bad in (0, 100, 1024, True):
         with pytest.raises(WarpOrgansError, match="list_block_dim"):
             Solver([lj], device=device, list_block_dim=bad)
 

@@ -317,8 +317,9 @@ class NeighborGrid:
         descriptor, cell arrays and point ids (``docs/architecture.md``, "Hash grids and CUDA
         graphs"). The grid is a function of the positions, and the graph's first step rebuilds it
         from the same ones, so results do not change."""
-        if self.grid is None or self.cells or state.count == 0 or not wp.get_device(self.device).is_cuda:
-            return
+        if (self.grid is None or self.cells or state.count == 0 or not self.cell > 0
+                or not wp.get_device(self.device).is_cuda):
+            return  # no hash grid, or not built yet (the graph's capture builds it first)
         self.grid.build(state.positions[: state.count], self.cell)
 
     def _alloc(self, cap: int, max_nb: int) -> None:

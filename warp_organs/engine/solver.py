@@ -118,8 +118,9 @@ class Solver:
         (R_max + R_max) + skin``); None: the grid's auto choice (:class:`NeighborGrid`). Speed
         only: narrower cells mean fewer list candidates and more cells per query.
     list_block_dim : int
-        Threads per CUDA block of the Verlet list build and the list force kernels (32 to 1024,
-        a power of two; default 256, Warp's). The blocks resident on one multiprocessor share its
+        Threads per CUDA block of the Verlet list build and the list force kernels (32 to 512,
+        a power of two; default 256, Warp's; an H200 refused 1024 for the list build: too many
+        registers per block). The blocks resident on one multiprocessor share its
         L1 cache: with cells in Morton order a larger block is a larger compact blob whose
         neighbours overlap more. Speed only (the CPU ignores it).
     fused_step : bool, optional
@@ -226,8 +227,8 @@ class Solver:
                           hint="it is the cell width in units of the list's query radius")
         self.cell_scale: float | None = None if cell_scale is None else float(cell_scale)
         """Cell width of the neighbour grid in units of its largest query radius (None: auto)."""
-        if isinstance(list_block_dim, bool) or list_block_dim not in (32, 64, 128, 256, 512, 1024):
-            raise WarpOrgansError(f"Solver: list_block_dim must be a power of two from 32 to 1024, "
+        if isinstance(list_block_dim, bool) or list_block_dim not in (32, 64, 128, 256, 512):
+            raise WarpOrgansError(f"Solver: list_block_dim must be a power of two from 32 to 512, "
                                   f"got {list_block_dim!r}")
         self.list_block_dim: int = int(list_block_dim)
         """Threads per CUDA block of the list build and list force kernels."""

@@ -31,6 +31,7 @@ from ..kernels.list_forces import (
     lj126_list_step_kernel,
     lj126_list_step_unroll4_kernel,
     lj_list_forces_kernel,
+    lj_list_overflow_cells_kernel,
 )
 from ..kernels.list_half_overflow import (
     lj126_half_finish_kernel,
@@ -258,7 +259,7 @@ class LennardJones:
 
     cells_ok = True
     """Runs on the own cell grid: the 12-6 fast path, and the general kernel, whose overflowing
-    rows gather from the cell index there (:func:`~warp_organs.kernels.list_forces.lj_cells_row`)."""
+    rows gather from the cell index there (:func:`~warp_organs.kernels.list_forces.lj_list_overflow_cells_kernel`)."""
 
     @property
     def half_list_ok(self) -> bool:
@@ -331,14 +332,18 @@ class LennardJones:
                               outputs=[forces], device=state.device, block_dim=grid.block_dim)
                 self._overflow(grid, overflow, n, over, forces, state.device)
                 return
+            pair = [state.positions, state.velocities, state.radii, state.masses, state.flags, obj, obj_mask,
+                    use_mask, float(state.radius_max), float(self.epsilon), int(self.n), int(self.m), even,
+                    float(self.range_factor), float(self.clamp_ratio), cap, float(self.pair_damping),
+                    int(gravity is not None), g]
             wp.launch(lj_list_forces_kernel, dim=state.count,
-                      inputs=[grid.order, grid.nnb, grid.nbr, *grid.slots, int(grid.max_nb), grid.grid.id,
-                              state.positions, state.velocities, state.radii, state.masses,
-                              state.flags, obj, obj_mask, use_mask, float(state.radius_max), float(self.epsilon),
-                              int(self.n), int(self.m), even, float(self.range_factor), float(self.clamp_ratio), cap,
-                              float(self.pair_damping), int(gravity is not None), g, int(grid.cells),
-                              grid.cell_struct(state.count), grid.xr, float(grid.skin)],
+                      inputs=[grid.order, grid.nnb, grid.nbr, *grid.slots, int(grid.max_nb),
+                              grid.grid.id if grid.grid is not None else 0, *pair, int(grid.cells)],
                       outputs=[forces], device=state.device, block_dim=grid.block_dim)
+            if grid.cells:  # the overflowing rows, from the last build's cell index (only if it overflowed)
+                self._overflow(grid, lj_list_overflow_cells_kernel, state.count,
+                               [grid.order, grid.nnb, int(grid.max_nb), *pair, grid.cell_struct(state.count),
+                                grid.xr, float(grid.skin)], forces, state.device)
             return
         if gravity is not None or obj is not None:
             raise WarpOrgansError("LennardJones.apply: gravity/obj need a Verlet-list grid")
