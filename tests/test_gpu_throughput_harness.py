@@ -184,6 +184,24 @@ def test_harness_sweep_side_by_side():
     assert all(r["N"] == 1000 and r["PS_per_s"] > 0 for r in timed)
 
 
+def test_sweep_drops_options_a_variant_does_not_use():
+    """A hash-grid row swept over the own cell grid's cell_order runs once, without it; the own
+    grid keeps one row per cell order."""
+    import argparse
+
+    from warp_organs.studies.throughput import _variants
+
+    a = argparse.Namespace(variants="on", solver_option=[], lanes=None,
+                           sweep=["neighbor_grid=hash,cells", "cell_order=rows,morton", "sort_every=0,64"])
+    labels = [label for label, _ in _variants(a)]
+    assert labels == ["neighbor_list=True,neighbor_grid=hash,sort_every=0",
+                      "neighbor_list=True,neighbor_grid=hash,sort_every=64",
+                      "neighbor_list=True,neighbor_grid=cells,cell_order=rows,sort_every=0",
+                      "neighbor_list=True,neighbor_grid=cells,cell_order=rows,sort_every=64",
+                      "neighbor_list=True,neighbor_grid=cells,cell_order=morton,sort_every=0",
+                      "neighbor_list=True,neighbor_grid=cells,cell_order=morton,sort_every=64"]
+
+
 def test_report_lists_skipped_rows_outside_the_step_table():
     """A skipped row (too little memory, past --cpu-budget) has no timings: the markdown report
     names it below the tables instead of failing on its missing columns."""

@@ -405,7 +405,28 @@ def _variants(a) -> list[tuple[str, dict]]:
         variants = [v for v in variants if not v[1].get("neighbor_list", True)] + [
             (f"{label},{key}={val}", {**kw, key: val})
             for label, kw in variants if kw.get("neighbor_list", True) for val in vals]
-    return variants
+    return _drop_inert(variants)
+
+
+_OWN_GRID_ONLY = ("cell_order",)
+"""Solver options that only the own cell grid reads: inert with ``neighbor_grid="hash"``."""
+
+
+def _drop_inert(variants: list[tuple[str, dict]]) -> list[tuple[str, dict]]:
+    """The variants without the options they do not use (a hash-grid row swept over the own
+    grid's ``cell_order``), each distinct set of Solver keywords once, in first-seen order."""
+    out, seen = [], set()
+    for label, kw in variants:
+        if kw.get("neighbor_grid") == "hash":
+            for key in _OWN_GRID_ONLY:
+                if key in kw:
+                    kw = {k: v for k, v in kw.items() if k != key}
+                    label = ",".join(p for p in label.split(",") if not p.startswith(f"{key}="))
+        sig = tuple(sorted((k, repr(v)) for k, v in kw.items()))
+        if sig not in seen:
+            seen.add(sig)
+            out.append((label, kw))
+    return out
 
 
 def _log(r: dict) -> None:
