@@ -15,7 +15,7 @@ import warp as wp
 
 from .contact import FLAG_ACTIVE
 from .integrate import euler_advance, held, held_velocity, planar
-from .neighbors import CellIndex, query_cells, virtual_cell_run
+from .neighbors import CellIndex, ListParticles, VerletList, query_cells, virtual_cell_run
 from .particle import lj_force_mag, pair_direction
 
 wp.set_module_options({"enable_backward": False})
@@ -233,53 +233,32 @@ def lj_list_forces_kernel(
 
 
 @wp.kernel
-def lj_list_overflow_cells_kernel(
-    order: wp.array(dtype=int),
-    nnb: wp.array(dtype=int),
-    max_nb: int,
-    x: wp.array(dtype=wp.vec3),
-    v: wp.array(dtype=wp.vec3),
-    radius: wp.array(dtype=float),
-    mass: wp.array(dtype=float),
-    flags: wp.array(dtype=wp.uint32),
-    obj: wp.array(dtype=wp.int32),
-    obj_mask: wp.array(dtype=wp.int32),
-    use_mask: int,
-    r_max: float,
-    eps: float,
-    n: int,
-    m: int,
-    even: int,
-    cutoff: float,
-    clamp_ratio: float,
-    force_cap: float,
-    gamma: float,
-    init: int,
-    gravity: wp.vec3,
-    cells: CellIndex,
-    xr: wp.array(dtype=wp.vec4),
-    skin: float,
-    f: wp.array(dtype=wp.vec3),
-):
+def lj_list_overflow_cells_kernel(lst: VerletList, xr: wp.array(dtype=wp.vec4), cells: CellIndex, p: ListParticles,
+                                  v: wp.array(dtype=wp.vec3), mask: ObjectMask, eps: float, n: int, m: int,
+                                  even: int, cutoff: float, clamp_ratio: float, force_cap: float, gamma: float,
+                                  init: int, gravity: wp.vec3, f: wp.array(dtype=wp.vec3)):
     """The rows of :func:`lj_list_forces_kernel` that overflowed on the own cell grid (it
     returns at once for every other row): ``f = base + F`` with ``F`` gathered from the last
     build's cell index ``cells``, walked with the query radius + ``skin`` (:func:`lj_cells_row`;
     ``xr`` gives the candidates' activity). Launched after it, only when the last build
-    overflowed (a conditional node); the same sums as when the walk was inlined there."""
+    overflowed (a conditional node, so the structs, which
+    :func:`~warp_organs.kernels.list_half_overflow.lj126_overflow_cells_kernel` takes too, cost
+    nothing on steps without overflow); the same sums as when the walk was inlined there."""
     tid = wp.tid()
-    if nnb[tid] <= max_nb:
+    if lst.nnb[tid] <= lst.max_nb:
         return
-    i = order[tid]
+    i = lst.order[tid]
     if i < 0:
         return
-    mi = mass[i]
-    base, oi, live = list_force_start(i, mi, init, gravity, flags, obj, obj_mask, use_mask, f)
+    mi = p.mass[i]
+    base, oi, live = list_force_start(i, mi, init, gravity, p.flags, mask.obj, mask.obj_mask, mask.use_mask, f)
     if live == 0:
         f[i] = base
         return
-    Ri = radius[i]
-    fi = lj_cells_row(i, oi, use_mask, x[i], v[i], Ri, mi, cutoff * (Ri + r_max) + skin, cells, order, xr, x, v,
-                      radius, mass, obj, eps, n, m, even, cutoff, clamp_ratio, force_cap, gamma)
+    Ri = p.radius[i]
+    fi = lj_cells_row(i, oi, mask.use_mask, p.x[i], v[i], Ri, mi, cutoff * (Ri + lst.r_max) + lst.skin, cells,
+                      lst.order, xr, p.x, v, p.radius, p.mass, mask.obj, eps, n, m, even, cutoff, clamp_ratio,
+                      force_cap, gamma)
     f[i] = base + wp.vec3(float(fi[0]), float(fi[1]), float(fi[2]))
 
 

@@ -332,18 +332,20 @@ class LennardJones:
                               outputs=[forces], device=state.device, block_dim=grid.block_dim)
                 self._overflow(grid, overflow, n, over, forces, state.device)
                 return
-            pair = [state.positions, state.velocities, state.radii, state.masses, state.flags, obj, obj_mask,
-                    use_mask, float(state.radius_max), float(self.epsilon), int(self.n), int(self.m), even,
-                    float(self.range_factor), float(self.clamp_ratio), cap, float(self.pair_damping),
-                    int(gravity is not None), g]
             wp.launch(lj_list_forces_kernel, dim=state.count,
-                      inputs=[grid.order, grid.nnb, grid.nbr, *grid.slots, int(grid.max_nb),
-                              grid.grid.id if grid.grid is not None else 0, *pair, int(grid.cells)],
+                      inputs=[grid.order, grid.nnb, grid.nbr, *grid.slots, int(grid.max_nb), grid.grid.id,
+                              state.positions, state.velocities, state.radii, state.masses,
+                              state.flags, obj, obj_mask, use_mask, float(state.radius_max), float(self.epsilon),
+                              int(self.n), int(self.m), even, float(self.range_factor), float(self.clamp_ratio), cap,
+                              float(self.pair_damping), int(gravity is not None), g, int(grid.cells)],
                       outputs=[forces], device=state.device, block_dim=grid.block_dim)
             if grid.cells:  # the overflowing rows, from the last build's cell index (only if it overflowed)
                 self._overflow(grid, lj_list_overflow_cells_kernel, state.count,
-                               [grid.order, grid.nnb, int(grid.max_nb), *pair, grid.cell_struct(state.count),
-                                grid.xr, float(grid.skin)], forces, state.device)
+                               [grid.list_struct(state), grid.xr, grid.cell_struct(state.count),
+                                grid.particles_struct(state), state.velocities,
+                                _object_mask(grid, obj, obj_mask, use_mask), float(self.epsilon), int(self.n),
+                                int(self.m), even, float(self.range_factor), float(self.clamp_ratio), cap,
+                                float(self.pair_damping), int(gravity is not None), g], forces, state.device)
             return
         if gravity is not None or obj is not None:
             raise WarpOrgansError("LennardJones.apply: gravity/obj need a Verlet-list grid")
