@@ -5,7 +5,8 @@
 
 Rows: the per-cell walk of the cell index (``CellIndex.dense = 0``; the CPU's default, and the
 build before issue 25), the x-row runs (CUDA's default), Morton cell order, half-width cells
-(row runs) and both. Each row is the best of ``--repeat`` flag-forced builds (``NeighborGrid._build_list``,
+(row runs) and both, and the row runs four candidates per iteration (``Solver(build_unroll=4)``;
+the kept-only build only: the CPU's store-all build ignores it). Each row is the best of ``--repeat`` flag-forced builds (``NeighborGrid._build_list``,
 synchronised), after one untimed build; the mean list length shows the lists are the same.
 """
 
@@ -19,7 +20,8 @@ import warp as wp
 
 VARIANTS = [("per cell (the CPU's walk)", {}, 0), ("row runs (CUDA's walk)", {}, 1),
             ("morton", {"cell_order": "morton"}, 1), ("cell_scale 0.5", {"cell_scale": 0.5}, 1),
-            ("morton, cell_scale 0.5", {"cell_order": "morton", "cell_scale": 0.5}, 1)]
+            ("morton, cell_scale 0.5", {"cell_order": "morton", "cell_scale": 0.5}, 1),
+            ("row runs, 4 candidates per iteration", {"build_unroll": 4}, 1)]
 
 
 def main(argv=None) -> list[dict]:
@@ -70,7 +72,7 @@ def main(argv=None) -> list[dict]:
         r = {"variant": label, "device": f"{dev} ({wp.get_device(dev).name})", "N": n, "dims": tuple(g.dims),
              "build_ms": 1e3 * min(times), "mean_list": float(g.nnb.numpy()[:n].mean())}
         rows.append(r)
-        print(f"{label:32s} {r['device']}  N={n:,}  cells {r['dims']}  build {r['build_ms']:.2f} ms  "
+        print(f"{label:38s} {r['device']}  N={n:,}  cells {r['dims']}  build {r['build_ms']:.2f} ms  "
               f"list {r['mean_list']:.2f}", flush=True)
     return rows
 

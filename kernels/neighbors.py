@@ -131,6 +131,8 @@ class ListBuild:
     """Unit [mm] of the displacement statistic ``stats[2]``."""
     store_all: int
     """1: store every candidate, advance the count if kept (the CPU); 0: store the kept only."""
+    unroll: int
+    """4: with ``store_all = 0``, four candidates per iteration (:func:`list_run4`); else 1."""
 
 
 @wp.func
@@ -402,25 +404,66 @@ def build_start(tid: int, i: int, p: ListParticles, b: ListBuild):
 
 
 @wp.func
+def list_keep(q: wp.vec4, u: int, tid: int, xi: wp.vec3, Ri: float, lst: VerletList):
+    """1 if candidate slot ``u`` (copy ``q`` of ``xr[u]``) belongs in row ``tid``: another slot, active
+    (``q[3] >= 0``) and within ``factor (R_i + R_j) + skin`` of ``xi``; else 0."""
+    d = xi - wp.vec3(q[0], q[1], q[2])
+    rc = lst.factor * (Ri + q[3]) + lst.skin  # q[3] < 0: inactive (never kept)
+    return wp.where(wp.dot(d, d) < rc * rc, 1, 0) * wp.where(u != tid, 1, 0) * wp.where(q[3] >= 0.0, 1, 0)
+
+
+@wp.func
+def list_store(keep: int, u: int, base: int, k: int, lst: VerletList, nbr: wp.array(dtype=int)):
+    """Kept-only store (CUDA): slot ``u`` into entry ``k`` of the row at ``base`` if ``keep`` (and the
+    row has room); returns the new count."""
+    if keep != 0:  # threads' slots differ: scattered stores
+        if k < lst.max_nb:
+            nbr[base + k * lst.slot_k] = u
+        k += 1
+    return k
+
+
+@wp.func
+def list_run4(u: int, e: int, base: int, tid: int, xi: wp.vec3, Ri: float, k: int, lst: VerletList,
+              xr: wp.array(dtype=wp.vec4), nbr: wp.array(dtype=int)):
+    """The kept-only walk of :func:`list_run` four candidates per iteration: the four loads are
+    issued before any store (one candidate at a time, a GPU thread has a single load in flight
+    behind each store, which the compiler may not reorder past), then the four tests and stores
+    in slot order: the same entries in the same order as the one-candidate loop. Stops before
+    the last ``< 4`` candidates; returns ``(u, k)``: where the walk stopped and the count."""
+    last = e - 3
+    while u < last:
+        q0 = xr[u]
+        q1 = xr[u + 1]
+        q2 = xr[u + 2]
+        q3 = xr[u + 3]
+        k = list_store(list_keep(q0, u, tid, xi, Ri, lst), u, base, k, lst, nbr)
+        k = list_store(list_keep(q1, u + 1, tid, xi, Ri, lst), u + 1, base, k, lst, nbr)
+        k = list_store(list_keep(q2, u + 2, tid, xi, Ri, lst), u + 2, base, k, lst, nbr)
+        k = list_store(list_keep(q3, u + 3, tid, xi, Ri, lst), u + 3, base, k, lst, nbr)
+        u += 4
+    return u, k
+
+
+@wp.func
 def list_run(u: int, e: int, tid: int, xi: wp.vec3, Ri: float, k: int, lst: VerletList, xr: wp.array(dtype=wp.vec4),
-             nbr: wp.array(dtype=int), store_all: int):
+             nbr: wp.array(dtype=int), store_all: int, unroll: int):
     """Candidates ``xr[u:e]`` of one cell run into row ``tid`` of ``nbr`` (``k`` entries so far);
     returns the new count. ``store_all`` (the CPU) stores every candidate into the next free slot and advances
-    the count only if it is kept: no branch on the distance test."""
+    the count only if it is kept: no branch on the distance test. Otherwise only the kept are
+    stored; with ``unroll = 4`` four candidates per iteration (:func:`list_run4`)."""
     base = tid * lst.slot_t
+    if store_all == 0 and unroll == 4:
+        u, k = list_run4(u, e, base, tid, xi, Ri, k, lst, xr, nbr)
     while u < e:  # branch-free: the store is unconditional, the count advances if kept
         q = xr[u]
-        d = xi - wp.vec3(q[0], q[1], q[2])
-        rc = lst.factor * (Ri + q[3]) + lst.skin  # q[3] < 0: inactive (never kept)
-        keep = wp.where(wp.dot(d, d) < rc * rc, 1, 0) * wp.where(u != tid, 1, 0) * wp.where(q[3] >= 0.0, 1, 0)
+        keep = list_keep(q, u, tid, xi, Ri, lst)
         if store_all != 0:  # CPU: store first, branch-free (a rejected one is overwritten)
             if k < lst.max_nb:
                 nbr[base + k * lst.slot_k] = u
             k += keep
-        elif keep != 0:  # CUDA: store only the kept (threads' slots differ: scattered stores)
-            if k < lst.max_nb:
-                nbr[base + k * lst.slot_k] = u
-            k += 1
+        else:  # CUDA: store only the kept
+            k = list_store(keep, u, base, k, lst, nbr)
         u += 1
     return k
 
@@ -438,7 +481,8 @@ def dense_run(cells: CellIndex, a: int, b: int, tid: int, half: int):
 
 @wp.func
 def list_row(tid: int, xi: wp.vec3, Ri: float, lo_x: int, hi_x: int, wx0: int, wy: int, wz: int, lst: VerletList,
-             xr: wp.array(dtype=wp.vec4), nbr: wp.array(dtype=int), cells: CellIndex, store_all: int, k: int):
+             xr: wp.array(dtype=wp.vec4), nbr: wp.array(dtype=int), cells: CellIndex, store_all: int, unroll: int,
+             k: int):
     """One x-row ``lo_x .. hi_x`` (first wrapped coordinate ``wx0``) of a query box at wrapped
     ``(wy, wz)`` into row ``tid`` of ``nbr`` (``k`` entries so far); returns the new count. The
     same candidates in the same order whichever walk:
@@ -455,12 +499,12 @@ def list_row(tid: int, xi: wp.vec3, Ri: float, lo_x: int, hi_x: int, wx0: int, w
         wx1 = wx0 + hi_x - lo_x
         if wx1 < dims[0]:
             u, e = dense_run(cells, row + wx0, row + wx1, tid, lst.half)
-            k = list_run(u, e, tid, xi, Ri, k, lst, xr, nbr, store_all)
+            k = list_run(u, e, tid, xi, Ri, k, lst, xr, nbr, store_all, unroll)
         else:  # the row wraps: its end, then its start (the virtual cells' order)
             u, e = dense_run(cells, row + wx0, row + dims[0] - 1, tid, lst.half)
-            k = list_run(u, e, tid, xi, Ri, k, lst, xr, nbr, store_all)
+            k = list_run(u, e, tid, xi, Ri, k, lst, xr, nbr, store_all, unroll)
             u, e = dense_run(cells, row, row + wx1 - dims[0], tid, lst.half)
-            k = list_run(u, e, tid, xi, Ri, k, lst, xr, nbr, store_all)
+            k = list_run(u, e, tid, xi, Ri, k, lst, xr, nbr, store_all, unroll)
     elif cells.dense != 0:
         ru = int(0)
         re = int(0)
@@ -473,14 +517,14 @@ def list_row(tid: int, xi: wp.vec3, Ri: float, lo_x: int, hi_x: int, wx0: int, w
             if u != re:  # not adjacent to the run so far: list that one, start anew
                 if lst.half != 0:
                     ru = wp.max(ru, tid + 1)
-                k = list_run(ru, re, tid, xi, Ri, k, lst, xr, nbr, store_all)
+                k = list_run(ru, re, tid, xi, Ri, k, lst, xr, nbr, store_all, unroll)
                 ru = u
             re = e
             cx += 1
             wx = wrap_next(wx, dims[0])
         if lst.half != 0:
             ru = wp.max(ru, tid + 1)
-        k = list_run(ru, re, tid, xi, Ri, k, lst, xr, nbr, store_all)
+        k = list_run(ru, re, tid, xi, Ri, k, lst, xr, nbr, store_all, unroll)
     else:
         row = (wz * dims[1] + wy) * dims[0]
         wx = wx0
@@ -489,7 +533,7 @@ def list_row(tid: int, xi: wp.vec3, Ri: float, lo_x: int, hi_x: int, wx0: int, w
             u, e = cell_run(cells, row + wx)
             if lst.half != 0:
                 u = wp.max(u, tid + 1)
-            k = list_run(u, e, tid, xi, Ri, k, lst, xr, nbr, store_all)
+            k = list_run(u, e, tid, xi, Ri, k, lst, xr, nbr, store_all, unroll)
             cx += 1
             wx = wrap_next(wx, dims[0])
     return k
@@ -497,7 +541,7 @@ def list_row(tid: int, xi: wp.vec3, Ri: float, lo_x: int, hi_x: int, wx0: int, w
 
 @wp.func
 def list_from_cells(tid: int, xi: wp.vec3, Ri: float, rq: float, lst: VerletList, xr: wp.array(dtype=wp.vec4),
-                    nbr: wp.array(dtype=int), cells: CellIndex, store_all: int):
+                    nbr: wp.array(dtype=int), cells: CellIndex, store_all: int, unroll: int):
     """Row ``tid`` from the cell index: the runs of every cell the query box ``xi +- rq`` touches,
     in the grid's cell order (wrapped coordinates advance by one with a compare), row by row
     (:func:`list_row`). Returns the neighbour count."""
@@ -511,7 +555,7 @@ def list_from_cells(tid: int, xi: wp.vec3, Ri: float, rq: float, lst: VerletList
         wy = wy0
         cy = lo[1]
         while cy <= hi[1]:
-            k = list_row(tid, xi, Ri, lo[0], hi[0], w0[0], wy, wz, lst, xr, nbr, cells, store_all, k)
+            k = list_row(tid, xi, Ri, lo[0], hi[0], w0[0], wy, wz, lst, xr, nbr, cells, store_all, unroll, k)
             cy += 1
             wy = wrap_next(wy, dims[1])
         cz += 1
@@ -584,7 +628,7 @@ def nlist_build_kernel(grid: wp.uint64, p: ListParticles, lst: VerletList, xr: w
         Ri = p.radius[i]
         rq = lst.factor * (Ri + lst.r_max) + lst.skin
         if b.cell_bad[0] == 0:
-            k = list_from_cells(tid, xi, Ri, rq, lst, xr, nbr, cells, b.store_all)
+            k = list_from_cells(tid, xi, Ri, rq, lst, xr, nbr, cells, b.store_all, b.unroll)
         else:
             k = list_from_grid(grid, tid, i, xi, Ri, rq, p, lst, nbr)
     lst.nnb[tid] = k

@@ -776,3 +776,63 @@ def test_chained_fused_steps_equal_single_steps(device):
     assert np.array_equal(g.xr.numpy()[: st.count], expect.astype(np.float32))
     s.step(st, st, 2e-3)
     assert not g.xr_fresh
+
+
+def test_unrolled_list_build_lists_the_same_entries(device):
+    """``Solver(build_unroll=4)`` walks the kept-only list build four candidates per iteration
+    (all four loads before any store): the same entries in the same slots, row for row, as the
+    one-candidate walk, with the hash grid's cell index, the own cell grid's per-cell walk, its
+    x-row runs and Morton cells, on a grid that wraps, and in rows too narrow for their
+    neighbours (the overflow count goes on past the last slot). The forces and a 30-step run
+    follow bit for bit; anything but 1 or 4 is refused."""
+    from warp_organs.errors import WarpOrgansError
+
+    lj = LennardJones(epsilon=0.05)
+    variants = ({"neighbor_grid": "hash"}, {"neighbor_grid": "cells", "row_runs": False},
+                {"neighbor_grid": "cells", "row_runs": True}, {"neighbor_grid": "cells", "cell_order": "morton"})
+    checked = 0
+    for kw in variants:
+        for width in (None, 12):
+            kw = dict(kw)
+            runs = kw.pop("row_runs", None)
+            lists = []
+            for unroll in (1, 4):
+                st = _gas(device, n=1000, seed=9)
+                s = Solver([lj], device=device, neighbor_half=False, build_unroll=unroll, **kw)
+                _forces(s, st)
+                g = s.grid_for(st)
+                assert g.build_unroll == unroll
+                if runs is not None:
+                    g.row_runs = runs
+                g.store_all = 0  # the kept-only build (CUDA's) on any device: the one the option unrolls
+                if width is not None:
+                    g._alloc(st.capacity, width)
+                g.nbr.fill_(-7)
+                g._build_now(st)
+                nnb = g.nnb.numpy()[: st.count].copy()
+                lists.append((nnb, g.nbr.numpy().copy(), g.order.numpy()[: st.count].copy()))
+            (n1, e1, o1), (n4, e4, o4) = lists
+            assert np.array_equal(o1, o4) and np.array_equal(n1, n4) and np.array_equal(e1, e4), (kw, width)
+            if width is None:
+                assert n1.mean() > 20 and n1.max() <= g.max_nb
+            else:
+                assert (n1 > width).mean() > 0.5  # overflowing rows: counted past the last slot
+            checked += 1
+    assert checked == 8
+
+    def hot(unroll):
+        st = _gas(device, n=900, seed=4)
+        wp.copy(st.velocities, wp.array(np.random.default_rng(6).normal(scale=3.0, size=(st.count, 3))
+                                         .astype(np.float32), dtype=wp.vec3, device=device), count=st.count)
+        s = Solver([lj], device=device, neighbor_grid="cells", neighbor_half=False, build_unroll=unroll)
+        s.grid_for(st).store_all = 0
+        f = _forces(s, st)
+        s.simulate(st, 2e-3, 30)
+        assert int(s.grid_for(st).build_count.numpy()[0]) > 2
+        return f, st.positions.numpy()[: st.count].copy()
+
+    (f1, x1), (f4, x4) = hot(1), hot(4)
+    assert np.array_equal(f1, f4) and np.array_equal(x1, x4)
+    for bad in (0, 2, 8, True):
+        with pytest.raises(WarpOrgansError, match="build_unroll"):
+            Solver([lj], device=device, build_unroll=bad)

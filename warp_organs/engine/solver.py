@@ -136,6 +136,11 @@ class Solver:
         cell-ordered copy and rebuild flag (a second buffer of the copy), and the next step skips
         its gather: one pass over the particles per step fewer, the same values (default True;
         False: every step gathers for itself, for side-by-side timings). Speed only.
+    build_unroll : int
+        1 or 4: list candidates per iteration of the CUDA list build (kept-only stores; the
+        CPU's store-all build ignores it). 4 loads four candidates before any of their stores,
+        so a GPU thread has four loads in flight instead of one; the same lists, entry for entry.
+        Speed only. Default 1 until a GPU timing shows 4 faster (BENCHMARKS.md).
     neighbor_half : bool, optional
         Half Verlet lists (each pair once; its force added to both ends, Newton's third law):
         half the pair evaluations and list candidates. None (default) = on for the CPU when
@@ -164,7 +169,8 @@ class Solver:
                  neighbor_skin: float = 0.3, list_lanes: int = 1, neighbor_half: bool | None = None,
                  list_unroll: int | None = None, neighbor_grid: str | None = None,
                  fused_step: bool | None = None, sort_every: int = 0, cell_order: str | None = None,
-                 cell_scale: float | None = None, list_block_dim: int = 256, fused_gather: bool = True):
+                 cell_scale: float | None = None, list_block_dim: int = 256, fused_gather: bool = True,
+                 build_unroll: int = 1):
         wp.init()
         forces = []
         for t in terms:
@@ -232,6 +238,10 @@ class Solver:
                                   f"got {list_block_dim!r}")
         self.list_block_dim: int = int(list_block_dim)
         """Threads per CUDA block of the list build and list force kernels."""
+        if build_unroll not in (1, 4) or isinstance(build_unroll, bool):
+            raise WarpOrgansError(f"Solver: build_unroll must be 1 or 4, got {build_unroll!r}")
+        self.build_unroll: int = int(build_unroll)
+        """Candidates per iteration of the CUDA list build (1 or 4)."""
         self.fused_gather: bool = bool(fused_gather)
         """Chained fused steps inside a :meth:`simulate` block write the next step's gather."""
         self._cells_refused: bool = False
@@ -272,7 +282,8 @@ class Solver:
             g = NeighborGrid(state.device, self._dim(state), verlet=self.neighbor_list,
                              skin_factor=self.neighbor_skin, lanes=self.list_lanes, half=self._half(state.device),
                              cells=self._cells(state.device), cell_order=self._cell_order(state.device),
-                             cell_scale=self.cell_scale, block_dim=self.list_block_dim)
+                             cell_scale=self.cell_scale, block_dim=self.list_block_dim,
+                             build_unroll=self.build_unroll)
             self._grids[key] = g
         return g
 
