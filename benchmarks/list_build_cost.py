@@ -7,7 +7,8 @@ Rows: the per-cell walk of the cell index (``CellIndex.dense = 0``; the CPU's de
 build before issue 25), the x-row runs (CUDA's default), Morton cell order, half-width cells
 (row runs) and both, and the row runs four candidates per iteration (``Solver(build_unroll=4)``;
 the kept-only build only: the CPU's store-all build ignores it). Each row is the best of
-``--repeat`` flag-forced builds (``NeighborGrid._build_list``, synchronised), after one untimed build; the mean list length shows the lists are the same.
+``--repeat`` flag-forced builds (``NeighborGrid._build_list``, synchronised), after one untimed
+build; the mean list length shows the lists are the same.
 """
 
 from __future__ import annotations
