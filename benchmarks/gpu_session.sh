@@ -22,6 +22,7 @@
 #   1d. lj_gather       in.lj, the fused step writing the next gather or not (rows, Morton) (~50 s)
 #   1c. lj_block        in.lj with 64, 128, 512 threads per block (rows, Morton)          (~60 s)
 #   1e. lj_unroll       in.lj, the list build one or four candidates per iteration (sorted) (~30 s)
+#   1f. lj_chunk        in.lj at 1e6, 14 / 100 / 400 steps per captured graph (sorted)   (~25 s)
 #   2. organ            the organ case (10:1 radii, wall) at 1e6: hash grid or own cells
 #                       (rows, Morton), sorted vs not                                     (~60 s)
 #   3. fill             the bladder fill at radius_min 0.5 mm (multi-layer, radius_max 8), timed
@@ -35,7 +36,7 @@
 #                       draws the stored CPU rows beside the new CUDA ones                (~120 s)
 #   s. summary          summary.md: the numbers of every part                             (~5 s)
 #
-# GPU_SESSION_PARTS=tests,lj runs only those parts (names as above: env, hashgrid, tests, build, scenes_cpu, lj, lj_unroll, lj_skin, lj_block, lj_gather, organ,
+# GPU_SESSION_PARTS=tests,lj runs only those parts (names as above: env, hashgrid, tests, build, scenes_cpu, lj, lj_unroll, lj_chunk, lj_skin, lj_block, lj_gather, organ,
 # fill, tests, scene_diff, scenes_cuda, bladder_diag, accuracy). $OUT ends with summary.md, status.txt and session.tar.gz
 # (every part's log and files).
 set -u
@@ -121,6 +122,10 @@ run_part lj 150 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --vari
 run_part lj_unroll 70 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --variants on \
   --sweep build_unroll=1,4 --sweep sort_every=64 --kernels 10 --seconds $SECONDS_PER_CASE --no-energy \
   --out $OUT/lj_unroll.json --markdown $OUT/lj_unroll.md"
+# 1f. in.lj: steps per captured graph (the host reads the list's statistics between graphs)
+run_part lj_chunk 70 "$PY -c '$THR' --device $DEV --cases lj --sizes 1e6 --variants on \
+  --sweep capture_chunk=14,100,400 --sweep sort_every=64 --seconds $SECONDS_PER_CASE --no-energy \
+  --out $OUT/lj_chunk.json --markdown $OUT/lj_chunk.md"
 # 2. the organ case at 1e6: hash grid vs the own cell grid (rows, Morton), sorted vs unsorted
 run_part organ 100 "$PY -c '$THR' --device $DEV --cases organ --sizes $ORGAN_SIZES --variants on \
   --sweep neighbor_grid=hash,cells --sweep cell_order=rows,morton --sweep sort_every=$SORTS --kernels 10 \

@@ -184,6 +184,19 @@ def test_harness_sweep_side_by_side():
     assert all(r["N"] == 1000 and r["PS_per_s"] > 0 for r in timed)
 
 
+def test_swept_capture_chunk_is_the_timed_graph_size():
+    """--sweep capture_chunk=N: the timed loop launches graphs of N steps (not its ~20 ms
+    choice), so the row's steps are whole multiples of N and each row reports its own N."""
+    rows = gt.main(["--device", "cpu", "--sizes", "800", "--cases", "lj,organ", "--seconds", "0.05",
+                    "--variants", "on", "--sweep", "capture_chunk=3,7", "--no-energy"])
+    timed = [r for r in rows if "skipped" not in r]
+    assert sorted((r["case"], r["capture_chunk"]) for r in timed) == [("lj", 3), ("lj", 7), ("organ", 3),
+                                                                       ("organ", 7)]
+    for r in timed:
+        assert r["steps"] % r["capture_chunk"] == 0 and r["steps"] > 0
+        assert r["variant"].endswith(f"capture_chunk={r['capture_chunk']}")
+
+
 def test_sweep_drops_options_a_variant_does_not_use():
     """A hash-grid row swept over the own cell grid's cell_order runs once, without it; the own
     grid keeps one row per cell order."""

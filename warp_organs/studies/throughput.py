@@ -44,7 +44,8 @@ Cases (each at N = 1e4, 1e5, 1e6, 4e6, and 1.6e7 for ``lj``, if the device memor
     and ~500 particles.
 
 Timing: kernels are compiled and the captured graph recorded (``Solver.simulate``, CUDA graph /
-Warp CPU graph of ``capture_chunk`` steps) before the clock starts; the timed loop is whole graph
+Warp CPU graph of ``capture_chunk`` steps: ~20 ms of steps, or the value of ``--sweep
+capture_chunk=...``) before the clock starts; the timed loop is whole graph
 launches between two ``wp.synchronize_device`` calls, at least ``--seconds`` (default 1 s, >= 0.5
 s). PS/s = N x steps / seconds. When ``Solver`` has a ``neighbor_list=`` option (Verlet list with
 a skin), the LJ and organ cases run with ``neighbor_list=False`` and ``True`` side by side.
@@ -197,7 +198,7 @@ def bench_lj(device: str, n: int, seconds: float, bw: float, variant=("hash grid
     row = {"case": "lj", "variant": label, "N": n, **params, "setup_s": setup_s}
     if energies:
         row["E_per_particle_start"], row["T_start"] = lj_energies(solver, st)
-    timing = time_loop(solver, st, dt, seconds)
+    timing = time_loop(solver, st, dt, seconds, chunk=kw.get("capture_chunk"))
     if energies:
         row["E_per_particle_end"], row["T_end"] = lj_energies(solver, st)
     row["steps_total"] = solver.steps_taken
@@ -233,7 +234,7 @@ def bench_organ(device: str, n: int, seconds: float, bw: float, variant=("hash g
            "lattice_spacing_mm": 2.2 * R_ORGAN, "cutoff_r0": 2.5, "epsilon": 1.0, "density_g_mm3": 1e-3,
            "pair_damping": gamma, "boundary": f"icosphere(4) r={rb:.2f} mm", "restitution": 0.5, "dt_s": dt,
            "integrator": "semi_implicit", "setup_s": setup_s}
-    timing = time_loop(solver, st, dt, seconds)
+    timing = time_loop(solver, st, dt, seconds, chunk=kw.get("capture_chunk"))
     _sort_columns(row, solver, st)
     _breakdown(row, solver, st, dt)
     _pair_stats(row, solver, st, 2.5, seed)

@@ -319,13 +319,14 @@ def interior_lj_pe(x, rc: float = LJ_RC_SIGMA, depth: float | None = None) -> fl
     return e / max(len(inner), 1)
 
 
-def time_loop(solver, state, dt: float, seconds: float, max_chunk: int = 200) -> dict:
+def time_loop(solver, state, dt: float, seconds: float, max_chunk: int = 200, chunk: int | None = None) -> dict:
     """Time whole captured-graph launches of ``solver.simulate`` for at least ``seconds``.
 
     Compiles (one plain step), picks ``capture_chunk`` so one graph runs ~20 ms (2..max_chunk
-    steps), captures and runs the graph once (warm-up), then times an integer number of graph
-    launches between two ``wp.synchronize_device`` calls. Returns steps, seconds, ms/step,
-    capture_chunk and the host process CPU time of the timed loop (cpu_s).
+    steps; ``chunk``: that many instead, e.g. a swept ``capture_chunk``), captures and runs the
+    graph once (warm-up), then times an integer number of graph launches between two
+    ``wp.synchronize_device`` calls. Returns steps, seconds, ms/step, capture_chunk and the host
+    process CPU time of the timed loop (cpu_s).
     """
     import warp as wp
 
@@ -336,7 +337,9 @@ def time_loop(solver, state, dt: float, seconds: float, max_chunk: int = 200) ->
     solver.step(state, state, dt)
     wp.synchronize_device(dev)
     per = max(time.perf_counter() - t, 1e-7)
-    chunk = int(min(max(0.02 / per, 2), max_chunk))
+    if chunk is None:
+        chunk = int(min(max(0.02 / per, 2), max_chunk))
+    chunk = int(chunk)
     solver.capture_chunk = chunk
     solver.simulate(state, dt, chunk, check=False)  # capture (+ run)
     wp.synchronize_device(dev)
