@@ -58,11 +58,11 @@ STATUS="$OUT/status.txt"
 : > "$STATUS"
 
 if [ "$TINY" = "1" ]; then
-  LJ_SIZES="2000 10000"; ORGAN_SIZES="10000"; SECONDS_PER_CASE=0.5; FILL_RMIN=3.0
+  LJ_SIZES="2000 10000"; ORGAN_SIZES="10000"; CHUNK_SIZES="10000"; SECONDS_PER_CASE=0.5; FILL_RMIN=3.0
   SCENE_DUR_GPU=0.05; SCENE_DUR_CPU=0.05; SCENES="fig9_square,fracture,respiration"; PATIENT="--no-patient"
   ACC_ARGS="--quick --scenes organ_2d --budget 15"; TEST_K="-k 'fig9_square or accessors or iso'"
 else
-  LJ_SIZES="1e5 1e6"; ORGAN_SIZES="1e6"; SECONDS_PER_CASE=1.0; FILL_RMIN=0.5
+  LJ_SIZES="1e5 1e6"; ORGAN_SIZES="1e6"; CHUNK_SIZES="1e6"; SECONDS_PER_CASE=1.0; FILL_RMIN=0.5
   SCENE_DUR_GPU=1.0; SCENE_DUR_CPU=0.1; SCENES=""; PATIENT=""
   ACC_ARGS="--budget 90"; TEST_K="-k cuda"   # the CUDA cases (the CPU ones run in CI)
 fi
@@ -88,7 +88,7 @@ run_part() {
 }
 
 # 0. environment
-run_part env 30 "nvidia-smi || true; $PY -c 'import warp as wp, numpy, sys; wp.init(); print(\"warp\", wp.__version__, \"numpy\", numpy.__version__, \"python\", sys.version.split()[0]); print([str(d) + \" \" + d.name for d in wp.get_devices()])'; lscpu | grep -m1 'Model name' || true; nproc"
+run_part env 30 "nvidia-smi || true; command -v ncu nsys nvcc || echo no ncu/nsys/nvcc on PATH; $PY -c 'import warp as wp, numpy, sys; wp.init(); print(\"warp\", wp.__version__, \"numpy\", numpy.__version__, \"python\", sys.version.split()[0]); print([str(d) + \" \" + d.name for d in wp.get_devices()])'; lscpu | grep -m1 'Model name' || true; nproc"
 
 # 0b. Warp alone: a hash grid built between launches of a graph that builds another (architecture.md)
 run_part hashgrid 30 "$PY $ROOT/benchmarks/warp_hashgrid_graph_repro.py $DEV"
@@ -123,7 +123,7 @@ run_part lj_unroll 70 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES 
   --sweep build_unroll=1,4 --sweep sort_every=64 --kernels 10 --seconds $SECONDS_PER_CASE --no-energy \
   --out $OUT/lj_unroll.json --markdown $OUT/lj_unroll.md"
 # 1f. in.lj: steps per captured graph (the host reads the list's statistics between graphs)
-run_part lj_chunk 70 "$PY -c '$THR' --device $DEV --cases lj --sizes 1e6 --variants on \
+run_part lj_chunk 70 "$PY -c '$THR' --device $DEV --cases lj --sizes $CHUNK_SIZES --variants on \
   --sweep capture_chunk=14,100,400 --sweep sort_every=64 --seconds $SECONDS_PER_CASE --no-energy \
   --out $OUT/lj_chunk.json --markdown $OUT/lj_chunk.md"
 # 2. the organ case at 1e6: hash grid vs the own cell grid (rows, Morton), sorted vs unsorted

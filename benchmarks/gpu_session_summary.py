@@ -33,7 +33,7 @@ def _load(p: Path):
 
 def _throughput(out: Path) -> list[str]:
     lines = []
-    for name in ("lj", "lj_skin", "lj_block", "lj_gather", "organ"):
+    for name in ("lj", "lj_unroll", "lj_chunk", "lj_skin", "lj_block", "lj_gather", "organ"):
         doc = _load(out / f"{name}.json")
         if doc is None:
             continue
