@@ -21,7 +21,8 @@
 #   1b. lj_skin         in.lj with skins 0.2 and 0.45 (rows, Morton)                       (~50 s)
 #   1d. lj_gather       in.lj, the fused step writing the next gather or not (rows, Morton) (~50 s)
 #   1c. lj_block        in.lj with 64, 128, 512 threads per block (rows, Morton)          (~60 s)
-#   1e. lj_unroll       in.lj, the list build one or four candidates per iteration (sorted) (~30 s)
+#   1e. lj_unroll       in.lj, the list build one or four candidates per iteration x the fused
+#                       step's float64 / float32 sums (sorted)                            (~50 s)
 #   1f. lj_chunk        in.lj at 1e6, 14 / 100 / 400 steps per captured graph (sorted)   (~25 s)
 #   2. organ            the organ case (10:1 radii, wall) at 1e6: hash grid or own cells
 #                       (rows, Morton), sorted vs not                                     (~60 s)
@@ -108,7 +109,7 @@ run_part tests 160 "cd $ROOT && $PY -P -m pytest -q -rs -p no:cacheprovider $TES
   tests/test_verlet.py::test_fused_cuda_step_agrees_with_cpu \
   tests/test_verlet.py::test_own_cell_grid_equals_hash_grid tests/test_verlet.py::test_morton_cells_and_narrow_cells_list_the_same_pairs \
   tests/test_verlet.py::test_list_block_dim_changes_no_result tests/test_verlet.py::test_chained_fused_steps_equal_single_steps \
-  tests/test_verlet.py::test_unrolled_list_build_lists_the_same_entries"
+  tests/test_verlet.py::test_unrolled_list_build_lists_the_same_entries tests/test_verlet.py::test_fused_step_float32_sums"
 # 0d. one list build of in.lj per cell-grid option (per-cell walk, row runs, Morton, half-width cells)
 run_part build 60 "$PY $ROOT/benchmarks/list_build_cost.py --device $DEV --n 1e5 && $PY $ROOT/benchmarks/list_build_cost.py --device $DEV --n 1e6"
 THR="from warp_organs.studies.throughput import main; import sys; main(sys.argv[1:])"
@@ -118,9 +119,10 @@ THR="from warp_organs.studies.throughput import main; import sys; main(sys.argv[
 run_part lj 150 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --variants on --sweep cell_order=rows,morton \
   --sweep cell_scale=1.0,0.5 --sweep sort_every=$SORTS --kernels 10 \
   --seconds $SECONDS_PER_CASE --no-energy --out $OUT/lj.json --markdown $OUT/lj.md"
-# 1e. in.lj: the list build four candidates per iteration (Solver(build_unroll=4)) against one
-run_part lj_unroll 70 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --variants on \
-  --sweep build_unroll=1,4 --sweep sort_every=64 --kernels 10 --seconds $SECONDS_PER_CASE --no-energy \
+# 1e. in.lj: the list build four candidates per iteration (Solver(build_unroll=4)) against one,
+#     crossed with the fused step's float64 / float32 pair sums (Solver(fused_sum=))
+run_part lj_unroll 90 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --variants on \
+  --sweep build_unroll=1,4 --sweep fused_sum=float64,float32 --sweep sort_every=64 --kernels 10 --seconds $SECONDS_PER_CASE --no-energy \
   --out $OUT/lj_unroll.json --markdown $OUT/lj_unroll.md"
 # 1f. in.lj: steps per captured graph (the host reads the list's statistics between graphs)
 run_part lj_chunk 70 "$PY -c '$THR' --device $DEV --cases lj --sizes $CHUNK_SIZES --variants on \

@@ -4,7 +4,8 @@ The general pair force (:func:`lj_list_forces_kernel`: any exponents, pair dampi
 the 12-6 fast path reading the cell-ordered copy ``xr`` (one thread per particle, optionally four
 entries per iteration, or split over lanes and reduced in a fixed order), and the fused
 12-6 force + wall-free integration step (:func:`lj126_list_step_kernel`). Pair forces are summed
-in float64 and rounded once. Rows that overflowed (count above ``max_nb``) are left to
+in float64 and rounded once (the fused step in float32 on request: ``Solver(fused_sum=)``). Rows
+that overflowed (count above ``max_nb``) are left to
 :mod:`warp_organs.kernels.list_half_overflow`, which also holds the CPU's half lists. The list
 layout (``slot_k``, ``slot_t``, ``order``) is described in :mod:`warp_organs.kernels.neighbors`.
 """
@@ -286,72 +287,83 @@ def lj126_pair(d: wp.vec3, r0: float, c2: float, l2: float, e12: float, fclamp: 
     return out
 
 
-@wp.func
-def lj126_row_sum(at: int, end: int, step: int, nbr: wp.array(dtype=int), xr: wp.array(dtype=wp.vec4),
-                  order: wp.array(dtype=int), obj: wp.array(dtype=wp.int32), oi: int, masked: int, xi: wp.vec3,
-                  Ri: float, c2: float, l2: float, e12: float, fclamp: float, i: int, acc: wp.vec3d):
-    """``acc`` + the float64 sum of the 12-6 forces of list entries ``nbr[at], nbr[at + step],
-    ...`` (before ``end``) on particle ``i`` at ``xi`` with radius ``Ri``; with ``masked`` only
-    entries of object ``oi``. Three float64 scalars: cheaper than a vec3d sum on the CPU; a while
-    loop: Warp's CPU code for ``range()`` is slower (BENCHMARKS.md). Called with a literal
-    ``masked``, the compiler drops the object test."""
-    fx = acc[0]
-    fy = acc[1]
-    fz = acc[2]
-    while at < end:
-        u = nbr[at]
-        at += step
-        if masked == 0 or obj[order[u]] == oi:
-            q = xr[u]
-            p = lj126_pair(xi - wp.vec3(q[0], q[1], q[2]), Ri + q[3], c2, l2, e12, fclamp, i, u, order, 1)
-            fx += wp.float64(p[0])
-            fy += wp.float64(p[1])
-            fz += wp.float64(p[2])
-    return wp.vec3d(fx, fy, fz)
+def _make_row_sums(S, V):
+    """The 12-6 row sums with scalar accumulators of type ``S`` (float64, or float32 for the fused
+    step's ``Solver(fused_sum="float32")``) returned as ``V``: ``(row_sum, row_sum4)``."""
+
+    @wp.func
+    def lj126_row_sum(at: int, end: int, step: int, nbr: wp.array(dtype=int), xr: wp.array(dtype=wp.vec4),
+                      order: wp.array(dtype=int), obj: wp.array(dtype=wp.int32), oi: int, masked: int, xi: wp.vec3,
+                      Ri: float, c2: float, l2: float, e12: float, fclamp: float, i: int, acc: V):
+        """``acc`` + the sum of the 12-6 forces of list entries ``nbr[at], nbr[at + step],
+        ...`` (before ``end``) on particle ``i`` at ``xi`` with radius ``Ri``; with ``masked`` only
+        entries of object ``oi``. Three scalars: cheaper than a vector sum on the CPU; a while
+        loop: Warp's CPU code for ``range()`` is slower (BENCHMARKS.md). Called with a literal
+        ``masked``, the compiler drops the object test."""
+        fx = acc[0]
+        fy = acc[1]
+        fz = acc[2]
+        while at < end:
+            u = nbr[at]
+            at += step
+            if masked == 0 or obj[order[u]] == oi:
+                q = xr[u]
+                p = lj126_pair(xi - wp.vec3(q[0], q[1], q[2]), Ri + q[3], c2, l2, e12, fclamp, i, u, order, 1)
+                fx += S(p[0])
+                fy += S(p[1])
+                fz += S(p[2])
+        return V(fx, fy, fz)
+
+    @wp.func
+    def lj126_row_sum4(at: int, end: int, step: int, nbr: wp.array(dtype=int), xr: wp.array(dtype=wp.vec4),
+                       order: wp.array(dtype=int), xi: wp.vec3, Ri: float, c2: float, l2: float, e12: float,
+                       fclamp: float, i: int):
+        """:func:`lj126_row_sum` (no object mask) four entries per iteration: the four index loads,
+        then the four position loads, are independent, so a GPU thread has four of each in flight
+        instead of one dependent index -> position pair per entry (the loop's latency bound when one
+        thread per particle leaves the GPU half empty, N ~ 1e5). The same additions in the same
+        order as :func:`lj126_row_sum`: bit-for-bit the same sums. The last < 4 entries go through
+        :func:`lj126_row_sum`."""
+        fx = S(0.0)
+        fy = S(0.0)
+        fz = S(0.0)
+        last = end - 3 * step
+        while at < last:
+            u0 = nbr[at]
+            u1 = nbr[at + step]
+            u2 = nbr[at + 2 * step]
+            u3 = nbr[at + 3 * step]
+            at += 4 * step
+            q0 = xr[u0]
+            q1 = xr[u1]
+            q2 = xr[u2]
+            q3 = xr[u3]
+            p0 = lj126_pair(xi - wp.vec3(q0[0], q0[1], q0[2]), Ri + q0[3], c2, l2, e12, fclamp, i, u0, order, 1)
+            p1 = lj126_pair(xi - wp.vec3(q1[0], q1[1], q1[2]), Ri + q1[3], c2, l2, e12, fclamp, i, u1, order, 1)
+            p2 = lj126_pair(xi - wp.vec3(q2[0], q2[1], q2[2]), Ri + q2[3], c2, l2, e12, fclamp, i, u2, order, 1)
+            p3 = lj126_pair(xi - wp.vec3(q3[0], q3[1], q3[2]), Ri + q3[3], c2, l2, e12, fclamp, i, u3, order, 1)
+            fx += S(p0[0])
+            fy += S(p0[1])
+            fz += S(p0[2])
+            fx += S(p1[0])
+            fy += S(p1[1])
+            fz += S(p1[2])
+            fx += S(p2[0])
+            fy += S(p2[1])
+            fz += S(p2[2])
+            fx += S(p3[0])
+            fy += S(p3[1])
+            fz += S(p3[2])
+        return lj126_row_sum(at, end, step, nbr, xr, order, order, 0, 0, xi, Ri, c2, l2, e12, fclamp, i,
+                             V(fx, fy, fz))
+
+    return lj126_row_sum, lj126_row_sum4
 
 
-@wp.func
-def lj126_row_sum4(at: int, end: int, step: int, nbr: wp.array(dtype=int), xr: wp.array(dtype=wp.vec4),
-                   order: wp.array(dtype=int), xi: wp.vec3, Ri: float, c2: float, l2: float, e12: float,
-                   fclamp: float, i: int):
-    """:func:`lj126_row_sum` (no object mask) four entries per iteration: the four index loads,
-    then the four position loads, are independent, so a GPU thread has four of each in flight
-    instead of one dependent index -> position pair per entry (the loop's latency bound when one
-    thread per particle leaves the GPU half empty, N ~ 1e5). The same additions in the same
-    order as :func:`lj126_row_sum`: bit-for-bit the same sums. The last < 4 entries go through
-    :func:`lj126_row_sum`."""
-    fx = wp.float64(0.0)
-    fy = wp.float64(0.0)
-    fz = wp.float64(0.0)
-    last = end - 3 * step
-    while at < last:
-        u0 = nbr[at]
-        u1 = nbr[at + step]
-        u2 = nbr[at + 2 * step]
-        u3 = nbr[at + 3 * step]
-        at += 4 * step
-        q0 = xr[u0]
-        q1 = xr[u1]
-        q2 = xr[u2]
-        q3 = xr[u3]
-        p0 = lj126_pair(xi - wp.vec3(q0[0], q0[1], q0[2]), Ri + q0[3], c2, l2, e12, fclamp, i, u0, order, 1)
-        p1 = lj126_pair(xi - wp.vec3(q1[0], q1[1], q1[2]), Ri + q1[3], c2, l2, e12, fclamp, i, u1, order, 1)
-        p2 = lj126_pair(xi - wp.vec3(q2[0], q2[1], q2[2]), Ri + q2[3], c2, l2, e12, fclamp, i, u2, order, 1)
-        p3 = lj126_pair(xi - wp.vec3(q3[0], q3[1], q3[2]), Ri + q3[3], c2, l2, e12, fclamp, i, u3, order, 1)
-        fx += wp.float64(p0[0])
-        fy += wp.float64(p0[1])
-        fz += wp.float64(p0[2])
-        fx += wp.float64(p1[0])
-        fy += wp.float64(p1[1])
-        fz += wp.float64(p1[2])
-        fx += wp.float64(p2[0])
-        fy += wp.float64(p2[1])
-        fz += wp.float64(p2[2])
-        fx += wp.float64(p3[0])
-        fy += wp.float64(p3[1])
-        fz += wp.float64(p3[2])
-    return lj126_row_sum(at, end, step, nbr, xr, order, order, 0, 0, xi, Ri, c2, l2, e12, fclamp, i,
-                         wp.vec3d(fx, fy, fz))
+lj126_row_sum, lj126_row_sum4 = _make_row_sums(wp.float64, wp.vec3d)
+"""The float64 row sums (every 12-6 list kernel's default)."""
+lj126_row_sum32, lj126_row_sum4_32 = _make_row_sums(wp.float32, wp.vec3f)
+"""The float32 row sums (the fused step with ``Solver(fused_sum="float32")``)."""
 
 
 def _make_lj126_list_forces(masked: bool, unroll: int = 1):
@@ -430,8 +442,10 @@ lj126_list_forces_unroll4_kernel = _make_lj126_list_forces(False, 4)
 """The unmasked 12-6 list loop four entries per iteration (``Solver(list_unroll=4)``)."""
 
 
-def _make_lj126_list_step(unroll: int):
+def _make_lj126_list_step(unroll: int, sum64: bool = True):
     UNROLL4 = unroll == 4
+    ROW, ROW4, ACC = (lj126_row_sum, lj126_row_sum4, wp.vec3d) if sum64 else (
+        lj126_row_sum32, lj126_row_sum4_32, wp.vec3f)
 
     def _lj126_list_step(
         order: wp.array(dtype=int),
@@ -499,13 +513,13 @@ def _make_lj126_list_step(unroll: int):
             else:
                 xi = wp.vec3(xri[0], xri[1], xri[2])
                 at = tid * slot_t
-                fs = wp.vec3d()
+                fs = ACC()
                 if wp.static(UNROLL4):
-                    fs = lj126_row_sum4(at, at + cnt * slot_k, slot_k, nbr, xr, order, xi, xri[3], cutoff * cutoff,
-                                        l2, e12, fclamp, i)
+                    fs = ROW4(at, at + cnt * slot_k, slot_k, nbr, xr, order, xi, xri[3], cutoff * cutoff,
+                              l2, e12, fclamp, i)
                 else:
-                    fs = lj126_row_sum(at, at + cnt * slot_k, slot_k, nbr, xr, order, order, 0, 0, xi, xri[3],
-                                       cutoff * cutoff, l2, e12, fclamp, i, wp.vec3d())
+                    fs = ROW(at, at + cnt * slot_k, slot_k, nbr, xr, order, order, 0, 0, xi, xri[3],
+                             cutoff * cutoff, l2, e12, fclamp, i, ACC())
                 F = F + wp.vec3(float(fs[0]), float(fs[1]), float(fs[2]))
         f[i] = F
         xn = x0
@@ -527,13 +541,18 @@ def _make_lj126_list_step(unroll: int):
             if wp.length(xn - x_ref[i]) > half_skin or xri[3] != r_ref[i]:
                 flag[0] = 1
 
-    return wp.kernel(_lj126_list_step, name="lj126_list_step_unroll4_kernel" if UNROLL4 else "lj126_list_step_kernel")
+    name = ("lj126_list_step_unroll4" if UNROLL4 else "lj126_list_step") + ("" if sum64 else "_f32") + "_kernel"
+    return wp.kernel(_lj126_list_step, name=name)
 
 
 lj126_list_step_kernel = _make_lj126_list_step(1)
 """Force + wall-free integration in one launch (``Solver(fused_step=)``), one entry per iteration."""
 lj126_list_step_unroll4_kernel = _make_lj126_list_step(4)
 """The same, four list entries per iteration (``list_unroll=4``)."""
+lj126_list_step_f32_kernel = _make_lj126_list_step(1, sum64=False)
+"""The fused step with float32 pair sums (``Solver(fused_sum="float32")``), one entry per iteration."""
+lj126_list_step_unroll4_f32_kernel = _make_lj126_list_step(4, sum64=False)
+"""The same, four list entries per iteration."""
 
 
 @wp.kernel

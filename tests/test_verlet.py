@@ -836,3 +836,39 @@ def test_unrolled_list_build_lists_the_same_entries(device):
     for bad in (0, 2, 8, True):
         with pytest.raises(WarpOrgansError, match="build_unroll"):
             Solver([lj], device=device, build_unroll=bad)
+
+
+def test_fused_step_float32_sums(device):
+    """``Solver(fused_sum="float32")`` sums the fused step's 12-6 pair forces in float32: one
+    step's forces equal the float64 sums to float32 rounding (below 2e-6 of the largest force,
+    and not bit for bit: the option does change the kernel), one and four entries per iteration
+    give the same bits, a 60-step hot run is repeatable bit for bit and stays within 1e-3 mm of
+    the float64 run, and other values are refused."""
+    from warp_organs.errors import WarpOrgansError
+
+    lj = LennardJones(epsilon=0.05)
+
+    def run(fused_sum, unroll, steps):
+        st = _gas(device, n=900, seed=8)
+        wp.copy(st.velocities, wp.array(np.random.default_rng(2).normal(scale=2.0, size=(st.count, 3))
+                                         .astype(np.float32), dtype=wp.vec3, device=device), count=st.count)
+        s = Solver([lj], device=device, neighbor_grid="cells", neighbor_half=False, fused_sum=fused_sum,
+                   list_unroll=unroll, capture_chunk=10)
+        s.step(st, st, 2e-3)
+        assert s._fused(s.grid_for(st))
+        f = st.forces.numpy()[: st.count].astype(np.float64).copy()
+        s.simulate(st, 2e-3, steps)
+        return f, st.positions.numpy()[: st.count].astype(np.float64).copy()
+
+    f64, x64 = run("float64", 1, 60)
+    f32, x32 = run("float32", 1, 60)
+    f32u, x32u = run("float32", 4, 60)
+    scale = np.abs(f64).max()
+    assert scale > 0.0
+    assert np.abs(f32 - f64).max() <= 2e-6 * scale and not np.array_equal(f32, f64)
+    assert np.array_equal(f32, f32u) and np.array_equal(x32, x32u)
+    assert np.array_equal(run("float32", 1, 60)[1], x32)
+    assert np.abs(x32 - x64).max() < 1e-3
+    for bad in ("float16", "double", None, 32):
+        with pytest.raises(WarpOrgansError, match="fused_sum"):
+            Solver([lj], device=device, fused_sum=bad)

@@ -141,6 +141,13 @@ class Solver:
         CPU's store-all build ignores it). 4 loads four candidates before any of their stores,
         so a GPU thread has four loads in flight instead of one; the same lists, entry for entry.
         Speed only. Default 1 until a GPU timing shows 4 faster (BENCHMARKS.md).
+    fused_sum : {"float64", "float32"}
+        Accumulator of the fused step's 12-6 pair-force sums (``fused_step``; every other list
+        kernel sums in float64). "float32" drops the three float32 -> float64 conversions and
+        float64 additions per list entry, which on a GPU go through its slower float64 units;
+        forces then differ from the float64 sums by float32 rounding of ~50-80 terms (tested
+        below 1e-5 of the largest force). Default "float64" until a GPU timing shows float32
+        faster (BENCHMARKS.md).
     neighbor_half : bool, optional
         Half Verlet lists (each pair once; its force added to both ends, Newton's third law):
         half the pair evaluations and list candidates. None (default) = on for the CPU when
@@ -170,7 +177,7 @@ class Solver:
                  list_unroll: int | None = None, neighbor_grid: str | None = None,
                  fused_step: bool | None = None, sort_every: int = 0, cell_order: str | None = None,
                  cell_scale: float | None = None, list_block_dim: int = 256, fused_gather: bool = True,
-                 build_unroll: int = 1):
+                 build_unroll: int = 1, fused_sum: str = "float64"):
         wp.init()
         forces = []
         for t in terms:
@@ -242,6 +249,10 @@ class Solver:
             raise WarpOrgansError(f"Solver: build_unroll must be 1 or 4, got {build_unroll!r}")
         self.build_unroll: int = int(build_unroll)
         """Candidates per iteration of the CUDA list build (1 or 4)."""
+        if fused_sum not in ("float64", "float32"):
+            raise WarpOrgansError(f"Solver: fused_sum must be 'float64' or 'float32', got {fused_sum!r}")
+        self.fused_sum: str = fused_sum
+        """Accumulator of the fused step's pair-force sums ("float64", "float32")."""
         self.fused_gather: bool = bool(fused_gather)
         """Chained fused steps inside a :meth:`simulate` block write the next step's gather."""
         self._cells_refused: bool = False

@@ -28,7 +28,9 @@ from ..kernels.list_forces import (
     lj126_list_forces_unroll4_kernel,
     lj126_list_partial_kernel,
     lj126_list_reduce_kernel,
+    lj126_list_step_f32_kernel,
     lj126_list_step_kernel,
+    lj126_list_step_unroll4_f32_kernel,
     lj126_list_step_unroll4_kernel,
     lj_list_forces_kernel,
     lj_list_overflow_cells_kernel,
@@ -384,7 +386,9 @@ class LennardJones:
         over = [grid.list_struct(state_in), grid.xr, grid.cell_struct(n), grid.particles_struct(state_in),
                 _object_mask(grid, none, none, 0), _lj126(grid, coef), 1, g, _empty_int32(dev, wp.vec3d)]  # full lists
         self._overflow(grid, lj126_overflow_cells_kernel, n, over, forces, dev)
-        kern = lj126_list_step_unroll4_kernel if solver._unroll(dev) == 4 else lj126_list_step_kernel
+        kern = {(4, "float64"): lj126_list_step_unroll4_kernel, (1, "float64"): lj126_list_step_kernel,
+                (4, "float32"): lj126_list_step_unroll4_f32_kernel,
+                (1, "float32"): lj126_list_step_f32_kernel}[(solver._unroll(dev), solver.fused_sum)]
         chain = bool(chain) and grid.xr_alt is not None
         wp.launch(kern, dim=n,
                   inputs=[grid.order, grid.nnb, grid.nbr, *grid.slots, int(grid.max_nb), grid.xr, state_in.masses,
