@@ -41,12 +41,12 @@ def _throughput(out: Path) -> list[str]:
         m = doc.get("machine", {})
         lines += [f"### {name} ({m.get('device_name', '?')}, warp {m.get('warp_version', '?')}, "
                   f"code {m.get('git', '?')}; copy bandwidth of this run {bw / 1e9:.0f} GB/s)", "",
-                  "| case | variant | N | sorts | list builds/step | ms/step | PS/s | est. GB/s "
-                  "| % of copy BW | target |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---|"]
+                  "| case | variant | N | sorts | list builds/step | ms/step | graph GPU ms/step | PS/s | est. GB/s "
+                  "| % of copy BW | target |", "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|"]
         for r in doc.get("rows", []):
             if "skipped" in r:
                 lines.append(f"| {r['case']} | {r.get('variant', '')} | {r['N']:,} | - | - | skipped: {r['skipped']} "
-                             "| | | | |")
+                             "| | | | | |")
                 continue
             tgt = TARGETS.get((r["case"], r["N"]))
             verdict = ""
@@ -57,7 +57,7 @@ def _throughput(out: Path) -> list[str]:
             variant = r.get("variant", "").replace("neighbor_list=True,", "").replace("neighbor_list=True", "list")
             lines.append(f"| {r['case']} | {variant} | {r['N']:,} | {r.get('sorts', 0)} | "
                          f"{r.get('list_builds_per_step', float('nan')):.3f} | {r['ms_per_step']:.4g} | "
-                         f"{r['PS_per_s']:.3g} | "
+                         f"{r.get('graph_gpu_ms_per_step', float('nan')):.4g} | {r['PS_per_s']:.3g} | "
                          f"{r['achieved_Bps'] / 1e9:.0f} | {100 * r['fraction_of_copy_bw']:.0f} | {verdict} |")
         lines.append("")
     return lines

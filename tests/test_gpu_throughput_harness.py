@@ -230,3 +230,23 @@ def test_report_lists_skipped_rows_outside_the_step_table():
     table = [ln for ln in text.splitlines() if ln.startswith("| lj |")]
     assert table == [table[0]] and "| 1,000 |" in table[0]
     assert "- skipped: lj N = 100,000: estimated 300 s > --cpu-budget 120 s" in text
+
+
+def test_report_shows_the_host_share_of_captured_graphs():
+    """A CUDA row with the GPU time of its whole captured graphs gets a line in the graph table:
+    wall 0.64 ms/step against 0.52 ms inside the graphs is an 18.8 % host share. On the CPU
+    (no graph activity timing) the rows carry no such column and the table is left out."""
+    info = {"device_name": "GPU", "device": "cuda:0", "warp_version": wp.__version__, "numpy_version": np.__version__,
+            "python_version": "3", "cpu_model": "x", "cpu_cores": 1, "load_average": "0", "date_utc": "now",
+            "git": "abc"}
+    bw = {"copy_bytes": 2e8, "copy_bandwidth_Bps": 1e12}
+    row = {"case": "lj", "variant": "cells", "N": 1_000_000, "neighbours_interior": 55.0, "neighbours_all": 52.0,
+           "ms_per_step": 0.64, "PS_per_s": 1.56e9, "achieved_Bps": 9.7e11, "fraction_of_copy_bw": 0.23,
+           "bytes_per_particle_step": 619.0, "steps": 1498, "dt_s": 0.005, "host_cpu_fraction": 1.0,
+           "capture_chunk": 14, "graph_gpu_ms_per_step": 0.52}
+    text = gt.markdown(info, bw, [row], "cmd")
+    assert "| lj | cells | 1,000,000 | 14 | 0.64 | 0.52 | 18.8 % |" in text
+    plain = {k: v for k, v in row.items() if k != "graph_gpu_ms_per_step"}
+    assert "Whole captured graphs" not in gt.markdown(info, bw, [plain], "cmd")
+    st, solver, dt, _ = gt.setup_lj(500, "cpu", {})
+    assert gt.graph_gpu_time(solver, st, dt) == {}

@@ -124,6 +124,7 @@ from .throughput_measure import (  # noqa: F401  (every name stays reachable fro
     fcc_cluster,
     free_bytes,
     git_state,
+    graph_gpu_time,
     grid_cells,
     interior_lj_pe,
     kernel_breakdown,
@@ -152,6 +153,10 @@ def _sort_columns(row: dict, solver, state) -> None:
 
 
 def _breakdown(row: dict, solver, state, dt: float) -> None:
+    try:
+        row.update(graph_gpu_time(solver, state, dt))
+    except Exception as e:  # noqa: BLE001 - a profiling failure must not lose the timing
+        row["graph_gpu_error"] = f"{type(e).__name__}: {e}"
     if KERNEL_STEPS > 0:
         try:
             row["kernels"] = kernel_breakdown(solver, state, dt, KERNEL_STEPS)

@@ -389,6 +389,26 @@ def kernel_breakdown(solver, state, dt: float, steps: int = 20) -> list[dict]:
     return sorted(out, key=lambda d: -d["us_per_step"])
 
 
+def graph_gpu_time(solver, state, dt: float, launches: int = 3) -> dict:
+    """GPU time of whole captured graphs of ``solver.simulate`` (after :func:`time_loop`, whose
+    ``capture_chunk`` it reuses), from Warp's CUDA activity timing of graph launches: what the
+    device spends inside the graphs, conditional nodes and the gaps between their kernels
+    included, without the host's work between two graphs (the list statistics read back after
+    each). Wall ms/step minus this is the host's share; this minus the plain steps' kernel sum
+    (:func:`kernel_breakdown`) is the in-graph overhead. ``{}`` on the CPU."""
+    import warp as wp
+
+    if not wp.get_device(state.device).is_cuda:
+        return {}
+    chunk = max(int(solver.capture_chunk), 1)
+    wp.synchronize_device(state.device)
+    wp.timing_begin(cuda_filter=wp.TIMING_GRAPH)
+    solver.simulate(state, dt, chunk * launches, check=False)
+    res = wp.timing_end()
+    total = sum(float(r.elapsed) for r in res)
+    return {"graph_gpu_ms_per_step": total / (chunk * launches), "graph_launches_timed": len(res)}
+
+
 def grid_cells(solver, state) -> int:
     """Cells of the solver's hash grid (from ``grid_for(state).dims`` when available)."""
     try:

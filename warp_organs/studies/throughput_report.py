@@ -63,6 +63,18 @@ def markdown(info: dict, bw: dict, rows: list[dict], command: str) -> str:
                 lines.append(f"| {r['case']} | {r['variant']} | {r['N']:,} | {k['activity']} | "
                              f"{k['us_per_step']:.2f} | {k['launches_per_step']:.2g} |")
         lines.append("")
+    graphs = [r for r in rows if r.get("graph_gpu_ms_per_step")]
+    if graphs:
+        lines += ["Whole captured graphs: GPU time per step (Warp CUDA activity timing of the graph launches) "
+                  "against the wall time per step of the timed loop; the difference is the host's work "
+                  "between two graphs:", "",
+                  "| case | variant | N | steps/graph | wall ms/step | graph GPU ms/step | host share |",
+                  "|---|---|---:|---:|---:|---:|---:|"]
+        for r in graphs:
+            g, w = r["graph_gpu_ms_per_step"], r["ms_per_step"]
+            lines.append(f"| {r['case']} | {r['variant']} | {r['N']:,} | {r.get('capture_chunk', '')} | {w:.4g} | "
+                         f"{g:.4g} | {100 * (1 - g / w):.1f} % |")
+        lines.append("")
     for r in rows:
         if r.get("kernels_error"):
             lines.append(f"- kernel breakdown failed for {r['case']} N = {r['N']:,}: {r['kernels_error']}")
