@@ -131,8 +131,6 @@ class ListBuild:
     """Unit [mm] of the displacement statistic ``stats[2]``."""
     store_all: int
     """1: store every candidate, advance the count if kept (the CPU); 0: store the kept only."""
-    unroll: int
-    """4: with ``store_all = 0``, four candidates per iteration (:func:`list_run4`); else 1."""
 
 
 @wp.func
@@ -586,55 +584,70 @@ def list_from_grid(grid: wp.uint64, tid: int, i: int, xi: wp.vec3, Ri: float, rq
     return k
 
 
-@wp.kernel
-def nlist_build_kernel(grid: wp.uint64, p: ListParticles, lst: VerletList, xr: wp.array(dtype=wp.vec4),
-                       nbr: wp.array(dtype=int), cells: CellIndex, b: ListBuild):
-    """If ``flag[0]`` is set: list every active ``j != i`` within ``factor (R_i + R_j) + skin``
-    (grid just built from the current positions; ``order``, ``inv`` and the cell index just set
-    by :func:`nlist_order_kernel`, ``xr`` by :func:`nlist_gather_kernel`), storing each
-    neighbour's cell-order slot; otherwise return at once (a gated build: an ordinary node of a
-    captured graph).
+def _make_nlist_build(unroll: int):
+    UNROLL = int(unroll)
 
-    Candidates come from the cell index (:func:`list_from_cells`): for each cell the query box
-    touches, the contiguous run of slots ``[cstart, cend)`` of the copy ``xr``, so a candidate
-    costs one sequential 16-byte load and its slot is known without a lookup. If the index is
-    flagged bad (``cell_bad[0]``), the grid is queried instead (:func:`list_from_grid`: same set
-    of neighbours, found in another order).
+    def _nlist_build(grid: wp.uint64, p: ListParticles, lst: VerletList, xr: wp.array(dtype=wp.vec4),
+                     nbr: wp.array(dtype=int), cells: CellIndex, b: ListBuild):
+        """If ``flag[0]`` is set: list every active ``j != i`` within ``factor (R_i + R_j) + skin``
+        (grid just built from the current positions; ``order``, ``inv`` and the cell index just set
+        by :func:`nlist_order_kernel`, ``xr`` by :func:`nlist_gather_kernel`), storing each
+        neighbour's cell-order slot; otherwise return at once (a gated build: an ordinary node of a
+        captured graph).
 
-    ``half = 1`` (the CPU's half lists, :func:`lj126_half_forces_kernel`) keeps only neighbours
-    in later slots (``u > t``): each pair once, and a cell's run is entered at ``t + 1``, so half
-    the candidates are never read.
+        Candidates come from the cell index (:func:`list_from_cells`): for each cell the query box
+        touches, the contiguous run of slots ``[cstart, cend)`` of the copy ``xr``, so a candidate
+        costs one sequential 16-byte load and its slot is known without a lookup. If the index is
+        flagged bad (``cell_bad[0]``), the grid is queried instead (:func:`list_from_grid`: same set
+        of neighbours, found in another order).
 
-    ``store_all = 1`` (the CPU) writes every candidate into the next free slot and advances the
-    count only if it is kept: no branch on the distance test, which a serial core mispredicts.
-    On CUDA (``store_all = 0``) only kept candidates are stored: the threads of a warp sit at
-    different slot counts, so each store is a scattered sector write, and storing every
-    candidate (several times the kept ones) made a build several times slower (both figures in
-    BENCHMARKS.md).
+        ``half = 1`` (the CPU's half lists, :func:`lj126_half_forces_kernel`) keeps only neighbours
+        in later slots (``u > t``): each pair once, and a cell's run is entered at ``t + 1``, so half
+        the candidates are never read.
 
-    Before overwriting ``x_ref`` it records in ``stats[2]`` the largest distance moved since the
-    previous build (units of ``pad_unit``). ``stats[0]`` = largest neighbour count among the
-    particles with more than ``max_nb``, ``stats[1]`` = how many there are at the last build
-    (reset by :func:`nlist_order_kernel`; atomics only on overflow: no contention), ``stats[3]`` counts the builds
-    the displacement check triggered (``flag[0] == 1``) and ``builds[0]`` all builds (thread 0).
-    """
-    tid = wp.tid()
-    if b.flag[0] == 0:
-        return
-    i = lst.order[tid]
-    k = int(0)
-    if build_start(tid, i, p, b) != 0:
-        xi = p.x[i]
-        Ri = p.radius[i]
-        rq = lst.factor * (Ri + lst.r_max) + lst.skin
-        if b.cell_bad[0] == 0:
-            k = list_from_cells(tid, xi, Ri, rq, lst, xr, nbr, cells, b.store_all, b.unroll)
-        else:
-            k = list_from_grid(grid, tid, i, xi, Ri, rq, p, lst, nbr)
-    lst.nnb[tid] = k
-    if k > lst.max_nb:
-        wp.atomic_max(b.stats, 0, k)
-        wp.atomic_add(b.stats, 1, 1)
+        ``store_all = 1`` (the CPU) writes every candidate into the next free slot and advances the
+        count only if it is kept: no branch on the distance test, which a serial core mispredicts.
+        On CUDA (``store_all = 0``) only kept candidates are stored: the threads of a warp sit at
+        different slot counts, so each store is a scattered sector write, and storing every
+        candidate (several times the kept ones) made a build several times slower (both figures in
+        BENCHMARKS.md).
+
+        Before overwriting ``x_ref`` it records in ``stats[2]`` the largest distance moved since the
+        previous build (units of ``pad_unit``). ``stats[0]`` = largest neighbour count among the
+        particles with more than ``max_nb``, ``stats[1]`` = how many there are at the last build
+        (reset by :func:`nlist_order_kernel`; atomics only on overflow: no contention), ``stats[3]`` counts the builds
+        the displacement check triggered (``flag[0] == 1``) and ``builds[0]`` all builds (thread 0).
+
+        Two kernels from this source: ``nlist_build_kernel`` and ``nlist_build_unroll4_kernel``
+        (``Solver(build_unroll=4)``: the kept-only walk four candidates per iteration,
+        :func:`list_run4`). The count is a literal in each, so the compiler drops the other walk
+        and its registers.
+        """
+        tid = wp.tid()
+        if b.flag[0] == 0:
+            return
+        i = lst.order[tid]
+        k = int(0)
+        if build_start(tid, i, p, b) != 0:
+            xi = p.x[i]
+            Ri = p.radius[i]
+            rq = lst.factor * (Ri + lst.r_max) + lst.skin
+            if b.cell_bad[0] == 0:
+                k = list_from_cells(tid, xi, Ri, rq, lst, xr, nbr, cells, b.store_all, wp.static(UNROLL))
+            else:
+                k = list_from_grid(grid, tid, i, xi, Ri, rq, p, lst, nbr)
+        lst.nnb[tid] = k
+        if k > lst.max_nb:
+            wp.atomic_max(b.stats, 0, k)
+            wp.atomic_add(b.stats, 1, 1)
+
+    return wp.kernel(_nlist_build, name="nlist_build_unroll4_kernel" if UNROLL == 4 else "nlist_build_kernel")
+
+
+nlist_build_kernel = _make_nlist_build(1)
+"""The gated list build (see :func:`_make_nlist_build`), one candidate per iteration."""
+nlist_build_unroll4_kernel = _make_nlist_build(4)
+"""The same, the kept-only walk four candidates per iteration (``Solver(build_unroll=4)``)."""
 
 
 # ---------------------------------------------------------------- own cell grid (neighbor_grid="cells")

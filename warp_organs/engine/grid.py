@@ -32,6 +32,7 @@ from ..kernels.neighbors import (
     chunk_scan_kernel,
     chunk_sum_kernel,
     nlist_build_kernel,
+    nlist_build_unroll4_kernel,
     nlist_check_kernel,
     nlist_clear_kernel,
     nlist_gather_check_kernel,
@@ -433,19 +434,20 @@ class NeighborGrid:
         """The build's gate, reference state and statistics
         (:class:`~warp_organs.kernels.neighbors.ListBuild`). Cached."""
         key = (id(self.flag), id(self.cell_bad), id(self.x_ref), id(self.r_ref), id(self.stats), id(self.build_count),
-               float(self.pad_unit), int(self.store_all), int(self.build_unroll))
+               float(self.pad_unit), int(self.store_all))
         return self._struct("build", key, self._make_build_struct)
 
     def _make_build_struct(self) -> ListBuild:
         s = ListBuild()
         s.flag, s.cell_bad, s.x_ref, s.r_ref = self.flag, self.cell_bad, self.x_ref, self.r_ref
         s.stats, s.builds = self.stats, self.build_count
-        s.pad_unit, s.store_all, s.unroll = float(self.pad_unit), int(self.store_all), int(self.build_unroll)
+        s.pad_unit, s.store_all = float(self.pad_unit), int(self.store_all)
         return s
 
     def _build_list(self, state) -> None:
         """The (flag-gated) list build from the current cell order and index."""
-        wp.launch(nlist_build_kernel, dim=state.count,
+        kern = nlist_build_unroll4_kernel if self.build_unroll == 4 else nlist_build_kernel
+        wp.launch(kern, dim=state.count,
                   inputs=[self.grid.id, self.particles_struct(state), self.list_struct(state), self.xr, self.nbr,
                           self.cell_struct(state.count), self.build_struct()], device=self.device,
                   block_dim=self.block_dim)
