@@ -215,13 +215,18 @@ def test_sweep_drops_options_a_variant_does_not_use():
                       "neighbor_list=True,neighbor_grid=cells,cell_order=morton,sort_every=64"]
 
 
+def _report_header(name: str, device: str, bandwidth: float) -> tuple[dict, dict]:
+    """The machine and copy-bandwidth records :func:`markdown` takes, for a report built by hand."""
+    info = {"device_name": name, "device": device, "warp_version": wp.__version__, "numpy_version": np.__version__,
+            "python_version": "3", "cpu_model": "x", "cpu_cores": 1, "load_average": "0", "date_utc": "now",
+            "git": "abc"}
+    return info, {"copy_bytes": 2e8, "copy_bandwidth_Bps": bandwidth}
+
+
 def test_report_lists_skipped_rows_outside_the_step_table():
     """A skipped row (too little memory, past --cpu-budget) has no timings: the markdown report
     names it below the tables instead of failing on its missing columns."""
-    info = {"device_name": "CPU", "device": "cpu", "warp_version": wp.__version__, "numpy_version": np.__version__,
-            "python_version": "3", "cpu_model": "x", "cpu_cores": 1, "load_average": "0", "date_utc": "now",
-            "git": "abc"}
-    bw = {"copy_bytes": 2e8, "copy_bandwidth_Bps": 1e10}
+    info, bw = _report_header("CPU", "cpu", 1e10)
     timed = {"case": "lj", "variant": "hash grid", "N": 1000, "neighbours_interior": 54.0, "neighbours_all": 40.0,
              "ms_per_step": 1.5, "PS_per_s": 6.7e5, "achieved_Bps": 1e9, "fraction_of_copy_bw": 0.1,
              "bytes_per_particle_step": 200.0, "steps": 10, "dt_s": 0.005, "host_cpu_fraction": 1.0}
@@ -236,10 +241,7 @@ def test_report_shows_the_host_share_of_captured_graphs():
     """A CUDA row with the GPU time of its whole captured graphs gets a line in the graph table:
     wall 0.64 ms/step against 0.52 ms inside the graphs is an 18.8 % host share. On the CPU
     (no graph activity timing) the rows carry no such column and the table is left out."""
-    info = {"device_name": "GPU", "device": "cuda:0", "warp_version": wp.__version__, "numpy_version": np.__version__,
-            "python_version": "3", "cpu_model": "x", "cpu_cores": 1, "load_average": "0", "date_utc": "now",
-            "git": "abc"}
-    bw = {"copy_bytes": 2e8, "copy_bandwidth_Bps": 1e12}
+    info, bw = _report_header("GPU", "cuda:0", 1e12)
     row = {"case": "lj", "variant": "cells", "N": 1_000_000, "neighbours_interior": 55.0, "neighbours_all": 52.0,
            "ms_per_step": 0.64, "PS_per_s": 1.56e9, "achieved_Bps": 9.7e11, "fraction_of_copy_bw": 0.23,
            "bytes_per_particle_step": 619.0, "steps": 1498, "dt_s": 0.005, "host_cpu_fraction": 1.0,
