@@ -6,7 +6,9 @@
 Rows: the per-cell walk of the cell index (``CellIndex.dense = 0``; the CPU's default, and the
 build before issue 25), the x-row runs (CUDA's default), Morton cell order, half-width cells
 (row runs) and both, and the row runs four candidates per iteration (``Solver(build_unroll=4)``;
-the kept-only build only: the CPU's store-all build ignores it). Each row is the best of
+the kept-only build only: the CPU's store-all build ignores it); the "whole boxes" rows walk every
+cell of each query box (``Solver(build_trim=False)``), the others skip the cells the query sphere
+misses (the default). Each row is the best of
 ``--repeat`` flag-forced builds (``NeighborGrid._build_list``, synchronised), after one untimed
 build; the mean list length shows the lists are the same.
 """
@@ -19,10 +21,12 @@ import time
 import numpy as np
 import warp as wp
 
-VARIANTS = [("per cell (the CPU's walk)", {}, 0), ("row runs (CUDA's walk)", {}, 1),
+VARIANTS = [("per cell (the CPU's walk)", {}, 0), ("per cell, whole boxes", {"build_trim": False}, 0),
+            ("row runs (CUDA's walk)", {}, 1), ("row runs, whole boxes", {"build_trim": False}, 1),
             ("morton", {"cell_order": "morton"}, 1), ("cell_scale 0.5", {"cell_scale": 0.5}, 1),
             ("morton, cell_scale 0.5", {"cell_order": "morton", "cell_scale": 0.5}, 1),
-            ("row runs, 4 candidates per iteration", {"build_unroll": 4}, 1)]
+            ("row runs, 4 candidates per iteration", {"build_unroll": 4}, 1),
+            ("row runs, 4 per iteration, whole boxes", {"build_unroll": 4, "build_trim": False}, 1)]
 
 
 def main(argv=None) -> list[dict]:

@@ -131,6 +131,8 @@ class ListBuild:
     """Unit [mm] of the displacement statistic ``stats[2]``."""
     store_all: int
     """1: store every candidate, advance the count if kept (the CPU); 0: store the kept only."""
+    trim: int
+    """1: skip the cells of the query box the query sphere misses (:func:`list_from_cells`)."""
 
 
 @wp.func
@@ -538,22 +540,68 @@ def list_row(tid: int, xi: wp.vec3, Ri: float, lo_x: int, hi_x: int, wx0: int, w
 
 
 @wp.func
+def slab_gap(s: float, c: int, whole: int):
+    """Distance [cells] from scaled coordinate ``s`` to the slab ``[c, c + 1)`` of virtual cell
+    ``c`` along one axis; 0 when ``whole`` (the axis' query range was clipped to the grid, so a
+    physical cell may stand for several virtual ones and none may be skipped)."""
+    if whole != 0:
+        return 0.0
+    return wp.max(wp.max(float(c) - s, s - float(c + 1)), 0.0)
+
+
+@wp.func
 def list_from_cells(tid: int, xi: wp.vec3, Ri: float, rq: float, lst: VerletList, xr: wp.array(dtype=wp.vec4),
-                    nbr: wp.array(dtype=int), cells: CellIndex, store_all: int, unroll: int):
+                    nbr: wp.array(dtype=int), cells: CellIndex, store_all: int, unroll: int, trim: int):
     """Row ``tid`` from the cell index: the runs of every cell the query box ``xi +- rq`` touches,
     in the grid's cell order (wrapped coordinates advance by one with a compare), row by row
-    (:func:`list_row`). Returns the neighbour count."""
+    (:func:`list_row`). Returns the neighbour count.
+
+    With ``trim`` the walk skips the cells of the box that the query sphere misses: an x-row whose
+    (y, z) cross-section lies ``rq`` or farther from ``xi``, and the ends of a row beyond the
+    sphere's chord (``sqrt(rq^2 - d_yz^2)``). No candidate in a skipped cell can be kept (each is
+    ``rq`` or farther, and a pair is kept only within ``factor (R_i + R_j) + skin <= rq``), so the
+    row lists the same entries in the same slots from about 24 % fewer candidates (20.6 of the
+    box's 27 cell volumes, when cells are ``rq`` wide). The distances are in cells, from the same
+    ``x / cell_w`` products that binned the particles, with a pad of 1e-4 of ``rq`` and the
+    products' rounding; an axis whose range was clipped to the grid (a physical cell standing for
+    several virtual ones) is never trimmed."""
     dims = cells.dims
+    inv_w = 1.0 / cells.cell_w
     lo, hi, w0 = query_box(xi, rq, cells)
+    s = xi * inv_w
+    rqc = rq * inv_w * 1.0001 + 1.0e-6 * (wp.abs(s[0]) + wp.abs(s[1]) + wp.abs(s[2]) + 1.0)
+    rqc2 = rqc * rqc
+    whole_x = wp.where(hi[0] - lo[0] + 1 == dims[0], 1, 0)  # clipped, or exactly the grid: keep whole
+    whole_y = wp.where(hi[1] - lo[1] + 1 == dims[1], 1, 0)
+    whole_z = wp.where(hi[2] - lo[2] + 1 == dims[2], 1, 0)
+    if trim == 0:
+        whole_x = 1
+        whole_y = 1
+        whole_z = 1
     wy0 = w0[1]
     wz = w0[2]
     k = int(0)
     cz = lo[2]
     while cz <= hi[2]:
+        gz = slab_gap(s[2], cz, whole_z)
         wy = wy0
         cy = lo[1]
         while cy <= hi[1]:
-            k = list_row(tid, xi, Ri, lo[0], hi[0], w0[0], wy, wz, lst, xr, nbr, cells, store_all, unroll, k)
+            gy = slab_gap(s[1], cy, whole_y)
+            g2 = gy * gy + gz * gz
+            if g2 < rqc2:  # the row meets the sphere (always, untrimmed: g2 = 0)
+                lx = lo[0]
+                hx = hi[0]
+                wx = w0[0]
+                if whole_x == 0:  # the chord's cells only
+                    h = wp.sqrt(rqc2 - g2)
+                    lx = wp.max(lo[0], cell_coord(s[0] - h))
+                    hx = wp.min(hi[0], cell_coord(s[0] + h))
+                    wx += lx - lo[0]  # fewer than dims[0] cells on: one wrap at most
+                    if wx >= dims[0]:
+                        wx -= dims[0]
+                if lx <= hx:
+                    k = list_row(tid, xi, Ri, lx, hx, wx, wy, wz, lst, xr, nbr, cells, store_all, unroll, k)
             cy += 1
             wy = wrap_next(wy, dims[1])
         cz += 1
@@ -633,7 +681,7 @@ def _make_nlist_build(unroll: int):
             Ri = p.radius[i]
             rq = lst.factor * (Ri + lst.r_max) + lst.skin
             if b.cell_bad[0] == 0:
-                k = list_from_cells(tid, xi, Ri, rq, lst, xr, nbr, cells, b.store_all, wp.static(UNROLL))
+                k = list_from_cells(tid, xi, Ri, rq, lst, xr, nbr, cells, b.store_all, wp.static(UNROLL), b.trim)
             else:
                 k = list_from_grid(grid, tid, i, xi, Ri, rq, p, lst, nbr)
         lst.nnb[tid] = k

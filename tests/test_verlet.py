@@ -872,3 +872,81 @@ def test_fused_step_float32_sums(device):
     for bad in ("float16", "double", None, 32):
         with pytest.raises(WarpOrgansError, match="fused_sum"):
             Solver([lj], device=device, fused_sum=bad)
+
+
+def test_trimmed_list_build_lists_the_same_entries(device):
+    """``Solver(build_trim=True)`` (the default) skips the cells of each query box that the query
+    sphere misses. No skipped cell can hold a kept neighbour, so the lists are the same, row for
+    row and slot for slot, as the whole box's: with the hash grid's index, the own grid's per-cell
+    walk, its x-row runs and Morton cells; both store modes; a dense 3D gas with 2:1 radii, copies
+    of it whole grid periods apart (the hash grid wraps: unrelated cells share a bucket), a 2D
+    sheet (one cell in z: that axis is never trimmed) and cells a quarter of the query radius
+    wide in a small cluster (query boxes wider than the grid: clipped axes stay whole). Forces and a 30-step hot
+    run follow bit for bit; a non-bool is refused."""
+    from warp_organs.errors import WarpOrgansError
+
+    rng = np.random.default_rng(11)
+    lj = LennardJones(epsilon=0.05)
+    gas = _gas(device, n=1000, seed=5)
+    x = gas.positions.numpy()[: gas.count].astype(np.float64)
+    spread = ParticleState(16, device=device)
+    spread.add(x + rng.integers(0, 5, size=(x.shape[0], 1)) * 60.0 * np.array([7.0, 3.0, 5.0]), gas.radii_numpy())
+    k = 30
+    g2 = np.stack(np.meshgrid(np.arange(k) * 2.1, np.arange(k) * 2.1, indexing="ij"), -1).reshape(-1, 2)
+    flat = ParticleState(16, device=device, dim=2)
+    flat.add(np.c_[g2 + rng.uniform(-0.15, 0.15, size=g2.shape), np.zeros(len(g2))],
+             np.where(rng.random(len(g2)) < 0.5, 0.5, 1.0))
+    cases = [(gas, None), (spread, None), (flat, None), (_gas(device, n=40, seed=2), 0.25)]
+    variants = ({"neighbor_grid": "hash"}, {"neighbor_grid": "cells", "row_runs": False},
+                {"neighbor_grid": "cells", "row_runs": True}, {"neighbor_grid": "cells", "cell_order": "morton"})
+    checked = 0
+    for st, scale in cases:
+        for kw in variants:
+            kw = dict(kw)
+            runs = kw.pop("row_runs", None)
+            for store_all in (0, 1):
+                lists = []
+                for trim in (False, True):
+                    s = Solver([lj], device=device, neighbor_half=False, build_trim=trim, cell_scale=scale, **kw)
+                    _forces(s, st)
+                    g = s.grid_for(st)
+                    assert g.build_trim is trim and int(g.cell_bad.numpy()[0]) == 0
+                    if runs is not None:
+                        g.row_runs = runs
+                    g.store_all = store_all
+                    g.nbr.fill_(-7)
+                    g._build_now(st)
+                    n = st.count
+                    nnb = g.nnb.numpy()[:n].copy()
+                    e = g.nbr.numpy().copy()
+                    if store_all:  # the slots past a row's count hold rejected candidates: not entries
+                        sk, stt = g.slots
+                        kk = np.arange(g.max_nb)
+                        idx = kk[None, :] * sk + np.arange(n)[:, None] * stt
+                        e = np.where(kk[None, :] < nnb[:, None], e[idx], -1)
+                    lists.append((nnb, e, g.order.numpy()[:n].copy(), tuple(g.dims), g.cell))
+                (n0, e0, o0, d0, c0), (n1, e1, o1, d1, c1) = lists
+                assert d0 == d1 and c0 == c1
+                assert np.array_equal(o0, o1) and np.array_equal(n0, n1) and np.array_equal(e0, e1), (kw, scale, store_all)
+                assert n0.mean() > 5 and n0.max() <= g.max_nb
+                if scale is not None:  # the case does clip: boxes wider than the grid on some axis
+                    span = 2 * (lj.range_factor * 2 * st.radius_max + g.skin) / g.cell
+                    assert span + 1 > min(g.dims)
+                checked += 1
+    assert checked == 32
+
+    def hot(trim):
+        st = _gas(device, n=900, seed=4)
+        wp.copy(st.velocities, wp.array(np.random.default_rng(6).normal(scale=3.0, size=(st.count, 3))
+                                         .astype(np.float32), dtype=wp.vec3, device=device), count=st.count)
+        s = Solver([lj], device=device, neighbor_grid="cells", neighbor_half=False, build_trim=trim)
+        f = _forces(s, st)
+        s.simulate(st, 2e-3, 30)
+        assert int(s.grid_for(st).build_count.numpy()[0]) > 2
+        return f, st.positions.numpy()[: st.count].copy()
+
+    (f0, x0), (f1, x1) = hot(False), hot(True)
+    assert np.array_equal(f0, f1) and np.array_equal(x0, x1)
+    for bad in (0, 1, "yes", None):
+        with pytest.raises(WarpOrgansError, match="build_trim"):
+            Solver([lj], device=device, build_trim=bad)

@@ -115,7 +115,8 @@ class NeighborGrid:
 
     def __init__(self, device: str, dim: int = 3, *, verlet: bool = False, skin_factor: float = 0.3,
                  lanes: int = 1, half: bool = False, cells: bool = False, cell_order: str = "rows",
-                 cell_scale: float | None = None, block_dim: int = 256, build_unroll: int = 1):
+                 cell_scale: float | None = None, block_dim: int = 256, build_unroll: int = 1,
+                 build_trim: bool = True):
         if cell_order not in ("rows", "morton"):
             raise WarpOrgansError(f"NeighborGrid: cell_order must be 'rows' or 'morton', got {cell_order!r}")
         self.device = device
@@ -151,6 +152,10 @@ class NeighborGrid:
         self.build_unroll: int = int(build_unroll)
         """Candidates per iteration of the kept-only list build (1 or 4; ``Solver(build_unroll=)``;
         the CPU's store-all build ignores it)."""
+        self.build_trim: bool = bool(build_trim)
+        """The list build skips the cells of each query box that the query sphere misses (the same
+        lists from fewer candidates; ``Solver(build_trim=)``,
+        :func:`~warp_organs.kernels.neighbors.list_from_cells`)."""
         self.block_dim: int = int(block_dim)
         """Threads per block of the list build and the list force kernels on CUDA
         (``Solver(list_block_dim=)``; Warp's default 256)."""
@@ -434,14 +439,14 @@ class NeighborGrid:
         """The build's gate, reference state and statistics
         (:class:`~warp_organs.kernels.neighbors.ListBuild`). Cached."""
         key = (id(self.flag), id(self.cell_bad), id(self.x_ref), id(self.r_ref), id(self.stats), id(self.build_count),
-               float(self.pad_unit), int(self.store_all))
+               float(self.pad_unit), int(self.store_all), bool(self.build_trim))
         return self._struct("build", key, self._make_build_struct)
 
     def _make_build_struct(self) -> ListBuild:
         s = ListBuild()
         s.flag, s.cell_bad, s.x_ref, s.r_ref = self.flag, self.cell_bad, self.x_ref, self.r_ref
         s.stats, s.builds = self.stats, self.build_count
-        s.pad_unit, s.store_all = float(self.pad_unit), int(self.store_all)
+        s.pad_unit, s.store_all, s.trim = float(self.pad_unit), int(self.store_all), int(self.build_trim)
         return s
 
     def _build_list(self, state) -> None:

@@ -148,6 +148,12 @@ class Solver:
         forces then differ from the float64 sums by float32 rounding of ~50-80 terms (tested
         below 1e-5 of the largest force). Default "float64" until a GPU timing shows float32
         faster (BENCHMARKS.md).
+    build_trim : bool
+        The list build (from the cell index) skips the cells of each particle's query box that
+        its query sphere misses: x-rows whose cross-section is out of range and the ends of a
+        row beyond the sphere's chord. The same lists, entry for entry and slot for slot, from
+        about a quarter fewer candidates (default True; False walks the whole box, for
+        side-by-side timings). Speed only.
     neighbor_half : bool, optional
         Half Verlet lists (each pair once; its force added to both ends, Newton's third law):
         half the pair evaluations and list candidates. None (default) = on for the CPU when
@@ -177,7 +183,7 @@ class Solver:
                  list_unroll: int | None = None, neighbor_grid: str | None = None,
                  fused_step: bool | None = None, sort_every: int = 0, cell_order: str | None = None,
                  cell_scale: float | None = None, list_block_dim: int = 256, fused_gather: bool = True,
-                 build_unroll: int = 1, fused_sum: str = "float64"):
+                 build_unroll: int = 1, fused_sum: str = "float64", build_trim: bool = True):
         wp.init()
         forces = []
         for t in terms:
@@ -253,6 +259,10 @@ class Solver:
             raise WarpOrgansError(f"Solver: fused_sum must be 'float64' or 'float32', got {fused_sum!r}")
         self.fused_sum: str = fused_sum
         """Accumulator of the fused step's pair-force sums ("float64", "float32")."""
+        if build_trim is not True and build_trim is not False:
+            raise WarpOrgansError(f"Solver: build_trim must be True or False, got {build_trim!r}")
+        self.build_trim: bool = bool(build_trim)
+        """The list build skips the query box's cells that the query sphere misses."""
         self.fused_gather: bool = bool(fused_gather)
         """Chained fused steps inside a :meth:`simulate` block write the next step's gather."""
         self._cells_refused: bool = False
@@ -294,7 +304,7 @@ class Solver:
                              skin_factor=self.neighbor_skin, lanes=self.list_lanes, half=self._half(state.device),
                              cells=self._cells(state.device), cell_order=self._cell_order(state.device),
                              cell_scale=self.cell_scale, block_dim=self.list_block_dim,
-                             build_unroll=self.build_unroll)
+                             build_unroll=self.build_unroll, build_trim=self.build_trim)
             self._grids[key] = g
         return g
 
