@@ -927,7 +927,8 @@ def test_trimmed_list_build_lists_the_same_entries(device):
                     lists.append((nnb, e, g.order.numpy()[:n].copy(), tuple(g.dims), g.cell))
                 (n0, e0, o0, d0, c0), (n1, e1, o1, d1, c1) = lists
                 assert d0 == d1 and c0 == c1
-                assert np.array_equal(o0, o1) and np.array_equal(n0, n1) and np.array_equal(e0, e1), (kw, scale, store_all)
+                same = np.array_equal(o0, o1) and np.array_equal(n0, n1) and np.array_equal(e0, e1)
+                assert same, (kw, scale, store_all)
                 assert n0.mean() > 5 and n0.max() <= g.max_nb
                 if scale is not None:  # the case does clip: boxes wider than the grid on some axis
                     span = 2 * (lj.range_factor * 2 * st.radius_max + g.skin) / g.cell
