@@ -37,7 +37,7 @@
 #                       draws the stored CPU rows beside the new CUDA ones                (~120 s)
 #   s. summary          summary.md: the numbers of every part                             (~5 s)
 #
-# GPU_SESSION_PARTS=tests,lj runs only those parts (names as above: env, hashgrid, tests, build, scenes_cpu, lj, lj_unroll, lj_chunk, lj_skin, lj_block, lj_gather, organ,
+# GPU_SESSION_PARTS=tests,lj runs only those parts (names as above: env, hashgrid, tests, build, scenes_cpu, lj, lj_unroll, lj_trim, lj_chunk, lj_skin, lj_block, lj_gather, organ,
 # fill, tests, scene_diff, scenes_cuda, bladder_diag, accuracy). $OUT ends with summary.md, status.txt and session.tar.gz
 # (every part's log and files).
 set -u
@@ -109,7 +109,8 @@ run_part tests 160 "cd $ROOT && $PY -P -m pytest -q -rs -p no:cacheprovider $TES
   tests/test_verlet.py::test_fused_cuda_step_agrees_with_cpu \
   tests/test_verlet.py::test_own_cell_grid_equals_hash_grid tests/test_verlet.py::test_morton_cells_and_narrow_cells_list_the_same_pairs \
   tests/test_verlet.py::test_list_block_dim_changes_no_result tests/test_verlet.py::test_chained_fused_steps_equal_single_steps \
-  tests/test_verlet.py::test_unrolled_list_build_lists_the_same_entries tests/test_verlet.py::test_fused_step_float32_sums"
+  tests/test_verlet.py::test_unrolled_list_build_lists_the_same_entries tests/test_verlet.py::test_fused_step_float32_sums \
+  tests/test_verlet.py::test_trimmed_list_build_lists_the_same_entries"
 # 0d. one list build of in.lj per cell-grid option (per-cell walk, row runs, Morton, half-width cells)
 run_part build 60 "$PY $ROOT/benchmarks/list_build_cost.py --device $DEV --n 1e5 && $PY $ROOT/benchmarks/list_build_cost.py --device $DEV --n 1e6"
 THR="from warp_organs.studies.throughput import main; import sys; main(sys.argv[1:])"
@@ -124,6 +125,11 @@ run_part lj 150 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --vari
 run_part lj_unroll 90 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --variants on \
   --sweep build_unroll=1,4 --sweep fused_sum=float64,float32 --sweep sort_every=64 --kernels 10 --seconds $SECONDS_PER_CASE --no-energy \
   --out $OUT/lj_unroll.json --markdown $OUT/lj_unroll.md"
+# 1g. in.lj: the list build skipping the query box's cells the query sphere misses (the default)
+#     against walking whole boxes (Solver(build_trim=False))
+run_part lj_trim 60 "$PY -c '$THR' --device $DEV --cases lj --sizes $LJ_SIZES --variants on \
+  --sweep build_trim=True,False --sweep sort_every=64 --kernels 10 --seconds $SECONDS_PER_CASE --no-energy \
+  --out $OUT/lj_trim.json --markdown $OUT/lj_trim.md"
 # 1f. in.lj: steps per captured graph (the host reads the list's statistics between graphs)
 run_part lj_chunk 70 "$PY -c '$THR' --device $DEV --cases lj --sizes $CHUNK_SIZES --variants on \
   --sweep capture_chunk=14,100,400 --sweep sort_every=64 --seconds $SECONDS_PER_CASE --no-energy \
