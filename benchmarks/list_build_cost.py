@@ -10,7 +10,8 @@ the kept-only build only: the CPU's store-all build ignores it); the "whole boxe
 cell of each query box (``Solver(build_trim=False)``), the others skip the cells the query sphere
 misses (the default). Each row is the best of
 ``--repeat`` flag-forced builds (``NeighborGrid._build_list``, synchronised), after one untimed
-build; the mean list length shows the lists are the same.
+build, the variants taking turns (round robin, so that a slow spell of a shared machine slows
+every row alike); the mean list length shows the lists are the same.
 """
 
 from __future__ import annotations
@@ -44,17 +45,18 @@ def main(argv=None) -> list[dict]:
     dev = a.device or ("cuda" if wp.get_cuda_device_count() > 0 else "cpu")
     n = int(a.n)
     x = _fcc_cluster(n, LJ_A)
-    rows = []
+    cases = []
     for label, kw, dense in VARIANTS:
         st = ParticleState(n, device=dev)
         st.add(x, np.full(len(x), R_LJ))
         s = Solver([LennardJones(cutoff=LJ_CUTOFF, clamp_ratio=LJ_CLAMP)], device=dev, neighbor_grid="cells",
                    neighbor_half=False, **kw)
         s.compute_forces(st)
-        g = s.grid_for(st)
-        make = grid_mod.NeighborGrid._make_cell_struct
+        cases.append((label, dense, st, s.grid_for(st), []))
+    make = grid_mod.NeighborGrid._make_cell_struct
 
-        def cell_struct(self, count, make=make, dense=dense):
+    def timed_build(g, st, dense):
+        def cell_struct(self, count, dense=dense):
             c = make(self, count)
             c.dense = dense
             return c
@@ -62,18 +64,23 @@ def main(argv=None) -> list[dict]:
         grid_mod.NeighborGrid._make_cell_struct = cell_struct
         try:
             g._structs.pop("cells", None)
-            times = []
-            for k in range(a.repeat + 1):
-                g.flag.fill_(2)
-                wp.synchronize_device(dev)
-                t = time.perf_counter()
-                g._build_list(st)
-                wp.synchronize_device(dev)
-                if k:
-                    times.append(time.perf_counter() - t)
+            g.flag.fill_(2)
+            wp.synchronize_device(dev)
+            t = time.perf_counter()
+            g._build_list(st)
+            wp.synchronize_device(dev)
+            return time.perf_counter() - t
         finally:
             grid_mod.NeighborGrid._make_cell_struct = make
             g._structs.pop("cells", None)
+
+    for k in range(a.repeat + 1):  # round robin: a slow spell of a shared machine hits every row alike
+        for _label, dense, st, g, times in cases:
+            dt = timed_build(g, st, dense)
+            if k:
+                times.append(dt)
+    rows = []
+    for label, _dense, _st, g, times in cases:
         r = {"variant": label, "device": f"{dev} ({wp.get_device(dev).name})", "N": n, "dims": tuple(g.dims),
              "build_ms": 1e3 * min(times), "mean_list": float(g.nnb.numpy()[:n].mean())}
         rows.append(r)
