@@ -185,7 +185,7 @@ def test_harness_sweep_side_by_side():
 
 
 def test_swept_capture_chunk_is_the_timed_graph_size():
-    """--sweep capture_chunk=N: the timed loop launches graphs of N steps (not its ~20 ms
+    """--sweep capture_chunk=N: the timed loop launches graphs of N steps (not its own ~0.25 s
     choice), so the row's steps are whole multiples of N and each row reports its own N."""
     rows = gt.main(["--device", "cpu", "--sizes", "800", "--cases", "lj,organ", "--seconds", "0.05",
                     "--variants", "on", "--sweep", "capture_chunk=3,7", "--no-energy"])
@@ -195,6 +195,25 @@ def test_swept_capture_chunk_is_the_timed_graph_size():
     for r in timed:
         assert r["steps"] % r["capture_chunk"] == 0 and r["steps"] > 0
         assert r["variant"].endswith(f"capture_chunk={r['capture_chunk']}")
+
+
+def test_timed_graphs_run_about_graph_s_each():
+    """Without a chunk the timed loop sizes its graphs to ~``graph_s`` of steps (one plain step
+    timed first), within 2 .. ``max_chunk``; the timed steps are whole graphs."""
+    from warp_organs.engine import LennardJones, ParticleState, Solver
+    from warp_organs.studies.throughput_measure import time_loop
+
+    rng = np.random.default_rng(2)
+    k = 6
+    x = np.stack(np.meshgrid(*[np.arange(k) * 1.1] * 3, indexing="ij"), -1).reshape(-1, 3)
+    st = ParticleState(k ** 3, device="cpu")
+    st.add(x + rng.uniform(-0.05, 0.05, size=x.shape), np.full(len(x), 0.5))
+    s = Solver([LennardJones(epsilon=0.01)], device="cpu")
+    long = time_loop(s, st, 1e-3, 0.01, max_chunk=9, graph_s=100.0)
+    short = time_loop(s, st, 1e-3, 0.01, graph_s=1e-9)
+    assert long["capture_chunk"] == 9 and short["capture_chunk"] == 2
+    for r in (long, short):
+        assert r["steps"] % r["capture_chunk"] == 0 and r["ms_per_step"] > 0
 
 
 def test_sweep_drops_options_a_variant_does_not_use():

@@ -44,7 +44,7 @@ Cases (each at N = 1e4, 1e5, 1e6, 4e6, and 1.6e7 for ``lj``, if the device memor
     and ~500 particles.
 
 Timing: kernels are compiled and the captured graph recorded (``Solver.simulate``, CUDA graph /
-Warp CPU graph of ``capture_chunk`` steps: ~20 ms of steps, or the value of ``--sweep
+Warp CPU graph of ``capture_chunk`` steps: ~0.25 s of steps, at most 400, or the value of ``--sweep
 capture_chunk=...``) before the clock starts; the timed loop is whole graph
 launches between two ``wp.synchronize_device`` calls, at least ``--seconds`` (default 1 s, >= 0.5
 s). PS/s = N x steps / seconds. When ``Solver`` has a ``neighbor_list=`` option (Verlet list with

@@ -319,11 +319,15 @@ def interior_lj_pe(x, rc: float = LJ_RC_SIGMA, depth: float | None = None) -> fl
     return e / max(len(inner), 1)
 
 
-def time_loop(solver, state, dt: float, seconds: float, max_chunk: int = 200, chunk: int | None = None) -> dict:
+def time_loop(solver, state, dt: float, seconds: float, max_chunk: int = 400, chunk: int | None = None,
+              graph_s: float = 0.25) -> dict:
     """Time whole captured-graph launches of ``solver.simulate`` for at least ``seconds``.
 
-    Compiles (one plain step), picks ``capture_chunk`` so one graph runs ~20 ms (2..max_chunk
-    steps; ``chunk``: that many instead, e.g. a swept ``capture_chunk``), captures and runs the
+    Compiles (one plain step), picks ``capture_chunk`` so one graph runs ~``graph_s`` (2..max_chunk
+    steps; ``chunk``: that many instead, e.g. a swept ``capture_chunk``). Long graphs, as a
+    production run would launch: on an NVIDIA H200 in.lj at 1e6 took 0.718 ms/step in graphs of
+    14 steps (the former ~20 ms choice), 0.646 in 100 and 0.626 in 400
+    (``benchmarks/results/gpu/session_2026-12-24b_h200``). Then it captures and runs the
     graph once (warm-up), then times an integer number of graph launches between two
     ``wp.synchronize_device`` calls. Returns steps, seconds, ms/step, capture_chunk and the host
     process CPU time of the timed loop (cpu_s).
@@ -338,7 +342,7 @@ def time_loop(solver, state, dt: float, seconds: float, max_chunk: int = 200, ch
     wp.synchronize_device(dev)
     per = max(time.perf_counter() - t, 1e-7)
     if chunk is None:
-        chunk = int(min(max(0.02 / per, 2), max_chunk))
+        chunk = int(min(max(graph_s / per, 2), max_chunk))
     chunk = int(chunk)
     solver.capture_chunk = chunk
     solver.simulate(state, dt, chunk, check=False)  # capture (+ run)
