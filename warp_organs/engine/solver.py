@@ -140,14 +140,14 @@ class Solver:
         1 or 4: list candidates per iteration of the CUDA list build (kept-only stores; the
         CPU's store-all build ignores it). 4 loads four candidates before any of their stores,
         so a GPU thread has four loads in flight instead of one; the same lists, entry for entry.
-        Speed only. Default 1 until a GPU timing shows 4 faster (BENCHMARKS.md).
+        Speed only. Default 1: 4 was slower at 1e6 on an H200 (BENCHMARKS.md).
     fused_sum : {"float64", "float32"}
         Accumulator of the fused step's 12-6 pair-force sums (``fused_step``; every other list
         kernel sums in float64). "float32" drops the three float32 -> float64 conversions and
         float64 additions per list entry, which on a GPU go through its slower float64 units;
         forces then differ from the float64 sums by float32 rounding of ~50-80 terms (tested
-        below 1e-5 of the largest force). Default "float64" until a GPU timing shows float32
-        faster (BENCHMARKS.md).
+        below 1e-5 of the largest force). Default "float64": on an H200 float32 was within
+        the spread of the float64 rows (BENCHMARKS.md).
     build_trim : bool
         The list build (from the cell index) skips the cells of each particle's query box that
         its query sphere misses: x-rows whose cross-section is out of range and the ends of a
