@@ -778,6 +778,22 @@ def test_chained_fused_steps_equal_single_steps(device):
     assert not g.xr_fresh
 
 
+def _hot_cells_run(device, lj, kept_only=False, **solver_kw):
+    """A hot 900-particle gas on the own cell grid (full lists), 30 steps with list rebuilds on
+    the way: ``(forces before, positions after)``. ``kept_only``: the CUDA build's store mode on
+    any device."""
+    st = _gas(device, n=900, seed=4)
+    wp.copy(st.velocities, wp.array(np.random.default_rng(6).normal(scale=3.0, size=(st.count, 3))
+                                     .astype(np.float32), dtype=wp.vec3, device=device), count=st.count)
+    s = Solver([lj], device=device, neighbor_grid="cells", neighbor_half=False, **solver_kw)
+    if kept_only:
+        s.grid_for(st).store_all = 0
+    f = _forces(s, st)
+    s.simulate(st, 2e-3, 30)
+    assert int(s.grid_for(st).build_count.numpy()[0]) > 2
+    return f, st.positions.numpy()[: st.count].copy()
+
+
 def test_unrolled_list_build_lists_the_same_entries(device):
     """``Solver(build_unroll=4)`` walks the kept-only list build four candidates per iteration
     (all four loads before any store): the same entries in the same slots, row for row, as the
@@ -820,18 +836,7 @@ def test_unrolled_list_build_lists_the_same_entries(device):
             checked += 1
     assert checked == 8
 
-    def hot(unroll):
-        st = _gas(device, n=900, seed=4)
-        wp.copy(st.velocities, wp.array(np.random.default_rng(6).normal(scale=3.0, size=(st.count, 3))
-                                         .astype(np.float32), dtype=wp.vec3, device=device), count=st.count)
-        s = Solver([lj], device=device, neighbor_grid="cells", neighbor_half=False, build_unroll=unroll)
-        s.grid_for(st).store_all = 0
-        f = _forces(s, st)
-        s.simulate(st, 2e-3, 30)
-        assert int(s.grid_for(st).build_count.numpy()[0]) > 2
-        return f, st.positions.numpy()[: st.count].copy()
-
-    (f1, x1), (f4, x4) = hot(1), hot(4)
+    (f1, x1), (f4, x4) = (_hot_cells_run(device, lj, kept_only=True, build_unroll=u) for u in (1, 4))
     assert np.array_equal(f1, f4) and np.array_equal(x1, x4)
     for bad in (0, 2, 8, True):
         with pytest.raises(WarpOrgansError, match="build_unroll"):
@@ -936,17 +941,7 @@ def test_trimmed_list_build_lists_the_same_entries(device):
                 checked += 1
     assert checked == 32
 
-    def hot(trim):
-        st = _gas(device, n=900, seed=4)
-        wp.copy(st.velocities, wp.array(np.random.default_rng(6).normal(scale=3.0, size=(st.count, 3))
-                                         .astype(np.float32), dtype=wp.vec3, device=device), count=st.count)
-        s = Solver([lj], device=device, neighbor_grid="cells", neighbor_half=False, build_trim=trim)
-        f = _forces(s, st)
-        s.simulate(st, 2e-3, 30)
-        assert int(s.grid_for(st).build_count.numpy()[0]) > 2
-        return f, st.positions.numpy()[: st.count].copy()
-
-    (f0, x0), (f1, x1) = hot(False), hot(True)
+    (f0, x0), (f1, x1) = (_hot_cells_run(device, lj, build_trim=t) for t in (False, True))
     assert np.array_equal(f0, f1) and np.array_equal(x0, x1)
     for bad in (0, 1, "yes", None):
         with pytest.raises(WarpOrgansError, match="build_trim"):

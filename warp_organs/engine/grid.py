@@ -16,13 +16,9 @@ import numpy as np
 import warp as wp
 
 from ..errors import WarpOrgansError
-from ..kernels.neighbors import (
+from ..kernels.cell_sort import (
     SCAN_CHUNK,
     SCAN_TOP,
-    CellIndex,
-    ListBuild,
-    ListParticles,
-    VerletList,
     cells_count_kernel,
     cells_index_kernel,
     cells_order_kernel,
@@ -31,6 +27,13 @@ from ..kernels.neighbors import (
     cells_scatter_kernel,
     chunk_scan_kernel,
     chunk_sum_kernel,
+    serial_scan_kernel,
+)
+from ..kernels.neighbors import (
+    CellIndex,
+    ListBuild,
+    ListParticles,
+    VerletList,
     nlist_build_kernel,
     nlist_build_unroll4_kernel,
     nlist_check_kernel,
@@ -39,7 +42,6 @@ from ..kernels.neighbors import (
     nlist_gather_kernel,
     nlist_inverse_kernel,
     nlist_order_kernel,
-    serial_scan_kernel,
 )
 from ..kernels.particle import iota_kernel, neighbor_count_kernel, neighbor_fill_kernel
 
