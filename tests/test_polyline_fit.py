@@ -37,6 +37,39 @@ def test_points_to_segments_is_exact():
     assert np.abs(points_to_segments(P, A, B) - _brute(P, A, B)).max() < 1e-9
 
 
+
+@pytest.mark.parametrize("k_near", [1, 3, 8])
+def test_nearest_segment_of_the_same_slice_is_exact(k_near):
+    # the error measure's query (fit_errors._SegmentIndex): nearest midpoints first, wider
+    # neighbourhoods and a ball query for the unsure points, long edges by brute force; every
+    # tier must give the nearest segment of the point's own slice, as the test of every pair does
+    from warp_organs.surface.fit_errors import _SegmentIndex
+
+    rng = np.random.default_rng(7)
+    A, B, tag, loops = [], [], [], []
+    for i in range(5):
+        n = 60 + 80 * i
+        th = np.sort(rng.uniform(0, 2 * np.pi, n))
+        poly = np.c_[(50 + 4 * i) * np.cos(th), (30 + 3 * i) * np.sin(th)]
+        if i % 2:
+            poly = np.vstack([poly, [[200.0 + 20 * i, 5.0]]])  # one very long edge
+        loops.append(poly)
+        A.append(poly)
+        B.append(np.roll(poly, -1, axis=0))
+        tag.append(np.full(len(poly), i))
+    A, B, tag = np.concatenate(A), np.concatenate(B), np.concatenate(tag)
+    P = np.r_[rng.uniform(-260, 260, (3000, 2)), 0.5 * (A + B) + rng.normal(0, 0.3, (len(A), 2))]
+    ptag = rng.integers(0, 5, len(P))
+    d, q = _SegmentIndex(A, B, tag).query(P, ptag, k_near)
+    expect = np.array([_brute(P[ptag == i], A[tag == i], B[tag == i]) for i in range(5)], dtype=object)
+    for i in range(5):
+        rows = ptag == i
+        assert np.abs(d[rows] - expect[i]).max() < 1e-9, i
+        # the closest point lies at that distance, on the slice's own polyline
+        assert np.abs(np.linalg.norm(P[rows] - q[rows], axis=1) - d[rows]).max() < 1e-9
+        assert _brute(q[rows], A[tag == i], B[tag == i]).max() < 1e-9
+
+
 def _rect(w, h, n_vertices=4, start=0):
     corners = np.array([[-w / 2, -h / 2], [w / 2, -h / 2], [w / 2, h / 2], [-w / 2, h / 2]])
     if n_vertices == 5:  # a planning system's extra vertex in the middle of an edge

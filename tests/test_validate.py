@@ -136,6 +136,44 @@ def test_polygon_geometry_has_one_home():
     assert w2.max() == 2 and np.array_equal(w2 == 2, (np.abs(X - 7.5) < 2.5) & (np.abs(Y - 7.5) < 2.5))
 
 
+
+def _crossings_pairwise(pts, polys):
+    """The ray test written out pair by pair (every point against every edge)."""
+    odd = np.zeros(len(pts), bool)
+    for p in polys:
+        a, b = p, np.roll(p, -1, axis=0)
+        for (ax, ay), (bx, by) in zip(a, b):
+            if ay == by:
+                continue
+            cond = (ay > pts[:, 1]) != (by > pts[:, 1])
+            xint = ax + (pts[:, 1] - ay) * ((bx - ax) / (by - ay))
+            odd ^= cond & (pts[:, 0] < xint)
+    return odd
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_even_odd_band_sweep_is_the_pairwise_test(seed):
+    # the inside test walks only each edge's band of heights (points sorted by y); it must
+    # answer as the test over every pair does, also for points at vertex heights (rounded
+    # coordinates: shared heights, horizontal edges), holes, and any chunk of pairs
+    rng = np.random.default_rng(seed)
+    n = int(rng.integers(4, 300))
+    th = np.sort(rng.uniform(0.0, 2.0 * np.pi, n))
+    r = 40.0 + 15.0 * rng.uniform(size=n)
+    outer = np.c_[r * np.cos(th), r * np.sin(th)] + [250.0, -120.0]
+    if seed % 2 == 0:
+        outer = np.round(outer)
+    polys = [outer, 0.3 * (outer[::-1] - outer.mean(axis=0)) + outer.mean(axis=0)]
+    pts = rng.uniform(-70.0, 70.0, (2000, 2)) + [250.0, -120.0]
+    if seed % 2 == 0:
+        pts = np.round(pts)
+    pts = np.r_[pts, outer, outer + [0.5, 0.0], outer - [0.5, 0.0]]
+    expect = _crossings_pairwise(pts, polys)
+    assert 0.05 < expect.mean() < 0.9
+    for chunk in (1 << 21, 97, 1):
+        assert np.array_equal(polyline.even_odd_inside(pts, polys, chunk=chunk), expect), chunk
+
+
 # ============================================================================ the source scan
 _FINITE_PHRASE = re.compile(r"must be (an? )?((\{\}|positive|non-negative) )?finite number"
                             r"|must be an? (\{\}|positive|non-negative) number")

@@ -85,15 +85,18 @@ def points_in_polygon(points: np.ndarray, poly: np.ndarray, chunk: int = 1 << 21
 def even_odd_inside(points: np.ndarray, polys: Sequence[np.ndarray], chunk: int = 1 << 21) -> np.ndarray:
     """Even-odd fill of several polygons at once: inside when an odd number of them contain a point.
 
-    A point is inside a polygon when a ray from it towards +x crosses an odd number of its edges
-    (vectorised over points and edges, ``chunk`` pairs at a time).
+    A point is inside a polygon when a ray from it towards +x crosses an odd number of its edges.
+    Only the (point, edge) pairs whose heights can cross are tested: the points sorted by y, each
+    edge's band ``min(y_a, y_b) <= y < max(y_a, y_b)`` is a run of them, so the work is the
+    number of pairs in a band (about points x edges / the number of bands across the polygon),
+    not points x edges, and the answer is the full test's, pair for pair.
 
     Parameters
     ----------
     points : (M, 2) array [mm]
     polys : sequence of (N_k, 2) arrays [mm]
     chunk : int
-        Points x edges handled at once (memory bound).
+        Pairs handled at once (memory bound).
 
     Returns
     -------
@@ -105,18 +108,31 @@ def even_odd_inside(points: np.ndarray, polys: Sequence[np.ndarray], chunk: int 
     # keep only edges that are not horizontal
     keep = a[:, 1] != b[:, 1]
     a, b = a[keep], b[keep]
-    inside = np.zeros(len(pts), dtype=bool)
-    if len(a) == 0:
-        return inside
-    step = max(1, chunk // len(a))
+    if len(a) == 0 or len(pts) == 0:
+        return np.zeros(len(pts), dtype=bool)
     slope = (b[:, 0] - a[:, 0]) / (b[:, 1] - a[:, 1])
-    for s in range(0, len(pts), step):
-        px = pts[s:s + step, 0:1]
-        py = pts[s:s + step, 1:2]
-        cond = (a[None, :, 1] > py) != (b[None, :, 1] > py)
-        xint = a[None, :, 0] + (py - a[None, :, 1]) * slope[None, :]
-        inside[s:s + step] = (np.count_nonzero(cond & (px < xint), axis=1) % 2) == 1
-    return inside
+    # (a_y > y) != (b_y > y) exactly when min <= y < max: a run of the points sorted by y
+    order = np.argsort(pts[:, 1], kind="stable")
+    ys = pts[order, 1]
+    first = np.searchsorted(ys, np.minimum(a[:, 1], b[:, 1]), side="left")
+    n_band = np.searchsorted(ys, np.maximum(a[:, 1], b[:, 1]), side="left") - first
+    odd = np.zeros(len(pts), dtype=np.int64)
+    ends = np.cumsum(n_band)
+    e0 = 0
+    while e0 < len(a):
+        # edges e0 .. e1 - 1: at most ``chunk`` pairs (at least one edge)
+        base = ends[e0 - 1] if e0 else 0
+        e1 = max(e0 + 1, int(np.searchsorted(ends, base + chunk, side="right")))
+        cnt = n_band[e0:e1]
+        e = np.repeat(np.arange(e0, e1), cnt)
+        if len(e):
+            run = np.arange(len(e)) - np.repeat(np.cumsum(cnt) - cnt, cnt)
+            rows = order[first[e] + run]
+            py = pts[rows, 1]
+            xint = a[e, 0] + (py - a[e, 1]) * slope[e]
+            odd += np.bincount(rows[pts[rows, 0] < xint], minlength=len(pts))
+        e0 = e1
+    return (odd % 2) == 1
 
 
 def even_odd_inside_grid(polys: Sequence[np.ndarray], xs: np.ndarray, ys: np.ndarray) -> np.ndarray:

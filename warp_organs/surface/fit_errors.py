@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import numpy as np
 from scipy.spatial import cKDTree
 
-from ..polyline import edge_segments, even_odd_area, resample_closed
+from ..polyline import edge_segments, even_odd_area, even_odd_inside, resample_closed
 
 __all__ = ["ErrorStats", "FitErrors", "ContourSet", "slab_volume", "even_odd_area", "tolerance_problems",
            "section_errors",
@@ -186,13 +186,16 @@ class _SegmentIndex:
         self.big_tags, first = np.unique(bt[self.seg_order], return_index=True)
         self.big_ranges = list(zip(first, np.r_[first[1:], len(self.seg_order)]))
 
-    def query(self, P, ptag, k_near: int = 8):
+    def query(self, P, ptag, k_near: int = 3):
         """Distance and closest point of each 2D point to the segments with the same tag.
 
         Exact: the ``k_near`` segments with the nearest midpoints are tested; a point whose best
         distance is not provably below every other segment's (midpoint distance minus the longest
-        half-length) is re-tested against all segments within that bound. The longest 1 % of the
-        segments are tested by brute force within their slice.
+        half-length) is re-tested against the 8, then the 32 nearest, and what is still unsure
+        against all segments within that bound. The longest 1 % of the segments are tested by
+        brute force within their slice. (3 nearest midpoints settle nearly every point of a fit's
+        sections: a contour sample's nearest edge is one of the 3; the wider tiers catch meshes'
+        sections with uneven segments, the ball query almost nothing.)
         """
         P = np.asarray(P, np.float64)
         ptag = np.asarray(ptag, np.int64)
@@ -211,47 +214,45 @@ class _SegmentIndex:
         if self.tree is not None:
             tree = self.tree
             P3 = _lift(P, ptag)
-            k = min(k_near, len(small))
+            n_small = len(small)
+            # widening neighbourhoods (vectorised), then the ball query for what stays unsure
+            ks = [k for k in (k_near, 8, 32) if k <= n_small] or [n_small]
+            ks = [k for i, k in enumerate(ks) if i == 0 or k > ks[i - 1]]
             chunk = 200_000
             for s0 in range(0, len(P), chunk):
                 pp = P[s0:s0 + chunk]
-                dm, ii = tree.query(P3[s0:s0 + chunk], k=k)
-                if k == 1:
-                    dm, ii = dm[:, None], ii[:, None]
-                seg = small[ii]
-                d, q = _seg_closest(pp[:, None, :], A[seg], B[seg])
-                d = np.where(stag[seg] == ptag[s0:s0 + chunk, None], d, np.inf)
-                j = np.argmin(d, axis=1)
-                r = np.arange(len(pp))
-                rows = s0 + r
-                keep_better(rows, d[r, j], q[r, j])
-                if k < len(small):
-                    unsure = np.flatnonzero(out[rows] > dm[:, -1] - r_small)
-                    k2 = min(32, len(small))
-                    if len(unsure) and k2 > k:
-                        # a wider neighbourhood first (vectorised), the ball query for the rest
-                        dm2, ii2 = tree.query(P3[s0 + unsure], k=k2)
-                        seg2 = small[ii2]
-                        d2, q2 = _seg_closest(pp[unsure][:, None, :], A[seg2], B[seg2])
-                        d2 = np.where(stag[seg2] == ptag[s0 + unsure, None], d2, np.inf)
-                        j2 = np.argmin(d2, axis=1)
-                        r2 = np.arange(len(unsure))
-                        keep_better(s0 + unsure, d2[r2, j2], q2[r2, j2])
-                        unsure = unsure[out[s0 + unsure] > dm2[:, -1] - r_small] if k2 < len(small) else unsure[:0]
-                    if len(unsure):
-                        rad = np.minimum(out[s0 + unsure], 0.25 * _SEP) + r_small * (1 + 1e-9) + 1e-9
-                        cand = tree.query_ball_point(P3[s0 + unsure], rad)
-                        counts = np.fromiter((len(c) for c in cand), dtype=np.int64, count=len(cand))
-                        if counts.sum():
-                            idx = small[np.concatenate([np.asarray(c, np.int64) for c in cand if len(c)])]
-                            own = s0 + np.repeat(unsure, counts)
-                            d2, q2 = _seg_closest(P[own], A[idx], B[idx])
-                            d2 = np.where(stag[idx] == ptag[own], d2, np.inf)
-                            order = np.lexsort((d2, own))
-                            own, d2, q2 = own[order], d2[order], q2[order]
-                            first = np.ones(len(own), bool)
-                            first[1:] = own[1:] != own[:-1]
-                            keep_better(own[first], d2[first], q2[first])
+                unsure = np.arange(len(pp))
+                for k in ks:
+                    dm, ii = tree.query(P3[s0 + unsure], k=k)
+                    if k == 1:
+                        dm, ii = dm[:, None], ii[:, None]
+                    seg = small[ii]
+                    d, q = _seg_closest(pp[unsure][:, None, :], A[seg], B[seg])
+                    d = np.where(stag[seg] == ptag[s0 + unsure, None], d, np.inf)
+                    j = np.argmin(d, axis=1)
+                    r = np.arange(len(unsure))
+                    keep_better(s0 + unsure, d[r, j], q[r, j])
+                    if k >= n_small:
+                        unsure = unsure[:0]
+                        break
+                    # sure: no segment beyond the k nearest midpoints can come closer
+                    unsure = unsure[out[s0 + unsure] > dm[:, -1] - r_small]
+                    if not len(unsure):
+                        break
+                if len(unsure):
+                    rad = np.minimum(out[s0 + unsure], 0.25 * _SEP) + r_small * (1 + 1e-9) + 1e-9
+                    cand = tree.query_ball_point(P3[s0 + unsure], rad)
+                    counts = np.fromiter((len(c) for c in cand), dtype=np.int64, count=len(cand))
+                    if counts.sum():
+                        idx = small[np.concatenate([np.asarray(c, np.int64) for c in cand if len(c)])]
+                        own = s0 + np.repeat(unsure, counts)
+                        d2, q2 = _seg_closest(P[own], A[idx], B[idx])
+                        d2 = np.where(stag[idx] == ptag[own], d2, np.inf)
+                        order = np.lexsort((d2, own))
+                        own, d2, q2 = own[order], d2[order], q2[order]
+                        first = np.ones(len(own), bool)
+                        first[1:] = own[1:] != own[:-1]
+                        keep_better(own[first], d2[first], q2[first])
         if len(big):
             order = np.argsort(ptag, kind="stable")
             ptag_sorted = ptag[order]
@@ -270,7 +271,7 @@ class _SegmentIndex:
         return out, closest
 
 
-def _nearest_on_segments(P, ptag, A, B, stag, k_near: int = 8):
+def _nearest_on_segments(P, ptag, A, B, stag, k_near: int = 3):
     """Distance and closest point of each 2D point to the segments with the same tag (see
     :meth:`_SegmentIndex.query`)."""
     return _SegmentIndex(A, B, stag).query(P, ptag, k_near)
@@ -297,24 +298,17 @@ class ContourSet:
 
 
 def _inside_tagged(P, ptag, loops_by_tag):
-    """Even-odd inside test of each point against its own slice's loops."""
-    from skimage.measure import points_in_poly
-
+    """Even-odd inside test of each point against its own slice's loops
+    (:func:`warp_organs.polyline.even_odd_inside`, one call per slice)."""
     inside = np.zeros(len(P), bool)
     order = np.argsort(ptag, kind="stable")
     tags, starts = np.unique(ptag[order], return_index=True)
     ends = np.r_[starts[1:], len(order)]
     for tag, a, b in zip(tags, starts, ends):
-        rows = order[a:b]
-        pts = P[rows]
-        acc = np.zeros(len(rows), bool)
-        for lp in loops_by_tag[int(tag)]:
-            lp = np.asarray(lp, np.float64)
-            lo, hi = lp.min(axis=0), lp.max(axis=0)
-            box = np.flatnonzero(np.all((pts >= lo) & (pts <= hi), axis=1))
-            if len(box):
-                acc[box] ^= points_in_poly(pts[box], lp)
-        inside[rows] = acc
+        loops = loops_by_tag[int(tag)]
+        if len(loops):
+            rows = order[a:b]
+            inside[rows] = even_odd_inside(P[rows], loops)
     return inside
 
 
