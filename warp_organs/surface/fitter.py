@@ -146,6 +146,7 @@ class _Fitter:
         self.seam_angle = seam_angle
         self.origins = [_seam_origin(p, seam_angle) for p in prep.polys]
         self.curves: dict[int, tuple] = {}
+        self._fits: dict[int, list] = {}
         zs = prep.zs
         if pole_offset_mm is None:
             self.delta = (0.5 * (zs[1] - zs[0]), 0.5 * (zs[-1] - zs[-2]))
@@ -178,23 +179,7 @@ class _Fitter:
         """
         if n_u in self.curves:
             return self.curves[n_u]
-        prep, k = self.prep, self.k
-        curves: list[PeriodicCurve] = []
-        for i, (p, o) in enumerate(zip(prep.polys, self.origins)):
-            if np.any(np.linalg.norm(np.roll(p, -1, axis=0) - p, axis=1) == 0.0):
-                raise ContourError(f"slice {i} (z = {prep.zs[i]:g} mm) has consecutive duplicate "
-                                   "points; remove them", slice_index=i, z=float(prep.zs[i]))
-            per = perimeter(p)
-            h = min(per / (4.0 * n_u), self.sample_mm)
-            P, w, s = resample_closed(p, h, max_points=max(20_000, 8 * n_u))
-            t = np.mod(s / per - o, 1.0)
-            ctrl = fit_periodic_weighted(P, w, t, n_u, k, what=f"slice {i} (z = {prep.zs[i]:g} mm)")
-            # residual at each sample's own parameter: an upper bound of its distance to the curve
-            res = np.linalg.norm(_eval_periodic(ctrl, k, t) - P, axis=1)
-            curves.append(PeriodicCurve(control_points=ctrl, degree=k, parameters=t,
-                                        max_error=float(res.max()),
-                                        rms_error=float(np.sqrt(np.average(res ** 2, weights=w))),
-                                        distances=res))
+        curves = self._curves(n_u)
         ctrl = np.stack([c.control_points for c in curves])  # (S, n_u, 2)
         u_data = [c.parameters.copy() for c in curves]
         # align start points: cyclic shift minimising the summed distance to the previous slice
@@ -213,13 +198,37 @@ class _Fitter:
         self.curves[n_u] = (curves, ctrl, u_data)
         return self.curves[n_u]
 
+    def _curves(self, n_u: int) -> list[PeriodicCurve]:
+        """Every contour's own periodic fit with ``n_u`` control points (cached per ``n_u``; the
+        start points are aligned across slices only for the counts a surface is built with)."""
+        if n_u in self._fits:
+            return self._fits[n_u]
+        prep, k = self.prep, self.k
+        curves: list[PeriodicCurve] = []
+        for i, (p, o) in enumerate(zip(prep.polys, self.origins)):
+            if np.any(np.linalg.norm(np.roll(p, -1, axis=0) - p, axis=1) == 0.0):
+                raise ContourError(f"slice {i} (z = {prep.zs[i]:g} mm) has consecutive duplicate "
+                                   "points; remove them", slice_index=i, z=float(prep.zs[i]))
+            per = perimeter(p)
+            h = min(per / (4.0 * n_u), self.sample_mm)
+            P, w, s = resample_closed(p, h, max_points=max(20_000, 8 * n_u))
+            t = np.mod(s / per - o, 1.0)
+            ctrl = fit_periodic_weighted(P, w, t, n_u, k, what=f"slice {i} (z = {prep.zs[i]:g} mm)")
+            # residual at each sample's own parameter: an upper bound of its distance to the curve
+            res = np.linalg.norm(_eval_periodic(ctrl, k, t) - P, axis=1)
+            curves.append(PeriodicCurve(control_points=ctrl, degree=k, parameters=t,
+                                        max_error=float(res.max()),
+                                        rms_error=float(np.sqrt(np.average(res ** 2, weights=w))),
+                                        distances=res))
+        self._fits[n_u] = curves
+        return curves
+
     def contour_errors(self, n_u: int) -> np.ndarray:
         """Per slice, the largest distance [mm] between a contour's edge samples and its own
         periodic fit with ``n_u`` control points at the samples' parameters (an upper bound of
         the contour -> curve distance; with samples at most a quarter knot span apart a bulge
         between them shows in it too). The surface's own errors are measured both ways after."""
-        curves, _, _ = self.contour_fits(n_u)
-        return np.array([c.max_error for c in curves])
+        return np.array([c.max_error for c in self._curves(n_u)])
 
     def surface(self, n_u: int, n_v: int, t0: float, full: bool = True) -> SplineSurface:
         k, l = self.k, self.l  # noqa: E741
