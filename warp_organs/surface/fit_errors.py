@@ -33,10 +33,6 @@ __all__ = ["ErrorStats", "FitErrors", "ContourSet", "slab_volume", "even_odd_are
            "section_errors",
            "mesh_sections", "mesh_fit_errors"]
 
-_SEP = 1.0e7
-"""Offset [mm] that stacks slices far apart in a third coordinate, so one k-d tree can answer
-per-slice nearest-edge queries for all slices at once."""
-
 
 @dataclass(frozen=True)
 class ErrorStats:
@@ -139,12 +135,8 @@ def slab_volume(stack) -> float:
 
 
 # --------------------------------------------------------------------------------------------
-# per-slice nearest-edge queries, all slices at once
+# per-slice nearest-edge queries (one 2D k-d tree per slice)
 # --------------------------------------------------------------------------------------------
-
-def _lift(P2: np.ndarray, tag: np.ndarray) -> np.ndarray:
-    return np.column_stack([P2, tag.astype(np.float64) * _SEP])
-
 
 def _seg_closest(pp, a, b):
     """Distance and closest point of points ``pp`` to segments ``a -> b`` (2D, broadcasting)."""
@@ -161,26 +153,34 @@ def _seg_closest(pp, a, b):
 
 
 class _SegmentIndex:
-    """Segments ``A[j] -> B[j]`` with slice tags, indexed once for many nearest-edge queries."""
+    """Segments ``A[j] -> B[j]`` with slice tags, indexed once for many nearest-edge queries:
+    a 2D k-d tree of the segment midpoints per slice, the longest segments apart."""
 
     def __init__(self, A, B, stag):
         self.A = np.asarray(A, np.float64).reshape(-1, 2)
         self.B = np.asarray(B, np.float64).reshape(-1, 2)
         self.stag = np.asarray(stag, np.int64)
         A, B = self.A, self.B
-        self.tree = None
+        self.trees: dict[int, tuple] = {}
+        """Per tag: (k-d tree of the midpoints, segment ids, largest half-length [mm])."""
+        self.big = np.zeros(0, np.int64)
+        self.big_tags, self.big_ranges, self.seg_order = [], [], np.zeros(0, np.int64)
         if len(A) == 0:
             return
         half = 0.5 * np.linalg.norm(B - A, axis=1)
         # only truly long edges (beyond the 99th percentile and 3x the median) go brute force
-        self.r_small = (max(float(np.percentile(half, 99)), 3.0 * float(np.median(half)))
-                        if len(half) > 200 else float(half.max()))
-        self.r_small = min(self.r_small, float(half.max()))
-        self.big = np.flatnonzero(half > self.r_small)
-        self.small = np.flatnonzero(half <= self.r_small)
-        if len(self.small):
-            M = 0.5 * (_lift(A, self.stag) + _lift(B, self.stag))
-            self.tree = cKDTree(M[self.small])
+        r_small = (max(float(np.percentile(half, 99)), 3.0 * float(np.median(half)))
+                   if len(half) > 200 else float(half.max()))
+        r_small = min(r_small, float(half.max()))
+        self.big = np.flatnonzero(half > r_small)
+        small = np.flatnonzero(half <= r_small)
+        st = self.stag[small]
+        order = small[np.argsort(st, kind="stable")]
+        tags, first = np.unique(self.stag[order], return_index=True)
+        M = 0.5 * (A + B)
+        for tag, f0, f1 in zip(tags, first, np.r_[first[1:], len(order)]):
+            ids = order[f0:f1]
+            self.trees[int(tag)] = (cKDTree(M[ids]), ids, float(half[ids].max()))
         bt = self.stag[self.big]
         self.seg_order = np.argsort(bt, kind="stable")
         self.big_tags, first = np.unique(bt[self.seg_order], return_index=True)
@@ -189,85 +189,83 @@ class _SegmentIndex:
     def query(self, P, ptag, k_near: int = 3):
         """Distance and closest point of each 2D point to the segments with the same tag.
 
-        Exact: the ``k_near`` segments with the nearest midpoints are tested; a point whose best
-        distance is not provably below every other segment's (midpoint distance minus the longest
-        half-length) is re-tested against the 8, then the 32 nearest, and what is still unsure
-        against all segments within that bound. The longest 1 % of the segments are tested by
-        brute force within their slice. (3 nearest midpoints settle nearly every point of a fit's
-        sections: a contour sample's nearest edge is one of the 3; the wider tiers catch meshes'
-        sections with uneven segments, the ball query almost nothing.)
+        Exact: the ``k_near`` segments of the point's slice with the nearest midpoints are
+        tested; a point whose best distance is not provably below every other segment's
+        (midpoint distance minus the slice's longest half-length) is re-tested against the 8,
+        then the 32 nearest, and what is still unsure against all segments within that bound.
+        The longest 1 % of the segments are tested by brute force within their slice. (3 nearest
+        midpoints settle nearly every point of a fit's sections: a contour sample's nearest edge
+        is one of the 3; the wider tiers catch meshes' sections with uneven segments, the ball
+        query almost nothing.)
         """
         P = np.asarray(P, np.float64)
         ptag = np.asarray(ptag, np.int64)
-        A, B, stag = self.A, self.B, self.stag
+        A, B = self.A, self.B
         out = np.full(len(P), np.inf)
         closest = np.array(P, dtype=np.float64, copy=True)
         if len(P) == 0 or len(A) == 0:
             return out, closest
-        r_small, big, small = self.r_small, self.big, self.small
 
         def keep_better(rows, d, q):
             better = d < out[rows]
             out[rows[better]] = d[better]
             closest[rows[better]] = q[better]
 
-        if self.tree is not None:
-            tree = self.tree
-            P3 = _lift(P, ptag)
-            n_small = len(small)
+        order = np.argsort(ptag, kind="stable")
+        ptag_sorted = ptag[order]
+        p_tags, p_first = np.unique(ptag_sorted, return_index=True)
+        for tag, f0, f1 in zip(p_tags, p_first, np.r_[p_first[1:], len(order)]):
+            entry = self.trees.get(int(tag))
+            if entry is None:
+                continue
+            tree, ids, r_tag = entry
+            rows_all = order[f0:f1]
             # widening neighbourhoods (vectorised), then the ball query for what stays unsure
-            ks = [k for k in (k_near, 8, 32) if k <= n_small] or [n_small]
-            ks = [k for i, k in enumerate(ks) if i == 0 or k > ks[i - 1]]
-            chunk = 200_000
-            for s0 in range(0, len(P), chunk):
-                pp = P[s0:s0 + chunk]
-                unsure = np.arange(len(pp))
-                for k in ks:
-                    dm, ii = tree.query(P3[s0 + unsure], k=k)
-                    if k == 1:
-                        dm, ii = dm[:, None], ii[:, None]
-                    seg = small[ii]
-                    d, q = _seg_closest(pp[unsure][:, None, :], A[seg], B[seg])
-                    d = np.where(stag[seg] == ptag[s0 + unsure, None], d, np.inf)
-                    j = np.argmin(d, axis=1)
-                    r = np.arange(len(unsure))
-                    keep_better(s0 + unsure, d[r, j], q[r, j])
-                    if k >= n_small:
-                        unsure = unsure[:0]
-                        break
-                    # sure: no segment beyond the k nearest midpoints can come closer
-                    unsure = unsure[out[s0 + unsure] > dm[:, -1] - r_small]
-                    if not len(unsure):
-                        break
-                if len(unsure):
-                    rad = np.minimum(out[s0 + unsure], 0.25 * _SEP) + r_small * (1 + 1e-9) + 1e-9
-                    cand = tree.query_ball_point(P3[s0 + unsure], rad)
-                    counts = np.fromiter((len(c) for c in cand), dtype=np.int64, count=len(cand))
-                    if counts.sum():
-                        idx = small[np.concatenate([np.asarray(c, np.int64) for c in cand if len(c)])]
-                        own = s0 + np.repeat(unsure, counts)
-                        d2, q2 = _seg_closest(P[own], A[idx], B[idx])
-                        d2 = np.where(stag[idx] == ptag[own], d2, np.inf)
-                        order = np.lexsort((d2, own))
-                        own, d2, q2 = own[order], d2[order], q2[order]
-                        first = np.ones(len(own), bool)
-                        first[1:] = own[1:] != own[:-1]
-                        keep_better(own[first], d2[first], q2[first])
-        if len(big):
-            order = np.argsort(ptag, kind="stable")
-            ptag_sorted = ptag[order]
-            for tag, (f0, f1) in zip(self.big_tags, self.big_ranges):
-                segs = big[self.seg_order[f0:f1]]
-                lo = np.searchsorted(ptag_sorted, tag, "left")
-                hi = np.searchsorted(ptag_sorted, tag, "right")
-                pts = order[lo:hi]
-                step = max(1, (1 << 20) // len(segs))
-                for s0 in range(0, len(pts), step):
-                    rows = pts[s0:s0 + step]
-                    d, q = _seg_closest(P[rows][:, None, :], A[segs][None], B[segs][None])
-                    j = np.argmin(d, axis=1)
-                    r = np.arange(len(rows))
-                    keep_better(rows, d[r, j], q[r, j])
+            n_ids = len(ids)
+            ks = sorted({k for k in (k_near, 8, 32) if k < n_ids} | ({n_ids} if n_ids <= 32 else set()))
+            rows = rows_all
+            for k in ks:
+                dm, ii = tree.query(P[rows], k=k)
+                if k == 1:
+                    dm, ii = dm[:, None], ii[:, None]
+                seg = ids[ii]
+                d, q = _seg_closest(P[rows][:, None, :], A[seg], B[seg])
+                j = np.argmin(d, axis=1)
+                r = np.arange(len(rows))
+                keep_better(rows, d[r, j], q[r, j])
+                if k >= n_ids:
+                    rows = rows[:0]
+                    break
+                # sure: no segment beyond the k nearest midpoints can come closer
+                rows = rows[out[rows] > dm[:, -1] - r_tag]
+                if not len(rows):
+                    break
+            if len(rows):
+                rad = out[rows] + r_tag * (1 + 1e-9) + 1e-9
+                cand = tree.query_ball_point(P[rows], rad)
+                counts = np.fromiter((len(c) for c in cand), dtype=np.int64, count=len(cand))
+                if counts.sum():
+                    idx = ids[np.concatenate([np.asarray(c, np.int64) for c in cand if len(c)])]
+                    own = np.repeat(rows, counts)
+                    d2, q2 = _seg_closest(P[own], A[idx], B[idx])
+                    order2 = np.lexsort((d2, own))
+                    own, d2, q2 = own[order2], d2[order2], q2[order2]
+                    first = np.ones(len(own), bool)
+                    first[1:] = own[1:] != own[:-1]
+                    keep_better(own[first], d2[first], q2[first])
+        big = self.big
+        for tag, (f0, f1) in zip(self.big_tags, self.big_ranges):
+            segs = big[self.seg_order[f0:f1]]
+            lo = np.searchsorted(ptag_sorted, tag, "left")
+            hi = np.searchsorted(ptag_sorted, tag, "right")
+            pts = order[lo:hi]
+            step = max(1, (1 << 20) // len(segs))
+            for s0 in range(0, len(pts), step):
+                rows = pts[s0:s0 + step]
+                d, q = _seg_closest(P[rows][:, None, :], A[segs][None], B[segs][None])
+                j = np.argmin(d, axis=1)
+                r = np.arange(len(rows))
+                keep_better(rows, d[r, j], q[r, j])
         return out, closest
 
 
