@@ -219,12 +219,13 @@ class _SegmentIndex:
             if entry is None:
                 continue
             tree, ids, r_tag = entry
-            rows_all = order[f0:f1]
+            rows = order[f0:f1]
             # widening neighbourhoods (vectorised), then the ball query for what stays unsure
             n_ids = len(ids)
-            ks = sorted({k for k in (k_near, 8, 32) if k < n_ids} | ({n_ids} if n_ids <= 32 else set()))
-            rows = rows_all
-            for k in ks:
+            ks = {k for k in (k_near, 8, 32) if k_near <= k < n_ids}
+            if n_ids <= max(32, k_near):
+                ks.add(n_ids)  # a small slice: its whole set of segments is the last tier
+            for k in sorted(ks):
                 dm, ii = tree.query(P[rows], k=k)
                 if k == 1:
                     dm, ii = dm[:, None], ii[:, None]
