@@ -175,7 +175,10 @@ class _Fitter:
         Each contour is resampled along its edges (every vertex kept, each edge split into
         pieces of at most ``per / (4 n_u)`` and at most ``sample_mm``), parameterised by arc
         length from the common seam and fitted by weighted least squares with the arc length each
-        sample stands for as its weight, so the polyline, not its vertices, is fitted.
+        sample stands for as its weight, so the polyline, not its vertices, is fitted
+        (:meth:`_curves`). Returns ``(curves, ctrl, u_data)``: the fits, their control points
+        (S, n_u, 2) with start points aligned from slice to slice, and each contour's sample
+        parameters shifted with them.
         """
         if n_u in self.curves:
             return self.curves[n_u]
