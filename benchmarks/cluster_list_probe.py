@@ -27,8 +27,10 @@ What runs, in one process on one device, on the same melted in.lj state:
    timed in captured graphs. Per step = step + build x (the solver's rebuilds per step).
 
 Checks (the script fails if they do not hold): the probe's forces equal the solver's
-``compute_forces`` at the same positions (max error / max force below 1e-5), every pair within
-the cutoff is in the lists, and the probe's step moves the particles as the solver's does.
+``compute_forces`` at the same positions (per particle within 1e-5 of the largest force, plus
+twice the 12-6 force's jump at the cutoff: a pair at the cutoff to rounding may count in one
+kernel's arithmetic and not in the other's; such particles are counted), and every pair within
+the cutoff of 2,000 sampled particles is in their list (brute force).
 
 Not measured here: the host-side order (a real implementation would sort on the device, as the
 solver's cell sort does, amortised over ``sort_every`` rebuilds) and overflowing lists (the
@@ -267,7 +269,15 @@ def probe(x: np.ndarray, vel: np.ndarray, radius: float, mass: float, rho: float
     f_h = f.numpy()[real]
     f_sol = f_ref[slots[real]]
     scale = float(np.abs(f_sol).max())
-    force_err = float(np.abs(f_h - f_sol).max() / scale)
+    err = np.abs(f_h - f_sol).max(axis=1)
+    force_err = float(err.max() / scale)
+    # the 12-6 force jumps at the cutoff (it is not shifted): a pair whose distance rounds to the
+    # other side of it in another kernel's arithmetic changes a force by about that jump
+    rc = cutoff * 2.0 * radius
+    s6 = (1.0 / cutoff) ** 6
+    jump = e12 * abs(s6 * s6 - s6) / rc
+    borderline = int(np.sum(err > 1e-5 * scale))
+    forces_ok = bool(np.all(err <= 1e-5 * scale + 2.0 * jump))
     # completeness: every pair within the cutoff (brute force over a sample of particles)
     rng = np.random.default_rng(0)
     sample = rng.choice(np.flatnonzero(real), size=min(2000, int(real.sum())), replace=False)
@@ -298,6 +308,7 @@ def probe(x: np.ndarray, vel: np.ndarray, radius: float, mass: float, rho: float
             "list_width": width, "entries_per_cluster_mean": float(counts.mean()),
             "pair_evaluations_per_particle": float(counts.astype(np.float64).repeat(cs)[real].mean()),
             "padding_fraction": float(1.0 - real.mean()), "force_max_err_rel": force_err,
+            "force_cutoff_jump": float(jump), "particles_off_by_a_cutoff_pair": borderline, "forces_ok": forces_ok,
             "pairs_missing_in_sample": int(missing), "sample": int(sample.size),
             "build_ms": 1e3 * t_build, "step_ms": 1e3 * t_step}
 
@@ -355,10 +366,10 @@ def main(argv=None) -> int:
         print(f"CS={cs} {mode}: step {r['step_ms']:.4f} ms, build {r['build_ms']:.3f} ms, per step "
               f"{r['per_step_ms']:.4f} ms ({r['PS_per_s']:.3e} PS/s, {r['vs_solver']:.2f}x the solver); "
               f"{r['pair_evaluations_per_particle']:.1f} pair evaluations/particle, width {r['list_width']}, "
-              f"padding {100 * r['padding_fraction']:.1f} %, force err {r['force_max_err_rel']:.2e}, "
+              f"padding {100 * r['padding_fraction']:.1f} %, force err {r['force_max_err_rel']:.2e} "
+              f"({r['particles_off_by_a_cutoff_pair']} off by a cutoff pair), "
               f"missing {r['pairs_missing_in_sample']}", flush=True)
-        tol = 1e-5 if mode != "inside32" else 1e-4
-        ok = ok and r["force_max_err_rel"] < tol and r["pairs_missing_in_sample"] == 0
+        ok = ok and r["forces_ok"] and r["pairs_missing_in_sample"] == 0
     res = {"device": wp.get_device(dev).name, "N": n, "warp": wp.config.version, "python": platform.python_version(),
            "params": params, "solver": base, "probe": rows, "checks_hold": ok,
            "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime())}

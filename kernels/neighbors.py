@@ -633,7 +633,7 @@ def list_from_grid(grid: wp.uint64, tid: int, i: int, xi: wp.vec3, Ri: float, rq
     return k
 
 
-def _make_nlist_build(unroll: int):
+def _make_nlist_build(unroll: int, max_registers: int | None = None):
     UNROLL = int(unroll)
 
     def _nlist_build(grid: wp.uint64, p: ListParticles, lst: VerletList, xr: wp.array(dtype=wp.vec4),
@@ -670,7 +670,8 @@ def _make_nlist_build(unroll: int):
         Two kernels from this source: ``nlist_build_kernel`` and ``nlist_build_unroll4_kernel``
         (``Solver(build_unroll=4)``: the kept-only walk four candidates per iteration,
         :func:`list_run4`). The count is a literal in each, so the compiler drops the other walk
-        and its registers.
+        and its registers. ``max_registers``: a CUDA register cap for the kernel (Warp's
+        ``cuda_max_registers``; the name gets ``_r<N>``), for ``benchmarks/register_cap_probe.py``.
         """
         tid = wp.tid()
         if b.flag[0] == 0:
@@ -690,7 +691,11 @@ def _make_nlist_build(unroll: int):
             wp.atomic_max(b.stats, 0, k)
             wp.atomic_add(b.stats, 1, 1)
 
-    return wp.kernel(_nlist_build, name="nlist_build_unroll4_kernel" if UNROLL == 4 else "nlist_build_kernel")
+    name = "nlist_build_unroll4_kernel" if UNROLL == 4 else "nlist_build_kernel"
+    if max_registers is None:
+        return wp.kernel(_nlist_build, name=name)
+    return wp.kernel(_nlist_build, name=f"{name}_r{int(max_registers)}", cuda_max_registers=int(max_registers),
+                     module="unique")
 
 
 nlist_build_kernel = _make_nlist_build(1)
