@@ -1,7 +1,7 @@
 """in.lj with register caps on the list build and the fused step, side by side (issue 25).
 
     python3 benchmarks/register_cap_probe.py --device cuda --out caps.json
-    python3 benchmarks/register_cap_probe.py --device cpu --sizes 1e4 --seconds 0.5   # runs, caps inert
+    python3 benchmarks/register_cap_probe.py --device cpu --sizes 1e4 --seconds 0.5 --variants 0:d d:d  # caps inert
 
 Why: Nsight Compute on an H200 (``benchmarks/results/gpu/session_2026-12-24c_h200``) found the
 list build at 91 registers per thread (25 % theoretical occupancy, half the issue slots idle,
@@ -9,8 +9,11 @@ latency-bound) and the fused step at 63 (50 %, L1-bound at 90 % of L1/TEX throug
 (Warp's ``cuda_max_registers``) trades registers for occupancy; whether it pays is measured, not
 assumed: each row is the solver's in.lj step (``setup_lj``, defaults), timed by the throughput
 harness (``time_loop``: whole captured graphs) with the build kernel and / or the fused step
-replaced by a capped build of the same source (``_make_nlist_build`` / ``_make_lj126_list_step``
-with ``max_registers``). The uncapped row runs first and last (its spread is the noise).
+replaced by another build of the same source with another cap (``_make_nlist_build`` /
+``_make_lj126_list_step`` with ``max_registers``; ``0`` = none, ``d`` = the package's kernel). The
+first two variants run again at the end (their spread is the noise). This probe set
+``kernels.neighbors.BUILD_MAX_REGISTERS = 64`` (0.587-0.591 against 0.637-0.641 ms/step at 1e6 on
+an H200).
 Results are bit-for-bit the same by construction (same source, same float operations; a cap
 can only spill): the script checks the positions after a fixed number of steps against the
 uncapped run's.
@@ -37,11 +40,13 @@ def run(n: int, dev: str, seconds: float, build_r, step_r, check_steps: int = 50
 
     keep = (grid_mod.nlist_build_kernel, terms_mod.lj126_list_step_unroll4_kernel, terms_mod.lj126_list_step_kernel)
     try:
-        if build_r is not None:
-            grid_mod.nlist_build_kernel = _make_nlist_build(1, build_r)
-        if step_r is not None:
-            terms_mod.lj126_list_step_unroll4_kernel = _make_lj126_list_step(4, True, step_r)
-            terms_mod.lj126_list_step_kernel = _make_lj126_list_step(1, True, step_r)
+        if build_r != "d":  # "d": the package's kernel as shipped
+            cap = None if build_r == 0 else int(build_r)
+            grid_mod.nlist_build_kernel = _make_nlist_build(1, cap, f"r{build_r}")
+        if step_r != "d":
+            cap = None if step_r == 0 else int(step_r)
+            terms_mod.lj126_list_step_unroll4_kernel = _make_lj126_list_step(4, True, cap, f"r{step_r}")
+            terms_mod.lj126_list_step_kernel = _make_lj126_list_step(1, True, cap, f"r{step_r}")
         st, solver, dt, _ = setup_lj(n, dev)
         solver.simulate(st, dt, check_steps)
         wp.synchronize_device(dev)
@@ -60,8 +65,9 @@ def main(argv=None) -> int:
     ap.add_argument("--device", default="cuda" if wp.is_cuda_available() else "cpu")
     ap.add_argument("--sizes", type=float, nargs="+", default=[1e6, 1e5])
     ap.add_argument("--seconds", type=float, default=1.0)
-    ap.add_argument("--variants", nargs="+", default=["0:0", "64:0", "48:0", "0:48", "64:48", "0:0"],
-                    help="BUILD:STEP register caps (0: none)")
+    ap.add_argument("--variants", nargs="+", default=["0:d", "d:d", "56:d", "72:d", "d:48", "0:d", "d:d"],
+                    help="BUILD:STEP register caps: d = the package's kernel as shipped (the build capped "
+                         "at kernels.neighbors.BUILD_MAX_REGISTERS, the step uncapped), 0 = no cap, N = N")
     ap.add_argument("--out", default=None)
     a = ap.parse_args(argv)
     wp.init()
@@ -71,7 +77,7 @@ def main(argv=None) -> int:
         n = int(size)
         ref = None
         for spec in a.variants:
-            b, s = (None if int(v) == 0 else int(v) for v in spec.split(":"))
+            b, s = (v if v == "d" else int(v) for v in spec.split(":"))
             r = run(n, a.device, a.seconds, b, s)
             x = r.pop("_x")
             if ref is None:

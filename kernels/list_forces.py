@@ -442,7 +442,8 @@ lj126_list_forces_unroll4_kernel = _make_lj126_list_forces(False, 4)
 """The unmasked 12-6 list loop four entries per iteration (``Solver(list_unroll=4)``)."""
 
 
-def _make_lj126_list_step(unroll: int, sum64: bool = True, max_registers: int | None = None):
+def _make_lj126_list_step(unroll: int, sum64: bool = True, max_registers: int | None = None,
+                          variant: str | None = None):
     UNROLL4 = unroll == 4
     ROW, ROW4, ACC = (lj126_row_sum, lj126_row_sum4, wp.vec3d) if sum64 else (
         lj126_row_sum32, lj126_row_sum4_32, wp.vec3f)
@@ -542,11 +543,10 @@ def _make_lj126_list_step(unroll: int, sum64: bool = True, max_registers: int | 
                 flag[0] = 1
 
     name = ("lj126_list_step_unroll4" if UNROLL4 else "lj126_list_step") + ("" if sum64 else "_f32") + "_kernel"
-    if max_registers is None:
+    if variant is None:
         return wp.kernel(_lj126_list_step, name=name)
-    # a CUDA register cap (Warp's cuda_max_registers), for benchmarks/register_cap_probe.py
-    return wp.kernel(_lj126_list_step, name=f"{name}_r{int(max_registers)}", cuda_max_registers=int(max_registers),
-                     module="unique")
+    # a kernel of its own module with a CUDA register cap (benchmarks/register_cap_probe.py)
+    return wp.kernel(_lj126_list_step, name=f"{name}_{variant}", cuda_max_registers=max_registers, module="unique")
 
 
 lj126_list_step_kernel = _make_lj126_list_step(1)

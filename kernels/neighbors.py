@@ -633,7 +633,7 @@ def list_from_grid(grid: wp.uint64, tid: int, i: int, xi: wp.vec3, Ri: float, rq
     return k
 
 
-def _make_nlist_build(unroll: int, max_registers: int | None = None):
+def _make_nlist_build(unroll: int, max_registers: int | None = None, variant: str | None = None):
     UNROLL = int(unroll)
 
     def _nlist_build(grid: wp.uint64, p: ListParticles, lst: VerletList, xr: wp.array(dtype=wp.vec4),
@@ -670,8 +670,9 @@ def _make_nlist_build(unroll: int, max_registers: int | None = None):
         Two kernels from this source: ``nlist_build_kernel`` and ``nlist_build_unroll4_kernel``
         (``Solver(build_unroll=4)``: the kept-only walk four candidates per iteration,
         :func:`list_run4`). The count is a literal in each, so the compiler drops the other walk
-        and its registers. ``max_registers``: a CUDA register cap for the kernel (Warp's
-        ``cuda_max_registers``; the name gets ``_r<N>``), for ``benchmarks/register_cap_probe.py``.
+        and its registers. ``max_registers``: a CUDA register cap (Warp's ``cuda_max_registers``;
+        None: the compiler's choice). ``variant``: a name suffix for a kernel of its own module
+        (the caps ``benchmarks/register_cap_probe.py`` compares), else the package's kernel.
         """
         tid = wp.tid()
         if b.flag[0] == 0:
@@ -692,13 +693,20 @@ def _make_nlist_build(unroll: int, max_registers: int | None = None):
             wp.atomic_add(b.stats, 1, 1)
 
     name = "nlist_build_unroll4_kernel" if UNROLL == 4 else "nlist_build_kernel"
-    if max_registers is None:
-        return wp.kernel(_nlist_build, name=name)
-    return wp.kernel(_nlist_build, name=f"{name}_r{int(max_registers)}", cuda_max_registers=int(max_registers),
-                     module="unique")
+    if variant is None:  # the package's kernel, in this module
+        return wp.kernel(_nlist_build, name=name, cuda_max_registers=max_registers)
+    return wp.kernel(_nlist_build, name=f"{name}_{variant}", cuda_max_registers=max_registers, module="unique")
 
 
-nlist_build_kernel = _make_nlist_build(1)
+BUILD_MAX_REGISTERS = 64
+"""CUDA register cap of :data:`nlist_build_kernel` (Warp's ``cuda_max_registers``). Uncapped, the
+build took 91 registers per thread (25 % theoretical occupancy; Nsight Compute, H200) and was
+latency-bound; capped at 64, in.lj ran 0.587-0.591 against 0.637-0.641 ms/step at 1e6 and 0.093
+against 0.102 at 1e5 (caps 48, 56, 72 and 80 measured too; the lists, hence every result, are
+bit-for-bit the same: ``benchmarks/register_cap_probe.py``,
+``benchmarks/results/gpu/session_2026-12-24c_h200``). The CPU ignores it."""
+
+nlist_build_kernel = _make_nlist_build(1, BUILD_MAX_REGISTERS)
 """The gated list build (see :func:`_make_nlist_build`), one candidate per iteration."""
 nlist_build_unroll4_kernel = _make_nlist_build(4)
 """The same, the kept-only walk four candidates per iteration (``Solver(build_unroll=4)``)."""

@@ -946,3 +946,33 @@ def test_trimmed_list_build_lists_the_same_entries(device):
     for bad in (0, 1, "yes", None):
         with pytest.raises(WarpOrgansError, match="build_trim"):
             Solver([lj], device=device, build_trim=bad)
+
+
+def test_register_capped_list_build_lists_the_same(device):
+    """The package's list build carries a CUDA register cap (``kernels.neighbors.
+    BUILD_MAX_REGISTERS``: faster, measured). A cap changes only how the compiler allocates
+    registers (it may spill), never what a thread computes: the lists of the shipped build, of an
+    uncapped build and of one capped at 32 (which spills on CUDA) are slot for slot the same (the
+    entries in the same order, the same counts), on the hash grid and on the own cell grid. The CPU
+    ignores the cap; there the variants are the same code in other modules."""
+    import warp_organs.kernels.neighbors as nk
+
+    assert nk.BUILD_MAX_REGISTERS == 64
+    for cells in ("hash", "cells"):
+        st = _gas(device, n=1500, seed=3)
+        s = Solver([LennardJones(epsilon=0.05)], neighbor_list=True, device=device, neighbor_half=False,
+                   neighbor_grid=cells)
+        s.compute_forces(st)
+        g = s.grid_for(st)
+        n = st.count
+        ref_nnb, ref_nbr = g.nnb.numpy()[:n].copy(), g.nbr.numpy().copy()
+        assert ref_nnb.sum() > 4 * n
+        for cap, tag in ((None, "uncapped_test"), (32, "r32_test")):
+            kern = nk._make_nlist_build(1, cap, tag)
+            g.nnb.zero_()
+            g.nbr.zero_()
+            g.flag.fill_(2)
+            wp.launch(kern, dim=n, inputs=[g.grid.id, g.particles_struct(st), g.list_struct(st), g.xr, g.nbr,
+                                           g.cell_struct(n), g.build_struct()], device=device)
+            assert np.array_equal(g.nnb.numpy()[:n], ref_nnb), f"{cells} {tag}"
+            assert np.array_equal(g.nbr.numpy(), ref_nbr), f"{cells} {tag}"
