@@ -35,9 +35,14 @@
 #   5b. bladder_diag    benchmarks/cuda_bladder_instability.py (the bladder's runaway)    (~150 s)
 #   6. accuracy         benchmarks/accuracy_cost.py --device cuda, --budget-bounded; the figure
 #                       draws the stored CPU rows beside the new CUDA ones                (~120 s)
+#   7. caps             benchmarks/register_cap_probe.py: in.lj with the list build / fused step
+#                       under other register caps, side by side (bit-identical check)        (~50 s)
+#   7b. cluster         benchmarks/cluster_list_probe.py at the largest size: cluster lists beside
+#                       the solver's step                                                  (~40 s)
+#   7c. ncu             benchmarks/ncu_lj.sh: Nsight Compute of the fused step and the build (~30 s)
 #   s. summary          summary.md: the numbers of every part                             (~5 s)
 #
-# GPU_SESSION_PARTS=tests,lj runs only those parts (names as above: env, hashgrid, tests, build, scenes_cpu, lj, lj_unroll, lj_trim, lj_chunk, lj_skin, lj_block, lj_gather, organ,
+# GPU_SESSION_PARTS=tests,lj runs only those parts (names as above: env, hashgrid, tests, build, scenes_cpu, lj, lj_unroll, lj_trim, lj_chunk, lj_skin, lj_block, lj_gather, caps, cluster, ncu, organ,
 # fill, tests, scene_diff, scenes_cuda, bladder_diag, accuracy). $OUT ends with summary.md, status.txt and session.tar.gz
 # (every part's log and files).
 set -u
@@ -182,6 +187,11 @@ run_part bladder_diag 150 "$PY $ROOT/benchmarks/cuda_bladder_instability.py"
 run_part accuracy 140 "$PY $ROOT/benchmarks/accuracy_cost.py --device $DEV $ACC_ARGS --out $OUT/accuracy_cost_$DEV.csv \
   --figure $OUT/accuracy_cost.png --compare $ROOT/benchmarks/results/accuracy_cost.csv"
 
+# 7. register caps of the list build / fused step; cluster lists; the profiler (session c's questions)
+run_part caps 120 "$PY $ROOT/benchmarks/register_cap_probe.py --device $DEV --sizes $LJ_SIZES \
+  --seconds $SECONDS_PER_CASE --out $OUT/caps.json"
+run_part cluster 150 "$PY $ROOT/benchmarks/cluster_list_probe.py --device $DEV --n ${LJ_SIZES##* } --out $OUT/cluster.json"
+run_part ncu 120 "OUT=$OUT N=${LJ_SIZES##* } bash $ROOT/benchmarks/ncu_lj.sh"
 # the background CPU scenes: wait for what is left
 [ -n "$BG" ] && wait "$BG" 2>/dev/null
 # s. summary
