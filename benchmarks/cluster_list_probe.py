@@ -40,7 +40,6 @@ probe sizes its lists from the measured maximum).
 from __future__ import annotations
 
 import argparse
-import json
 import platform
 import sys
 import time
@@ -49,6 +48,7 @@ import numpy as np
 import warp as wp
 
 from warp_organs.kernels.list_forces import lj126_pair
+from warp_organs.studies.throughput_report import write_json
 
 wp.set_module_options({"enable_backward": False})
 
@@ -374,8 +374,7 @@ def main(argv=None) -> int:
            "params": params, "solver": base, "probe": rows, "checks_hold": ok,
            "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime())}
     if a.out:
-        with open(a.out, "w") as fh:
-            json.dump(res, fh, indent=1)
+        write_json(a.out, res)
     print("checks hold" if ok else "CHECKS FAILED", flush=True)
     return 0 if ok else 1
 

@@ -22,12 +22,13 @@ uncapped run's.
 from __future__ import annotations
 
 import argparse
-import json
 import sys
 import time
 
 import numpy as np
 import warp as wp
+
+from warp_organs.studies.throughput_report import write_json
 
 
 def run(n: int, dev: str, seconds: float, build_r, step_r, check_steps: int = 50) -> dict:
@@ -92,8 +93,7 @@ def main(argv=None) -> int:
     res = {"device": wp.get_device(a.device).name, "warp": wp.config.version, "rows": rows, "checks_hold": ok,
            "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime())}
     if a.out:
-        with open(a.out, "w") as fh:
-            json.dump(res, fh, indent=1)
+        write_json(a.out, res)
     print("checks hold" if ok else "CHECKS FAILED", flush=True)
     return 0 if ok else 1
 

@@ -100,6 +100,12 @@ def _atomic_write(path: str, text: str) -> None:
             fh.write(text)
 
 
+def write_json(path: str, doc: dict) -> None:
+    """``doc`` as indented JSON at ``path``, written to a temporary file and renamed (the probes'
+    result files)."""
+    _atomic_write(path, json.dumps(doc, indent=1) + "\n")
+
+
 def write_out(path: str, info: dict, bw: dict, rows: list[dict]) -> None:
     """All rows with every parameter: JSON (``.json``) or CSV (anything else; machine columns repeated)."""
     if path.endswith(".json"):
