@@ -701,9 +701,9 @@ def _make_nlist_build(unroll: int, max_registers: int | None = None, variant: st
 BUILD_MAX_REGISTERS = 64
 """CUDA register cap of :data:`nlist_build_kernel` (Warp's ``cuda_max_registers``). Uncapped, the
 build took 91 registers per thread (25 % theoretical occupancy; Nsight Compute, H200) and was
-latency-bound; capped at 64, in.lj ran 0.587-0.591 against 0.637-0.641 ms/step at 1e6 and 0.093
-against 0.102 at 1e5 (caps 48, 56, 72 and 80 measured too; the lists, hence every result, are
-bit-for-bit the same: ``benchmarks/register_cap_probe.py``,
+latency-bound; capped at 64, in.lj ran 0.587-0.598 against 0.637-0.645 ms/step at 1e6 and 0.093
+against 0.102 at 1e5, in three runs on two H200s (caps 48, 56, 72 and 80 measured too; the
+lists, hence every result, are bit-for-bit the same: ``benchmarks/register_cap_probe.py``,
 ``benchmarks/results/gpu/session_2026-12-24c_h200``). The CPU ignores it."""
 
 nlist_build_kernel = _make_nlist_build(1, BUILD_MAX_REGISTERS)
