@@ -36,7 +36,8 @@
 #   6. accuracy         benchmarks/accuracy_cost.py --device cuda, --budget-bounded; the figure
 #                       draws the stored CPU rows beside the new CUDA ones                (~120 s)
 #   7. caps             benchmarks/register_cap_probe.py: in.lj with the list build / fused step
-#                       under other register caps, side by side (bit-identical check)        (~50 s)
+#                       under other register caps, side by side (bit-identical check), and the
+#                       organ case with the build capped or not                           (~80 s)
 #   7b. cluster         benchmarks/cluster_list_probe.py at the largest size: cluster lists beside
 #                       the solver's step                                                  (~40 s)
 #   7c. ncu             benchmarks/ncu_lj.sh: Nsight Compute of the fused step and the build (~30 s)
@@ -188,8 +189,9 @@ run_part accuracy 140 "$PY $ROOT/benchmarks/accuracy_cost.py --device $DEV $ACC_
   --figure $OUT/accuracy_cost.png --compare $ROOT/benchmarks/results/accuracy_cost.csv"
 
 # 7. register caps of the list build / fused step; cluster lists; the profiler (session c's questions)
-run_part caps 120 "$PY $ROOT/benchmarks/register_cap_probe.py --device $DEV --sizes $LJ_SIZES \
-  --seconds $SECONDS_PER_CASE --out $OUT/caps.json"
+run_part caps 150 "$PY $ROOT/benchmarks/register_cap_probe.py --device $DEV --sizes $LJ_SIZES \
+  --seconds $SECONDS_PER_CASE --out $OUT/caps.json && $PY $ROOT/benchmarks/register_cap_probe.py --device $DEV \
+  --case organ --sizes $ORGAN_SIZES --variants 0:d d:d 0:d d:d --seconds $SECONDS_PER_CASE --out $OUT/caps_organ.json"
 run_part cluster 150 "$PY $ROOT/benchmarks/cluster_list_probe.py --device $DEV --n ${LJ_SIZES##* } --out $OUT/cluster.json"
 run_part ncu 120 "OUT=$OUT N=${LJ_SIZES##* } bash $ROOT/benchmarks/ncu_lj.sh"
 # the background CPU scenes: wait for what is left
