@@ -116,7 +116,8 @@ run_part tests 160 "cd $ROOT && $PY -P -m pytest -q -rs -p no:cacheprovider $TES
   tests/test_verlet.py::test_own_cell_grid_equals_hash_grid tests/test_verlet.py::test_morton_cells_and_narrow_cells_list_the_same_pairs \
   tests/test_verlet.py::test_list_block_dim_changes_no_result tests/test_verlet.py::test_chained_fused_steps_equal_single_steps \
   tests/test_verlet.py::test_unrolled_list_build_lists_the_same_entries tests/test_verlet.py::test_fused_step_float32_sums \
-  tests/test_verlet.py::test_trimmed_list_build_lists_the_same_entries"
+  tests/test_verlet.py::test_trimmed_list_build_lists_the_same_entries \
+  tests/test_verlet.py::test_register_capped_list_build_lists_the_same"
 # 0d. one list build of in.lj per cell-grid option (per-cell walk, row runs, Morton, half-width cells)
 run_part build 60 "$PY $ROOT/benchmarks/list_build_cost.py --device $DEV --n 1e5 && $PY $ROOT/benchmarks/list_build_cost.py --device $DEV --n 1e6"
 THR="from warp_organs.studies.throughput import main; import sys; main(sys.argv[1:])"
