@@ -48,7 +48,7 @@ import numpy as np
 import warp as wp
 
 from warp_organs.kernels.list_forces import lj126_pair
-from warp_organs.studies.throughput_report import write_json
+from warp_organs.studies.throughput_report import finish_probe
 
 wp.set_module_options({"enable_backward": False})
 
@@ -370,13 +370,9 @@ def main(argv=None) -> int:
               f"({r['particles_off_by_a_cutoff_pair']} off by a cutoff pair), "
               f"missing {r['pairs_missing_in_sample']}", flush=True)
         ok = ok and r["forces_ok"] and r["pairs_missing_in_sample"] == 0
-    res = {"device": wp.get_device(dev).name, "N": n, "warp": wp.config.version, "python": platform.python_version(),
-           "params": params, "solver": base, "probe": rows, "checks_hold": ok,
-           "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime())}
-    if a.out:
-        write_json(a.out, res)
-    print("checks hold" if ok else "CHECKS FAILED", flush=True)
-    return 0 if ok else 1
+    return finish_probe(a.out, {"device": wp.get_device(dev).name, "N": n, "warp": wp.config.version,
+                                "python": platform.python_version(), "params": params, "solver": base,
+                                "probe": rows}, ok)
 
 
 if __name__ == "__main__":

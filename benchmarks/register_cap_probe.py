@@ -27,12 +27,11 @@ from __future__ import annotations
 
 import argparse
 import sys
-import time
 
 import numpy as np
 import warp as wp
 
-from warp_organs.studies.throughput_report import write_json
+from warp_organs.studies.throughput_report import finish_probe
 
 
 def run(n: int, dev: str, seconds: float, build_r, step_r, check_steps: int = 50) -> dict:
@@ -120,12 +119,7 @@ def main(argv=None) -> int:
                            f"{k['us_per_step']:.1f}" for k in r["kernels"][:3])
             print(f"N={n} build {spec.split(':')[0]} step {spec.split(':')[1]}: {r['ms_per_step']:.4f} ms/step "
                   f"({r['PS_per_s']:.3e} PS/s) same={r['same_positions_as_uncapped']} | us/step: {ks}", flush=True)
-    res = {"device": wp.get_device(a.device).name, "warp": wp.config.version, "rows": rows, "checks_hold": ok,
-           "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime())}
-    if a.out:
-        write_json(a.out, res)
-    print("checks hold" if ok else "CHECKS FAILED", flush=True)
-    return 0 if ok else 1
+    return finish_probe(a.out, {"device": wp.get_device(a.device).name, "warp": wp.config.version, "rows": rows}, ok)
 
 
 if __name__ == "__main__":

@@ -106,6 +106,19 @@ def write_json(path: str, doc: dict) -> None:
     _atomic_write(path, json.dumps(doc, indent=1) + "\n")
 
 
+def finish_probe(path: str | None, doc: dict, ok: bool) -> int:
+    """End of a benchmark probe: ``doc`` plus ``checks_hold`` and the UTC date written to ``path``
+    (:func:`write_json`; None: not written), the verdict printed; returns the exit status (0 when
+    the checks hold)."""
+    import time
+
+    doc = {**doc, "checks_hold": bool(ok), "date_utc": time.strftime("%Y-%m-%d %H:%M:%S", time.gmtime())}
+    if path:
+        write_json(path, doc)
+    print("checks hold" if ok else "CHECKS FAILED", flush=True)
+    return 0 if ok else 1
+
+
 def write_out(path: str, info: dict, bw: dict, rows: list[dict]) -> None:
     """All rows with every parameter: JSON (``.json``) or CSV (anything else; machine columns repeated)."""
     if path.endswith(".json"):
